@@ -1,0 +1,362 @@
+"""Edge-share consensus ADMM as a sans-IO state machine (DESIGN.md §3).
+
+Every coupling row ``g.(u_i - u_j) >= b`` (``i < j``) is split into a share ``t``: ``i``
+promises ``g.u_i >= t``, ``j`` promises ``g.u_j <= t - b``. Each end keeps its own estimate of
+``t`` and consensus ADMM drives the two together. Messages carry ``t + w`` (the local share plus
+the scaled dual), so ``z = ((t_i + w_i) + (t_j + w_j)) / 2`` is the textbook consensus update;
+with both values present it also re-centres the duals, which keeps the ends consistent after a
+lost message.
+
+The machine takes numbers and messages in and gives messages and a control out; timing (round
+timeouts, deadlines) belongs to the caller, which calls ``on_round_timeout``.
+
+Commit rule (safe at any round count and under any loss pattern): per pair, ``B`` is the latest
+round whose ``z`` this end computed, ``A`` the latest computed round the other end has acked
+(an ack names the latest round the acker has *computed* ``z`` for, so both ends hold ``z^A``).
+Candidates ``S = {z^k : A <= k <= B}``, or, with no ``A``, every computed ``z^k`` plus the half
+split ``b/2``. The first end enforces ``max(S)``, the second ``min(S)``; both sets contain
+``z^{max(A_i, A_j)}`` (or both the half split), so ``t_i >= t_j`` and the row holds.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agent.hocbf import CouplingRow, HocbfGains, input_polytope, pair_rows
+from agent.local_qp import CommitQP, LocalQP, SlotRow
+from agent.nominal import formation_neighbours, nominal_control
+from agent.schedules import FormationSchedule
+from protocol.messages import ShareRound
+from protocol.scenario import Scenario
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(slots=True)
+class _Pair:
+    """One neighbour's shared rows during one step."""
+
+    neighbour: int
+    first: bool
+    rows: list[CouplingRow]
+    slots: list[int]  # QP share-slot index of each row
+    b: FloatArray
+    z: FloatArray
+    w: FloatArray
+    own_t: dict[int, FloatArray] = field(default_factory=dict)
+    own_v: dict[int, FloatArray] = field(default_factory=dict)
+    own_flags: dict[int, tuple[bool, ...]] = field(default_factory=dict)
+    theirs: dict[int, FloatArray] = field(default_factory=dict)
+    their_settled: dict[int, bool] = field(default_factory=dict)
+    computed: dict[int, FloatArray] = field(default_factory=dict)
+    acks: set[int] = field(default_factory=set)
+    converged: FloatArray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    frozen_at: int | None = None
+    last_sent: ShareRound | None = None
+
+    def half_split(self) -> FloatArray:
+        return self.b / 2.0
+
+    def latest_computed(self) -> int:
+        return max(self.computed) if self.computed else -1
+
+
+@dataclass(frozen=True, slots=True)
+class StepResult:
+    """What a robot applies for one step, and how it got there."""
+
+    step: int
+    u: FloatArray
+    u_des: FloatArray
+    status: str  # ok | infeasible
+    rounds: int
+    primal_residual_mps2: float
+    dual_residual_mps2: float
+    violation_mps2: float
+    solve_time_s: float
+    shares: dict[int, FloatArray]  # neighbour -> committed share per row
+    messages_sent: int
+
+
+@dataclass(frozen=True, slots=True)
+class _Memory:
+    """What a pair's rows ended at last step, for the warm start."""
+
+    z: FloatArray
+    w: FloatArray
+    b: FloatArray
+
+
+class RobotAdmm:
+    """One robot's side of the consensus ADMM."""
+
+    def __init__(self, robot: int, scenario: Scenario, *, max_rounds: int | None = None) -> None:
+        self.robot = robot
+        self.scenario = scenario
+        self.n = scenario.n_robots
+        self.dim = scenario.dim
+        self.safety = scenario.safety
+        self.gains = HocbfGains.from_safety(scenario.safety)
+        self.rho = scenario.admm.rho
+        self.tol = scenario.admm.tolerance_mps2
+        self.history = scenario.admm.history_rounds
+        self.max_rounds = scenario.admm.max_rounds if max_rounds is None else max_rounds
+        self.schedule = FormationSchedule(scenario)
+        self.formation_adj = formation_neighbours(scenario.formation_edges(), self.n)
+        self.f_neighbours = self.formation_adj[robot]
+        self.others = [j for j in range(self.n) if j != robot]
+        polytope = input_polytope(self.dim, self.safety.input_facets, self.safety.u_max_mps2)
+        kc, kf = len(self.others), len(self.f_neighbours)
+        w_slack = self.safety.formation_slack_weight
+        self.local = LocalQP(self.dim, kc, kf, polytope, self.rho, w_slack)
+        self.commit_qp = CommitQP(self.dim, kc, kf, polytope, w_slack)
+        self._memory: dict[int, _Memory] = {}
+        self._future: list[ShareRound] = []
+        self._settled: dict[int, bool] = {}
+        self.step = -1
+        self.round = -1
+        self.finished = True
+        self.pairs: dict[int, _Pair] = {}
+        self.u_des = np.zeros(self.dim)
+        self.messages_sent = 0
+        self._solve_time_s = 0.0
+        self._residuals = (0.0, 0.0)
+        self._v_self = np.zeros(self.dim)
+
+    # ------------------------------------------------------------------ step set-up
+
+    def _slot_of(self, j: int, kind: str) -> int:
+        if kind == "collision":
+            return j if j < self.robot else j - 1
+        return len(self.others) + self.f_neighbours.index(j)
+
+    def begin_step(self, step: int, t_s: float, p: FloatArray, v: FloatArray,
+                   neighbours: list[int] | None = None) -> list[ShareRound]:
+        """Start step ``step`` from the tick's states (N, dim); returns round-0 messages."""
+        self.step = step
+        self.round = -1
+        self.finished = False
+        self.messages_sent = 0
+        self._solve_time_s = 0.0
+        self._residuals = (0.0, 0.0)
+        self._settled = {}
+        ref = self.schedule.at(t_s)
+        self._v_self = v[self.robot].copy()
+        self.u_des = nominal_control(self.robot, p, v, ref, self.f_neighbours,
+                                     self.scenario.nominal, self.safety.u_max_mps2)
+        coupled = self.others if neighbours is None else sorted(neighbours)
+        self.pairs = {}
+        kc, kf = len(self.others), len(self.f_neighbours)
+        hard: list[SlotRow | None] = [None] * kc
+        soft: list[SlotRow | None] = [None] * kf
+        offsets = (ref.offsets, ref.offsets_d1, ref.offsets_d2)
+        for j in coupled:
+            lo, hi = min(self.robot, j), max(self.robot, j)
+            is_edge = j in self.f_neighbours
+            rows = pair_rows(lo, hi, p, v, self.safety, self.gains, offsets if is_edge else None)
+            first = self.robot == lo
+            sign = 1.0 if first else -1.0
+            slots = [self._slot_of(j, r.kind) for r in rows]
+            for r, s in zip(rows, slots, strict=True):
+                slot_row = SlotRow(r.g, sign, 0.0 if first else r.b)
+                if r.kind == "collision":
+                    hard[s] = slot_row
+                else:
+                    soft[s - kc] = slot_row
+            b = np.array([r.b for r in rows])
+            mem = self._memory.get(j)
+            if mem is not None and len(mem.b) == len(b):
+                # Warm start: last step's consensus, shifted by half the change of b.
+                # Both halves measured on the paper scenarios: shifting z and keeping w needs
+                # the fewest rounds (ex2: mean 4.4 vs 7.1 from a cold half split).
+                z0, w0 = mem.z + (b - mem.b) / 2.0, mem.w.copy()
+            else:
+                z0, w0 = b / 2.0, np.zeros(len(b))
+            self.pairs[j] = _Pair(j, first, rows, slots, b, z0, w0,
+                                  converged=np.zeros(len(rows), dtype=bool))
+        self.local.load_step(self.u_des, hard, soft)
+        self.commit_qp.load_step(self.u_des, hard, soft)
+        out: list[ShareRound] = []
+        if self.max_rounds == 0 or not self.pairs:
+            self.finished = True
+            return out
+        out = self._start_round(0)
+        pending, self._future = self._future, []
+        for msg in pending:
+            out += self.on_message(msg)
+        return out
+
+    # ------------------------------------------------------------------ rounds
+
+    def _stacked(self) -> tuple[FloatArray, FloatArray]:
+        n_share = self.local.n_share
+        z, w = np.zeros(n_share), np.zeros(n_share)
+        for pair in self.pairs.values():
+            z[pair.slots] = pair.z
+            w[pair.slots] = pair.w
+        return z, w
+
+    def _start_round(self, k: int) -> list[ShareRound]:
+        self.round = k
+        z, w = self._stacked()
+        t0 = time.perf_counter()
+        _, t, _ = self.local.solve_round(z, w)
+        self._solve_time_s += time.perf_counter() - t0
+        active = [p for p in self.pairs.values() if p.frozen_at is None]
+        # Settled: every row of this robot converged after the previous round.
+        self._settled[k] = k > 0 and all(bool(p.converged.all()) for p in active)
+        out = []
+        for pair in active:
+            t_rows = t[pair.slots]
+            pair.own_t[k] = t_rows
+            pair.own_v[k] = t_rows + pair.w
+            pair.own_flags[k] = tuple(bool(c) for c in pair.converged)
+            out.append(self._message(pair, k))
+            self._try_compute(pair)
+        return out
+
+    def _message(self, pair: _Pair, k: int, done: bool = False) -> ShareRound:
+        rounds = sorted(r for r in pair.own_v if r <= k)[-self.history :]
+        msg = ShareRound(
+            step=self.step, src=self.robot, dst=pair.neighbour,
+            history=tuple((r, tuple(float(x) for x in pair.own_v[r])) for r in rounds),
+            ack=pair.latest_computed(), converged=pair.own_flags.get(k, ()),
+            settled=self._settled.get(k, False), done=done,
+        )
+        pair.last_sent = msg
+        self.messages_sent += 1
+        return msg
+
+    def _try_compute(self, pair: _Pair) -> None:
+        for k, theirs in pair.theirs.items():
+            if k in pair.computed or k not in pair.own_v:
+                continue
+            mine = pair.own_v[k]
+            first, second = (mine, theirs) if pair.first else (theirs, mine)
+            pair.computed[k] = 0.5 * (first + second)
+
+    def on_message(self, msg: ShareRound) -> list[ShareRound]:
+        """Take a neighbour's round message; returns whatever this robot sends in response."""
+        if msg.dst != self.robot:
+            return []
+        if msg.step > self.step:
+            self._future.append(msg)
+            return []
+        if msg.step < self.step:
+            return []
+        pair = self.pairs.get(msg.src)
+        if pair is None:
+            return []
+        n_rows = len(pair.rows)
+        for k, values in msg.history:
+            if len(values) == n_rows and k not in pair.theirs and 0 <= k < self.max_rounds:
+                pair.theirs[k] = np.asarray(values, dtype=np.float64)
+        if msg.history:
+            pair.their_settled[msg.round] = msg.settled
+        if msg.ack >= 0:
+            pair.acks.add(msg.ack)
+        self._try_compute(pair)
+        if msg.done and pair.frozen_at is None:
+            # The neighbour has stopped its rounds: nothing more will come from it this step.
+            pair.frozen_at = pair.latest_computed()
+            if pair.frozen_at >= 0:
+                pair.z = pair.computed[pair.frozen_at]
+        out: list[ShareRound] = []
+        if self.finished and not msg.done and pair.last_sent is not None:
+            # The neighbour is still going: tell it where this end stopped.
+            out.append(self._message(pair, pair.last_sent.round, done=True))
+        if not self.finished:
+            out += self._try_advance()
+        return out
+
+    def _try_advance(self) -> list[ShareRound]:
+        k = self.round
+        for pair in self.pairs.values():
+            if pair.frozen_at is None and k not in pair.computed:
+                return []
+        return self._close_round(k)
+
+    def on_round_timeout(self, k: int) -> list[ShareRound]:
+        """Round ``k``'s wait is over: go on with what arrived."""
+        if self.finished or k != self.round:
+            return []
+        return self._close_round(k)
+
+    def _close_round(self, k: int) -> list[ShareRound]:
+        primal = dual = 0.0
+        for pair in self.pairs.values():
+            if pair.frozen_at is not None and pair.frozen_at != k:
+                continue
+            zk = pair.computed.get(k)
+            if zk is None:
+                pair.converged[:] = False
+                continue
+            r_primal = np.abs(pair.own_t[k] - zk)
+            r_dual = self.rho * np.abs(zk - pair.z)
+            pair.w = pair.w + pair.own_t[k] - zk
+            pair.z = zk
+            pair.converged = (r_primal < self.tol) & (r_dual < self.tol)
+            primal = max(primal, float(r_primal.max()))
+            dual = max(dual, float(r_dual.max()))
+        self._residuals = (primal, dual)
+        active = [p for p in self.pairs.values() if p.frozen_at is None]
+        # Stop together: this robot and every neighbour still in the rounds said "settled" in
+        # round k (with all-to-all coupling that is global convergence). A neighbour that goes
+        # on anyway is answered with a "done" message and freezes the pair.
+        everyone_settled = self._settled.get(k, False) and all(
+            p.their_settled.get(k, False) for p in active)
+        if k + 1 >= self.max_rounds or not active or everyone_settled:
+            self.finished = True
+            return []
+        return self._start_round(k + 1)
+
+    def abort(self) -> None:
+        """Deadline: stop the rounds now; ``commit`` uses what is known."""
+        self.finished = True
+
+    # ------------------------------------------------------------------ commit
+
+    def committed_share(self, pair: _Pair) -> FloatArray:
+        """The share this end enforces for ``pair`` under the anytime-safe rule."""
+        computed = pair.computed
+        if computed:
+            b_round = max(computed)
+            acked = [k for k in computed if k in pair.acks]
+            if acked:
+                a_round = max(acked)
+                cands = [computed[k] for k in computed if a_round <= k <= b_round]
+            else:
+                cands = [*computed.values(), pair.half_split()]
+        else:
+            cands = [pair.half_split()]
+        stack = np.stack(cands)
+        return stack.max(axis=0) if pair.first else stack.min(axis=0)
+
+    def commit(self) -> StepResult:
+        """Solve the commit QP with every share fixed; remember the shares for next step."""
+        t = np.zeros(self.commit_qp.n_share)
+        shares: dict[int, FloatArray] = {}
+        for j, pair in self.pairs.items():
+            share = self.committed_share(pair)
+            shares[j] = share
+            t[pair.slots] = share
+        brake = -self.scenario.nominal.kd_per_s * self._v_self
+        t0 = time.perf_counter()
+        res = self.commit_qp.solve(t, brake)
+        self._solve_time_s += time.perf_counter() - t0
+        for j, pair in self.pairs.items():
+            self._memory[j] = _Memory(shares[j].copy(), pair.w.copy(), pair.b.copy())
+        for j in list(self._memory):
+            if j not in self.pairs:
+                del self._memory[j]
+        self.finished = True
+        return StepResult(
+            step=self.step, u=res.u, u_des=self.u_des.copy(), status=res.status,
+            rounds=self.round + 1, primal_residual_mps2=self._residuals[0],
+            dual_residual_mps2=self._residuals[1], violation_mps2=res.violation_mps2,
+            solve_time_s=self._solve_time_s, shares=shares, messages_sent=self.messages_sent,
+        )

@@ -1,0 +1,310 @@
+"""A robot's OSQP problems with fixed sparsity (DESIGN.md §3).
+
+Share slots are padded to the maximum neighbour count, so the sparsity pattern of ``P`` and
+``A`` never changes: a step only updates ``Ax`` (one refactorisation) and the bounds, and an
+ADMM round only updates ``q`` (no refactorisation). Unused slots keep a structural zero row
+with a finite lower bound, so no row ever changes type (one-sided rows stay one-sided, which
+would otherwise make OSQP recompute its rho vector).
+
+Share row in slot k, for a robot that is the ``sign = +1`` (lower id) or ``-1`` end:
+``sign (g . u - t_k) [+ sigma_k] >= lower_k``; ``lower = 0`` for the first end and ``b`` for
+the second, so that together ``g . (u_i - u_j) >= b``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+# Lower bound of an unused slot: finite so the row stays a one-sided inequality, far enough
+# that it never binds.
+UNUSED_LOWER = -1e9
+# Hard commit rows are tightened by this much (m/s^2) so solver round-off cannot eat the
+# share the other end relies on.
+COMMIT_TIGHTENING_MPS2 = 1e-7
+
+OSQP_SETTINGS: dict[str, object] = {
+    "verbose": False,
+    "eps_abs": 1e-9,
+    "eps_rel": 1e-9,
+    "eps_prim_inf": 1e-7,
+    "eps_dual_inf": 1e-7,
+    "max_iter": 20000,
+    # Polishing stays off: OSQP 1.x prints "Polishing not needed" to stdout on every solve
+    # with an empty active set, whatever `verbose` says (osqp/osqp#785), and polish can accept
+    # a worse point (osqp/osqp#790). Tight tolerances plus the commit tightening do the job.
+    "polishing": False,
+    "warm_starting": True,
+    "check_termination": 10,
+}
+
+
+@dataclass(frozen=True, slots=True)
+class SlotRow:
+    """One share row as the local QP sees it."""
+
+    g: FloatArray
+    sign: float
+    lower: float
+
+
+@dataclass(slots=True)
+class SolveStats:
+    solves: int = 0
+    total_time_s: float = 0.0
+    iterations: int = 0
+    failures: int = 0
+    statuses: dict[str, int] = field(default_factory=dict)
+
+    def add(self, status: str, iters: int, seconds: float) -> None:
+        self.solves += 1
+        self.iterations += iters
+        self.total_time_s += seconds
+        self.statuses[status] = self.statuses.get(status, 0) + 1
+
+
+def _build_csc(n_rows: int, columns: list[list[tuple[int, float]]]) -> sp.csc_matrix:
+    """CSC matrix from per-column (row, value) lists, keeping explicit zeros in the pattern."""
+    indptr = [0]
+    indices: list[int] = []
+    data: list[float] = []
+    for col in columns:
+        for r, val in sorted(col):
+            indices.append(r)
+            data.append(val)
+        indptr.append(len(indices))
+    return sp.csc_matrix(
+        (np.asarray(data, dtype=np.float64), np.asarray(indices, dtype=np.int64),
+         np.asarray(indptr, dtype=np.int64)),
+        shape=(n_rows, len(columns)),
+    )
+
+
+class _SlotProblem:
+    """Shared layout: ``Kc`` hard (collision) and ``Kf`` soft (formation) share rows, one slack
+    per soft row, and the input polytope ``C u <= h``."""
+
+    def __init__(self, dim: int, n_hard: int, n_soft: int, polytope: tuple[FloatArray, FloatArray],
+                 with_shares: bool) -> None:
+        self.dim, self.kc, self.kf = dim, n_hard, n_soft
+        self.c_in, self.h_in = polytope
+        self.n_facets = len(self.h_in)
+        self.n_share = n_hard + n_soft
+        self.with_shares = with_shares
+        # Column layout.
+        self.col_u = 0
+        self.col_t = dim
+        self.col_s = dim + (self.n_share if with_shares else 0)
+        self.n_var = self.col_s + n_soft
+        # Row layout: shares, slack >= 0, input.
+        self.row_slack = self.n_share
+        self.row_in = self.n_share + n_soft
+        self.n_con = self.row_in + self.n_facets
+
+        columns: list[list[tuple[int, float]]] = []
+        for d in range(dim):
+            col = [(r, 0.0) for r in range(self.n_share)]
+            col += [(self.row_in + f, float(self.c_in[f, d])) for f in range(self.n_facets)]
+            columns.append(col)
+        if with_shares:
+            for k in range(self.n_share):
+                columns.append([(k, -1.0)])
+        for k in range(n_soft):
+            columns.append([(n_hard + k, 1.0), (self.row_slack + k, 1.0)])
+        self.a_matrix = _build_csc(self.n_con, columns)
+        # Where each coefficient lives in A's data array, to update Ax without rebuilding.
+        self._pos_g = np.zeros((self.n_share, dim), dtype=np.int64)
+        for d in range(dim):
+            start = self.a_matrix.indptr[d]
+            self._pos_g[:, d] = start + np.arange(self.n_share)
+        self._pos_t = np.zeros(self.n_share, dtype=np.int64)
+        if with_shares:
+            for k in range(self.n_share):
+                self._pos_t[k] = self.a_matrix.indptr[self.col_t + k]
+        self.ax = self.a_matrix.data.copy()
+        self.lower = np.empty(self.n_con)
+        self.upper = np.empty(self.n_con)
+        self.lower[: self.n_share] = UNUSED_LOWER
+        self.upper[: self.n_share] = np.inf
+        self.lower[self.row_slack : self.row_in] = 0.0
+        self.upper[self.row_slack : self.row_in] = np.inf
+        self.lower[self.row_in :] = -np.inf
+        self.upper[self.row_in :] = self.h_in
+        self.signs = np.ones(self.n_share)
+        self.share_lower = np.full(self.n_share, UNUSED_LOWER)
+        self.used = np.zeros(self.n_share, dtype=bool)
+
+    def _load_rows(self, hard: list[SlotRow | None], soft: list[SlotRow | None]) -> None:
+        if len(hard) != self.kc or len(soft) != self.kf:
+            raise ValueError(f"expected {self.kc} hard and {self.kf} soft slots, "
+                             f"got {len(hard)} and {len(soft)}")
+        for k, row in enumerate([*hard, *soft]):
+            if row is None:
+                self.ax[self._pos_g[k]] = 0.0
+                sign, lower, used = 1.0, UNUSED_LOWER, False
+            else:
+                self.ax[self._pos_g[k]] = row.sign * row.g
+                sign, lower, used = row.sign, row.lower, True
+            if self.with_shares:
+                self.ax[self._pos_t[k]] = -sign
+            self.signs[k] = sign
+            self.share_lower[k] = lower
+            self.used[k] = used
+
+
+class LocalQP(_SlotProblem):
+    """ADMM local step: ``min |u - u_des|^2/2 + rho/2 |t - z + w|^2 + W/2 |sigma|^2`` over
+    ``x = [u, t, sigma]`` subject to the share rows (``t`` free, so always feasible) and the
+    input polytope."""
+
+    def __init__(self, dim: int, n_hard: int, n_soft: int,
+                 polytope: tuple[FloatArray, FloatArray], rho: float, slack_weight: float) -> None:
+        super().__init__(dim, n_hard, n_soft, polytope, with_shares=True)
+        self.rho = rho
+        diag = np.concatenate([np.ones(dim), np.full(self.n_share, rho),
+                               np.full(n_soft, slack_weight)])
+        self.q = np.zeros(self.n_var)
+        self.stats = SolveStats()
+        self._solver = osqp.OSQP()
+        self._solver.setup(sp.diags(diag, format="csc"), self.q, self.a_matrix, self.lower,
+                           self.upper, **OSQP_SETTINGS)
+
+    def load_step(self, u_des: FloatArray, hard: list[SlotRow | None],
+                  soft: list[SlotRow | None]) -> None:
+        """New step: new rows (one refactorisation) and new ``u_des``."""
+        self._load_rows(hard, soft)
+        self.lower[: self.n_share] = self.share_lower
+        self.q[: self.dim] = -u_des
+        self._solver.update(Ax=self.ax, l=self.lower, u=self.upper)
+
+    def solve_round(self, z: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatArray, str]:
+        """One ADMM local step: returns ``(u, t, status)``; only ``q`` changes."""
+        self.q[self.col_t : self.col_t + self.n_share] = -self.rho * (z - w)
+        self._solver.update(q=self.q)
+        t0 = time.perf_counter()
+        res = self._solver.solve(raise_error=False)
+        status = str(res.info.status)
+        self.stats.add(status, int(res.info.iter), time.perf_counter() - t0)
+        x = res.x
+        if x is None or not np.all(np.isfinite(x)) or not status.startswith("solved"):
+            self.stats.failures += 1
+            # Keep the round going with the consensus value itself: a safe, neutral answer
+            # (the commit step decides what is applied, not this).
+            return np.zeros(self.dim), z - w, status
+        return x[: self.dim].copy(), x[self.col_t : self.col_t + self.n_share].copy(), status
+
+
+@dataclass(frozen=True, slots=True)
+class CommitResult:
+    u: FloatArray
+    status: str  # "ok", "infeasible" (shares + input bound conflict: fallback used)
+    violation_mps2: float  # worst hard share row violation of the applied u (0 when ok)
+    slack_mps2: FloatArray  # formation slacks
+
+
+class CommitQP(_SlotProblem):
+    """Commit: ``min |u - u_des|^2/2 + W/2 |sigma|^2`` with every share fixed."""
+
+    def __init__(self, dim: int, n_hard: int, n_soft: int,
+                 polytope: tuple[FloatArray, FloatArray], slack_weight: float) -> None:
+        super().__init__(dim, n_hard, n_soft, polytope, with_shares=False)
+        self.slack_weight = slack_weight
+        diag = np.concatenate([np.ones(dim), np.full(n_soft, slack_weight)])
+        self._p = sp.diags(diag, format="csc")
+        self.q = np.zeros(self.n_var)
+        self.stats = SolveStats()
+        self._solver = osqp.OSQP()
+        self._solver.setup(self._p, self.q, self.a_matrix, self.lower, self.upper,
+                           **OSQP_SETTINGS)
+        self._rows_hard: list[SlotRow | None] = []
+
+    def load_step(self, u_des: FloatArray, hard: list[SlotRow | None],
+                  soft: list[SlotRow | None]) -> None:
+        self._load_rows(hard, soft)
+        self._rows_hard = list(hard)
+        self.q[: self.dim] = -u_des
+        self._solver.update(q=self.q, Ax=self.ax)
+
+    def solve(self, t: FloatArray, brake_u: FloatArray) -> CommitResult:
+        """Apply with shares ``t`` fixed. On infeasibility (or a solver failure) minimise the
+        violation of the hard rows instead, leaning towards ``brake_u``, and say so."""
+        tightening = np.zeros(self.n_share)
+        tightening[: self.kc] = COMMIT_TIGHTENING_MPS2
+        lower = self.lower.copy()
+        share_l = self.share_lower + self.signs * t + tightening
+        lower[: self.n_share] = np.where(self.used, share_l, UNUSED_LOWER)
+        self._solver.update(l=lower, u=self.upper)
+        t0 = time.perf_counter()
+        res = self._solver.solve(raise_error=False)
+        status = str(res.info.status)
+        self.stats.add(status, int(res.info.iter), time.perf_counter() - t0)
+        if res.x is not None and status.startswith("solved") and np.all(np.isfinite(res.x)):
+            u = res.x[: self.dim].copy()
+            viol = self._hard_violation(u, t)
+            if viol <= 1e-9:
+                return CommitResult(u, "ok", 0.0, res.x[self.col_s :].copy())
+        self.stats.failures += 1
+        return self._fallback(t, brake_u)
+
+    def _hard_violation(self, u: FloatArray, t: FloatArray) -> float:
+        worst = 0.0
+        for k in range(self.kc):
+            row = self._rows_hard[k]
+            if row is None:
+                continue
+            lhs = row.sign * float(row.g @ u)
+            need = row.lower + row.sign * float(t[k])
+            worst = max(worst, need - lhs)
+        return worst
+
+    def _fallback(self, t: FloatArray, brake_u: FloatArray) -> CommitResult:
+        """Soft commit: ``1e6/2 |sigma_c|^2 + |u - u_brake|^2/2`` subject to the share rows with
+        slacks ``sigma_c >= 0`` and the input polytope. Always feasible."""
+        dim, kc = self.dim, self.kc
+        n = dim + kc
+        rows: list[FloatArray] = []
+        lo: list[float] = []
+        for k in range(kc):
+            row = self._rows_hard[k]
+            if row is None:
+                continue
+            a = np.zeros(n)
+            a[:dim] = row.sign * row.g
+            a[dim + k] = 1.0
+            rows.append(a)
+            lo.append(row.lower + row.sign * float(t[k]) + COMMIT_TIGHTENING_MPS2)
+        for k in range(kc):
+            a = np.zeros(n)
+            a[dim + k] = 1.0
+            rows.append(a)
+            lo.append(0.0)
+        n_share_rows = len(lo)
+        for f in range(self.n_facets):
+            a = np.zeros(n)
+            a[:dim] = self.c_in[f]
+            rows.append(a)
+            lo.append(-np.inf)
+        up = np.full(len(lo), np.inf)
+        up[n_share_rows:] = self.h_in
+        a_mat = sp.csc_matrix(np.asarray(rows))
+        p_mat = sp.diags(np.concatenate([np.ones(dim), np.full(kc, 1e6)]), format="csc")
+        q = np.concatenate([-brake_u, np.zeros(kc)])
+        solver = osqp.OSQP()
+        solver.setup(p_mat, q, a_mat, np.asarray(lo), up, **OSQP_SETTINGS)
+        res = solver.solve(raise_error=False)
+        if res.x is None or not np.all(np.isfinite(res.x)):
+            u = np.zeros(dim)
+        else:
+            u = res.x[:dim].copy()
+        # Never leave the input bound, even if the solver did.
+        excess = float(np.max(self.c_in @ u - self.h_in))
+        if excess > 0:
+            u = u * float(np.min(self.h_in / np.maximum(self.c_in @ u, 1e-300)).clip(0, 1))
+        return CommitResult(u, "infeasible", self._hard_violation(u, t), np.zeros(self.kf))

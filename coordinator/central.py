@@ -1,0 +1,204 @@
+"""Baselines on the same rows as the robots: the centralized QP and the half-split filter.
+
+The centralized QP is the problem the edge-share ADMM solves in pieces:
+``min sum_i |u_i - u_des_i|^2/2 + W/2 sum_r (sigma_ri^2 + sigma_rj^2)`` subject to every
+collision row (hard), every formation row with one slack per end (soft), and every robot's
+input polytope. The half split is the classic decentralized barrier certificate: each robot
+takes half of every row, with no rounds.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from agent.hocbf import CouplingRow, HocbfGains, input_polytope, pair_rows
+from agent.local_qp import OSQP_SETTINGS, CommitQP, SlotRow
+from agent.nominal import formation_neighbours, nominal_control
+from agent.schedules import FormationReference, FormationSchedule
+from protocol.scenario import Scenario
+
+FloatArray = NDArray[np.float64]
+
+GAP_COST_FLOOR = 1e-6
+
+
+@dataclass(frozen=True, slots=True)
+class StepProblem:
+    """Everything the filter sees at one tick: states, reference, nominal controls, rows."""
+
+    p: FloatArray
+    v: FloatArray
+    u_des: FloatArray
+    rows: list[CouplingRow]
+    reference: FormationReference
+
+
+def build_problem(scenario: Scenario, t_s: float, p: FloatArray, v: FloatArray,
+                  schedule: FormationSchedule | None = None) -> StepProblem:
+    """Rows of every pair (``i < j``, canonical order) and every robot's ``u_des``."""
+    schedule = schedule or FormationSchedule(scenario)
+    ref = schedule.at(t_s)
+    n = scenario.n_robots
+    edges = set(scenario.formation_edges())
+    adj = formation_neighbours(sorted(edges), n)
+    gains = HocbfGains.from_safety(scenario.safety)
+    offsets = (ref.offsets, ref.offsets_d1, ref.offsets_d2)
+    rows: list[CouplingRow] = []
+    for i in range(n):
+        for j in range(i + 1, n):
+            rows += pair_rows(i, j, p, v, scenario.safety, gains,
+                              offsets if (i, j) in edges else None)
+    u_des = np.stack([
+        nominal_control(i, p, v, ref, adj[i], scenario.nominal, scenario.safety.u_max_mps2)
+        for i in range(n)
+    ])
+    return StepProblem(p, v, u_des, rows, ref)
+
+
+def joint_cost(u: FloatArray, problem: StepProblem, slack_weight: float) -> float:
+    """The centralized objective at ``u`` with the best slacks for it (split evenly)."""
+    cost = 0.5 * float(np.sum((u - problem.u_des) ** 2))
+    for r in problem.rows:
+        if r.soft:
+            viol = max(0.0, r.b - float(r.g @ (u[r.i] - u[r.j])))
+            cost += slack_weight * viol * viol / 4.0
+    return cost
+
+
+def collision_violation(u: FloatArray, rows: list[CouplingRow]) -> float:
+    """Worst violation (m/s^2) of any collision row by the joint control ``u``; 0 if none."""
+    worst = 0.0
+    for r in rows:
+        if r.kind == "collision":
+            worst = max(worst, r.b - float(r.g @ (u[r.i] - u[r.j])))
+    return worst
+
+
+def active_collision_rows(problem: StepProblem) -> int:
+    """Collision rows the nominal controls would violate: the filter had to act on them."""
+    return sum(1 for r in problem.rows
+               if r.kind == "collision" and float(r.g @ (problem.u_des[r.i] - problem.u_des[r.j]))
+               < r.b)
+
+
+@dataclass(frozen=True, slots=True)
+class CentralResult:
+    u: FloatArray
+    cost: float
+    status: str
+    solve_time_s: float
+
+    @property
+    def feasible(self) -> bool:
+        return self.status.startswith("solved")
+
+
+def solve_central(scenario: Scenario, problem: StepProblem) -> CentralResult:
+    """The centralized QP over all robots with the same rows."""
+    n, dim = scenario.n_robots, scenario.dim
+    c_in, h_in = input_polytope(dim, scenario.safety.input_facets, scenario.safety.u_max_mps2)
+    w_slack = scenario.safety.formation_slack_weight
+    soft = [r for r in problem.rows if r.soft]
+    n_u = n * dim
+    n_var = n_u + 2 * len(soft)
+    a_rows: list[tuple[int, int, float]] = []
+    lower: list[float] = []
+    upper: list[float] = []
+    slack_col = n_u
+    for r in problem.rows:
+        k = len(lower)
+        for d in range(dim):
+            a_rows.append((k, r.i * dim + d, float(r.g[d])))
+            a_rows.append((k, r.j * dim + d, -float(r.g[d])))
+        if r.soft:
+            a_rows.append((k, slack_col, 1.0))
+            a_rows.append((k, slack_col + 1, 1.0))
+            slack_col += 2
+        lower.append(r.b)
+        upper.append(np.inf)
+    for s in range(2 * len(soft)):
+        a_rows.append((len(lower), n_u + s, 1.0))
+        lower.append(0.0)
+        upper.append(np.inf)
+    for i in range(n):
+        for f in range(len(h_in)):
+            k = len(lower)
+            for d in range(dim):
+                a_rows.append((k, i * dim + d, float(c_in[f, d])))
+            lower.append(-np.inf)
+            upper.append(float(h_in[f]))
+    ri, ci, vals = zip(*a_rows, strict=True)
+    a_mat = sp.csc_matrix((vals, (ri, ci)), shape=(len(lower), n_var))
+    p_mat = sp.diags(np.concatenate([np.ones(n_u), np.full(2 * len(soft), w_slack)]),
+                     format="csc")
+    q = np.concatenate([-problem.u_des.ravel(), np.zeros(2 * len(soft))])
+    solver = osqp.OSQP()
+    solver.setup(p_mat, q, a_mat, np.asarray(lower), np.asarray(upper), **OSQP_SETTINGS)
+    t0 = time.perf_counter()
+    res = solver.solve(raise_error=False)
+    elapsed = time.perf_counter() - t0
+    status = str(res.info.status)
+    if res.x is None or not status.startswith("solved"):
+        return CentralResult(problem.u_des.copy(), float("nan"), status, elapsed)
+    u = res.x[:n_u].reshape(n, dim).copy()
+    return CentralResult(u, joint_cost(u, problem, w_slack), status, elapsed)
+
+
+@dataclass(frozen=True, slots=True)
+class HalfSplitResult:
+    u: FloatArray
+    cost: float
+    infeasible: list[int]  # robots whose half-split commit was infeasible
+
+
+def solve_half_split(scenario: Scenario, problem: StepProblem) -> HalfSplitResult:
+    """Each robot enforces half of every row (``t = b/2``) with the robots' own commit QP."""
+    n, dim = scenario.n_robots, scenario.dim
+    safety = scenario.safety
+    polytope = input_polytope(dim, safety.input_facets, safety.u_max_mps2)
+    adj = formation_neighbours(scenario.formation_edges(), n)
+    by_pair: dict[tuple[int, int], list[CouplingRow]] = {}
+    for r in problem.rows:
+        by_pair.setdefault((r.i, r.j), []).append(r)
+    u = np.zeros((n, dim))
+    infeasible: list[int] = []
+    for i in range(n):
+        others = [j for j in range(n) if j != i]
+        kc, kf = len(others), len(adj[i])
+        hard: list[SlotRow | None] = [None] * kc
+        soft: list[SlotRow | None] = [None] * kf
+        t = np.zeros(kc + kf)
+        for j in others:
+            lo, hi = min(i, j), max(i, j)
+            first = i == lo
+            for r in by_pair[(lo, hi)]:
+                row = SlotRow(r.g, 1.0 if first else -1.0, 0.0 if first else r.b)
+                if r.kind == "collision":
+                    slot = others.index(j)
+                    hard[slot] = row
+                else:
+                    slot = kc + adj[i].index(j)
+                    soft[slot - kc] = row
+                t[slot] = r.b / 2.0
+        qp = CommitQP(dim, kc, kf, polytope, safety.formation_slack_weight)
+        qp.load_step(problem.u_des[i], hard, soft)
+        res = qp.solve(t, np.zeros(dim))
+        u[i] = res.u
+        if res.status != "ok":
+            infeasible.append(i)
+    return HalfSplitResult(u, joint_cost(u, problem, safety.formation_slack_weight), infeasible)
+
+
+def optimality_gap(cost: float, optimum: float) -> float:
+    """Relative cost gap ``(J - J*) / max(J*, 1e-6)``. The floor (a total deviation from
+    ``u_des`` of about 1.4e-3 m/s^2) keeps an unconstrained step, where J* is 0 and ADMM stops
+    at its residual tolerance, from showing round-off as a huge relative gap."""
+    if not np.isfinite(optimum):
+        return float("nan")
+    return max(0.0, cost - optimum) / max(optimum, GAP_COST_FLOOR)

@@ -1,0 +1,496 @@
+"""Scenario models: what a run is made of, loaded from TOML and validated.
+
+Every model forbids unknown fields, so a typo in a scenario file is an error that names the
+field instead of a setting silently ignored. Physical quantities carry their unit in the
+field name (``_m``, ``_s``, ``_mps``, ``_mps2``, ``_rad``, ``_ms``); gains are in SI (1/s or
+1/s^2).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+FloatArray = NDArray[np.float64]
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be used; the message names the field path and the reason."""
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+# --------------------------------------------------------------------------- shapes
+
+
+class PolygonShape(_Model):
+    """``count`` points evenly spaced on a circle (a regular polygon's vertices)."""
+
+    kind: Literal["polygon"] = "polygon"
+    radius_m: float = Field(gt=0)
+    rotation_rad: float = math.pi / 2  # first point straight "up" (+y)
+
+
+class TriangleShape(_Model):
+    """An equilateral triangle with circumradius ``radius_m``: its 3 corners first, the other
+    points spread evenly over the edges (for 5 robots: the corners and two edge midpoints)."""
+
+    kind: Literal["triangle"] = "triangle"
+    radius_m: float = Field(gt=0)
+    rotation_rad: float = math.pi / 2
+
+
+class LineShape(_Model):
+    """Points evenly spaced on a line segment of length ``length_m`` along ``rotation_rad``."""
+
+    kind: Literal["line"] = "line"
+    length_m: float = Field(gt=0)
+    rotation_rad: float = 0.0
+
+
+class PointsShape(_Model):
+    """Explicit points, one per robot, in metres (2 or 3 coordinates each)."""
+
+    kind: Literal["points"] = "points"
+    points_m: list[list[float]]
+
+
+ShapeKind = Annotated[
+    PolygonShape | TriangleShape | LineShape | PointsShape, Field(discriminator="kind")
+]
+
+
+class FormationShape(_Model):
+    """A named shape plus the assignment of robots to its points.
+
+    ``assignment[i]`` is the index of the point robot ``i`` takes; the default is the identity.
+    Permuting the assignment between two shapes makes robots cross during a morph.
+    """
+
+    shape: ShapeKind
+    assignment: list[int] | None = None
+
+
+# --------------------------------------------------------------------------- schedules
+
+
+class LinearTransition(_Model):
+    """A linear ramp: the paper's ``s = 1 + b1 t, theta = b2 t``, clamped when it reaches its
+    final value (unclamped it grows without bound or crosses zero).
+
+    The ramp starts at ``start_s`` and lasts ``duration_s``; over it the scale moves to
+    ``scale_to`` and the angle turns by ``rotate_by_rad``. Rates: ``b1 = (scale_to - s_before) /
+    duration_s``, ``b2 = rotate_by_rad / duration_s``.
+    """
+
+    kind: Literal["linear"] = "linear"
+    start_s: float = Field(ge=0)
+    duration_s: float = Field(gt=0)
+    scale_to: float | None = Field(default=None, gt=0)
+    rotate_by_rad: float = 0.0
+
+
+class SigmoidTransition(_Model):
+    """A logistic transition centred at ``centre_s`` with steepness ``rate_per_s`` (the paper's
+    ``b``): ``s = s_before + (scale_to - s_before) sigma(b (t - t0))``,
+    ``theta = theta_before + rotate_by_rad sigma(b (t - t0))`` (``rotate_by_rad`` is the paper's
+    ``gamma``). Written this way the scale starts near ``s_before`` instead of near 0."""
+
+    kind: Literal["sigmoid"] = "sigmoid"
+    centre_s: float = Field(ge=0)
+    rate_per_s: float = Field(gt=0)
+    scale_to: float | None = Field(default=None, gt=0)
+    rotate_by_rad: float = 0.0
+
+
+TransitionKind = Annotated[LinearTransition | SigmoidTransition, Field(discriminator="kind")]
+
+
+class ScaleRotateSchedule(_Model):
+    """``Gamma(t) = s(t) R(theta(t))``: scale and rotation of the formation about its centre.
+
+    With no transitions the formation is rigid. Transitions are summed in the order given; each
+    moves the scale from the value the previous one ended at to its own ``scale_to`` (if set).
+    """
+
+    initial_scale: float = Field(default=1.0, gt=0)
+    initial_rotation_rad: float = 0.0
+    transitions: list[TransitionKind] = Field(default_factory=list)
+
+
+class MorphSchedule(_Model):
+    """Morph ``delta = (1 - beta) delta_from + beta delta_to``.
+
+    ``linear``: ``beta = clip((t - start_s) / duration_s, 0, 1)`` (the paper's
+    ``min{1, t/T_trans}``, where it prints ``1/T_trans``). ``logistic``: the clipped logistic of
+    the paper's Remark 5, rescaled so ``beta(start_s) = 0`` and ``beta(start_s + duration_s) = 1``.
+    """
+
+    to_shape: str
+    start_s: float = Field(default=0.0, ge=0)
+    duration_s: float = Field(gt=0)
+    kind: Literal["linear", "logistic"] = "linear"
+    steepness: float = Field(default=10.0, gt=0, description="logistic slope over the unit interval")
+
+
+class ReferenceTrajectory(_Model):
+    """Straight-line trajectory of the formation centre, trapezoidal speed profile."""
+
+    start_m: list[float]
+    goal_m: list[float]
+    max_speed_mps: float = Field(default=1.0, gt=0)
+    max_accel_mps2: float = Field(default=0.5, gt=0)
+    start_time_s: float = Field(default=0.0, ge=0)
+
+
+class Formation(_Model):
+    """Formation graph, shapes and schedules. The formation centre is the robots' centroid; all
+    shapes are shifted to zero mean so the centroid tracks the reference trajectory."""
+
+    shapes: dict[str, FormationShape]
+    initial_shape: str
+    edges: Literal["complete", "ring"] | list[tuple[int, int]] = "ring"
+    trajectory: ReferenceTrajectory
+    scale_rotate: ScaleRotateSchedule = Field(default_factory=ScaleRotateSchedule)
+    morph: MorphSchedule | None = None
+
+    @model_validator(mode="after")
+    def _shapes_exist(self) -> Formation:
+        if self.initial_shape not in self.shapes:
+            raise ValueError(f"initial_shape {self.initial_shape!r} is not in shapes")
+        if self.morph is not None and self.morph.to_shape not in self.shapes:
+            raise ValueError(f"morph.to_shape {self.morph.to_shape!r} is not in shapes")
+        return self
+
+
+# --------------------------------------------------------------------------- robots
+
+
+class InitialShape(_Model):
+    """Robots placed on a named shape (as in ``Formation.shapes``) about ``centre_m``."""
+
+    shape: ShapeKind
+    centre_m: list[float]
+
+
+class Robots(_Model):
+    count: int = Field(ge=1, le=200)
+    initial: InitialShape | None = None
+    positions_m: list[list[float]] | None = None
+    velocities_mps: list[list[float]] | None = None
+
+    @model_validator(mode="after")
+    def _one_placement(self) -> Robots:
+        if (self.initial is None) == (self.positions_m is None):
+            raise ValueError("give exactly one of 'initial' (a named shape) or 'positions_m'")
+        if self.positions_m is not None and len(self.positions_m) != self.count:
+            raise ValueError(f"positions_m has {len(self.positions_m)} rows, count is {self.count}")
+        if self.velocities_mps is not None and len(self.velocities_mps) != self.count:
+            raise ValueError(
+                f"velocities_mps has {len(self.velocities_mps)} rows, count is {self.count}"
+            )
+        return self
+
+
+# --------------------------------------------------------------------------- control
+
+
+class Safety(_Model):
+    """Safety filter parameters.
+
+    The collision HOCBF is ``psi2 = h'' + (alpha1 + alpha2) h' + alpha1 alpha2 h >= 0`` with
+    ``h = |p_i - p_j|^2 - d^2``: two first-order class-K stages with gains ``alpha1`` and
+    ``alpha2`` (1/s). ``alpha1 = alpha2`` makes the barrier dynamics critically damped.
+    ``d`` is ``d_min_m + sampling_margin_m``: the HOCBF holds in continuous time, the margin
+    covers what a zero-order-held control can do between two samples.
+    """
+
+    d_min_m: float = Field(gt=0)
+    alpha1_per_s: float = Field(default=1.5, gt=0)
+    alpha2_per_s: float = Field(default=1.5, gt=0)
+    sampling_margin_m: float = Field(default=0.02, ge=0)
+    formation_tolerance_m: float = Field(default=0.5, gt=0, description="eps in h_f = eps^2-|e|^2")
+    formation_slack_weight: float = Field(default=1000.0, gt=0)
+    u_max_mps2: float = Field(gt=0)
+    input_facets: int = Field(default=16, ge=3, le=64)
+
+
+class Nominal(_Model):
+    """Formation-tracking nominal controller gains (SI: 1/s^2 for stiffness, 1/s for damping)."""
+
+    kp_per_s2: float = Field(default=2.0, ge=0)
+    kd_per_s: float = Field(default=2.8, ge=0)
+    k_formation_per_s2: float = Field(default=0.5, ge=0)
+    kd_formation_per_s: float = Field(default=0.7, ge=0)
+
+
+class Admm(_Model):
+    """Consensus ADMM on the edge shares (rows are in acceleration units, m/s^2)."""
+
+    rho: float = Field(default=1.0, gt=0)
+    max_rounds: int = Field(default=30, ge=0, le=1000)
+    tolerance_mps2: float = Field(default=1e-5, gt=0)
+    round_timeout_s: float = Field(default=0.05, gt=0)
+    step_deadline_s: float = Field(default=1.0, gt=0)
+    history_rounds: int = Field(default=3, ge=1, le=16)
+
+
+# --------------------------------------------------------------------------- network faults
+
+
+class FixedLatency(_Model):
+    kind: Literal["fixed"] = "fixed"
+    ms: float = Field(default=0.0, ge=0)
+
+
+class UniformLatency(_Model):
+    kind: Literal["uniform"] = "uniform"
+    low_ms: float = Field(ge=0)
+    high_ms: float = Field(ge=0)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> UniformLatency:
+        if self.high_ms < self.low_ms:
+            raise ValueError("high_ms must be >= low_ms")
+        return self
+
+
+class LognormalLatency(_Model):
+    """Heavy-tailed latency: lognormal with the given median and log-standard deviation."""
+
+    kind: Literal["lognormal"] = "lognormal"
+    median_ms: float = Field(gt=0)
+    sigma: float = Field(default=0.5, gt=0)
+
+
+LatencyKind = Annotated[
+    FixedLatency | UniformLatency | LognormalLatency, Field(discriminator="kind")
+]
+
+
+class BurstDrops(_Model):
+    """Gilbert-Elliott two-state loss: enter a burst with ``p_enter``, leave it with ``p_exit``;
+    inside a burst every message is dropped with ``drop_probability``."""
+
+    p_enter: float = Field(ge=0, le=1)
+    p_exit: float = Field(gt=0, le=1)
+    drop_probability: float = Field(default=1.0, ge=0, le=1)
+
+
+class LinkFaults(_Model):
+    latency: LatencyKind = Field(default_factory=FixedLatency)
+    drop_probability: float = Field(default=0.0, ge=0, le=1)
+    burst: BurstDrops | None = None
+
+
+class LinkOverride(LinkFaults):
+    """Faults for the links matching ``src`` -> ``dst``: ``sim``, ``robot/<i>`` or ``*``."""
+
+    src: str = "*"
+    dst: str = "*"
+
+
+class Network(_Model):
+    all_links: LinkFaults = Field(default_factory=LinkFaults)
+    links: list[LinkOverride] = Field(default_factory=list)
+
+
+class Scenario(_Model):
+    name: str
+    description: str = ""
+    dim: Literal[2, 3] = 2
+    dt_s: float = Field(gt=0, le=1.0)
+    duration_s: float = Field(gt=0)
+    seed: int = 0
+    mode: Literal["lockstep", "realtime"] = "lockstep"
+    robots: Robots
+    formation: Formation
+    safety: Safety
+    nominal: Nominal = Field(default_factory=Nominal)
+    admm: Admm = Field(default_factory=Admm)
+    network: Network = Field(default_factory=Network)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Scenario:
+        _check_vectors(self)
+        _check_edges(self)
+        _check_scale_positive(self)
+        return self
+
+    @property
+    def n_robots(self) -> int:
+        return self.robots.count
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.duration_s / self.dt_s))
+
+    def formation_edges(self) -> list[tuple[int, int]]:
+        """Formation graph edges ``(i, j)`` with ``i < j``, sorted."""
+        n = self.robots.count
+        if self.formation.edges == "complete":
+            return [(i, j) for i in range(n) for j in range(i + 1, n)]
+        if self.formation.edges == "ring":
+            if n < 2:
+                return []
+            if n == 2:
+                return [(0, 1)]
+            return sorted({(min(i, (i + 1) % n), max(i, (i + 1) % n)) for i in range(n)})
+        return sorted({(min(a, b), max(a, b)) for a, b in self.formation.edges})
+
+    def shape_offsets(self, name: str) -> FloatArray:
+        """Zero-mean offsets (N, dim) of formation shape ``name``, one row per robot."""
+        spec = self.formation.shapes[name]
+        points = shape_points(spec.shape, self.robots.count, self.dim)
+        points = points - points.mean(axis=0)
+        if spec.assignment is not None:
+            points = points[np.asarray(spec.assignment)]
+        return points
+
+    def initial_state(self) -> tuple[FloatArray, FloatArray]:
+        """Initial positions and velocities (N, dim)."""
+        n, dim = self.robots.count, self.dim
+        if self.robots.positions_m is not None:
+            p = np.asarray(self.robots.positions_m, dtype=np.float64)
+        else:
+            assert self.robots.initial is not None
+            init = self.robots.initial
+            p = shape_points(init.shape, n, dim) + np.asarray(init.centre_m, dtype=np.float64)
+        if self.robots.velocities_mps is not None:
+            v = np.asarray(self.robots.velocities_mps, dtype=np.float64)
+        else:
+            v = np.zeros((n, dim))
+        return p, v
+
+
+def shape_points(shape: PolygonShape | TriangleShape | LineShape | PointsShape, count: int,
+                 dim: int) -> FloatArray:
+    """Points (count, dim) of a shape, not yet centred; planar shapes lie in z = 0 in 3D."""
+    if isinstance(shape, PointsShape):
+        pts = np.asarray(shape.points_m, dtype=np.float64)
+        return pts
+    if isinstance(shape, PolygonShape):
+        ang = shape.rotation_rad + 2 * math.pi * np.arange(count) / count
+        planar = shape.radius_m * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    elif isinstance(shape, TriangleShape):
+        planar = _triangle_points(shape.radius_m, shape.rotation_rad, count)
+    else:
+        s = np.linspace(-0.5, 0.5, count) if count > 1 else np.zeros(1)
+        direction = np.array([math.cos(shape.rotation_rad), math.sin(shape.rotation_rad)])
+        planar = shape.length_m * s[:, None] * direction[None, :]
+    if dim == 3:
+        planar = np.hstack([planar, np.zeros((count, 1))])
+    return planar
+
+
+def _triangle_points(radius_m: float, rotation_rad: float, count: int) -> FloatArray:
+    ang = rotation_rad + 2 * math.pi * np.arange(3) / 3
+    corners = radius_m * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    if count <= 3:
+        return corners[:count]
+    extra = count - 3
+    per_edge = [extra // 3 + (1 if e < extra % 3 else 0) for e in range(3)]
+    points = [corners[k] for k in range(3)]
+    for e, k in enumerate(per_edge):
+        a, b = corners[e], corners[(e + 1) % 3]
+        for m in range(1, k + 1):
+            points.append(a + (b - a) * m / (k + 1))
+    return np.asarray(points)
+
+
+# --------------------------------------------------------------------------- checks
+
+
+def _check_vectors(sc: Scenario) -> None:
+    dim, n = sc.dim, sc.robots.count
+
+    def need(vec: list[float], where: str) -> None:
+        if len(vec) != dim:
+            raise ValueError(f"{where} has {len(vec)} coordinates, dim is {dim}")
+
+    need(sc.formation.trajectory.start_m, "formation.trajectory.start_m")
+    need(sc.formation.trajectory.goal_m, "formation.trajectory.goal_m")
+    if sc.robots.initial is not None:
+        need(sc.robots.initial.centre_m, "robots.initial.centre_m")
+        _check_shape_count(sc.robots.initial.shape, n, dim, "robots.initial.shape")
+    for rows, where in ((sc.robots.positions_m, "robots.positions_m"),
+                        (sc.robots.velocities_mps, "robots.velocities_mps")):
+        for k, row in enumerate(rows or []):
+            need(row, f"{where}[{k}]")
+    for name, spec in sc.formation.shapes.items():
+        _check_shape_count(spec.shape, n, dim, f"formation.shapes.{name}.shape")
+        if spec.assignment is not None and sorted(spec.assignment) != list(range(n)):
+            raise ValueError(
+                f"formation.shapes.{name}.assignment must be a permutation of 0..{n - 1}"
+            )
+
+
+def _check_shape_count(shape: ShapeKind, n: int, dim: int, where: str) -> None:
+    if isinstance(shape, PointsShape):
+        if len(shape.points_m) != n:
+            raise ValueError(f"{where}.points_m has {len(shape.points_m)} points, count is {n}")
+        for k, row in enumerate(shape.points_m):
+            if len(row) != dim:
+                raise ValueError(f"{where}.points_m[{k}] has {len(row)} coordinates, dim is {dim}")
+
+
+def _check_edges(sc: Scenario) -> None:
+    if isinstance(sc.formation.edges, list):
+        n = sc.robots.count
+        for k, (a, b) in enumerate(sc.formation.edges):
+            if not (0 <= a < n and 0 <= b < n) or a == b:
+                raise ValueError(f"formation.edges[{k}] = ({a}, {b}) is not a pair of robots")
+
+
+def _check_scale_positive(sc: Scenario) -> None:
+    """Gamma(t) must stay invertible: reject a scale schedule that reaches 0 on [0, duration]."""
+    from agent.schedules import ScaleRotate  # local import: agent depends on protocol, not back
+
+    sched = ScaleRotate(sc.formation.scale_rotate)
+    ts = np.linspace(0.0, sc.duration_s, max(2, int(sc.duration_s * 1000) + 1))
+    s_min = float(np.min(sched.scale_many(ts)))
+    if not s_min > 1e-6:
+        raise ValueError(
+            f"formation.scale_rotate: the scale reaches {s_min:.3g} <= 0, so Gamma(t) is not "
+            "invertible; keep every scale_to > 0"
+        )
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def format_validation_error(err: ValidationError) -> str:
+    lines = []
+    for e in err.errors():
+        loc = ".".join(str(x) for x in e["loc"]) or "<root>"
+        lines.append(f"{loc}: {e['msg']}")
+    return "; ".join(lines)
+
+
+def parse_scenario(data: dict[str, object], source: str = "<scenario>") -> Scenario:
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as err:
+        raise ScenarioError(f"{source}: {format_validation_error(err)}") from None
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Load and validate a TOML scenario; raises ScenarioError naming the field on failure."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise ScenarioError(f"{path}: cannot read: {err.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ScenarioError(f"{path}: not valid TOML: {err}") from None
+    return parse_scenario(data, str(path))

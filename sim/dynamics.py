@@ -1,0 +1,56 @@
+"""Exact zero-order-hold discretisation of the double integrator ``p' = v, v' = u``.
+
+With ``u`` held over a step the solution is a polynomial in ``dt``, so the discrete update is
+exact (no integration error), whatever ``dt`` is:
+``p+ = p + v dt + u dt^2 / 2``, ``v+ = v + u dt``. Pure numpy.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+def _check_dt(dt_s: float) -> float:
+    dt = float(dt_s)
+    if not (math.isfinite(dt) and dt >= 0.0):
+        raise ValueError(f"dt_s must be finite and >= 0, got {dt_s}")
+    return dt
+
+
+def zoh_step(
+    p: ArrayLike, v: ArrayLike, u: ArrayLike, dt_s: float
+) -> tuple[FloatArray, FloatArray]:
+    """One exact step of N robots: positions ``p`` (m), velocities ``v`` (m/s) and held
+    accelerations ``u`` (m/s^2), each of shape (N, dim) with dim 2 or 3. Returns new arrays
+    ``(p_next, v_next)``; the inputs are not modified."""
+    dt = _check_dt(dt_s)
+    p_m = np.asarray(p, dtype=np.float64)
+    v_mps = np.asarray(v, dtype=np.float64)
+    u_mps2 = np.asarray(u, dtype=np.float64)
+    if p_m.ndim != 2 or p_m.shape[1] not in (2, 3):
+        raise ValueError(f"p must have shape (N, 2) or (N, 3), got {p_m.shape}")
+    if v_mps.shape != p_m.shape or u_mps2.shape != p_m.shape:
+        raise ValueError(
+            f"p, v, u must have the same shape, got {p_m.shape}, {v_mps.shape}, {u_mps2.shape}"
+        )
+    p_next = p_m + v_mps * dt + u_mps2 * (0.5 * dt * dt)
+    v_next = v_mps + u_mps2 * dt
+    return p_next, v_next
+
+
+def zoh_matrices(dt_s: float, dim: int) -> tuple[FloatArray, FloatArray]:
+    """``(A, B)`` of one robot's discrete system ``x+ = A x + B u`` with ``x = [p; v]``:
+    A is (2 dim, 2 dim), B is (2 dim, dim)."""
+    dt = _check_dt(dt_s)
+    if dim not in (2, 3):
+        raise ValueError(f"dim must be 2 or 3, got {dim}")
+    eye = np.eye(dim)
+    zero = np.zeros((dim, dim))
+    a = np.block([[eye, dt * eye], [zero, eye]])
+    b = np.vstack([(0.5 * dt * dt) * eye, dt * eye])
+    return a, b

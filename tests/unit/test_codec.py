@@ -1,0 +1,451 @@
+from __future__ import annotations
+
+import logging
+import random
+import time
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+
+from protocol.codec import (
+    MAC_BYTES,
+    Envelope,
+    Rejection,
+    RejectionCounter,
+    RejectReason,
+    ReplayGuard,
+    decode,
+    encode,
+)
+from protocol.messages import (
+    MESSAGE_TYPES,
+    Command,
+    Control,
+    Message,
+    RobotState,
+    ShareRound,
+    Telemetry,
+    Tick,
+    pack,
+)
+
+KEY = b"run-key-for-tests"
+T_NS = 1_700_000_000_123_456_789
+
+
+def _rng_array(shape: tuple[int, ...], seed: int) -> np.ndarray[Any, np.dtype[np.float64]]:
+    return np.random.default_rng(seed).normal(size=shape)
+
+
+def examples() -> list[Message]:
+    """One instance of every message type, with numpy-packed vectors where the type has them."""
+    p = _rng_array((5, 2), 1)
+    v = _rng_array((5, 2), 2)
+    return [
+        Tick(step=7, t_s=0.35, n_robots=5, dim=2, p=pack(p), v=pack(v), final=False),
+        RobotState(step=7, t_s=0.35, robot=3, p=pack(_rng_array((3,), 3)),
+                   v=pack(_rng_array((3,), 4))),
+        ShareRound(step=7, src=1, dst=4,
+                   history=((3, pack(_rng_array((2,), 5))), (4, pack(_rng_array((2,), 6)))),
+                   ack=3, converged=(True, False), done=False),
+        Control(step=7, robot=2, u=pack(_rng_array((2,), 7)), u_des=pack(_rng_array((2,), 8)),
+                status="fallback"),
+        Telemetry(step=7, robot=2, rounds=12, primal_residual_mps2=1e-6, dual_residual_mps2=2e-6,
+                  solve_time_s=0.001, step_time_s=0.02, active_collision_rows=1,
+                  messages_sent=40, messages_received=38, messages_dropped_injected=2),
+        Command(name="goal", args={"x_m": 3.5, "label": "west", "point_m": [1.0, -2.0], "n": 2}),
+    ]
+
+
+def _raw(payload: bytes) -> dict[str, Any]:
+    obj = msgpack.unpackb(payload, raw=False)
+    assert isinstance(obj, dict)
+    return obj
+
+
+def _repack(obj: object) -> bytes:
+    packed: bytes = msgpack.packb(obj, use_bin_type=True)
+    return packed
+
+
+def _valid_payload(key: bytes | None = None) -> bytes:
+    return encode(examples()[0], "sim", 11, key=key, t_send_ns=T_NS)
+
+
+def _rejected(result: Envelope | Rejection, reason: RejectReason) -> Rejection:
+    assert isinstance(result, Rejection), result
+    assert result.reason == reason, result
+    assert result.detail
+    return result
+
+
+# --------------------------------------------------------------------------- round trips
+
+
+def test_examples_cover_every_message_type() -> None:
+    assert {m.KIND for m in examples()} == set(MESSAGE_TYPES)
+
+
+@pytest.mark.parametrize("key", [None, KEY], ids=["no-key", "key"])
+@pytest.mark.parametrize("message", examples(), ids=lambda m: m.KIND)
+def test_round_trip(message: Message, key: bytes | None) -> None:
+    payload = encode(message, "robot/3", 42, key=key, t_send_ns=T_NS)
+    env = decode(payload, key=key, expect_kind=message.KIND)
+    assert isinstance(env, Envelope), env
+    assert (env.version, env.kind, env.sender, env.seq, env.t_send_ns) == (
+        1, message.KIND, "robot/3", 42, T_NS
+    )
+    assert type(env.body) is type(message)
+    assert env.body == message
+    if key is None:
+        assert env.mac is None
+    else:
+        assert env.mac is not None and len(env.mac) == MAC_BYTES
+
+
+def test_packed_arrays_are_bit_exact() -> None:
+    p = _rng_array((4, 3), 9)
+    p.flat[:6] = [np.nan, -0.0, np.inf, -np.inf, 5e-324, np.finfo(np.float64).max]
+    v = np.nextafter(_rng_array((4, 3), 10), np.inf)  # last-bit neighbours of random values
+    tick = Tick(step=0, t_s=0.0, n_robots=4, dim=3, p=pack(p), v=pack(v))
+    env = decode(encode(tick, "sim", 0, key=KEY), key=KEY)
+    assert isinstance(env, Envelope) and isinstance(env.body, Tick)
+    assert env.body.positions().tobytes() == p.tobytes()
+    assert env.body.velocities().tobytes() == v.tobytes()
+
+
+def test_packed_floats_travel_as_float64_le_bytes() -> None:
+    p = _rng_array((5, 2), 1)
+    body = _raw(_valid_payload())["body"]
+    assert isinstance(body["p"], bytes)
+    assert body["p"] == p.astype("<f8").tobytes()
+
+
+def test_plain_float_lists_are_accepted_in_bodies() -> None:
+    raw = _raw(_valid_payload())
+    raw["body"]["p"] = [float(x) for x in _rng_array((5, 2), 1).ravel()]
+    env = decode(_repack(raw))
+    assert isinstance(env, Envelope) and isinstance(env.body, Tick)
+    np.testing.assert_array_equal(env.body.positions(), _rng_array((5, 2), 1))
+
+
+def test_t_send_ns_defaults_to_now() -> None:
+    before = time.time_ns()
+    env = decode(encode(examples()[0], "sim", 1))
+    after = time.time_ns()
+    assert isinstance(env, Envelope)
+    assert before <= env.t_send_ns <= after
+
+
+def test_mac_is_ignored_without_a_key() -> None:
+    assert isinstance(decode(_valid_payload(KEY)), Envelope)
+
+
+def test_mac_does_not_depend_on_map_order() -> None:
+    # Another implementation may write the body's keys in any order; the canonical form sorts.
+    raw = _raw(_valid_payload(KEY))
+    raw["body"] = dict(reversed(list(raw["body"].items())))
+    raw = dict(reversed(list(raw.items())))
+    assert isinstance(decode(_repack(raw), key=KEY), Envelope)
+
+
+def test_bytearray_and_memoryview_payloads() -> None:
+    payload = _valid_payload()
+    assert isinstance(decode(bytearray(payload)), Envelope)
+    assert isinstance(decode(memoryview(payload)), Envelope)  # type: ignore[arg-type]
+
+
+def test_encode_refuses_bad_arguments() -> None:
+    tick = examples()[0]
+    with pytest.raises(ValueError, match="seq"):
+        encode(tick, "sim", -1)
+    with pytest.raises(ValueError, match="sender"):
+        encode(tick, "", 1)
+    with pytest.raises(ValueError, match="registered"):
+        encode(Message(), "sim", 1)
+
+
+# --------------------------------------------------------------------------- rejections
+
+
+def test_random_bytes_are_rejected() -> None:
+    rng = random.Random(1234)
+    for _ in range(2000):
+        junk = rng.randbytes(rng.randrange(0, 300))
+        assert isinstance(decode(junk, key=KEY), Rejection)
+        assert isinstance(decode(junk), Rejection)
+
+
+@pytest.mark.parametrize(
+    ("payload", "needle"),
+    [
+        (b"", "truncated"),
+        (b"\xc1", "not msgpack"),  # reserved type byte
+        (b"\x93\x01\x02\x03", "not a map"),
+        (b"\xa3abc", "not a map"),
+        (b"\x81\x01\x02", "not msgpack"),  # int map key
+        (b"\x81\xa1\xff\x00", "not msgpack"),  # invalid UTF-8 key
+        (b"\x91" * 100_000, "nested too deeply"),
+    ],
+)
+def test_not_an_envelope_is_malformed(payload: bytes, needle: str) -> None:
+    assert needle in _rejected(decode(payload), RejectReason.malformed).detail
+
+
+def test_non_bytes_payload_is_malformed() -> None:
+    for payload in (None, "text", 12, [b"x"]):
+        _rejected(decode(payload), RejectReason.malformed)  # type: ignore[arg-type]
+
+
+def test_trailing_bytes_are_malformed() -> None:
+    result = decode(_valid_payload() + b"\x00")
+    assert "trailing" in _rejected(result, RejectReason.malformed).detail
+
+
+def test_every_truncation_is_malformed() -> None:
+    payload = _valid_payload(KEY)
+    for cut in range(len(payload)):
+        result = decode(payload[:cut], key=KEY)
+        _rejected(result, RejectReason.malformed)
+
+
+@pytest.mark.parametrize(
+    ("change", "reason"),
+    [
+        ({"v": 2}, RejectReason.wrong_version),
+        ({"v": 0}, RejectReason.wrong_version),
+        ({"v": "1"}, RejectReason.bad_field),
+        ({"v": True}, RejectReason.bad_field),
+        ({"v": 1.0}, RejectReason.bad_field),
+        ({"kind": "teleport"}, RejectReason.unknown_kind),
+        ({"kind": 5}, RejectReason.bad_field),
+        ({"sender": b"sim"}, RejectReason.bad_field),
+        ({"sender": ""}, RejectReason.bad_field),
+        ({"seq": -1}, RejectReason.bad_field),
+        ({"seq": 1.5}, RejectReason.bad_field),
+        ({"seq": True}, RejectReason.bad_field),
+        ({"seq": "11"}, RejectReason.bad_field),
+        ({"t_send_ns": "now"}, RejectReason.bad_field),
+        ({"t_send_ns": -5}, RejectReason.bad_field),
+        ({"body": [1, 2]}, RejectReason.bad_field),
+        ({"body": None}, RejectReason.bad_field),
+        ({"mac": "not-bytes"}, RejectReason.bad_field),
+        ({"extra": 1}, RejectReason.bad_field),
+    ],
+)
+def test_envelope_field_checks(change: dict[str, Any], reason: RejectReason) -> None:
+    raw = _raw(_valid_payload()) | change
+    _rejected(decode(_repack(raw)), reason)
+
+
+@pytest.mark.parametrize("field", ["v", "kind", "sender", "seq", "t_send_ns", "body"])
+def test_missing_envelope_field(field: str) -> None:
+    raw = _raw(_valid_payload())
+    del raw[field]
+    result = _rejected(decode(_repack(raw)), RejectReason.bad_field)
+    assert field in result.detail
+
+
+def test_mac_field_may_be_absent_without_a_key() -> None:
+    raw = _raw(_valid_payload())
+    del raw["mac"]
+    assert isinstance(decode(_repack(raw)), Envelope)
+
+
+def test_version_is_checked_before_the_layout() -> None:
+    # A future version may have other fields: report the version, not the fields.
+    result = decode(_repack({"v": 2, "payload": b"..."}))
+    _rejected(result, RejectReason.wrong_version)
+
+
+@pytest.mark.parametrize(
+    ("body_change", "where"),
+    [
+        ({"dim": 4}, "dim"),
+        ({"step": -1}, "step"),
+        ({"n_robots": "five"}, "n_robots"),
+        ({"p": b"\x00" * 7}, "p"),
+        ({"colour": "red"}, "colour"),
+    ],
+)
+def test_invalid_body(body_change: dict[str, Any], where: str) -> None:
+    raw = _raw(_valid_payload())
+    raw["body"] = raw["body"] | body_change
+    result = _rejected(decode(_repack(raw)), RejectReason.invalid_body)
+    assert where in result.detail
+
+
+def test_body_missing_a_required_field() -> None:
+    raw = _raw(_valid_payload())
+    del raw["body"]["step"]
+    assert "step" in _rejected(decode(_repack(raw)), RejectReason.invalid_body).detail
+
+
+def test_missing_mac_when_a_key_is_set() -> None:
+    _rejected(decode(_valid_payload(None), key=KEY), RejectReason.missing_mac)
+
+
+def test_wrong_key_is_bad_mac() -> None:
+    _rejected(decode(_valid_payload(KEY), key=b"another key"), RejectReason.bad_mac)
+
+
+@pytest.mark.parametrize(
+    "tamper",
+    [
+        {"seq": 12},
+        {"sender": "robot/0"},
+        {"t_send_ns": T_NS + 1},
+        {"kind": "state"},
+        {"mac": b"\x00" * MAC_BYTES},
+        {"mac": b""},
+    ],
+)
+def test_tampered_envelope_is_bad_mac(tamper: dict[str, Any]) -> None:
+    raw = _raw(_valid_payload(KEY)) | tamper
+    _rejected(decode(_repack(raw), key=KEY), RejectReason.bad_mac)
+
+
+def test_tampered_body_is_bad_mac() -> None:
+    raw = _raw(_valid_payload(KEY))
+    p = bytearray(raw["body"]["p"])
+    p[0] ^= 0x01  # one bit of one float
+    raw["body"]["p"] = bytes(p)
+    _rejected(decode(_repack(raw), key=KEY), RejectReason.bad_mac)
+
+
+def test_mac_is_checked_before_the_body() -> None:
+    # An unauthenticated payload never reaches the body validator.
+    raw = _raw(_valid_payload(KEY))
+    raw["body"]["dim"] = 4
+    _rejected(decode(_repack(raw), key=KEY), RejectReason.bad_mac)
+
+
+def test_oversized_payload() -> None:
+    payload = _valid_payload()
+    assert isinstance(decode(payload, max_bytes=len(payload)), Envelope)
+    result = decode(payload, max_bytes=len(payload) - 1)
+    assert str(len(payload)) in _rejected(result, RejectReason.too_large).detail
+    _rejected(decode(b"\x00" * ((1 << 20) + 1)), RejectReason.too_large)
+
+
+def test_expect_kind() -> None:
+    payload = encode(examples()[3], "robot/2", 1)
+    assert isinstance(decode(payload, expect_kind="control"), Envelope)
+    _rejected(decode(payload, expect_kind="tick"), RejectReason.wrong_kind)
+
+
+def test_long_details_are_cut() -> None:
+    raw = _raw(_valid_payload()) | {"kind": "k" * 5000}
+    assert len(_rejected(decode(_repack(raw)), RejectReason.unknown_kind).detail) <= 200
+
+
+# --------------------------------------------------------------------------- replay guard
+
+
+def _env(sender: str, seq: int) -> Envelope:
+    return Envelope(1, "cmd", sender, seq, T_NS, Command(name="stop"), None)
+
+
+def _verdict(guard: ReplayGuard, sender: str, seq: int) -> RejectReason | None:
+    result = guard.check(_env(sender, seq))
+    return None if result is None else result.reason
+
+
+def test_replay_guard_in_order_and_duplicates() -> None:
+    guard = ReplayGuard(window=8)
+    assert [_verdict(guard, "a", s) for s in (0, 1, 2, 5)] == [None] * 4
+    assert _verdict(guard, "a", 5) == RejectReason.replayed
+    assert _verdict(guard, "a", 1) == RejectReason.replayed
+
+
+def test_replay_guard_window_edges() -> None:
+    guard = ReplayGuard(window=4)
+    assert _verdict(guard, "a", 10) is None
+    assert _verdict(guard, "a", 7) is None  # 3 behind: inside a window of 4
+    assert _verdict(guard, "a", 7) == RejectReason.replayed
+    assert _verdict(guard, "a", 6) == RejectReason.out_of_order  # 4 behind
+    assert _verdict(guard, "a", 0) == RejectReason.out_of_order
+    assert _verdict(guard, "a", 9) is None
+    assert _verdict(guard, "a", 8) is None
+
+
+def test_replay_guard_large_jump_clears_the_window() -> None:
+    guard = ReplayGuard(window=4)
+    for s in (1, 2, 3):
+        assert _verdict(guard, "a", s) is None
+    assert _verdict(guard, "a", 100) is None
+    assert _verdict(guard, "a", 97) is None
+    assert _verdict(guard, "a", 99) is None
+    assert _verdict(guard, "a", 96) == RejectReason.out_of_order
+    assert _verdict(guard, "a", 3) == RejectReason.out_of_order
+
+
+def test_replay_guard_senders_are_independent() -> None:
+    guard = ReplayGuard(window=4)
+    assert _verdict(guard, "robot/1", 50) is None
+    assert _verdict(guard, "robot/2", 1) is None
+    assert _verdict(guard, "robot/2", 50) is None
+    assert _verdict(guard, "robot/1", 50) == RejectReason.replayed
+
+
+def test_replay_guard_unknown_sender_and_forget() -> None:
+    guard = ReplayGuard(senders=["sim", "robot/0"])
+    assert _verdict(guard, "robot/9", 0) == RejectReason.unknown_sender
+    assert _verdict(guard, "sim", 1000) is None
+    assert _verdict(guard, "sim", 0) == RejectReason.out_of_order
+    guard.forget("sim")  # the sim restarted and counts from 0 again
+    assert _verdict(guard, "sim", 0) is None
+
+
+def test_replay_guard_matches_a_set_model() -> None:
+    # Reference semantics: accept iff never accepted before and newer than top - window.
+    rng = random.Random(7)
+    window = 16
+    guard = ReplayGuard(window=window)
+    accepted: set[int] = set()
+    top = -1
+    for _ in range(5000):
+        seq = max(0, top + rng.randint(-24, 6))
+        if seq in accepted and seq > top - window:
+            expected: RejectReason | None = RejectReason.replayed
+        elif top >= 0 and seq <= top - window:
+            expected = RejectReason.out_of_order
+        else:
+            expected = None
+            accepted.add(seq)
+            top = max(top, seq)
+        assert _verdict(guard, "s", seq) == expected, (seq, top)
+
+
+def test_replay_guard_window_must_be_positive() -> None:
+    with pytest.raises(ValueError):
+        ReplayGuard(window=0)
+
+
+# --------------------------------------------------------------------------- counter
+
+
+def test_rejection_counter_counts_all_and_logs_each_reason_once(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    counter = RejectionCounter("robot/1 admm")
+    caplog.set_level(logging.DEBUG, logger="safeform.codec")
+    for _ in range(3):
+        counter.add(Rejection(RejectReason.malformed, "junk"))
+    for _ in range(2):
+        counter.add(Rejection(RejectReason.bad_mac, "mac mismatch"))
+    assert counter.counts == {"malformed": 3, "bad_mac": 2}
+    assert counter.total == 5
+    records = [r for r in caplog.records if r.name == "safeform.codec"]
+    assert len(records) == 2
+    assert "robot/1 admm" in records[0].getMessage()
+    assert "malformed" in records[0].getMessage()
+    assert "bad_mac" in records[1].getMessage()
+
+
+def test_rejection_counter_starts_empty() -> None:
+    counter = RejectionCounter()
+    assert counter.counts == {}
+    assert counter.total == 0
