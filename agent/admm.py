@@ -54,9 +54,9 @@ class _Pair:
     their_settled: dict[int, bool] = field(default_factory=dict)
     computed: dict[int, FloatArray] = field(default_factory=dict)
     acks: set[int] = field(default_factory=set)
-    converged: FloatArray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    converged: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
     frozen_at: int | None = None
-    last_sent: ShareRound | None = None
+    peer_done: bool = False
 
     def half_split(self) -> FloatArray:
         return self.b / 2.0
@@ -119,7 +119,9 @@ class RobotAdmm:
         self._settled: dict[int, bool] = {}
         self.step = -1
         self.round = -1
+        self._solves = 0
         self.finished = True
+        self.closing = False
         self.pairs: dict[int, _Pair] = {}
         self.u_des = np.zeros(self.dim)
         self.messages_sent = 0
@@ -135,19 +137,28 @@ class RobotAdmm:
         return len(self.others) + self.f_neighbours.index(j)
 
     def begin_step(self, step: int, t_s: float, p: FloatArray, v: FloatArray,
-                   neighbours: list[int] | None = None) -> list[ShareRound]:
-        """Start step ``step`` from the tick's states (N, dim); returns round-0 messages."""
+                   neighbours: list[int] | None = None,
+                   u_des: FloatArray | None = None) -> list[ShareRound]:
+        """Start step ``step`` from the tick's states (N, dim); returns round-0 messages.
+
+        ``neighbours``: the robots coupled this step (default: every other robot). ``u_des``:
+        the nominal control to filter (default: the formation-tracking controller).
+        """
         self.step = step
         self.round = -1
+        self._solves = 0
         self.finished = False
+        self.closing = False
         self.messages_sent = 0
         self._solve_time_s = 0.0
         self._residuals = (0.0, 0.0)
         self._settled = {}
         ref = self.schedule.at(t_s)
         self._v_self = v[self.robot].copy()
-        self.u_des = nominal_control(self.robot, p, v, ref, self.f_neighbours,
-                                     self.scenario.nominal, self.safety.u_max_mps2)
+        if u_des is None:
+            u_des = nominal_control(self.robot, p, v, ref, self.f_neighbours,
+                                    self.scenario.nominal, self.safety.u_max_mps2)
+        self.u_des = np.asarray(u_des, dtype=np.float64).copy()
         coupled = self.others if neighbours is None else sorted(neighbours)
         self.pairs = {}
         kc, kf = len(self.others), len(self.f_neighbours)
@@ -202,6 +213,7 @@ class RobotAdmm:
 
     def _start_round(self, k: int) -> list[ShareRound]:
         self.round = k
+        self._solves = k + 1
         z, w = self._stacked()
         t0 = time.perf_counter()
         _, t, _ = self.local.solve_round(z, w)
@@ -227,7 +239,6 @@ class RobotAdmm:
             ack=pair.latest_computed(), converged=pair.own_flags.get(k, ()),
             settled=self._settled.get(k, False), done=done,
         )
-        pair.last_sent = msg
         self.messages_sent += 1
         return msg
 
@@ -260,16 +271,21 @@ class RobotAdmm:
         if msg.ack >= 0:
             pair.acks.add(msg.ack)
         self._try_compute(pair)
-        if msg.done and pair.frozen_at is None:
-            # The neighbour has stopped its rounds: nothing more will come from it this step.
-            pair.frozen_at = pair.latest_computed()
-            if pair.frozen_at >= 0:
-                pair.z = pair.computed[pair.frozen_at]
+        if msg.done:
+            pair.peer_done = True
+            if pair.frozen_at is None:
+                # The neighbour has stopped its rounds: nothing more comes from it this step.
+                pair.frozen_at = pair.latest_computed()
+                if pair.frozen_at >= 0 and not self.closing:
+                    pair.z = pair.computed[pair.frozen_at]
         out: list[ShareRound] = []
-        if self.finished and not msg.done and pair.last_sent is not None:
+        stopped = self.closing or self.finished
+        if stopped and not msg.done and pair.own_v:
             # The neighbour is still going: tell it where this end stopped.
-            out.append(self._message(pair, pair.last_sent.round, done=True))
-        if not self.finished:
+            out.append(self._message(pair, max(pair.own_v), done=True))
+        if self.closing:
+            self._check_closed()
+        elif not self.finished:
             out += self._try_advance()
         return out
 
@@ -283,6 +299,9 @@ class RobotAdmm:
     def on_round_timeout(self, k: int) -> list[ShareRound]:
         """Round ``k``'s wait is over: go on with what arrived."""
         if self.finished or k != self.round:
+            return []
+        if self.closing:
+            self.finished = True
             return []
         return self._close_round(k)
 
@@ -310,9 +329,23 @@ class RobotAdmm:
         everyone_settled = self._settled.get(k, False) and all(
             p.their_settled.get(k, False) for p in active)
         if k + 1 >= self.max_rounds or not active or everyone_settled:
-            self.finished = True
-            return []
+            return self._enter_closing(k)
         return self._start_round(k + 1)
+
+    def _enter_closing(self, k: int) -> list[ShareRound]:
+        """Rounds are over: tell every neighbour (``done``, acking the last round computed) and
+        wait for theirs, so both ends of a pair usually hold ``A = B`` and enforce the very same
+        share. The wait is a pseudo-round ``k + 1`` under the same timeout; nothing else
+        depends on it, so a lost ``done`` only costs that timeout."""
+        self.closing = True
+        self.round = k + 1
+        out = [self._message(p, max(p.own_v), done=True) for p in self.pairs.values() if p.own_v]
+        self._check_closed()
+        return out
+
+    def _check_closed(self) -> None:
+        if self.closing and all(p.peer_done for p in self.pairs.values()):
+            self.finished = True
 
     def abort(self) -> None:
         """Deadline: stop the rounds now; ``commit`` uses what is known."""
@@ -333,8 +366,9 @@ class RobotAdmm:
                 cands = [*computed.values(), pair.half_split()]
         else:
             cands = [pair.half_split()]
-        stack = np.stack(cands)
-        return stack.max(axis=0) if pair.first else stack.min(axis=0)
+        stack: FloatArray = np.stack(cands)
+        share: FloatArray = stack.max(axis=0) if pair.first else stack.min(axis=0)
+        return share
 
     def commit(self) -> StepResult:
         """Solve the commit QP with every share fixed; remember the shares for next step."""
@@ -356,7 +390,7 @@ class RobotAdmm:
         self.finished = True
         return StepResult(
             step=self.step, u=res.u, u_des=self.u_des.copy(), status=res.status,
-            rounds=self.round + 1, primal_residual_mps2=self._residuals[0],
+            rounds=self._solves, primal_residual_mps2=self._residuals[0],
             dual_residual_mps2=self._residuals[1], violation_mps2=res.violation_mps2,
             solve_time_s=self._solve_time_s, shares=shares, messages_sent=self.messages_sent,
         )

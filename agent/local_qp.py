@@ -9,6 +9,13 @@ would otherwise make OSQP recompute its rho vector).
 Share row in slot k, for a robot that is the ``sign = +1`` (lower id) or ``-1`` end:
 ``sign (g . u - t_k) [+ sigma_k] >= lower_k``; ``lower = 0`` for the first end and ``b`` for
 the second, so that together ``g . (u_i - u_j) >= b``.
+
+Soft (formation) rows carry a slack with a linear cost ``W sigma`` (an exact penalty): the
+row holds as long as its price stays below ``W`` and yields beyond. A quadratic slack cost
+``W/2 sigma^2`` with a large W was tried first: when a formation row is far out of reach its
+dual ``W sigma`` runs into the thousands, and consensus ADMM with rho near 1 needs hundreds of
+rounds to build that dual up (measured: w grew by 2.2 a round on a two-robot case). With the
+linear cost the dual is bounded by W.
 """
 
 from __future__ import annotations
@@ -29,6 +36,12 @@ UNUSED_LOWER = -1e9
 # Hard commit rows are tightened by this much (m/s^2) so solver round-off cannot eat the
 # share the other end relies on.
 COMMIT_TIGHTENING_MPS2 = 1e-7
+# A share missed by less than this (m/s^2) is the ADMM residual or round-off at a polytope
+# vertex, not a conflict (over dt = 0.05 s it moves a robot 1.3e-7 m):
+# the sampling margin of the barrier absorbs it many times over.
+COMMIT_FEASIBILITY_TOL_MPS2 = 1e-4
+# Weight of the hard-row slack in the least-violation fallback.
+_VIOLATION_WEIGHT = 1e8
 
 OSQP_SETTINGS: dict[str, object] = {
     "verbose": False,
@@ -160,7 +173,7 @@ class _SlotProblem:
 
 
 class LocalQP(_SlotProblem):
-    """ADMM local step: ``min |u - u_des|^2/2 + rho/2 |t - z + w|^2 + W/2 |sigma|^2`` over
+    """ADMM local step: ``min |u - u_des|^2/2 + rho/2 |t - z + w|^2 + W sum(sigma)`` over
     ``x = [u, t, sigma]`` subject to the share rows (``t`` free, so always feasible) and the
     input polytope."""
 
@@ -168,9 +181,9 @@ class LocalQP(_SlotProblem):
                  polytope: tuple[FloatArray, FloatArray], rho: float, slack_weight: float) -> None:
         super().__init__(dim, n_hard, n_soft, polytope, with_shares=True)
         self.rho = rho
-        diag = np.concatenate([np.ones(dim), np.full(self.n_share, rho),
-                               np.full(n_soft, slack_weight)])
+        diag = np.concatenate([np.ones(dim), np.full(self.n_share, rho), np.zeros(n_soft)])
         self.q = np.zeros(self.n_var)
+        self.q[self.col_s :] = slack_weight
         self.stats = SolveStats()
         self._solver = osqp.OSQP()
         self._solver.setup(sp.diags(diag, format="csc"), self.q, self.a_matrix, self.lower,
@@ -210,15 +223,16 @@ class CommitResult:
 
 
 class CommitQP(_SlotProblem):
-    """Commit: ``min |u - u_des|^2/2 + W/2 |sigma|^2`` with every share fixed."""
+    """Commit: ``min |u - u_des|^2/2 + W sum(sigma)`` with every share fixed."""
 
     def __init__(self, dim: int, n_hard: int, n_soft: int,
                  polytope: tuple[FloatArray, FloatArray], slack_weight: float) -> None:
         super().__init__(dim, n_hard, n_soft, polytope, with_shares=False)
         self.slack_weight = slack_weight
-        diag = np.concatenate([np.ones(dim), np.full(n_soft, slack_weight)])
+        diag = np.concatenate([np.ones(dim), np.zeros(n_soft)])
         self._p = sp.diags(diag, format="csc")
         self.q = np.zeros(self.n_var)
+        self.q[self.col_s :] = slack_weight
         self.stats = SolveStats()
         self._solver = osqp.OSQP()
         self._solver.setup(self._p, self.q, self.a_matrix, self.lower, self.upper,
@@ -233,8 +247,14 @@ class CommitQP(_SlotProblem):
         self._solver.update(q=self.q, Ax=self.ax)
 
     def solve(self, t: FloatArray, brake_u: FloatArray) -> CommitResult:
-        """Apply with shares ``t`` fixed. On infeasibility (or a solver failure) minimise the
-        violation of the hard rows instead, leaning towards ``brake_u``, and say so."""
+        """Apply with shares ``t`` fixed.
+
+        If the shares and the input bound conflict (or the solver fails), minimise the
+        violation of the hard rows instead: first leaning towards ``u_des``, and when that
+        still misses a share by more than ``COMMIT_FEASIBILITY_TOL_MPS2`` (a real conflict,
+        not round-off at a polytope vertex) leaning towards ``brake_u``, reported as
+        ``infeasible``.
+        """
         tightening = np.zeros(self.n_share)
         tightening[: self.kc] = COMMIT_TIGHTENING_MPS2
         lower = self.lower.copy()
@@ -247,11 +267,15 @@ class CommitQP(_SlotProblem):
         self.stats.add(status, int(res.info.iter), time.perf_counter() - t0)
         if res.x is not None and status.startswith("solved") and np.all(np.isfinite(res.x)):
             u = res.x[: self.dim].copy()
-            viol = self._hard_violation(u, t)
-            if viol <= 1e-9:
+            if self._hard_violation(u, t) <= 1e-9:
                 return CommitResult(u, "ok", 0.0, res.x[self.col_s :].copy())
         self.stats.failures += 1
-        return self._fallback(t, brake_u)
+        u_des = -self.q[: self.dim]
+        u, viol = self._least_violation(t, u_des)
+        if viol <= COMMIT_FEASIBILITY_TOL_MPS2:
+            return CommitResult(u, "ok", viol, np.zeros(self.kf))
+        u, viol = self._least_violation(t, brake_u)
+        return CommitResult(u, "infeasible", viol, np.zeros(self.kf))
 
     def _hard_violation(self, u: FloatArray, t: FloatArray) -> float:
         worst = 0.0
@@ -264,9 +288,10 @@ class CommitQP(_SlotProblem):
             worst = max(worst, need - lhs)
         return worst
 
-    def _fallback(self, t: FloatArray, brake_u: FloatArray) -> CommitResult:
-        """Soft commit: ``1e6/2 |sigma_c|^2 + |u - u_brake|^2/2`` subject to the share rows with
-        slacks ``sigma_c >= 0`` and the input polytope. Always feasible."""
+    def _least_violation(self, t: FloatArray, target: FloatArray) -> tuple[FloatArray, float]:
+        """``min W_v/2 |sigma_c|^2 + |u - target|^2/2`` subject to the hard share rows with
+        slacks ``sigma_c >= 0`` and the input polytope: always feasible. Formation rows are
+        left out here; they are soft anyway."""
         dim, kc = self.dim, self.kc
         n = dim + kc
         rows: list[FloatArray] = []
@@ -293,18 +318,16 @@ class CommitQP(_SlotProblem):
             lo.append(-np.inf)
         up = np.full(len(lo), np.inf)
         up[n_share_rows:] = self.h_in
-        a_mat = sp.csc_matrix(np.asarray(rows))
-        p_mat = sp.diags(np.concatenate([np.ones(dim), np.full(kc, 1e6)]), format="csc")
-        q = np.concatenate([-brake_u, np.zeros(kc)])
+        p_mat = sp.diags(np.concatenate([np.ones(dim), np.full(kc, _VIOLATION_WEIGHT)]),
+                         format="csc")
         solver = osqp.OSQP()
-        solver.setup(p_mat, q, a_mat, np.asarray(lo), up, **OSQP_SETTINGS)
+        solver.setup(p_mat, np.concatenate([-target, np.zeros(kc)]),
+                     sp.csc_matrix(np.asarray(rows)), np.asarray(lo), up, **OSQP_SETTINGS)
         res = solver.solve(raise_error=False)
-        if res.x is None or not np.all(np.isfinite(res.x)):
-            u = np.zeros(dim)
-        else:
-            u = res.x[:dim].copy()
+        u = res.x[:dim].copy() if res.x is not None and np.all(np.isfinite(res.x)) else target
         # Never leave the input bound, even if the solver did.
-        excess = float(np.max(self.c_in @ u - self.h_in))
-        if excess > 0:
-            u = u * float(np.min(self.h_in / np.maximum(self.c_in @ u, 1e-300)).clip(0, 1))
-        return CommitResult(u, "infeasible", self._hard_violation(u, t), np.zeros(self.kf))
+        load = self.c_in @ u
+        over = load > self.h_in
+        if np.any(over):
+            u = u * float(np.min(self.h_in[over] / load[over]))
+        return u, self._hard_violation(u, t)

@@ -147,7 +147,8 @@ class CentreTrajectory:
             self.t_acc = math.sqrt(self.length_m / a)
             self.v_peak = a * self.t_acc
         self.accel = a
-        self.t_cruise = (self.length_m - self.v_peak * self.t_acc) / self.v_peak if self.v_peak else 0
+        cruise_m = self.length_m - self.v_peak * self.t_acc
+        self.t_cruise = cruise_m / self.v_peak if self.v_peak else 0.0
         self.t_total = 2 * self.t_acc + self.t_cruise
 
     def arc(self, t: float) -> Scalar3:

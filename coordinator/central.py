@@ -1,7 +1,7 @@
 """Baselines on the same rows as the robots: the centralized QP and the half-split filter.
 
 The centralized QP is the problem the edge-share ADMM solves in pieces:
-``min sum_i |u_i - u_des_i|^2/2 + W/2 sum_r (sigma_ri^2 + sigma_rj^2)`` subject to every
+``min sum_i |u_i - u_des_i|^2/2 + W sum_r (sigma_ri + sigma_rj)`` subject to every
 collision row (hard), every formation row with one slack per end (soft), and every robot's
 input polytope. The half split is the classic decentralized barrier certificate: each robot
 takes half of every row, with no rounds.
@@ -40,8 +40,10 @@ class StepProblem:
 
 
 def build_problem(scenario: Scenario, t_s: float, p: FloatArray, v: FloatArray,
-                  schedule: FormationSchedule | None = None) -> StepProblem:
-    """Rows of every pair (``i < j``, canonical order) and every robot's ``u_des``."""
+                  schedule: FormationSchedule | None = None,
+                  u_des: FloatArray | None = None) -> StepProblem:
+    """Rows of every pair (``i < j``, canonical order) and every robot's ``u_des`` (the
+    formation-tracking controller's unless given, (N, dim))."""
     schedule = schedule or FormationSchedule(scenario)
     ref = schedule.at(t_s)
     n = scenario.n_robots
@@ -54,20 +56,20 @@ def build_problem(scenario: Scenario, t_s: float, p: FloatArray, v: FloatArray,
         for j in range(i + 1, n):
             rows += pair_rows(i, j, p, v, scenario.safety, gains,
                               offsets if (i, j) in edges else None)
-    u_des = np.stack([
-        nominal_control(i, p, v, ref, adj[i], scenario.nominal, scenario.safety.u_max_mps2)
-        for i in range(n)
-    ])
-    return StepProblem(p, v, u_des, rows, ref)
+    if u_des is None:
+        u_des = np.stack([
+            nominal_control(i, p, v, ref, adj[i], scenario.nominal, scenario.safety.u_max_mps2)
+            for i in range(n)
+        ])
+    return StepProblem(p, v, np.asarray(u_des, dtype=np.float64), rows, ref)
 
 
 def joint_cost(u: FloatArray, problem: StepProblem, slack_weight: float) -> float:
-    """The centralized objective at ``u`` with the best slacks for it (split evenly)."""
+    """The centralized objective at ``u`` with the best slacks for it."""
     cost = 0.5 * float(np.sum((u - problem.u_des) ** 2))
     for r in problem.rows:
         if r.soft:
-            viol = max(0.0, r.b - float(r.g @ (u[r.i] - u[r.j])))
-            cost += slack_weight * viol * viol / 4.0
+            cost += slack_weight * max(0.0, r.b - float(r.g @ (u[r.i] - u[r.j])))
     return cost
 
 
@@ -135,9 +137,8 @@ def solve_central(scenario: Scenario, problem: StepProblem) -> CentralResult:
             upper.append(float(h_in[f]))
     ri, ci, vals = zip(*a_rows, strict=True)
     a_mat = sp.csc_matrix((vals, (ri, ci)), shape=(len(lower), n_var))
-    p_mat = sp.diags(np.concatenate([np.ones(n_u), np.full(2 * len(soft), w_slack)]),
-                     format="csc")
-    q = np.concatenate([-problem.u_des.ravel(), np.zeros(2 * len(soft))])
+    p_mat = sp.diags(np.concatenate([np.ones(n_u), np.zeros(2 * len(soft))]), format="csc")
+    q = np.concatenate([-problem.u_des.ravel(), np.full(2 * len(soft), w_slack)])
     solver = osqp.OSQP()
     solver.setup(p_mat, q, a_mat, np.asarray(lower), np.asarray(upper), **OSQP_SETTINGS)
     t0 = time.perf_counter()

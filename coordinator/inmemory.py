@@ -114,11 +114,13 @@ class InMemoryBus:
                        (robot.robot, robot.step, robot.round))
 
     def run_step(self, step: int, t_s: float, p: FloatArray, v: FloatArray,
-                 deadline_s: float) -> None:
+                 deadline_s: float, u_des: FloatArray | None = None) -> None:
+        """One step of every robot's rounds, until all finished or the deadline (virtual s)."""
         start = self.now
         for r in self.robots:
             before = r.round if r.step == step else -2
-            self.send(r.begin_step(step, t_s, p, v))
+            nominal = None if u_des is None else u_des[r.robot]
+            self.send(r.begin_step(step, t_s, p, v, u_des=nominal))
             self._arm(r, before)
         deadline = start + deadline_s
         while self._queue and not all(r.finished for r in self.robots):
@@ -191,7 +193,8 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
         vs.append(v.copy())
         bus.now += dt
     return RunRecord(
-        scenario=scenario, t=np.arange(n_steps + 1) * dt, p=np.stack(ps), v=np.stack(vs),
+        scenario=scenario, t=np.arange(n_steps + 1, dtype=np.float64) * dt,
+        p=np.stack(ps), v=np.stack(vs),
         u=us, u_des=udes, rounds=rounds, primal_residual=primal, status=status,
         min_pair_distance=dmin, active_collision_rows=active, optimality_gap=gaps,
         messages={"sent": bus.sent, "received": bus.received, "dropped_injected": bus.dropped},

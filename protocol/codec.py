@@ -39,6 +39,9 @@ UINT64_MAX: Final = (1 << 64) - 1
 _REQUIRED_FIELDS: Final = ("v", "kind", "sender", "seq", "t_send_ns", "body")
 _ALL_FIELDS: Final = frozenset((*_REQUIRED_FIELDS, "mac"))
 _DETAIL_CHARS: Final = 200  # details may quote attacker-chosen text: keep log lines short
+# Real envelopes nest 5 levels at most (envelope, body, history, entry, values); the limit keeps
+# the recursive canonical form and pydantic far from Python's recursion limit.
+MAX_NESTING: Final = 32
 
 logger = logging.getLogger("safeform.codec")
 
@@ -141,7 +144,7 @@ def _mac(key: bytes, version: int, kind: str, sender: str, seq: int, t_send_ns: 
 
 
 def decode(
-    payload: bytes,
+    payload: bytes | bytearray | memoryview,
     *,
     key: bytes | None = None,
     expect_kind: str | None = None,
@@ -189,6 +192,23 @@ class _Malformed(Exception):
     pass
 
 
+def _nesting_exceeds(obj: Any, limit: int) -> bool:
+    """Whether containers nest deeper than ``limit`` levels (iterative: no recursion)."""
+    stack: list[tuple[Any, int]] = [(obj, 1)]
+    while stack:
+        node, depth = stack.pop()
+        if isinstance(node, dict):
+            children: Iterable[Any] = node.values()
+        elif isinstance(node, list):
+            children = node
+        else:
+            continue
+        if depth > limit:
+            return True
+        stack.extend((child, depth + 1) for child in children)
+    return False
+
+
 def _decode(payload: object, key: bytes | None, expect_kind: str | None,
             max_bytes: int) -> Envelope | Rejection:
     if not isinstance(payload, bytes | bytearray | memoryview):
@@ -202,6 +222,8 @@ def _decode(payload: object, key: bytes | None, expect_kind: str | None,
         return _reject(RejectReason.malformed, str(err))
     if not isinstance(obj, dict):
         return _reject(RejectReason.malformed, f"envelope is a {type(obj).__name__}, not a map")
+    if _nesting_exceeds(obj, MAX_NESTING):
+        return _reject(RejectReason.malformed, f"nested too deeply (> {MAX_NESTING} levels)")
 
     # Version first: another version may lay the envelope out differently.
     if "v" not in obj:

@@ -52,7 +52,10 @@ class Message(BaseModel):
 class Tick(Message):
     """The sim's clock: step ``step`` at sim time ``t_s`` with every robot's state.
 
-    ``p`` and ``v`` are (n_robots, dim) flattened row-major (m, m/s).
+    ``p`` and ``v`` are (n_robots, dim) flattened row-major (m, m/s). ``u_applied`` is the
+    control (m/s^2) the sim applied over the step that led here (empty on step 0), which can
+    differ from a robot's committed control when it arrived late or not at all. ``final``: the
+    run is over, this is the last state.
     """
 
     KIND: ClassVar[str] = "tick"
@@ -62,6 +65,7 @@ class Tick(Message):
     dim: Literal[2, 3]
     p: PackedFloats
     v: PackedFloats
+    u_applied: PackedFloats = ()
     final: bool = False
 
     def positions(self) -> FloatArray:

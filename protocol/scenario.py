@@ -138,7 +138,8 @@ class MorphSchedule(_Model):
     start_s: float = Field(default=0.0, ge=0)
     duration_s: float = Field(gt=0)
     kind: Literal["linear", "logistic"] = "linear"
-    steepness: float = Field(default=10.0, gt=0, description="logistic slope over the unit interval")
+    steepness: float = Field(default=10.0, gt=0,
+                             description="logistic slope over the unit interval")
 
 
 class ReferenceTrajectory(_Model):
@@ -218,7 +219,10 @@ class Safety(_Model):
     alpha2_per_s: float = Field(default=1.5, gt=0)
     sampling_margin_m: float = Field(default=0.02, ge=0)
     formation_tolerance_m: float = Field(default=0.5, gt=0, description="eps in h_f = eps^2-|e|^2")
-    formation_slack_weight: float = Field(default=1000.0, gt=0)
+    formation_slack_weight: float = Field(
+        default=10.0, gt=0,
+        description="W (m/s^2) of the linear slack cost W sigma of formation rows: a formation "
+                    "row yields where holding it would cost more than W per m/s^2")
     u_max_mps2: float = Field(gt=0)
     input_facets: int = Field(default=16, ge=3, le=64)
 
@@ -331,7 +335,7 @@ class Scenario(_Model):
 
     @property
     def steps(self) -> int:
-        return int(round(self.duration_s / self.dt_s))
+        return round(self.duration_s / self.dt_s)
 
     def formation_edges(self) -> list[tuple[int, int]]:
         """Formation graph edges ``(i, j)`` with ``i < j``, sorted."""
@@ -349,7 +353,7 @@ class Scenario(_Model):
     def shape_offsets(self, name: str) -> FloatArray:
         """Zero-mean offsets (N, dim) of formation shape ``name``, one row per robot."""
         spec = self.formation.shapes[name]
-        points = shape_points(spec.shape, self.robots.count, self.dim)
+        points: FloatArray = shape_points(spec.shape, self.robots.count, self.dim)
         points = points - points.mean(axis=0)
         if spec.assignment is not None:
             points = points[np.asarray(spec.assignment)]

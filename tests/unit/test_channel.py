@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 import zlib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +19,7 @@ from protocol.scenario import (
     LognormalLatency,
     Network,
     UniformLatency,
+    load_scenario,
 )
 from sim.channel import ChannelModel, Link, parse_latency_spec
 
@@ -76,7 +78,8 @@ def test_links_are_independent_of_use_of_other_links() -> None:
 
 def test_each_direction_and_pair_has_its_own_stream() -> None:
     model = ChannelModel(LOSSY, seed=1)
-    pairs = [("robot/1", "robot/2"), ("robot/2", "robot/1"), ("robot/1", "robot/3"), ("sim", "robot/1")]
+    pairs = [("robot/1", "robot/2"), ("robot/2", "robot/1"), ("robot/1", "robot/3"),
+             ("sim", "robot/1")]
     seqs = [tuple(_fates(model.link(s, d), 100)) for s, d in pairs]
     assert len(set(seqs)) == len(seqs)
 
@@ -223,10 +226,13 @@ def test_link_is_cached_and_uses_its_faults() -> None:
     assert link.faults == override
     assert link.transmit() is None
     assert model.link("sim", "robot/0").transmit() == 0.0
-    assert [(x.src, x.dst) for x in model.active_links()] == [("sim", "robot/1"), ("sim", "robot/0")]
+    used = [(x.src, x.dst) for x in model.active_links()]
+    assert used == [("sim", "robot/1"), ("sim", "robot/0")]
 
 
-@pytest.mark.parametrize("pattern", ["robot", "robot/", "robot/x", "robot/01", "robots/*", "agent/1"])
+@pytest.mark.parametrize(
+    "pattern", ["robot", "robot/", "robot/x", "robot/01", "robots/*", "agent/1"]
+)
 def test_bad_override_patterns_are_refused(pattern: str) -> None:
     with pytest.raises(ValueError, match=r"network\.links\[0\]\.src"):
         ChannelModel(_net(links=[LinkOverride(src=pattern)]), seed=0)
@@ -239,6 +245,17 @@ def test_bad_endpoints_are_refused(endpoint: str) -> None:
         model.link(endpoint, "sim")
     with pytest.raises(ValueError, match="endpoint"):
         model.link("sim", endpoint)
+
+
+@pytest.mark.parametrize(
+    "path", sorted((Path(__file__).parents[2] / "scenarios").glob("*.toml")), ids=lambda p: p.stem
+)
+def test_shipped_scenario_networks_build(path: Path) -> None:
+    sc = load_scenario(path)
+    model = ChannelModel(sc.network, sc.seed)
+    last = f"robot/{sc.n_robots - 1}"
+    for src, dst in [("sim", "robot/0"), ("robot/0", "sim"), ("robot/0", last)]:
+        assert model.link(src, dst).faults in [sc.network.all_links, *sc.network.links]
 
 
 def test_is_perfect() -> None:

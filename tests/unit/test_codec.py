@@ -11,6 +11,7 @@ import pytest
 
 from protocol.codec import (
     MAC_BYTES,
+    MAX_NESTING,
     Envelope,
     Rejection,
     RejectionCounter,
@@ -44,7 +45,8 @@ def examples() -> list[Message]:
     p = _rng_array((5, 2), 1)
     v = _rng_array((5, 2), 2)
     return [
-        Tick(step=7, t_s=0.35, n_robots=5, dim=2, p=pack(p), v=pack(v), final=False),
+        Tick(step=7, t_s=0.35, n_robots=5, dim=2, p=pack(p), v=pack(v),
+             u_applied=pack(_rng_array((5, 2), 11)), final=False),
         RobotState(step=7, t_s=0.35, robot=3, p=pack(_rng_array((3,), 3)),
                    v=pack(_rng_array((3,), 4))),
         ShareRound(step=7, src=1, dst=4,
@@ -154,7 +156,7 @@ def test_mac_does_not_depend_on_map_order() -> None:
 def test_bytearray_and_memoryview_payloads() -> None:
     payload = _valid_payload()
     assert isinstance(decode(bytearray(payload)), Envelope)
-    assert isinstance(decode(memoryview(payload)), Envelope)  # type: ignore[arg-type]
+    assert isinstance(decode(memoryview(payload)), Envelope)
 
 
 def test_encode_refuses_bad_arguments() -> None:
@@ -192,6 +194,26 @@ def test_random_bytes_are_rejected() -> None:
 )
 def test_not_an_envelope_is_malformed(payload: bytes, needle: str) -> None:
     assert needle in _rejected(decode(payload), RejectReason.malformed).detail
+
+
+@pytest.mark.parametrize("key", [None, KEY], ids=["no-key", "key"])
+def test_deeply_nested_body_is_malformed(key: bytes | None) -> None:
+    # Deep enough to break a recursive walk, well within msgpack's own stack limit.
+    nest: Any = 1.0
+    for _ in range(600):
+        nest = {"a": nest}
+    raw = _raw(encode(Command(name="stop"), "sim", 1, key=key)) | {"body": {"name": "stop",
+                                                                           "args": nest}}
+    result = decode(_repack(raw), key=key)
+    assert "nested too deeply" in _rejected(result, RejectReason.malformed).detail
+
+
+def test_nesting_up_to_the_limit_is_not_malformed() -> None:
+    nest: Any = 1.0
+    for _ in range(MAX_NESTING - 3):  # envelope, body and args take 3 levels
+        nest = {"a": nest}
+    raw = _raw(_valid_payload()) | {"body": {"name": "stop", "args": {"x": nest}}, "kind": "cmd"}
+    _rejected(decode(_repack(raw)), RejectReason.invalid_body)
 
 
 def test_non_bytes_payload_is_malformed() -> None:

@@ -234,5 +234,15 @@ def test_invalid_field_in_a_file_names_the_file(tmp_path: Path) -> None:
     assert "safety.dmin_m" in str(info.value)
 
 
+SHIPPED = sorted((Path(__file__).parents[2] / "scenarios").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
+def test_shipped_scenarios_load(path: Path) -> None:
+    sc = load_scenario(path)
+    p, _ = sc.initial_state()
+    assert p.shape == (sc.n_robots, sc.dim)
+
+
 def test_scenario_error_is_a_value_error() -> None:
     assert issubclass(ScenarioError, ValueError)

@@ -1,0 +1,54 @@
+"""Anytime safety of the commit rule (DESIGN.md §3): whatever the round budget (0 and 1
+included) and whatever messages are lost, every committed joint control satisfies every
+collision row, unless a robot reports its commit infeasible (never silently)."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import HealthCheck, event, given, settings
+from hypothesis import strategies as st
+
+from agent.local_qp import COMMIT_FEASIBILITY_TOL_MPS2
+from protocol.scenario import FixedLatency, LinkFaults, Network, UniformLatency
+from sim.channel import ChannelModel
+from tests.support import admm_step, random_case
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(2, 8),
+    dim=st.sampled_from([2, 3]),
+    budget=st.one_of(st.sampled_from([0, 1, 2]), st.integers(0, 40)),
+    drop=st.one_of(st.just(0.0), st.floats(0.0, 0.5)),
+    jitter=st.booleans(),
+    speed=st.sampled_from([0.4, 1.5]),
+)
+def test_committed_controls_satisfy_every_collision_row(seed: int, n: int, dim: int,
+                                                       budget: int, drop: float,
+                                                       jitter: bool, speed: float) -> None:
+    rng = np.random.default_rng(seed)
+    case = random_case(rng, n, dim, speed_mps=speed)
+    latency = UniformLatency(low_ms=0.0, high_ms=8.0) if jitter else FixedLatency(ms=0.0)
+    channel = ChannelModel(Network(all_links=LinkFaults(latency=latency,
+                                                        drop_probability=drop)), seed)
+    results = admm_step(case, max_rounds=budget, channel=channel, round_timeout_s=0.005)
+    u = np.stack([r.u for r in results])
+    infeasible = {i for i, r in enumerate(results) if r.status != "ok"}
+    event(f"infeasible commits: {'some' if infeasible else 'none'}")
+    for row in case.problem.rows:
+        if row.kind != "collision":
+            continue
+        slack = float(row.g @ (u[row.i] - u[row.j])) - row.b
+        if row.i in infeasible or row.j in infeasible:
+            continue  # reported: the robot said it could not meet its share
+        assert slack >= -2 * COMMIT_FEASIBILITY_TOL_MPS2, (
+            f"row ({row.i}, {row.j}) violated by {-slack:.2e} m/s^2 with budget {budget}, "
+            f"drop {drop:.2f}")
+    # The shares themselves are ordered: the first end promises at least what the second relies
+    # on, which is what makes the row hold.
+    for i, r in enumerate(results):
+        for j, share in r.shares.items():
+            if i < j:
+                other = results[j].shares[i]
+                assert np.all(share[:1] >= other[:1]), (i, j, share, other)

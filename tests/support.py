@@ -1,0 +1,93 @@
+"""Shared builders for tests: scenarios made in code and random filter problems."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agent.admm import RobotAdmm, StepResult
+from coordinator.central import StepProblem, build_problem
+from coordinator.inmemory import InMemoryBus
+from protocol.scenario import Scenario, parse_scenario
+from sim.channel import ChannelModel
+
+FloatArray = NDArray[np.float64]
+
+
+def scenario_dict(n: int, dim: int, positions: FloatArray | None = None,
+                  **over: Any) -> dict[str, Any]:
+    """A minimal valid scenario as a dict, robots on explicit positions."""
+    if positions is None:
+        ang = 2 * np.pi * np.arange(n) / n
+        positions = np.zeros((n, dim))
+        positions[:, 0] = 3 * np.cos(ang)
+        positions[:, 1] = 3 * np.sin(ang)
+    zero = [0.0] * dim
+    data: dict[str, Any] = {
+        "name": "test",
+        "dim": dim,
+        "dt_s": 0.05,
+        "duration_s": 1.0,
+        "seed": 0,
+        "robots": {"count": n, "positions_m": positions.tolist()},
+        "formation": {
+            "initial_shape": "here",
+            "edges": "ring",
+            "shapes": {"here": {"shape": {"kind": "points", "points_m": positions.tolist()}}},
+            "trajectory": {"start_m": zero, "goal_m": zero},
+        },
+        "safety": {"d_min_m": 0.5, "u_max_mps2": 2.0, "input_facets": 16 if dim == 2 else 14},
+        "admm": {"max_rounds": 30},
+    }
+    for key, value in over.items():
+        node = data
+        parts = key.split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = value
+    return data
+
+
+def make_scenario(n: int, dim: int, positions: FloatArray | None = None, **over: Any) -> Scenario:
+    return parse_scenario(scenario_dict(n, dim, positions, **over))
+
+
+@dataclass(frozen=True)
+class RandomCase:
+    scenario: Scenario
+    p: FloatArray
+    v: FloatArray
+    u_des: FloatArray
+    problem: StepProblem
+
+
+def random_case(rng: np.random.Generator, n: int, dim: int, *, tolerance: float = 1e-5,
+                max_rounds: int = 30, speed_mps: float = 0.4) -> RandomCase:
+    """Robots packed densely (rows bind), moving at random, with random nominal controls."""
+    d_min = 0.5
+    extent = 0.9 * d_min * max(n, 2) ** (1.0 / dim) + 0.5
+    p = np.zeros((n, dim))
+    placed = 0
+    while placed < n:
+        cand = rng.uniform(-extent, extent, size=dim)
+        if placed == 0 or np.min(np.linalg.norm(p[:placed] - cand, axis=1)) > d_min + 0.1:
+            p[placed] = cand
+            placed += 1
+    v = rng.normal(scale=speed_mps, size=(n, dim))
+    u_des = rng.normal(scale=1.0, size=(n, dim))
+    sc = make_scenario(n, dim, p, **{"admm.tolerance_mps2": tolerance,
+                                     "admm.max_rounds": max_rounds})
+    return RandomCase(sc, p, v, u_des, build_problem(sc, 0.0, p, v, u_des=u_des))
+
+
+def admm_step(case: RandomCase, *, max_rounds: int, channel: ChannelModel | None = None,
+              round_timeout_s: float = 0.01) -> list[StepResult]:
+    """One filter step of every robot through the in-memory bus."""
+    sc = case.scenario
+    robots = [RobotAdmm(i, sc, max_rounds=max_rounds) for i in range(sc.n_robots)]
+    bus = InMemoryBus(robots, channel or ChannelModel(sc.network, sc.seed), round_timeout_s)
+    bus.run_step(0, 0.0, case.p, case.v, deadline_s=1e6, u_des=case.u_des)
+    return [r.commit() for r in robots]
