@@ -1,0 +1,294 @@
+"""Run summary: one function from arrays to a JSON-safe dict, for every kind of run.
+
+The in-memory runner (``coordinator.inmemory.RunRecord``) and a distributed run loaded back
+from its MCAP (``coordinator.record.load_run``) go through the same ``summarize``, so their
+numbers mean the same thing and can be compared line by line.
+
+Array conventions (K control steps, N robots, n = dim):
+
+- ``t_s`` (K+1,), ``p_m``/``v_mps`` (K+1, N, n): the states at every tick, the last one after
+  the last step. A tick that was never received is a NaN row.
+- ``u_mps2`` (K, N, n): the control applied over step k, ``[t_k, t_k + dt)``.
+- ``u_des_mps2`` (K, N, n) or None: the robots' nominal controls; where a step's row is
+  complete the comparisons use it, else the formation-tracking controller's (recomputed).
+- ``rounds``, ``primal_residual_mps2`` (K, N): per robot and step, NaN where unknown.
+- ``step_latency_ms`` (K,): NaN where unknown; ``None`` when the run does not measure it
+  (the in-memory runner has no wall-clock message latency).
+- ``infeasible``, ``fallback`` (K, N): booleans.
+
+Every statistic is ``{"median", "p99", "max"}`` over the finite values, each ``None`` when
+there are none; NaN and infinities never reach the JSON (they become ``None``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agent.schedules import FormationSchedule
+from coordinator.central import (
+    active_collision_rows,
+    build_problem,
+    joint_cost,
+    optimality_gap,
+    solve_central,
+    solve_half_split,
+)
+from coordinator.inmemory import RunRecord, segment_min_distance
+from protocol.scenario import Scenario
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+MESSAGE_COUNTERS = ("sent", "received", "dropped_injected", "rejected")
+
+
+def stats(values: FloatArray | list[float]) -> dict[str, float | None]:
+    """``{median, p99, max}`` of the finite entries; all ``None`` if there are none."""
+    arr = np.asarray(values, dtype=np.float64).ravel()
+    arr = arr[np.isfinite(arr)]
+    if arr.size == 0:
+        return {"median": None, "p99": None, "max": None}
+    return {
+        "median": float(np.median(arr)),
+        "p99": float(np.percentile(arr, 99)),
+        "max": float(np.max(arr)),
+    }
+
+
+def json_safe(value: Any) -> Any:
+    """``value`` with numpy scalars/arrays turned into Python and non-finite floats into None."""
+    if isinstance(value, Mapping):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return [json_safe(v) for v in value.tolist()]
+    if isinstance(value, np.bool_ | bool):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, float | np.floating):
+        f = float(value)
+        return f if math.isfinite(f) else None
+    return value
+
+
+def formation_errors_m(scenario: Scenario, t_s: FloatArray, p_m: FloatArray) -> FloatArray:
+    """Per tick: max over robots of ``|(p_i - centroid) - r_i(t)|`` (the definition of
+    ``RunRecord.formation_errors_m``; shapes are zero-mean). NaN for a tick with NaN states."""
+    schedule = FormationSchedule(scenario)
+    out = np.full(len(t_s), np.nan)
+    for k, t in enumerate(t_s):
+        if not (np.isfinite(t) and np.all(np.isfinite(p_m[k]))):
+            continue
+        rel = p_m[k] - p_m[k].mean(axis=0)
+        out[k] = float(np.max(np.linalg.norm(rel - schedule.at(float(t)).offsets, axis=1)))
+    return out
+
+
+def pair_distance_m(p_m: FloatArray) -> float:
+    """Smallest pair distance at one instant (inf with fewer than two robots)."""
+    n = len(p_m)
+    if n < 2:
+        return math.inf
+    iu, ju = np.triu_indices(n, k=1)
+    return float(np.min(np.linalg.norm(p_m[iu] - p_m[ju], axis=1)))
+
+
+def segment_min_distances_m(p_m: FloatArray, v_mps: FloatArray, u_mps2: FloatArray,
+                            dt_s: float) -> FloatArray:
+    """Per step k: smallest pair distance over the ZOH segment from tick k under ``u[k]``.
+
+    NaN where the state or the control of a step is unknown; inf with fewer than two robots.
+    """
+    n_steps = len(u_mps2)
+    out = np.full(n_steps, np.nan)
+    for k in range(n_steps):
+        if np.all(np.isfinite(p_m[k])) and np.all(np.isfinite(v_mps[k])) \
+                and np.all(np.isfinite(u_mps2[k])):
+            out[k] = (segment_min_distance(p_m[k], v_mps[k], u_mps2[k], dt_s)
+                      if p_m.shape[1] > 1 else math.inf)
+    return out
+
+
+def step_comparisons(scenario: Scenario, t_s: FloatArray, p_m: FloatArray, v_mps: FloatArray,
+                     u_mps2: FloatArray, u_des_mps2: FloatArray | None = None, *,
+                     compute_gaps: bool = True
+                     ) -> tuple[NDArray[np.int64], FloatArray, FloatArray]:
+    """Per step, on the recorded states: the number of collision rows the nominal control
+    violates, the applied control's relative cost gap to the centralized QP, and the half
+    split's gap to it. Rows and costs are those of ``coordinator.central``; -1 / NaN where a
+    step's state or control is unknown, NaN where the central QP did not solve.
+
+    The nominal control is the robots' recorded ``u_des`` where all of a step's are known (so
+    the QPs compare against what the robots actually filtered), else recomputed."""
+    n_steps = len(u_mps2)
+    active = np.full(n_steps, -1, dtype=np.int64)
+    gap = np.full(n_steps, np.nan)
+    half_gap = np.full(n_steps, np.nan)
+    schedule = FormationSchedule(scenario)
+    weight = scenario.safety.formation_slack_weight
+    for k in range(n_steps):
+        if not (np.isfinite(t_s[k]) and np.all(np.isfinite(p_m[k]))
+                and np.all(np.isfinite(v_mps[k]))):
+            continue
+        nominal = None
+        if u_des_mps2 is not None and np.all(np.isfinite(u_des_mps2[k])):
+            nominal = u_des_mps2[k]
+        problem = build_problem(scenario, float(t_s[k]), p_m[k], v_mps[k], schedule, nominal)
+        active[k] = active_collision_rows(problem)
+        if not compute_gaps or not np.all(np.isfinite(u_mps2[k])):
+            continue
+        central = solve_central(scenario, problem)
+        if not central.feasible:
+            continue
+        gap[k] = optimality_gap(joint_cost(u_mps2[k], problem, weight), central.cost)
+        half_gap[k] = optimality_gap(solve_half_split(scenario, problem).cost, central.cost)
+    return active, gap, half_gap
+
+
+def summarize(
+    scenario: Scenario,
+    *,
+    t_s: FloatArray,
+    p_m: FloatArray,
+    v_mps: FloatArray,
+    u_mps2: FloatArray,
+    u_des_mps2: FloatArray | None,
+    rounds: FloatArray,
+    primal_residual_mps2: FloatArray,
+    step_latency_ms: FloatArray | None,
+    infeasible: BoolArray,
+    fallback: BoolArray,
+    mode: str,
+    seed: int,
+    wall_time_s: float,
+    messages: Mapping[str, int],
+    exit_reason: str,
+    compute_gaps: bool = True,
+    extra: Mapping[str, object] | None = None,
+) -> dict[str, object]:
+    """The run summary (see the module docstring for the array shapes).
+
+    ``collisions`` counts steps whose continuous segment has a pair closer than ``d_min``
+    (the barrier itself uses ``d_min + sampling_margin``, so any count above 0 is a real
+    failure). ``active_collision_steps`` counts steps where the nominal controls would have
+    violated a collision row, i.e. the filter had to act. ``optimality_gap`` compares the
+    applied joint control with the centralized QP on the same recorded state, step by step;
+    ``half_split_gap`` does the same for the no-communication half split, as the baseline.
+    ``compute_gaps=False`` skips both (they cost about 5 ms a step for 5 robots).
+    """
+    n_steps = len(t_s) - 1  # the ticks define the steps; every other array must fit them
+    n_robots, dim, dt = scenario.n_robots, scenario.dim, scenario.dt_s
+    _check_shapes(n_steps, n_robots, dim, t_s, p_m, v_mps, u_mps2, rounds,
+                  primal_residual_mps2, infeasible, fallback, step_latency_ms)
+    if u_des_mps2 is not None and u_des_mps2.shape != u_mps2.shape:
+        raise ValueError(f"summarize: u_des_mps2 has shape {u_des_mps2.shape}, expected "
+                         f"{u_mps2.shape}")
+    d_min = scenario.safety.d_min_m
+
+    seg = segment_min_distances_m(p_m, v_mps, u_mps2, dt)
+    # The last tick ends no segment; its instantaneous distance still counts.
+    inst = [pair_distance_m(p_m[k]) for k in range(len(p_m)) if np.all(np.isfinite(p_m[k]))]
+    all_dist = np.concatenate([seg[~np.isnan(seg)], np.asarray(inst)])
+    min_dist = float(np.min(all_dist)) if all_dist.size else math.nan
+    collisions = int(np.sum(seg < d_min))
+
+    active, gap, half_gap = step_comparisons(scenario, t_s, p_m, v_mps, u_mps2, u_des_mps2,
+                                             compute_gaps=compute_gaps)
+    form_err = formation_errors_m(scenario, t_s, p_m)
+    finite_ticks = [k for k in range(len(p_m)) if np.all(np.isfinite(p_m[k]))]
+    goal = np.asarray(scenario.formation.trajectory.goal_m, dtype=np.float64)
+    last = finite_ticks[-1] if finite_ticks else None
+    final_goal_err = (float(np.linalg.norm(p_m[last].mean(axis=0) - goal))
+                      if last is not None else math.nan)
+    final_form_err = float(form_err[last]) if last is not None else math.nan
+    sim_time = float(t_s[-1] - t_s[0]) if len(t_s) and np.all(np.isfinite(t_s[[0, -1]])) \
+        else n_steps * dt
+
+    summary: dict[str, object] = {
+        "scenario": scenario.name,
+        "n_robots": n_robots,
+        "dim": dim,
+        "mode": mode,
+        "seed": seed,
+        "steps": n_steps,
+        "sim_time_s": sim_time,
+        "wall_time_s": wall_time_s,
+        "d_min_m": d_min,
+        "min_pair_distance_m": min_dist,
+        "collisions": collisions,
+        "active_collision_steps": int(np.sum(active > 0)),
+        "final_goal_error_m": final_goal_err,
+        "final_formation_error_m": final_form_err,
+        "max_formation_error_m": float(np.nanmax(form_err)) if np.any(np.isfinite(form_err))
+        else math.nan,
+        "admm_rounds": stats(rounds),
+        "primal_residual_mps2": stats(primal_residual_mps2),
+        "step_latency_ms": stats(step_latency_ms if step_latency_ms is not None else []),
+        "optimality_gap": stats(gap),
+        "half_split_gap": stats(half_gap),
+        "gap_steps": int(np.sum(np.isfinite(gap))),
+        "messages": {k: int(messages.get(k, 0)) for k in MESSAGE_COUNTERS},
+        "infeasible_steps": int(np.sum(np.any(infeasible, axis=1))) if n_steps else 0,
+        "fallback_steps": int(np.sum(np.any(fallback, axis=1))) if n_steps else 0,
+        "exit": exit_reason,
+    }
+    if extra:
+        summary.update(extra)
+    out: dict[str, object] = json_safe(summary)
+    return out
+
+
+def _check_shapes(n_steps: int, n: int, dim: int, t_s: FloatArray, p_m: FloatArray,
+                  v_mps: FloatArray, u_mps2: FloatArray, rounds: FloatArray,
+                  primal: FloatArray, infeasible: BoolArray, fallback: BoolArray,
+                  latency: FloatArray | None) -> None:
+    # A shape slip (T vs K rows) would silently shift every per-step statistic by one step.
+    expected: dict[str, tuple[tuple[int, ...], tuple[int, ...]]] = {
+        "t_s": (t_s.shape, (n_steps + 1,)),
+        "p_m": (p_m.shape, (n_steps + 1, n, dim)),
+        "v_mps": (v_mps.shape, (n_steps + 1, n, dim)),
+        "u_mps2": (u_mps2.shape, (n_steps, n, dim)),
+        "rounds": (rounds.shape, (n_steps, n)),
+        "primal_residual_mps2": (primal.shape, (n_steps, n)),
+        "infeasible": (infeasible.shape, (n_steps, n)),
+        "fallback": (fallback.shape, (n_steps, n)),
+    }
+    if latency is not None:
+        expected["step_latency_ms"] = (latency.shape, (n_steps,))
+    for name, (got, want) in expected.items():
+        if got != want:
+            raise ValueError(f"summarize: {name} has shape {got}, expected {want}")
+
+
+def summary_from_record(record: RunRecord, mode: str = "inmemory", seed: int | None = None,
+                        wall_time_s: float | None = None, *, exit_reason: str = "completed",
+                        compute_gaps: bool = True) -> dict[str, object]:
+    """The summary of an in-memory run (``seed`` defaults to the scenario's, ``wall_time_s``
+    to the record's)."""
+    status = np.asarray(record.status)
+    return summarize(
+        record.scenario,
+        t_s=np.asarray(record.t, dtype=np.float64),
+        p_m=record.p,
+        v_mps=record.v,
+        u_mps2=record.u,
+        u_des_mps2=record.u_des,
+        rounds=np.asarray(record.rounds, dtype=np.float64),
+        primal_residual_mps2=record.primal_residual,
+        step_latency_ms=None,
+        infeasible=status == "infeasible",
+        fallback=(status == "fallback") | (status == "brake"),
+        mode=mode,
+        seed=record.scenario.seed if seed is None else seed,
+        wall_time_s=record.wall_time_s if wall_time_s is None else wall_time_s,
+        messages=record.messages,
+        exit_reason=exit_reason,
+        compute_gaps=compute_gaps,
+    )
