@@ -21,12 +21,23 @@ split ``b/2``. The first end enforces ``max(S)``, the second ``min(S)``; both se
 from __future__ import annotations
 
 import time
+from collections.abc import Collection
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.hocbf import CouplingRow, HocbfGains, input_polytope, pair_rows
+from agent.coupling import CouplingTracker
+from agent.hocbf import (
+    CouplingRow,
+    HocbfGains,
+    LocalRow,
+    input_polytope,
+    noncooperative_row,
+    obstacle_rows,
+    pair_rows,
+    row_could_bind,
+)
 from agent.local_qp import CommitQP, LocalQP, SlotRow
 from agent.nominal import formation_neighbours, nominal_control
 from agent.schedules import FormationSchedule
@@ -110,10 +121,18 @@ class RobotAdmm:
         self.f_neighbours = self.formation_adj[robot]
         self.others = [j for j in range(self.n) if j != robot]
         polytope = input_polytope(self.dim, self.safety.input_facets, self.safety.u_max_mps2)
-        kc, kf = len(self.others), len(self.f_neighbours)
+        self.kc, self.kf = scenario.max_neighbours(), len(self.f_neighbours)
+        self.n_obstacles = len(scenario.obstacles)
+        # Robots handled alone (uncoupled but close, or lost): padded like the shares.
+        self.n_noncoop = min(self.n - 1, 2 * self.kc)
+        n_local = self.n_obstacles + self.n_noncoop
         w_slack = self.safety.formation_slack_weight
-        self.local = LocalQP(self.dim, kc, kf, polytope, self.rho, w_slack)
-        self.commit_qp = CommitQP(self.dim, kc, kf, polytope, w_slack)
+        self.local = LocalQP(self.dim, self.kc, self.kf, polytope, self.rho, w_slack, n_local)
+        self.commit_qp = CommitQP(self.dim, self.kc, self.kf, polytope, w_slack, n_local)
+        self.coupling = CouplingTracker(scenario.coupling, self.kc)
+        self.disturbance_mps2 = scenario.disturbance.max_mps2
+        self.local_rows: list[LocalRow] = []
+        self.noncoop_overflow = 0
         self._memory: dict[int, _Memory] = {}
         self._future: list[ShareRound] = []
         self._settled: dict[int, bool] = {}
@@ -131,18 +150,14 @@ class RobotAdmm:
 
     # ------------------------------------------------------------------ step set-up
 
-    def _slot_of(self, j: int, kind: str) -> int:
-        if kind == "collision":
-            return j if j < self.robot else j - 1
-        return len(self.others) + self.f_neighbours.index(j)
-
     def begin_step(self, step: int, t_s: float, p: FloatArray, v: FloatArray,
-                   neighbours: list[int] | None = None,
+                   uncooperative: Collection[int] = (),
                    u_des: FloatArray | None = None) -> list[ShareRound]:
         """Start step ``step`` from the tick's states (N, dim); returns round-0 messages.
 
-        ``neighbours``: the robots coupled this step (default: every other robot). ``u_des``:
-        the nominal control to filter (default: the formation-tracking controller).
+        ``uncooperative``: robots not to share rows with (lost, crashed); their rows are taken
+        whole, against their worst case. ``u_des``: the nominal control to filter (default:
+        the formation-tracking controller).
         """
         self.step = step
         self.round = -1
@@ -159,19 +174,24 @@ class RobotAdmm:
             u_des = nominal_control(self.robot, p, v, ref, self.f_neighbours,
                                     self.scenario.nominal, self.safety.u_max_mps2)
         self.u_des = np.asarray(u_des, dtype=np.float64).copy()
-        coupled = self.others if neighbours is None else sorted(neighbours)
+        self.coupling.update(p)
+        away = set(uncooperative)
+        coupled = [j for j in self.coupling.neighbours_of(self.robot) if j not in away]
+        partners = sorted((set(coupled) | set(self.f_neighbours)) - away)
         self.pairs = {}
-        kc, kf = len(self.others), len(self.f_neighbours)
+        kc, kf = self.kc, self.kf
         hard: list[SlotRow | None] = [None] * kc
         soft: list[SlotRow | None] = [None] * kf
         offsets = (ref.offsets, ref.offsets_d1, ref.offsets_d2)
-        for j in coupled:
+        for j in partners:
             lo, hi = min(self.robot, j), max(self.robot, j)
             is_edge = j in self.f_neighbours
-            rows = pair_rows(lo, hi, p, v, self.safety, self.gains, offsets if is_edge else None)
+            rows = pair_rows(lo, hi, p, v, self.safety, self.gains, offsets if is_edge else None,
+                             collision=j in coupled, disturbance_mps2=self.disturbance_mps2)
             first = self.robot == lo
             sign = 1.0 if first else -1.0
-            slots = [self._slot_of(j, r.kind) for r in rows]
+            slots = [coupled.index(j) if r.kind == "collision"
+                     else kc + self.f_neighbours.index(j) for r in rows]
             for r, s in zip(rows, slots, strict=True):
                 slot_row = SlotRow(r.g, sign, 0.0 if first else r.b)
                 if r.kind == "collision":
@@ -189,8 +209,9 @@ class RobotAdmm:
                 z0, w0 = b / 2.0, np.zeros(len(b))
             self.pairs[j] = _Pair(j, first, rows, slots, b, z0, w0,
                                   converged=np.zeros(len(rows), dtype=bool))
-        self.local.load_step(self.u_des, hard, soft)
-        self.commit_qp.load_step(self.u_des, hard, soft)
+        local = self._local_rows(t_s, p, v, set(coupled))
+        self.local.load_step(self.u_des, hard, soft, local)
+        self.commit_qp.load_step(self.u_des, hard, soft, local)
         out: list[ShareRound] = []
         if self.max_rounds == 0 or not self.pairs:
             self.finished = True
@@ -200,6 +221,34 @@ class RobotAdmm:
         for msg in pending:
             out += self.on_message(msg)
         return out
+
+    def _local_rows(self, t_s: float, p: FloatArray, v: FloatArray,
+                    coupled: set[int]) -> list[SlotRow | None]:
+        """Obstacle rows, then the rows of every uncoupled robot that could still collide."""
+        i = self.robot
+        rows = obstacle_rows(i, t_s, p[i], v[i], self.scenario, self.gains)
+        d_pair = self.safety.d_min_m + self.safety.sampling_margin_m
+        u_max = self.safety.u_max_mps2
+        # The other robot may also be pushed by the disturbance: its worst is u_max + dist.
+        worst_other = u_max + self.disturbance_mps2
+        alone: list[LocalRow] = []
+        for j in self.others:
+            if j in coupled:
+                continue
+            g, b, h = noncooperative_row(i, j, p, v, d_pair, self.gains, worst_other)
+            b += self.disturbance_mps2
+            # b - worst_other + dist is the shared row's b with its 2 * dist margin.
+            if row_could_bind(b - worst_other + self.disturbance_mps2, u_max):
+                alone.append(LocalRow(i, "noncooperative", j, g, b, h))
+        # Keep the most demanding rows if there are more than slots (reported).
+        alone.sort(key=lambda r: -r.b)
+        self.noncoop_overflow = max(0, len(alone) - self.n_noncoop)
+        alone = alone[: self.n_noncoop]
+        self.local_rows = rows + alone
+        slots: list[SlotRow | None] = [SlotRow(r.g, 1.0, r.b) for r in rows]
+        slots += [SlotRow(r.g, 1.0, r.b) for r in alone]
+        slots += [None] * (self.n_obstacles + self.n_noncoop - len(slots))
+        return slots
 
     # ------------------------------------------------------------------ rounds
 

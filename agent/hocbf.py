@@ -25,7 +25,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.scenario import Safety
+from protocol.scenario import DiscObstacle, Safety, Scenario
 
 FloatArray = NDArray[np.float64]
 
@@ -97,23 +97,128 @@ def formation_row(d: FloatArray, w: FloatArray, delta: FloatArray, delta_d1: Flo
 
 
 def pair_rows(i: int, j: int, p: FloatArray, v: FloatArray, safety: Safety, gains: HocbfGains,
-              offsets: tuple[FloatArray, FloatArray, FloatArray] | None) -> list[CouplingRow]:
-    """The rows of pair ``(i, j)``, ``i < j``, in canonical order: collision, then formation.
+              offsets: tuple[FloatArray, FloatArray, FloatArray] | None,
+              collision: bool = True, disturbance_mps2: float = 0.0) -> list[CouplingRow]:
+    """The rows of pair ``(i, j)``, ``i < j``, in canonical order: collision (when the pair is
+    coupled), then formation.
 
     ``offsets`` is ``(r, r', r'')`` of all robots (N, dim) when the pair is a formation edge.
+    ``disturbance_mps2`` bounds each robot's additive acceleration disturbance; the collision
+    row then asks for ``2 * disturbance`` more, so it holds for any disturbance in the bound.
     """
     if not i < j:
         raise ValueError(f"pair rows are built lower id first, got ({i}, {j})")
     d = p[i] - p[j]
     w = v[i] - v[j]
-    g, b, h = collision_row(d, w, safety.d_min_m + safety.sampling_margin_m, gains)
-    rows = [CouplingRow(i, j, "collision", g, b, h)]
+    rows = []
+    if collision:
+        g, b, h = collision_row(d, w, safety.d_min_m + safety.sampling_margin_m, gains)
+        rows.append(CouplingRow(i, j, "collision", g, b + 2.0 * disturbance_mps2, h))
     if offsets is not None:
         r0, r1, r2 = offsets
         gf, bf, hf = formation_row(d, w, r0[i] - r0[j], r1[i] - r1[j], r2[i] - r2[j],
                                    safety.formation_tolerance_m, gains)
         rows.append(CouplingRow(i, j, "formation", gf, bf, hf))
     return rows
+
+
+@dataclass(frozen=True, slots=True)
+class LocalRow:
+    """``g . u_i >= b`` that robot ``robot`` enforces alone: an obstacle, or another robot it is
+    not coupled with this step, taken at its worst (``source`` is the obstacle index or robot)."""
+
+    robot: int
+    kind: Literal["obstacle", "noncooperative"]
+    source: int
+    g: FloatArray
+    b: float
+    h: float
+
+
+def disc_obstacle_row(p: FloatArray, v: FloatArray, centre: FloatArray, velocity: FloatArray,
+                      clearance_m: float, gains: HocbfGains) -> tuple[FloatArray, float, float]:
+    """Disc/sphere obstacle moving at constant ``velocity``: the pair row with the obstacle as
+    the other end (its acceleration is 0). ``clearance_m`` = obstacle radius + robot radius."""
+    return collision_row(p - centre, v - velocity, clearance_m, gains)
+
+
+def polygon_obstacle_row(p: FloatArray, v: FloatArray, vertices: FloatArray, clearance_m: float,
+                         gains: HocbfGains) -> tuple[FloatArray, float, float]:
+    """Static convex polygon: the supporting half-plane through the point of the polygon nearest
+    to the robot, ``h = n.(p - q) - clearance`` (linear, relative degree two:
+    ``h'' = n.u``). For a convex polygon the distance is at least ``n.(p - q)``, so keeping
+    this ``h >= 0`` keeps the robot clear; the plane is chosen afresh every step."""
+    q, n = _nearest_on_polygon(p, vertices)
+    h = float(n @ (p - q)) - clearance_m
+    b = -gains.a1 * float(n @ v) - gains.a2 * h
+    return n, b, h
+
+
+def _nearest_on_polygon(p: FloatArray, vertices: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Nearest boundary point ``q`` of a convex polygon and the unit normal ``n`` pointing from
+    the polygon to ``p`` (the outward edge normal when ``p`` is inside)."""
+    centroid = vertices.mean(axis=0)
+    best: tuple[float, FloatArray, FloatArray] | None = None
+    inside = True
+    for k in range(len(vertices)):
+        a, b = vertices[k], vertices[(k + 1) % len(vertices)]
+        ab = b - a
+        normal = np.array([ab[1], -ab[0]]) / float(np.linalg.norm(ab))
+        if normal @ (a - centroid) < 0:
+            normal = -normal
+        if normal @ (p - a) > 0:
+            inside = False
+        s = float(np.clip((p - a) @ ab / (ab @ ab), 0.0, 1.0))
+        q = a + s * ab
+        dist = float(np.linalg.norm(p - q))
+        if best is None or dist < best[0]:
+            best = (dist, q, normal)
+    assert best is not None
+    dist, q, normal = best
+    if inside or dist < _DIRECTION_FLOOR_M:
+        return q, normal
+    return q, (p - q) / dist
+
+
+def noncooperative_row(i: int, j: int, p: FloatArray, v: FloatArray, distance_m: float,
+                       gains: HocbfGains, u_max_other_mps2: float) -> tuple[FloatArray, float,
+                                                                            float]:
+    """Robot ``i`` enforcing the pair row with ``j`` alone: ``j`` may do anything within its
+    input bound, so ``i`` takes the whole row plus ``max g.u_j = u_max`` (``|g| = 1``)."""
+    lo, hi = min(i, j), max(i, j)
+    g, b, h = collision_row(p[lo] - p[hi], v[lo] - v[hi], distance_m, gains)
+    sign = 1.0 if i == lo else -1.0
+    return sign * g, b + u_max_other_mps2, h
+
+
+def obstacle_rows(robot: int, t_s: float, p: FloatArray, v: FloatArray, scenario: Scenario,
+                  gains: HocbfGains) -> list[LocalRow]:
+    """One row per obstacle of the scenario, for robot ``robot`` at ``p, v`` (its own state).
+
+    Robots are discs of diameter ``d_min``: the clearance to an obstacle's surface is
+    ``d_min / 2`` plus the sampling margin. Moving discs are at ``centre + velocity t``. The
+    disturbance bound adds its margin (the obstacle itself is not disturbed).
+    """
+    safety = scenario.safety
+    robot_radius = safety.d_min_m / 2.0 + safety.sampling_margin_m
+    rows = []
+    for k, obs in enumerate(scenario.obstacles):
+        if isinstance(obs, DiscObstacle):
+            vel = np.zeros(scenario.dim) if obs.velocity_mps is None else np.asarray(
+                obs.velocity_mps, dtype=np.float64)
+            centre = np.asarray(obs.centre_m, dtype=np.float64) + vel * t_s
+            g, b, h = disc_obstacle_row(p, v, centre, vel, obs.radius_m + robot_radius, gains)
+        else:
+            g, b, h = polygon_obstacle_row(p, v, np.asarray(obs.vertices_m, dtype=np.float64),
+                                           robot_radius, gains)
+        rows.append(LocalRow(robot, "obstacle", k, g, b + scenario.disturbance.max_mps2, h))
+    return rows
+
+
+def row_could_bind(b: float, u_max_mps2: float) -> bool:
+    """A pair row ``g.(u_i - u_j) >= b`` holds for *any* controls within ``u_max`` when
+    ``b <= -2 u_max``; otherwise some controls could break it."""
+    return b > -2.0 * u_max_mps2
 
 
 def row_slack(row: CouplingRow, u_i: FloatArray, u_j: FloatArray) -> float:

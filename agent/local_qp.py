@@ -101,12 +101,13 @@ def _build_csc(n_rows: int, columns: list[list[tuple[int, float]]]) -> sp.csc_ma
 
 
 class _SlotProblem:
-    """Shared layout: ``Kc`` hard (collision) and ``Kf`` soft (formation) share rows, one slack
-    per soft row, and the input polytope ``C u <= h``."""
+    """Shared layout: ``Kc`` hard (collision) and ``Kf`` soft (formation) share rows, ``L``
+    hard local rows ``g.u >= b`` (obstacles, robots handled alone), one slack per soft row,
+    and the input polytope ``C u <= h``."""
 
     def __init__(self, dim: int, n_hard: int, n_soft: int, polytope: tuple[FloatArray, FloatArray],
-                 with_shares: bool) -> None:
-        self.dim, self.kc, self.kf = dim, n_hard, n_soft
+                 with_shares: bool, n_local: int = 0) -> None:
+        self.dim, self.kc, self.kf, self.n_local = dim, n_hard, n_soft, n_local
         self.c_in, self.h_in = polytope
         self.n_facets = len(self.h_in)
         self.n_share = n_hard + n_soft
@@ -116,14 +117,15 @@ class _SlotProblem:
         self.col_t = dim
         self.col_s = dim + (self.n_share if with_shares else 0)
         self.n_var = self.col_s + n_soft
-        # Row layout: shares, slack >= 0, input.
-        self.row_slack = self.n_share
-        self.row_in = self.n_share + n_soft
+        # Row layout: shares, local, slack >= 0, input.
+        self.row_local = self.n_share
+        self.row_slack = self.n_share + n_local
+        self.row_in = self.row_slack + n_soft
         self.n_con = self.row_in + self.n_facets
 
         columns: list[list[tuple[int, float]]] = []
         for d in range(dim):
-            col = [(r, 0.0) for r in range(self.n_share)]
+            col = [(r, 0.0) for r in range(self.n_share + n_local)]
             col += [(self.row_in + f, float(self.c_in[f, d])) for f in range(self.n_facets)]
             columns.append(col)
         if with_shares:
@@ -133,10 +135,10 @@ class _SlotProblem:
             columns.append([(n_hard + k, 1.0), (self.row_slack + k, 1.0)])
         self.a_matrix = _build_csc(self.n_con, columns)
         # Where each coefficient lives in A's data array, to update Ax without rebuilding.
-        self._pos_g = np.zeros((self.n_share, dim), dtype=np.int64)
+        self._pos_g = np.zeros((self.n_share + n_local, dim), dtype=np.int64)
         for d in range(dim):
             start = self.a_matrix.indptr[d]
-            self._pos_g[:, d] = start + np.arange(self.n_share)
+            self._pos_g[:, d] = start + np.arange(self.n_share + n_local)
         self._pos_t = np.zeros(self.n_share, dtype=np.int64)
         if with_shares:
             for k in range(self.n_share):
@@ -144,8 +146,8 @@ class _SlotProblem:
         self.ax = self.a_matrix.data.copy()
         self.lower = np.empty(self.n_con)
         self.upper = np.empty(self.n_con)
-        self.lower[: self.n_share] = UNUSED_LOWER
-        self.upper[: self.n_share] = np.inf
+        self.lower[: self.row_slack] = UNUSED_LOWER
+        self.upper[: self.row_slack] = np.inf
         self.lower[self.row_slack : self.row_in] = 0.0
         self.upper[self.row_slack : self.row_in] = np.inf
         self.lower[self.row_in :] = -np.inf
@@ -153,11 +155,23 @@ class _SlotProblem:
         self.signs = np.ones(self.n_share)
         self.share_lower = np.full(self.n_share, UNUSED_LOWER)
         self.used = np.zeros(self.n_share, dtype=bool)
+        self._local_rows: list[SlotRow | None] = [None] * n_local
 
-    def _load_rows(self, hard: list[SlotRow | None], soft: list[SlotRow | None]) -> None:
-        if len(hard) != self.kc or len(soft) != self.kf:
-            raise ValueError(f"expected {self.kc} hard and {self.kf} soft slots, "
-                             f"got {len(hard)} and {len(soft)}")
+    def _load_rows(self, hard: list[SlotRow | None], soft: list[SlotRow | None],
+                   local: list[SlotRow | None] | None = None) -> None:
+        local = [None] * self.n_local if local is None else local
+        if len(hard) != self.kc or len(soft) != self.kf or len(local) != self.n_local:
+            raise ValueError(f"expected {self.kc} hard, {self.kf} soft and {self.n_local} local "
+                             f"slots, got {len(hard)}, {len(soft)} and {len(local)}")
+        for k, row in enumerate(local):
+            r = self.row_local + k
+            if row is None:
+                self.ax[self._pos_g[r]] = 0.0
+                self.lower[r] = UNUSED_LOWER
+            else:
+                self.ax[self._pos_g[r]] = row.sign * row.g
+                self.lower[r] = row.lower
+        self._local_rows = list(local)
         for k, row in enumerate([*hard, *soft]):
             if row is None:
                 self.ax[self._pos_g[k]] = 0.0
@@ -178,8 +192,9 @@ class LocalQP(_SlotProblem):
     input polytope."""
 
     def __init__(self, dim: int, n_hard: int, n_soft: int,
-                 polytope: tuple[FloatArray, FloatArray], rho: float, slack_weight: float) -> None:
-        super().__init__(dim, n_hard, n_soft, polytope, with_shares=True)
+                 polytope: tuple[FloatArray, FloatArray], rho: float, slack_weight: float,
+                 n_local: int = 0) -> None:
+        super().__init__(dim, n_hard, n_soft, polytope, with_shares=True, n_local=n_local)
         self.rho = rho
         diag = np.concatenate([np.ones(dim), np.full(self.n_share, rho), np.zeros(n_soft)])
         self.q = np.zeros(self.n_var)
@@ -190,9 +205,9 @@ class LocalQP(_SlotProblem):
                            self.upper, **OSQP_SETTINGS)
 
     def load_step(self, u_des: FloatArray, hard: list[SlotRow | None],
-                  soft: list[SlotRow | None]) -> None:
+                  soft: list[SlotRow | None], local: list[SlotRow | None] | None = None) -> None:
         """New step: new rows (one refactorisation) and new ``u_des``."""
-        self._load_rows(hard, soft)
+        self._load_rows(hard, soft, local)
         self.lower[: self.n_share] = self.share_lower
         self.q[: self.dim] = -u_des
         self._solver.update(Ax=self.ax, l=self.lower, u=self.upper)
@@ -226,8 +241,9 @@ class CommitQP(_SlotProblem):
     """Commit: ``min |u - u_des|^2/2 + W sum(sigma)`` with every share fixed."""
 
     def __init__(self, dim: int, n_hard: int, n_soft: int,
-                 polytope: tuple[FloatArray, FloatArray], slack_weight: float) -> None:
-        super().__init__(dim, n_hard, n_soft, polytope, with_shares=False)
+                 polytope: tuple[FloatArray, FloatArray], slack_weight: float,
+                 n_local: int = 0) -> None:
+        super().__init__(dim, n_hard, n_soft, polytope, with_shares=False, n_local=n_local)
         self.slack_weight = slack_weight
         diag = np.concatenate([np.ones(dim), np.zeros(n_soft)])
         self._p = sp.diags(diag, format="csc")
@@ -240,8 +256,8 @@ class CommitQP(_SlotProblem):
         self._rows_hard: list[SlotRow | None] = []
 
     def load_step(self, u_des: FloatArray, hard: list[SlotRow | None],
-                  soft: list[SlotRow | None]) -> None:
-        self._load_rows(hard, soft)
+                  soft: list[SlotRow | None], local: list[SlotRow | None] | None = None) -> None:
+        self._load_rows(hard, soft, local)
         self._rows_hard = list(hard)
         self.q[: self.dim] = -u_des
         self._solver.update(q=self.q, Ax=self.ax)
@@ -277,34 +293,40 @@ class CommitQP(_SlotProblem):
         u, viol = self._least_violation(t, brake_u)
         return CommitResult(u, "infeasible", viol, np.zeros(self.kf))
 
-    def _hard_violation(self, u: FloatArray, t: FloatArray) -> float:
-        worst = 0.0
+    def _hard_constraints(self, t: FloatArray) -> list[tuple[FloatArray, float]]:
+        """Every hard row as ``(a, lo)``: ``a.u >= lo`` (shares with ``t`` fixed, local rows)."""
+        out = []
         for k in range(self.kc):
             row = self._rows_hard[k]
-            if row is None:
-                continue
-            lhs = row.sign * float(row.g @ u)
-            need = row.lower + row.sign * float(t[k])
-            worst = max(worst, need - lhs)
+            if row is not None:
+                out.append((row.sign * row.g, row.lower + row.sign * float(t[k])))
+        for row in self._local_rows:
+            if row is not None:
+                out.append((row.sign * row.g, row.lower))
+        return out
+
+    def _hard_violation(self, u: FloatArray, t: FloatArray) -> float:
+        worst = 0.0
+        for a, lo in self._hard_constraints(t):
+            worst = max(worst, lo - float(a @ u))
         return worst
 
     def _least_violation(self, t: FloatArray, target: FloatArray) -> tuple[FloatArray, float]:
         """``min W_v/2 |sigma_c|^2 + |u - target|^2/2`` subject to the hard share rows with
         slacks ``sigma_c >= 0`` and the input polytope: always feasible. Formation rows are
         left out here; they are soft anyway."""
-        dim, kc = self.dim, self.kc
+        dim = self.dim
+        hard = self._hard_constraints(t)
+        kc = len(hard)
         n = dim + kc
         rows: list[FloatArray] = []
         lo: list[float] = []
-        for k in range(kc):
-            row = self._rows_hard[k]
-            if row is None:
-                continue
+        for k, (a_u, need) in enumerate(hard):
             a = np.zeros(n)
-            a[:dim] = row.sign * row.g
+            a[:dim] = a_u
             a[dim + k] = 1.0
             rows.append(a)
-            lo.append(row.lower + row.sign * float(t[k]) + COMMIT_TIGHTENING_MPS2)
+            lo.append(need + COMMIT_TIGHTENING_MPS2)
         for k in range(kc):
             a = np.zeros(n)
             a[dim + k] = 1.0

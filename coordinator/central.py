@@ -10,14 +10,14 @@ takes half of every row, with no rounds.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import osqp
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from agent.hocbf import CouplingRow, HocbfGains, input_polytope, pair_rows
+from agent.hocbf import CouplingRow, HocbfGains, LocalRow, input_polytope, obstacle_rows, pair_rows
 from agent.local_qp import OSQP_SETTINGS, CommitQP, SlotRow
 from agent.nominal import formation_neighbours, nominal_control
 from agent.schedules import FormationReference, FormationSchedule
@@ -37,6 +37,7 @@ class StepProblem:
     u_des: FloatArray
     rows: list[CouplingRow]
     reference: FormationReference
+    local_rows: list[LocalRow] = field(default_factory=list)  # obstacles, per robot
 
 
 def build_problem(scenario: Scenario, t_s: float, p: FloatArray, v: FloatArray,
@@ -55,13 +56,17 @@ def build_problem(scenario: Scenario, t_s: float, p: FloatArray, v: FloatArray,
     for i in range(n):
         for j in range(i + 1, n):
             rows += pair_rows(i, j, p, v, scenario.safety, gains,
-                              offsets if (i, j) in edges else None)
+                              offsets if (i, j) in edges else None,
+                              disturbance_mps2=scenario.disturbance.max_mps2)
+    local_rows: list[LocalRow] = []
+    for i in range(n):
+        local_rows += obstacle_rows(i, t_s, p[i], v[i], scenario, gains)
     if u_des is None:
         u_des = np.stack([
             nominal_control(i, p, v, ref, adj[i], scenario.nominal, scenario.safety.u_max_mps2)
             for i in range(n)
         ])
-    return StepProblem(p, v, np.asarray(u_des, dtype=np.float64), rows, ref)
+    return StepProblem(p, v, np.asarray(u_des, dtype=np.float64), rows, ref, local_rows)
 
 
 def joint_cost(u: FloatArray, problem: StepProblem, slack_weight: float) -> float:
@@ -123,6 +128,12 @@ def solve_central(scenario: Scenario, problem: StepProblem) -> CentralResult:
             a_rows.append((k, slack_col + 1, 1.0))
             slack_col += 2
         lower.append(r.b)
+        upper.append(np.inf)
+    for lr in problem.local_rows:
+        k = len(lower)
+        for d in range(dim):
+            a_rows.append((k, lr.robot * dim + d, float(lr.g[d])))
+        lower.append(lr.b)
         upper.append(np.inf)
     for s in range(2 * len(soft)):
         a_rows.append((len(lower), n_u + s, 1.0))
@@ -187,8 +198,9 @@ def solve_half_split(scenario: Scenario, problem: StepProblem) -> HalfSplitResul
                     slot = kc + adj[i].index(j)
                     soft[slot - kc] = row
                 t[slot] = r.b / 2.0
-        qp = CommitQP(dim, kc, kf, polytope, safety.formation_slack_weight)
-        qp.load_step(problem.u_des[i], hard, soft)
+        mine = [SlotRow(r.g, 1.0, r.b) for r in problem.local_rows if r.robot == i]
+        qp = CommitQP(dim, kc, kf, polytope, safety.formation_slack_weight, len(mine))
+        qp.load_step(problem.u_des[i], hard, soft, list(mine))
         res = qp.solve(t, np.zeros(dim))
         u[i] = res.u
         if res.status != "ok":

@@ -247,6 +247,51 @@ class Admm(_Model):
     history_rounds: int = Field(default=3, ge=1, le=16)
 
 
+# --------------------------------------------------------------------------- world
+
+
+class DiscObstacle(_Model):
+    """A disc (2D) or sphere (3D) obstacle, static or moving with a known constant velocity."""
+
+    kind: Literal["disc"] = "disc"
+    centre_m: list[float]
+    radius_m: float = Field(gt=0)
+    velocity_mps: list[float] | None = None
+
+
+class PolygonObstacle(_Model):
+    """A static convex polygon (2D only), vertices in order."""
+
+    kind: Literal["polygon"] = "polygon"
+    vertices_m: list[list[float]] = Field(min_length=3)
+
+
+ObstacleKind = Annotated[DiscObstacle | PolygonObstacle, Field(discriminator="kind")]
+
+
+class Coupling(_Model):
+    """Which pairs share rows through ADMM.
+
+    A pair couples when closer than ``radius_m`` and uncouples beyond ``radius_m +
+    hysteresis_m``; both ends decide from the same ticks, so they agree. Any pair whose collision
+    row could still bind without coupling is enforced by each end alone against the other's
+    worst case (``|u| <= u_max``), which is safe even if the two ends disagree. At most
+    ``max_neighbours`` robots (nearest first) are coupled per robot; the OSQP problems are padded
+    to that count so their sparsity never changes.
+    """
+
+    radius_m: float = Field(default=math.inf, gt=0)
+    hysteresis_m: float = Field(default=0.5, ge=0)
+    max_neighbours: int | None = Field(default=None, ge=1)
+
+
+class Disturbance(_Model):
+    """Additive acceleration disturbance the sim applies: each robot, each step, uniform in the
+    ball of radius ``max_mps2`` (seeded). The robots' rows carry a matching robust margin."""
+
+    max_mps2: float = Field(default=0.0, ge=0)
+
+
 # --------------------------------------------------------------------------- network faults
 
 
@@ -321,6 +366,9 @@ class Scenario(_Model):
     nominal: Nominal = Field(default_factory=Nominal)
     admm: Admm = Field(default_factory=Admm)
     network: Network = Field(default_factory=Network)
+    obstacles: list[ObstacleKind] = Field(default_factory=list)
+    coupling: Coupling = Field(default_factory=Coupling)
+    disturbance: Disturbance = Field(default_factory=Disturbance)
 
     @model_validator(mode="after")
     def _consistent(self) -> Scenario:
@@ -336,6 +384,12 @@ class Scenario(_Model):
     @property
     def steps(self) -> int:
         return round(self.duration_s / self.dt_s)
+
+    def max_neighbours(self) -> int:
+        """Collision share slots per robot (the padding of the OSQP problems)."""
+        others = self.robots.count - 1
+        cap = self.coupling.max_neighbours
+        return others if cap is None else min(others, cap)
 
     def formation_edges(self) -> list[tuple[int, int]]:
         """Formation graph edges ``(i, j)`` with ``i < j``, sorted."""
@@ -429,12 +483,32 @@ def _check_vectors(sc: Scenario) -> None:
                         (sc.robots.velocities_mps, "robots.velocities_mps")):
         for k, row in enumerate(rows or []):
             need(row, f"{where}[{k}]")
+    for k, obs in enumerate(sc.obstacles):
+        if isinstance(obs, DiscObstacle):
+            need(obs.centre_m, f"obstacles[{k}].centre_m")
+            if obs.velocity_mps is not None:
+                need(obs.velocity_mps, f"obstacles[{k}].velocity_mps")
+        else:
+            if dim != 2:
+                raise ValueError(f"obstacles[{k}]: polygon obstacles are 2D; use discs in 3D")
+            for m, vert in enumerate(obs.vertices_m):
+                need(vert, f"obstacles[{k}].vertices_m[{m}]")
+            if not _is_convex(obs.vertices_m):
+                raise ValueError(f"obstacles[{k}].vertices_m is not a convex polygon")
     for name, spec in sc.formation.shapes.items():
         _check_shape_count(spec.shape, n, dim, f"formation.shapes.{name}.shape")
         if spec.assignment is not None and sorted(spec.assignment) != list(range(n)):
             raise ValueError(
                 f"formation.shapes.{name}.assignment must be a permutation of 0..{n - 1}"
             )
+
+
+def _is_convex(vertices: list[list[float]]) -> bool:
+    pts = np.asarray(vertices, dtype=np.float64)
+    edges = np.roll(pts, -1, axis=0) - pts
+    cross = edges[:, 0] * np.roll(edges, -1, axis=0)[:, 1] - edges[:, 1] * np.roll(edges, -1,
+                                                                                  axis=0)[:, 0]
+    return bool(np.all(cross > 0) or np.all(cross < 0))
 
 
 def _check_shape_count(shape: ShapeKind, n: int, dim: int, where: str) -> None:
