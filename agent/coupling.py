@@ -15,26 +15,30 @@ from numpy.typing import NDArray
 from protocol.scenario import Coupling
 
 FloatArray = NDArray[np.float64]
-Pair = tuple[int, int]
+BoolMatrix = NDArray[np.bool_]
 
 
 def coupled_pairs(p: FloatArray, coupling: Coupling, max_neighbours: int,
-                  previous: frozenset[Pair]) -> frozenset[Pair]:
-    """The set of coupled pairs ``(i, j)``, ``i < j``, for positions ``p`` (N, dim)."""
+                  previous: BoolMatrix | None = None) -> BoolMatrix:
+    """Symmetric (N, N) boolean matrix of coupled pairs for positions ``p`` (N, dim);
+    ``previous`` is last tick's matrix (for the hysteresis)."""
     n = len(p)
-    if n < 2:
-        return frozenset()
     diff = p[:, None, :] - p[None, :, :]
     dist = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
-    candidates: list[list[tuple[float, int]]] = [[] for _ in range(n)]
-    for i in range(n):
-        for j in range(i + 1, n):
-            limit = coupling.radius_m + (coupling.hysteresis_m if (i, j) in previous else 0.0)
-            if dist[i, j] < limit:
-                candidates[i].append((float(dist[i, j]), j))
-                candidates[j].append((float(dist[i, j]), i))
-    nearest = [{j for _, j in sorted(c)[:max_neighbours]} for c in candidates]
-    return frozenset((i, j) for i in range(n) for j in nearest[i] if i < j and i in nearest[j])
+    limit = np.full((n, n), coupling.radius_m)
+    if previous is not None:
+        limit = limit + coupling.hysteresis_m * previous
+    candidate = dist < limit
+    np.fill_diagonal(candidate, False)
+    ranked = np.where(candidate, dist, np.inf)
+    # Stable sort: equal distances are ranked by robot id, the same at every robot.
+    order = np.argsort(ranked, axis=1, kind="stable")[:, :max_neighbours]
+    nearest = np.zeros((n, n), dtype=bool)
+    rows = np.repeat(np.arange(n), order.shape[1])
+    nearest[rows, order.ravel()] = True
+    nearest &= candidate
+    mutual: BoolMatrix = nearest & nearest.T
+    return mutual
 
 
 class CouplingTracker:
@@ -43,11 +47,13 @@ class CouplingTracker:
     def __init__(self, coupling: Coupling, max_neighbours: int) -> None:
         self.coupling = coupling
         self.max_neighbours = max_neighbours
-        self.pairs: frozenset[Pair] = frozenset()
+        self.matrix: BoolMatrix | None = None
 
-    def update(self, p: FloatArray) -> frozenset[Pair]:
-        self.pairs = coupled_pairs(p, self.coupling, self.max_neighbours, self.pairs)
-        return self.pairs
+    def update(self, p: FloatArray) -> BoolMatrix:
+        self.matrix = coupled_pairs(p, self.coupling, self.max_neighbours, self.matrix)
+        return self.matrix
 
     def neighbours_of(self, robot: int) -> list[int]:
-        return sorted({j if i == robot else i for i, j in self.pairs if robot in (i, j)})
+        if self.matrix is None:
+            return []
+        return [int(j) for j in np.flatnonzero(self.matrix[robot])]

@@ -29,7 +29,7 @@ from coordinator.central import (
 from protocol.messages import ShareRound
 from protocol.scenario import Scenario
 from sim.channel import ChannelModel
-from sim.dynamics import zoh_step
+from sim.dynamics import disturbance_mps2, zoh_step
 
 FloatArray = NDArray[np.float64]
 
@@ -42,7 +42,7 @@ class RunRecord:
     t: FloatArray
     p: FloatArray
     v: FloatArray
-    u: FloatArray
+    u: FloatArray  # committed by the robots
     u_des: FloatArray
     rounds: NDArray[np.int64]
     primal_residual: FloatArray
@@ -52,6 +52,7 @@ class RunRecord:
     optimality_gap: FloatArray  # nan where not computed
     messages: dict[str, int] = field(default_factory=dict)
     wall_time_s: float = 0.0
+    u_applied: FloatArray = field(default_factory=lambda: np.zeros(0))  # plus disturbance
 
     def final_goal_error_m(self) -> float:
         goal = np.asarray(self.scenario.formation.trajectory.goal_m)
@@ -165,6 +166,7 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
     p, v = scenario.initial_state()
     ps, vs = [p.copy()], [v.copy()]
     us, udes = np.zeros((n_steps, n, dim)), np.zeros((n_steps, n, dim))
+    applied = np.zeros((n_steps, n, dim))
     rounds = np.zeros((n_steps, n), dtype=np.int64)
     primal = np.zeros((n_steps, n))
     status = np.empty((n_steps, n), dtype="<U10")
@@ -187,8 +189,11 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
             central = solve_central(scenario, problem)
             cost = joint_cost(u, problem, scenario.safety.formation_slack_weight)
             gaps[k] = optimality_gap(cost, central.cost)
-        dmin[k] = segment_min_distance(p, v, u, dt) if n > 1 else np.inf
-        p, v = zoh_step(p, v, u, dt)
+        u_world = u + disturbance_mps2(scenario.seed if seed is None else seed, k, n, dim,
+                                       scenario.disturbance.max_mps2)
+        applied[k] = u_world
+        dmin[k] = segment_min_distance(p, v, u_world, dt) if n > 1 else np.inf
+        p, v = zoh_step(p, v, u_world, dt)
         ps.append(p.copy())
         vs.append(v.copy())
         bus.now += dt
@@ -198,5 +203,5 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
         u=us, u_des=udes, rounds=rounds, primal_residual=primal, status=status,
         min_pair_distance=dmin, active_collision_rows=active, optimality_gap=gaps,
         messages={"sent": bus.sent, "received": bus.received, "dropped_injected": bus.dropped},
-        wall_time_s=time.perf_counter() - wall0,
+        wall_time_s=time.perf_counter() - wall0, u_applied=applied,
     )

@@ -172,6 +172,7 @@ def summarize(
     exit_reason: str,
     compute_gaps: bool = True,
     extra: Mapping[str, object] | None = None,
+    u_committed_mps2: FloatArray | None = None,
 ) -> dict[str, object]:
     """The run summary (see the module docstring for the array shapes).
 
@@ -182,6 +183,8 @@ def summarize(
     applied joint control with the centralized QP on the same recorded state, step by step;
     ``half_split_gap`` does the same for the no-communication half split, as the baseline.
     ``compute_gaps=False`` skips both (they cost about 5 ms a step for 5 robots).
+    ``u_mps2`` is the acceleration the world integrated (control plus any disturbance);
+    ``u_committed_mps2``, when given, is what the robots committed, and the gaps use it.
     """
     n_steps = len(t_s) - 1  # the ticks define the steps; every other array must fit them
     n_robots, dim, dt = scenario.n_robots, scenario.dim, scenario.dt_s
@@ -199,7 +202,8 @@ def summarize(
     min_dist = float(np.min(all_dist)) if all_dist.size else math.nan
     collisions = int(np.sum(seg < d_min))
 
-    active, gap, half_gap = step_comparisons(scenario, t_s, p_m, v_mps, u_mps2, u_des_mps2,
+    u_chosen = u_mps2 if u_committed_mps2 is None else u_committed_mps2
+    active, gap, half_gap = step_comparisons(scenario, t_s, p_m, v_mps, u_chosen, u_des_mps2,
                                              compute_gaps=compute_gaps)
     form_err = formation_errors_m(scenario, t_s, p_m)
     finite_ticks = [k for k in range(len(p_m)) if np.all(np.isfinite(p_m[k]))]
@@ -278,7 +282,8 @@ def summary_from_record(record: RunRecord, mode: str = "inmemory", seed: int | N
         t_s=np.asarray(record.t, dtype=np.float64),
         p_m=record.p,
         v_mps=record.v,
-        u_mps2=record.u,
+        u_mps2=record.u_applied,
+        u_committed_mps2=record.u,
         u_des_mps2=record.u_des,
         rounds=np.asarray(record.rounds, dtype=np.float64),
         primal_residual_mps2=record.primal_residual,

@@ -182,16 +182,28 @@ class InitialShape(_Model):
     centre_m: list[float]
 
 
+class RandomPlacement(_Model):
+    """Robots dropped uniformly in the box ``centre_m +- half_extent_m``, no two closer than
+    ``min_separation_m`` (rejection sampling from the scenario seed, so reproducible)."""
+
+    centre_m: list[float]
+    half_extent_m: float = Field(gt=0)
+    min_separation_m: float = Field(gt=0)
+
+
 class Robots(_Model):
     count: int = Field(ge=1, le=200)
     initial: InitialShape | None = None
     positions_m: list[list[float]] | None = None
+    random: RandomPlacement | None = None
     velocities_mps: list[list[float]] | None = None
 
     @model_validator(mode="after")
     def _one_placement(self) -> Robots:
-        if (self.initial is None) == (self.positions_m is None):
-            raise ValueError("give exactly one of 'initial' (a named shape) or 'positions_m'")
+        given = sum(x is not None for x in (self.initial, self.positions_m, self.random))
+        if given != 1:
+            raise ValueError("give exactly one of 'initial' (a named shape), 'positions_m' or "
+                             "'random'")
         if self.positions_m is not None and len(self.positions_m) != self.count:
             raise ValueError(f"positions_m has {len(self.positions_m)} rows, count is {self.count}")
         if self.velocities_mps is not None and len(self.velocities_mps) != self.count:
@@ -418,6 +430,8 @@ class Scenario(_Model):
         n, dim = self.robots.count, self.dim
         if self.robots.positions_m is not None:
             p = np.asarray(self.robots.positions_m, dtype=np.float64)
+        elif self.robots.random is not None:
+            p = _random_positions(self.robots.random, n, dim, self.seed)
         else:
             assert self.robots.initial is not None
             init = self.robots.initial
@@ -427,6 +441,22 @@ class Scenario(_Model):
         else:
             v = np.zeros((n, dim))
         return p, v
+
+
+def _random_positions(spec: RandomPlacement, n: int, dim: int, seed: int) -> FloatArray:
+    rng = np.random.default_rng([seed, 0x5AFE])
+    centre = np.asarray(spec.centre_m, dtype=np.float64)
+    points: list[FloatArray] = []
+    for _ in range(200_000):
+        if len(points) == n:
+            break
+        cand = centre + rng.uniform(-spec.half_extent_m, spec.half_extent_m, size=dim)
+        if all(float(np.linalg.norm(cand - q)) >= spec.min_separation_m for q in points):
+            points.append(cand)
+    if len(points) < n:
+        raise ValueError(f"robots.random: cannot place {n} robots {spec.min_separation_m} m "
+                         f"apart in a box of half extent {spec.half_extent_m} m")
+    return np.asarray(points)
 
 
 def shape_points(shape: PolygonShape | TriangleShape | LineShape | PointsShape, count: int,
@@ -476,6 +506,9 @@ def _check_vectors(sc: Scenario) -> None:
 
     need(sc.formation.trajectory.start_m, "formation.trajectory.start_m")
     need(sc.formation.trajectory.goal_m, "formation.trajectory.goal_m")
+    if sc.robots.random is not None:
+        need(sc.robots.random.centre_m, "robots.random.centre_m")
+        sc.initial_state()  # fails early, naming robots.random, if the box is too small
     if sc.robots.initial is not None:
         need(sc.robots.initial.centre_m, "robots.initial.centre_m")
         _check_shape_count(sc.robots.initial.shape, n, dim, "robots.initial.shape")

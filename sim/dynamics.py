@@ -54,3 +54,17 @@ def zoh_matrices(dt_s: float, dim: int) -> tuple[FloatArray, FloatArray]:
     a = np.block([[eye, dt * eye], [zero, eye]])
     b = np.vstack([(0.5 * dt * dt) * eye, dt * eye])
     return a, b
+
+
+def disturbance_mps2(seed: int, step: int, n_robots: int, dim: int,
+                     bound_mps2: float) -> FloatArray:
+    """Additive acceleration disturbance of step ``step``: per robot uniform in the ball of
+    radius ``bound_mps2``; a pure function of ``(seed, step)`` so every runner draws the same."""
+    if bound_mps2 <= 0.0:
+        return np.zeros((n_robots, dim))
+    rng = np.random.default_rng([seed, step, 0xD157])
+    direction = rng.normal(size=(n_robots, dim))
+    direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-300)
+    radius = bound_mps2 * rng.uniform(size=(n_robots, 1)) ** (1.0 / dim)
+    out: FloatArray = direction * radius
+    return out
