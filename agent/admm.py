@@ -35,6 +35,7 @@ from agent.hocbf import (
     input_polytope,
     noncooperative_row,
     obstacle_rows,
+    pair_distance_m,
     pair_rows,
     row_could_bind,
 )
@@ -152,12 +153,13 @@ class RobotAdmm:
 
     def begin_step(self, step: int, t_s: float, p: FloatArray, v: FloatArray,
                    uncooperative: Collection[int] = (),
-                   u_des: FloatArray | None = None) -> list[ShareRound]:
+                   u_des: FloatArray | None = None, age_s: float = 0.0) -> list[ShareRound]:
         """Start step ``step`` from the tick's states (N, dim); returns round-0 messages.
 
         ``uncooperative``: robots not to share rows with (lost, crashed); their rows are taken
         whole, against their worst case. ``u_des``: the nominal control to filter (default:
-        the formation-tracking controller).
+        the formation-tracking controller). ``age_s``: the bound on the states' age the tick
+        carries (real-time mode), for the dynamic safety margin; the same at every robot.
         """
         self.step = step
         self.round = -1
@@ -187,7 +189,8 @@ class RobotAdmm:
             lo, hi = min(self.robot, j), max(self.robot, j)
             is_edge = j in self.f_neighbours
             rows = pair_rows(lo, hi, p, v, self.safety, self.gains, offsets if is_edge else None,
-                             collision=j in coupled, disturbance_mps2=self.disturbance_mps2)
+                             collision=j in coupled, disturbance_mps2=self.disturbance_mps2,
+                             age_s=age_s)
             first = self.robot == lo
             sign = 1.0 if first else -1.0
             slots = [coupled.index(j) if r.kind == "collision"
@@ -209,7 +212,7 @@ class RobotAdmm:
                 z0, w0 = b / 2.0, np.zeros(len(b))
             self.pairs[j] = _Pair(j, first, rows, slots, b, z0, w0,
                                   converged=np.zeros(len(rows), dtype=bool))
-        local = self._local_rows(t_s, p, v, set(coupled))
+        local = self._local_rows(t_s, p, v, set(coupled), age_s)
         self.local.load_step(self.u_des, hard, soft, local)
         self.commit_qp.load_step(self.u_des, hard, soft, local)
         out: list[ShareRound] = []
@@ -222,12 +225,11 @@ class RobotAdmm:
             out += self.on_message(msg)
         return out
 
-    def _local_rows(self, t_s: float, p: FloatArray, v: FloatArray,
-                    coupled: set[int]) -> list[SlotRow | None]:
+    def _local_rows(self, t_s: float, p: FloatArray, v: FloatArray, coupled: set[int],
+                    age_s: float) -> list[SlotRow | None]:
         """Obstacle rows, then the rows of every uncoupled robot that could still collide."""
         i = self.robot
-        rows = obstacle_rows(i, t_s, p[i], v[i], self.scenario, self.gains)
-        d_pair = self.safety.d_min_m + self.safety.sampling_margin_m
+        rows = obstacle_rows(i, t_s, p[i], v[i], self.scenario, self.gains, age_s)
         u_max = self.safety.u_max_mps2
         # The other robot may also be pushed by the disturbance: its worst is u_max + dist.
         worst_other = u_max + self.disturbance_mps2
@@ -235,6 +237,7 @@ class RobotAdmm:
         for j in self.others:
             if j in coupled:
                 continue
+            d_pair = pair_distance_m(self.safety, v[i] - v[j], age_s)
             g, b, h = noncooperative_row(i, j, p, v, d_pair, self.gains, worst_other)
             b += self.disturbance_mps2
             # b - worst_other + dist is the shared row's b with its 2 * dist margin.

@@ -96,15 +96,35 @@ def formation_row(d: FloatArray, w: FloatArray, delta: FloatArray, delta_d1: Flo
     return -e / norm_e, rhs / (2.0 * norm_e), h
 
 
+def dynamic_margin_m(relative_speed_mps: float, age_s: float, accel_bound_mps2: float) -> float:
+    """How far a distance can shrink while nobody acts on a state ``age_s`` old (DESIGN.md §4):
+    ``|w| tau + a tau^2 / 2``, with ``a`` the bound on the relative acceleration (``2 u_max``
+    between two robots, ``u_max`` against an obstacle). Inflating the barrier distance by this
+    keeps the true distance above ``d_min`` when the state a row was built from is stale by up
+    to ``age_s`` and the controls applied meanwhile are any within their bound. It is a bound
+    on the blind interval's displacement, not a barrier proof with a time-varying radius."""
+    return relative_speed_mps * age_s + 0.5 * accel_bound_mps2 * age_s * age_s
+
+
+def pair_distance_m(safety: Safety, w: FloatArray, age_s: float) -> float:
+    """The distance a pair row keeps: ``d_min`` + sampling margin + dynamic margin."""
+    margin = dynamic_margin_m(math.sqrt(float(w @ w)), age_s, 2.0 * safety.u_max_mps2) \
+        if age_s > 0 else 0.0
+    return safety.d_min_m + safety.sampling_margin_m + margin
+
+
 def pair_rows(i: int, j: int, p: FloatArray, v: FloatArray, safety: Safety, gains: HocbfGains,
               offsets: tuple[FloatArray, FloatArray, FloatArray] | None,
-              collision: bool = True, disturbance_mps2: float = 0.0) -> list[CouplingRow]:
+              collision: bool = True, disturbance_mps2: float = 0.0,
+              age_s: float = 0.0) -> list[CouplingRow]:
     """The rows of pair ``(i, j)``, ``i < j``, in canonical order: collision (when the pair is
     coupled), then formation.
 
     ``offsets`` is ``(r, r', r'')`` of all robots (N, dim) when the pair is a formation edge.
     ``disturbance_mps2`` bounds each robot's additive acceleration disturbance; the collision
     row then asks for ``2 * disturbance`` more, so it holds for any disturbance in the bound.
+    ``age_s`` bounds the age of the states (real-time mode): see ``dynamic_margin_m``. Both
+    ends must pass the same value (it comes with the tick), or their rows would differ.
     """
     if not i < j:
         raise ValueError(f"pair rows are built lower id first, got ({i}, {j})")
@@ -112,7 +132,7 @@ def pair_rows(i: int, j: int, p: FloatArray, v: FloatArray, safety: Safety, gain
     w = v[i] - v[j]
     rows = []
     if collision:
-        g, b, h = collision_row(d, w, safety.d_min_m + safety.sampling_margin_m, gains)
+        g, b, h = collision_row(d, w, pair_distance_m(safety, w, age_s), gains)
         rows.append(CouplingRow(i, j, "collision", g, b + 2.0 * disturbance_mps2, h))
     if offsets is not None:
         r0, r1, r2 = offsets
@@ -192,7 +212,7 @@ def noncooperative_row(i: int, j: int, p: FloatArray, v: FloatArray, distance_m:
 
 
 def obstacle_rows(robot: int, t_s: float, p: FloatArray, v: FloatArray, scenario: Scenario,
-                  gains: HocbfGains) -> list[LocalRow]:
+                  gains: HocbfGains, age_s: float = 0.0) -> list[LocalRow]:
     """One row per obstacle of the scenario, for robot ``robot`` at ``p, v`` (its own state).
 
     Robots are discs of diameter ``d_min``: the clearance to an obstacle's surface is
@@ -207,10 +227,13 @@ def obstacle_rows(robot: int, t_s: float, p: FloatArray, v: FloatArray, scenario
             vel = np.zeros(scenario.dim) if obs.velocity_mps is None else np.asarray(
                 obs.velocity_mps, dtype=np.float64)
             centre = np.asarray(obs.centre_m, dtype=np.float64) + vel * t_s
-            g, b, h = disc_obstacle_row(p, v, centre, vel, obs.radius_m + robot_radius, gains)
+            margin = dynamic_margin_m(float(np.linalg.norm(v - vel)), age_s, safety.u_max_mps2)
+            g, b, h = disc_obstacle_row(p, v, centre, vel,
+                                        obs.radius_m + robot_radius + margin, gains)
         else:
+            margin = dynamic_margin_m(float(np.linalg.norm(v)), age_s, safety.u_max_mps2)
             g, b, h = polygon_obstacle_row(p, v, np.asarray(obs.vertices_m, dtype=np.float64),
-                                           robot_radius, gains)
+                                           robot_radius + margin, gains)
         rows.append(LocalRow(robot, "obstacle", k, g, b + scenario.disturbance.max_mps2, h))
     return rows
 

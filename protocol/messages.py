@@ -54,8 +54,10 @@ class Tick(Message):
 
     ``p`` and ``v`` are (n_robots, dim) flattened row-major (m, m/s). ``u_applied`` is the
     control (m/s^2) the sim applied over the step that led here (empty on step 0), which can
-    differ from a robot's committed control when it arrived late or not at all. ``final``: the
-    run is over, this is the last state.
+    differ from a robot's committed control when it arrived late or not at all.
+    ``age_bound_s``: how stale (s) the sim lets the state of this tick be by the time a control
+    computed from it is applied (0 in lock-step); every robot inflates its barrier distances by
+    the same dynamic margin from it. ``final``: the run is over, this is the last state.
     """
 
     KIND: ClassVar[str] = "tick"
@@ -66,6 +68,7 @@ class Tick(Message):
     p: PackedFloats
     v: PackedFloats
     u_applied: PackedFloats = ()
+    age_bound_s: float = Field(default=0.0, ge=0)
     final: bool = False
 
     def positions(self) -> FloatArray:
