@@ -134,6 +134,8 @@ class RobotAdmm:
         self.disturbance_mps2 = scenario.disturbance.max_mps2
         self.local_rows: list[LocalRow] = []
         self.noncoop_overflow = 0
+        self._stuck_s = 0.0
+        self._goal = scenario.goal_positions()[robot]
         self._memory: dict[int, _Memory] = {}
         self._future: list[ShareRound] = []
         self._settled: dict[int, bool] = {}
@@ -175,6 +177,8 @@ class RobotAdmm:
         if u_des is None:
             u_des = nominal_control(self.robot, p, v, ref, self.f_neighbours,
                                     self.scenario.nominal, self.safety.u_max_mps2)
+            if self.scenario.goals is not None:
+                u_des = u_des + self._deadlock_push(t_s, p[self.robot], v[self.robot])
         self.u_des = np.asarray(u_des, dtype=np.float64).copy()
         self.coupling.update(p)
         away = set(uncooperative)
@@ -224,6 +228,30 @@ class RobotAdmm:
         for msg in pending:
             out += self.on_message(msg)
         return out
+
+    def _deadlock_push(self, t_s: float, p_i: FloatArray, v_i: FloatArray) -> FloatArray:
+        """Goal swaps deadlock when robots block each other symmetrically; a robot that has been
+        (nearly) still away from its goal for a while pushes sideways, always to the right of
+        its goal direction, so the robots circulate instead of waiting forever."""
+        goals = self.scenario.goals
+        assert goals is not None
+        to_goal = self._goal - p_i
+        dist = float(np.linalg.norm(to_goal))
+        stuck = (t_s > goals.start_time_s and dist > goals.tolerance_m
+                 and float(np.linalg.norm(v_i)) < goals.stuck_speed_mps)
+        self._stuck_s = self._stuck_s + self.scenario.dt_s if stuck else 0.0
+        if self._stuck_s < goals.stuck_after_s or dist == 0.0:
+            return np.zeros(self.dim)
+        direction = to_goal / dist
+        if self.dim == 2:
+            right = np.array([direction[1], -direction[0]])
+        else:
+            right = np.cross(direction, [0.0, 0.0, 1.0])
+            if float(np.linalg.norm(right)) < 1e-6:
+                right = np.cross(direction, [1.0, 0.0, 0.0])
+            right = right / float(np.linalg.norm(right))
+        push: FloatArray = goals.push_mps2 * right
+        return push
 
     def _local_rows(self, t_s: float, p: FloatArray, v: FloatArray, coupled: set[int],
                     age_s: float) -> list[SlotRow | None]:

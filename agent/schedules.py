@@ -207,11 +207,32 @@ class FormationReference:
 
 
 class FormationSchedule:
-    """Everything a robot needs to know about where the formation wants it at time t."""
+    """Everything a robot needs to know about where the formation wants it at time t.
+
+    In a goals scenario (no formation) the "formation" is the robots' own straight lines to
+    their goals: the centre stays at the origin and the offsets are the robots' references, so
+    the nominal controller and every consumer of ``at(t)`` work unchanged.
+    """
 
     def __init__(self, scenario: Scenario) -> None:
-        f = scenario.formation
         self.dim = scenario.dim
+        self._goal_lines: list[CentreTrajectory] | None = None
+        if scenario.goals is not None:
+            g = scenario.goals
+            starts, _ = scenario.initial_state()
+            goals = scenario.goal_positions()
+            self._goal_lines = [
+                CentreTrajectory(ReferenceTrajectory(
+                    start_m=list(map(float, a)), goal_m=list(map(float, b)),
+                    max_speed_mps=g.max_speed_mps, max_accel_mps2=g.max_accel_mps2,
+                    start_time_s=g.start_time_s))
+                for a, b in zip(starts, goals, strict=True)
+            ]
+            self.scale_rotate = ScaleRotate(ScaleRotateSchedule())
+            self.morph = Morph(None)
+            return
+        f = scenario.formation
+        assert f is not None
         self.centre = CentreTrajectory(f.trajectory)
         self.scale_rotate = ScaleRotate(f.scale_rotate)
         self.morph = Morph(f.morph)
@@ -220,12 +241,21 @@ class FormationSchedule:
             scenario.shape_offsets(f.morph.to_shape) if f.morph is not None else self.shape_from
         )
 
+    def _goals_at(self, t: float) -> FormationReference:
+        assert self._goal_lines is not None
+        rows = [line.at(t) for line in self._goal_lines]
+        zero = np.zeros(self.dim)
+        return FormationReference(zero, zero, zero, np.stack([r[0] for r in rows]),
+                                  np.stack([r[1] for r in rows]), np.stack([r[2] for r in rows]))
+
     def gamma(self, t: float) -> FloatArray:
         s, th = self.scale_rotate.scale(t), self.scale_rotate.angle(t)
         rot, _ = _rotation_and_generator(th.value, self.dim)
         return s.value * rot
 
     def at(self, t: float) -> FormationReference:
+        if self._goal_lines is not None:
+            return self._goals_at(t)
         s, th, b = self.scale_rotate.scale(t), self.scale_rotate.angle(t), self.morph.beta(t)
         rot, gen = _rotation_and_generator(th.value, self.dim)
         rj = rot @ gen

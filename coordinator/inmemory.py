@@ -55,18 +55,16 @@ class RunRecord:
     u_applied: FloatArray = field(default_factory=lambda: np.zeros(0))  # plus disturbance
 
     def final_goal_error_m(self) -> float:
-        goal = np.asarray(self.scenario.formation.trajectory.goal_m)
-        return float(np.linalg.norm(self.p[-1].mean(axis=0) - goal))
+        """See ``coordinator.summary.final_goal_error_m``."""
+        from coordinator.summary import final_goal_error_m  # summary imports this module
+
+        return final_goal_error_m(self.scenario, self.p[-1])
 
     def formation_errors_m(self) -> FloatArray:
-        """Per tick: max over robots of |(p_i - centroid) - r_i(t)| (shapes are zero-mean)."""
-        sched = FormationSchedule(self.scenario)
-        out = np.zeros(len(self.t))
-        for k, t in enumerate(self.t):
-            off = sched.at(float(t)).offsets
-            rel = self.p[k] - self.p[k].mean(axis=0)
-            out[k] = float(np.max(np.linalg.norm(rel - off, axis=1)))
-        return out
+        """See ``coordinator.summary.formation_errors_m``."""
+        from coordinator.summary import formation_errors_m
+
+        return formation_errors_m(self.scenario, self.t, self.p)
 
 
 def segment_min_distance(p: FloatArray, v: FloatArray, u: FloatArray, dt_s: float,

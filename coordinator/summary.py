@@ -79,15 +79,30 @@ def json_safe(value: Any) -> Any:
 
 
 def formation_errors_m(scenario: Scenario, t_s: FloatArray, p_m: FloatArray) -> FloatArray:
-    """Per tick: max over robots of ``|(p_i - centroid) - r_i(t)|`` (the definition of
-    ``RunRecord.formation_errors_m``; shapes are zero-mean). NaN for a tick with NaN states."""
+    """Per tick: max over robots of ``|(p_i - centroid) - r_i(t)|`` (shapes are zero-mean), or
+    in a goals scenario of ``|p_i - ref_i(t)|`` (each robot against its own reference line).
+    NaN for a tick with NaN states."""
     schedule = FormationSchedule(scenario)
     out = np.full(len(t_s), np.nan)
     for k, t in enumerate(t_s):
         if not (np.isfinite(t) and np.all(np.isfinite(p_m[k]))):
             continue
-        rel = p_m[k] - p_m[k].mean(axis=0)
+        rel = p_m[k] if scenario.goals is not None else p_m[k] - p_m[k].mean(axis=0)
         out[k] = float(np.max(np.linalg.norm(rel - schedule.at(float(t)).offsets, axis=1)))
+    return out
+
+
+def final_goal_error_m(scenario: Scenario, p_m: FloatArray) -> float:
+    """Formation: distance of the centroid from the goal centre. Goals: the worst robot's
+    distance from its own goal."""
+    if scenario.goals is not None:
+        return float(np.max(robot_goal_errors_m(scenario, p_m)))
+    return float(np.linalg.norm(p_m.mean(axis=0) - scenario.goal_centre()))
+
+
+def robot_goal_errors_m(scenario: Scenario, p_m: FloatArray) -> FloatArray:
+    """Each robot's distance (m) from its goal (its final formation slot, or its own goal)."""
+    out: FloatArray = np.linalg.norm(p_m - scenario.goal_positions(), axis=1)
     return out
 
 
@@ -207,10 +222,13 @@ def summarize(
                                              compute_gaps=compute_gaps)
     form_err = formation_errors_m(scenario, t_s, p_m)
     finite_ticks = [k for k in range(len(p_m)) if np.all(np.isfinite(p_m[k]))]
-    goal = np.asarray(scenario.formation.trajectory.goal_m, dtype=np.float64)
     last = finite_ticks[-1] if finite_ticks else None
-    final_goal_err = (float(np.linalg.norm(p_m[last].mean(axis=0) - goal))
-                      if last is not None else math.nan)
+    final_goal_err = final_goal_error_m(scenario, p_m[last]) if last is not None else math.nan
+    goal_extra: dict[str, object] = {}
+    if scenario.goals is not None and last is not None:
+        missed = robot_goal_errors_m(scenario, p_m[last]) > scenario.goals.tolerance_m
+        goal_extra = {"robots_not_at_goal": [int(i) for i in np.flatnonzero(missed)],
+                      "goal_tolerance_m": scenario.goals.tolerance_m}
     final_form_err = float(form_err[last]) if last is not None else math.nan
     sim_time = float(t_s[-1] - t_s[0]) if len(t_s) and np.all(np.isfinite(t_s[[0, -1]])) \
         else n_steps * dt
@@ -243,6 +261,7 @@ def summarize(
         "fallback_steps": int(np.sum(np.any(fallback, axis=1))) if n_steps else 0,
         "exit": exit_reason,
     }
+    summary.update(goal_extra)
     if extra:
         summary.update(extra)
     out: dict[str, object] = json_safe(summary)

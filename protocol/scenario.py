@@ -172,6 +172,36 @@ class Formation(_Model):
         return self
 
 
+class Goals(_Model):
+    """Individual goals and no formation (goal-swap scenarios): each robot follows its own
+    straight line to its goal with a trapezoidal speed profile. ``antipodal = true`` sends
+    every robot through the centre of ``centre_m`` to the opposite point, the standard test of
+    multi-robot collision avoidance; otherwise ``positions_m`` gives one goal per robot.
+
+    Deadlock breaking: a robot slower than ``stuck_speed_mps`` for ``stuck_after_s`` while more
+    than ``tolerance_m`` from its goal adds a sideways push (``push_mps2``, to the right of its
+    goal direction) to its nominal control until it moves again. The push is a pure function of
+    the robot's own state history, so runs stay deterministic.
+    """
+
+    positions_m: list[list[float]] | None = None
+    antipodal: bool = False
+    centre_m: list[float] | None = None
+    max_speed_mps: float = Field(default=1.0, gt=0)
+    max_accel_mps2: float = Field(default=0.5, gt=0)
+    start_time_s: float = Field(default=0.0, ge=0)
+    tolerance_m: float = Field(default=0.1, gt=0)
+    stuck_speed_mps: float = Field(default=0.05, gt=0)
+    stuck_after_s: float = Field(default=1.0, gt=0)
+    push_mps2: float = Field(default=0.6, ge=0)
+
+    @model_validator(mode="after")
+    def _one_kind(self) -> Goals:
+        if self.antipodal == (self.positions_m is not None):
+            raise ValueError("give either 'positions_m' or 'antipodal = true'")
+        return self
+
+
 # --------------------------------------------------------------------------- robots
 
 
@@ -373,7 +403,8 @@ class Scenario(_Model):
     seed: int = 0
     mode: Literal["lockstep", "realtime"] = "lockstep"
     robots: Robots
-    formation: Formation
+    formation: Formation | None = None
+    goals: Goals | None = None
     safety: Safety
     nominal: Nominal = Field(default_factory=Nominal)
     admm: Admm = Field(default_factory=Admm)
@@ -384,10 +415,34 @@ class Scenario(_Model):
 
     @model_validator(mode="after")
     def _consistent(self) -> Scenario:
+        if (self.formation is None) == (self.goals is None):
+            raise ValueError("give exactly one of 'formation' or 'goals'")
         _check_vectors(self)
         _check_edges(self)
         _check_scale_positive(self)
         return self
+
+    def goal_positions(self) -> FloatArray:
+        """Each robot's goal (N, dim): its slot of the final formation, or its own goal."""
+        if self.goals is None:
+            assert self.formation is not None
+            from agent.schedules import FormationSchedule  # agent depends on protocol
+
+            return FormationSchedule(self).at(1e9).positions
+        if self.goals.positions_m is not None:
+            return np.asarray(self.goals.positions_m, dtype=np.float64)
+        p0, _ = self.initial_state()
+        centre = (np.asarray(self.goals.centre_m, dtype=np.float64)
+                  if self.goals.centre_m is not None else p0.mean(axis=0))
+        out: FloatArray = 2.0 * centre - p0
+        return out
+
+    def goal_centre(self) -> FloatArray:
+        """Where the formation centre (the robots' centroid) should end."""
+        if self.formation is not None:
+            return np.asarray(self.formation.trajectory.goal_m, dtype=np.float64)
+        out: FloatArray = self.goal_positions().mean(axis=0)
+        return out
 
     @property
     def n_robots(self) -> int:
@@ -404,8 +459,10 @@ class Scenario(_Model):
         return others if cap is None else min(others, cap)
 
     def formation_edges(self) -> list[tuple[int, int]]:
-        """Formation graph edges ``(i, j)`` with ``i < j``, sorted."""
+        """Formation graph edges ``(i, j)`` with ``i < j``, sorted (none with goals)."""
         n = self.robots.count
+        if self.formation is None:
+            return []
         if self.formation.edges == "complete":
             return [(i, j) for i in range(n) for j in range(i + 1, n)]
         if self.formation.edges == "ring":
@@ -418,6 +475,8 @@ class Scenario(_Model):
 
     def shape_offsets(self, name: str) -> FloatArray:
         """Zero-mean offsets (N, dim) of formation shape ``name``, one row per robot."""
+        if self.formation is None:
+            raise ValueError("a goals scenario has no formation shapes")
         spec = self.formation.shapes[name]
         points: FloatArray = shape_points(spec.shape, self.robots.count, self.dim)
         points = points - points.mean(axis=0)
@@ -504,8 +563,18 @@ def _check_vectors(sc: Scenario) -> None:
         if len(vec) != dim:
             raise ValueError(f"{where} has {len(vec)} coordinates, dim is {dim}")
 
-    need(sc.formation.trajectory.start_m, "formation.trajectory.start_m")
-    need(sc.formation.trajectory.goal_m, "formation.trajectory.goal_m")
+    if sc.formation is not None:
+        need(sc.formation.trajectory.start_m, "formation.trajectory.start_m")
+        need(sc.formation.trajectory.goal_m, "formation.trajectory.goal_m")
+    if sc.goals is not None:
+        if sc.goals.positions_m is not None:
+            if len(sc.goals.positions_m) != n:
+                raise ValueError(f"goals.positions_m has {len(sc.goals.positions_m)} rows, "
+                                 f"count is {n}")
+            for k, row in enumerate(sc.goals.positions_m):
+                need(row, f"goals.positions_m[{k}]")
+        if sc.goals.centre_m is not None:
+            need(sc.goals.centre_m, "goals.centre_m")
     if sc.robots.random is not None:
         need(sc.robots.random.centre_m, "robots.random.centre_m")
         sc.initial_state()  # fails early, naming robots.random, if the box is too small
@@ -528,7 +597,8 @@ def _check_vectors(sc: Scenario) -> None:
                 need(vert, f"obstacles[{k}].vertices_m[{m}]")
             if not _is_convex(obs.vertices_m):
                 raise ValueError(f"obstacles[{k}].vertices_m is not a convex polygon")
-    for name, spec in sc.formation.shapes.items():
+    shapes = sc.formation.shapes if sc.formation is not None else {}
+    for name, spec in shapes.items():
         _check_shape_count(spec.shape, n, dim, f"formation.shapes.{name}.shape")
         if spec.assignment is not None and sorted(spec.assignment) != list(range(n)):
             raise ValueError(
@@ -554,7 +624,7 @@ def _check_shape_count(shape: ShapeKind, n: int, dim: int, where: str) -> None:
 
 
 def _check_edges(sc: Scenario) -> None:
-    if isinstance(sc.formation.edges, list):
+    if sc.formation is not None and isinstance(sc.formation.edges, list):
         n = sc.robots.count
         for k, (a, b) in enumerate(sc.formation.edges):
             if not (0 <= a < n and 0 <= b < n) or a == b:
@@ -565,6 +635,8 @@ def _check_scale_positive(sc: Scenario) -> None:
     """Gamma(t) must stay invertible: reject a scale schedule that reaches 0 on [0, duration]."""
     from agent.schedules import ScaleRotate  # local import: agent depends on protocol, not back
 
+    if sc.formation is None:
+        return
     sched = ScaleRotate(sc.formation.scale_rotate)
     ts = np.linspace(0.0, sc.duration_s, max(2, int(sc.duration_s * 1000) + 1))
     s_min = float(np.min(sched.scale_many(ts)))
