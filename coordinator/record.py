@@ -18,9 +18,17 @@ Topics, each ``topic`` (schema): one message per ...
 - ``safeform/@v1/<run>/robot/<i>/admm`` (safeform.AdmmStep): step and sending robot, the
   ADMM messages it sent aggregated.
 - ``/metrics/step`` (safeform.StepMetrics): tick, derived live metrics (formation error,
-  segment minimum distance, step latency, rounds).
+  segment minimum distance, step latency, ADMM rounds and primal residual, ADMM messages,
+  run totals of injected drops and rejected messages); each field plots directly in
+  Foxglove's Plot panel (``/metrics/step.min_pair_distance_m``).
+- ``/viz/scene`` (foxglove.SceneUpdate): tick, the 3D scene (robots, safety discs of radius
+  ``d_min/2``, formation edges, formation reference, obstacles); see ``coordinator.foxglove``.
+- ``/viz/robot/<i>/pose`` (foxglove.PoseInFrame): tick and robot, position and heading.
 - ``/run/events`` (foxglove.Log): event (liveliness joins and losses, warnings).
 - ``/run/summary`` (safeform.RunSummary): run, written last (also in ``summary.json``).
+
+A recorder made with ``latency_measured=False`` (a replayed in-memory run, which has no
+message latency) records step latency as unknown (``null`` / NaN) instead of a fabricated 0.
 
 ADMM traffic is aggregated (count, neighbours, last round, flags) because it is O(rounds x
 neighbours) messages a step and would dominate the file; the aggregate of step k is written
@@ -56,8 +64,9 @@ from mcap.writer import CompressionType, Writer
 from numpy.typing import NDArray
 
 from agent.schedules import FormationSchedule
+from coordinator import foxglove
 from coordinator.inmemory import segment_min_distance
-from coordinator.summary import json_safe, pair_distance_m, summarize
+from coordinator.summary import formation_errors_m, json_safe, pair_distance_m, summarize
 from protocol import keys
 from protocol.messages import Control, ShareRound, Telemetry, Tick
 from protocol.scenario import Scenario, ScenarioError, parse_scenario
@@ -117,7 +126,8 @@ _SCHEMAS: dict[str, dict[str, Any]] = {
          "scenario_path": {"type": "string"}, "d_min": _NUMBER, "alpha1": _NUMBER,
          "alpha2": _NUMBER, "u_max": _NUMBER, "dt": _NUMBER, "n_robots": _INT, "dim": _INT,
          "steps": _INT, "sampling_margin": _NUMBER, "scenario_toml": {"type": ["string", "null"]},
-         "scenario": {"type": "object"}, "t_start_ns": _INT},
+         "scenario": {"type": "object"}, "t_start_ns": _INT,
+         "latency_measured": {"type": "boolean"}},
         open_ended=True,
     ),
     "safeform.Tick": _object(
@@ -149,11 +159,16 @@ _SCHEMAS: dict[str, dict[str, Any]] = {
         "safeform.StepMetrics",
         "Live metrics at a tick: formation error (m), smallest pair distance over the step's "
         "segment (m; at the tick itself if the step's control is unknown), step latency (ms, "
-        "tick received to last control received).",
+        "tick received to last control received; null if not measured), the largest ADMM "
+        "round count and primal residual (m/s^2) over the robots' telemetry, ADMM messages "
+        "seen, and the run totals so far of messages dropped by fault injection and rejected "
+        "(sums of the robots' cumulative telemetry counters; null without telemetry).",
         {"step": _INT, "t_s": _NUMBER, "formation_error_m": _NUMBER,
          "min_pair_distance_m": _NUMBER, "step_latency_ms": _NUMBER, "controls_received": _INT,
          "max_rounds": {"type": ["integer", "null"]}, "max_primal_residual_mps2": _NUMBER,
-         "admm_messages": _INT},
+         "admm_messages": _INT,
+         "messages_dropped_injected_total": {"type": ["integer", "null"]},
+         "messages_rejected_total": {"type": ["integer", "null"]}},
     ),
     "safeform.RunSummary": {"title": "safeform.RunSummary", "type": "object",
                             "description": "coordinator.summary.summarize output",
@@ -167,11 +182,17 @@ _SCHEMAS: dict[str, dict[str, Any]] = {
          "message": {"type": "string"}, "name": {"type": "string"},
          "file": {"type": "string"}, "line": {"type": "integer", "minimum": 0}},
     ),
+    **foxglove.SCHEMAS,
 }
 
 
 def _encode(payload: dict[str, Any]) -> bytes:
-    return json.dumps(json_safe(payload), separators=(",", ":"), allow_nan=False).encode()
+    try:
+        # Fast path: payloads of plain finite JSON values (the 3D scene of 50 robots encodes
+        # 4x faster without the json_safe walk, and it is written every tick).
+        return json.dumps(payload, separators=(",", ":"), allow_nan=False).encode()
+    except (TypeError, ValueError):  # numpy values, NaN or inf: make them JSON first
+        return json.dumps(json_safe(payload), separators=(",", ":"), allow_nan=False).encode()
 
 
 def _floats(value: Any) -> FloatArray:
@@ -225,7 +246,8 @@ class LoadedRun:
     - ``u_committed`` (T, N, n) the robots' committed controls, ``u_des`` (T, N, n) their
       nominal controls (m/s^2), ``status`` (T, N) str, ``control_recv_ns`` (T, N) int.
     - ``step_latency_ms`` (T,) from receiving tick k to receiving the last of the N controls
-      of step k; NaN unless the tick and all N controls were received.
+      of step k; NaN unless the tick and all N controls were received, and everywhere when
+      ``params["latency_measured"]`` is False (a replayed in-memory run).
     - telemetry, (T, N): ``rounds`` (float, NaN = missing), ``primal_residual``,
       ``dual_residual`` (m/s^2), ``solve_time_s``, ``step_time_s``,
       ``active_collision_rows`` (as the robot counted it; float).
@@ -329,6 +351,8 @@ def _assemble(store: _Store, scenario: Scenario, *, run_id: str, mode: str, seed
             admm_messages[k, i] = agg["messages"]
             admm_round[k, i] = agg["max_round"]
     latency = np.asarray([store.step_latency_ms(k, n) for k in range(n_t)], dtype=np.float64)
+    if params.get("latency_measured") is False:
+        latency[:] = np.nan
     return LoadedRun(
         run_id=run_id, mode=mode, seed=seed, params=params, scenario=scenario, summary=summary,
         complete=complete, t=t, tick_received=tick_received, tick_recv_ns=tick_recv, p=p, v=v,
@@ -357,7 +381,7 @@ def summarize_run(run: LoadedRun, *, wall_time_s: float, messages: dict[str, int
     k = run.n_steps
     return summarize(
         sc, t_s=t_s, p_m=p, v_mps=v, u_mps2=run.u[:k], u_des_mps2=run.u_des[:k],
-        rounds=run.rounds[:k],
+        u_committed_mps2=run.u_committed[:k], rounds=run.rounds[:k],
         primal_residual_mps2=run.primal_residual[:k], step_latency_ms=run.step_latency_ms[:k],
         infeasible=run.infeasible[:k], fallback=run.fallback[:k], mode=run.mode, seed=run.seed,
         wall_time_s=wall_time_s, messages=messages, exit_reason=exit_reason,
@@ -390,7 +414,10 @@ class RunRecorder:
     """
 
     def __init__(self, out_dir: Path, scenario: Scenario, *, scenario_path: str, run_id: str,
-                 mode: str, seed: int) -> None:
+                 mode: str, seed: int, latency_measured: bool = True) -> None:
+        """``scenario_path`` is the TOML file the scenario came from ("" for none: the record
+        then holds the validated model only). ``latency_measured=False`` marks a run without
+        message latency (a replayed in-memory run): step latency is recorded as unknown."""
         self.out_dir = Path(out_dir)
         self.scenario = scenario
         self.run_id = keys.check_run_id(run_id)
@@ -401,6 +428,10 @@ class RunRecorder:
         self._dim = scenario.dim
         self._dt = scenario.dt_s
         self._schedule = FormationSchedule(scenario)
+        self._latency_measured = latency_measured
+        self._edges = scenario.formation_edges()
+        # Last heading per robot, so a robot that stops keeps facing where it went.
+        self._heading = [foxglove.IDENTITY] * self._n
         self._lock = threading.Lock()
         self._store = _Store()
         self._admm_pending: dict[tuple[int, int], _AdmmAggregate] = {}
@@ -430,7 +461,7 @@ class RunRecorder:
             "run_id": run_id, "mode": mode, "seed": str(seed), "scenario": scenario.name,
             "scenario_path": scenario_path, "format_version": str(RECORD_FORMAT_VERSION)})
         self._write(TOPIC_PARAMS, "safeform.RunParams", self.params, self._t_start_ns, 0)
-        if toml_text is None:
+        if toml_text is None and scenario_path:
             self._event_locked(f"recorder: scenario file {scenario_path!r} is not readable; "
                                "load_run will use the recorded model", self._t_start_ns,
                                "warning")
@@ -461,6 +492,7 @@ class RunRecorder:
             self._store.ticks[tick.step] = (payload, t_recv_ns)
             self._write(keys.sim_tick(self.run_id), "safeform.Tick", payload, t_recv_ns,
                         _sim_ns(tick.t_s))
+            self._write_viz(tick, t_recv_ns)
             prev = tick.step - 1
             if prev in self._store.ticks and prev not in self._metrics_done:
                 self._write_metrics(prev)
@@ -536,13 +568,14 @@ class RunRecorder:
             self._event_locked(text, t_ns, level)
 
     def close(self, *, exit_reason: str, wall_time_s: float,
-              messages: dict[str, int]) -> dict[str, object]:
+              messages: dict[str, int], compute_gaps: bool = True) -> dict[str, object]:
         """Finish the MCAP (footer and index), write ``summary.json``, return the summary.
 
         ``messages`` holds the run's traffic counters (``sent``, ``received``,
         ``dropped_injected``, ``rejected``; missing keys count 0). Calling again returns the
         first summary. The summary's gap statistics re-solve every step's QPs, about 5 ms a
-        step for 5 robots.
+        step for 5 robots; ``compute_gaps=False`` skips them (``safeform report`` can still
+        compute them from the record).
         """
         with self._lock:
             if self._summary is not None or self._closed:
@@ -559,7 +592,8 @@ class RunRecorder:
             run = _assemble(self._store, self.scenario, run_id=self.run_id, mode=self.mode,
                             seed=self.seed, params=self.params, summary=None, complete=True)
             summary = summarize_run(run, wall_time_s=wall_time_s, messages=messages,
-                                    exit_reason=exit_reason, extra=self._summary_extra(run))
+                                    exit_reason=exit_reason, extra=self._summary_extra(run),
+                                    compute_gaps=compute_gaps)
         except Exception as err:  # keep the record: write a minimal summary, then re-raise
             error = err
             summary = json_safe({"scenario": self.scenario.name, "run_id": self.run_id,
@@ -649,6 +683,29 @@ class RunRecorder:
             below = max([k[0] + 1 for k in self._store.admm] + [self._admm_flushed_below])
         self._admm_flushed_below = max(self._admm_flushed_below, below)
 
+    def _write_viz(self, tick: Tick, t_recv_ns: int) -> None:
+        """Foxglove channels of one tick: the 3D scene and every robot's pose."""
+        p, v = tick.positions(), tick.velocities()
+        ref = self._schedule.at(float(tick.t_s)) if math.isfinite(tick.t_s) else None
+        if ref is not None:
+            scene = foxglove.scene_update(
+                t_ns=t_recv_ns, t_s=float(tick.t_s), p_m=p, v_mps=v,
+                d_min_m=self.scenario.safety.d_min_m, edges=self._edges,
+                reference_m=ref.positions,
+                reference_centre_m=ref.centre if self.scenario.formation is not None else None,
+                obstacles=self.scenario.obstacles)
+            self._write(foxglove.TOPIC_SCENE, "foxglove.SceneUpdate", scene, t_recv_ns,
+                        _sim_ns(tick.t_s))
+        for i in range(self._n):
+            if not np.all(np.isfinite(p[i])):
+                continue  # JSON has no NaN; a pose of null coordinates helps no one
+            heading = foxglove.heading_quaternion(v[i]) if np.all(np.isfinite(v[i])) else None
+            if heading is not None:
+                self._heading[i] = heading
+            self._write(foxglove.robot_pose_topic(i), "foxglove.PoseInFrame",
+                        foxglove.pose_in_frame(p[i], self._heading[i], t_recv_ns), t_recv_ns,
+                        _sim_ns(tick.t_s))
+
     def _write_metrics(self, step: int) -> None:
         """Live metrics of tick ``step``; its segment needs the next tick's ``u_applied``."""
         self._metrics_done.add(step)
@@ -660,9 +717,9 @@ class RunRecorder:
                 if self._n > 1 else math.inf
         else:
             dist = pair_distance_m(p)
-        rel = p - p.mean(axis=0)
-        form_err = float(np.max(np.linalg.norm(
-            rel - self._schedule.at(float(tick["t_s"])).offsets, axis=1)))
+        # The summary's definition (centroid-relative, or per robot in a goals scenario).
+        form_err = float(formation_errors_m(self.scenario, np.array([float(tick["t_s"])]),
+                                            p[None])[0])
         tels = [self._store.telemetry[(step, i)][0] for i in range(self._n)
                 if (step, i) in self._store.telemetry]
         admm = sum(a["messages"] for (s, _), a in self._store.admm.items() if s == step)
@@ -670,13 +727,18 @@ class RunRecorder:
         payload: dict[str, Any] = {
             "step": step, "t_s": tick["t_s"], "formation_error_m": form_err,
             "min_pair_distance_m": dist,
-            "step_latency_ms": self._store.step_latency_ms(step, self._n),
+            "step_latency_ms": self._store.step_latency_ms(step, self._n)
+            if self._latency_measured else None,
             "controls_received": sum(1 for i in range(self._n)
                                      if (step, i) in self._store.controls),
             "max_rounds": max((t["rounds"] for t in tels), default=None),
             "max_primal_residual_mps2": max((t["primal_residual_mps2"] for t in tels),
                                             default=None),
-            "admm_messages": admm}
+            "admm_messages": admm,
+            "messages_dropped_injected_total": sum(t["messages_dropped_injected"] for t in tels)
+            if tels else None,
+            "messages_rejected_total": sum(t["messages_rejected"] for t in tels)
+            if tels else None}
         self._write(TOPIC_METRICS, "safeform.StepMetrics", payload, recv_ns,
                     _sim_ns(tick["t_s"]))
 
@@ -695,7 +757,11 @@ class RunRecorder:
             "alpha2": safety.alpha2_per_s, "u_max": safety.u_max_mps2, "dt": sc.dt_s,
             "n_robots": sc.n_robots, "dim": sc.dim, "steps": sc.steps,
             "sampling_margin": safety.sampling_margin_m, "scenario_toml": toml_text,
-            "scenario": sc.model_dump(mode="json"), "t_start_ns": self._t_start_ns,
+            # Non-finite floats (e.g. an unlimited coupling radius) as "inf" strings, which
+            # pydantic parses back; the JSON encoder would turn them into null, which it
+            # rejects.
+            "scenario": _nonfinite_as_strings(sc.model_dump(mode="json")),
+            "t_start_ns": self._t_start_ns, "latency_measured": self._latency_measured,
         }
 
     def _summary_extra(self, run: LoadedRun) -> dict[str, object]:
@@ -710,6 +776,16 @@ class RunRecorder:
                 "missing_controls": int(np.sum(run.status[:k] == MISSING_STATUS)),
             },
         }
+
+
+def _nonfinite_as_strings(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _nonfinite_as_strings(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_nonfinite_as_strings(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return repr(value)  # "inf", "-inf", "nan"
+    return value
 
 
 def _sim_ns(t_s: float) -> int:
@@ -731,14 +807,19 @@ def _read_mcap(path: Path) -> tuple[list[tuple[str, dict[str, Any], int]], bool]
                 if isinstance(record, Channel):
                     channels[record.id] = record
                 elif isinstance(record, Message) and record.channel_id in channels:
-                    out.append((channels[record.channel_id].topic, json.loads(record.data),
-                                record.log_time))
+                    topic = channels[record.channel_id].topic
+                    if topic.startswith(_VIZ_PREFIX):
+                        continue  # derived from the ticks; decoding it would only cost time
+                    out.append((topic, json.loads(record.data), record.log_time))
                 elif isinstance(record, Footer):
                     complete = True
         except (McapError, EOFError, ValueError, OSError, struct.error, zstandard.ZstdError):
             # Truncated or damaged tail: what came before is still a valid prefix.
             complete = False
     return out, complete
+
+
+_VIZ_PREFIX = "/viz/"
 
 
 def _robot_of(topic: str) -> int:

@@ -1,0 +1,115 @@
+"""Options every run process shares (scenario, run id, endpoint, CLI overrides) and how they
+turn into the scenario that actually runs.
+
+The coordinator builds a child's argv with ``RunArgs.to_argv`` and the child parses it back
+with ``add_run_arguments`` / ``RunArgs.from_namespace``, so both ends apply the same overrides
+the same way (``effective_scenario``): ``--seed`` replaces ``scenario.seed`` (the channel
+model's seed), ``--mode`` ``scenario.mode``, ``--drop`` / ``--latency-ms`` every link's drop
+probability / latency. Pure: no IO.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, cast
+
+from protocol import keys
+from protocol.scenario import Scenario
+from sim.channel import ChannelModel, parse_latency_spec
+
+Mode = Literal["lockstep", "realtime"]
+MODES: tuple[Mode, ...] = ("lockstep", "realtime")
+
+
+@dataclass(frozen=True, slots=True)
+class RunArgs:
+    """What a sim or agent process is started with (None: keep the scenario's value)."""
+
+    scenario_path: Path
+    run: str
+    connect: str | None = None
+    seed: int | None = None
+    mode: Mode | None = None
+    drop: float | None = None
+    latency_ms: str | None = None
+
+    def to_argv(self) -> list[str]:
+        argv = ["--scenario", str(self.scenario_path), "--run", self.run]
+        if self.connect is not None:
+            argv += ["--connect", self.connect]
+        if self.seed is not None:
+            argv += ["--seed", str(self.seed)]
+        if self.mode is not None:
+            argv += ["--mode", self.mode]
+        if self.drop is not None:
+            argv += ["--drop", repr(self.drop)]
+        if self.latency_ms is not None:
+            argv += ["--latency-ms", self.latency_ms]
+        return argv
+
+    @staticmethod
+    def from_namespace(ns: argparse.Namespace) -> RunArgs:
+        return RunArgs(scenario_path=Path(ns.scenario), run=ns.run, connect=ns.connect,
+                       seed=ns.seed, mode=cast(Mode | None, ns.mode), drop=ns.drop,
+                       latency_ms=ns.latency_ms)
+
+
+def _run_id(text: str) -> str:
+    try:
+        return keys.check_run_id(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def _probability(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"drop probability {value} is outside [0, 1]")
+    return value
+
+
+def _latency(text: str) -> str:
+    try:
+        parse_latency_spec(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    return text
+
+
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", required=True, help="scenario TOML file")
+    parser.add_argument("--run", required=True, type=_run_id, help="run id (key namespace)")
+    parser.add_argument("--connect", default=None,
+                        help="Zenoh router endpoint (default: $SAFEFORM_ZENOH_CONNECT or "
+                             "tcp/127.0.0.1:7447)")
+    parser.add_argument("--seed", type=int, default=None, help="channel model seed override")
+    parser.add_argument("--mode", choices=MODES, default=None, help="clock mode override")
+    parser.add_argument("--drop", type=_probability, default=None,
+                        help="drop probability on every link")
+    parser.add_argument("--latency-ms", type=_latency, default=None,
+                        help="latency on every link: '10', '5-20' or 'lognormal:10:0.5'")
+
+
+def effective_scenario(scenario: Scenario, *, seed: int | None = None, mode: Mode | None = None,
+                       drop: float | None = None, latency_ms: str | None = None) -> Scenario:
+    """``scenario`` with the CLI overrides applied (raises ValueError for a bad latency)."""
+    latency = parse_latency_spec(latency_ms) if latency_ms is not None else None
+    network = scenario.network
+    if drop is not None or latency is not None:
+        network = ChannelModel(network, scenario.seed).with_overrides(
+            drop_probability=drop, latency=latency).network
+    return scenario.model_copy(update={
+        "seed": scenario.seed if seed is None else seed,
+        "mode": scenario.mode if mode is None else mode,
+        "network": network,
+    })
+
+
+def apply_run_args(scenario: Scenario, args: RunArgs) -> Scenario:
+    return effective_scenario(scenario, seed=args.seed, mode=args.mode, drop=args.drop,
+                              latency_ms=args.latency_ms)

@@ -1,0 +1,145 @@
+"""``safeform run`` end to end: the coordinator, the sim and one agent per robot as separate
+processes over Zenoh on loopback (issue 3).
+
+The three paper scenarios run once each (module fixture) in lock-step with no faults; two
+tests read those runs: the paper's goals are met, and the trajectory is the in-memory
+reference's to 1e-9 at every tick. A shortened example 3 runs with 20% drops and 10 ms latency
+on the ADMM links, and a run is interrupted with SIGINT.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import pytest_asyncio
+
+from coordinator.inmemory import run_inmemory
+from coordinator.record import LoadedRun, load_run
+from coordinator.summary import formation_errors_m
+from protocol.scenario import load_scenario
+from tests.integration.harness import (
+    PAPER_SCENARIOS,
+    SCENARIOS,
+    CoordinatorProcess,
+    Launcher,
+    group_alive,
+    pid_alive,
+)
+
+pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
+
+GOAL_TOLERANCE_M = 0.05
+FORMATION_TOLERANCE_M = 0.05
+REPRODUCTION_TOLERANCE_M = 1e-9
+PAPER_RUN_TIMEOUT_S = 120.0
+# Example 3 up to 3.4 s: its first collision rows bind from 3.05 s (step 61) as the morph
+# starts; with 20% drops a step takes ~0.6 s (round timeouts), so the full 24 s would take
+# ~5 minutes.
+FAULTY_DURATION_S = 3.4
+
+
+@pytest_asyncio.fixture(loop_scope="module", scope="module")
+async def paper_runs(module_launcher: Launcher) -> dict[str, CoordinatorProcess]:
+    """Each paper scenario, run once in lock-step with no faults (the real files)."""
+    runs: dict[str, CoordinatorProcess] = {}
+    for name in PAPER_SCENARIOS:
+        code, coord = await module_launcher.run(
+            name, str(SCENARIOS / f"{name}.toml"), timeout_s=PAPER_RUN_TIMEOUT_S)
+        assert code == 0, f"{name}: exit {code}\n{coord.output}"
+        runs[name] = coord
+    return runs
+
+
+def _loaded(coord: CoordinatorProcess) -> LoadedRun:
+    run = load_run(coord.out_dir)
+    assert run.complete, "the record has no footer: the recorder was not closed"
+    assert bool(run.tick_received.all()), "ticks missing from the record"
+    return run
+
+
+@pytest.mark.parametrize("name", PAPER_SCENARIOS)
+async def test_paper_scenario_reaches_its_goal_without_collision(
+        paper_runs: dict[str, CoordinatorProcess], name: str) -> None:
+    coord = paper_runs[name]
+    summary = coord.summary()
+    assert summary["exit"] == "completed"
+    assert summary["collisions"] == 0
+    run = _loaded(coord)
+    sc = run.scenario
+    assert run.n_steps == sc.steps
+    d_min = sc.safety.d_min_m
+    assert summary["min_pair_distance_m"] >= d_min
+    centre = run.p[-1].mean(axis=0)
+    assert sc.formation is not None  # the paper scenarios all have one
+    goal = np.asarray(sc.formation.trajectory.goal_m)
+    assert np.allclose(goal, [10.0, 10.0])
+    assert float(np.linalg.norm(centre - goal)) <= GOAL_TOLERANCE_M
+    form_err = formation_errors_m(sc, run.t, run.p)
+    assert float(form_err[-1]) <= FORMATION_TOLERANCE_M
+    assert summary["messages"]["dropped_injected"] == 0
+    assert summary["messages"]["rejected"] == 0
+
+
+@pytest.mark.parametrize("name", PAPER_SCENARIOS)
+async def test_distributed_run_reproduces_the_inmemory_reference(
+        paper_runs: dict[str, CoordinatorProcess], name: str) -> None:
+    run = _loaded(paper_runs[name])
+    scenario = load_scenario(SCENARIOS / f"{name}.toml")
+    assert run.seed == scenario.seed and run.mode == "lockstep"
+    ref = run_inmemory(scenario)
+    assert run.p.shape == ref.p.shape
+    worst = float(np.max(np.abs(run.p - ref.p)))
+    assert worst <= REPRODUCTION_TOLERANCE_M, f"positions differ by up to {worst:.3g} m"
+    np.testing.assert_allclose(run.u[:-1], ref.u, rtol=0, atol=REPRODUCTION_TOLERANCE_M)
+    assert np.array_equal(run.rounds[:-1], ref.rounds), "ADMM round counts differ"
+
+
+async def test_run_with_drops_and_latency_completes_without_collision(
+        launcher: Launcher, tmp_path: Path) -> None:
+    source = SCENARIOS / "paper_ex3_circle_to_triangle.toml"
+    text = source.read_text()
+    assert "duration_s = 24.0" in text
+    short = tmp_path / "ex3_short.toml"
+    short.write_text(text.replace("duration_s = 24.0", f"duration_s = {FAULTY_DURATION_S}", 1))
+    code, coord = await launcher.run("faulty", str(short), "--drop", "0.2",
+                                     "--latency-ms", "10", timeout_s=150.0)
+    summary = coord.summary()
+    assert code == 0, coord.output
+    assert summary["exit"] == "completed"
+    assert summary["collisions"] == 0
+    assert summary["min_pair_distance_m"] >= summary["d_min_m"]
+    # The faults were really there: about 20% of the ADMM messages were dropped ...
+    msgs = summary["messages"]
+    assert msgs["dropped_injected"] > 0.1 * msgs["sent"]
+    # ... on the robot-to-robot links only: lock-step keeps ticks and controls reliable.
+    sim_stats = (coord.out_dir / "logs" / "sim-stats.json").read_text()
+    assert '"dropped_injected": 0' in sim_stats and '"held": 0' in sim_stats
+    run = _loaded(coord)
+    assert run.n_steps == round(FAULTY_DURATION_S / run.scenario.dt_s)
+    assert not np.any(run.status[:-1] == "missing"), "a control did not arrive"
+    assert summary["active_collision_steps"] > 0, "no collision row bound: the test is vacuous"
+    assert math.isfinite(summary["final_formation_error_m"])
+
+
+async def test_sigint_stops_every_process_quickly(launcher: Launcher) -> None:
+    coord = await launcher.start("interrupted", str(SCENARIOS / "paper_ex1_rigid.toml"),
+                                 "--timeout-s", "120")
+    await coord.read_until(r"started sim \(pid", timeout_s=60)
+    pids = coord.pids()
+    assert set(pids) == {"sim", *(f"robot-{i}" for i in range(5))}
+    await coord.read_until(r"step \d+/\d+ \(10%\)", timeout_s=60)  # the run is under way
+    t0 = time.monotonic()
+    coord.process.send_signal(signal.SIGINT)
+    code = await coord.finish(timeout_s=5.0)
+    elapsed = time.monotonic() - t0
+    assert code == 130, coord.output
+    assert elapsed < 5.0
+    left = [name for name, pid in pids.items() if pid_alive(pid)]
+    assert not left, f"still running after SIGINT: {left}"
+    assert not group_alive(coord.pgid)
+    assert coord.summary()["exit"] == "interrupted"

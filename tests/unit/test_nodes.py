@@ -1,0 +1,179 @@
+"""The agent and sim shells without Zenoh: an in-process bus carries encoded payloads, so the
+node logic (timers, codec, checks) runs as in a real run, only the transport is fake."""
+
+from __future__ import annotations
+
+import asyncio
+from collections import defaultdict
+from collections.abc import Callable
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from agent.node import RobotNode
+from coordinator.inmemory import run_inmemory
+from protocol import keys
+from protocol.messages import Control, ShareRound, Telemetry, Tick, pack
+from protocol.scenario import Scenario, load_scenario
+from protocol.transport import Inbound, Outbound
+from sim.channel import ChannelModel
+from sim.node import SimNode
+
+SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
+RUN = "unit"
+
+
+class LoopBus:
+    """Pub/sub on one loop: ``put`` queues each subscriber's handler with ``call_soon``,
+    as ``ZenohEndpoint`` hands samples over (FIFO per publisher)."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self.loop = loop
+        self.subs: dict[str, list[Callable[[bytes], None]]] = defaultdict(list)
+        self.published: dict[str, int] = defaultdict(int)
+
+    def subscribe(self, key: str, handler: Callable[[bytes], None]) -> None:
+        self.subs[key].append(handler)
+
+    def put(self, key: str, payload: bytes) -> None:
+        self.published[key] += 1
+        for handler in self.subs.get(key, []):
+            self.loop.call_soon(handler, payload)
+
+
+class BusRobotOutbox:
+    def __init__(self, bus: LoopBus, robot: int) -> None:
+        self.bus, self.robot = bus, robot
+        self.out = Outbound(f"robot/{robot}", key=None)
+        self.telemetry_seen: list[Telemetry] = []
+
+    def admm(self, message: ShareRound) -> None:
+        self.bus.put(keys.robot_admm(RUN, self.robot), self.out.encode(message))
+
+    def control(self, message: Control) -> None:
+        self.bus.put(keys.robot_control(RUN, self.robot), self.out.encode(message))
+
+    def telemetry(self, message: Telemetry) -> None:
+        self.telemetry_seen.append(message)
+
+
+class BusSimOutbox:
+    def __init__(self, bus: LoopBus) -> None:
+        self.bus = bus
+        self.out = Outbound("sim", key=None)
+        self.ticks: list[Tick] = []
+
+    def tick(self, message: Tick) -> None:
+        self.ticks.append(message)
+        self.bus.put(keys.sim_tick(RUN), self.out.encode(message))
+
+
+def _robot(sc: Scenario, i: int, bus: LoopBus, loop: asyncio.AbstractEventLoop) -> RobotNode:
+    return RobotNode(i, sc, channel=ChannelModel(sc.network, sc.seed),
+                     outbox=BusRobotOutbox(bus, i),
+                     inbound=Inbound(f"robot/{i}", key=None), loop=loop)
+
+
+async def _run_world(sc: Scenario) -> tuple[BusSimOutbox, list[RobotNode]]:
+    loop = asyncio.get_running_loop()
+    bus = LoopBus(loop)
+    sim_out = BusSimOutbox(bus)
+    sim = SimNode(sc, channel=ChannelModel(sc.network, sc.seed), outbox=sim_out,
+                  inbound=Inbound("sim", key=None), loop=loop, linger_s=1.0)
+    robots = [_robot(sc, i, bus, loop) for i in range(sc.n_robots)]
+    for i, node in enumerate(robots):
+        bus.subscribe(keys.sim_tick(RUN), node.on_tick_payload)
+        for j in range(sc.n_robots):
+            if j != i:
+                bus.subscribe(keys.robot_admm(RUN, j), node.on_admm_payload)
+        bus.subscribe(keys.robot_control(RUN, i), sim.on_control_payload)
+
+    async def leave(i: int, node: RobotNode) -> None:
+        await node.stopped.wait()  # a stopped robot's token goes away
+        sim.on_liveliness(keys.alive(RUN, "robot", i), False)
+
+    leaving = [asyncio.create_task(leave(i, node)) for i, node in enumerate(robots)]
+    for i in range(sc.n_robots):
+        sim.on_liveliness(keys.alive(RUN, "robot", i), True)
+    reason = await asyncio.wait_for(sim.run(), timeout=60)
+    await asyncio.wait_for(asyncio.gather(*leaving), timeout=5)
+    assert reason == "completed"
+    return sim_out, robots
+
+
+@pytest.mark.asyncio
+async def test_nodes_on_a_loop_bus_reproduce_the_inmemory_run() -> None:
+    sc = load_scenario(SCENARIOS / "paper_ex3_circle_to_triangle.toml")
+    short = sc.model_copy(update={"duration_s": 1.5})  # 30 steps
+    sim_out, robots = await _run_world(short)
+    ref = run_inmemory(short)
+    ticks = {t.step: t for t in sim_out.ticks}
+    assert sorted(ticks) == list(range(short.steps + 1))
+    assert ticks[short.steps].final
+    p = np.stack([ticks[k].positions() for k in range(short.steps + 1)])
+    np.testing.assert_allclose(p, ref.p, rtol=0, atol=1e-12)
+    applied = np.stack([np.asarray(ticks[k + 1].u_applied).reshape(short.n_robots, short.dim)
+                        for k in range(short.steps)])
+    np.testing.assert_allclose(applied, ref.u, rtol=0, atol=1e-12)
+    for node in robots:
+        assert node.stop_reason == f"final tick {short.steps}"
+        tel = node.outbox.telemetry_seen  # type: ignore[attr-defined]
+        assert [t.step for t in tel] == list(range(short.steps))
+        assert tel[-1].messages_rejected == 0 and tel[-1].messages_dropped_injected == 0
+
+
+@pytest.mark.asyncio
+async def test_malformed_and_forged_payloads_are_counted_not_raised() -> None:
+    loop = asyncio.get_running_loop()
+    sc = load_scenario(SCENARIOS / "paper_ex1_rigid.toml")
+    bus = LoopBus(loop)
+    robot = _robot(sc, 1, bus, loop)
+    sim = SimNode(sc, channel=ChannelModel(sc.network, sc.seed), outbox=BusSimOutbox(bus),
+                  inbound=Inbound("sim", key=None), loop=loop)
+    garbage = [b"", b"\xc1", b"\x00" * 10, msgpack.packb({"v": 1}), msgpack.packb([1, 2, 3])]
+    for payload in garbage:
+        robot.on_tick_payload(payload)
+        robot.on_admm_payload(payload)
+        robot.on_command_payload(payload)
+        sim.on_control_payload(payload)
+    assert robot.inbound.rejected == 3 * len(garbage)
+    assert sim.inbound.rejected == len(garbage)
+
+    # Well-formed but forged or misfit: a control claiming another robot, a tick from a robot,
+    # a tick of the wrong size, an ADMM message whose src is not its sender.
+    n, dim = sc.n_robots, sc.dim
+    forged = Outbound("robot/2", key=None)
+    sim.on_control_payload(forged.encode(Control(step=0, robot=3, u=(0.0, 0.0),
+                                                 u_des=(0.0, 0.0))))
+    sim.on_control_payload(forged.encode(Control(step=0, robot=2, u=(0.0,), u_des=(0.0,))))
+    tick = Tick(step=0, t_s=0.0, n_robots=n, dim=dim, p=pack(np.zeros(n * dim)),
+                v=pack(np.zeros(n * dim)))
+    robot.on_tick_payload(forged.encode(tick))
+    robot.on_tick_payload(Outbound("sim", key=None).encode(
+        tick.model_copy(update={"p": (0.0,)})))
+    robot.on_admm_payload(forged.encode(ShareRound(step=0, src=0, dst=1, history=((0, (0.0,)),),
+                                                   ack=-1, converged=(False,))))
+    assert sim.inbound.rejected == len(garbage) + 2
+    assert robot.inbound.rejected == 3 * len(garbage) + 3
+    assert robot.machine.step == -1  # nothing reached the machine
+    assert not robot.stopped.is_set()
+
+
+@pytest.mark.asyncio
+async def test_liveliness_marks_lost_robots_and_stops_when_the_sim_leaves() -> None:
+    loop = asyncio.get_running_loop()
+    sc = load_scenario(SCENARIOS / "paper_ex1_rigid.toml")
+    robot = _robot(sc, 0, LoopBus(loop), loop)
+    robot.on_liveliness(keys.alive(RUN, "sim", 0), False)  # never seen: start-up, not a loss
+    robot.on_liveliness(keys.alive(RUN, "robot", 3), False)
+    assert not robot.stopped.is_set() and robot.lost_robots == set()
+    for role, ident in (("sim", 0), ("robot", 3), ("robot", 4)):
+        robot.on_liveliness(keys.alive(RUN, role, ident), True)
+    robot.on_liveliness(keys.alive(RUN, "robot", 3), False)
+    assert robot.lost_robots == {3}
+    robot.on_liveliness(keys.alive(RUN, "robot", 3), True)  # restarted
+    assert robot.lost_robots == set()
+    robot.on_liveliness(keys.alive(RUN, "sim", 0), False)
+    assert robot.stopped.is_set() and robot.stop_reason == "sim left the run"
