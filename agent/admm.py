@@ -42,7 +42,7 @@ from agent.hocbf import (
 from agent.local_qp import CommitQP, LocalQP, SlotRow
 from agent.nominal import formation_neighbours, nominal_control
 from agent.schedules import FormationSchedule
-from protocol.messages import ShareRound
+from protocol.messages import Command, ShareRound
 from protocol.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
@@ -228,6 +228,12 @@ class RobotAdmm:
         for msg in pending:
             out += self.on_message(msg)
         return out
+
+    def apply_command(self, command: Command) -> str | None:
+        """A runtime ``formation``/``goal`` command (see ``FormationSchedule.apply_command``);
+        returns why it was refused, or None. Safety never depends on it: the collision rows
+        use only states, so robots that apply a command a step apart stay safe."""
+        return self.schedule.apply_command(command.name, dict(command.args), self.scenario.dt_s)
 
     def _deadlock_push(self, t_s: float, p_i: FloatArray, v_i: FloatArray) -> FloatArray:
         """Goal swaps deadlock when robots block each other symmetrically; a robot that has been

@@ -11,6 +11,7 @@ from __future__ import annotations
 import heapq
 import itertools
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,7 +27,7 @@ from coordinator.central import (
     optimality_gap,
     solve_central,
 )
-from protocol.messages import ShareRound
+from protocol.messages import Command, ShareRound
 from protocol.scenario import Scenario
 from sim.channel import ChannelModel
 from sim.dynamics import disturbance_mps2, zoh_step
@@ -52,19 +53,20 @@ class RunRecord:
     optimality_gap: FloatArray  # nan where not computed
     messages: dict[str, int] = field(default_factory=dict)
     wall_time_s: float = 0.0
+    commands: tuple[Command, ...] = ()
     u_applied: FloatArray = field(default_factory=lambda: np.zeros(0))  # plus disturbance
 
     def final_goal_error_m(self) -> float:
         """See ``coordinator.summary.final_goal_error_m``."""
         from coordinator.summary import final_goal_error_m  # summary imports this module
 
-        return final_goal_error_m(self.scenario, self.p[-1])
+        return final_goal_error_m(self.scenario, self.p[-1], self.commands)
 
     def formation_errors_m(self) -> FloatArray:
         """See ``coordinator.summary.formation_errors_m``."""
         from coordinator.summary import formation_errors_m
 
-        return formation_errors_m(self.scenario, self.t, self.p)
+        return formation_errors_m(self.scenario, self.t, self.p, self.commands)
 
 
 def segment_min_distance(p: FloatArray, v: FloatArray, u: FloatArray, dt_s: float,
@@ -152,15 +154,25 @@ class InMemoryBus:
 
 def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
                  compare_central: bool = False, seed: int | None = None,
-                 channel: ChannelModel | None = None, steps: int | None = None) -> RunRecord:
-    """Run ``scenario`` end to end in one process; deterministic for a given seed."""
+                 channel: ChannelModel | None = None, steps: int | None = None,
+                 commands: Sequence[Command] = ()) -> RunRecord:
+    """Run ``scenario`` end to end in one process; deterministic for a given seed.
+
+    ``commands`` are runtime formation/goal commands (each names its ``at_step``), delivered to
+    every robot before the run starts, as a reliable command channel would."""
     wall0 = time.perf_counter()
     n, dim, dt = scenario.n_robots, scenario.dim, scenario.dt_s
     n_steps = scenario.steps if steps is None else steps
     channel = channel or ChannelModel(scenario.network, scenario.seed if seed is None else seed)
     robots = [RobotAdmm(i, scenario, max_rounds=max_rounds) for i in range(n)]
-    bus = InMemoryBus(robots, channel, scenario.admm.round_timeout_s)
     schedule = FormationSchedule(scenario)
+    for cmd in commands:
+        for r in robots:
+            refused = r.apply_command(cmd)
+            if refused:
+                raise ValueError(f"command {cmd.name}: {refused}")
+        schedule.apply_command(cmd.name, dict(cmd.args), scenario.dt_s)
+    bus = InMemoryBus(robots, channel, scenario.admm.round_timeout_s)
     p, v = scenario.initial_state()
     ps, vs = [p.copy()], [v.copy()]
     us, udes = np.zeros((n_steps, n, dim)), np.zeros((n_steps, n, dim))
@@ -201,5 +213,5 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
         u=us, u_des=udes, rounds=rounds, primal_residual=primal, status=status,
         min_pair_distance=dmin, active_collision_rows=active, optimality_gap=gaps,
         messages={"sent": bus.sent, "received": bus.received, "dropped_injected": bus.dropped},
-        wall_time_s=time.perf_counter() - wall0, u_applied=applied,
+        wall_time_s=time.perf_counter() - wall0, u_applied=applied, commands=tuple(commands),
     )

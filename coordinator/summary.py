@@ -23,7 +23,7 @@ there are none; NaN and infinities never reach the JSON (they become ``None``).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -39,7 +39,8 @@ from coordinator.central import (
     solve_half_split,
 )
 from coordinator.inmemory import RunRecord, segment_min_distance
-from protocol.scenario import Scenario
+from protocol.messages import Command
+from protocol.scenario import DiscObstacle, Scenario
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -78,11 +79,14 @@ def json_safe(value: Any) -> Any:
     return value
 
 
-def formation_errors_m(scenario: Scenario, t_s: FloatArray, p_m: FloatArray) -> FloatArray:
+def formation_errors_m(scenario: Scenario, t_s: FloatArray, p_m: FloatArray,
+                       commands: Sequence[Command] = ()) -> FloatArray:
     """Per tick: max over robots of ``|(p_i - centroid) - r_i(t)|`` (shapes are zero-mean), or
     in a goals scenario of ``|p_i - ref_i(t)|`` (each robot against its own reference line).
-    NaN for a tick with NaN states."""
+    NaN for a tick with NaN states. ``commands``: runtime commands the run applied."""
     schedule = FormationSchedule(scenario)
+    for cmd in commands:
+        schedule.apply_command(cmd.name, dict(cmd.args), scenario.dt_s)
     out = np.full(len(t_s), np.nan)
     for k, t in enumerate(t_s):
         if not (np.isfinite(t) and np.all(np.isfinite(p_m[k]))):
@@ -92,12 +96,61 @@ def formation_errors_m(scenario: Scenario, t_s: FloatArray, p_m: FloatArray) -> 
     return out
 
 
-def final_goal_error_m(scenario: Scenario, p_m: FloatArray) -> float:
-    """Formation: distance of the centroid from the goal centre. Goals: the worst robot's
-    distance from its own goal."""
+def obstacle_clearances_m(scenario: Scenario, t_s: FloatArray, p_m: FloatArray) -> FloatArray:
+    """Per tick: the smallest gap (m) between a robot's disc (radius ``d_min/2``) and an
+    obstacle's surface; negative means contact; inf without obstacles, NaN for unknown ticks."""
+    out = np.full(len(t_s), np.inf if not scenario.obstacles else np.nan)
+    if not scenario.obstacles:
+        return out
+    robot_radius = scenario.safety.d_min_m / 2.0
+    for k, t in enumerate(t_s):
+        if not (np.isfinite(t) and np.all(np.isfinite(p_m[k]))):
+            continue
+        best = math.inf
+        for obs in scenario.obstacles:
+            if isinstance(obs, DiscObstacle):
+                vel = np.zeros(scenario.dim) if obs.velocity_mps is None else np.asarray(
+                    obs.velocity_mps, dtype=np.float64)
+                centre = np.asarray(obs.centre_m, dtype=np.float64) + vel * float(t)
+                gaps = np.linalg.norm(p_m[k] - centre, axis=1) - obs.radius_m
+            else:
+                verts = np.asarray(obs.vertices_m, dtype=np.float64)
+                gaps = np.array([_polygon_distance_m(q, verts) for q in p_m[k]])
+            best = min(best, float(gaps.min()) - robot_radius)
+        out[k] = best
+    return out
+
+
+def _polygon_distance_m(q: FloatArray, verts: FloatArray) -> float:
+    """Signed distance from ``q`` to a convex polygon (negative inside)."""
+    dist = math.inf
+    inside = True
+    centroid = verts.mean(axis=0)
+    for a, b in zip(verts, np.roll(verts, -1, axis=0), strict=True):
+        ab = b - a
+        normal = np.array([ab[1], -ab[0]])
+        if normal @ (a - centroid) < 0:
+            normal = -normal
+        if normal @ (q - a) > 0:
+            inside = False
+        s = float(np.clip((q - a) @ ab / (ab @ ab), 0.0, 1.0))
+        dist = min(dist, float(np.linalg.norm(q - (a + s * ab))))
+    return -dist if inside else dist
+
+
+def final_goal_error_m(scenario: Scenario, p_m: FloatArray,
+                       commands: Sequence[Command] = ()) -> float:
+    """Formation: distance of the centroid from the goal centre (the last commanded goal, if a
+    ``goal`` command was given). Goals: the worst robot's distance from its own goal."""
     if scenario.goals is not None:
         return float(np.max(robot_goal_errors_m(scenario, p_m)))
-    return float(np.linalg.norm(p_m.mean(axis=0) - scenario.goal_centre()))
+    goal = scenario.goal_centre()
+    if commands:
+        schedule = FormationSchedule(scenario)
+        for cmd in commands:
+            schedule.apply_command(cmd.name, dict(cmd.args), scenario.dt_s)
+        goal = schedule.at(math.inf).centre
+    return float(np.linalg.norm(p_m.mean(axis=0) - goal))
 
 
 def robot_goal_errors_m(scenario: Scenario, p_m: FloatArray) -> FloatArray:
@@ -188,6 +241,7 @@ def summarize(
     compute_gaps: bool = True,
     extra: Mapping[str, object] | None = None,
     u_committed_mps2: FloatArray | None = None,
+    commands: Sequence[Command] = (),
 ) -> dict[str, object]:
     """The run summary (see the module docstring for the array shapes).
 
@@ -220,10 +274,11 @@ def summarize(
     u_chosen = u_mps2 if u_committed_mps2 is None else u_committed_mps2
     active, gap, half_gap = step_comparisons(scenario, t_s, p_m, v_mps, u_chosen, u_des_mps2,
                                              compute_gaps=compute_gaps)
-    form_err = formation_errors_m(scenario, t_s, p_m)
+    form_err = formation_errors_m(scenario, t_s, p_m, commands)
     finite_ticks = [k for k in range(len(p_m)) if np.all(np.isfinite(p_m[k]))]
     last = finite_ticks[-1] if finite_ticks else None
-    final_goal_err = final_goal_error_m(scenario, p_m[last]) if last is not None else math.nan
+    final_goal_err = (final_goal_error_m(scenario, p_m[last], commands) if last is not None
+                      else math.nan)
     goal_extra: dict[str, object] = {}
     if scenario.goals is not None and last is not None:
         missed = robot_goal_errors_m(scenario, p_m[last]) > scenario.goals.tolerance_m
@@ -261,6 +316,11 @@ def summarize(
         "fallback_steps": int(np.sum(np.any(fallback, axis=1))) if n_steps else 0,
         "exit": exit_reason,
     }
+    if scenario.obstacles:
+        clear = obstacle_clearances_m(scenario, t_s, p_m)
+        goal_extra["min_obstacle_clearance_m"] = float(np.nanmin(clear)) if np.any(
+            np.isfinite(clear)) else math.nan
+        goal_extra["obstacle_contacts"] = int(np.sum(clear < 0))
     summary.update(goal_extra)
     if extra:
         summary.update(extra)
@@ -315,4 +375,5 @@ def summary_from_record(record: RunRecord, mode: str = "inmemory", seed: int | N
         messages=record.messages,
         exit_reason=exit_reason,
         compute_gaps=compute_gaps,
+        commands=record.commands,
     )
