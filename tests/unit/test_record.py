@@ -166,8 +166,9 @@ def test_mcap_channels_schemas_and_counts(tmp_path: Path, scenario: Scenario) ->
                 assert set(payload) <= set(props), (channel.topic, set(payload) - set(props))
             payloads.setdefault(channel.topic, []).append(payload)
     expected = {keys.sim_tick(RUN): STEPS + 1, "/run/params": 1, "/run/summary": 1,
-                "/run/events": 1, "/metrics/step": STEPS + 1}
+                "/run/events": 1, "/metrics/step": STEPS + 1, "/viz/scene": STEPS + 1}
     for i in range(n):
+        expected[f"/viz/robot/{i}/pose"] = STEPS + 1  # Foxglove channels, one per tick
         expected[keys.robot_control(RUN, i)] = STEPS
         expected[keys.robot_telemetry(RUN, i)] = STEPS
         expected[keys.robot_admm(RUN, i)] = STEPS  # one aggregate per step and robot

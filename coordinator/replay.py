@@ -1,0 +1,106 @@
+"""Record an in-memory run as a run directory, through the same ``RunRecorder`` as a real run.
+
+``record_inmemory`` turns a ``coordinator.inmemory.RunRecord`` into the ``run.mcap`` +
+``summary.json`` a distributed run writes, by feeding the recorder the Tick, Control and
+Telemetry messages the sim and the robots would have sent: ticks carry the states and the
+acceleration the world applied (``record.u_applied``, control plus any disturbance), controls
+the robots' committed ``record.u`` and nominal ``record.u_des``. Everything downstream
+(``load_run``, ``safeform report``, the exports) then reads both kinds of run the same way.
+
+What the in-memory record does not carry is recorded as unknown or zero, never invented:
+
+- step latency: unknown (the recorder is made with ``latency_measured=False``); the in-memory
+  bus runs on a virtual clock, so there is no message latency to report;
+- ADMM traffic: no ``.../admm`` aggregates (the record has no per-step message counts); the
+  run's totals are in ``summary.json["messages"]``;
+- telemetry fields the record lacks (dual residual, solve and step times, per-robot collision
+  rows and message counters) are 0, as the Telemetry model has no "unknown" value;
+- runtime commands (``record.commands``): the record format has no channel for them yet; a
+  warning event says they were left out.
+
+Receive times: tick k is "received" at ``t0_ns + t_k`` (sim time in ns), so the MCAP plays back
+in Foxglove at sim speed; a step's controls and telemetry carry the same time.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Literal, get_args
+
+import numpy as np
+
+from coordinator.inmemory import RunRecord
+from coordinator.record import RunRecorder
+from protocol.messages import Control, Telemetry, Tick, pack
+
+INMEMORY_MODE = "inmemory"
+ControlStatus = Literal["ok", "infeasible", "fallback", "brake"]
+_CONTROL_STATUSES: dict[str, ControlStatus] = {s: s for s in get_args(ControlStatus)}
+
+
+def _status(status: str) -> ControlStatus:
+    # The robots' rule (agent.node): anything a Control cannot carry counts as a fallback.
+    return _CONTROL_STATUSES.get(status, "fallback")
+
+
+def record_inmemory(record: RunRecord, out_dir: Path, *, scenario_path: str | None = None,
+                    run_id: str = "inmemory", seed: int | None = None,
+                    t0_ns: int | None = None) -> Path:
+    """Write ``record`` to ``out_dir`` (``run.mcap`` and ``summary.json``); return ``out_dir``.
+
+    ``scenario_path``: the TOML file the scenario came from, stored in the record (None: the
+    record holds the validated scenario model only). ``seed`` defaults to the scenario's (the
+    one ``run_inmemory`` uses unless told otherwise), ``t0_ns`` to now.
+    """
+    out_dir = Path(out_dir)
+    sc = record.scenario
+    n, dim = sc.n_robots, sc.dim
+    n_steps = len(record.u)
+    if record.p.shape != (n_steps + 1, n, dim) or len(record.t) != n_steps + 1:
+        raise ValueError(f"record_inmemory: {n_steps} steps need {n_steps + 1} ticks of "
+                         f"({n}, {dim}) states, got t {record.t.shape}, p {record.p.shape}")
+    # What the world integrated (control plus any disturbance); older records lack it.
+    applied = record.u_applied if record.u_applied.size else record.u
+    if applied.shape != record.u.shape:
+        raise ValueError(f"record_inmemory: u_applied has shape {applied.shape}, expected "
+                         f"{record.u.shape}")
+    t0 = time.time_ns() if t0_ns is None else int(t0_ns)
+    recorder = RunRecorder(out_dir, sc, scenario_path=scenario_path or "", run_id=run_id,
+                           mode=INMEMORY_MODE, seed=sc.seed if seed is None else seed,
+                           latency_measured=False)
+    exit_reason = "error"
+    try:
+        recorder.on_event("replayed from an in-memory run (coordinator.inmemory)", t0)
+        if record.commands:
+            # The record format has no command channel yet: say so instead of silently
+            # measuring formation errors against the uncommanded schedule.
+            recorder.on_event(f"{len(record.commands)} runtime command(s) of the in-memory run "
+                              "are not recorded; formation errors and references in this "
+                              "record ignore them", t0, "warning")
+        for k in range(n_steps + 1):
+            t_ns = t0 + round(float(record.t[k]) * 1e9)
+            recorder.on_tick(Tick(step=k, t_s=float(record.t[k]), n_robots=n, dim=dim,
+                                  p=pack(record.p[k]), v=pack(record.v[k]),
+                                  u_applied=pack(applied[k - 1]) if k else (),
+                                  final=k == n_steps), t_ns)
+            if k == n_steps:
+                break
+            for i in range(n):
+                status = _status(str(record.status[k, i]))
+                recorder.on_control(Control(step=k, robot=i, u=pack(record.u[k, i]),
+                                            u_des=pack(record.u_des[k, i]),
+                                            status=status), t_ns)
+                primal = float(record.primal_residual[k, i])
+                recorder.on_telemetry(Telemetry(
+                    step=k, robot=i, rounds=max(int(record.rounds[k, i]), 0),
+                    primal_residual_mps2=primal if np.isfinite(primal) and primal >= 0 else 0.0,
+                    dual_residual_mps2=0.0, solve_time_s=0.0, step_time_s=0.0,
+                    active_collision_rows=0, infeasible=status == "infeasible",
+                    fallback=status in ("fallback", "brake")), t_ns)
+        exit_reason = "completed"
+    finally:
+        # Close even on error: a half-fed recorder still leaves a readable record.
+        recorder.close(exit_reason=exit_reason, wall_time_s=record.wall_time_s,
+                       messages=dict(record.messages))
+    return out_dir
