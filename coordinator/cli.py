@@ -152,6 +152,9 @@ def run(
     no_launch: Annotated[bool, typer.Option(
         "--no-launch", help="record and monitor only: the sim and the robots are started "
         "elsewhere (e.g. docker compose)")] = False,
+    no_report: Annotated[bool, typer.Option(
+        "--no-report", help="skip the figures and report.md at the end")] = False,
+    gif: Annotated[bool, typer.Option("--gif", help="also write run.gif")] = False,
 ) -> None:
     """Launch the sim and one agent per robot over Zenoh, record the run, print a summary."""
     console = Console(soft_wrap=True)  # a summary line is one line, also in a log file
@@ -181,7 +184,61 @@ def run(
         err.print(f"error: zenoh: {exc}", highlight=False, markup=False)
         raise typer.Exit(1) from None
     _print_summary(console, outcome)
+    if not no_report and not outcome.interrupted:
+        _report(console, err, out_dir, gif=gif)
     raise typer.Exit(outcome.exit_code)
+
+
+def _report(console: Console, err: Console, run_dir: Path, *, gif: bool) -> bool:
+    from coordinator.report import write_report  # matplotlib: only when a report is made
+
+    try:
+        result = write_report(run_dir, gif=gif)
+    except (OSError, ValueError) as exc:
+        err.print(f"error: report: {exc}", highlight=False, markup=False)
+        return False
+    console.print(f"  report: {result.report_md}" + (f", {result.gif}" if result.gif else ""),
+                  highlight=False, markup=False)
+    return True
+
+
+@app.command()
+def report(
+    run_dir: Annotated[Path, typer.Argument(help="a run directory (with run.mcap)")],
+    gif: Annotated[bool, typer.Option("--gif", help="also write run.gif")] = False,
+) -> None:
+    """Figures (PNG) and report.md for a recorded run; --gif adds an animation."""
+    console, err = Console(soft_wrap=True), Console(stderr=True, soft_wrap=True)
+    if not (run_dir / "run.mcap").is_file():
+        err.print(f"error: {run_dir} has no run.mcap", highlight=False, markup=False)
+        raise typer.Exit(EXIT_USAGE)
+    raise typer.Exit(0 if _report(console, err, run_dir, gif=gif) else 1)
+
+
+@app.command()
+def export(
+    run_dir: Annotated[Path, typer.Argument(help="a run directory (with run.mcap)")],
+    csv: Annotated[bool, typer.Option("--csv", help="CSV tables (default)")] = False,
+    parquet: Annotated[bool, typer.Option("--parquet", help="parquet tables (needs pyarrow)")
+                       ] = False,
+) -> None:
+    """Per-robot and per-step tables for pandas: DIR/export/robots.* and steps.*."""
+    from coordinator.export import ExportError, export_run
+
+    err = Console(stderr=True, soft_wrap=True)
+    if csv and parquet:
+        err.print("error: choose one of --csv and --parquet", highlight=False, markup=False)
+        raise typer.Exit(EXIT_USAGE)
+    if not (run_dir / "run.mcap").is_file():
+        err.print(f"error: {run_dir} has no run.mcap", highlight=False, markup=False)
+        raise typer.Exit(EXIT_USAGE)
+    try:
+        paths = export_run(run_dir, fmt="parquet" if parquet else "csv")
+    except ExportError as exc:
+        err.print(f"error: {exc}", highlight=False, markup=False)
+        raise typer.Exit(1) from None
+    for path in paths:
+        print(path)
 
 
 def main() -> None:

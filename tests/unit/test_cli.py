@@ -1,0 +1,56 @@
+"""The ``safeform`` commands a user types, without Zenoh: report, export, bad input."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from coordinator.cli import app
+from coordinator.inmemory import run_inmemory
+from coordinator.replay import record_inmemory
+from protocol.scenario import load_scenario
+
+SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = SCENARIOS / "paper_ex3_circle_to_triangle.toml"
+    record = run_inmemory(load_scenario(path), steps=40)
+    return record_inmemory(record, tmp_path_factory.mktemp("cli") / "ex3", scenario_path=str(path))
+
+
+def test_report_writes_figures_and_markdown(run_dir: Path) -> None:
+    result = runner.invoke(app, ["report", str(run_dir)])
+    assert result.exit_code == 0, result.output
+    md = (run_dir / "report.md").read_text()
+    for name in ("trajectories", "min_distance", "admm", "optimality_gap"):
+        assert f"{name}.png" in md
+        assert (run_dir / f"{name}.png").stat().st_size > 1000
+
+
+def test_export_csv_writes_both_tables(run_dir: Path) -> None:
+    result = runner.invoke(app, ["export", str(run_dir), "--csv"])
+    assert result.exit_code == 0, result.output
+    assert {Path(line).name for line in result.output.split()} == {"robots.csv", "steps.csv"}
+
+
+def test_missing_run_dir_is_a_usage_error(tmp_path: Path) -> None:
+    for cmd in ("report", "export"):
+        result = runner.invoke(app, [cmd, str(tmp_path / "nope")])
+        assert result.exit_code == 2
+        assert "no run.mcap" in result.output
+
+
+def test_bad_scenario_names_the_field_and_exits_2(tmp_path: Path) -> None:
+    text = (SCENARIOS / "paper_ex1_rigid.toml").read_text().replace(
+        "d_min_m = 0.5", "d_min_m = -0.5")
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text)
+    result = runner.invoke(app, ["run", str(bad), "--out", str(tmp_path / "out")])
+    assert result.exit_code == 2
+    assert "safety.d_min_m" in result.output
+    assert not (tmp_path / "out").exists()  # nothing launched, nothing written
