@@ -200,6 +200,12 @@ def _nearest_on_polygon(p: FloatArray, vertices: FloatArray) -> tuple[FloatArray
     return q, (p - q) / dist
 
 
+def polygon_signed_distance_m(p: FloatArray, vertices: FloatArray) -> float:
+    """Distance from ``p`` to a convex polygon, negative inside."""
+    q, n = _nearest_on_polygon(p, vertices)
+    return float(n @ (p - q))
+
+
 def noncooperative_row(i: int, j: int, p: FloatArray, v: FloatArray, distance_m: float,
                        gains: HocbfGains, u_max_other_mps2: float) -> tuple[FloatArray, float,
                                                                             float]:

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from agent.hocbf import polygon_signed_distance_m
 from agent.schedules import FormationSchedule
 from coordinator.central import (
     active_collision_rows,
@@ -115,27 +116,10 @@ def obstacle_clearances_m(scenario: Scenario, t_s: FloatArray, p_m: FloatArray) 
                 gaps = np.linalg.norm(p_m[k] - centre, axis=1) - obs.radius_m
             else:
                 verts = np.asarray(obs.vertices_m, dtype=np.float64)
-                gaps = np.array([_polygon_distance_m(q, verts) for q in p_m[k]])
+                gaps = np.array([polygon_signed_distance_m(q, verts) for q in p_m[k]])
             best = min(best, float(gaps.min()) - robot_radius)
         out[k] = best
     return out
-
-
-def _polygon_distance_m(q: FloatArray, verts: FloatArray) -> float:
-    """Signed distance from ``q`` to a convex polygon (negative inside)."""
-    dist = math.inf
-    inside = True
-    centroid = verts.mean(axis=0)
-    for a, b in zip(verts, np.roll(verts, -1, axis=0), strict=True):
-        ab = b - a
-        normal = np.array([ab[1], -ab[0]])
-        if normal @ (a - centroid) < 0:
-            normal = -normal
-        if normal @ (q - a) > 0:
-            inside = False
-        s = float(np.clip((q - a) @ ab / (ab @ ab), 0.0, 1.0))
-        dist = min(dist, float(np.linalg.norm(q - (a + s * ab))))
-    return -dist if inside else dist
 
 
 def final_goal_error_m(scenario: Scenario, p_m: FloatArray,

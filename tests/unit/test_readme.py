@@ -28,3 +28,42 @@ def test_quick_start_is_two_commands_install_and_run_then_install_and_test() -> 
 def test_ci_runs_the_readme_test_command_verbatim() -> None:
     ci = (ROOT / ".ci" / "run").read_text().splitlines()
     assert _quick_start()[1] in [ln.strip() for ln in ci]
+
+
+def _shell_commands() -> list[str]:
+    """Every ``safeform ...`` / ``python -m ...`` line in the README's shell blocks."""
+    text = (ROOT / "README.md").read_text()
+    out = []
+    for block in re.findall(r"```(?:bash|console)\n(.*?)```", text, re.S):
+        for line in block.splitlines():
+            line = line.split("  #")[0].strip().removeprefix("$ ")
+            if line.startswith(("safeform ", "python -m agent", "python -m sim")):
+                out.append(line)
+    return out
+
+
+def test_every_readme_command_parses_with_the_real_cli() -> None:
+    """Each command the README shows is accepted by the parser that will run it (what each
+    one does is tested by its own test: run, report, export, cmd, experiment, compose)."""
+    import shlex
+
+    import typer
+    from typer.core import TyperGroup
+
+    from agent.__main__ import build_parser as agent_parser
+    from coordinator.cli import app
+
+    commands = _shell_commands()
+    assert len(commands) >= 10
+    click_app = typer.main.get_command(app)
+    for line in commands:
+        argv = shlex.split(line.replace("RUN", "demo").replace("ROUTER_HOST", "10.0.0.1"))
+        if argv[0] == "safeform":
+            # Parsing only: make_context validates every option and argument, runs nothing.
+            command = click_app.commands[argv[1]]  # type: ignore[attr-defined]
+            ctx = command.make_context(argv[1], argv[2:])
+            if isinstance(command, TyperGroup):
+                rest = [*getattr(ctx, "_protected_args", []), *ctx.args]
+                command.commands[rest[0]].make_context(rest[0], rest[1:])
+        else:
+            agent_parser().parse_args(argv[3:])

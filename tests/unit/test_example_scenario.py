@@ -1,0 +1,51 @@
+"""``scenarios/example_all_fields.toml`` documents every scenario field and runs."""
+
+from __future__ import annotations
+
+import re
+import types
+import typing
+from pathlib import Path
+
+from pydantic import BaseModel
+
+from coordinator.inmemory import run_inmemory
+from protocol.scenario import Scenario, load_scenario
+
+EXAMPLE = Path(__file__).resolve().parents[2] / "scenarios" / "example_all_fields.toml"
+
+
+def _models(tp: object) -> list[type[BaseModel]]:
+    if isinstance(tp, type) and issubclass(tp, BaseModel):
+        return [tp]
+    out: list[type[BaseModel]] = []
+    for arg in typing.get_args(tp):
+        out += _models(arg)
+    if isinstance(tp, types.UnionType):
+        for arg in tp.__args__:
+            out += _models(arg)
+    return out
+
+
+def _all_fields(model: type[BaseModel], seen: set[type[BaseModel]]) -> set[str]:
+    if model in seen:
+        return set()
+    seen.add(model)
+    names = set(model.model_fields)
+    for field in model.model_fields.values():
+        for sub in _models(field.annotation):
+            names |= _all_fields(sub, seen)
+    return names
+
+
+def test_every_field_is_in_the_example() -> None:
+    text = EXAMPLE.read_text()
+    missing = sorted(name for name in _all_fields(Scenario, set())
+                     if not re.search(rf"(^|[\s\[{{.,]){name}\s*[=\].]", text, re.M))
+    assert not missing, f"fields not documented in {EXAMPLE.name}: {missing}"
+
+
+def test_the_example_loads_and_runs() -> None:
+    sc = load_scenario(EXAMPLE)
+    rec = run_inmemory(sc, steps=40)
+    assert rec.min_pair_distance.min() >= sc.safety.d_min_m
