@@ -7,7 +7,7 @@
 # --no-launch: it records and monitors the run but starts no processes, because compose
 # starts them. For another scenario, change the scenario path in every command and keep one
 # agent-N service per robot (tests/unit/test_compose.py checks that they agree).
-# Set SAFEFORM_RUN_KEY in the environment to sign every payload (HMAC-SHA256).
+# Set SAFEFORM_KEY in the environment to sign every payload (HMAC-SHA256).
 #
 # The zenohd tag is pinned to the 1.10 line, the line of the eclipse-zenoh 1.10.x client
 # the processes install from PyPI; bump both together.
@@ -21,7 +21,7 @@ x-safeform: &safeform
   image: safeform:0.1.0
   init: true  # forward SIGTERM/SIGINT to python, reap children
   environment:
-    SAFEFORM_RUN_KEY: ${SAFEFORM_RUN_KEY:-}
+    SAFEFORM_KEY: ${SAFEFORM_KEY:-}
   depends_on:
     - zenohd
 

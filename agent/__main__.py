@@ -1,6 +1,7 @@
 """``python -m agent --id 3 --scenario PATH --run RUN [--connect ENDPOINT] [overrides]``: one
-robot process (see ``agent.node``). Exit status: 0 after a clean stop, 2 for a bad scenario or
-bad arguments, 1 when the Zenoh session cannot be opened."""
+robot process (see ``agent.node``). Exit status: 0 after a clean stop, 2 for a bad scenario,
+bad arguments, a bad key or Zenoh config, 1 when the Zenoh session cannot be opened. The run
+key comes from ``--key-file`` or ``$SAFEFORM_KEY``."""
 
 from __future__ import annotations
 
@@ -13,7 +14,8 @@ import zenoh
 
 from agent.node import run_agent
 from protocol.scenario import ScenarioError, load_scenario
-from protocol.transport import resolve_connect, run_key_from_env
+from protocol.transport import resolve_connect, resolve_run_key
+from protocol.zconfig import ConfigError, load_user_config
 from sim.options import RunArgs, add_run_arguments, apply_run_args
 
 
@@ -31,7 +33,9 @@ def main(argv: list[str] | None = None) -> int:
                         format=f"%(asctime)s robot/{ns.id} %(levelname)s %(message)s")
     try:
         scenario = apply_run_args(load_scenario(args.scenario_path), args)
-    except (ScenarioError, ValueError) as err:
+        key = resolve_run_key(ns.key_file)
+        user = None if args.zenoh_config is None else load_user_config(args.zenoh_config)
+    except (ScenarioError, ConfigError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     if not 0 <= ns.id < scenario.n_robots:
@@ -39,7 +43,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         asyncio.run(run_agent(ns.id, scenario, run=args.run,
-                              connect=resolve_connect(args.connect), key=run_key_from_env()))
+                              connect=resolve_connect(args.connect), key=key,
+                              zenoh_user=user))
     except zenoh.ZError as err:
         print(f"error: zenoh: {err}", file=sys.stderr)
         return 1

@@ -319,9 +319,12 @@ class RobotAdmm:
 
     def _message(self, pair: _Pair, k: int, done: bool = False) -> ShareRound:
         rounds = sorted(r for r in pair.own_v if r <= k)[-self.history :]
-        msg = ShareRound(
-            step=self.step, src=self.robot, dst=pair.neighbour,
-            history=tuple((r, tuple(float(x) for x in pair.own_v[r])) for r in rounds),
+        # model_construct: every value is already of its field's exact type (ints, a bool
+        # tuple, Python floats from tolist()), so pydantic's validation on construction was
+        # pure overhead on the hot path (a fifth of a round's CPU); the fields are the same.
+        msg = ShareRound.model_construct(
+            step=int(self.step), src=int(self.robot), dst=int(pair.neighbour),
+            history=tuple((r, tuple(pair.own_v[r].tolist())) for r in rounds),
             ack=pair.latest_computed(), converged=pair.own_flags.get(k, ()),
             settled=self._settled.get(k, False), done=done,
         )

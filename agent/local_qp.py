@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import osqp
@@ -98,6 +99,14 @@ def _build_csc(n_rows: int, columns: list[list[tuple[int, float]]]) -> sp.csc_ma
          np.asarray(indptr, dtype=np.int64)),
         shape=(n_rows, len(columns)),
     )
+
+
+def _extension_solver(solver: osqp.OSQP) -> Any | None:
+    """The compiled solver behind ``osqp.OSQP`` (osqp 1.x keeps it in ``_solver``), if it has
+    the calls ``LocalQP.solve_round`` makes; None (use the public wrapper) otherwise."""
+    raw = getattr(solver, "_solver", None)
+    needed = ("update_data_vec", "solve", "info", "solution")
+    return raw if raw is not None and all(hasattr(raw, a) for a in needed) else None
 
 
 class _SlotProblem:
@@ -215,12 +224,26 @@ class LocalQP(_SlotProblem):
     def solve_round(self, z: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatArray, str]:
         """One ADMM local step: returns ``(u, t, status)``; only ``q`` changes."""
         self.q[self.col_t : self.col_t + self.n_share] = -self.rho * (z - w)
-        self._solver.update(q=self.q)
-        t0 = time.perf_counter()
-        res = self._solver.solve(raise_error=False)
-        status = str(res.info.status)
-        self.stats.add(status, int(res.info.iter), time.perf_counter() - t0)
-        x = res.x
+        raw = _extension_solver(self._solver)  # looked up each time: tests wrap _solver
+        x: FloatArray | None
+        if raw is not None:
+            # The same two calls into OSQP that ``update(q=)`` and ``solve()`` make, without
+            # the wrapper's per-call bookkeeping (derivative cache, an info namespace built
+            # by reflection): that was more than the solve itself on these tiny problems.
+            raw.update_data_vec(q=self.q, l=None, u=None)
+            t0 = time.perf_counter()
+            raw.solve()
+            info = raw.info
+            status = str(info.status)
+            self.stats.add(status, int(info.iter), time.perf_counter() - t0)
+            x = raw.solution.x
+        else:
+            self._solver.update(q=self.q)
+            t0 = time.perf_counter()
+            res = self._solver.solve(raise_error=False)
+            status = str(res.info.status)
+            self.stats.add(status, int(res.info.iter), time.perf_counter() - t0)
+            x = res.x
         if x is None or not np.all(np.isfinite(x)) or not status.startswith("solved"):
             self.stats.failures += 1
             # Keep the round going with the consensus value itself: a safe, neutral answer

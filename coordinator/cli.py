@@ -4,9 +4,11 @@ One module-level ``app``; each subcommand is a function that parses its options 
 plain options object to the code that does the work, so ``report``, ``bench``, ``experiment``
 and ``cmd`` can be added next to ``run`` without touching it.
 
-Exit status of ``safeform run``: 0 when the run completed with no collision, 1 when it did
-not complete or had a collision, 2 for a bad scenario file or bad options, 130 when
-interrupted (Ctrl-C / SIGTERM).
+Exit status of ``safeform run``: 0 when the run completed with no collision (and no process
+crashed without being restarted), 1 when it did not complete, had a collision or lost a
+process for good, 2 for a bad scenario file, key file, Zenoh config or options, 130 when
+interrupted (Ctrl-C / SIGTERM). ``safeform experiment``: 0 when every run completed with no
+collision, 1 otherwise, 2 and 130 likewise.
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ from coordinator.monitor import ProgressView, make_progress
 from coordinator.record import RunRecorder
 from protocol import keys
 from protocol.scenario import Scenario, ScenarioError, load_scenario
+from protocol.transport import resolve_run_key
+from protocol.zconfig import load_user_config
 from sim.channel import parse_latency_spec
 from sim.options import Mode
 
@@ -77,6 +81,13 @@ def run_id_for(out_dir: Path) -> str:
     return text[-64:]
 
 
+def check_run_inputs(key_file: Path | None, zenoh_config: Path | None) -> None:
+    """Fail early (ValueError) on a bad key or Zenoh config, before any process starts."""
+    resolve_run_key(key_file)
+    if zenoh_config is not None:
+        load_user_config(zenoh_config)
+
+
 def _print_summary(console: Console, outcome: RunOutcome) -> None:
     s = outcome.summary
 
@@ -107,6 +118,14 @@ def _print_summary(console: Console, outcome: RunOutcome) -> None:
     msgs = s.get("messages")
     if isinstance(msgs, dict):
         console.print("  messages " + ", ".join(f"{k} {v}" for k, v in msgs.items()),
+                      highlight=False, markup=False)
+    faults = s.get("faults")
+    if isinstance(faults, dict) and (faults.get("crashed") or faults.get("hung")):
+        crashed = faults.get("crashed") or []
+        names = [str(c.get("process")) for c in crashed if isinstance(c, dict)]
+        console.print(f"  faults: crashed {', '.join(names) or 'none'}; restarted "
+                      f"{', '.join(map(str, faults.get('restarted') or [])) or 'none'}; "
+                      f"down at the end {', '.join(map(str, faults.get('down') or [])) or 'none'}",
                       highlight=False, markup=False)
     console.print(f"  record {outcome.out_dir}", highlight=False, markup=False)
 
@@ -155,6 +174,14 @@ def run(
     no_report: Annotated[bool, typer.Option(
         "--no-report", help="skip the figures and report.md at the end")] = False,
     gif: Annotated[bool, typer.Option("--gif", help="also write run.gif")] = False,
+    restart_crashed: Annotated[bool, typer.Option(
+        "--restart-crashed", help="restart a robot or the sim that crashes or hangs (the sim "
+        "resumes from its checkpoint)")] = False,
+    key_file: Annotated[Path | None, typer.Option(
+        help="run key file: sign and check every payload (HMAC-SHA256; default: "
+        "$SAFEFORM_KEY)")] = None,
+    zenoh_config: Annotated[Path | None, typer.Option(
+        help="JSON5 Zenoh settings (TLS, user/password, lease) for every session")] = None,
 ) -> None:
     """Launch the sim and one agent per robot over Zenoh, record the run, print a summary."""
     console = Console(soft_wrap=True)  # a summary line is one line, also in a log file
@@ -173,10 +200,16 @@ def run(
     except ValueError as exc:
         err.print(f"error: {exc}", highlight=False, markup=False)
         raise typer.Exit(EXIT_USAGE) from None
+    try:
+        check_run_inputs(key_file, zenoh_config)
+    except ValueError as exc:
+        err.print(f"error: {exc}", highlight=False, markup=False)
+        raise typer.Exit(EXIT_USAGE) from None
     options = LaunchOptions(
         scenario_path=path, out_dir=out_dir, run_id=rid, seed=seed,
         mode=None if mode is None else _MODES[mode], drop=drop, latency_ms=latency_ms,
-        router=router, timeout_s=timeout_s or None, launch=not no_launch)
+        router=router, timeout_s=timeout_s or None, launch=not no_launch,
+        restart_crashed=restart_crashed, key_file=key_file, zenoh_config=zenoh_config)
     progress = make_progress(console)
     try:
         outcome = asyncio.run(_run_async(options, loaded, progress))
@@ -239,6 +272,166 @@ def export(
         raise typer.Exit(1) from None
     for path in paths:
         print(path)
+
+
+@app.command()
+def bench(
+    robots: Annotated[str, typer.Option(help="robot counts, comma-separated")] = "5,10,20,50",
+    steps: Annotated[int, typer.Option(min=10, help="control steps per run")] = 200,
+    out: Annotated[Path, typer.Option(help="directory for bench.json, bench.md, runs")] = Path(
+        "bench"),
+    mode: Annotated[ModeChoice, typer.Option(
+        help="clock mode; real time falls back to also running lock-step where it cannot keep "
+        "up")] = ModeChoice.realtime,
+    paper: Annotated[bool, typer.Option(
+        help="also check ADMM rounds and gaps on the paper scenarios (in-memory)")] = True,
+    ring: Annotated[bool, typer.Option(
+        help="run the ring formation for every N (default: the paper's example 3 for N=5)")
+    ] = False,
+) -> None:
+    """Benchmark step time, rounds, optimality, CPU, traffic and memory against N."""
+    from coordinator.bench import bench_command  # heavy imports only for this command
+
+    raise typer.Exit(bench_command(robots, steps, out, _MODES[mode], paper, ring))
+
+
+cmd_app = typer.Typer(help="Send a runtime command to a running formation.",
+                      no_args_is_help=True)
+app.add_typer(cmd_app, name="cmd")
+
+
+@cmd_app.callback()
+def _cmd_root(
+    ctx: typer.Context,
+    run_id: Annotated[str, typer.Option("--run", help="the run id (as `safeform run` printed)")],
+    router: Annotated[str | None, typer.Option(
+        help="the run's Zenoh router (default: found from the run id)")] = None,
+    lead_steps: Annotated[int, typer.Option(
+        min=1, help="steps from now at which every robot applies it")] = 10,
+) -> None:
+    """Common options of every runtime command."""
+    ctx.obj = (run_id, router, lead_steps)
+
+
+def _send(ctx: typer.Context, name: str, args: dict[str, float | int | str | list[float]]
+          ) -> None:
+    from coordinator.command import CommandError, send_command
+    from coordinator.registry import lookup_run
+
+    run_id, router, lead_steps = ctx.obj
+    err = Console(stderr=True, soft_wrap=True)
+    if router is None:
+        entry = lookup_run(run_id)
+        if entry is None:
+            err.print(f"error: no live run {run_id!r} here; pass --router", highlight=False,
+                      markup=False)
+            raise typer.Exit(EXIT_USAGE)
+        router = str(entry["connect"])
+    try:
+        sent = asyncio.run(send_command(run_id, router, name, args, lead_steps=lead_steps))
+    except (CommandError, zenoh.ZError, ValueError) as exc:
+        err.print(f"error: {exc}", highlight=False, markup=False)
+        raise typer.Exit(1) from None
+    print(f"sent {sent.name} {dict(sent.args)} to run {run_id}")
+
+
+@cmd_app.command("formation")
+def cmd_formation(
+    ctx: typer.Context,
+    shape: Annotated[str, typer.Argument(help="a shape named in the scenario's formation")],
+    over: Annotated[float, typer.Option(min=0.01, help="morph duration (s)")] = 5.0,
+) -> None:
+    """Morph the formation to SHAPE over --over seconds."""
+    _send(ctx, "formation", {"shape": shape, "over_s": over})
+
+
+@cmd_app.command("goal")
+def cmd_goal(
+    ctx: typer.Context,
+    coords: Annotated[list[float], typer.Argument(help="X Y [Z] of the new goal (m)")],
+) -> None:
+    """Re-target the formation centre to X Y [Z]."""
+    _send(ctx, "goal", {"goal_m": list(coords)})
+
+
+@cmd_app.command("stop")
+def cmd_stop(ctx: typer.Context) -> None:
+    """Stop the run (every process exits)."""
+    _send(ctx, "stop", {})
+
+
+@app.command()
+def experiment(
+    scenario: Annotated[Path, typer.Argument(help="scenario TOML")],
+    latency_ms: Annotated[str, typer.Option(
+        help="latencies on every link, comma-separated ('0,5,20,50'; each as run "
+        "--latency-ms takes it)")] = "0,5,20,50",
+    drop: Annotated[str, typer.Option(
+        help="drop probabilities on every link, comma-separated")] = "0,0.1,0.3,0.5",
+    seeds: Annotated[int, typer.Option(min=1, help="seeds per cell (0..seeds-1)")] = 5,
+    mode: Annotated[ModeChoice, typer.Option(help="clock mode of every run")
+                    ] = ModeChoice.realtime,
+    out: Annotated[Path | None, typer.Option(
+        help="experiment directory (default: experiments/<scenario>-<timestamp>)",
+        show_default=False)] = None,
+    no_report: Annotated[bool, typer.Option(
+        "--no-report", help="skip each run's figures and report.md")] = False,
+    timeout_s: Annotated[float | None, typer.Option(
+        min=0.0, help="per-run timeout (default: a bound from the scenario)")] = None,
+    key_file: Annotated[Path | None, typer.Option(
+        help="run key file for every run (default: $SAFEFORM_KEY)")] = None,
+    zenoh_config: Annotated[Path | None, typer.Option(
+        help="JSON5 Zenoh settings for every session")] = None,
+) -> None:
+    """Sweep a latency x drop grid with real processes; write experiment.csv/.md/.png."""
+    from coordinator.experiment import (
+        ExperimentOptions,
+        estimate_s,
+        parse_drop_list,
+        parse_latency_list,
+        run_experiment,
+    )
+
+    console = Console(soft_wrap=True)
+    err = Console(stderr=True, soft_wrap=True)
+    try:
+        loaded = load_scenario(scenario)
+        options = ExperimentOptions(
+            scenario_path=scenario, latencies_ms=tuple(parse_latency_list(latency_ms)),
+            drops=tuple(parse_drop_list(drop)), seeds=seeds, mode=_MODES[mode],
+            out_dir=out if out is not None else Path("experiments") / default_out_dir(
+                loaded).name,
+            report=not no_report, timeout_s=timeout_s or None, key_file=key_file,
+            zenoh_config=zenoh_config)
+        check_run_inputs(key_file, zenoh_config)
+    except (ScenarioError, ValueError) as exc:
+        err.print(f"error: {exc}", highlight=False, markup=False)
+        raise typer.Exit(EXIT_USAGE) from None
+    runs = len(options.cells()) * options.seeds
+    console.print(f"experiment {loaded.name}: {len(options.cells())} cells x {seeds} seed(s) "
+                  f"= {runs} runs ({options.mode}), about "
+                  f"{estimate_s(loaded, options) / 60:.0f} min; writing {options.out_dir}",
+                  highlight=False, markup=False)
+
+    def report_run(run_dir: Path) -> object:
+        from coordinator.report import write_report  # matplotlib: only when a report is made
+
+        return write_report(run_dir)
+
+    def say(text: str) -> None:
+        console.print(text, highlight=False, markup=False)
+
+    try:
+        result = run_experiment(options, loaded, say=say, report=report_run)
+    except zenoh.ZError as exc:
+        err.print(f"error: zenoh: {exc}", highlight=False, markup=False)
+        raise typer.Exit(1) from None
+    for name, path in result.outputs.items():
+        console.print(f"  {name}: {path}", highlight=False, markup=False)
+    if result.interrupted:
+        raise typer.Exit(130)
+    ok = all(r.get("completed") for r in result.rows) and result.collisions == 0
+    raise typer.Exit(0 if ok else 1)
 
 
 def main() -> None:

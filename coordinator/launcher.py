@@ -12,9 +12,28 @@ monitors a run whose processes are started elsewhere; without ``--router`` it th
 router at the default address ``tcp/127.0.0.1:7447``.
 
 The run ends when the sim's final tick arrives (completed), on an interrupt, at the timeout,
-or when a child exits before the final tick (failed). Shutdown is
+or when the sim exits before the final tick (failed). Shutdown is
 always the same and always complete: a ``cmd/stop`` command, time to exit on their own,
 SIGTERM, SIGKILL, and every child reaped; then the session is closed and the record written.
+
+Faults. A robot that crashes (exits with an error or a signal before the final tick) does not
+end the run: its liveliness token goes with it, the others take its rows whole and the sim
+brakes it. The loss is reported at once, an event on the record and a console line, dated
+when the coordinator's Zenoh thread saw the token go (for a killed process: the router sees
+its connection close, a few ms). With ``restart_crashed`` the coordinator starts it again
+(same arguments, the log appended); the new process rejoins from the sim's next tick. A
+process whose token went away while it still runs is hung (its keep-alives stopped: the 1 s
+lease of ``protocol.zconfig``); with ``restart_crashed`` it is killed after ``HUNG_GRACE_S``
+and restarted like a crashed one (the grace, on top of the lease, keeps an overloaded but
+healthy process whose lease lapsed from being killed the moment it is back). The sim writes
+``<out>/checkpoint.json`` at every tick; a crashed sim is restarted with ``--resume`` on it,
+without ``restart_crashed`` it ends the run.
+Each process is restarted at most ``MAX_RESTARTS`` times. The summary's ``faults`` lists what
+crashed and what was restarted; a run with a process that crashed and stayed down exits 1.
+
+Keys and settings. The run key (``--key-file`` or ``$SAFEFORM_KEY``) reaches the children in
+their environment only; ``--zenoh-config`` is passed on to every child and applied to the
+coordinator's own session too (an embedded router listens where the file says, if it says).
 """
 
 from __future__ import annotations
@@ -27,7 +46,7 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -35,7 +54,8 @@ from typing import IO, Any
 import zenoh
 
 from coordinator.monitor import ProgressView, Recorder, RunMonitor
-from protocol import keys
+from coordinator.registry import advertise_run, withdraw_run
+from protocol import keys, zconfig
 from protocol.messages import Command
 from protocol.scenario import Scenario
 from protocol.transport import (
@@ -43,10 +63,11 @@ from protocol.transport import (
     Inbound,
     Outbound,
     ZenohEndpoint,
+    child_environment,
     client_config,
     free_tcp_port,
+    resolve_run_key,
     router_config,
-    run_key_from_env,
 )
 from sim.node import EXIT_STOPPED as SIM_EXIT_STOPPED
 from sim.options import Mode, RunArgs, effective_scenario
@@ -60,6 +81,9 @@ SETTLE_S = 2.0  # after a child exits, time for the final tick to land
 COMPLETED_GRACE_S = 5.0  # after the final tick, time for the children to leave on their own
 STOPPED_GRACE_S = 1.0  # after a stop command
 TERM_GRACE_S = 3.0  # after SIGTERM, before SIGKILL
+HUNG_GRACE_S = 1.0  # token gone, process still running: hung (a crash exits within ms)
+MAX_RESTARTS = 3  # per process: a robot that crashes on start-up must not loop forever
+CHECKPOINT_NAME = "checkpoint.json"
 _ROUTER_ATTEMPTS = 5
 
 
@@ -75,6 +99,9 @@ class LaunchOptions:
     router: str | None = None
     timeout_s: float | None = None  # None: a generous bound from the scenario
     launch: bool = True  # False: record and monitor only; the processes are started elsewhere
+    restart_crashed: bool = False
+    key_file: Path | None = None  # None: $SAFEFORM_KEY, or unsigned
+    zenoh_config: Path | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -86,13 +113,14 @@ class RunOutcome:
     out_dir: Path
     wall_time_s: float
     pids: dict[str, int] = field(default_factory=dict)
+    down: tuple[str, ...] = ()  # processes that crashed and were not restarted
 
     @property
     def exit_code(self) -> int:
-        """0 only for a completed run with no collision."""
+        """0 only for a completed run with no collision and no process left down."""
         if self.interrupted:
             return EXIT_INTERRUPTED
-        if self.completed and self.summary.get("collisions") == 0:
+        if self.completed and self.summary.get("collisions") == 0 and not self.down:
             return EXIT_OK
         return EXIT_FAILED
 
@@ -111,6 +139,7 @@ class _Child:
     process: asyncio.subprocess.Process
     log: IO[bytes]
     waiter: asyncio.Task[int]
+    started_ns: int = 0  # time.time_ns() at spawn
 
 
 class Supervisor:
@@ -122,11 +151,20 @@ class Supervisor:
         self.changed = asyncio.Event()  # some child exited
         self._reported: set[str] = set()
 
-    async def spawn(self, name: str, args: list[str]) -> int:
-        """Start ``python <args>`` (the same interpreter); returns its pid."""
+    async def spawn(self, name: str, args: list[str],
+                    env: dict[str, str] | None = None) -> int:
+        """Start ``python <args>`` (the same interpreter) with ``env`` (default: ours); returns
+        its pid. Spawning a name again (a restart) appends to its log."""
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        log = open(self.log_dir / f"{name}.log", "wb")  # noqa: SIM115 - closed in shutdown()
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        old = self.children.get(name)
+        if old is not None:
+            if not old.waiter.done():
+                raise RuntimeError(f"{name} is still running")
+            old.log.close()
+            self._reported.discard(name)
+        log = open(self.log_dir / f"{name}.log",  # noqa: SIM115 - closed in shutdown()
+                   "ab" if old is not None else "wb")
+        env = {**(os.environ if env is None else env), "PYTHONUNBUFFERED": "1"}
         try:
             proc = await asyncio.create_subprocess_exec(
                 sys.executable, *args, stdin=asyncio.subprocess.DEVNULL, stdout=log,
@@ -135,7 +173,7 @@ class Supervisor:
             log.close()
             raise
         waiter = asyncio.create_task(self._watch(proc), name=f"wait-{name}")
-        self.children[name] = _Child(name, proc, log, waiter)
+        self.children[name] = _Child(name, proc, log, waiter, time.time_ns())
         return proc.pid
 
     async def _watch(self, proc: asyncio.subprocess.Process) -> int:
@@ -154,6 +192,13 @@ class Supervisor:
 
     def running(self) -> list[_Child]:
         return [c for c in self.children.values() if not c.waiter.done()]
+
+    def kill(self, name: str) -> None:
+        """SIGKILL one child (a hung one); its exit is then reported like any other."""
+        child = self.children.get(name)
+        if child is not None and not child.waiter.done():
+            with contextlib.suppress(ProcessLookupError):
+                child.process.send_signal(signal.SIGKILL)
 
     async def wait_all(self, timeout_s: float | None) -> bool:
         """Whether every child exited within ``timeout_s``."""
@@ -188,18 +233,24 @@ class Supervisor:
 
 
 def open_coordinator_session(router: str | None, loop: asyncio.AbstractEventLoop, *,
-                             listen: str | None = None) -> tuple[ZenohEndpoint, str]:
-    """A client of ``router``, else an embedded router listening on ``listen`` (default: a
-    free loopback port); and the endpoint the run's processes connect to."""
+                             listen: str | None = None,
+                             user: zconfig.JsonDict | None = None
+                             ) -> tuple[ZenohEndpoint, str]:
+    """A client of ``router``, else an embedded router listening on ``listen`` (default: the
+    endpoints the ``user`` settings name, else a free loopback port); and the endpoint the
+    run's processes connect to."""
     if router is not None:
-        return ZenohEndpoint.open(client_config(router), loop), router
+        return ZenohEndpoint.open(client_config(router, user), loop), router
+    named = zconfig.user_listen_endpoints(user)
+    if listen is None and named:
+        return ZenohEndpoint.open(router_config([], user), loop), named[0]
     if listen is not None:
-        return ZenohEndpoint.open(router_config(listen), loop), listen
+        return ZenohEndpoint.open(router_config(listen, user), loop), listen
     last: zenoh.ZError | None = None
     for _ in range(_ROUTER_ATTEMPTS):  # the free port may be taken before zenoh binds it
         endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
         try:
-            return ZenohEndpoint.open(router_config(endpoint), loop), endpoint
+            return ZenohEndpoint.open(router_config(endpoint, user), loop), endpoint
         except zenoh.ZError as err:
             last = err
     assert last is not None
@@ -215,31 +266,111 @@ async def _wait_any(events: list[asyncio.Event], timeout_s: float | None) -> Non
             w.cancel()
 
 
+@dataclass
+class Faults:
+    """What went wrong with the run's processes, for the summary."""
+
+    crashed: list[dict[str, object]] = field(default_factory=list)
+    restarted: list[str] = field(default_factory=list)
+    hung: list[str] = field(default_factory=list)
+    down: set[str] = field(default_factory=set)
+    restarts: dict[str, int] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, object]:
+        return {"crashed": self.crashed, "restarted": self.restarted, "hung": self.hung,
+                "down": sorted(self.down)}
+
+
+def _exit_text(code: int) -> str:
+    if code < 0:
+        with contextlib.suppress(ValueError):
+            return f"killed by {signal.Signals(-code).name}"
+    return f"exit code {code}"
+
+
+def _process_name(role: str, ident: str) -> str:
+    return "sim" if role == "sim" else f"{role}-{ident}"
+
+
+Restarter = Callable[[str], Awaitable[int]]
+
+
 async def _supervise(monitor: RunMonitor, supervisor: Supervisor, interrupt: asyncio.Event,
-                     timeout_s: float) -> str:
+                     timeout_s: float, *, restart: Restarter | None = None,
+                     faults: Faults | None = None) -> str:
+    """Until the final tick, an interrupt, the timeout or a fatal exit; handles crashed and
+    hung processes on the way (see the module docstring). ``restart``: start a process again
+    by name and return its pid (None: no restarts)."""
     loop = asyncio.get_running_loop()
     deadline = loop.time() + timeout_s
+    faults = faults if faults is not None else Faults()
+    killing: set[str] = set()  # hung processes killed, their exit not handled yet
     while True:
         if monitor.final.is_set():
             return "completed"
         if interrupt.is_set():
             return "interrupted"
-        exits = supervisor.new_exits()
-        if exits:
-            # Children leave when they see the final tick, which the coordinator may not have
-            # handled yet: give it a moment. Any other early exit ends the run, since the sim
-            # would only crawl on at its deadline with a robot missing.
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(monitor.final.wait(), SETTLE_S)
-            if monitor.final.is_set():
-                return "completed"
-            name, code = exits[0]
-            return f"{name} exited with code {code} before the end"
+        for name, code in supervisor.new_exits():
+            if code == 0 or (name == "sim" and code == SIM_EXIT_STOPPED):
+                # Children leave when they see the final tick, which the coordinator may not
+                # have handled yet: give it a moment.
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(monitor.final.wait(), SETTLE_S)
+                if monitor.final.is_set():
+                    return "completed"
+                if name == "sim":
+                    return f"{name} exited with code {code} before the end"
+                faults.down.add(name)
+                monitor.event(f"{name} left the run early ({_exit_text(code)}); the run goes "
+                              "on without it", "warning")
+                continue
+            step = max(monitor.last_step, 0)
+            faults.crashed.append({"process": name, "code": code, "step": step})
+            count = faults.restarts.get(name, 0)
+            if restart is not None and count < MAX_RESTARTS:
+                faults.restarts[name] = count + 1
+                monitor.event(f"{name} crashed ({_exit_text(code)}) at step {step}; "
+                              "restarting it", "error")
+                pid = await restart(name)
+                killing.discard(name)
+                faults.restarted.append(name)
+                faults.down.discard(name)
+                monitor.event(f"restarted {name} (pid {pid})")
+            elif name == "sim":
+                monitor.event(f"sim crashed ({_exit_text(code)}) at step {step}", "error")
+                return f"sim crashed ({_exit_text(code)}) before the end"
+            else:
+                faults.down.add(name)
+                monitor.event(f"{name} crashed ({_exit_text(code)}) at step {step}; the run "
+                              "goes on without it (its rows are taken whole, the sim brakes "
+                              "it)", "error")
+        next_check: float | None = None
+        if restart is not None:
+            now_ns = time.time_ns()
+            running = {c.name: c.started_ns for c in supervisor.running()}
+            for (role, ident), lost_ns in list(monitor.lost_at_ns.items()):
+                name = _process_name(role, ident)
+                # Only a token this very process had: a restarted one has not declared its
+                # token yet while it starts up.
+                if name not in running or name in killing or lost_ns < running[name]:
+                    continue
+                left_s = HUNG_GRACE_S - (now_ns - lost_ns) / 1e9
+                if left_s <= 0.0:
+                    faults.hung.append(name)
+                    killing.add(name)
+                    monitor.event(f"{name} is hung (token gone, process running): killing it "
+                                  "to restart it", "error")
+                    supervisor.kill(name)
+                else:
+                    next_check = left_s if next_check is None else min(next_check, left_s)
         remaining = deadline - loop.time()
         if remaining <= 0.0:
             return "timeout"
         supervisor.changed.clear()
-        await _wait_any([monitor.final, interrupt, supervisor.changed], remaining)
+        monitor.liveliness_changed.clear()
+        wait_s = remaining if next_check is None else min(remaining, next_check)
+        await _wait_any([monitor.final, interrupt, supervisor.changed,
+                         monitor.liveliness_changed], wait_s)
 
 
 def _read_sim_stats(path: Path) -> dict[str, Any] | None:
@@ -265,7 +396,10 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
     run = keys.check_run_id(options.run_id)
     eff = effective_scenario(scenario, seed=options.seed, mode=options.mode, drop=options.drop,
                              latency_ms=options.latency_ms)
-    key = run_key_from_env()
+    key = resolve_run_key(options.key_file)
+    user = None if options.zenoh_config is None else zconfig.load_user_config(
+        options.zenoh_config)
+    child_env = child_environment(os.environ, key)
     out_dir = options.out_dir
     log_dir = out_dir / "logs"
     stats_path = log_dir / "sim-stats.json"
@@ -274,47 +408,66 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
     stats_path.unlink(missing_ok=True)  # never read an earlier run's counters
     # Processes started by hand find an embedded router at the default address.
     endpoint, connect = open_coordinator_session(
-        options.router, loop, listen=None if options.launch else DEFAULT_CONNECT)
+        options.router, loop, listen=None if options.launch else DEFAULT_CONNECT, user=user)
     try:
         recorder = recorder_factory(out_dir, eff, scenario_path=str(scenario_path), run_id=run,
                                     mode=eff.mode, seed=eff.seed)
     except BaseException:
         endpoint.close()
         raise
+    senders = ["sim", *keys.COMMAND_SENDERS, *(f"robot/{i}" for i in range(eff.n_robots))]
     monitor = RunMonitor(eff.n_robots, eff.steps, recorder, progress,
-                         inbound=Inbound("coordinator", key=key))
+                         inbound=Inbound("coordinator", key=key, senders=senders), run=run)
     supervisor = Supervisor(log_dir)
+    faults = Faults()
+    checkpoint_path = out_dir / CHECKPOINT_NAME
+    checkpoint_path.unlink(missing_ok=True)  # never resume from an earlier run's state
     pids: dict[str, int] = {}
     exit_reason = "failed to start"
     stop_pub: zenoh.Publisher | None = None
     try:
         try:
-            # Everything the run publishes is subscribed before any process exists.
-            endpoint.subscribe_timed(keys.sim_tick(run), monitor.on_tick_payload)
-            endpoint.subscribe_timed(keys.all_robots(run, "control"), monitor.on_control_payload)
-            endpoint.subscribe_timed(keys.all_robots(run, "telemetry"),
-                                     monitor.on_telemetry_payload)
-            endpoint.subscribe_timed(keys.all_robots(run, "admm"), monitor.on_admm_payload)
-            endpoint.watch_liveliness(keys.all_alive(run), monitor.on_liveliness)
+            # Everything the run publishes is subscribed before any process exists: every key
+            # under the run's root, so a message on any of them is checked and counted.
+            endpoint.subscribe_keyed(keys.run_root(run) + "/**", monitor.on_sample)
+            advertise_run(run, connect, out_dir)
+            endpoint.watch_liveliness_timed(keys.all_alive(run), monitor.on_liveliness)
             stop_pub = endpoint.publisher(keys.command(run, "stop"))
             endpoint.declare_token(keys.alive(run, "coordinator", 0))
             progress.start(eff.steps, f"{eff.name} ({eff.mode}, seed {eff.seed})")
             child_args = RunArgs(scenario_path=scenario_path, run=run, connect=connect,
                                  seed=options.seed, mode=options.mode, drop=options.drop,
-                                 latency_ms=options.latency_ms).to_argv()
+                                 latency_ms=options.latency_ms,
+                                 zenoh_config=None if options.zenoh_config is None
+                                 else options.zenoh_config.resolve()).to_argv()
+
+            def argv_of(name: str) -> list[str]:
+                if name == "sim":
+                    argv = ["-m", "sim", *child_args, "--stats", str(stats_path),
+                            "--checkpoint", str(checkpoint_path)]
+                    if checkpoint_path.exists():  # a restart: go on from the last tick
+                        argv += ["--resume", str(checkpoint_path)]
+                    return argv
+                return ["-m", "agent", "--id", name.removeprefix("robot-"), *child_args]
+
+            async def restart(name: str) -> int:
+                pids[name] = await supervisor.spawn(name, argv_of(name), env=child_env)
+                return pids[name]
+
             if options.launch:
-                pids["sim"] = await supervisor.spawn(
-                    "sim", ["-m", "sim", *child_args, "--stats", str(stats_path)])
+                pids["sim"] = await supervisor.spawn("sim", argv_of("sim"), env=child_env)
                 for i in range(eff.n_robots):
-                    pids[f"robot-{i}"] = await supervisor.spawn(
-                        f"robot-{i}", ["-m", "agent", "--id", str(i), *child_args])
+                    name = f"robot-{i}"
+                    pids[name] = await supervisor.spawn(name, argv_of(name), env=child_env)
                 monitor.event("started " + ", ".join(f"{n} (pid {p})" for n, p in pids.items())
                               + f"; router {connect}")
             else:
                 monitor.event(f"recording run {run!r} on {connect}; waiting for the sim and "
                               f"{eff.n_robots} robots (not launching them)")
             timeout_s = options.timeout_s or default_timeout_s(eff)
-            exit_reason = await _supervise(monitor, supervisor, interrupt, timeout_s)
+            exit_reason = await _supervise(
+                monitor, supervisor, interrupt, timeout_s, faults=faults,
+                restart=restart if options.launch and options.restart_crashed else None)
         finally:
             try:
                 completed = exit_reason == "completed"
@@ -329,6 +482,7 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
                     if code != 0 and not (name == "sim" and code == SIM_EXIT_STOPPED):
                         monitor.event(f"{name} exited with code {code}")
             finally:
+                withdraw_run(run)
                 endpoint.close()  # children are gone (or the router is not ours): close now
                 progress.stop()
     except BaseException as err:
@@ -341,7 +495,11 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
         # After Ctrl-C the user wants the prompt back: skip the per-step QP re-solves.
         summary = recorder.close(exit_reason=exit_reason, wall_time_s=wall_time_s,
                                  messages=monitor.message_totals(_read_sim_stats(stats_path)),
-                                 compute_gaps=exit_reason != "interrupted")
+                                 compute_gaps=exit_reason != "interrupted",
+                                 extra={"faults": faults.as_dict(),
+                                        "rejections": monitor.rejection_counts(),
+                                        "signed": key is not None})
     return RunOutcome(exit_reason=exit_reason, completed=exit_reason == "completed",
                       interrupted=exit_reason == "interrupted", summary=summary,
-                      out_dir=out_dir, wall_time_s=wall_time_s, pids=pids)
+                      out_dir=out_dir, wall_time_s=wall_time_s, pids=pids,
+                      down=tuple(sorted(faults.down)))

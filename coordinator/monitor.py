@@ -13,16 +13,18 @@ import os
 import sys
 import time
 from collections.abc import Mapping
-from typing import Protocol, TextIO
+from typing import Literal, Protocol, TextIO
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from protocol import keys
-from protocol.messages import Control, ShareRound, Telemetry, Tick
+from protocol.codec import Envelope, Rejection, RejectReason
+from protocol.messages import Command, Control, RobotState, ShareRound, Telemetry, Tick
 from protocol.transport import Inbound
 
 MESSAGE_COUNTERS = ("sent", "received", "dropped_injected", "rejected")
+EventLevel = Literal["debug", "info", "warning", "error"]
 
 
 class Recorder(Protocol):
@@ -32,9 +34,11 @@ class Recorder(Protocol):
     def on_control(self, control: Control, t_recv_ns: int) -> None: ...
     def on_telemetry(self, telemetry: Telemetry, t_recv_ns: int) -> None: ...
     def on_admm(self, msg: ShareRound, t_recv_ns: int) -> None: ...
-    def on_event(self, text: str, t_ns: int) -> None: ...
+    def on_command(self, command: Command, t_recv_ns: int) -> None: ...
+    def on_event(self, text: str, t_ns: int, level: EventLevel = "info") -> None: ...
     def close(self, *, exit_reason: str, wall_time_s: float,
-              messages: dict[str, int], compute_gaps: bool = True) -> dict[str, object]: ...
+              messages: dict[str, int], compute_gaps: bool = True,
+              extra: dict[str, object] | None = None) -> dict[str, object]: ...
 
 
 # --------------------------------------------------------------------------- progress
@@ -110,26 +114,80 @@ def make_progress(console: Console) -> ProgressView:
 
 
 class RunMonitor:
-    """Decodes the run's traffic for the recorder and keeps what the launcher needs to know."""
+    """Decodes the run's traffic for the recorder and keeps what the launcher needs to know.
+
+    It takes every key of the run (``on_sample``): a message is accepted only from the
+    process that owns its key (``protocol.keys.owners_of``) and, for a robot's key, only when
+    the body's ``robot`` / ``src`` is that robot; everything else is rejected and counted.
+    Liveliness changes are dated when they reached the Zenoh thread (``t_ns``), so a loss is
+    reported with the time it was detected.
+    """
 
     def __init__(self, n_robots: int, total_steps: int, recorder: Recorder,
-                 progress: ProgressView, *, inbound: Inbound) -> None:
+                 progress: ProgressView, *, inbound: Inbound, run: str = "") -> None:
         self.n = n_robots
         self.total_steps = total_steps
         self.recorder = recorder
         self.progress = progress
         self.inbound = inbound
+        self.run = run
         self.final = asyncio.Event()  # the sim's final tick arrived
         self.final_step: int | None = None
         self.last_step = -1
         self.everyone_up = asyncio.Event()
+        self.liveliness_changed = asyncio.Event()
+        self.lost_at_ns: dict[tuple[str, str], int] = {}  # present before, gone now
         self._present: set[tuple[str, str]] = set()
         self._latest_telemetry: dict[int, Telemetry] = {}
+        self._waiting: set[int] = set()
 
     # ------------------------------------------------------------------ traffic
 
-    def on_tick_payload(self, payload: bytes, t_recv_ns: int) -> None:
-        env = self.inbound.accept(payload, Tick.KIND)
+    def on_sample(self, key: str, payload: bytes, t_recv_ns: int) -> None:
+        """Any sample on the run's keys: dispatch on the key, check the sender owns it."""
+        owners = keys.owners_of(self.run, key)
+        robot = keys.parse_robot_key(self.run, key)
+        if not owners:
+            self._reject(RejectReason.unknown_sender, f"a message on {key!r}, which no "
+                         "process of the run publishes")
+            return
+        if key == keys.sim_tick(self.run):
+            self.on_tick_payload(payload, t_recv_ns, sender="sim")
+        elif robot is not None:
+            handler = {"control": self.on_control_payload, "telemetry": self.on_telemetry_payload,
+                       "admm": self.on_admm_payload, "state": self.on_state_payload}.get(robot[1])
+            if handler is None:
+                self._reject(RejectReason.unknown_kind, f"a message on {key!r}")
+            elif robot[1] == "admm":
+                tail = key.rsplit("/", 1)[1]
+                self.on_admm_payload(payload, t_recv_ns, sender=owners[0],
+                                     dst=int(tail) if tail.isdigit() else None)
+            else:
+                handler(payload, t_recv_ns, sender=owners[0])
+        else:
+            self.on_command_payload(payload, t_recv_ns, senders=owners)
+
+    def _reject(self, reason: RejectReason, detail: str) -> None:
+        self.inbound.reject(Rejection(reason, detail))
+
+    def _accept(self, payload: bytes, kind: str, sender: str | None) -> Envelope | None:
+        """Decode; with ``sender`` (the key's owner), reject an envelope from anyone else."""
+        env = self.inbound.accept(payload, kind)
+        if env is not None and sender is not None and env.sender != sender:
+            self._reject(RejectReason.unknown_sender,
+                         f"{kind} from {env.sender!r} on {sender}'s key")
+            return None
+        return env
+
+    def _robot_matches(self, sender: str | None, robot: int, what: str) -> bool:
+        if sender is not None and sender != f"robot/{robot}":
+            self._reject(RejectReason.unknown_sender, f"{what} for robot {robot} from {sender}")
+            return False
+        return True
+
+    def on_tick_payload(self, payload: bytes, t_recv_ns: int, sender: str | None = None
+                        ) -> None:
+        env = self._accept(payload, Tick.KIND, sender)
         if env is None or not isinstance(env.body, Tick):
             return
         tick = env.body
@@ -141,29 +199,67 @@ class RunMonitor:
             self.final_step = tick.step
             self.final.set()
 
-    def on_control_payload(self, payload: bytes, t_recv_ns: int) -> None:
-        env = self.inbound.accept(payload, Control.KIND)
-        if env is not None and isinstance(env.body, Control):
+    def on_control_payload(self, payload: bytes, t_recv_ns: int, sender: str | None = None
+                           ) -> None:
+        env = self._accept(payload, Control.KIND, sender)
+        if env is not None and isinstance(env.body, Control) \
+                and self._robot_matches(sender, env.body.robot, "control"):
             self.recorder.on_control(env.body, t_recv_ns)
 
-    def on_telemetry_payload(self, payload: bytes, t_recv_ns: int) -> None:
-        env = self.inbound.accept(payload, Telemetry.KIND)
-        if env is None or not isinstance(env.body, Telemetry):
+    def on_telemetry_payload(self, payload: bytes, t_recv_ns: int,
+                             sender: str | None = None) -> None:
+        env = self._accept(payload, Telemetry.KIND, sender)
+        if env is None or not isinstance(env.body, Telemetry) \
+                or not self._robot_matches(sender, env.body.robot, "telemetry"):
             return
         tel = env.body
+        if tel.waiting:
+            if tel.robot not in self._waiting:
+                self._waiting.add(tel.robot)
+                self.event(f"robot {tel.robot} is waiting for the sim (no ticks after step "
+                           f"{tel.step})", "warning")
+        else:
+            self._waiting.discard(tel.robot)
         self.recorder.on_telemetry(tel, t_recv_ns)
         latest = self._latest_telemetry.get(tel.robot)
         if latest is None or tel.step >= latest.step:
             self._latest_telemetry[tel.robot] = tel
 
-    def on_admm_payload(self, payload: bytes, t_recv_ns: int) -> None:
-        env = self.inbound.accept(payload, ShareRound.KIND)
-        if env is not None and isinstance(env.body, ShareRound):
-            self.recorder.on_admm(env.body, t_recv_ns)
+    def on_admm_payload(self, payload: bytes, t_recv_ns: int, sender: str | None = None,
+                        dst: int | None = None) -> None:
+        """``dst``: the destination the key names (``keys.robot_admm_to``), when it names one."""
+        env = self._accept(payload, ShareRound.KIND, sender)
+        if env is None or not isinstance(env.body, ShareRound) \
+                or not self._robot_matches(sender, env.body.src, "ADMM message"):
+            return
+        if dst is not None and env.body.dst != dst:
+            self._reject(RejectReason.unknown_sender, f"ADMM message to {env.body.dst} on the "
+                         f"key to {dst}")
+            return
+        self.recorder.on_admm(env.body, t_recv_ns)
+
+    def on_state_payload(self, payload: bytes, t_recv_ns: int, sender: str | None = None
+                         ) -> None:
+        """Robot states are not part of a run's record (the sim's ticks are the truth), but a
+        state on a robot's key must still come from that robot."""
+        env = self._accept(payload, RobotState.KIND, sender)
+        if env is not None and isinstance(env.body, RobotState):
+            self._robot_matches(sender, env.body.robot, "state")
+
+    def on_command_payload(self, payload: bytes, t_recv_ns: int,
+                           senders: tuple[str, ...] = keys.COMMAND_SENDERS) -> None:
+        """A runtime command (ours, echoed, or the operator's ``safeform cmd``)."""
+        env = self.inbound.accept(payload, Command.KIND)
+        if env is None or not isinstance(env.body, Command):
+            return
+        if env.sender not in senders:
+            self._reject(RejectReason.unknown_sender, f"command from {env.sender!r}")
+            return
+        self.recorder.on_command(env.body, t_recv_ns)
 
     # ------------------------------------------------------------------ liveliness
 
-    def on_liveliness(self, key: str, alive: bool) -> None:
+    def on_liveliness(self, key: str, alive: bool, t_ns: int | None = None) -> None:
         parsed = keys.parse_alive(key)
         if parsed is None or parsed[0] == "coordinator":
             return
@@ -172,23 +268,40 @@ class RunMonitor:
             return
         if alive:
             self._present.add(parsed)
+            self.lost_at_ns.pop(parsed, None)
             text = f"{role} {ident} joined"
         else:
             self._present.discard(parsed)
+            if not self.final.is_set():
+                self.lost_at_ns[parsed] = time.time_ns() if t_ns is None else t_ns
             text = f"{role} {ident} left" + ("" if self.final.is_set() else
                                              f" at step {max(self.last_step, 0)}")
-        self.event(text)
+        lost = not alive and not self.final.is_set()
+        self.event(text + (" (liveliness token gone: lost)" if lost else ""),
+                   "warning" if lost else "info", t_ns=t_ns)
+        self.liveliness_changed.set()
         robots = sum(1 for r, _ in self._present if r == "robot")
         if alive and not self.everyone_up.is_set() and robots >= self.n \
                 and ("sim", "0") in self._present:
             self.everyone_up.set()
             self.event(f"all {self.n} robots and the sim are up")
 
-    def event(self, text: str) -> None:
-        self.recorder.on_event(text, time.time_ns())
+    def present(self, role: str, ident: str) -> bool:
+        return (role, ident) in self._present
+
+    def event(self, text: str, level: EventLevel = "info", *, t_ns: int | None = None) -> None:
+        """An event on the record (dated ``t_ns``, default now) and a console line."""
+        self.recorder.on_event(text, time.time_ns() if t_ns is None else t_ns, level)
         self.progress.note(text)
 
     # ------------------------------------------------------------------ totals
+
+    def rejection_counts(self) -> dict[str, object]:
+        """Rejected payloads: the coordinator's per reason, each robot's total (its last
+        telemetry)."""
+        return {"coordinator": dict(sorted(self.inbound.rejections.counts.items())),
+                "robots": {str(i): tel.messages_rejected
+                           for i, tel in sorted(self._latest_telemetry.items())}}
 
     def message_totals(self, sim_stats: Mapping[str, object] | None) -> dict[str, int]:
         """The run's counters: each robot's last (cumulative) telemetry, the sim's counters

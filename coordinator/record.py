@@ -68,7 +68,7 @@ from coordinator import foxglove
 from coordinator.inmemory import segment_min_distance
 from coordinator.summary import formation_errors_m, json_safe, pair_distance_m, summarize
 from protocol import keys
-from protocol.messages import Control, ShareRound, Telemetry, Tick
+from protocol.messages import Command, Control, ShareRound, Telemetry, Tick
 from protocol.scenario import Scenario, ScenarioError, parse_scenario
 
 FloatArray = NDArray[np.float64]
@@ -137,7 +137,9 @@ _SCHEMAS: dict[str, dict[str, Any]] = {
         {"step": _INT, "t_s": _NUMBER, "n_robots": _INT, "dim": _INT, "final": {"type": "boolean"},
          "p": _vectors("positions (m), one array per robot"),
          "v": _vectors("velocities (m/s), one array per robot"),
-         "u_applied": _vectors("control applied over the previous step (m/s^2)")},
+         "u_applied": _vectors("control applied over the previous step (m/s^2)"),
+         "age_bound_s": {"type": "number", "description": "bound on the state's age when a "
+                         "control computed from it takes effect (s; 0 in lock-step)"}},
     ),
     "safeform.Control": _object(
         "safeform.Control",
@@ -147,6 +149,7 @@ _SCHEMAS: dict[str, dict[str, Any]] = {
          "status": {"type": "string", "enum": ["ok", "infeasible", "fallback", "brake"]}},
     ),
     "safeform.Telemetry": Telemetry.model_json_schema(),
+    "safeform.Command": Command.model_json_schema(),
     "safeform.AdmmStep": _object(
         "safeform.AdmmStep",
         "The ADMM messages one robot sent in one step, as seen by the coordinator.",
@@ -212,6 +215,7 @@ class _Store:
     telemetry: dict[tuple[int, int], tuple[dict[str, Any], int]] = field(default_factory=dict)
     admm: dict[tuple[int, int], dict[str, Any]] = field(default_factory=dict)
     events: list[tuple[int, str, str]] = field(default_factory=list)
+    commands: list[Command] = field(default_factory=list)
 
     def n_ticks(self) -> int:
         """Ticks spanned: a control of a step whose tick never arrived still gets a row."""
@@ -295,6 +299,8 @@ class LoadedRun:
     admm_messages: IntArray
     admm_max_round: IntArray
     events: tuple[tuple[int, str, str], ...]
+    commands: tuple[Command, ...] = ()  # runtime formation/goal commands, in arrival order
+    age_bound_s: FloatArray | None = None  # (T,) each tick's age bound (s); NaN: not received
 
     @property
     def n_ticks(self) -> int:
@@ -362,7 +368,10 @@ def _assemble(store: _Store, scenario: Scenario, *, run_id: str, mode: str, seed
         solve_time_s=tel["solve_time_s"], step_time_s=tel["step_time_s"],
         active_collision_rows=tel["active_collision_rows"], infeasible=infeasible,
         fallback=fallback, admm_messages=admm_messages, admm_max_round=admm_round,
-        events=tuple(store.events),
+        events=tuple(store.events), commands=tuple(store.commands),
+        age_bound_s=np.asarray([float(store.ticks[k][0].get("age_bound_s", 0.0))
+                                if k in store.ticks else math.nan for k in range(n_t)],
+                               dtype=np.float64),
     )
 
 
@@ -385,7 +394,7 @@ def summarize_run(run: LoadedRun, *, wall_time_s: float, messages: dict[str, int
         primal_residual_mps2=run.primal_residual[:k], step_latency_ms=run.step_latency_ms[:k],
         infeasible=run.infeasible[:k], fallback=run.fallback[:k], mode=run.mode, seed=run.seed,
         wall_time_s=wall_time_s, messages=messages, exit_reason=exit_reason,
-        compute_gaps=compute_gaps, extra=extra,
+        compute_gaps=compute_gaps, extra=extra, commands=run.commands,
     )
 
 
@@ -440,7 +449,7 @@ class RunRecorder:
         self._closed = False
         self._summary: dict[str, object] | None = None
         self.counts: dict[str, int] = {
-            "tick": 0, "control": 0, "telemetry": 0, "admm": 0, "event": 0,
+            "tick": 0, "control": 0, "telemetry": 0, "admm": 0, "event": 0, "command": 0,
             "duplicates": 0, "invalid": 0, "late_admm": 0, "after_close": 0,
         }
         self._reported: set[str] = set()
@@ -488,6 +497,7 @@ class RunRecorder:
                 "final": tick.final, "p": tick.positions().tolist(),
                 "v": tick.velocities().tolist(),
                 "u_applied": np.asarray(tick.u_applied).reshape(shape).tolist() if n_u else [],
+                "age_bound_s": tick.age_bound_s,
             }
             self._store.ticks[tick.step] = (payload, t_recv_ns)
             self._write(keys.sim_tick(self.run_id), "safeform.Tick", payload, t_recv_ns,
@@ -560,6 +570,18 @@ class RunRecorder:
             agg.first_recv_ns = min(agg.first_recv_ns, t_recv_ns)
             agg.last_recv_ns = max(agg.last_recv_ns, t_recv_ns)
 
+    def on_command(self, command: Command, t_recv_ns: int) -> None:
+        """A runtime command (``formation``, ``goal``, ``stop``) on ``.../cmd/<name>``; the
+        summary re-applies formation and goal commands to the reference."""
+        with self._lock:
+            if not self._accept("command"):
+                return
+            if command.name != "stop":
+                self._store.commands.append(command)
+            payload = command.model_dump(mode="json")
+            self._write(keys.command(self.run_id, command.name), "safeform.Command", payload,
+                        t_recv_ns, 0)
+
     def on_event(self, text: str, t_ns: int, level: EventLevel = "info") -> None:
         """A free-text event (liveliness join/loss, warning) on ``/run/events``."""
         with self._lock:
@@ -568,14 +590,16 @@ class RunRecorder:
             self._event_locked(text, t_ns, level)
 
     def close(self, *, exit_reason: str, wall_time_s: float,
-              messages: dict[str, int], compute_gaps: bool = True) -> dict[str, object]:
+              messages: dict[str, int], compute_gaps: bool = True,
+              extra: dict[str, object] | None = None) -> dict[str, object]:
         """Finish the MCAP (footer and index), write ``summary.json``, return the summary.
 
         ``messages`` holds the run's traffic counters (``sent``, ``received``,
         ``dropped_injected``, ``rejected``; missing keys count 0). Calling again returns the
         first summary. The summary's gap statistics re-solve every step's QPs, about 5 ms a
         step for 5 robots; ``compute_gaps=False`` skips them (``safeform report`` can still
-        compute them from the record).
+        compute them from the record). ``extra`` is added to the summary as is (the
+        launcher's fault and rejection reports).
         """
         with self._lock:
             if self._summary is not None or self._closed:
@@ -592,7 +616,8 @@ class RunRecorder:
             run = _assemble(self._store, self.scenario, run_id=self.run_id, mode=self.mode,
                             seed=self.seed, params=self.params, summary=None, complete=True)
             summary = summarize_run(run, wall_time_s=wall_time_s, messages=messages,
-                                    exit_reason=exit_reason, extra=self._summary_extra(run),
+                                    exit_reason=exit_reason,
+                                    extra={**self._summary_extra(run), **(extra or {})},
                                     compute_gaps=compute_gaps)
         except Exception as err:  # keep the record: write a minimal summary, then re-raise
             error = err
@@ -851,6 +876,8 @@ def load_run(run_dir: str | Path) -> LoadedRun:
             store.telemetry.setdefault((payload["step"], _robot_of(topic)), (payload, log_ns))
         elif topic.endswith("/admm"):
             store.admm.setdefault((payload["step"], _robot_of(topic)), payload)
+        elif "/cmd/" in topic and payload.get("name") != "stop":
+            store.commands.append(Command.model_validate(payload))
     if params is None:
         raise ValueError(f"{run_dir / MCAP_NAME}: no {TOPIC_PARAMS} message; not a safeform "
                          "run record")

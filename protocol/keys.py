@@ -6,6 +6,7 @@ these functions and a rename is one edit.
 
 from __future__ import annotations
 
+import functools
 import re
 
 PREFIX = "safeform/@v1"
@@ -19,7 +20,11 @@ def check_run_id(run: str) -> str:
     return run
 
 
+@functools.lru_cache(maxsize=64)
 def run_root(run: str) -> str:
+    # Cached: receivers rebuild or parse keys for every message, and the regex check of the
+    # run id was a visible share of each ADMM message's handling (a failed check raises, and
+    # lru_cache stores no exceptions, so a bad id is still refused every time).
     return f"{PREFIX}/{check_run_id(run)}"
 
 
@@ -28,8 +33,20 @@ def robot_state(run: str, robot: int) -> str:
 
 
 def robot_admm(run: str, robot: int) -> str:
-    """ADMM messages *sent by* ``robot`` (all its neighbours subscribe)."""
+    """Root of the ADMM messages *sent by* ``robot``; each goes to ``robot_admm_to``."""
     return f"{run_root(run)}/robot/{robot}/admm"
+
+
+def robot_admm_to(run: str, src: int, dst: int) -> str:
+    """ADMM messages from ``src`` to ``dst``. One key per destination, so the router delivers
+    each message to its one receiver only: with a key per sender every robot received every
+    other robot's traffic, O(N) per robot, and dropped most of it."""
+    return f"{robot_admm(run, src)}/{dst}"
+
+
+def admm_inbox(run: str, dst: int) -> str:
+    """Wildcard over every ADMM message addressed to ``dst``."""
+    return f"{run_root(run)}/robot/*/admm/{dst}"
 
 
 def robot_control(run: str, robot: int) -> str:
@@ -41,8 +58,10 @@ def robot_telemetry(run: str, robot: int) -> str:
 
 
 def all_robots(run: str, leaf: str) -> str:
-    """Wildcard over every robot's ``leaf`` (state, admm, control, telemetry)."""
-    return f"{run_root(run)}/robot/*/{leaf}"
+    """Wildcard over every robot's ``leaf`` (state, admm, control, telemetry); for ``admm``
+    over every destination too (see ``robot_admm_to``)."""
+    tail = "/*" if leaf == "admm" else ""
+    return f"{run_root(run)}/robot/*/{leaf}{tail}"
 
 
 def sim_tick(run: str) -> str:
@@ -74,3 +93,34 @@ def parse_alive(key: str) -> tuple[str, str] | None:
         if len(parts) == k + 3:
             return parts[k + 1], parts[k + 2]
     return None
+
+
+def parse_robot_key(run: str, key: str) -> tuple[int, str] | None:
+    """``(robot, leaf)`` of a key built by ``robot_<leaf>(run, robot)``, or None."""
+    root = run_root(run) + "/robot/"
+    if not key.startswith(root):
+        return None
+    parts = key[len(root):].split("/")
+    if len(parts) == 3 and parts[1] == "admm" and parts[2].isdigit():
+        parts = parts[:2]  # robot_admm_to: the sender owns it, whatever the destination
+    if len(parts) != 2 or not parts[0].isdigit() or parts[0] != str(int(parts[0])):
+        return None
+    return int(parts[0]), parts[1]
+
+
+COMMAND_SENDERS = ("coordinator", "operator")  # the launcher, and ``safeform cmd``
+
+
+def owners_of(run: str, key: str) -> tuple[str, ...]:
+    """The senders allowed to publish on ``key`` (a robot publishes under its own keys only,
+    the sim its ticks, the coordinator and the operator commands); empty for a key outside
+    the run's layout. Receivers compare them with the envelope's ``sender``: a message that
+    came on someone else's key is rejected, whatever its mac."""
+    robot = parse_robot_key(run, key)
+    if robot is not None:
+        return (f"robot/{robot[0]}",)
+    if key == sim_tick(run):
+        return ("sim",)
+    if key.startswith(run_root(run) + "/cmd/") and key.count("/") == run_root(run).count("/") + 2:
+        return COMMAND_SENDERS
+    return ()

@@ -129,7 +129,9 @@ class Control(Message):
 
 
 class Telemetry(Message):
-    """Per-step diagnostics of one robot."""
+    """Per-step diagnostics of one robot. ``waiting``: sent once when the robot stops
+    hearing ticks (it then waits for the sim and brakes when ticks come back); ``step`` is
+    then the last step it ran."""
 
     KIND: ClassVar[str] = "telemetry"
     step: int = Field(ge=0)
@@ -146,6 +148,7 @@ class Telemetry(Message):
     messages_received: int = Field(default=0, ge=0)
     messages_dropped_injected: int = Field(default=0, ge=0)
     messages_rejected: int = Field(default=0, ge=0)
+    waiting: bool = False  # no ticks: the sim is gone or silent, the robot waits for it
 
 
 class Command(Message):

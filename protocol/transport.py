@@ -6,69 +6,75 @@ This is the only module in ``protocol`` that touches the network, and it does so
 
 Rules it enforces (DESIGN.md §5): Zenoh callbacks run on Zenoh's threads and only copy the
 payload and hand it to the loop with ``call_soon_threadsafe``; they never call Zenoh, block or
-raise. Sessions listen on loopback only and multicast scouting is off. ``close`` undeclares
-everything and always closes the session (a callback subscriber left open hangs the
-interpreter at exit).
+raise. Sessions listen on loopback only and multicast scouting is off, unless a
+``--zenoh-config`` file says otherwise (``protocol.zconfig``: settings and their precedence,
+including the 1 s lease that drops a hung process). ``close`` undeclares everything and always
+closes the session (a callback subscriber left open hangs the interpreter at exit).
+
+The run key (HMAC-SHA256, ``protocol.codec``) comes from ``--key-file`` or ``$SAFEFORM_KEY``
+and reaches child processes through their environment only (``child_environment``).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import logging
 import os
 import signal
 import socket
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import zenoh
 
+from protocol import zconfig
 from protocol.codec import Envelope, Rejection, RejectionCounter, ReplayGuard, decode, encode
 from protocol.messages import Message
 
 ENV_CONNECT = "SAFEFORM_ZENOH_CONNECT"
-ENV_RUN_KEY = "SAFEFORM_RUN_KEY"
+ENV_RUN_KEY = "SAFEFORM_KEY"
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
-CONNECT_TIMEOUT_MS = 10_000
+CONNECT_TIMEOUT_MS = zconfig.CONNECT_TIMEOUT_MS
+# HMAC-SHA256 takes any key length; below 16 bytes (128 bits) a key can be guessed.
+MIN_KEY_BYTES = 16
 
 logger = logging.getLogger("safeform.transport")
 
 PayloadHandler = Callable[[bytes], None]
 TimedPayloadHandler = Callable[[bytes, int], None]
+KeyedPayloadHandler = Callable[[str, bytes, int], None]
 LivelinessHandler = Callable[[str, bool], None]
+TimedLivelinessHandler = Callable[[str, bool, int], None]
 
 
 # --------------------------------------------------------------------------- configs
 
 
-def _config(mode: str, connect: Sequence[str], listen: Sequence[str]) -> zenoh.Config:
-    config = zenoh.Config()
-    config.insert_json5("mode", json.dumps(mode))
-    config.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    config.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    # Scouting by multicast would find (and be found by) anything on the LAN.
-    config.insert_json5("scouting/multicast/enabled", "false")
-    return config
+def _config(mode: str, connect: Sequence[str], listen: Sequence[str],
+            user: zconfig.JsonDict | None) -> zenoh.Config:
+    settings = zconfig.session_settings(mode, connect=list(connect), listen=list(listen),
+                                        user=user)
+    return zenoh.Config.from_json5(zconfig.to_json5(settings))
 
 
-def client_config(connect: str | Sequence[str]) -> zenoh.Config:
+def client_config(connect: str | Sequence[str],
+                  user: zconfig.JsonDict | None = None) -> zenoh.Config:
     """A client session that connects to ``connect`` and listens nowhere; opening it fails
-    after ``CONNECT_TIMEOUT_MS`` if no router answers (instead of waiting forever)."""
+    after ``CONNECT_TIMEOUT_MS`` if no router answers (instead of waiting forever). ``user``:
+    the settings of a ``--zenoh-config`` file (see ``protocol.zconfig``)."""
     endpoints = [connect] if isinstance(connect, str) else list(connect)
-    config = _config("client", endpoints, [])
-    config.insert_json5("connect/timeout_ms", str(CONNECT_TIMEOUT_MS))
-    config.insert_json5("connect/exit_on_failure", "true")
-    return config
+    return _config("client", endpoints, [], user)
 
 
-def router_config(listen: str | Sequence[str]) -> zenoh.Config:
+def router_config(listen: str | Sequence[str],
+                  user: zconfig.JsonDict | None = None) -> zenoh.Config:
     """A router session (it relays between client sessions, no zenohd needed) listening on
-    ``listen`` only."""
+    ``listen`` only (an empty ``listen``: the endpoints ``user`` names)."""
     endpoints = [listen] if isinstance(listen, str) else list(listen)
-    return _config("router", [], endpoints)
+    return _config("router", [], endpoints, user)
 
 
 def resolve_connect(cli_value: str | None) -> str:
@@ -79,10 +85,58 @@ def resolve_connect(cli_value: str | None) -> str:
     return os.environ.get(ENV_CONNECT) or DEFAULT_CONNECT
 
 
-def run_key_from_env() -> bytes | None:
-    """The run's HMAC key (``$SAFEFORM_RUN_KEY``, UTF-8), or None: payloads are then unsigned."""
-    text = os.environ.get(ENV_RUN_KEY)
-    return text.encode() if text else None
+# --------------------------------------------------------------------------- run key
+
+
+def parse_run_key(text: str, source: str) -> bytes:
+    """The run's HMAC key from its text form (surrounding whitespace, e.g. the newline at the
+    end of a key file, is not part of it). Raises ValueError for a key shorter than
+    ``MIN_KEY_BYTES`` bytes; ``source`` names where it came from in that message."""
+    key = text.strip().encode()
+    if len(key) < MIN_KEY_BYTES:
+        raise ValueError(f"the run key from {source} has {len(key)} bytes; it needs at least "
+                         f"{MIN_KEY_BYTES} (e.g. 64 hex digits: python -c 'import secrets; "
+                         f"print(secrets.token_hex(32))')")
+    return key
+
+
+def run_key_from_env(environ: Mapping[str, str] | None = None) -> bytes | None:
+    """The run's HMAC key (``$SAFEFORM_KEY``, UTF-8 text), or None: payloads are then
+    unsigned. Raises ValueError for a key that is set but too short."""
+    text = (os.environ if environ is None else environ).get(ENV_RUN_KEY)
+    return parse_run_key(text, f"${ENV_RUN_KEY}") if text else None
+
+
+def load_key_file(path: Path) -> bytes:
+    """The run key from a key file (UTF-8 text). Raises ValueError for an unreadable file or
+    a short key; logs a warning when others may read the file."""
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise ValueError(f"cannot read key file {path}: {err}") from None
+    with contextlib.suppress(OSError):
+        if path.stat().st_mode & 0o077:
+            logger.warning("key file %s is readable by other users (chmod 600 it)", path)
+    return parse_run_key(text, str(path))
+
+
+def resolve_run_key(key_file: Path | None,
+                    environ: Mapping[str, str] | None = None) -> bytes | None:
+    """``--key-file`` if given, else ``$SAFEFORM_KEY``, else None (unsigned)."""
+    if key_file is not None:
+        return load_key_file(key_file)
+    return run_key_from_env(environ)
+
+
+def child_environment(base: Mapping[str, str], key: bytes | None) -> dict[str, str]:
+    """The environment of a child process: ``base`` with ``$SAFEFORM_KEY`` set to the run key,
+    or removed when the run is unsigned. The key travels in the environment only, never on a
+    command line (which every user of the machine can read in ``ps``)."""
+    env = dict(base)
+    env.pop(ENV_RUN_KEY, None)
+    if key is not None:
+        env[ENV_RUN_KEY] = key.decode()
+    return env
 
 
 def free_tcp_port(host: str = "127.0.0.1") -> int:
@@ -205,6 +259,27 @@ class ZenohEndpoint:
             self._hand_over(handler, sample.payload.to_bytes(), time.time_ns())
 
         self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
+
+    def subscribe_keyed(self, key_expr: str, handler: KeyedPayloadHandler) -> None:
+        """``handler(key, payload, t_recv_ns)`` for every sample on ``key_expr``: with the key
+        the sample was published on, so a wildcard subscriber can check that a message came
+        on its sender's own key, and the receive time taken on the Zenoh thread."""
+        def on_sample(sample: zenoh.Sample) -> None:
+            self._hand_over(handler, str(sample.key_expr), sample.payload.to_bytes(),
+                            time.time_ns())
+
+        self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
+
+    def watch_liveliness_timed(self, key_expr: str, handler: TimedLivelinessHandler) -> None:
+        """Like ``watch_liveliness``, with the time (``time.time_ns()``) the change reached
+        this process's Zenoh thread, before any queueing on the loop: a loss is dated when it
+        was detected, not when a busy loop got round to it."""
+        def on_sample(sample: zenoh.Sample) -> None:
+            self._hand_over(handler, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT,
+                            time.time_ns())
+
+        self._declared.append(
+            self.session.liveliness().declare_subscriber(key_expr, on_sample, history=True))
 
     def watch_liveliness(self, key_expr: str, handler: LivelinessHandler) -> None:
         """``handler(key, alive)`` for every token matching ``key_expr``, present ones first."""

@@ -94,6 +94,10 @@ class Link:
         self._drop_rng = np.random.default_rng(drop_ss)
         self._burst_rng = np.random.default_rng(burst_ss)
         self._latency_rng = np.random.default_rng(latency_ss)
+        # A fault-free link (the benchmark's and lock-step's case) needs no draws: its fate is
+        # always "delivered now". Skipping them saves three numpy calls on every message; the
+        # streams of links that do have faults are untouched.
+        self._trivial = faults.burst is None and faults_are_perfect(faults)
 
     @property
     def is_perfect(self) -> bool:
@@ -102,6 +106,8 @@ class Link:
     def transmit(self) -> float | None:
         """Fate of the next message: its latency in seconds, or None if it is dropped."""
         self.sent += 1
+        if self._trivial:
+            return 0.0
         faults = self.faults
         lost = False
         burst = faults.burst

@@ -68,3 +68,19 @@ def disturbance_mps2(seed: int, step: int, n_robots: int, dim: int,
     radius = bound_mps2 * rng.uniform(size=(n_robots, 1)) ** (1.0 / dim)
     out: FloatArray = direction * radius
     return out
+
+
+def braking_mps2(v_mps: ArrayLike, kd_per_s: float, u_max_mps2: float) -> FloatArray:
+    """The braking control ``-kd v``, scaled down per robot to ``|u| <= u_max`` (m/s^2).
+
+    What the sim applies for a robot that is lost (its liveliness token is gone) or whose
+    control is missing in lock-step: every other robot takes its rows whole against any
+    control within ``u_max``, so this one is covered, and it brings the robot to rest.
+    ``v_mps`` is one robot's velocity (dim,) or all of them (N, dim).
+    """
+    v = np.asarray(v_mps, dtype=np.float64)
+    u: FloatArray = -kd_per_s * v
+    norm = np.linalg.norm(u, axis=-1, keepdims=True)
+    scale = np.where(norm > u_max_mps2, u_max_mps2 / np.maximum(norm, 1e-300), 1.0)
+    out: FloatArray = u * scale
+    return out

@@ -6,25 +6,50 @@ a ``SimOutbox``. ``run_sim`` wires it to a Zenoh session.
 It waits until every robot's liveliness token is present, then publishes tick 0 (all states;
 ``u_applied`` is the control applied over the previous step, empty at step 0).
 
-- Lock-step (default, deterministic): the sim integrates step k (``zoh_step``) once all N
-  controls of step k arrived, then publishes tick k+1. If a control is still missing after
-  ``LOCKSTEP_DEADLINE_FACTOR * step_deadline_s`` (robots abort their rounds at
-  ``step_deadline_s`` and then commit, the rest covers commit and transport) the sim goes on
-  and holds that robot's last applied control (zero before its first one). While controls are
-  missing and none arrived for ``republish_s``, the current tick is re-published: a robot
-  whose subscription was not routed yet when it was first sent (start-up race) gets it again,
-  and a robot that already committed answers with its cached control.
-- Real time: tick k goes out at wall-clock ``t0 + k dt``; at ``t0 + (k+1) dt`` step k is
-  integrated with the controls of step k that arrived by then. A control that misses its tick
-  is not applied: the robot's last applied control is held.
+- Lock-step (default, deterministic): the sim integrates step k (``zoh_step``) once the
+  controls of step k of every robot that was present at tick k (and still is) arrived, then
+  publishes tick k+1; ``age_bound_s`` is 0. A robot whose token goes away is not waited for.
+  If a control is still missing after ``LOCKSTEP_DEADLINE_FACTOR * step_deadline_s`` (robots
+  abort their rounds at ``step_deadline_s`` and then commit, the rest covers commit and
+  transport) the sim goes on. A missing control (robot lost or late) is replaced by that
+  robot's **braking control** ``-kd v`` clipped to ``u_max`` (``sim.dynamics.braking_mps2``),
+  not by its last one: a lost robot is an obstacle every other robot takes whole against any
+  control within ``u_max``, and braking brings it to rest instead of sending it on along a
+  plan nobody shares any more. While controls are missing and none arrived for
+  ``republish_s``, the current tick is re-published: a robot whose subscription was not
+  routed yet when it was first sent (start-up race, or a restarted robot) gets it again, and a
+  robot that already committed answers with its cached control.
+- Real time: tick k goes out at wall-clock ``t0 + k dt`` (when the sim itself falls more than
+  a step behind, e.g. on an overloaded machine, it moves ``t0`` instead of publishing a burst
+  of ticks to catch up: sim time is the world's time, and the world waits). Controls are
+  applied (latched) at tick boundaries only: at ``t_k`` each robot's newest control that
+  arrived since the last boundary takes effect, if the state it was computed from is no
+  older than the bound its tick announced (``sim.age``), else it is dropped as late. So
+  every step integrates one constant acceleration per robot and the record is exact. A robot
+  with no new control keeps its last one (held: a lost message, a slow step) as long as the
+  state it was computed from is no older than the 0.3 s cap, then gets its braking control, as
+  does a robot whose token is gone. A control for a tick the sim has not published yet (a
+  robot took a stalled sim for a missed tick) waits for that tick. Every tick carries
+  ``age_bound_s`` from the measured control delays and the ages of the controls in effect
+  (see ``sim.age``); the robots inflate their barrier distances by the matching dynamic
+  margin.
 
 Faults: the channel model is applied to controls (link ``robot/i -> sim``) in real time only;
 lock-step keeps ticks and controls reliable, as ``coordinator.inmemory`` does.
 
+Authenticity: a control is taken only from the robot whose key it came on, with the matching
+``robot`` field (``protocol.keys.owners_of``); anything else is rejected and counted.
+
+Checkpoints: with ``checkpoint_path`` the sim writes ``sim.checkpoint`` before publishing each
+tick, so a restarted sim (``resume=``) goes on from the last tick the robots may have seen,
+with the same state, latched controls and counters. Robots that lost the sim brake to rest
+when its ticks come back (``agent.node``).
+
 After ``scenario.steps`` steps it publishes the final tick (``final=True``, step = steps,
 the last state) and waits up to ``linger_s`` for the robots' tokens to go (re-publishing the
-final tick meanwhile), then exits. It stops early on SIGINT/SIGTERM, a ``cmd/stop`` command,
-or when the coordinator's token goes away after it was seen.
+final tick meanwhile), then exits. It stops early on SIGINT/SIGTERM, a ``cmd/stop`` command
+from the coordinator, or when the coordinator's token goes away after it was seen and stays
+away for ``ORPHAN_GRACE_S`` (a lease that lapsed on an overloaded machine comes back).
 """
 
 from __future__ import annotations
@@ -41,13 +66,15 @@ from typing import Protocol, TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol import keys
+from protocol import keys, zconfig
 from protocol.codec import Rejection, RejectReason
 from protocol.messages import Command, Control, Tick, pack
 from protocol.scenario import Scenario
 from protocol.transport import Inbound, Outbound, SignalLatch, ZenohEndpoint, client_config
+from sim import checkpoint as ckpt
+from sim.age import AgeBound
 from sim.channel import ChannelModel
-from sim.dynamics import zoh_step
+from sim.dynamics import braking_mps2, zoh_step
 
 logger = logging.getLogger("safeform.sim")
 
@@ -55,6 +82,8 @@ FloatArray = NDArray[np.float64]
 LOCKSTEP_DEADLINE_FACTOR = 2.0
 REPUBLISH_S = 0.25
 LINGER_S = 2.0
+ORPHAN_GRACE_S = 5.0
+MAX_EARLY_STEPS = 3  # a control for a tick not out yet is kept if it is at most this far ahead
 EXIT_STOPPED = 3  # process exit status when stopped before the end
 _T = TypeVar("_T")
 
@@ -67,7 +96,15 @@ class SimOutbox(Protocol):
 class SimCounters:
     """``sent``: link transmissions of ticks (one per robot per publication); ``received``:
     controls delivered after fault injection; ``held``: (step, robot) pairs integrated with a
-    held control; ``late``: controls that came after their step was integrated."""
+    held control (real time, no new one); ``braked``: (step, robot) pairs integrated with the
+    braking control (robot lost, its lock-step control missing, or its real-time control
+    older than the age cap); ``late``: controls that
+    came after their step was integrated (lock-step) or beyond their age bound or superseded
+    before they took effect (real time); ``stale``: (step, robot) pairs whose control in
+    effect (held) was older than its tick's bound (real time: what the margin did not cover);
+    ``overruns``: real-time steps the sim itself finished more than a step late (it then
+    re-bases its clock: the world pauses with it).
+    """
 
     ticks_published: int = 0
     sent: int = 0
@@ -75,8 +112,12 @@ class SimCounters:
     dropped_injected: int = 0
     rejected: int = 0
     held: int = 0
+    braked: int = 0
     late: int = 0
+    stale: int = 0
+    overruns: int = 0
     republished: int = 0
+    resumed: int = 0
 
 
 async def _wait(event: asyncio.Event, timeout_s: float) -> bool:
@@ -94,9 +135,13 @@ class SimNode:
     """Clock, world state and control collection (no Zenoh in here)."""
 
     def __init__(self, scenario: Scenario, *, channel: ChannelModel, outbox: SimOutbox,
-                 inbound: Inbound, loop: asyncio.AbstractEventLoop,
-                 republish_s: float = REPUBLISH_S, linger_s: float = LINGER_S) -> None:
+                 inbound: Inbound, loop: asyncio.AbstractEventLoop, run: str = "",
+                 republish_s: float = REPUBLISH_S, linger_s: float = LINGER_S,
+                 checkpoint_path: Path | None = None,
+                 resume: ckpt.Checkpoint | None = None,
+                 orphan_grace_s: float = ORPHAN_GRACE_S) -> None:
         self.scenario = scenario
+        self.run_id = run
         self.n = scenario.n_robots
         self.dim = scenario.dim
         self.mode = scenario.mode
@@ -107,41 +152,69 @@ class SimNode:
         self.republish_s = republish_s
         self.linger_s = linger_s
         self.lockstep_deadline_s = LOCKSTEP_DEADLINE_FACTOR * scenario.admm.step_deadline_s
+        self.checkpoint_path = checkpoint_path
+        if resume is not None and not resume.fits(self.n, self.dim):
+            raise ckpt.CheckpointError(f"checkpoint does not fit {self.n} robots in "
+                                       f"{self.dim}D")
+        self.resume = resume
         self.counters = SimCounters()
+        if resume is not None:
+            for name, value in resume.counters.items():
+                if hasattr(self.counters, name):
+                    setattr(self.counters, name, value)
+        self.age = AgeBound(scenario.dt_s)
         self.stopping = asyncio.Event()
         self.stop_reason = ""
-        self._wake = asyncio.Event()  # a control arrived, or stop
+        self._wake = asyncio.Event()  # a control arrived, a robot left, or stop
         self._robots_changed = asyncio.Event()
         self._robots_alive: set[int] = set()
         self._seen_alive: set[str] = set()
-        self._step = -1  # the step whose controls are being collected
+        self._step = -1  # the step whose controls are being collected (lock-step)
+        self._expected: set[int] = set()  # lock-step: robots whose step controls are awaited
         self._controls: dict[int, Control] = {}
         self._tick: Tick | None = None
+        # Real time: publication time (loop clock) and age bound of each recent tick, and
+        # each robot's newest control not yet latched.
+        self._published_at: dict[int, float] = {}
+        self._bounds: dict[int, float] = {}
+        self._pending: dict[int, Control] = {}
+        self._orphan_timer: asyncio.TimerHandle | None = None
+        self.orphan_grace_s = orphan_grace_s
 
     # ------------------------------------------------------------------ inputs
 
-    def on_control_payload(self, payload: bytes) -> None:
+    def on_control_payload(self, payload: bytes, key: str | None = None) -> None:
+        """A payload from a robot's control key (``key``: the key it came on, when known)."""
         env = self.inbound.accept(payload, Control.KIND)
         if env is None:
             return
         ctl = env.body
         assert isinstance(ctl, Control)
-        if ctl.robot >= self.n or env.sender != f"robot/{ctl.robot}":
+        owners = keys.owners_of(self.run_id, key) if key is not None else (env.sender,)
+        if ctl.robot >= self.n or env.sender != f"robot/{ctl.robot}" or env.sender not in owners:
             self._reject(RejectReason.unknown_sender,
-                         f"control from {env.sender!r} for robot {ctl.robot}")
+                         f"control from {env.sender!r} for robot {ctl.robot} on {key!r}")
             return
         if len(ctl.u) != self.dim or not all(math.isfinite(x) for x in ctl.u):
             self._reject(RejectReason.invalid_body,
                          f"control of robot {ctl.robot} is not {self.dim} finite numbers")
             return
         if self.mode == "realtime":
-            self._through_link(f"robot/{ctl.robot}", ctl, self._take_control)
+            self._through_link(f"robot/{ctl.robot}", ctl, self._take_realtime)
         else:
-            self._take_control(ctl)
+            self._take_lockstep(ctl)
+
+    def on_control_sample(self, key: str, payload: bytes, _t_recv_ns: int) -> None:
+        self.on_control_payload(payload, key)
 
     def on_command_payload(self, payload: bytes) -> None:
         env = self.inbound.accept(payload, Command.KIND)
-        if env is not None and isinstance(env.body, Command) and env.body.name == "stop":
+        if env is None or not isinstance(env.body, Command):
+            return
+        if env.sender not in keys.COMMAND_SENDERS:
+            self._reject(RejectReason.unknown_sender, f"command from {env.sender!r}")
+            return
+        if env.body.name == "stop":
             self.stop(f"stop command from {env.sender}")
 
     def on_liveliness(self, key: str, alive: bool) -> None:
@@ -154,14 +227,24 @@ class SimNode:
         if role == "robot" and ident.isdigit() and int(ident) < self.n:
             robot = int(ident)
             if alive:
+                if robot not in self._robots_alive and self._tick is not None:
+                    logger.info("robot %d (re)joined at step %d; its controls are taken "
+                                "from the next tick on", robot, self._step)
                 self._robots_alive.add(robot)
             else:
                 self._robots_alive.discard(robot)
                 if key in self._seen_alive and self._tick is not None and not self._tick.final:
-                    logger.warning("robot %d left the run at step %d", robot, self._step)
+                    logger.warning("robot %d left the run at step %d: braking it until it "
+                                   "is back", robot, max(self._step, 0))
             self._robots_changed.set()
-        elif role == "coordinator" and not alive and key in self._seen_alive:
-            self.stop("coordinator left the run")
+            self._wake.set()
+        elif role == "coordinator" and alive and self._orphan_timer is not None:
+            self._orphan_timer.cancel()
+            self._orphan_timer = None
+        elif role == "coordinator" and not alive and key in self._seen_alive \
+                and self._orphan_timer is None:
+            self._orphan_timer = self.loop.call_later(self.orphan_grace_s, self.stop,
+                                                      "coordinator left the run")
 
     def stop(self, reason: str) -> None:
         if not self.stopping.is_set():
@@ -184,10 +267,10 @@ class SimNode:
         else:
             deliver(item)
 
-    def _take_control(self, ctl: Control) -> None:
+    def _take_lockstep(self, ctl: Control) -> None:
         if ctl.step != self._step:
             if ctl.step < self._step:
-                self.counters.late += 1  # real time: missed its tick; lock-step: a repeat
+                self.counters.late += 1  # a repeat answering a re-published tick
             return
         if ctl.robot in self._controls:
             return  # a repeat answering a re-published tick
@@ -195,11 +278,48 @@ class SimNode:
         self.counters.received += 1
         self._wake.set()
 
+    def _take_realtime(self, ctl: Control) -> None:
+        published = self._published_at.get(ctl.step)
+        now = self.loop.time()
+        if published is not None:
+            self.age.observe(now, now - published)
+        elif not self._step <= ctl.step <= self._step + MAX_EARLY_STEPS:
+            self.counters.late += 1  # not a tick of this sim's recent past
+            return
+        # else: a robot planned a step whose tick is not out yet (it took a slow sim for a
+        # missed tick, ``agent.fallback``); the control waits for that tick and its bound.
+        self.counters.received += 1
+        pending = self._pending.get(ctl.robot)
+        if pending is None or ctl.step > pending.step:
+            if pending is not None:
+                self.counters.late += 1  # superseded before it could take effect
+            self._pending[ctl.robot] = ctl
+        else:
+            self.counters.late += 1  # a newer one is already waiting
+
     def _publish(self, tick: Tick) -> None:
         self._tick = tick
         self.outbox.tick(tick)
         self.counters.ticks_published += 1
         self.counters.sent += self.n
+
+    def _checkpoint(self, step: int, p: FloatArray, v: FloatArray, u_latched: FloatArray,
+                    u_applied: FloatArray | None, source: list[int]) -> None:
+        if self.checkpoint_path is None:
+            return
+        cp = ckpt.Checkpoint(
+            run=self.run_id, scenario=self.scenario.name, mode=self.mode, step=step,
+            t_s=step * self.scenario.dt_s, p_m=p, v_mps=v, u_latched_mps2=u_latched,
+            u_applied_mps2=u_applied, source_step=tuple(source),
+            counters=self.stats())
+        try:
+            ckpt.write_atomic(self.checkpoint_path, ckpt.to_json(cp))
+        except OSError as err:  # a full disk must not stop the world; say so once a step
+            logger.warning("step %d: cannot write the checkpoint: %s", step, err)
+
+    def _braking(self, v_robot: FloatArray) -> FloatArray:
+        sc = self.scenario
+        return braking_mps2(v_robot, sc.nominal.kd_per_s, sc.safety.u_max_mps2)
 
     # ------------------------------------------------------------------ the clock
 
@@ -214,61 +334,165 @@ class SimNode:
         """Run the whole scenario; returns why it ended (``completed`` or the stop reason)."""
         if not await self.wait_for_robots():
             return self.stop_reason
-        logger.info("all %d robots present: starting (%s, %d steps)", self.n, self.mode,
-                    self.scenario.steps)
         sc = self.scenario
-        dt = sc.dt_s
-        p, v = sc.initial_state()
-        u_held = np.zeros((self.n, self.dim))
-        u_applied: FloatArray | None = None
-        t0 = self.loop.time()
-        for k in range(sc.steps):
-            self._step, self._controls = k, {}
-            self._publish(self._make_tick(k, p, v, u_applied))
-            if self.mode == "lockstep":
-                await self._collect_lockstep(k)
-            else:
-                await _wait(self.stopping, t0 + (k + 1) * dt - self.loop.time())
-            if self.stopping.is_set():
-                return self.stop_reason
-            u_applied = self._controls_for_step(k, u_held)
-            u_held = u_applied
-            p, v = zoh_step(p, v, u_applied, dt)
+        if self.resume is not None:
+            cp = self.resume
+            first, p, v = cp.step, cp.p_m.copy(), cp.v_mps.copy()
+            u_latched, u_applied = cp.u_latched_mps2.copy(), cp.u_applied_mps2
+            source = list(cp.source_step)
+            self.counters.resumed += 1
+            logger.info("resuming at step %d (t = %.3f s) from the checkpoint", first, cp.t_s)
+        else:
+            first = 0
+            p, v = sc.initial_state()
+            u_latched, u_applied = np.zeros((self.n, self.dim)), None
+            source = [-1] * self.n
+        logger.info("all %d robots present: starting (%s, %d steps)", self.n, self.mode,
+                    sc.steps)
+        if self.mode == "lockstep":
+            result = await self._run_lockstep(first, p, v, u_applied)
+        else:
+            result = await self._run_realtime(first, p, v, u_latched, u_applied, source)
+        if result is None:
+            return self.stop_reason
+        p, v, u_applied = result
         self._step = sc.steps
         final = self._make_tick(sc.steps, p, v, u_applied, final=True)
         self._publish(final)
         await self._linger(final)
         return "completed"
 
+    async def _run_lockstep(self, first: int, p: FloatArray, v: FloatArray,
+                            u_applied: FloatArray | None
+                            ) -> tuple[FloatArray, FloatArray, FloatArray | None] | None:
+        sc = self.scenario
+        for k in range(first, sc.steps):
+            self._step, self._controls = k, {}
+            self._expected = set(self._robots_alive)
+            self._checkpoint(k, p, v, np.zeros((self.n, self.dim)), u_applied, [-1] * self.n)
+            self._publish(self._make_tick(k, p, v, u_applied))
+            await self._collect_lockstep(k)
+            if self.stopping.is_set():
+                return None
+            u_applied = self._lockstep_controls(v)
+            p, v = zoh_step(p, v, u_applied, sc.dt_s)
+        return p, v, u_applied
+
+    async def _run_realtime(self, first: int, p: FloatArray, v: FloatArray,
+                            u_latched: FloatArray, u_applied: FloatArray | None,
+                            source: list[int]
+                            ) -> tuple[FloatArray, FloatArray, FloatArray | None] | None:
+        sc = self.scenario
+        dt = sc.dt_s
+        t0 = self.loop.time() - first * dt
+        for k in range(first, sc.steps):
+            self._step = k
+            if k > first:
+                u_latched = self._latch(k, v, u_latched, source)
+            now = self.loop.time()
+            bound = self.age.bound_s(now)
+            self._published_at[k], self._bounds[k] = now, bound
+            for old in [s for s in self._published_at if s < k - 64]:
+                del self._published_at[old]  # far beyond any age bound: never latched
+                self._bounds.pop(old, None)
+            self._checkpoint(k, p, v, u_latched, u_applied, source)
+            self._publish(self._make_tick(k, p, v, u_applied, age_bound_s=bound))
+            await _wait(self.stopping, t0 + (k + 1) * dt - self.loop.time())
+            if self.stopping.is_set():
+                return None
+            behind_s = self.loop.time() - (t0 + (k + 1) * dt)
+            if behind_s > dt:
+                # The sim itself stalled (an overloaded machine): the world pauses with it.
+                # Catching up would publish a burst of ticks no robot could answer in time.
+                t0 += behind_s
+                self.counters.overruns += 1
+                if self.counters.overruns == 1 or self.counters.overruns % 100 == 0:
+                    logger.warning("step %d: the sim fell %.3f s behind the wall clock; the "
+                                   "world waits for it (%d times so far)", k, behind_s,
+                                   self.counters.overruns)
+            u_applied = u_latched.copy()
+            p, v = zoh_step(p, v, u_applied, dt)
+        return p, v, u_applied
+
+    def _latch(self, k: int, v: FloatArray, u_latched: FloatArray,
+               source: list[int]) -> FloatArray:
+        """Real time, at boundary ``t_k``: the accelerations of step k (see the module
+        docstring). ``source`` (each robot's step of its latched control) is updated."""
+        dt = self.scenario.dt_s
+        now = self.loop.time()
+        u = u_latched.copy()
+        for robot in range(self.n):
+            ctl = self._pending.pop(robot, None)
+            if ctl is not None and ctl.step >= k:
+                self._pending[robot] = ctl  # its tick is not out yet: a later boundary
+                ctl = None
+            if ctl is not None and ctl.step <= source[robot]:
+                self.counters.late += 1  # older than the one in effect
+                ctl = None
+            if ctl is not None:
+                age = (k - ctl.step) * dt
+                bound = self._bounds.get(ctl.step)
+                if bound is not None and self.age.admits(age, bound):
+                    u[robot] = np.asarray(ctl.u, dtype=np.float64)
+                    source[robot] = ctl.step
+                    self.age.observe_acting(now, age)
+                    continue
+                self.counters.late += 1
+            if robot not in self._robots_alive:
+                u[robot] = self._braking(v[robot])
+                source[robot] = -1
+                self.counters.braked += 1
+                continue
+            if source[robot] < 0:
+                continue  # nothing from it yet: the initial (zero) control
+            age = (k - source[robot]) * dt
+            if age > self.age.cap_s + 1e-9:
+                # Nothing fresh for longer than any bound: an acceleration that old is a plan
+                # nobody shares any more. Brake it, as a lost robot.
+                u[robot] = self._braking(v[robot])
+                self.counters.braked += 1
+                self.counters.stale += 1
+                continue
+            self.counters.held += 1
+            self.age.observe_acting(now, age)
+            bound = self._bounds.get(source[robot])
+            if bound is None or not self.age.admits(age, bound):
+                self.counters.stale += 1
+        return u
+
     def _make_tick(self, step: int, p: FloatArray, v: FloatArray, u_applied: FloatArray | None,
-                   final: bool = False) -> Tick:
+                   final: bool = False, age_bound_s: float = 0.0) -> Tick:
         # t_s = k dt exactly as the in-memory runner (no accumulated sum).
         return Tick(step=step, t_s=step * self.scenario.dt_s, n_robots=self.n, dim=self.dim,
                     p=pack(p), v=pack(v), u_applied=() if u_applied is None else pack(u_applied),
-                    final=final)
+                    age_bound_s=age_bound_s, final=final)
+
+    def _missing(self) -> list[int]:
+        """Lock-step: robots whose control of the current step is still awaited."""
+        return sorted((self._expected & self._robots_alive) - set(self._controls))
 
     async def _collect_lockstep(self, step: int) -> None:
         deadline = self.loop.time() + self.lockstep_deadline_s
-        while len(self._controls) < self.n and not self.stopping.is_set():
+        while self._missing() and not self.stopping.is_set():
             remaining = deadline - self.loop.time()
             if remaining <= 0.0:
-                missing = sorted(set(range(self.n)) - set(self._controls))
-                logger.warning("step %d: no control from robots %s by the deadline; holding "
-                               "their last controls", step, missing)
+                logger.warning("step %d: no control from robots %s by the deadline; braking "
+                               "them", step, self._missing())
                 return
             self._wake.clear()
             if not await _wait(self._wake, min(remaining, self.republish_s)) \
-                    and self._tick is not None and len(self._controls) < self.n:
+                    and self._tick is not None and self._missing():
                 self.counters.republished += 1
                 self._publish(self._tick)
 
-    def _controls_for_step(self, step: int, u_held: FloatArray) -> FloatArray:
-        """Step ``step``'s controls (N, dim): the arrived ones, the held ones elsewhere."""
-        u = u_held.copy()
+    def _lockstep_controls(self, v: FloatArray) -> FloatArray:
+        """Step controls (N, dim): the arrived ones, the braking control elsewhere."""
+        u = np.zeros((self.n, self.dim))
         for robot in range(self.n):
             ctl = self._controls.get(robot)
             if ctl is None:
-                self.counters.held += 1
+                self.counters.braked += 1
+                u[robot] = self._braking(v[robot])
             else:
                 u[robot] = np.asarray(ctl.u, dtype=np.float64)
         return u
@@ -288,7 +512,7 @@ class SimNode:
 
     def stats(self) -> dict[str, int]:
         out = asdict(self.counters)
-        out["rejected"] = self.inbound.rejected
+        out["rejected"] = self.counters.rejected + self.inbound.rejected
         return out
 
 
@@ -305,20 +529,24 @@ class ZenohSimOutbox:
 
 
 async def run_sim(scenario: Scenario, *, run: str, connect: str, key: bytes | None,
-                  stats_path: Path | None = None) -> str:
+                  stats_path: Path | None = None, checkpoint_path: Path | None = None,
+                  resume: ckpt.Checkpoint | None = None,
+                  zenoh_user: zconfig.JsonDict | None = None) -> str:
     """Run the world until the scenario ends or a stop; returns why it ended. ``scenario``
     has the CLI overrides applied. With ``stats_path``, writes the counters there as JSON."""
     loop = asyncio.get_running_loop()
     signals = SignalLatch(loop)
     try:
-        endpoint = ZenohEndpoint.open(client_config(connect), loop)
+        endpoint = ZenohEndpoint.open(client_config(connect, zenoh_user), loop)
         try:
-            senders = ["coordinator", *(f"robot/{i}" for i in range(scenario.n_robots))]
+            senders = [*keys.COMMAND_SENDERS,
+                       *(f"robot/{i}" for i in range(scenario.n_robots))]
             node = SimNode(scenario, channel=ChannelModel(scenario.network, scenario.seed),
                            outbox=ZenohSimOutbox(endpoint, run, Outbound("sim", key=key)),
-                           inbound=Inbound("sim", key=key, senders=senders), loop=loop)
+                           inbound=Inbound("sim", key=key, senders=senders), loop=loop,
+                           run=run, checkpoint_path=checkpoint_path, resume=resume)
             signals.forward_to(node.stop)
-            endpoint.subscribe(keys.all_robots(run, "control"), node.on_control_payload)
+            endpoint.subscribe_keyed(keys.all_robots(run, "control"), node.on_control_sample)
             endpoint.subscribe(keys.command(run, "stop"), node.on_command_payload)
             endpoint.watch_liveliness(keys.all_alive(run), node.on_liveliness)
             endpoint.declare_token(keys.alive(run, "sim", 0))

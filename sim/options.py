@@ -34,8 +34,10 @@ class RunArgs:
     mode: Mode | None = None
     drop: float | None = None
     latency_ms: str | None = None
+    zenoh_config: Path | None = None
 
     def to_argv(self) -> list[str]:
+        """The child's command line. Never the run key: that goes by environment only."""
         argv = ["--scenario", str(self.scenario_path), "--run", self.run]
         if self.connect is not None:
             argv += ["--connect", self.connect]
@@ -47,13 +49,16 @@ class RunArgs:
             argv += ["--drop", repr(self.drop)]
         if self.latency_ms is not None:
             argv += ["--latency-ms", self.latency_ms]
+        if self.zenoh_config is not None:
+            argv += ["--zenoh-config", str(self.zenoh_config)]
         return argv
 
     @staticmethod
     def from_namespace(ns: argparse.Namespace) -> RunArgs:
         return RunArgs(scenario_path=Path(ns.scenario), run=ns.run, connect=ns.connect,
                        seed=ns.seed, mode=cast(Mode | None, ns.mode), drop=ns.drop,
-                       latency_ms=ns.latency_ms)
+                       latency_ms=ns.latency_ms,
+                       zenoh_config=None if ns.zenoh_config is None else Path(ns.zenoh_config))
 
 
 def _run_id(text: str) -> str:
@@ -93,6 +98,11 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                         help="drop probability on every link")
     parser.add_argument("--latency-ms", type=_latency, default=None,
                         help="latency on every link: '10', '5-20' or 'lognormal:10:0.5'")
+    parser.add_argument("--zenoh-config", default=None,
+                        help="JSON5 Zenoh settings merged into the session config (TLS, "
+                             "user/password, lease)")
+    parser.add_argument("--key-file", type=Path, default=None,
+                        help="run key file (default: $SAFEFORM_KEY; none: unsigned payloads)")
 
 
 def effective_scenario(scenario: Scenario, *, seed: int | None = None, mode: Mode | None = None,

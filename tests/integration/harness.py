@@ -25,6 +25,7 @@ SCENARIOS = REPO / "scenarios"
 PAPER_SCENARIOS = ("paper_ex1_rigid", "paper_ex2_scale_rotate", "paper_ex3_circle_to_triangle")
 _PIDS = re.compile(r"started (.*); router ")
 _PID = re.compile(r"([\w-]+) \(pid (\d+)\)")
+_ROUTER = re.compile(r"started .*; router (\S+)")
 
 
 def group_alive(pgid: int) -> bool:
@@ -109,6 +110,14 @@ class CoordinatorProcess:
             if found:
                 return found
         raise AssertionError("no 'started ...' line in the coordinator output:\n" + self.output)
+
+    def router(self) -> str:
+        """The router endpoint from the coordinator's ``started ...; router ENDPOINT`` line."""
+        for line in self.lines:
+            match = _ROUTER.search(line)
+            if match:
+                return match.group(1)
+        raise AssertionError("no router in the coordinator output:\n" + self.output)
 
     def summary(self) -> dict[str, Any]:
         data: dict[str, Any] = json.loads((self.out_dir / "summary.json").read_text())

@@ -85,3 +85,51 @@ def test_commit_meets_fixed_shares_and_reports_conflicts() -> None:
     reach = 2.0 * np.cos(np.pi / 16)  # the polygon's facet along +x
     assert bad.u[0] == pytest.approx(reach, abs=1e-3)
     assert bad.violation_mps2 == pytest.approx(5.0 - reach, abs=1e-3)
+
+
+class _RawSpy:
+    """Wraps OSQP's compiled solver and records which vectors each data update carries."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self.vector_updates: list[set[str]] = []
+
+    def update_data_vec(self, **kwargs: Any) -> None:
+        self.vector_updates.append({k for k, v in kwargs.items() if v is not None})
+        self.inner.update_data_vec(**kwargs)
+
+    def solve(self) -> Any:
+        return self.inner.solve()
+
+    def __getattr__(self, name: str) -> Any:  # update_data_mat etc. (load_step's wrapper)
+        return getattr(self.inner, name)
+
+    @property
+    def info(self) -> Any:
+        return self.inner.info
+
+    @property
+    def solution(self) -> Any:
+        return self.inner.solution
+
+
+def test_direct_solver_path_updates_only_q_and_matches_the_wrapper_bit_for_bit() -> None:
+    fast = LocalQP(2, 3, 1, input_polytope(2, 8, 2.0), rho=1.0, slack_weight=10.0)
+    slow = LocalQP(2, 3, 1, input_polytope(2, 8, 2.0), rho=1.0, slack_weight=10.0)
+    spy = _RawSpy(fast._solver._solver)
+    fast._solver._solver = spy  # the direct path goes through the spy
+    slow._solver = _Spy(slow._solver)  # no compiled solver to find: the public wrapper
+    rng = np.random.default_rng(4)
+    for step in range(3):
+        hard = [_row([1.0, 0.0], 1.0, 0.0), None, _row([0.0, 1.0], -1.0, -0.3 * step)]
+        soft = [_row([0.6, 0.8], 1.0, 0.0) if step else None]
+        for qp in (fast, slow):
+            qp.load_step(np.array([0.5, -0.2]), hard, soft)
+        for _ in range(4):
+            z, w = rng.normal(size=4), rng.normal(size=4)
+            got, want = fast.solve_round(z, w), slow.solve_round(z, w)
+            assert spy.vector_updates[-1] == {"q"}
+            assert got[2] == want[2]
+            assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+    assert fast.stats.solves == slow.stats.solves == 12
+    assert fast.stats.iterations == slow.stats.iterations

@@ -50,7 +50,7 @@ class BusRobotOutbox:
         self.telemetry_seen: list[Telemetry] = []
 
     def admm(self, message: ShareRound) -> None:
-        self.bus.put(keys.robot_admm(RUN, self.robot), self.out.encode(message))
+        self.bus.put(keys.robot_admm_to(RUN, self.robot, message.dst), self.out.encode(message))
 
     def control(self, message: Control) -> None:
         self.bus.put(keys.robot_control(RUN, self.robot), self.out.encode(message))
@@ -73,7 +73,7 @@ class BusSimOutbox:
 def _robot(sc: Scenario, i: int, bus: LoopBus, loop: asyncio.AbstractEventLoop) -> RobotNode:
     return RobotNode(i, sc, channel=ChannelModel(sc.network, sc.seed),
                      outbox=BusRobotOutbox(bus, i),
-                     inbound=Inbound(f"robot/{i}", key=None), loop=loop)
+                     inbound=Inbound(f"robot/{i}", key=None), loop=loop, orphan_grace_s=0.05)
 
 
 async def _run_world(sc: Scenario) -> tuple[BusSimOutbox, list[RobotNode]]:
@@ -87,7 +87,7 @@ async def _run_world(sc: Scenario) -> tuple[BusSimOutbox, list[RobotNode]]:
         bus.subscribe(keys.sim_tick(RUN), node.on_tick_payload)
         for j in range(sc.n_robots):
             if j != i:
-                bus.subscribe(keys.robot_admm(RUN, j), node.on_admm_payload)
+                bus.subscribe(keys.robot_admm_to(RUN, j, i), node.on_admm_payload)
         bus.subscribe(keys.robot_control(RUN, i), sim.on_control_payload)
 
     async def leave(i: int, node: RobotNode) -> None:
@@ -162,7 +162,7 @@ async def test_malformed_and_forged_payloads_are_counted_not_raised() -> None:
 
 
 @pytest.mark.asyncio
-async def test_liveliness_marks_lost_robots_and_stops_when_the_sim_leaves() -> None:
+async def test_liveliness_marks_lost_robots_waits_when_the_sim_leaves() -> None:
     loop = asyncio.get_running_loop()
     sc = load_scenario(SCENARIOS / "paper_ex1_rigid.toml")
     robot = _robot(sc, 0, LoopBus(loop), loop)
@@ -175,5 +175,15 @@ async def test_liveliness_marks_lost_robots_and_stops_when_the_sim_leaves() -> N
     assert robot.lost_robots == {3}
     robot.on_liveliness(keys.alive(RUN, "robot", 3), True)  # restarted
     assert robot.lost_robots == set()
-    robot.on_liveliness(keys.alive(RUN, "sim", 0), False)
-    assert robot.stopped.is_set() and robot.stop_reason == "sim left the run"
+    robot.on_liveliness(keys.alive(RUN, "sim", 0), False)  # the sim crashed: wait for it
+    assert not robot.stopped.is_set() and robot.waiting
+    tel = robot.outbox.telemetry_seen  # type: ignore[attr-defined]
+    assert tel and tel[-1].waiting
+    robot.on_liveliness(keys.alive(RUN, "coordinator", 0), True)
+    robot.on_liveliness(keys.alive(RUN, "coordinator", 0), False)  # a lapsed lease ...
+    robot.on_liveliness(keys.alive(RUN, "coordinator", 0), True)  # ... that came back
+    await asyncio.sleep(0.1)  # longer than the grace: the grace timer must have been cancelled
+    assert not robot.stopped.is_set()
+    robot.on_liveliness(keys.alive(RUN, "coordinator", 0), False)  # gone for good
+    await asyncio.wait_for(robot.stopped.wait(), 2.0)
+    assert robot.stop_reason == "coordinator left the run"

@@ -1,0 +1,126 @@
+"""What a robot does without a fresh tick, as pure functions (DESIGN.md §4; ``agent.node``
+calls them and owns the timing).
+
+Missed tick (real time: tick m did not come when expected). The robot does not guess: it
+builds the state of step m from the last tick it has (step k) — itself propagated exactly
+(``sim.dynamics.zoh_step``) with the controls the sim applied to it meanwhile as far as it
+knows them, every other robot moved on at its last velocity — and plans against it with
+
+- age ``(m - k) dt + age_bound_k``: the time since that tick plus the latch delay the sim
+  announced with it, so the dynamic margin covers both the other robots' unknown
+  accelerations since tick k (their positions drift from the straight line by at most
+  ``u_max tau^2 / 2``) and the time until the control takes effect;
+- every other robot uncooperative: their rows are taken whole, against any control of theirs
+  within ``u_max``, so nothing depends on what they do with this robot's rows;
+- the nominal ``-kd v``: it brakes;
+
+and publishes that control with status ``brake``. It also tells every neighbour it is out of
+this step's rounds (``withdrawal``: a ``done`` message with no values), so they close their
+pair with it at once, at their half of the split: their half plus this robot's whole row is at
+least the row.
+
+Which of its own controls the sim applied over step j: the sim latches a control at the first
+tick boundary after it arrives (``sim.age``), so over step j it normally applies the robot's
+control of step j - 1 (``applied_over``). When that control was lost or late the sim held an
+older one; the age margin covers the difference.
+
+After the sim was lost (``agent.node`` waiting state) the robot brakes to rest when ticks come
+back: ``RestBrake`` keeps the nominal at ``-kd v`` until the robot is slower than
+``rest_speed_mps`` or ``max_steps`` have passed, then hands back to the formation controller.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from protocol.messages import ShareRound
+from sim.dynamics import zoh_step
+
+FloatArray = NDArray[np.float64]
+
+REST_SPEED_MPS = 0.05
+REST_BRAKE_MAX_S = 3.0  # long enough to stop from 2 m/s at kd = 2.8 1/s (e^-8.4 of it left)
+
+
+def applied_over(own_controls: Mapping[int, FloatArray], step: int, dim: int) -> FloatArray:
+    """The robot's control the sim applied over ``step`` as far as the robot knows: its newest
+    control of a step before ``step`` (zero before its first one)."""
+    earlier = [s for s in own_controls if s < step]
+    if not earlier:
+        return np.zeros(dim)
+    return np.asarray(own_controls[max(earlier)], dtype=np.float64)
+
+
+def propagate_missed(p: FloatArray, v: FloatArray, robot: int, own_u: Sequence[FloatArray],
+                     dt_s: float) -> tuple[FloatArray, FloatArray]:
+    """States (N, dim) ``len(own_u)`` steps after a tick with ``p``, ``v``: robot ``robot``
+    integrated exactly with ``own_u[s]`` over step s, the others at constant velocity."""
+    p_out = np.array(p, dtype=np.float64)
+    v_out = np.array(v, dtype=np.float64)
+    n_steps = len(own_u)
+    p_out += v_out * (n_steps * dt_s)  # everyone at its last velocity ...
+    p_self, v_self = p[robot:robot + 1].astype(np.float64), v[robot:robot + 1].astype(np.float64)
+    for u in own_u:  # ... but this robot, which knows its own controls
+        p_self, v_self = zoh_step(p_self, v_self, np.asarray(u, dtype=np.float64)[None, :],
+                                  dt_s)
+    p_out[robot], v_out[robot] = p_self[0], v_self[0]
+    return p_out, v_out
+
+
+def missed_age_s(steps_since_tick: int, dt_s: float, tick_age_bound_s: float) -> float:
+    """The state age a missed-tick step plans with (see the module docstring)."""
+    if steps_since_tick < 1:
+        raise ValueError(f"a missed tick is at least one step after the last one, got "
+                         f"{steps_since_tick}")
+    return steps_since_tick * dt_s + max(tick_age_bound_s, dt_s)
+
+
+def braking_nominal(v_self: FloatArray, kd_per_s: float) -> FloatArray:
+    """The nominal control of a braking robot (the safety filter still bounds it)."""
+    out: FloatArray = -kd_per_s * np.asarray(v_self, dtype=np.float64)
+    return out
+
+
+def withdrawal(robot: int, step: int, others: Sequence[int]) -> list[ShareRound]:
+    """``done`` messages with no values: this robot takes no part in step ``step``'s rounds.
+    A receiver freezes its pair with this robot before any round is computed and enforces its
+    half of the split (``agent.admm``: no computed round, so the half split is the only
+    candidate)."""
+    return [ShareRound(step=step, src=robot, dst=j, history=(), ack=-1, converged=(),
+                       done=True) for j in others if j != robot]
+
+
+@dataclass
+class RestBrake:
+    """Brake-to-rest after the sim came back: active for at most ``max_steps`` steps and only
+    while the robot is faster than ``rest_speed_mps``."""
+
+    max_steps: int
+    rest_speed_mps: float = REST_SPEED_MPS
+    steps_left: int = 0
+
+    @staticmethod
+    def for_dt(dt_s: float) -> RestBrake:
+        return RestBrake(max_steps=max(1, math.ceil(REST_BRAKE_MAX_S / dt_s)))
+
+    def start(self) -> None:
+        self.steps_left = self.max_steps
+
+    @property
+    def active(self) -> bool:
+        return self.steps_left > 0
+
+    def step(self, v_self: FloatArray) -> bool:
+        """Whether this step brakes (call once per step); stops at rest or after the limit."""
+        if self.steps_left <= 0:
+            return False
+        if float(np.linalg.norm(v_self)) <= self.rest_speed_mps:
+            self.steps_left = 0
+            return False
+        self.steps_left -= 1
+        return True

@@ -1,0 +1,48 @@
+"""Where a running coordinator can be reached: one small JSON file per live run.
+
+``safeform cmd --run RUN ...`` must find the run's router without the user copying a port
+number; the launcher advertises ``{run, connect, out_dir, pid}`` in a per-user directory
+(``$SAFEFORM_RUNS_DIR``, default ``<tmp>/safeform-<uid>``) and in ``out_dir/router.json``, and
+withdraws the first when the run ends.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+
+def registry_dir() -> Path:
+    base = os.environ.get("SAFEFORM_RUNS_DIR")
+    return Path(base) if base else Path(tempfile.gettempdir()) / f"safeform-{os.getuid()}"
+
+
+def advertise_run(run: str, connect: str, out_dir: Path) -> None:
+    entry = {"run": run, "connect": connect, "out_dir": str(out_dir), "pid": os.getpid()}
+    text = json.dumps(entry, indent=2)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "router.json").write_text(text)
+    reg = registry_dir()
+    reg.mkdir(parents=True, exist_ok=True)
+    (reg / f"{run}.json").write_text(text)
+
+
+def withdraw_run(run: str) -> None:
+    (registry_dir() / f"{run}.json").unlink(missing_ok=True)
+
+
+def lookup_run(run: str) -> dict[str, Any] | None:
+    """The advertised entry of a live run, or None (no entry, or its coordinator is gone)."""
+    path = registry_dir() / f"{run}.json"
+    try:
+        entry: dict[str, Any] = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    try:
+        os.kill(int(entry["pid"]), 0)
+    except (OSError, KeyError, ValueError):
+        return None  # a stale entry of a coordinator that died
+    return entry

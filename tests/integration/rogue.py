@@ -1,0 +1,174 @@
+"""A rogue Zenoh session for integration tests: a client of a run's router, in the test
+process, that listens to everything the run publishes and injects forged, replayed, mutated
+and random payloads on the run's keys. It does not know the run key.
+
+Zenoh callbacks only copy the sample into a thread-safe deque (no Zenoh calls, no blocking);
+publishing happens on the test's event loop. ``close`` undeclares and closes the session.
+"""
+
+from __future__ import annotations
+
+import collections
+import random
+import threading
+from dataclasses import dataclass, field
+
+import msgpack
+import zenoh
+
+from protocol import keys
+from protocol.codec import Envelope, decode
+from protocol.messages import Command, Control, RobotState, ShareRound, Telemetry, Tick
+from protocol.transport import Outbound, client_config
+
+
+@dataclass
+class Captured:
+    key: str
+    payload: bytes
+
+
+@dataclass
+class RogueCounts:
+    """What the rogue published on the run's keys, per kind of attack."""
+
+    by_kind: collections.Counter[str] = field(default_factory=collections.Counter)
+
+    @property
+    def total(self) -> int:
+        return sum(self.by_kind.values())
+
+
+class Rogue:
+    def __init__(self, connect: str, run: str, n_robots: int, dim: int, seed: int) -> None:
+        self.run = run
+        self.n = n_robots
+        self.dim = dim
+        self.rng = random.Random(seed)
+        self.counts = RogueCounts()
+        self.captured: collections.deque[Captured] = collections.deque(maxlen=400)
+        self.final_seen = threading.Event()
+        self._lock = threading.Lock()
+        self._own: set[bytes] = set()
+        self.session = zenoh.open(client_config(connect))
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._sub = self.session.declare_subscriber(keys.run_root(run) + "/**", self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        key, payload = str(sample.key_expr), sample.payload.to_bytes()
+        with self._lock:
+            if payload in self._own:
+                return  # our own puts come back to our subscriber: capture the run's only
+            self.captured.append(Captured(key, payload))
+        if key == keys.sim_tick(self.run) and not self.final_seen.is_set():
+            env = decode(payload)  # no key: the rogue cannot check macs, only read
+            if isinstance(env, Envelope) and isinstance(env.body, Tick) and env.body.final:
+                self.final_seen.set()
+
+    def close(self) -> None:
+        try:
+            self._sub.undeclare()  # type: ignore[no-untyped-call]  # the zenoh stub lacks it
+            for pub in self._publishers.values():
+                pub.undeclare()  # type: ignore[no-untyped-call]
+        finally:
+            self.session.close()  # type: ignore[no-untyped-call]
+
+    # ------------------------------------------------------------------ publishing
+
+    def put(self, key: str, payload: bytes, kind: str) -> None:
+        pub = self._publishers.get(key)
+        if pub is None:
+            # Block, not drop: every payload the rogue counts must reach the router.
+            pub = self._publishers[key] = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK)
+        with self._lock:
+            self._own.add(payload)
+        pub.put(payload)
+        self.counts.by_kind[kind] += 1
+
+    def sample_captured(self, prefix: str = "") -> Captured | None:
+        with self._lock:
+            pool = [c for c in self.captured if c.key.startswith(prefix)] if prefix \
+                else list(self.captured)
+        return self.rng.choice(pool) if pool else None
+
+    def run_keys(self) -> list[str]:
+        """Every key the run's processes read or write."""
+        run, out = self.run, [keys.sim_tick(self.run)]
+        for i in range(self.n):
+            out += [keys.robot_control(run, i), keys.robot_telemetry(run, i),
+                    keys.robot_state(run, i)]
+            out += [keys.robot_admm_to(run, i, j) for j in range(self.n) if j != i]
+        out += [keys.command(run, name) for name in ("stop", "formation", "goal")]
+        return out
+
+    # ------------------------------------------------------------------ attacks
+
+    def forged(self, key: str, sender: str, *, bad_mac: bool) -> bytes:
+        """A well-formed message of the key's kind from ``sender``, unsigned or signed with
+        a wrong key: what someone without the run key can make."""
+        n, dim = self.n, self.dim
+        robot = keys.parse_robot_key(self.run, key)
+        i = robot[0] if robot is not None else 0
+        zeros = tuple(0.0 for _ in range(dim))
+        if key == keys.sim_tick(self.run):
+            message: Tick | Control | Telemetry | RobotState | ShareRound | Command = Tick(
+                step=self.rng.randrange(0, 1000), t_s=0.0, n_robots=n, dim=dim,
+                p=tuple(self.rng.uniform(-5, 5) for _ in range(n * dim)),
+                v=tuple(0.0 for _ in range(n * dim)))
+        elif robot is not None and robot[1] == "control":
+            message = Control(step=self.rng.randrange(0, 1000), robot=i,
+                              u=tuple(self.rng.uniform(-9, 9) for _ in range(dim)), u_des=zeros)
+        elif robot is not None and robot[1] == "telemetry":
+            message = Telemetry(step=1, robot=i, rounds=1, primal_residual_mps2=0.0,
+                                dual_residual_mps2=0.0, solve_time_s=0.0, step_time_s=0.0,
+                                active_collision_rows=0, waiting=True)
+        elif robot is not None and robot[1] == "state":
+            message = RobotState(step=1, t_s=0.0, robot=i, p=zeros, v=zeros)
+        elif robot is not None and robot[1] == "admm":
+            dst = int(key.rsplit("/", 1)[1])
+            message = ShareRound(step=self.rng.randrange(0, 1000), src=i, dst=dst,
+                                 history=((0, (self.rng.uniform(-50, 50),)),), ack=0,
+                                 converged=(True,), settled=True, done=True)
+        else:
+            message = Command(name="stop")
+        key_bytes = self.rng.randbytes(32) if bad_mac else None
+        return Outbound(sender, key=key_bytes).encode(message)
+
+    def mutated(self, payload: bytes) -> tuple[bytes, str]:
+        """A captured payload truncated, bit-flipped or with its envelope edited."""
+        choice = self.rng.randrange(4)
+        if choice == 0 and len(payload) > 1:
+            return payload[: self.rng.randrange(1, len(payload))], "truncated"
+        if choice == 1:
+            data = bytearray(payload)
+            for _ in range(self.rng.randrange(1, 4)):
+                pos = self.rng.randrange(len(data))
+                data[pos] ^= 1 << self.rng.randrange(8)
+            return bytes(data), "bit_flip"
+        try:
+            env = msgpack.unpackb(payload, raw=False)
+        except ValueError:
+            env = None
+        if not isinstance(env, dict):
+            return payload + b"\x00", "trailing"
+        if choice == 2:
+            env["seq"] = env.get("seq", 0) + self.rng.randrange(1, 10_000)  # mac now wrong
+            return msgpack.packb(env, use_bin_type=True), "edited_seq"
+        env["v"] = 2
+        return msgpack.packb(env, use_bin_type=True), "wrong_version"
+
+    def random_payload(self) -> tuple[bytes, str]:
+        choice = self.rng.randrange(4)
+        if choice == 0:
+            return self.rng.randbytes(self.rng.randrange(0, 300)), "random_bytes"
+        if choice == 1:
+            nested: object = 1
+            for _ in range(40):
+                nested = [nested]
+            return msgpack.packb(nested), "deep_nesting"
+        if choice == 2:
+            return msgpack.packb({"v": 1, "kind": self.rng.choice(["tick", "ctl", 7]),
+                                  "sender": "robot/99", "seq": -1, "t_send_ns": 0,
+                                  "body": {}, "mac": b"\x00"}, use_bin_type=True), "bad_envelope"
+        return msgpack.packb(self.rng.random()), "not_a_map"

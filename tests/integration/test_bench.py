@@ -1,0 +1,62 @@
+"""``safeform bench`` end to end on a tiny case: the router, the ping-pong probe, a run of
+three robot processes, the analysis and the JSON / markdown outputs (no timing asserted)."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.integration.harness import REPO, group_alive
+
+pytestmark = pytest.mark.integration
+
+TIMEOUT_S = 120.0
+
+
+def test_bench_runs_end_to_end_and_writes_its_outputs(tmp_path: Path) -> None:
+    out = tmp_path / "bench"
+    env = {**os.environ, "CI": "1", "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "coordinator", "bench", "--robots", "3", "--steps", "20",
+         "--out", str(out), "--no-paper"], cwd=REPO, env=env, stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        output, _ = proc.communicate(timeout=TIMEOUT_S)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            if proc.poll() is None or group_alive(proc.pid):
+                os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    text = output.decode(errors="replace")
+    assert proc.returncode == 0, text
+    assert not group_alive(proc.pid), "bench left processes behind"
+
+    report = json.loads((out / "bench.json").read_text())
+    assert report["pingpong"]["samples"] == 1000
+    assert report["pingpong"]["payload_bytes"] == 200
+    assert report["pingpong"]["one_hop_ms"]["median"] > 0.0
+    assert report["machine"]["nproc"] >= 1
+    sizes = report["sizes"]
+    assert sizes and all(s["n_robots"] == 3 for s in sizes)
+    first = sizes[0]
+    assert first["mode"] == "realtime"  # the default; lock-step follows only if it fell behind
+    assert first["completed"] and first["collisions"] == 0
+    assert first["measured_steps"] > 0
+    assert first["rounds"]["median"] >= 1
+    assert first["cpu_ms_per_robot_step"]["n"] == 3  # every robot's /proc was read
+    assert first["peak_rss_mib_robot"]["median"] > 10.0
+    assert first["traffic"]["msgs_out"] > 0 and first["traffic"]["bytes_in"] > 0
+    assert first["central_total_ms"]["n"] > 0
+    assert (Path(first["run_dir"]) / "run.mcap").exists()
+
+    md = (out / "bench.md").read_text()
+    assert "| 3 | real time" in md or "| 3 | real time, **cannot keep up**" in md
+    assert "One-hop latency (median)" in md
+    assert "| 3 |" in text  # the table is printed too

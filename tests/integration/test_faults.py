@@ -1,0 +1,178 @@
+"""Crashes and restarts with real processes (issue 4): a robot killed with SIGKILL is
+reported within 100 ms, the others stay apart, and with ``--restart-crashed`` it rejoins; a
+killed sim is restarted from its checkpoint and the robots, which waited, brake to rest and
+finish the run.
+
+Both runs are a shortened example 3 (the morph, where collision rows bind, starts at 3 s) in
+lock-step, with the kill at 20 % of the steps (1.6 s of sim time: the formation is moving).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from coordinator.experiment import with_duration
+from coordinator.inmemory import segment_min_distance
+from coordinator.record import LoadedRun, load_run
+from tests.integration.harness import SCENARIOS, CoordinatorProcess, Launcher, group_alive
+
+pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
+
+DURATION_S = 8.0
+LOSS_REPORT_S = 0.100
+RUN_TIMEOUT_S = 150.0
+
+
+def _short(tmp_path: Path) -> Path:
+    return with_duration(SCENARIOS / "paper_ex3_circle_to_triangle.toml", DURATION_S,
+                         tmp_path / "ex3_8s.toml")
+
+
+async def _kill_at_20_percent(launcher: Launcher, name: str, target: str,
+                              scenario: Path) -> tuple[CoordinatorProcess, int, int]:
+    coord = await launcher.start(name, str(scenario), "--restart-crashed", "--no-report",
+                                 "--timeout-s", str(RUN_TIMEOUT_S))
+    await coord.read_until(r"started sim \(pid", timeout_s=60)
+    pid = coord.pids()[target]
+    await coord.read_until(r"step \d+/\d+ \(20%\)", timeout_s=90)
+    t_kill_ns = time.time_ns()
+    os.kill(pid, signal.SIGKILL)
+    code = await coord.finish(RUN_TIMEOUT_S + 30.0)
+    assert not group_alive(coord.pgid), f"processes left behind:\n{coord.output}"
+    return coord, code, t_kill_ns
+
+
+def _pair_min_distances(run: LoadedRun) -> dict[tuple[int, int], float]:
+    """Per pair, the smallest distance over every recorded segment (m)."""
+    n, dt = run.scenario.n_robots, run.scenario.dt_s
+    out: dict[tuple[int, int], float] = {}
+    for i in range(n):
+        for j in range(i + 1, n):
+            best = np.inf
+            for k in range(run.n_steps):
+                idx = [i, j]
+                best = min(best, segment_min_distance(run.p[k][idx], run.v[k][idx],
+                                                      run.u[k][idx], dt))
+            out[(i, j)] = float(best)
+    return out
+
+
+def _event(run: LoadedRun, needle: str) -> tuple[int, str]:
+    for t_ns, _, text in run.events:
+        if needle in text:
+            return t_ns, text
+    raise AssertionError(f"no event with {needle!r}: {[e[2] for e in run.events]}")
+
+
+async def test_a_killed_robot_is_reported_at_once_avoided_and_restarted(
+        launcher: Launcher, tmp_path: Path) -> None:
+    coord, code, t_kill_ns = await _kill_at_20_percent(launcher, "kill-robot", "robot-2",
+                                                       _short(tmp_path))
+    summary = coord.summary()
+    assert code == 0, coord.output
+    assert summary["exit"] == "completed"
+    run = load_run(coord.out_dir)
+    assert bool(run.tick_received.all()) and run.n_steps == round(DURATION_S / 0.05)
+    # Reported within 100 ms of the kill, on the record and on the console.
+    t_lost_ns, text = _event(run, "robot 2 left at step")
+    assert "lost" in text
+    assert 0 <= t_lost_ns - t_kill_ns <= LOSS_REPORT_S * 1e9, \
+        f"loss reported {(t_lost_ns - t_kill_ns) / 1e6:.1f} ms after the kill"
+    assert "robot 2 left at step" in coord.output and "restarted robot-2" in coord.output
+    # Every pair stays apart; the ones without robot 2 are what the issue requires, and
+    # robot 2's (braked by the sim, taken whole by the others) hold as well.
+    d_min = run.scenario.safety.d_min_m
+    distances = _pair_min_distances(run)
+    others = {pair: d for pair, d in distances.items() if 2 not in pair}
+    assert min(others.values()) >= d_min, others
+    assert min(distances.values()) >= d_min, distances
+    assert summary["collisions"] == 0
+    # The restarted robot rejoined: it commits controls again before the end.
+    t_restart_ns, _ = _event(run, "restarted robot-2")
+    step_killed = int(text.split("at step ")[1].split()[0])
+    after = run.status[step_killed + 1: run.n_steps, 2]
+    assert "missing" in after, "the dead robot's controls cannot have arrived"
+    rejoined = [k for k in range(step_killed + 1, run.n_steps) if run.status[k, 2] == "ok"]
+    assert rejoined, "robot 2 never committed a control after its restart"
+    assert all(run.status[k, 2] != "missing" for k in range(rejoined[0], run.n_steps))
+    assert t_restart_ns >= t_lost_ns - 50_000_000
+    faults = summary["faults"]
+    assert [c["process"] for c in faults["crashed"]] == ["robot-2"]
+    assert faults["restarted"] == ["robot-2"] and faults["down"] == []
+    stats = json.loads((coord.out_dir / "logs" / "sim-stats.json").read_text())
+    assert stats["braked"] > 0  # the sim braked robot 2 while it was away
+
+
+async def test_a_killed_sim_resumes_from_its_checkpoint_and_the_robots_brake_to_rest(
+        launcher: Launcher, tmp_path: Path) -> None:
+    coord, code, _ = await _kill_at_20_percent(launcher, "kill-sim", "sim", _short(tmp_path))
+    summary = coord.summary()
+    assert code == 0, coord.output
+    assert summary["exit"] == "completed" and summary["collisions"] == 0
+    run = load_run(coord.out_dir)
+    assert bool(run.tick_received.all()), "a tick is missing: the resumed sim skipped a step"
+    for i in range(run.scenario.n_robots):
+        _event(run, f"robot {i} is waiting for the sim")
+    sim_log = (coord.out_dir / "logs" / "sim.log").read_text()
+    assert "resuming at step" in sim_log
+    resumed = int(sim_log.split("resuming at step ")[1].split()[0])
+    # The state goes on exactly: the world froze with the sim, and the checkpoint kept it.
+    from sim.dynamics import zoh_step
+
+    for k in range(run.n_steps):
+        p, v = zoh_step(run.p[k], run.v[k], run.u[k], run.scenario.dt_s)
+        np.testing.assert_allclose(run.p[k + 1], p, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(run.v[k + 1], v, rtol=0, atol=1e-12)
+    # On resume every robot brakes (status ``brake``) until it is at rest, then follows on.
+    # (Step ``resumed`` itself may hold the controls committed before the crash: the record
+    # keeps the first control per step, and the resumed sim re-ran that step.)
+    after = resumed + 1
+    moving = np.linalg.norm(run.v[after], axis=1) > 0.05
+    assert moving.any(), "the robots were at rest: the test proves nothing"
+    assert np.all(run.status[after][moving] == "brake"), run.status[after]
+    speed = np.linalg.norm(run.v[:, :, :], axis=2)
+    for i in range(run.scenario.n_robots):
+        braking = [k for k in range(resumed, run.n_steps) if run.status[k, i] == "brake"]
+        if braking:
+            assert speed[braking[-1] + 1, i] <= speed[resumed, i] + 1e-9
+            assert run.status[braking[-1] + 1, i] in ("ok", "missing") or \
+                braking[-1] + 1 == run.n_steps
+    faults = summary["faults"]
+    assert [c["process"] for c in faults["crashed"]] == ["sim"]
+    assert faults["restarted"] == ["sim"]
+    assert (coord.out_dir / "checkpoint.json").exists()
+
+
+async def test_a_hung_robot_is_dropped_by_the_lease_killed_and_restarted(
+        launcher: Launcher, tmp_path: Path) -> None:
+    """SIGSTOP: the process lives on but sends nothing, keep-alives included. The 1 s lease
+    drops its token; the coordinator kills and restarts it."""
+    scenario = with_duration(SCENARIOS / "paper_ex3_circle_to_triangle.toml", 6.0,
+                             tmp_path / "ex3_6s.toml")
+    coord = await launcher.start("hung-robot", str(scenario), "--restart-crashed", "--no-report",
+                                 "--timeout-s", str(RUN_TIMEOUT_S))
+    await coord.read_until(r"started sim \(pid", timeout_s=60)
+    pid = coord.pids()["robot-3"]
+    await coord.read_until(r"step \d+/\d+ \(20%\)", timeout_s=90)
+    t_stop_ns = time.time_ns()
+    os.kill(pid, signal.SIGSTOP)
+    code = await coord.finish(RUN_TIMEOUT_S + 30.0)
+    assert not group_alive(coord.pgid), f"processes left behind:\n{coord.output}"
+    assert code == 0, coord.output
+    summary = coord.summary()
+    assert summary["exit"] == "completed" and summary["collisions"] == 0
+    run = load_run(coord.out_dir)
+    t_lost_ns, _ = _event(run, "robot 3 left at step")
+    lost_after_s = (t_lost_ns - t_stop_ns) / 1e9
+    assert 0.5 <= lost_after_s <= 2.0, f"hung robot detected after {lost_after_s:.2f} s"
+    _event(run, "robot-3 is hung")
+    _event(run, "restarted robot-3")
+    assert summary["faults"]["hung"] == ["robot-3"]
+    assert summary["faults"]["restarted"] == ["robot-3"] and summary["faults"]["down"] == []

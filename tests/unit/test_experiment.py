@@ -1,0 +1,94 @@
+"""``coordinator.experiment``'s pure parts: the grid, one run's row, aggregation, tables."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from coordinator.experiment import (
+    ExperimentOptions,
+    aggregate,
+    cell_name,
+    markdown_report,
+    markdown_table,
+    parse_drop_list,
+    parse_latency_list,
+    run_row,
+    with_duration,
+    write_outputs,
+)
+
+SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
+
+
+def test_grid_lists_parse_and_reject_bad_values() -> None:
+    assert parse_latency_list("0, 5,20,lognormal:10:0.5") == ["0", "5", "20", "lognormal:10:0.5"]
+    assert parse_drop_list("0,0.1, 0.5") == [0.0, 0.1, 0.5]
+    for bad in ("", "x", "5-"):
+        with pytest.raises(ValueError):
+            parse_latency_list(bad)
+    for bad in ("", "1.5", "-0.1", "a"):
+        with pytest.raises(ValueError):
+            parse_drop_list(bad)
+    assert cell_name("20", 0.3) == "lat20_drop0.3" and cell_name("5-20", 0.0) == "lat5-20_drop0"
+
+
+def _summary(min_d: float, collisions: int, rounds: float) -> dict[str, object]:
+    return {"scenario": "s", "mode": "realtime", "exit": "completed", "wall_time_s": 30.0,
+            "steps": 100, "min_pair_distance_m": min_d, "collisions": collisions,
+            "active_collision_steps": 3, "final_goal_error_m": 0.1,
+            "final_formation_error_m": 0.02, "max_formation_error_m": 0.3,
+            "admm_rounds": {"median": rounds, "p99": 9.0, "max": 12.0},
+            "optimality_gap": {"median": 0.01, "p99": 0.2, "max": 0.3},
+            "fallback_steps": 4, "infeasible_steps": 0,
+            "step_latency_ms": {"median": 30.0, "p99": 80.0, "max": 90.0},
+            "messages": {"sent": 10, "received": 9, "dropped_injected": 1, "rejected": 0}}
+
+
+def _rows() -> list[dict[str, object]]:
+    rows = []
+    for lat, drop, seed, d, c in (("0", 0.0, 0, 1.2, 0), ("0", 0.0, 1, 1.0, 0),
+                                  ("50", 0.5, 0, 0.6, 2), ("50", 0.5, 1, 0.7, 1)):
+        rows.append(run_row(_summary(d, c, 3.0 + seed), latency_ms=lat, drop=drop, seed=seed,
+                            brake_steps=seed, age_bound_max_s=0.1,
+                            sim_stats={"held": 4, "late": 1, "stale": seed, "braked": 0},
+                            run_dir=f"/r/{lat}/{drop}/{seed}"))
+    return rows
+
+
+def test_cells_aggregate_their_seeds() -> None:
+    cells = aggregate(_rows())
+    assert [(c["latency_ms"], c["drop"]) for c in cells] == [("0", 0.0), ("50", 0.5)]
+    worst = cells[1]
+    assert worst["runs"] == 2 and worst["completed"] == 2
+    assert worst["min_pair_distance_m"] == pytest.approx(0.6)  # the smallest over the seeds
+    assert worst["collisions"] == 3  # the total
+    assert worst["admm_rounds_median"] == pytest.approx(3.5)  # the mean of the medians
+    assert worst["brake_steps"] == pytest.approx(0.5) and worst["stale"] == pytest.approx(0.5)
+    assert worst["step_latency_p99_ms"] == pytest.approx(80.0)
+    table = markdown_table(cells)
+    lines = table.strip().splitlines()
+    assert len(lines) == 4 and lines[2].startswith("| 0 | 0 | 2/2 | 1.000 | 0 |")
+
+
+def test_outputs_are_written(tmp_path: Path) -> None:
+    options = ExperimentOptions(scenario_path=Path("s.toml"), out_dir=tmp_path,
+                                latencies_ms=("0", "50"), drops=(0.0, 0.5), seeds=2)
+    out = write_outputs(options, "s", _rows(), 60.0)
+    assert out["csv"].read_text().count("\n") == 5
+    md = out["md"].read_text()
+    assert "Collisions in total: 3 (cells: 50 ms / 0.5)" in md
+    assert out["figure"].stat().st_size > 10_000
+    report = markdown_report("s", options, aggregate(_rows()[:2]), 60.0)
+    assert "every cell is collision-free" in report
+
+
+def test_a_shortened_copy_changes_only_the_duration(tmp_path: Path) -> None:
+    path = with_duration(SCENARIOS / "paper_ex3_circle_to_triangle.toml", 3.5,
+                         tmp_path / "short.toml")
+    text = path.read_text()
+    assert "duration_s = 3.5\n" in text and "duration_s = 8.0" in text  # the morph's stays
+    with pytest.raises(ValueError):
+        (tmp_path / "none.toml").write_text("name = 'x'\n")
+        with_duration(tmp_path / "none.toml", 1.0, tmp_path / "out.toml")

@@ -1,0 +1,92 @@
+"""Run key handling (``protocol.transport``) and who may publish on which key
+(``protocol.keys.owners_of``)."""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+
+import pytest
+
+from protocol import keys
+from protocol.codec import RejectReason
+from protocol.messages import Control
+from protocol.transport import (
+    ENV_RUN_KEY,
+    MIN_KEY_BYTES,
+    Inbound,
+    Outbound,
+    child_environment,
+    load_key_file,
+    parse_run_key,
+    resolve_run_key,
+    run_key_from_env,
+)
+from sim.options import RunArgs
+
+KEY = "0123456789abcdef0123456789abcdef"
+
+
+def test_a_key_is_its_text_without_surrounding_whitespace() -> None:
+    assert parse_run_key(f"  {KEY}\n", "test") == KEY.encode()
+    with pytest.raises(ValueError, match=f"at least {MIN_KEY_BYTES}"):
+        parse_run_key("short\n", "test")
+
+
+def test_key_file_wins_over_the_environment(tmp_path: Path,
+                                            caplog: pytest.LogCaptureFixture) -> None:
+    path = tmp_path / "run.key"
+    path.write_text(KEY + "\n")
+    path.chmod(0o600)
+    env = {ENV_RUN_KEY: "f" * 32}
+    assert resolve_run_key(path, env) == KEY.encode()
+    assert resolve_run_key(None, env) == b"f" * 32
+    assert resolve_run_key(None, {}) is None
+    assert run_key_from_env({ENV_RUN_KEY: ""}) is None  # empty: unsigned
+    with pytest.raises(ValueError):
+        run_key_from_env({ENV_RUN_KEY: "too short"})
+    with pytest.raises(ValueError, match="cannot read"):
+        load_key_file(tmp_path / "missing.key")
+    path.chmod(0o644)
+    with caplog.at_level(logging.WARNING, logger="safeform.transport"):
+        load_key_file(path)
+    assert "readable by other users" in caplog.text
+
+
+def test_children_get_the_key_in_their_environment_never_on_the_command_line() -> None:
+    base = {"PATH": os.environ.get("PATH", ""), ENV_RUN_KEY: "stale-key-from-the-shell!!"}
+    env = child_environment(base, KEY.encode())
+    assert env[ENV_RUN_KEY] == KEY and env["PATH"] == base["PATH"]
+    assert ENV_RUN_KEY not in child_environment(base, None)  # an unsigned run stays unsigned
+    argv = RunArgs(scenario_path=Path("s.toml"), run="r", connect="tcp/127.0.0.1:1",
+                   zenoh_config=Path("z.json5")).to_argv()
+    assert KEY not in " ".join(argv) and "--key-file" not in argv
+
+
+def test_signed_payloads_pass_and_forged_or_replayed_ones_are_rejected() -> None:
+    key = KEY.encode()
+    inbound = Inbound("sim", key=key, senders=["robot/1"])
+    out = Outbound("robot/1", key=key)
+    ctl = Control(step=3, robot=1, u=(0.1, 0.2), u_des=(0.0, 0.0))
+    payload = out.encode(ctl)
+    assert inbound.accept(payload, Control.KIND) is not None
+    assert inbound.accept(payload, Control.KIND) is None  # replayed
+    assert inbound.accept(Outbound("robot/1", key=None).encode(ctl), Control.KIND) is None
+    assert inbound.accept(Outbound("robot/1", key=b"x" * 32).encode(ctl), Control.KIND) is None
+    assert inbound.accept(Outbound("robot/7", key=key).encode(ctl), Control.KIND) is None
+    assert inbound.rejections.counts == {
+        RejectReason.replayed: 1, RejectReason.missing_mac: 1, RejectReason.bad_mac: 1,
+        RejectReason.unknown_sender: 1}
+
+
+def test_every_key_has_its_owners() -> None:
+    run = "r1"
+    assert keys.owners_of(run, keys.robot_control(run, 3)) == ("robot/3",)
+    assert keys.owners_of(run, keys.robot_admm_to(run, 3, 1)) == ("robot/3",)
+    assert keys.owners_of(run, keys.robot_state(run, 0)) == ("robot/0",)
+    assert keys.owners_of(run, keys.sim_tick(run)) == ("sim",)
+    assert keys.owners_of(run, keys.command(run, "stop")) == keys.COMMAND_SENDERS
+    for foreign in (keys.run_root(run) + "/robot/03/control", keys.run_root(run) + "/cmd/a/b",
+                    keys.run_root(run) + "/sim/other", keys.sim_tick("r2"), "x/y"):
+        assert keys.owners_of(run, foreign) == ()
