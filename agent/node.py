@@ -264,6 +264,14 @@ class RobotNode:
             return
         if env.body.name == "stop":
             self.stop(f"stop command from {env.sender}")
+            return
+        # formation / goal: a schedule change from a common future step (the command says
+        # which); collision rows never depend on it, so a robot that gets it late stays safe.
+        refused = self.machine.apply_command(env.body)
+        if refused:
+            logger.warning("command %s from %s refused: %s", env.body.name, env.sender, refused)
+        else:
+            logger.info("command %s %s from %s", env.body.name, dict(env.body.args), env.sender)
 
     def on_liveliness(self, key: str, alive: bool) -> None:
         parsed = keys.parse_alive(key)
@@ -615,7 +623,7 @@ async def _serve(robot_id: int, scenario: Scenario, run: str, key: bytes | None,
     # Subscribers first, token last: whoever sees the token can reach this robot.
     endpoint.subscribe(keys.sim_tick(run), node.on_tick_payload)
     endpoint.subscribe_keyed(keys.admm_inbox(run, robot_id), _admm_handler(node, run))
-    endpoint.subscribe(keys.command(run, "stop"), node.on_command_payload)
+    endpoint.subscribe(keys.all_commands(run), node.on_command_payload)
     endpoint.watch_liveliness(keys.all_alive(run), node.on_liveliness)
     endpoint.declare_token(keys.alive(run, "robot", robot_id))
     logger.info("robot %d up (round timeout %.3f s, step deadline %.3f s, sim silence %.2f s)",

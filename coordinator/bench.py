@@ -958,6 +958,51 @@ def write_outputs(report: BenchReport, out_dir: Path) -> tuple[Path, Path]:
     return json_path, md_path
 
 
+def _dist_from(data: Any) -> Distribution:
+    values = {k: math.nan if data.get(k) is None else float(data[k])
+              for k in ("median", "p90", "p99", "max", "mean")}
+    return Distribution(n=int(data.get("n") or 0), **values)
+
+
+def _number(value: Any) -> float:
+    return math.nan if value is None else float(value)
+
+
+def load_report(path: Path) -> BenchReport:
+    """A ``bench.json`` back as a report (null numbers become NaN), e.g. to re-render it."""
+    data = json.loads(path.read_text())
+    sizes = []
+    for raw in data["sizes"]:
+        fields: dict[str, Any] = {}
+        for name, value in raw.items():
+            if isinstance(value, dict) and "median" in value:
+                fields[name] = _dist_from(value)
+            elif name == "traffic":
+                fields[name] = Traffic(**{k: _number(v) for k, v in value.items()})
+            elif isinstance(value, int | float | type(None)) and name not in (
+                    "n_robots", "steps", "measured_steps", "collisions", "completed",
+                    "keeps_up"):
+                fields[name] = _number(value)
+            else:
+                fields[name] = value
+        known = SizeResult.__dataclass_fields__
+        for name, spec in known.items():  # a report written before a field existed
+            if name not in fields:
+                fields[name] = Distribution.of([]) if "Distribution" in str(spec.type) \
+                    else math.nan
+        sizes.append(SizeResult(**{k: v for k, v in fields.items() if k in known}))
+    ping = data["pingpong"]
+    paper = [PaperCheck(c["scenario"], int(c["steps"]), _dist_from(c["rounds"]),
+                        _dist_from(c["optimality_gap"]), _number(c["gap_within_target"]))
+             for c in data.get("paper", [])]
+    return BenchReport(
+        command=data["command"], date=data["date"], machine=data["machine"],
+        load_before=tuple(data["load_before"]), load_after=tuple(data["load_after"]),
+        pingpong=PingPong(int(ping["samples"]), int(ping["payload_bytes"]),
+                          _dist_from(ping["one_hop_ms"])),
+        sizes=sizes, paper=paper)
+
+
 def plot(report: BenchReport, path: Path) -> None:
     """Step time (median, p99) and per-robot cost (CPU, bytes) against N."""
     import matplotlib
@@ -981,15 +1026,21 @@ def plot(report: BenchReport, path: Path) -> None:
                   label=f"{label} CPU floor (mean)")
         ax_c.plot(ns, [r.cpu_ms_per_robot_step.median for r in rs], marker=marker,
                   label=f"CPU ms ({label})")
-        ax_b = ax_c.twinx() if mode == "realtime" else None
-        if ax_b is not None:
-            ax_b.plot(ns, [r.traffic.bytes_out / 1024.0 for r in rs], marker="^", color="C3",
-                      label="KiB out (real time)")
-            ax_b.plot(ns, [r.traffic.bytes_in / 1024.0 for r in rs], marker="v", color="C4",
-                      label="KiB in (real time)")
-            ax_b.set_ylabel("KiB per robot per step")
-            ax_b.set_ylim(bottom=0)
-            ax_b.legend(loc="upper right", fontsize=8)
+    # Traffic of the mode that runs every round of every step: lock-step when it ran (a real
+    # time run that falls behind skips rounds and so sends less).
+    traffic_mode = "lockstep" if any(r.mode == "lockstep" for r in report.sizes) else "realtime"
+    rs = sorted((r for r in report.sizes if r.mode == traffic_mode), key=lambda r: r.n_robots)
+    if rs:
+        ns = [r.n_robots for r in rs]
+        label = "real time" if traffic_mode == "realtime" else "lock-step"
+        ax_b = ax_c.twinx()
+        ax_b.plot(ns, [r.traffic.bytes_out / 1024.0 for r in rs], marker="^", color="C3",
+                  linestyle="--", label=f"KiB out ({label})")
+        ax_b.plot(ns, [r.traffic.bytes_in / 1024.0 for r in rs], marker="v", color="C4",
+                  linestyle="--", label=f"KiB in ({label})")
+        ax_b.set_ylabel("KiB per robot per step (dashed)")
+        ax_b.set_ylim(bottom=0)
+        ax_b.legend(loc="upper right", fontsize=8)
     ax_t.set_xlabel("robots N")
     ax_t.set_ylabel("step time, ms (tick to last control)")
     ax_t.set_yscale("log")

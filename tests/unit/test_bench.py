@@ -24,6 +24,7 @@ from coordinator.bench import (
     floor_ms,
     floor_ratio,
     growth,
+    load_report,
     parse_robot_counts,
     read_proc_sample,
     render_markdown,
@@ -31,6 +32,7 @@ from coordinator.bench import (
     render_table,
     ring_radius_m,
     write_bench_scenario,
+    write_outputs,
 )
 from protocol.scenario import load_scenario
 
@@ -203,3 +205,19 @@ def test_render_markdown_has_the_machine_command_and_both_tables() -> None:
     assert render_paper([]).count("\n") == 2  # header only
     assert GAP_TARGET == 1e-3
     assert render_table([replace(_result(5), step_ms=Distribution.of([]))], 0.1).count("n/a")
+
+
+def test_report_json_round_trip_renders_the_same(tmp_path: Path) -> None:
+    report = BenchReport(
+        command="safeform bench", date="2026-01-01T00:00:00+00:00",
+        machine={"nproc": 2, "cpu_model": "Test CPU", "ram_gib": 24.0, "python": "3.11.7",
+                 "os": "Linux", "packages": {}},
+        load_before=(0.1, 0.2, 0.3), load_after=(0.4, 0.5, 0.6),
+        pingpong=PingPong(1000, 200, _dist(0.1)),
+        sizes=[_result(5), _result(50, mode="lockstep")],
+        paper=[PaperCheck("paper_ex1_rigid", 480, _dist(2.0), _dist(1e-8), 1.0)])
+    json_path, md_path = write_outputs(report, tmp_path)
+    assert (tmp_path / "bench.png").stat().st_size > 10_000  # two N: the plot is drawn
+    loaded = load_report(json_path)
+    assert render_markdown(loaded) == md_path.read_text()
+    assert math.isnan(loaded.sizes[0].peak_rss_mib_coordinator)  # null in the JSON
