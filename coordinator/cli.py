@@ -369,6 +369,8 @@ def experiment(
     drop: Annotated[str, typer.Option(
         help="drop probabilities on every link, comma-separated")] = "0,0.1,0.3,0.5",
     seeds: Annotated[int, typer.Option(min=1, help="seeds per cell (0..seeds-1)")] = 5,
+    first_seed: Annotated[int, typer.Option(
+        min=0, help="first seed (to extend an earlier sweep with more seeds)")] = 0,
     mode: Annotated[ModeChoice, typer.Option(help="clock mode of every run")
                     ] = ModeChoice.realtime,
     out: Annotated[Path | None, typer.Option(
@@ -398,7 +400,8 @@ def experiment(
         loaded = load_scenario(scenario)
         options = ExperimentOptions(
             scenario_path=scenario, latencies_ms=tuple(parse_latency_list(latency_ms)),
-            drops=tuple(parse_drop_list(drop)), seeds=seeds, mode=_MODES[mode],
+            drops=tuple(parse_drop_list(drop)), seeds=seeds, first_seed=first_seed,
+            mode=_MODES[mode],
             out_dir=out if out is not None else Path("experiments") / default_out_dir(
                 loaded).name,
             report=not no_report, timeout_s=timeout_s or None, key_file=key_file,

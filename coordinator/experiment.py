@@ -3,8 +3,9 @@
 One ``safeform run`` equivalent (``coordinator.launcher.launch_run``: the embedded router, the
 sim and one process per robot) per cell and seed, one after the other (the runs are timed by
 the wall clock in real-time mode; running two at once would make them share the CPU and
-measure each other). Seeds are ``0 .. seeds-1`` (the channel model's seed), so a cell's
-drops are the same in every sweep.
+measure each other). Seeds are ``first_seed .. first_seed + seeds - 1`` (the channel model's
+seed; ``first_seed`` 0 by default), so a cell's drops are the same in every sweep and a sweep
+can be extended with more seeds later.
 
 Outputs in ``out_dir``:
 
@@ -109,6 +110,7 @@ class ExperimentOptions:
     latencies_ms: tuple[str, ...]
     drops: tuple[float, ...]
     seeds: int = 1
+    first_seed: int = 0  # seeds are first_seed .. first_seed + seeds - 1 (to extend a sweep)
     mode: Mode = "realtime"
     report: bool = True  # each run's figures and report.md
     timeout_s: float | None = None  # per run; None: the launcher's bound
@@ -332,7 +334,15 @@ def heatmap(path: Path, cells: Sequence[Mapping[str, Any]], latencies: Sequence[
                 value = lookup.get((lat, float(drop)), {}).get(name)
                 if isinstance(value, int | float):
                     grid[r, c] = float(value)
-        image = ax.imshow(grid, origin="lower", cmap=cmap, aspect="auto")
+        finite = grid[np.isfinite(grid)]
+        vmin: float | None
+        vmax: float | None
+        if name == "collisions":  # zero is white, not the middle of an empty range
+            vmin, vmax = 0.0, max(1.0, float(finite.max()) if finite.size else 1.0)
+        else:
+            vmin = float(finite.min()) if finite.size else None
+            vmax = float(finite.max()) if finite.size else None
+        image = ax.imshow(grid, origin="lower", cmap=cmap, aspect="auto", vmin=vmin, vmax=vmax)
         fig.colorbar(image, ax=ax, label=label)
         ax.set_xticks(range(len(latencies)), [f"{lat}" for lat in latencies])
         ax.set_yticks(range(len(drops)), [f"{d:g}" for d in drops])
@@ -404,7 +414,7 @@ def run_experiment(options: ExperimentOptions, scenario: Scenario, *,
     index = 0
     name = re.sub(r"[^A-Za-z0-9_-]+", "-", scenario.name)[:24]
     for lat, drop in options.cells():
-        for seed in range(options.seeds):
+        for seed in range(options.first_seed, options.first_seed + options.seeds):
             index += 1
             run_dir = options.out_dir / cell_name(lat, drop) / f"seed{seed}"
             run_id = keys.check_run_id(
