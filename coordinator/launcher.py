@@ -350,9 +350,12 @@ async def _supervise(monitor: RunMonitor, supervisor: Supervisor, interrupt: asy
             running = {c.name: c.started_ns for c in supervisor.running()}
             for (role, ident), lost_ns in list(monitor.lost_at_ns.items()):
                 name = _process_name(role, ident)
-                # Only a token this very process had: a restarted one has not declared its
-                # token yet while it starts up.
-                if name not in running or name in killing or lost_ns < running[name]:
+                # Only a token this very process declared (it joined after it was spawned): a
+                # restarted one has no token yet while it starts up, and the loss of its
+                # predecessor may be reported just after the restart.
+                joined_ns = monitor.joined_at_ns.get((role, ident))
+                if name not in running or name in killing or joined_ns is None \
+                        or joined_ns < running[name]:
                     continue
                 left_s = HUNG_GRACE_S - (now_ns - lost_ns) / 1e9
                 if left_s <= 0.0:

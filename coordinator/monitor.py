@@ -137,6 +137,7 @@ class RunMonitor:
         self.everyone_up = asyncio.Event()
         self.liveliness_changed = asyncio.Event()
         self.lost_at_ns: dict[tuple[str, str], int] = {}  # present before, gone now
+        self.joined_at_ns: dict[tuple[str, str], int] = {}  # its latest join
         self._present: set[tuple[str, str]] = set()
         self._latest_telemetry: dict[int, Telemetry] = {}
         self._waiting: set[int] = set()
@@ -269,6 +270,7 @@ class RunMonitor:
         if alive:
             self._present.add(parsed)
             self.lost_at_ns.pop(parsed, None)
+            self.joined_at_ns[parsed] = time.time_ns() if t_ns is None else t_ns
             text = f"{role} {ident} joined"
         else:
             self._present.discard(parsed)
