@@ -86,7 +86,7 @@ from protocol.transport import (
     ZenohEndpoint,
     client_config,
 )
-from sim.channel import ChannelModel
+from sim.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
 
 logger = logging.getLogger("safeform.agent")
 
@@ -133,12 +133,13 @@ class AgentTiming:
             # (20 consecutive drops at 50 % loss: 1e-6 per step).
             silence_s = max(SIM_SILENCE_STEPS * scenario.dt_s, SIM_SILENCE_MIN_S)
         else:
-            # The lock-step sim re-publishes a tick every 0.25 s while controls are missing
-            # and waits at most 2 step deadlines: a longer silence is a lost sim.
+            # The lock-step sim re-publishes a tick every 0.25 s while controls are missing, so
+            # ticks keep coming while it waits: a silence of a few republish periods (or the
+            # sim's token going away) is a lost sim.
             silence_s = 2.0 * admm.step_deadline_s + SIM_SILENCE_MIN_S
-        deterministic = scenario.mode == "lockstep" and channel.is_perfect
-        if deterministic:
-            round_s = admm.step_deadline_s
+        if is_deterministic(scenario.mode, channel):
+            deadline_s = max(deadline_s, DETERMINISTIC_STEP_DEADLINE_S)
+            round_s = deadline_s
         return AgentTiming(round_timeout_s=round_s, step_deadline_s=deadline_s,
                            sim_silence_s=silence_s)
 
@@ -193,6 +194,8 @@ class RobotNode:
         self.received = 0
         self.dropped = 0
         self.missed_ticks = 0
+        self.round_timeouts = 0
+        self.deadline_aborts = 0
         self.waiting = False
         self.rest_brake = fallback.RestBrake.for_dt(scenario.dt_s)
         self._active_step: int | None = None
@@ -510,13 +513,25 @@ class RobotNode:
         if self._active_step != step or machine.finished or self.stopped.is_set():
             return
         before = machine.round
+        self.round_timeouts += 1
+        self._log_timeout("step %d: round %d timed out after %.3f s", step, round_index,
+                          self.timing.round_timeout_s)
         self._send(machine.on_round_timeout(round_index))
         self._progress(before)
 
     def _on_deadline(self, step: int) -> None:
         self._deadline_timer = None
         if self._active_step == step and not self.stopped.is_set():
+            self.deadline_aborts += 1
+            self._log_timeout("step %d: step deadline %.3f s reached in round %d; committing",
+                              step, self.timing.step_deadline_s, self.machine.round)
             self._finish_step()
+
+    def _log_timeout(self, fmt: str, *args: object) -> None:
+        # In lock-step a timeout makes the run differ from the in-memory runner: say so.
+        # In real time they are part of the plan (one per late message) and only counted.
+        level = logging.WARNING if self.mode == "lockstep" else logging.DEBUG
+        logger.log(level, fmt, *args)
 
     def _finish_step(self) -> None:
         self._cancel_timers()
@@ -631,6 +646,7 @@ async def _serve(robot_id: int, scenario: Scenario, run: str, key: bytes | None,
                 node.timing.sim_silence_s)
     await node.stopped.wait()
     logger.info("robot %d stopping: %s (sent %d, received %d, dropped %d, rejected %d, missed "
-                "ticks %d)", robot_id, node.stop_reason, node.sent, node.received,
-                node.dropped, node.inbound.rejected, node.missed_ticks)
+                "ticks %d, round timeouts %d, deadline aborts %d)", robot_id, node.stop_reason,
+                node.sent, node.received, node.dropped, node.inbound.rejected,
+                node.missed_ticks, node.round_timeouts, node.deadline_aborts)
     return node.stop_reason

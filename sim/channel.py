@@ -67,6 +67,20 @@ def _burst_drops(burst: BurstDrops | None) -> bool:
     return burst is not None and burst.p_enter > 0.0 and burst.drop_probability > 0.0
 
 
+# Lock-step over a perfect channel is deterministic: the run must equal the in-memory runner
+# bit for bit, so no robot may cut its ADMM short because the machine is busy (a 2-core box
+# at load 14 took more than the scenario's 1 s step deadline for one step). There, the agents'
+# round timeout and step deadline, and the sim's wait for controls, use this bound instead.
+# It only guards against a stalled process that is still alive; crashed and hung ones are
+# dropped by their liveliness token and the 1 s lease long before it.
+DETERMINISTIC_STEP_DEADLINE_S = 30.0
+
+
+def is_deterministic(mode: str, channel: ChannelModel) -> bool:
+    """Whether a run in ``mode`` over ``channel`` must reproduce the in-memory runner."""
+    return mode == "lockstep" and channel.is_perfect
+
+
 def faults_are_perfect(faults: LinkFaults) -> bool:
     """No latency and no drops at all."""
     return (

@@ -6,19 +6,21 @@ a ``SimOutbox``. ``run_sim`` wires it to a Zenoh session.
 It waits until every robot's liveliness token is present, then publishes tick 0 (all states;
 ``u_applied`` is the control applied over the previous step, empty at step 0).
 
-- Lock-step (default, deterministic): the sim integrates step k (``zoh_step``) once the
-  controls of step k of every robot that was present at tick k (and still is) arrived, then
-  publishes tick k+1; ``age_bound_s`` is 0. A robot whose token goes away is not waited for.
-  If a control is still missing after ``LOCKSTEP_DEADLINE_FACTOR * step_deadline_s`` (robots
-  abort their rounds at ``step_deadline_s`` and then commit, the rest covers commit and
-  transport) the sim goes on. A missing control (robot lost or late) is replaced by that
-  robot's **braking control** ``-kd v`` clipped to ``u_max`` (``sim.dynamics.braking_mps2``),
-  not by its last one: a lost robot is an obstacle every other robot takes whole against any
-  control within ``u_max``, and braking brings it to rest instead of sending it on along a
-  plan nobody shares any more. While controls are missing and none arrived for
-  ``republish_s``, the current tick is re-published: a robot whose subscription was not
-  routed yet when it was first sent (start-up race, or a restarted robot) gets it again, and a
-  robot that already committed answers with its cached control.
+- Lock-step (default, deterministic): the sim integrates step k (``zoh_step``) once the controls
+  of step k of every robot that was present at tick k (and still is) arrived, then publishes
+  tick k+1; ``age_bound_s`` is 0. A robot whose token goes away is not waited for. If a control
+  is still missing after ``LOCKSTEP_DEADLINE_FACTOR * step_deadline_s`` (robots abort their
+  rounds at ``step_deadline_s`` and then commit, the rest covers commit and transport) the sim
+  goes on. Over a perfect channel both deadlines are at least ``DETERMINISTIC_STEP_DEADLINE_S``:
+  there the run must equal the in-memory runner, and a busy machine must slow it down, not
+  change it. A missing control (robot lost or late) is replaced by that robot's **braking
+  control** ``-kd v`` clipped to ``u_max`` (``sim.dynamics.braking_mps2``), not by its last one:
+  a lost robot is an obstacle every other robot takes whole against any control within
+  ``u_max``, and braking brings it to rest instead of sending it on along a plan nobody shares
+  any more. While controls are missing and none arrived for ``republish_s``, the current tick is
+  re-published: a robot whose subscription was not routed yet when it was first sent (start-up
+  race, or a restarted robot) gets it again, and a robot that already committed answers with its
+  cached control.
 - Real time: tick k goes out at wall-clock ``t0 + k dt`` (when the sim itself falls more than
   a step behind, e.g. on an overloaded machine, it moves ``t0`` instead of publishing a burst
   of ticks to catch up: sim time is the world's time, and the world waits). Controls are
@@ -73,7 +75,7 @@ from protocol.scenario import Scenario
 from protocol.transport import Inbound, Outbound, SignalLatch, ZenohEndpoint, client_config
 from sim import checkpoint as ckpt
 from sim.age import AgeBound
-from sim.channel import ChannelModel
+from sim.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
 from sim.dynamics import braking_mps2, zoh_step
 
 logger = logging.getLogger("safeform.sim")
@@ -151,7 +153,10 @@ class SimNode:
         self.loop = loop
         self.republish_s = republish_s
         self.linger_s = linger_s
-        self.lockstep_deadline_s = LOCKSTEP_DEADLINE_FACTOR * scenario.admm.step_deadline_s
+        step_deadline_s = scenario.admm.step_deadline_s
+        if is_deterministic(scenario.mode, channel):
+            step_deadline_s = max(step_deadline_s, DETERMINISTIC_STEP_DEADLINE_S)
+        self.lockstep_deadline_s = LOCKSTEP_DEADLINE_FACTOR * step_deadline_s
         self.checkpoint_path = checkpoint_path
         if resume is not None and not resume.fits(self.n, self.dim):
             raise ckpt.CheckpointError(f"checkpoint does not fit {self.n} robots in "
