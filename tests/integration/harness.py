@@ -16,7 +16,6 @@ import os
 import re
 import signal
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -55,47 +54,66 @@ def parse_pids(line: str) -> dict[str, int] | None:
     return {name: int(pid) for name, pid in _PID.findall(match.group(1))}
 
 
-@dataclass
 class CoordinatorProcess:
-    """A running ``python -m coordinator run ...`` and its output so far."""
+    """A running ``python -m coordinator run ...`` and its output so far.
 
-    process: asyncio.subprocess.Process
-    out_dir: Path
-    lines: list[str]
+    A background task drains the coordinator's stdout from the start: a test that waits on
+    something else (a ``safeform cmd`` subprocess, a kill) must not leave the pipe to fill up,
+    or the coordinator blocks on its next progress line and the run stalls.
+    """
+
+    def __init__(self, process: asyncio.subprocess.Process, out_dir: Path) -> None:
+        self.process = process
+        self.out_dir = out_dir
+        self.lines: list[str] = []
+        self._changed = asyncio.Condition()
+        self._eof = False
+        self._pump = asyncio.create_task(self._drain())
+
+    async def _drain(self) -> None:
+        assert self.process.stdout is not None
+        async for raw in self.process.stdout:
+            async with self._changed:
+                self.lines.append(raw.decode(errors="replace"))
+                self._changed.notify_all()
+        async with self._changed:
+            self._eof = True
+            self._changed.notify_all()
+
+    async def output_closed(self) -> None:
+        """Wait for the drain task (the pipe closes when the process group is gone)."""
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(self._pump, 5.0)
 
     @property
     def pgid(self) -> int:
         return self.process.pid  # start_new_session: the coordinator leads its group
 
     async def read_until(self, pattern: str, timeout_s: float) -> str:
-        """Read output lines until one matches ``pattern``; returns it."""
+        """Wait until an output line matches ``pattern``; returns it."""
         regex = re.compile(pattern)
-        for line in self.lines:
-            if regex.search(line):
-                return line
+        seen = 0
 
         async def scan() -> str:
-            assert self.process.stdout is not None
-            while True:
-                raw = await self.process.stdout.readline()
-                if not raw:
-                    raise AssertionError(f"coordinator exited before printing {pattern!r}:\n"
-                                         + "".join(self.lines[-40:]))
-                line = raw.decode(errors="replace")
-                self.lines.append(line)
-                if regex.search(line):
-                    return line
+            nonlocal seen
+            async with self._changed:
+                while True:
+                    for line in self.lines[seen:]:
+                        if regex.search(line):
+                            return line
+                    seen = len(self.lines)
+                    if self._eof:
+                        raise AssertionError(f"coordinator exited before printing {pattern!r}:"
+                                             "\n" + "".join(self.lines[-40:]))
+                    await self._changed.wait()
 
         return await asyncio.wait_for(scan(), timeout_s)
 
     async def finish(self, timeout_s: float) -> int:
-        """Read the rest of the output and wait for the exit status."""
-        assert self.process.stdout is not None
+        """Wait for the rest of the output and the exit status."""
 
         async def drain() -> int:
-            assert self.process.stdout is not None
-            async for raw in self.process.stdout:
-                self.lines.append(raw.decode(errors="replace"))
+            await self._pump
             return await self.process.wait()
 
         return await asyncio.wait_for(drain(), timeout_s)
@@ -130,6 +148,7 @@ async def _kill_group(coord: CoordinatorProcess) -> None:
             os.killpg(coord.pgid, signal.SIGKILL)
     if coord.process.returncode is None:
         await coord.process.wait()
+    await coord.output_closed()
 
 
 class Launcher:
@@ -139,15 +158,16 @@ class Launcher:
         self.base_dir = base_dir
         self.started: list[CoordinatorProcess] = []
 
-    async def start(self, name: str, *args: str) -> CoordinatorProcess:
+    async def start(self, name: str, *args: str,
+                    env_extra: dict[str, str] | None = None) -> CoordinatorProcess:
         out_dir = self.base_dir / name
-        env = {**os.environ, "CI": "1", "PYTHONUNBUFFERED": "1"}
+        env = {**os.environ, "CI": "1", "PYTHONUNBUFFERED": "1", **(env_extra or {})}
         env.pop("SAFEFORM_ZENOH_CONNECT", None)
         proc = await asyncio.create_subprocess_exec(
             sys.executable, "-m", "coordinator", "run", *args, "--out", str(out_dir),
             stdin=asyncio.subprocess.DEVNULL, stdout=asyncio.subprocess.PIPE,
             stderr=asyncio.subprocess.STDOUT, env=env, start_new_session=True)
-        coord = CoordinatorProcess(proc, out_dir, [])
+        coord = CoordinatorProcess(proc, out_dir)
         self.started.append(coord)
         return coord
 
