@@ -387,6 +387,7 @@ def experiment(
 ) -> None:
     """Sweep a latency x drop grid with real processes; write experiment.csv/.md/.png."""
     from coordinator.experiment import (
+        ExperimentFileError,
         ExperimentOptions,
         estimate_s,
         parse_drop_list,
@@ -429,12 +430,36 @@ def experiment(
     except zenoh.ZError as exc:
         err.print(f"error: zenoh: {exc}", highlight=False, markup=False)
         raise typer.Exit(1) from None
+    except ExperimentFileError as exc:
+        err.print(f"error: {exc}", highlight=False, markup=False)
+        raise typer.Exit(EXIT_USAGE) from None
     for name, path in result.outputs.items():
         console.print(f"  {name}: {path}", highlight=False, markup=False)
     if result.interrupted:
         raise typer.Exit(130)
     ok = all(r.get("completed") for r in result.rows) and result.collisions == 0
     raise typer.Exit(0 if ok else 1)
+
+
+@app.command("experiment-table")
+def experiment_table(
+    sources: Annotated[list[Path], typer.Argument(
+        help="experiment directories (or their experiment.csv) of one scenario and mode")],
+    out: Annotated[Path, typer.Option(help="directory for the merged table and heat map")],
+) -> None:
+    """Merge sweeps of one scenario (e.g. seeds run at different times) into one table."""
+    from coordinator.experiment import ExperimentFileError, merge_tables
+
+    console = Console(soft_wrap=True)
+    err = Console(stderr=True, soft_wrap=True)
+    try:
+        outputs = merge_tables(sources, out)
+    except ExperimentFileError as exc:
+        err.print(f"error: {exc}", highlight=False, markup=False)
+        raise typer.Exit(EXIT_USAGE) from None
+    console.print(outputs["md"].read_text(), highlight=False, markup=False)
+    for name, path in outputs.items():
+        console.print(f"  {name}: {path}", highlight=False, markup=False)
 
 
 def main() -> None:

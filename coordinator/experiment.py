@@ -281,27 +281,46 @@ def markdown_table(cells: Sequence[Mapping[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _seed_text(seeds: Sequence[int]) -> str:
+    if not seeds:
+        return "no seeds"
+    if list(seeds) == list(range(seeds[0], seeds[-1] + 1)) and len(seeds) > 2:
+        return f"seeds {seeds[0]}..{seeds[-1]}"
+    return ("seed " if len(seeds) == 1 else "seeds ") + ", ".join(map(str, seeds))
+
+
 def markdown_report(scenario: str, options: ExperimentOptions,
-                    cells: Sequence[Mapping[str, Any]], wall_time_s: float) -> str:
-    total_collisions = sum(int(c.get("collisions") or 0) for c in cells)
-    unsafe = [f"{c['latency_ms']} ms / {c['drop']:g}" for c in cells
-              if (c.get("collisions") or 0) > 0]
+                    cells: Sequence[Mapping[str, Any]], wall_time_s: float,
+                    seeds: Sequence[int] | None = None) -> str:
+    """``experiment.md``: the command, what the table covers, the table, the verdict.
+    ``seeds``: the seeds the rows cover (an extended sweep has more than this run's)."""
     lats = ",".join(options.latencies_ms)
     drops = ",".join(f"{d:g}" for d in options.drops)
+    first = f" --first-seed {options.first_seed}" if options.first_seed else ""
+    covered = list(seeds) if seeds is not None else list(
+        range(options.first_seed, options.first_seed + options.seeds))
     lines = [
         f"# Experiment: {scenario}", "",
         f"`safeform experiment {options.scenario_path} --latency-ms {lats} --drop {drops} "
-        f"--seeds {options.seeds} --mode {options.mode}`", "",
-        f"{len(cells)} cells x {options.seeds} seed(s), {options.mode} mode, "
-        f"{wall_time_s / 60:.1f} min wall. Latency and drops on every link; per cell the "
-        "smallest minimum pair distance and the total collisions over the seeds, means of "
-        "the rest (p99 latency: the worst).", "",
-        markdown_table(cells),
-        f"Collisions in total: {total_collisions}"
-        + (f" (cells: {', '.join(unsafe)})" if unsafe else " (every cell is collision-free)")
-        + ".", "",
+        f"--seeds {options.seeds}{first} --mode {options.mode}`", "",
+        f"{len(cells)} cells, {_seed_text(covered)} "
+        f"({sum(int(c.get('runs') or 0) for c in cells)} runs), {options.mode} mode, "
+        f"{wall_time_s / 60:.1f} min wall for this sweep. Latency and drops on every link; per "
+        "cell the smallest minimum pair distance and the total collisions over the seeds, "
+        "means of the rest (p99 latency: the worst).", "",
+        markdown_table(cells), verdict(cells), "",
     ]
     return "\n".join(lines)
+
+
+def verdict(cells: Sequence[Mapping[str, Any]]) -> str:
+    """The table's last line: total collisions, and the cells that had any."""
+    total = sum(int(c.get("collisions") or 0) for c in cells)
+    unsafe = [f"{c['latency_ms']} ms / {c['drop']:g}" for c in cells
+              if (c.get("collisions") or 0) > 0]
+    return (f"Collisions in total: {total}"
+            + (f" (cells: {', '.join(unsafe)})" if unsafe else " (every cell is collision-free)")
+            + ".")
 
 
 # --------------------------------------------------------------------------- files
@@ -313,6 +332,81 @@ def write_csv(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
         writer.writeheader()
         for row in rows:
             writer.writerow({k: "" if row.get(k) is None else row.get(k) for k in RUN_FIELDS})
+
+
+_TEXT_FIELDS = frozenset({"scenario", "mode", "latency_ms", "exit", "run_dir"})
+_INT_FIELDS = frozenset({
+    "seed", "steps", "collisions", "active_collision_steps", "fallback_steps", "brake_steps",
+    "infeasible_steps", "held", "late", "stale", "braked", "messages_sent",
+    "messages_dropped_injected", "messages_rejected"})
+
+
+class ExperimentFileError(ValueError):
+    """An ``experiment.csv`` that cannot be read back (names the file, line and field)."""
+
+
+def read_csv(path: Path) -> list[dict[str, Any]]:
+    """The rows ``write_csv`` wrote, typed again (empty cells are None)."""
+    try:
+        with open(path, newline="") as stream:
+            reader = csv.DictReader(stream)
+            missing = set(RUN_FIELDS) - set(reader.fieldnames or ())
+            if missing:
+                raise ExperimentFileError(f"{path}: not an experiment table (no column "
+                                          f"{', '.join(sorted(missing))})")
+            rows = []
+            for line, raw in enumerate(reader, start=2):
+                row: dict[str, Any] = {}
+                for name in RUN_FIELDS:
+                    text = raw.get(name) or ""
+                    try:
+                        row[name] = _parse_cell(name, text)
+                    except ValueError:
+                        raise ExperimentFileError(
+                            f"{path}:{line}: field {name!r} is {text!r}") from None
+                rows.append(row)
+    except OSError as err:
+        raise ExperimentFileError(f"{path}: {err.strerror or err}") from None
+    return rows
+
+
+def _parse_cell(name: str, text: str) -> Any:
+    if text == "":
+        return None
+    if name in _TEXT_FIELDS:
+        return text
+    if name == "completed":
+        if text not in ("True", "False"):
+            raise ValueError(text)
+        return text == "True"
+    if name in _INT_FIELDS:
+        return int(float(text)) if float(text).is_integer() else float(text)
+    return float(text)
+
+
+def run_key(row: Mapping[str, Any]) -> tuple[str, float, int]:
+    """Which run of a sweep a row is: (latency spec, drop probability, seed)."""
+    return str(row["latency_ms"]), float(row["drop"]), int(row["seed"])
+
+
+def merge_rows(earlier: Sequence[Mapping[str, Any]], later: Sequence[Mapping[str, Any]]
+               ) -> list[dict[str, Any]]:
+    """Rows of several sweeps of one scenario as one table: a run (cell and seed) that is in
+    both is taken from ``later``; raises ExperimentFileError when scenarios or modes differ."""
+    out: dict[tuple[str, float, int], dict[str, Any]] = {}
+    kinds = set()
+    for row in [*earlier, *later]:
+        kinds.add((row.get("scenario"), row.get("mode")))
+        out[run_key(row)] = dict(row)
+    if len(kinds) > 1:
+        listed = ", ".join(f"{s} ({m})" for s, m in sorted(kinds, key=str))
+        raise ExperimentFileError(f"cannot merge sweeps of different scenarios or modes: "
+                                  f"{listed}")
+    return list(out.values())
+
+
+def seeds_of(rows: Sequence[Mapping[str, Any]]) -> list[int]:
+    return sorted({int(r["seed"]) for r in rows})
 
 
 def heatmap(path: Path, cells: Sequence[Mapping[str, Any]], latencies: Sequence[str],
@@ -367,11 +461,56 @@ def write_outputs(options: ExperimentOptions, scenario: str, rows: Sequence[Mapp
     out = options.out_dir
     out.mkdir(parents=True, exist_ok=True)
     cells = aggregate(rows)
+    seeds = seeds_of(rows)
     write_csv(out / CSV_NAME, rows)
-    (out / MD_NAME).write_text(markdown_report(scenario, options, cells, wall_time_s))
-    figure = heatmap(out / FIGURE_NAME, cells, options.latencies_ms, options.drops,
-                     f"{scenario}: {options.mode}, {options.seeds} seed(s)")
+    (out / MD_NAME).write_text(markdown_report(scenario, options, cells, wall_time_s, seeds))
+    latencies = list(dict.fromkeys([*options.latencies_ms, *(str(r["latency_ms"]) for r in rows)]))
+    drops = sorted({*options.drops, *(float(r["drop"]) for r in rows)})
+    figure = heatmap(out / FIGURE_NAME, cells, latencies, drops,
+                     f"{scenario}: {options.mode}, {_seed_text(seeds)}")
     return {"csv": out / CSV_NAME, "md": out / MD_NAME, "figure": figure}
+
+
+def merge_tables(sources: Sequence[Path], out_dir: Path) -> dict[str, Path]:
+    """``safeform experiment-table``: the sweeps in ``sources`` (experiment directories or
+    their ``experiment.csv``; later ones win for a run in several) as one table in
+    ``out_dir``: ``experiment.csv``, ``experiment.md`` and ``experiment.png``."""
+    if not sources:
+        raise ExperimentFileError("name at least one experiment directory or experiment.csv")
+    rows: list[dict[str, Any]] = []
+    paths = [src / CSV_NAME if src.is_dir() else src for src in sources]
+    for path in paths:
+        rows = merge_rows(rows, read_csv(path))
+    if not rows:
+        raise ExperimentFileError(f"no runs in {', '.join(map(str, paths))}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cells = aggregate(rows)
+    seeds = seeds_of(rows)
+    scenario, mode = str(rows[0]["scenario"]), str(rows[0]["mode"])
+    write_csv(out_dir / CSV_NAME, rows)
+    wall_min = sum(float(r.get("wall_time_s") or 0.0) for r in rows) / 60.0
+    text = "\n".join([
+        f"# Experiment: {scenario}", "",
+        "Merged from " + ", ".join(f"`{p}`" for p in paths) + ".", "",
+        f"{len(cells)} cells, {_seed_text(seeds)} ({len(rows)} runs), {mode} mode, "
+        f"{wall_min:.1f} min of runs. Per cell the smallest minimum pair distance and the "
+        "total collisions over the seeds, means of the rest (p99 latency: the worst).", "",
+        markdown_table(cells), verdict(cells), ""])
+    (out_dir / MD_NAME).write_text(text)
+    latencies = list(dict.fromkeys(str(r["latency_ms"]) for r in rows))
+    latencies.sort(key=_latency_order)
+    drops = sorted({float(r["drop"]) for r in rows})
+    figure = heatmap(out_dir / FIGURE_NAME, cells, latencies, drops,
+                     f"{scenario}: {mode}, {_seed_text(seeds)}")
+    return {"csv": out_dir / CSV_NAME, "md": out_dir / MD_NAME, "figure": figure}
+
+
+def _latency_order(spec: str) -> tuple[int, float, str]:
+    """Plain numbers first, by value; other specs (distributions) after, by name."""
+    try:
+        return 0, float(spec), spec
+    except ValueError:
+        return 1, 0.0, spec
 
 
 # --------------------------------------------------------------------------- the sweep
@@ -409,6 +548,9 @@ def run_experiment(options: ExperimentOptions, scenario: Scenario, *,
     interrupted sweep leaves the tables of what ran). ``report``: called with each run's
     directory when ``options.report`` (the CLI passes ``coordinator.report.write_report``)."""
     result = ExperimentResult()
+    earlier = earlier_rows(options, scenario.name)
+    if earlier:
+        say(f"extending the sweep in {options.out_dir}: keeping {len(earlier)} earlier run(s)")
     t0 = time.perf_counter()
     total = len(options.cells()) * options.seeds
     index = 0
@@ -449,14 +591,34 @@ def run_experiment(options: ExperimentOptions, scenario: Scenario, *,
                 f" m, collisions {row['collisions']}, brake steps {row['brake_steps']}, "
                 f"{outcome.wall_time_s:.1f} s")
             result.wall_time_s = time.perf_counter() - t0
-            result.outputs = write_outputs(options, scenario.name, result.rows,
-                                           result.wall_time_s)
+            result.outputs = write_outputs(options, scenario.name,
+                                           merge_rows(earlier, result.rows), result.wall_time_s)
         if result.interrupted:
             break
     result.wall_time_s = time.perf_counter() - t0
     if result.rows:
-        result.outputs = write_outputs(options, scenario.name, result.rows, result.wall_time_s)
+        result.outputs = write_outputs(options, scenario.name, merge_rows(earlier, result.rows),
+                                       result.wall_time_s)
     return result
+
+
+def earlier_rows(options: ExperimentOptions, scenario: str) -> list[dict[str, Any]]:
+    """The rows already in ``out_dir/experiment.csv`` that this sweep will not re-run, so that
+    extending a sweep (``--first-seed``, more cells) into the same directory keeps them in the
+    table instead of overwriting them. Raises ExperimentFileError when the directory holds a
+    sweep of another scenario or mode (or a file that is not an experiment table)."""
+    path = options.out_dir / CSV_NAME
+    if not path.exists():
+        return []
+    rows = read_csv(path)
+    other = {(r.get("scenario"), r.get("mode")) for r in rows} - {(scenario, options.mode)}
+    if other:
+        listed = ", ".join(f"{s} ({m})" for s, m in sorted(other, key=str))
+        raise ExperimentFileError(f"{options.out_dir} holds a sweep of {listed}, not "
+                                  f"{scenario} ({options.mode}): choose another --out")
+    planned = {(lat, drop, seed) for lat, drop in options.cells()
+               for seed in range(options.first_seed, options.first_seed + options.seeds)}
+    return [r for r in rows if run_key(r) not in planned]
 
 
 async def _launch(options: LaunchOptions, scenario: Scenario, progress: ProgressView,

@@ -7,15 +7,22 @@ from pathlib import Path
 import pytest
 
 from coordinator.experiment import (
+    CSV_NAME,
+    ExperimentFileError,
     ExperimentOptions,
     aggregate,
     cell_name,
+    earlier_rows,
     markdown_report,
     markdown_table,
+    merge_rows,
+    merge_tables,
     parse_drop_list,
     parse_latency_list,
+    read_csv,
     run_row,
     with_duration,
+    write_csv,
     write_outputs,
 )
 
@@ -92,3 +99,64 @@ def test_a_shortened_copy_changes_only_the_duration(tmp_path: Path) -> None:
     with pytest.raises(ValueError):
         (tmp_path / "none.toml").write_text("name = 'x'\n")
         with_duration(tmp_path / "none.toml", 1.0, tmp_path / "out.toml")
+
+
+def test_a_written_table_reads_back_typed(tmp_path: Path) -> None:
+    rows = _rows()
+    write_csv(tmp_path / CSV_NAME, rows)
+    back = read_csv(tmp_path / CSV_NAME)
+    assert back == rows  # every value, with its type (None for what was not measured)
+    assert isinstance(back[0]["seed"], int) and back[0]["completed"] is True
+    assert back[0]["latency_ms"] == "0" and back[0]["load_avg_1m"] is None
+
+
+def test_a_bad_table_names_the_line_and_field(tmp_path: Path) -> None:
+    write_csv(tmp_path / CSV_NAME, _rows())
+    text = (tmp_path / CSV_NAME).read_text().splitlines()
+    text[2] = text[2].replace(",1.0,", ",one,", 1)  # min distance of the second run
+    (tmp_path / CSV_NAME).write_text("\n".join(text) + "\n")
+    with pytest.raises(ExperimentFileError, match=r"experiment.csv:3: field 'min_pair_dist"):
+        read_csv(tmp_path / CSV_NAME)
+    (tmp_path / "other.csv").write_text("a,b\n1,2\n")
+    with pytest.raises(ExperimentFileError, match="not an experiment table"):
+        read_csv(tmp_path / "other.csv")
+    with pytest.raises(ExperimentFileError, match="missing.csv"):
+        read_csv(tmp_path / "missing.csv")
+
+
+def test_sweeps_merge_by_run_and_refuse_other_scenarios() -> None:
+    first, rerun = _rows()[:2], dict(_rows()[1], min_pair_distance_m=0.9)
+    merged = merge_rows(first, [rerun, _rows()[2]])
+    assert len(merged) == 3  # seed 1 of the first cell is in both: the later one counts
+    assert merged[1]["min_pair_distance_m"] == 0.9
+    with pytest.raises(ExperimentFileError, match="different scenarios"):
+        merge_rows(first, [dict(_rows()[2], scenario="other")])
+
+
+def test_extending_a_sweep_keeps_the_runs_it_does_not_repeat(tmp_path: Path) -> None:
+    write_csv(tmp_path / CSV_NAME, _rows())  # seeds 0 and 1 of two cells
+    more = ExperimentOptions(scenario_path=Path("s.toml"), out_dir=tmp_path,
+                             latencies_ms=("0",), drops=(0.0,), seeds=2, first_seed=1)
+    kept = earlier_rows(more, "s")
+    # seed 1 of cell (0, 0) is re-run; the rest stays in the table
+    assert sorted((r["latency_ms"], r["seed"]) for r in kept) == [("0", 0), ("50", 0), ("50", 1)]
+    with pytest.raises(ExperimentFileError, match="choose another --out"):
+        earlier_rows(more, "another_scenario")
+    assert earlier_rows(ExperimentOptions(scenario_path=Path("s.toml"),
+                                          out_dir=tmp_path / "new", latencies_ms=("0",),
+                                          drops=(0.0,)), "s") == []
+
+
+def test_merged_table_covers_every_seed(tmp_path: Path) -> None:
+    rows = _rows()
+    write_csv(tmp_path / "a.csv", [r for r in rows if r["seed"] == 0])
+    (tmp_path / "b").mkdir()
+    write_csv(tmp_path / "b" / CSV_NAME, [r for r in rows if r["seed"] == 1])
+    out = merge_tables([tmp_path / "a.csv", tmp_path / "b"], tmp_path / "merged")
+    md = out["md"].read_text()
+    assert "2 cells, seeds 0, 1 (4 runs)" in md
+    assert "| 50 | 0.5 | 2/2 | 0.600 | 3 |" in md
+    assert "Collisions in total: 3 (cells: 50 ms / 0.5)" in md
+    assert len(read_csv(out["csv"])) == 4 and out["figure"].stat().st_size > 10_000
+    with pytest.raises(ExperimentFileError, match="at least one"):
+        merge_tables([], tmp_path / "none")
