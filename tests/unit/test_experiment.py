@@ -120,7 +120,7 @@ def test_a_bad_table_names_the_line_and_field(tmp_path: Path) -> None:
     (tmp_path / "other.csv").write_text("a,b\n1,2\n")
     with pytest.raises(ExperimentFileError, match="not an experiment table"):
         read_csv(tmp_path / "other.csv")
-    with pytest.raises(ExperimentFileError, match="missing.csv"):
+    with pytest.raises(ExperimentFileError, match=r"missing\.csv"):
         read_csv(tmp_path / "missing.csv")
 
 
