@@ -197,8 +197,9 @@ def _require_pyarrow() -> None:
     try:
         importlib.import_module("pyarrow.parquet")
     except ImportError as err:
-        raise ExportError("Parquet export needs pyarrow, which safeform does not install: "
-                          "`pip install pyarrow`, or export with fmt='csv'") from err
+        raise ExportError("Parquet export needs pyarrow, which a plain install does not "
+                          "bring: `pip install 'safeform[parquet]'` (or `pip install "
+                          "pyarrow`), or export with fmt='csv'") from err
 
 
 def export_run(run_dir: str | Path, *, fmt: ExportFormat, out_dir: Path | None = None,

@@ -42,11 +42,7 @@ def _clients(services: dict[str, dict[str, Any]], program: list[str]) -> dict[st
 
 
 def _parser(module: str) -> argparse.ArgumentParser:
-    mod = importlib.import_module(module)
-    build = getattr(mod, "build_parser", None)
-    if build is None:
-        pytest.skip(f"{module}.build_parser() does not exist yet")
-    parser = build()
+    parser = importlib.import_module(module).build_parser()
     assert isinstance(parser, argparse.ArgumentParser)
     return parser
 
@@ -101,8 +97,6 @@ def test_agent_and_sim_commands_parse(services: dict[str, dict[str, Any]], modul
 
 def test_coordinator_command_parses_with_no_launch(services: dict[str, dict[str, Any]],
                                                    monkeypatch: pytest.MonkeyPatch) -> None:
-    if importlib.util.find_spec("coordinator.cli") is None:
-        pytest.skip("coordinator/cli.py does not exist yet")
     cli = importlib.import_module("coordinator.cli")
     (cmd,) = _clients(services, ["safeform", "run"]).values()
     monkeypatch.chdir(ROOT)  # paths in the command are relative to the image's /app = repo

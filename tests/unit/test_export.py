@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import importlib.util
 import sys
 from pathlib import Path
 
@@ -136,8 +135,6 @@ def test_unknown_format_is_rejected(run_dir: Path) -> None:
         export_run(run_dir, fmt="xlsx")  # type: ignore[arg-type]
 
 
-@pytest.mark.skipif(importlib.util.find_spec("pyarrow") is None,
-                    reason="pyarrow is optional and not installed")
 def test_parquet_round_trip(run_dir: Path, run: LoadedRun, tmp_path: Path) -> None:
     import pyarrow.parquet as pq  # type: ignore[import-not-found, unused-ignore]
 
