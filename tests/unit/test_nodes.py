@@ -187,3 +187,39 @@ async def test_liveliness_marks_lost_robots_waits_when_the_sim_leaves() -> None:
     robot.on_liveliness(keys.alive(RUN, "coordinator", 0), False)  # gone for good
     await asyncio.wait_for(robot.stopped.wait(), 2.0)
     assert robot.stop_reason == "coordinator left the run"
+
+
+@pytest.mark.asyncio
+async def test_deterministic_runs_never_cut_admm_short() -> None:
+    """Lock-step over a perfect channel must equal the in-memory runner however busy the
+    machine is: no round timeout or step deadline a slow step could reach. With faults, or in
+    real time, the scenario's (or the step's) deadlines hold."""
+    from agent.node import REALTIME_DEADLINE_FRACTION, AgentTiming
+    from sim.channel import DETERMINISTIC_STEP_DEADLINE_S, is_deterministic
+    from sim.node import LOCKSTEP_DEADLINE_FACTOR
+
+    sc = load_scenario(SCENARIOS / "paper_ex3_circle_to_triangle.toml")
+    perfect = ChannelModel(sc.network, sc.seed)
+    lossy = perfect.with_overrides(drop_probability=0.1)
+    assert is_deterministic("lockstep", perfect) and not is_deterministic("lockstep", lossy)
+    assert not is_deterministic("realtime", perfect)
+
+    timing = AgentTiming.for_run(sc, perfect)
+    assert timing.step_deadline_s == timing.round_timeout_s == DETERMINISTIC_STEP_DEADLINE_S
+    assert sc.admm.step_deadline_s < DETERMINISTIC_STEP_DEADLINE_S
+    faulty = AgentTiming.for_run(sc, lossy)
+    assert faulty.step_deadline_s == sc.admm.step_deadline_s
+    assert faulty.round_timeout_s == sc.admm.round_timeout_s
+    realtime = AgentTiming.for_run(sc.model_copy(update={"mode": "realtime"}), perfect)
+    assert realtime.step_deadline_s == pytest.approx(REALTIME_DEADLINE_FRACTION * sc.dt_s)
+
+    loop = asyncio.get_running_loop()
+
+    def sim_wait_s(channel: ChannelModel) -> float:
+        sim = SimNode(sc, channel=channel, outbox=BusSimOutbox(LoopBus(loop)),
+                      inbound=Inbound("sim", key=None), loop=loop)
+        return sim.lockstep_deadline_s
+
+    # The sim waits out the robots' deadline with room for commit and transport.
+    assert sim_wait_s(perfect) == LOCKSTEP_DEADLINE_FACTOR * DETERMINISTIC_STEP_DEADLINE_S
+    assert sim_wait_s(lossy) == LOCKSTEP_DEADLINE_FACTOR * sc.admm.step_deadline_s
