@@ -124,8 +124,11 @@ class RobotAdmm:
         polytope = input_polytope(self.dim, self.safety.input_facets, self.safety.u_max_mps2)
         self.kc, self.kf = scenario.max_neighbours(), len(self.f_neighbours)
         self.n_obstacles = len(scenario.obstacles)
-        # Robots handled alone (uncoupled but close, or lost): padded like the shares.
-        self.n_noncoop = min(self.n - 1, 2 * self.kc)
+        # Robots handled alone (uncoupled but close, or lost): padded like the shares, one slot
+        # for every other robot, so no row that could bind is ever left out. Fewer slots
+        # (2 kc) overflowed in dense jams: by 1 row in a 20-robot antipodal swap and by up to
+        # 29 at 50 robots (kc = 6). A slot costs one QP row; the rows are computed anyway.
+        self.n_noncoop = self.n - 1
         n_local = self.n_obstacles + self.n_noncoop
         w_slack = self.safety.formation_slack_weight
         self.local = LocalQP(self.dim, self.kc, self.kf, polytope, self.rho, w_slack, n_local)
@@ -133,7 +136,6 @@ class RobotAdmm:
         self.coupling = CouplingTracker(scenario.coupling, self.kc)
         self.disturbance_mps2 = scenario.disturbance.max_mps2
         self.local_rows: list[LocalRow] = []
-        self.noncoop_overflow = 0
         self._stuck_s = 0.0
         self._goal = scenario.goal_positions()[robot]
         self._memory: dict[int, _Memory] = {}
@@ -277,10 +279,7 @@ class RobotAdmm:
             # b - worst_other + dist is the shared row's b with its 2 * dist margin.
             if row_could_bind(b - worst_other + self.disturbance_mps2, u_max):
                 alone.append(LocalRow(i, "noncooperative", j, g, b, h))
-        # Keep the most demanding rows if there are more than slots (reported).
-        alone.sort(key=lambda r: -r.b)
-        self.noncoop_overflow = max(0, len(alone) - self.n_noncoop)
-        alone = alone[: self.n_noncoop]
+        alone.sort(key=lambda r: -r.b)  # most demanding first, as before slots were per robot
         self.local_rows = rows + alone
         slots: list[SlotRow | None] = [SlotRow(r.g, 1.0, r.b) for r in rows]
         slots += [SlotRow(r.g, 1.0, r.b) for r in alone]

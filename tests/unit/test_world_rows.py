@@ -67,3 +67,29 @@ def test_coupling_is_symmetric_bounded_and_hysteretic() -> None:
     two = np.array([[0.0, 0.0], [3.2, 0.0]])
     assert not coupled_pairs(two, rule, 4)[0, 1]
     assert coupled_pairs(two, rule, 4, previous=np.array([[False, True], [True, False]]))[0, 1]
+
+
+def test_a_dense_crowd_keeps_every_row_that_could_bind() -> None:
+    """Eight robots closing on one another with one coupling slot each: every uncoupled robot
+    gets its own row slot, so none of the rows that could bind is left out (with 2 kc slots
+    a dense jam overflowed them: 29 rows at 50 robots)."""
+    from pathlib import Path
+
+    from agent.admm import RobotAdmm
+    from protocol.scenario import Scenario, load_scenario
+
+    base = load_scenario(Path(__file__).resolve().parents[2] / "scenarios"
+                         / "random_start_proximity.toml").model_dump()
+    base["coupling"]["max_neighbours"] = 1
+    sc = Scenario.model_validate(base)
+    angles = np.linspace(0.0, 2 * np.pi, sc.n_robots, endpoint=False)
+    p = 0.8 * np.stack([np.cos(angles), np.sin(angles)], axis=1)  # 0.61 m apart on a ring
+    v = -0.5 * p  # all heading for the centre
+    machine = RobotAdmm(0, sc)
+    machine.begin_step(0, 0.0, p, v, uncooperative=[], u_des=None, age_s=0.0)
+    taken_alone = [r for r in machine.local_rows if r.kind == "noncooperative"]
+    assert machine.n_noncoop == sc.n_robots - 1
+    assert len(taken_alone) > 2 * machine.kc  # more than the former slot count
+    # Every robot it shares no row with is in the filter, by a row of its own.
+    uncoupled = set(range(1, sc.n_robots)) - set(machine.pairs)
+    assert {r.source for r in taken_alone} >= uncoupled
