@@ -68,7 +68,13 @@ from coordinator.central import (
     solve_central,
     solve_half_split,
 )
-from coordinator.launcher import LaunchOptions, launch_run, open_coordinator_session
+from coordinator.launcher import (
+    LaunchOptions,
+    launch_run,
+    open_coordinator_session,
+    read_json_object,
+    signals_handled,
+)
 from coordinator.monitor import PlainProgress
 from coordinator.record import LoadedRun, RunRecorder, load_run
 from coordinator.summary import json_safe
@@ -699,14 +705,6 @@ def compare_with_central(run: LoadedRun, steps: Sequence[int]) -> StepComparison
     return StepComparison(gap, half, solve_ms, total_ms)
 
 
-def _read_json(path: Path) -> dict[str, Any]:
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return {}
-    return data if isinstance(data, dict) else {}
-
-
 def analyse_run(run: LoadedRun, *, mode: str, one_hop_ms: float, usage: dict[str, ProcessUse],
                 traffic: Traffic, sim_stats: dict[str, Any], summary: dict[str, Any],
                 first: int, last: int, completed: bool, exit_reason: str,
@@ -816,7 +814,7 @@ async def run_size(n_robots: int, mode: Mode, options: BenchOptions, router: str
     return analyse_run(
         run, mode=mode, one_hop_ms=one_hop_ms, usage=probe.usage(),
         traffic=traffic.per_robot(measured),
-        sim_stats=_read_json(run_dir / "logs" / "sim-stats.json"),
+        sim_stats=read_json_object(run_dir / "logs" / "sim-stats.json") or {},
         summary=dict(outcome.summary), first=first, last=last, completed=outcome.completed,
         exit_reason=outcome.exit_reason, wall_time_s=outcome.wall_time_s, run_dir=run_dir)
 
@@ -851,7 +849,7 @@ async def measure_pingpong(router: str, samples: int, log_dir: Path) -> PingPong
                     await proc.wait()
         for log in logs:
             log.close()
-    data = _read_json(out)
+    data = read_json_object(out) or {}
     rtt = np.asarray(data.get("rtt_ms", []), dtype=np.float64)
     if rtt.size == 0:
         raise RuntimeError(f"ping-pong measured nothing; see {log_dir}/pingpong-*.log")
@@ -1062,15 +1060,9 @@ def bench_main(options: BenchOptions) -> BenchReport:
     """Run the bench with SIGINT/SIGTERM stopping the current run cleanly."""
 
     async def main() -> BenchReport:
-        loop = asyncio.get_running_loop()
         interrupt = asyncio.Event()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, interrupt.set)
-        try:
+        with signals_handled(lambda _name: interrupt.set()):
             return await run_bench(options, interrupt)
-        finally:
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                loop.remove_signal_handler(sig)
 
     report = asyncio.run(main())
     write_outputs(report, options.out_dir)

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import asyncio
 import re
-import signal
 import time
 from enum import StrEnum
 from pathlib import Path
@@ -25,7 +24,7 @@ import typer
 import zenoh
 from rich.console import Console
 
-from coordinator.launcher import LaunchOptions, RunOutcome, launch_run
+from coordinator.launcher import LaunchOptions, RunOutcome, launch_run, signals_handled
 from coordinator.monitor import ProgressView, make_progress
 from coordinator.record import RunRecorder
 from protocol import keys
@@ -132,7 +131,6 @@ def _print_summary(console: Console, outcome: RunOutcome) -> None:
 
 async def _run_async(options: LaunchOptions, scenario: Scenario,
                      progress: ProgressView) -> RunOutcome:
-    loop = asyncio.get_running_loop()
     interrupt = asyncio.Event()
 
     def on_signal(name: str) -> None:
@@ -140,14 +138,9 @@ async def _run_async(options: LaunchOptions, scenario: Scenario,
             progress.note(f"{name}: stopping the run")
             interrupt.set()
 
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, on_signal, sig.name)
-    try:
+    with signals_handled(on_signal):
         return await launch_run(options, scenario, progress, recorder_factory=RunRecorder,
                                 interrupt=interrupt)
-    finally:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.remove_signal_handler(sig)
 
 
 @app.command()

@@ -27,11 +27,9 @@ from __future__ import annotations
 
 import asyncio
 import csv
-import json
 import math
 import os
 import re
-import signal
 import statistics
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -41,7 +39,13 @@ from typing import Any
 
 import numpy as np
 
-from coordinator.launcher import LaunchOptions, RunOutcome, launch_run
+from coordinator.launcher import (
+    LaunchOptions,
+    RunOutcome,
+    launch_run,
+    read_json_object,
+    signals_handled,
+)
 from coordinator.monitor import PlainProgress, ProgressView
 from coordinator.record import RunRecorder, load_run
 from protocol import keys
@@ -532,14 +536,6 @@ class ExperimentResult:
         return int(sum(int(r.get("collisions") or 0) for r in self.rows))
 
 
-def _read_json(path: Path) -> dict[str, Any] | None:
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    return data if isinstance(data, dict) else None
-
-
 def run_experiment(options: ExperimentOptions, scenario: Scenario, *,
                    say: Callable[[str], None] = print,
                    interrupt: asyncio.Event | None = None,
@@ -583,7 +579,7 @@ def run_experiment(options: ExperimentOptions, scenario: Scenario, *,
             brake, age_max = _record_extras(run_dir)
             row = run_row(outcome.summary, latency_ms=lat, drop=drop, seed=seed,
                           brake_steps=brake, age_bound_max_s=age_max,
-                          sim_stats=_read_json(run_dir / "logs" / "sim-stats.json"),
+                          sim_stats=read_json_object(run_dir / "logs" / "sim-stats.json"),
                           run_dir=str(run_dir), load_avg_1m=load)
             result.rows.append(row)
             say(f"[{index}/{total}] latency {lat} ms, drop {drop:g}, seed {seed}: "
@@ -623,24 +619,18 @@ def earlier_rows(options: ExperimentOptions, scenario: str) -> list[dict[str, An
 
 async def _launch(options: LaunchOptions, scenario: Scenario, progress: ProgressView,
                   interrupt: asyncio.Event | None) -> RunOutcome:
-    loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     if interrupt is not None and interrupt.is_set():
         stop.set()
 
-    def on_signal() -> None:
+    def on_signal(_name: str) -> None:
         stop.set()
         if interrupt is not None:
             interrupt.set()
 
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, on_signal)
-    try:
+    with signals_handled(on_signal):
         return await launch_run(options, scenario, progress, recorder_factory=RunRecorder,
                                 interrupt=stop)
-    finally:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.remove_signal_handler(sig)
 
 
 def with_duration(scenario_path: Path, duration_s: float, out_path: Path) -> Path:

@@ -46,7 +46,7 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -73,6 +73,7 @@ from sim.node import EXIT_STOPPED as SIM_EXIT_STOPPED
 from sim.options import Mode, RunArgs, effective_scenario
 
 logger = logging.getLogger("safeform.launcher")
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -376,12 +377,28 @@ async def _supervise(monitor: RunMonitor, supervisor: Supervisor, interrupt: asy
                          monitor.liveliness_changed], wait_s)
 
 
-def _read_sim_stats(path: Path) -> dict[str, Any] | None:
+def read_json_object(path: Path) -> dict[str, Any] | None:
+    """A JSON object a process left behind (sim stats, a summary); None if the file is
+    missing, unreadable, not JSON or not an object."""
     try:
         data = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
     return data if isinstance(data, dict) else None
+
+
+@contextlib.contextmanager
+def signals_handled(handler: Callable[[str], None]) -> Iterator[None]:
+    """While inside, SIGINT and SIGTERM call ``handler(signal name)`` on the running loop
+    instead of killing the process (a run then stops cleanly and keeps its record)."""
+    loop = asyncio.get_running_loop()
+    for sig in _STOP_SIGNALS:
+        loop.add_signal_handler(sig, handler, sig.name)
+    try:
+        yield
+    finally:
+        for sig in _STOP_SIGNALS:
+            loop.remove_signal_handler(sig)
 
 
 async def launch_run(options: LaunchOptions, scenario: Scenario, progress: ProgressView, *,
@@ -497,7 +514,7 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
         progress.note(f"{exit_reason}; writing the record and summary to {out_dir}")
         # After Ctrl-C the user wants the prompt back: skip the per-step QP re-solves.
         summary = recorder.close(exit_reason=exit_reason, wall_time_s=wall_time_s,
-                                 messages=monitor.message_totals(_read_sim_stats(stats_path)),
+                                 messages=monitor.message_totals(read_json_object(stats_path)),
                                  compute_gaps=exit_reason != "interrupted",
                                  extra={"faults": faults.as_dict(),
                                         "rejections": monitor.rejection_counts(),
