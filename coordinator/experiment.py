@@ -309,12 +309,15 @@ def markdown_report(scenario: str, options: ExperimentOptions,
         f"--seeds {options.seeds}{first} --mode {options.mode}`", "",
         f"{len(cells)} cells, {_seed_text(covered)} "
         f"({sum(int(c.get('runs') or 0) for c in cells)} runs), {options.mode} mode, "
-        f"{wall_time_s / 60:.1f} min wall for this sweep. Latency and drops on every link; per "
-        "cell the smallest minimum pair distance and the total collisions over the seeds, "
-        "means of the rest (p99 latency: the worst).", "",
+        f"{wall_time_s / 60:.1f} min wall for this sweep. Latency and drops on every link. "
+        + _HOW_TO_READ, "",
         markdown_table(cells), verdict(cells), "",
     ]
     return "\n".join(lines)
+
+
+_HOW_TO_READ = ("Per cell the smallest minimum pair distance and the total collisions over the "
+                "seeds, means of the rest (p99 latency: the worst).")
 
 
 def verdict(cells: Sequence[Mapping[str, Any]]) -> str:
@@ -462,17 +465,26 @@ def heatmap(path: Path, cells: Sequence[Mapping[str, Any]], latencies: Sequence[
 
 def write_outputs(options: ExperimentOptions, scenario: str, rows: Sequence[Mapping[str, Any]],
                   wall_time_s: float) -> dict[str, Path]:
-    out = options.out_dir
-    out.mkdir(parents=True, exist_ok=True)
     cells = aggregate(rows)
-    seeds = seeds_of(rows)
-    write_csv(out / CSV_NAME, rows)
-    (out / MD_NAME).write_text(markdown_report(scenario, options, cells, wall_time_s, seeds))
-    latencies = list(dict.fromkeys([*options.latencies_ms, *(str(r["latency_ms"]) for r in rows)]))
-    drops = sorted({*options.drops, *(float(r["drop"]) for r in rows)})
-    figure = heatmap(out / FIGURE_NAME, cells, latencies, drops,
-                     f"{scenario}: {options.mode}, {_seed_text(seeds)}")
-    return {"csv": out / CSV_NAME, "md": out / MD_NAME, "figure": figure}
+    text = markdown_report(scenario, options, cells, wall_time_s, seeds_of(rows))
+    return _write_tables(options.out_dir, rows, cells, text, scenario, options.mode,
+                         options.latencies_ms, options.drops)
+
+
+def _write_tables(out_dir: Path, rows: Sequence[Mapping[str, Any]],
+                  cells: Sequence[Mapping[str, Any]], markdown: str, scenario: str, mode: str,
+                  latencies: Sequence[str] = (), drops: Sequence[float] = ()) -> dict[str, Path]:
+    """The CSV, the markdown and the heat map of one table. The heat map's axes are the given
+    latencies and drops (a sweep's own order) followed by any other the rows hold."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_csv(out_dir / CSV_NAME, rows)
+    (out_dir / MD_NAME).write_text(markdown)
+    axis_lat = list(dict.fromkeys([*latencies, *sorted({str(r["latency_ms"]) for r in rows},
+                                                       key=_latency_order)]))
+    axis_drop = sorted({*drops, *(float(r["drop"]) for r in rows)})
+    figure = heatmap(out_dir / FIGURE_NAME, cells, axis_lat, axis_drop,
+                     f"{scenario}: {mode}, {_seed_text(seeds_of(rows))}")
+    return {"csv": out_dir / CSV_NAME, "md": out_dir / MD_NAME, "figure": figure}
 
 
 def merge_tables(sources: Sequence[Path], out_dir: Path) -> dict[str, Path]:
@@ -487,26 +499,16 @@ def merge_tables(sources: Sequence[Path], out_dir: Path) -> dict[str, Path]:
         rows = merge_rows(rows, read_csv(path))
     if not rows:
         raise ExperimentFileError(f"no runs in {', '.join(map(str, paths))}")
-    out_dir.mkdir(parents=True, exist_ok=True)
     cells = aggregate(rows)
-    seeds = seeds_of(rows)
     scenario, mode = str(rows[0]["scenario"]), str(rows[0]["mode"])
-    write_csv(out_dir / CSV_NAME, rows)
     wall_min = sum(float(r.get("wall_time_s") or 0.0) for r in rows) / 60.0
     text = "\n".join([
         f"# Experiment: {scenario}", "",
         "Merged from " + ", ".join(f"`{p}`" for p in paths) + ".", "",
-        f"{len(cells)} cells, {_seed_text(seeds)} ({len(rows)} runs), {mode} mode, "
-        f"{wall_min:.1f} min of runs. Per cell the smallest minimum pair distance and the "
-        "total collisions over the seeds, means of the rest (p99 latency: the worst).", "",
+        f"{len(cells)} cells, {_seed_text(seeds_of(rows))} ({len(rows)} runs), {mode} mode, "
+        f"{wall_min:.1f} min of runs. " + _HOW_TO_READ, "",
         markdown_table(cells), verdict(cells), ""])
-    (out_dir / MD_NAME).write_text(text)
-    latencies = list(dict.fromkeys(str(r["latency_ms"]) for r in rows))
-    latencies.sort(key=_latency_order)
-    drops = sorted({float(r["drop"]) for r in rows})
-    figure = heatmap(out_dir / FIGURE_NAME, cells, latencies, drops,
-                     f"{scenario}: {mode}, {_seed_text(seeds)}")
-    return {"csv": out_dir / CSV_NAME, "md": out_dir / MD_NAME, "figure": figure}
+    return _write_tables(out_dir, rows, cells, text, scenario, mode)
 
 
 def _latency_order(spec: str) -> tuple[int, float, str]:
