@@ -31,7 +31,12 @@ async def test_formation_command_morphs_a_running_formation(launcher: Launcher,
         sys.executable, "-m", "coordinator", "cmd", "--run", run_id, "formation", "circle",
         "--over", "3", env={**os.environ, **registry}, stdout=asyncio.subprocess.PIPE,
         stderr=asyncio.subprocess.STDOUT)
-    out, _ = await asyncio.wait_for(cmd.communicate(), 30)
+    try:
+        out, _ = await asyncio.wait_for(cmd.communicate(), 30)
+    finally:
+        if cmd.returncode is None:  # timed out: no process outlives the test
+            cmd.kill()
+            await cmd.wait()
     assert cmd.returncode == 0, out.decode() + "\n--- coordinator ---\n" + coord.output[-3000:]
     assert b"sent formation" in out
     code = await coord.finish(timeout_s=150)
