@@ -113,7 +113,7 @@ class CoordinatorProcess:
         """Wait for the rest of the output and the exit status."""
 
         async def drain() -> int:
-            await self._pump
+            await asyncio.shield(self._pump)  # a timeout here must not stop the pump
             return await self.process.wait()
 
         return await asyncio.wait_for(drain(), timeout_s)
