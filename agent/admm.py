@@ -1,4 +1,4 @@
-"""Edge-share consensus ADMM as a sans-IO state machine (DESIGN.md §3).
+"""Edge-share consensus ADMM as a sans-IO state machine.
 
 Every coupling row ``g.(u_i - u_j) >= b`` (``i < j``) is split into a share ``t``: ``i``
 promises ``g.u_i >= t``, ``j`` promises ``g.u_j <= t - b``. Each end keeps its own estimate of
@@ -8,14 +8,37 @@ with both values present it also re-centres the duals, which keeps the ends cons
 lost message.
 
 The machine takes numbers and messages in and gives messages and a control out; timing (round
-timeouts, deadlines) belongs to the caller, which calls ``on_round_timeout``.
+timeouts, deadlines) belongs to the caller (``agent.step``), which calls ``on_round_timeout``.
 
-Commit rule (safe at any round count and under any loss pattern): per pair, ``B`` is the latest
-round whose ``z`` this end computed, ``A`` the latest computed round the other end has acked
-(an ack names the latest round the acker has *computed* ``z`` for, so both ends hold ``z^A``).
+Commit rule (safe at any round count and under any loss, delay, duplication or reordering):
+per pair, ``B`` is the latest round whose ``z`` this end computed, ``A`` the latest computed
+round the other end has acked (an ack names the one round the acker has *computed* ``z`` for
+last, so both ends hold ``z^A``, bit for bit: both add the same two values in the same order).
 Candidates ``S = {z^k : A <= k <= B}``, or, with no ``A``, every computed ``z^k`` plus the half
-split ``b/2``. The first end enforces ``max(S)``, the second ``min(S)``; both sets contain
-``z^{max(A_i, A_j)}`` (or both the half split), so ``t_i >= t_j`` and the row holds.
+split ``b/2``. The first end enforces ``max(S)``, the second ``min(S)``.
+
+Invariant: every ack an end ever sends names a round in the candidate set of its commit.
+Proof that the row then holds: say ``A_i >= A_j`` (or only ``A_i`` exists). ``A_i`` is a round
+``j`` acked, so ``j`` computed it, and by the invariant ``A_i <= B_j``; with ``A_j <= A_i`` it
+lies in ``S_j`` (or ``S_j`` holds every computed round). It lies in ``S_i`` by definition. So
+both sets hold ``z^{A_i}``, hence ``max(S_first) >= z^{A_i} >= min(S_second)`` and
+``t_first >= t_second``: the row holds whatever each end's own slack. With no ``A`` at either
+end both sets hold the half split.
+
+How the invariant is kept. Before a commit, an ack names the latest computed round, which is at
+most the ``B`` the commit will use (``computed`` only grows). At ``commit`` the machine freezes
+every pair: it computes no further round this step, so every later message (a late round, a
+``done``) is answered with an ack of at most that ``B``. That covers every way a step ends:
+rounds run out, everyone settled, the closing handshake, a deadline ``abort``, a neighbour's
+withdrawal, a lost peer: all of them end in ``commit``, and nothing is computed after it.
+Without the freeze, a robot that committed and then took a late round-K message computed
+``z^K`` and acked it: the other end took ``A = K``, which was never in the first end's set
+(``tests/unit/test_admm_after_commit.py`` has the case: 0.26 m/s^2 of violation, both ends
+``ok``).
+
+Received values must be finite: a non-finite share would make ``max``/``min`` of the
+candidates meaningless, so a history entry with a non-finite value is ignored like a lost one
+(the codec rejects such messages first; this is the second line).
 """
 
 from __future__ import annotations
@@ -44,6 +67,7 @@ from agent.nominal import formation_neighbours, nominal_control
 from agent.schedules import FormationSchedule
 from protocol.messages import Command, ShareRound
 from protocol.scenario import Scenario
+from sim.dynamics import braking_mps2
 
 FloatArray = NDArray[np.float64]
 
@@ -69,6 +93,7 @@ class _Pair:
     converged: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
     frozen_at: int | None = None
     peer_done: bool = False
+    committed: bool = False  # frozen at commit: no round is computed after it (the invariant)
 
     def half_split(self) -> FloatArray:
         return self.b / 2.0
@@ -152,6 +177,7 @@ class RobotAdmm:
         self._solve_time_s = 0.0
         self._residuals = (0.0, 0.0)
         self._v_self = np.zeros(self.dim)
+        self._nominal_failed = False
 
     # ------------------------------------------------------------------ step set-up
 
@@ -182,6 +208,12 @@ class RobotAdmm:
             if self.scenario.goals is not None:
                 u_des = u_des + self._deadlock_push(t_s, p[self.robot], v[self.robot])
         self.u_des = np.asarray(u_des, dtype=np.float64).copy()
+        # A non-finite nominal (a gain overflow, a broken schedule) must not reach the QP:
+        # brake instead and say so at commit.
+        self._nominal_failed = not bool(np.all(np.isfinite(self.u_des)))
+        if self._nominal_failed:
+            self.u_des = braking_mps2(v[self.robot], self.scenario.nominal.kd_per_s,
+                                      self.safety.u_max_mps2)
         self.coupling.update(p)
         away = set(uncooperative)
         coupled = [j for j in self.coupling.neighbours_of(self.robot) if j not in away]
@@ -331,6 +363,8 @@ class RobotAdmm:
         return msg
 
     def _try_compute(self, pair: _Pair) -> None:
+        if pair.committed:
+            return  # an ack after the commit must not name a round the commit did not see
         for k, theirs in pair.theirs.items():
             if k in pair.computed or k not in pair.own_v:
                 continue
@@ -353,7 +387,9 @@ class RobotAdmm:
         n_rows = len(pair.rows)
         for k, values in msg.history:
             if len(values) == n_rows and k not in pair.theirs and 0 <= k < self.max_rounds:
-                pair.theirs[k] = np.asarray(values, dtype=np.float64)
+                arr = np.asarray(values, dtype=np.float64)
+                if np.all(np.isfinite(arr)):
+                    pair.theirs[k] = arr
         if msg.history:
             pair.their_settled[msg.round] = msg.settled
         if msg.ack >= 0:
@@ -464,12 +500,22 @@ class RobotAdmm:
         shares: dict[int, FloatArray] = {}
         for j, pair in self.pairs.items():
             share = self.committed_share(pair)
+            pair.committed = True
             shares[j] = share
             t[pair.slots] = share
         brake = -self.scenario.nominal.kd_per_s * self._v_self
         t0 = time.perf_counter()
         res = self.commit_qp.solve(t, brake)
         self._solve_time_s += time.perf_counter() - t0
+        u, status = res.u, res.status
+        if self._nominal_failed or not np.all(np.isfinite(u)):
+            # Never a non-finite control: brake within the input bound, reported infeasible.
+            if not np.all(np.isfinite(u)):
+                u = braking_mps2(self._v_self, self.scenario.nominal.kd_per_s,
+                                 self.safety.u_max_mps2)
+                if not np.all(np.isfinite(u)):
+                    u = np.zeros(self.dim)
+            status = "infeasible"
         for j, pair in self.pairs.items():
             self._memory[j] = _Memory(shares[j].copy(), pair.w.copy(), pair.b.copy())
         for j in list(self._memory):
@@ -477,7 +523,7 @@ class RobotAdmm:
                 del self._memory[j]
         self.finished = True
         return StepResult(
-            step=self.step, u=res.u, u_des=self.u_des.copy(), status=res.status,
+            step=self.step, u=u, u_des=self.u_des.copy(), status=status,
             rounds=self._solves, primal_residual_mps2=self._residuals[0],
             dual_residual_mps2=self._residuals[1], violation_mps2=res.violation_mps2,
             solve_time_s=self._solve_time_s, shares=shares, messages_sent=self.messages_sent,

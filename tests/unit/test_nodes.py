@@ -194,7 +194,7 @@ async def test_deterministic_runs_never_cut_admm_short() -> None:
     """Lock-step over a perfect channel must equal the in-memory runner however busy the
     machine is: no round timeout or step deadline a slow step could reach. With faults, or in
     real time, the scenario's (or the step's) deadlines hold."""
-    from agent.node import REALTIME_DEADLINE_FRACTION, AgentTiming
+    from agent.step import REALTIME_DEADLINE_FRACTION, StepTiming
     from sim.channel import DETERMINISTIC_STEP_DEADLINE_S, is_deterministic
     from sim.node import LOCKSTEP_DEADLINE_FACTOR
 
@@ -204,13 +204,13 @@ async def test_deterministic_runs_never_cut_admm_short() -> None:
     assert is_deterministic("lockstep", perfect) and not is_deterministic("lockstep", lossy)
     assert not is_deterministic("realtime", perfect)
 
-    timing = AgentTiming.for_run(sc, perfect)
+    timing = StepTiming.for_run(sc, perfect)
     assert timing.step_deadline_s == timing.round_timeout_s == DETERMINISTIC_STEP_DEADLINE_S
     assert sc.admm.step_deadline_s < DETERMINISTIC_STEP_DEADLINE_S
-    faulty = AgentTiming.for_run(sc, lossy)
+    faulty = StepTiming.for_run(sc, lossy)
     assert faulty.step_deadline_s == sc.admm.step_deadline_s
     assert faulty.round_timeout_s == sc.admm.round_timeout_s
-    realtime = AgentTiming.for_run(sc.model_copy(update={"mode": "realtime"}), perfect)
+    realtime = StepTiming.for_run(sc.model_copy(update={"mode": "realtime"}), perfect)
     assert realtime.step_deadline_s == pytest.approx(REALTIME_DEADLINE_FRACTION * sc.dt_s)
 
     loop = asyncio.get_running_loop()

@@ -1,0 +1,569 @@
+"""One robot's step lifecycle as a sans-IO state machine: ticks, ADMM rounds, timeouts,
+deadlines, missed ticks, lost neighbours, the sim's silence and the rest brake.
+
+Modelled on aioquic's split: every entry point takes ``now`` (seconds on any monotonic clock:
+the event loop's in a process, a virtual one in ``coordinator.inmemory``), the machine keeps
+its own timers and says when it next needs to run (``get_timer``), and the caller calls
+``handle_timer(now)`` then. Whatever it wants to send is collected in order and taken with
+``take_outputs``. It opens no socket, starts no task and reads no clock, so the in-memory
+runner and the tests drive exactly the code a robot process runs (``agent.node`` is the thin
+asyncio + Zenoh shell around it, holding one timer).
+
+Phases (``Phase``): ``IDLE`` (no step in progress: before the first tick, or committed and
+waiting for the next one), ``ROUNDS`` (a step's ADMM rounds, until commit), ``WAITING`` (the
+sim is lost: no step until ticks come back), ``STOPPED``.
+
+Faults. The receiving end of every link applies the seeded channel model (``sim.channel``):
+ADMM messages (link ``robot/j -> robot/i``) always, ticks (``sim -> robot/i``) in real time
+only. A delayed message is held in the machine's own queue and delivered by ``handle_timer``;
+messages queued before the robot entered ``WAITING`` are discarded (they belong to rounds the
+robot gave up). The final tick and commands are control plane and never faulted.
+
+Timing (``StepTiming``). The round timeout is ``admm.round_timeout_s`` and the step deadline
+``admm.step_deadline_s`` from the tick's arrival; in real time the deadline is capped at
+``REALTIME_DEADLINE_FRACTION * dt_s`` (the control must still make the next tick boundary) and
+the round timeout at half of that, so one lost message costs a round, not the step. In lock-step
+over a perfect channel every message arrives, so a timeout could only be an OS hiccup that
+would make the run differ from the in-memory reference: both are at least
+``DETERMINISTIC_STEP_DEADLINE_S`` there.
+
+Dynamic safety margin. Every step passes the tick's ``age_bound_s`` (0 in lock-step; in real
+time the bound ``sim.age`` derives from the measured control delays) to the ADMM machine, which
+inflates every barrier distance by ``agent.hocbf.dynamic_margin_m`` for that age; all robots
+read it from the same tick, so both ends of every row agree.
+
+Missed ticks (real time). When the next tick has not come ``MISSED_TICK_FACTOR * dt`` after the
+last one, the robot plans that step without it (``agent.fallback``): propagated state, age =
+time since its last tick plus that tick's bound, every other robot uncooperative, a braking
+nominal, status ``brake``; it tells its neighbours it is out of the step's rounds (a
+withdrawal). A tick that comes after its step was planned that way is ignored. At most
+``MAX_MISSED_STEPS`` steps in a row are planned so: a longer silence is a slow or lost sim.
+
+Lost neighbours. A robot whose token goes away is uncooperative (its rows taken whole, against
+its worst case) from the next step on, until its token is back; if it goes during a step, its
+pair in that step is closed at once, as if it had withdrawn.
+
+Lost sim. When the sim's token goes away, or no tick came for ``sim_silence_s``, the robot
+enters ``WAITING``: it drops the step in progress, starts a fresh ADMM machine (nothing of the
+old rounds may mix with the new ones), reports it (telemetry with ``waiting`` set) and waits.
+When ticks come back (a restarted sim resumes from its checkpoint) it brakes to rest first
+(``agent.fallback.RestBrake``), then follows the formation again. A step it may already have
+taken part in before it lost the sim (the resumed sim replays it) is planned with every other
+robot uncooperative: the fresh machine's rounds would not be the ones its neighbours acked.
+
+Orphans. When the coordinator's token goes away after it was seen and stays away for
+``orphan_grace_s``, the robot stops (nobody would stop it otherwise).
+
+Counters (cumulative): ``sent`` ADMM messages and controls, ``received`` ticks and ADMM
+messages delivered after fault injection, ``dropped`` the ones the channel model dropped,
+``missed_ticks``, ``round_timeouts``, ``deadline_aborts``.
+"""
+
+from __future__ import annotations
+
+import enum
+import heapq
+import itertools
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agent import fallback
+from agent.admm import RobotAdmm, StepResult
+from protocol.messages import Command, Control, ShareRound, Telemetry, Tick, pack
+from protocol.scenario import Scenario
+from sim.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
+
+logger = logging.getLogger("safeform.agent")
+
+FloatArray = NDArray[np.float64]
+REALTIME_DEADLINE_FRACTION = 0.8
+REALTIME_ROUND_FRACTION = 0.5  # of the real-time step deadline
+MISSED_TICK_FACTOR = 1.5  # a tick is missed when it is half a step late
+# Planned steps in a row without a tick: beyond that the sim is slow or gone, not dropping
+# ticks, and planning further ahead of it would only replace real ticks by guesses.
+MAX_MISSED_STEPS = 2
+SIM_SILENCE_STEPS = 20
+SIM_SILENCE_MIN_S = 1.0
+ORPHAN_GRACE_S = 5.0  # the coordinator's token gone this long: nobody will stop us, stop
+_OWN_CONTROLS_KEPT = 16
+ControlStatus = Literal["ok", "infeasible", "fallback", "brake"]
+_CONTROL_STATUSES: dict[str, ControlStatus] = {
+    "ok": "ok", "infeasible": "infeasible", "fallback": "fallback", "brake": "brake"}
+Output = ShareRound | Control | Telemetry
+
+
+class Phase(enum.Enum):
+    IDLE = "idle"
+    ROUNDS = "rounds"
+    WAITING = "waiting"
+    STOPPED = "stopped"
+
+
+@dataclass(frozen=True, slots=True)
+class StepTiming:
+    round_timeout_s: float
+    step_deadline_s: float
+    sim_silence_s: float  # no tick for this long: the sim is lost
+
+    @staticmethod
+    def for_run(scenario: Scenario, channel: ChannelModel) -> StepTiming:
+        admm = scenario.admm
+        deadline_s = admm.step_deadline_s
+        round_s = admm.round_timeout_s
+        if scenario.mode == "realtime":
+            deadline_s = min(deadline_s, REALTIME_DEADLINE_FRACTION * scenario.dt_s)
+            round_s = min(round_s, REALTIME_ROUND_FRACTION * deadline_s)
+            # Missed ticks are handled step by step; only a long silence means the sim is gone
+            # (20 consecutive drops at 50 % loss: 1e-6 per step).
+            silence_s = max(SIM_SILENCE_STEPS * scenario.dt_s, SIM_SILENCE_MIN_S)
+        else:
+            # The lock-step sim re-publishes a tick every 0.25 s while controls are missing, so
+            # ticks keep coming while it waits: a silence of a few republish periods (or the
+            # sim's token going away) is a lost sim.
+            silence_s = 2.0 * admm.step_deadline_s + SIM_SILENCE_MIN_S
+        if is_deterministic(scenario.mode, channel):
+            deadline_s = max(deadline_s, DETERMINISTIC_STEP_DEADLINE_S)
+            round_s = deadline_s
+        return StepTiming(round_timeout_s=round_s, step_deadline_s=deadline_s,
+                          sim_silence_s=silence_s)
+
+
+def control_status(status: str) -> ControlStatus:
+    """The ADMM machine's status as a Control status (anything unknown counts as a fallback)."""
+    return _CONTROL_STATUSES.get(status, "fallback")
+
+
+def forced_collision_rows(machine: RobotAdmm, result: StepResult) -> int:
+    """Collision rows whose committed share moved this robot off its nominal control.
+
+    The first end of a row promises ``g.u_i >= t``, the second ``g.u_j <= t - b``; the row is
+    counted when ``u_des`` breaks that promise.
+    """
+    count = 0
+    for j, pair in machine.pairs.items():
+        shares = result.shares.get(j)
+        if shares is None:
+            continue
+        for row, share in zip(pair.rows, shares, strict=True):
+            if row.kind != "collision":
+                continue
+            nominal = float(row.g @ result.u_des)
+            if (nominal < share) if pair.first else (nominal > share - row.b):
+                count += 1
+    return count
+
+
+class _Timer(enum.Enum):
+    ROUND = "round"
+    DEADLINE = "deadline"
+    MISSED_TICK = "missed_tick"
+    SIM_SILENCE = "sim_silence"
+    ORPHAN = "orphan"
+
+
+@dataclass(frozen=True, slots=True)
+class _Arm:
+    at: float
+    step: int = -1
+    round_index: int = -1
+
+
+class RobotStep:
+    """One robot's step lifecycle (no IO, no clock: see the module docstring)."""
+
+    def __init__(self, robot_id: int, scenario: Scenario, *, channel: ChannelModel,
+                 orphan_grace_s: float = ORPHAN_GRACE_S,
+                 rejected: Callable[[], int] = lambda: 0,
+                 on_commit: Callable[[RobotAdmm, StepResult], None] | None = None) -> None:
+        """``rejected``: the count of payloads the shell refused (for telemetry).
+        ``on_commit``: called with the machine and its result at every commit, before the
+        next step replaces the machine's pairs (the in-memory runner checks shares there)."""
+        if not 0 <= robot_id < scenario.n_robots:
+            raise ValueError(f"robot id {robot_id} is not in 0..{scenario.n_robots - 1}")
+        self.robot = robot_id
+        self.name = f"robot/{robot_id}"
+        self.scenario = scenario
+        self.realtime = scenario.mode == "realtime"
+        self.channel = channel
+        self.timing = StepTiming.for_run(scenario, channel)
+        self.orphan_grace_s = orphan_grace_s
+        self.machine = RobotAdmm(robot_id, scenario)
+        self.phase = Phase.IDLE
+        self.stop_reason = ""
+        self.sent = self.received = self.dropped = 0
+        self.missed_ticks = self.round_timeouts = self.deadline_aborts = 0
+        self.rest_brake = fallback.RestBrake.for_dt(scenario.dt_s)
+        self.lost_robots: set[int] = set()
+        self._rejected = rejected
+        self._on_commit = on_commit
+        self._outputs: list[Output] = []
+        self._timers: dict[_Timer, _Arm] = {}
+        # Delayed deliveries: (at, order, epoch, item); order keeps equal times FIFO.
+        self._queue: list[tuple[float, int, int, Tick | ShareRound]] = []
+        self._order = itertools.count()
+        self._epoch = 0  # bumped on entering WAITING: older deliveries are discarded
+        self._step_status: ControlStatus | None = None  # overrides "ok" for the step
+        self._step_t0 = 0.0
+        self._last_control: Control | None = None
+        self._last_tick: Tick | None = None
+        self._own_controls: dict[int, FloatArray] = {}
+        self._replayed_through = -1  # steps up to this one may be replays of a resumed sim
+        self._seen_alive: set[tuple[str, str]] = set()
+
+    # ------------------------------------------------------------------ outputs and timers
+
+    def take_outputs(self) -> list[Output]:
+        """Everything the machine wants sent since the last call, in order."""
+        out, self._outputs = self._outputs, []
+        return out
+
+    def get_timer(self) -> float | None:
+        """When the machine next needs ``handle_timer`` (None: not before another input)."""
+        times = [arm.at for arm in self._timers.values()]
+        if self._queue:
+            times.append(self._queue[0][0])
+        return min(times) if times else None
+
+    def handle_timer(self, now: float) -> None:
+        """Run every timer and delayed delivery due by ``now``, earliest first."""
+        while self.phase is not Phase.STOPPED:
+            due = self._next_due(now)
+            if due is None:
+                return
+            if isinstance(due, _Timer):
+                self._fire(due, self._timers.pop(due), now)
+            else:
+                _, _, epoch, item = heapq.heappop(self._queue)
+                if epoch == self._epoch:
+                    self._deliver(item, now)
+
+    def _next_due(self, now: float) -> _Timer | Literal["queue"] | None:
+        best: tuple[float, int] | None = None
+        choice: _Timer | Literal["queue"] | None = None
+        for name, arm in self._timers.items():
+            # Deliveries before timers at the same instant: a message that arrives exactly at
+            # its round's timeout still counts (as the event loop would run it first).
+            if arm.at <= now and (best is None or (arm.at, 1) < best):
+                best, choice = (arm.at, 1), name
+        if self._queue and self._queue[0][0] <= now \
+                and (best is None or (self._queue[0][0], 0) < best):
+            choice = "queue"
+        return choice
+
+    def _arm(self, timer: _Timer, at: float, step: int = -1, round_index: int = -1) -> None:
+        self._timers[timer] = _Arm(at, step, round_index)
+
+    def _disarm(self, *timers: _Timer) -> None:
+        for timer in timers:
+            self._timers.pop(timer, None)
+
+    def _fire(self, timer: _Timer, arm: _Arm, now: float) -> None:
+        if timer is _Timer.ROUND:
+            self._on_round_timeout(arm.step, arm.round_index, now)
+        elif timer is _Timer.DEADLINE:
+            if self.phase is Phase.ROUNDS and self.machine.step == arm.step:
+                self.deadline_aborts += 1
+                self._log_timeout("step %d: step deadline %.3f s reached in round %d; "
+                                  "committing", arm.step, self.timing.step_deadline_s,
+                                  self.machine.round)
+                self._finish_step(now)
+        elif timer is _Timer.MISSED_TICK:
+            self._on_missed_tick(arm.step, arm.at, now)
+        elif timer is _Timer.SIM_SILENCE:
+            self._enter_waiting(f"no tick for {self.timing.sim_silence_s:.2f} s", now)
+        else:
+            self.stop("coordinator left the run")
+
+    # ------------------------------------------------------------------ inputs
+
+    def receive_tick(self, tick: Tick, now: float) -> None:
+        """A tick from the sim (authenticated and checked for shape by the shell)."""
+        if self.phase is Phase.STOPPED:
+            return
+        if self.realtime and not tick.final:
+            self._through_link("sim", tick, now)
+        else:
+            self._on_tick(tick, now)
+
+    def receive_share(self, msg: ShareRound, now: float) -> None:
+        """An ADMM message addressed to this robot from robot ``msg.src``."""
+        if self.phase is not Phase.STOPPED:
+            self._through_link(f"robot/{msg.src}", msg, now)
+
+    def receive_command(self, command: Command, sender: str) -> None:
+        """A command from the coordinator or the operator (the shell checked the sender)."""
+        if self.phase is Phase.STOPPED:
+            return
+        if command.name == "stop":
+            self.stop(f"stop command from {sender}")
+            return
+        # formation / goal: a schedule change from a common future step (the command says
+        # which); collision rows never depend on it, so a robot that gets it late stays safe.
+        refused = self.machine.apply_command(command)
+        if refused:
+            logger.warning("command %s from %s refused: %s", command.name, sender, refused)
+        else:
+            logger.info("command %s %s from %s", command.name, dict(command.args), sender)
+
+    def liveliness(self, role: str, ident: str, alive: bool, now: float) -> None:
+        """A liveliness token of ``role/ident`` appeared or went away."""
+        if self.phase is Phase.STOPPED:
+            return
+        token = (role, ident)
+        if role == "robot" and ident.isdigit() and int(ident) < self.scenario.n_robots \
+                and int(ident) != self.robot:
+            other = int(ident)
+            if alive:
+                self.lost_robots.discard(other)
+            elif token in self._seen_alive and other not in self.lost_robots:
+                self.lost_robots.add(other)
+                logger.warning("robot %d left the run: its rows are taken whole from now on",
+                               other)
+                self._close_pair_with(other, now)
+        if alive:
+            self._seen_alive.add(token)
+            if role == "coordinator":
+                self._disarm(_Timer.ORPHAN)
+        elif token in self._seen_alive:
+            if role == "coordinator" and _Timer.ORPHAN not in self._timers:
+                self._arm(_Timer.ORPHAN, now + self.orphan_grace_s)
+            elif role == "sim":
+                self._enter_waiting("the sim's token went away", now)
+
+    def stop(self, reason: str) -> None:
+        if self.phase is Phase.STOPPED:
+            return
+        self.stop_reason = reason
+        self.phase = Phase.STOPPED
+        self._timers.clear()
+        self._queue.clear()
+
+    @property
+    def stopped(self) -> bool:
+        return self.phase is Phase.STOPPED
+
+    @property
+    def waiting(self) -> bool:
+        return self.phase is Phase.WAITING
+
+    # ------------------------------------------------------------------ plumbing
+
+    def _through_link(self, src: str, item: Tick | ShareRound, now: float) -> None:
+        """Apply the channel model of ``src -> self`` to one decoded message."""
+        latency_s = self.channel.link(src, self.name).transmit()
+        if latency_s is None:
+            self.dropped += 1
+        elif latency_s > 0.0:
+            heapq.heappush(self._queue, (now + latency_s, next(self._order), self._epoch, item))
+        else:
+            self._deliver(item, now)  # at once: keeps the arrival order, as a delayed one
+
+    def _deliver(self, item: Tick | ShareRound, now: float) -> None:
+        if isinstance(item, Tick):
+            self._on_tick(item, now)
+        else:
+            self._on_share(item, now)
+
+    def _send(self, messages: list[ShareRound]) -> None:
+        self._outputs.extend(messages)
+        self.sent += len(messages)
+
+    def _log_timeout(self, fmt: str, *args: object) -> None:
+        # In lock-step a timeout makes the run differ from the in-memory runner: say so.
+        # In real time they are part of the plan (one per late message) and only counted.
+        level = logging.DEBUG if self.realtime else logging.WARNING
+        logger.log(level, fmt, *args)
+
+    # ------------------------------------------------------------------ the step
+
+    def _on_tick(self, tick: Tick, now: float) -> None:
+        if self.phase is Phase.STOPPED:
+            return
+        if tick.final:
+            self.stop(f"final tick {tick.step}")
+            return
+        self.received += 1
+        self._arm(_Timer.SIM_SILENCE, now + self.timing.sim_silence_s)
+        if self.phase is Phase.WAITING:
+            self.phase = Phase.IDLE
+            self.rest_brake.start()
+            logger.warning("ticks are back at step %d: braking to rest, then following the "
+                           "formation again", tick.step)
+        step = tick.step
+        if self.phase is Phase.ROUNDS and step == self.machine.step:
+            return  # the sim re-published the tick of the step in progress
+        last = self._last_control
+        if last is not None and step <= last.step:
+            if self._last_tick is None or step > self._last_tick.step:
+                self._last_tick = tick  # planned without it, but the best base from now on
+            if step == last.step and not self.realtime:
+                # The sim re-publishes a tick while controls are missing (start-up races).
+                self._outputs.append(last)
+                self.sent += 1
+            return  # real time: a tick whose step was planned without it, or a delayed one
+        if self.phase is Phase.ROUNDS:
+            if step < self.machine.step:
+                return  # a delayed old tick
+            self._finish_step(now)  # real time: the next tick came first; this control is late
+        self._last_tick = tick
+        v_self = tick.velocities()[self.robot]
+        braking = self.rest_brake.step(v_self)
+        u_des = fallback.braking_nominal(v_self, self.scenario.nominal.kd_per_s) \
+            if braking else None
+        if step <= self._replayed_through:
+            # A resumed sim replays a step this robot may have taken part in before: the fresh
+            # machine's rounds are not the ones its neighbours acked then. Take every row whole.
+            uncooperative = [j for j in range(self.scenario.n_robots) if j != self.robot]
+        else:
+            uncooperative = sorted(self.lost_robots)
+        if uncooperative:
+            # A neighbour may not know yet that we take its rows whole: tell it we are out of
+            # our pair's rounds, so it does not wait for them.
+            self._send(fallback.withdrawal(self.robot, step, uncooperative))
+        self._begin(step, tick.t_s, tick.positions(), tick.velocities(), now,
+                    uncooperative=uncooperative, u_des=u_des, age_s=tick.age_bound_s,
+                    status="brake" if braking else None)
+        if self.realtime:
+            at = now + MISSED_TICK_FACTOR * self.scenario.dt_s
+            self._arm(_Timer.MISSED_TICK, at, step=step + 1)
+
+    def _begin(self, step: int, t_s: float, p: FloatArray, v: FloatArray, now: float, *,
+               uncooperative: list[int], u_des: FloatArray | None, age_s: float,
+               status: ControlStatus | None) -> None:
+        self.phase = Phase.ROUNDS
+        self._step_status = status
+        self._step_t0 = now
+        out = self.machine.begin_step(step, t_s, p, v, uncooperative=uncooperative,
+                                      u_des=u_des, age_s=age_s)
+        self._arm(_Timer.DEADLINE, now + self.timing.step_deadline_s, step=step)
+        self._send(out)
+        self._progress(None, now)
+
+    def _on_missed_tick(self, step: int, at: float, now: float) -> None:
+        """Real time: tick ``step`` did not come; plan the step without it."""
+        last = self._last_tick
+        if self.phase in (Phase.STOPPED, Phase.WAITING) or last is None \
+                or last.step >= step or step >= self.scenario.steps:
+            return  # the final tick is late: no step to plan
+        if step - last.step > MAX_MISSED_STEPS:
+            return  # wait for the next tick (or the silence watchdog)
+        if self.phase is Phase.ROUNDS:
+            self._finish_step(now)  # our previous step ran late; its control goes out now
+        sc = self.scenario
+        since = step - last.step
+        own_u = [fallback.applied_over(self._own_controls, last.step + s, sc.dim)
+                 for s in range(since)]
+        p_hat, v_hat = fallback.propagate_missed(last.positions(), last.velocities(),
+                                                 self.robot, own_u, sc.dt_s)
+        self.missed_ticks += 1
+        others = [j for j in range(sc.n_robots) if j != self.robot]
+        self._send(fallback.withdrawal(self.robot, step, others))
+        self._begin(step, step * sc.dt_s, p_hat, v_hat, now, uncooperative=others,
+                    u_des=fallback.braking_nominal(v_hat[self.robot], sc.nominal.kd_per_s),
+                    age_s=fallback.missed_age_s(since, sc.dt_s, last.age_bound_s),
+                    status="brake")
+        self._arm(_Timer.MISSED_TICK, at + sc.dt_s, step=step + 1)
+
+    def _close_pair_with(self, lost: int, now: float) -> None:
+        """A neighbour left during a step: close its pair as if it had withdrawn."""
+        machine = self.machine
+        if self.phase is not Phase.ROUNDS or machine.finished or lost not in machine.pairs:
+            return
+        before = machine.round
+        for msg in fallback.withdrawal(lost, machine.step, [self.robot]):
+            self._send(machine.on_message(msg))
+        self._progress(before, now)
+
+    def _enter_waiting(self, reason: str, now: float) -> None:
+        if self.phase in (Phase.WAITING, Phase.STOPPED):
+            return
+        last_step = self.machine.step
+        self.phase = Phase.WAITING
+        self._epoch += 1
+        self._timers.clear()  # the orphan watch goes on in WAITING
+        self._queue.clear()
+        self._replayed_through = max(self._replayed_through, last_step)
+        self._last_control = None
+        self._last_tick = None
+        self._own_controls.clear()
+        # A fresh machine: rounds of the dropped step must not mix with the resumed run's.
+        # The formation schedule (with any runtime commands applied to it) carries over.
+        schedule = self.machine.schedule
+        self.machine = RobotAdmm(self.robot, self.scenario)
+        self.machine.schedule = schedule
+        logger.warning("robot %d waiting for the sim (%s); it brakes to rest when ticks come "
+                       "back", self.robot, reason)
+        self._outputs.append(Telemetry(
+            step=max(last_step, 0), robot=self.robot, rounds=0, primal_residual_mps2=0.0,
+            dual_residual_mps2=0.0, solve_time_s=0.0, step_time_s=0.0,
+            active_collision_rows=0, fallback=True, messages_sent=self.sent,
+            messages_received=self.received, messages_dropped_injected=self.dropped,
+            messages_rejected=self._rejected(), waiting=True))
+
+    def _on_share(self, msg: ShareRound, now: float) -> None:
+        if self.phase is Phase.STOPPED:
+            return
+        self.received += 1
+        machine = self.machine
+        before = machine.round
+        self._send(machine.on_message(msg))  # after commit this may still answer "done"
+        if self.phase is Phase.ROUNDS:
+            self._progress(before, now)
+
+    def _progress(self, before: int | None, now: float) -> None:
+        """After the machine moved: commit when its rounds are over, else re-arm the round
+        timeout when a new round started (``before``: the round before; None at the start)."""
+        machine = self.machine
+        if machine.finished:
+            self._finish_step(now)
+        elif before is None or machine.round != before:
+            self._arm(_Timer.ROUND, now + self.timing.round_timeout_s, step=machine.step,
+                      round_index=machine.round)
+
+    def _on_round_timeout(self, step: int, round_index: int, now: float) -> None:
+        machine = self.machine
+        if self.phase is not Phase.ROUNDS or machine.step != step or machine.finished:
+            return
+        before = machine.round
+        self.round_timeouts += 1
+        self._log_timeout("step %d: round %d timed out after %.3f s", step, round_index,
+                          self.timing.round_timeout_s)
+        self._send(machine.on_round_timeout(round_index))
+        self._progress(before, now)
+
+    def _finish_step(self, now: float) -> None:
+        self._disarm(_Timer.ROUND, _Timer.DEADLINE)
+        machine = self.machine
+        if not machine.finished:
+            machine.abort()
+        result = machine.commit()
+        self.phase = Phase.IDLE
+        if self._on_commit is not None:
+            self._on_commit(machine, result)
+        status = control_status(result.status)
+        if self._step_status is not None and status == "ok":
+            status = self._step_status
+        control = Control(step=result.step, robot=self.robot, u=pack(result.u),
+                          u_des=pack(result.u_des), status=status)
+        self._last_control = control
+        self._own_controls[result.step] = np.asarray(result.u, dtype=np.float64)
+        for old in [s for s in self._own_controls if s <= result.step - _OWN_CONTROLS_KEPT]:
+            del self._own_controls[old]
+        self._outputs.append(control)
+        self.sent += 1
+        self._outputs.append(Telemetry(
+            step=result.step, robot=self.robot, rounds=max(result.rounds, 0),
+            primal_residual_mps2=result.primal_residual_mps2,
+            dual_residual_mps2=result.dual_residual_mps2,
+            solve_time_s=result.solve_time_s,
+            step_time_s=max(now - self._step_t0, 0.0),
+            active_collision_rows=forced_collision_rows(machine, result),
+            infeasible=result.status == "infeasible",
+            fallback=status in ("fallback", "brake"),
+            messages_sent=self.sent, messages_received=self.received,
+            messages_dropped_injected=self.dropped, messages_rejected=self._rejected()))
