@@ -179,8 +179,10 @@ class RobotStep:
     def __init__(self, robot_id: int, scenario: Scenario, *, channel: ChannelModel,
                  orphan_grace_s: float = ORPHAN_GRACE_S,
                  rejected: Callable[[], int] = lambda: 0,
-                 on_commit: Callable[[RobotAdmm, StepResult], None] | None = None) -> None:
+                 on_commit: Callable[[RobotAdmm, StepResult], None] | None = None,
+                 max_rounds: int | None = None) -> None:
         """``rejected``: the count of payloads the shell refused (for telemetry).
+        ``max_rounds``: the ADMM round budget (default: the scenario's).
         ``on_commit``: called with the machine and its result at every commit, before the
         next step replaces the machine's pairs (the in-memory runner checks shares there)."""
         if not 0 <= robot_id < scenario.n_robots:
@@ -192,7 +194,8 @@ class RobotStep:
         self.channel = channel
         self.timing = StepTiming.for_run(scenario, channel)
         self.orphan_grace_s = orphan_grace_s
-        self.machine = RobotAdmm(robot_id, scenario)
+        self._max_rounds = max_rounds
+        self.machine = RobotAdmm(robot_id, scenario, max_rounds=max_rounds)
         self.phase = Phase.IDLE
         self.stop_reason = ""
         self.sent = self.received = self.dropped = 0
@@ -494,7 +497,7 @@ class RobotStep:
         # A fresh machine: rounds of the dropped step must not mix with the resumed run's.
         # The formation schedule (with any runtime commands applied to it) carries over.
         schedule = self.machine.schedule
-        self.machine = RobotAdmm(self.robot, self.scenario)
+        self.machine = RobotAdmm(self.robot, self.scenario, max_rounds=self._max_rounds)
         self.machine.schedule = schedule
         logger.warning("robot %d waiting for the sim (%s); it brakes to rest when ticks come "
                        "back", self.robot, reason)

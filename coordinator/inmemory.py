@@ -1,25 +1,45 @@
-"""In-memory bus and runner: every robot's ADMM machine and the dynamics, no Zenoh.
+"""The in-memory reference: every robot's step machine and the sim's rules, no Zenoh, no
+processes, on a virtual clock.
 
-Messages between robots go through the seeded channel model on a virtual clock (a discrete
-event queue), so latency, drops and round timeouts behave as in a real run but reproducibly.
-Ticks (sim -> robot) and controls (robot -> sim) are delivered reliably, as in lock-step mode.
-This runner is the reference the distributed processes must reproduce.
+Each robot is an ``agent.step.RobotStep``, the very machine a robot process runs; the sim is
+reproduced here with the sim process's own rules (lock-step collection with braking for a
+missing control; in real time ``sim.latch`` at tick boundaries with ``sim.age``'s bound).
+Every receiving end applies the seeded channel model itself (``sim.channel``), as in a run, so
+latency, drops, bursts, round timeouts, deadlines and missed ticks behave as in a real run but
+reproducibly, and a real-time run with faults can be replayed and debugged without processes.
+
+Time: a discrete-event loop over the machines' timers, the sim's pending controls and, in real
+time, the tick boundaries ``k dt``. Computing costs no virtual time, so what a step costs here
+is what the network costs. Messages with no injected latency are delivered at once, in the
+order they were sent.
+
+Lock-step: tick k goes to every robot; the sim integrates once every robot's control of step k
+arrived, or at ``LOCKSTEP_DEADLINE_FACTOR`` times the robots' step deadline (virtual), braking
+a missing one. Real time: tick k goes out at ``k dt``; controls reach the sim over the link
+``robot/i -> sim`` and are latched at the next boundary.
+
+Every commit's shares are checked against the other end's: ``RunRecord.share_violation_mps2``
+is, per step, the worst amount by which a pair's two committed shares, or the committed controls
+of two robots that both reported ``ok``, miss a collision row (0 when every row holds).
 """
 
 from __future__ import annotations
 
+import functools
 import heapq
 import itertools
 import time
-from collections.abc import Sequence
+from collections import deque
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from agent.admm import RobotAdmm, StepResult
+from agent.local_qp import COMMIT_FEASIBILITY_TOL_MPS2
 from agent.schedules import FormationSchedule
+from agent.step import RobotStep
 from coordinator.central import (
     active_collision_rows,
     build_problem,
@@ -27,10 +47,14 @@ from coordinator.central import (
     optimality_gap,
     solve_central,
 )
-from protocol.messages import Command, ShareRound
+from protocol.messages import Command, Control, ShareRound, Telemetry, Tick, pack
 from protocol.scenario import Scenario
-from sim.channel import ChannelModel
-from sim.dynamics import disturbance_mps2, zoh_step
+from sim.age import AgeBound
+from sim.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
+from sim.dynamics import braking_mps2, disturbance_mps2, zoh_step
+from sim.latch import RealtimeLatch
+
+LOCKSTEP_DEADLINE_FACTOR = 2.0  # as the sim process: robots' deadline plus commit and transport
 
 FloatArray = NDArray[np.float64]
 
@@ -55,6 +79,10 @@ class RunRecord:
     wall_time_s: float = 0.0
     commands: tuple[Command, ...] = ()
     u_applied: FloatArray = field(default_factory=lambda: np.zeros(0))  # plus disturbance
+    # Per step: worst miss of a collision row by committed shares or ok controls (m/s^2).
+    share_violation_mps2: FloatArray = field(default_factory=lambda: np.zeros(0))
+    # Real time: the sim's counters (held, braked, late, stale controls), as the sim process.
+    sim_counts: dict[str, int] = field(default_factory=dict)
 
     def final_goal_error_m(self) -> float:
         """See ``coordinator.summary.final_goal_error_m``."""
@@ -84,95 +112,177 @@ def segment_min_distance(p: FloatArray, v: FloatArray, u: FloatArray, dt_s: floa
     return best
 
 
-class InMemoryBus:
-    """Discrete-event delivery of ShareRound messages through the channel model."""
 
-    def __init__(self, robots: list[RobotAdmm], channel: ChannelModel,
-                 round_timeout_s: float) -> None:
-        self.robots = robots
+@dataclass
+class _SimCounts:
+    """The sim's real-time counters (``sim.latch.LatchCounts``)."""
+
+    received: int = 0
+    held: int = 0
+    braked: int = 0
+    late: int = 0
+    stale: int = 0
+    dropped_injected: int = 0
+
+
+@dataclass
+class _Commit:
+    result: StepResult
+    first: dict[int, bool]  # neighbour -> whether this robot is the pair's first end
+    rows: dict[int, list[tuple[FloatArray, float]]]  # neighbour -> collision rows (g, b)
+
+
+class InMemoryWorld:
+    """The robots' step machines and the sim on one virtual clock (see the module docstring)."""
+
+    def __init__(self, scenario: Scenario, channel: ChannelModel, *,
+                 max_rounds: int | None = None, realtime: bool = False) -> None:
+        self.scenario = scenario
         self.channel = channel
-        self.round_timeout_s = round_timeout_s
-        self._queue: list[tuple[float, int, str, Any]] = []
-        self._seq = itertools.count()
+        self.realtime = realtime
+        run_scenario = scenario.model_copy(update={"mode": "realtime" if realtime
+                                                   else "lockstep"})
+        self.commits: dict[int, dict[int, _Commit]] = {}  # step -> robot -> commit
+        self.robots = [RobotStep(i, run_scenario, channel=channel, max_rounds=max_rounds,
+                                 on_commit=self._record_commit) for i in range(scenario.n_robots)]
         self.now = 0.0
-        self.sent = self.received = self.dropped = 0
+        self.controls: dict[int, dict[int, Control]] = {}  # step -> robot -> control received
+        self.telemetry: list[Telemetry] = []
+        self.counts = _SimCounts()
+        self._inflight: deque[ShareRound] = deque()
+        # Real time: controls on their way to the sim (arrival, order, control).
+        self._to_sim: list[tuple[float, int, Control]] = []
+        self._order = itertools.count()
+        self._current_step = -1
+        self.latch = RealtimeLatch(scenario.n_robots, scenario.dt_s, AgeBound(scenario.dt_s),
+                                   lambda _robot, v: self._braking(v))
+        deadline_s = scenario.admm.step_deadline_s
+        if is_deterministic(run_scenario.mode, channel):
+            deadline_s = max(deadline_s, DETERMINISTIC_STEP_DEADLINE_S)
+        self.lockstep_deadline_s = LOCKSTEP_DEADLINE_FACTOR * deadline_s
 
-    def _push(self, at: float, kind: str, payload: Any) -> None:
-        heapq.heappush(self._queue, (at, next(self._seq), kind, payload))
+    def _braking(self, v: FloatArray) -> FloatArray:
+        sc = self.scenario
+        return braking_mps2(v, sc.nominal.kd_per_s, sc.safety.u_max_mps2)
 
-    def send(self, messages: list[ShareRound]) -> None:
-        for m in messages:
-            self.sent += 1
-            latency = self.channel.link(f"robot/{m.src}", f"robot/{m.dst}").transmit()
-            if latency is None:
-                self.dropped += 1
-                continue
-            self._push(self.now + latency, "msg", m)
+    def _record_commit(self, machine: RobotAdmm, result: StepResult) -> None:
+        rows = {j: [(r.g, r.b) for r in pair.rows if r.kind == "collision"]
+                for j, pair in machine.pairs.items()}
+        first = {j: pair.first for j, pair in machine.pairs.items()}
+        self.commits.setdefault(result.step, {})[machine.robot] = _Commit(result, first, rows)
 
-    def _arm(self, robot: RobotAdmm, before: int) -> None:
-        if not robot.finished and robot.round != before:
-            self._push(self.now + self.round_timeout_s, "timeout",
-                       (robot.robot, robot.step, robot.round))
+    # ------------------------------------------------------------------ routing
 
-    def run_step(self, step: int, t_s: float, p: FloatArray, v: FloatArray,
-                 deadline_s: float, u_des: FloatArray | None = None) -> None:
-        """One step of every robot's rounds, until all finished or the deadline (virtual s)."""
-        start = self.now
-        for r in self.robots:
-            before = r.round if r.step == step else -2
-            nominal = None if u_des is None else u_des[r.robot]
-            self.send(r.begin_step(step, t_s, p, v, u_des=nominal))
-            self._arm(r, before)
-        deadline = start + deadline_s
-        while self._queue and not all(r.finished for r in self.robots):
-            at, _, kind, payload = heapq.heappop(self._queue)
-            if at > deadline:
-                heapq.heappush(self._queue, (at, next(self._seq), kind, payload))
-                break
-            self.now = at
-            if kind == "msg":
-                robot = self.robots[payload.dst]
-                self.received += 1
-                before = robot.round
-                self.send(robot.on_message(payload))
-                self._arm(robot, before)
+    def _route(self, robot: RobotStep) -> None:
+        for out in robot.take_outputs():
+            if isinstance(out, ShareRound):
+                self._inflight.append(out)
+            elif isinstance(out, Control):
+                self._to_sim_link(out)
             else:
-                rid, st, rnd = payload
-                robot = self.robots[rid]
-                if robot.step == st:
-                    before = robot.round
-                    self.send(robot.on_round_timeout(rnd))
-                    self._arm(robot, before)
-        for r in self.robots:
-            if not r.finished:
-                r.abort()
-        self.now = max(self.now, start)
-        # Messages of a finished step are stale; later steps ignore them anyway.
-        self._queue = [e for e in self._queue if e[2] == "msg" and e[3].step > step]
-        heapq.heapify(self._queue)
+                self.telemetry.append(out)
+
+    def _to_sim_link(self, ctl: Control) -> None:
+        if not self.realtime:  # lock-step: controls are the reliable control plane
+            self.controls.setdefault(ctl.step, {}).setdefault(ctl.robot, ctl)
+            return
+        latency_s = self.channel.link(f"robot/{ctl.robot}", "sim").transmit()
+        if latency_s is None:
+            self.counts.dropped_injected += 1
+        else:
+            heapq.heappush(self._to_sim, (self.now + latency_s, next(self._order), ctl))
+
+    def _drain(self) -> None:
+        while self._inflight:
+            msg = self._inflight.popleft()
+            robot = self.robots[msg.dst]
+            robot.receive_share(msg, self.now)
+            self._route(robot)
+
+    def _next_event(self) -> float | None:
+        times = [t for t in (r.get_timer() for r in self.robots) if t is not None]
+        if self._to_sim:
+            times.append(self._to_sim[0][0])
+        return min(times) if times else None
+
+    def run_until(self, until_s: float, done: Callable[[], bool] = lambda: False) -> None:
+        """Run every event due by ``until_s`` (virtual), earliest first; the clock is then at
+        ``until_s``. With ``done``: stop as soon as it holds, the clock where it came true."""
+        while True:
+            if done():
+                return
+            at = self._next_event()
+            if at is None or at > until_s:
+                break
+            self.now = max(self.now, at)
+            while self._to_sim and self._to_sim[0][0] <= self.now:
+                _, _, ctl = heapq.heappop(self._to_sim)
+                self.controls.setdefault(ctl.step, {}).setdefault(ctl.robot, ctl)
+                self.latch.take(ctl, self.now, self._current_step, self.counts)
+            for robot in self.robots:
+                timer = robot.get_timer()
+                if timer is not None and timer <= self.now:
+                    robot.handle_timer(self.now)
+                    self._route(robot)
+                    self._drain()
+        self.now = max(self.now, until_s)
+
+    def has_every_control(self, step: int) -> bool:
+        return len(self.controls.get(step, {})) == self.scenario.n_robots
+
+    def publish(self, tick: Tick) -> None:
+        self._current_step = tick.step
+        for robot in self.robots:
+            robot.receive_tick(tick, self.now)
+            self._route(robot)
+            self._drain()
+
+    # ------------------------------------------------------------------ checks
+
+    def share_violation_mps2(self, step: int) -> float:
+        """Worst miss (m/s^2, 0 if none) of a collision row at ``step``: the two committed
+        shares out of order, or the committed controls of two ``ok`` robots off the row."""
+        commits = self.commits.get(step, {})
+        worst = 0.0
+        for i, ci in commits.items():
+            for j, first in ci.first.items():
+                cj = commits.get(j)
+                if not first or cj is None or i not in cj.first:
+                    continue  # each pair once, from its first end, when both ends committed
+                ti, tj = ci.result.shares[j], cj.result.shares[i]
+                n_coll = len(ci.rows[j])
+                if n_coll:
+                    worst = max(worst, float(np.max(tj[:n_coll] - ti[:n_coll])))
+                if ci.result.status == "ok" and cj.result.status == "ok":
+                    for g, b in ci.rows[j]:
+                        slack = float(g @ (ci.result.u - cj.result.u)) - b
+                        worst = max(worst, -slack - COMMIT_FEASIBILITY_TOL_MPS2)
+        return max(worst, 0.0)
 
 
 def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
                  compare_central: bool = False, seed: int | None = None,
                  channel: ChannelModel | None = None, steps: int | None = None,
-                 commands: Sequence[Command] = ()) -> RunRecord:
+                 commands: Sequence[Command] = (), realtime: bool | None = None) -> RunRecord:
     """Run ``scenario`` end to end in one process; deterministic for a given seed.
 
-    ``commands`` are runtime formation/goal commands (each names its ``at_step``), delivered to
-    every robot before the run starts, as a reliable command channel would."""
+    ``realtime``: simulated real time (default: the scenario's mode). ``commands`` are runtime
+    formation/goal commands (each names its ``at_step``), delivered to every robot before the
+    run starts, as a reliable command channel would."""
     wall0 = time.perf_counter()
     n, dim, dt = scenario.n_robots, scenario.dim, scenario.dt_s
     n_steps = scenario.steps if steps is None else steps
-    channel = channel or ChannelModel(scenario.network, scenario.seed if seed is None else seed)
-    robots = [RobotAdmm(i, scenario, max_rounds=max_rounds) for i in range(n)]
+    run_seed = scenario.seed if seed is None else seed
+    channel = channel or ChannelModel(scenario.network, run_seed)
+    is_realtime = scenario.mode == "realtime" if realtime is None else realtime
+    world = InMemoryWorld(scenario, channel, max_rounds=max_rounds, realtime=is_realtime)
     schedule = FormationSchedule(scenario)
     for cmd in commands:
-        for r in robots:
-            refused = r.apply_command(cmd)
+        for r in world.robots:
+            refused = r.machine.apply_command(cmd)
             if refused:
                 raise ValueError(f"command {cmd.name}: {refused}")
         schedule.apply_command(cmd.name, dict(cmd.args), scenario.dt_s)
-    bus = InMemoryBus(robots, channel, scenario.admm.round_timeout_s)
     p, v = scenario.initial_state()
     ps, vs = [p.copy()], [v.copy()]
     us, udes = np.zeros((n_steps, n, dim)), np.zeros((n_steps, n, dim))
@@ -183,35 +293,73 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
     dmin = np.zeros(n_steps)
     active = np.zeros(n_steps, dtype=np.int64)
     gaps = np.full(n_steps, np.nan)
+    violations = np.zeros(n_steps)
+    u_applied_prev: FloatArray | None = None
+    u_latched = np.zeros((n, dim))
+    source = [-1] * n
+    everyone = set(range(n))
     for k in range(n_steps):
         t_s = k * dt
-        bus.run_step(k, t_s, p, v, scenario.admm.step_deadline_s)
-        results: list[StepResult] = [r.commit() for r in robots]
-        u = np.stack([res.u for res in results])
-        us[k] = u
-        udes[k] = np.stack([res.u_des for res in results])
-        rounds[k] = [res.rounds for res in results]
-        primal[k] = [res.primal_residual_mps2 for res in results]
-        status[k] = [res.status for res in results]
+        if is_realtime:
+            world.run_until(t_s)
+            if k > 0:
+                u_latched = world.latch.latch(k, world.now, v, u_latched, source, everyone,
+                                              world.counts)
+            bound = world.latch.publish(k, world.now)
+            world.publish(_tick(scenario, k, p, v, u_applied_prev, bound))
+            world.run_until(t_s + dt - 1e-12)  # what arrives at t_{k+1} is latched there
+            u = u_latched.copy()
+        else:
+            world.publish(_tick(scenario, k, p, v, u_applied_prev, 0.0))
+            got = world.controls.setdefault(k, {})
+            world.run_until(world.now + world.lockstep_deadline_s,
+                            functools.partial(world.has_every_control, k))
+            u = np.stack([np.asarray(got[i].u, dtype=np.float64) if i in got
+                          else world._braking(v[i]) for i in range(n)])
+        commits = world.commits.get(k, {})
+        for i in range(n):
+            c = commits.get(i)
+            if c is None:  # real time: no commit for this step (it was planned late or not)
+                us[k, i], udes[k, i], status[k, i] = u[i], u[i], "held"
+                continue
+            us[k, i], udes[k, i] = c.result.u, c.result.u_des
+            rounds[k, i], primal[k, i] = c.result.rounds, c.result.primal_residual_mps2
+            ctl = world.controls.get(k, {}).get(i)
+            status[k, i] = ctl.status if ctl is not None else c.result.status
+        violations[k] = world.share_violation_mps2(k)
         problem = build_problem(scenario, t_s, p, v, schedule)
         active[k] = active_collision_rows(problem)
         if compare_central:
             central = solve_central(scenario, problem)
-            cost = joint_cost(u, problem, scenario.safety.formation_slack_weight)
+            cost = joint_cost(us[k], problem, scenario.safety.formation_slack_weight)
             gaps[k] = optimality_gap(cost, central.cost)
-        u_world = u + disturbance_mps2(scenario.seed if seed is None else seed, k, n, dim,
-                                       scenario.disturbance.max_mps2)
+        u_world = u + disturbance_mps2(run_seed, k, n, dim, scenario.disturbance.max_mps2)
         applied[k] = u_world
+        u_applied_prev = u_world
         dmin[k] = segment_min_distance(p, v, u_world, dt) if n > 1 else np.inf
         p, v = zoh_step(p, v, u_world, dt)
         ps.append(p.copy())
         vs.append(v.copy())
-        bus.now += dt
+        world.commits.pop(k - 2, None)  # late commits of a step are in by then
+        world.controls.pop(k - 2, None)
+    sent = sum(r.sent for r in world.robots)
+    received = sum(r.received for r in world.robots)
+    dropped = sum(r.dropped for r in world.robots) + world.counts.dropped_injected
+    sim_counts = {"held": world.counts.held, "braked": world.counts.braked,
+                  "late": world.counts.late, "stale": world.counts.stale} if is_realtime else {}
     return RunRecord(
         scenario=scenario, t=np.arange(n_steps + 1, dtype=np.float64) * dt,
         p=np.stack(ps), v=np.stack(vs),
         u=us, u_des=udes, rounds=rounds, primal_residual=primal, status=status,
         min_pair_distance=dmin, active_collision_rows=active, optimality_gap=gaps,
-        messages={"sent": bus.sent, "received": bus.received, "dropped_injected": bus.dropped},
+        messages={"sent": sent, "received": received, "dropped_injected": dropped},
         wall_time_s=time.perf_counter() - wall0, u_applied=applied, commands=tuple(commands),
+        share_violation_mps2=violations, sim_counts=sim_counts,
     )
+
+
+def _tick(scenario: Scenario, step: int, p: FloatArray, v: FloatArray,
+          u_applied: FloatArray | None, age_bound_s: float) -> Tick:
+    return Tick(step=step, t_s=step * scenario.dt_s, n_robots=scenario.n_robots,
+                dim=scenario.dim, p=pack(p), v=pack(v),
+                u_applied=() if u_applied is None else pack(u_applied), age_bound_s=age_bound_s)

@@ -77,6 +77,7 @@ from sim import checkpoint as ckpt
 from sim.age import AgeBound
 from sim.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
 from sim.dynamics import braking_mps2, zoh_step
+from sim.latch import RealtimeLatch
 
 logger = logging.getLogger("safeform.sim")
 
@@ -85,7 +86,6 @@ LOCKSTEP_DEADLINE_FACTOR = 2.0
 REPUBLISH_S = 0.25
 LINGER_S = 2.0
 ORPHAN_GRACE_S = 5.0
-MAX_EARLY_STEPS = 3  # a control for a tick not out yet is kept if it is at most this far ahead
 EXIT_STOPPED = 3  # process exit status when stopped before the end
 _T = TypeVar("_T")
 
@@ -168,6 +168,8 @@ class SimNode:
                 if hasattr(self.counters, name):
                     setattr(self.counters, name, value)
         self.age = AgeBound(scenario.dt_s)
+        self.latch = RealtimeLatch(self.n, scenario.dt_s, self.age,
+                                   lambda _robot, v_robot: self._braking(v_robot))
         self.stopping = asyncio.Event()
         self.stop_reason = ""
         self._wake = asyncio.Event()  # a control arrived, a robot left, or stop
@@ -178,11 +180,6 @@ class SimNode:
         self._expected: set[int] = set()  # lock-step: robots whose step controls are awaited
         self._controls: dict[int, Control] = {}
         self._tick: Tick | None = None
-        # Real time: publication time (loop clock) and age bound of each recent tick, and
-        # each robot's newest control not yet latched.
-        self._published_at: dict[int, float] = {}
-        self._bounds: dict[int, float] = {}
-        self._pending: dict[int, Control] = {}
         self._orphan_timer: asyncio.TimerHandle | None = None
         self.orphan_grace_s = orphan_grace_s
 
@@ -284,23 +281,7 @@ class SimNode:
         self._wake.set()
 
     def _take_realtime(self, ctl: Control) -> None:
-        published = self._published_at.get(ctl.step)
-        now = self.loop.time()
-        if published is not None:
-            self.age.observe(now, now - published)
-        elif not self._step <= ctl.step <= self._step + MAX_EARLY_STEPS:
-            self.counters.late += 1  # not a tick of this sim's recent past
-            return
-        # else: a robot planned a step whose tick is not out yet (it took a slow sim for a
-        # missed tick, ``agent.fallback``); the control waits for that tick and its bound.
-        self.counters.received += 1
-        pending = self._pending.get(ctl.robot)
-        if pending is None or ctl.step > pending.step:
-            if pending is not None:
-                self.counters.late += 1  # superseded before it could take effect
-            self._pending[ctl.robot] = ctl
-        else:
-            self.counters.late += 1  # a newer one is already waiting
+        self.latch.take(ctl, self.loop.time(), self._step, self.counters)
 
     def _publish(self, tick: Tick) -> None:
         self._tick = tick
@@ -394,12 +375,7 @@ class SimNode:
             self._step = k
             if k > first:
                 u_latched = self._latch(k, v, u_latched, source)
-            now = self.loop.time()
-            bound = self.age.bound_s(now)
-            self._published_at[k], self._bounds[k] = now, bound
-            for old in [s for s in self._published_at if s < k - 64]:
-                del self._published_at[old]  # far beyond any age bound: never latched
-                self._bounds.pop(old, None)
+            bound = self.latch.publish(k, self.loop.time())
             self._checkpoint(k, p, v, u_latched, u_applied, source)
             self._publish(self._make_tick(k, p, v, u_applied, age_bound_s=bound))
             await _wait(self.stopping, t0 + (k + 1) * dt - self.loop.time())
@@ -421,49 +397,9 @@ class SimNode:
 
     def _latch(self, k: int, v: FloatArray, u_latched: FloatArray,
                source: list[int]) -> FloatArray:
-        """Real time, at boundary ``t_k``: the accelerations of step k (see the module
-        docstring). ``source`` (each robot's step of its latched control) is updated."""
-        dt = self.scenario.dt_s
-        now = self.loop.time()
-        u = u_latched.copy()
-        for robot in range(self.n):
-            ctl = self._pending.pop(robot, None)
-            if ctl is not None and ctl.step >= k:
-                self._pending[robot] = ctl  # its tick is not out yet: a later boundary
-                ctl = None
-            if ctl is not None and ctl.step <= source[robot]:
-                self.counters.late += 1  # older than the one in effect
-                ctl = None
-            if ctl is not None:
-                age = (k - ctl.step) * dt
-                bound = self._bounds.get(ctl.step)
-                if bound is not None and self.age.admits(age, bound):
-                    u[robot] = np.asarray(ctl.u, dtype=np.float64)
-                    source[robot] = ctl.step
-                    self.age.observe_acting(now, age)
-                    continue
-                self.counters.late += 1
-            if robot not in self._robots_alive:
-                u[robot] = self._braking(v[robot])
-                source[robot] = -1
-                self.counters.braked += 1
-                continue
-            if source[robot] < 0:
-                continue  # nothing from it yet: the initial (zero) control
-            age = (k - source[robot]) * dt
-            if age > self.age.cap_s + 1e-9:
-                # Nothing fresh for longer than any bound: an acceleration that old is a plan
-                # nobody shares any more. Brake it, as a lost robot.
-                u[robot] = self._braking(v[robot])
-                self.counters.braked += 1
-                self.counters.stale += 1
-                continue
-            self.counters.held += 1
-            self.age.observe_acting(now, age)
-            bound = self._bounds.get(source[robot])
-            if bound is None or not self.age.admits(age, bound):
-                self.counters.stale += 1
-        return u
+        """Real time, at boundary ``t_k``: the accelerations of step k (``sim.latch``)."""
+        return self.latch.latch(k, self.loop.time(), v, u_latched, source, self._robots_alive,
+                                self.counters)
 
     def _make_tick(self, step: int, p: FloatArray, v: FloatArray, u_applied: FloatArray | None,
                    final: bool = False, age_bound_s: float = 0.0) -> Tick:

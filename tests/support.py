@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import heapq
+import itertools
 from dataclasses import dataclass
 from typing import Any
 
@@ -10,7 +12,7 @@ from numpy.typing import NDArray
 
 from agent.admm import RobotAdmm, StepResult
 from coordinator.central import StepProblem, build_problem
-from coordinator.inmemory import InMemoryBus
+from protocol.messages import ShareRound
 from protocol.scenario import Scenario, parse_scenario
 from sim.channel import ChannelModel
 
@@ -84,10 +86,50 @@ def random_case(rng: np.random.Generator, n: int, dim: int, *, tolerance: float 
 
 
 def admm_step(case: RandomCase, *, max_rounds: int, channel: ChannelModel | None = None,
-              round_timeout_s: float = 0.01) -> list[StepResult]:
-    """One filter step of every robot through the in-memory bus."""
+              round_timeout_s: float = 0.01, deadline_s: float = 1e6) -> list[StepResult]:
+    """One filter step of every robot's ADMM machine on a virtual clock: messages through the
+    channel model, round timeouts, a deadline; each robot commits as soon as its own rounds
+    are over (or at the deadline) and goes on answering whatever still arrives, as a robot
+    process does."""
     sc = case.scenario
     robots = [RobotAdmm(i, sc, max_rounds=max_rounds) for i in range(sc.n_robots)]
-    bus = InMemoryBus(robots, channel or ChannelModel(sc.network, sc.seed), round_timeout_s)
-    bus.run_step(0, 0.0, case.p, case.v, deadline_s=1e6, u_des=case.u_des)
-    return [r.commit() for r in robots]
+    channel = channel or ChannelModel(sc.network, sc.seed)
+    queue: list[tuple[float, int, str, Any]] = []
+    order = itertools.count()
+    results: dict[int, StepResult] = {}
+
+    def send(now: float, messages: list[ShareRound]) -> None:
+        for m in messages:
+            latency = channel.link(f"robot/{m.src}", f"robot/{m.dst}").transmit()
+            if latency is not None:
+                heapq.heappush(queue, (now + latency, next(order), "msg", m))
+
+    def after(now: float, robot: RobotAdmm, before: int) -> None:
+        if robot.finished and robot.robot not in results:
+            results[robot.robot] = robot.commit()
+        elif not robot.finished and robot.round != before:
+            heapq.heappush(queue, (now + round_timeout_s, next(order), "timeout",
+                                   (robot.robot, robot.round)))
+
+    for r in robots:
+        send(0.0, r.begin_step(0, 0.0, case.p, case.v, u_des=case.u_des[r.robot]))
+        after(0.0, r, -2)
+    heapq.heappush(queue, (deadline_s, next(order), "deadline", None))
+    while queue:
+        now, _, kind, payload = heapq.heappop(queue)
+        if kind == "deadline":
+            for r in robots:
+                if r.robot not in results:
+                    r.abort()
+                    results[r.robot] = r.commit()
+            continue
+        if kind == "msg":
+            robot = robots[payload.dst]
+            before = robot.round
+            send(now, robot.on_message(payload))
+        else:
+            robot = robots[payload[0]]
+            before = robot.round
+            send(now, robot.on_round_timeout(payload[1]))
+        after(now, robot, before)
+    return [results[i] for i in range(sc.n_robots)]
