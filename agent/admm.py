@@ -228,7 +228,7 @@ class RobotAdmm:
             is_edge = j in self.f_neighbours
             rows = pair_rows(lo, hi, p, v, self.safety, self.gains, offsets if is_edge else None,
                              collision=j in coupled, disturbance_mps2=self.disturbance_mps2,
-                             age_s=age_s)
+                             age_s=age_s, dt_s=self.scenario.dt_s)
             first = self.robot == lo
             sign = 1.0 if first else -1.0
             slots = [coupled.index(j) if r.kind == "collision"
@@ -305,7 +305,7 @@ class RobotAdmm:
         for j in self.others:
             if j in coupled:
                 continue
-            d_pair = pair_distance_m(self.safety, v[i] - v[j], age_s)
+            d_pair = pair_distance_m(self.safety, v[i] - v[j], age_s, self.scenario.dt_s)
             g, b, h = noncooperative_row(i, j, p, v, d_pair, self.gains, worst_other)
             b += self.disturbance_mps2
             # b - worst_other + dist is the shared row's b with its 2 * dist margin.

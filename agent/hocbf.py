@@ -97,7 +97,7 @@ def formation_row(d: FloatArray, w: FloatArray, delta: FloatArray, delta_d1: Flo
 
 
 def dynamic_margin_m(relative_speed_mps: float, age_s: float, accel_bound_mps2: float) -> float:
-    """How far a distance can shrink while nobody acts on a state ``age_s`` old (DESIGN.md §4):
+    """How far a distance can shrink while nobody acts on a state ``age_s`` old:
     ``|w| tau + a tau^2 / 2``, with ``a`` the bound on the relative acceleration (``2 u_max``
     between two robots, ``u_max`` against an obstacle). Inflating the barrier distance by this
     keeps the true distance above ``d_min`` when the state a row was built from is stale by up
@@ -106,17 +106,35 @@ def dynamic_margin_m(relative_speed_mps: float, age_s: float, accel_bound_mps2: 
     return relative_speed_mps * age_s + 0.5 * accel_bound_mps2 * age_s * age_s
 
 
-def pair_distance_m(safety: Safety, w: FloatArray, age_s: float) -> float:
-    """The distance a pair row keeps: ``d_min`` + sampling margin + dynamic margin."""
-    margin = dynamic_margin_m(math.sqrt(float(w @ w)), age_s, 2.0 * safety.u_max_mps2) \
-        if age_s > 0 else 0.0
+def blind_interval_s(age_s: float, dt_s: float) -> float:
+    """How long a row's state goes unobserved by the control built from it: the state's age
+    when the control takes effect (0 in lock-step) plus the step the control is then held.
+
+    Sampling margin. The barrier condition is imposed at the sample only; over the step the
+    control is held (zero-order hold) while the distance follows ``d + w tau + a tau^2 / 2``.
+    Whatever ``a`` within the bound, the distance falls short of its straight-line prediction
+    by at most ``|w| tau + a_max tau^2 / 2`` (``dynamic_margin_m``) over ``tau <= dt``. Keeping
+    the barrier at ``d_min`` plus that margin for ``tau = dt`` (plus the state's age in real
+    time) therefore keeps the continuous distance above ``d_min`` between samples, where a
+    constant margin would not: 0.02 m went 0.015 m below ``d_min`` at dt = 0.1 s and 0.107 m
+    at dt = 0.2 s. ``tests/property/test_sampling_margin.py`` checks the claim with exact
+    intra-step minima for dt from 0.01 to 0.2 s. ``Safety.sampling_margin_m`` is added on top
+    as a constant allowance (robot size tolerance, solver round-off)."""
+    return age_s + dt_s
+
+
+def pair_distance_m(safety: Safety, w: FloatArray, age_s: float, dt_s: float) -> float:
+    """The distance a pair row keeps (m): ``d_min`` + the constant allowance + what the pair
+    can close over its blind interval (``blind_interval_s``) at relative speed ``|w|``."""
+    margin = dynamic_margin_m(math.sqrt(float(w @ w)), blind_interval_s(age_s, dt_s),
+                              2.0 * safety.u_max_mps2)
     return safety.d_min_m + safety.sampling_margin_m + margin
 
 
 def pair_rows(i: int, j: int, p: FloatArray, v: FloatArray, safety: Safety, gains: HocbfGains,
               offsets: tuple[FloatArray, FloatArray, FloatArray] | None,
               collision: bool = True, disturbance_mps2: float = 0.0,
-              age_s: float = 0.0) -> list[CouplingRow]:
+              age_s: float = 0.0, *, dt_s: float) -> list[CouplingRow]:
     """The rows of pair ``(i, j)``, ``i < j``, in canonical order: collision (when the pair is
     coupled), then formation.
 
@@ -125,6 +143,7 @@ def pair_rows(i: int, j: int, p: FloatArray, v: FloatArray, safety: Safety, gain
     row then asks for ``2 * disturbance`` more, so it holds for any disturbance in the bound.
     ``age_s`` bounds the age of the states (real-time mode): see ``dynamic_margin_m``. Both
     ends must pass the same value (it comes with the tick), or their rows would differ.
+    ``dt_s``: the control period, for the sampling margin (``blind_interval_s``).
     """
     if not i < j:
         raise ValueError(f"pair rows are built lower id first, got ({i}, {j})")
@@ -132,7 +151,7 @@ def pair_rows(i: int, j: int, p: FloatArray, v: FloatArray, safety: Safety, gain
     w = v[i] - v[j]
     rows = []
     if collision:
-        g, b, h = collision_row(d, w, pair_distance_m(safety, w, age_s), gains)
+        g, b, h = collision_row(d, w, pair_distance_m(safety, w, age_s, dt_s), gains)
         rows.append(CouplingRow(i, j, "collision", g, b + 2.0 * disturbance_mps2, h))
     if offsets is not None:
         r0, r1, r2 = offsets
@@ -222,22 +241,25 @@ def obstacle_rows(robot: int, t_s: float, p: FloatArray, v: FloatArray, scenario
     """One row per obstacle of the scenario, for robot ``robot`` at ``p, v`` (its own state).
 
     Robots are discs of diameter ``d_min``: the clearance to an obstacle's surface is
-    ``d_min / 2`` plus the sampling margin. Moving discs are at ``centre + velocity t``. The
-    disturbance bound adds its margin (the obstacle itself is not disturbed).
+    ``d_min / 2`` plus the constant allowance plus what the robot can close over its blind
+    interval (``blind_interval_s``: the state's age and one step). Moving discs are at
+    ``centre + velocity t``. The disturbance bound adds its margin (the obstacle itself is not
+    disturbed).
     """
     safety = scenario.safety
     robot_radius = safety.d_min_m / 2.0 + safety.sampling_margin_m
+    blind_s = blind_interval_s(age_s, scenario.dt_s)
     rows = []
     for k, obs in enumerate(scenario.obstacles):
         if isinstance(obs, DiscObstacle):
             vel = np.zeros(scenario.dim) if obs.velocity_mps is None else np.asarray(
                 obs.velocity_mps, dtype=np.float64)
             centre = np.asarray(obs.centre_m, dtype=np.float64) + vel * t_s
-            margin = dynamic_margin_m(float(np.linalg.norm(v - vel)), age_s, safety.u_max_mps2)
+            margin = dynamic_margin_m(float(np.linalg.norm(v - vel)), blind_s, safety.u_max_mps2)
             g, b, h = disc_obstacle_row(p, v, centre, vel,
                                         obs.radius_m + robot_radius + margin, gains)
         else:
-            margin = dynamic_margin_m(float(np.linalg.norm(v)), age_s, safety.u_max_mps2)
+            margin = dynamic_margin_m(float(np.linalg.norm(v)), blind_s, safety.u_max_mps2)
             g, b, h = polygon_obstacle_row(p, v, np.asarray(obs.vertices_m, dtype=np.float64),
                                            robot_radius + margin, gains)
         rows.append(LocalRow(robot, "obstacle", k, g, b + scenario.disturbance.max_mps2, h))

@@ -57,7 +57,8 @@ def build_problem(scenario: Scenario, t_s: float, p: FloatArray, v: FloatArray,
         for j in range(i + 1, n):
             rows += pair_rows(i, j, p, v, scenario.safety, gains,
                               offsets if (i, j) in edges else None,
-                              disturbance_mps2=scenario.disturbance.max_mps2)
+                              disturbance_mps2=scenario.disturbance.max_mps2,
+                              dt_s=scenario.dt_s)
     local_rows: list[LocalRow] = []
     for i in range(n):
         local_rows += obstacle_rows(i, t_s, p[i], v[i], scenario, gains)

@@ -252,14 +252,20 @@ class Safety(_Model):
     The collision HOCBF is ``psi2 = h'' + (alpha1 + alpha2) h' + alpha1 alpha2 h >= 0`` with
     ``h = |p_i - p_j|^2 - d^2``: two first-order class-K stages with gains ``alpha1`` and
     ``alpha2`` (1/s). ``alpha1 = alpha2`` makes the barrier dynamics critically damped.
-    ``d`` is ``d_min_m + sampling_margin_m``: the HOCBF holds in continuous time, the margin
-    covers what a zero-order-held control can do between two samples.
+    ``d`` is ``d_min_m + sampling_margin_m`` plus what the pair can close over one held step
+    (and the state's age in real time) at its relative speed: the condition is imposed at the
+    samples, the dt-derived margin covers what a zero-order-held control can do between them
+    (``agent.hocbf.blind_interval_s``). ``sampling_margin_m`` is a constant allowance on top
+    (robot size tolerance, round-off). A ``dt_s`` whose margin at rest (``u_max dt^2``) exceeds
+    a quarter of ``d_min`` is refused.
     """
 
     d_min_m: float = Field(gt=0)
     alpha1_per_s: float = Field(default=1.5, gt=0)
     alpha2_per_s: float = Field(default=1.5, gt=0)
-    sampling_margin_m: float = Field(default=0.02, ge=0)
+    sampling_margin_m: float = Field(
+        default=0.02, ge=0,
+        description="constant allowance (m) added to d_min on top of the dt-derived margin")
     formation_tolerance_m: float = Field(default=0.5, gt=0, description="eps in h_f = eps^2-|e|^2")
     formation_slack_weight: float = Field(
         default=10.0, gt=0,
@@ -420,6 +426,7 @@ class Scenario(_Model):
         _check_vectors(self)
         _check_edges(self)
         _check_scale_positive(self)
+        _check_sampling_margin(self)
         return self
 
     def goal_positions(self) -> FloatArray:
@@ -621,6 +628,26 @@ def _check_shape_count(shape: ShapeKind, n: int, dim: int, where: str) -> None:
         for k, row in enumerate(shape.points_m):
             if len(row) != dim:
                 raise ValueError(f"{where}.points_m[{k}] has {len(row)} coordinates, dim is {dim}")
+
+
+# The sampling margin at zero relative speed (u_max dt^2, what two robots braking or pushing at
+# u_max close over one held step) may take at most this share of d_min; beyond it the margin
+# no longer describes a held control between samples but a step too long to control with.
+MAX_SAMPLING_MARGIN_FRACTION = 0.25
+
+
+def _check_sampling_margin(sc: Scenario) -> None:
+    """A ``dt_s`` so long that the dt-derived sampling margin (``agent.hocbf``) swamps
+    ``d_min`` even between robots at rest is refused, with the longest dt that would do."""
+    margin_m = sc.safety.u_max_mps2 * sc.dt_s * sc.dt_s
+    limit_m = MAX_SAMPLING_MARGIN_FRACTION * sc.safety.d_min_m
+    if margin_m > limit_m:
+        longest_s = (limit_m / sc.safety.u_max_mps2) ** 0.5
+        raise ValueError(
+            f"dt_s = {sc.dt_s} s is too long for d_min_m = {sc.safety.d_min_m} m at "
+            f"u_max_mps2 = {sc.safety.u_max_mps2}: one held step closes {margin_m:.3f} m "
+            f"between robots at rest (the sampling margin), more than "
+            f"{MAX_SAMPLING_MARGIN_FRACTION:.0%} of d_min; use dt_s <= {longest_s:.3f} s")
 
 
 def _check_edges(sc: Scenario) -> None:

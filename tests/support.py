@@ -87,11 +87,19 @@ def random_case(rng: np.random.Generator, n: int, dim: int, *, tolerance: float 
 
 def admm_step(case: RandomCase, *, max_rounds: int, channel: ChannelModel | None = None,
               round_timeout_s: float = 0.01, deadline_s: float = 1e6) -> list[StepResult]:
+    """One filter step of every robot's ADMM machine for a random case (``admm_step_at``)."""
+    return admm_step_at(case.scenario, case.p, case.v, case.u_des, max_rounds=max_rounds,
+                        channel=channel, round_timeout_s=round_timeout_s, deadline_s=deadline_s)
+
+
+def admm_step_at(sc: Scenario, p: FloatArray, v: FloatArray, u_des: FloatArray, *,
+                 max_rounds: int, channel: ChannelModel | None = None,
+                 round_timeout_s: float = 0.01, deadline_s: float = 1e6,
+                 step: int = 0) -> list[StepResult]:
     """One filter step of every robot's ADMM machine on a virtual clock: messages through the
     channel model, round timeouts, a deadline; each robot commits as soon as its own rounds
     are over (or at the deadline) and goes on answering whatever still arrives, as a robot
     process does."""
-    sc = case.scenario
     robots = [RobotAdmm(i, sc, max_rounds=max_rounds) for i in range(sc.n_robots)]
     channel = channel or ChannelModel(sc.network, sc.seed)
     queue: list[tuple[float, int, str, Any]] = []
@@ -112,7 +120,7 @@ def admm_step(case: RandomCase, *, max_rounds: int, channel: ChannelModel | None
                                    (robot.robot, robot.round)))
 
     for r in robots:
-        send(0.0, r.begin_step(0, 0.0, case.p, case.v, u_des=case.u_des[r.robot]))
+        send(0.0, r.begin_step(step, step * sc.dt_s, p, v, u_des=u_des[r.robot]))
         after(0.0, r, -2)
     heapq.heappush(queue, (deadline_s, next(order), "deadline", None))
     while queue:

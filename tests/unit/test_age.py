@@ -72,10 +72,14 @@ def test_admits_exactly_the_announced_bound_despite_float_sums() -> None:
 def test_the_age_inflates_the_pair_distance_by_the_dynamic_margin() -> None:
     safety = Safety(d_min_m=0.5, u_max_mps2=2.0)
     w = np.array([0.6, -0.8])  # 1 m/s relative speed
-    base = pair_distance_m(safety, w, 0.0)
-    assert base == pytest.approx(0.52)  # d_min + sampling margin
+    dt_s = 0.05
+    base = pair_distance_m(safety, w, 0.0, dt_s)
+    # d_min + the constant allowance + one held step: |w| dt + (2 u_max) dt^2 / 2.
+    assert base == pytest.approx(0.52 + 1.0 * dt_s + 2.0 * dt_s**2)
     for age_s in (0.05, 0.15, AGE_CAP_S):
-        inflated = pair_distance_m(safety, w, age_s)
-        # |w| tau + (2 u_max) tau^2 / 2: what the pair can close in tau with any controls.
-        assert inflated - base == pytest.approx(1.0 * age_s + 2.0 * age_s**2)
-        assert inflated - base == pytest.approx(dynamic_margin_m(1.0, age_s, 4.0))
+        inflated = pair_distance_m(safety, w, age_s, dt_s)
+        # |w| tau + (2 u_max) tau^2 / 2 over the blind interval tau = age + dt: what the pair
+        # can close with any controls before and while its control acts.
+        tau = age_s + dt_s
+        assert inflated == pytest.approx(0.52 + 1.0 * tau + 2.0 * tau**2)
+        assert inflated - 0.52 == pytest.approx(dynamic_margin_m(1.0, tau, 4.0))

@@ -61,7 +61,7 @@ def test_a_withdrawn_neighbour_leaves_the_pair_at_the_half_split_and_the_row_hol
     robot0.abort()
     res0 = robot0.commit()
     gains = HocbfGains.from_safety(sc.safety)
-    row = pair_rows(0, 1, positions, v, sc.safety, gains, None)[0]
+    row = pair_rows(0, 1, positions, v, sc.safety, gains, None, dt_s=sc.dt_s)[0]
     np.testing.assert_allclose(res0.shares[1][0], row.b / 2.0)  # the half split (collision)
     robot1 = RobotAdmm(1, sc)
     robot1.begin_step(0, 0.0, positions, v, uncooperative=[0, 2],
@@ -72,7 +72,7 @@ def test_a_withdrawn_neighbour_leaves_the_pair_at_the_half_split_and_the_row_hol
     # Robot 1's whole row (against any control of robot 0) holds, so the pair row holds
     # whatever robot 0 applied; and robot 0 keeps its half.
     g1, b1, _ = noncooperative_row(1, 0, positions, v, pair_distance_m(sc.safety, v[1] - v[0],
-                                   0.1), gains, sc.safety.u_max_mps2)
+                                   0.1, sc.dt_s), gains, sc.safety.u_max_mps2)
     assert b1 > 0.0  # the row binds: robot 1 must act
     assert float(g1 @ res1.u) >= b1 - 1e-6
     assert float(row.g @ (res0.u - res1.u)) >= row.b - 1e-6

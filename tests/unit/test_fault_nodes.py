@@ -1,6 +1,8 @@
-"""Fault handling of the agent, sim and monitor shells without Zenoh (issue 4): missed ticks,
-lost robots, a lost and resumed sim, the real-time latch and its age bound, and who may
-publish on which key. Real-time tests assert invariants that hold whatever the timing."""
+"""Fault handling of the agent, sim and monitor shells without Zenoh: lost robots, a lost and
+resumed sim, the real-time latch and its age bound, and who may publish on which key.
+Real-time tests assert invariants that hold whatever the timing. The robot's step lifecycle
+(missed ticks, timeouts, deliveries after commit) is tested on a virtual clock in
+``tests/unit/test_step.py``."""
 
 from __future__ import annotations
 
@@ -84,38 +86,6 @@ SIM = Outbound("sim", key=None)
 
 
 # --------------------------------------------------------------------------- agent
-
-
-@pytest.mark.asyncio
-async def test_a_missed_tick_is_planned_alone_braking_with_every_row_whole() -> None:
-    loop = asyncio.get_running_loop()
-    # dt = 0.4 s: the missed-tick timer (1.5 dt) and the next one (+dt) are far enough apart
-    # that a busy machine does not run into the second before the test has looked.
-    sc = _scenario(3, "realtime", duration_s=4.0, dt_s=0.4)
-    node, out = _robot(sc, 0, loop)
-    for j in (1, 2):  # its neighbours are gone: step 0 needs no rounds
-        node.on_liveliness(keys.alive(RUN, "robot", j), True)
-        node.on_liveliness(keys.alive(RUN, "robot", j), False)
-    node.on_tick_payload(SIM.encode(_tick(sc, 0, v=0.4, age_bound_s=0.1)))
-    await out.until(lambda: len(out.controls) >= 1, 5.0)
-    # Tick 1 never comes: after 1.5 dt the robot plans step 1 from its propagated state.
-    await out.until(lambda: len(out.controls) >= 2, 5.0)
-    brake = out.controls[1]
-    assert brake.step == 1 and brake.status == "brake"
-    assert node.missed_ticks == 1 and not node.machine.pairs
-    np.testing.assert_allclose(brake.u_des, -sc.nominal.kd_per_s * np.array([0.4, 0.4]),
-                               atol=0.05)  # nominal -kd v at the propagated velocity
-    withdrawals = [m for m in out.admm_sent if m.step == 1]
-    assert sorted(m.dst for m in withdrawals) == [1, 2]
-    assert all(m.done and m.history == () for m in withdrawals)
-    assert out.telemetry_sent[-1].fallback
-    # The late tick 1 changes nothing; tick 2 is a normal step.
-    node.on_tick_payload(SIM.encode(_tick(sc, 1)))
-    node.on_tick_payload(SIM.encode(_tick(sc, 2)))
-    await out.until(lambda: any(c.step == 2 for c in out.controls), 5.0)
-    assert [c.step for c in out.controls[:3]] == [0, 1, 2]
-    assert out.controls[2].status == "ok"
-    node.stop("test over")
 
 
 @pytest.mark.asyncio

@@ -246,3 +246,13 @@ def test_shipped_scenarios_load(path: Path) -> None:
 
 def test_scenario_error_is_a_value_error() -> None:
     assert issubclass(ScenarioError, ValueError)
+
+
+def test_a_dt_too_long_for_the_sampling_margin_is_refused_with_the_longest_that_would_do() -> None:
+    from tests.support import scenario_dict
+
+    ok = scenario_dict(2, 2, dt_s=0.2)  # u_max dt^2 = 0.08 m <= 0.125 m
+    parse_scenario(ok)
+    bad = scenario_dict(2, 2, dt_s=0.3)  # 0.18 m > a quarter of d_min = 0.5 m
+    with pytest.raises(ValueError, match=r"dt_s = 0.3 s is too long.*use dt_s <= 0.250 s"):
+        parse_scenario(bad)

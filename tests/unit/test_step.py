@@ -1,0 +1,177 @@
+"""The robot's step machine (``agent.step.RobotStep``) on a virtual clock: no event loop, no
+wall time, so every timer is exercised exactly and nothing depends on how busy the machine
+is. Missed ticks, round timeouts and deadlines, lost neighbours, the sim's silence, orphans,
+deliveries after a commit, and a non-finite nominal."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agent.step import MISSED_TICK_FACTOR, Phase, RobotStep
+from protocol.messages import Command, Control, ShareRound, Telemetry, Tick, pack
+from protocol.scenario import Scenario, parse_scenario
+from sim.channel import ChannelModel
+from tests.support import make_scenario, scenario_dict
+
+DT = 0.05
+
+
+def _scenario(n: int, mode: str = "lockstep", **over: object) -> Scenario:
+    positions = np.array([[3.0 * i, 0.0] for i in range(n)])
+    return make_scenario(n, 2, positions, mode=mode, duration_s=2.0, dt_s=DT, **over)
+
+
+def _machine(sc: Scenario, i: int = 0) -> RobotStep:
+    return RobotStep(i, sc, channel=ChannelModel(sc.network, sc.seed), orphan_grace_s=1.0)
+
+
+def _tick(sc: Scenario, step: int, v: float = 0.0, age_bound_s: float = 0.0,
+          final: bool = False) -> Tick:
+    p, vel = sc.initial_state()
+    return Tick(step=step, t_s=step * sc.dt_s, n_robots=sc.n_robots, dim=sc.dim, p=pack(p),
+                v=pack(vel + v), age_bound_s=age_bound_s, final=final)
+
+
+def _of(outputs: list[object], kind: type) -> list:  # type: ignore[type-arg]
+    return [o for o in outputs if isinstance(o, kind)]
+
+
+def test_a_missed_tick_is_planned_alone_braking_with_every_row_whole() -> None:
+    sc = _scenario(3, "realtime")
+    robot = _machine(sc)
+    robot.liveliness("robot", "1", True, 0.0)
+    robot.liveliness("robot", "2", True, 0.0)
+    robot.liveliness("robot", "1", False, 0.0)  # its neighbours are gone: no rounds at step 0
+    robot.liveliness("robot", "2", False, 0.0)
+    robot.receive_tick(_tick(sc, 0, v=0.4, age_bound_s=0.1), 0.0)
+    out = robot.take_outputs()
+    assert [c.step for c in _of(out, Control)] == [0] and robot.phase is Phase.IDLE
+    # Tick 1 never comes: at 1.5 dt the machine wants to run, and plans step 1 alone.
+    due = robot.get_timer()
+    assert due == pytest.approx(MISSED_TICK_FACTOR * DT)
+    robot.handle_timer(due - 1e-6)
+    assert not robot.take_outputs()  # not a moment early
+    robot.handle_timer(due)
+    out = robot.take_outputs()
+    brake = _of(out, Control)[0]
+    assert brake.step == 1 and brake.status == "brake"
+    assert robot.missed_ticks == 1 and not robot.machine.pairs
+    np.testing.assert_allclose(brake.u_des, -sc.nominal.kd_per_s * np.array([0.4, 0.4]),
+                               atol=0.05)  # nominal -kd v at the propagated velocity
+    withdrawals = _of(out, ShareRound)
+    assert sorted(m.dst for m in withdrawals) == [1, 2]
+    assert all(m.done and m.history == () for m in withdrawals)
+    assert _of(out, Telemetry)[-1].fallback
+    # The late tick 1 changes nothing; tick 2 is a normal step.
+    robot.receive_tick(_tick(sc, 1), due + 0.001)
+    assert not _of(robot.take_outputs(), Control)
+    robot.receive_tick(_tick(sc, 2), 2 * DT)
+    controls = _of(robot.take_outputs(), Control)
+    assert [c.step for c in controls] == [2] and controls[0].status == "ok"
+
+
+def test_a_silent_neighbour_costs_a_round_timeout_then_the_deadline_commits() -> None:
+    sc = _scenario(2, "lockstep", **{"network.all_links.drop_probability": 0.0001})
+    robot = _machine(sc)
+    timing = robot.timing  # lossy channel: the scenario's own timeouts
+    assert timing.round_timeout_s == sc.admm.round_timeout_s
+    robot.receive_tick(_tick(sc, 0), 10.0)
+    out = robot.take_outputs()
+    assert robot.phase is Phase.ROUNDS and len(_of(out, ShareRound)) == 1
+    assert robot.get_timer() == pytest.approx(10.0 + timing.round_timeout_s)
+    now = 10.0
+    while robot.phase is Phase.ROUNDS:  # robot 1 never answers
+        due = robot.get_timer()
+        assert due is not None
+        now = due
+        robot.handle_timer(now)
+    controls = _of(robot.take_outputs(), Control)
+    assert len(controls) == 1 and controls[0].step == 0
+    assert robot.round_timeouts >= 1
+    assert now <= 10.0 + timing.step_deadline_s + 1e-9
+
+
+def test_messages_after_a_commit_are_answered_with_done_and_no_new_ack() -> None:
+    sc = _scenario(2, **{"network.all_links.drop_probability": 0.0001})  # 1 s deadlines
+    r0, r1 = _machine(sc, 0), _machine(sc, 1)
+    r0.receive_tick(_tick(sc, 0), 0.0)
+    r1.receive_tick(_tick(sc, 0), 0.0)
+    to_1 = _of(r0.take_outputs(), ShareRound)
+    to_0 = _of(r1.take_outputs(), ShareRound)
+    r1.handle_timer(r1.timing.step_deadline_s)  # robot 1 hits its deadline and commits
+    assert _of(r1.take_outputs(), Control)
+    acked_at_commit = set(r1.machine.pairs[0].computed)
+    for msg in to_1:
+        r1.receive_share(msg, 1.5)  # robot 0's round-0 message comes after the commit
+    replies = _of(r1.take_outputs(), ShareRound)
+    assert replies and all(m.done for m in replies)
+    assert all(m.ack == -1 or m.ack in acked_at_commit for m in replies)
+    assert r1.phase is Phase.IDLE and not _of(r1.take_outputs(), Control)
+    for msg in to_0 + replies:
+        r0.receive_share(msg, 1.5)
+    assert _of(r0.take_outputs(), Control)  # robot 0 closes on robot 1's done
+
+
+def test_a_lost_sim_then_ticks_again_brakes_to_rest_and_takes_replayed_steps_alone() -> None:
+    sc = _scenario(2)
+    robot = _machine(sc)
+    robot.liveliness("sim", "0", True, 0.0)
+    robot.receive_tick(_tick(sc, 0, v=0.5), 0.0)
+    robot.take_outputs()
+    robot.liveliness("sim", "0", False, 0.1)
+    assert robot.phase is Phase.WAITING
+    assert _of(robot.take_outputs(), Telemetry)[-1].waiting
+    # The resumed sim replays step 0: taken alone (rows whole), braking to rest.
+    robot.receive_tick(_tick(sc, 0, v=0.5), 1.0)
+    out = robot.take_outputs()
+    assert robot.phase is Phase.IDLE and not robot.machine.pairs
+    assert [m.dst for m in _of(out, ShareRound) if m.done and m.history == ()] == [1]
+    assert _of(out, Control)[0].status == "brake"
+
+
+def test_no_tick_for_the_silence_bound_means_waiting() -> None:
+    sc = _scenario(1)
+    robot = _machine(sc)
+    robot.receive_tick(_tick(sc, 0), 0.0)
+    robot.take_outputs()
+    assert robot.get_timer() == pytest.approx(robot.timing.sim_silence_s)
+    robot.handle_timer(robot.timing.sim_silence_s)
+    assert robot.phase is Phase.WAITING
+
+
+def test_the_coordinator_gone_past_the_grace_stops_the_robot_a_lapse_does_not() -> None:
+    sc = _scenario(1)
+    robot = _machine(sc)
+    robot.liveliness("coordinator", "0", True, 0.0)
+    robot.liveliness("coordinator", "0", False, 1.0)
+    robot.liveliness("coordinator", "0", True, 1.5)  # the lease came back
+    robot.handle_timer(10.0)
+    assert robot.phase is not Phase.STOPPED
+    robot.liveliness("coordinator", "0", False, 11.0)
+    robot.handle_timer(11.0 + 1.0)
+    assert robot.phase is Phase.STOPPED and robot.stop_reason == "coordinator left the run"
+
+
+def test_a_stop_command_and_a_final_tick_stop_the_machine() -> None:
+    sc = _scenario(1)
+    robot = _machine(sc)
+    robot.receive_command(Command(name="stop"), "operator")
+    assert robot.stopped and "operator" in robot.stop_reason
+    other = _machine(sc)
+    other.receive_tick(_tick(sc, 40, final=True), 0.0)
+    assert other.stopped and other.get_timer() is None
+
+
+@pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")
+def test_a_non_finite_nominal_brakes_and_reports_infeasible() -> None:
+    data = scenario_dict(1, 2)
+    sc = parse_scenario(data)
+    robot = _machine(sc)
+    # A gain overflow inside the nominal controller: inf * 0 is nan.
+    robot.machine.scenario = sc.model_copy(update={"nominal": sc.nominal.model_copy(
+        update={"kp_per_s2": float("inf")})})
+    robot.receive_tick(_tick(sc, 0, v=0.5), 0.0)
+    control = _of(robot.take_outputs(), Control)[0]
+    assert control.status == "infeasible"
+    assert np.all(np.isfinite(control.u)) and np.all(np.isfinite(control.u_des))
