@@ -130,6 +130,7 @@ class _Commit:
     result: StepResult
     first: dict[int, bool]  # neighbour -> whether this robot is the pair's first end
     rows: dict[int, list[tuple[FloatArray, float]]]  # neighbour -> collision rows (g, b)
+    status: str = ""  # the status the robot published with it (brake, fallback, ...)
 
 
 class InMemoryWorld:
@@ -178,6 +179,9 @@ class InMemoryWorld:
             if isinstance(out, ShareRound):
                 self._inflight.append(out)
             elif isinstance(out, Control):
+                commit = self.commits.get(out.step, {}).get(out.robot)
+                if commit is not None and not commit.status:
+                    commit.status = out.status
                 self._to_sim_link(out)
             else:
                 self.telemetry.append(out)
@@ -316,23 +320,6 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
                             functools.partial(world.has_every_control, k))
             u = np.stack([np.asarray(got[i].u, dtype=np.float64) if i in got
                           else world._braking(v[i]) for i in range(n)])
-        commits = world.commits.get(k, {})
-        for i in range(n):
-            c = commits.get(i)
-            if c is None:  # real time: no commit for this step (it was planned late or not)
-                us[k, i], udes[k, i], status[k, i] = u[i], u[i], "held"
-                continue
-            us[k, i], udes[k, i] = c.result.u, c.result.u_des
-            rounds[k, i], primal[k, i] = c.result.rounds, c.result.primal_residual_mps2
-            ctl = world.controls.get(k, {}).get(i)
-            status[k, i] = ctl.status if ctl is not None else c.result.status
-        violations[k] = world.share_violation_mps2(k)
-        problem = build_problem(scenario, t_s, p, v, schedule)
-        active[k] = active_collision_rows(problem)
-        if compare_central:
-            central = solve_central(scenario, problem)
-            cost = joint_cost(us[k], problem, scenario.safety.formation_slack_weight)
-            gaps[k] = optimality_gap(cost, central.cost)
         u_world = u + disturbance_mps2(run_seed, k, n, dim, scenario.disturbance.max_mps2)
         applied[k] = u_world
         u_applied_prev = u_world
@@ -340,8 +327,26 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
         p, v = zoh_step(p, v, u_world, dt)
         ps.append(p.copy())
         vs.append(v.copy())
-        world.commits.pop(k - 2, None)  # late commits of a step are in by then
         world.controls.pop(k - 2, None)
+    if is_realtime:  # the last step's commits (they come after its tick, by the tick latency)
+        world.run_until(world.now + scenario.dt_s)
+    for k in range(n_steps):
+        commits = world.commits.get(k, {})
+        for i in range(n):
+            c = commits.get(i)
+            if c is None:  # real time: the robot never committed this step (a skipped tick)
+                us[k, i], udes[k, i], status[k, i] = applied[k, i], applied[k, i], "held"
+                continue
+            us[k, i], udes[k, i] = c.result.u, c.result.u_des
+            rounds[k, i], primal[k, i] = c.result.rounds, c.result.primal_residual_mps2
+            status[k, i] = c.status
+        violations[k] = world.share_violation_mps2(k)
+        problem = build_problem(scenario, k * dt, ps[k], vs[k], schedule)
+        active[k] = active_collision_rows(problem)
+        if compare_central:
+            central = solve_central(scenario, problem)
+            cost = joint_cost(us[k], problem, scenario.safety.formation_slack_weight)
+            gaps[k] = optimality_gap(cost, central.cost)
     sent = sum(r.sent for r in world.robots)
     received = sum(r.received for r in world.robots)
     dropped = sum(r.dropped for r in world.robots) + world.counts.dropped_injected

@@ -1,0 +1,36 @@
+"""The in-memory reference in simulated real time: the robots' own step machines, the sim's
+latch and age bound, 20 ms on every link and 30 % of all messages (ticks, ADMM rounds,
+controls) lost, on the three paper scenarios. No collision, and every pair of committed
+shares satisfies its row; the faults demonstrably happened (drops, missed ticks, held
+controls), so the run is not a quiet one that passes by luck. Seeded: the same every time."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from coordinator.inmemory import run_inmemory
+from protocol.scenario import FixedLatency, load_scenario
+from sim.channel import ChannelModel
+
+SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
+
+
+@pytest.mark.parametrize("name", ["paper_ex1_rigid", "paper_ex2_scale_rotate",
+                                  "paper_ex3_circle_to_triangle"])
+def test_simulated_real_time_with_latency_and_loss_is_collision_free(name: str) -> None:
+    sc = load_scenario(SCENARIOS / f"{name}.toml").model_copy(update={"mode": "realtime"})
+    channel = ChannelModel(sc.network, 7).with_overrides(drop_probability=0.3,
+                                                         latency=FixedLatency(ms=20.0))
+    record = run_inmemory(sc, channel=channel, seed=7)
+    d_min = sc.safety.d_min_m
+    assert float(record.min_pair_distance.min()) >= d_min, (
+        f"{name}: pair distance {record.min_pair_distance.min():.3f} m < d_min {d_min} m")
+    assert float(record.share_violation_mps2.max()) == 0.0
+    # The faults were real: messages lost, ticks missed (brake), controls held by the sim.
+    assert record.messages["dropped_injected"] > 0.2 * record.messages["sent"]
+    assert np.count_nonzero(record.status == "brake") > 0
+    assert record.sim_counts["held"] > 0
+    assert np.all(np.isfinite(record.p))
