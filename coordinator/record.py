@@ -11,11 +11,11 @@ Topics, each ``topic`` (schema): one message per ...
 
 - ``/run/params`` (safeform.RunParams): run, written first: scenario parameters, the
   validated scenario and the TOML text it came from.
-- ``safeform/@v1/<run>/sim/tick`` (safeform.Tick): received tick, the first per step.
-- ``safeform/@v1/<run>/robot/<i>/control`` (safeform.Control): received control, the first
+- ``safeform/v1/<run>/sim/tick`` (safeform.Tick): received tick, the first per step.
+- ``safeform/v1/<run>/robot/<i>/control`` (safeform.Control): received control, the first
   per step and robot.
-- ``safeform/@v1/<run>/robot/<i>/telemetry`` (safeform.Telemetry): likewise.
-- ``safeform/@v1/<run>/robot/<i>/admm`` (safeform.AdmmStep): step and sending robot, the
+- ``safeform/v1/<run>/robot/<i>/telemetry`` (safeform.Telemetry): likewise.
+- ``safeform/v1/<run>/robot/<i>/admm`` (safeform.AdmmStep): step and sending robot, the
   ADMM messages it sent aggregated.
 - ``/metrics/step`` (safeform.StepMetrics): tick, derived live metrics (formation error,
   segment minimum distance, step latency, ADMM rounds and primal residual, ADMM messages,

@@ -1,7 +1,14 @@
-"""Zenoh key expressions: one function per key, all under ``safeform/@v1/<run>/``.
+"""Zenoh key expressions: one function per key, all under ``safeform/v1/<run>/``.
 
 Keys are built here and nowhere else, so a process can only talk about another robot through
 these functions and a rename is one edit.
+
+The version chunk is ``v1``, not ``@v1``: in Zenoh 1.x a chunk that starts with ``@`` is
+verbatim and no wildcard matches it, so ``safeform/**`` saw nothing of a run. With ``v1`` the
+ways a user subscribes with Zenoh's own tools all work: ``safeform/**`` (every run),
+``safeform/v1/<run>/**`` (one run), ``safeform/v1/*/sim/tick`` (every run's ticks). Liveliness
+tokens stay under the verbatim ``@alive`` chunk (``alive``): a liveliness subscriber names it
+(``safeform/v1/<run>/@alive/**``), so data subscribers on ``**`` never see tokens.
 """
 
 from __future__ import annotations
@@ -9,7 +16,7 @@ from __future__ import annotations
 import functools
 import re
 
-PREFIX = "safeform/@v1"
+PREFIX = "safeform/v1"
 _RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
 
