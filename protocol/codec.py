@@ -4,15 +4,25 @@
 
 ``body`` is the message model's ``model_dump()`` (packed float vectors are float64 LE bytes).
 ``mac`` is HMAC-SHA256 over the canonical msgpack of ``[v, kind, sender, seq, t_send_ns,
-body]`` when the run has a key, else nil. Canonical means: maps with their keys sorted by
-the keys' msgpack bytes, integers in their shortest form, floats as float64, strings as str and
-bytes as bin. The receiver recomputes it from what it unpacked, so a peer written in another
-language only has to follow that rule, not reproduce our map order.
+body]`` when the run has a key, else the plain SHA-256 digest of the same bytes. Canonical
+means: maps with their keys sorted by the keys' msgpack bytes, integers in their shortest form,
+floats as float64, strings as str and bytes as bin. The receiver recomputes it from what it
+unpacked, so a peer written in another language only has to follow that rule, not reproduce
+our map order.
+
+What is protected. With a run key: authenticity and integrity (nobody without the key can
+make a payload any receiver accepts) and, with ``ReplayGuard``, no replays. Without a key the
+digest catches corruption (a bit flipped on the way or in a copy: rejected ``bad_mac``, so it
+cannot move a receiver's replay window), but it is no defence against forgery: anyone on the
+router can compute it, and a well-formed forged message is accepted like a genuine one. What
+still holds without a key is that forged input cannot crash a receiver, put a non-finite
+number into its math (``non_finite``), or push a sender's replay window more than
+``MAX_SEQ_LEAD_US`` beyond the receiver's clock.
 
 Pure: no IO. ``decode`` never raises; it returns an ``Envelope`` or a ``Rejection`` naming the
 first check that failed, in this order: size, msgpack, version, envelope fields, mac, kind,
-expected kind, body. The mac is checked before the body is parsed, so an unauthenticated
-sender never reaches pydantic.
+expected kind, body, finite. The mac is checked before the body is parsed, so an
+unauthenticated sender never reaches pydantic.
 """
 
 from __future__ import annotations
@@ -20,14 +30,15 @@ from __future__ import annotations
 import hashlib
 import hmac
 import logging
+import math
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any, Final
 
 import msgpack
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
 from protocol.messages import MESSAGE_TYPES, Message
 
@@ -43,6 +54,12 @@ _DETAIL_CHARS: Final = 200  # details may quote attacker-chosen text: keep log l
 # Real envelopes nest 5 levels at most (envelope, body, history, entry, values); the limit keeps
 # the recursive canonical form and pydantic far from Python's recursion limit.
 MAX_NESTING: Final = 32
+# ``Outbound`` starts a sender's seq at its wall clock in microseconds and counts one per
+# message, so no sender sending fewer than a million messages a second is ahead of its clock.
+# A seq more than this ahead of the receiver's clock (10 s of clock skew between machines) was
+# not sent by a genuine sender: taking it as the newest would put every genuine message after
+# it "out of order" for as long as the lead lasts.
+MAX_SEQ_LEAD_US: Final = 10_000_000
 
 logger = logging.getLogger("safeform.codec")
 
@@ -60,6 +77,8 @@ class RejectReason(StrEnum):
     out_of_order = "out_of_order"  # older than the replay window
     unknown_sender = "unknown_sender"
     wrong_kind = "wrong_kind"  # valid, but not the kind the caller expected on this key
+    non_finite = "non_finite"  # a float of the body is NaN or infinite
+    seq_ahead = "seq_ahead"  # seq further ahead of the receiver's clock than any sender gets
 
 
 @dataclass(frozen=True, slots=True)
@@ -105,7 +124,7 @@ def encode(
         if not 0 <= value <= UINT64_MAX:
             raise ValueError(f"{name} = {value} is outside 0..2^64-1")
     body = message.model_dump()
-    mac = None if key is None else _mac(key, VERSION, kind, sender, seq, t_ns, body)
+    mac = _mac(key, VERSION, kind, sender, seq, t_ns, body)
     envelope = {
         "v": VERSION,
         "kind": kind,
@@ -133,11 +152,14 @@ def _canonical(obj: Any) -> Any:
     return obj
 
 
-def _mac(key: bytes, version: int, kind: str, sender: str, seq: int, t_send_ns: int,
+def _mac(key: bytes | None, version: int, kind: str, sender: str, seq: int, t_send_ns: int,
          body: Any) -> bytes:
+    """HMAC-SHA256 with ``key``; without a key the plain SHA-256 digest (integrity only)."""
     signed = msgpack.packb(
         [version, kind, sender, seq, t_send_ns, _canonical(body)], use_bin_type=True
     )
+    if key is None:
+        return hashlib.sha256(signed).digest()
     return hmac.new(key, signed, hashlib.sha256).digest()
 
 
@@ -153,8 +175,11 @@ def decode(
 ) -> Envelope | Rejection:
     """Parse and check one payload. Never raises, whatever ``payload`` holds.
 
-    With ``key``, a payload without a mac or with a wrong one is rejected; without a key the
-    mac is not checked. With ``expect_kind``, any other (known) kind is ``wrong_kind``.
+    With ``key``, a payload without a mac or with a wrong one is rejected; without a key a
+    mac, when present, must be the payload's SHA-256 digest (a payload without one is taken
+    unchecked: a peer that does not compute it is no less trusted than a forger). With
+    ``expect_kind``, any other (known) kind is ``wrong_kind``. A body with a NaN or infinite
+    float anywhere is ``non_finite``.
     """
     try:
         return _decode(payload, key, expect_kind, max_bytes)
@@ -263,11 +288,17 @@ def _decode(payload: object, key: bytes | None, expect_kind: str | None,
     if mac is not None and not isinstance(mac, bytes):
         return _reject(RejectReason.bad_field, f"'mac' is {type(mac).__name__}, not bin")
 
-    if key is not None:
-        if mac is None:
-            return _reject(RejectReason.missing_mac, f"no mac from {sender!r}")
+    if key is not None and mac is None:
+        return _reject(RejectReason.missing_mac, f"no mac from {sender!r}")
+    if mac is not None:
         expected = _mac(key, version, kind, sender, seq, t_send_ns, body)
         if not hmac.compare_digest(expected, mac):
+            if key is None:
+                return _reject(RejectReason.bad_mac, f"digest mismatch from {sender!r}")
+            # Only on a reject: tell an unsigned sender (a run started without the key) from
+            # a wrong key or a tampered payload.
+            if hmac.compare_digest(_mac(None, version, kind, sender, seq, t_send_ns, body), mac):
+                return _reject(RejectReason.missing_mac, f"no mac from {sender!r} (unsigned)")
             return _reject(RejectReason.bad_mac, f"mac mismatch from {sender!r}")
 
     model = MESSAGE_TYPES.get(kind)
@@ -278,12 +309,43 @@ def _decode(payload: object, key: bytes | None, expect_kind: str | None,
     try:
         message = model.model_validate(body)
     except ValidationError as err:
+        # A NaN or inf that also broke a bound (``ge=0``) is reported as what it is.
+        for e in err.errors():
+            value = e.get("input")
+            if isinstance(value, float) and not math.isfinite(value):
+                where = ".".join(str(x) for x in e["loc"]) or "<body>"
+                return _reject(RejectReason.non_finite, f"{kind}: {where} is not a finite number")
         problems = "; ".join(
             f"{'.'.join(str(x) for x in e['loc']) or '<body>'}: {e['msg']}"
             for e in err.errors()[:3]
         )
         return _reject(RejectReason.invalid_body, f"{kind}: {problems}")
+    where = first_non_finite(message)
+    if where is not None:
+        return _reject(RejectReason.non_finite, f"{kind}: {where} is not a finite number")
     return Envelope(version, kind, sender, seq, t_send_ns, message, mac)
+
+
+def first_non_finite(message: BaseModel) -> str | None:
+    """The path of the first NaN or infinite float in ``message`` (any depth), or None.
+
+    Checked on the validated model, not the raw body, so packed float64 vectors (bytes on the
+    wire) are covered too. Iterative, so a deep body costs no recursion."""
+    stack: list[tuple[str, object]] = [(name, getattr(message, name))
+                                       for name in reversed(type(message).model_fields)]
+    while stack:
+        path, value = stack.pop()
+        if isinstance(value, float):
+            if not math.isfinite(value):
+                return path
+        elif isinstance(value, tuple | list):
+            stack.extend((f"{path}.{k}", x) for k, x in reversed(list(enumerate(value))))
+        elif isinstance(value, dict):
+            stack.extend((f"{path}.{k}", x) for k, x in reversed(list(value.items())))
+        elif isinstance(value, BaseModel):
+            stack.extend((f"{path}.{name}", getattr(value, name))
+                         for name in reversed(type(value).model_fields))
+    return None
 
 
 # --------------------------------------------------------------------------- replay
@@ -300,22 +362,40 @@ class ReplayGuard:
 
     A restarted sender that counts from 0 again looks like a replay: ``forget`` it when its
     liveliness token goes away, or let it start above its old ``seq``.
+
+    Input cannot poison the window: only an envelope that passed every other check reaches
+    it (``protocol.transport.Inbound`` runs the caller's own checks first, with
+    ``commit=False``), and a ``seq`` more than ``max_lead_us`` ahead of the receiver's clock
+    (``clock_us``, wall-clock microseconds, the origin of ``Outbound``'s numbers) is rejected
+    ``seq_ahead`` without touching it.
     """
 
-    def __init__(self, window: int = 64, *, senders: Iterable[str] | None = None) -> None:
+    def __init__(self, window: int = 64, *, senders: Iterable[str] | None = None,
+                 max_lead_us: int = MAX_SEQ_LEAD_US,
+                 clock_us: Callable[[], int] | None = None) -> None:
         if window < 1:
             raise ValueError(f"window must be >= 1, got {window}")
         self.window = window
+        self.max_lead_us = max_lead_us
+        self._clock_us = clock_us or (lambda: time.time_ns() // 1000)
         self._allowed = None if senders is None else frozenset(senders)
         self._top: dict[str, int] = {}
         self._seen: dict[str, int] = {}  # bit k set: seq top - k accepted
 
-    def check(self, env: Envelope) -> Rejection | None:
+    def check(self, env: Envelope, *, commit: bool = True) -> Rejection | None:
+        """None if ``env`` is new (and, with ``commit``, record it), else the rejection.
+        ``commit=False`` only looks: the window is unchanged whatever the answer."""
         sender, seq = env.sender, env.seq
         if self._allowed is not None and sender not in self._allowed:
             return _reject(RejectReason.unknown_sender, f"sender {sender!r}")
         top = self._top.get(sender)
         if top is None or seq > top:
+            lead_us = seq - self._clock_us()
+            if lead_us > self.max_lead_us:
+                return _reject(RejectReason.seq_ahead,
+                               f"seq {seq} from {sender!r} is {lead_us} us ahead of the clock")
+            if not commit:
+                return None
             shift = 0 if top is None else seq - top
             seen = 0 if top is None or shift >= self.window else self._seen[sender] << shift
             self._top[sender] = seq
@@ -330,7 +410,8 @@ class ReplayGuard:
         bit = 1 << age
         if self._seen[sender] & bit:
             return _reject(RejectReason.replayed, f"seq {seq} from {sender!r} already seen")
-        self._seen[sender] |= bit
+        if commit:
+            self._seen[sender] |= bit
         return None
 
     def forget(self, sender: str) -> None:

@@ -161,11 +161,18 @@ def dst_tag(robot: int) -> bytes:
 # --------------------------------------------------------------------------- message checks
 
 
+EnvelopeCheck = Callable[[Envelope], Rejection | None]
+
+
 class Inbound:
     """Decode, authenticate and replay-check payloads; count every rejection, never raise.
 
     ``accept`` returns the envelope or None; ``rejections`` counts per reason (logged once
-    per reason). A payload that decodes but fails a caller's own check goes to ``reject``.
+    per reason). ``check`` is the caller's own test of a decoded envelope (the sender owns the
+    key, the body's shape fits the run): it runs after the replay window was consulted and
+    before it records the envelope, so a message that fails any check never moves the window.
+    A payload that fails a check made later goes to ``reject`` (and has moved the window:
+    prefer ``check``).
     """
 
     def __init__(self, label: str, *, key: bytes | None, senders: Iterable[str] | None = None,
@@ -174,12 +181,17 @@ class Inbound:
         self.guard = ReplayGuard(window, senders=senders)
         self.rejections = RejectionCounter(label)
 
-    def accept(self, payload: bytes, kind: str) -> Envelope | None:
+    def accept(self, payload: bytes, kind: str,
+               check: EnvelopeCheck | None = None) -> Envelope | None:
         result = decode(payload, key=self.key, expect_kind=kind)
         if isinstance(result, Rejection):
             self.rejections.add(result)
             return None
-        replay = self.guard.check(result)
+        replay = self.guard.check(result, commit=False)
+        if replay is None and check is not None:
+            replay = check(result)
+        if replay is None:
+            replay = self.guard.check(result)
         if replay is not None:
             self.rejections.add(replay)
             return None

@@ -73,7 +73,12 @@ def _repack(obj: object) -> bytes:
 
 
 def _valid_payload(key: bytes | None = None) -> bytes:
-    return encode(examples()[0], "sim", 11, key=key, t_send_ns=T_NS)
+    """A tick envelope; without ``key`` one with a nil mac (no digest), so tests can change
+    its fields and still reach the check they are about."""
+    payload = encode(examples()[0], "sim", 11, key=key, t_send_ns=T_NS)
+    if key is not None:
+        return payload
+    return _repack(_raw(payload) | {"mac": None})
 
 
 def _rejected(result: Envelope | Rejection, reason: RejectReason) -> Rejection:
@@ -101,15 +106,15 @@ def test_round_trip(message: Message, key: bytes | None) -> None:
     )
     assert type(env.body) is type(message)
     assert env.body == message
-    if key is None:
-        assert env.mac is None
-    else:
-        assert env.mac is not None and len(env.mac) == MAC_BYTES
+    # Without a key the mac field carries the plain SHA-256 digest (integrity, not origin).
+    assert env.mac is not None and len(env.mac) == MAC_BYTES
 
 
 def test_packed_arrays_are_bit_exact() -> None:
     p = _rng_array((4, 3), 9)
-    p.flat[:6] = [np.nan, -0.0, np.inf, -np.inf, 5e-324, np.finfo(np.float64).max]
+    # NaN and inf are rejected (non_finite); every finite float64 travels bit for bit.
+    p.flat[:6] = [-0.0, 0.0, -np.finfo(np.float64).max, 2.2250738585072014e-308, 5e-324,
+                  np.finfo(np.float64).max]
     v = np.nextafter(_rng_array((4, 3), 10), np.inf)  # last-bit neighbours of random values
     tick = Tick(step=0, t_s=0.0, n_robots=4, dim=3, p=pack(p), v=pack(v))
     env = decode(encode(tick, "sim", 0, key=KEY), key=KEY)
@@ -141,8 +146,9 @@ def test_t_send_ns_defaults_to_now() -> None:
     assert before <= env.t_send_ns <= after
 
 
-def test_mac_is_ignored_without_a_key() -> None:
-    assert isinstance(decode(_valid_payload(KEY)), Envelope)
+def test_a_keyed_mac_is_a_bad_digest_without_a_key() -> None:
+    # A receiver without the key checks the mac as a digest; an HMAC is not one.
+    _rejected(decode(_valid_payload(KEY)), RejectReason.bad_mac)
 
 
 def test_mac_does_not_depend_on_map_order() -> None:
@@ -471,3 +477,104 @@ def test_rejection_counter_starts_empty() -> None:
     counter = RejectionCounter()
     assert counter.counts == {}
     assert counter.total == 0
+
+
+# --------------------------------------------------------------------------- finite or rejected
+
+
+def _float_slots(obj: Any, path: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
+    """Every float in a raw body: a path to a float, or to one float64 slot of packed bytes
+    (``(..., field, ("packed", k))``); bodies hold no bytes other than packed float vectors."""
+    if isinstance(obj, float):
+        return [path]
+    if isinstance(obj, bytes):
+        return [(*path, ("packed", k)) for k in range(len(obj) // 8)]
+    if isinstance(obj, dict):
+        return [s for k, v in obj.items() for s in _float_slots(v, (*path, k))]
+    if isinstance(obj, list):
+        return [s for k, v in enumerate(obj) for s in _float_slots(v, (*path, k))]
+    return []
+
+
+def _with_value(obj: Any, path: tuple[Any, ...], value: float) -> Any:
+    if not path:
+        return value
+    head, rest = path[0], path[1:]
+    if isinstance(head, tuple):  # one slot of a packed float64 vector
+        raw = bytearray(obj)
+        raw[8 * head[1]: 8 * head[1] + 8] = np.float64(value).astype("<f8").tobytes()
+        return bytes(raw)
+    copy = dict(obj) if isinstance(obj, dict) else list(obj)
+    copy[head] = _with_value(obj[head], rest, value)
+    return copy
+
+
+def _float_fields(model: type[Message]) -> set[str]:
+    return {name for name, f in model.model_fields.items() if "float" in str(f.annotation)}
+
+
+@pytest.mark.parametrize("key", [None, KEY], ids=["no-key", "key"])
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), float("-inf")],
+                         ids=["nan", "inf", "-inf"])
+def test_every_float_of_every_message_is_finite_or_rejected(bad: float,
+                                                            key: bytes | None) -> None:
+    covered: dict[str, set[str]] = {}
+    for message in examples():
+        body = _raw(encode(message, "robot/2", 5, key=key, t_send_ns=T_NS))["body"]
+        slots = _float_slots(body)
+        assert slots, message.KIND
+        for slot in slots:
+            raw_body = _with_value(body, slot, bad)
+            # A sender that signs the bad body (a robot with a NaN in its math): the mac is
+            # right, the numbers are not.
+            mac = _mac_for(key, message.KIND, raw_body)
+            payload = _repack({"v": 1, "kind": message.KIND, "sender": "robot/2", "seq": 5,
+                               "t_send_ns": T_NS, "body": raw_body, "mac": mac})
+            result = _rejected(decode(payload, key=key), RejectReason.non_finite)
+            assert str(slot[0]) in result.detail
+            covered.setdefault(message.KIND, set()).add(str(slot[0]))
+    # The walk reached every field that can hold a float, in every message type.
+    for kind, model in MESSAGE_TYPES.items():
+        assert _float_fields(model) <= covered.get(kind, set()), kind
+
+
+def _mac_for(key: bytes | None, kind: str, body: Any) -> bytes:
+    from protocol.codec import _mac  # the canonical form the receiver recomputes
+
+    return _mac(key, 1, kind, "robot/2", 5, T_NS, body)
+
+
+def test_finite_extremes_are_accepted() -> None:
+    big = np.finfo(np.float64).max
+    tick = Tick(step=0, t_s=big, n_robots=1, dim=2, p=(5e-324, -big), v=(-0.0, 0.0))
+    assert isinstance(decode(encode(tick, "sim", 1)), Envelope)
+
+
+def test_a_bit_flipped_copy_fails_its_digest_without_a_key() -> None:
+    # Every single-bit flip of an unsigned envelope is rejected: none decodes as a message.
+    payload = encode(examples()[3], "robot/2", 1_000, t_send_ns=T_NS)
+    for bit in range(8 * len(payload)):
+        flipped = bytearray(payload)
+        flipped[bit // 8] ^= 1 << (bit % 8)
+        assert isinstance(decode(bytes(flipped)), Rejection), bit
+
+
+def test_seq_far_ahead_of_the_clock_is_rejected_and_moves_nothing() -> None:
+    now_us = 1_700_000_000_000_000
+    guard = ReplayGuard(window=8, clock_us=lambda: now_us, max_lead_us=1_000)
+    assert guard.check(_env("s", now_us - 50)) is None
+    ahead = guard.check(_env("s", now_us + 1_001))
+    assert isinstance(ahead, Rejection) and ahead.reason == RejectReason.seq_ahead
+    # The genuine sender's next messages are still in order: the window did not move.
+    assert guard.check(_env("s", now_us - 49)) is None
+    assert guard.check(_env("s", now_us + 1_000)) is None  # the lead bound itself is fine
+
+
+def test_a_look_without_commit_leaves_the_window_unchanged() -> None:
+    guard = ReplayGuard(window=4)
+    assert guard.check(_env("s", 10), commit=False) is None
+    assert guard.check(_env("s", 10), commit=False) is None
+    assert guard.check(_env("s", 10)) is None
+    assert _verdict(guard, "s", 10) == RejectReason.replayed
+    assert guard.check(_env("s", 9), commit=False) is None
+    assert guard.check(_env("s", 9)) is None

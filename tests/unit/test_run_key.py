@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from protocol import keys
-from protocol.codec import RejectReason
+from protocol.codec import Rejection, RejectReason, encode
 from protocol.messages import Control
 from protocol.transport import (
     ENV_RUN_KEY,
@@ -90,3 +90,20 @@ def test_every_key_has_its_owners() -> None:
     for foreign in (keys.run_root(run) + "/robot/03/control", keys.run_root(run) + "/cmd/a/b",
                     keys.run_root(run) + "/sim/other", keys.sim_tick("r2"), "x/y"):
         assert keys.owners_of(run, foreign) == ()
+
+
+def test_a_message_failing_the_callers_check_never_moves_the_window() -> None:
+    # Without a key: a well-formed control on the wrong key (or of the wrong shape) with a
+    # seq far above the genuine sender's must not put the genuine messages "out of order".
+    inbound = Inbound("sim", key=None, senders=["robot/1"])
+    genuine = Outbound("robot/1", key=None)
+    ctl = Control(step=3, robot=1, u=(0.1, 0.2), u_des=(0.0, 0.0))
+    forged = encode(ctl, "robot/1", genuine._seq + 100_000)
+
+    def refuse(_env: object) -> Rejection:
+        return Rejection(RejectReason.invalid_body, "wrong shape for this run")
+
+    assert inbound.accept(forged, Control.KIND, check=refuse) is None
+    for _ in range(3):
+        assert inbound.accept(genuine.encode(ctl), Control.KIND) is not None
+    assert inbound.rejections.counts == {RejectReason.invalid_body: 1}
