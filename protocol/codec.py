@@ -320,9 +320,9 @@ def _decode(payload: object, key: bytes | None, expect_kind: str | None,
             for e in err.errors()[:3]
         )
         return _reject(RejectReason.invalid_body, f"{kind}: {problems}")
-    where = first_non_finite(message)
-    if where is not None:
-        return _reject(RejectReason.non_finite, f"{kind}: {where} is not a finite number")
+    bad_path = first_non_finite(message)
+    if bad_path is not None:
+        return _reject(RejectReason.non_finite, f"{kind}: {bad_path} is not a finite number")
     return Envelope(version, kind, sender, seq, t_send_ns, message, mac)
 
 
