@@ -25,7 +25,7 @@ def coupled_pairs(p: FloatArray, coupling: Coupling, max_neighbours: int,
     n = len(p)
     diff = p[:, None, :] - p[None, :, :]
     dist = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
-    limit = np.full((n, n), coupling.radius_m)
+    limit = np.full((n, n), coupling.radius_limit_m)
     if previous is not None:
         limit = limit + coupling.hysteresis_m * previous
     candidate = dist < limit

@@ -15,7 +15,14 @@ from typing import Annotated, Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 FloatArray = NDArray[np.float64]
 
@@ -25,7 +32,10 @@ class ScenarioError(ValueError):
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # allow_inf_nan=False: every float of every model, at any depth (lists of coordinates
+    # included), is finite. TOML has ``nan`` and ``inf`` literals; a NaN position crashed the
+    # sim mid-run and an infinite gain made every robot publish NaN controls.
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 # --------------------------------------------------------------------------- shapes
@@ -322,9 +332,21 @@ class Coupling(_Model):
     to that count so their sparsity never changes.
     """
 
-    radius_m: float = Field(default=math.inf, gt=0)
+    radius_m: float | None = Field(default=None, gt=0)  # None: no limit, every pair couples
     hysteresis_m: float = Field(default=0.5, ge=0)
     max_neighbours: int | None = Field(default=None, ge=1)
+
+    @field_validator("radius_m", mode="before")
+    @classmethod
+    def _legacy_unlimited(cls, value: object) -> object:
+        # Records written while "no limit" was an infinite radius store it as the string
+        # "inf" (JSON has no infinity); they still load. A scenario's float inf is refused.
+        return None if value == "inf" else value
+
+    @property
+    def radius_limit_m(self) -> float:
+        """The coupling radius as a number (inf: no limit), for the distance test."""
+        return math.inf if self.radius_m is None else self.radius_m
 
 
 class Disturbance(_Model):
@@ -669,9 +691,12 @@ def load_scenario(path: str | Path) -> Scenario:
     """Load and validate a TOML scenario; raises ScenarioError naming the field on failure."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as err:
         raise ScenarioError(f"{path}: cannot read: {err.strerror}") from None
+    except UnicodeDecodeError as err:
+        raise ScenarioError(f"{path}: not a TOML text file (byte {err.start} is not "
+                            "UTF-8)") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:

@@ -134,8 +134,8 @@ def test_summary_matches_the_direct_summary(run: LoadedRun, record: RunRecord) -
 
 def test_without_a_scenario_file_the_recorded_model_is_used(
         record: RunRecord, scenario: Scenario, tmp_path: Path) -> None:
-    # The scenario has an unlimited coupling radius (inf): it must survive the JSON record.
-    assert math.isinf(scenario.coupling.radius_m)
+    # The scenario has an unlimited coupling radius (None): it must survive the JSON record.
+    assert scenario.coupling.radius_m is None
     short = dataclasses.replace(record, t=record.t[:4], p=record.p[:4], v=record.v[:4],
                                 u=record.u[:3], u_applied=record.u_applied[:3],
                                 u_des=record.u_des[:3],
