@@ -24,6 +24,7 @@ import typer
 import zenoh
 from rich.console import Console
 
+from agent.start_check import describe, start_violations
 from coordinator.launcher import LaunchOptions, RunOutcome, launch_run, signals_handled
 from coordinator.monitor import ProgressView, make_progress
 from coordinator.record import RunRecorder
@@ -32,7 +33,7 @@ from protocol.scenario import Scenario, ScenarioError, load_scenario
 from protocol.transport import resolve_run_key
 from protocol.zconfig import load_user_config
 from sim.channel import parse_latency_spec
-from sim.options import Mode
+from sim.options import Mode, effective_scenario
 
 EXIT_USAGE = 2
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -87,6 +88,18 @@ def check_run_inputs(key_file: Path | None, zenoh_config: Path | None) -> None:
         load_user_config(zenoh_config)
 
 
+def start_check(scenario: Scenario, path: Path, *, allow_unsafe: bool) -> list[str]:
+    """Refuse (ScenarioError, one line naming the file) a start outside a barrier's safe set;
+    with ``allow_unsafe``, return what was found instead (empty: the start is safe).
+
+    ``scenario`` has the CLI's seed applied: it places random starts."""
+    found = start_violations(scenario)
+    if found and not allow_unsafe:
+        raise ScenarioError(f"{path}: unsafe start: {describe(found)}; fix the scenario, or "
+                            "pass --allow-unsafe-start to study recovery")
+    return [v.text for v in found]
+
+
 def _print_summary(console: Console, outcome: RunOutcome) -> None:
     s = outcome.summary
 
@@ -99,7 +112,12 @@ def _print_summary(console: Console, outcome: RunOutcome) -> None:
         inner = value.get(field) if isinstance(value, dict) else None
         return format(inner, fmt) if isinstance(inner, int | float) else "n/a"
 
-    verdict = "completed" if outcome.completed else f"did not complete ({outcome.exit_reason})"
+    if not outcome.completed:
+        verdict = f"did not complete ({outcome.exit_reason})"
+    elif s.get("collisions") or outcome.contacts:
+        verdict = "completed, but not safely"
+    else:
+        verdict = "completed"
     console.print(f"run {s.get('scenario', '?')}: {verdict} in {outcome.wall_time_s:.1f} s "
                   f"wall, {s.get('steps', '?')} steps, {s.get('mode', '?')}, "
                   f"seed {s.get('seed', '?')}", highlight=False, markup=False)
@@ -107,6 +125,14 @@ def _print_summary(console: Console, outcome: RunOutcome) -> None:
                   f"{num('d_min_m')} m); collisions {s.get('collisions', 'n/a')}; steps with an "
                   f"active collision row {s.get('active_collision_steps', 'n/a')}",
                   highlight=False, markup=False)
+    if "obstacle_contacts" in s:
+        console.print(f"  obstacle contacts {outcome.contacts} (steps with a robot inside an "
+                      f"obstacle); min obstacle clearance {num('min_obstacle_clearance_m')} m",
+                      highlight=False, markup=False)
+    unsafe = s.get("unsafe_start")
+    if isinstance(unsafe, list) and unsafe:
+        console.print(f"  unsafe start allowed (--allow-unsafe-start): {unsafe[0]}",
+                      highlight=False, markup=False)
     console.print(f"  final goal error {num('final_goal_error_m', '.4f')} m; final formation "
                   f"error {num('final_formation_error_m', '.4f')} m",
                   highlight=False, markup=False)
@@ -175,6 +201,10 @@ def run(
         "$SAFEFORM_KEY)")] = None,
     zenoh_config: Annotated[Path | None, typer.Option(
         help="JSON5 Zenoh settings (TLS, user/password, lease) for every session")] = None,
+    allow_unsafe_start: Annotated[bool, typer.Option(
+        "--allow-unsafe-start", help="run a scenario whose start is outside a barrier's safe "
+        "set (robots too close or closing too fast, inside an obstacle), e.g. to study "
+        "recovery; the summary records it")] = False,
 ) -> None:
     """Launch the sim and one agent per robot over Zenoh, record the run, print a summary."""
     console = Console(soft_wrap=True)  # a summary line is one line, also in a log file
@@ -184,9 +214,15 @@ def run(
         loaded = load_scenario(path)
         if latency_ms is not None:
             parse_latency_spec(latency_ms)
+        # --seed also moves random placements: check the start the sim will use.
+        unsafe = start_check(effective_scenario(loaded, seed=seed), path,
+                             allow_unsafe=allow_unsafe_start)
     except (ScenarioError, ValueError) as exc:
         err.print(f"error: {exc}", highlight=False, markup=False)
         raise typer.Exit(EXIT_USAGE) from None
+    if unsafe:
+        err.print(f"warning: {path}: {unsafe[0]} (--allow-unsafe-start: running anyway)",
+                  highlight=False, markup=False)
     out_dir = out if out is not None else default_out_dir(loaded)
     try:
         rid = keys.check_run_id(run_id if run_id is not None else run_id_for(out_dir))
@@ -202,7 +238,8 @@ def run(
         scenario_path=path, out_dir=out_dir, run_id=rid, seed=seed,
         mode=None if mode is None else _MODES[mode], drop=drop, latency_ms=latency_ms,
         router=router, timeout_s=timeout_s or None, launch=not no_launch,
-        restart_crashed=restart_crashed, key_file=key_file, zenoh_config=zenoh_config)
+        restart_crashed=restart_crashed, key_file=key_file, zenoh_config=zenoh_config,
+        unsafe_start=tuple(unsafe))
     progress = make_progress(console)
     try:
         outcome = asyncio.run(_run_async(options, loaded, progress))

@@ -103,6 +103,9 @@ class LaunchOptions:
     restart_crashed: bool = False
     key_file: Path | None = None  # None: $SAFEFORM_KEY, or unsigned
     zenoh_config: Path | None = None
+    # What the start-state check found and the user let through (--allow-unsafe-start); the
+    # summary records it, so an unsafe start is never mistaken for a failure of the filter.
+    unsafe_start: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -117,11 +120,19 @@ class RunOutcome:
     down: tuple[str, ...] = ()  # processes that crashed and were not restarted
 
     @property
+    def contacts(self) -> int:
+        """Steps with a robot in contact with an obstacle (0 without obstacles)."""
+        value = self.summary.get("obstacle_contacts", 0)
+        return value if isinstance(value, int) else 0
+
+    @property
     def exit_code(self) -> int:
-        """0 only for a completed run with no collision and no process left down."""
+        """0 only for a completed run with no collision, no obstacle contact and no process
+        left down."""
         if self.interrupted:
             return EXIT_INTERRUPTED
-        if self.completed and self.summary.get("collisions") == 0 and not self.down:
+        if self.completed and self.summary.get("collisions") == 0 and self.contacts == 0 \
+                and not self.down:
             return EXIT_OK
         return EXIT_FAILED
 
@@ -518,7 +529,8 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
                                  compute_gaps=exit_reason != "interrupted",
                                  extra={"faults": faults.as_dict(),
                                         "rejections": monitor.rejection_counts(),
-                                        "signed": key is not None})
+                                        "signed": key is not None,
+                                        "unsafe_start": list(options.unsafe_start)})
     return RunOutcome(exit_reason=exit_reason, completed=exit_reason == "completed",
                       interrupted=exit_reason == "interrupted", summary=summary,
                       out_dir=out_dir, wall_time_s=wall_time_s, pids=pids,
