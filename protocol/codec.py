@@ -83,8 +83,16 @@ class RejectReason(StrEnum):
 
 @dataclass(frozen=True, slots=True)
 class Rejection:
+    """Why a payload was dropped. For a body that failed its checks (``invalid_body``,
+    ``non_finite``) after the envelope passed its own (and its mac, with a key), ``sender``
+    and the body's ``step`` (when it has an integer one) say whose message for which step it
+    was: a lock-step sim brakes that robot instead of waiting for a control that will not
+    come. Without a run key they are only what the payload claims."""
+
     reason: RejectReason
     detail: str
+    sender: str | None = None
+    step: int | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -187,10 +195,12 @@ def decode(
         return _reject(RejectReason.malformed, f"unexpected {type(err).__name__}: {err}")
 
 
-def _reject(reason: RejectReason, detail: str) -> Rejection:
+def _reject(reason: RejectReason, detail: str, *, sender: str | None = None,
+            body: dict[Any, Any] | None = None) -> Rejection:
     if len(detail) > _DETAIL_CHARS:
         detail = detail[: _DETAIL_CHARS - 3] + "..."
-    return Rejection(reason, detail)
+    step = None if body is None else body.get("step")
+    return Rejection(reason, detail, sender, step if _is_int(step) else None)
 
 
 def _is_int(value: object) -> bool:
@@ -314,15 +324,18 @@ def _decode(payload: object, key: bytes | None, expect_kind: str | None,
             value = e.get("input")
             if isinstance(value, float) and not math.isfinite(value):
                 where = ".".join(str(x) for x in e["loc"]) or "<body>"
-                return _reject(RejectReason.non_finite, f"{kind}: {where} is not a finite number")
+                return _reject(RejectReason.non_finite, f"{kind}: {where} is not a finite number",
+                               sender=sender, body=body)
         problems = "; ".join(
             f"{'.'.join(str(x) for x in e['loc']) or '<body>'}: {e['msg']}"
             for e in err.errors()[:3]
         )
-        return _reject(RejectReason.invalid_body, f"{kind}: {problems}")
+        return _reject(RejectReason.invalid_body, f"{kind}: {problems}", sender=sender,
+                       body=body)
     bad_path = first_non_finite(message)
     if bad_path is not None:
-        return _reject(RejectReason.non_finite, f"{kind}: {bad_path} is not a finite number")
+        return _reject(RejectReason.non_finite, f"{kind}: {bad_path} is not a finite number",
+                       sender=sender, body=body)
     return Envelope(version, kind, sender, seq, t_send_ns, message, mac)
 
 

@@ -180,11 +180,13 @@ class Inbound:
         self.key = key
         self.guard = ReplayGuard(window, senders=senders)
         self.rejections = RejectionCounter(label)
+        self.last_rejection: Rejection | None = None  # of the latest ``accept`` that said no
 
     def accept(self, payload: bytes, kind: str,
                check: EnvelopeCheck | None = None) -> Envelope | None:
         result = decode(payload, key=self.key, expect_kind=kind)
         if isinstance(result, Rejection):
+            self.last_rejection = result
             self.rejections.add(result)
             return None
         replay = self.guard.check(result, commit=False)
@@ -193,6 +195,7 @@ class Inbound:
         if replay is None:
             replay = self.guard.check(result)
         if replay is not None:
+            self.last_rejection = replay
             self.rejections.add(replay)
             return None
         return result

@@ -23,7 +23,7 @@ from protocol.scenario import ScenarioError, load_scenario
 from protocol.transport import resolve_connect, resolve_run_key
 from protocol.zconfig import ConfigError, load_user_config
 from sim import checkpoint as ckpt
-from sim.node import EXIT_STOPPED, run_sim
+from sim.node import EXIT_FAILED, EXIT_STOPPED, FAILED_PREFIX, run_sim
 from sim.options import RunArgs, add_run_arguments, apply_run_args
 
 
@@ -64,6 +64,9 @@ def main(argv: list[str] | None = None) -> int:
     except zenoh.ZError as err:
         print(f"error: zenoh: {err}", file=sys.stderr)
         return 1
+    if reason.startswith(FAILED_PREFIX):
+        print(f"error: {reason.removeprefix(FAILED_PREFIX)}", file=sys.stderr)
+        return EXIT_FAILED
     return 0 if reason == "completed" else EXIT_STOPPED
 
 

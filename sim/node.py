@@ -40,7 +40,16 @@ Faults: the channel model is applied to controls (link ``robot/i -> sim``) in re
 lock-step keeps ticks and controls reliable, as ``coordinator.inmemory`` does.
 
 Authenticity: a control is taken only from the robot whose key it came on, with the matching
-``robot`` field (``protocol.keys.owners_of``); anything else is rejected and counted.
+``robot`` field (``protocol.keys.owners_of``); anything else is rejected and counted. These
+checks run before the replay window records the message (``Inbound.accept(check=)``), so a
+rejected control never moves it.
+
+Refused controls (lock-step): a control of the current step that its robot did send but that
+fails its checks (non-finite numbers, wrong shape: ``refused``) will not come right by
+waiting, so the sim does not wait for it: that robot gets its braking control for the step,
+as a missing one would, and the run steps on. A robot whose controls are refused
+``REFUSED_STEPS_LIMIT`` steps running is broken, not unlucky: the sim ends the run with an
+error naming it.
 
 Checkpoints: with ``checkpoint_path`` the sim writes ``sim.checkpoint`` before publishing each
 tick, so a restarted sim (``resume=``) goes on from the last tick the robots may have seen,
@@ -69,7 +78,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from protocol import keys, zconfig
-from protocol.codec import Rejection, RejectReason
+from protocol.codec import Envelope, Rejection, RejectReason
 from protocol.messages import Command, Control, Tick, pack
 from protocol.scenario import Scenario
 from protocol.transport import Inbound, Outbound, SignalLatch, ZenohEndpoint, client_config
@@ -87,6 +96,10 @@ LINGER_S = 2.0
 ORPHAN_GRACE_S = 5.0
 MAX_EARLY_STEPS = 3  # a control for a tick not out yet is kept if it is at most this far ahead
 EXIT_STOPPED = 3  # process exit status when stopped before the end
+EXIT_FAILED = 1  # process exit status when the sim ended the run on an error of its own
+FAILED_PREFIX = "failed: "  # the stop reason of such an end
+REFUSED_STEPS_LIMIT = 20  # lock-step: a robot's controls refused this many steps running
+_REFUSED_REASONS = (RejectReason.non_finite, RejectReason.invalid_body)
 _T = TypeVar("_T")
 
 
@@ -106,6 +119,8 @@ class SimCounters:
     effect (held) was older than its tick's bound (real time: what the margin did not cover);
     ``overruns``: real-time steps the sim itself finished more than a step late (it then
     re-bases its clock: the world pauses with it).
+    ``refused``: lock-step (step, robot) pairs whose control came but failed its checks
+    (braked, also counted in ``braked``).
     """
 
     ticks_published: int = 0
@@ -120,6 +135,7 @@ class SimCounters:
     overruns: int = 0
     republished: int = 0
     resumed: int = 0
+    refused: int = 0  # lock-step (step, robot) pairs braked because their control was refused
 
 
 async def _wait(event: asyncio.Event, timeout_s: float) -> bool:
@@ -177,6 +193,8 @@ class SimNode:
         self._step = -1  # the step whose controls are being collected (lock-step)
         self._expected: set[int] = set()  # lock-step: robots whose step controls are awaited
         self._controls: dict[int, Control] = {}
+        self._refused: dict[int, Rejection] = {}  # lock-step: this step's refused controls
+        self._refused_run: dict[int, int] = {}  # steps running each robot was refused
         self._tick: Tick | None = None
         # Real time: publication time (loop clock) and age bound of each recent tick, and
         # each robot's newest control not yet latched.
@@ -190,24 +208,50 @@ class SimNode:
 
     def on_control_payload(self, payload: bytes, key: str | None = None) -> None:
         """A payload from a robot's control key (``key``: the key it came on, when known)."""
-        env = self.inbound.accept(payload, Control.KIND)
+        owners = keys.owners_of(self.run_id, key) if key is not None else None
+
+        def check(env: Envelope) -> Rejection | None:
+            ctl = env.body
+            if not isinstance(ctl, Control):
+                return Rejection(RejectReason.wrong_kind, f"{env.kind} on a control key")
+            if ctl.robot >= self.n or env.sender != f"robot/{ctl.robot}" \
+                    or (owners is not None and env.sender not in owners):
+                return Rejection(RejectReason.unknown_sender,
+                                 f"control from {env.sender!r} for robot {ctl.robot} on {key!r}")
+            if len(ctl.u) != self.dim or not all(math.isfinite(x) for x in ctl.u):
+                return Rejection(RejectReason.invalid_body, f"control of robot {ctl.robot} is "
+                                 f"not {self.dim} finite numbers", env.sender, ctl.step)
+            return None
+
+        env = self.inbound.accept(payload, Control.KIND, check=check)
         if env is None:
+            self._maybe_refused(self.inbound.last_rejection, owners)
             return
         ctl = env.body
         assert isinstance(ctl, Control)
-        owners = keys.owners_of(self.run_id, key) if key is not None else (env.sender,)
-        if ctl.robot >= self.n or env.sender != f"robot/{ctl.robot}" or env.sender not in owners:
-            self._reject(RejectReason.unknown_sender,
-                         f"control from {env.sender!r} for robot {ctl.robot} on {key!r}")
-            return
-        if len(ctl.u) != self.dim or not all(math.isfinite(x) for x in ctl.u):
-            self._reject(RejectReason.invalid_body,
-                         f"control of robot {ctl.robot} is not {self.dim} finite numbers")
-            return
         if self.mode == "realtime":
             self._through_link(f"robot/{ctl.robot}", ctl, self._take_realtime)
         else:
             self._take_lockstep(ctl)
+
+    def _maybe_refused(self, rejection: Rejection | None,
+                       owners: tuple[str, ...] | None) -> None:
+        """Lock-step: a control of the current step that its robot sent and that failed its
+        checks; stop waiting for that robot this step (it is braked)."""
+        if rejection is None or rejection.reason not in _REFUSED_REASONS \
+                or self.mode != "lockstep" or rejection.step != self._step \
+                or rejection.sender is None or not rejection.sender.startswith("robot/"):
+            return
+        if owners is not None and rejection.sender not in owners:
+            return  # claims to be another robot's: no reason to stop waiting for that one
+        ident = rejection.sender.removeprefix("robot/")
+        if not ident.isdigit():
+            return
+        robot = int(ident)
+        if robot in self._expected and robot not in self._controls \
+                and robot not in self._refused:
+            self._refused[robot] = rejection
+            self._wake.set()
 
     def on_control_sample(self, key: str, payload: bytes, _t_recv_ns: int) -> None:
         self.on_control_payload(payload, key)
@@ -372,12 +416,14 @@ class SimNode:
                             ) -> tuple[FloatArray, FloatArray, FloatArray | None] | None:
         sc = self.scenario
         for k in range(first, sc.steps):
-            self._step, self._controls = k, {}
+            self._step, self._controls, self._refused = k, {}, {}
             self._expected = set(self._robots_alive)
             self._checkpoint(k, p, v, np.zeros((self.n, self.dim)), u_applied, [-1] * self.n)
             self._publish(self._make_tick(k, p, v, u_applied))
             await self._collect_lockstep(k)
             if self.stopping.is_set():
+                return None
+            if self._count_refused(k):
                 return None
             u_applied = self._lockstep_controls(v)
             p, v = zoh_step(p, v, u_applied, sc.dt_s)
@@ -474,7 +520,30 @@ class SimNode:
 
     def _missing(self) -> list[int]:
         """Lock-step: robots whose control of the current step is still awaited."""
-        return sorted((self._expected & self._robots_alive) - set(self._controls))
+        return sorted((self._expected & self._robots_alive) - set(self._controls)
+                      - set(self._refused))
+
+    def _count_refused(self, step: int) -> bool:
+        """Track refused controls over steps; True (and stop) once a robot's were refused
+        ``REFUSED_STEPS_LIMIT`` steps running."""
+        for robot in range(self.n):
+            if robot in self._controls or robot not in self._refused:
+                self._refused_run.pop(robot, None)
+                continue
+            run = self._refused_run.get(robot, 0) + 1
+            self._refused_run[robot] = run
+            if run == 1:
+                logger.warning("step %d: robot %d sent a control that failed its checks "
+                               "(%s: %s); braking it", step, robot,
+                               self._refused[robot].reason, self._refused[robot].detail)
+            if run >= REFUSED_STEPS_LIMIT:
+                logger.error("step %d: robot %d's controls failed their checks %d steps "
+                             "running (%s); ending the run", step, robot, run,
+                             self._refused[robot].reason)
+                self.stop(f"{FAILED_PREFIX}robot {robot}'s controls failed their checks "
+                          f"{run} steps running ({self._refused[robot].reason})")
+                return True
+        return False
 
     async def _collect_lockstep(self, step: int) -> None:
         deadline = self.loop.time() + self.lockstep_deadline_s
@@ -497,6 +566,7 @@ class SimNode:
             ctl = self._controls.get(robot)
             if ctl is None:
                 self.counters.braked += 1
+                self.counters.refused += robot in self._refused
                 u[robot] = self._braking(v[robot])
             else:
                 u[robot] = np.asarray(ctl.u, dtype=np.float64)
