@@ -1,8 +1,9 @@
 """Start and supervise one distributed run: the Zenoh router, the sim and N agents.
 
 The coordinator opens an embedded Zenoh session in router mode on ``tcp/127.0.0.1:<free
-port>`` (or connects as a client to ``--router``), subscribes to ticks, controls, telemetry and
-ADMM traffic (feeding the ``RunRecorder``) and to liveliness, and only then starts the sim and
+port>`` (or connects as a client to ``--router``), subscribes to ticks, controls, telemetry,
+ADMM traffic and commands (feeding the ``RunRecorder``, through bounded queues drained in
+batches: ``Intake``) and to liveliness, and only then starts the sim and
 one ``python -m agent`` per robot as subprocesses (never a fork after ``zenoh.open``). Each
 child's output goes to ``<out>/logs/<name>.log``; the sim writes its counters to
 ``<out>/logs/sim-stats.json``.
@@ -56,12 +57,14 @@ import zenoh
 from coordinator.monitor import ProgressView, Recorder, RunMonitor
 from coordinator.registry import advertise_run, withdraw_run
 from protocol import keys, zconfig
+from protocol.codec import Rejection, RejectReason
 from protocol.messages import Command
 from protocol.scenario import Scenario
 from protocol.transport import (
     DEFAULT_CONNECT,
     Inbound,
     Outbound,
+    SampleQueue,
     ZenohEndpoint,
     child_environment,
     client_config,
@@ -269,6 +272,42 @@ def open_coordinator_session(router: str | None, loop: asyncio.AbstractEventLoop
     raise last
 
 
+class Intake:
+    """The coordinator's subscriptions: the run's ticks in one bounded queue, everything
+    else it records (controls, telemetry, ADMM messages, commands) in another, each drained
+    by its own task. Robot states are not subscribed: the record does not hold them (the
+    sim's ticks are the truth)."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self.ticks = SampleQueue(loop)
+        self.traffic = SampleQueue(loop)
+        self._tasks: list[asyncio.Task[None]] = []
+
+    def subscriptions(self, run: str) -> list[tuple[SampleQueue, list[str]]]:
+        return [(self.ticks, [keys.sim_tick(run)]),
+                (self.traffic, [keys.all_robots(run, "control"),
+                                keys.all_robots(run, "telemetry"),
+                                keys.all_robots(run, "admm"), keys.all_commands(run)])]
+
+    def start(self, handler: Callable[[str, bytes, int], None]) -> None:
+        self._tasks = [asyncio.create_task(q.drain(handler), name=f"intake-{name}")
+                       for name, q in (("ticks", self.ticks), ("traffic", self.traffic))]
+
+    async def stop(self, monitor: RunMonitor) -> None:
+        """Once the session is closed: stop draining, count what was left unread."""
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        self._tasks = []
+        for queue in (self.ticks, self.traffic):
+            queue.close()
+            monitor.inbound.rejections.add(
+                Rejection(RejectReason.overflow, "the coordinator could not keep up"),
+                queue.overflow)
+
+
 async def _wait_any(events: list[asyncio.Event], timeout_s: float | None) -> None:
     waits = [asyncio.create_task(e.wait()) for e in events]
     try:
@@ -450,6 +489,7 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
     monitor = RunMonitor(eff.n_robots, eff.steps, recorder, progress,
                          inbound=Inbound("coordinator", key=key, senders=senders), run=run)
     supervisor = Supervisor(log_dir)
+    intake = Intake(loop)
     faults = Faults()
     checkpoint_path = out_dir / CHECKPOINT_NAME
     checkpoint_path.unlink(missing_ok=True)  # never resume from an earlier run's state
@@ -458,9 +498,14 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
     stop_pub: zenoh.Publisher | None = None
     try:
         try:
-            # Everything the run publishes is subscribed before any process exists: every key
-            # under the run's root, so a message on any of them is checked and counted.
-            endpoint.subscribe_keyed(keys.run_root(run) + "/**", monitor.on_sample)
+            # What the coordinator records is subscribed before any process exists. Samples
+            # go through bounded queues drained in batches (``SampleQueue``): a flood on the
+            # run's keys costs bounded work per loop iteration, and ticks have their own
+            # queue, so the final tick is seen and the run ends whatever else arrives.
+            for queue, key_exprs in intake.subscriptions(run):
+                for key_expr in key_exprs:
+                    endpoint.subscribe_queued(key_expr, queue)
+            intake.start(monitor.on_sample)
             advertise_run(run, connect, out_dir)
             endpoint.watch_liveliness_timed(keys.all_alive(run), monitor.on_liveliness)
             stop_pub = endpoint.publisher(keys.command(run, "stop"))
@@ -515,6 +560,7 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
             finally:
                 withdraw_run(run)
                 endpoint.close()  # children are gone (or the router is not ours): close now
+                await intake.stop(monitor)
                 progress.stop()
     except BaseException as err:
         exit_reason = f"error: {type(err).__name__}: {err}"

@@ -116,8 +116,9 @@ def make_progress(console: Console) -> ProgressView:
 class RunMonitor:
     """Decodes the run's traffic for the recorder and keeps what the launcher needs to know.
 
-    It takes every key of the run (``on_sample``): a message is accepted only from the
-    process that owns its key (``protocol.keys.owners_of``) and, for a robot's key, only when
+    It takes every key it records (``on_sample``, fed in bounded batches by
+    ``coordinator.launcher.Intake``): a message is accepted only from the process that owns
+    its key (``protocol.keys.owners_of``) and, for a robot's key, only when
     the body's ``robot`` / ``src`` is that robot; everything else is rejected and counted.
     Liveliness changes are dated when they reached the Zenoh thread (``t_ns``), so a loss is
     reported with the time it was detected.

@@ -79,6 +79,7 @@ class RejectReason(StrEnum):
     wrong_kind = "wrong_kind"  # valid, but not the kind the caller expected on this key
     non_finite = "non_finite"  # a float of the body is NaN or infinite
     seq_ahead = "seq_ahead"  # seq further ahead of the receiver's clock than any sender gets
+    overflow = "overflow"  # dropped unread: more arrived than the receiver's queue holds
 
 
 @dataclass(frozen=True, slots=True)
@@ -444,11 +445,13 @@ class RejectionCounter:
         self.label = label
         self.counts: dict[str, int] = {}
 
-    def add(self, rejection: Rejection) -> None:
+    def add(self, rejection: Rejection, count: int = 1) -> None:
+        if count < 1:
+            return
         reason = str(rejection.reason)
-        n = self.counts.get(reason, 0) + 1
+        n = self.counts.get(reason, 0) + count
         self.counts[reason] = n
-        if n == 1:
+        if n == count:
             where = f"{self.label}: " if self.label else ""
             logger.warning(
                 "%sdropped a message (%s: %s); further %s rejections are only counted",

@@ -18,11 +18,13 @@ and reaches child processes through their environment only (``child_environment`
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import logging
 import os
 import signal
 import socket
+import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
@@ -223,6 +225,80 @@ class Outbound:
         return encode(message, self.sender, self._seq, key=self.key)
 
 
+# --------------------------------------------------------------------------- bounded intake
+
+
+KeyedSample = tuple[str, bytes, int]  # key, payload, receive time (ns, on the Zenoh thread)
+
+
+class SampleQueue:
+    """Samples handed from Zenoh's threads to the loop through a bounded buffer, for a
+    receiver that must keep up with whatever arrives (the coordinator reads every robot).
+
+    ``put`` (Zenoh thread) appends, or counts the sample in ``overflow`` when ``capacity``
+    samples wait already, and wakes the loop only when the buffer was empty: one loop
+    callback per burst, not one per sample. ``drain`` (loop) hands out at most ``batch``
+    samples at a time and yields between batches, so a flood costs bounded work per loop
+    iteration and everything else on the loop (the final tick, timers, shutdown) goes on.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, *, capacity: int = 20_000) -> None:
+        self._loop = loop
+        self.capacity = capacity
+        self._items: collections.deque[KeyedSample] = collections.deque()
+        self._lock = threading.Lock()
+        self._ready = asyncio.Event()
+        self._signalled = False
+        self.overflow = 0
+        self.closed = False
+
+    def put(self, sample: KeyedSample) -> None:
+        with self._lock:
+            if self.closed:
+                return
+            if len(self._items) >= self.capacity:
+                self.overflow += 1
+                return
+            self._items.append(sample)
+            wake, self._signalled = not self._signalled, True
+        if wake:
+            with contextlib.suppress(RuntimeError):  # the loop closed during shutdown
+                self._loop.call_soon_threadsafe(self._ready.set)
+
+    def take(self, limit: int) -> list[KeyedSample]:
+        """Up to ``limit`` samples, oldest first (loop thread)."""
+        with self._lock:
+            out = [self._items.popleft() for _ in range(min(limit, len(self._items)))]
+            if not self._items:
+                self._signalled = False
+                self._ready.clear()
+            return out
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._items)
+
+    def close(self) -> int:
+        """Stop taking samples; returns how many were left unread (also added to
+        ``overflow``)."""
+        with self._lock:
+            self.closed = True
+            left = len(self._items)
+            self._items.clear()
+            self.overflow += left
+        return left
+
+    async def drain(self, handler: Callable[[str, bytes, int], None], *,
+                    batch: int = 256) -> None:
+        """``handler(key, payload, t_recv_ns)`` for every sample, ``batch`` at a time, until
+        cancelled."""
+        while True:
+            await self._ready.wait()
+            for key, payload, t_ns in self.take(batch):
+                handler(key, payload, t_ns)
+            await asyncio.sleep(0)  # one batch per loop iteration: the loop stays live
+
+
 # --------------------------------------------------------------------------- session owner
 
 
@@ -282,6 +358,15 @@ class ZenohEndpoint:
         def on_sample(sample: zenoh.Sample) -> None:
             self._hand_over(handler, str(sample.key_expr), sample.payload.to_bytes(),
                             time.time_ns())
+
+        self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
+
+    def subscribe_queued(self, key_expr: str, queue: SampleQueue) -> None:
+        """Like ``subscribe_keyed``, through ``queue``: the Zenoh thread only appends to it
+        (bounded), the loop drains it in batches (``SampleQueue.drain``)."""
+        def on_sample(sample: zenoh.Sample) -> None:
+            if not self._closing:
+                queue.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
 
         self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
 
