@@ -9,14 +9,17 @@ publishing happens on the test's event loop. ``close`` undeclares and closes the
 from __future__ import annotations
 
 import collections
+import math
 import random
+import struct
 import threading
 from dataclasses import dataclass, field
+from typing import Any
 
 import msgpack
 import zenoh
 
-from protocol import keys
+from protocol import codec, keys
 from protocol.codec import Envelope, decode
 from protocol.messages import Command, Control, RobotState, ShareRound, Telemetry, Tick
 from protocol.transport import Outbound, client_config
@@ -33,10 +36,24 @@ class RogueCounts:
     """What the rogue published on the run's keys, per kind of attack."""
 
     by_kind: collections.Counter[str] = field(default_factory=collections.Counter)
+    by_key: collections.Counter[str] = field(default_factory=collections.Counter)
 
     @property
     def total(self) -> int:
         return sum(self.by_kind.values())
+
+
+def coordinator_reads(run: str, key: str) -> bool:
+    """Whether the coordinator subscribes to ``key`` (it subscribes to what it records:
+    ticks, controls, telemetry, ADMM messages and commands; ``coordinator.launcher.Intake``)."""
+    if key == keys.sim_tick(run):
+        return True
+    robot = keys.parse_robot_key(run, key)
+    if robot is not None:
+        admm_to = robot[1] == "admm" and key.rsplit("/", 1)[1].isdigit()
+        return robot[1] in ("control", "telemetry") or admm_to
+    rest = key.removeprefix(keys.run_root(run) + "/cmd/")
+    return rest != key and "/" not in rest
 
 
 class Rogue:
@@ -85,6 +102,12 @@ class Rogue:
             self._own.add(payload)
         pub.put(payload)
         self.counts.by_kind[kind] += 1
+        self.counts.by_key[key] += 1
+
+    def sent_to_coordinator(self) -> int:
+        """How many of the rogue's payloads went to keys the coordinator reads."""
+        return sum(n for key, n in self.counts.by_key.items()
+                   if coordinator_reads(self.run, key))
 
     def sample_captured(self, prefix: str = "") -> Captured | None:
         with self._lock:
@@ -157,6 +180,68 @@ class Rogue:
             return msgpack.packb(env, use_bin_type=True), "edited_seq"
         env["v"] = 2
         return msgpack.packb(env, use_bin_type=True), "wrong_version"
+
+    def _resealed(self, env: dict[str, Any]) -> bytes:
+        """``env`` packed with a fresh plain digest (what anyone without the key can
+        compute): with no run key it passes the integrity check, so the body's own checks
+        are what must reject it."""
+        env = dict(env)
+        env["mac"] = codec._mac(None, env["v"], env["kind"], env["sender"], env["seq"],
+                                env["t_send_ns"], env["body"])
+        packed: bytes = msgpack.packb(env, use_bin_type=True)
+        return packed
+
+    @staticmethod
+    def _unpacked(payload: bytes) -> dict[str, Any] | None:
+        try:
+            env = msgpack.unpackb(payload, raw=False)
+        except ValueError:
+            return None
+        needed = ("v", "kind", "sender", "seq", "t_send_ns", "body")
+        ok = isinstance(env, dict) and all(k in env for k in needed) \
+            and isinstance(env["body"], dict)
+        return env if ok else None
+
+    def nan_filled(self, payload: bytes) -> bytes | None:
+        """A captured message with every float of its body NaN or inf (packed vectors
+        included), resealed with a digest and a fresh seq: a real sender's math gone bad."""
+        env = self._unpacked(payload)
+        if env is None:
+            return None
+        bad = self.rng.choice([math.nan, math.inf, -math.inf])
+
+        def poison(value: Any) -> Any:
+            if isinstance(value, float):
+                return bad
+            if isinstance(value, bytes) and len(value) % 8 == 0 and value:
+                return struct.pack(f"<{len(value) // 8}d", *([bad] * (len(value) // 8)))
+            if isinstance(value, dict):
+                return {k: poison(v) for k, v in value.items()}
+            if isinstance(value, list):
+                return [poison(v) for v in value]
+            return value
+
+        body = poison(env["body"])
+        if body == env["body"]:
+            return None  # a body without floats (a stop command)
+        return self._resealed(env | {"body": body, "seq": env["seq"] + 1_000})
+
+    def wrong_shape(self, payload: bytes) -> bytes | None:
+        """A captured message whose body no longer fits its model (a field missing, of the
+        wrong type, or a packed vector cut short), resealed with a digest."""
+        env = self._unpacked(payload)
+        if env is None or not env["body"]:
+            return None
+        body = dict(env["body"])
+        name = self.rng.choice(sorted(body))
+        choice = self.rng.randrange(3)
+        if choice == 0:
+            del body[name]
+        elif choice == 1:
+            body[name] = {"not": "this"}
+        else:
+            body[name] = b"\x00" * 7  # not a multiple of 8 bytes, not an int, not a bool
+        return self._resealed(env | {"body": body, "seq": env["seq"] + 2_000})
 
     def random_payload(self) -> tuple[bytes, str]:
         choice = self.rng.randrange(4)

@@ -8,9 +8,9 @@ run's router, without the run key. Every run here is signed (``--key-file``).
   (``test_distributed_run``): the rogue changed nothing.
 - Fuzzed: seeded random and mutated payloads (truncated and bit-flipped captures, edited
   envelopes, wrong versions, random bytes, deep nesting, wrong kinds, forged senders, replays)
-  on every key of a real-time run. The processes keep running, the coordinator (which reads
-  every key of the run) rejects and counts exactly what the rogue sent, the robots and the
-  sim count theirs, and the run completes collision-free.
+  on every key of a real-time run. The processes keep running, the coordinator rejects and
+  counts exactly what the rogue sent to the keys it reads (what it records), the robots and
+  the sim count theirs, and the run completes collision-free.
 """
 
 from __future__ import annotations
@@ -104,7 +104,8 @@ async def test_forged_and_replayed_messages_are_rejected_and_change_nothing(
                  "moved_control"):
         assert rogue.counts.by_kind[kind] > 0, f"the rogue sent no {kind}: {rogue.counts}"
     reasons = summary["rejections"]["coordinator"]
-    assert sum(reasons.values()) == rogue.counts.total, (reasons, rogue.counts)
+    # The coordinator reads what it records; forged states go to the robots only.
+    assert sum(reasons.values()) == rogue.sent_to_coordinator(), (reasons, rogue.counts)
     assert {"missing_mac", "bad_mac", "replayed"} <= set(reasons)
     robots = summary["rejections"]["robots"]
     assert sum(robots.values()) > 0  # forged ticks and replayed ADMM messages reached them
@@ -160,8 +161,8 @@ async def test_a_fuzzed_realtime_run_rejects_everything_and_stays_safe(
     assert summary["faults"]["crashed"] == [], "a process died under fuzzing"
     assert rogue.counts.total > 200, rogue.counts
     reasons = summary["rejections"]["coordinator"]
-    assert sum(reasons.values()) == rogue.counts.total, (reasons, rogue.counts)
-    assert summary["messages"]["rejected"] > rogue.counts.total  # the others counted theirs
+    assert sum(reasons.values()) == rogue.sent_to_coordinator(), (reasons, rogue.counts)
+    assert summary["messages"]["rejected"] > rogue.sent_to_coordinator()  # the others too
     for reason in ("malformed", "bad_mac", "missing_mac", "unknown_sender", "wrong_version"):
         assert reasons.get(reason, 0) > 0, f"no {reason} rejection: {reasons}"
     assert min(summary["rejections"]["robots"].values()) > 0  # every robot was attacked
