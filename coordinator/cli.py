@@ -4,9 +4,11 @@ One module-level ``app``; each subcommand is a function that parses its options 
 plain options object to the code that does the work, so ``report``, ``bench``, ``experiment``
 and ``cmd`` can be added next to ``run`` without touching it.
 
-Exit status of ``safeform run``: 0 when the run completed with no collision (and no process
-crashed without being restarted), 1 when it did not complete, had a collision or lost a
-process for good, 2 for a bad scenario file, key file, Zenoh config or options, 130 when
+Exit status of ``safeform run``: 0 when the run completed with no collision and no obstacle
+contact (and no process crashed without being restarted), 1 when it did not complete, had a
+collision or an obstacle contact or lost a process for good, 2 for a bad scenario file
+(including a start outside a barrier's safe set, unless ``--allow-unsafe-start``), key file,
+Zenoh config or options, 130 when
 interrupted (Ctrl-C / SIGTERM). ``safeform experiment``: 0 when every run completed with no
 collision, 1 otherwise, 2 and 130 likewise.
 """
