@@ -44,12 +44,17 @@ Authenticity: a control is taken only from the robot whose key it came on, with 
 checks run before the replay window records the message (``Inbound.accept(check=)``), so a
 rejected control never moves it.
 
-Refused controls (lock-step): a control of the current step that its robot did send but that
-fails its checks (non-finite numbers, wrong shape: ``refused``) will not come right by
-waiting, so the sim does not wait for it: that robot gets its braking control for the step,
-as a missing one would, and the run steps on. A robot whose controls are refused
-``REFUSED_STEPS_LIMIT`` steps running is broken, not unlucky: the sim ends the run with an
-error naming it.
+Refused controls (lock-step, signed runs): a control of the current step that its robot did
+send (its mac checks out) but that fails its checks (non-finite numbers, wrong shape:
+``refused``) will not come right by waiting, so the sim does not wait for it: that robot gets
+its braking control for the step, as a missing one would, and the run steps on. A robot whose
+controls are refused ``REFUSED_STEPS_LIMIT`` steps running is broken, not unlucky: the sim
+ends the run with an error naming it. Without a run key a refused control proves nothing
+(anyone can claim to be robot 3), and a message that fails a check must not change the run,
+so it is only counted; the sim then waits for a valid control up to the deadline, and a
+robot that is present but sends no valid control by the deadline ``MISSED_STEPS_LIMIT`` steps
+running ends the run with an error naming it. Either way no lock-step run waits without
+bound for a robot that will never answer.
 
 Checkpoints: with ``checkpoint_path`` the sim writes ``sim.checkpoint`` before publishing each
 tick, so a restarted sim (``resume=``) goes on from the last tick the robots may have seen,
@@ -99,6 +104,7 @@ EXIT_STOPPED = 3  # process exit status when stopped before the end
 EXIT_FAILED = 1  # process exit status when the sim ended the run on an error of its own
 FAILED_PREFIX = "failed: "  # the stop reason of such an end
 REFUSED_STEPS_LIMIT = 20  # lock-step: a robot's controls refused this many steps running
+MISSED_STEPS_LIMIT = 3  # lock-step: a present robot without a control by the deadline
 _REFUSED_REASONS = (RejectReason.non_finite, RejectReason.invalid_body)
 _T = TypeVar("_T")
 
@@ -195,6 +201,7 @@ class SimNode:
         self._controls: dict[int, Control] = {}
         self._refused: dict[int, Rejection] = {}  # lock-step: this step's refused controls
         self._refused_run: dict[int, int] = {}  # steps running each robot was refused
+        self._missed_run: dict[int, int] = {}  # steps running each present robot missed
         self._tick: Tick | None = None
         # Real time: publication time (loop clock) and age bound of each recent tick, and
         # each robot's newest control not yet latched.
@@ -238,6 +245,8 @@ class SimNode:
                        owners: tuple[str, ...] | None) -> None:
         """Lock-step: a control of the current step that its robot sent and that failed its
         checks; stop waiting for that robot this step (it is braked)."""
+        if self.inbound.key is None:
+            return  # unsigned: the sender is only what the payload claims
         if rejection is None or rejection.reason not in _REFUSED_REASONS \
                 or self.mode != "lockstep" or rejection.step != self._step \
                 or rejection.sender is None or not rejection.sender.startswith("robot/"):
@@ -420,10 +429,10 @@ class SimNode:
             self._expected = set(self._robots_alive)
             self._checkpoint(k, p, v, np.zeros((self.n, self.dim)), u_applied, [-1] * self.n)
             self._publish(self._make_tick(k, p, v, u_applied))
-            await self._collect_lockstep(k)
+            missed = await self._collect_lockstep(k)
             if self.stopping.is_set():
                 return None
-            if self._count_refused(k):
+            if self._count_refused(k) or self._count_missed(k, missed):
                 return None
             u_applied = self._lockstep_controls(v)
             p, v = zoh_step(p, v, u_applied, sc.dt_s)
@@ -545,19 +554,40 @@ class SimNode:
                 return True
         return False
 
-    async def _collect_lockstep(self, step: int) -> None:
+    def _count_missed(self, step: int, missed: list[int]) -> bool:
+        """Track present robots that sent no valid control by the deadline; True (and stop)
+        once one did so ``MISSED_STEPS_LIMIT`` steps running."""
+        for robot in range(self.n):
+            if robot not in missed:
+                self._missed_run.pop(robot, None)
+                continue
+            run = self._missed_run.get(robot, 0) + 1
+            self._missed_run[robot] = run
+            if run >= MISSED_STEPS_LIMIT:
+                logger.error("step %d: robot %d is present but sent no valid control by the "
+                             "deadline %d steps running; ending the run", step, robot, run)
+                self.stop(f"{FAILED_PREFIX}robot {robot} sent no valid control by the "
+                          f"deadline ({self.lockstep_deadline_s:g} s) {run} steps running")
+                return True
+        return False
+
+    async def _collect_lockstep(self, step: int) -> list[int]:
+        """Until every awaited control is in or the deadline; returns the robots still
+        missing at the deadline."""
         deadline = self.loop.time() + self.lockstep_deadline_s
         while self._missing() and not self.stopping.is_set():
             remaining = deadline - self.loop.time()
             if remaining <= 0.0:
+                missing = self._missing()
                 logger.warning("step %d: no control from robots %s by the deadline; braking "
-                               "them", step, self._missing())
-                return
+                               "them", step, missing)
+                return missing
             self._wake.clear()
             if not await _wait(self._wake, min(remaining, self.republish_s)) \
                     and self._tick is not None and self._missing():
                 self.counters.republished += 1
                 self._publish(self._tick)
+        return []
 
     def _lockstep_controls(self, v: FloatArray) -> FloatArray:
         """Step controls (N, dim): the arrived ones, the braking control elsewhere."""

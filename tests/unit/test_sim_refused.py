@@ -1,5 +1,9 @@
-"""A lock-step sim never waits for a control that failed its checks: it brakes that robot
-and steps on, and ends the run with an error when a robot's controls keep failing."""
+"""A lock-step sim never waits without bound for a robot that will not answer. In a signed
+run a control that failed its checks is refused at once: the robot is braked and the run
+steps on, and ends with an error when its controls keep failing. Unsigned, a failed control
+proves nothing (anyone may claim to be the robot) and changes nothing: the sim waits for a
+valid one up to its deadline, and ends the run when a present robot misses it step after
+step."""
 
 from __future__ import annotations
 
@@ -17,19 +21,21 @@ from protocol.scenario import Scenario
 from protocol.transport import Inbound, Outbound
 from sim.channel import ChannelModel
 from sim.dynamics import braking_mps2
-from sim.node import FAILED_PREFIX, REFUSED_STEPS_LIMIT, SimNode
+from sim.node import FAILED_PREFIX, MISSED_STEPS_LIMIT, REFUSED_STEPS_LIMIT, SimNode
 from tests.support import make_scenario
 
 RUN = "refused"
 DT = 0.05
+KEY = b"a run key of at least sixteen bytes"
 
 
 class _Robots:
     """Robots answering every tick; robot ``bad`` answers with ``bad_u`` instead."""
 
-    def __init__(self, sim: SimNode, n: int, bad: int, bad_u: tuple[float, ...]) -> None:
+    def __init__(self, sim: SimNode, n: int, bad: int, bad_u: tuple[float, ...],
+                 key: bytes | None) -> None:
         self.sim, self.n, self.bad, self.bad_u = sim, n, bad, bad_u
-        self.out = {i: Outbound(f"robot/{i}", key=None) for i in range(n)}
+        self.out = {i: Outbound(f"robot/{i}", key=key) for i in range(n)}
 
     def tick(self, tick: Tick) -> None:
         if tick.final:
@@ -53,14 +59,15 @@ class _Outbox:
             self.robots.tick(message)
 
 
-def _sim(sc: Scenario, bad_u: tuple[float, ...]) -> tuple[SimNode, _Outbox]:
+def _sim(sc: Scenario, bad_u: tuple[float, ...],
+         key: bytes | None = KEY) -> tuple[SimNode, _Outbox]:
     out = _Outbox()
     sim = SimNode(sc, channel=ChannelModel(sc.network, sc.seed), outbox=out,
-                  inbound=Inbound("sim", key=None), loop=asyncio.get_running_loop(), run=RUN,
+                  inbound=Inbound("sim", key=key), loop=asyncio.get_running_loop(), run=RUN,
                   linger_s=0.1)
     # A perfect lock-step channel: the sim would wait 60 s per step for a missing control.
     assert sim.lockstep_deadline_s >= 60.0
-    out.robots = _Robots(sim, sc.n_robots, 1, bad_u)
+    out.robots = _Robots(sim, sc.n_robots, 1, bad_u, key)
     for i in range(sc.n_robots):
         sim.on_liveliness(keys.alive(RUN, "robot", i), True)
     return sim, out
@@ -100,3 +107,32 @@ async def test_controls_refused_step_after_step_end_the_run_with_an_error() -> N
     assert reason.startswith(FAILED_PREFIX) and "robot 1" in reason and "non_finite" in reason
     assert max(t.step for t in out.ticks) == REFUSED_STEPS_LIMIT - 1
     assert not any(t.final for t in out.ticks)
+
+
+@pytest.mark.asyncio
+async def test_unsigned_a_failed_control_changes_nothing_until_the_deadline() -> None:
+    sc = _scenario(5.0)
+    sim, out = _sim(sc, (math.nan, 0.0), key=None)
+    sim.lockstep_deadline_s = 0.3  # the test's own bound on each step's wait
+    t0 = asyncio.get_running_loop().time()
+    reason = await asyncio.wait_for(sim.run(), 20.0)
+    waited_s = asyncio.get_running_loop().time() - t0
+    assert reason.startswith(FAILED_PREFIX) and "robot 1 sent no valid control" in reason
+    # Each step waited out its deadline: the rejected controls did not cut a wait short.
+    assert max(t.step for t in out.ticks) == MISSED_STEPS_LIMIT - 1
+    assert waited_s >= MISSED_STEPS_LIMIT * 0.3
+    assert sim.counters.refused == 0
+    assert sim.inbound.rejections.counts[RejectReason.non_finite] >= MISSED_STEPS_LIMIT
+
+
+@pytest.mark.asyncio
+async def test_a_forged_refusal_for_another_robot_does_not_stop_the_wait() -> None:
+    # Signed with the run key by robot 0 (a process of the run), but claiming robot 1's
+    # control on robot 1's key: not robot 1's refusal.
+    sc = _scenario(0.25)
+    sim, _ = _sim(sc, (0.1, 0.0))
+    sim._step, sim._expected = 0, {0, 1}
+    forged = Outbound("robot/0", key=KEY).encode(
+        Control(step=0, robot=1, u=(math.nan, 0.0), u_des=(0.0, 0.0)))
+    sim.on_control_payload(forged, keys.robot_control(RUN, 1))
+    assert sim._missing() == [0, 1]
