@@ -12,7 +12,7 @@ import asyncio
 import os
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Literal, Protocol, TextIO
 
 from rich.console import Console
@@ -20,7 +20,15 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from protocol import keys
 from protocol.codec import Envelope, Rejection, RejectReason
-from protocol.messages import Command, Control, RobotState, ShareRound, Telemetry, Tick
+from protocol.messages import (
+    Command,
+    Control,
+    Message,
+    RobotState,
+    ShareRound,
+    Telemetry,
+    Tick,
+)
 from protocol.transport import Inbound
 
 MESSAGE_COUNTERS = ("sent", "received", "dropped_injected", "rejected")
@@ -113,6 +121,18 @@ def make_progress(console: Console) -> ProgressView:
 # --------------------------------------------------------------------------- monitor
 
 
+def _robot_field(body: Message) -> int:
+    """The robot a control, telemetry or state is about (-1: not such a message)."""
+    robot = getattr(body, "robot", -1)
+    return robot if isinstance(robot, int) else -1
+
+
+def _src_field(body: Message) -> int:
+    """The sending robot of an ADMM message (-1: not one)."""
+    return body.src if isinstance(body, ShareRound) else -1
+
+
+
 class RunMonitor:
     """Decodes the run's traffic for the recorder and keeps what the launcher needs to know.
 
@@ -172,20 +192,28 @@ class RunMonitor:
     def _reject(self, reason: RejectReason, detail: str) -> None:
         self.inbound.reject(Rejection(reason, detail))
 
-    def _accept(self, payload: bytes, kind: str, sender: str | None) -> Envelope | None:
-        """Decode; with ``sender`` (the key's owner), reject an envelope from anyone else."""
-        env = self.inbound.accept(payload, kind)
-        if env is not None and sender is not None and env.sender != sender:
-            self._reject(RejectReason.unknown_sender,
-                         f"{kind} from {env.sender!r} on {sender}'s key")
+    def _accept(self, payload: bytes, kind: str, sender: str | None,
+                robot_of: Callable[[Message], int] | None = None,
+                dst: int | None = None) -> Envelope | None:
+        """Decode; with ``sender`` (the key's owner), reject an envelope from anyone else, and
+        with ``robot_of``, one whose body is about another robot than the key's. The checks run
+        before the replay window records the envelope (``Inbound.accept(check=)``), so a
+        message that fails one never moves it."""
+        def check(env: Envelope) -> Rejection | None:
+            if sender is not None and env.sender != sender:
+                return Rejection(RejectReason.unknown_sender,
+                                 f"{kind} from {env.sender!r} on {sender}'s key")
+            if robot_of is not None and sender is not None:
+                robot = robot_of(env.body)
+                if sender != f"robot/{robot}":
+                    return Rejection(RejectReason.unknown_sender,
+                                     f"{kind} for robot {robot} from {sender}")
+            if dst is not None and isinstance(env.body, ShareRound) and env.body.dst != dst:
+                return Rejection(RejectReason.unknown_sender, f"ADMM message to "
+                                 f"{env.body.dst} on the key to {dst}")
             return None
-        return env
 
-    def _robot_matches(self, sender: str | None, robot: int, what: str) -> bool:
-        if sender is not None and sender != f"robot/{robot}":
-            self._reject(RejectReason.unknown_sender, f"{what} for robot {robot} from {sender}")
-            return False
-        return True
+        return self.inbound.accept(payload, kind, check=check)
 
     def on_tick_payload(self, payload: bytes, t_recv_ns: int, sender: str | None = None
                         ) -> None:
@@ -203,16 +231,14 @@ class RunMonitor:
 
     def on_control_payload(self, payload: bytes, t_recv_ns: int, sender: str | None = None
                            ) -> None:
-        env = self._accept(payload, Control.KIND, sender)
-        if env is not None and isinstance(env.body, Control) \
-                and self._robot_matches(sender, env.body.robot, "control"):
+        env = self._accept(payload, Control.KIND, sender, _robot_field)
+        if env is not None and isinstance(env.body, Control):
             self.recorder.on_control(env.body, t_recv_ns)
 
     def on_telemetry_payload(self, payload: bytes, t_recv_ns: int,
                              sender: str | None = None) -> None:
-        env = self._accept(payload, Telemetry.KIND, sender)
-        if env is None or not isinstance(env.body, Telemetry) \
-                or not self._robot_matches(sender, env.body.robot, "telemetry"):
+        env = self._accept(payload, Telemetry.KIND, sender, _robot_field)
+        if env is None or not isinstance(env.body, Telemetry):
             return
         tel = env.body
         if tel.waiting:
@@ -230,13 +256,8 @@ class RunMonitor:
     def on_admm_payload(self, payload: bytes, t_recv_ns: int, sender: str | None = None,
                         dst: int | None = None) -> None:
         """``dst``: the destination the key names (``keys.robot_admm_to``), when it names one."""
-        env = self._accept(payload, ShareRound.KIND, sender)
-        if env is None or not isinstance(env.body, ShareRound) \
-                or not self._robot_matches(sender, env.body.src, "ADMM message"):
-            return
-        if dst is not None and env.body.dst != dst:
-            self._reject(RejectReason.unknown_sender, f"ADMM message to {env.body.dst} on the "
-                         f"key to {dst}")
+        env = self._accept(payload, ShareRound.KIND, sender, _src_field, dst)
+        if env is None or not isinstance(env.body, ShareRound):
             return
         self.recorder.on_admm(env.body, t_recv_ns)
 
@@ -244,18 +265,18 @@ class RunMonitor:
                          ) -> None:
         """Robot states are not part of a run's record (the sim's ticks are the truth), but a
         state on a robot's key must still come from that robot."""
-        env = self._accept(payload, RobotState.KIND, sender)
-        if env is not None and isinstance(env.body, RobotState):
-            self._robot_matches(sender, env.body.robot, "state")
+        self._accept(payload, RobotState.KIND, sender, _robot_field)
 
     def on_command_payload(self, payload: bytes, t_recv_ns: int,
                            senders: tuple[str, ...] = keys.COMMAND_SENDERS) -> None:
         """A runtime command (ours, echoed, or the operator's ``safeform cmd``)."""
-        env = self.inbound.accept(payload, Command.KIND)
+        def check(env: Envelope) -> Rejection | None:
+            if env.sender not in senders:
+                return Rejection(RejectReason.unknown_sender, f"command from {env.sender!r}")
+            return None
+
+        env = self.inbound.accept(payload, Command.KIND, check=check)
         if env is None or not isinstance(env.body, Command):
-            return
-        if env.sender not in senders:
-            self._reject(RejectReason.unknown_sender, f"command from {env.sender!r}")
             return
         self.recorder.on_command(env.body, t_recv_ns)
 

@@ -20,7 +20,7 @@ import msgpack
 import zenoh
 
 from protocol import codec, keys
-from protocol.codec import Envelope, decode
+from protocol.codec import Envelope, Rejection, decode
 from protocol.messages import Command, Control, RobotState, ShareRound, Telemetry, Tick
 from protocol.transport import Outbound, client_config
 
@@ -224,7 +224,16 @@ class Rogue:
         body = poison(env["body"])
         if body == env["body"]:
             return None  # a body without floats (a stop command)
-        return self._resealed(env | {"body": body, "seq": env["seq"] + 1_000})
+        return self._rejected_only(self._resealed(env | {"body": body,
+                                                         "seq": env["seq"] + 1_000}))
+
+    @staticmethod
+    def _rejected_only(payload: bytes) -> bytes | None:
+        """``payload`` if the codec rejects it, else None. A resealed message that decodes
+        (e.g. a deleted field that has a default) is a well-formed forgery, which nothing
+        can tell from a real message without a run key: that is not what these attacks
+        test, and it would move the receivers' replay windows by design."""
+        return payload if isinstance(decode(payload), Rejection) else None
 
     def wrong_shape(self, payload: bytes) -> bytes | None:
         """A captured message whose body no longer fits its model (a field missing, of the
@@ -241,7 +250,8 @@ class Rogue:
             body[name] = {"not": "this"}
         else:
             body[name] = b"\x00" * 7  # not a multiple of 8 bytes, not an int, not a bool
-        return self._resealed(env | {"body": body, "seq": env["seq"] + 2_000})
+        return self._rejected_only(self._resealed(env | {"body": body,
+                                                         "seq": env["seq"] + 2_000}))
 
     def random_payload(self) -> tuple[bytes, str]:
         choice = self.rng.randrange(4)
