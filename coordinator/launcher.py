@@ -86,6 +86,7 @@ COMPLETED_GRACE_S = 5.0  # after the final tick, time for the children to leave 
 STOPPED_GRACE_S = 1.0  # after a stop command
 TERM_GRACE_S = 3.0  # after SIGTERM, before SIGKILL
 HUNG_GRACE_S = 1.0  # token gone, process still running: hung (a crash exits within ms)
+INTAKE_FLUSH_S = 10.0  # at the end, time to read what is still queued before counting it
 MAX_RESTARTS = 3  # per process: a robot that crashes on start-up must not loop forever
 CHECKPOINT_NAME = "checkpoint.json"
 _ROUTER_ATTEMPTS = 5
@@ -282,6 +283,7 @@ class Intake:
         self.ticks = SampleQueue(loop)
         self.traffic = SampleQueue(loop)
         self._tasks: list[asyncio.Task[None]] = []
+        self._handler: Callable[[str, bytes, int], None] | None = None
 
     def subscriptions(self, run: str) -> list[tuple[SampleQueue, list[str]]]:
         return [(self.ticks, [keys.sim_tick(run)]),
@@ -290,18 +292,26 @@ class Intake:
                                 keys.all_robots(run, "admm"), keys.all_commands(run)])]
 
     def start(self, handler: Callable[[str, bytes, int], None]) -> None:
+        self._handler = handler
         self._tasks = [asyncio.create_task(q.drain(handler), name=f"intake-{name}")
                        for name, q in (("ticks", self.ticks), ("traffic", self.traffic))]
 
-    async def stop(self, monitor: RunMonitor) -> None:
-        """Once the session is closed: stop draining, count what was left unread."""
+    async def stop(self, monitor: RunMonitor, *, budget_s: float = INTAKE_FLUSH_S) -> None:
+        """Once the session is closed (nothing more arrives): stop the drain tasks, read
+        what is still queued for at most ``budget_s`` (it arrived during the run), and count
+        the rest, and whatever never fit, as ``overflow``."""
         for task in self._tasks:
             task.cancel()
         for task in self._tasks:
             with contextlib.suppress(asyncio.CancelledError):
                 await task
         self._tasks = []
+        deadline = time.monotonic() + budget_s
         for queue in (self.ticks, self.traffic):
+            while self._handler is not None and len(queue) and time.monotonic() < deadline:
+                for key, payload, t_ns in queue.take(256):
+                    self._handler(key, payload, t_ns)
+                await asyncio.sleep(0)
             queue.close()
             monitor.inbound.rejections.add(
                 Rejection(RejectReason.overflow, "the coordinator could not keep up"),

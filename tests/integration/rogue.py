@@ -20,7 +20,7 @@ import msgpack
 import zenoh
 
 from protocol import codec, keys
-from protocol.codec import Envelope, Rejection, decode
+from protocol.codec import Rejection, decode
 from protocol.messages import Command, Control, RobotState, ShareRound, Telemetry, Tick
 from protocol.transport import Outbound, client_config
 
@@ -78,8 +78,10 @@ class Rogue:
                 return  # our own puts come back to our subscriber: capture the run's only
             self.captured.append(Captured(key, payload))
         if key == keys.sim_tick(self.run) and not self.final_seen.is_set():
-            env = decode(payload)  # no key: the rogue cannot check macs, only read
-            if isinstance(env, Envelope) and isinstance(env.body, Tick) and env.body.final:
+            # No key: the rogue cannot check macs (decode without the key takes a signed
+            # run's mac for a wrong digest), only read the envelope.
+            env = self._unpacked(payload)
+            if env is not None and env["kind"] == Tick.KIND and env["body"].get("final") is True:
                 self.final_seen.set()
 
     def close(self) -> None:

@@ -32,7 +32,7 @@ from tests.integration.rogue import Rogue
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
 
 RUN_TIMEOUT_S = 300.0  # a flooded lock-step run on a loaded 2-core machine
-BURST = 10  # payloads per burst; bursts are paced below
+BURST = 15  # payloads per burst; bursts are paced below
 BURST_PERIOD_S = 0.005  # pacing the attack, not synchronisation
 
 
@@ -86,11 +86,14 @@ async def test_a_flooded_run_completes_unchanged_and_counts_every_rejection(
             _flood(rogue)
             await asyncio.sleep(BURST_PERIOD_S)
         flood_s = time.monotonic() - t0
-        # The flood goes on past the final tick, while the coordinator writes its summary.
+        sent_before_final = rogue.sent_to_coordinator()
+        # The flood goes on past the final tick, while the coordinator shuts the run down and
+        # writes its summary: it must end anyway, within its usual bound.
         t_final = time.monotonic()
-        while not finish.done() and time.monotonic() - t_final < 5.0:
+        while not finish.done() and time.monotonic() - t_final < 60.0:
             _flood(rogue)
             await asyncio.sleep(BURST_PERIOD_S)
+        end_s = time.monotonic() - t_final
         code = await finish
     finally:
         rogue.close()
@@ -99,15 +102,22 @@ async def test_a_flooded_run_completes_unchanged_and_counts_every_rejection(
     summary = coord.summary()
     assert summary["exit"] == "completed" and summary["collisions"] == 0
     assert summary["signed"] is signed
-    print(f"flood: {rogue.counts.total} payloads in {flood_s:.1f} s of run "
-          f"({rogue.counts.total / max(flood_s, 1e-9):.0f}/s); {dict(rogue.counts.by_kind)}")
+    print(f"flood: {sent_before_final} payloads to the coordinator's keys in {flood_s:.1f} s "
+          f"of run, {rogue.counts.total} in all ({rogue.counts.total / (flood_s + end_s):.0f}"
+          f"/s); run ended {end_s:.1f} s after its final tick; {dict(rogue.counts.by_kind)}; "
+          f"coordinator rejections {summary['rejections']['coordinator']}; sent per key "
+          f"{dict(rogue.counts.by_key)}")
     for kind in ("truncated", "bit_flip", "replayed", "nan_filled", "wrong_shape",
                  "random_bytes"):
         assert rogue.counts.by_kind[kind] > 0, f"the rogue sent no {kind}: {rogue.counts}"
+    assert end_s < 60.0, f"the coordinator took {end_s:.0f} s after the final tick"
     reasons = summary["rejections"]["coordinator"]
-    # One rejection per payload on the keys the coordinator reads (what it could not read in
-    # time would be counted as overflow: none is lost without a count).
-    assert sum(reasons.values()) == rogue.sent_to_coordinator(), (reasons, rogue.counts)
+    # One rejection per payload on the keys the coordinator reads, for everything sent
+    # before the final tick (it reads until its session closes, after the children are
+    # gone; what it could not read in time would be counted as overflow). Of the payloads
+    # sent after the final tick, those that came before the close are counted too.
+    counted = sum(reasons.values())
+    assert sent_before_final <= counted <= rogue.sent_to_coordinator(), (reasons, rogue.counts)
     expected = {"malformed", "bad_mac", "replayed"}
     expected |= {"missing_mac"} if signed else {"non_finite", "invalid_body"}
     assert expected <= set(reasons), reasons
