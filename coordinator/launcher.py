@@ -285,11 +285,16 @@ class Intake:
         self._tasks: list[asyncio.Task[None]] = []
         self._handler: Callable[[str, bytes, int], None] | None = None
 
+    @staticmethod
+    def subscriptions_of(run: str) -> tuple[tuple[str, list[str]], ...]:
+        """The key expressions the coordinator reads: ticks, and the rest."""
+        return (("ticks", [keys.sim_tick(run)]),
+                ("traffic", [keys.all_robots(run, "control"), keys.all_robots(run, "telemetry"),
+                             keys.all_robots(run, "admm"), keys.all_commands(run)]))
+
     def subscriptions(self, run: str) -> list[tuple[SampleQueue, list[str]]]:
-        return [(self.ticks, [keys.sim_tick(run)]),
-                (self.traffic, [keys.all_robots(run, "control"),
-                                keys.all_robots(run, "telemetry"),
-                                keys.all_robots(run, "admm"), keys.all_commands(run)])]
+        queues = {"ticks": self.ticks, "traffic": self.traffic}
+        return [(queues[name], exprs) for name, exprs in self.subscriptions_of(run)]
 
     def start(self, handler: Callable[[str, bytes, int], None]) -> None:
         self._handler = handler

@@ -19,6 +19,7 @@ from typing import Any
 import msgpack
 import zenoh
 
+from coordinator.launcher import Intake
 from protocol import codec, keys
 from protocol.codec import Rejection, decode
 from protocol.messages import Command, Control, RobotState, ShareRound, Telemetry, Tick
@@ -44,16 +45,10 @@ class RogueCounts:
 
 
 def coordinator_reads(run: str, key: str) -> bool:
-    """Whether the coordinator subscribes to ``key`` (it subscribes to what it records:
-    ticks, controls, telemetry, ADMM messages and commands; ``coordinator.launcher.Intake``)."""
-    if key == keys.sim_tick(run):
-        return True
-    robot = keys.parse_robot_key(run, key)
-    if robot is not None:
-        admm_to = robot[1] == "admm" and key.rsplit("/", 1)[1].isdigit()
-        return robot[1] in ("control", "telemetry") or admm_to
-    rest = key.removeprefix(keys.run_root(run) + "/cmd/")
-    return rest != key and "/" not in rest
+    """Whether the coordinator subscribes to ``key``: it subscribes to what it records
+    (``coordinator.launcher.Intake.subscriptions``), matched as Zenoh matches them."""
+    exprs = [e for _, group in Intake.subscriptions_of(run) for e in group]
+    return any(zenoh.KeyExpr(e).intersects(zenoh.KeyExpr(key)) for e in exprs)
 
 
 class Rogue:
