@@ -107,3 +107,21 @@ def test_a_message_failing_the_callers_check_never_moves_the_window() -> None:
     for _ in range(3):
         assert inbound.accept(genuine.encode(ctl), Control.KIND) is not None
     assert inbound.rejections.counts == {RejectReason.invalid_body: 1}
+
+
+def test_a_bit_flipped_copy_without_a_key_never_poisons_the_window() -> None:
+    # Issue 12: unsigned, one bit-flipped copy of a real message was taken as the newest and
+    # every genuine message after it fell "out of order" for good. Flip each bit of the
+    # copy's seq in turn (the worst place): every copy is rejected, no genuine one is lost.
+    inbound = Inbound("robot/0", key=None, senders=["sim"])
+    sim = Outbound("sim", key=None)
+    ctl = Control(step=3, robot=1, u=(0.1, 0.2), u_des=(0.0, 0.0))
+    for bit in range(64):
+        real = sim.encode(ctl)
+        raw = bytearray(real)  # a copy of the real message, with one bit of its seq flipped
+        where = real.find(sim._seq.to_bytes(8, "big"))  # msgpack uint64: big-endian
+        assert where > 0
+        raw[where + 7 - bit // 8] ^= 1 << (bit % 8)
+        assert inbound.accept(bytes(raw), Control.KIND) is None
+        assert inbound.accept(real, Control.KIND) is not None, bit
+    assert set(inbound.rejections.counts) <= {RejectReason.bad_mac, RejectReason.bad_field}
