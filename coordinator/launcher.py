@@ -1,8 +1,9 @@
 """Start and supervise one distributed run: the Zenoh router, the sim and N agents.
 
 The coordinator opens an embedded Zenoh session in router mode on ``tcp/127.0.0.1:<free
-port>`` (or connects as a client to ``--router``), subscribes to ticks, controls, telemetry and
-ADMM traffic (feeding the ``RunRecorder``) and to liveliness, and only then starts the sim and
+port>`` (or connects as a client to ``--router``), subscribes to ticks, controls, telemetry,
+ADMM traffic and commands (feeding the ``RunRecorder``, through bounded queues drained in
+batches: ``Intake``) and to liveliness, and only then starts the sim and
 one ``python -m agent`` per robot as subprocesses (never a fork after ``zenoh.open``). Each
 child's output goes to ``<out>/logs/<name>.log``; the sim writes its counters to
 ``<out>/logs/sim-stats.json``.
@@ -56,12 +57,14 @@ import zenoh
 from coordinator.monitor import ProgressView, Recorder, RunMonitor
 from coordinator.registry import advertise_run, withdraw_run
 from protocol import keys, zconfig
+from protocol.codec import Rejection, RejectReason
 from protocol.messages import Command
 from protocol.scenario import Scenario
 from protocol.transport import (
     DEFAULT_CONNECT,
     Inbound,
     Outbound,
+    SampleQueue,
     ZenohEndpoint,
     child_environment,
     client_config,
@@ -83,6 +86,7 @@ COMPLETED_GRACE_S = 5.0  # after the final tick, time for the children to leave 
 STOPPED_GRACE_S = 1.0  # after a stop command
 TERM_GRACE_S = 3.0  # after SIGTERM, before SIGKILL
 HUNG_GRACE_S = 1.0  # token gone, process still running: hung (a crash exits within ms)
+INTAKE_FLUSH_S = 10.0  # at the end, time to read what is still queued before counting it
 MAX_RESTARTS = 3  # per process: a robot that crashes on start-up must not loop forever
 CHECKPOINT_NAME = "checkpoint.json"
 _ROUTER_ATTEMPTS = 5
@@ -103,6 +107,9 @@ class LaunchOptions:
     restart_crashed: bool = False
     key_file: Path | None = None  # None: $SAFEFORM_KEY, or unsigned
     zenoh_config: Path | None = None
+    # What the start-state check found and the user let through (--allow-unsafe-start); the
+    # summary records it, so an unsafe start is never mistaken for a failure of the filter.
+    unsafe_start: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -117,11 +124,19 @@ class RunOutcome:
     down: tuple[str, ...] = ()  # processes that crashed and were not restarted
 
     @property
+    def contacts(self) -> int:
+        """Steps with a robot in contact with an obstacle (0 without obstacles)."""
+        value = self.summary.get("obstacle_contacts", 0)
+        return value if isinstance(value, int) else 0
+
+    @property
     def exit_code(self) -> int:
-        """0 only for a completed run with no collision and no process left down."""
+        """0 only for a completed run with no collision, no obstacle contact and no process
+        left down."""
         if self.interrupted:
             return EXIT_INTERRUPTED
-        if self.completed and self.summary.get("collisions") == 0 and not self.down:
+        if self.completed and self.summary.get("collisions") == 0 and self.contacts == 0 \
+                and not self.down:
             return EXIT_OK
         return EXIT_FAILED
 
@@ -256,6 +271,56 @@ def open_coordinator_session(router: str | None, loop: asyncio.AbstractEventLoop
             last = err
     assert last is not None
     raise last
+
+
+class Intake:
+    """The coordinator's subscriptions: the run's ticks in one bounded queue, everything
+    else it records (controls, telemetry, ADMM messages, commands) in another, each drained
+    by its own task. Robot states are not subscribed: the record does not hold them (the
+    sim's ticks are the truth)."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self.ticks = SampleQueue(loop)
+        self.traffic = SampleQueue(loop)
+        self._tasks: list[asyncio.Task[None]] = []
+        self._handler: Callable[[str, bytes, int], None] | None = None
+
+    @staticmethod
+    def subscriptions_of(run: str) -> tuple[tuple[str, list[str]], ...]:
+        """The key expressions the coordinator reads: ticks, and the rest."""
+        return (("ticks", [keys.sim_tick(run)]),
+                ("traffic", [keys.all_robots(run, "control"), keys.all_robots(run, "telemetry"),
+                             keys.all_robots(run, "admm"), keys.all_commands(run)]))
+
+    def subscriptions(self, run: str) -> list[tuple[SampleQueue, list[str]]]:
+        queues = {"ticks": self.ticks, "traffic": self.traffic}
+        return [(queues[name], exprs) for name, exprs in self.subscriptions_of(run)]
+
+    def start(self, handler: Callable[[str, bytes, int], None]) -> None:
+        self._handler = handler
+        self._tasks = [asyncio.create_task(q.drain(handler), name=f"intake-{name}")
+                       for name, q in (("ticks", self.ticks), ("traffic", self.traffic))]
+
+    async def stop(self, monitor: RunMonitor, *, budget_s: float = INTAKE_FLUSH_S) -> None:
+        """Once the session is closed (nothing more arrives): stop the drain tasks, read
+        what is still queued for at most ``budget_s`` (it arrived during the run), and count
+        the rest, and whatever never fit, as ``overflow``."""
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        self._tasks = []
+        deadline = time.monotonic() + budget_s
+        for queue in (self.ticks, self.traffic):
+            while self._handler is not None and len(queue) and time.monotonic() < deadline:
+                for key, payload, t_ns in queue.take(256):
+                    self._handler(key, payload, t_ns)
+                await asyncio.sleep(0)
+            queue.close()
+            monitor.inbound.rejections.add(
+                Rejection(RejectReason.overflow, "the coordinator could not keep up"),
+                queue.overflow)
 
 
 async def _wait_any(events: list[asyncio.Event], timeout_s: float | None) -> None:
@@ -439,6 +504,7 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
     monitor = RunMonitor(eff.n_robots, eff.steps, recorder, progress,
                          inbound=Inbound("coordinator", key=key, senders=senders), run=run)
     supervisor = Supervisor(log_dir)
+    intake = Intake(loop)
     faults = Faults()
     checkpoint_path = out_dir / CHECKPOINT_NAME
     checkpoint_path.unlink(missing_ok=True)  # never resume from an earlier run's state
@@ -447,9 +513,14 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
     stop_pub: zenoh.Publisher | None = None
     try:
         try:
-            # Everything the run publishes is subscribed before any process exists: every key
-            # under the run's root, so a message on any of them is checked and counted.
-            endpoint.subscribe_keyed(keys.run_root(run) + "/**", monitor.on_sample)
+            # What the coordinator records is subscribed before any process exists. Samples
+            # go through bounded queues drained in batches (``SampleQueue``): a flood on the
+            # run's keys costs bounded work per loop iteration, and ticks have their own
+            # queue, so the final tick is seen and the run ends whatever else arrives.
+            for queue, key_exprs in intake.subscriptions(run):
+                for key_expr in key_exprs:
+                    endpoint.subscribe_queued(key_expr, queue)
+            intake.start(monitor.on_sample)
             advertise_run(run, connect, out_dir)
             endpoint.watch_liveliness_timed(keys.all_alive(run), monitor.on_liveliness)
             stop_pub = endpoint.publisher(keys.command(run, "stop"))
@@ -504,6 +575,7 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
             finally:
                 withdraw_run(run)
                 endpoint.close()  # children are gone (or the router is not ours): close now
+                await intake.stop(monitor)
                 progress.stop()
     except BaseException as err:
         exit_reason = f"error: {type(err).__name__}: {err}"
@@ -518,7 +590,8 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
                                  compute_gaps=exit_reason != "interrupted",
                                  extra={"faults": faults.as_dict(),
                                         "rejections": monitor.rejection_counts(),
-                                        "signed": key is not None})
+                                        "signed": key is not None,
+                                        "unsafe_start": list(options.unsafe_start)})
     return RunOutcome(exit_reason=exit_reason, completed=exit_reason == "completed",
                       interrupted=exit_reason == "interrupted", summary=summary,
                       out_dir=out_dir, wall_time_s=wall_time_s, pids=pids,

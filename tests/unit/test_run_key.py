@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from protocol import keys
-from protocol.codec import RejectReason
+from protocol.codec import Rejection, RejectReason, encode
 from protocol.messages import Control
 from protocol.transport import (
     ENV_RUN_KEY,
@@ -90,3 +90,38 @@ def test_every_key_has_its_owners() -> None:
     for foreign in (keys.run_root(run) + "/robot/03/control", keys.run_root(run) + "/cmd/a/b",
                     keys.run_root(run) + "/sim/other", keys.sim_tick("r2"), "x/y"):
         assert keys.owners_of(run, foreign) == ()
+
+
+def test_a_message_failing_the_callers_check_never_moves_the_window() -> None:
+    # Without a key: a well-formed control on the wrong key (or of the wrong shape) with a
+    # seq far above the genuine sender's must not put the genuine messages "out of order".
+    inbound = Inbound("sim", key=None, senders=["robot/1"])
+    genuine = Outbound("robot/1", key=None)
+    ctl = Control(step=3, robot=1, u=(0.1, 0.2), u_des=(0.0, 0.0))
+    forged = encode(ctl, "robot/1", genuine._seq + 100_000)
+
+    def refuse(_env: object) -> Rejection:
+        return Rejection(RejectReason.invalid_body, "wrong shape for this run")
+
+    assert inbound.accept(forged, Control.KIND, check=refuse) is None
+    for _ in range(3):
+        assert inbound.accept(genuine.encode(ctl), Control.KIND) is not None
+    assert inbound.rejections.counts == {RejectReason.invalid_body: 1}
+
+
+def test_a_bit_flipped_copy_without_a_key_never_poisons_the_window() -> None:
+    # Issue 12: unsigned, one bit-flipped copy of a real message was taken as the newest and
+    # every genuine message after it fell "out of order" for good. Flip each bit of the
+    # copy's seq in turn (the worst place): every copy is rejected, no genuine one is lost.
+    inbound = Inbound("robot/0", key=None, senders=["sim"])
+    sim = Outbound("sim", key=None)
+    ctl = Control(step=3, robot=1, u=(0.1, 0.2), u_des=(0.0, 0.0))
+    for bit in range(64):
+        real = sim.encode(ctl)
+        raw = bytearray(real)  # a copy of the real message, with one bit of its seq flipped
+        where = real.find(sim._seq.to_bytes(8, "big"))  # msgpack uint64: big-endian
+        assert where > 0
+        raw[where + 7 - bit // 8] ^= 1 << (bit % 8)
+        assert inbound.accept(bytes(raw), Control.KIND) is None
+        assert inbound.accept(real, Control.KIND) is not None, bit
+    assert set(inbound.rejections.counts) <= {RejectReason.bad_mac, RejectReason.bad_field}
