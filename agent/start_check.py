@@ -7,9 +7,9 @@ fast enough collide while every row reports feasible. So the launcher refuses su
 load time (``safeform run --allow-unsafe-start`` runs it anyway, for recovery studies).
 
 The rows are those of ``agent.hocbf`` at step 0: the pair distance with its margins
-(``hocbf.pair_distance_m``, age 0: nothing is stale before the first tick) and the obstacle rows
-with their clearance (``hocbf.obstacle_rows``). This module lives in ``agent`` because it needs
-that math; ``protocol`` may not import it.
+(``hocbf.pair_distance_m``, age 0: nothing is stale before the first tick, plus one held step)
+and the obstacle rows with their clearance (``hocbf.obstacle_rows``). This module lives in
+``agent`` because it needs that math; ``protocol`` may not import it.
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ def _pair(i: int, j: int, p: FloatArray, v: FloatArray, sc: Scenario) -> StartVi
     safety = sc.safety
     alpha1 = safety.alpha1_per_s
     d, w = p[i] - p[j], v[i] - v[j]
-    distance_m = hocbf.pair_distance_m(safety, w, 0.0)
+    distance_m = hocbf.pair_distance_m(safety, w, 0.0, sc.dt_s)
     h = float(d @ d) - distance_m * distance_m
     psi1 = 2.0 * float(d @ w) + alpha1 * h
     if h >= 0.0 and psi1 >= 0.0:
