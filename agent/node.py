@@ -9,7 +9,9 @@ only
   fit the scenario's robots and dimension), commands from the coordinator or the operator
   only, and an ADMM message only when it came on its sender's own key, its ``src`` is that
   sender and its ``dst`` is this robot; anything else is rejected and counted
-  (``protocol.transport.Inbound``), never passed on;
+  (``protocol.transport.Inbound``), never passed on. These checks run before the replay
+  window records the envelope (``Inbound.accept(check=)``), so a message that fails one never
+  moves the window;
 - hands each accepted message to the machine with the loop's clock as ``now``;
 - publishes what the machine wants sent (``AgentOutbox``);
 - holds exactly one timer, re-armed after every input at ``RobotStep.get_timer()``.
@@ -33,7 +35,7 @@ from agent import fallback
 from agent.admm import RobotAdmm
 from agent.step import ORPHAN_GRACE_S, RobotStep, StepTiming
 from protocol import keys, zconfig
-from protocol.codec import Rejection, RejectReason
+from protocol.codec import Envelope, Rejection, RejectReason
 from protocol.messages import Command, Control, ShareRound, Telemetry, Tick
 from protocol.scenario import Scenario
 from protocol.transport import (
@@ -54,6 +56,12 @@ class AgentOutbox(Protocol):
     def admm(self, message: ShareRound) -> None: ...
     def control(self, message: Control) -> None: ...
     def telemetry(self, message: Telemetry) -> None: ...
+
+
+def _check_command_sender(env: Envelope) -> Rejection | None:
+    if env.sender not in keys.COMMAND_SENDERS:
+        return Rejection(RejectReason.unknown_sender, f"command from {env.sender!r}")
+    return None
 
 
 class RobotNode:
@@ -107,54 +115,60 @@ class RobotNode:
     # ------------------------------------------------------------------ inputs
 
     def on_tick_payload(self, payload: bytes) -> None:
-        env = self.inbound.accept(payload, Tick.KIND)
-        if env is None or self.stopped.is_set():
+        if self.stopped.is_set():
             return
+        env = self.inbound.accept(payload, Tick.KIND, check=self._check_tick)
+        if env is None:
+            return
+        assert isinstance(env.body, Tick)  # decode checked the kind
+        self.step.receive_tick(env.body, self.loop.time())
+        self._service()
+
+    def _check_tick(self, env: Envelope) -> Rejection | None:
         tick = env.body
-        assert isinstance(tick, Tick)  # decode checked the kind
+        assert isinstance(tick, Tick)
         if env.sender != "sim":
-            self._reject(RejectReason.unknown_sender, f"tick from {env.sender!r}")
-            return
+            return Rejection(RejectReason.unknown_sender, f"tick from {env.sender!r}")
         n, dim = self.scenario.n_robots, self.scenario.dim
         if tick.n_robots != n or tick.dim != dim or len(tick.p) != n * dim \
                 or len(tick.v) != n * dim or not np.all(np.isfinite(tick.p + tick.v)) \
                 or not math.isfinite(tick.t_s) or not math.isfinite(tick.age_bound_s):
-            self._reject(RejectReason.invalid_body,
-                         f"tick {tick.step} does not fit {n} robots in {dim}D")
-            return
-        self.step.receive_tick(tick, self.loop.time())
-        self._service()
+            return Rejection(RejectReason.invalid_body,
+                             f"tick {tick.step} does not fit {n} robots in {dim}D")
+        return None
 
     def on_admm_payload(self, payload: bytes, key_robot: int | None = None) -> None:
         """A payload from robot ``key_robot``'s ADMM key (None: the key is not known)."""
-        env = self.inbound.accept(payload, ShareRound.KIND)
-        if env is None or self.stopped.is_set():
+        if self.stopped.is_set():
             return
-        msg = env.body
-        assert isinstance(msg, ShareRound)
-        if msg.dst != self.robot:
-            # Every key this robot reads is addressed to it (``keys.admm_inbox``).
-            self._reject(RejectReason.unknown_sender,
-                         f"ADMM message to robot {msg.dst} on robot {self.robot}'s inbox")
+
+        def check(env: Envelope) -> Rejection | None:
+            msg = env.body
+            assert isinstance(msg, ShareRound)
+            if msg.dst != self.robot:
+                # Every key this robot reads is addressed to it (``keys.admm_inbox``).
+                return Rejection(RejectReason.unknown_sender, f"ADMM message to robot "
+                                 f"{msg.dst} on robot {self.robot}'s inbox")
+            if env.sender != f"robot/{msg.src}" or msg.src == self.robot \
+                    or msg.src >= self.scenario.n_robots \
+                    or (key_robot is not None and key_robot != msg.src):
+                return Rejection(RejectReason.unknown_sender,
+                                 f"ADMM message from {env.sender!r} claims src {msg.src} on "
+                                 f"the key of robot {key_robot}")
+            return None
+
+        env = self.inbound.accept(payload, ShareRound.KIND, check=check)
+        if env is None:
             return
-        if env.sender != f"robot/{msg.src}" or msg.src == self.robot \
-                or msg.src >= self.scenario.n_robots \
-                or (key_robot is not None and key_robot != msg.src):
-            self._reject(RejectReason.unknown_sender,
-                         f"ADMM message from {env.sender!r} claims src {msg.src} on the key "
-                         f"of robot {key_robot}")
-            return
-        self.step.receive_share(msg, self.loop.time())
+        assert isinstance(env.body, ShareRound)
+        self.step.receive_share(env.body, self.loop.time())
         self._service()
 
     def on_command_payload(self, payload: bytes) -> None:
-        env = self.inbound.accept(payload, Command.KIND)
+        env = self.inbound.accept(payload, Command.KIND, check=_check_command_sender)
         if env is None:
             return
         assert isinstance(env.body, Command)
-        if env.sender not in keys.COMMAND_SENDERS:
-            self._reject(RejectReason.unknown_sender, f"command from {env.sender!r}")
-            return
         self.step.receive_command(env.body, env.sender)
         self._service()
 
@@ -170,9 +184,6 @@ class RobotNode:
         self._service()
 
     # ------------------------------------------------------------------ plumbing
-
-    def _reject(self, reason: RejectReason, detail: str) -> None:
-        self.inbound.reject(Rejection(reason, detail))
 
     def _on_timer(self) -> None:
         self._timer = self._timer_at = None

@@ -44,6 +44,28 @@ def _closing(d: FloatArray, w: FloatArray) -> float:
     return -float(d @ w) / norm if norm > 0 else 0.0
 
 
+def _fastest_safe_closing_mps(d: FloatArray, w: FloatArray, sc: Scenario) -> float:
+    """The largest closing speed, with ``w``'s other components kept, at which the pair still
+    starts inside the safe set (the margins grow with ``|w|``, so it is found by bisection:
+    ``psi1`` only falls as the closing speed grows)."""
+    unit = d / math.sqrt(float(d @ d))
+    across = w - float(unit @ w) * unit
+
+    def psi1(closing: float) -> float:
+        w_c = across - closing * unit
+        dist = hocbf.pair_distance_m(sc.safety, w_c, 0.0, sc.dt_s)
+        h = float(d @ d) - dist * dist
+        return 2.0 * float(d @ w_c) + sc.safety.alpha1_per_s * h
+
+    lo, hi = 0.0, max(_closing(d, w), 0.0)
+    if psi1(lo) < 0.0:
+        return 0.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if psi1(mid) >= 0.0 else (lo, mid)
+    return lo
+
+
 def _pair(i: int, j: int, p: FloatArray, v: FloatArray, sc: Scenario) -> StartViolation | None:
     safety = sc.safety
     alpha1 = safety.alpha1_per_s
@@ -64,7 +86,7 @@ def _pair(i: int, j: int, p: FloatArray, v: FloatArray, sc: Scenario) -> StartVi
                 f"(h = {h:.3g} m^2 < 0): {need}")
     else:
         closing = _closing(d, w)
-        max_closing = alpha1 * h / (2.0 * dist)
+        max_closing = _fastest_safe_closing_mps(d, w, sc)
         text = (f"robots {i} and {j} start {dist:.3f} m apart closing at {closing:.3f} m/s, "
                 f"outside the barrier's safe set (h' + alpha1 h = {psi1:.3g} m^2/s < 0 with "
                 f"h = {h:.3g} m^2, h' = {2.0 * float(d @ w):.3g} m^2/s): their closing speed "

@@ -77,7 +77,8 @@ def test_robots_too_close_are_refused_with_what_d_min_needs(tmp_path: Path) -> N
     path = _scenario(tmp_path, positions="[[0.0, 0.0], [0.1, 0.0]]")
     line = _refused(_run(path, tmp_path), path, tmp_path)
     assert "robots 0 and 1 start 0.100 m apart" in line
-    assert "at least 0.520 m apart" in line and "d_min_m <=" in line
+    # d_min + the 0.02 m allowance + one held step at rest (u_max dt^2 = 0.005 m).
+    assert "at least 0.525 m apart" in line and "d_min_m <=" in line
 
 
 def test_a_robot_inside_an_obstacle_is_refused(tmp_path: Path) -> None:
@@ -113,12 +114,14 @@ def test_the_needed_values_are_right() -> None:
             "safety": {"d_min_m": 0.5, "u_max_mps2": 2.0}})
 
     still = [[0.0, 0.0], [0.0, 0.0]]
-    assert start_violations(sc([[0.0, 0.0], [0.52, 0.0]], still)) == []
-    assert len(start_violations(sc([[0.0, 0.0], [0.519, 0.0]], still))) == 1
-    # h = 4 - 0.52^2 = 3.7296; the largest closing speed is alpha1 h / (2 |d|) = 1.3986 m/s.
-    ok = start_violations(sc([[0.0, 0.0], [2.0, 0.0]], [[0.699, 0.0], [-0.699, 0.0]]))
-    bad = start_violations(sc([[0.0, 0.0], [2.0, 0.0]], [[0.7, 0.0], [-0.7, 0.0]]))
-    assert ok == [] and len(bad) == 1 and "at most 1.399 m/s" in describe(bad)
+    # At rest the pair keeps d_min + 0.02 + u_max dt^2 = 0.525 m.
+    assert start_violations(sc([[0.0, 0.0], [0.525, 0.0]], still)) == []
+    assert len(start_violations(sc([[0.0, 0.0], [0.524, 0.0]], still))) == 1
+    # Closing at c, D = 0.525 + 0.05 c and h = 4 - D^2; psi1 = -4 c + 1.5 h = 0 at
+    # c = 1.3679 m/s (the margin grows with the speed, so less than 1.5 h0 / 4 = 1.3966).
+    ok = start_violations(sc([[0.0, 0.0], [2.0, 0.0]], [[0.6839, 0.0], [-0.6839, 0.0]]))
+    bad = start_violations(sc([[0.0, 0.0], [2.0, 0.0]], [[0.6841, 0.0], [-0.6841, 0.0]]))
+    assert ok == [] and len(bad) == 1 and "at most 1.368 m/s" in describe(bad)
 
 
 @pytest.mark.parametrize(("summary", "code"), [

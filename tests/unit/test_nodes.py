@@ -223,3 +223,29 @@ async def test_deterministic_runs_never_cut_admm_short() -> None:
     # The sim waits out the robots' deadline with room for commit and transport.
     assert sim_wait_s(perfect) == LOCKSTEP_DEADLINE_FACTOR * DETERMINISTIC_STEP_DEADLINE_S
     assert sim_wait_s(lossy) == LOCKSTEP_DEADLINE_FACTOR * sc.admm.step_deadline_s
+
+
+@pytest.mark.asyncio
+async def test_a_message_a_robot_refuses_never_moves_its_replay_window() -> None:
+    """A tick of the wrong size from the sim and an ADMM message on the wrong key, both with a
+    seq far above the genuine ones: refused, and the genuine messages after them still count."""
+    from protocol.codec import encode
+
+    loop = asyncio.get_running_loop()
+    sc = load_scenario(SCENARIOS / "paper_ex1_rigid.toml")
+    robot = _robot(sc, 1, LoopBus(loop), loop)
+    n, dim = sc.n_robots, sc.dim
+    tick = Tick(step=0, t_s=0.0, n_robots=n, dim=dim, p=pack(np.zeros(n * dim)),
+                v=pack(np.zeros(n * dim)))
+    sim_out = Outbound("sim", key=None)
+    high = sim_out._seq + 1_000  # ahead of the genuine sender, within the allowed skew
+    robot.on_tick_payload(encode(tick.model_copy(update={"p": (0.0,)}), "sim", high))
+    msg = ShareRound(step=0, src=0, dst=1, history=((0, (0.0,)),), ack=-1, converged=(False,))
+    r0 = Outbound("robot/0", key=None)
+    robot.on_admm_payload(encode(msg, "robot/0", r0._seq + 1_000), 2)  # on robot 2's key
+    assert robot.inbound.rejected == 2
+    robot.on_tick_payload(sim_out.encode(tick))
+    robot.on_admm_payload(r0.encode(msg), 0)
+    assert robot.inbound.rejected == 2, robot.inbound.rejections.counts
+    assert robot.machine.step == 0
+    robot.stop("test over")
