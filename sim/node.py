@@ -100,6 +100,9 @@ LOCKSTEP_DEADLINE_FACTOR = 2.0
 REPUBLISH_S = 0.25
 LINGER_S = 2.0
 ORPHAN_GRACE_S = 5.0
+# Every robot's token within this long, or the sim gives up: 50 robot processes spawned on a
+# loaded 2-core machine took about a minute to come up.
+STARTUP_TIMEOUT_S = 300.0
 EXIT_STOPPED = 3  # process exit status when stopped before the end
 EXIT_FAILED = 1  # process exit status when the sim ended the run on an error of its own
 FAILED_PREFIX = "failed: "  # the stop reason of such an end
@@ -163,7 +166,8 @@ class SimNode:
                  republish_s: float = REPUBLISH_S, linger_s: float = LINGER_S,
                  checkpoint_path: Path | None = None,
                  resume: ckpt.Checkpoint | None = None,
-                 orphan_grace_s: float = ORPHAN_GRACE_S) -> None:
+                 orphan_grace_s: float = ORPHAN_GRACE_S,
+                 startup_timeout_s: float = STARTUP_TIMEOUT_S) -> None:
         self.scenario = scenario
         self.run_id = run
         self.n = scenario.n_robots
@@ -207,6 +211,7 @@ class SimNode:
         self._tick: Tick | None = None
         self._orphan_timer: asyncio.TimerHandle | None = None
         self.orphan_grace_s = orphan_grace_s
+        self.startup_timeout_s = startup_timeout_s
 
     # ------------------------------------------------------------------ inputs
 
@@ -363,10 +368,15 @@ class SimNode:
     # ------------------------------------------------------------------ the clock
 
     async def wait_for_robots(self) -> bool:
-        """Until every robot's token is present; False if stopped first."""
+        """Until every robot's token is present; False if stopped first, or if they are not
+        all there within ``startup_timeout_s`` (the sim then stops, naming the missing ones:
+        no process waits without a bound)."""
+        deadline = self.loop.time() + self.startup_timeout_s
         while len(self._robots_alive) < self.n and not self.stopping.is_set():
             self._robots_changed.clear()
-            await self._robots_changed.wait()
+            if not await _wait(self._robots_changed, deadline - self.loop.time()):
+                missing = sorted(set(range(self.n)) - self._robots_alive)
+                self.stop(f"robots {missing} did not join within {self.startup_timeout_s:g} s")
         return not self.stopping.is_set()
 
     async def run(self) -> str:

@@ -387,3 +387,14 @@ async def test_realtime_keeps_an_early_control_and_brakes_one_held_past_the_cap(
             v1 = ticks[k].velocities()[1]
             np.testing.assert_allclose(u[1], braking_mps2(v1, 2.8, 2.0))  # braked
     assert sim.counters.braked > 0 and sim.counters.stale >= sim.counters.braked
+
+
+@pytest.mark.asyncio
+async def test_the_sim_waits_for_its_robots_only_within_its_startup_bound() -> None:
+    sc = _scenario(3)
+    loop = asyncio.get_running_loop()
+    sim = SimNode(sc, channel=ChannelModel(sc.network, sc.seed), outbox=_SimOutbox(),
+                  inbound=Inbound("sim", key=None), loop=loop, run=RUN, startup_timeout_s=0.2)
+    sim.on_liveliness(keys.alive(RUN, "robot", 1), True)  # robots 0 and 2 never come
+    reason = await asyncio.wait_for(sim.run(), 10.0)
+    assert reason == "robots [0, 2] did not join within 0.2 s"
