@@ -504,9 +504,7 @@ class RobotStep:
         self._outputs.append(Telemetry(
             step=max(last_step, 0), robot=self.robot, rounds=0, primal_residual_mps2=0.0,
             dual_residual_mps2=0.0, solve_time_s=0.0, step_time_s=0.0,
-            active_collision_rows=0, fallback=True, messages_sent=self.sent,
-            messages_received=self.received, messages_dropped_injected=self.dropped,
-            messages_rejected=self._rejected(), waiting=True))
+            active_collision_rows=0, fallback=True, waiting=True, **self._message_counts()))
 
     def _on_share(self, msg: ShareRound, now: float) -> None:
         if self.phase is Phase.STOPPED:
@@ -567,6 +565,10 @@ class RobotStep:
             step_time_s=max(now - self._step_t0, 0.0),
             active_collision_rows=forced_collision_rows(machine, result),
             infeasible=result.status == "infeasible",
-            fallback=status in ("fallback", "brake"),
-            messages_sent=self.sent, messages_received=self.received,
-            messages_dropped_injected=self.dropped, messages_rejected=self._rejected()))
+            fallback=status in ("fallback", "brake"), **self._message_counts()))
+
+    def _message_counts(self) -> dict[str, int]:
+        """The cumulative message counters every telemetry message carries."""
+        return {"messages_sent": self.sent, "messages_received": self.received,
+                "messages_dropped_injected": self.dropped,
+                "messages_rejected": self._rejected()}

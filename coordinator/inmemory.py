@@ -52,7 +52,7 @@ from protocol.scenario import Scenario
 from sim.age import AgeBound
 from sim.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
 from sim.dynamics import braking_mps2, disturbance_mps2, zoh_step
-from sim.latch import RealtimeLatch
+from sim.latch import RealtimeLatch, SimCounters
 
 LOCKSTEP_DEADLINE_FACTOR = 2.0  # as the sim process: robots' deadline plus commit and transport
 
@@ -114,18 +114,6 @@ def segment_min_distance(p: FloatArray, v: FloatArray, u: FloatArray, dt_s: floa
 
 
 @dataclass
-class _SimCounts:
-    """The sim's real-time counters (``sim.latch.LatchCounts``)."""
-
-    received: int = 0
-    held: int = 0
-    braked: int = 0
-    late: int = 0
-    stale: int = 0
-    dropped_injected: int = 0
-
-
-@dataclass
 class _Commit:
     result: StepResult
     first: dict[int, bool]  # neighbour -> whether this robot is the pair's first end
@@ -149,7 +137,7 @@ class InMemoryWorld:
         self.now = 0.0
         self.controls: dict[int, dict[int, Control]] = {}  # step -> robot -> control received
         self.telemetry: list[Telemetry] = []
-        self.counts = _SimCounts()
+        self.counts = SimCounters()
         self._inflight: deque[ShareRound] = deque()
         # Real time: controls on their way to the sim (arrival, order, control).
         self._to_sim: list[tuple[float, int, Control]] = []

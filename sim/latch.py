@@ -1,4 +1,5 @@
-"""The real-time sim's control latch, pure: which control acts on each robot over each step.
+"""The real-time sim's control latch, pure: which control acts on each robot over each step,
+and the sim's counters (``SimCounters``).
 
 ``sim.node`` (wall clock) and ``coordinator.inmemory`` (virtual clock) both run it, so a
 simulated real-time run applies controls exactly as the sim process does. The rule (see
@@ -14,7 +15,7 @@ a tick not published yet (a robot took a stalled sim for a missed tick) waits fo
 from __future__ import annotations
 
 from collections.abc import Callable, Collection
-from typing import Protocol
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -27,14 +28,36 @@ MAX_EARLY_STEPS = 3  # a control for a tick not out yet is kept if it is at most
 _KEEP_PUBLISHED_STEPS = 64  # far beyond any age bound: older ticks are never latched
 
 
-class LatchCounts(Protocol):
-    """The counters the latch moves (``sim.node.SimCounters`` has them)."""
+@dataclass(slots=True)
+class SimCounters:
+    """``sent``: link transmissions of ticks (one per robot per publication); ``received``:
+    controls delivered after fault injection; ``held``: (step, robot) pairs integrated with a
+    held control (real time, no new one); ``braked``: (step, robot) pairs integrated with the
+    braking control (robot lost, its lock-step control missing, or its real-time control
+    older than the age cap); ``late``: controls that
+    came after their step was integrated (lock-step) or beyond their age bound or superseded
+    before they took effect (real time); ``stale``: (step, robot) pairs whose control in
+    effect (held) was older than its tick's bound (real time: what the margin did not cover);
+    ``overruns``: real-time steps the sim itself finished more than a step late (it then
+    re-bases its clock: the world pauses with it).
+    ``refused``: lock-step (step, robot) pairs whose control came but failed its checks
+    (braked, also counted in ``braked``).
+    """
 
-    received: int
-    held: int
-    braked: int
-    late: int
-    stale: int
+    ticks_published: int = 0
+    sent: int = 0
+    received: int = 0
+    dropped_injected: int = 0
+    rejected: int = 0
+    held: int = 0
+    braked: int = 0
+    late: int = 0
+    stale: int = 0
+    overruns: int = 0
+    republished: int = 0
+    resumed: int = 0
+    refused: int = 0  # lock-step (step, robot) pairs braked because their control was refused
+
 
 
 class RealtimeLatch:
@@ -60,7 +83,7 @@ class RealtimeLatch:
             self.bounds.pop(old, None)
         return bound
 
-    def take(self, ctl: Control, now_s: float, current_step: int, counts: LatchCounts) -> None:
+    def take(self, ctl: Control, now_s: float, current_step: int, counts: SimCounters) -> None:
         """A control arrived at ``now_s`` while tick ``current_step`` is the newest."""
         published = self.published_at.get(ctl.step)
         if published is not None:
@@ -80,7 +103,7 @@ class RealtimeLatch:
             counts.late += 1  # a newer one is already waiting
 
     def latch(self, k: int, now_s: float, v: FloatArray, u_latched: FloatArray,
-              source: list[int], alive: Collection[int], counts: LatchCounts) -> FloatArray:
+              source: list[int], alive: Collection[int], counts: SimCounters) -> FloatArray:
         """At boundary ``t_k``: the accelerations (N, dim) of step k. ``source`` (each robot's
         step of its latched control, -1 for none) is updated in place."""
         dt = self.dt_s

@@ -75,7 +75,7 @@ import json
 import logging
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import Protocol, TypeVar
 
@@ -91,7 +91,7 @@ from sim import checkpoint as ckpt
 from sim.age import AgeBound
 from sim.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
 from sim.dynamics import braking_mps2, zoh_step
-from sim.latch import RealtimeLatch
+from sim.latch import RealtimeLatch, SimCounters
 
 logger = logging.getLogger("safeform.sim")
 
@@ -114,37 +114,6 @@ _T = TypeVar("_T")
 
 class SimOutbox(Protocol):
     def tick(self, message: Tick) -> None: ...
-
-
-@dataclass(slots=True)
-class SimCounters:
-    """``sent``: link transmissions of ticks (one per robot per publication); ``received``:
-    controls delivered after fault injection; ``held``: (step, robot) pairs integrated with a
-    held control (real time, no new one); ``braked``: (step, robot) pairs integrated with the
-    braking control (robot lost, its lock-step control missing, or its real-time control
-    older than the age cap); ``late``: controls that
-    came after their step was integrated (lock-step) or beyond their age bound or superseded
-    before they took effect (real time); ``stale``: (step, robot) pairs whose control in
-    effect (held) was older than its tick's bound (real time: what the margin did not cover);
-    ``overruns``: real-time steps the sim itself finished more than a step late (it then
-    re-bases its clock: the world pauses with it).
-    ``refused``: lock-step (step, robot) pairs whose control came but failed its checks
-    (braked, also counted in ``braked``).
-    """
-
-    ticks_published: int = 0
-    sent: int = 0
-    received: int = 0
-    dropped_injected: int = 0
-    rejected: int = 0
-    held: int = 0
-    braked: int = 0
-    late: int = 0
-    stale: int = 0
-    overruns: int = 0
-    republished: int = 0
-    resumed: int = 0
-    refused: int = 0  # lock-step (step, robot) pairs braked because their control was refused
 
 
 async def _wait(event: asyncio.Event, timeout_s: float) -> bool:
