@@ -24,9 +24,9 @@ import typer
 import zenoh
 from rich.console import Console
 
-from coordinator.launcher import LaunchOptions, RunOutcome, launch_run, signals_handled
-from coordinator.monitor import ProgressView, make_progress
-from coordinator.record import RunRecorder
+from coordinator.record.writer import RunRecorder
+from coordinator.run.launcher import LaunchOptions, RunOutcome, launch_run, signals_handled
+from coordinator.run.monitor import ProgressView, make_progress
 from protocol import keys
 from protocol.scenario import Scenario, ScenarioError, load_scenario
 from protocol.transport import resolve_run_key
@@ -216,7 +216,7 @@ def run(
 
 
 def _report(console: Console, err: Console, run_dir: Path, *, gif: bool) -> bool:
-    from coordinator.report import write_report  # matplotlib: only when a report is made
+    from coordinator.analysis.report import write_report  # matplotlib: only when a report is made
 
     try:
         result = write_report(run_dir, gif=gif)
@@ -249,7 +249,7 @@ def export(
                        ] = False,
 ) -> None:
     """Per-robot and per-step tables for pandas: DIR/export/robots.* and steps.*."""
-    from coordinator.export import ExportError, export_run
+    from coordinator.analysis.export import ExportError, export_run
 
     err = Console(stderr=True, soft_wrap=True)
     if csv and parquet:
@@ -283,7 +283,7 @@ def bench(
     ] = False,
 ) -> None:
     """Benchmark step time, rounds, optimality, CPU, traffic and memory against N."""
-    from coordinator.bench import bench_command  # heavy imports only for this command
+    from coordinator.bench.runner import bench_command  # heavy imports only for this command
 
     raise typer.Exit(bench_command(robots, steps, out, _MODES[mode], paper, ring))
 
@@ -308,8 +308,8 @@ def _cmd_root(
 
 def _send(ctx: typer.Context, name: str, args: dict[str, float | int | str | list[float]]
           ) -> None:
-    from coordinator.command import CommandError, send_command
-    from coordinator.registry import lookup_run
+    from coordinator.run.command import CommandError, send_command
+    from coordinator.run.registry import lookup_run
 
     run_id, router, lead_steps = ctx.obj
     err = Console(stderr=True, soft_wrap=True)
@@ -379,7 +379,7 @@ def experiment(
         help="JSON5 Zenoh settings for every session")] = None,
 ) -> None:
     """Sweep a latency x drop grid with real processes; write experiment.csv/.md/.png."""
-    from coordinator.experiment import (
+    from coordinator.experiment.sweep import (
         ExperimentFileError,
         ExperimentOptions,
         estimate_s,
@@ -411,7 +411,9 @@ def experiment(
                   highlight=False, markup=False)
 
     def report_run(run_dir: Path) -> object:
-        from coordinator.report import write_report  # matplotlib: only when a report is made
+        from coordinator.analysis.report import (
+            write_report,  # matplotlib: only when a report is made
+        )
 
         return write_report(run_dir)
 
@@ -441,7 +443,7 @@ def experiment_table(
     out: Annotated[Path, typer.Option(help="directory for the merged table and heat map")],
 ) -> None:
     """Merge sweeps of one scenario (e.g. seeds run at different times) into one table."""
-    from coordinator.experiment import ExperimentFileError, merge_tables
+    from coordinator.experiment.sweep import ExperimentFileError, merge_tables
 
     console = Console(soft_wrap=True)
     err = Console(stderr=True, soft_wrap=True)

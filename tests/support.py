@@ -9,8 +9,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.admm import RobotAdmm, StepResult
-from coordinator.central import StepProblem, build_problem
-from coordinator.inmemory import InMemoryBus
+from coordinator.reference.central import StepProblem, build_problem
+from coordinator.reference.inmemory import InMemoryBus
 from protocol.scenario import Scenario, parse_scenario
 from sim.channel import ChannelModel
 

@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 import pytest_asyncio
 
-from coordinator.inmemory import run_inmemory
-from coordinator.record import LoadedRun, load_run
-from coordinator.summary import formation_errors_m
+from coordinator.analysis.summary import formation_errors_m
+from coordinator.record.writer import LoadedRun, load_run
+from coordinator.reference.inmemory import run_inmemory
 from protocol.scenario import load_scenario
 from tests.integration.harness import (
     PAPER_SCENARIOS,

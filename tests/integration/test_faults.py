@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coordinator.experiment import with_duration
-from coordinator.inmemory import segment_min_distance
-from coordinator.record import LoadedRun, load_run
+from coordinator.experiment.sweep import with_duration
+from coordinator.record.writer import LoadedRun, load_run
+from coordinator.reference.inmemory import segment_min_distance
 from tests.integration.harness import SCENARIOS, CoordinatorProcess, Launcher, group_alive
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]

@@ -24,9 +24,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coordinator.experiment import with_duration
-from coordinator.inmemory import run_inmemory
-from coordinator.record import load_run
+from coordinator.experiment.sweep import with_duration
+from coordinator.record.writer import load_run
+from coordinator.reference.inmemory import run_inmemory
 from protocol import keys
 from protocol.scenario import load_scenario
 from tests.integration.harness import SCENARIOS, CoordinatorProcess, Launcher, group_alive

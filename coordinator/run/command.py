@@ -2,7 +2,7 @@
 
 The command takes effect at a common future step, ``at_step = current + lead``, so every robot
 switches its schedule at the same tick (the robots' rows then agree). The current step comes
-from the sim's ticks; the router from the run's advertisement (``coordinator.registry``) or
+from the sim's ticks; the router from the run's advertisement (``coordinator.run.registry``) or
 ``--router``.
 """
 

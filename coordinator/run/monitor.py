@@ -28,7 +28,7 @@ EventLevel = Literal["debug", "info", "warning", "error"]
 
 
 class Recorder(Protocol):
-    """What the monitor needs of ``coordinator.record.RunRecorder``."""
+    """What the monitor needs of ``coordinator.record.writer.RunRecorder``."""
 
     def on_tick(self, tick: Tick, t_recv_ns: int) -> None: ...
     def on_control(self, control: Control, t_recv_ns: int) -> None: ...

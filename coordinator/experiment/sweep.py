@@ -1,6 +1,6 @@
 """``safeform experiment``: sweep a latency x drop-rate grid with real processes.
 
-One ``safeform run`` equivalent (``coordinator.launcher.launch_run``: the embedded router, the
+One ``safeform run`` equivalent (``coordinator.run.launcher.launch_run``: the embedded router, the
 sim and one process per robot) per cell and seed, one after the other (the runs are timed by
 the wall clock in real-time mode; running two at once would make them share the CPU and
 measure each other). Seeds are ``first_seed .. first_seed + seeds - 1`` (the channel model's
@@ -39,15 +39,15 @@ from typing import Any
 
 import numpy as np
 
-from coordinator.launcher import (
+from coordinator.record.writer import RunRecorder, load_run
+from coordinator.run.launcher import (
     LaunchOptions,
     RunOutcome,
     launch_run,
     read_json_object,
     signals_handled,
 )
-from coordinator.monitor import PlainProgress, ProgressView
-from coordinator.record import RunRecorder, load_run
+from coordinator.run.monitor import PlainProgress, ProgressView
 from protocol import keys
 from protocol.scenario import Scenario, load_scenario
 from sim.channel import parse_latency_spec
@@ -544,7 +544,8 @@ def run_experiment(options: ExperimentOptions, scenario: Scenario, *,
                    report: Callable[[Path], object] | None = None) -> ExperimentResult:
     """Run every cell and seed, sequentially; write the outputs after every run (so an
     interrupted sweep leaves the tables of what ran). ``report``: called with each run's
-    directory when ``options.report`` (the CLI passes ``coordinator.report.write_report``)."""
+    directory when ``options.report`` (the CLI passes
+    ``coordinator.analysis.report.write_report``)."""
     result = ExperimentResult()
     earlier = earlier_rows(options, scenario.name)
     if earlier:

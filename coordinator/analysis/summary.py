@@ -1,8 +1,8 @@
 """Run summary: one function from arrays to a JSON-safe dict, for every kind of run.
 
-The in-memory runner (``coordinator.inmemory.RunRecord``) and a distributed run loaded back
-from its MCAP (``coordinator.record.load_run``) go through the same ``summarize``, so their
-numbers mean the same thing and can be compared line by line.
+The in-memory runner (``coordinator.reference.inmemory.RunRecord``) and a distributed run
+loaded back from its MCAP (``coordinator.record.writer.load_run``) go through the same
+``summarize``, so their numbers mean the same thing and can be compared line by line.
 
 Array conventions (K control steps, N robots, n = dim):
 
@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 
 from agent.hocbf import polygon_signed_distance_m
 from agent.schedules import FormationSchedule
-from coordinator.central import (
+from coordinator.reference.central import (
     active_collision_rows,
     build_problem,
     joint_cost,
@@ -39,7 +39,7 @@ from coordinator.central import (
     solve_central,
     solve_half_split,
 )
-from coordinator.inmemory import RunRecord, segment_min_distance
+from coordinator.reference.inmemory import RunRecord, segment_min_distance
 from protocol.messages import Command
 from protocol.scenario import DiscObstacle, Scenario
 
@@ -174,8 +174,8 @@ def step_comparisons(scenario: Scenario, t_s: FloatArray, p_m: FloatArray, v_mps
                      ) -> tuple[NDArray[np.int64], FloatArray, FloatArray]:
     """Per step, on the recorded states: the number of collision rows the nominal control
     violates, the applied control's relative cost gap to the centralized QP, and the half
-    split's gap to it. Rows and costs are those of ``coordinator.central``; -1 / NaN where a
-    step's state or control is unknown, NaN where the central QP did not solve.
+    split's gap to it. Rows and costs are those of ``coordinator.reference.central``; -1 / NaN
+    where a step's state or control is unknown, NaN where the central QP did not solve.
 
     The nominal control is the robots' recorded ``u_des`` where all of a step's are known (so
     the QPs compare against what the robots actually filtered), else recomputed."""

@@ -1,7 +1,7 @@
 """``safeform bench``: what a control step costs, against the number of robots N.
 
 For every N it runs the real thing (a Zenoh router, the sim and N robot processes on loopback,
-no injected faults) through ``coordinator.launcher.launch_run`` and measures, per control
+no injected faults) through ``coordinator.run.launcher.launch_run`` and measures, per control
 step: wall time from the coordinator receiving tick k to it receiving the last of the N
 controls of step k, ADMM rounds, the committed controls' optimality gap to the centralized QP
 on the same recorded states (and that QP's solve time), the half-split filter's gap, and per
@@ -18,7 +18,7 @@ can be compared with its floor, ``rounds x one-hop latency + local solve time``.
 
 Where the numbers come from:
 
-- step wall time, controls, states, ``u_des``: the run's record (``coordinator.record``);
+- step wall time, controls, states, ``u_des``: the run's record (``coordinator.record.writer``);
 - rounds and local solve time: the robots' telemetry (``rounds``, ``solve_time_s``);
 - CPU time and peak RSS: ``/proc/<pid>/stat`` (utime + stime) and ``/proc/<pid>/status``
   (``VmHWM``) of every child, read at the tick that opens the measured window and at the
@@ -61,23 +61,23 @@ from numpy.typing import NDArray
 from agent.coupling import coupled_pairs
 from agent.nominal import formation_neighbours
 from agent.schedules import FormationSchedule
-from coordinator.central import (
+from coordinator.analysis.summary import json_safe
+from coordinator.record.writer import LoadedRun, RunRecorder, load_run
+from coordinator.reference.central import (
     build_problem,
     joint_cost,
     optimality_gap,
     solve_central,
     solve_half_split,
 )
-from coordinator.launcher import (
+from coordinator.run.launcher import (
     LaunchOptions,
     launch_run,
     open_coordinator_session,
     read_json_object,
     signals_handled,
 )
-from coordinator.monitor import PlainProgress
-from coordinator.record import LoadedRun, RunRecorder, load_run
-from coordinator.summary import json_safe
+from coordinator.run.monitor import PlainProgress
 from protocol import keys
 from protocol.messages import Tick
 from protocol.scenario import Scenario, load_scenario, parse_scenario
@@ -86,7 +86,7 @@ from sim.options import Mode
 
 FloatArray = NDArray[np.float64]
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
+REPO_ROOT = Path(__file__).resolve().parents[2]
 SCENARIO_DIR = REPO_ROOT / "scenarios"
 PAPER_EX3 = SCENARIO_DIR / "paper_ex3_circle_to_triangle.toml"
 FORMATION_TEMPLATE = SCENARIO_DIR / "scale_20_formation.toml"
@@ -832,7 +832,7 @@ async def measure_pingpong(router: str, samples: int, log_dir: Path) -> PingPong
             log = open(log_dir / f"pingpong-{role}.log", "wb")  # noqa: SIM115 - closed below
             logs.append(log)
             procs.append(await asyncio.create_subprocess_exec(
-                sys.executable, "-m", "coordinator.bench", "pingpong", "--role", role,
+                sys.executable, "-m", "coordinator.bench.runner", "pingpong", "--role", role,
                 "--connect", router, "--prefix", prefix, "--samples", str(samples),
                 "--out", str(out), stdin=asyncio.subprocess.DEVNULL, stdout=log,
                 stderr=asyncio.subprocess.STDOUT))
@@ -859,8 +859,8 @@ async def measure_pingpong(router: str, samples: int, log_dir: Path) -> PingPong
 
 def paper_check(name: str) -> PaperCheck:
     """Rounds and gap of the warm-started ADMM on a paper scenario (in-memory runner)."""
-    from coordinator.inmemory import run_inmemory
-    from coordinator.summary import step_comparisons
+    from coordinator.analysis.summary import step_comparisons
+    from coordinator.reference.inmemory import run_inmemory
 
     scenario = load_scenario(SCENARIO_DIR / f"{name}.toml")
     record = run_inmemory(scenario)
@@ -1151,7 +1151,7 @@ async def _pingpong(role: str, connect: str, prefix: str, samples: int, out: Pat
 
 
 def _child_main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="python -m coordinator.bench")
+    parser = argparse.ArgumentParser(prog="python -m coordinator.bench.runner")
     sub = parser.add_subparsers(dest="command", required=True)
     pp = sub.add_parser("pingpong", help="one side of the one-hop latency probe")
     pp.add_argument("--role", choices=("ping", "pong"), required=True)

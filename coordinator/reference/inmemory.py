@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from agent.admm import RobotAdmm, StepResult
 from agent.schedules import FormationSchedule
-from coordinator.central import (
+from coordinator.reference.central import (
     active_collision_rows,
     build_problem,
     joint_cost,
@@ -58,13 +58,13 @@ class RunRecord:
 
     def final_goal_error_m(self) -> float:
         """See ``coordinator.summary.final_goal_error_m``."""
-        from coordinator.summary import final_goal_error_m  # summary imports this module
+        from coordinator.analysis.summary import final_goal_error_m  # summary imports this module
 
         return final_goal_error_m(self.scenario, self.p[-1], self.commands)
 
     def formation_errors_m(self) -> FloatArray:
         """See ``coordinator.summary.formation_errors_m``."""
-        from coordinator.summary import formation_errors_m
+        from coordinator.analysis.summary import formation_errors_m
 
         return formation_errors_m(self.scenario, self.t, self.p, self.commands)
 

@@ -1,6 +1,6 @@
 """Foxglove well-known message schemas (JSON encoding) and the payloads safeform records.
 
-``coordinator.record`` writes these next to its own channels so that ``run.mcap`` opens in
+``coordinator.record.writer`` writes these next to its own channels so that ``run.mcap`` opens in
 Foxglove with a ready 3D scene and plottable metrics:
 
 - ``/viz/scene`` (``foxglove.SceneUpdate``), one per tick: entity ``robot/<i>`` per robot (a

@@ -1,6 +1,6 @@
 """Figures, a Markdown report and an animated GIF from a run directory (DESIGN.md §6).
 
-``write_report(run_dir)`` reads ``run.mcap`` and ``summary.json`` (``coordinator.record``)
+``write_report(run_dir)`` reads ``run.mcap`` and ``summary.json`` (``coordinator.record.writer``)
 and writes, to ``out_dir`` (default: ``run_dir``):
 
 =========================  ==================================================================
@@ -31,7 +31,7 @@ Headless by construction: figures are ``matplotlib.figure.Figure`` objects rende
 canvas, and pyplot (with its global figure registry and GUI backends) is never imported; the
 GIF uses matplotlib's ``PillowWriter`` (no ffmpeg).
 
-The per-step series (distances, errors, gaps) come from ``coordinator.export.step_series``,
+The per-step series (distances, errors, gaps) come from ``coordinator.analysis.export.step_series``,
 the same numbers the CSV/Parquet export writes and ``summary.json`` summarises.
 """
 
@@ -54,9 +54,9 @@ from matplotlib.patches import Circle, Patch, Polygon
 from numpy.typing import NDArray
 
 from agent.schedules import FormationSchedule
-from coordinator.export import StepSeries, step_series
-from coordinator.foxglove import disc_centre_m, robot_colour
-from coordinator.record import LoadedRun, load_run
+from coordinator.analysis.export import StepSeries, step_series
+from coordinator.record.foxglove import disc_centre_m, robot_colour
+from coordinator.record.writer import LoadedRun, load_run
 from protocol.scenario import DiscObstacle, PolygonObstacle, Scenario
 
 FloatArray = NDArray[np.float64]

@@ -53,8 +53,8 @@ from typing import IO, Any
 
 import zenoh
 
-from coordinator.monitor import ProgressView, Recorder, RunMonitor
-from coordinator.registry import advertise_run, withdraw_run
+from coordinator.run.monitor import ProgressView, Recorder, RunMonitor
+from coordinator.run.registry import advertise_run, withdraw_run
 from protocol import keys, zconfig
 from protocol.messages import Command
 from protocol.scenario import Scenario

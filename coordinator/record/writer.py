@@ -22,7 +22,8 @@ Topics, each ``topic`` (schema): one message per ...
   run totals of injected drops and rejected messages); each field plots directly in
   Foxglove's Plot panel (``/metrics/step.min_pair_distance_m``).
 - ``/viz/scene`` (foxglove.SceneUpdate): tick, the 3D scene (robots, safety discs of radius
-  ``d_min/2``, formation edges, formation reference, obstacles); see ``coordinator.foxglove``.
+  ``d_min/2``, formation edges, formation reference, obstacles); see
+  ``coordinator.record.foxglove``.
 - ``/viz/robot/<i>/pose`` (foxglove.PoseInFrame): tick and robot, position and heading.
 - ``/run/events`` (foxglove.Log): event (liveliness joins and losses, warnings).
 - ``/run/summary`` (safeform.RunSummary): run, written last (also in ``summary.json``).
@@ -64,9 +65,9 @@ from mcap.writer import CompressionType, Writer
 from numpy.typing import NDArray
 
 from agent.schedules import FormationSchedule
-from coordinator import foxglove
-from coordinator.inmemory import segment_min_distance
-from coordinator.summary import formation_errors_m, json_safe, pair_distance_m, summarize
+from coordinator.analysis.summary import formation_errors_m, json_safe, pair_distance_m, summarize
+from coordinator.record import foxglove
+from coordinator.reference.inmemory import segment_min_distance
 from protocol import keys
 from protocol.messages import Command, Control, ShareRound, Telemetry, Tick
 from protocol.scenario import Scenario, ScenarioError, parse_scenario
@@ -174,7 +175,7 @@ _SCHEMAS: dict[str, dict[str, Any]] = {
          "messages_rejected_total": {"type": ["integer", "null"]}},
     ),
     "safeform.RunSummary": {"title": "safeform.RunSummary", "type": "object",
-                            "description": "coordinator.summary.summarize output",
+                            "description": "coordinator.analysis.summary.summarize output",
                             "additionalProperties": True},
     "foxglove.Log": _object(
         "foxglove.Log", "A log message",
@@ -378,8 +379,8 @@ def _assemble(store: _Store, scenario: Scenario, *, run_id: str, mode: str, seed
 def summarize_run(run: LoadedRun, *, wall_time_s: float, messages: dict[str, int],
                   exit_reason: str, compute_gaps: bool = True,
                   extra: dict[str, object] | None = None) -> dict[str, object]:
-    """``coordinator.summary.summarize`` on a recorded run: steps are the ticks but the last
-    (the final tick starts no step)."""
+    """``coordinator.analysis.summary.summarize`` on a recorded run: steps are the ticks but
+    the last (the final tick starts no step)."""
     sc = run.scenario
     n, dim = sc.n_robots, sc.dim
     if run.n_ticks == 0:

@@ -8,7 +8,7 @@ Two tables, written to ``<run_dir>/export/`` unless told otherwise:
   (what the robot committed), ``u_des_*_mps2`` (its nominal control), ``rounds``,
   ``primal_residual_mps2``, ``dual_residual_mps2``, ``solve_time_s``, ``status``. The final
   tick starts no step: its controls and telemetry are NaN and its status ``missing``, as
-  ``coordinator.record.load_run`` returns them.
+  ``coordinator.record.writer.load_run`` returns them.
 - ``steps.<ext>``: one row per tick, columns of ``StepSeries`` (below).
 
 Numbers are written as Python's shortest round-trip repr (``nan``/``inf`` for non-finite),
@@ -18,7 +18,7 @@ which pandas, numpy and the ``csv`` module read back exactly::
     robots = pd.read_csv("run/export/robots.csv")
     robots.pivot(index="t_s", columns="robot", values="p_x_m")
 
-``step_series`` is also what ``coordinator.report`` plots, so figures and tables agree.
+``step_series`` is also what ``coordinator.analysis.report`` plots, so figures and tables agree.
 """
 
 from __future__ import annotations
@@ -32,13 +32,13 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from coordinator.record import LoadedRun, load_run
-from coordinator.summary import (
+from coordinator.analysis.summary import (
     formation_errors_m,
     pair_distance_m,
     segment_min_distances_m,
     step_comparisons,
 )
+from coordinator.record.writer import LoadedRun, load_run
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -62,14 +62,14 @@ class StepSeries:
       the summary's ``collisions``), at the tick itself where the step's control is unknown
       (always so for the final tick); NaN where the state is unknown.
     - ``formation_error_m`` (T,): ``max_i |(p_i - centroid) - r_i(t)|``; in a goals scenario
-      ``max_i |p_i - ref_i(t)|`` (``coordinator.summary.formation_errors_m``).
+      ``max_i |p_i - ref_i(t)|`` (``coordinator.analysis.summary.formation_errors_m``).
     - ``step_latency_ms`` (T,): tick received to the last control received; NaN if unknown
       or not measured.
     - ``optimality_gap`` (T,): relative cost of the robots' committed joint control above the
       centralized QP on the same state; ``half_split_gap`` the same for the no-communication
       half split (the baseline). NaN where not computed (``compute_gaps=False``), unknown,
       or the central QP failed. These are the values whose statistics ``summary.json``
-      reports (``coordinator.summary.step_comparisons``, same inputs).
+      reports (``coordinator.analysis.summary.step_comparisons``, same inputs).
     - ``active_collision_rows`` (T,) int: collision rows the nominal control would violate
       (the filter had to act where > 0); -1 where unknown.
     - ``max_rounds``, ``mean_rounds`` (T,): ADMM rounds over the robots;

@@ -1,6 +1,6 @@
 """Record an in-memory run as a run directory, through the same ``RunRecorder`` as a real run.
 
-``record_inmemory`` turns a ``coordinator.inmemory.RunRecord`` into the ``run.mcap`` +
+``record_inmemory`` turns a ``coordinator.reference.inmemory.RunRecord`` into the ``run.mcap`` +
 ``summary.json`` a distributed run writes, by feeding the recorder the Tick, Control and
 Telemetry messages the sim and the robots would have sent: ticks carry the states and the
 acceleration the world applied (``record.u_applied``, control plus any disturbance), controls
@@ -30,8 +30,8 @@ from typing import Literal, get_args
 
 import numpy as np
 
-from coordinator.inmemory import RunRecord
-from coordinator.record import RunRecorder
+from coordinator.record.writer import RunRecorder
+from coordinator.reference.inmemory import RunRecord
 from protocol.messages import Control, Telemetry, Tick, pack
 
 INMEMORY_MODE = "inmemory"
@@ -71,7 +71,7 @@ def record_inmemory(record: RunRecord, out_dir: Path, *, scenario_path: str | No
                            latency_measured=False)
     exit_reason = "error"
     try:
-        recorder.on_event("replayed from an in-memory run (coordinator.inmemory)", t0)
+        recorder.on_event("replayed from an in-memory run (coordinator.reference.inmemory)", t0)
         if record.commands:
             # The record format has no command channel yet: say so instead of silently
             # measuring formation errors against the uncommanded schedule.
