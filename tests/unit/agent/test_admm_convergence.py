@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from agent.local_qp import COMMIT_FEASIBILITY_TOL_MPS2
-from coordinator.central import (
+from coordinator.reference.central import (
     active_collision_rows,
     collision_violation,
     solve_central,

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from agent.node import RobotNode
-from coordinator.monitor import PlainProgress, RunMonitor
+from coordinator.run.monitor import PlainProgress, RunMonitor
 from protocol import keys
 from protocol.codec import RejectReason
 from protocol.messages import Command, Control, RobotState, ShareRound, Telemetry, Tick, pack

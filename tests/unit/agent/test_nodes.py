@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from agent.node import RobotNode
-from coordinator.inmemory import run_inmemory
+from coordinator.reference.inmemory import run_inmemory
 from protocol import keys
 from protocol.messages import Control, ShareRound, Telemetry, Tick, pack
 from protocol.scenario import Scenario, load_scenario
@@ -21,7 +21,7 @@ from protocol.transport import Inbound, Outbound
 from sim.channel import ChannelModel
 from sim.node import SimNode
 
-SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
+SCENARIOS = Path(__file__).resolve().parents[3] / "scenarios"
 RUN = "unit"
 
 

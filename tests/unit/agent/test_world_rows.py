@@ -78,7 +78,7 @@ def test_a_dense_crowd_keeps_every_row_that_could_bind() -> None:
     from agent.admm import RobotAdmm
     from protocol.scenario import Scenario, load_scenario
 
-    base = load_scenario(Path(__file__).resolve().parents[2] / "scenarios"
+    base = load_scenario(Path(__file__).resolve().parents[3] / "scenarios"
                          / "random_start_proximity.toml").model_dump()
     base["coupling"]["max_neighbours"] = 1
     sc = Scenario.model_validate(base)

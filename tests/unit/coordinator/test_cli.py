@@ -8,11 +8,11 @@ import pytest
 from typer.testing import CliRunner
 
 from coordinator.cli import app
-from coordinator.inmemory import run_inmemory
-from coordinator.replay import record_inmemory
+from coordinator.reference.inmemory import run_inmemory
+from coordinator.reference.replay import record_inmemory
 from protocol.scenario import load_scenario
 
-SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
+SCENARIOS = Path(__file__).resolve().parents[3] / "scenarios"
 runner = CliRunner()
 
 

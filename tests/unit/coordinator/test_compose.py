@@ -17,7 +17,7 @@ import yaml
 
 from protocol.scenario import load_scenario
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 DEFAULT_SCENARIO = "scenarios/paper_ex3_circle_to_triangle.toml"
 ROUTER = "tcp/zenohd:7447"
 

@@ -9,10 +9,10 @@ from pathlib import Path
 
 from pydantic import BaseModel
 
-from coordinator.inmemory import run_inmemory
+from coordinator.reference.inmemory import run_inmemory
 from protocol.scenario import Scenario, load_scenario
 
-EXAMPLE = Path(__file__).resolve().parents[2] / "scenarios" / "example_all_fields.toml"
+EXAMPLE = Path(__file__).resolve().parents[3] / "scenarios" / "example_all_fields.toml"
 
 
 def _models(tp: object) -> list[type[BaseModel]]:

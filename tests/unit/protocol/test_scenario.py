@@ -234,7 +234,7 @@ def test_invalid_field_in_a_file_names_the_file(tmp_path: Path) -> None:
     assert "safety.dmin_m" in str(info.value)
 
 
-SHIPPED = sorted((Path(__file__).parents[2] / "scenarios").glob("*.toml"))
+SHIPPED = sorted((Path(__file__).parents[3] / "scenarios").glob("*.toml"))
 
 
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)

@@ -248,7 +248,7 @@ def test_bad_endpoints_are_refused(endpoint: str) -> None:
 
 
 @pytest.mark.parametrize(
-    "path", sorted((Path(__file__).parents[2] / "scenarios").glob("*.toml")), ids=lambda p: p.stem
+    "path", sorted((Path(__file__).parents[3] / "scenarios").glob("*.toml")), ids=lambda p: p.stem
 )
 def test_shipped_scenario_networks_build(path: Path) -> None:
     sc = load_scenario(path)

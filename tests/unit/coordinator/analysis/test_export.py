@@ -1,4 +1,4 @@
-"""coordinator.export: long-format tables that round-trip the recorded arrays."""
+"""coordinator.analysis.export: long-format tables that round-trip the recorded arrays."""
 
 from __future__ import annotations
 
@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coordinator.export import ExportError, export_run, step_series
-from coordinator.inmemory import run_inmemory
-from coordinator.record import LoadedRun, load_run
-from coordinator.replay import record_inmemory
+from coordinator.analysis.export import ExportError, export_run, step_series
+from coordinator.record.writer import LoadedRun, load_run
+from coordinator.reference.inmemory import run_inmemory
+from coordinator.reference.replay import record_inmemory
 from protocol.scenario import load_scenario
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[4]
 EX3 = ROOT / "scenarios" / "paper_ex3_circle_to_triangle.toml"
 STEPS = 60
 

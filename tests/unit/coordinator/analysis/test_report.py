@@ -1,4 +1,4 @@
-"""coordinator.report: figures of the documented size, report.md, the GIF."""
+"""coordinator.analysis.report: figures of the documented size, report.md, the GIF."""
 
 from __future__ import annotations
 
@@ -15,10 +15,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 from PIL import Image
 
-from coordinator.inmemory import run_inmemory
-from coordinator.record import load_run
-from coordinator.replay import record_inmemory
-from coordinator.report import (
+from coordinator.analysis.report import (
     FIGURES,
     GIF_SIZE_IN,
     MAX_GIF_FRAMES,
@@ -28,9 +25,12 @@ from coordinator.report import (
     gif_frames,
     write_report,
 )
+from coordinator.record.writer import load_run
+from coordinator.reference.inmemory import run_inmemory
+from coordinator.reference.replay import record_inmemory
 from protocol.scenario import DiscObstacle, PolygonObstacle, load_scenario
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[4]
 EX3 = ROOT / "scenarios" / "paper_ex3_circle_to_triangle.toml"
 STEPS = 60
 GIF_DPI = 50  # small frames keep the test fast; the size still has to match

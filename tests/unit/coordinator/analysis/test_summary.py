@@ -1,4 +1,4 @@
-"""coordinator.summary: the run summary shared by in-memory and recorded runs."""
+"""coordinator.analysis.summary: the run summary shared by in-memory and recorded runs."""
 
 from __future__ import annotations
 
@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coordinator.inmemory import run_inmemory
-from coordinator.summary import json_safe, stats, summarize, summary_from_record
+from coordinator.analysis.summary import json_safe, stats, summarize, summary_from_record
+from coordinator.reference.inmemory import run_inmemory
 from protocol.scenario import Scenario, load_scenario
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[4]
 
 REQUIRED = {
     "scenario", "n_robots", "dim", "mode", "seed", "steps", "sim_time_s", "wall_time_s",

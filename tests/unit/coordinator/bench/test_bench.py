@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coordinator.bench import (
+from coordinator.bench.runner import (
     GAP_TARGET,
     BenchReport,
     Distribution,

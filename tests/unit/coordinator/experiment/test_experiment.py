@@ -1,4 +1,4 @@
-"""``coordinator.experiment``'s pure parts: the grid, one run's row, aggregation, tables."""
+"""``coordinator.experiment.sweep``'s pure parts: the grid, one run's row, aggregation, tables."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from coordinator.experiment import (
+from coordinator.experiment.sweep import (
     CSV_NAME,
     ExperimentFileError,
     ExperimentOptions,
@@ -26,7 +26,7 @@ from coordinator.experiment import (
     write_outputs,
 )
 
-SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
+SCENARIOS = Path(__file__).resolve().parents[4] / "scenarios"
 
 
 def test_grid_lists_parse_and_reject_bad_values() -> None:

@@ -10,16 +10,16 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-import coordinator.record as record_mod
-from coordinator.inmemory import run_inmemory
-from coordinator.record import RunRecorder, load_run
-from coordinator.summary import summary_from_record
+import coordinator.record.writer as record_mod
+from coordinator.analysis.summary import summary_from_record
+from coordinator.record.writer import RunRecorder, load_run
+from coordinator.reference.inmemory import run_inmemory
 from protocol import keys
 from protocol.messages import Control, ShareRound, Telemetry, Tick, pack
 from protocol.scenario import Scenario, load_scenario
 from sim.dynamics import zoh_step
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[4]
 EX1 = ROOT / "scenarios" / "paper_ex1_rigid.toml"
 RUN = "test-run"
 T0_NS = 1_700_000_000_000_000_000

@@ -1,5 +1,5 @@
-"""coordinator.replay: an in-memory run recorded through the real RunRecorder, and the
-Foxglove channels of coordinator.record / coordinator.foxglove."""
+"""coordinator.reference.replay: an in-memory run recorded through the real RunRecorder, and the
+Foxglove channels of coordinator.record.writer / coordinator.record.foxglove."""
 
 from __future__ import annotations
 
@@ -13,17 +13,17 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from coordinator import foxglove
-from coordinator.export import step_series
-from coordinator.inmemory import RunRecord, run_inmemory
-from coordinator.record import LoadedRun, load_run
-from coordinator.replay import record_inmemory
-from coordinator.summary import summary_from_record
+from coordinator.analysis.export import step_series
+from coordinator.analysis.summary import summary_from_record
+from coordinator.record import foxglove
+from coordinator.record.writer import LoadedRun, load_run
+from coordinator.reference.inmemory import RunRecord, run_inmemory
+from coordinator.reference.replay import record_inmemory
 from protocol import keys
 from protocol.messages import Command
 from protocol.scenario import DiscObstacle, PolygonObstacle, Scenario, load_scenario
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[4]
 EX3 = ROOT / "scenarios" / "paper_ex3_circle_to_triangle.toml"
 STEPS = 60
 RUN_ID = "inmemory"

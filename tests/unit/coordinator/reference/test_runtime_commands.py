@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 from agent.schedules import FormationSchedule
-from coordinator.inmemory import run_inmemory
+from coordinator.reference.inmemory import run_inmemory
 from protocol.messages import Command
 from protocol.scenario import load_scenario
 
-SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
+SCENARIOS = Path(__file__).resolve().parents[4] / "scenarios"
 
 
 def test_formation_command_morphs_continuously_from_where_the_shape_is() -> None:
