@@ -17,6 +17,8 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from protocol.profiles import ScaleRotate, formation_goal_positions_m
+
 FloatArray = NDArray[np.float64]
 
 
@@ -425,10 +427,7 @@ class Scenario(_Model):
     def goal_positions(self) -> FloatArray:
         """Each robot's goal (N, dim): its slot of the final formation, or its own goal."""
         if self.goals is None:
-            assert self.formation is not None
-            from agent.schedules import FormationSchedule  # agent depends on protocol
-
-            return FormationSchedule(self).at(1e9).positions
+            return formation_goal_positions_m(self)
         if self.goals.positions_m is not None:
             return np.asarray(self.goals.positions_m, dtype=np.float64)
         p0, _ = self.initial_state()
@@ -633,8 +632,6 @@ def _check_edges(sc: Scenario) -> None:
 
 def _check_scale_positive(sc: Scenario) -> None:
     """Gamma(t) must stay invertible: reject a scale schedule that reaches 0 on [0, duration]."""
-    from agent.schedules import ScaleRotate  # local import: agent depends on protocol, not back
-
     if sc.formation is None:
         return
     sched = ScaleRotate(sc.formation.scale_rotate)
