@@ -84,3 +84,21 @@ def braking_mps2(v_mps: ArrayLike, kd_per_s: float, u_max_mps2: float) -> FloatA
     scale = np.where(norm > u_max_mps2, u_max_mps2 / np.maximum(norm, 1e-300), 1.0)
     out: FloatArray = u * scale
     return out
+
+
+def segment_min_distance(p: FloatArray, v: FloatArray, u: FloatArray, dt_s: float,
+                         substeps: int = 8) -> float:
+    """Smallest pair distance over one ZOH step, sampled at ``substeps`` instants and the ends.
+
+    The recorder, the summary and the tests measure a step with this one function, so a
+    recorded run and its summary agree on the closest approach."""
+    n = len(p)
+    best = np.inf
+    iu, ju = np.triu_indices(n, k=1)
+    for s in range(substeps + 1):
+        tau = dt_s * s / substeps
+        q = p + v * tau + 0.5 * u * tau * tau
+        d = np.linalg.norm(q[iu] - q[ju], axis=1)
+        if len(d):
+            best = min(best, float(d.min()))
+    return best

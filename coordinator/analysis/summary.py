@@ -39,9 +39,9 @@ from coordinator.reference.central import (
     solve_central,
     solve_half_split,
 )
-from coordinator.reference.inmemory import RunRecord, segment_min_distance
 from protocol.messages import Command
 from protocol.scenario import DiscObstacle, Scenario
+from sim.dynamics import segment_min_distance
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -332,32 +332,3 @@ def _check_shapes(n_steps: int, n: int, dim: int, t_s: FloatArray, p_m: FloatArr
     for name, (got, want) in expected.items():
         if got != want:
             raise ValueError(f"summarize: {name} has shape {got}, expected {want}")
-
-
-def summary_from_record(record: RunRecord, mode: str = "inmemory", seed: int | None = None,
-                        wall_time_s: float | None = None, *, exit_reason: str = "completed",
-                        compute_gaps: bool = True) -> dict[str, object]:
-    """The summary of an in-memory run (``seed`` defaults to the scenario's, ``wall_time_s``
-    to the record's)."""
-    status = np.asarray(record.status)
-    return summarize(
-        record.scenario,
-        t_s=np.asarray(record.t, dtype=np.float64),
-        p_m=record.p,
-        v_mps=record.v,
-        u_mps2=record.u_applied,
-        u_committed_mps2=record.u,
-        u_des_mps2=record.u_des,
-        rounds=np.asarray(record.rounds, dtype=np.float64),
-        primal_residual_mps2=record.primal_residual,
-        step_latency_ms=None,
-        infeasible=status == "infeasible",
-        fallback=(status == "fallback") | (status == "brake"),
-        mode=mode,
-        seed=record.scenario.seed if seed is None else seed,
-        wall_time_s=record.wall_time_s if wall_time_s is None else wall_time_s,
-        messages=record.messages,
-        exit_reason=exit_reason,
-        compute_gaps=compute_gaps,
-        commands=record.commands,
-    )

@@ -67,10 +67,10 @@ from numpy.typing import NDArray
 from agent.schedules import FormationSchedule
 from coordinator.analysis.summary import formation_errors_m, json_safe, pair_distance_m, summarize
 from coordinator.record import foxglove
-from coordinator.reference.inmemory import segment_min_distance
 from protocol import keys
 from protocol.messages import Command, Control, ShareRound, Telemetry, Tick
 from protocol.scenario import Scenario, ScenarioError, parse_scenario
+from sim.dynamics import segment_min_distance
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]

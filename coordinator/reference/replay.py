@@ -30,6 +30,7 @@ from typing import Literal, get_args
 
 import numpy as np
 
+from coordinator.analysis.summary import summarize
 from coordinator.record.writer import RunRecorder
 from coordinator.reference.inmemory import RunRecord
 from protocol.messages import Control, Telemetry, Tick, pack
@@ -104,3 +105,32 @@ def record_inmemory(record: RunRecord, out_dir: Path, *, scenario_path: str | No
         recorder.close(exit_reason=exit_reason, wall_time_s=record.wall_time_s,
                        messages=dict(record.messages))
     return out_dir
+
+
+def summary_from_record(record: RunRecord, mode: str = "inmemory", seed: int | None = None,
+                        wall_time_s: float | None = None, *, exit_reason: str = "completed",
+                        compute_gaps: bool = True) -> dict[str, object]:
+    """The summary of an in-memory run (``seed`` defaults to the scenario's, ``wall_time_s``
+    to the record's)."""
+    status = np.asarray(record.status)
+    return summarize(
+        record.scenario,
+        t_s=np.asarray(record.t, dtype=np.float64),
+        p_m=record.p,
+        v_mps=record.v,
+        u_mps2=record.u_applied,
+        u_committed_mps2=record.u,
+        u_des_mps2=record.u_des,
+        rounds=np.asarray(record.rounds, dtype=np.float64),
+        primal_residual_mps2=record.primal_residual,
+        step_latency_ms=None,
+        infeasible=status == "infeasible",
+        fallback=(status == "fallback") | (status == "brake"),
+        mode=mode,
+        seed=record.scenario.seed if seed is None else seed,
+        wall_time_s=record.wall_time_s if wall_time_s is None else wall_time_s,
+        messages=record.messages,
+        exit_reason=exit_reason,
+        compute_gaps=compute_gaps,
+        commands=record.commands,
+    )

@@ -20,7 +20,7 @@ import pytest
 
 from coordinator.experiment.sweep import with_duration
 from coordinator.record.writer import LoadedRun, load_run
-from coordinator.reference.inmemory import segment_min_distance
+from sim.dynamics import segment_min_distance
 from tests.integration.harness import SCENARIOS, CoordinatorProcess, Launcher, group_alive
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]

@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coordinator.analysis.summary import json_safe, stats, summarize, summary_from_record
+from coordinator.analysis.summary import json_safe, stats, summarize
 from coordinator.reference.inmemory import run_inmemory
+from coordinator.reference.replay import summary_from_record
 from protocol.scenario import Scenario, load_scenario
 
 ROOT = Path(__file__).resolve().parents[4]

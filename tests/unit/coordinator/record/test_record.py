@@ -11,9 +11,9 @@ import pytest
 from mcap.reader import make_reader
 
 import coordinator.record.writer as record_mod
-from coordinator.analysis.summary import summary_from_record
 from coordinator.record.writer import RunRecorder, load_run
 from coordinator.reference.inmemory import run_inmemory
+from coordinator.reference.replay import summary_from_record
 from protocol import keys
 from protocol.messages import Control, ShareRound, Telemetry, Tick, pack
 from protocol.scenario import Scenario, load_scenario

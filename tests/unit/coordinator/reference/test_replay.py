@@ -14,11 +14,10 @@ import pytest
 from mcap.reader import make_reader
 
 from coordinator.analysis.export import step_series
-from coordinator.analysis.summary import summary_from_record
 from coordinator.record import foxglove
 from coordinator.record.writer import LoadedRun, load_run
 from coordinator.reference.inmemory import RunRecord, run_inmemory
-from coordinator.reference.replay import record_inmemory
+from coordinator.reference.replay import record_inmemory, summary_from_record
 from protocol import keys
 from protocol.messages import Command
 from protocol.scenario import DiscObstacle, PolygonObstacle, Scenario, load_scenario
