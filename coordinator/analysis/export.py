@@ -38,7 +38,7 @@ from coordinator.analysis.summary import (
     segment_min_distances_m,
     step_comparisons,
 )
-from coordinator.record.writer import LoadedRun, load_run
+from coordinator.record.reader import LoadedRun, load_run
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]

@@ -56,7 +56,7 @@ from numpy.typing import NDArray
 from agent.schedules import FormationSchedule
 from coordinator.analysis.export import StepSeries, step_series
 from coordinator.record.foxglove import disc_centre_m, robot_colour
-from coordinator.record.writer import LoadedRun, load_run
+from coordinator.record.reader import LoadedRun, load_run
 from protocol.scenario import DiscObstacle, PolygonObstacle, Scenario
 
 FloatArray = NDArray[np.float64]

@@ -62,7 +62,8 @@ from agent.coupling import coupled_pairs
 from agent.nominal import formation_neighbours
 from agent.schedules import FormationSchedule
 from coordinator.analysis.summary import json_safe
-from coordinator.record.writer import LoadedRun, RunRecorder, load_run
+from coordinator.record.reader import LoadedRun, load_run
+from coordinator.record.writer import RunRecorder
 from coordinator.reference.central import (
     build_problem,
     joint_cost,
@@ -656,8 +657,7 @@ class _WindowProbe:
 
 
 class BenchRecorder(RunRecorder):
-    """``RunRecorder`` that also drives the window probe from its ticks. Its summary skips the
-    per-step QP re-solves: the bench solves them itself, timed, on the same recorded states."""
+    """``RunRecorder`` that also drives the window probe from its ticks."""
 
     probe: _WindowProbe | None = None
 
@@ -665,9 +665,6 @@ class BenchRecorder(RunRecorder):
         super().on_tick(tick, t_recv_ns)
         if self.probe is not None:
             self.probe.on_tick(tick.step)
-
-    def close(self, **kwargs: Any) -> dict[str, object]:
-        return super().close(**{**kwargs, "compute_gaps": False})
 
 
 # --------------------------------------------------------------------------- analysis
@@ -800,8 +797,10 @@ async def run_size(n_robots: int, mode: Mode, options: BenchOptions, router: str
         recorder.probe = probe
         return recorder
 
+    # The summary skips its per-step QP re-solves: the bench solves them itself, timed, on
+    # the same recorded states.
     launch = LaunchOptions(scenario_path=scenario_path, out_dir=run_dir, run_id=run_id,
-                           mode=mode, router=router)
+                           mode=mode, router=router, summary_gaps=False)
     try:
         outcome = await launch_run(launch, scenario, PlainProgress(sys.stderr),
                                    recorder_factory=factory, interrupt=interrupt)

@@ -39,7 +39,8 @@ from typing import Any
 
 import numpy as np
 
-from coordinator.record.writer import RunRecorder, load_run
+from coordinator.record.reader import load_run
+from coordinator.record.writer import RunRecorder
 from coordinator.run.launcher import (
     LaunchOptions,
     RunOutcome,

@@ -30,6 +30,7 @@ from typing import Literal, get_args
 
 import numpy as np
 
+from coordinator.analysis.recorded import summarize_and_close
 from coordinator.analysis.summary import summarize
 from coordinator.record.writer import RunRecorder
 from coordinator.reference.inmemory import RunRecord
@@ -102,8 +103,8 @@ def record_inmemory(record: RunRecord, out_dir: Path, *, scenario_path: str | No
         exit_reason = "completed"
     finally:
         # Close even on error: a half-fed recorder still leaves a readable record.
-        recorder.close(exit_reason=exit_reason, wall_time_s=record.wall_time_s,
-                       messages=dict(record.messages))
+        summarize_and_close(recorder, exit_reason=exit_reason,
+                            wall_time_s=record.wall_time_s, messages=dict(record.messages))
     return out_dir
 
 

@@ -53,6 +53,7 @@ from typing import IO, Any
 
 import zenoh
 
+from coordinator.analysis.recorded import summarize_and_close
 from coordinator.run.monitor import ProgressView, Recorder, RunMonitor
 from coordinator.run.registry import advertise_run, withdraw_run
 from protocol import keys, zconfig
@@ -103,6 +104,8 @@ class LaunchOptions:
     restart_crashed: bool = False
     key_file: Path | None = None  # None: $SAFEFORM_KEY, or unsigned
     zenoh_config: Path | None = None
+    # False: the summary skips its per-step QP re-solves (the bench times its own).
+    summary_gaps: bool = True
 
 
 @dataclass(frozen=True, slots=True)
@@ -409,7 +412,8 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
     ``RunRecorder(out_dir, scenario, scenario_path=, run_id=, mode=, seed=)`` with the
     effective scenario.
 
-    The record is closed (``summary.json`` written) whatever happens, also when this raises.
+    The record is summarised and closed (``summary.json`` written) whatever happens, also
+    when this raises.
     """
     loop = asyncio.get_running_loop()
     wall0 = time.perf_counter()
@@ -513,12 +517,12 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
         # The summary re-solves every recorded step's central QP: say why there is a pause.
         progress.note(f"{exit_reason}; writing the record and summary to {out_dir}")
         # After Ctrl-C the user wants the prompt back: skip the per-step QP re-solves.
-        summary = recorder.close(exit_reason=exit_reason, wall_time_s=wall_time_s,
-                                 messages=monitor.message_totals(read_json_object(stats_path)),
-                                 compute_gaps=exit_reason != "interrupted",
-                                 extra={"faults": faults.as_dict(),
-                                        "rejections": monitor.rejection_counts(),
-                                        "signed": key is not None})
+        summary = summarize_and_close(
+            recorder, exit_reason=exit_reason, wall_time_s=wall_time_s,
+            messages=monitor.message_totals(read_json_object(stats_path)),
+            compute_gaps=options.summary_gaps and exit_reason != "interrupted",
+            extra={"faults": faults.as_dict(), "rejections": monitor.rejection_counts(),
+                   "signed": key is not None})
     return RunOutcome(exit_reason=exit_reason, completed=exit_reason == "completed",
                       interrupted=exit_reason == "interrupted", summary=summary,
                       out_dir=out_dir, wall_time_s=wall_time_s, pids=pids,

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from coordinator.analysis.summary import robot_goal_errors_m
-from coordinator.record.writer import load_run
+from coordinator.record.reader import load_run
 from tests.integration.harness import SCENARIOS, Launcher
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]

@@ -19,7 +19,7 @@ import pytest
 import pytest_asyncio
 
 from coordinator.analysis.summary import formation_errors_m
-from coordinator.record.writer import LoadedRun, load_run
+from coordinator.record.reader import LoadedRun, load_run
 from coordinator.reference.inmemory import run_inmemory
 from protocol.scenario import load_scenario
 from tests.integration.harness import (

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from coordinator.experiment.sweep import with_duration
-from coordinator.record.writer import LoadedRun, load_run
+from coordinator.record.reader import LoadedRun, load_run
 from sim.dynamics import segment_min_distance
 from tests.integration.harness import SCENARIOS, CoordinatorProcess, Launcher, group_alive
 

@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from coordinator.experiment.sweep import with_duration
-from coordinator.record.writer import load_run
+from coordinator.record.reader import load_run
 from coordinator.reference.inmemory import run_inmemory
 from protocol import keys
 from protocol.scenario import load_scenario

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from coordinator.analysis.export import ExportError, export_run, step_series
-from coordinator.record.writer import LoadedRun, load_run
+from coordinator.record.reader import LoadedRun, load_run
 from coordinator.reference.inmemory import run_inmemory
 from coordinator.reference.replay import record_inmemory
 from protocol.scenario import load_scenario

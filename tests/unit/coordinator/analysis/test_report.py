@@ -25,7 +25,7 @@ from coordinator.analysis.report import (
     gif_frames,
     write_report,
 )
-from coordinator.record.writer import load_run
+from coordinator.record.reader import load_run
 from coordinator.reference.inmemory import run_inmemory
 from coordinator.reference.replay import record_inmemory
 from protocol.scenario import DiscObstacle, PolygonObstacle, load_scenario

@@ -11,7 +11,9 @@ import pytest
 from mcap.reader import make_reader
 
 import coordinator.record.writer as record_mod
-from coordinator.record.writer import RunRecorder, load_run
+from coordinator.analysis.recorded import summarize_and_close
+from coordinator.record.reader import load_run
+from coordinator.record.writer import RunRecorder
 from coordinator.reference.inmemory import run_inmemory
 from coordinator.reference.replay import summary_from_record
 from protocol import keys
@@ -96,8 +98,8 @@ def _record(out: Path, scenario: Scenario, *, skip: tuple[int, int] | None = Non
                 rec.on_control(ctl.model_copy(update={"u": pack(np.zeros(2))}), base + 9_999_999)
                 rec.on_telemetry(_telemetry(k, i).model_copy(update={"rounds": 0}),
                                  base + 9_999_999)
-    summary = rec.close(exit_reason="completed", wall_time_s=1.25,
-                        messages={"sent": 10, "received": 9, "dropped_injected": 1})
+    summary = summarize_and_close(rec, exit_reason="completed", wall_time_s=1.25,
+                                  messages={"sent": 10, "received": 9, "dropped_injected": 1})
     return rec, summary, us
 
 
@@ -231,7 +233,9 @@ def test_messages_after_close_are_ignored(tmp_path: Path, scenario: Scenario) ->
     rec.on_event("late", T0_NS)
     assert rec.counts["after_close"] == 5
     assert (tmp_path / "run.mcap").stat().st_size == size
-    assert rec.close(exit_reason="again", wall_time_s=0.0, messages={}) == summary
+    rec.close({"exit": "again"})  # closed already: nothing is written
+    assert (tmp_path / "run.mcap").stat().st_size == size
+    assert json.loads((tmp_path / "summary.json").read_text()) == summary
     assert load_run(tmp_path).n_ticks == STEPS + 1
 
 
@@ -243,7 +247,7 @@ def test_invalid_messages_are_counted_and_reported_once(tmp_path: Path,
     rec.on_control(bad, T0_NS)
     rec.on_control(bad, T0_NS + 1)
     rec.on_tick(Tick(step=0, t_s=0.0, n_robots=2, dim=2, p=(0.0,) * 4, v=(0.0,) * 4), T0_NS)
-    rec.close(exit_reason="aborted", wall_time_s=0.0, messages={})
+    summarize_and_close(rec, exit_reason="aborted", wall_time_s=0.0, messages={})
     run = load_run(tmp_path)
     assert rec.counts["invalid"] == 3
     warnings = [e for e in run.events if e[1] == "warning"]
@@ -273,7 +277,7 @@ def test_record_of_a_killed_coordinator_loads_its_prefix(
         got = int(run.tick_received.sum())
         assert at_least <= got <= 3, name
         np.testing.assert_array_equal(run.p[:got], np.stack([t.positions() for t in ticks[:got]]))
-    rec.close(exit_reason="completed", wall_time_s=0.0, messages={})
+    summarize_and_close(rec, exit_reason="completed", wall_time_s=0.0, messages={})
     assert load_run(live).complete
 
 
@@ -281,7 +285,7 @@ def test_unreadable_scenario_path_falls_back_to_recorded_model(tmp_path: Path,
                                                                scenario: Scenario) -> None:
     rec = RunRecorder(tmp_path, scenario, scenario_path=str(tmp_path / "gone.toml"),
                       run_id=RUN, mode="lockstep", seed=0)
-    rec.close(exit_reason="aborted", wall_time_s=0.0, messages={})
+    summarize_and_close(rec, exit_reason="aborted", wall_time_s=0.0, messages={})
     run = load_run(tmp_path)
     assert run.params["scenario_toml"] is None and run.scenario == scenario
     assert any("not readable" in e[2] for e in run.events)
@@ -310,8 +314,8 @@ def test_recorded_inmemory_run_summarizes_like_the_record(tmp_path: Path,
                     primal_residual_mps2=float(record.primal_residual[k, i]),
                     dual_residual_mps2=0.0, solve_time_s=0.0, step_time_s=0.0,
                     active_collision_rows=0), T0_NS + k * STEP_NS + 2)
-    recorded = rec.close(exit_reason="completed", wall_time_s=record.wall_time_s,
-                         messages=record.messages)
+    recorded = summarize_and_close(rec, exit_reason="completed",
+                                   wall_time_s=record.wall_time_s, messages=record.messages)
     direct = summary_from_record(record, "inmemory", scenario.seed, record.wall_time_s)
     for key in ("steps", "sim_time_s", "min_pair_distance_m", "collisions",
                 "active_collision_steps", "final_goal_error_m", "final_formation_error_m",
@@ -321,3 +325,25 @@ def test_recorded_inmemory_run_summarizes_like_the_record(tmp_path: Path,
     assert direct["step_latency_ms"] == {"median": None, "p99": None, "max": None}
     latency = recorded["step_latency_ms"]
     assert isinstance(latency, dict) and latency["max"] == pytest.approx(1e-6)
+
+
+def test_the_recorder_records_and_the_caller_summarises(tmp_path: Path,
+                                                        scenario: Scenario) -> None:
+    # stop() hands back what was recorded; close() without a summary finishes a complete
+    # record and writes no summary: the recorder never runs the analysis itself.
+    ticks, controls, _ = _synthetic(scenario)
+    rec = RunRecorder(tmp_path, scenario, scenario_path=str(EX1), run_id=RUN, mode="lockstep",
+                      seed=0)
+    for k in range(3):
+        rec.on_tick(ticks[k], T0_NS + k * STEP_NS)
+        for ctl in controls[k]:
+            rec.on_control(ctl, T0_NS + k * STEP_NS + 1)
+    stopped = rec.stop()
+    assert stopped.n_ticks == 3 and stopped.summary is None and rec.stop() is stopped
+    rec.on_tick(ticks[3], T0_NS + 3 * STEP_NS)
+    assert rec.counts["after_close"] == 1
+    rec.close()
+    assert not (tmp_path / "summary.json").exists()
+    run = load_run(tmp_path)
+    assert run.complete and run.summary is None and run.n_ticks == 3
+    np.testing.assert_array_equal(run.p, stopped.p)

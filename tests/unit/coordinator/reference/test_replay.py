@@ -15,7 +15,7 @@ from mcap.reader import make_reader
 
 from coordinator.analysis.export import step_series
 from coordinator.record import foxglove
-from coordinator.record.writer import LoadedRun, load_run
+from coordinator.record.reader import LoadedRun, load_run
 from coordinator.reference.inmemory import RunRecord, run_inmemory
 from coordinator.reference.replay import record_inmemory, summary_from_record
 from protocol import keys

@@ -1,0 +1,163 @@
+"""What ``run.mcap`` holds: the run directory's file names, the record's own topics, and the
+JSON schema of every channel. Shared by the writer and the reader (``coordinator.record``).
+
+The schemas of messages recorded as the model sends them (Control, Telemetry, Command) are
+generated from the ``protocol.messages`` models, so a new field is described where it is
+declared; Tick's is generated too, with its packed state arrays described as the per-robot
+arrays the recorder writes.
+
+A run directory holds ``run.mcap`` and, once the recorder is closed, ``summary.json``.
+
+Channels of ``run.mcap`` (message encoding ``json``, schema encoding ``jsonschema``; Foxglove
+and ``mcap.reader.make_reader`` read it as is). Each message's ``log_time`` is the time the
+coordinator received it (ns, the clock of the ``t_recv_ns`` arguments); ``publish_time`` is the
+sim time of its step (ns since the start of the run) where known.
+
+Topics, each ``topic`` (schema): one message per ...
+
+- ``/run/params`` (safeform.RunParams): run, written first: scenario parameters, the
+  validated scenario and the TOML text it came from.
+- ``safeform/@v1/<run>/sim/tick`` (safeform.Tick): received tick, the first per step.
+- ``safeform/@v1/<run>/robot/<i>/control`` (safeform.Control): received control, the first
+  per step and robot.
+- ``safeform/@v1/<run>/robot/<i>/telemetry`` (safeform.Telemetry): likewise.
+- ``safeform/@v1/<run>/robot/<i>/admm`` (safeform.AdmmStep): step and sending robot, the
+  ADMM messages it sent aggregated.
+- ``/metrics/step`` (safeform.StepMetrics): tick, derived live metrics (formation error,
+  segment minimum distance, step latency, ADMM rounds and primal residual, ADMM messages,
+  run totals of injected drops and rejected messages); each field plots directly in
+  Foxglove's Plot panel (``/metrics/step.min_pair_distance_m``).
+- ``/viz/scene`` (foxglove.SceneUpdate): tick, the 3D scene (robots, safety discs of radius
+  ``d_min/2``, formation edges, formation reference, obstacles); see
+  ``coordinator.record.foxglove``.
+- ``/viz/robot/<i>/pose`` (foxglove.PoseInFrame): tick and robot, position and heading.
+- ``/run/events`` (foxglove.Log): event (liveliness joins and losses, warnings).
+- ``/run/summary`` (safeform.RunSummary): run, written last (also in ``summary.json``).
+
+Vectors are JSON arrays; a state or control of N robots is N arrays of ``dim`` numbers.
+Non-finite numbers are written as ``null`` (JSON has no NaN) and read back as NaN.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from coordinator.record import foxglove
+from protocol.messages import Command, Control, Telemetry, Tick
+
+MCAP_NAME = "run.mcap"
+SUMMARY_NAME = "summary.json"
+RECORD_FORMAT_VERSION = 1
+
+TOPIC_PARAMS = "/run/params"
+TOPIC_SUMMARY = "/run/summary"
+TOPIC_EVENTS = "/run/events"
+TOPIC_METRICS = "/metrics/step"
+
+MISSING_STATUS = "missing"
+EventLevel = Literal["debug", "info", "warning", "error"]
+# foxglove.Log levels: UNKNOWN=0, DEBUG=1, INFO=2, WARNING=3, ERROR=4, FATAL=5.
+FOXGLOVE_LEVEL: dict[str, int] = {"debug": 1, "info": 2, "warning": 3, "error": 4}
+LEVEL_NAME = {v: k for k, v in FOXGLOVE_LEVEL.items()}
+
+# Channels derived from the ticks (Foxglove's 3D scene and poses); a reader may skip them.
+VIZ_PREFIX = "/viz/"
+
+# --------------------------------------------------------------------------- JSON schemas
+
+_NUMBER = {"type": ["number", "null"]}
+_INT = {"type": "integer"}
+
+
+def _vectors(description: str) -> dict[str, Any]:
+    return {"type": "array", "description": description,
+            "items": {"type": "array", "items": _NUMBER}}
+
+
+def _vector(description: str) -> dict[str, Any]:
+    return {"type": "array", "description": description, "items": _NUMBER}
+
+
+def _object(title: str, description: str, properties: dict[str, Any],
+            open_ended: bool = False) -> dict[str, Any]:
+    return {"title": title, "description": description, "type": "object",
+            "properties": properties, "additionalProperties": open_ended}
+
+
+def _from_model(model: type[Tick | Control], *, vectors: dict[str, str] | None = None,
+                vector: dict[str, str] | None = None) -> dict[str, Any]:
+    """The recorded message's schema, generated from its ``protocol.messages`` model: the same
+    fields, types and enums (a control's status list is the model's). Float arrays are
+    rewritten as recorded: ``vectors`` (packed N x dim in the message) as one array per robot,
+    ``vector`` as one array, both with ``null`` for a non-finite number."""
+    schema = model.model_json_schema()
+    schema["title"] = f"safeform.{model.__name__}"
+    props = schema["properties"]
+    for name, description in (vectors or {}).items():
+        props[name] = _vectors(description)
+    for name, description in (vector or {}).items():
+        props[name] = _vector(description)
+    return schema
+
+
+SCHEMAS: dict[str, dict[str, Any]] = {
+    "safeform.RunParams": _object(
+        "safeform.RunParams",
+        "Run parameters: d_min (m), alpha1/alpha2 (1/s), u_max (m/s^2), dt (s), the scenario "
+        "as validated (scenario) and the TOML text it was loaded from (scenario_toml).",
+        {"format_version": _INT, "run_id": {"type": "string"}, "mode": {"type": "string"},
+         "seed": _INT, "scenario_name": {"type": "string"},
+         "scenario_path": {"type": "string"}, "d_min": _NUMBER, "alpha1": _NUMBER,
+         "alpha2": _NUMBER, "u_max": _NUMBER, "dt": _NUMBER, "n_robots": _INT, "dim": _INT,
+         "steps": _INT, "sampling_margin": _NUMBER, "scenario_toml": {"type": ["string", "null"]},
+         "scenario": {"type": "object"}, "t_start_ns": _INT,
+         "latency_measured": {"type": "boolean"}},
+        open_ended=True,
+    ),
+    "safeform.Tick": _from_model(
+        Tick, vectors={"p": "positions (m), one array per robot",
+                       "v": "velocities (m/s), one array per robot",
+                       "u_applied": "control applied over the previous step (m/s^2)"}),
+    "safeform.Control": _from_model(
+        Control, vector={"u": "committed control (m/s^2)", "u_des": "nominal control (m/s^2)"}),
+    "safeform.Telemetry": Telemetry.model_json_schema(),
+    "safeform.Command": Command.model_json_schema(),
+    "safeform.AdmmStep": _object(
+        "safeform.AdmmStep",
+        "The ADMM messages one robot sent in one step, as seen by the coordinator.",
+        {"step": _INT, "robot": _INT, "messages": _INT,
+         "neighbours": {"type": "array", "items": _INT},
+         "max_round": _INT, "settled": {"type": "boolean"}, "done_messages": _INT,
+         "first_recv_ns": _INT, "last_recv_ns": _INT},
+    ),
+    "safeform.StepMetrics": _object(
+        "safeform.StepMetrics",
+        "Live metrics at a tick: formation error (m), smallest pair distance over the step's "
+        "segment (m; at the tick itself if the step's control is unknown), step latency (ms, "
+        "tick received to last control received; null if not measured), the largest ADMM "
+        "round count and primal residual (m/s^2) over the robots' telemetry, ADMM messages "
+        "seen, and the run totals so far of messages dropped by fault injection and rejected "
+        "(sums of the robots' cumulative telemetry counters; null without telemetry).",
+        {"step": _INT, "t_s": _NUMBER, "formation_error_m": _NUMBER,
+         "min_pair_distance_m": _NUMBER, "step_latency_ms": _NUMBER, "controls_received": _INT,
+         "max_rounds": {"type": ["integer", "null"]}, "max_primal_residual_mps2": _NUMBER,
+         "admm_messages": _INT,
+         "messages_dropped_injected_total": {"type": ["integer", "null"]},
+         "messages_rejected_total": {"type": ["integer", "null"]}},
+    ),
+    "safeform.RunSummary": {"title": "safeform.RunSummary", "type": "object",
+                            "description": "coordinator.analysis.summary.summarize output",
+                            "additionalProperties": True},
+    "foxglove.Log": _object(
+        "foxglove.Log", "A log message",
+        {"timestamp": {"type": "object", "properties": {
+            "sec": {"type": "integer", "minimum": 0},
+            "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}},
+         "level": {"type": "integer", "enum": [0, 1, 2, 3, 4, 5]},
+         "message": {"type": "string"}, "name": {"type": "string"},
+         "file": {"type": "string"}, "line": {"type": "integer", "minimum": 0}},
+    ),
+    **foxglove.SCHEMAS,
+}
+
+
