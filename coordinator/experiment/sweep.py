@@ -50,7 +50,7 @@ from coordinator.run.launcher import (
 )
 from coordinator.run.monitor import PlainProgress, ProgressView
 from protocol import keys
-from protocol.scenario import Scenario, load_scenario
+from protocol.scenario import Scenario
 from sim.channel import parse_latency_spec
 from sim.options import Mode
 
@@ -635,15 +635,3 @@ async def _launch(options: LaunchOptions, scenario: Scenario, progress: Progress
     with signals_handled(on_signal):
         return await launch_run(options, scenario, progress, recorder_factory=RunRecorder,
                                 interrupt=stop)
-
-
-def with_duration(scenario_path: Path, duration_s: float, out_path: Path) -> Path:
-    """A copy of a scenario file with ``duration_s`` replaced (short sweeps, tests)."""
-    text = scenario_path.read_text()
-    new, count = re.subn(r"(?m)^duration_s\s*=\s*[0-9.eE+-]+", f"duration_s = {duration_s}",
-                         text, count=1)
-    if count != 1:
-        raise ValueError(f"{scenario_path} has no top-level duration_s line")
-    out_path.write_text(new)
-    load_scenario(out_path)
-    return out_path

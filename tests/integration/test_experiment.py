@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from coordinator.experiment.sweep import CSV_NAME, FIGURE_NAME, MD_NAME, with_duration
+from coordinator.experiment.sweep import CSV_NAME, FIGURE_NAME, MD_NAME
+from protocol.scenario_toml import with_duration
 from tests.integration.harness import SCENARIOS, group_alive
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]

@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coordinator.experiment.sweep import with_duration
 from coordinator.record.reader import LoadedRun, load_run
+from protocol.scenario_toml import with_duration
 from sim.dynamics import segment_min_distance
 from tests.integration.harness import SCENARIOS, CoordinatorProcess, Launcher, group_alive
 

@@ -24,11 +24,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coordinator.experiment.sweep import with_duration
 from coordinator.record.reader import load_run
 from coordinator.reference.inmemory import run_inmemory
 from protocol import keys
 from protocol.scenario import load_scenario
+from protocol.scenario_toml import with_duration
 from tests.integration.harness import SCENARIOS, CoordinatorProcess, Launcher, group_alive
 from tests.integration.rogue import Rogue
 

@@ -21,7 +21,6 @@ from coordinator.experiment.sweep import (
     parse_latency_list,
     read_csv,
     run_row,
-    with_duration,
     write_csv,
     write_outputs,
 )
@@ -89,16 +88,6 @@ def test_outputs_are_written(tmp_path: Path) -> None:
     assert out["figure"].stat().st_size > 10_000
     report = markdown_report("s", options, aggregate(_rows()[:2]), 60.0)
     assert "every cell is collision-free" in report
-
-
-def test_a_shortened_copy_changes_only_the_duration(tmp_path: Path) -> None:
-    path = with_duration(SCENARIOS / "paper_ex3_circle_to_triangle.toml", 3.5,
-                         tmp_path / "short.toml")
-    text = path.read_text()
-    assert "duration_s = 3.5\n" in text and "duration_s = 8.0" in text  # the morph's stays
-    with pytest.raises(ValueError):
-        (tmp_path / "none.toml").write_text("name = 'x'\n")
-        with_duration(tmp_path / "none.toml", 1.0, tmp_path / "out.toml")
 
 
 def test_a_written_table_reads_back_typed(tmp_path: Path) -> None:
