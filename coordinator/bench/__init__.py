@@ -1,0 +1,37 @@
+"""``safeform bench``: what a control step costs, against the number of robots N.
+
+For every N it runs the real thing (a Zenoh router, the sim and N robot processes on loopback,
+no injected faults) through ``coordinator.run.launcher.launch_run`` and measures, per control
+step: wall time from the coordinator receiving tick k to it receiving the last of the N
+controls of step k, ADMM rounds, the committed controls' optimality gap to the centralized QP
+on the same recorded states (and that QP's solve time), the half-split filter's gap, and per
+robot the CPU time, messages and bytes sent and received, and the peak resident memory of
+every process.
+
+N = 5 runs the paper's example 3; other N run a ring formation derived from
+``scenarios/scale_20_formation.toml`` (same spacing, same proximity coupling with at most 6
+coupled neighbours), so the work per robot is comparable across N.
+
+It also measures the one-hop latency of the stack (two subprocesses ping-ponging 200-byte
+payloads through the same router with the same asyncio hand-over as the robots), so each step
+can be compared with its floor, ``rounds x one-hop latency + local solve time``.
+
+Where the numbers come from:
+
+- step wall time, controls, states, ``u_des``: the run's record (``coordinator.record.writer``);
+- rounds and local solve time: the robots' telemetry (``rounds``, ``solve_time_s``);
+- CPU time and peak RSS: ``/proc/<pid>/stat`` (utime + stime) and ``/proc/<pid>/status``
+  (``VmHWM``) of every child, read at the tick that opens the measured window and at the
+  last tick before the final one (the children are still alive then);
+- messages and bytes: a subscriber in the bench's own router session counts every payload
+  on the run's keys on the Zenoh thread (no decoding, no hand-over); "received" per robot is
+  what the router delivers to it: its ticks plus the ADMM payloads on the keys it subscribes
+  to.
+
+Modules: ``runner`` (the command), ``scenarios`` (what runs), ``pingpong`` (the latency
+probe and its child process), ``proc`` (``/proc`` readings), ``traffic`` (the payload
+counter), ``probe`` (the measured window), ``compare`` (from a record to the numbers),
+``results`` (the data and its JSON), ``render`` and ``plots`` (``bench.md``, ``bench.png``),
+``machine`` (the machine and the commit). The pure parts are unit-tested; benchmarks are never
+run as timed tests.
+"""

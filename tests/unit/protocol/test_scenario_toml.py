@@ -39,7 +39,7 @@ def test_revised_validates_the_whole_model_again() -> None:
     with pytest.raises(ScenarioError, match="duration_s"):
         revised(sc, duration_s=-1.0)
     # A nested change made with the nested model's model_copy is validated too.
-    with pytest.raises(ScenarioError, match="robots.count"):
+    with pytest.raises(ScenarioError, match=r"robots\.count"):
         revised(sc, robots=sc.robots.model_copy(update={"count": 0}))
     assert revised(sc, seed=3).seed == 3
 

@@ -11,29 +11,24 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coordinator.bench.runner import (
-    GAP_TARGET,
+from coordinator.analysis.numbers import Distribution
+from coordinator.bench.compare import GAP_TARGET
+from coordinator.bench.proc import read_proc_sample
+from coordinator.bench.render import render_markdown, render_paper, render_table, write_outputs
+from coordinator.bench.results import (
     BenchReport,
-    Distribution,
     PaperCheck,
     PingPong,
     SizeResult,
     Traffic,
-    TrafficCounter,
-    bench_scenario_text,
     floor_ms,
     floor_ratio,
     growth,
     load_report,
-    parse_robot_counts,
-    read_proc_sample,
-    render_markdown,
-    render_paper,
-    render_table,
-    ring_radius_m,
-    write_bench_scenario,
-    write_outputs,
 )
+from coordinator.bench.runner import parse_robot_counts
+from coordinator.bench.scenarios import bench_scenario_text, ring_radius_m, write_bench_scenario
+from coordinator.bench.traffic import TrafficCounter
 from protocol.scenario import load_scenario
 
 NAN = math.nan

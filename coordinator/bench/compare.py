@@ -1,0 +1,148 @@
+"""From a recorded bench run to its numbers: the committed controls against the centralized QP
+on the same states (timed), and one ``SizeResult``; the paper checks in the in-memory runner."""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agent.schedules import FormationSchedule
+from coordinator.analysis.numbers import Distribution
+from coordinator.analysis.summary import step_comparisons
+from coordinator.bench.results import (
+    PaperCheck,
+    ProcessUse,
+    SizeResult,
+    Traffic,
+    floor_ms,
+    floor_ratio,
+)
+from coordinator.bench.scenarios import SCENARIO_DIR, mean_partners
+from coordinator.record.reader import LoadedRun
+from coordinator.reference.central import (
+    build_problem,
+    joint_cost,
+    optimality_gap,
+    solve_central,
+    solve_half_split,
+)
+from coordinator.reference.inmemory import run_inmemory
+from protocol.scenario import load_scenario
+
+FloatArray = NDArray[np.float64]
+
+# Real time "keeps up" when at most this fraction of (step, robot) controls missed its tick.
+KEEP_UP_HELD_FRACTION = 0.01
+GAP_TARGET = 1e-3
+
+
+@dataclass(frozen=True, slots=True)
+class StepComparison:
+    gap: FloatArray
+    half_split_gap: FloatArray
+    central_solve_ms: FloatArray
+    central_total_ms: FloatArray
+
+
+def compare_with_central(run: LoadedRun, steps: Sequence[int]) -> StepComparison:
+    """For each of ``steps``: the committed joint control's gap to the centralized QP on the
+    recorded state and ``u_des``, the half split's gap, and the central QP's times."""
+    sc = run.scenario
+    schedule = FormationSchedule(sc)
+    weight = sc.safety.formation_slack_weight
+    n = len(steps)
+    gap, half, solve_ms, total_ms = (np.full(n, np.nan) for _ in range(4))
+    for idx, k in enumerate(steps):
+        if not (np.all(np.isfinite(run.p[k])) and np.all(np.isfinite(run.u_des[k]))
+                and np.all(np.isfinite(run.u_committed[k]))):
+            continue
+        t0 = time.perf_counter()
+        problem = build_problem(sc, float(run.t[k]), run.p[k], run.v[k], schedule, run.u_des[k])
+        central = solve_central(sc, problem)
+        total_ms[idx] = (time.perf_counter() - t0) * 1e3
+        solve_ms[idx] = central.solve_time_s * 1e3
+        if not central.feasible:
+            continue
+        gap[idx] = optimality_gap(joint_cost(run.u_committed[k], problem, weight), central.cost)
+        half[idx] = optimality_gap(solve_half_split(sc, problem).cost, central.cost)
+    return StepComparison(gap, half, solve_ms, total_ms)
+
+
+def analyse_run(run: LoadedRun, *, mode: str, one_hop_ms: float, usage: dict[str, ProcessUse],
+                traffic: Traffic, sim_stats: dict[str, Any], summary: dict[str, Any],
+                first: int, last: int, completed: bool, exit_reason: str,
+                wall_time_s: float, run_dir: Path) -> SizeResult:
+    sc = run.scenario
+    n = sc.n_robots
+    window = list(range(first, min(last, run.n_steps)))
+    k = np.asarray(window, dtype=np.int64)
+    step_ms = run.step_latency_ms[k] if k.size else np.zeros(0)
+    rounds = np.nanmax(run.rounds[k], axis=1) if k.size else np.zeros(0)
+    # The median robot's solve time, not the slowest one's: with N processes on 2 cores the
+    # slowest is usually one that was preempted mid-solve, which says nothing about a floor.
+    solve_ms = np.nanmedian(run.solve_time_s[k], axis=1) * 1e3 if k.size else np.zeros(0)
+    floor = floor_ms(rounds, one_hop_ms, solve_ms)
+    comparison = compare_with_central(run, window)
+    gaps = comparison.gap[np.isfinite(comparison.gap)]
+    within = float(np.mean(gaps <= GAP_TARGET)) if gaps.size else math.nan
+    robots = [usage[f"robot-{i}"] for i in range(n) if f"robot-{i}" in usage]
+    held = sim_stats.get("held")
+    held_fraction = (float(held) / (sc.steps * n)) if isinstance(held, int) and sc.steps else 0.0
+    keeps_up = mode != "realtime" or held_fraction <= KEEP_UP_HELD_FRACTION
+
+    def proc(name: str) -> ProcessUse | None:
+        return usage.get(name)
+
+    sim_use, coord_use = proc("sim"), proc("coordinator")
+    cpu_total_s = sum(u.cpu_s_per_step for u in usage.values())
+    cores = os.cpu_count() or 1
+    cpu_floor = cpu_total_s * 1e3 / cores if usage else math.nan
+    collisions = summary.get("collisions")
+    min_d = summary.get("min_pair_distance_m")
+    return SizeResult(
+        n_robots=n, mode=mode, scenario=sc.name, steps=sc.steps, measured_steps=len(window),
+        completed=completed, exit_reason=exit_reason, keeps_up=keeps_up,
+        held_fraction=held_fraction, partners=mean_partners(sc, run.p[k] if k.size else run.p),
+        step_ms=Distribution.of(step_ms), rounds=Distribution.of(rounds),
+        local_solve_ms=Distribution.of(solve_ms), floor_ms=Distribution.of(floor),
+        floor_ratio=Distribution.of(floor_ratio(step_ms, floor)),
+        optimality_gap=Distribution.of(comparison.gap), gap_within_target=within,
+        half_split_gap=Distribution.of(comparison.half_split_gap),
+        central_solve_ms=Distribution.of(comparison.central_solve_ms),
+        central_total_ms=Distribution.of(comparison.central_total_ms),
+        cpu_ms_per_robot_step=Distribution.of([u.cpu_s_per_step * 1e3 for u in robots]),
+        main_thread_cpu_ms_per_robot_step=Distribution.of(
+            [u.main_cpu_s_per_step * 1e3 for u in robots]),
+        sim_cpu_ms_per_step=sim_use.cpu_s_per_step * 1e3 if sim_use else math.nan,
+        coordinator_cpu_ms_per_step=(coord_use.cpu_s_per_step * 1e3 if coord_use
+                                     else math.nan),
+        cpu_floor_ms=cpu_floor,
+        traffic=traffic,
+        peak_rss_mib_robot=Distribution.of([u.peak_rss_mib for u in robots]),
+        peak_rss_mib_sim=sim_use.peak_rss_mib if sim_use else math.nan,
+        peak_rss_mib_coordinator=coord_use.peak_rss_mib if coord_use else math.nan,
+        collisions=int(collisions) if isinstance(collisions, int) else -1,
+        min_pair_distance_m=float(min_d) if isinstance(min_d, int | float) else math.nan,
+        wall_time_s=wall_time_s, run_dir=str(run_dir),
+    )
+
+
+def paper_check(name: str) -> PaperCheck:
+    """Rounds and gap of the warm-started ADMM on a paper scenario (in-memory runner)."""
+    scenario = load_scenario(SCENARIO_DIR / f"{name}.toml")
+    record = run_inmemory(scenario)
+    _, gap, _ = step_comparisons(scenario, np.asarray(record.t, dtype=np.float64), record.p,
+                                 record.v, record.u, record.u_des)
+    rounds = np.nanmax(np.asarray(record.rounds, dtype=np.float64), axis=1)
+    finite = gap[np.isfinite(gap)]
+    within = float(np.mean(finite <= GAP_TARGET)) if finite.size else math.nan
+    return PaperCheck(name, scenario.steps, Distribution.of(rounds), Distribution.of(gap),
+                      within)

@@ -1,0 +1,101 @@
+"""Counting a run's payloads per robot from the bench's own Zenoh session."""
+
+from __future__ import annotations
+
+import math
+import threading
+from typing import Any
+
+import numpy as np
+import zenoh
+from numpy.typing import NDArray
+
+from coordinator.bench.results import Traffic
+from protocol import keys
+
+FloatArray = NDArray[np.float64]
+
+
+class TrafficCounter:
+    """Counts payloads and payload bytes per robot on the Zenoh threads of the bench's own
+    session: nothing is decoded or handed over, so the run is not slowed down by it.
+
+    ADMM keys may carry the destination (``robot/<src>/admm/<dst>``) or not
+    (``robot/<src>/admm``, every other robot subscribes); "delivered" follows the routing.
+    Counting only starts once ``start`` is called and stops at ``stop``.
+    """
+
+    def __init__(self, n_robots: int) -> None:
+        n = n_robots
+        self.n = n
+        self._lock = threading.Lock()
+        self._on = False
+        self.admm_out = np.zeros((n, 2))  # msgs, bytes published by robot i
+        self.admm_to = np.zeros((n, 2))  # msgs, bytes addressed (by key) to robot i
+        self.admm_unaddressed = np.zeros((n, 2))  # published without a destination in the key
+        self.other_out = np.zeros((n, 2))  # control + telemetry
+        self.ticks = np.zeros(2)
+
+    def start(self) -> None:
+        with self._lock:
+            self._on = True
+
+    def stop(self) -> None:
+        with self._lock:
+            self._on = False
+
+    def _add(self, table: FloatArray, row: int, size: int) -> None:
+        with self._lock:
+            if self._on and 0 <= row < self.n:
+                table[row, 0] += 1
+                table[row, 1] += size
+
+    def declare(self, session: zenoh.Session, run: str) -> list[Any]:
+        root = keys.run_root(run)
+
+        def on_robot(sample: zenoh.Sample) -> None:
+            parts = str(sample.key_expr)[len(root) + 1:].split("/")  # robot/<i>/<leaf>[/<dst>]
+            size = len(sample.payload)
+            if len(parts) < 3 or not parts[1].isdigit():
+                return
+            src = int(parts[1])
+            if parts[2] == "admm":
+                self._add(self.admm_out, src, size)
+                if len(parts) == 4 and parts[3].isdigit():
+                    self._add(self.admm_to, int(parts[3]), size)
+                else:
+                    self._add(self.admm_unaddressed, src, size)
+            else:
+                self._add(self.other_out, src, size)
+
+        def on_tick(sample: zenoh.Sample) -> None:
+            with self._lock:
+                if self._on:
+                    self.ticks[0] += 1
+                    self.ticks[1] += len(sample.payload)
+
+        return [session.declare_subscriber(f"{root}/robot/**", on_robot),
+                session.declare_subscriber(keys.sim_tick(run), on_tick)]
+
+    def per_robot(self, steps: int) -> Traffic:
+        """Median over robots, per step."""
+        if steps <= 0:
+            nan = math.nan
+            return Traffic(nan, nan, nan, nan, nan, nan)
+        with self._lock:
+            unaddressed = self.admm_unaddressed.sum(axis=0)
+            # Without a destination in the key the router delivers every other robot's
+            # ADMM payloads to each robot (its subscriber then drops the ones not for it).
+            admm_in = self.admm_to + (unaddressed[None, :] - self.admm_unaddressed)
+            msgs_out = self.admm_out[:, 0] + self.other_out[:, 0]
+            bytes_out = self.admm_out[:, 1] + self.other_out[:, 1]
+            msgs_in = admm_in[:, 0] + self.ticks[0]
+            bytes_in = admm_in[:, 1] + self.ticks[1]
+            return Traffic(
+                msgs_out=float(np.median(msgs_out)) / steps,
+                msgs_in=float(np.median(msgs_in)) / steps,
+                bytes_out=float(np.median(bytes_out)) / steps,
+                bytes_in=float(np.median(bytes_in)) / steps,
+                admm_msgs_out=float(np.median(self.admm_out[:, 0])) / steps,
+                admm_bytes_out=float(np.median(self.admm_out[:, 1])) / steps,
+            )
