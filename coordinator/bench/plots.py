@@ -4,17 +4,17 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from coordinator.analysis.figures import new_figure, save_png
 from coordinator.bench.results import BenchReport
+
+PLOT_SIZE_IN = (11.0, 4.2)
+PLOT_DPI = 110
 
 
 def plot(report: BenchReport, path: Path) -> None:
     """Step time (median, p99) and per-robot cost (CPU, bytes) against N."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax_t, ax_c) = plt.subplots(1, 2, figsize=(11, 4.2))
+    fig = new_figure(PLOT_DPI, PLOT_SIZE_IN)
+    ax_t, ax_c = fig.subplots(1, 2)
     for mode, marker in (("realtime", "o"), ("lockstep", "s")):
         rs = sorted((r for r in report.sizes if r.mode == mode), key=lambda r: r.n_robots)
         if not rs:
@@ -56,7 +56,4 @@ def plot(report: BenchReport, path: Path) -> None:
     ax_c.grid(True, alpha=0.3)
     ax_c.legend(loc="upper left", fontsize=8)
     fig.suptitle("safeform bench: step time and per-robot cost against N")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_png(fig, path, PLOT_DPI)

@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from coordinator.analysis.figures import new_figure, save_png
 from coordinator.record.reader import load_run
 from coordinator.record.writer import RunRecorder
 from coordinator.run.launcher import (
@@ -57,6 +58,8 @@ from sim.options import Mode
 CSV_NAME = "experiment.csv"
 MD_NAME = "experiment.md"
 FIGURE_NAME = "experiment.png"
+HEATMAP_SIZE_IN = (11.0, 4.2)
+HEATMAP_DPI = 120
 
 RUN_FIELDS = (
     "scenario", "mode", "latency_ms", "drop", "seed", "exit", "completed", "wall_time_s",
@@ -419,16 +422,12 @@ def seeds_of(rows: Sequence[Mapping[str, Any]]) -> list[int]:
 
 def heatmap(path: Path, cells: Sequence[Mapping[str, Any]], latencies: Sequence[str],
             drops: Sequence[float], title: str) -> Path:
-    """Min distance and collisions over the grid, one panel each (matplotlib, Agg)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    """Min distance and collisions over the grid, one panel each."""
     lookup = {(str(c["latency_ms"]), float(c["drop"])): c for c in cells}
     panels = (("min_pair_distance_m", "min pair distance (m)", "viridis", ".3f"),
               ("collisions", "collisions (all seeds)", "Reds", "d"))
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
+    fig = new_figure(HEATMAP_DPI, HEATMAP_SIZE_IN)
+    axes = fig.subplots(1, 2)
     for ax, (name, label, cmap, spec) in zip(axes, panels, strict=True):
         grid = np.full((len(drops), len(latencies)), np.nan)
         for r, drop in enumerate(drops):
@@ -459,9 +458,7 @@ def heatmap(path: Path, cells: Sequence[Mapping[str, Any]], latencies: Sequence[
                 ax.text(c, r, text, ha="center", va="center", fontsize=9,
                         color="white" if name == "min_pair_distance_m" else "black")
     fig.suptitle(title)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_png(fig, path, HEATMAP_DPI)
 
 
 def write_outputs(options: ExperimentOptions, scenario: str, rows: Sequence[Mapping[str, Any]],

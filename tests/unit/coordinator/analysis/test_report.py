@@ -15,15 +15,13 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 from PIL import Image
 
-from coordinator.analysis.report import (
-    FIGURES,
+from coordinator.analysis.figures import figure_size_px
+from coordinator.analysis.report import FIGURES, ReportResult, write_report
+from coordinator.analysis.run_figures import (
     GIF_SIZE_IN,
     MAX_GIF_FRAMES,
-    ReportResult,
     draw_formation,
-    figure_size_px,
     gif_frames,
-    write_report,
 )
 from coordinator.record.reader import load_run
 from coordinator.reference.inmemory import run_inmemory
