@@ -379,14 +379,14 @@ def experiment(
         help="JSON5 Zenoh settings for every session")] = None,
 ) -> None:
     """Sweep a latency x drop grid with real processes; write experiment.csv/.md/.png."""
-    from coordinator.experiment.sweep import (
-        ExperimentFileError,
+    from coordinator.experiment.grid import (
         ExperimentOptions,
         estimate_s,
         parse_drop_list,
         parse_latency_list,
-        run_experiment,
     )
+    from coordinator.experiment.sweep import run_experiment
+    from coordinator.experiment.table import ExperimentFileError
 
     console = Console(soft_wrap=True)
     err = Console(stderr=True, soft_wrap=True)
@@ -443,7 +443,7 @@ def experiment_table(
     out: Annotated[Path, typer.Option(help="directory for the merged table and heat map")],
 ) -> None:
     """Merge sweeps of one scenario (e.g. seeds run at different times) into one table."""
-    from coordinator.experiment.sweep import ExperimentFileError, merge_tables
+    from coordinator.experiment.table import ExperimentFileError, merge_tables
 
     console = Console(soft_wrap=True)
     err = Console(stderr=True, soft_wrap=True)

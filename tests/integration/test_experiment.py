@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from coordinator.experiment.sweep import CSV_NAME, FIGURE_NAME, MD_NAME
+from coordinator.experiment.table import CSV_NAME, FIGURE_NAME, MD_NAME
 from protocol.scenario_toml import with_duration
 from tests.integration.harness import SCENARIOS, group_alive
 

@@ -6,19 +6,21 @@ from pathlib import Path
 
 import pytest
 
-from coordinator.experiment.sweep import (
+from coordinator.experiment.grid import (
+    ExperimentOptions,
+    cell_name,
+    parse_drop_list,
+    parse_latency_list,
+)
+from coordinator.experiment.sweep import earlier_rows
+from coordinator.experiment.table import (
     CSV_NAME,
     ExperimentFileError,
-    ExperimentOptions,
     aggregate,
-    cell_name,
-    earlier_rows,
     markdown_report,
     markdown_table,
     merge_rows,
     merge_tables,
-    parse_drop_list,
-    parse_latency_list,
     read_csv,
     run_row,
     write_csv,
