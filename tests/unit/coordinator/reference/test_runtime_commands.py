@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from agent.schedules import FormationSchedule
 from coordinator.reference.inmemory import run_inmemory
@@ -38,7 +37,6 @@ def test_bad_commands_are_refused_with_a_reason() -> None:
                                             0.05) or "")
 
 
-@pytest.mark.slow
 def test_a_running_formation_morphs_and_retargets_on_command() -> None:
     sc = load_scenario(SCENARIOS / "paper_ex1_rigid.toml")
     data = sc.model_dump()
