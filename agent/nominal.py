@@ -1,4 +1,4 @@
-"""Nominal formation-tracking controller ``u_des`` (DESIGN.md §2).
+"""Nominal formation-tracking controller ``u_des`` (docs/ARCHITECTURE.md, "The math").
 
 The paper's cost ``lambda sum |p_i - p_j - delta_ij|^2`` does not depend on ``u`` at time t,
 so the formation pull lives here, and the QP is a pure safety filter

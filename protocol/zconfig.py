@@ -1,6 +1,6 @@
 """Zenoh session settings as plain data: safeform's defaults, a user's JSON5 file merged on
-top, and what the process's role and command line fix (DESIGN.md §5, §7). Pure: no IO except
-``load_user_config``, which only reads the file.
+top, and what the process's role and command line fix (docs/ARCHITECTURE.md, "The wire" and
+"Scale"). Pure: no IO except ``load_user_config``, which only reads the file.
 
 Precedence, lowest first:
 

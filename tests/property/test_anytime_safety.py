@@ -1,6 +1,6 @@
-"""Anytime safety of the commit rule (DESIGN.md §3): whatever the round budget (0 and 1
-included) and whatever messages are lost, every committed joint control satisfies every
-collision row, unless a robot reports its commit infeasible (never silently)."""
+"""Anytime safety of the commit rule (docs/ARCHITECTURE.md, "One step"): whatever the round
+budget (0 and 1 included) and whatever messages are lost, every committed joint control
+satisfies every collision row, unless a robot reports its commit infeasible (never silently)."""
 
 from __future__ import annotations
 

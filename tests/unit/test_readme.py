@@ -52,6 +52,7 @@ def test_every_readme_command_parses_with_the_real_cli() -> None:
 
     from agent.__main__ import build_parser as agent_parser
     from coordinator.cli import app
+    from sim.__main__ import build_parser as sim_parser
 
     commands = _shell_commands()
     assert len(commands) >= 10
@@ -65,5 +66,57 @@ def test_every_readme_command_parses_with_the_real_cli() -> None:
             if isinstance(command, TyperGroup):
                 rest = [*getattr(ctx, "_protected_args", []), *ctx.args]
                 command.commands[rest[0]].make_context(rest[0], rest[1:])
+        elif argv[2] == "sim":
+            sim_parser().parse_args(argv[3:])
         else:
             agent_parser().parse_args(argv[3:])
+
+
+DOCS = ("README.md", "BENCHMARKS.md", "EXPERIMENTS.md", "docs/ARCHITECTURE.md")
+PACKAGES = ("agent", "coordinator", "protocol", "sim")
+
+
+def test_every_python_import_the_docs_show_imports() -> None:
+    """The ``from x import y`` lines of the docs' python blocks name what the code has, so a
+    module that moves takes its documentation with it."""
+    import importlib
+
+    lines = []
+    for doc in DOCS:
+        for block in re.findall(r"```python\n(.*?)```", (ROOT / doc).read_text(), re.S):
+            lines += re.findall(r"^from ([\w.]+) import ([\w, ]+)", block, re.M)
+    assert lines, "the README shows how to load a run from Python"
+    for module, names in lines:
+        loaded = importlib.import_module(module)
+        for name in names.split(","):
+            assert hasattr(loaded, name.strip()), f"{module} has no {name.strip()}"
+
+
+def _mentioned_modules(text: str) -> set[str]:
+    """Dotted module paths (``coordinator.record.reader``, possibly with an attribute) and
+    file paths (``coordinator/bench/``, ``agent/admm.py``) of our packages in ``text``."""
+    # Not inside a longer path or key (tests/unit/agent/..., safeform/@v1/<run>/sim/tick).
+    start = r"(?<![\w/<>@.-])(?:" + "|".join(PACKAGES) + ")"
+    found = {m.group(0) for m in re.finditer(start + r"(?:\.[a-z_][a-z0-9_]*)+", text)}
+    found |= {m.group(0) for m in re.finditer(start + r"/[\w/]*(?:\.py)?", text)}
+    return found
+
+
+def _exists(ref: str) -> bool:
+    if "/" in ref:
+        return (ROOT / ref).exists()
+    parts = ref.split(".")
+    # The longest prefix that is a module or package; at most one attribute may follow it.
+    for cut in range(len(parts), 0, -1):
+        path = ROOT.joinpath(*parts[:cut])
+        if path.with_suffix(".py").exists() or (path / "__init__.py").exists():
+            return len(parts) - cut <= 1
+    return False
+
+
+def test_every_module_the_docs_name_exists() -> None:
+    missing = {doc: sorted(r for r in _mentioned_modules((ROOT / doc).read_text())
+                           if not _exists(r)) for doc in DOCS}
+    assert all(not refs for refs in missing.values()), missing
+    assert "coordinator.analysis.summary.summarize" in _mentioned_modules(
+        (ROOT / "docs/ARCHITECTURE.md").read_text())  # the check sees dotted names

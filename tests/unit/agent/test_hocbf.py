@@ -1,4 +1,4 @@
-"""HOCBF rows and the input polytope (DESIGN.md §2)."""
+"""HOCBF rows and the input polytope (docs/ARCHITECTURE.md, "The math")."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Formation schedules: values, derivatives, invertibility (DESIGN.md §2)."""
+"""Formation schedules: values, derivatives, invertibility (docs/ARCHITECTURE.md, "The math")."""
 
 from __future__ import annotations
 
