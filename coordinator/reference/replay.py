@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Literal, get_args
+from typing import get_args
 
 import numpy as np
 
@@ -37,13 +37,13 @@ from coordinator.reference.inmemory import RunRecord
 from protocol.messages import Control, Telemetry, Tick, pack
 
 INMEMORY_MODE = "inmemory"
-ControlStatus = Literal["ok", "infeasible", "fallback", "brake"]
-_CONTROL_STATUSES: dict[str, ControlStatus] = {s: s for s in get_args(ControlStatus)}
+# The statuses a Control can carry, read from the model itself (protocol.messages owns them).
+_CONTROL_STATUSES = frozenset(get_args(Control.model_fields["status"].annotation))
 
 
-def _status(status: str) -> ControlStatus:
+def _status(status: str) -> str:
     # The robots' rule (agent.node): anything a Control cannot carry counts as a fallback.
-    return _CONTROL_STATUSES.get(status, "fallback")
+    return status if status in _CONTROL_STATUSES else "fallback"
 
 
 def record_inmemory(record: RunRecord, out_dir: Path, *, scenario_path: str | None = None,
@@ -90,9 +90,10 @@ def record_inmemory(record: RunRecord, out_dir: Path, *, scenario_path: str | No
                 break
             for i in range(n):
                 status = _status(str(record.status[k, i]))
-                recorder.on_control(Control(step=k, robot=i, u=pack(record.u[k, i]),
-                                            u_des=pack(record.u_des[k, i]),
-                                            status=status), t_ns)
+                # Validated like a received message: the status is one the model allows.
+                recorder.on_control(Control.model_validate({
+                    "step": k, "robot": i, "u": pack(record.u[k, i]),
+                    "u_des": pack(record.u_des[k, i]), "status": status}), t_ns)
                 primal = float(record.primal_residual[k, i])
                 recorder.on_telemetry(Telemetry(
                     step=k, robot=i, rounds=max(int(record.rounds[k, i]), 0),

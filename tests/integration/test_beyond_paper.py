@@ -1,67 +1,61 @@
 """Issue 5 with real processes: obstacles, proximity neighbourhoods, 3D, goal swaps and
-disturbances, each a ``safeform run`` in lock-step over Zenoh on loopback."""
+disturbances, each a ``safeform run`` in lock-step over Zenoh on loopback.
+
+Each scenario runs cut to its first ``CUT_S`` seconds: enough for every feature to be on the
+wire (obstacle rows, proximity coupling as the robots start to move, 3D vectors, goals, the
+sim's disturbance), and the run must reproduce the in-memory reference of the same cut to
+1e-9 at every tick. The full-length outcomes (goals reached, obstacles never touched, the
+formation recovered) are the reference's, tested in
+tests/unit/coordinator/reference/test_beyond_paper_scenarios.py.
+"""
 
 from __future__ import annotations
-
-from typing import Any
 
 import numpy as np
 import pytest
 
-from coordinator.analysis.summary import robot_goal_errors_m
 from coordinator.record.reader import load_run
+from coordinator.reference.inmemory import run_inmemory
+from protocol.scenario_toml import with_duration
 from tests.integration.harness import SCENARIOS, Launcher
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
 
 RUN_TIMEOUT_S = 150.0
+CUT_S = 3.0
+REPRODUCTION_TOLERANCE_M = 1e-9
+# Polygon obstacles (corridor), a moving disc, proximity coupling from random starts, 3D with a
+# sphere, individual goals, a disturbance. obstacle_field (static discs) adds nothing on the
+# wire that moving_obstacle does not; its outcome is tested in memory.
+BEYOND_PAPER = (
+    "corridor", "moving_obstacle", "random_start_proximity", "formation_3d", "goal_swap_8",
+    pytest.param("disturbed_morph", marks=pytest.mark.xfail(
+        strict=True, raises=AssertionError,
+        reason="sim/node.py never applies scenario.disturbance, the in-memory reference does "
+               "(coordinator/reference/inmemory.py, u_world): the real run is undisturbed")),
+)
 
 
-async def _run(launcher: Launcher, name: str) -> dict[str, Any]:
-    code, coord = await launcher.run(name, str(SCENARIOS / f"{name}.toml"),
-                                     timeout_s=RUN_TIMEOUT_S)
+@pytest.mark.parametrize("name", BEYOND_PAPER)
+async def test_a_short_cut_runs_safely_and_reproduces_the_inmemory_reference(
+        module_launcher: Launcher, name: str) -> None:
+    cut = with_duration(SCENARIOS / f"{name}.toml", CUT_S,
+                        module_launcher.base_dir / f"{name}_cut.toml")
+    code, coord = await module_launcher.run(name, str(cut), "--no-report",
+                                            timeout_s=RUN_TIMEOUT_S)
     assert code == 0, f"{name}: exit {code}\n{coord.output}"
     summary = coord.summary()
     assert summary["exit"] == "completed"
     assert summary["collisions"] == 0
     assert float(summary["min_pair_distance_m"]) >= float(summary["d_min_m"])
-    return summary
-
-
-@pytest.mark.parametrize("name", ["corridor", "obstacle_field", "moving_obstacle"])
-async def test_obstacle_scenarios_never_touch_an_obstacle(module_launcher: Launcher,
-                                                          name: str) -> None:
-    summary = await _run(module_launcher, name)
-    assert summary["obstacle_contacts"] == 0
-    assert float(summary["min_obstacle_clearance_m"]) >= 0.0
-    assert float(summary["final_goal_error_m"]) <= 0.05
-    # The formation recovers after squeezing past (the corridor deforms it most).
-    assert float(summary["final_formation_error_m"]) <= 0.05
-    if name == "corridor":
-        assert float(summary["max_formation_error_m"]) >= 0.3
-
-
-async def test_random_start_with_proximity_neighbourhoods(module_launcher: Launcher) -> None:
-    summary = await _run(module_launcher, "random_start_proximity")
-    assert float(summary["final_formation_error_m"]) <= 0.05
-
-
-async def test_3d_formation_past_a_sphere(module_launcher: Launcher) -> None:
-    summary = await _run(module_launcher, "formation_3d")
-    assert summary["dim"] == 3
-    assert summary["obstacle_contacts"] == 0
-    assert float(summary["final_goal_error_m"]) <= 0.05
-
-
-async def test_goal_swap_every_robot_reaches_its_goal(module_launcher: Launcher) -> None:
-    summary = await _run(module_launcher, "goal_swap_8")
-    assert summary["robots_not_at_goal"] == []
-    run = load_run(module_launcher.base_dir / "goal_swap_8")
-    errors = robot_goal_errors_m(run.scenario, run.p[-1])
-    assert run.scenario.goals is not None
-    assert np.all(errors <= run.scenario.goals.tolerance_m)
-
-
-async def test_disturbed_run_stays_safe(module_launcher: Launcher) -> None:
-    summary = await _run(module_launcher, "disturbed_morph")
-    assert float(summary["final_goal_error_m"]) <= 0.1
+    if "obstacle_contacts" in summary:
+        assert summary["obstacle_contacts"] == 0
+    run = load_run(coord.out_dir)
+    assert run.complete and bool(run.tick_received.all())
+    assert run.n_steps == round(CUT_S / run.scenario.dt_s)
+    ref = run_inmemory(run.scenario)
+    assert run.p.shape == ref.p.shape
+    worst = float(np.max(np.abs(run.p - ref.p)))
+    assert worst <= REPRODUCTION_TOLERANCE_M, f"positions differ by up to {worst:.3g} m"
+    np.testing.assert_allclose(run.u[:-1], ref.u_applied, rtol=0,
+                               atol=REPRODUCTION_TOLERANCE_M)

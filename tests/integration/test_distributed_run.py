@@ -1,10 +1,14 @@
 """``safeform run`` end to end: the coordinator, the sim and one agent per robot as separate
 processes over Zenoh on loopback (issue 3).
 
-The three paper scenarios run once each (module fixture) in lock-step with no faults; two
-tests read those runs: the paper's goals are met, and the trajectory is the in-memory
-reference's to 1e-9 at every tick. A shortened example 3 runs with 20% drops and 10 ms latency
-on the ADMM links, and a run is interrupted with SIGINT.
+The three paper scenarios run once each (module fixture) in lock-step with no faults: example
+3, the default scenario, at full length (the suite's one full-length paper run end to end),
+examples 1 and 2 cut to their first ``CUT_S`` seconds. Two tests read those runs: example 3
+meets the paper's goals, and every run's trajectory is the in-memory reference's (of the same
+cut) to 1e-9 at every tick, so the processes compute what the reference does; the reference
+itself reaches every paper goal (tests/unit/coordinator/reference/test_paper_scenarios.py).
+A shortened example 3 runs with 20% drops and 10 ms latency on the ADMM links, and a run is
+interrupted with SIGINT.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from coordinator.analysis.summary import formation_errors_m
 from coordinator.record.reader import LoadedRun, load_run
 from coordinator.reference.inmemory import run_inmemory
 from protocol.scenario import load_scenario
+from protocol.scenario_toml import with_duration
 from tests.integration.harness import (
     PAPER_SCENARIOS,
     SCENARIOS,
@@ -37,6 +42,9 @@ GOAL_TOLERANCE_M = 0.05
 FORMATION_TOLERANCE_M = 0.05
 REPRODUCTION_TOLERANCE_M = 1e-9
 PAPER_RUN_TIMEOUT_S = 120.0
+# The one paper scenario that runs at full length with real processes.
+FULL_LENGTH = "paper_ex3_circle_to_triangle"
+CUT_S = 4.0  # the other paper scenarios: their first 4 s (80 steps)
 # Example 3 up to 3.4 s: its first collision rows bind from 3.05 s (step 61) as the morph
 # starts; with 20% drops a step takes ~0.6 s (round timeouts), so the full 24 s would take
 # ~5 minutes.
@@ -45,11 +53,17 @@ FAULTY_DURATION_S = 3.4
 
 @pytest_asyncio.fixture(loop_scope="module", scope="module")
 async def paper_runs(module_launcher: Launcher) -> dict[str, CoordinatorProcess]:
-    """Each paper scenario, run once in lock-step with no faults (the real files)."""
+    """Each paper scenario, run once in lock-step with no faults: ``FULL_LENGTH`` from its
+    real file, the others cut to ``CUT_S``."""
     runs: dict[str, CoordinatorProcess] = {}
     for name in PAPER_SCENARIOS:
+        path = SCENARIOS / f"{name}.toml"
+        extra: tuple[str, ...] = ()
+        if name != FULL_LENGTH:  # the full run is the user's: with its report; cuts without
+            path = with_duration(path, CUT_S, module_launcher.base_dir / f"{name}_cut.toml")
+            extra = ("--no-report",)
         code, coord = await module_launcher.run(
-            name, str(SCENARIOS / f"{name}.toml"), timeout_s=PAPER_RUN_TIMEOUT_S)
+            name, str(path), *extra, timeout_s=PAPER_RUN_TIMEOUT_S)
         assert code == 0, f"{name}: exit {code}\n{coord.output}"
         runs[name] = coord
     return runs
@@ -62,10 +76,9 @@ def _loaded(coord: CoordinatorProcess) -> LoadedRun:
     return run
 
 
-@pytest.mark.parametrize("name", PAPER_SCENARIOS)
 async def test_paper_scenario_reaches_its_goal_without_collision(
-        paper_runs: dict[str, CoordinatorProcess], name: str) -> None:
-    coord = paper_runs[name]
+        paper_runs: dict[str, CoordinatorProcess]) -> None:
+    coord = paper_runs[FULL_LENGTH]
     summary = coord.summary()
     assert summary["exit"] == "completed"
     assert summary["collisions"] == 0
@@ -91,7 +104,9 @@ async def test_distributed_run_reproduces_the_inmemory_reference(
     run = _loaded(paper_runs[name])
     scenario = load_scenario(SCENARIOS / f"{name}.toml")
     assert run.seed == scenario.seed and run.mode == "lockstep"
-    ref = run_inmemory(scenario)
+    if name != FULL_LENGTH:
+        assert run.n_steps == round(CUT_S / scenario.dt_s)
+    ref = run_inmemory(run.scenario)  # the scenario that ran: the file, or its cut
     assert run.p.shape == ref.p.shape
     worst = float(np.max(np.abs(run.p - ref.p)))
     assert worst <= REPRODUCTION_TOLERANCE_M, f"positions differ by up to {worst:.3g} m"
@@ -101,11 +116,8 @@ async def test_distributed_run_reproduces_the_inmemory_reference(
 
 async def test_run_with_drops_and_latency_completes_without_collision(
         launcher: Launcher, tmp_path: Path) -> None:
-    source = SCENARIOS / "paper_ex3_circle_to_triangle.toml"
-    text = source.read_text()
-    assert "duration_s = 24.0" in text
-    short = tmp_path / "ex3_short.toml"
-    short.write_text(text.replace("duration_s = 24.0", f"duration_s = {FAULTY_DURATION_S}", 1))
+    short = with_duration(SCENARIOS / "paper_ex3_circle_to_triangle.toml", FAULTY_DURATION_S,
+                          tmp_path / "ex3_short.toml")
     code, coord = await launcher.run("faulty", str(short), "--drop", "0.2",
                                      "--latency-ms", "10", timeout_s=150.0)
     summary = coord.summary()

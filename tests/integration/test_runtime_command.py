@@ -1,4 +1,12 @@
-"""``safeform cmd`` against a running formation (real processes): the formation morphs."""
+"""``safeform cmd`` against a running formation (real processes): the formation morphs.
+
+What only processes show: ``safeform cmd`` (its own process) finds the run through the run
+registry and reaches every robot, which all apply the command at the same step, and the
+record holds it. The run is ex3 cut to ``DURATION_S``; the command is sent as soon as the run
+is under way, so however slow the machine is it lands long before the end (it takes effect a
+few steps after it arrives, and the morph back lasts 3 s). The run must then equal the
+in-memory reference given the same command at the same step, tick for tick.
+"""
 
 from __future__ import annotations
 
@@ -11,9 +19,14 @@ import numpy as np
 import pytest
 
 from coordinator.record.reader import load_run
+from coordinator.reference.inmemory import run_inmemory
+from protocol.scenario_toml import with_duration
 from tests.integration.harness import SCENARIOS, Launcher
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
+
+DURATION_S = 16.0
+REPRODUCTION_TOLERANCE_M = 1e-9
 
 
 async def test_formation_command_morphs_a_running_formation(launcher: Launcher,
@@ -21,12 +34,14 @@ async def test_formation_command_morphs_a_running_formation(launcher: Launcher,
     run_id = "cmd-morph"
     # Both processes find each other through a private run registry, as on a user's machine.
     registry = {"SAFEFORM_RUNS_DIR": str(tmp_path / "registry")}
-    coord = await launcher.start("cmd_morph", str(SCENARIOS / "paper_ex3_circle_to_triangle.toml"),
+    scenario = with_duration(SCENARIOS / "paper_ex3_circle_to_triangle.toml", DURATION_S,
+                             tmp_path / "ex3_cut.toml")
+    coord = await launcher.start("cmd_morph", str(scenario),
                                  "--run-id", run_id, "--timeout-s", "150", "--no-report",
                                  env_extra=registry)
-    # At 30% (t = 7 s) ex3 is mid-way to the triangle: send it back to the circle. Early
-    # enough that the command (a new process: a few seconds) lands well before the end.
-    await coord.read_until(r"step \d+/\d+ \(30%\)", timeout_s=120)
+    # Under way (the morph to the triangle starts at 3 s): send it back to the circle. A new
+    # process takes a few seconds to start, so it lands during the morph or soon after.
+    await coord.read_until(r"step \d+/\d+ \(10%\)", timeout_s=120)
     cmd = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "coordinator", "cmd", "--run", run_id, "formation", "circle",
         "--over", "3", env={**os.environ, **registry}, stdout=asyncio.subprocess.PIPE,
@@ -49,3 +64,7 @@ async def test_formation_command_morphs_a_running_formation(launcher: Launcher,
     assert summary["final_formation_error_m"] <= 0.05
     rel = run.p[-1] - run.p[-1].mean(axis=0)
     np.testing.assert_allclose(rel, run.scenario.shape_offsets("circle"), atol=0.05)
+    # Every robot applied it at the recorded step, exactly as the reference does.
+    ref = run_inmemory(run.scenario, commands=run.commands)
+    worst = float(np.max(np.abs(run.p - ref.p)))
+    assert worst <= REPRODUCTION_TOLERANCE_M, f"positions differ by up to {worst:.3g} m"
