@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 
 if TYPE_CHECKING:
     from protocol.scenario import (
+        DiscObstacle,
         LinearTransition,
         MorphSchedule,
         ReferenceTrajectory,
@@ -206,4 +207,14 @@ def formation_goal_positions_m(scenario: Scenario) -> FloatArray:
     offsets = q0 @ (s.value * rot).T
     centre, _, _ = CentreTrajectory(f.trajectory).at(SETTLED_S)
     out: FloatArray = centre + offsets
+    return out
+
+
+def disc_centre_m(obstacle: DiscObstacle, t_s: float) -> FloatArray:
+    """Centre of a disc obstacle at ``t_s``: constant velocity from its centre at t = 0. The
+    summary's clearances, the figures and Foxglove's scene all place a moving obstacle here."""
+    centre = np.asarray(obstacle.centre_m, dtype=np.float64)
+    if obstacle.velocity_mps is not None:
+        centre = centre + np.asarray(obstacle.velocity_mps, dtype=np.float64) * t_s
+    out: FloatArray = centre
     return out

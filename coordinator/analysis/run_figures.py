@@ -23,8 +23,9 @@ from numpy.typing import NDArray
 from agent.schedules import FormationSchedule
 from coordinator.analysis.export import StepSeries, step_series
 from coordinator.analysis.figures import FIGURE_SIZE_IN, new_figure, no_data
-from coordinator.record.foxglove import disc_centre_m, robot_colour
+from coordinator.record.foxglove import robot_colour
 from coordinator.record.reader import LoadedRun
+from protocol.profiles import disc_centre_m
 from protocol.scenario import DiscObstacle, PolygonObstacle, Scenario
 
 FloatArray = NDArray[np.float64]

@@ -40,6 +40,7 @@ from coordinator.reference.central import (
     solve_half_split,
 )
 from protocol.messages import Command
+from protocol.profiles import disc_centre_m
 from protocol.scenario import DiscObstacle, Scenario
 from sim.dynamics import segment_min_distance
 
@@ -110,9 +111,7 @@ def obstacle_clearances_m(scenario: Scenario, t_s: FloatArray, p_m: FloatArray) 
         best = math.inf
         for obs in scenario.obstacles:
             if isinstance(obs, DiscObstacle):
-                vel = np.zeros(scenario.dim) if obs.velocity_mps is None else np.asarray(
-                    obs.velocity_mps, dtype=np.float64)
-                centre = np.asarray(obs.centre_m, dtype=np.float64) + vel * float(t)
+                centre = disc_centre_m(obs, float(t))
                 gaps = np.linalg.norm(p_m[k] - centre, axis=1) - obs.radius_m
             else:
                 verts = np.asarray(obs.vertices_m, dtype=np.float64)

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from protocol.profiles import disc_centre_m
 from protocol.scenario import DiscObstacle, PolygonObstacle
 
 FloatArray = NDArray[np.float64]
@@ -314,14 +315,6 @@ def _line(kind: int, points: list[Json], rgb: tuple[float, float, float], alpha:
     return {"type": kind, "pose": _pose_of((0.0, 0.0, 0.0)), "thickness": thickness_m,
             "scale_invariant": False, "points": points, "color": _rgba(rgb, alpha),
             "colors": [], "indices": []}
-
-
-def disc_centre_m(obstacle: DiscObstacle, t_s: float) -> FloatArray:
-    """Centre of a disc obstacle at ``t_s`` (constant velocity from its centre at t = 0)."""
-    centre = np.asarray(obstacle.centre_m, dtype=np.float64)
-    if obstacle.velocity_mps is not None:
-        centre = centre + np.asarray(obstacle.velocity_mps, dtype=np.float64) * t_s
-    return centre
 
 
 def _obstacle_entity(obstacles: Sequence[DiscObstacle | PolygonObstacle], t_s: float,
