@@ -12,9 +12,9 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from protocol.arrays import FloatArray
 from protocol.scenario import Coupling
 
-FloatArray = NDArray[np.float64]
 BoolMatrix = NDArray[np.bool_]
 
 

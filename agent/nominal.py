@@ -15,12 +15,10 @@ formation neighbours, which pulls the shape together even where the reference is
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import NDArray
 
 from agent.schedules import FormationReference
+from protocol.arrays import FloatArray
 from protocol.scenario import Nominal
-
-FloatArray = NDArray[np.float64]
 
 
 def nominal_control(i: int, p: FloatArray, v: FloatArray, ref: FormationReference,

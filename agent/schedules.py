@@ -16,8 +16,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
+from protocol.arrays import FloatArray
 from protocol.profiles import (
     CentreTrajectory,
     Morph,
@@ -43,7 +43,6 @@ __all__ = [
     "ScaleRotate",
 ]
 
-FloatArray = NDArray[np.float64]
 
 
 @dataclass(frozen=True, slots=True)

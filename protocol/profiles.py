@@ -15,7 +15,8 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-from numpy.typing import NDArray
+
+from protocol.arrays import FloatArray
 
 if TYPE_CHECKING:
     from protocol.scenario import (
@@ -28,7 +29,6 @@ if TYPE_CHECKING:
         SigmoidTransition,
     )
 
-FloatArray = NDArray[np.float64]
 
 # Long after every schedule of a scenario has ended: where ``agent.schedules`` evaluates "the
 # end" too, so the final slots below are bit for bit its reference at that time.

@@ -22,10 +22,10 @@ from pathlib import Path
 from typing import Any, Final
 
 import numpy as np
-from numpy.typing import NDArray
+
+from protocol.arrays import FloatArray
 
 FORMAT_VERSION: Final = 1
-FloatArray = NDArray[np.float64]
 
 
 class CheckpointError(ValueError):

@@ -6,15 +6,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from agent.admm import RobotAdmm, StepResult
 from coordinator.reference.central import StepProblem, build_problem
 from coordinator.reference.inmemory import InMemoryBus
+from protocol.arrays import FloatArray
 from protocol.scenario import Scenario, parse_scenario
 from sim.channel import ChannelModel
-
-FloatArray = NDArray[np.float64]
 
 
 def scenario_dict(n: int, dim: int, positions: FloatArray | None = None,

@@ -39,9 +39,8 @@ from coordinator.analysis.summary import (
     step_comparisons,
 )
 from coordinator.record.reader import LoadedRun, load_run
+from protocol.arrays import FloatArray, IntArray
 
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
 ExportFormat = Literal["csv", "parquet"]
 EXPORT_DIR = "export"
 ROBOTS_TABLE = "robots"

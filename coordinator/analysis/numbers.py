@@ -15,9 +15,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
-FloatArray = NDArray[np.float64]
+from protocol.arrays import FloatArray
 
 
 @dataclass(frozen=True, slots=True)

@@ -18,17 +18,16 @@ from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Patch, Polygon
-from numpy.typing import NDArray
 
 from agent.schedules import FormationSchedule
 from coordinator.analysis.export import StepSeries, step_series
 from coordinator.analysis.figures import FIGURE_SIZE_IN, new_figure, no_data
 from coordinator.record.foxglove import robot_colour
 from coordinator.record.reader import LoadedRun
+from protocol.arrays import FloatArray
 from protocol.profiles import disc_centre_m
 from protocol.scenario import DiscObstacle, PolygonObstacle, Scenario
 
-FloatArray = NDArray[np.float64]
 Obstacle = DiscObstacle | PolygonObstacle
 
 GIF_SIZE_IN = FIGURE_SIZE_IN

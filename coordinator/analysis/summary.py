@@ -39,13 +39,11 @@ from coordinator.reference.central import (
     solve_central,
     solve_half_split,
 )
+from protocol.arrays import BoolArray, FloatArray
 from protocol.messages import Command
 from protocol.profiles import disc_centre_m
 from protocol.scenario import DiscObstacle, Scenario
 from sim.dynamics import segment_min_distance
-
-FloatArray = NDArray[np.float64]
-BoolArray = NDArray[np.bool_]
 
 MESSAGE_COUNTERS = ("sent", "received", "dropped_injected", "rejected")
 

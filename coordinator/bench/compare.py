@@ -12,7 +12,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from agent.schedules import FormationSchedule
 from coordinator.analysis.numbers import Distribution
@@ -35,9 +34,8 @@ from coordinator.reference.central import (
     solve_half_split,
 )
 from coordinator.reference.inmemory import run_inmemory
+from protocol.arrays import FloatArray
 from protocol.scenario import load_scenario
-
-FloatArray = NDArray[np.float64]
 
 # Real time "keeps up" when at most this fraction of (step, robot) controls missed its tick.
 KEEP_UP_HELD_FRACTION = 0.01

@@ -11,12 +11,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from coordinator.analysis.numbers import Distribution
 from coordinator.analysis.summary import json_safe
-
-FloatArray = NDArray[np.float64]
+from protocol.arrays import FloatArray
 
 
 def floor_ms(rounds: FloatArray, one_hop_ms: float, local_solve_ms: FloatArray) -> FloatArray:

@@ -8,12 +8,10 @@ from typing import Any
 
 import numpy as np
 import zenoh
-from numpy.typing import NDArray
 
 from coordinator.bench.results import Traffic
 from protocol import keys
-
-FloatArray = NDArray[np.float64]
+from protocol.arrays import FloatArray
 
 
 class TrafficCounter:

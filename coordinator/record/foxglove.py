@@ -32,12 +32,11 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
+from protocol.arrays import FloatArray
 from protocol.profiles import disc_centre_m
 from protocol.scenario import DiscObstacle, PolygonObstacle
 
-FloatArray = NDArray[np.float64]
 Json = dict[str, Any]
 
 FRAME_ID = "world"

@@ -34,12 +34,9 @@ from coordinator.record.channels import (
     TOPIC_SUMMARY,
     VIZ_PREFIX,
 )
+from protocol.arrays import BoolArray, FloatArray, IntArray
 from protocol.messages import Command
 from protocol.scenario import Scenario, ScenarioError, parse_scenario
-
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
-BoolArray = NDArray[np.bool_]
 
 
 def floats(value: Any) -> FloatArray:

@@ -15,15 +15,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import osqp
 import scipy.sparse as sp
-from numpy.typing import NDArray
 
 from agent.hocbf import CouplingRow, HocbfGains, LocalRow, input_polytope, obstacle_rows, pair_rows
 from agent.local_qp import OSQP_SETTINGS, CommitQP, SlotRow
 from agent.nominal import formation_neighbours, nominal_control
 from agent.schedules import FormationReference, FormationSchedule
+from protocol.arrays import FloatArray
 from protocol.scenario import Scenario
-
-FloatArray = NDArray[np.float64]
 
 GAP_COST_FLOOR = 1e-6
 
