@@ -30,11 +30,6 @@ if TYPE_CHECKING:
     )
 
 
-# Long after every schedule of a scenario has ended: where ``agent.schedules`` evaluates "the
-# end" too, so the final slots below are bit for bit its reference at that time.
-SETTLED_S = 1e9
-
-
 @dataclass(frozen=True, slots=True)
 class Scalar3:
     """A scalar signal and its first two time derivatives."""
@@ -186,6 +181,11 @@ def rotation_and_generator(theta: float, dim: int) -> tuple[FloatArray, FloatArr
     rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     gen = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
     return rot, gen
+
+
+# Long after every schedule of a scenario has ended: where ``agent.schedules`` evaluates "the
+# end" too, so the final slots below are bit for bit its reference at that time.
+SETTLED_S = 1e9
 
 
 def formation_goal_positions_m(scenario: Scenario) -> FloatArray:

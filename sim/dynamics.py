@@ -92,13 +92,11 @@ def segment_min_distance(p: FloatArray, v: FloatArray, u: FloatArray, dt_s: floa
 
     The recorder, the summary and the tests measure a step with this one function, so a
     recorded run and its summary agree on the closest approach."""
-    n = len(p)
-    best = np.inf
-    iu, ju = np.triu_indices(n, k=1)
-    for s in range(substeps + 1):
-        tau = dt_s * s / substeps
-        q = p + v * tau + 0.5 * u * tau * tau
-        d = np.linalg.norm(q[iu] - q[ju], axis=1)
-        if len(d):
-            best = min(best, float(d.min()))
-    return best
+    iu, ju = np.triu_indices(len(p), k=1)
+    if len(iu) == 0:
+        return math.inf
+    # All sample instants at once (the recorder calls this live, every tick); the arithmetic
+    # per element is the loop's, so the result is the same to the bit.
+    tau = (dt_s * np.arange(substeps + 1) / substeps)[:, None, None]
+    q = p[None] + v[None] * tau + 0.5 * u[None] * tau * tau
+    return float(np.linalg.norm(q[:, iu] - q[:, ju], axis=2).min())

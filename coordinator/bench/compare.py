@@ -44,6 +44,9 @@ GAP_TARGET = 1e-3
 
 @dataclass(frozen=True, slots=True)
 class StepComparison:
+    """Per measured step: the committed controls' and the half split's relative cost gaps to
+    the centralized QP, and that QP's OSQP solve time and total time (rows + set-up + solve)."""
+
     gap: FloatArray
     half_split_gap: FloatArray
     central_solve_ms: FloatArray

@@ -3,8 +3,8 @@ that both this reader and the live recorder (``coordinator.record.writer``) fill
 
 The record's files, topics and schemas are ``coordinator.record.channels``.
 
-The recorder flushes a chunk about every second, so a coordinator that dies mid-run leaves a
-readable prefix: ``load_run`` then returns what was recorded with ``complete = False``.
+A record without its footer (the coordinator died mid-run) loads as the prefix the writer
+had flushed, with ``complete = False``.
 """
 
 from __future__ import annotations

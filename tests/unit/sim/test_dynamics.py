@@ -1,10 +1,12 @@
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from sim.dynamics import zoh_matrices, zoh_step
+from sim.dynamics import segment_min_distance, zoh_matrices, zoh_step
 
 
 def _continuous(dim: int) -> tuple[np.ndarray, np.ndarray]:
@@ -115,3 +117,23 @@ def test_bad_dt_raises(dt_s: float) -> None:
 def test_zoh_matrices_reject_other_dims() -> None:
     with pytest.raises(ValueError, match="dim"):
         zoh_matrices(0.1, 4)
+
+
+def test_segment_min_distance_samples_the_whole_step() -> None:
+    # Head-on at 1 m/s each, 0.4 m apart: they meet half-way through a 0.4 s step, which the
+    # ends alone (0.4 m apart at both) would miss.
+    p = np.array([[-0.2, 0.0], [0.2, 0.0]])
+    v = np.array([[1.0, 0.0], [-1.0, 0.0]])
+    u = np.zeros((2, 2))
+    assert segment_min_distance(p, v, u, 0.4) == pytest.approx(0.0, abs=1e-12)
+    assert segment_min_distance(p[:1], v[:1], u[:1], 0.4) == math.inf
+
+
+def test_segment_min_distance_is_the_in_memory_runners_to_the_bit() -> None:
+    # Two copies until coordinator/reference/inmemory.py drops its own: they must agree.
+    from coordinator.reference.inmemory import segment_min_distance as inmemory_copy
+    rng = np.random.default_rng(7)
+    for n, dim in ((2, 2), (5, 2), (8, 3)):
+        for _ in range(50):
+            p, v, u = (rng.normal(size=(n, dim)) for _ in range(3))
+            assert segment_min_distance(p, v, u, 0.05) == inmemory_copy(p, v, u, 0.05)

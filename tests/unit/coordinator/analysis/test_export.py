@@ -11,19 +11,6 @@ import pytest
 
 from coordinator.analysis.export import ExportError, export_run, step_series
 from coordinator.record.reader import LoadedRun, load_run
-from coordinator.reference.inmemory import run_inmemory
-from coordinator.reference.replay import record_inmemory
-from protocol.scenario import load_scenario
-
-ROOT = Path(__file__).resolve().parents[4]
-EX3 = ROOT / "scenarios" / "paper_ex3_circle_to_triangle.toml"
-STEPS = 60
-
-
-@pytest.fixture(scope="module")
-def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    record = run_inmemory(load_scenario(EX3), steps=STEPS)
-    return record_inmemory(record, tmp_path_factory.mktemp("export"), scenario_path=str(EX3))
 
 
 @pytest.fixture(scope="module")

@@ -24,20 +24,10 @@ from coordinator.analysis.run_figures import (
     gif_frames,
 )
 from coordinator.record.reader import load_run
-from coordinator.reference.inmemory import run_inmemory
-from coordinator.reference.replay import record_inmemory
-from protocol.scenario import DiscObstacle, PolygonObstacle, load_scenario
+from protocol.scenario import DiscObstacle, PolygonObstacle
+from tests.unit.coordinator.analysis.conftest import STEPS
 
-ROOT = Path(__file__).resolve().parents[4]
-EX3 = ROOT / "scenarios" / "paper_ex3_circle_to_triangle.toml"
-STEPS = 60
 GIF_DPI = 50  # small frames keep the test fast; the size still has to match
-
-
-@pytest.fixture(scope="module")
-def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    record = run_inmemory(load_scenario(EX3), steps=STEPS)
-    return record_inmemory(record, tmp_path_factory.mktemp("report"), scenario_path=str(EX3))
 
 
 @pytest.fixture(scope="module")

@@ -255,6 +255,15 @@ def test_invalid_messages_are_counted_and_reported_once(tmp_path: Path,
     assert run.n_ticks == 0 and run.summary is not None and run.summary["steps"] == 0
 
 
+def _feed(rec: RunRecorder, ticks: list[Tick], controls: list[list[Control]],
+          steps: int) -> None:
+    """The first ``steps`` synthetic ticks, each followed by its controls."""
+    for k in range(steps):
+        rec.on_tick(ticks[k], T0_NS + k * STEP_NS)
+        for ctl in controls[k]:
+            rec.on_control(ctl, T0_NS + k * STEP_NS + 1)
+
+
 def test_record_of_a_killed_coordinator_loads_its_prefix(
         tmp_path: Path, scenario: Scenario, monkeypatch: pytest.MonkeyPatch) -> None:
     # Flush a chunk on every tick, then read the file while the recorder is still open, as a
@@ -264,10 +273,7 @@ def test_record_of_a_killed_coordinator_loads_its_prefix(
     live = tmp_path / "live"
     rec = RunRecorder(live, scenario, scenario_path=str(EX1), run_id=RUN, mode="lockstep",
                       seed=0)
-    for k in range(3):
-        rec.on_tick(ticks[k], T0_NS + k * STEP_NS)
-        for ctl in controls[k]:
-            rec.on_control(ctl, T0_NS + k * STEP_NS + 1)
+    _feed(rec, ticks, controls, 3)
     data = (live / "run.mcap").read_bytes()
     for name, blob, at_least in (("killed", data, 3), ("cut", data[:-10], 2)):
         (tmp_path / name).mkdir()
@@ -334,10 +340,7 @@ def test_the_recorder_records_and_the_caller_summarises(tmp_path: Path,
     ticks, controls, _ = _synthetic(scenario)
     rec = RunRecorder(tmp_path, scenario, scenario_path=str(EX1), run_id=RUN, mode="lockstep",
                       seed=0)
-    for k in range(3):
-        rec.on_tick(ticks[k], T0_NS + k * STEP_NS)
-        for ctl in controls[k]:
-            rec.on_control(ctl, T0_NS + k * STEP_NS + 1)
+    _feed(rec, ticks, controls, 3)
     stopped = rec.stop()
     assert stopped.n_ticks == 3 and stopped.summary is None and rec.stop() is stopped
     rec.on_tick(ticks[3], T0_NS + 3 * STEP_NS)
