@@ -24,7 +24,6 @@ import typer
 import zenoh
 from rich.console import Console
 
-from coordinator.record.writer import RunRecorder
 from coordinator.run.launcher import LaunchOptions, RunOutcome, launch_run, signals_handled
 from coordinator.run.monitor import ProgressView, make_progress
 from protocol import keys
@@ -131,6 +130,10 @@ def _print_summary(console: Console, outcome: RunOutcome) -> None:
 
 async def _run_async(options: LaunchOptions, scenario: Scenario,
                      progress: ProgressView) -> RunOutcome:
+    # Local: the recorder pulls in the analysis (scipy, OSQP), which `safeform cmd` and the
+    # other light commands do not need at start-up.
+    from coordinator.record.writer import RunRecorder
+
     interrupt = asyncio.Event()
 
     def on_signal(name: str) -> None:

@@ -6,12 +6,13 @@ per-step QP re-solves run here, where the caller can choose to skip them.
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from coordinator.analysis.summary import json_safe, summarize
-from coordinator.record.reader import LoadedRun
+if TYPE_CHECKING:  # the reader pulls in mcap; only its type is needed here
+    from coordinator.record.reader import LoadedRun
+
 
 
 class Recording(Protocol):
@@ -27,6 +28,10 @@ def summarize_run(run: LoadedRun, *, wall_time_s: float, messages: dict[str, int
                   extra: dict[str, object] | None = None) -> dict[str, object]:
     """``coordinator.analysis.summary.summarize`` on a recorded run: steps are the ticks but
     the last (the final tick starts no step)."""
+    # On first use: the summary pulls in the reference QPs (scipy, OSQP), and the launcher
+    # that imports this module is also imported by light commands (`safeform cmd`).
+    from coordinator.analysis.summary import summarize
+
     sc = run.scenario
     n, dim = sc.n_robots, sc.dim
     if run.n_ticks == 0:
@@ -67,6 +72,8 @@ def summarize_and_close(recorder: Recording, *, exit_reason: str, wall_time_s: f
                                 extra={**recorder.record_stats(run), **(extra or {})},
                                 compute_gaps=compute_gaps)
     except Exception as err:  # keep the record: write a minimal summary, then re-raise
+        from coordinator.analysis.summary import json_safe
+
         error = err
         summary = json_safe({"scenario": run.scenario.name, "run_id": run.run_id,
                              "mode": run.mode, "seed": run.seed, "exit": exit_reason,

@@ -13,16 +13,18 @@ import os
 import sys
 import time
 from collections.abc import Mapping
-from typing import Literal, Protocol, TextIO
+from typing import TYPE_CHECKING, Literal, Protocol, TextIO
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from coordinator.record.reader import LoadedRun
 from protocol import keys
 from protocol.codec import Envelope, Rejection, RejectReason
 from protocol.messages import Command, Control, RobotState, ShareRound, Telemetry, Tick
 from protocol.transport import Inbound
+
+if TYPE_CHECKING:  # the reader pulls in mcap; only its type is needed here
+    from coordinator.record.reader import LoadedRun
 
 MESSAGE_COUNTERS = ("sent", "received", "dropped_injected", "rejected")
 EventLevel = Literal["debug", "info", "warning", "error"]

@@ -2,10 +2,10 @@
 
 What only processes show: ``safeform cmd`` (its own process) finds the run through the run
 registry and reaches every robot, which all apply the command at the same step, and the
-record holds it. The run is ex3 cut to ``DURATION_S``; the command is sent as soon as the run
-is under way, so however slow the machine is it lands long before the end (it takes effect a
-few steps after it arrives, and the morph back lasts 3 s). The run must then equal the
-in-memory reference given the same command at the same step, tick for tick.
+record holds it. The run is ex3 cut to ``DURATION_S``; the command's process starts as soon as
+the run's are up, so it lands early whatever the load (it takes effect a few steps after it
+arrives, and the morph back lasts 3 s). The run must then equal the in-memory reference given
+the same command at the same step, tick for tick.
 """
 
 from __future__ import annotations
@@ -39,9 +39,10 @@ async def test_formation_command_morphs_a_running_formation(launcher: Launcher,
     coord = await launcher.start("cmd_morph", str(scenario),
                                  "--run-id", run_id, "--timeout-s", "150", "--no-report",
                                  env_extra=registry)
-    # Under way (the morph to the triangle starts at 3 s): send it back to the circle. A new
-    # process takes a few seconds to start, so it lands during the morph or soon after.
-    await coord.read_until(r"step \d+/\d+ \(10%\)", timeout_s=120)
+    # As soon as every process is up: the command's own process has to start (on a loaded
+    # 2-core machine that took longer than 90% of the run), so it starts while the run does
+    # and lands early in it, during the morph to the triangle (from 3 s) or before.
+    await coord.read_until(r"all \d+ robots and the sim are up", timeout_s=120)
     cmd = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "coordinator", "cmd", "--run", run_id, "formation", "circle",
         "--over", "3", env={**os.environ, **registry}, stdout=asyncio.subprocess.PIPE,
