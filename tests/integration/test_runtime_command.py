@@ -1,18 +1,17 @@
-"""``safeform cmd`` against a running formation (real processes): the formation morphs.
+"""A runtime command against a running formation (real processes): the formation morphs.
 
-What only processes show: ``safeform cmd`` (its own process) finds the run through the run
-registry and reaches every robot, which all apply the command at the same step, and the
-record holds it. The run is ex3 cut to ``DURATION_S``; the command's process starts as soon as
-the run's are up, so it lands early whatever the load (it takes effect a few steps after it
-arrives, and the morph back lasts 3 s). The run must then equal the in-memory reference given
-the same command at the same step, tick for tick.
+What only processes show: the command, sent the way ``safeform cmd`` sends it (the run found
+in the run registry, ``coordinator.run.command.send_command`` over Zenoh), reaches every
+robot, they all apply it at the same step, and the record holds it. It is sent from the test
+process as soon as every process of the run is up: a separate ``safeform cmd`` process first
+has to start, and on a loaded 2-core machine that took most of the run (the command then
+landed too late for the morph to finish). The command line itself is parsed by
+tests/unit/test_readme.py. The run is ex3 cut to ``DURATION_S`` and must equal the in-memory
+reference given the same command at the same step, tick for tick.
 """
 
 from __future__ import annotations
 
-import asyncio
-import os
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,41 +19,37 @@ import pytest
 
 from coordinator.record.reader import load_run
 from coordinator.reference.inmemory import run_inmemory
+from coordinator.run.command import send_command
+from coordinator.run.registry import lookup_run
 from protocol.scenario_toml import with_duration
 from tests.integration.harness import SCENARIOS, Launcher
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
 
 DURATION_S = 16.0
+LEAD_STEPS = 10  # safeform cmd's default
 REPRODUCTION_TOLERANCE_M = 1e-9
 
 
-async def test_formation_command_morphs_a_running_formation(launcher: Launcher,
-                                                            tmp_path: Path) -> None:
+async def test_formation_command_morphs_a_running_formation(
+        launcher: Launcher, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     run_id = "cmd-morph"
-    # Both processes find each other through a private run registry, as on a user's machine.
-    registry = {"SAFEFORM_RUNS_DIR": str(tmp_path / "registry")}
+    # The run and the sender find each other through a private run registry.
+    registry = str(tmp_path / "registry")
+    monkeypatch.setenv("SAFEFORM_RUNS_DIR", registry)
     scenario = with_duration(SCENARIOS / "paper_ex3_circle_to_triangle.toml", DURATION_S,
                              tmp_path / "ex3_cut.toml")
     coord = await launcher.start("cmd_morph", str(scenario),
                                  "--run-id", run_id, "--timeout-s", "150", "--no-report",
-                                 env_extra=registry)
-    # As soon as every process is up: the command's own process has to start (on a loaded
-    # 2-core machine that took longer than 90% of the run), so it starts while the run does
-    # and lands early in it, during the morph to the triangle (from 3 s) or before.
+                                 env_extra={"SAFEFORM_RUNS_DIR": registry})
     await coord.read_until(r"all \d+ robots and the sim are up", timeout_s=120)
-    cmd = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "coordinator", "cmd", "--run", run_id, "formation", "circle",
-        "--over", "3", env={**os.environ, **registry}, stdout=asyncio.subprocess.PIPE,
-        stderr=asyncio.subprocess.STDOUT)
-    try:
-        out, _ = await asyncio.wait_for(cmd.communicate(), 30)
-    finally:
-        if cmd.returncode is None:  # timed out: no process outlives the test
-            cmd.kill()
-            await cmd.wait()
-    assert cmd.returncode == 0, out.decode() + "\n--- coordinator ---\n" + coord.output[-3000:]
-    assert b"sent formation" in out
+    entry = lookup_run(run_id)
+    assert entry is not None, "the run did not advertise itself in the registry"
+    # Back to the circle, during the morph to the triangle (from 3 s) or before it.
+    sent = await send_command(run_id, str(entry["connect"]), "formation",
+                              {"shape": "circle", "over_s": 3.0}, lead_steps=LEAD_STEPS)
+    at_step = sent.args["at_step"]
+    assert sent.name == "formation" and isinstance(at_step, int) and at_step >= LEAD_STEPS
     code = await coord.finish(timeout_s=150)
     assert code == 0, coord.output
     summary = coord.summary()
