@@ -33,8 +33,8 @@ rounds run out, everyone settled, the closing handshake, a deadline ``abort``, a
 withdrawal, a lost peer: all of them end in ``commit``, and nothing is computed after it.
 Without the freeze, a robot that committed and then took a late round-K message computed
 ``z^K`` and acked it: the other end took ``A = K``, which was never in the first end's set
-(``tests/unit/test_admm_after_commit.py`` has the case: 0.26 m/s^2 of violation, both ends
-``ok``).
+(``tests/unit/agent/test_admm_after_commit.py`` has the case: 0.26 m/s^2 of violation, both
+ends ``ok``).
 
 Received values must be finite: a non-finite share would make ``max``/``min`` of the
 candidates meaningless, so a history entry with a non-finite value is ignored like a lost one

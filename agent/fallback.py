@@ -1,4 +1,4 @@
-"""What a robot does without a fresh tick, as pure functions (DESIGN.md §4; ``agent.node``
+"""What a robot does without a fresh tick, as pure functions (``agent.step``
 calls them and owns the timing).
 
 Missed tick (real time: tick m did not come when expected). The robot does not guess: it
@@ -24,7 +24,7 @@ tick boundary after it arrives (``sim.age``), so over step j it normally applies
 control of step j - 1 (``applied_over``). When that control was lost or late the sim held an
 older one; the age margin covers the difference.
 
-After the sim was lost (``agent.node`` waiting state) the robot brakes to rest when ticks come
+After the sim was lost (``agent.step``, phase WAITING) the robot brakes to rest when ticks come
 back: ``RestBrake`` keeps the nominal at ``-kd v`` until the robot is slower than
 ``rest_speed_mps`` or ``max_steps`` have passed, then hands back to the formation controller.
 """

@@ -1,4 +1,4 @@
-"""HOCBF rows of the safety filter (DESIGN.md §2), pure numpy.
+"""HOCBF rows of the safety filter (README: how the safety argument works), pure numpy.
 
 Every coupling row between robots ``i < j`` has the form ``g . (u_i - u_j) >= b`` and is
 normalised by ``|2 d|`` (or ``|2 e|``), so all coupling rows are in acceleration units (m/s^2)

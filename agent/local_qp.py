@@ -1,4 +1,4 @@
-"""A robot's OSQP problems with fixed sparsity (DESIGN.md §3).
+"""A robot's OSQP problems with fixed sparsity (the share split: ``agent.admm``).
 
 Share slots are padded to the maximum neighbour count, so the sparsity pattern of ``P`` and
 ``A`` never changes: a step only updates ``Ax`` (one refactorisation) and the bounds, and an

@@ -1,4 +1,4 @@
-"""Nominal formation-tracking controller ``u_des`` (DESIGN.md §2).
+"""Nominal formation-tracking controller ``u_des`` (docs/ARCHITECTURE.md, "The math").
 
 The paper's cost ``lambda sum |p_i - p_j - delta_ij|^2`` does not depend on ``u`` at time t,
 so the formation pull lives here, and the QP is a pure safety filter
@@ -15,12 +15,10 @@ formation neighbours, which pulls the shape together even where the reference is
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import NDArray
 
 from agent.schedules import FormationReference
+from protocol.arrays import FloatArray
 from protocol.scenario import Nominal
-
-FloatArray = NDArray[np.float64]
 
 
 def nominal_control(i: int, p: FloatArray, v: FloatArray, ref: FormationReference,

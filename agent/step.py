@@ -2,10 +2,10 @@
 deadlines, missed ticks, lost neighbours, the sim's silence and the rest brake.
 
 Modelled on aioquic's split: every entry point takes ``now`` (seconds on any monotonic clock:
-the event loop's in a process, a virtual one in ``coordinator.inmemory``), the machine keeps
-its own timers and says when it next needs to run (``get_timer``), and the caller calls
-``handle_timer(now)`` then. Whatever it wants to send is collected in order and taken with
-``take_outputs``. It opens no socket, starts no task and reads no clock, so the in-memory
+the event loop's in a process, a virtual one in ``coordinator.reference.inmemory``), the
+machine keeps its own timers and says when it next needs to run (``get_timer``), and the caller
+calls ``handle_timer(now)`` then. Whatever it wants to send is collected in order and taken
+with ``take_outputs``. It opens no socket, starts no task and reads no clock, so the in-memory
 runner and the tests drive exactly the code a robot process runs (``agent.node`` is the thin
 asyncio + Zenoh shell around it, holding one timer).
 

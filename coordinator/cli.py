@@ -27,9 +27,8 @@ import zenoh
 from rich.console import Console
 
 from agent.start_check import describe, start_violations
-from coordinator.launcher import LaunchOptions, RunOutcome, launch_run, signals_handled
-from coordinator.monitor import ProgressView, make_progress
-from coordinator.record import RunRecorder
+from coordinator.run.launcher import LaunchOptions, RunOutcome, launch_run, signals_handled
+from coordinator.run.monitor import ProgressView, make_progress
 from protocol import keys
 from protocol.scenario import Scenario, ScenarioError, load_scenario
 from protocol.transport import resolve_run_key
@@ -159,6 +158,10 @@ def _print_summary(console: Console, outcome: RunOutcome) -> None:
 
 async def _run_async(options: LaunchOptions, scenario: Scenario,
                      progress: ProgressView) -> RunOutcome:
+    # Local: the recorder pulls in the analysis (scipy, OSQP), which `safeform cmd` and the
+    # other light commands do not need at start-up.
+    from coordinator.record.writer import RunRecorder
+
     interrupt = asyncio.Event()
 
     def on_signal(name: str) -> None:
@@ -255,7 +258,7 @@ def run(
 
 
 def _report(console: Console, err: Console, run_dir: Path, *, gif: bool) -> bool:
-    from coordinator.report import write_report  # matplotlib: only when a report is made
+    from coordinator.analysis.report import write_report  # matplotlib: only when a report is made
 
     try:
         result = write_report(run_dir, gif=gif)
@@ -288,7 +291,7 @@ def export(
                        ] = False,
 ) -> None:
     """Per-robot and per-step tables for pandas: DIR/export/robots.* and steps.*."""
-    from coordinator.export import ExportError, export_run
+    from coordinator.analysis.export import ExportError, export_run
 
     err = Console(stderr=True, soft_wrap=True)
     if csv and parquet:
@@ -322,7 +325,7 @@ def bench(
     ] = False,
 ) -> None:
     """Benchmark step time, rounds, optimality, CPU, traffic and memory against N."""
-    from coordinator.bench import bench_command  # heavy imports only for this command
+    from coordinator.bench.runner import bench_command  # heavy imports only for this command
 
     raise typer.Exit(bench_command(robots, steps, out, _MODES[mode], paper, ring))
 
@@ -347,8 +350,8 @@ def _cmd_root(
 
 def _send(ctx: typer.Context, name: str, args: dict[str, float | int | str | list[float]]
           ) -> None:
-    from coordinator.command import CommandError, send_command
-    from coordinator.registry import lookup_run
+    from coordinator.run.command import CommandError, send_command
+    from coordinator.run.registry import lookup_run
 
     run_id, router, lead_steps = ctx.obj
     err = Console(stderr=True, soft_wrap=True)
@@ -418,14 +421,14 @@ def experiment(
         help="JSON5 Zenoh settings for every session")] = None,
 ) -> None:
     """Sweep a latency x drop grid with real processes; write experiment.csv/.md/.png."""
-    from coordinator.experiment import (
-        ExperimentFileError,
+    from coordinator.experiment.grid import (
         ExperimentOptions,
         estimate_s,
         parse_drop_list,
         parse_latency_list,
-        run_experiment,
     )
+    from coordinator.experiment.sweep import run_experiment
+    from coordinator.experiment.table import ExperimentFileError
 
     console = Console(soft_wrap=True)
     err = Console(stderr=True, soft_wrap=True)
@@ -450,7 +453,9 @@ def experiment(
                   highlight=False, markup=False)
 
     def report_run(run_dir: Path) -> object:
-        from coordinator.report import write_report  # matplotlib: only when a report is made
+        from coordinator.analysis.report import (
+            write_report,  # matplotlib: only when a report is made
+        )
 
         return write_report(run_dir)
 
@@ -480,7 +485,7 @@ def experiment_table(
     out: Annotated[Path, typer.Option(help="directory for the merged table and heat map")],
 ) -> None:
     """Merge sweeps of one scenario (e.g. seeds run at different times) into one table."""
-    from coordinator.experiment import ExperimentFileError, merge_tables
+    from coordinator.experiment.table import ExperimentFileError, merge_tables
 
     console = Console(soft_wrap=True)
     err = Console(stderr=True, soft_wrap=True)

@@ -90,7 +90,7 @@ class RobotState(Message):
 
 
 class ShareRound(Message):
-    """One ADMM round's share values from ``src`` to ``dst`` (DESIGN.md §3).
+    """One ADMM round's share values from ``src`` to ``dst`` (``agent.admm``).
 
     ``history`` holds the sender's values ``t + w`` (share plus scaled dual) of the last few
     rounds, newest last, as ``(round, values)``, so one lost message loses no round;

@@ -4,7 +4,7 @@ asyncio, the inbound check (decode, replay, count) and an owner that closes what
 This is the only module in ``protocol`` that touches the network, and it does so only in
 ``ZenohEndpoint``; the rest (configs, ``Inbound``, ``Outbound``) is plain data handling.
 
-Rules it enforces (DESIGN.md §5): Zenoh callbacks run on Zenoh's threads and only copy the
+Rules it enforces (docs/ARCHITECTURE.md): Zenoh callbacks run on Zenoh's threads and only copy the
 payload and hand it to the loop with ``call_soon_threadsafe``; they never call Zenoh, block or
 raise. Sessions listen on loopback only and multicast scouting is off, unless a
 ``--zenoh-config`` file says otherwise (``protocol.zconfig``: settings and their precedence,

@@ -10,9 +10,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
-FloatArray = NDArray[np.float64]
+from protocol.arrays import FloatArray
 
 
 def _check_dt(dt_s: float) -> float:
@@ -84,3 +84,19 @@ def braking_mps2(v_mps: ArrayLike, kd_per_s: float, u_max_mps2: float) -> FloatA
     scale = np.where(norm > u_max_mps2, u_max_mps2 / np.maximum(norm, 1e-300), 1.0)
     out: FloatArray = u * scale
     return out
+
+
+def segment_min_distance(p: FloatArray, v: FloatArray, u: FloatArray, dt_s: float,
+                         substeps: int = 8) -> float:
+    """Smallest pair distance over one ZOH step, sampled at ``substeps`` instants and the ends.
+
+    The recorder, the summary and the tests measure a step with this one function, so a
+    recorded run and its summary agree on the closest approach."""
+    iu, ju = np.triu_indices(len(p), k=1)
+    if len(iu) == 0:
+        return math.inf
+    # All sample instants at once (the recorder calls this live, every tick); the arithmetic
+    # per element is the loop's, so the result is the same to the bit.
+    tau = (dt_s * np.arange(substeps + 1) / substeps)[:, None, None]
+    q = p[None] + v[None] * tau + 0.5 * u[None] * tau * tau
+    return float(np.linalg.norm(q[:, iu] - q[:, ju], axis=2).min())

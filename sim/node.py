@@ -37,7 +37,7 @@ It waits until every robot's liveliness token is present, then publishes tick 0 
   margin.
 
 Faults: the channel model is applied to controls (link ``robot/i -> sim``) in real time only;
-lock-step keeps ticks and controls reliable, as ``coordinator.inmemory`` does.
+lock-step keeps ticks and controls reliable, as ``coordinator.reference.inmemory`` does.
 
 Authenticity: a control is taken only from the robot whose key it came on, with the matching
 ``robot`` field (``protocol.keys.owners_of``); anything else is rejected and counted. These

@@ -19,7 +19,7 @@ from typing import Any
 import msgpack
 import zenoh
 
-from coordinator.launcher import Intake
+from coordinator.run.launcher import Intake
 from protocol import codec, keys
 from protocol.codec import Rejection, decode
 from protocol.messages import Command, Control, RobotState, ShareRound, Telemetry, Tick
@@ -46,7 +46,7 @@ class RogueCounts:
 
 def coordinator_reads(run: str, key: str) -> bool:
     """Whether the coordinator subscribes to ``key``: it subscribes to what it records
-    (``coordinator.launcher.Intake.subscriptions``), matched as Zenoh matches them."""
+    (``coordinator.run.launcher.Intake.subscriptions``), matched as Zenoh matches them."""
     exprs = [e for _, group in Intake.subscriptions_of(run) for e in group]
     return any(zenoh.KeyExpr(e).intersects(zenoh.KeyExpr(key)) for e in exprs)
 

@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coordinator.experiment import with_duration
-from coordinator.inmemory import segment_min_distance
-from coordinator.record import LoadedRun, load_run
+from coordinator.record.reader import LoadedRun, load_run
+from protocol.scenario_toml import with_duration
+from sim.dynamics import segment_min_distance
 from tests.integration.harness import SCENARIOS, CoordinatorProcess, Launcher, group_alive
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]

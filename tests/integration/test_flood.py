@@ -21,11 +21,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coordinator.experiment import with_duration
-from coordinator.inmemory import run_inmemory
-from coordinator.record import load_run
+from coordinator.record.reader import load_run
+from coordinator.reference.inmemory import run_inmemory
 from protocol import keys
 from protocol.scenario import load_scenario
+from protocol.scenario_toml import with_duration
 from tests.integration.harness import SCENARIOS, Launcher, group_alive
 from tests.integration.rogue import Rogue
 

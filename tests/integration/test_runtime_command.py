@@ -1,44 +1,55 @@
-"""``safeform cmd`` against a running formation (real processes): the formation morphs."""
+"""A runtime command against a running formation (real processes): the formation morphs.
+
+What only processes show: the command, sent the way ``safeform cmd`` sends it (the run found
+in the run registry, ``coordinator.run.command.send_command`` over Zenoh), reaches every
+robot, they all apply it at the same step, and the record holds it. It is sent from the test
+process as soon as every process of the run is up: a separate ``safeform cmd`` process first
+has to start, and on a loaded 2-core machine that took most of the run (the command then
+landed too late for the morph to finish). The command line itself is parsed by
+tests/unit/test_readme.py. The run is ex3 cut to ``DURATION_S`` and must equal the in-memory
+reference given the same command at the same step, tick for tick.
+"""
 
 from __future__ import annotations
 
-import asyncio
-import os
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from coordinator.record import load_run
+from coordinator.record.reader import load_run
+from coordinator.reference.inmemory import run_inmemory
+from coordinator.run.command import send_command
+from coordinator.run.registry import lookup_run
+from protocol.scenario_toml import with_duration
 from tests.integration.harness import SCENARIOS, Launcher
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
 
+DURATION_S = 16.0
+LEAD_STEPS = 10  # safeform cmd's default
+REPRODUCTION_TOLERANCE_M = 1e-9
 
-async def test_formation_command_morphs_a_running_formation(launcher: Launcher,
-                                                            tmp_path: Path) -> None:
+
+async def test_formation_command_morphs_a_running_formation(
+        launcher: Launcher, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     run_id = "cmd-morph"
-    # Both processes find each other through a private run registry, as on a user's machine.
-    registry = {"SAFEFORM_RUNS_DIR": str(tmp_path / "registry")}
-    coord = await launcher.start("cmd_morph", str(SCENARIOS / "paper_ex3_circle_to_triangle.toml"),
+    # The run and the sender find each other through a private run registry.
+    registry = str(tmp_path / "registry")
+    monkeypatch.setenv("SAFEFORM_RUNS_DIR", registry)
+    scenario = with_duration(SCENARIOS / "paper_ex3_circle_to_triangle.toml", DURATION_S,
+                             tmp_path / "ex3_cut.toml")
+    coord = await launcher.start("cmd_morph", str(scenario),
                                  "--run-id", run_id, "--timeout-s", "150", "--no-report",
-                                 env_extra=registry)
-    # At 30% (t = 7 s) ex3 is mid-way to the triangle: send it back to the circle. Early
-    # enough that the command (a new process: a few seconds) lands well before the end.
-    await coord.read_until(r"step \d+/\d+ \(30%\)", timeout_s=120)
-    cmd = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "coordinator", "cmd", "--run", run_id, "formation", "circle",
-        "--over", "3", env={**os.environ, **registry}, stdout=asyncio.subprocess.PIPE,
-        stderr=asyncio.subprocess.STDOUT)
-    try:
-        out, _ = await asyncio.wait_for(cmd.communicate(), 30)
-    finally:
-        if cmd.returncode is None:  # timed out: no process outlives the test
-            cmd.kill()
-            await cmd.wait()
-    assert cmd.returncode == 0, out.decode() + "\n--- coordinator ---\n" + coord.output[-3000:]
-    assert b"sent formation" in out
+                                 env_extra={"SAFEFORM_RUNS_DIR": registry})
+    await coord.read_until(r"all \d+ robots and the sim are up", timeout_s=120)
+    entry = lookup_run(run_id)
+    assert entry is not None, "the run did not advertise itself in the registry"
+    # Back to the circle, during the morph to the triangle (from 3 s) or before it.
+    sent = await send_command(run_id, str(entry["connect"]), "formation",
+                              {"shape": "circle", "over_s": 3.0}, lead_steps=LEAD_STEPS)
+    at_step = sent.args["at_step"]
+    assert sent.name == "formation" and isinstance(at_step, int) and at_step >= LEAD_STEPS
     code = await coord.finish(timeout_s=150)
     assert code == 0, coord.output
     summary = coord.summary()
@@ -49,3 +60,7 @@ async def test_formation_command_morphs_a_running_formation(launcher: Launcher,
     assert summary["final_formation_error_m"] <= 0.05
     rel = run.p[-1] - run.p[-1].mean(axis=0)
     np.testing.assert_allclose(rel, run.scenario.shape_offsets("circle"), atol=0.05)
+    # Every robot applied it at the recorded step, exactly as the reference does.
+    ref = run_inmemory(run.scenario, commands=run.commands)
+    worst = float(np.max(np.abs(run.p - ref.p)))
+    assert worst <= REPRODUCTION_TOLERANCE_M, f"positions differ by up to {worst:.3g} m"

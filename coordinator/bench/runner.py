@@ -1,0 +1,192 @@
+"""``safeform bench`` itself: run the ping-pong probe, then every robot count in every clock
+mode through ``coordinator.run.launcher.launch_run``, and write ``bench.json``, ``bench.md``
+and ``bench.png``. What is measured and how: ``coordinator.bench`` (the package docstring)."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import datetime as dt_mod
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from coordinator.bench.compare import analyse_run, paper_check
+from coordinator.bench.machine import load_average, machine_info
+from coordinator.bench.pingpong import PINGPONG_SAMPLES, measure_pingpong
+from coordinator.bench.probe import BenchRecorder, WindowProbe
+from coordinator.bench.render import render_markdown, write_outputs
+from coordinator.bench.results import BenchReport, SizeResult
+from coordinator.bench.scenarios import PAPER_SCENARIOS, write_bench_scenario
+from coordinator.bench.traffic import TrafficCounter
+from coordinator.record.reader import load_run
+from coordinator.run.launcher import (
+    LaunchOptions,
+    launch_run,
+    open_coordinator_session,
+    read_json_object,
+    signals_handled,
+)
+from coordinator.run.monitor import PlainProgress
+from protocol.scenario import Scenario, load_scenario
+from sim.options import Mode
+
+DEFAULT_ROBOTS = (5, 10, 20, 50)
+DEFAULT_STEPS = 200
+# The first steps pay one-off costs (first factorisations, imports on first use, page faults):
+# they are left out of every statistic and of the CPU window.
+WARMUP_STEPS = 5
+
+
+def parse_robot_counts(text: str) -> list[int]:
+    """``"5,10,20,50"`` -> ``[5, 10, 20, 50]`` (each >= 2, no repeats, order kept)."""
+    out: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        if not part.isdigit() or int(part) < 2:
+            raise ValueError(f"robot count {part!r} is not an integer >= 2")
+        if int(part) in out:
+            raise ValueError(f"robot count {part} given twice")
+        out.append(int(part))
+    if not out:
+        raise ValueError("no robot counts given")
+    return out
+
+
+@dataclass(frozen=True, slots=True)
+class BenchOptions:
+    robots: tuple[int, ...] = DEFAULT_ROBOTS
+    steps: int = DEFAULT_STEPS
+    out_dir: Path = Path("bench")
+    modes: tuple[Mode, ...] = ("realtime",)
+    lockstep_fallback: bool = True  # also run lock-step where real time cannot keep up
+    pingpong_samples: int = PINGPONG_SAMPLES
+    paper_check: bool = True
+    ring: bool = False  # every N runs the ring formation (5 robots too)
+    command: str = "safeform bench"
+
+
+async def run_size(n_robots: int, mode: Mode, options: BenchOptions, router: str,
+                   session: zenoh.Session, one_hop_ms: float,
+                   interrupt: asyncio.Event) -> SizeResult:
+    scenario_path = write_bench_scenario(n_robots, options.steps, options.out_dir / "scenarios",
+                                         ring=options.ring)
+    scenario = load_scenario(scenario_path)
+    name = f"n{n_robots:03d}-{mode}"
+    run_dir = options.out_dir / "runs" / name
+    run_id = f"bench-{name}-{os.getpid()}"
+    first = min(WARMUP_STEPS, max(scenario.steps - 2, 0))
+    last = scenario.steps - 1
+    traffic = TrafficCounter(n_robots)
+    declared = traffic.declare(session, run_id)
+    probe = WindowProbe(first, last, traffic)
+
+    def factory(out_dir: Path, eff: Scenario, **kwargs: Any) -> BenchRecorder:
+        recorder = BenchRecorder(out_dir, eff, **kwargs)
+        recorder.probe = probe
+        return recorder
+
+    # The summary skips its per-step QP re-solves: the bench solves them itself, timed, on
+    # the same recorded states.
+    launch = LaunchOptions(scenario_path=scenario_path, out_dir=run_dir, run_id=run_id,
+                           mode=mode, router=router, summary_gaps=False)
+    try:
+        outcome = await launch_run(launch, scenario, PlainProgress(sys.stderr),
+                                   recorder_factory=factory, interrupt=interrupt)
+    finally:
+        for sub in declared:
+            with contextlib.suppress(zenoh.ZError):
+                sub.undeclare()
+    run = load_run(run_dir)
+    measured = max(last - first, 1)
+    return analyse_run(
+        run, mode=mode, one_hop_ms=one_hop_ms, usage=probe.usage(),
+        traffic=traffic.per_robot(measured),
+        sim_stats=read_json_object(run_dir / "logs" / "sim-stats.json") or {},
+        summary=dict(outcome.summary), first=first, last=last, completed=outcome.completed,
+        exit_reason=outcome.exit_reason, wall_time_s=outcome.wall_time_s, run_dir=run_dir)
+
+
+async def run_bench(options: BenchOptions, interrupt: asyncio.Event) -> BenchReport:
+    loop = asyncio.get_running_loop()
+    load_before = load_average()
+    # One router for everything: the ping-pong and every run use the same setup.
+    endpoint, router = open_coordinator_session(None, loop)
+    try:
+        pingpong = await measure_pingpong(router, options.pingpong_samples,
+                                          options.out_dir / "logs")
+        one_hop = pingpong.one_hop_ms.median
+        print(f"one-hop latency: median {one_hop:.3f} ms", file=sys.stderr)
+        report = BenchReport(command=options.command,
+                             date=dt_mod.datetime.now().astimezone().isoformat(timespec="seconds"),
+                             machine=machine_info(), load_before=load_before,
+                             load_after=load_before, pingpong=pingpong)
+        for n in options.robots:
+            for mode in options.modes:
+                if interrupt.is_set():
+                    break
+                result = await run_size(n, mode, options, router, endpoint.session, one_hop,
+                                        interrupt)
+                report.sizes.append(result)
+                _progress(result)
+                if mode == "realtime" and not result.keeps_up and options.lockstep_fallback \
+                        and "lockstep" not in options.modes and not interrupt.is_set():
+                    fallback = await run_size(n, "lockstep", options, router,
+                                              endpoint.session, one_hop, interrupt)
+                    report.sizes.append(fallback)
+                    _progress(fallback)
+    finally:
+        endpoint.close()
+    if options.paper_check and not interrupt.is_set():
+        report.paper = [paper_check(name) for name in PAPER_SCENARIOS]
+    report.load_after = load_average()
+    return report
+
+
+def _progress(result: SizeResult) -> None:
+    print(f"N={result.n_robots} {result.mode}: step median {result.step_ms.median:.2f} ms, "
+          f"p99 {result.step_ms.p99:.2f} ms, rounds median {result.rounds.median:.0f}, "
+          f"CPU/robot/step {result.cpu_ms_per_robot_step.median:.2f} ms, "
+          f"{'keeps up' if result.keeps_up else 'cannot keep up'}", file=sys.stderr)
+
+
+def bench_main(options: BenchOptions) -> BenchReport:
+    """Run the bench with SIGINT/SIGTERM stopping the current run cleanly."""
+
+    async def main() -> BenchReport:
+        interrupt = asyncio.Event()
+        with signals_handled(lambda _name: interrupt.set()):
+            return await run_bench(options, interrupt)
+
+    report = asyncio.run(main())
+    write_outputs(report, options.out_dir)
+    return report
+
+
+def bench_command(robots: str, steps: int, out_dir: Path, mode: Mode, paper: bool,
+                  ring: bool = False) -> int:
+    """``safeform bench``: 0 when every run completed without a collision, 1 otherwise,
+    2 for bad options, 130 when interrupted."""
+    try:
+        counts = parse_robot_counts(robots)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    command = " ".join(["safeform bench", f"--robots {','.join(map(str, counts))}",
+                        f"--steps {steps}", f"--out {out_dir}", f"--mode {mode}",
+                        "--paper" if paper else "--no-paper", *(["--ring"] if ring else [])])
+    options = BenchOptions(robots=tuple(counts), steps=steps, out_dir=out_dir, modes=(mode,),
+                           paper_check=paper, ring=ring, command=command)
+    report = bench_main(options)
+    print(render_markdown(report))
+    print(f"wrote {out_dir / 'bench.json'} and {out_dir / 'bench.md'}", file=sys.stderr)
+    if len(report.sizes) < len(counts):
+        return 130
+    ok = all(r.completed and r.collisions == 0 for r in report.sizes)
+    return 0 if ok else 1

@@ -1,0 +1,484 @@
+"""The run recorder: ``RunRecorder`` streams one run's messages to ``run.mcap`` (channels and
+schemas: ``coordinator.record.channels``) and writes the summary it is handed.
+
+The recorder only records. The caller summarises: ``stop()`` returns what was recorded as a
+``LoadedRun``, and ``close(summary)`` writes that summary into the record and next to it
+(``coordinator.analysis.recorded.summarize_and_close`` does both for a live run).
+
+A recorder made with ``latency_measured=False`` (a replayed in-memory run, which has no
+message latency) records step latency as unknown (``null`` / NaN) instead of a fabricated 0.
+
+ADMM traffic is aggregated (count, neighbours, last round, flags) because it is O(rounds x
+neighbours) messages a step and would dominate the file; the aggregate of step k is written
+once tick k+2 arrives (or at close), and messages of a step already written are counted as
+late and otherwise ignored.
+
+The writer flushes a chunk about every second, so a coordinator that dies mid-run leaves a
+readable prefix: ``load_run`` then returns what was recorded with ``complete = False``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from agent.schedules import FormationSchedule
+from coordinator.analysis.summary import formation_errors_m, json_safe, pair_distance_m
+from coordinator.record import foxglove
+from coordinator.record.channels import (
+    FOXGLOVE_LEVEL,
+    MCAP_NAME,
+    MISSING_STATUS,
+    RECORD_FORMAT_VERSION,
+    SCHEMAS,
+    SUMMARY_NAME,
+    TOPIC_EVENTS,
+    TOPIC_METRICS,
+    TOPIC_PARAMS,
+    TOPIC_SUMMARY,
+    EventLevel,
+)
+from coordinator.record.reader import LoadedRun, RecordStore, assemble_run, floats
+from protocol import keys
+from protocol.messages import Command, Control, ShareRound, Telemetry, Tick
+from protocol.scenario import Scenario
+from sim.dynamics import segment_min_distance
+
+# A chunk is written at most this often; smaller means less lost when the coordinator dies.
+_FLUSH_PERIOD_S = 1.0
+_CHUNK_SIZE_BYTES = 256 * 1024
+
+
+def _encode(payload: dict[str, Any]) -> bytes:
+    try:
+        # Fast path: payloads of plain finite JSON values (the 3D scene of 50 robots encodes
+        # 4x faster without the json_safe walk, and it is written every tick).
+        return json.dumps(payload, separators=(",", ":"), allow_nan=False).encode()
+    except (TypeError, ValueError):  # numpy values, NaN or inf: make them JSON first
+        return json.dumps(json_safe(payload), separators=(",", ":"), allow_nan=False).encode()
+
+
+# --------------------------------------------------------------------------- recorder
+
+
+@dataclass
+class _AdmmAggregate:
+    first_recv_ns: int
+    last_recv_ns: int
+    messages: int = 0
+    neighbours: set[int] = field(default_factory=set)
+    max_round: int = -1
+    settled: bool = False
+    done_messages: int = 0
+
+
+class RunRecorder:
+    """Streams one run to ``out_dir/run.mcap``; ``stop`` ends the recording and returns it,
+    ``close(summary)`` writes the caller's summary and finishes the file.
+
+    Thread-safe (one lock), so it may be fed from Zenoh callback threads or the asyncio loop.
+    Re-published ticks, controls and telemetry are recorded once per step (and robot): the
+    first copy wins. Messages that do not fit the scenario (robot id, dimensions) are counted
+    and reported once per reason as an event, never raised. After ``stop`` every message
+    is ignored.
+    """
+
+    def __init__(self, out_dir: Path, scenario: Scenario, *, scenario_path: str, run_id: str,
+                 mode: str, seed: int, latency_measured: bool = True) -> None:
+        """``scenario_path`` is the TOML file the scenario came from ("" for none: the record
+        then holds the validated model only). ``latency_measured=False`` marks a run without
+        message latency (a replayed in-memory run): step latency is recorded as unknown."""
+        self.out_dir = Path(out_dir)
+        self.scenario = scenario
+        self.run_id = keys.check_run_id(run_id)
+        self.mode = mode
+        self.seed = seed
+        self.scenario_path = scenario_path
+        self._n = scenario.n_robots
+        self._dim = scenario.dim
+        self._dt = scenario.dt_s
+        self._schedule = FormationSchedule(scenario)
+        self._latency_measured = latency_measured
+        self._edges = scenario.formation_edges()
+        # Last heading per robot, so a robot that stops keeps facing where it went.
+        self._heading = [foxglove.IDENTITY] * self._n
+        self._lock = threading.Lock()
+        self._store = RecordStore()
+        self._admm_pending: dict[tuple[int, int], _AdmmAggregate] = {}
+        self._admm_flushed_below = 0  # aggregates of steps below this are written
+        self._metrics_done: set[int] = set()
+        self._closed = False  # stopped: messages are no longer recorded
+        self._stopped: LoadedRun | None = None
+        self._finished = False  # the MCAP has its footer
+        self.summary: dict[str, object] | None = None  # as written by close
+        self.counts: dict[str, int] = {
+            "tick": 0, "control": 0, "telemetry": 0, "admm": 0, "event": 0, "command": 0,
+            "duplicates": 0, "invalid": 0, "late_admm": 0, "after_close": 0,
+        }
+        self._reported: set[str] = set()
+        self._schema_ids: dict[str, int] = {}
+        self._channel_ids: dict[str, int] = {}
+
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.path = self.out_dir / MCAP_NAME
+        self._stream = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        self._writer = Writer(self._stream, chunk_size=_CHUNK_SIZE_BYTES,
+                              compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library="safeform")
+        self._last_flush = time.monotonic()
+        self._t_start_ns = time.time_ns()
+        toml_text = self._read_toml(scenario_path)
+        self.params = self._params(toml_text)
+        self._writer.add_metadata("safeform", {
+            "run_id": run_id, "mode": mode, "seed": str(seed), "scenario": scenario.name,
+            "scenario_path": scenario_path, "format_version": str(RECORD_FORMAT_VERSION)})
+        self._write(TOPIC_PARAMS, "safeform.RunParams", self.params, self._t_start_ns, 0)
+        if toml_text is None and scenario_path:
+            self._event_locked(f"recorder: scenario file {scenario_path!r} is not readable; "
+                               "load_run will use the recorded model", self._t_start_ns,
+                               "warning")
+
+    # ----------------------------------------------------------------- public callbacks
+
+    def on_tick(self, tick: Tick, t_recv_ns: int) -> None:
+        with self._lock:
+            if not self._accept("tick"):
+                return
+            n_u, n_x = len(tick.u_applied), self._n * self._dim
+            if tick.n_robots != self._n or tick.dim != self._dim or n_u not in (0, n_x) \
+                    or len(tick.p) != n_x or len(tick.v) != n_x:
+                self._invalid("tick", f"tick {tick.step}: n_robots={tick.n_robots} dim="
+                              f"{tick.dim} u_applied={n_u} values do not fit the scenario "
+                              f"({self._n} robots, dim {self._dim})", t_recv_ns)
+                return
+            if tick.step in self._store.ticks:
+                self.counts["duplicates"] += 1
+                return
+            shape = (self._n, self._dim)
+            payload: dict[str, Any] = {
+                "step": tick.step, "t_s": tick.t_s, "n_robots": tick.n_robots, "dim": tick.dim,
+                "final": tick.final, "p": tick.positions().tolist(),
+                "v": tick.velocities().tolist(),
+                "u_applied": np.asarray(tick.u_applied).reshape(shape).tolist() if n_u else [],
+                "age_bound_s": tick.age_bound_s,
+            }
+            self._store.ticks[tick.step] = (payload, t_recv_ns)
+            self._write(keys.sim_tick(self.run_id), "safeform.Tick", payload, t_recv_ns,
+                        _sim_ns(tick.t_s))
+            self._write_viz(tick, t_recv_ns)
+            prev = tick.step - 1
+            if prev in self._store.ticks and prev not in self._metrics_done:
+                self._write_metrics(prev)
+            self._flush_admm(below=tick.step - 1)
+            self._maybe_flush_file()
+
+    def on_control(self, control: Control, t_recv_ns: int) -> None:
+        with self._lock:
+            if not self._accept("control"):
+                return
+            if control.robot >= self._n or len(control.u) != self._dim \
+                    or len(control.u_des) != self._dim:
+                self._invalid("control", f"control from robot {control.robot}: robot id or "
+                              f"vector length does not fit the scenario", t_recv_ns)
+                return
+            key = (control.step, control.robot)
+            if key in self._store.controls:
+                self.counts["duplicates"] += 1
+                return
+            payload: dict[str, Any] = {
+                "step": control.step, "robot": control.robot, "u": list(control.u),
+                "u_des": list(control.u_des), "status": control.status}
+            self._store.controls[key] = (payload, t_recv_ns)
+            self._write(keys.robot_control(self.run_id, control.robot), "safeform.Control",
+                        payload, t_recv_ns, self._step_ns(control.step))
+
+    def on_telemetry(self, telemetry: Telemetry, t_recv_ns: int) -> None:
+        with self._lock:
+            if not self._accept("telemetry"):
+                return
+            if telemetry.robot >= self._n:
+                self._invalid("telemetry", f"telemetry from robot {telemetry.robot}: no such "
+                              "robot in the scenario", t_recv_ns)
+                return
+            key = (telemetry.step, telemetry.robot)
+            if key in self._store.telemetry:
+                self.counts["duplicates"] += 1
+                return
+            payload = telemetry.model_dump(mode="json")
+            self._store.telemetry[key] = (payload, t_recv_ns)
+            self._write(keys.robot_telemetry(self.run_id, telemetry.robot),
+                        "safeform.Telemetry", payload, t_recv_ns,
+                        self._step_ns(telemetry.step))
+
+    def on_admm(self, msg: ShareRound, t_recv_ns: int) -> None:
+        with self._lock:
+            if not self._accept("admm"):
+                return
+            if msg.src >= self._n or msg.dst >= self._n:
+                self._invalid("admm", f"ADMM message {msg.src} -> {msg.dst}: no such robot",
+                              t_recv_ns)
+                return
+            if msg.step < self._admm_flushed_below:
+                self.counts["late_admm"] += 1
+                return
+            agg = self._admm_pending.get((msg.step, msg.src))
+            if agg is None:
+                agg = self._admm_pending[(msg.step, msg.src)] = _AdmmAggregate(t_recv_ns,
+                                                                               t_recv_ns)
+            agg.messages += 1
+            agg.neighbours.add(msg.dst)
+            agg.max_round = max(agg.max_round, msg.round)
+            agg.settled = agg.settled or msg.settled
+            agg.done_messages += int(msg.done)
+            agg.first_recv_ns = min(agg.first_recv_ns, t_recv_ns)
+            agg.last_recv_ns = max(agg.last_recv_ns, t_recv_ns)
+
+    def on_command(self, command: Command, t_recv_ns: int) -> None:
+        """A runtime command (``formation``, ``goal``, ``stop``) on ``.../cmd/<name>``; the
+        summary re-applies formation and goal commands to the reference."""
+        with self._lock:
+            if not self._accept("command"):
+                return
+            if command.name != "stop":
+                self._store.commands.append(command)
+            payload = command.model_dump(mode="json")
+            self._write(keys.command(self.run_id, command.name), "safeform.Command", payload,
+                        t_recv_ns, 0)
+
+    def on_event(self, text: str, t_ns: int, level: EventLevel = "info") -> None:
+        """A free-text event (liveliness join/loss, warning) on ``/run/events``."""
+        with self._lock:
+            if not self._accept("event"):
+                return
+            self._event_locked(text, t_ns, level)
+
+    def stop(self) -> LoadedRun:
+        """Stop recording and return what was recorded, for the caller to summarise.
+
+        Writes the ADMM aggregates and live metrics still pending; every later message is
+        ignored (counted ``after_close``). Calling again returns the same run. The MCAP stays
+        open until ``close``, so the summary can still go into it."""
+        with self._lock:
+            if self._stopped is None:
+                self._closed = True
+                self._flush_admm(below=None)
+                for k in sorted(self._store.ticks):
+                    if k not in self._metrics_done:
+                        self._write_metrics(k)
+                # Stopped: no callback mutates the store any more.
+                self._stopped = assemble_run(
+                    self._store, self.scenario, run_id=self.run_id, mode=self.mode,
+                    seed=self.seed, params=self.params, summary=None, complete=True)
+            return self._stopped
+
+    def close(self, summary: dict[str, object] | None = None) -> None:
+        """Stop (if not yet), then write ``summary`` (JSON-safe, as
+        ``coordinator.analysis.recorded.summarize_and_close`` makes it) as the record's last
+        message and as ``summary.json``, and finish the MCAP (footer and index). Without a
+        summary the record is finished without one. Calling again does nothing."""
+        self.stop()
+        if self._finished:
+            return
+        self._finished = True
+        try:
+            if summary is not None:
+                self._write(TOPIC_SUMMARY, "safeform.RunSummary", summary, time.time_ns(),
+                            self._step_ns(max(self._store.ticks, default=0)))
+            self._writer.finish()  # type: ignore[no-untyped-call]  # mcap leaves it unannotated
+        finally:
+            self._stream.close()
+        if summary is not None:
+            tmp = self.out_dir / (SUMMARY_NAME + ".tmp")
+            tmp.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
+            os.replace(tmp, self.out_dir / SUMMARY_NAME)  # readers never see half a file
+            self.summary = summary
+
+    def record_stats(self, run: LoadedRun) -> dict[str, object]:
+        """What the recorder itself saw (message counts, duplicates, gaps), for the summary."""
+        k = run.n_steps
+        return {
+            "run_id": self.run_id,
+            "scenario_path": self.scenario_path,
+            "recorder": {
+                **self.counts,
+                "ticks_recorded": int(run.tick_received.sum()),
+                "missing_ticks": int((~run.tick_received).sum()),
+                "missing_controls": int(np.sum(run.status[:k] == MISSING_STATUS)),
+            },
+        }
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    # ----------------------------------------------------------------- internals
+
+    def _accept(self, kind: str) -> bool:
+        if self._closed:
+            self.counts["after_close"] += 1
+            return False
+        self.counts[kind] += 1
+        return True
+
+    def _invalid(self, kind: str, text: str, t_ns: int) -> None:
+        self.counts["invalid"] += 1
+        if kind not in self._reported:  # once per kind: a misconfigured robot floods
+            self._reported.add(kind)
+            self._event_locked(f"recorder: ignored {text} (further ones counted only)", t_ns,
+                               "warning")
+
+    def _event_locked(self, text: str, t_ns: int, level: EventLevel) -> None:
+        t_ns = max(0, int(t_ns))
+        self._store.events.append((t_ns, level, text))
+        payload = {"timestamp": {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000},
+                   "level": FOXGLOVE_LEVEL[level], "message": text, "name": "coordinator",
+                   "file": "", "line": 0}
+        self._write(TOPIC_EVENTS, "foxglove.Log", payload, t_ns, 0)
+
+    def _step_ns(self, step: int) -> int:
+        tick = self._store.ticks.get(step)
+        return _sim_ns(tick[0]["t_s"] if tick is not None else step * self._dt)
+
+    def _write(self, topic: str, schema: str, payload: dict[str, Any], log_time_ns: int,
+               publish_time_ns: int) -> None:
+        channel = self._channel_ids.get(topic)
+        if channel is None:
+            schema_id = self._schema_ids.get(schema)
+            if schema_id is None:
+                schema_id = int(self._writer.register_schema(
+                    name=schema, encoding="jsonschema",
+                    data=json.dumps(SCHEMAS[schema]).encode()))
+                self._schema_ids[schema] = schema_id
+            channel = int(self._writer.register_channel(
+                topic=topic, message_encoding="json", schema_id=schema_id))
+            self._channel_ids[topic] = channel
+        self._writer.add_message(channel_id=channel, log_time=max(0, int(log_time_ns)),
+                                 data=_encode(payload), publish_time=max(0, publish_time_ns))
+
+    def _maybe_flush_file(self) -> None:
+        now = time.monotonic()
+        if now - self._last_flush >= _FLUSH_PERIOD_S:
+            self._writer.flush()  # type: ignore[no-untyped-call]  # mcap leaves it unannotated
+            self._last_flush = now
+
+    def _flush_admm(self, below: int | None) -> None:
+        ready = sorted(k for k in self._admm_pending if below is None or k[0] < below)
+        for key in ready:
+            agg = self._admm_pending.pop(key)
+            payload: dict[str, Any] = {
+                "step": key[0], "robot": key[1], "messages": agg.messages,
+                "neighbours": sorted(agg.neighbours), "max_round": agg.max_round,
+                "settled": agg.settled, "done_messages": agg.done_messages,
+                "first_recv_ns": agg.first_recv_ns, "last_recv_ns": agg.last_recv_ns}
+            self._store.admm[key] = payload
+            self._write(keys.robot_admm(self.run_id, key[1]), "safeform.AdmmStep", payload,
+                        agg.first_recv_ns, self._step_ns(key[0]))
+        if below is None:
+            below = max([k[0] + 1 for k in self._store.admm] + [self._admm_flushed_below])
+        self._admm_flushed_below = max(self._admm_flushed_below, below)
+
+    def _write_viz(self, tick: Tick, t_recv_ns: int) -> None:
+        """Foxglove channels of one tick: the 3D scene and every robot's pose."""
+        p, v = tick.positions(), tick.velocities()
+        ref = self._schedule.at(float(tick.t_s)) if math.isfinite(tick.t_s) else None
+        if ref is not None:
+            scene = foxglove.scene_update(
+                t_ns=t_recv_ns, t_s=float(tick.t_s), p_m=p, v_mps=v,
+                d_min_m=self.scenario.safety.d_min_m, edges=self._edges,
+                reference_m=ref.positions,
+                reference_centre_m=ref.centre if self.scenario.formation is not None else None,
+                obstacles=self.scenario.obstacles)
+            self._write(foxglove.TOPIC_SCENE, "foxglove.SceneUpdate", scene, t_recv_ns,
+                        _sim_ns(tick.t_s))
+        for i in range(self._n):
+            if not np.all(np.isfinite(p[i])):
+                continue  # JSON has no NaN; a pose of null coordinates helps no one
+            heading = foxglove.heading_quaternion(v[i]) if np.all(np.isfinite(v[i])) else None
+            if heading is not None:
+                self._heading[i] = heading
+            self._write(foxglove.robot_pose_topic(i), "foxglove.PoseInFrame",
+                        foxglove.pose_in_frame(p[i], self._heading[i], t_recv_ns), t_recv_ns,
+                        _sim_ns(tick.t_s))
+
+    def _write_metrics(self, step: int) -> None:
+        """Live metrics of tick ``step``; its segment needs the next tick's ``u_applied``."""
+        self._metrics_done.add(step)
+        tick, recv_ns = self._store.ticks[step]
+        p, v = floats(tick["p"]), floats(tick["v"])
+        nxt = self._store.ticks.get(step + 1)
+        if nxt is not None and len(nxt[0]["u_applied"]):
+            dist = segment_min_distance(p, v, floats(nxt[0]["u_applied"]), self._dt) \
+                if self._n > 1 else math.inf
+        else:
+            dist = pair_distance_m(p)
+        # The summary's definition (centroid-relative, or per robot in a goals scenario).
+        form_err = float(formation_errors_m(self.scenario, np.array([float(tick["t_s"])]),
+                                            p[None])[0])
+        tels = [self._store.telemetry[(step, i)][0] for i in range(self._n)
+                if (step, i) in self._store.telemetry]
+        admm = sum(a["messages"] for (s, _), a in self._store.admm.items() if s == step)
+        admm += sum(a.messages for (s, _), a in self._admm_pending.items() if s == step)
+        payload: dict[str, Any] = {
+            "step": step, "t_s": tick["t_s"], "formation_error_m": form_err,
+            "min_pair_distance_m": dist,
+            "step_latency_ms": self._store.step_latency_ms(step, self._n)
+            if self._latency_measured else None,
+            "controls_received": sum(1 for i in range(self._n)
+                                     if (step, i) in self._store.controls),
+            "max_rounds": max((t["rounds"] for t in tels), default=None),
+            "max_primal_residual_mps2": max((t["primal_residual_mps2"] for t in tels),
+                                            default=None),
+            "admm_messages": admm,
+            "messages_dropped_injected_total": sum(t["messages_dropped_injected"] for t in tels)
+            if tels else None,
+            "messages_rejected_total": sum(t["messages_rejected"] for t in tels)
+            if tels else None}
+        self._write(TOPIC_METRICS, "safeform.StepMetrics", payload, recv_ns,
+                    _sim_ns(tick["t_s"]))
+
+    def _read_toml(self, scenario_path: str) -> str | None:
+        try:
+            return Path(scenario_path).read_text()
+        except (OSError, UnicodeDecodeError):
+            return None
+
+    def _params(self, toml_text: str | None) -> dict[str, Any]:
+        sc, safety = self.scenario, self.scenario.safety
+        return {
+            "format_version": RECORD_FORMAT_VERSION, "run_id": self.run_id, "mode": self.mode,
+            "seed": self.seed, "scenario_name": sc.name, "scenario_path": self.scenario_path,
+            "d_min": safety.d_min_m, "alpha1": safety.alpha1_per_s,
+            "alpha2": safety.alpha2_per_s, "u_max": safety.u_max_mps2, "dt": sc.dt_s,
+            "n_robots": sc.n_robots, "dim": sc.dim, "steps": sc.steps,
+            "sampling_margin": safety.sampling_margin_m, "scenario_toml": toml_text,
+            # Non-finite floats (e.g. an unlimited coupling radius) as "inf" strings, which
+            # pydantic parses back; the JSON encoder would turn them into null, which it
+            # rejects.
+            "scenario": _nonfinite_as_strings(sc.model_dump(mode="json")),
+            "t_start_ns": self._t_start_ns, "latency_measured": self._latency_measured,
+        }
+
+
+def _nonfinite_as_strings(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _nonfinite_as_strings(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_nonfinite_as_strings(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return repr(value)  # "inf", "-inf", "nan"
+    return value
+
+
+def _sim_ns(t_s: float) -> int:
+    return max(0, round(float(t_s) * 1e9)) if math.isfinite(t_s) else 0
+
+

@@ -1,0 +1,358 @@
+"""The in-memory reference: every robot's step machine and the sim's rules, no Zenoh, no
+processes, on a virtual clock.
+
+Each robot is an ``agent.step.RobotStep``, the very machine a robot process runs; the sim is
+reproduced here with the sim process's own rules (lock-step collection with braking for a
+missing control; in real time ``sim.latch`` at tick boundaries with ``sim.age``'s bound).
+Every receiving end applies the seeded channel model itself (``sim.channel``), as in a run, so
+latency, drops, bursts, round timeouts, deadlines and missed ticks behave as in a real run but
+reproducibly, and a real-time run with faults can be replayed and debugged without processes.
+
+Time: a discrete-event loop over the machines' timers, the sim's pending controls and, in real
+time, the tick boundaries ``k dt``. Computing costs no virtual time, so what a step costs here
+is what the network costs. Messages with no injected latency are delivered at once, in the
+order they were sent.
+
+Lock-step: tick k goes to every robot; the sim integrates once every robot's control of step k
+arrived, or at ``LOCKSTEP_DEADLINE_FACTOR`` times the robots' step deadline (virtual), braking
+a missing one. Real time: tick k goes out at ``k dt``; controls reach the sim over the link
+``robot/i -> sim`` and are latched at the next boundary.
+
+Every commit's shares are checked against the other end's: ``RunRecord.share_violation_mps2``
+is, per step, the worst amount by which a pair's two committed shares, or the committed controls
+of two robots that both reported ``ok``, miss a collision row (0 when every row holds).
+"""
+
+from __future__ import annotations
+
+import functools
+import heapq
+import itertools
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agent.admm import RobotAdmm, StepResult
+from agent.local_qp import COMMIT_FEASIBILITY_TOL_MPS2
+from agent.schedules import FormationSchedule
+from agent.step import RobotStep
+from coordinator.reference.central import (
+    active_collision_rows,
+    build_problem,
+    joint_cost,
+    optimality_gap,
+    solve_central,
+)
+from protocol.messages import Command, Control, ShareRound, Telemetry, Tick, pack
+from protocol.scenario import Scenario
+from sim.age import AgeBound
+from sim.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
+from sim.dynamics import braking_mps2, disturbance_mps2, zoh_step
+from sim.latch import RealtimeLatch, SimCounters
+
+LOCKSTEP_DEADLINE_FACTOR = 2.0  # as the sim process: robots' deadline plus commit and transport
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass
+class RunRecord:
+    """A run as arrays: states at every tick (T+1), controls per step (T)."""
+
+    scenario: Scenario
+    t: FloatArray
+    p: FloatArray
+    v: FloatArray
+    u: FloatArray  # committed by the robots
+    u_des: FloatArray
+    rounds: NDArray[np.int64]
+    primal_residual: FloatArray
+    status: NDArray[np.str_]
+    min_pair_distance: FloatArray  # per step, over the continuous segment
+    active_collision_rows: NDArray[np.int64]
+    optimality_gap: FloatArray  # nan where not computed
+    messages: dict[str, int] = field(default_factory=dict)
+    wall_time_s: float = 0.0
+    commands: tuple[Command, ...] = ()
+    u_applied: FloatArray = field(default_factory=lambda: np.zeros(0))  # plus disturbance
+    # Per step: worst miss of a collision row by committed shares or ok controls (m/s^2).
+    share_violation_mps2: FloatArray = field(default_factory=lambda: np.zeros(0))
+    # Real time: the sim's counters (held, braked, late, stale controls), as the sim process.
+    sim_counts: dict[str, int] = field(default_factory=dict)
+
+    def final_goal_error_m(self) -> float:
+        """See ``coordinator.analysis.summary.final_goal_error_m``."""
+        from coordinator.analysis.summary import final_goal_error_m  # summary imports this module
+
+        return final_goal_error_m(self.scenario, self.p[-1], self.commands)
+
+    def formation_errors_m(self) -> FloatArray:
+        """See ``coordinator.analysis.summary.formation_errors_m``."""
+        from coordinator.analysis.summary import formation_errors_m
+
+        return formation_errors_m(self.scenario, self.t, self.p, self.commands)
+
+
+def segment_min_distance(p: FloatArray, v: FloatArray, u: FloatArray, dt_s: float,
+                         substeps: int = 8) -> float:
+    """Smallest pair distance over one ZOH step, sampled at ``substeps`` instants and the ends."""
+    n = len(p)
+    best = np.inf
+    iu, ju = np.triu_indices(n, k=1)
+    for s in range(substeps + 1):
+        tau = dt_s * s / substeps
+        q = p + v * tau + 0.5 * u * tau * tau
+        d = np.linalg.norm(q[iu] - q[ju], axis=1)
+        if len(d):
+            best = min(best, float(d.min()))
+    return best
+
+
+
+@dataclass
+class _Commit:
+    result: StepResult
+    first: dict[int, bool]  # neighbour -> whether this robot is the pair's first end
+    rows: dict[int, list[tuple[FloatArray, float]]]  # neighbour -> collision rows (g, b)
+    status: str = ""  # the status the robot published with it (brake, fallback, ...)
+
+
+class InMemoryWorld:
+    """The robots' step machines and the sim on one virtual clock (see the module docstring)."""
+
+    def __init__(self, scenario: Scenario, channel: ChannelModel, *,
+                 max_rounds: int | None = None, realtime: bool = False) -> None:
+        self.scenario = scenario
+        self.channel = channel
+        self.realtime = realtime
+        run_scenario = scenario.model_copy(update={"mode": "realtime" if realtime
+                                                   else "lockstep"})
+        self.commits: dict[int, dict[int, _Commit]] = {}  # step -> robot -> commit
+        self.robots = [RobotStep(i, run_scenario, channel=channel, max_rounds=max_rounds,
+                                 on_commit=self._record_commit) for i in range(scenario.n_robots)]
+        self.now = 0.0
+        self.controls: dict[int, dict[int, Control]] = {}  # step -> robot -> control received
+        self.telemetry: list[Telemetry] = []
+        self.counts = SimCounters()
+        self._inflight: deque[ShareRound] = deque()
+        # Real time: controls on their way to the sim (arrival, order, control).
+        self._to_sim: list[tuple[float, int, Control]] = []
+        self._order = itertools.count()
+        self._current_step = -1
+        self.latch = RealtimeLatch(scenario.n_robots, scenario.dt_s, AgeBound(scenario.dt_s),
+                                   lambda _robot, v: self._braking(v))
+        deadline_s = scenario.admm.step_deadline_s
+        if is_deterministic(run_scenario.mode, channel):
+            deadline_s = max(deadline_s, DETERMINISTIC_STEP_DEADLINE_S)
+        self.lockstep_deadline_s = LOCKSTEP_DEADLINE_FACTOR * deadline_s
+
+    def _braking(self, v: FloatArray) -> FloatArray:
+        sc = self.scenario
+        return braking_mps2(v, sc.nominal.kd_per_s, sc.safety.u_max_mps2)
+
+    def _record_commit(self, machine: RobotAdmm, result: StepResult) -> None:
+        rows = {j: [(r.g, r.b) for r in pair.rows if r.kind == "collision"]
+                for j, pair in machine.pairs.items()}
+        first = {j: pair.first for j, pair in machine.pairs.items()}
+        self.commits.setdefault(result.step, {})[machine.robot] = _Commit(result, first, rows)
+
+    # ------------------------------------------------------------------ routing
+
+    def _route(self, robot: RobotStep) -> None:
+        for out in robot.take_outputs():
+            if isinstance(out, ShareRound):
+                self._inflight.append(out)
+            elif isinstance(out, Control):
+                commit = self.commits.get(out.step, {}).get(out.robot)
+                if commit is not None and not commit.status:
+                    commit.status = out.status
+                self._to_sim_link(out)
+            else:
+                self.telemetry.append(out)
+
+    def _to_sim_link(self, ctl: Control) -> None:
+        if not self.realtime:  # lock-step: controls are the reliable control plane
+            self.controls.setdefault(ctl.step, {}).setdefault(ctl.robot, ctl)
+            return
+        latency_s = self.channel.link(f"robot/{ctl.robot}", "sim").transmit()
+        if latency_s is None:
+            self.counts.dropped_injected += 1
+        else:
+            heapq.heappush(self._to_sim, (self.now + latency_s, next(self._order), ctl))
+
+    def _drain(self) -> None:
+        while self._inflight:
+            msg = self._inflight.popleft()
+            robot = self.robots[msg.dst]
+            robot.receive_share(msg, self.now)
+            self._route(robot)
+
+    def _next_event(self) -> float | None:
+        times = [t for t in (r.get_timer() for r in self.robots) if t is not None]
+        if self._to_sim:
+            times.append(self._to_sim[0][0])
+        return min(times) if times else None
+
+    def run_until(self, until_s: float, done: Callable[[], bool] = lambda: False) -> None:
+        """Run every event due by ``until_s`` (virtual), earliest first; the clock is then at
+        ``until_s``. With ``done``: stop as soon as it holds, the clock where it came true."""
+        while True:
+            if done():
+                return
+            at = self._next_event()
+            if at is None or at > until_s:
+                break
+            self.now = max(self.now, at)
+            while self._to_sim and self._to_sim[0][0] <= self.now:
+                _, _, ctl = heapq.heappop(self._to_sim)
+                self.controls.setdefault(ctl.step, {}).setdefault(ctl.robot, ctl)
+                self.latch.take(ctl, self.now, self._current_step, self.counts)
+            for robot in self.robots:
+                timer = robot.get_timer()
+                if timer is not None and timer <= self.now:
+                    robot.handle_timer(self.now)
+                    self._route(robot)
+                    self._drain()
+        self.now = max(self.now, until_s)
+
+    def has_every_control(self, step: int) -> bool:
+        return len(self.controls.get(step, {})) == self.scenario.n_robots
+
+    def publish(self, tick: Tick) -> None:
+        self._current_step = tick.step
+        for robot in self.robots:
+            robot.receive_tick(tick, self.now)
+            self._route(robot)
+            self._drain()
+
+    # ------------------------------------------------------------------ checks
+
+    def share_violation_mps2(self, step: int) -> float:
+        """Worst miss (m/s^2, 0 if none) of a collision row at ``step``: the two committed
+        shares out of order, or the committed controls of two ``ok`` robots off the row."""
+        commits = self.commits.get(step, {})
+        worst = 0.0
+        for i, ci in commits.items():
+            for j, first in ci.first.items():
+                cj = commits.get(j)
+                if not first or cj is None or i not in cj.first:
+                    continue  # each pair once, from its first end, when both ends committed
+                ti, tj = ci.result.shares[j], cj.result.shares[i]
+                n_coll = len(ci.rows[j])
+                if n_coll:
+                    worst = max(worst, float(np.max(tj[:n_coll] - ti[:n_coll])))
+                if ci.result.status == "ok" and cj.result.status == "ok":
+                    for g, b in ci.rows[j]:
+                        slack = float(g @ (ci.result.u - cj.result.u)) - b
+                        worst = max(worst, -slack - COMMIT_FEASIBILITY_TOL_MPS2)
+        return max(worst, 0.0)
+
+
+def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
+                 compare_central: bool = False, seed: int | None = None,
+                 channel: ChannelModel | None = None, steps: int | None = None,
+                 commands: Sequence[Command] = (), realtime: bool | None = None) -> RunRecord:
+    """Run ``scenario`` end to end in one process; deterministic for a given seed.
+
+    ``realtime``: simulated real time (default: the scenario's mode). ``commands`` are runtime
+    formation/goal commands (each names its ``at_step``), delivered to every robot before the
+    run starts, as a reliable command channel would."""
+    wall0 = time.perf_counter()
+    n, dim, dt = scenario.n_robots, scenario.dim, scenario.dt_s
+    n_steps = scenario.steps if steps is None else steps
+    run_seed = scenario.seed if seed is None else seed
+    channel = channel or ChannelModel(scenario.network, run_seed)
+    is_realtime = scenario.mode == "realtime" if realtime is None else realtime
+    world = InMemoryWorld(scenario, channel, max_rounds=max_rounds, realtime=is_realtime)
+    schedule = FormationSchedule(scenario)
+    for cmd in commands:
+        for r in world.robots:
+            refused = r.machine.apply_command(cmd)
+            if refused:
+                raise ValueError(f"command {cmd.name}: {refused}")
+        schedule.apply_command(cmd.name, dict(cmd.args), scenario.dt_s)
+    p, v = scenario.initial_state()
+    ps, vs = [p.copy()], [v.copy()]
+    us, udes = np.zeros((n_steps, n, dim)), np.zeros((n_steps, n, dim))
+    applied = np.zeros((n_steps, n, dim))
+    rounds = np.zeros((n_steps, n), dtype=np.int64)
+    primal = np.zeros((n_steps, n))
+    status = np.empty((n_steps, n), dtype="<U10")
+    dmin = np.zeros(n_steps)
+    active = np.zeros(n_steps, dtype=np.int64)
+    gaps = np.full(n_steps, np.nan)
+    violations = np.zeros(n_steps)
+    u_applied_prev: FloatArray | None = None
+    u_latched = np.zeros((n, dim))
+    source = [-1] * n
+    everyone = set(range(n))
+    for k in range(n_steps):
+        t_s = k * dt
+        if is_realtime:
+            world.run_until(t_s)
+            if k > 0:
+                u_latched = world.latch.latch(k, world.now, v, u_latched, source, everyone,
+                                              world.counts)
+            bound = world.latch.publish(k, world.now)
+            world.publish(_tick(scenario, k, p, v, u_applied_prev, bound))
+            world.run_until(t_s + dt - 1e-12)  # what arrives at t_{k+1} is latched there
+            u = u_latched.copy()
+        else:
+            world.publish(_tick(scenario, k, p, v, u_applied_prev, 0.0))
+            got = world.controls.setdefault(k, {})
+            world.run_until(world.now + world.lockstep_deadline_s,
+                            functools.partial(world.has_every_control, k))
+            u = np.stack([np.asarray(got[i].u, dtype=np.float64) if i in got
+                          else world._braking(v[i]) for i in range(n)])
+        u_world = u + disturbance_mps2(run_seed, k, n, dim, scenario.disturbance.max_mps2)
+        applied[k] = u_world
+        u_applied_prev = u_world
+        dmin[k] = segment_min_distance(p, v, u_world, dt) if n > 1 else np.inf
+        p, v = zoh_step(p, v, u_world, dt)
+        ps.append(p.copy())
+        vs.append(v.copy())
+        world.controls.pop(k - 2, None)
+    if is_realtime:  # the last step's commits (they come after its tick, by the tick latency)
+        world.run_until(world.now + scenario.dt_s)
+    for k in range(n_steps):
+        commits = world.commits.get(k, {})
+        for i in range(n):
+            c = commits.get(i)
+            if c is None:  # real time: the robot never committed this step (a skipped tick)
+                us[k, i], udes[k, i], status[k, i] = applied[k, i], applied[k, i], "held"
+                continue
+            us[k, i], udes[k, i] = c.result.u, c.result.u_des
+            rounds[k, i], primal[k, i] = c.result.rounds, c.result.primal_residual_mps2
+            status[k, i] = c.status
+        violations[k] = world.share_violation_mps2(k)
+        problem = build_problem(scenario, k * dt, ps[k], vs[k], schedule)
+        active[k] = active_collision_rows(problem)
+        if compare_central:
+            central = solve_central(scenario, problem)
+            cost = joint_cost(us[k], problem, scenario.safety.formation_slack_weight)
+            gaps[k] = optimality_gap(cost, central.cost)
+    sent = sum(r.sent for r in world.robots)
+    received = sum(r.received for r in world.robots)
+    dropped = sum(r.dropped for r in world.robots) + world.counts.dropped_injected
+    sim_counts = {"held": world.counts.held, "braked": world.counts.braked,
+                  "late": world.counts.late, "stale": world.counts.stale} if is_realtime else {}
+    return RunRecord(
+        scenario=scenario, t=np.arange(n_steps + 1, dtype=np.float64) * dt,
+        p=np.stack(ps), v=np.stack(vs),
+        u=us, u_des=udes, rounds=rounds, primal_residual=primal, status=status,
+        min_pair_distance=dmin, active_collision_rows=active, optimality_gap=gaps,
+        messages={"sent": sent, "received": received, "dropped_injected": dropped},
+        wall_time_s=time.perf_counter() - wall0, u_applied=applied, commands=tuple(commands),
+        share_violation_mps2=violations, sim_counts=sim_counts,
+    )
+
+
+def _tick(scenario: Scenario, step: int, p: FloatArray, v: FloatArray,
+          u_applied: FloatArray | None, age_bound_s: float) -> Tick:
+    return Tick(step=step, t_s=step * scenario.dt_s, n_robots=scenario.n_robots,
+                dim=scenario.dim, p=pack(p), v=pack(v),
+                u_applied=() if u_applied is None else pack(u_applied), age_bound_s=age_bound_s)
