@@ -36,6 +36,10 @@ It waits until every robot's liveliness token is present, then publishes tick 0 
   (see ``sim.age``); the robots inflate their barrier distances by the matching dynamic
   margin.
 
+Disturbance: with ``scenario.disturbance.max_mps2`` set, every step adds the seeded
+disturbance (``sim.dynamics.disturbance_mps2``, the same draw as the in-memory reference) to
+the controls it integrates; ``u_applied`` in the next tick includes it.
+
 Faults: the channel model is applied to controls (link ``robot/i -> sim``) in real time only;
 lock-step keeps ticks and controls reliable, as ``coordinator.reference.inmemory`` does.
 
@@ -90,7 +94,7 @@ from protocol.transport import Inbound, Outbound, SignalLatch, ZenohEndpoint, cl
 from sim import checkpoint as ckpt
 from sim.age import AgeBound
 from sim.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
-from sim.dynamics import braking_mps2, zoh_step
+from sim.dynamics import braking_mps2, disturbance_mps2, zoh_step
 from sim.latch import RealtimeLatch, SimCounters
 
 logger = logging.getLogger("safeform.sim")
@@ -330,6 +334,12 @@ class SimNode:
         except OSError as err:  # a full disk must not stop the world; say so once a step
             logger.warning("step %d: cannot write the checkpoint: %s", step, err)
 
+    def _disturbance(self, step: int) -> FloatArray:
+        """The world's additive acceleration disturbance over ``step`` (seeded, zero unless the
+        scenario sets ``disturbance.max_mps2``): the same draw as the in-memory reference."""
+        sc = self.scenario
+        return disturbance_mps2(sc.seed, step, self.n, self.dim, sc.disturbance.max_mps2)
+
     def _braking(self, v_robot: FloatArray) -> FloatArray:
         sc = self.scenario
         return braking_mps2(v_robot, sc.nominal.kd_per_s, sc.safety.u_max_mps2)
@@ -394,7 +404,7 @@ class SimNode:
                 return None
             if self._count_refused(k) or self._count_missed(k, missed):
                 return None
-            u_applied = self._lockstep_controls(v)
+            u_applied = self._lockstep_controls(v) + self._disturbance(k)
             p, v = zoh_step(p, v, u_applied, sc.dt_s)
         return p, v, u_applied
 
@@ -425,7 +435,7 @@ class SimNode:
                     logger.warning("step %d: the sim fell %.3f s behind the wall clock; the "
                                    "world waits for it (%d times so far)", k, behind_s,
                                    self.counters.overruns)
-            u_applied = u_latched.copy()
+            u_applied = u_latched + self._disturbance(k)
             p, v = zoh_step(p, v, u_applied, dt)
         return p, v, u_applied
 

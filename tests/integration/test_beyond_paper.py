@@ -29,10 +29,7 @@ REPRODUCTION_TOLERANCE_M = 1e-9
 # wire that moving_obstacle does not; its outcome is tested in memory.
 BEYOND_PAPER = (
     "corridor", "moving_obstacle", "random_start_proximity", "formation_3d", "goal_swap_8",
-    pytest.param("disturbed_morph", marks=pytest.mark.xfail(
-        strict=True, raises=AssertionError,
-        reason="sim/node.py never applies scenario.disturbance, the in-memory reference does "
-               "(coordinator/reference/inmemory.py, u_world): the real run is undisturbed")),
+    "disturbed_morph",
 )
 
 
