@@ -65,11 +65,10 @@ from agent.hocbf import (
 from agent.local_qp import CommitQP, LocalQP, SlotRow
 from agent.nominal import formation_neighbours, nominal_control
 from agent.schedules import FormationSchedule
+from protocol.arrays import FloatArray
 from protocol.messages import Command, ShareRound
 from protocol.scenario import Scenario
 from sim.dynamics import braking_mps2
-
-FloatArray = NDArray[np.float64]
 
 
 @dataclass(slots=True)

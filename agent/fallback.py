@@ -36,12 +36,10 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
+from protocol.arrays import FloatArray
 from protocol.messages import ShareRound
 from sim.dynamics import zoh_step
-
-FloatArray = NDArray[np.float64]
 
 REST_SPEED_MPS = 0.05
 REST_BRAKE_MAX_S = 3.0  # long enough to stop from 2 m/s at kd = 2.8 1/s (e^-8.4 of it left)

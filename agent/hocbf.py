@@ -23,11 +23,10 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from numpy.typing import NDArray
 
+from protocol.arrays import FloatArray
+from protocol.profiles import disc_centre_m
 from protocol.scenario import DiscObstacle, Safety, Scenario
-
-FloatArray = NDArray[np.float64]
 
 # Below this distance (m) a row's direction is numerically meaningless; the floor keeps g finite.
 _DIRECTION_FLOOR_M = 1e-9
@@ -254,7 +253,7 @@ def obstacle_rows(robot: int, t_s: float, p: FloatArray, v: FloatArray, scenario
         if isinstance(obs, DiscObstacle):
             vel = np.zeros(scenario.dim) if obs.velocity_mps is None else np.asarray(
                 obs.velocity_mps, dtype=np.float64)
-            centre = np.asarray(obs.centre_m, dtype=np.float64) + vel * t_s
+            centre = disc_centre_m(obs, t_s)
             margin = dynamic_margin_m(float(np.linalg.norm(v - vel)), blind_s, safety.u_max_mps2)
             g, b, h = disc_obstacle_row(p, v, centre, vel,
                                         obs.radius_m + robot_radius + margin, gains)

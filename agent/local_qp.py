@@ -27,9 +27,8 @@ from typing import Any
 import numpy as np
 import osqp
 import scipy.sparse as sp
-from numpy.typing import NDArray
 
-FloatArray = NDArray[np.float64]
+from protocol.arrays import FloatArray
 
 # Lower bound of an unused slot: finite so the row stays a one-sided inequality, far enough
 # that it never binds.

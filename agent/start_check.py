@@ -18,12 +18,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
 from agent import hocbf
+from protocol.arrays import FloatArray
 from protocol.scenario import DiscObstacle, Scenario
-
-FloatArray = NDArray[np.float64]
 
 
 @dataclass(frozen=True, slots=True)

@@ -70,17 +70,25 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from numpy.typing import NDArray
 
 from agent import fallback
 from agent.admm import RobotAdmm, StepResult
-from protocol.messages import Command, Control, ShareRound, Telemetry, Tick, pack
+from protocol.arrays import FloatArray
+from protocol.messages import (
+    CONTROL_STATUSES,
+    Command,
+    Control,
+    ControlStatus,
+    ShareRound,
+    Telemetry,
+    Tick,
+    pack,
+)
 from protocol.scenario import Scenario
 from sim.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
 
 logger = logging.getLogger("safeform.agent")
 
-FloatArray = NDArray[np.float64]
 REALTIME_DEADLINE_FRACTION = 0.8
 REALTIME_ROUND_FRACTION = 0.5  # of the real-time step deadline
 MISSED_TICK_FACTOR = 1.5  # a tick is missed when it is half a step late
@@ -91,9 +99,6 @@ SIM_SILENCE_STEPS = 20
 SIM_SILENCE_MIN_S = 1.0
 ORPHAN_GRACE_S = 5.0  # the coordinator's token gone this long: nobody will stop us, stop
 _OWN_CONTROLS_KEPT = 16
-ControlStatus = Literal["ok", "infeasible", "fallback", "brake"]
-_CONTROL_STATUSES: dict[str, ControlStatus] = {
-    "ok": "ok", "infeasible": "infeasible", "fallback": "fallback", "brake": "brake"}
 Output = ShareRound | Control | Telemetry
 
 
@@ -135,7 +140,10 @@ class StepTiming:
 
 def control_status(status: str) -> ControlStatus:
     """The ADMM machine's status as a Control status (anything unknown counts as a fallback)."""
-    return _CONTROL_STATUSES.get(status, "fallback")
+    for known in CONTROL_STATUSES:
+        if status == known:
+            return known
+    return "fallback"
 
 
 def forced_collision_rows(machine: RobotAdmm, result: StepResult) -> int:

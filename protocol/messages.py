@@ -8,13 +8,12 @@ the envelope's ``kind`` field.
 from __future__ import annotations
 
 import struct
-from typing import Annotated, Any, ClassVar, Literal
+from typing import Annotated, Any, ClassVar, Literal, get_args
 
 import numpy as np
-from numpy.typing import NDArray
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, PlainSerializer
 
-FloatArray = NDArray[np.float64]
+from protocol.arrays import FloatArray
 
 
 def _unpack_floats(value: Any) -> Any:
@@ -117,6 +116,12 @@ class ShareRound(Message):
         return self.history[-1][0] if self.history else -1
 
 
+# What a Control's status can say: the robot's ADMM commit (ok, infeasible) or why it is not
+# one (fallback, brake). Defined here once; everyone reads it from here.
+ControlStatus = Literal["ok", "infeasible", "fallback", "brake"]
+CONTROL_STATUSES: tuple[ControlStatus, ...] = get_args(ControlStatus)
+
+
 class Control(Message):
     """The control a robot committed for ``step`` (m/s^2), plus its nominal ``u_des``."""
 
@@ -125,7 +130,7 @@ class Control(Message):
     robot: int = Field(ge=0)
     u: PackedFloats
     u_des: PackedFloats
-    status: Literal["ok", "infeasible", "fallback", "brake"] = "ok"
+    status: ControlStatus = "ok"
 
 
 class Telemetry(Message):

@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
-from numpy.typing import NDArray
 from pydantic import (
     BaseModel,
     ConfigDict,
@@ -24,9 +23,8 @@ from pydantic import (
     model_validator,
 )
 
+from protocol.arrays import FloatArray
 from protocol.profiles import ScaleRotate, formation_goal_positions_m
-
-FloatArray = NDArray[np.float64]
 
 
 class ScenarioError(ValueError):

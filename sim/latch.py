@@ -18,12 +18,11 @@ from collections.abc import Callable, Collection
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
+from protocol.arrays import FloatArray
 from protocol.messages import Control
 from sim.age import AgeBound
 
-FloatArray = NDArray[np.float64]
 MAX_EARLY_STEPS = 3  # a control for a tick not out yet is kept if it is at most this far ahead
 _KEEP_PUBLISHED_STEPS = 64  # far beyond any age bound: older ticks are never latched
 

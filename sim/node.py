@@ -84,9 +84,9 @@ from pathlib import Path
 from typing import Protocol, TypeVar
 
 import numpy as np
-from numpy.typing import NDArray
 
 from protocol import keys, zconfig
+from protocol.arrays import FloatArray
 from protocol.codec import Envelope, Rejection, RejectReason
 from protocol.messages import Command, Control, Tick, pack
 from protocol.scenario import Scenario
@@ -99,7 +99,6 @@ from sim.latch import RealtimeLatch, SimCounters
 
 logger = logging.getLogger("safeform.sim")
 
-FloatArray = NDArray[np.float64]
 LOCKSTEP_DEADLINE_FACTOR = 2.0
 REPUBLISH_S = 0.25
 LINGER_S = 2.0

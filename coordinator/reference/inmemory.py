@@ -47,16 +47,16 @@ from coordinator.reference.central import (
     optimality_gap,
     solve_central,
 )
+from protocol.arrays import FloatArray
 from protocol.messages import Command, Control, ShareRound, Telemetry, Tick, pack
 from protocol.scenario import Scenario
 from sim.age import AgeBound
 from sim.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
-from sim.dynamics import braking_mps2, disturbance_mps2, zoh_step
+from sim.dynamics import braking_mps2, disturbance_mps2, segment_min_distance, zoh_step
 from sim.latch import RealtimeLatch, SimCounters
 
 LOCKSTEP_DEADLINE_FACTOR = 2.0  # as the sim process: robots' deadline plus commit and transport
 
-FloatArray = NDArray[np.float64]
 
 
 @dataclass
@@ -95,21 +95,6 @@ class RunRecord:
         from coordinator.analysis.summary import formation_errors_m
 
         return formation_errors_m(self.scenario, self.t, self.p, self.commands)
-
-
-def segment_min_distance(p: FloatArray, v: FloatArray, u: FloatArray, dt_s: float,
-                         substeps: int = 8) -> float:
-    """Smallest pair distance over one ZOH step, sampled at ``substeps`` instants and the ends."""
-    n = len(p)
-    best = np.inf
-    iu, ju = np.triu_indices(n, k=1)
-    for s in range(substeps + 1):
-        tau = dt_s * s / substeps
-        q = p + v * tau + 0.5 * u * tau * tau
-        d = np.linalg.norm(q[iu] - q[ju], axis=1)
-        if len(d):
-            best = min(best, float(d.min()))
-    return best
 
 
 

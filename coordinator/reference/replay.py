@@ -26,10 +26,10 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import get_args
 
 import numpy as np
 
+from agent.step import control_status
 from coordinator.analysis.recorded import summarize_and_close
 from coordinator.analysis.summary import summarize
 from coordinator.record.writer import RunRecorder
@@ -37,13 +37,6 @@ from coordinator.reference.inmemory import RunRecord
 from protocol.messages import Control, Telemetry, Tick, pack
 
 INMEMORY_MODE = "inmemory"
-# The statuses a Control can carry, read from the model itself (protocol.messages owns them).
-_CONTROL_STATUSES = frozenset(get_args(Control.model_fields["status"].annotation))
-
-
-def _status(status: str) -> str:
-    # The robots' rule (agent.node): anything a Control cannot carry counts as a fallback.
-    return status if status in _CONTROL_STATUSES else "fallback"
 
 
 def record_inmemory(record: RunRecord, out_dir: Path, *, scenario_path: str | None = None,
@@ -89,7 +82,7 @@ def record_inmemory(record: RunRecord, out_dir: Path, *, scenario_path: str | No
             if k == n_steps:
                 break
             for i in range(n):
-                status = _status(str(record.status[k, i]))
+                status = control_status(str(record.status[k, i]))
                 # Validated like a received message: the status is one the model allows.
                 recorder.on_control(Control.model_validate({
                     "step": k, "robot": i, "u": pack(record.u[k, i]),

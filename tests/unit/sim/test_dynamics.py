@@ -127,13 +127,3 @@ def test_segment_min_distance_samples_the_whole_step() -> None:
     u = np.zeros((2, 2))
     assert segment_min_distance(p, v, u, 0.4) == pytest.approx(0.0, abs=1e-12)
     assert segment_min_distance(p[:1], v[:1], u[:1], 0.4) == math.inf
-
-
-def test_segment_min_distance_is_the_in_memory_runners_to_the_bit() -> None:
-    # Two copies until coordinator/reference/inmemory.py drops its own: they must agree.
-    from coordinator.reference.inmemory import segment_min_distance as inmemory_copy
-    rng = np.random.default_rng(7)
-    for n, dim in ((2, 2), (5, 2), (8, 3)):
-        for _ in range(50):
-            p, v, u = (rng.normal(size=(n, dim)) for _ in range(3))
-            assert segment_min_distance(p, v, u, 0.05) == inmemory_copy(p, v, u, 0.05)
