@@ -27,7 +27,13 @@ import zenoh
 from rich.console import Console
 
 from agent.start_check import describe, start_violations
-from coordinator.run.launcher import LaunchOptions, RunOutcome, launch_run, signals_handled
+from coordinator.run.launcher import (
+    LaunchOptions,
+    RunOutcome,
+    launch_run,
+    read_json_object,
+    signals_handled,
+)
 from coordinator.run.monitor import ProgressView, make_progress
 from protocol import keys
 from protocol.scenario import Scenario, ScenarioError, load_scenario
@@ -206,6 +212,10 @@ def run(
         "$SAFEFORM_KEY)")] = None,
     zenoh_config: Annotated[Path | None, typer.Option(
         help="JSON5 Zenoh settings (TLS, user/password, lease) for every session")] = None,
+    in_memory: Annotated[bool, typer.Option(
+        "--in-memory", help="run everything in this process on a virtual clock: the robots' "
+        "own step machines, the sim's rules and the seeded faults, no Zenoh; reproducible, "
+        "also in real-time mode")] = False,
     allow_unsafe_start: Annotated[bool, typer.Option(
         "--allow-unsafe-start", help="run a scenario whose start is outside a barrier's safe "
         "set (robots too close or closing too fast, inside an obstacle), e.g. to study "
@@ -239,6 +249,23 @@ def run(
     except ValueError as exc:
         err.print(f"error: {exc}", highlight=False, markup=False)
         raise typer.Exit(EXIT_USAGE) from None
+    if in_memory:
+        if router is not None or no_launch or restart_crashed or key_file is not None \
+                or zenoh_config is not None:
+            err.print("error: --in-memory runs no processes: it takes none of --router, "
+                      "--no-launch, --restart-crashed, --key-file, --zenoh-config",
+                      highlight=False, markup=False)
+            raise typer.Exit(EXIT_USAGE)
+        effective = effective_scenario(loaded, seed=seed,
+                                       mode=None if mode is None else _MODES[mode],
+                                       drop=drop, latency_ms=latency_ms)
+        outcome, worst_share_mps2 = _run_in_memory(effective, path, out_dir, rid)
+        _print_summary(console, outcome)
+        console.print(f"  committed shares: worst row miss {worst_share_mps2:.2e} m/s^2",
+                      highlight=False, markup=False)
+        if not no_report:
+            _report(console, err, out_dir, gif=gif)
+        raise typer.Exit(outcome.exit_code if worst_share_mps2 == 0.0 else 1)
     options = LaunchOptions(
         scenario_path=path, out_dir=out_dir, run_id=rid, seed=seed,
         mode=None if mode is None else _MODES[mode], drop=drop, latency_ms=latency_ms,
@@ -255,6 +282,21 @@ def run(
     if not no_report and not outcome.interrupted:
         _report(console, err, out_dir, gif=gif)
     raise typer.Exit(outcome.exit_code)
+
+
+def _run_in_memory(scenario: Scenario, path: Path, out_dir: Path,
+                   run_id: str) -> tuple[RunOutcome, float]:
+    """``safeform run --in-memory``: the in-memory reference, recorded like a real run; also
+    returns the worst miss of a collision row by committed shares (m/s^2, 0 when safe)."""
+    from coordinator.reference.inmemory import run_inmemory
+    from coordinator.reference.replay import record_inmemory
+
+    record = run_inmemory(scenario)
+    record_inmemory(record, out_dir, scenario_path=str(path), run_id=run_id)
+    summary = read_json_object(out_dir / "summary.json") or {}
+    outcome = RunOutcome(exit_reason="completed", completed=True, interrupted=False,
+                         summary=summary, out_dir=out_dir, wall_time_s=record.wall_time_s)
+    return outcome, float(record.share_violation_mps2.max(initial=0.0))
 
 
 def _report(console: Console, err: Console, run_dir: Path, *, gif: bool) -> bool:

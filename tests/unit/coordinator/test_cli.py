@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -11,6 +12,7 @@ from coordinator.cli import app
 from coordinator.reference.inmemory import run_inmemory
 from coordinator.reference.replay import record_inmemory
 from protocol.scenario import load_scenario
+from protocol.scenario_toml import with_duration
 
 SCENARIOS = Path(__file__).resolve().parents[3] / "scenarios"
 runner = CliRunner()
@@ -54,3 +56,29 @@ def test_bad_scenario_names_the_field_and_exits_2(tmp_path: Path) -> None:
     assert result.exit_code == 2
     assert "safety.d_min_m" in result.output
     assert not (tmp_path / "out").exists()  # nothing launched, nothing written
+
+
+def test_run_in_memory_reproduces_a_faulty_real_time_run_without_processes(
+        tmp_path: Path) -> None:
+    """`safeform run --in-memory` in real time with latency and loss: the same seed writes the
+    same record twice, collision-free, and says how the committed shares did."""
+    short = with_duration(SCENARIOS / "paper_ex3_circle_to_triangle.toml", 3.0,
+                          tmp_path / "ex3.toml")
+    outs = []
+    for name in ("a", "b"):
+        out = tmp_path / name
+        result = runner.invoke(app, ["run", str(short), "--in-memory", "--mode", "realtime",
+                                     "--latency-ms", "20", "--drop", "0.3", "--seed", "3",
+                                     "--out", str(out), "--no-report"])
+        assert result.exit_code == 0, result.output
+        assert "worst row miss 0.00e+00" in result.output
+        outs.append(json.loads((out / "summary.json").read_text()))
+    assert outs[0]["collisions"] == 0
+    assert outs[0]["min_pair_distance_m"] == outs[1]["min_pair_distance_m"]
+
+
+def test_run_in_memory_refuses_process_options(tmp_path: Path) -> None:
+    result = runner.invoke(app, ["run", "--in-memory", "--no-launch", "--out",
+                                 str(tmp_path / "x")])
+    assert result.exit_code == 2
+    assert "--in-memory runs no processes" in result.output
