@@ -19,6 +19,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from coordinator.record.reader import LoadedRun
+from coordinator.reference.inmemory import run_inmemory
+
 REPO = Path(__file__).resolve().parents[2]
 SCENARIOS = REPO / "scenarios"
 PAPER_SCENARIOS = ("paper_ex1_rigid", "paper_ex2_scale_rotate", "paper_ex3_circle_to_triangle")
@@ -181,3 +186,22 @@ class Launcher:
     async def close(self) -> None:
         for coord in self.started:
             await _kill_group(coord)
+
+
+# A lock-step run over a perfect channel is deterministic: the processes must reproduce the
+# in-memory reference (the same step machines on a virtual clock) to this, at every tick.
+REPRODUCTION_TOLERANCE_M = 1e-9
+
+
+def assert_reproduces_reference(run: LoadedRun, *, rounds: bool = True) -> None:
+    """``run`` (loaded from its record) equals the in-memory reference of the scenario that ran,
+    with its runtime commands: positions at every tick and the applied accelerations to
+    ``REPRODUCTION_TOLERANCE_M``, and (``rounds``) every robot's ADMM round count."""
+    ref = run_inmemory(run.scenario, commands=run.commands)
+    assert run.p.shape == ref.p.shape, (run.p.shape, ref.p.shape)
+    worst = float(np.max(np.abs(run.p - ref.p)))
+    assert worst <= REPRODUCTION_TOLERANCE_M, f"positions differ by up to {worst:.3g} m"
+    np.testing.assert_allclose(run.u[:-1], ref.u_applied, rtol=0,
+                               atol=REPRODUCTION_TOLERANCE_M)
+    if rounds:
+        assert np.array_equal(run.rounds[:-1], ref.rounds), "ADMM round counts differ"

@@ -11,19 +11,16 @@ tests/unit/coordinator/reference/test_beyond_paper_scenarios.py.
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from coordinator.record.reader import load_run
-from coordinator.reference.inmemory import run_inmemory
 from protocol.scenario_toml import with_duration
-from tests.integration.harness import SCENARIOS, Launcher
+from tests.integration.harness import SCENARIOS, Launcher, assert_reproduces_reference
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
 
 RUN_TIMEOUT_S = 150.0
 CUT_S = 3.0
-REPRODUCTION_TOLERANCE_M = 1e-9
 # Polygon obstacles (corridor), a moving disc, proximity coupling from random starts, 3D with a
 # sphere, individual goals, a disturbance. obstacle_field (static discs) adds nothing on the
 # wire that moving_obstacle does not; its outcome is tested in memory.
@@ -50,9 +47,4 @@ async def test_a_short_cut_runs_safely_and_reproduces_the_inmemory_reference(
     run = load_run(coord.out_dir)
     assert run.complete and bool(run.tick_received.all())
     assert run.n_steps == round(CUT_S / run.scenario.dt_s)
-    ref = run_inmemory(run.scenario)
-    assert run.p.shape == ref.p.shape
-    worst = float(np.max(np.abs(run.p - ref.p)))
-    assert worst <= REPRODUCTION_TOLERANCE_M, f"positions differ by up to {worst:.3g} m"
-    np.testing.assert_allclose(run.u[:-1], ref.u_applied, rtol=0,
-                               atol=REPRODUCTION_TOLERANCE_M)
+    assert_reproduces_reference(run, rounds=False)

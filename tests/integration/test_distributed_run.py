@@ -24,7 +24,6 @@ import pytest_asyncio
 
 from coordinator.analysis.summary import formation_errors_m
 from coordinator.record.reader import LoadedRun, load_run
-from coordinator.reference.inmemory import run_inmemory
 from protocol.scenario import load_scenario
 from protocol.scenario_toml import with_duration
 from tests.integration.harness import (
@@ -32,6 +31,7 @@ from tests.integration.harness import (
     SCENARIOS,
     CoordinatorProcess,
     Launcher,
+    assert_reproduces_reference,
     group_alive,
     pid_alive,
 )
@@ -40,7 +40,6 @@ pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
 
 GOAL_TOLERANCE_M = 0.05
 FORMATION_TOLERANCE_M = 0.05
-REPRODUCTION_TOLERANCE_M = 1e-9
 PAPER_RUN_TIMEOUT_S = 120.0
 # The one paper scenario that runs at full length with real processes.
 FULL_LENGTH = "paper_ex3_circle_to_triangle"
@@ -106,12 +105,7 @@ async def test_distributed_run_reproduces_the_inmemory_reference(
     assert run.seed == scenario.seed and run.mode == "lockstep"
     if name != FULL_LENGTH:
         assert run.n_steps == round(CUT_S / scenario.dt_s)
-    ref = run_inmemory(run.scenario)  # the scenario that ran: the file, or its cut
-    assert run.p.shape == ref.p.shape
-    worst = float(np.max(np.abs(run.p - ref.p)))
-    assert worst <= REPRODUCTION_TOLERANCE_M, f"positions differ by up to {worst:.3g} m"
-    np.testing.assert_allclose(run.u[:-1], ref.u, rtol=0, atol=REPRODUCTION_TOLERANCE_M)
-    assert np.array_equal(run.rounds[:-1], ref.rounds), "ADMM round counts differ"
+    assert_reproduces_reference(run)  # the scenario that ran: the file, or its cut
 
 
 async def test_run_with_drops_and_latency_completes_without_collision(

@@ -18,15 +18,18 @@ import secrets
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from coordinator.record.reader import load_run
-from coordinator.reference.inmemory import run_inmemory
 from protocol import keys
 from protocol.scenario import load_scenario
 from protocol.scenario_toml import with_duration
-from tests.integration.harness import SCENARIOS, Launcher, group_alive
+from tests.integration.harness import (
+    SCENARIOS,
+    Launcher,
+    assert_reproduces_reference,
+    group_alive,
+)
 from tests.integration.rogue import Rogue
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
@@ -125,7 +128,4 @@ async def test_a_flooded_run_completes_unchanged_and_counts_every_rejection(
     stats = json.loads((coord.out_dir / "logs" / "sim-stats.json").read_text())
     assert stats["rejected"] > 0 and stats["braked"] == 0 and stats["refused"] == 0
     # Nothing the rogue sent moved anyone: the run is the in-memory reference, exactly.
-    run = load_run(coord.out_dir)
-    ref = run_inmemory(load_scenario(scenario))
-    np.testing.assert_allclose(run.p, ref.p, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(run.u[:-1], ref.u, rtol=0, atol=1e-9)
+    assert_reproduces_reference(load_run(coord.out_dir), rounds=False)

@@ -18,17 +18,15 @@ import numpy as np
 import pytest
 
 from coordinator.record.reader import load_run
-from coordinator.reference.inmemory import run_inmemory
 from coordinator.run.command import send_command
 from coordinator.run.registry import lookup_run
 from protocol.scenario_toml import with_duration
-from tests.integration.harness import SCENARIOS, Launcher
+from tests.integration.harness import SCENARIOS, Launcher, assert_reproduces_reference
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
 
 DURATION_S = 16.0
 LEAD_STEPS = 10  # safeform cmd's default
-REPRODUCTION_TOLERANCE_M = 1e-9
 
 
 async def test_formation_command_morphs_a_running_formation(
@@ -61,6 +59,4 @@ async def test_formation_command_morphs_a_running_formation(
     rel = run.p[-1] - run.p[-1].mean(axis=0)
     np.testing.assert_allclose(rel, run.scenario.shape_offsets("circle"), atol=0.05)
     # Every robot applied it at the recorded step, exactly as the reference does.
-    ref = run_inmemory(run.scenario, commands=run.commands)
-    worst = float(np.max(np.abs(run.p - ref.p)))
-    assert worst <= REPRODUCTION_TOLERANCE_M, f"positions differ by up to {worst:.3g} m"
+    assert_reproduces_reference(run, rounds=False)

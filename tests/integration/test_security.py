@@ -21,15 +21,19 @@ import secrets
 from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from coordinator.record.reader import load_run
-from coordinator.reference.inmemory import run_inmemory
 from protocol import keys
 from protocol.scenario import load_scenario
 from protocol.scenario_toml import with_duration
-from tests.integration.harness import SCENARIOS, CoordinatorProcess, Launcher, group_alive
+from tests.integration.harness import (
+    SCENARIOS,
+    CoordinatorProcess,
+    Launcher,
+    assert_reproduces_reference,
+    group_alive,
+)
 from tests.integration.rogue import Rogue
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
@@ -112,10 +116,7 @@ async def test_forged_and_replayed_messages_are_rejected_and_change_nothing(
     stats = json.loads((coord.out_dir / "logs" / "sim-stats.json").read_text())
     assert stats["rejected"] > 0 and stats["held"] == 0 and stats["braked"] == 0
     run = load_run(coord.out_dir)
-    ref = run_inmemory(load_scenario(scenario))
-    np.testing.assert_allclose(run.p, ref.p, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(run.u[:-1], ref.u, rtol=0, atol=1e-9)
-    assert np.array_equal(run.rounds[:-1], ref.rounds), "ADMM round counts differ"
+    assert_reproduces_reference(run)
     assert summary["active_collision_steps"] > 0, "no collision row bound: too short a run"
 
 
