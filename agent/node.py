@@ -31,9 +31,8 @@ from typing import Protocol
 
 import numpy as np
 
-from agent import fallback
 from agent.admm import RobotAdmm
-from agent.step import ORPHAN_GRACE_S, RobotStep, StepTiming
+from agent.step import ORPHAN_GRACE_S, RobotStep
 from protocol import keys, zconfig
 from protocol.codec import Envelope, Rejection, RejectReason
 from protocol.messages import Command, Control, ShareRound, Telemetry, Tick
@@ -83,34 +82,10 @@ class RobotNode:
         self._timer: asyncio.TimerHandle | None = None
         self._timer_at: float | None = None
 
-    # What tests and logs read, owned by the machine.
     @property
     def machine(self) -> RobotAdmm:
+        """The ADMM machine of the step machine (tests and logs read it)."""
         return self.step.machine
-
-    @property
-    def timing(self) -> StepTiming:
-        return self.step.timing
-
-    @property
-    def stop_reason(self) -> str:
-        return self.step.stop_reason
-
-    @property
-    def waiting(self) -> bool:
-        return self.step.waiting
-
-    @property
-    def rest_brake(self) -> fallback.RestBrake:
-        return self.step.rest_brake
-
-    @property
-    def missed_ticks(self) -> int:
-        return self.step.missed_ticks
-
-    @property
-    def lost_robots(self) -> set[int]:
-        return self.step.lost_robots
 
     # ------------------------------------------------------------------ inputs
 
@@ -286,11 +261,11 @@ async def _serve(robot_id: int, scenario: Scenario, run: str, key: bytes | None,
     endpoint.watch_liveliness(keys.all_alive(run), node.on_liveliness)
     endpoint.declare_token(keys.alive(run, "robot", robot_id))
     logger.info("robot %d up (round timeout %.3f s, step deadline %.3f s, sim silence %.2f s)",
-                robot_id, node.timing.round_timeout_s, node.timing.step_deadline_s,
-                node.timing.sim_silence_s)
+                robot_id, node.step.timing.round_timeout_s, node.step.timing.step_deadline_s,
+                node.step.timing.sim_silence_s)
     await node.stopped.wait()
     logger.info("robot %d stopping: %s (sent %d, received %d, dropped %d, rejected %d, missed "
-                "ticks %d, round timeouts %d, deadline aborts %d)", robot_id, node.stop_reason,
+                "ticks %d, round timeouts %d, deadline aborts %d)", robot_id, node.step.stop_reason,
                 node.step.sent, node.step.received, node.step.dropped, node.inbound.rejected,
                 node.step.missed_ticks, node.step.round_timeouts, node.step.deadline_aborts)
-    return node.stop_reason
+    return node.step.stop_reason

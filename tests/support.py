@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import heapq
 import itertools
+import typing
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from pydantic import BaseModel
 
 from agent.admm import RobotAdmm, StepResult
 from coordinator.reference.central import StepProblem, build_problem
+from protocol import messages as wire
 from protocol.arrays import FloatArray
 from protocol.messages import ShareRound
 from protocol.scenario import Scenario, parse_scenario
@@ -139,3 +142,32 @@ def admm_step_at(sc: Scenario, p: FloatArray, v: FloatArray, u_des: FloatArray, 
             send(now, robot.on_round_timeout(payload[1]))
         after(now, robot, before)
     return [results[i] for i in range(sc.n_robots)]
+
+
+def models_in(annotation: Any) -> list[type[BaseModel]]:
+    """The pydantic models a field annotation can hold (through unions, Annotated, lists,
+    dicts): what a walk over a model's schema descends into."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return [annotation]
+    out: list[type[BaseModel]] = []
+    for arg in typing.get_args(annotation):  # X | Y included: get_args gives its members
+        out += models_in(arg)
+    return out
+
+
+def one_of_each_message() -> list[wire.Message]:
+    """One valid message of every kind on the wire (fixed values), for codec tests."""
+    rng = np.random.default_rng(0)
+    pack = wire.pack
+    return [
+        wire.Tick(step=1, t_s=0.05, n_robots=3, dim=2, p=pack(rng.normal(size=6)),
+                  v=pack(rng.normal(size=6))),
+        wire.RobotState(step=1, t_s=0.05, robot=0, p=pack([1.0, 2.0]), v=pack([0.0, 0.0])),
+        wire.ShareRound(step=1, src=0, dst=1, history=((0, pack([0.5])), (1, pack([0.25]))),
+                        ack=0, converged=(False,)),
+        wire.Control(step=1, robot=1, u=pack([0.1, -0.1]), u_des=pack([0.2, 0.0])),
+        wire.Telemetry(step=1, robot=1, rounds=3, primal_residual_mps2=0.0,
+                       dual_residual_mps2=0.0, solve_time_s=0.0, step_time_s=0.0,
+                       active_collision_rows=0),
+        wire.Command(name="formation", args={"shape": "line"}),
+    ]

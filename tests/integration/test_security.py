@@ -27,13 +27,8 @@ from coordinator.record.reader import load_run
 from protocol import keys
 from protocol.scenario import load_scenario
 from protocol.scenario_toml import with_duration
-from tests.integration.harness import (
-    SCENARIOS,
-    CoordinatorProcess,
-    Launcher,
-    assert_reproduces_reference,
-    group_alive,
-)
+from tests.integration import harness
+from tests.integration.harness import SCENARIOS, CoordinatorProcess, Launcher, group_alive
 from tests.integration.rogue import Rogue
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
@@ -116,7 +111,7 @@ async def test_forged_and_replayed_messages_are_rejected_and_change_nothing(
     stats = json.loads((coord.out_dir / "logs" / "sim-stats.json").read_text())
     assert stats["rejected"] > 0 and stats["held"] == 0 and stats["braked"] == 0
     run = load_run(coord.out_dir)
-    assert_reproduces_reference(run)
+    harness.assert_reproduces_reference(run)
     assert summary["active_collision_steps"] > 0, "no collision row bound: too short a run"
 
 

@@ -5,42 +5,17 @@ from __future__ import annotations
 from typing import Any
 
 import msgpack
-import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from protocol.codec import Envelope, Rejection, decode, encode
-from protocol.messages import (
-    Command,
-    Control,
-    Message,
-    RobotState,
-    ShareRound,
-    Telemetry,
-    Tick,
-    pack,
-)
+from tests.support import one_of_each_message
 
 KEY = b"fuzz-key"
 SETTINGS = settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
-def _messages() -> list[Message]:
-    rng = np.random.default_rng(0)
-    return [
-        Tick(step=1, t_s=0.05, n_robots=3, dim=2, p=pack(rng.normal(size=6)),
-             v=pack(rng.normal(size=6))),
-        RobotState(step=1, t_s=0.05, robot=0, p=pack([1.0, 2.0]), v=pack([0.0, 0.0])),
-        ShareRound(step=1, src=0, dst=1, history=((0, pack([0.5])), (1, pack([0.25]))), ack=0,
-                   converged=(False,)),
-        Control(step=1, robot=1, u=pack([0.1, -0.1]), u_des=pack([0.2, 0.0])),
-        Telemetry(step=1, robot=1, rounds=3, primal_residual_mps2=0.0, dual_residual_mps2=0.0,
-                  solve_time_s=0.0, step_time_s=0.0, active_collision_rows=0),
-        Command(name="formation", args={"shape": "line"}),
-    ]
-
-
-MESSAGES = _messages()
+MESSAGES = one_of_each_message()
 ORIGINALS = [(m, encode(m, f"robot/{k}", 100 + k, key=KEY, t_send_ns=123)) for k, m in
              enumerate(MESSAGES)]
 

@@ -98,17 +98,17 @@ async def test_a_lost_sim_makes_the_robot_wait_then_brake_to_rest() -> None:
     await out.until(lambda: len(out.controls) == 1, 2.0)
     assert out.controls[0].status == "ok"
     node.on_liveliness(keys.alive(RUN, "sim", 0), False)
-    assert node.waiting and out.telemetry_sent[-1].waiting
+    assert node.step.waiting and out.telemetry_sent[-1].waiting
     # The restarted sim resumes from its checkpoint: the same tick again. The robot plans it
     # afresh (no cached answer) with a braking nominal.
     node.on_tick_payload(SIM.encode(_tick(sc, 0, v=0.5)))
     await out.until(lambda: len(out.controls) == 2, 2.0)
-    assert not node.waiting and out.controls[1].step == 0
+    assert not node.step.waiting and out.controls[1].step == 0
     assert out.controls[1].status == "brake"
     np.testing.assert_allclose(out.controls[1].u_des, [-1.4, -1.4])
     node.on_tick_payload(SIM.encode(_tick(sc, 1, v=0.0)))  # at rest: the formation again
     await out.until(lambda: len(out.controls) == 3, 2.0)
-    assert out.controls[2].status == "ok" and not node.rest_brake.active
+    assert out.controls[2].status == "ok" and not node.step.rest_brake.active
     node.stop("test over")
 
 

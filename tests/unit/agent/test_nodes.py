@@ -118,7 +118,7 @@ async def test_nodes_on_a_loop_bus_reproduce_the_inmemory_run() -> None:
                         for k in range(short.steps)])
     np.testing.assert_allclose(applied, ref.u, rtol=0, atol=1e-12)
     for node in robots:
-        assert node.stop_reason == f"final tick {short.steps}"
+        assert node.step.stop_reason == f"final tick {short.steps}"
         tel = node.outbox.telemetry_seen  # type: ignore[attr-defined]
         assert [t.step for t in tel] == list(range(short.steps))
         assert tel[-1].messages_rejected == 0 and tel[-1].messages_dropped_injected == 0
@@ -168,15 +168,15 @@ async def test_liveliness_marks_lost_robots_waits_when_the_sim_leaves() -> None:
     robot = _robot(sc, 0, LoopBus(loop), loop)
     robot.on_liveliness(keys.alive(RUN, "sim", 0), False)  # never seen: start-up, not a loss
     robot.on_liveliness(keys.alive(RUN, "robot", 3), False)
-    assert not robot.stopped.is_set() and robot.lost_robots == set()
+    assert not robot.stopped.is_set() and robot.step.lost_robots == set()
     for role, ident in (("sim", 0), ("robot", 3), ("robot", 4)):
         robot.on_liveliness(keys.alive(RUN, role, ident), True)
     robot.on_liveliness(keys.alive(RUN, "robot", 3), False)
-    assert robot.lost_robots == {3}
+    assert robot.step.lost_robots == {3}
     robot.on_liveliness(keys.alive(RUN, "robot", 3), True)  # restarted
-    assert robot.lost_robots == set()
+    assert robot.step.lost_robots == set()
     robot.on_liveliness(keys.alive(RUN, "sim", 0), False)  # the sim crashed: wait for it
-    assert not robot.stopped.is_set() and robot.waiting
+    assert not robot.stopped.is_set() and robot.step.waiting
     tel = robot.outbox.telemetry_seen  # type: ignore[attr-defined]
     assert tel and tel[-1].waiting
     robot.on_liveliness(keys.alive(RUN, "coordinator", 0), True)
@@ -186,7 +186,7 @@ async def test_liveliness_marks_lost_robots_waits_when_the_sim_leaves() -> None:
     assert not robot.stopped.is_set()
     robot.on_liveliness(keys.alive(RUN, "coordinator", 0), False)  # gone for good
     await asyncio.wait_for(robot.stopped.wait(), 2.0)
-    assert robot.stop_reason == "coordinator left the run"
+    assert robot.step.stop_reason == "coordinator left the run"
 
 
 @pytest.mark.asyncio

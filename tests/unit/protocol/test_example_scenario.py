@@ -3,28 +3,15 @@
 from __future__ import annotations
 
 import re
-import types
-import typing
 from pathlib import Path
 
 from pydantic import BaseModel
 
 from coordinator.reference.inmemory import run_inmemory
 from protocol.scenario import Scenario, load_scenario
+from tests.support import models_in
 
 EXAMPLE = Path(__file__).resolve().parents[3] / "scenarios" / "example_all_fields.toml"
-
-
-def _models(tp: object) -> list[type[BaseModel]]:
-    if isinstance(tp, type) and issubclass(tp, BaseModel):
-        return [tp]
-    out: list[type[BaseModel]] = []
-    for arg in typing.get_args(tp):
-        out += _models(arg)
-    if isinstance(tp, types.UnionType):
-        for arg in tp.__args__:
-            out += _models(arg)
-    return out
 
 
 def _all_fields(model: type[BaseModel], seen: set[type[BaseModel]]) -> set[str]:
@@ -33,7 +20,7 @@ def _all_fields(model: type[BaseModel], seen: set[type[BaseModel]]) -> set[str]:
     seen.add(model)
     names = set(model.model_fields)
     for field in model.model_fields.values():
-        for sub in _models(field.annotation):
+        for sub in models_in(field.annotation):
             names |= _all_fields(sub, seen)
     return names
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import copy
 import tomllib
-import typing
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +13,7 @@ from pydantic import BaseModel
 
 from protocol import scenario as scenario_module
 from protocol.scenario import Scenario, ScenarioError, load_scenario, parse_scenario
+from tests.support import models_in
 
 SCENARIOS = Path(__file__).resolve().parents[3] / "scenarios"
 # Together these set every model of the schema at least once (asserted below).
@@ -21,16 +21,6 @@ SOURCES = ("example_all_fields.toml", "goal_swap_8.toml", "random_start_proximit
            "moving_obstacle.toml", "formation_3d.toml", "paper_ex2_scale_rotate.toml")
 
 Slot = tuple[tuple[Any, ...], str, str]  # path in the data, owner model, field
-
-
-def _models_in(annotation: Any) -> list[type[BaseModel]]:
-    """The models an annotation can hold (through unions, Annotated, lists, dicts)."""
-    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
-        return [annotation]
-    out: list[type[BaseModel]] = []
-    for arg in typing.get_args(annotation):
-        out += _models_in(arg)
-    return out
 
 
 def _pick(models: list[type[BaseModel]], value: dict[str, Any]) -> type[BaseModel] | None:
@@ -58,7 +48,7 @@ def _walk(model: type[BaseModel], data: dict[str, Any], path: tuple[Any, ...]) -
 
 def _walk_value(annotation: Any, value: Any, path: tuple[Any, ...], owner: str,
                 field: str) -> list[Slot]:
-    models = _models_in(annotation)
+    models = models_in(annotation)
     if isinstance(value, dict):
         sub = _pick(models, value)
         if sub is not None and set(value) <= set(sub.model_fields):
@@ -125,7 +115,7 @@ def _all_float_fields() -> set[tuple[str, str]]:
             continue
         seen.add(model)
         for name, field in model.model_fields.items():
-            subs = _models_in(field.annotation)
+            subs = models_in(field.annotation)
             todo += subs
             if not subs and _is_float_field(field.annotation):
                 out.add((model.__name__, name))
