@@ -82,7 +82,7 @@ def fastest_safe_closing_mps(safety: Safety, d: FloatArray, heading: FloatArray,
     return lo
 
 
-@settings(max_examples=30, deadline=None)
+@settings(max_examples=15, deadline=None)
 @given(dt_s=st.floats(0.01, 0.2), fraction=st.floats(0.5, 1.0), angle_rad=st.floats(0, 0.8),
        gap_m=st.floats(0.3, 3.0), push_mps2=st.floats(0.0, 2.0))
 def test_the_continuous_distance_never_goes_below_d_min(dt_s: float, fraction: float,

@@ -14,7 +14,8 @@ from coordinator.reference.central import (
 )
 from tests.support import admm_step, random_case
 
-CASES_PER_SIZE = 17
+CASES_PER_SIZE = 17  # the full study (pytest -m slow)
+CASES_PER_SIZE_DEFAULT = 8  # the default suite: the same sizes on fewer states
 # The default suite's study: every size up to 12 robots in full, 20 robots on one state per
 # dimension. The full study at 20 robots (17 states each, about 4 minutes on 2 cores) is
 # ``pytest -m slow``; run it when changing agent/admm.py or agent/local_qp.py.
@@ -85,11 +86,20 @@ def test_admm_matches_central_qp_on_random_states(record_property: object) -> No
     rounds the committed joint control is within 1e-3 relative of the centralized QP; the
     rounds needed are reported."""
     rng = np.random.default_rng(20261212)
-    cases = [(n, dim, CASES_PER_SIZE) for dim in (2, 3) for n in SIZES]
+    cases = [(n, dim, CASES_PER_SIZE_DEFAULT) for dim in (2, 3) for n in SIZES]
     cases += [(LARGE, dim, LARGE_CASES_IN_DEFAULT_SUITE) for dim in (2, 3)]
     report = _study(rng, cases)
     print(report)
     record_property("admm_convergence", report)  # type: ignore[operator]
+
+
+@pytest.mark.slow
+def test_admm_matches_central_qp_on_every_random_state(record_property: object) -> None:
+    """The default study on all of its states (2-12 robots, 2D and 3D)."""
+    rng = np.random.default_rng(20261212)
+    report = _study(rng, [(n, dim, CASES_PER_SIZE) for dim in (2, 3) for n in SIZES])
+    print(report)
+    record_property("admm_convergence_full", report)  # type: ignore[operator]
 
 
 @pytest.mark.slow
