@@ -17,13 +17,14 @@ last, so both ends hold ``z^A``, bit for bit: both add the same two values in th
 Candidates ``S = {z^k : A <= k <= B}``, or, with no ``A``, every computed ``z^k`` plus the half
 split ``b/2``. The first end enforces ``max(S)``, the second ``min(S)``.
 
-Invariant: every ack an end ever sends names a round in the candidate set of its commit.
-Proof that the row then holds: say ``A_i >= A_j`` (or only ``A_i`` exists). ``A_i`` is a round
-``j`` acked, so ``j`` computed it, and by the invariant ``A_i <= B_j``; with ``A_j <= A_i`` it
-lies in ``S_j`` (or ``S_j`` holds every computed round). It lies in ``S_i`` by definition. So
-both sets hold ``z^{A_i}``, hence ``max(S_first) >= z^{A_i} >= min(S_second)`` and
-``t_first >= t_second``: the row holds whatever each end's own slack. With no ``A`` at either
-end both sets hold the half split.
+Invariant: every ack an end ever sends names a round it computed before its commit, so at most
+the ``B`` its commit uses. (An early ack may name a round below that end's ``A``; the proof
+does not need it.) Proof that the row then holds: say ``A_i >= A_j`` (or only ``A_i``
+exists). ``A_i`` is a round ``j`` acked, so ``j`` computed it before its commit and
+``A_i <= B_j``; with ``A_j <= A_i`` it lies in ``S_j = [A_j, B_j]`` (or ``S_j`` holds every
+computed round). It lies in ``S_i`` by definition. So both sets hold ``z^{A_i}``, the first end
+enforces at least it and the second at most it: ``t_first >= t_second``, and the row holds
+whatever each end's own slack. With no ``A`` at either end both sets hold the half split.
 
 How the invariant is kept. Before a commit, an ack names the latest computed round, which is at
 most the ``B`` the commit will use (``computed`` only grows). At ``commit`` the machine freezes
