@@ -162,13 +162,20 @@ class InMemoryWorld:
 
     def _to_sim_link(self, ctl: Control) -> None:
         if not self.realtime:  # lock-step: controls are the reliable control plane
-            self.controls.setdefault(ctl.step, {}).setdefault(ctl.robot, ctl)
+            self._sim_receives(ctl)
             return
         latency_s = self.channel.link(f"robot/{ctl.robot}", "sim").transmit()
         if latency_s is None:
             self.counts.dropped_injected += 1
         else:
             heapq.heappush(self._to_sim, (self.now + latency_s, next(self._order), ctl))
+
+    def _sim_receives(self, ctl: Control) -> None:
+        """A control reaches the sim: kept per step (the first of each robot), and in real
+        time handed to the latch."""
+        self.controls.setdefault(ctl.step, {}).setdefault(ctl.robot, ctl)
+        if self.realtime:
+            self.latch.take(ctl, self.now, self._current_step, self.counts)
 
     def _drain(self) -> None:
         while self._inflight:
@@ -195,8 +202,7 @@ class InMemoryWorld:
             self.now = max(self.now, at)
             while self._to_sim and self._to_sim[0][0] <= self.now:
                 _, _, ctl = heapq.heappop(self._to_sim)
-                self.controls.setdefault(ctl.step, {}).setdefault(ctl.robot, ctl)
-                self.latch.take(ctl, self.now, self._current_step, self.counts)
+                self._sim_receives(ctl)
             for robot in self.robots:
                 timer = robot.get_timer()
                 if timer is not None and timer <= self.now:
