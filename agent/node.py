@@ -25,11 +25,8 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import math
 from collections.abc import Callable
 from typing import Protocol
-
-import numpy as np
 
 from agent.admm import RobotAdmm
 from agent.step import ORPHAN_GRACE_S, RobotStep
@@ -106,8 +103,7 @@ class RobotNode:
             return Rejection(RejectReason.unknown_sender, f"tick from {env.sender!r}")
         n, dim = self.scenario.n_robots, self.scenario.dim
         if tick.n_robots != n or tick.dim != dim or len(tick.p) != n * dim \
-                or len(tick.v) != n * dim or not np.all(np.isfinite(tick.p + tick.v)) \
-                or not math.isfinite(tick.t_s) or not math.isfinite(tick.age_bound_s):
+                or len(tick.v) != n * dim:  # finite numbers: the codec checked them
             return Rejection(RejectReason.invalid_body,
                              f"tick {tick.step} does not fit {n} robots in {dim}D")
         return None

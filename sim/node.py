@@ -77,7 +77,6 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
-import math
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
@@ -199,9 +198,9 @@ class SimNode:
                     or (owners is not None and env.sender not in owners):
                 return Rejection(RejectReason.unknown_sender,
                                  f"control from {env.sender!r} for robot {ctl.robot} on {key!r}")
-            if len(ctl.u) != self.dim or not all(math.isfinite(x) for x in ctl.u):
+            if len(ctl.u) != self.dim:  # finite numbers: the codec checked them
                 return Rejection(RejectReason.invalid_body, f"control of robot {ctl.robot} is "
-                                 f"not {self.dim} finite numbers", env.sender, ctl.step)
+                                 f"not {self.dim} numbers", env.sender, ctl.step)
             return None
 
         env = self.inbound.accept(payload, Control.KIND, check=check)
