@@ -51,7 +51,6 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.coupling import CouplingTracker
 from agent.hocbf import (
     CouplingRow,
     HocbfGains,
@@ -59,7 +58,6 @@ from agent.hocbf import (
     input_polytope,
     noncooperative_row,
     obstacle_rows,
-    pair_distance_m,
     pair_rows,
     row_could_bind,
 )
@@ -69,7 +67,9 @@ from agent.schedules import FormationSchedule
 from protocol.arrays import FloatArray
 from protocol.messages import Command, ShareRound
 from protocol.scenario import Scenario
+from sim.coupling import CouplingTracker
 from sim.dynamics import braking_mps2
+from sim.reach import could_bind, pair_distance_m
 
 
 @dataclass(slots=True)
@@ -183,13 +183,20 @@ class RobotAdmm:
 
     def begin_step(self, step: int, t_s: float, p: FloatArray, v: FloatArray,
                    uncooperative: Collection[int] = (),
-                   u_des: FloatArray | None = None, age_s: float = 0.0) -> list[ShareRound]:
+                   u_des: FloatArray | None = None, age_s: float = 0.0, *,
+                   visible: Collection[int] | None = None,
+                   coupled: Collection[int] | None = None) -> list[ShareRound]:
         """Start step ``step`` from the tick's states (N, dim); returns round-0 messages.
 
         ``uncooperative``: robots not to share rows with (lost, crashed); their rows are taken
         whole, against their worst case. ``u_des``: the nominal control to filter (default:
         the formation-tracking controller). ``age_s``: the bound on the states' age the tick
         carries (real-time mode), for the dynamic safety margin; the same at every robot.
+
+        ``visible``: the robots whose states ``p``, ``v`` hold (a tick's view, ``sim.views``);
+        the others' rows are not read (None: all). ``coupled``: this robot's coupled robots as
+        the view says (the sim decides them for everyone from all states, so both ends of a
+        pair agree); None: decide here from ``p`` (every state must then be present).
         """
         self.step = step
         self.round = -1
@@ -214,10 +221,12 @@ class RobotAdmm:
         if self._nominal_failed:
             self.u_des = braking_mps2(v[self.robot], self.scenario.nominal.kd_per_s,
                                       self.safety.u_max_mps2)
-        self.coupling.update(p)
+        if coupled is None:
+            self.coupling.update(p)
+            coupled = self.coupling.neighbours_of(self.robot)
         away = set(uncooperative)
-        coupled = [j for j in self.coupling.neighbours_of(self.robot) if j not in away]
-        partners = sorted((set(coupled) | set(self.f_neighbours)) - away)
+        partners_coupled = [j for j in sorted(coupled) if j not in away]
+        partners = sorted((set(partners_coupled) | set(self.f_neighbours)) - away)
         self.pairs = {}
         kc, kf = self.kc, self.kf
         hard: list[SlotRow | None] = [None] * kc
@@ -227,11 +236,12 @@ class RobotAdmm:
             lo, hi = min(self.robot, j), max(self.robot, j)
             is_edge = j in self.f_neighbours
             rows = pair_rows(lo, hi, p, v, self.safety, self.gains, offsets if is_edge else None,
-                             collision=j in coupled, disturbance_mps2=self.disturbance_mps2,
+                             collision=j in partners_coupled,
+                             disturbance_mps2=self.disturbance_mps2,
                              age_s=age_s, dt_s=self.scenario.dt_s)
             first = self.robot == lo
             sign = 1.0 if first else -1.0
-            slots = [coupled.index(j) if r.kind == "collision"
+            slots = [partners_coupled.index(j) if r.kind == "collision"
                      else kc + self.f_neighbours.index(j) for r in rows]
             for r, s in zip(rows, slots, strict=True):
                 slot_row = SlotRow(r.g, sign, 0.0 if first else r.b)
@@ -250,7 +260,7 @@ class RobotAdmm:
                 z0, w0 = b / 2.0, np.zeros(len(b))
             self.pairs[j] = _Pair(j, first, rows, slots, b, z0, w0,
                                   converged=np.zeros(len(rows), dtype=bool))
-        local = self._local_rows(t_s, p, v, set(coupled), age_s)
+        local = self._local_rows(t_s, p, v, set(partners_coupled), age_s, visible)
         self.local.load_step(self.u_des, hard, soft, local)
         self.commit_qp.load_step(self.u_des, hard, soft, local)
         out: list[ShareRound] = []
@@ -294,17 +304,25 @@ class RobotAdmm:
         return push
 
     def _local_rows(self, t_s: float, p: FloatArray, v: FloatArray, coupled: set[int],
-                    age_s: float) -> list[SlotRow | None]:
+                    age_s: float, visible: Collection[int] | None) -> list[SlotRow | None]:
         """Obstacle rows, then the rows of every uncoupled robot that could still collide."""
         i = self.robot
         rows = obstacle_rows(i, t_s, p[i], v[i], self.scenario, self.gains, age_s)
         u_max = self.safety.u_max_mps2
         # The other robot may also be pushed by the disturbance: its worst is u_max + dist.
         worst_other = u_max + self.disturbance_mps2
+        others = self.others if visible is None else sorted(set(visible) - {i})
+        # The one loop over every other robot: a vectorised conservative test first
+        # (``sim.reach.could_bind``), exact rows only for the robots it keeps. It never drops a
+        # row that binds, so the rows (and their order) are the ones the full loop builds.
+        candidates = [j for j in others if j not in coupled]
+        if candidates:
+            ids = np.asarray(candidates)
+            keep = could_bind(p[i] - p[ids], v[i] - v[ids], self.safety, self.gains.a1,
+                              self.gains.a2, self.disturbance_mps2, age_s, self.scenario.dt_s)
+            candidates = [int(j) for j in ids[keep]]
         alone: list[LocalRow] = []
-        for j in self.others:
-            if j in coupled:
-                continue
+        for j in candidates:
             d_pair = pair_distance_m(self.safety, v[i] - v[j], age_s, self.scenario.dt_s)
             g, b, h = noncooperative_row(i, j, p, v, d_pair, self.gains, worst_other)
             b += self.disturbance_mps2

@@ -27,6 +27,7 @@ import numpy as np
 from protocol.arrays import FloatArray
 from protocol.profiles import disc_centre_m
 from protocol.scenario import DiscObstacle, Safety, Scenario
+from sim.reach import blind_interval_s, dynamic_margin_m, pair_distance_m
 
 # Below this distance (m) a row's direction is numerically meaningless; the floor keeps g finite.
 _DIRECTION_FLOOR_M = 1e-9
@@ -93,41 +94,6 @@ def formation_row(d: FloatArray, w: FloatArray, delta: FloatArray, delta_d1: Flo
     h1 = -2.0 * float(e @ e_dot)
     rhs = 2.0 * float(e_dot @ e_dot) - 2.0 * float(e @ delta_d2) - gains.a1 * h1 - gains.a2 * h
     return -e / norm_e, rhs / (2.0 * norm_e), h
-
-
-def dynamic_margin_m(relative_speed_mps: float, age_s: float, accel_bound_mps2: float) -> float:
-    """How far a distance can shrink while nobody acts on a state ``age_s`` old:
-    ``|w| tau + a tau^2 / 2``, with ``a`` the bound on the relative acceleration (``2 u_max``
-    between two robots, ``u_max`` against an obstacle). Inflating the barrier distance by this
-    keeps the true distance above ``d_min`` when the state a row was built from is stale by up
-    to ``age_s`` and the controls applied meanwhile are any within their bound. It is a bound
-    on the blind interval's displacement, not a barrier proof with a time-varying radius."""
-    return relative_speed_mps * age_s + 0.5 * accel_bound_mps2 * age_s * age_s
-
-
-def blind_interval_s(age_s: float, dt_s: float) -> float:
-    """How long a row's state goes unobserved by the control built from it: the state's age
-    when the control takes effect (0 in lock-step) plus the step the control is then held.
-
-    Sampling margin. The barrier condition is imposed at the sample only; over the step the
-    control is held (zero-order hold) while the distance follows ``d + w tau + a tau^2 / 2``.
-    Whatever ``a`` within the bound, the distance falls short of its straight-line prediction
-    by at most ``|w| tau + a_max tau^2 / 2`` (``dynamic_margin_m``) over ``tau <= dt``. Keeping
-    the barrier at ``d_min`` plus that margin for ``tau = dt`` (plus the state's age in real
-    time) therefore keeps the continuous distance above ``d_min`` between samples, where a
-    constant margin would not: 0.02 m went 0.015 m below ``d_min`` at dt = 0.1 s and 0.107 m
-    at dt = 0.2 s. ``tests/property/test_sampling_margin.py`` checks the claim with exact
-    intra-step minima for dt from 0.01 to 0.2 s. ``Safety.sampling_margin_m`` is added on top
-    as a constant allowance (robot size tolerance, solver round-off)."""
-    return age_s + dt_s
-
-
-def pair_distance_m(safety: Safety, w: FloatArray, age_s: float, dt_s: float) -> float:
-    """The distance a pair row keeps (m): ``d_min`` + the constant allowance + what the pair
-    can close over its blind interval (``blind_interval_s``) at relative speed ``|w|``."""
-    margin = dynamic_margin_m(math.sqrt(float(w @ w)), blind_interval_s(age_s, dt_s),
-                              2.0 * safety.u_max_mps2)
-    return safety.d_min_m + safety.sampling_margin_m + margin
 
 
 def pair_rows(i: int, j: int, p: FloatArray, v: FloatArray, safety: Safety, gains: HocbfGains,

@@ -7,7 +7,7 @@ fast enough collide while every row reports feasible. So the launcher refuses su
 load time (``safeform run --allow-unsafe-start`` runs it anyway, for recovery studies).
 
 The rows are those of ``agent.hocbf`` at step 0: the pair distance with its margins
-(``hocbf.pair_distance_m``, age 0: nothing is stale before the first tick, plus one held step)
+(``sim.reach.pair_distance_m``, age 0: nothing is stale before the first tick, plus one held step)
 and the obstacle rows with their clearance (``hocbf.obstacle_rows``). This module lives in
 ``agent`` because it needs that math; ``protocol`` may not import it.
 """
@@ -22,6 +22,7 @@ import numpy as np
 from agent import hocbf
 from protocol.arrays import FloatArray
 from protocol.scenario import DiscObstacle, Scenario
+from sim import reach
 
 
 @dataclass(frozen=True, slots=True)
@@ -51,7 +52,7 @@ def _fastest_safe_closing_mps(d: FloatArray, w: FloatArray, sc: Scenario) -> flo
 
     def psi1(closing: float) -> float:
         w_c = across - closing * unit
-        dist = hocbf.pair_distance_m(sc.safety, w_c, 0.0, sc.dt_s)
+        dist = reach.pair_distance_m(sc.safety, w_c, 0.0, sc.dt_s)
         h = float(d @ d) - dist * dist
         return 2.0 * float(d @ w_c) + sc.safety.alpha1_per_s * h
 
@@ -68,7 +69,7 @@ def _pair(i: int, j: int, p: FloatArray, v: FloatArray, sc: Scenario) -> StartVi
     safety = sc.safety
     alpha1 = safety.alpha1_per_s
     d, w = p[i] - p[j], v[i] - v[j]
-    distance_m = hocbf.pair_distance_m(safety, w, 0.0, sc.dt_s)
+    distance_m = reach.pair_distance_m(safety, w, 0.0, sc.dt_s)
     h = float(d @ d) - distance_m * distance_m
     psi1 = 2.0 * float(d @ w) + alpha1 * h
     if h >= 0.0 and psi1 >= 0.0:

@@ -29,7 +29,7 @@ would make the run differ from the in-memory reference: both are at least
 
 Dynamic safety margin. Every step passes the tick's ``age_bound_s`` (0 in lock-step; in real
 time the bound ``sim.age`` derives from the measured control delays) to the ADMM machine, which
-inflates every barrier distance by ``agent.hocbf.dynamic_margin_m`` for that age; all robots
+inflates every barrier distance by ``sim.reach.dynamic_margin_m`` for that age; all robots
 read it from the same tick, so both ends of every row agree.
 
 Missed ticks (real time). When the next tick has not come ``MISSED_TICK_FACTOR * dt`` after the

@@ -265,7 +265,7 @@ class Safety(_Model):
     ``d`` is ``d_min_m + sampling_margin_m`` plus what the pair can close over one held step
     (and the state's age in real time) at its relative speed: the condition is imposed at the
     samples, the dt-derived margin covers what a zero-order-held control can do between them
-    (``agent.hocbf.blind_interval_s``). ``sampling_margin_m`` is a constant allowance on top
+    (``sim.reach.blind_interval_s``). ``sampling_margin_m`` is a constant allowance on top
     (robot size tolerance, round-off). A ``dt_s`` whose margin at rest (``u_max dt^2``) exceeds
     a quarter of ``d_min`` is refused.
     """

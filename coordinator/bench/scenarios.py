@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.coupling import coupled_pairs
+from sim.coupling import coupled_pairs
 from agent.nominal import formation_neighbours
 from protocol.arrays import FloatArray
 from protocol.scenario import PolygonShape, Scenario, load_scenario

@@ -14,9 +14,9 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from numpy.typing import NDArray
 
-from agent.hocbf import pair_distance_m
 from protocol.scenario import Safety
 from sim.dynamics import zoh_step
+from sim.reach import pair_distance_m
 from tests.support import admm_step_at, make_scenario
 
 FloatArray = NDArray[np.float64]

@@ -8,8 +8,9 @@ import pytest
 
 from agent import fallback
 from agent.admm import RobotAdmm
-from agent.hocbf import HocbfGains, noncooperative_row, pair_distance_m, pair_rows
+from agent.hocbf import HocbfGains, noncooperative_row, pair_rows
 from sim.dynamics import braking_mps2, zoh_step
+from sim.reach import pair_distance_m
 from tests.support import make_scenario
 
 DT = 0.05

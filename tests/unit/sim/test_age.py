@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from agent.hocbf import dynamic_margin_m, pair_distance_m
 from protocol.scenario import Safety
 from sim.age import AGE_CAP_S, AgeBound, latch_age_s, steps_old
+from sim.reach import dynamic_margin_m, pair_distance_m
 
 DT = 0.05
 

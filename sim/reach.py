@@ -1,0 +1,106 @@
+"""How far two robots can close while nobody acts, and beyond which separation a collision
+row between them cannot bind: the kinematics behind the barrier margins, pure numpy.
+
+The robots' barrier rows (``agent.hocbf``) keep every pair at ``pair_distance_m``: ``d_min``
+plus a constant allowance plus what the pair can close over its blind interval. The sim uses
+the same numbers to decide which states each robot needs (``sim.views``), and a robot uses
+``could_bind`` to skip, before computing a single row, every robot that is too far away to
+matter (its one O(N) loop); both only ever skip robots whose rows cannot bind, so neither
+changes a row that is built.
+
+Why a row cannot bind beyond ``reach_m``. A robot ``i`` that takes the collision row with
+``j`` alone enforces ``g.u_i >= b + u_max + delta`` with (``agent.hocbf.collision_row``)
+``b = (-2|w|^2 - a1 2 d.w - a2 (|d|^2 - D^2)) / (2 |d|) + 2 delta``; the row can bind only if
+``b > -2 u_max`` (below that any two controls within ``u_max`` satisfy it). Since
+``-2|w|^2 <= 0`` and ``-2 d.w <= 2 |d| |w|``, binding needs
+``a2 |d|^2 - (2 a1 |w| + 4 (u_max + delta)) |d| - a2 D^2 < 0``, i.e. ``|d|`` below the positive
+root of that quadratic: ``reach_m``. Both the root and ``D`` grow with ``|w|`` and with the
+state's age, so bounds on those give a conservative test.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from protocol.arrays import FloatArray
+from protocol.scenario import Safety
+
+BoolArray = NDArray[np.bool_]
+
+# Relative slack on the reach test: the vectorised test and a row's own arithmetic may round
+# differently in the last bits; skipping a robot must never depend on that.
+_REACH_SLACK = 1e-9
+_REACH_SLACK_M = 1e-9
+
+
+def blind_interval_s(age_s: float, dt_s: float) -> float:
+    """How long a row's state goes unobserved by the control built from it: the state's age
+    when the control takes effect (0 in lock-step) plus the step the control is then held.
+
+    Sampling margin. The barrier condition is imposed at the sample only; over the step the
+    control is held (zero-order hold) while the distance follows ``d + w tau + a tau^2 / 2``.
+    Whatever ``a`` within the bound, the distance falls short of its straight-line prediction
+    by at most ``|w| tau + a_max tau^2 / 2`` (``dynamic_margin_m``) over ``tau <= dt``. Keeping
+    the barrier at ``d_min`` plus that margin for ``tau = dt`` (plus the state's age in real
+    time) therefore keeps the continuous distance above ``d_min`` between samples, where a
+    constant margin would not: 0.02 m went 0.015 m below ``d_min`` at dt = 0.1 s and 0.107 m
+    at dt = 0.2 s. ``tests/property/test_sampling_margin.py`` checks the claim with exact
+    intra-step minima for dt from 0.01 to 0.2 s. ``Safety.sampling_margin_m`` is added on top
+    as a constant allowance (robot size tolerance, solver round-off)."""
+    return age_s + dt_s
+
+
+def dynamic_margin_m(relative_speed_mps: float, age_s: float, accel_bound_mps2: float) -> float:
+    """How far a distance can shrink while nobody acts on a state ``age_s`` old:
+    ``|w| tau + a tau^2 / 2``, with ``a`` the bound on the relative acceleration (``2 u_max``
+    between two robots, ``u_max`` against an obstacle). Inflating the barrier distance by this
+    keeps the true distance above ``d_min`` when the state a row was built from is stale by up
+    to ``age_s`` and the controls applied meanwhile are any within their bound. It is a bound
+    on the blind interval's displacement, not a barrier proof with a time-varying radius."""
+    return relative_speed_mps * age_s + 0.5 * accel_bound_mps2 * age_s * age_s
+
+
+def pair_distance_m(safety: Safety, w: FloatArray, age_s: float, dt_s: float) -> float:
+    """The distance a pair row keeps (m): ``d_min`` + the constant allowance + what the pair
+    can close over its blind interval (``blind_interval_s``) at relative speed ``|w|``."""
+    margin = dynamic_margin_m(math.sqrt(float(w @ w)), blind_interval_s(age_s, dt_s),
+                              2.0 * safety.u_max_mps2)
+    return safety.d_min_m + safety.sampling_margin_m + margin
+
+
+def reach_m(speed_mps: FloatArray, distance_m: FloatArray, a1_per_s: float, a2_per_s2: float,
+            u_max_mps2: float, disturbance_mps2: float) -> FloatArray:
+    """The separation (m) below which a collision row kept at ``distance_m`` between robots
+    closing at most at ``speed_mps`` can bind (module docstring); elementwise. Infinite when
+    ``a2`` is not positive (no bound: everything may bind)."""
+    if a2_per_s2 <= 0.0:
+        return np.full(np.shape(speed_mps), np.inf)
+    beta = 2.0 * a1_per_s * np.asarray(speed_mps) + 4.0 * (u_max_mps2 + disturbance_mps2)
+    root: FloatArray = (beta + np.sqrt(beta * beta + 4.0 * a2_per_s2 * a2_per_s2
+                                       * np.asarray(distance_m) ** 2)) / (2.0 * a2_per_s2)
+    return root
+
+
+def could_bind(d_m: FloatArray, w_mps: FloatArray, safety: Safety, a1_per_s: float,
+               a2_per_s2: float, disturbance_mps2: float, age_s: float, dt_s: float,
+               horizon_s: float = 0.0, drift_accel_mps2: float = 0.0) -> BoolArray:
+    """Which pairs (rows of ``d_m = p_i - p_j`` and ``w_mps = v_i - v_j``, (M, dim)) may have
+    a binding collision row: a conservative test, never False for a row that binds.
+
+    ``horizon_s``: also for any state up to that long after this one in which the pair moves on
+    at constant relative velocity plus a relative acceleration of at most
+    ``drift_accel_mps2``, with states up to ``horizon_s`` older (what a robot plans with after
+    missed ticks: ``agent.fallback``).
+    """
+    speed = np.sqrt(np.einsum("ij,ij->i", w_mps, w_mps)) + drift_accel_mps2 * horizon_s
+    separation = np.sqrt(np.einsum("ij,ij->i", d_m, d_m))
+    closest = separation - speed * horizon_s - 0.5 * drift_accel_mps2 * horizon_s * horizon_s
+    blind_s = blind_interval_s(age_s + horizon_s, dt_s)
+    kept_m = (safety.d_min_m + safety.sampling_margin_m + speed * blind_s
+              + safety.u_max_mps2 * blind_s * blind_s)
+    reach = reach_m(speed, kept_m, a1_per_s, a2_per_s2, safety.u_max_mps2, disturbance_mps2)
+    mask: BoolArray = closest < reach * (1.0 + _REACH_SLACK) + _REACH_SLACK_M
+    return mask
