@@ -5,10 +5,11 @@ the sim's silence, the rest brake, fault injection on its receiving links) is in
 machine ``agent.step.RobotStep``; the in-memory runner drives the same machine. This shell
 only
 
-- decodes and authenticates payloads: ticks are taken from ``sim`` only (and only when they
-  fit the scenario's robots and dimension), commands from the coordinator or the operator
-  only, and an ADMM message only when it came on its sender's own key, its ``src`` is that
-  sender and its ``dst`` is this robot; anything else is rejected and counted
+- decodes and authenticates payloads: ticks (this robot's view, ``sim.views``) are taken from
+  ``sim`` only and only when they fit (``view_problem``), commands from the coordinator or the
+  operator only, and an ADMM bundle only when it came on its sender's own key, its ``src`` is
+  that sender and the key names exactly its destinations, this robot among them; anything
+  else is rejected and counted
   (``protocol.transport.Inbound``), never passed on. These checks run before the replay
   window records the envelope (``Inbound.accept(check=)``), so a message that fails one never
   moves the window;
@@ -25,14 +26,16 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Set
 from typing import Protocol
+
+import zenoh
 
 from agent.admm import RobotAdmm
 from agent.step import ORPHAN_GRACE_S, RobotStep
 from protocol import keys, zconfig
 from protocol.codec import Envelope, Rejection, RejectReason
-from protocol.messages import Command, Control, ShareRound, Telemetry, Tick
+from protocol.messages import Command, Control, ShareBundle, Telemetry, Tick
 from protocol.scenario import Scenario
 from protocol.transport import (
     Inbound,
@@ -49,9 +52,39 @@ logger = logging.getLogger("safeform.agent")
 class AgentOutbox(Protocol):
     """Where a robot's messages go (Zenoh in a run, a list in a test)."""
 
-    def admm(self, message: ShareRound) -> None: ...
+    def admm(self, message: ShareBundle) -> None: ...
     def control(self, message: Control) -> None: ...
     def telemetry(self, message: Telemetry) -> None: ...
+
+
+_ADMM_PUBLISHERS_MAX = 256  # declared publishers kept per robot, one per destination set
+
+
+def view_problem(tick: Tick, robot: int, scenario: Scenario, needed: Set[int]) -> str | None:
+    """Why ``tick`` cannot be robot ``robot``'s tick (None: it can). A full tick must hold
+    every robot; a view must be this robot's, hold ``needed`` (itself and its formation
+    neighbours), list distinct robots in ascending order with their states, and couple it only
+    with robots it holds, at most the scenario's neighbour limit (the QP has that many slots)."""
+    n, dim = scenario.n_robots, scenario.dim
+    if tick.n_robots != n or tick.dim != dim:
+        return f"does not fit {n} robots in {dim}D"
+    held = tick.held()
+    if tick.is_view:
+        if tick.view_of != robot:
+            return f"is robot {tick.view_of}'s view"
+        if list(held) != sorted(set(held)) or (held and not 0 <= held[0] <= held[-1] < n):
+            return "lists its robots out of order, twice or out of range"
+        if not needed <= set(held):
+            return f"leaves out robots {sorted(needed - set(held))}"
+        if not set(tick.coupled) <= set(held) - {robot}:
+            return f"couples robot {robot} with robots it does not hold"
+        if len(set(tick.coupled)) > scenario.max_neighbours():
+            return f"couples robot {robot} with more than {scenario.max_neighbours()} robots"
+    elif tick.robots or tick.coupled:
+        return "is a full tick with a view's fields"
+    if len(tick.p) != len(held) * dim or len(tick.v) != len(held) * dim:
+        return f"holds states of the wrong size for {len(held)} robots in {dim}D"
+    return None
 
 
 def _check_command_sender(env: Envelope) -> Rejection | None:
@@ -76,6 +109,8 @@ class RobotNode:
                               else orphan_grace_s,
                               rejected=lambda: self.inbound.rejected)
         self.stopped = asyncio.Event()
+        # A view must hold this robot and its formation neighbours (its nominal reads them).
+        self._needed = frozenset({robot_id, *self.step.machine.f_neighbours})
         self._timer: asyncio.TimerHandle | None = None
         self._timer_at: float | None = None
 
@@ -101,37 +136,42 @@ class RobotNode:
         assert isinstance(tick, Tick)
         if env.sender != "sim":
             return Rejection(RejectReason.unknown_sender, f"tick from {env.sender!r}")
-        n, dim = self.scenario.n_robots, self.scenario.dim
-        if tick.n_robots != n or tick.dim != dim or len(tick.p) != n * dim \
-                or len(tick.v) != n * dim:  # finite numbers: the codec checked them
-            return Rejection(RejectReason.invalid_body,
-                             f"tick {tick.step} does not fit {n} robots in {dim}D")
+        problem = view_problem(tick, self.robot, self.scenario, self._needed)
+        if problem is not None:  # finite numbers: the codec checked them
+            return Rejection(RejectReason.invalid_body, f"tick {tick.step}: {problem}")
         return None
 
-    def on_admm_payload(self, payload: bytes, key_robot: int | None = None) -> None:
-        """A payload from robot ``key_robot``'s ADMM key (None: the key is not known)."""
+    def on_admm_payload(self, payload: bytes, key_robot: int | None = None,
+                        key_dsts: tuple[int, ...] | None = None) -> None:
+        """A bundle from robot ``key_robot``'s ADMM key naming ``key_dsts`` (None: the key is
+        not known)."""
         if self.stopped.is_set():
             return
 
         def check(env: Envelope) -> Rejection | None:
             msg = env.body
-            assert isinstance(msg, ShareRound)
-            if msg.dst != self.robot:
-                # Every key this robot reads is addressed to it (``keys.admm_inbox``).
-                return Rejection(RejectReason.unknown_sender, f"ADMM message to robot "
-                                 f"{msg.dst} on robot {self.robot}'s inbox")
+            assert isinstance(msg, ShareBundle)
             if env.sender != f"robot/{msg.src}" or msg.src == self.robot \
                     or msg.src >= self.scenario.n_robots \
                     or (key_robot is not None and key_robot != msg.src):
                 return Rejection(RejectReason.unknown_sender,
-                                 f"ADMM message from {env.sender!r} claims src {msg.src} on "
+                                 f"ADMM bundle from {env.sender!r} claims src {msg.src} on "
                                  f"the key of robot {key_robot}")
+            dsts = msg.destinations()
+            if self.robot not in dsts or (key_dsts is not None and key_dsts != dsts):
+                # Every key this robot reads names it (``keys.admm_inbox``), and the key names
+                # exactly the bundle's destinations.
+                return Rejection(RejectReason.unknown_sender, f"ADMM bundle to {list(dsts)} "
+                                 f"on a key to {key_dsts} at robot {self.robot}")
+            if any(d >= self.scenario.n_robots or d == msg.src for d in dsts):
+                return Rejection(RejectReason.invalid_body,
+                                 f"ADMM bundle from robot {msg.src} to robots {list(dsts)}")
             return None
 
-        env = self.inbound.accept(payload, ShareRound.KIND, check=check)
+        env = self.inbound.accept(payload, ShareBundle.KIND, check=check)
         if env is None:
             return
-        assert isinstance(env.body, ShareRound)
+        assert isinstance(env.body, ShareBundle)
         self.step.receive_share(env.body, self.loop.time())
         self._service()
 
@@ -164,7 +204,7 @@ class RobotNode:
     def _service(self) -> None:
         """Publish what the machine produced, then re-arm the one timer."""
         for out in self.step.take_outputs():
-            if isinstance(out, ShareRound):
+            if isinstance(out, ShareBundle):
                 self.outbox.admm(out)
             elif isinstance(out, Control):
                 self.outbox.control(out)
@@ -189,20 +229,33 @@ class RobotNode:
 
 
 class ZenohAgentOutbox:
-    """Publishes a robot's messages on its own keys (ADMM: one key per destination)."""
+    """Publishes a robot's messages on its own keys (ADMM: one key per set of destinations,
+    ``keys.robot_admm_to``, its publisher declared on first use)."""
 
-    def __init__(self, endpoint: ZenohEndpoint, run: str, robot_id: int, n_robots: int,
+    def __init__(self, endpoint: ZenohEndpoint, run: str, robot_id: int,
                  outbound: Outbound) -> None:
+        self._endpoint = endpoint
+        self._run = run
+        self._robot = robot_id
         self._out = outbound
-        self._admm = {j: endpoint.publisher(keys.robot_admm_to(run, robot_id, j))
-                      for j in range(n_robots) if j != robot_id}
+        self._admm: dict[tuple[int, ...], zenoh.Publisher] = {}
         self._control = endpoint.publisher(keys.robot_control(run, robot_id))
         self._telemetry = endpoint.publisher(keys.robot_telemetry(run, robot_id))
 
-    def admm(self, message: ShareRound) -> None:
-        pub = self._admm.get(message.dst)
-        if pub is not None:
-            pub.put(self._out.encode(message))
+    def admm(self, message: ShareBundle) -> None:
+        dsts = message.destinations()
+        pub = self._admm.get(dsts)
+        if pub is None:
+            if len(self._admm) >= _ADMM_PUBLISHERS_MAX:
+                # Partner sets change slowly; a run that saw this many is churning, and an
+                # undeclared put costs about the same as a declared one.
+                self._endpoint.session.put(
+                    keys.robot_admm_to(self._run, self._robot, dsts), self._out.encode(message),
+                    congestion_control=zenoh.CongestionControl.BLOCK)
+                return
+            pub = self._admm[dsts] = self._endpoint.publisher(
+                keys.robot_admm_to(self._run, self._robot, dsts))
+        pub.put(self._out.encode(message))
 
     def control(self, message: Control) -> None:
         self._control.put(self._out.encode(message))
@@ -228,13 +281,14 @@ async def run_agent(robot_id: int, scenario: Scenario, *, run: str, connect: str
 
 
 def _admm_handler(node: RobotNode, run: str) -> Callable[[str, bytes, int], None]:
-    """ADMM samples addressed to this robot, with the sender robot taken from the key."""
+    """ADMM samples addressed to this robot, with the sender and the destinations taken from
+    the key."""
     def handle(key: str, payload: bytes, _t_recv_ns: int) -> None:
         robot = keys.parse_robot_key(run, key)
         if robot is None or robot[1] != "admm":
             node.on_admm_payload(payload, -1)  # decoded, counted, rejected for its key
         else:
-            node.on_admm_payload(payload, robot[0])
+            node.on_admm_payload(payload, robot[0], keys.admm_destinations(key))
 
     return handle
 
@@ -243,15 +297,14 @@ async def _serve(robot_id: int, scenario: Scenario, run: str, key: bytes | None,
                  endpoint: ZenohEndpoint, signals: SignalLatch) -> str:
     n = scenario.n_robots
     senders = ["sim", *keys.COMMAND_SENDERS, *(f"robot/{j}" for j in range(n))]
-    outbox = ZenohAgentOutbox(endpoint, run, robot_id, n,
-                              Outbound(f"robot/{robot_id}", key=key))
+    outbox = ZenohAgentOutbox(endpoint, run, robot_id, Outbound(f"robot/{robot_id}", key=key))
     node = RobotNode(robot_id, scenario, channel=ChannelModel(scenario.network, scenario.seed),
                      outbox=outbox,
                      inbound=Inbound(f"robot/{robot_id}", key=key, senders=senders),
                      loop=asyncio.get_running_loop())
     signals.forward_to(node.stop)
     # Subscribers first, token last: whoever sees the token can reach this robot.
-    endpoint.subscribe(keys.sim_tick(run), node.on_tick_payload)
+    endpoint.subscribe(keys.sim_view(run, robot_id), node.on_tick_payload)
     endpoint.subscribe_keyed(keys.admm_inbox(run, robot_id), _admm_handler(node, run))
     endpoint.subscribe(keys.all_commands(run), node.on_command_payload)
     endpoint.watch_liveliness(keys.all_alive(run), node.on_liveliness)

@@ -54,9 +54,10 @@ robot uncooperative: the fresh machine's rounds would not be the ones its neighb
 Orphans. When the coordinator's token goes away after it was seen and stays away for
 ``orphan_grace_s``, the robot stops (nobody would stop it otherwise).
 
-Counters (cumulative): ``sent`` ADMM messages and controls, ``received`` ticks and ADMM
-messages delivered after fault injection, ``dropped`` the ones the channel model dropped,
-``missed_ticks``, ``round_timeouts``, ``deadline_aborts``.
+Counters (cumulative): ``sent`` publications (ADMM bundles, controls, telemetry), counted
+when taken, ``received`` ticks and ADMM bundles delivered after fault injection, ``dropped``
+the ones the channel model dropped, ``missed_ticks``, ``round_timeouts``,
+``deadline_aborts``.
 """
 
 from __future__ import annotations
@@ -79,6 +80,7 @@ from protocol.messages import (
     Command,
     Control,
     ControlStatus,
+    ShareBundle,
     ShareRound,
     Telemetry,
     Tick,
@@ -86,6 +88,7 @@ from protocol.messages import (
 )
 from protocol.scenario import Scenario
 from sim.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
+from sim.views import MISSED_STEPS_COVERED
 
 logger = logging.getLogger("safeform.agent")
 
@@ -93,13 +96,14 @@ REALTIME_DEADLINE_FRACTION = 0.8
 REALTIME_ROUND_FRACTION = 0.5  # of the real-time step deadline
 MISSED_TICK_FACTOR = 1.5  # a tick is missed when it is half a step late
 # Planned steps in a row without a tick: beyond that the sim is slow or gone, not dropping
-# ticks, and planning further ahead of it would only replace real ticks by guesses.
-MAX_MISSED_STEPS = 2
+# ticks, and planning further ahead of it would only replace real ticks by guesses. The sim's
+# views hold every robot that may matter over that many steps, so they are one number.
+MAX_MISSED_STEPS = MISSED_STEPS_COVERED
 SIM_SILENCE_STEPS = 20
 SIM_SILENCE_MIN_S = 1.0
 ORPHAN_GRACE_S = 5.0  # the coordinator's token gone this long: nobody will stop us, stop
 _OWN_CONTROLS_KEPT = 16
-Output = ShareRound | Control | Telemetry
+Output = ShareBundle | Control | Telemetry
 
 
 class Phase(enum.Enum):
@@ -212,10 +216,10 @@ class RobotStep:
         self.lost_robots: set[int] = set()
         self._rejected = rejected
         self._on_commit = on_commit
-        self._outputs: list[Output] = []
+        self._outputs: list[ShareRound | Control | Telemetry] = []
         self._timers: dict[_Timer, _Arm] = {}
         # Delayed deliveries: (at, order, epoch, item); order keeps equal times FIFO.
-        self._queue: list[tuple[float, int, int, Tick | ShareRound]] = []
+        self._queue: list[tuple[float, int, int, Tick | ShareBundle]] = []
         self._order = itertools.count()
         self._epoch = 0  # bumped on entering WAITING: older deliveries are discarded
         self._step_status: ControlStatus | None = None  # overrides "ok" for the step
@@ -229,8 +233,26 @@ class RobotStep:
     # ------------------------------------------------------------------ outputs and timers
 
     def take_outputs(self) -> list[Output]:
-        """Everything the machine wants sent since the last call, in order."""
-        out, self._outputs = self._outputs, []
+        """Everything the machine wants sent since the last call, in order: the ADMM
+        messages produced in a row (of one step) as one ``ShareBundle`` each, so a robot
+        publishes once per round, not once per partner."""
+        out: list[Output] = []
+        run: list[ShareRound] = []
+        for item in self._outputs:
+            if isinstance(item, ShareRound):
+                if run and run[0].step != item.step:
+                    out.append(ShareBundle.of(run))
+                    run = []
+                run.append(item)
+                continue
+            if run:
+                out.append(ShareBundle.of(run))
+                run = []
+            out.append(item)
+        if run:
+            out.append(ShareBundle.of(run))
+        self._outputs = []
+        self.sent += len(out)
         return out
 
     def get_timer(self) -> float | None:
@@ -301,10 +323,12 @@ class RobotStep:
         else:
             self._on_tick(tick, now)
 
-    def receive_share(self, msg: ShareRound, now: float) -> None:
-        """An ADMM message addressed to this robot from robot ``msg.src``."""
+    def receive_share(self, msg: ShareBundle | ShareRound, now: float) -> None:
+        """ADMM messages from robot ``msg.src``: a bundle (this robot takes the entries
+        addressed to it) or a single round (tests drive the machine with those)."""
         if self.phase is not Phase.STOPPED:
-            self._through_link(f"robot/{msg.src}", msg, now)
+            bundle = ShareBundle.of([msg]) if isinstance(msg, ShareRound) else msg
+            self._through_link(f"robot/{msg.src}", bundle, now)
 
     def receive_command(self, command: Command, sender: str) -> None:
         """A command from the coordinator or the operator (the shell checked the sender)."""
@@ -364,7 +388,7 @@ class RobotStep:
 
     # ------------------------------------------------------------------ plumbing
 
-    def _through_link(self, src: str, item: Tick | ShareRound, now: float) -> None:
+    def _through_link(self, src: str, item: Tick | ShareBundle, now: float) -> None:
         """Apply the channel model of ``src -> self`` to one decoded message."""
         latency_s = self.channel.link(src, self.name).transmit()
         if latency_s is None:
@@ -374,15 +398,14 @@ class RobotStep:
         else:
             self._deliver(item, now)  # at once: keeps the arrival order, as a delayed one
 
-    def _deliver(self, item: Tick | ShareRound, now: float) -> None:
+    def _deliver(self, item: Tick | ShareBundle, now: float) -> None:
         if isinstance(item, Tick):
             self._on_tick(item, now)
         else:
-            self._on_share(item, now)
+            self._on_bundle(item, now)
 
     def _send(self, messages: list[ShareRound]) -> None:
-        self._outputs.extend(messages)
-        self.sent += len(messages)
+        self._outputs.extend(messages)  # counted when taken, as bundles
 
     def _log_timeout(self, fmt: str, *args: object) -> None:
         # In lock-step a timeout makes the run differ from the in-memory runner: say so.
@@ -415,7 +438,6 @@ class RobotStep:
             if step == last.step and not self.realtime:
                 # The sim re-publishes a tick while controls are missing (start-up races).
                 self._outputs.append(last)
-                self.sent += 1
             return  # real time: a tick whose step was planned without it, or a delayed one
         if self.phase is Phase.ROUNDS:
             if step < self.machine.step:
@@ -426,10 +448,11 @@ class RobotStep:
         braking = self.rest_brake.step(v_self)
         u_des = fallback.braking_nominal(v_self, self.scenario.nominal.kd_per_s) \
             if braking else None
+        held = tick.held()
         if step <= self._replayed_through:
             # A resumed sim replays a step this robot may have taken part in before: the fresh
             # machine's rounds are not the ones its neighbours acked then. Take every row whole.
-            uncooperative = [j for j in range(self.scenario.n_robots) if j != self.robot]
+            uncooperative = [j for j in held if j != self.robot]
         else:
             uncooperative = sorted(self.lost_robots)
         if uncooperative:
@@ -438,19 +461,22 @@ class RobotStep:
             self._send(fallback.withdrawal(self.robot, step, uncooperative))
         self._begin(step, tick.t_s, tick.positions(), tick.velocities(), now,
                     uncooperative=uncooperative, u_des=u_des, age_s=tick.age_bound_s,
-                    status="brake" if braking else None)
+                    status="brake" if braking else None, visible=held,
+                    coupled=tick.coupled if tick.is_view else None)
         if self.realtime:
             at = now + MISSED_TICK_FACTOR * self.scenario.dt_s
             self._arm(_Timer.MISSED_TICK, at, step=step + 1)
 
     def _begin(self, step: int, t_s: float, p: FloatArray, v: FloatArray, now: float, *,
                uncooperative: list[int], u_des: FloatArray | None, age_s: float,
-               status: ControlStatus | None) -> None:
+               status: ControlStatus | None, visible: tuple[int, ...],
+               coupled: tuple[int, ...] | None) -> None:
         self.phase = Phase.ROUNDS
         self._step_status = status
         self._step_t0 = now
         out = self.machine.begin_step(step, t_s, p, v, uncooperative=uncooperative,
-                                      u_des=u_des, age_s=age_s)
+                                      u_des=u_des, age_s=age_s, visible=visible,
+                                      coupled=coupled)
         self._arm(_Timer.DEADLINE, now + self.timing.step_deadline_s, step=step)
         self._send(out)
         self._progress(None, now)
@@ -472,12 +498,13 @@ class RobotStep:
         p_hat, v_hat = fallback.propagate_missed(last.positions(), last.velocities(),
                                                  self.robot, own_u, sc.dt_s)
         self.missed_ticks += 1
-        others = [j for j in range(sc.n_robots) if j != self.robot]
+        held = last.held()  # the view covers the steps planned on from it (``sim.views``)
+        others = [j for j in held if j != self.robot]
         self._send(fallback.withdrawal(self.robot, step, others))
         self._begin(step, step * sc.dt_s, p_hat, v_hat, now, uncooperative=others,
                     u_des=fallback.braking_nominal(v_hat[self.robot], sc.nominal.kd_per_s),
                     age_s=fallback.missed_age_s(since, sc.dt_s, last.age_bound_s),
-                    status="brake")
+                    status="brake", visible=held, coupled=())
         self._arm(_Timer.MISSED_TICK, at + sc.dt_s, step=step + 1)
 
     def _close_pair_with(self, lost: int, now: float) -> None:
@@ -514,15 +541,16 @@ class RobotStep:
             dual_residual_mps2=0.0, solve_time_s=0.0, step_time_s=0.0,
             active_collision_rows=0, fallback=True, waiting=True, **self._message_counts()))
 
-    def _on_share(self, msg: ShareRound, now: float) -> None:
+    def _on_bundle(self, bundle: ShareBundle, now: float) -> None:
         if self.phase is Phase.STOPPED:
             return
         self.received += 1
-        machine = self.machine
-        before = machine.round
-        self._send(machine.on_message(msg))  # after commit this may still answer "done"
-        if self.phase is Phase.ROUNDS:
-            self._progress(before, now)
+        for msg in bundle.rounds_for(self.robot):
+            machine = self.machine
+            before = machine.round
+            self._send(machine.on_message(msg))  # after commit this may still answer "done"
+            if self.phase is Phase.ROUNDS:
+                self._progress(before, now)
 
     def _progress(self, before: int | None, now: float) -> None:
         """After the machine moved: commit when its rounds are over, else re-arm the round
@@ -564,7 +592,6 @@ class RobotStep:
         for old in [s for s in self._own_controls if s <= result.step - _OWN_CONTROLS_KEPT]:
             del self._own_controls[old]
         self._outputs.append(control)
-        self.sent += 1
         self._outputs.append(Telemetry(
             step=result.step, robot=self.robot, rounds=max(result.rounds, 0),
             primal_residual_mps2=result.primal_residual_mps2,

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 import re
+from collections.abc import Iterable
 
 PREFIX = "safeform/v1"
 _RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
@@ -44,16 +45,33 @@ def robot_admm(run: str, robot: int) -> str:
     return f"{run_root(run)}/robot/{robot}/admm"
 
 
-def robot_admm_to(run: str, src: int, dst: int) -> str:
-    """ADMM messages from ``src`` to ``dst``. One key per destination, so the router delivers
-    each message to its one receiver only: with a key per sender every robot received every
-    other robot's traffic, O(N) per robot, and dropped most of it."""
-    return f"{robot_admm(run, src)}/{dst}"
+def robot_admm_to(run: str, src: int, dsts: Iterable[int]) -> str:
+    """The key of one ``ShareBundle`` from ``src`` to every robot in ``dsts``: one chunk
+    ``to-<d1>-<d2>-...-`` (ascending), so a single put reaches exactly those robots, each
+    subscribed with ``admm_inbox``. One key per destination cost a put per partner per round;
+    one key per sender delivered every bundle to every robot, O(N) per robot."""
+    targets = sorted(set(dsts))
+    if not targets:
+        raise ValueError("an ADMM key names at least one destination")
+    return f"{robot_admm(run, src)}/to-{'-'.join(str(d) for d in targets)}-"
 
 
 def admm_inbox(run: str, dst: int) -> str:
-    """Wildcard over every ADMM message addressed to ``dst``."""
-    return f"{run_root(run)}/robot/*/admm/{dst}"
+    """Every ADMM bundle that names ``dst`` among its destinations (``$*`` matches within one
+    chunk: ``to$*-3-$*`` matches ``to-3-`` and ``to-1-3-4-``, not ``to-13-``)."""
+    return f"{run_root(run)}/robot/*/admm/to$*-{dst}-$*"
+
+
+def admm_destinations(key: str) -> tuple[int, ...] | None:
+    """The destinations a ``robot_admm_to`` key names, or None if it names none properly."""
+    chunk = key.rsplit("/", 1)[-1]
+    if not (chunk.startswith("to-") and chunk.endswith("-")) or len(chunk) < 5:
+        return None
+    parts = chunk[3:-1].split("-")
+    if not all(x.isdigit() and x == str(int(x)) for x in parts):
+        return None
+    dsts = tuple(int(x) for x in parts)
+    return dsts if list(dsts) == sorted(set(dsts)) else None
 
 
 def robot_control(run: str, robot: int) -> str:
@@ -66,13 +84,19 @@ def robot_telemetry(run: str, robot: int) -> str:
 
 def all_robots(run: str, leaf: str) -> str:
     """Wildcard over every robot's ``leaf`` (state, admm, control, telemetry); for ``admm``
-    over every destination too (see ``robot_admm_to``)."""
-    tail = "/*" if leaf == "admm" else ""
+    over any destinations too (see ``robot_admm_to``)."""
+    tail = "/*" if leaf == "admm" else ""  # any destinations
     return f"{run_root(run)}/robot/*/{leaf}{tail}"
 
 
 def sim_tick(run: str) -> str:
+    """The full tick (every robot's state): the coordinator and recorders read it."""
     return f"{run_root(run)}/sim/tick"
+
+
+def sim_view(run: str, robot: int) -> str:
+    """The tick as robot ``robot`` gets it: the states it needs (``sim.views``)."""
+    return f"{run_root(run)}/sim/view/{robot}"
 
 
 def command(run: str, name: str) -> str:
@@ -108,8 +132,8 @@ def parse_robot_key(run: str, key: str) -> tuple[int, str] | None:
     if not key.startswith(root):
         return None
     parts = key[len(root):].split("/")
-    if len(parts) == 3 and parts[1] == "admm" and parts[2].isdigit():
-        parts = parts[:2]  # robot_admm_to: the sender owns it, whatever the destination
+    if len(parts) == 3 and parts[1] == "admm" and admm_destinations(parts[2]) is not None:
+        parts = parts[:2]  # robot_admm_to: the sender owns it, whatever the destinations
     if len(parts) != 2 or not parts[0].isdigit() or parts[0] != str(int(parts[0])):
         return None
     return int(parts[0]), parts[1]
@@ -126,7 +150,7 @@ def owners_of(run: str, key: str) -> tuple[str, ...]:
     robot = parse_robot_key(run, key)
     if robot is not None:
         return (f"robot/{robot[0]}",)
-    if key == sim_tick(run):
+    if key == sim_tick(run) or key.startswith(run_root(run) + "/sim/view/"):
         return ("sim",)
     if key.startswith(run_root(run) + "/cmd/") and key.count("/") == run_root(run).count("/") + 2:
         return COMMAND_SENDERS

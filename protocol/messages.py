@@ -57,6 +57,13 @@ class Tick(Message):
     ``age_bound_s``: how stale (s) the sim lets the state of this tick be by the time a control
     computed from it is applied (0 in lock-step); every robot inflates its barrier distances by
     the same dynamic margin from it. ``final``: the run is over, this is the last state.
+
+    A *view* is the tick one robot gets (``view_of`` >= 0, built by ``sim.views``): ``p`` and
+    ``v`` hold only the robots in ``robots`` (ascending; the ones whose rows it may build),
+    ``coupled`` are the robots it shares rows with this step, and ``u_applied`` is empty. A
+    full tick (``view_of`` = -1) holds every robot and leaves ``robots`` and ``coupled``
+    empty. ``positions()`` and ``velocities()`` are (n_robots, dim) either way, NaN for a
+    robot a view does not hold.
     """
 
     KIND: ClassVar[str] = "tick"
@@ -69,12 +76,31 @@ class Tick(Message):
     u_applied: PackedFloats = ()
     age_bound_s: float = Field(default=0.0, ge=0)
     final: bool = False
+    view_of: int = Field(default=-1, ge=-1)
+    robots: tuple[int, ...] = ()
+    coupled: tuple[int, ...] = ()
+
+    @property
+    def is_view(self) -> bool:
+        return self.view_of >= 0
+
+    def held(self) -> tuple[int, ...]:
+        """The robots whose states this tick holds, ascending."""
+        return self.robots if self.is_view else tuple(range(self.n_robots))
 
     def positions(self) -> FloatArray:
-        return np.asarray(self.p, dtype=np.float64).reshape(self.n_robots, self.dim)
+        return self._per_robot(self.p)
 
     def velocities(self) -> FloatArray:
-        return np.asarray(self.v, dtype=np.float64).reshape(self.n_robots, self.dim)
+        return self._per_robot(self.v)
+
+    def _per_robot(self, flat: tuple[float, ...]) -> FloatArray:
+        values = np.asarray(flat, dtype=np.float64)
+        if not self.is_view:
+            return values.reshape(self.n_robots, self.dim)
+        full = np.full((self.n_robots, self.dim), np.nan)
+        full[list(self.robots)] = values.reshape(len(self.robots), self.dim)
+        return full
 
 
 class RobotState(Message):
@@ -88,8 +114,10 @@ class RobotState(Message):
     v: PackedFloats
 
 
-class ShareRound(Message):
-    """One ADMM round's share values from ``src`` to ``dst`` (``agent.admm``).
+class ShareRound(BaseModel):
+    """One ADMM round's share values from ``src`` to ``dst`` (``agent.admm``): the unit the
+    ADMM machine sends and takes. On the wire a robot sends all of a round's ``ShareRound``
+    in one ``ShareBundle``.
 
     ``history`` holds the sender's values ``t + w`` (share plus scaled dual) of the last few
     rounds, newest last, as ``(round, values)``, so one lost message loses no round;
@@ -101,7 +129,7 @@ class ShareRound(Message):
     rounds for this step and will send no more (this message repeats its last values).
     """
 
-    KIND: ClassVar[str] = "admm"
+    model_config = ConfigDict(extra="forbid", frozen=True)
     step: int = Field(ge=0)
     src: int = Field(ge=0)
     dst: int = Field(ge=0)
@@ -114,6 +142,59 @@ class ShareRound(Message):
     @property
     def round(self) -> int:
         return self.history[-1][0] if self.history else -1
+
+
+class ShareEntry(BaseModel):
+    """One ``ShareRound`` inside a ``ShareBundle`` (the bundle holds its step and sender)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    dst: int = Field(ge=0)
+    history: tuple[tuple[int, PackedFloats], ...]
+    ack: int = Field(ge=-1)
+    converged: tuple[bool, ...]
+    settled: bool = False
+    done: bool = False
+
+
+class ShareBundle(Message):
+    """Everything robot ``src`` sends its partners at one moment of step ``step``: one
+    publication per round instead of one per partner (``keys.robot_admm_to`` names every
+    destination, so each partner gets it once and reads its own entries). ``entries`` are in
+    the order the sender produced them; a destination may appear more than once (a round and
+    the next, when both came out of one event), and a receiver takes its entries in order.
+    """
+
+    KIND: ClassVar[str] = "admm"
+    step: int = Field(ge=0)
+    src: int = Field(ge=0)
+    entries: tuple[ShareEntry, ...] = Field(min_length=1)
+
+    @staticmethod
+    def of(rounds: list[ShareRound]) -> ShareBundle:
+        """The bundle of ``rounds`` (all of one step and one sender, at least one)."""
+        first = rounds[0]
+        if any(r.step != first.step or r.src != first.src for r in rounds):
+            raise ValueError("a bundle holds rounds of one step and one sender")
+        # model_construct: the rounds are validated models already; the hot path builds one
+        # bundle per round of every step.
+        entries = tuple(ShareEntry.model_construct(
+            dst=r.dst, history=r.history, ack=r.ack, converged=r.converged, settled=r.settled,
+            done=r.done) for r in rounds)
+        return ShareBundle.model_construct(step=first.step, src=first.src, entries=entries)
+
+    def destinations(self) -> tuple[int, ...]:
+        """Every robot an entry is for, ascending, once each."""
+        return tuple(sorted({e.dst for e in self.entries}))
+
+    def rounds(self) -> list[ShareRound]:
+        """Every entry, in order, as the ADMM machine takes it."""
+        return [ShareRound.model_construct(
+            step=self.step, src=self.src, dst=e.dst, history=e.history, ack=e.ack,
+            converged=e.converged, settled=e.settled, done=e.done) for e in self.entries]
+
+    def rounds_for(self, robot: int) -> list[ShareRound]:
+        """The entries for ``robot``, in order."""
+        return [r for r in self.rounds() if r.dst == robot]
 
 
 # What a Control's status can say: the robot's ADMM commit (ok, infeasible) or why it is not
@@ -165,5 +246,5 @@ class Command(Message):
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    m.KIND: m for m in (Tick, RobotState, ShareRound, Control, Telemetry, Command)
+    m.KIND: m for m in (Tick, RobotState, ShareBundle, Control, Telemetry, Command)
 }

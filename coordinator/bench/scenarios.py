@@ -11,11 +11,11 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.coupling import coupled_pairs
 from agent.nominal import formation_neighbours
 from protocol.arrays import FloatArray
 from protocol.scenario import PolygonShape, Scenario, load_scenario
 from protocol.scenario_toml import revised, scenario_toml, write_scenario
+from sim.coupling import coupled_pairs
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 SCENARIO_DIR = REPO_ROOT / "scenarios"

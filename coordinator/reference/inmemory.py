@@ -48,12 +48,13 @@ from coordinator.reference.central import (
     solve_central,
 )
 from protocol.arrays import FloatArray
-from protocol.messages import Command, Control, ShareRound, Telemetry, Tick, pack
+from protocol.messages import Command, Control, ShareBundle, Telemetry, Tick, pack
 from protocol.scenario import Scenario
 from sim.age import AgeBound
 from sim.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
 from sim.dynamics import braking_mps2, disturbance_mps2, segment_min_distance, zoh_step
 from sim.latch import RealtimeLatch, SimCounters
+from sim.views import ViewBuilder
 
 LOCKSTEP_DEADLINE_FACTOR = 2.0  # as the sim process: robots' deadline plus commit and transport
 
@@ -123,7 +124,8 @@ class InMemoryWorld:
         self.controls: dict[int, dict[int, Control]] = {}  # step -> robot -> control received
         self.telemetry: list[Telemetry] = []
         self.counts = SimCounters()
-        self._inflight: deque[ShareRound] = deque()
+        self._inflight: deque[tuple[int, ShareBundle]] = deque()  # (destination, bundle)
+        self.views = ViewBuilder(scenario)
         # Real time: controls on their way to the sim (arrival, order, control).
         self._to_sim: list[tuple[float, int, Control]] = []
         self._order = itertools.count()
@@ -150,8 +152,8 @@ class InMemoryWorld:
 
     def _route(self, robot: RobotStep) -> None:
         for out in robot.take_outputs():
-            if isinstance(out, ShareRound):
-                self._inflight.append(out)
+            if isinstance(out, ShareBundle):
+                self._inflight.extend((dst, out) for dst in out.destinations())
             elif isinstance(out, Control):
                 commit = self.commits.get(out.step, {}).get(out.robot)
                 if commit is not None and not commit.status:
@@ -179,9 +181,9 @@ class InMemoryWorld:
 
     def _drain(self) -> None:
         while self._inflight:
-            msg = self._inflight.popleft()
-            robot = self.robots[msg.dst]
-            robot.receive_share(msg, self.now)
+            dst, bundle = self._inflight.popleft()
+            robot = self.robots[dst]
+            robot.receive_share(bundle, self.now)
             self._route(robot)
 
     def _next_event(self) -> float | None:
@@ -216,8 +218,8 @@ class InMemoryWorld:
 
     def publish(self, tick: Tick) -> None:
         self._current_step = tick.step
-        for robot in self.robots:
-            robot.receive_tick(tick, self.now)
+        for robot, view in zip(self.robots, self.views.views(tick), strict=True):
+            robot.receive_tick(view, self.now)
             self._route(robot)
             self._drain()
 

@@ -25,6 +25,7 @@ from protocol.messages import (
     Control,
     Message,
     RobotState,
+    ShareBundle,
     ShareRound,
     Telemetry,
     Tick,
@@ -133,7 +134,7 @@ def _robot_field(body: Message) -> int:
 
 def _src_field(body: Message) -> int:
     """The sending robot of an ADMM message (-1: not one)."""
-    return body.src if isinstance(body, ShareRound) else -1
+    return body.src if isinstance(body, ShareBundle) else -1
 
 
 
@@ -185,9 +186,8 @@ class RunMonitor:
             if handler is None:
                 self._reject(RejectReason.unknown_kind, f"a message on {key!r}")
             elif robot[1] == "admm":
-                tail = key.rsplit("/", 1)[1]
                 self.on_admm_payload(payload, t_recv_ns, sender=owners[0],
-                                     dst=int(tail) if tail.isdigit() else None)
+                                     dsts=keys.admm_destinations(key))
             else:
                 handler(payload, t_recv_ns, sender=owners[0])
         else:
@@ -198,7 +198,7 @@ class RunMonitor:
 
     def _accept(self, payload: bytes, kind: str, sender: str | None,
                 robot_of: Callable[[Message], int] | None = None,
-                dst: int | None = None) -> Envelope | None:
+                dsts: tuple[int, ...] | None = None) -> Envelope | None:
         """Decode; with ``sender`` (the key's owner), reject an envelope from anyone else, and
         with ``robot_of``, one whose body is about another robot than the key's. The checks run
         before the replay window records the envelope (``Inbound.accept(check=)``), so a
@@ -212,9 +212,10 @@ class RunMonitor:
                 if sender != f"robot/{robot}":
                     return Rejection(RejectReason.unknown_sender,
                                      f"{kind} for robot {robot} from {sender}")
-            if dst is not None and isinstance(env.body, ShareRound) and env.body.dst != dst:
-                return Rejection(RejectReason.unknown_sender, f"ADMM message to "
-                                 f"{env.body.dst} on the key to {dst}")
+            if dsts is not None and isinstance(env.body, ShareBundle) \
+                    and env.body.destinations() != dsts:
+                return Rejection(RejectReason.unknown_sender, f"ADMM bundle to "
+                                 f"{list(env.body.destinations())} on the key to {list(dsts)}")
             return None
 
         return self.inbound.accept(payload, kind, check=check)
@@ -258,12 +259,16 @@ class RunMonitor:
             self._latest_telemetry[tel.robot] = tel
 
     def on_admm_payload(self, payload: bytes, t_recv_ns: int, sender: str | None = None,
-                        dst: int | None = None) -> None:
-        """``dst``: the destination the key names (``keys.robot_admm_to``), when it names one."""
-        env = self._accept(payload, ShareRound.KIND, sender, _src_field, dst)
-        if env is None or not isinstance(env.body, ShareRound):
+                        dsts: tuple[int, ...] | None = None) -> None:
+        """``dsts``: the destinations the key names (``keys.robot_admm_to``), when it names
+        them. The record keeps each entry of a bundle as the message it is for its robot."""
+        env = self._accept(payload, ShareBundle.KIND, sender, _src_field, dsts)
+        if env is None or not isinstance(env.body, ShareBundle):
             return
-        self.recorder.on_admm(env.body, t_recv_ns)
+        bundle = env.body
+        for dst in bundle.destinations():
+            for msg in bundle.rounds_for(dst):
+                self.recorder.on_admm(msg, t_recv_ns)
 
     def on_state_payload(self, payload: bytes, t_recv_ns: int, sender: str | None = None
                          ) -> None:

@@ -16,7 +16,16 @@ from agent.node import RobotNode
 from coordinator.run.monitor import PlainProgress, RunMonitor
 from protocol import keys
 from protocol.codec import RejectReason
-from protocol.messages import Command, Control, RobotState, ShareRound, Telemetry, Tick, pack
+from protocol.messages import (
+    Command,
+    Control,
+    RobotState,
+    ShareBundle,
+    ShareRound,
+    Telemetry,
+    Tick,
+    pack,
+)
 from protocol.scenario import Scenario
 from protocol.transport import Inbound, Outbound
 from sim import checkpoint as ckpt
@@ -33,13 +42,13 @@ class Recorded:
     """An outbox for one robot or the sim that keeps what was sent, and wakes waiters."""
 
     def __init__(self) -> None:
-        self.admm_sent: list[ShareRound] = []
+        self.admm_sent: list[ShareBundle] = []
         self.controls: list[Control] = []
         self.telemetry_sent: list[Telemetry] = []
         self.ticks: list[Tick] = []
         self.changed = asyncio.Event()
 
-    def admm(self, message: ShareRound) -> None:
+    def admm(self, message: ShareBundle) -> None:
         self.admm_sent.append(message)
 
     def control(self, message: Control) -> None:
@@ -49,7 +58,7 @@ class Recorded:
     def telemetry(self, message: Telemetry) -> None:
         self.telemetry_sent.append(message)
 
-    def tick(self, message: Tick) -> None:
+    def tick(self, message: Tick, views: list[Tick] | None = None) -> None:
         self.ticks.append(message)
         self.changed.set()
 
@@ -117,7 +126,8 @@ async def test_a_robot_takes_messages_only_from_their_owners() -> None:
     loop = asyncio.get_running_loop()
     sc = _scenario(3)
     node, _ = _robot(sc, 0, loop)
-    msg = ShareRound(step=0, src=2, dst=0, history=((0, (0.0,)),), ack=-1, converged=(False,))
+    msg = ShareBundle.of([ShareRound(step=0, src=2, dst=0, history=((0, (0.0,)),), ack=-1,
+                                     converged=(False,))])
     node.on_admm_payload(Outbound("robot/2", key=None).encode(msg), 1)  # on robot 1's key
     node.on_admm_payload(Outbound("robot/1", key=None).encode(msg), 2)  # src is not sender
     node.on_command_payload(Outbound("robot/1", key=None).encode(Command(name="stop")))
@@ -158,7 +168,7 @@ class _SimOutbox(Recorded):
         super().__init__()
         self.listener: _Answering | None = None
 
-    def tick(self, message: Tick) -> None:
+    def tick(self, message: Tick, views: list[Tick] | None = None) -> None:
         super().tick(message)
         if self.listener is not None:
             self.listener.on_tick(message)
@@ -316,17 +326,18 @@ async def test_the_monitor_records_only_what_came_from_the_keys_owner() -> None:
                          run=RUN)
     r1, r2 = Outbound("robot/1", key=None), Outbound("robot/2", key=None)
     ctl = Control(step=0, robot=1, u=(0.0, 0.0), u_des=(0.0, 0.0))
-    msg = ShareRound(step=0, src=1, dst=0, history=((0, (0.0,)),), ack=-1, converged=(False,))
+    msg = ShareBundle.of([ShareRound(step=0, src=1, dst=0, history=((0, (0.0,)),), ack=-1,
+                                     converged=(False,))])
     state = RobotState(step=0, t_s=0.0, robot=1, p=(0.0, 0.0), v=(0.0, 0.0))
     good = [(keys.robot_control(RUN, 1), r1.encode(ctl)),
-            (keys.robot_admm_to(RUN, 1, 0), r1.encode(msg)),
+            (keys.robot_admm_to(RUN, 1, [0]), r1.encode(msg)),
             (keys.robot_state(RUN, 1), r1.encode(state)),
             (keys.sim_tick(RUN), SIM.encode(_tick(sc, 0))),
             (keys.command(RUN, "goal"), Outbound("operator", key=None).encode(
                 Command(name="goal", args={"goal_m": [1.0, 2.0]})))]
     bad = [(keys.robot_control(RUN, 2), r1.encode(ctl)),  # robot 1 on robot 2's key
            (keys.robot_control(RUN, 2), r2.encode(ctl)),  # body claims robot 1
-           (keys.robot_admm_to(RUN, 1, 2), r1.encode(msg)),  # to 0 on the key to 2
+           (keys.robot_admm_to(RUN, 1, [2]), r1.encode(msg)),  # to 0 on the key to 2
            (keys.robot_state(RUN, 2), r2.encode(state)),
            (keys.sim_tick(RUN), r1.encode(_tick(sc, 0))),
            (keys.command(RUN, "stop"), r1.encode(Command(name="stop"))),

@@ -11,11 +11,12 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
+import zenoh
 
 from agent.node import RobotNode
 from coordinator.reference.inmemory import run_inmemory
 from protocol import keys
-from protocol.messages import Control, ShareRound, Telemetry, Tick, pack
+from protocol.messages import Control, ShareBundle, ShareRound, Telemetry, Tick, pack
 from protocol.scenario import Scenario, load_scenario
 from protocol.transport import Inbound, Outbound
 from sim.channel import ChannelModel
@@ -39,8 +40,11 @@ class LoopBus:
 
     def put(self, key: str, payload: bytes) -> None:
         self.published[key] += 1
-        for handler in self.subs.get(key, []):
-            self.loop.call_soon(handler, payload)
+        target = zenoh.KeyExpr(key)
+        for sub, handlers in self.subs.items():
+            if zenoh.KeyExpr(sub).intersects(target):  # Zenoh's own matching (``$*`` too)
+                for handler in handlers:
+                    self.loop.call_soon(handler, payload)
 
 
 class BusRobotOutbox:
@@ -49,8 +53,9 @@ class BusRobotOutbox:
         self.out = Outbound(f"robot/{robot}", key=None)
         self.telemetry_seen: list[Telemetry] = []
 
-    def admm(self, message: ShareRound) -> None:
-        self.bus.put(keys.robot_admm_to(RUN, self.robot, message.dst), self.out.encode(message))
+    def admm(self, message: ShareBundle) -> None:
+        self.bus.put(keys.robot_admm_to(RUN, self.robot, message.destinations()),
+                     self.out.encode(message))
 
     def control(self, message: Control) -> None:
         self.bus.put(keys.robot_control(RUN, self.robot), self.out.encode(message))
@@ -65,9 +70,11 @@ class BusSimOutbox:
         self.out = Outbound("sim", key=None)
         self.ticks: list[Tick] = []
 
-    def tick(self, message: Tick) -> None:
+    def tick(self, message: Tick, views: list[Tick]) -> None:
         self.ticks.append(message)
         self.bus.put(keys.sim_tick(RUN), self.out.encode(message))
+        for i, view in enumerate(views):
+            self.bus.put(keys.sim_view(RUN, i), self.out.encode(view))
 
 
 def _robot(sc: Scenario, i: int, bus: LoopBus, loop: asyncio.AbstractEventLoop) -> RobotNode:
@@ -84,10 +91,8 @@ async def _run_world(sc: Scenario) -> tuple[BusSimOutbox, list[RobotNode]]:
                   inbound=Inbound("sim", key=None), loop=loop, linger_s=1.0)
     robots = [_robot(sc, i, bus, loop) for i in range(sc.n_robots)]
     for i, node in enumerate(robots):
-        bus.subscribe(keys.sim_tick(RUN), node.on_tick_payload)
-        for j in range(sc.n_robots):
-            if j != i:
-                bus.subscribe(keys.robot_admm_to(RUN, j, i), node.on_admm_payload)
+        bus.subscribe(keys.sim_view(RUN, i), node.on_tick_payload)
+        bus.subscribe(keys.admm_inbox(RUN, i), node.on_admm_payload)
         bus.subscribe(keys.robot_control(RUN, i), sim.on_control_payload)
 
     async def leave(i: int, node: RobotNode) -> None:
@@ -153,8 +158,8 @@ async def test_malformed_and_forged_payloads_are_counted_not_raised() -> None:
     robot.on_tick_payload(forged.encode(tick))
     robot.on_tick_payload(Outbound("sim", key=None).encode(
         tick.model_copy(update={"p": (0.0,)})))
-    robot.on_admm_payload(forged.encode(ShareRound(step=0, src=0, dst=1, history=((0, (0.0,)),),
-                                                   ack=-1, converged=(False,))))
+    robot.on_admm_payload(forged.encode(ShareBundle.of([ShareRound(
+        step=0, src=0, dst=1, history=((0, (0.0,)),), ack=-1, converged=(False,))])))
     assert sim.inbound.rejected == len(garbage) + 2
     assert robot.inbound.rejected == 3 * len(garbage) + 3
     assert robot.machine.step == -1  # nothing reached the machine
@@ -240,7 +245,8 @@ async def test_a_message_a_robot_refuses_never_moves_its_replay_window() -> None
     sim_out = Outbound("sim", key=None)
     high = sim_out._seq + 1_000  # ahead of the genuine sender, within the allowed skew
     robot.on_tick_payload(encode(tick.model_copy(update={"p": (0.0,)}), "sim", high))
-    msg = ShareRound(step=0, src=0, dst=1, history=((0, (0.0,)),), ack=-1, converged=(False,))
+    msg = ShareBundle.of([ShareRound(step=0, src=0, dst=1, history=((0, (0.0,)),), ack=-1,
+                                     converged=(False,))])
     r0 = Outbound("robot/0", key=None)
     robot.on_admm_payload(encode(msg, "robot/0", r0._seq + 1_000), 2)  # on robot 2's key
     assert robot.inbound.rejected == 2

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from agent.step import MISSED_TICK_FACTOR, Phase, RobotStep
-from protocol.messages import Command, Control, ShareRound, Telemetry, Tick, pack
+from protocol.messages import Command, Control, ShareBundle, ShareRound, Telemetry, Tick, pack
 from protocol.scenario import Scenario, parse_scenario
 from sim.channel import ChannelModel
 from tests.support import make_scenario, scenario_dict
@@ -34,6 +34,9 @@ def _tick(sc: Scenario, step: int, v: float = 0.0, age_bound_s: float = 0.0,
 
 
 def _of(outputs: list[object], kind: type) -> list:  # type: ignore[type-arg]
+    """The outputs of ``kind``; for ``ShareRound`` every entry of every bundle, in order."""
+    if kind is ShareRound:
+        return [r for o in outputs if isinstance(o, ShareBundle) for r in o.rounds()]
     return [o for o in outputs if isinstance(o, kind)]
 
 

@@ -8,6 +8,7 @@ import os
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from protocol import keys
 from protocol.codec import Rejection, RejectReason, encode
@@ -83,12 +84,16 @@ def test_signed_payloads_pass_and_forged_or_replayed_ones_are_rejected() -> None
 def test_every_key_has_its_owners() -> None:
     run = "r1"
     assert keys.owners_of(run, keys.robot_control(run, 3)) == ("robot/3",)
-    assert keys.owners_of(run, keys.robot_admm_to(run, 3, 1)) == ("robot/3",)
+    assert keys.owners_of(run, keys.robot_admm_to(run, 3, [1])) == ("robot/3",)
+    assert keys.owners_of(run, keys.robot_admm_to(run, 3, [4, 1, 12])) == ("robot/3",)
+    assert keys.owners_of(run, keys.sim_view(run, 2)) == ("sim",)
     assert keys.owners_of(run, keys.robot_state(run, 0)) == ("robot/0",)
     assert keys.owners_of(run, keys.sim_tick(run)) == ("sim",)
     assert keys.owners_of(run, keys.command(run, "stop")) == keys.COMMAND_SENDERS
     for foreign in (keys.run_root(run) + "/robot/03/control", keys.run_root(run) + "/cmd/a/b",
-                    keys.run_root(run) + "/sim/other", keys.sim_tick("r2"), "x/y"):
+                    keys.run_root(run) + "/sim/other", keys.sim_tick("r2"), "x/y",
+                    keys.robot_admm(run, 3) + "/1", keys.robot_admm(run, 3) + "/to-2-1-",
+                    keys.robot_admm(run, 3) + "/to--", keys.robot_admm(run, 3) + "/to-01-"):
         assert keys.owners_of(run, foreign) == ()
 
 
@@ -125,3 +130,27 @@ def test_a_bit_flipped_copy_without_a_key_never_poisons_the_window() -> None:
         assert inbound.accept(bytes(raw), Control.KIND) is None
         assert inbound.accept(real, Control.KIND) is not None, bit
     assert set(inbound.rejections.counts) <= {RejectReason.bad_mac, RejectReason.bad_field}
+
+
+def test_an_admm_key_names_its_destinations_once_in_order() -> None:
+    run = "r1"
+    key = keys.robot_admm_to(run, 3, [12, 1, 4, 1])
+    assert key.endswith("/robot/3/admm/to-1-4-12-")
+    assert keys.admm_destinations(key) == (1, 4, 12)
+    for bad in ("to-", "to-1", "1-2-", "to-2-1-", "to-1-1-", "to-a-", "to-01-", "to--1-"):
+        assert keys.admm_destinations(f"{keys.robot_admm(run, 3)}/{bad}") is None
+    with pytest.raises(ValueError):
+        keys.robot_admm_to(run, 3, [])
+
+
+def test_an_inbox_matches_exactly_the_bundles_naming_its_robot() -> None:
+    """Zenoh's ``$*`` matches within a chunk: robot 1's inbox takes ``to-1-4-``, not
+    ``to-12-`` or ``to-21-`` (the dashes delimit ids)."""
+    run = "r1"
+    inbox = zenoh.KeyExpr(keys.admm_inbox(run, 1))
+    for dsts, meant in (([1], True), ([0, 1, 4], True), ([12], False), ([21], False),
+                        ([0, 11, 2], False), ([4, 1], True)):
+        key = zenoh.KeyExpr(keys.robot_admm_to(run, 7, dsts))
+        assert inbox.intersects(key) is meant, dsts
+    assert zenoh.KeyExpr(keys.all_robots(run, "admm")).intersects(
+        zenoh.KeyExpr(keys.robot_admm_to(run, 7, [3, 5])))
