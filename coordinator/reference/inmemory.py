@@ -83,6 +83,10 @@ class RunRecord:
     share_violation_mps2: FloatArray = field(default_factory=lambda: np.zeros(0))
     # Real time: the sim's counters (held, braked, late, stale controls), as the sim process.
     sim_counts: dict[str, int] = field(default_factory=dict)
+    # Per step: this process's CPU time (s) for the step's iteration of the run loop (every
+    # robot's machine and the sim's rules), without the bookkeeping after the loop, so
+    # ``safeform bench`` can compare it with a distributed robot's CPU per step.
+    step_cpu_s: FloatArray = field(default_factory=lambda: np.zeros(0))
 
     def final_goal_error_m(self) -> float:
         """See ``coordinator.analysis.summary.final_goal_error_m``."""
@@ -282,7 +286,9 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
     u_latched = np.zeros((n, dim))
     source = [-1] * n
     everyone = set(range(n))
+    step_cpu = np.zeros(n_steps)
     for k in range(n_steps):
+        cpu0_s = time.process_time()
         t_s = k * dt
         if is_realtime:
             world.run_until(t_s)
@@ -308,6 +314,7 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
         ps.append(p.copy())
         vs.append(v.copy())
         world.controls.pop(k - 2, None)
+        step_cpu[k] = time.process_time() - cpu0_s
     if is_realtime:  # the last step's commits (they come after its tick, by the tick latency)
         world.run_until(world.now + scenario.dt_s)
     for k in range(n_steps):
@@ -339,7 +346,7 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
         min_pair_distance=dmin, active_collision_rows=active, optimality_gap=gaps,
         messages={"sent": sent, "received": received, "dropped_injected": dropped},
         wall_time_s=time.perf_counter() - wall0, u_applied=applied, commands=tuple(commands),
-        share_violation_mps2=violations, sim_counts=sim_counts,
+        share_violation_mps2=violations, sim_counts=sim_counts, step_cpu_s=step_cpu,
     )
 
 
