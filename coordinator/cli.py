@@ -365,11 +365,15 @@ def bench(
     ring: Annotated[bool, typer.Option(
         help="run the ring formation for every N (default: the paper's example 3 for N=5)")
     ] = False,
+    ring_reference: Annotated[bool, typer.Option(
+        help="with some N > 5, also run the 5-robot ring in lock-step (if not already run) "
+        "for the N-vs-5 ratios")] = True,
 ) -> None:
     """Benchmark step time, rounds, optimality, CPU, traffic and memory against N."""
     from coordinator.bench.runner import bench_command  # heavy imports only for this command
 
-    raise typer.Exit(bench_command(robots, steps, out, _MODES[mode], paper, ring))
+    raise typer.Exit(bench_command(robots, steps, out, _MODES[mode], paper, ring,
+                                   ring_reference))
 
 
 cmd_app = typer.Typer(help="Send a runtime command to a running formation.",

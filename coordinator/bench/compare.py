@@ -17,6 +17,7 @@ from agent.schedules import FormationSchedule
 from coordinator.analysis.numbers import Distribution
 from coordinator.analysis.summary import step_comparisons
 from coordinator.bench.results import (
+    InMemoryCost,
     PaperCheck,
     ProcessUse,
     SizeResult,
@@ -80,13 +81,17 @@ def compare_with_central(run: LoadedRun, steps: Sequence[int]) -> StepComparison
 def analyse_run(run: LoadedRun, *, mode: str, one_hop_ms: float, usage: dict[str, ProcessUse],
                 traffic: Traffic, sim_stats: dict[str, Any], summary: dict[str, Any],
                 first: int, last: int, completed: bool, exit_reason: str,
-                wall_time_s: float, run_dir: Path) -> SizeResult:
+                wall_time_s: float, run_dir: Path, workload: str, reference: bool,
+                load_1min: tuple[float, float], inmemory: InMemoryCost) -> SizeResult:
     sc = run.scenario
     n = sc.n_robots
     window = list(range(first, min(last, run.n_steps)))
     k = np.asarray(window, dtype=np.int64)
     step_ms = run.step_latency_ms[k] if k.size else np.zeros(0)
     rounds = np.nanmax(run.rounds[k], axis=1) if k.size else np.zeros(0)
+    robot_rounds = run.rounds[k] if k.size else np.zeros(0)
+    robot_rounds_mean = float(np.nanmean(robot_rounds)) \
+        if np.any(np.isfinite(robot_rounds)) else math.nan
     # The median robot's solve time, not the slowest one's: with N processes on 2 cores the
     # slowest is usually one that was preempted mid-solve, which says nothing about a floor.
     solve_ms = np.nanmedian(run.solve_time_s[k], axis=1) * 1e3 if k.size else np.zeros(0)
@@ -109,10 +114,12 @@ def analyse_run(run: LoadedRun, *, mode: str, one_hop_ms: float, usage: dict[str
     collisions = summary.get("collisions")
     min_d = summary.get("min_pair_distance_m")
     return SizeResult(
-        n_robots=n, mode=mode, scenario=sc.name, steps=sc.steps, measured_steps=len(window),
+        n_robots=n, mode=mode, scenario=sc.name, workload=workload, reference=reference,
+        steps=sc.steps, measured_steps=len(window),
         completed=completed, exit_reason=exit_reason, keeps_up=keeps_up,
         held_fraction=held_fraction, partners=mean_partners(sc, run.p[k] if k.size else run.p),
         step_ms=Distribution.of(step_ms), rounds=Distribution.of(rounds),
+        robot_rounds_mean=robot_rounds_mean,
         local_solve_ms=Distribution.of(solve_ms), floor_ms=Distribution.of(floor),
         floor_ratio=Distribution.of(floor_ratio(step_ms, floor)),
         optimality_gap=Distribution.of(comparison.gap), gap_within_target=within,
@@ -133,6 +140,7 @@ def analyse_run(run: LoadedRun, *, mode: str, one_hop_ms: float, usage: dict[str
         collisions=int(collisions) if isinstance(collisions, int) else -1,
         min_pair_distance_m=float(min_d) if isinstance(min_d, int | float) else math.nan,
         wall_time_s=wall_time_s, run_dir=str(run_dir),
+        load_1min_start=load_1min[0], load_1min_end=load_1min[1], inmemory=inmemory,
     )
 
 

@@ -34,6 +34,10 @@ def floor_ratio(step_ms: FloatArray, floor: FloatArray) -> FloatArray:
     return ratio
 
 
+def _number(value: Any) -> float:
+    return math.nan if value is None else float(value)
+
+
 def growth(first: float, last: float) -> float:
     """``last / first`` (NaN unless both are finite and ``first`` is positive)."""
     if not (math.isfinite(first) and math.isfinite(last)) or first <= 0.0:
@@ -72,6 +76,50 @@ class Traffic:
     admm_bytes_out: float
 
 
+# What a run's robots do: the paper's example 3 (5 robots) or the ring formation (any N).
+WORKLOADS = ("paper_ex3", "ring")
+
+
+def workload_of_scenario(name: str) -> str:
+    """The workload a bench scenario name stands for: the ring scenarios are
+    ``bench_<N>_formation`` (``coordinator.bench.scenarios``), anything else is example 3.
+    For reports written before ``SizeResult.workload`` existed."""
+    return "ring" if name.startswith("bench_") and name.endswith("_formation") else "paper_ex3"
+
+
+@dataclass(frozen=True, slots=True)
+class InMemoryCost:
+    """The in-memory runner (``coordinator.reference.inmemory``) on the same scenario, clock
+    mode and step window as one distributed run, in a process of its own: the CPU time of
+    its run loop per robot-step, the work that the distributed run spreads over processes
+    without the IO. ``rounds_mean`` (per robot-step) says whether both did the same work."""
+
+    mode: str
+    cpu_ms_per_robot_step: float
+    measured_steps: int
+    rounds_mean: float
+    load_1min_start: float
+    load_1min_end: float
+
+    @staticmethod
+    def missing(mode: str) -> InMemoryCost:
+        """Not measured (an old report, an interrupted bench, a failed child)."""
+        nan = math.nan
+        return InMemoryCost(mode, nan, 0, nan, nan, nan)
+
+    @staticmethod
+    def from_json(data: Any, mode: str) -> InMemoryCost:
+        """Back from its JSON (nulls are NaN); missing when ``data`` is not an object."""
+        if not isinstance(data, dict):
+            return InMemoryCost.missing(mode)
+        return InMemoryCost(mode=str(data.get("mode", mode)),
+                            cpu_ms_per_robot_step=_number(data.get("cpu_ms_per_robot_step")),
+                            measured_steps=int(data.get("measured_steps") or 0),
+                            rounds_mean=_number(data.get("rounds_mean")),
+                            load_1min_start=_number(data.get("load_1min_start")),
+                            load_1min_end=_number(data.get("load_1min_end")))
+
+
 @dataclass(frozen=True, slots=True)
 class SizeResult:
     """Everything measured for one N in one clock mode."""
@@ -79,6 +127,10 @@ class SizeResult:
     n_robots: int
     mode: str
     scenario: str
+    workload: str  # one of WORKLOADS
+    # Run only to be the 5-robot ring the N-vs-5 ratios divide by (the run's own 5-robot
+    # workload is example 3, or it has no 5 robots).
+    reference: bool
     steps: int
     measured_steps: int
     completed: bool
@@ -88,6 +140,7 @@ class SizeResult:
     partners: float  # mean robots a robot shares rows with (coupled or formation neighbours)
     step_ms: Distribution
     rounds: Distribution  # per step: the most rounds any robot ran
+    robot_rounds_mean: float  # over robots and measured steps (compare inmemory.rounds_mean)
     local_solve_ms: Distribution  # per step: the median robot's summed OSQP solve time
     floor_ms: Distribution
     floor_ratio: Distribution
@@ -111,6 +164,11 @@ class SizeResult:
     min_pair_distance_m: float
     wall_time_s: float
     run_dir: str
+    # The 1-minute load average when the run started and when it ended: other jobs on a
+    # shared machine inflate every absolute number.
+    load_1min_start: float
+    load_1min_end: float
+    inmemory: InMemoryCost
 
 
 @dataclass(frozen=True, slots=True)
@@ -141,46 +199,80 @@ class BenchReport:
         return out
 
 
+class ReportFormatError(ValueError):
+    """A file that ``load_report`` cannot read as a bench report; says which file and why."""
+
+
 def _dist_from(data: Any) -> Distribution:
     values = {k: math.nan if data.get(k) is None else float(data[k])
               for k in ("median", "p90", "p99", "max", "mean")}
     return Distribution(n=int(data.get("n") or 0), **values)
 
 
-def _number(value: Any) -> float:
-    return math.nan if value is None else float(value)
+_INTEGER_FIELDS = ("n_robots", "steps", "measured_steps", "collisions")
+_BOOL_FIELDS = ("completed", "keeps_up", "reference")
+_TEXT_FIELDS = ("mode", "scenario", "workload", "exit_reason", "run_dir")
+
+
+def _size_from(raw: dict[str, Any]) -> SizeResult:
+    """One ``SizeResult`` from its JSON; a field a report was written without gets its "not
+    measured" value (NaN, an empty distribution), its workload from the scenario name."""
+    fields: dict[str, Any] = {}
+    for name, spec in SizeResult.__dataclass_fields__.items():
+        value = raw.get(name)
+        if name == "traffic":
+            counts = value if isinstance(value, dict) else {}
+            fields[name] = Traffic(**{k: _number(counts.get(k))
+                                      for k in Traffic.__dataclass_fields__})
+        elif name == "inmemory":
+            fields[name] = InMemoryCost.from_json(value, str(raw["mode"]))
+        elif name == "workload":
+            fields[name] = str(value) if value in WORKLOADS \
+                else workload_of_scenario(str(raw["scenario"]))
+        elif name in _INTEGER_FIELDS:
+            fields[name] = int(value) if value is not None else -1
+        elif name in _BOOL_FIELDS:
+            fields[name] = bool(value)
+        elif name in _TEXT_FIELDS:
+            fields[name] = "" if value is None else str(value)
+        elif "Distribution" in str(spec.type):
+            fields[name] = _dist_from(value) if isinstance(value, dict) else Distribution.of([])
+        else:
+            fields[name] = _number(value)
+    return SizeResult(**fields)
 
 
 def load_report(path: Path) -> BenchReport:
-    """A ``bench.json`` back as a report (null numbers become NaN), e.g. to re-render it."""
-    data = json.loads(path.read_text())
-    sizes = []
-    for raw in data["sizes"]:
-        fields: dict[str, Any] = {}
-        for name, value in raw.items():
-            if isinstance(value, dict) and "median" in value:
-                fields[name] = _dist_from(value)
-            elif name == "traffic":
-                fields[name] = Traffic(**{k: _number(v) for k, v in value.items()})
-            elif isinstance(value, int | float | type(None)) and name not in (
-                    "n_robots", "steps", "measured_steps", "collisions", "completed",
-                    "keeps_up"):
-                fields[name] = _number(value)
-            else:
-                fields[name] = value
-        known = SizeResult.__dataclass_fields__
-        for name, spec in known.items():  # a report written before a field existed
-            if name not in fields:
-                fields[name] = Distribution.of([]) if "Distribution" in str(spec.type) \
-                    else math.nan
-        sizes.append(SizeResult(**{k: v for k, v in fields.items() if k in known}))
-    ping = data["pingpong"]
-    paper = [PaperCheck(c["scenario"], int(c["steps"]), _dist_from(c["rounds"]),
-                        _dist_from(c["optimality_gap"]), _number(c["gap_within_target"]))
-             for c in data.get("paper", [])]
-    return BenchReport(
-        command=data["command"], date=data["date"], machine=data["machine"],
-        load_before=tuple(data["load_before"]), load_after=tuple(data["load_after"]),
-        pingpong=PingPong(int(ping["samples"]), int(ping["payload_bytes"]),
-                          _dist_from(ping["one_hop_ms"])),
-        sizes=sizes, paper=paper)
+    """A ``bench.json`` back as a report (null numbers become NaN), e.g. to re-render it.
+    Reports of older benches read too (what they did not measure is NaN); anything else
+    raises ``ReportFormatError`` naming the file and what is wrong with it."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise ReportFormatError(f"{path}: cannot read it as JSON: {err}") from err
+    if not isinstance(data, dict):
+        raise ReportFormatError(f"{path}: not a bench report (not a JSON object)")
+    missing = [k for k in ("command", "date", "machine", "load_before", "load_after",
+                           "pingpong", "sizes") if k not in data]
+    if missing:
+        raise ReportFormatError(f"{path}: not a bench report: no {', '.join(missing)}")
+    try:
+        sizes = [_size_from(raw) for raw in data["sizes"]]
+        ping = data["pingpong"]
+        paper = [PaperCheck(c["scenario"], int(c["steps"]), _dist_from(c["rounds"]),
+                            _dist_from(c["optimality_gap"]), _number(c["gap_within_target"]))
+                 for c in data.get("paper", [])]
+        load_before = tuple(float(x) for x in data["load_before"])
+        load_after = tuple(float(x) for x in data["load_after"])
+        if len(load_before) != 3 or len(load_after) != 3:
+            raise ValueError("load_before and load_after must hold 3 load averages")
+        return BenchReport(
+            command=data["command"], date=data["date"], machine=data["machine"],
+            load_before=(load_before[0], load_before[1], load_before[2]),
+            load_after=(load_after[0], load_after[1], load_after[2]),
+            pingpong=PingPong(int(ping["samples"]), int(ping["payload_bytes"]),
+                              _dist_from(ping["one_hop_ms"])),
+            sizes=sizes, paper=paper)
+    except (KeyError, TypeError, ValueError, AttributeError) as err:
+        raise ReportFormatError(f"{path}: malformed bench report: "
+                                f"{type(err).__name__}: {err}") from err

@@ -16,12 +16,19 @@ from typing import Any
 import zenoh
 
 from coordinator.bench.compare import analyse_run, paper_check
+from coordinator.bench.inmemory_cost import measure_inmemory
 from coordinator.bench.machine import load_average, machine_info
 from coordinator.bench.pingpong import PINGPONG_SAMPLES, measure_pingpong
 from coordinator.bench.probe import BenchRecorder, WindowProbe
 from coordinator.bench.render import render_markdown, write_outputs
-from coordinator.bench.results import BenchReport, SizeResult
-from coordinator.bench.scenarios import PAPER_SCENARIOS, write_bench_scenario
+from coordinator.bench.results import BenchReport, InMemoryCost, SizeResult
+from coordinator.bench.scenarios import (
+    PAPER_ROBOTS,
+    PAPER_SCENARIOS,
+    bench_workload,
+    write_bench_scenario,
+)
+from coordinator.bench.targets import BASE_ROBOTS, size_ratios
 from coordinator.bench.traffic import TrafficCounter
 from coordinator.record.reader import load_run
 from coordinator.run.launcher import (
@@ -69,16 +76,35 @@ class BenchOptions:
     pingpong_samples: int = PINGPONG_SAMPLES
     paper_check: bool = True
     ring: bool = False  # every N runs the ring formation (5 robots too)
+    # Also run the 5-robot ring in lock-step when the N-vs-5 ratios need it and the run's
+    # own 5-robot workload is not that ring (see ``needs_ring_reference``).
+    ring_reference: bool = True
+    # Robot counts that also run in lock-step when real time keeps up: the targets' 5-robot
+    # figures (IO overhead, step / floor) are lock-step figures.
+    lockstep_always: tuple[int, ...] = (PAPER_ROBOTS,)
     command: str = "safeform bench"
+
+
+def needs_ring_reference(options: BenchOptions) -> bool:
+    """Whether the bench adds a 5-robot ring lock-step run for the N-vs-5 ratios: some N
+    above 5 is run, and the 5-robot ring is not already one of the runs (without ``ring``
+    the 5-robot workload is example 3, which a ring is not compared with)."""
+    if not options.ring_reference or not any(n > BASE_ROBOTS for n in options.robots):
+        return False
+    return not (options.ring and BASE_ROBOTS in options.robots)
 
 
 async def run_size(n_robots: int, mode: Mode, options: BenchOptions, router: str,
                    session: zenoh.Session, one_hop_ms: float,
-                   interrupt: asyncio.Event) -> SizeResult:
+                   interrupt: asyncio.Event, *, reference: bool = False) -> SizeResult:
+    """One distributed run of ``n_robots`` in ``mode``, then the in-memory runner on the same
+    scenario file, mode and step window. ``reference``: the 5-robot ring run only for the
+    N-vs-5 ratios (the ring whatever ``options.ring`` says)."""
+    ring = options.ring or reference
     scenario_path = write_bench_scenario(n_robots, options.steps, options.out_dir / "scenarios",
-                                         ring=options.ring)
+                                         ring=ring)
     scenario = load_scenario(scenario_path)
-    name = f"n{n_robots:03d}-{mode}"
+    name = f"n{n_robots:03d}-{mode}{'-ring-reference' if reference else ''}"
     run_dir = options.out_dir / "runs" / name
     run_id = f"bench-{name}-{os.getpid()}"
     first = min(WARMUP_STEPS, max(scenario.steps - 2, 0))
@@ -96,6 +122,7 @@ async def run_size(n_robots: int, mode: Mode, options: BenchOptions, router: str
     # the same recorded states.
     launch = LaunchOptions(scenario_path=scenario_path, out_dir=run_dir, run_id=run_id,
                            mode=mode, router=router, summary_gaps=False)
+    load_start = load_average()[0]
     try:
         outcome = await launch_run(launch, scenario, PlainProgress(sys.stderr),
                                    recorder_factory=factory, interrupt=interrupt)
@@ -103,6 +130,12 @@ async def run_size(n_robots: int, mode: Mode, options: BenchOptions, router: str
         for sub in declared:
             with contextlib.suppress(zenoh.ZError):
                 sub.undeclare()
+    load_end = load_average()[0]
+    inmemory = InMemoryCost.missing(mode)
+    if not interrupt.is_set():
+        inmemory = await measure_inmemory(scenario_path, mode, first, last,
+                                          options.out_dir / "logs" / f"inmemory-{name}.log",
+                                          interrupt)
     run = load_run(run_dir)
     measured = max(last - first, 1)
     return analyse_run(
@@ -110,7 +143,9 @@ async def run_size(n_robots: int, mode: Mode, options: BenchOptions, router: str
         traffic=traffic.per_robot(measured),
         sim_stats=read_json_object(run_dir / "logs" / "sim-stats.json") or {},
         summary=dict(outcome.summary), first=first, last=last, completed=outcome.completed,
-        exit_reason=outcome.exit_reason, wall_time_s=outcome.wall_time_s, run_dir=run_dir)
+        exit_reason=outcome.exit_reason, wall_time_s=outcome.wall_time_s, run_dir=run_dir,
+        workload=bench_workload(n_robots, ring=ring), reference=reference,
+        load_1min=(load_start, load_end), inmemory=inmemory)
 
 
 async def run_bench(options: BenchOptions, interrupt: asyncio.Event) -> BenchReport:
@@ -127,20 +162,26 @@ async def run_bench(options: BenchOptions, interrupt: asyncio.Event) -> BenchRep
                              date=dt_mod.datetime.now().astimezone().isoformat(timespec="seconds"),
                              machine=machine_info(), load_before=load_before,
                              load_after=load_before, pingpong=pingpong)
+
+        async def run_one(n: int, mode: Mode, reference: bool = False) -> SizeResult:
+            result = await run_size(n, mode, options, router, endpoint.session, one_hop,
+                                    interrupt, reference=reference)
+            report.sizes.append(result)
+            _progress(result)
+            return result
+
+        # The ring reference first, on the quietest machine the bench will see.
+        if needs_ring_reference(options) and not interrupt.is_set():
+            await run_one(BASE_ROBOTS, "lockstep", reference=True)
         for n in options.robots:
             for mode in options.modes:
                 if interrupt.is_set():
                     break
-                result = await run_size(n, mode, options, router, endpoint.session, one_hop,
-                                        interrupt)
-                report.sizes.append(result)
-                _progress(result)
-                if mode == "realtime" and not result.keeps_up and options.lockstep_fallback \
+                result = await run_one(n, mode)
+                behind = not result.keeps_up and options.lockstep_fallback
+                if mode == "realtime" and (behind or n in options.lockstep_always) \
                         and "lockstep" not in options.modes and not interrupt.is_set():
-                    fallback = await run_size(n, "lockstep", options, router,
-                                              endpoint.session, one_hop, interrupt)
-                    report.sizes.append(fallback)
-                    _progress(fallback)
+                    await run_one(n, "lockstep")
     finally:
         endpoint.close()
     if options.paper_check and not interrupt.is_set():
@@ -150,10 +191,16 @@ async def run_bench(options: BenchOptions, interrupt: asyncio.Event) -> BenchRep
 
 
 def _progress(result: SizeResult) -> None:
-    print(f"N={result.n_robots} {result.mode}: step median {result.step_ms.median:.2f} ms, "
+    ratios = size_ratios(result, None)
+    print(f"N={result.n_robots} {result.mode} ({result.workload}"
+          f"{', reference' if result.reference else ''}): "
+          f"step median {result.step_ms.median:.2f} ms, "
           f"p99 {result.step_ms.p99:.2f} ms, rounds median {result.rounds.median:.0f}, "
-          f"CPU/robot/step {result.cpu_ms_per_robot_step.median:.2f} ms, "
-          f"{'keeps up' if result.keeps_up else 'cannot keep up'}", file=sys.stderr)
+          f"CPU/robot/step {result.cpu_ms_per_robot_step.median:.2f} ms "
+          f"(in-memory {result.inmemory.cpu_ms_per_robot_step:.2f} ms, "
+          f"IO overhead {ratios.io_overhead:.2f}x), "
+          f"{'keeps up' if result.keeps_up else 'cannot keep up'}, "
+          f"load {result.load_1min_start:.2f} -> {result.load_1min_end:.2f}", file=sys.stderr)
 
 
 def bench_main(options: BenchOptions) -> BenchReport:
@@ -170,7 +217,7 @@ def bench_main(options: BenchOptions) -> BenchReport:
 
 
 def bench_command(robots: str, steps: int, out_dir: Path, mode: Mode, paper: bool,
-                  ring: bool = False) -> int:
+                  ring: bool = False, ring_reference: bool = True) -> int:
     """``safeform bench``: 0 when every run completed without a collision, 1 otherwise,
     2 for bad options, 130 when interrupted."""
     try:
@@ -180,13 +227,15 @@ def bench_command(robots: str, steps: int, out_dir: Path, mode: Mode, paper: boo
         return 2
     command = " ".join(["safeform bench", f"--robots {','.join(map(str, counts))}",
                         f"--steps {steps}", f"--out {out_dir}", f"--mode {mode}",
-                        "--paper" if paper else "--no-paper", *(["--ring"] if ring else [])])
+                        "--paper" if paper else "--no-paper", *(["--ring"] if ring else []),
+                        *([] if ring_reference else ["--no-ring-reference"])])
     options = BenchOptions(robots=tuple(counts), steps=steps, out_dir=out_dir, modes=(mode,),
-                           paper_check=paper, ring=ring, command=command)
+                           paper_check=paper, ring=ring, ring_reference=ring_reference,
+                           command=command)
     report = bench_main(options)
     print(render_markdown(report))
     print(f"wrote {out_dir / 'bench.json'} and {out_dir / 'bench.md'}", file=sys.stderr)
-    if len(report.sizes) < len(counts):
-        return 130
+    if not set(counts) <= {r.n_robots for r in report.sizes if not r.reference}:
+        return 130  # interrupted before every robot count ran
     ok = all(r.completed and r.collisions == 0 for r in report.sizes)
     return 0 if ok else 1

@@ -54,11 +54,17 @@ def _ring(template: Scenario, n_robots: int) -> Scenario:
                    formation=formation.model_copy(update={"shapes": shapes}))
 
 
+def bench_workload(n_robots: int, *, ring: bool = False) -> str:
+    """What ``bench_scenario`` runs for ``n_robots``: ``paper_ex3`` or ``ring``
+    (``coordinator.bench.results.WORKLOADS``)."""
+    return "paper_ex3" if n_robots == PAPER_ROBOTS and not ring else "ring"
+
+
 def bench_scenario(n_robots: int, steps: int, *, ring: bool = False) -> Scenario:
     """The scenario benchmarked with ``n_robots`` robots for ``steps`` steps: the paper's
     example 3 for 5 robots unless ``ring``, else the ring formation. Only the top-level
     duration changes with ``steps`` (a morph or a ramp keeps its own)."""
-    if n_robots == PAPER_ROBOTS and not ring:
+    if bench_workload(n_robots, ring=ring) == "paper_ex3":
         base = load_scenario(PAPER_EX3)
     else:
         base = _ring(load_scenario(FORMATION_TEMPLATE), n_robots)
