@@ -10,6 +10,13 @@ from pathlib import Path
 from coordinator.analysis.numbers import Distribution, fmt
 from coordinator.bench.plots import plot
 from coordinator.bench.results import BenchReport, PaperCheck, SizeResult
+from coordinator.bench.targets import (
+    BASE_ROBOTS,
+    TargetResult,
+    derived_json,
+    evaluate_targets,
+    report_ratios,
+)
 
 
 def _dist(d: Distribution, spec: str = ".1f") -> str:
@@ -22,6 +29,8 @@ def _mode_label(result: SizeResult) -> str:
         if result.keeps_up:
             return "real time"
         return f"real time, **cannot keep up** ({100 * result.held_fraction:.0f}% held)"
+    if result.reference:
+        return f"lock-step, {BASE_ROBOTS}-robot ring reference"
     return "lock-step"
 
 
@@ -75,6 +84,60 @@ def render_table(results: Sequence[SizeResult], one_hop_ms: float) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _times(value: float) -> str:
+    return "n/a" if not math.isfinite(value) else f"{value:.2f}x"
+
+
+def render_ratios(results: Sequence[SizeResult]) -> str:
+    """Per run: the target ratios, what they divide, and the machine's load around it."""
+    lines = [
+        "IO overhead = a robot's CPU per step (median over robots) / the in-memory runner's "
+        "CPU per robot-step (`coordinator.reference.inmemory`, its run loop only, in a "
+        "process of its own) on the same scenario, clock mode and steps; the coordinator's "
+        "CPU per step is given in the same unit. \"vs 5\" divides a ring lock-step run's "
+        f"per-robot figure by the {BASE_ROBOTS}-robot ring lock-step run of this bench "
+        "(example 3 is not compared with a ring). Held: real-time controls that missed "
+        "their tick. Load: the 1-minute load average at the run's start and end (the "
+        "in-memory run's in brackets).",
+        "",
+        "| N | mode | workload | CPU ms/robot/step distributed / in-memory "
+        "| rounds/robot/step distributed / in-memory | IO overhead "
+        "| coordinator CPU/step, in-memory robot-steps | step/floor (median) "
+        "| CPU/robot/step vs 5 (ring) | bytes in/robot/step vs 5 (ring) | held % "
+        "| load 1 min start / end (in-memory) |",
+        "| ---: | --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+    ]
+    for r, q in zip(results, report_ratios(results), strict=True):
+        im = r.inmemory
+        lines.append(
+            f"| {r.n_robots} | {_mode_label(r)} | {r.workload} "
+            f"| {fmt(r.cpu_ms_per_robot_step.median)} / {fmt(im.cpu_ms_per_robot_step)} "
+            f"| {fmt(r.robot_rounds_mean)} / {fmt(im.rounds_mean)} "
+            f"| {_times(q.io_overhead)} | {fmt(q.coordinator_cpu_in_robot_steps, '.1f')} "
+            f"| {fmt(q.step_over_floor, '.1f')} | {_times(q.cpu_per_robot_vs_5)} "
+            f"| {_times(q.bytes_in_per_robot_vs_5)} | {fmt(q.held_percent, '.1f')} "
+            f"| {fmt(r.load_1min_start)} / {fmt(r.load_1min_end)} "
+            f"({fmt(im.load_1min_start)} / {fmt(im.load_1min_end)}) |")
+    return "\n".join(lines) + "\n"
+
+
+def _target_value(t: TargetResult) -> str:
+    if not math.isfinite(t.measured):
+        return t.source
+    value = f"{t.measured:.2f}x" if t.unit == "x" else f"{t.measured:.1f} %"
+    return f"{value} ({t.source})"
+
+
+def render_targets(targets: Sequence[TargetResult]) -> str:
+    """The issue's targets against this bench: figure, measured, target, met?"""
+    lines = ["| figure | measured | target | met? |", "| --- | --- | --- | --- |"]
+    for t in targets:
+        limit = f"<= {t.limit:g}x" if t.unit == "x" else f"<= {t.limit:g} %"
+        met = "n/a" if t.met is None else ("yes" if t.met else "**no**")
+        lines.append(f"| {t.figure} | {_target_value(t)} | {limit} | {met} |")
+    return "\n".join(lines) + "\n"
+
+
 def render_paper(checks: Sequence[PaperCheck]) -> str:
     lines = [
         "| scenario | steps | rounds median (p90, max) | gap median / p90 | steps gap <= 1e-3 |",
@@ -106,6 +169,12 @@ def render_markdown(report: BenchReport) -> str:
         f"{report.pingpong.payload_bytes} bytes, median / p90 / p99 / max "
         f"{_dist(report.pingpong.one_hop_ms, '.3f')} ms",
         "",
+        "## Targets (ratios within this run)",
+        "",
+        render_targets(evaluate_targets(report.sizes)),
+        render_ratios(report.sizes),
+        "## Runs",
+        "",
         render_table(report.sizes, report.pingpong.one_hop_ms.median),
     ]
     if report.paper:
@@ -119,7 +188,8 @@ def write_outputs(report: BenchReport, out_dir: Path) -> tuple[Path, Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     json_path = out_dir / "bench.json"
     md_path = out_dir / "bench.md"
-    json_path.write_text(json.dumps(report.to_json(), indent=2, allow_nan=False) + "\n")
+    data = {**report.to_json(), **derived_json(report)}
+    json_path.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
     md_path.write_text(render_markdown(report))
     if len({r.n_robots for r in report.sizes}) > 1:
         plot(report, out_dir / "bench.png")
