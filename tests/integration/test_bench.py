@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import signal
 import subprocess
@@ -55,8 +56,39 @@ def test_bench_runs_end_to_end_and_writes_its_outputs(tmp_path: Path) -> None:
     assert first["traffic"]["msgs_out"] > 0 and first["traffic"]["bytes_in"] > 0
     assert first["central_total_ms"]["n"] > 0
     assert (Path(first["run_dir"]) / "run.mcap").exists()
+    # The load around the bench and around every run, for judging the numbers under load.
+    assert all(math.isfinite(x) and x >= 0.0 for x in report["load_before"] + report["load_after"])
+    for size in sizes:
+        assert math.isfinite(size["load_1min_start"]) and size["load_1min_start"] >= 0.0
+        assert math.isfinite(size["load_1min_end"]) and size["load_1min_end"] >= 0.0
+    # The in-memory runner on the same scenario, mode and steps: the IO overhead's denominator.
+    inmemory = first["inmemory"]
+    assert inmemory["mode"] == first["mode"]
+    assert inmemory["measured_steps"] == first["measured_steps"]
+    assert inmemory["cpu_ms_per_robot_step"] > 0.0
+    assert inmemory["rounds_mean"] >= 1.0
+    ratios = report["ratios"]
+    assert len(ratios) == len(sizes)
+    for name in ("io_overhead", "coordinator_cpu_in_robot_steps", "step_over_floor"):
+        value = ratios[0][name]
+        assert value is not None and math.isfinite(value) and value > 0.0, (name, value)
+    assert ratios[0]["held_percent"] is not None and ratios[0]["held_percent"] >= 0.0
+    # No 5-robot ring in a 3-robot bench: the N-vs-5 ratios are not available, not guessed.
+    assert ratios[0]["cpu_per_robot_vs_5"] is None
+    assert ratios[0]["bytes_in_per_robot_vs_5"] is None
+    targets = {t["figure"]: t for t in report["targets"]}
+    assert len(targets) == 8
+    # Targets at a given N have nothing to read in a 3-robot bench (the coordinator's is
+    # over every lock-step run, which a 3-robot real time run that falls behind adds).
+    for figure in ("IO overhead, 5 robots lock-step",
+                   "per-robot CPU per step, 50 vs 5 (ring, lock-step)",
+                   "real time, controls held, 5 robots"):
+        assert targets[figure]["met"] is None and targets[figure]["measured"] is None, figure
 
     md = (out / "bench.md").read_text()
     assert "| 3 | real time" in md or "| 3 | real time, **cannot keep up**" in md
     assert "One-hop latency (median)" in md
+    assert "## Targets (ratios within this run)" in md
+    assert "| IO overhead, 5 robots lock-step | not available" in md
+    assert "| 3 | real time" in md.split("## Runs")[0]  # the ratio table's row
     assert "| 3 |" in text  # the table is printed too

@@ -20,7 +20,6 @@ from coordinator.bench.results import (
     PaperCheck,
     PingPong,
     SizeResult,
-    Traffic,
     floor_ms,
     floor_ratio,
     growth,
@@ -30,6 +29,7 @@ from coordinator.bench.runner import parse_robot_counts
 from coordinator.bench.scenarios import bench_scenario_text, ring_radius_m, write_bench_scenario
 from coordinator.bench.traffic import TrafficCounter
 from protocol.scenario import load_scenario
+from tests.unit.coordinator.bench.synthetic import dist, size_result
 
 NAN = math.nan
 
@@ -149,23 +149,11 @@ def test_read_proc_sample_of_this_process() -> None:
     assert read_proc_sample(2**22 + 12345) is None  # above pid_max: never a process
 
 
-def _dist(median: float) -> Distribution:
-    return Distribution(10, median, 2 * median, 3 * median, 4 * median, median)
+_dist = dist
 
 
 def _result(n: int, mode: str = "realtime", keeps_up: bool = True) -> SizeResult:
-    return SizeResult(
-        n_robots=n, mode=mode, scenario="s", steps=100, measured_steps=94, completed=True,
-        exit_reason="completed", keeps_up=keeps_up, held_fraction=0.0 if keeps_up else 0.25,
-        partners=4.0, step_ms=_dist(3.0), rounds=_dist(2.0), local_solve_ms=_dist(0.4),
-        floor_ms=_dist(0.9), floor_ratio=_dist(3.3), optimality_gap=_dist(1e-7),
-        gap_within_target=1.0, half_split_gap=_dist(0.5), central_solve_ms=_dist(0.2),
-        central_total_ms=_dist(1.5), cpu_ms_per_robot_step=_dist(1.25),
-        main_thread_cpu_ms_per_robot_step=_dist(1.0),
-        sim_cpu_ms_per_step=0.3, coordinator_cpu_ms_per_step=2.0, cpu_floor_ms=4.4,
-        traffic=Traffic(12.0, 13.0, 2000.0, 2500.0, 10.0, 1800.0),
-        peak_rss_mib_robot=_dist(80.0), peak_rss_mib_sim=70.0, peak_rss_mib_coordinator=NAN,
-        collisions=0, min_pair_distance_m=0.8, wall_time_s=10.0, run_dir="runs/x")
+    return size_result(n, mode, keeps_up)
 
 
 def test_render_table() -> None:
