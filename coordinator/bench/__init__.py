@@ -28,10 +28,21 @@ Where the numbers come from:
   what the router delivers to it: its ticks plus the ADMM payloads on the keys it subscribes
   to.
 
+The issue's targets are ratios inside one bench run, because this machine's speed varies
+several-fold from day to day: after every distributed run the in-memory runner
+(``coordinator.reference.inmemory``, the robots' own step machines with no IO) runs the same
+scenario file, clock mode and step window in a child process, and a robot's CPU per step over
+its CPU per robot-step is the run's IO overhead; the coordinator's CPU per step is given in the
+same unit; per-robot CPU and bytes in at N are divided by the 5-robot ring's in lock-step (the
+bench adds that run when some N > 5 is run and the 5-robot workload is example 3). The
+1-minute load average is recorded at the start and end of every run. ``bench.md`` opens with
+the targets table: figure, measured, target, met?
+
 Modules: ``runner`` (the command), ``scenarios`` (what runs), ``pingpong`` (the latency
 probe and its child process), ``proc`` (``/proc`` readings), ``traffic`` (the payload
 counter), ``probe`` (the measured window), ``compare`` (from a record to the numbers),
-``results`` (the data and its JSON), ``render`` and ``plots`` (``bench.md``, ``bench.png``),
-``machine`` (the machine and the commit). The pure parts are unit-tested; benchmarks are never
-run as timed tests.
+``inmemory_cost`` (the in-memory runner's CPU per robot-step and its child process),
+``results`` (the data and its JSON), ``targets`` (the target ratios and the table of target
+numbers), ``render`` and ``plots`` (``bench.md``, ``bench.png``), ``machine`` (the machine and
+the commit). The pure parts are unit-tested; benchmarks are never run as timed tests.
 """
