@@ -59,9 +59,9 @@ def measure(scenario: Scenario, mode: Mode, first: int, last: int) -> InMemoryCo
 
 async def measure_inmemory(scenario_path: Path, mode: Mode, first: int, last: int,
                            log_path: Path, interrupt: asyncio.Event) -> InMemoryCost:
-    """``measure`` in a child process. A child that fails, times out or is interrupted gives
-    a missing cost (NaN, "n/a" in the tables) and a line on stderr naming its log: the
-    distributed numbers stand without it."""
+    """``measure`` in a child process. A child that fails or times out gives a missing cost
+    (NaN, "n/a" in the tables) and a line on stderr naming its log, an interrupted one just
+    the missing cost: the distributed numbers stand without it."""
     log_path.parent.mkdir(parents=True, exist_ok=True)
     with open(log_path, "wb") as log:
         proc = await asyncio.create_subprocess_exec(
@@ -86,6 +86,8 @@ async def measure_inmemory(scenario_path: Path, mode: Mode, first: int, last: in
     except ValueError:
         data = None
     if not isinstance(data, dict):
+        if interrupt.is_set():
+            return InMemoryCost.missing(mode)
         print(f"in-memory measurement of {scenario_path.name} ({mode}) failed "
               f"(exit {proc.returncode}); see {log_path}", file=sys.stderr)
         return InMemoryCost.missing(mode)

@@ -15,8 +15,11 @@ def plot(report: BenchReport, path: Path) -> None:
     """Step time (median, p99) and per-robot cost (CPU, bytes) against N."""
     fig = new_figure(PLOT_DPI, PLOT_SIZE_IN)
     ax_t, ax_c = fig.subplots(1, 2)
+    # The 5-robot ring reference is a second point at N=5 of another workload: the lines
+    # follow the bench's own workload at every N.
+    sizes = [r for r in report.sizes if not r.reference]
     for mode, marker in (("realtime", "o"), ("lockstep", "s")):
-        rs = sorted((r for r in report.sizes if r.mode == mode), key=lambda r: r.n_robots)
+        rs = sorted((r for r in sizes if r.mode == mode), key=lambda r: r.n_robots)
         if not rs:
             continue
         ns = [r.n_robots for r in rs]
@@ -32,8 +35,8 @@ def plot(report: BenchReport, path: Path) -> None:
                   label=f"CPU ms ({label})")
     # Traffic of the mode that runs every round of every step: lock-step when it ran (a real
     # time run that falls behind skips rounds and so sends less).
-    traffic_mode = "lockstep" if any(r.mode == "lockstep" for r in report.sizes) else "realtime"
-    rs = sorted((r for r in report.sizes if r.mode == traffic_mode), key=lambda r: r.n_robots)
+    traffic_mode = "lockstep" if any(r.mode == "lockstep" for r in sizes) else "realtime"
+    rs = sorted((r for r in sizes if r.mode == traffic_mode), key=lambda r: r.n_robots)
     if rs:
         ns = [r.n_robots for r in rs]
         label = "real time" if traffic_mode == "realtime" else "lock-step"

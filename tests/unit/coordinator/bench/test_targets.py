@@ -3,6 +3,7 @@ window, and reading old and malformed reports back."""
 
 from __future__ import annotations
 
+import asyncio
 import json
 import math
 from dataclasses import replace
@@ -11,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coordinator.bench.inmemory_cost import window_cost
+from coordinator.bench.inmemory_cost import measure_inmemory, window_cost
 from coordinator.bench.render import render_markdown, render_ratios, render_targets, write_outputs
 from coordinator.bench.results import (
     InMemoryCost,
@@ -241,3 +242,13 @@ def test_window_cost_of_an_in_memory_record() -> None:
     cost = window_cost(known, "lockstep", 2, 6, (1.0, 2.0))
     assert cost == InMemoryCost("lockstep", pytest.approx(1.8 * 1e3 / 12), 4, 3.0, 1.0, 2.0)
     assert math.isnan(window_cost(known, "lockstep", 6, 6, (1.0, 2.0)).cpu_ms_per_robot_step)
+
+
+def test_a_failed_in_memory_child_is_a_missing_cost_and_names_its_log(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    log = tmp_path / "logs" / "inmemory.log"
+    cost = asyncio.run(measure_inmemory(tmp_path / "no-such.toml", "lockstep", 2, 6, log,
+                                        asyncio.Event()))
+    assert math.isnan(cost.cpu_ms_per_robot_step) and cost.measured_steps == 0
+    assert str(log) in capsys.readouterr().err
+    assert "no-such.toml" in log.read_text()  # the child's traceback says what it missed
