@@ -32,7 +32,9 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from coordinator.analysis.sampling import CentralSteps, central_sample_steps, requested_in
 from coordinator.analysis.summary import (
+    comparable_steps,
     formation_errors_m,
     pair_distance_m,
     segment_min_distances_m,
@@ -46,6 +48,8 @@ EXPORT_DIR = "export"
 ROBOTS_TABLE = "robots"
 STEPS_TABLE = "steps"
 _AXES = ("x", "y", "z")
+# StepSeries fields that are not one value per tick (they say which steps were compared).
+_NOT_COLUMNS = frozenset({"compared_steps", "comparable"})
 
 
 class ExportError(RuntimeError):
@@ -66,9 +70,10 @@ class StepSeries:
       or not measured.
     - ``optimality_gap`` (T,): relative cost of the robots' committed joint control above the
       centralized QP on the same state; ``half_split_gap`` the same for the no-communication
-      half split (the baseline). NaN where not computed (``compute_gaps=False``), unknown,
-      or the central QP failed. These are the values whose statistics ``summary.json``
-      reports (``coordinator.analysis.summary.step_comparisons``, same inputs).
+      half split (the baseline). NaN where not computed (``compute_gaps=False``, or a step
+      outside the sample: ``compared_steps``), unknown, or the central QP failed. These are
+      the values whose statistics ``summary.json`` reports
+      (``coordinator.analysis.summary.step_comparisons``, same inputs, same sample).
     - ``active_collision_rows`` (T,) int: collision rows the nominal control would violate
       (the filter had to act where > 0); -1 where unknown.
     - ``max_rounds``, ``mean_rounds`` (T,): ADMM rounds over the robots;
@@ -87,6 +92,9 @@ class StepSeries:
     max_rounds: FloatArray
     mean_rounds: FloatArray
     max_primal_residual_mps2: FloatArray
+    # Not a table column: the steps whose QPs were re-solved, and those that could have been.
+    compared_steps: IntArray | None = None
+    comparable: NDArray[np.bool_] | None = None
 
 
 def _row_reduce(values: FloatArray, how: Literal["max", "mean"]) -> FloatArray:
@@ -99,9 +107,12 @@ def _row_reduce(values: FloatArray, how: Literal["max", "mean"]) -> FloatArray:
     return out
 
 
-def step_series(run: LoadedRun, *, compute_gaps: bool = True) -> StepSeries:
-    """The per-tick series of ``run``. ``compute_gaps`` re-solves every step's centralized QP
-    and half split (about 5 ms a step for 5 robots); without it the gaps are NaN."""
+def step_series(run: LoadedRun, *, compute_gaps: bool = True,
+                central_steps: CentralSteps | None = None) -> StepSeries:
+    """The per-tick series of ``run``. ``compute_gaps`` re-solves the centralized QP and the
+    half split (about 5 ms a step at 5 robots, 0.1 s at 20) on ``central_steps`` steps (a
+    count, evenly spaced, or ``"all"``; None: what the run's summary asked for, so the
+    series holds exactly the steps the summary compared); without it the gaps are NaN."""
     sc = run.scenario
     n_t, k = run.n_ticks, run.n_steps
     dist = np.full(n_t, np.nan)
@@ -113,12 +124,18 @@ def step_series(run: LoadedRun, *, compute_gaps: bool = True) -> StepSeries:
     active = np.full(n_t, -1, dtype=np.int64)
     gap = np.full(n_t, np.nan)
     half = np.full(n_t, np.nan)
+    comparable = np.zeros(k, dtype=bool)
+    compared = np.zeros(0, dtype=np.int64)
     if k:
-        # The same call, on the same arrays, as summarize_run: the summary's gap statistics
-        # are statistics of exactly these values.
+        # The same call, on the same arrays and the same sample, as summarize_run: the
+        # summary's gap statistics are statistics of exactly these values.
+        comparable = comparable_steps(run.t, run.p, run.v, run.u_committed[:k])
+        if compute_gaps:
+            limit = requested_in(run.summary) if central_steps is None else central_steps
+            compared = central_sample_steps(comparable, limit)
         active[:k], gap[:k], half[:k] = step_comparisons(
             sc, run.t, run.p, run.v, run.u_committed[:k], run.u_des[:k],
-            compute_gaps=compute_gaps)
+            compute_gaps=compute_gaps, steps=compared)
     return StepSeries(
         step=np.arange(n_t, dtype=np.int64), t_s=run.t.copy(),
         min_pair_distance_m=dist,
@@ -126,7 +143,8 @@ def step_series(run: LoadedRun, *, compute_gaps: bool = True) -> StepSeries:
         step_latency_ms=run.step_latency_ms.copy(), optimality_gap=gap, half_split_gap=half,
         active_collision_rows=active, max_rounds=_row_reduce(run.rounds, "max"),
         mean_rounds=_row_reduce(run.rounds, "mean"),
-        max_primal_residual_mps2=_row_reduce(run.primal_residual, "max"))
+        max_primal_residual_mps2=_row_reduce(run.primal_residual, "max"),
+        compared_steps=compared, comparable=comparable)
 
 
 # --------------------------------------------------------------------------- tables
@@ -161,7 +179,8 @@ def robot_table(run: LoadedRun) -> dict[str, Column]:
 
 def step_table(series: StepSeries) -> dict[str, Column]:
     """The ``steps`` table as columns (one row per tick)."""
-    return {f.name: getattr(series, f.name) for f in fields(series)}
+    return {f.name: getattr(series, f.name) for f in fields(series)
+            if f.name not in _NOT_COLUMNS}
 
 
 def _cell(value: object) -> str | int:
@@ -207,7 +226,9 @@ def export_run(run_dir: str | Path, *, fmt: ExportFormat, out_dir: Path | None =
 
     ``out_dir`` defaults to ``run_dir/export``. ``fmt="parquet"`` needs pyarrow (not a
     safeform dependency); without it an ``ExportError`` says how to get it, before any work.
-    ``compute_gaps=False`` skips the optimality gaps (NaN), which cost a QP solve per step.
+    ``compute_gaps=False`` skips the optimality gaps (NaN), which cost QP solves per step;
+    otherwise they are computed on the steps the run's summary compared (its sample, or every
+    step after ``safeform report --central-steps all``), NaN on the others.
     """
     if fmt not in ("csv", "parquet"):
         raise ValueError(f"export format {fmt!r}: use 'csv' or 'parquet'")

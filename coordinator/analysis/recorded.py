@@ -10,9 +10,10 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
+from coordinator.analysis.sampling import DEFAULT_CENTRAL_STEPS, CentralSteps
+
 if TYPE_CHECKING:  # the reader pulls in mcap; only its type is needed here
     from coordinator.record.reader import LoadedRun
-
 
 
 class Recording(Protocol):
@@ -25,7 +26,8 @@ class Recording(Protocol):
 
 def summarize_run(run: LoadedRun, *, wall_time_s: float, messages: dict[str, int],
                   exit_reason: str, compute_gaps: bool = True,
-                  extra: dict[str, object] | None = None) -> dict[str, object]:
+                  extra: dict[str, object] | None = None,
+                  central_steps: CentralSteps = DEFAULT_CENTRAL_STEPS) -> dict[str, object]:
     """``coordinator.analysis.summary.summarize`` on a recorded run: steps are the ticks but
     the last (the final tick starts no step)."""
     # On first use: the summary pulls in the reference QPs (scipy, OSQP), and the launcher
@@ -47,19 +49,23 @@ def summarize_run(run: LoadedRun, *, wall_time_s: float, messages: dict[str, int
         infeasible=run.infeasible[:k], fallback=run.fallback[:k], mode=run.mode, seed=run.seed,
         wall_time_s=wall_time_s, messages=messages, exit_reason=exit_reason,
         compute_gaps=compute_gaps, extra=extra, commands=run.commands,
+        central_steps=central_steps,
     )
 
 
 def summarize_and_close(recorder: Recording, *, exit_reason: str, wall_time_s: float,
                         messages: dict[str, int], compute_gaps: bool = True,
-                        extra: dict[str, object] | None = None) -> dict[str, object]:
+                        extra: dict[str, object] | None = None,
+                        central_steps: CentralSteps = DEFAULT_CENTRAL_STEPS
+                        ) -> dict[str, object]:
     """Stop ``recorder``, summarise what it recorded, write the summary into the record and
     ``summary.json``, close it; return the summary.
 
     ``messages`` holds the run's traffic counters (``sent``, ``received``,
     ``dropped_injected``, ``rejected``; missing keys count 0). The gap statistics re-solve
-    every step's QPs, about 5 ms a step for 5 robots; ``compute_gaps=False`` skips them
-    (``safeform report`` can still compute them from the record). ``extra`` is added to the
+    the QPs of ``central_steps`` steps (a count, evenly spaced, or ``"all"``), about 5 ms a
+    step at 5 robots and 0.1 s at 20; ``compute_gaps=False`` skips them (``safeform report``
+    can still compute them from the record). ``extra`` is added to the
     summary as is (the launcher's fault and rejection reports). If summarising fails the
     record is still closed, with a minimal summary naming the error, and the error is raised.
     """
@@ -70,7 +76,7 @@ def summarize_and_close(recorder: Recording, *, exit_reason: str, wall_time_s: f
         summary = summarize_run(run, wall_time_s=wall_time_s, messages=messages,
                                 exit_reason=exit_reason,
                                 extra={**recorder.record_stats(run), **(extra or {})},
-                                compute_gaps=compute_gaps)
+                                compute_gaps=compute_gaps, central_steps=central_steps)
     except Exception as err:  # keep the record: write a minimal summary, then re-raise
         from coordinator.analysis.summary import json_safe
 

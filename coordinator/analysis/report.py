@@ -35,6 +35,8 @@ numbers the CSV/Parquet export writes and ``summary.json`` summarises.
 
 from __future__ import annotations
 
+import json
+import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,7 +44,7 @@ from typing import Any
 
 from matplotlib.figure import Figure
 
-from coordinator.analysis.export import step_series
+from coordinator.analysis.export import StepSeries, step_series
 from coordinator.analysis.figures import save_png
 from coordinator.analysis.numbers import median_p99_max, quantity
 from coordinator.analysis.run_figures import (
@@ -58,6 +60,9 @@ from coordinator.analysis.run_figures import (
     trajectories_figure,
     write_gif,
 )
+from coordinator.analysis.sampling import CentralSteps, compared_count, requested_in
+from coordinator.analysis.summary import gap_fields, json_safe
+from coordinator.record.channels import SUMMARY_NAME
 from coordinator.record.reader import LoadedRun, load_run
 
 REPORT_NAME = "report.md"
@@ -118,6 +123,7 @@ def summary_rows(summary: dict[str, Any], *, goals: bool = False) -> list[tuple[
         ("step latency, median / p99 / max", median_p99_max(get("step_latency_ms"), " ms")),
         ("optimality gap, median / p99 / max", median_p99_max(get("optimality_gap"))),
         ("half-split gap, median / p99 / max", median_p99_max(get("half_split_gap"))),
+        ("steps compared with the central QP", _comparison_text(get("central_comparison"))),
         ("messages sent / received / dropped (injected) / rejected",
          " / ".join(quantity(msgs.get(k)) for k in ("sent", "received", "dropped_injected",
                                                   "rejected"))),
@@ -131,6 +137,41 @@ def summary_rows(summary: dict[str, Any], *, goals: bool = False) -> list[tuple[
         rows.insert(8, (f"robots not within {tolerance} of their goal",
                         ", ".join(map(str, missed)) if missed else "none"))
     return rows
+
+
+def _comparison_text(comparison: object) -> str:
+    """``50 of 800 (evenly spaced)``, ``all 120``, or n/a for a summary without the field."""
+    if not isinstance(comparison, dict):
+        return "n/a"
+    compared, comparable = comparison.get("compared_steps"), comparison.get("comparable_steps")
+    if not isinstance(compared, int) or not isinstance(comparable, int):
+        return "n/a"
+    if compared == 0:
+        return f"none of {comparable}"
+    if compared == comparable:
+        return f"all {comparable}"
+    return f"{compared} of {comparable}, evenly spaced (all: `safeform report --central-steps all`)"
+
+
+def update_summary_gaps(run_dir: Path, run: LoadedRun, series: StepSeries,
+                        requested: CentralSteps) -> bool:
+    """Put the comparison ``series`` holds into ``run_dir/summary.json`` when it covers more
+    steps than the one the summary holds (an interrupted run's none, a sample after
+    ``--central-steps all``), so the summary, report.md and an export agree; never replaces a
+    comparison with a smaller one. ``requested``: the selection ``series`` was computed on.
+    Returns whether the summary was rewritten."""
+    if run.summary is None or series.compared_steps is None or series.comparable is None:
+        return False
+    if series.compared_steps.size <= compared_count(run.summary):
+        return False
+    k = run.n_steps
+    run.summary.update(json_safe(gap_fields(
+        series.optimality_gap[:k], series.half_split_gap[:k], requested=requested,
+        comparable=series.comparable, compared=series.compared_steps)))
+    tmp = run_dir / (SUMMARY_NAME + ".tmp")
+    tmp.write_text(json.dumps(run.summary, indent=2, allow_nan=False) + "\n")
+    os.replace(tmp, run_dir / SUMMARY_NAME)  # readers never see half a file
+    return True
 
 
 def _markdown(run: LoadedRun, figures: dict[str, Path], gif: Path | None,
@@ -165,18 +206,24 @@ def _markdown(run: LoadedRun, figures: dict[str, Path], gif: Path | None,
 
 def write_report(run_dir: Path, *, gif: bool = False, dpi: int = 100,
                  out_dir: Path | None = None, gif_dpi: int = DEFAULT_GIF_DPI,
-                 compute_gaps: bool = True) -> ReportResult:
+                 compute_gaps: bool = True,
+                 central_steps: CentralSteps | None = None) -> ReportResult:
     """Draw every figure of ``FIGURES`` (and ``run.gif`` if ``gif``) and ``report.md`` for
     the run in ``run_dir``, into ``out_dir`` (default ``run_dir``).
 
-    ``compute_gaps=False`` skips the optimality-gap QPs (about 5 ms a step for 5 robots);
-    the gap figure then says so.
+    The optimality-gap QPs (about 5 ms a step at 5 robots, 0.1 s at 20) are re-solved on
+    ``central_steps`` steps: a count (evenly spaced) or ``"all"``; None, the selection the
+    run's summary asked for (the same steps it compared). A comparison over more steps than
+    the summary holds is written back into ``summary.json`` (``update_summary_gaps``).
+    ``compute_gaps=False`` skips them; the gap figure then says so.
     """
     run_dir = Path(run_dir)
     out = Path(out_dir) if out_dir is not None else run_dir
     out.mkdir(parents=True, exist_ok=True)
     run = load_run(run_dir)
-    series = step_series(run, compute_gaps=compute_gaps)
+    series = step_series(run, compute_gaps=compute_gaps, central_steps=central_steps)
+    update_summary_gaps(run_dir, run, series, requested_in(run.summary)
+                        if central_steps is None else central_steps)
     ticks = finite_ticks(run)
     first, last = (ticks[0], ticks[-1]) if ticks else (-1, -1)
     shape = "formation" if run.scenario.formation is not None else "positions"

@@ -343,10 +343,15 @@ def gap_figure(run: LoadedRun, s: StepSeries, dpi: int) -> Figure:
     _shade_filter_active(ax, s)
     for values, colour, name in ((s.half_split_gap, "tab:gray", "half split (no rounds)"),
                                  (s.optimality_gap, "tab:blue", "applied (ADMM)")):
-        finite = values[np.isfinite(values)]
+        known = np.isfinite(values)
+        finite = values[known]
         # The max, not the median: most steps have no active row and a gap of ~0.
         worst = f", max {np.max(finite):.2e}" if finite.size else ""
-        ax.plot(s.t_s, values, color=colour, label=name + worst)
+        # Only the compared steps: a sample leaves NaN between them, which would break a
+        # plain line into invisible single points.
+        sampled = int(np.sum(known)) < int(np.sum(s.active_collision_rows >= 0))
+        ax.plot(s.t_s[known], finite, color=colour, marker="." if sampled else None,
+                label=name + worst + (f" ({finite.size} steps)" if sampled else ""))
     # symlog: gaps span 1e-9 to 1, and rounding can make one slightly negative.
     ax.set_yscale("symlog", linthresh=1e-6)
     ax.legend(loc="best", fontsize="small")

@@ -31,6 +31,12 @@ from numpy.typing import NDArray
 
 from agent.hocbf import polygon_signed_distance_m
 from agent.schedules import FormationSchedule
+from coordinator.analysis.sampling import (
+    DEFAULT_CENTRAL_STEPS,
+    CentralSteps,
+    central_sample_steps,
+    describe_selection,
+)
 from coordinator.reference.central import (
     active_collision_rows,
     build_problem,
@@ -165,15 +171,31 @@ def segment_min_distances_m(p_m: FloatArray, v_mps: FloatArray, u_mps2: FloatArr
     return out
 
 
+def comparable_steps(t_s: FloatArray, p_m: FloatArray, v_mps: FloatArray,
+                     u_mps2: FloatArray) -> BoolArray:
+    """Per step: whether the central comparison can be made (the tick's time, states and the
+    step's joint control all known). Sampling picks among these only, so a sample is never
+    spent on a step with nothing to compare."""
+    n_steps = len(u_mps2)
+    out = np.zeros(n_steps, dtype=bool)
+    for k in range(n_steps):
+        out[k] = bool(np.isfinite(t_s[k]) and np.all(np.isfinite(p_m[k]))
+                      and np.all(np.isfinite(v_mps[k])) and np.all(np.isfinite(u_mps2[k])))
+    return out
+
+
 def step_comparisons(scenario: Scenario, t_s: FloatArray, p_m: FloatArray, v_mps: FloatArray,
                      u_mps2: FloatArray, u_des_mps2: FloatArray | None = None, *,
-                     compute_gaps: bool = True
+                     compute_gaps: bool = True,
+                     steps: Sequence[int] | NDArray[np.int64] | None = None
                      ) -> tuple[NDArray[np.int64], FloatArray, FloatArray]:
     """Per step, on the recorded states: the number of collision rows the nominal control
     violates, the applied control's relative cost gap to the centralized QP, and the half
     split's gap to it. Rows and costs are those of ``coordinator.reference.central``; -1 / NaN
     where a step's state or control is unknown, NaN where the central QP did not solve.
 
+    The active rows are counted on every step (cheap); the QPs are solved only on ``steps``
+    (None: every step; ``coordinator.analysis.sampling`` picks a sample), NaN elsewhere.
     The nominal control is the robots' recorded ``u_des`` where all of a step's are known (so
     the QPs compare against what the robots actually filtered), else recomputed."""
     n_steps = len(u_mps2)
@@ -182,6 +204,9 @@ def step_comparisons(scenario: Scenario, t_s: FloatArray, p_m: FloatArray, v_mps
     half_gap = np.full(n_steps, np.nan)
     schedule = FormationSchedule(scenario)
     weight = scenario.safety.formation_slack_weight
+    solve = np.ones(n_steps, dtype=bool) if steps is None else np.zeros(n_steps, dtype=bool)
+    if steps is not None:
+        solve[np.asarray(steps, dtype=np.int64)] = True
     for k in range(n_steps):
         if not (np.isfinite(t_s[k]) and np.all(np.isfinite(p_m[k]))
                 and np.all(np.isfinite(v_mps[k]))):
@@ -191,7 +216,7 @@ def step_comparisons(scenario: Scenario, t_s: FloatArray, p_m: FloatArray, v_mps
             nominal = u_des_mps2[k]
         problem = build_problem(scenario, float(t_s[k]), p_m[k], v_mps[k], schedule, nominal)
         active[k] = active_collision_rows(problem)
-        if not compute_gaps or not np.all(np.isfinite(u_mps2[k])):
+        if not compute_gaps or not solve[k] or not np.all(np.isfinite(u_mps2[k])):
             continue
         central = solve_central(scenario, problem)
         if not central.feasible:
@@ -199,6 +224,26 @@ def step_comparisons(scenario: Scenario, t_s: FloatArray, p_m: FloatArray, v_mps
         gap[k] = optimality_gap(joint_cost(u_mps2[k], problem, weight), central.cost)
         half_gap[k] = optimality_gap(solve_half_split(scenario, problem).cost, central.cost)
     return active, gap, half_gap
+
+
+def gap_fields(gap: FloatArray, half_gap: FloatArray, *, requested: CentralSteps,
+               comparable: BoolArray, compared: NDArray[np.int64]) -> dict[str, object]:
+    """The summary's central-comparison fields from per-step gaps (NaN where not compared):
+    ``optimality_gap``, ``half_split_gap``, ``gap_steps`` (steps with a finite gap) and
+    ``central_comparison``: what was asked (``requested``: a count or ``"all"``), how many
+    steps could be compared, how many were, how they were chosen, and which they were when
+    not all (so a report or export can tell it holds the same sample)."""
+    n_comparable, n_compared = int(np.sum(comparable)), int(compared.size)
+    comparison: dict[str, object] = {
+        "requested": requested,
+        "comparable_steps": n_comparable,
+        "compared_steps": n_compared,
+        "selection": describe_selection(n_comparable, n_compared),
+    }
+    if 0 < n_compared < n_comparable:
+        comparison["steps"] = [int(k) for k in compared]
+    return {"optimality_gap": stats(gap), "half_split_gap": stats(half_gap),
+            "gap_steps": int(np.sum(np.isfinite(gap))), "central_comparison": comparison}
 
 
 def summarize(
@@ -223,6 +268,7 @@ def summarize(
     extra: Mapping[str, object] | None = None,
     u_committed_mps2: FloatArray | None = None,
     commands: Sequence[Command] = (),
+    central_steps: CentralSteps = DEFAULT_CENTRAL_STEPS,
 ) -> dict[str, object]:
     """The run summary (see the module docstring for the array shapes).
 
@@ -232,7 +278,9 @@ def summarize(
     violated a collision row, i.e. the filter had to act. ``optimality_gap`` compares the
     applied joint control with the centralized QP on the same recorded state, step by step;
     ``half_split_gap`` does the same for the no-communication half split, as the baseline.
-    ``compute_gaps=False`` skips both (they cost about 5 ms a step for 5 robots).
+    Both are re-solved on ``central_steps`` steps (at most that many, evenly spaced, or
+    ``"all"``; ``coordinator.analysis.sampling``), which ``central_comparison`` reports; they
+    cost about 5 ms a step at 5 robots and 0.1 s at 20. ``compute_gaps=False`` skips both.
     ``u_mps2`` is the acceleration the world integrated (control plus any disturbance);
     ``u_committed_mps2``, when given, is what the robots committed, and the gaps use it.
     """
@@ -253,8 +301,11 @@ def summarize(
     collisions = int(np.sum(seg < d_min))
 
     u_chosen = u_mps2 if u_committed_mps2 is None else u_committed_mps2
+    comparable = comparable_steps(t_s, p_m, v_mps, u_chosen)
+    compared = (central_sample_steps(comparable, central_steps) if compute_gaps
+                else np.zeros(0, dtype=np.int64))
     active, gap, half_gap = step_comparisons(scenario, t_s, p_m, v_mps, u_chosen, u_des_mps2,
-                                             compute_gaps=compute_gaps)
+                                             compute_gaps=compute_gaps, steps=compared)
     form_err = formation_errors_m(scenario, t_s, p_m, commands)
     finite_ticks = [k for k in range(len(p_m)) if np.all(np.isfinite(p_m[k]))]
     last = finite_ticks[-1] if finite_ticks else None
@@ -289,9 +340,8 @@ def summarize(
         "admm_rounds": stats(rounds),
         "primal_residual_mps2": stats(primal_residual_mps2),
         "step_latency_ms": stats(step_latency_ms if step_latency_ms is not None else []),
-        "optimality_gap": stats(gap),
-        "half_split_gap": stats(half_gap),
-        "gap_steps": int(np.sum(np.isfinite(gap))),
+        **gap_fields(gap, half_gap, requested=central_steps, comparable=comparable,
+                     compared=compared),
         "messages": {k: int(messages.get(k, 0)) for k in MESSAGE_COUNTERS},
         "infeasible_steps": int(np.sum(np.any(infeasible, axis=1))) if n_steps else 0,
         "fallback_steps": int(np.sum(np.any(fallback, axis=1))) if n_steps else 0,

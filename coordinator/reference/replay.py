@@ -31,6 +31,7 @@ import numpy as np
 
 from agent.step import control_status
 from coordinator.analysis.recorded import summarize_and_close
+from coordinator.analysis.sampling import DEFAULT_CENTRAL_STEPS, CentralSteps
 from coordinator.analysis.summary import summarize
 from coordinator.record.writer import RunRecorder
 from coordinator.reference.inmemory import RunRecord
@@ -41,12 +42,14 @@ INMEMORY_MODE = "inmemory"
 
 def record_inmemory(record: RunRecord, out_dir: Path, *, scenario_path: str | None = None,
                     run_id: str = "inmemory", seed: int | None = None,
-                    t0_ns: int | None = None) -> Path:
+                    t0_ns: int | None = None,
+                    central_steps: CentralSteps = DEFAULT_CENTRAL_STEPS) -> Path:
     """Write ``record`` to ``out_dir`` (``run.mcap`` and ``summary.json``); return ``out_dir``.
 
     ``scenario_path``: the TOML file the scenario came from, stored in the record (None: the
     record holds the validated scenario model only). ``seed`` defaults to the scenario's (the
-    one ``run_inmemory`` uses unless told otherwise), ``t0_ns`` to now.
+    one ``run_inmemory`` uses unless told otherwise), ``t0_ns`` to now; ``central_steps``:
+    the steps the summary's central comparison re-solves.
     """
     out_dir = Path(out_dir)
     sc = record.scenario
@@ -98,15 +101,19 @@ def record_inmemory(record: RunRecord, out_dir: Path, *, scenario_path: str | No
     finally:
         # Close even on error: a half-fed recorder still leaves a readable record.
         summarize_and_close(recorder, exit_reason=exit_reason,
-                            wall_time_s=record.wall_time_s, messages=dict(record.messages))
+                            wall_time_s=record.wall_time_s, messages=dict(record.messages),
+                            central_steps=central_steps)
     return out_dir
 
 
 def summary_from_record(record: RunRecord, mode: str = "inmemory", seed: int | None = None,
                         wall_time_s: float | None = None, *, exit_reason: str = "completed",
-                        compute_gaps: bool = True) -> dict[str, object]:
+                        compute_gaps: bool = True,
+                        central_steps: CentralSteps = DEFAULT_CENTRAL_STEPS
+                        ) -> dict[str, object]:
     """The summary of an in-memory run (``seed`` defaults to the scenario's, ``wall_time_s``
-    to the record's)."""
+    to the record's; ``central_steps``: the steps the central comparison re-solves, see
+    ``coordinator.analysis.sampling``)."""
     status = np.asarray(record.status)
     return summarize(
         record.scenario,
@@ -128,4 +135,5 @@ def summary_from_record(record: RunRecord, mode: str = "inmemory", seed: int | N
         exit_reason=exit_reason,
         compute_gaps=compute_gaps,
         commands=record.commands,
+        central_steps=central_steps,
     )

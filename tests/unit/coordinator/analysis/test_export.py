@@ -80,15 +80,21 @@ def test_step_table_is_the_series_the_summary_summarises(csv_paths: list[Path],
     assert len(steps["step"]) == run.n_ticks
     assert run.summary is not None
     gap = _floats(steps["optimality_gap"])
-    assert np.isnan(gap[-1]) and np.all(np.isfinite(gap[:-1]))  # the final tick has no step
+    assert np.isnan(gap[-1])  # the final tick has no step
+    # The same sample as the summary: gaps exactly on the steps it compared (60 steps, more
+    # than the default 50), NaN on the others.
+    comparison = run.summary["central_comparison"]
+    assert comparison["compared_steps"] == 50 < comparison["comparable_steps"] == run.n_steps
+    assert np.flatnonzero(np.isfinite(gap)).tolist() == comparison["steps"]
+    compared = gap[np.isfinite(gap)]
     # One computation: the summary's statistics are those of the exported per-step values.
-    assert float(np.median(gap[:-1])) == pytest.approx(run.summary["optimality_gap"]["median"],
-                                                       rel=1e-12)
-    assert float(np.max(gap[:-1])) == pytest.approx(run.summary["optimality_gap"]["max"],
+    assert float(np.median(compared)) == pytest.approx(
+        run.summary["optimality_gap"]["median"], rel=1e-12)
+    assert float(np.max(compared)) == pytest.approx(run.summary["optimality_gap"]["max"],
                                                     rel=1e-12)
     half = _floats(steps["half_split_gap"])
-    assert float(np.max(half[:-1])) == pytest.approx(run.summary["half_split_gap"]["max"],
-                                                     rel=1e-12)
+    assert float(np.nanmax(half)) == pytest.approx(run.summary["half_split_gap"]["max"],
+                                                   rel=1e-12)
     dist = _floats(steps["min_pair_distance_m"])
     assert float(dist.min()) == pytest.approx(run.summary["min_pair_distance_m"], rel=1e-12)
     assert float(np.nanmax(_floats(steps["formation_error_m"]))) == pytest.approx(

@@ -63,7 +63,7 @@ def test_binding_rows_and_gaps_match_the_runner() -> None:
     # same active steps and find the same per-step gaps as the runner's own comparison.
     record = run_inmemory(_scenario("paper_ex3_circle_to_triangle"), steps=70,
                           compare_central=True)
-    summary = summary_from_record(record)
+    summary = summary_from_record(record, central_steps="all")  # the runner compares all
     assert summary["active_collision_steps"] == int(np.sum(record.active_collision_rows > 0))
     assert summary["active_collision_steps"] > 0
     gap = summary["optimality_gap"]
