@@ -27,6 +27,7 @@ import zenoh
 from rich.console import Console
 
 from agent.start_check import describe, start_violations
+from coordinator.analysis.sampling import DEFAULT_CENTRAL_STEPS, CentralSteps, parse_central_steps
 from coordinator.run.launcher import (
     LaunchOptions,
     RunOutcome,
@@ -70,6 +71,17 @@ _MODES: dict[ModeChoice, Mode] = {ModeChoice.lockstep: "lockstep",
 
 
 # --------------------------------------------------------------------------- run
+
+_CENTRAL_STEPS_HELP = ("steps on which the optimality gap re-solves the centralized QP and "
+                       "the half split: at most N evenly spaced steps (0: none), or 'all' "
+                       "(slow at scale: about 0.1 s a step at 20 robots)")
+
+
+def _central_steps(text: str) -> CentralSteps:
+    try:
+        return parse_central_steps(text)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
 
 
 def default_out_dir(scenario: Scenario, now: float | None = None) -> Path:
@@ -220,11 +232,18 @@ def run(
         "--allow-unsafe-start", help="run a scenario whose start is outside a barrier's safe "
         "set (robots too close or closing too fast, inside an obstacle), e.g. to study "
         "recovery; the summary records it")] = False,
+    central_steps: Annotated[str, typer.Option(
+        "--central-steps", metavar="N|all", help=_CENTRAL_STEPS_HELP)
+    ] = str(DEFAULT_CENTRAL_STEPS),
 ) -> None:
-    """Launch the sim and one agent per robot over Zenoh, record the run, print a summary."""
+    """Launch the sim and one agent per robot over Zenoh, record the run, print a summary.
+
+    Ctrl-C or SIGTERM stops it within seconds: every process is ended, the summary of what
+    was recorded is written (without the central comparison), the figures are skipped."""
     console = Console(soft_wrap=True)  # a summary line is one line, also in a log file
     err = Console(stderr=True, soft_wrap=True)
     path = scenario if scenario is not None else DEFAULT_SCENARIO
+    central = _central_steps(central_steps)
     try:
         loaded = load_scenario(path)
         if latency_ms is not None:
@@ -259,7 +278,7 @@ def run(
         effective = effective_scenario(loaded, seed=seed,
                                        mode=None if mode is None else _MODES[mode],
                                        drop=drop, latency_ms=latency_ms)
-        outcome, worst_share_mps2 = _run_in_memory(effective, path, out_dir, rid)
+        outcome, worst_share_mps2 = _run_in_memory(effective, path, out_dir, rid, central)
         _print_summary(console, outcome)
         console.print(f"  committed shares: worst row miss {worst_share_mps2:.2e} m/s^2",
                       highlight=False, markup=False)
@@ -271,7 +290,7 @@ def run(
         mode=None if mode is None else _MODES[mode], drop=drop, latency_ms=latency_ms,
         router=router, timeout_s=timeout_s or None, launch=not no_launch,
         restart_crashed=restart_crashed, key_file=key_file, zenoh_config=zenoh_config,
-        unsafe_start=tuple(unsafe))
+        unsafe_start=tuple(unsafe), central_steps=central)
     progress = make_progress(console)
     try:
         outcome = asyncio.run(_run_async(options, loaded, progress))
@@ -279,31 +298,38 @@ def run(
         err.print(f"error: zenoh: {exc}", highlight=False, markup=False)
         raise typer.Exit(1) from None
     _print_summary(console, outcome)
-    if not no_report and not outcome.interrupted:
+    if not no_report and outcome.interrupted:
+        # Interrupted: the prompt back first; the figures and the central comparison can be
+        # made from the record at leisure.
+        console.print(f"  report skipped (interrupted): safeform report {out_dir}",
+                      highlight=False, markup=False)
+    elif not no_report:
         _report(console, err, out_dir, gif=gif)
     raise typer.Exit(outcome.exit_code)
 
 
-def _run_in_memory(scenario: Scenario, path: Path, out_dir: Path,
-                   run_id: str) -> tuple[RunOutcome, float]:
+def _run_in_memory(scenario: Scenario, path: Path, out_dir: Path, run_id: str,
+                   central_steps: CentralSteps) -> tuple[RunOutcome, float]:
     """``safeform run --in-memory``: the in-memory reference, recorded like a real run; also
     returns the worst miss of a collision row by committed shares (m/s^2, 0 when safe)."""
     from coordinator.reference.inmemory import run_inmemory
     from coordinator.reference.replay import record_inmemory
 
     record = run_inmemory(scenario)
-    record_inmemory(record, out_dir, scenario_path=str(path), run_id=run_id)
+    record_inmemory(record, out_dir, scenario_path=str(path), run_id=run_id,
+                    central_steps=central_steps)
     summary = read_json_object(out_dir / "summary.json") or {}
     outcome = RunOutcome(exit_reason="completed", completed=True, interrupted=False,
                          summary=summary, out_dir=out_dir, wall_time_s=record.wall_time_s)
     return outcome, float(record.share_violation_mps2.max(initial=0.0))
 
 
-def _report(console: Console, err: Console, run_dir: Path, *, gif: bool) -> bool:
+def _report(console: Console, err: Console, run_dir: Path, *, gif: bool,
+            central_steps: CentralSteps | None = None) -> bool:
     from coordinator.analysis.report import write_report  # matplotlib: only when a report is made
 
     try:
-        result = write_report(run_dir, gif=gif)
+        result = write_report(run_dir, gif=gif, central_steps=central_steps)
     except (OSError, ValueError) as exc:
         err.print(f"error: report: {exc}", highlight=False, markup=False)
         return False
@@ -316,13 +342,19 @@ def _report(console: Console, err: Console, run_dir: Path, *, gif: bool) -> bool
 def report(
     run_dir: Annotated[Path, typer.Argument(help="a run directory (with run.mcap)")],
     gif: Annotated[bool, typer.Option("--gif", help="also write run.gif")] = False,
+    central_steps: Annotated[str | None, typer.Option(
+        "--central-steps", metavar="N|all", help=_CENTRAL_STEPS_HELP + "; default: the "
+        "run's own selection. A comparison over more steps than summary.json holds "
+        "replaces its gap statistics", show_default=False)] = None,
 ) -> None:
     """Figures (PNG) and report.md for a recorded run; --gif adds an animation."""
     console, err = Console(soft_wrap=True), Console(stderr=True, soft_wrap=True)
+    central = None if central_steps is None else _central_steps(central_steps)
     if not (run_dir / "run.mcap").is_file():
         err.print(f"error: {run_dir} has no run.mcap", highlight=False, markup=False)
         raise typer.Exit(EXIT_USAGE)
-    raise typer.Exit(0 if _report(console, err, run_dir, gif=gif) else 1)
+    raise typer.Exit(0 if _report(console, err, run_dir, gif=gif, central_steps=central)
+                     else 1)
 
 
 @app.command()

@@ -80,7 +80,10 @@ def run_experiment(options: ExperimentOptions, scenario: Scenario, *,
                 scenario_path=options.scenario_path, out_dir=run_dir, run_id=run_id,
                 seed=seed, mode=options.mode, drop=drop, latency_ms=lat,
                 timeout_s=options.timeout_s, key_file=options.key_file,
-                zenoh_config=options.zenoh_config)
+                zenoh_config=options.zenoh_config,
+                # Every step, as the committed tables were made: a cell's gap median and p99
+                # stay comparable with earlier sweeps that experiment-table merges in.
+                central_steps="all")
             run_dir.mkdir(parents=True, exist_ok=True)
             load = os.getloadavg()[0]  # real-time runs share the machine: say how busy it was
             with open(run_dir / "progress.log", "w") as log:

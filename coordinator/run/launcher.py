@@ -13,9 +13,15 @@ monitors a run whose processes are started elsewhere; without ``--router`` it th
 router at the default address ``tcp/127.0.0.1:7447``.
 
 The run ends when the sim's final tick arrives (completed), on an interrupt, at the timeout,
-or when the sim exits before the final tick (failed). Shutdown is
-always the same and always complete: a ``cmd/stop`` command, time to exit on their own,
-SIGTERM, SIGKILL, and every child reaped; then the session is closed and the record written.
+or when the sim exits before the final tick (failed). Shutdown is always complete: a
+``cmd/stop`` command, time to exit on their own, SIGTERM, SIGKILL, and every child reaped;
+then the session is closed and the record written. On an interrupt (Ctrl-C, SIGTERM) the
+user wants the prompt back, so it is quick: the stop command and SIGTERM go out together
+(every child handles SIGTERM as a stop), SIGKILL follows as soon as a child's liveliness
+token is gone (it is closing its session, all it had to write is written) or after
+``INTERRUPT_TERM_GRACE_S``,
+what is still queued is read for at most ``INTERRUPT_FLUSH_S``, and the summary skips the
+central comparison (``safeform report`` computes it later from the record).
 
 Faults. A robot that crashes (exits with an error or a signal before the final tick) does not
 end the run: its liveliness token goes with it, the others take its rows whole and the sim
@@ -47,6 +53,7 @@ import os
 import signal
 import sys
 import time
+import weakref
 from collections.abc import Awaitable, Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,6 +62,7 @@ from typing import IO, Any
 import zenoh
 
 from coordinator.analysis.recorded import summarize_and_close
+from coordinator.analysis.sampling import DEFAULT_CENTRAL_STEPS, CentralSteps
 from coordinator.run.monitor import ProgressView, Recorder, RunMonitor
 from coordinator.run.registry import advertise_run, withdraw_run
 from protocol import keys, zconfig
@@ -86,8 +94,14 @@ SETTLE_S = 2.0  # after a child exits, time for the final tick to land
 COMPLETED_GRACE_S = 5.0  # after the final tick, time for the children to leave on their own
 STOPPED_GRACE_S = 1.0  # after a stop command
 TERM_GRACE_S = 3.0  # after SIGTERM, before SIGKILL
+# On an interrupt: SIGTERM at once, SIGKILL once a child's token is gone or after this.
+# A child stops on SIGTERM within milliseconds; what takes time is closing its Zenoh
+# session, more than 2 s with 20 robots on 2 busy cores, and a process killed there loses
+# nothing the record needs (end_children_on_interrupt).
+INTERRUPT_TERM_GRACE_S = 2.0
 HUNG_GRACE_S = 1.0  # token gone, process still running: hung (a crash exits within ms)
 INTAKE_FLUSH_S = 10.0  # at the end, time to read what is still queued before counting it
+INTERRUPT_FLUSH_S = 0.5  # the same after an interrupt: the rest is counted as overflow
 MAX_RESTARTS = 3  # per process: a robot that crashes on start-up must not loop forever
 CHECKPOINT_NAME = "checkpoint.json"
 _ROUTER_ATTEMPTS = 5
@@ -113,6 +127,9 @@ class LaunchOptions:
     unsafe_start: tuple[str, ...] = ()
     # False: the summary skips its per-step QP re-solves (the bench times its own).
     summary_gaps: bool = True
+    # The steps whose central QP and half split the summary re-solves: at most this many,
+    # evenly spaced, or "all" (coordinator.analysis.sampling).
+    central_steps: CentralSteps = DEFAULT_CENTRAL_STEPS
 
 
 @dataclass(frozen=True, slots=True)
@@ -169,6 +186,16 @@ class Supervisor:
         self.children: dict[str, _Child] = {}
         self.changed = asyncio.Event()  # some child exited
         self._reported: set[str] = set()
+        _SUPERVISORS.add(self)  # signals_handled forwards a stop to its children
+
+    def forward_stop(self) -> None:
+        """SIGTERM every child not yet reaped, by pid: safe inside a signal handler (no
+        ``Popen.poll``, whose ``waitpid`` could race the child watcher's). A pid stays the
+        child's until it is reaped, which is when its waiter is done."""
+        for child in list(self.children.values()):
+            if not child.waiter.done():
+                with contextlib.suppress(ProcessLookupError, PermissionError):
+                    os.kill(child.process.pid, signal.SIGTERM)
 
     async def spawn(self, name: str, args: list[str],
                     env: dict[str, str] | None = None) -> int:
@@ -232,6 +259,14 @@ class Supervisor:
             with contextlib.suppress(ProcessLookupError):  # exited meanwhile
                 child.process.send_signal(sig)
 
+    def terminate(self) -> None:
+        """SIGTERM every running child (each stops on it as on the stop command)."""
+        self._signal(signal.SIGTERM)
+
+    def close_logs(self) -> None:
+        for child in self.children.values():
+            child.log.close()
+
     async def shutdown(self, *, grace_s: float, term_s: float = TERM_GRACE_S) -> None:
         """Wait ``grace_s`` for the children to exit, then SIGTERM, then SIGKILL after
         ``term_s``; returns only when every child is reaped."""
@@ -244,8 +279,11 @@ class Supervisor:
                     self._signal(signal.SIGKILL)
                     await self.wait_all(None)
         finally:
-            for child in self.children.values():
-                child.log.close()
+            self.close_logs()
+
+
+# Every live Supervisor, for signals_handled: a signal stops their children at once.
+_SUPERVISORS: weakref.WeakSet[Supervisor] = weakref.WeakSet()
 
 
 # --------------------------------------------------------------------------- the run
@@ -304,16 +342,23 @@ class Intake:
         self._tasks = [asyncio.create_task(q.drain(handler), name=f"intake-{name}")
                        for name, q in (("ticks", self.ticks), ("traffic", self.traffic))]
 
-    async def stop(self, monitor: RunMonitor, *, budget_s: float = INTAKE_FLUSH_S) -> None:
-        """Once the session is closed (nothing more arrives): stop the drain tasks, read
-        what is still queued for at most ``budget_s`` (it arrived during the run), and count
-        the rest, and whatever never fit, as ``overflow``."""
+    async def pause(self) -> None:
+        """Stop the drain tasks; samples keep queueing (up to the queues' bound, the rest is
+        counted as overflow) and ``stop`` reads them. On an interrupt the backlog of a busy
+        run (every loop iteration handing a batch per queue to the recorder) would otherwise
+        slow every step of the shutdown to one batch's time."""
         for task in self._tasks:
             task.cancel()
         for task in self._tasks:
             with contextlib.suppress(asyncio.CancelledError):
                 await task
         self._tasks = []
+
+    async def stop(self, monitor: RunMonitor, *, budget_s: float = INTAKE_FLUSH_S) -> None:
+        """Once the session is closed (nothing more arrives): stop the drain tasks, read
+        what is still queued for at most ``budget_s`` (it arrived during the run), and count
+        the rest, and whatever never fit, as ``overflow``."""
+        await self.pause()
         deadline = time.monotonic() + budget_s
         for queue in (self.ticks, self.traffic):
             while self._handler is not None and len(queue) and time.monotonic() < deadline:
@@ -324,6 +369,11 @@ class Intake:
             monitor.inbound.rejections.add(
                 Rejection(RejectReason.overflow, "the coordinator could not keep up"),
                 queue.overflow)
+
+
+async def _pause_on(interrupt: asyncio.Event, intake: Intake) -> None:
+    await interrupt.wait()
+    await intake.pause()
 
 
 async def _wait_any(events: list[asyncio.Event], timeout_s: float | None) -> None:
@@ -445,6 +495,40 @@ async def _supervise(monitor: RunMonitor, supervisor: Supervisor, interrupt: asy
                          monitor.liveliness_changed], wait_s)
 
 
+async def end_children_on_interrupt(supervisor: Supervisor, monitor: RunMonitor, *,
+                                    grace_s: float = INTERRUPT_TERM_GRACE_S) -> None:
+    """SIGTERM every child at once, SIGKILL each as soon as its liveliness token is gone
+    (or after ``grace_s``), and reap them all.
+
+    A child that stops (on SIGTERM as on the stop command) has written what it leaves
+    behind (the sim its counters) before it closes its Zenoh session, and closing undeclares
+    its token first. The close itself can take seconds with 20 robots on 2 busy cores and
+    yields nothing the record needs, so it is cut short there."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + grace_s
+    supervisor.terminate()
+
+    def closing(child: _Child) -> bool:
+        # Only this very process's token: a restarted one's predecessor may have left too.
+        return any(_process_name(role, ident) == child.name and lost_ns >= child.started_ns
+                   for (role, ident), lost_ns in monitor.lost_at_ns.items())
+
+    try:
+        while True:
+            running = supervisor.running()
+            left_s = deadline - loop.time()
+            if not running or left_s <= 0.0 or all(closing(c) for c in running):
+                break
+            supervisor.changed.clear()
+            monitor.liveliness_changed.clear()
+            await _wait_any([supervisor.changed, monitor.liveliness_changed], left_s)
+        for child in supervisor.running():
+            supervisor.kill(child.name)
+        await supervisor.wait_all(None)
+    finally:
+        supervisor.close_logs()
+
+
 def read_json_object(path: Path) -> dict[str, Any] | None:
     """A JSON object a process left behind (sim stats, a summary); None if the file is
     missing, unreadable, not JSON or not an object."""
@@ -458,15 +542,30 @@ def read_json_object(path: Path) -> dict[str, Any] | None:
 @contextlib.contextmanager
 def signals_handled(handler: Callable[[str], None]) -> Iterator[None]:
     """While inside, SIGINT and SIGTERM call ``handler(signal name)`` on the running loop
-    instead of killing the process (a run then stops cleanly and keeps its record)."""
+    instead of killing the process (a run then stops cleanly and keeps its record), and
+    first, in the signal handler itself, send SIGTERM to every child of every live
+    ``Supervisor`` (``forward_stop``).
+
+    Why not ``loop.add_signal_handler``: its callback waits for the loop, and a coordinator
+    that cannot keep up with a 20-robot run on 2 busy cores (a backlog handed to the recorder
+    a batch per iteration) took 30 s to get there, while the robots it should have stopped
+    went on taking the CPU it needed. A Python signal handler runs in the main thread at the
+    next bytecode, whatever the loop is doing; it only sends signals and schedules
+    ``handler`` (``call_soon_threadsafe`` also wakes a loop that is idle)."""
     loop = asyncio.get_running_loop()
-    for sig in _STOP_SIGNALS:
-        loop.add_signal_handler(sig, handler, sig.name)
+
+    def on_signal(signum: int, _frame: object) -> None:
+        for supervisor in list(_SUPERVISORS):
+            supervisor.forward_stop()
+        with contextlib.suppress(RuntimeError):  # the loop closed meanwhile: nothing to tell
+            loop.call_soon_threadsafe(handler, signal.Signals(signum).name)
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in _STOP_SIGNALS}
     try:
         yield
     finally:
-        for sig in _STOP_SIGNALS:
-            loop.remove_signal_handler(sig)
+        for sig, old in previous.items():
+            signal.signal(sig, old)
 
 
 async def launch_run(options: LaunchOptions, scenario: Scenario, progress: ProgressView, *,
@@ -515,6 +614,7 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
     pids: dict[str, int] = {}
     exit_reason = "failed to start"
     stop_pub: zenoh.Publisher | None = None
+    pauser: asyncio.Task[None] | None = None
     try:
         try:
             # What the coordinator records is subscribed before any process exists. Samples
@@ -525,6 +625,9 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
                 for key_expr in key_exprs:
                     endpoint.subscribe_queued(key_expr, queue)
             intake.start(monitor.on_sample)
+            # On an interrupt the loop must turn fast (see Intake.pause): stop the drain as
+            # soon as the loop sees it, before the supervision loop gets there.
+            pauser = asyncio.create_task(_pause_on(interrupt, intake), name="intake-pauser")
             advertise_run(run, connect, out_dir)
             endpoint.watch_liveliness_timed(keys.all_alive(run), monitor.on_liveliness)
             stop_pub = endpoint.publisher(keys.command(run, "stop"))
@@ -566,33 +669,51 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
         finally:
             try:
                 completed = exit_reason == "completed"
+                interrupted = exit_reason == "interrupted"
+                if interrupted:
+                    await intake.pause()  # a responsive loop first: see Intake.pause
                 if not completed and stop_pub is not None:
                     with contextlib.suppress(zenoh.ZError):
                         stop_pub.put(Outbound("coordinator", key=key).encode(
                             Command(name="stop")))
-                await supervisor.shutdown(grace_s=COMPLETED_GRACE_S if completed
-                                          else STOPPED_GRACE_S)
-                for name, code in supervisor.new_exits():
+                if interrupted:
+                    await end_children_on_interrupt(supervisor, monitor)
+                else:
+                    await supervisor.shutdown(grace_s=COMPLETED_GRACE_S if completed
+                                              else STOPPED_GRACE_S)
+                exits = supervisor.new_exits()
+                if interrupted:
+                    # Killed while closing their sessions, on purpose: one line, not one each.
+                    killed = [n for n, code in exits if code == -signal.SIGKILL]
+                    monitor.event(f"ended {len(exits)} processes" + (
+                        f" ({len(killed)} killed while closing their Zenoh session)"
+                        if killed else ""))
+                for name, code in exits if not interrupted else []:
                     # The sim exits with EXIT_STOPPED when told to stop early: expected.
                     if code != 0 and not (name == "sim" and code == SIM_EXIT_STOPPED):
                         monitor.event(f"{name} exited with code {code}")
             finally:
+                if pauser is not None:
+                    pauser.cancel()
                 withdraw_run(run)
                 endpoint.close()  # children are gone (or the router is not ours): close now
-                await intake.stop(monitor)
+                await intake.stop(monitor, budget_s=INTERRUPT_FLUSH_S
+                                  if exit_reason == "interrupted" else INTAKE_FLUSH_S)
                 progress.stop()
     except BaseException as err:
         exit_reason = f"error: {type(err).__name__}: {err}"
         raise
     finally:
         wall_time_s = time.perf_counter() - wall0
-        # The summary re-solves every recorded step's central QP: say why there is a pause.
+        # The summary re-solves the central QP on a sample of steps: say why there is a pause.
         progress.note(f"{exit_reason}; writing the record and summary to {out_dir}")
-        # After Ctrl-C the user wants the prompt back: skip the per-step QP re-solves.
+        # After Ctrl-C the user wants the prompt back: skip the per-step QP re-solves (the
+        # summary says none were compared; `safeform report` can compare them later).
         summary = summarize_and_close(
             recorder, exit_reason=exit_reason, wall_time_s=wall_time_s,
             messages=monitor.message_totals(read_json_object(stats_path)),
             compute_gaps=options.summary_gaps and exit_reason != "interrupted",
+            central_steps=options.central_steps,
             extra={"faults": faults.as_dict(), "rejections": monitor.rejection_counts(),
                    "signed": key is not None, "unsafe_start": list(options.unsafe_start)})
     return RunOutcome(exit_reason=exit_reason, completed=exit_reason == "completed",
