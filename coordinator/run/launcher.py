@@ -57,7 +57,7 @@ import weakref
 from collections.abc import Awaitable, Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, Protocol
 
 import zenoh
 
@@ -495,7 +495,14 @@ async def _supervise(monitor: RunMonitor, supervisor: Supervisor, interrupt: asy
                          monitor.liveliness_changed], wait_s)
 
 
-async def end_children_on_interrupt(supervisor: Supervisor, monitor: RunMonitor, *,
+class Liveliness(Protocol):
+    """What ``end_children_on_interrupt`` reads of the run's liveliness (``RunMonitor``)."""
+
+    lost_at_ns: dict[tuple[str, str], int]
+    liveliness_changed: asyncio.Event
+
+
+async def end_children_on_interrupt(supervisor: Supervisor, monitor: Liveliness, *,
                                     grace_s: float = INTERRUPT_TERM_GRACE_S) -> None:
     """SIGTERM every child at once, SIGKILL each as soon as its liveliness token is gone
     (or after ``grace_s``), and reap them all.

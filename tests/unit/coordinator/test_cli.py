@@ -82,3 +82,14 @@ def test_run_in_memory_refuses_process_options(tmp_path: Path) -> None:
                                  str(tmp_path / "x")])
     assert result.exit_code == 2
     assert "--in-memory runs no processes" in result.output
+
+
+def test_central_steps_is_all_or_a_count(run_dir: Path, tmp_path: Path) -> None:
+    result = runner.invoke(app, ["run", str(SCENARIOS / "paper_ex1_rigid.toml"), "--out",
+                                 str(tmp_path / "out"), "--central-steps", "some"])
+    assert result.exit_code == 2 and "'all' or a count" in result.output
+    assert not (tmp_path / "out").exists()  # refused before anything started
+    result = runner.invoke(app, ["report", str(run_dir), "--central-steps", "all"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["central_comparison"]["selection"] == "all"  # 40 steps: all of them
