@@ -22,7 +22,15 @@ import zenoh
 from coordinator.run.launcher import Intake
 from protocol import codec, keys
 from protocol.codec import Rejection, decode
-from protocol.messages import Command, Control, RobotState, ShareRound, Telemetry, Tick
+from protocol.messages import (
+    Command,
+    Control,
+    RobotState,
+    ShareBundle,
+    ShareRound,
+    Telemetry,
+    Tick,
+)
 from protocol.transport import Outbound, client_config
 
 
@@ -117,8 +125,10 @@ class Rogue:
         run, out = self.run, [keys.sim_tick(self.run)]
         for i in range(self.n):
             out += [keys.robot_control(run, i), keys.robot_telemetry(run, i),
-                    keys.robot_state(run, i)]
-            out += [keys.robot_admm_to(run, i, j) for j in range(self.n) if j != i]
+                    keys.robot_state(run, i), keys.sim_view(run, i)]
+            others = [j for j in range(self.n) if j != i]
+            out += [keys.robot_admm_to(run, i, [j]) for j in others]
+            out.append(keys.robot_admm_to(run, i, others))
         out += [keys.command(run, name) for name in ("stop", "formation", "goal")]
         return out
 
@@ -131,8 +141,8 @@ class Rogue:
         robot = keys.parse_robot_key(self.run, key)
         i = robot[0] if robot is not None else 0
         zeros = tuple(0.0 for _ in range(dim))
-        if key == keys.sim_tick(self.run):
-            message: Tick | Control | Telemetry | RobotState | ShareRound | Command = Tick(
+        if key == keys.sim_tick(self.run) or key.startswith(f"{keys.run_root(self.run)}/sim/"):
+            message: Tick | Control | Telemetry | RobotState | ShareBundle | Command = Tick(
                 step=self.rng.randrange(0, 1000), t_s=0.0, n_robots=n, dim=dim,
                 p=tuple(self.rng.uniform(-5, 5) for _ in range(n * dim)),
                 v=tuple(0.0 for _ in range(n * dim)))
@@ -146,10 +156,11 @@ class Rogue:
         elif robot is not None and robot[1] == "state":
             message = RobotState(step=1, t_s=0.0, robot=i, p=zeros, v=zeros)
         elif robot is not None and robot[1] == "admm":
-            dst = int(key.rsplit("/", 1)[1])
-            message = ShareRound(step=self.rng.randrange(0, 1000), src=i, dst=dst,
-                                 history=((0, (self.rng.uniform(-50, 50),)),), ack=0,
-                                 converged=(True,), settled=True, done=True)
+            dsts = keys.admm_destinations(key) or (0,)
+            step = self.rng.randrange(0, 1000)
+            message = ShareBundle.of([ShareRound(
+                step=step, src=i, dst=dst, history=((0, (self.rng.uniform(-50, 50),)),), ack=0,
+                converged=(True,), settled=True, done=True) for dst in dsts])
         else:
             message = Command(name="stop")
         key_bytes = self.rng.randbytes(32) if bad_mac else None
