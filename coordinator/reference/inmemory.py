@@ -115,8 +115,13 @@ class InMemoryWorld:
     """The robots' step machines and the sim on one virtual clock (see the module docstring)."""
 
     def __init__(self, scenario: Scenario, channel: ChannelModel, *,
-                 max_rounds: int | None = None, realtime: bool = False) -> None:
+                 max_rounds: int | None = None, realtime: bool = False,
+                 full_ticks: bool = False) -> None:
+        """``full_ticks``: every robot gets every state and decides the coupling itself, as
+        before the sim sent views (``sim.views``); the views must not change a lock-step run
+        (a test compares the two)."""
         self.scenario = scenario
+        self.full_ticks = full_ticks
         self.channel = channel
         self.realtime = realtime
         run_scenario = scenario.model_copy(update={"mode": "realtime" if realtime
@@ -222,7 +227,8 @@ class InMemoryWorld:
 
     def publish(self, tick: Tick) -> None:
         self._current_step = tick.step
-        for robot, view in zip(self.robots, self.views.views(tick), strict=True):
+        views = [tick] * len(self.robots) if self.full_ticks else self.views.views(tick)
+        for robot, view in zip(self.robots, views, strict=True):
             robot.receive_tick(view, self.now)
             self._route(robot)
             self._drain()
@@ -253,19 +259,21 @@ class InMemoryWorld:
 def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
                  compare_central: bool = False, seed: int | None = None,
                  channel: ChannelModel | None = None, steps: int | None = None,
-                 commands: Sequence[Command] = (), realtime: bool | None = None) -> RunRecord:
+                 commands: Sequence[Command] = (), realtime: bool | None = None,
+                 full_ticks: bool = False) -> RunRecord:
     """Run ``scenario`` end to end in one process; deterministic for a given seed.
 
     ``realtime``: simulated real time (default: the scenario's mode). ``commands`` are runtime
     formation/goal commands (each names its ``at_step``), delivered to every robot before the
-    run starts, as a reliable command channel would."""
+    run starts, as a reliable command channel would. ``full_ticks``: see ``InMemoryWorld``."""
     wall0 = time.perf_counter()
     n, dim, dt = scenario.n_robots, scenario.dim, scenario.dt_s
     n_steps = scenario.steps if steps is None else steps
     run_seed = scenario.seed if seed is None else seed
     channel = channel or ChannelModel(scenario.network, run_seed)
     is_realtime = scenario.mode == "realtime" if realtime is None else realtime
-    world = InMemoryWorld(scenario, channel, max_rounds=max_rounds, realtime=is_realtime)
+    world = InMemoryWorld(scenario, channel, max_rounds=max_rounds, realtime=is_realtime,
+                          full_ticks=full_ticks)
     schedule = FormationSchedule(scenario)
     for cmd in commands:
         for r in world.robots:
