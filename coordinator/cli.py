@@ -16,6 +16,7 @@ collision, 1 otherwise, 2 and 130 likewise.
 from __future__ import annotations
 
 import asyncio
+import math
 import re
 import time
 from enum import StrEnum
@@ -28,6 +29,7 @@ from rich.console import Console
 
 from agent.start_check import describe, start_violations
 from coordinator.analysis.sampling import DEFAULT_CENTRAL_STEPS, CentralSteps, parse_central_steps
+from coordinator.record.channels import DEFAULT_SCENE_HZ
 from coordinator.run.launcher import (
     LaunchOptions,
     RunOutcome,
@@ -235,6 +237,14 @@ def run(
     central_steps: Annotated[str, typer.Option(
         "--central-steps", metavar="N|all", help=_CENTRAL_STEPS_HELP)
     ] = str(DEFAULT_CENTRAL_STEPS),
+    record_admm: Annotated[bool, typer.Option(
+        "--record-admm", help="debugging: also subscribe to every ADMM message and record "
+        "them (per step and robot); off, the per-step ADMM figures come from telemetry")
+    ] = False,
+    scene_hz: Annotated[float | None, typer.Option(
+        help="rate (Hz of sim time) of the Foxglove scene, poses and live metrics in the "
+        f"record (default {DEFAULT_SCENE_HZ:g}; the last tick is always drawn)",
+        show_default=False)] = None,
 ) -> None:
     """Launch the sim and one agent per robot over Zenoh, record the run, print a summary.
 
@@ -251,6 +261,8 @@ def run(
         # --seed also moves random placements: check the start the sim will use.
         unsafe = start_check(effective_scenario(loaded, seed=seed), path,
                              allow_unsafe=allow_unsafe_start)
+        if scene_hz is not None and not (math.isfinite(scene_hz) and scene_hz > 0.0):
+            raise ValueError(f"--scene-hz must be a positive number of Hz, not {scene_hz}")
     except (ScenarioError, ValueError) as exc:
         err.print(f"error: {exc}", highlight=False, markup=False)
         raise typer.Exit(EXIT_USAGE) from None
@@ -270,15 +282,16 @@ def run(
         raise typer.Exit(EXIT_USAGE) from None
     if in_memory:
         if router is not None or no_launch or restart_crashed or key_file is not None \
-                or zenoh_config is not None:
+                or zenoh_config is not None or record_admm:
             err.print("error: --in-memory runs no processes: it takes none of --router, "
-                      "--no-launch, --restart-crashed, --key-file, --zenoh-config",
-                      highlight=False, markup=False)
+                      "--no-launch, --restart-crashed, --key-file, --zenoh-config, "
+                      "--record-admm", highlight=False, markup=False)
             raise typer.Exit(EXIT_USAGE)
         effective = effective_scenario(loaded, seed=seed,
                                        mode=None if mode is None else _MODES[mode],
                                        drop=drop, latency_ms=latency_ms)
-        outcome, worst_share_mps2 = _run_in_memory(effective, path, out_dir, rid, central)
+        outcome, worst_share_mps2 = _run_in_memory(effective, path, out_dir, rid, central,
+                                                   scene_hz)
         _print_summary(console, outcome)
         console.print(f"  committed shares: worst row miss {worst_share_mps2:.2e} m/s^2",
                       highlight=False, markup=False)
@@ -290,7 +303,8 @@ def run(
         mode=None if mode is None else _MODES[mode], drop=drop, latency_ms=latency_ms,
         router=router, timeout_s=timeout_s or None, launch=not no_launch,
         restart_crashed=restart_crashed, key_file=key_file, zenoh_config=zenoh_config,
-        unsafe_start=tuple(unsafe), central_steps=central)
+        unsafe_start=tuple(unsafe), central_steps=central, record_admm=record_admm,
+        scene_hz=scene_hz)
     progress = make_progress(console)
     try:
         outcome = asyncio.run(_run_async(options, loaded, progress))
@@ -309,7 +323,8 @@ def run(
 
 
 def _run_in_memory(scenario: Scenario, path: Path, out_dir: Path, run_id: str,
-                   central_steps: CentralSteps) -> tuple[RunOutcome, float]:
+                   central_steps: CentralSteps, scene_hz: float | None = None
+                   ) -> tuple[RunOutcome, float]:
     """``safeform run --in-memory``: the in-memory reference, recorded like a real run; also
     returns the worst miss of a collision row by committed shares (m/s^2, 0 when safe)."""
     from coordinator.reference.inmemory import run_inmemory
@@ -317,7 +332,7 @@ def _run_in_memory(scenario: Scenario, path: Path, out_dir: Path, run_id: str,
 
     record = run_inmemory(scenario)
     record_inmemory(record, out_dir, scenario_path=str(path), run_id=run_id,
-                    central_steps=central_steps)
+                    central_steps=central_steps, scene_hz=scene_hz)
     summary = read_json_object(out_dir / "summary.json") or {}
     outcome = RunOutcome(exit_reason="completed", completed=True, interrupted=False,
                          summary=summary, out_dir=out_dir, wall_time_s=record.wall_time_s)

@@ -20,17 +20,27 @@ Topics, each ``topic`` (schema): one message per ...
 - ``safeform/v1/<run>/sim/tick`` (safeform.Tick): received tick, the first per step.
 - ``safeform/v1/<run>/robot/<i>/control`` (safeform.Control): received control, the first
   per step and robot.
-- ``safeform/v1/<run>/robot/<i>/telemetry`` (safeform.Telemetry): likewise.
-- ``safeform/v1/<run>/robot/<i>/admm`` (safeform.AdmmStep): step and sending robot, the
-  ADMM messages it sent aggregated.
-- ``/metrics/step`` (safeform.StepMetrics): tick, derived live metrics (formation error,
-  segment minimum distance, step latency, ADMM rounds and primal residual, ADMM messages,
-  run totals of injected drops and rejected messages); each field plots directly in
-  Foxglove's Plot panel (``/metrics/step.min_pair_distance_m``).
-- ``/viz/scene`` (foxglove.SceneUpdate): tick, the 3D scene (robots, safety discs of radius
-  ``d_min/2``, formation edges, formation reference, obstacles); see
+- ``safeform/v1/<run>/robot/<i>/telemetry`` (safeform.Telemetry): likewise. This is where
+  the per-step ADMM figures come from: rounds, residuals and the robot's cumulative message
+  counters, which ``load_run`` differences into per-step counts.
+- ``safeform/v1/<run>/robot/<i>/admm`` (safeform.AdmmStep): only in a run recorded with
+  ``--record-admm`` (``params["record_admm"]``): step and sending robot, the ADMM messages
+  it sent as the coordinator saw them, aggregated.
+- ``/metrics/step`` (safeform.StepMetrics): derived live metrics (formation error, segment
+  minimum distance, step latency, ADMM rounds and primal residual, messages sent and
+  received, ADMM messages seen, run totals of injected drops and rejected messages) at the
+  scene rate (below); each field plots directly in Foxglove's Plot panel
+  (``/metrics/step.min_pair_distance_m``).
+- ``/viz/scene`` (foxglove.SceneUpdate): the 3D scene (robots, safety discs of radius
+  ``d_min/2``, formation edges, formation reference, obstacles) at the scene rate; see
   ``coordinator.record.foxglove``.
-- ``/viz/robot/<i>/pose`` (foxglove.PoseInFrame): tick and robot, position and heading.
+- ``/viz/robot/<i>/pose`` (foxglove.PoseInFrame): robot, position and heading, at the scene
+  rate.
+
+The scene rate (``params["scene_hz"]``, ``--scene-hz``, 10 Hz of sim time by default) draws
+one tick every ``params["scene_stride_steps"]`` steps, step 0 and the last tick always; the
+ticks themselves are all recorded, and everything ``load_run`` returns comes from them, the
+controls and the telemetry.
 - ``/run/events`` (foxglove.Log): event (liveliness joins and losses, warnings).
 - ``/run/summary`` (safeform.RunSummary): run, written last (also in ``summary.json``).
 
@@ -53,6 +63,9 @@ TOPIC_PARAMS = "/run/params"
 TOPIC_SUMMARY = "/run/summary"
 TOPIC_EVENTS = "/run/events"
 TOPIC_METRICS = "/metrics/step"
+# Foxglove's scene, poses and live metrics: 10 Hz of sim time plays back smoothly, and at the
+# usual dt of 0.05 s halves their cost; a rate at or above 1/dt draws every tick.
+DEFAULT_SCENE_HZ = 10.0
 
 MISSING_STATUS = "missing"
 EventLevel = Literal["debug", "info", "warning", "error"]
@@ -124,7 +137,8 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "safeform.Command": Command.model_json_schema(),
     "safeform.AdmmStep": _object(
         "safeform.AdmmStep",
-        "The ADMM messages one robot sent in one step, as seen by the coordinator.",
+        "The ADMM messages one robot sent in one step, as seen by the coordinator "
+        "(recorded with --record-admm only).",
         {"step": _INT, "robot": _INT, "messages": _INT,
          "neighbours": {"type": "array", "items": _INT},
          "max_round": _INT, "settled": {"type": "boolean"}, "done_messages": _INT,
@@ -135,13 +149,18 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "Live metrics at a tick: formation error (m), smallest pair distance over the step's "
         "segment (m; at the tick itself if the step's control is unknown), step latency (ms, "
         "tick received to last control received; null if not measured), the largest ADMM "
-        "round count and primal residual (m/s^2) over the robots' telemetry, ADMM messages "
-        "seen, and the run totals so far of messages dropped by fault injection and rejected "
-        "(sums of the robots' cumulative telemetry counters; null without telemetry).",
+        "round count and primal residual (m/s^2) over the robots' telemetry, the messages the "
+        "robots sent and received in the step (their telemetry counters' increase: ADMM "
+        "messages, controls, ticks), the ADMM messages the coordinator saw (null unless "
+        "recorded with --record-admm), and the run totals so far of messages dropped by fault "
+        "injection and rejected (sums of the robots' cumulative telemetry counters; null "
+        "without telemetry).",
         {"step": _INT, "t_s": _NUMBER, "formation_error_m": _NUMBER,
          "min_pair_distance_m": _NUMBER, "step_latency_ms": _NUMBER, "controls_received": _INT,
          "max_rounds": {"type": ["integer", "null"]}, "max_primal_residual_mps2": _NUMBER,
-         "admm_messages": _INT,
+         "messages_sent": {"type": ["integer", "null"]},
+         "messages_received": {"type": ["integer", "null"]},
+         "admm_messages": {"type": ["integer", "null"]},
          "messages_dropped_injected_total": {"type": ["integer", "null"]},
          "messages_rejected_total": {"type": ["integer", "null"]}},
     ),

@@ -13,6 +13,7 @@ import json
 import math
 import struct
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,6 +39,23 @@ from protocol.arrays import BoolArray, FloatArray, IntArray
 from protocol.messages import Command
 from protocol.scenario import Scenario, ScenarioError, parse_scenario
 
+# The cumulative message counters every telemetry message carries (``protocol.messages``).
+TELEMETRY_COUNTERS = ("messages_sent", "messages_received", "messages_dropped_injected",
+                      "messages_rejected")
+
+
+def counter_deltas(current: Mapping[str, Any], previous: Mapping[str, Any] | None
+                   ) -> dict[str, int]:
+    """What a robot counted between two of its telemetry messages (``previous``: its one
+    before, None for its first). A counter below its previous value means the robot was
+    restarted and counts from 0 again, so the new value is the whole delta."""
+    out: dict[str, int] = {}
+    for name in TELEMETRY_COUNTERS:
+        now = int(current.get(name) or 0)
+        before = 0 if previous is None else int(previous.get(name) or 0)
+        out[name] = now - before if now >= before else now
+    return out
+
 
 def floats(value: Any) -> FloatArray:
     """A JSON number array as float64 (numpy turns JSON ``null`` into NaN)."""
@@ -54,6 +72,7 @@ class RecordStore:
     ticks: dict[int, tuple[dict[str, Any], int]] = field(default_factory=dict)
     controls: dict[tuple[int, int], tuple[dict[str, Any], int]] = field(default_factory=dict)
     telemetry: dict[tuple[int, int], tuple[dict[str, Any], int]] = field(default_factory=dict)
+    # Aggregates of the ADMM messages themselves: only in a run recorded with --record-admm.
     admm: dict[tuple[int, int], dict[str, Any]] = field(default_factory=dict)
     events: list[tuple[int, str, str]] = field(default_factory=list)
     commands: list[Command] = field(default_factory=list)
@@ -98,8 +117,15 @@ class LoadedRun:
       ``active_collision_rows`` (as the robot counted it; float).
     - ``infeasible``, ``fallback`` (T, N) bool: from telemetry flags or the control status
       (``fallback`` includes ``brake``).
+    - per-step message counts (T, N) int, from each robot's telemetry (its cumulative
+      counters, differenced between its consecutive telemetry messages; -1: no telemetry):
+      ``messages_sent`` (its ADMM messages and its control), ``messages_received``,
+      ``messages_dropped_injected`` and ``messages_rejected``.
     - ADMM aggregates (T, N) int: ``admm_messages`` sent by robot i in step k and
-      ``admm_max_round`` (-1: none seen).
+      ``admm_max_round``, the last round index (-1: none). With ``admm_recorded`` (a run
+      recorded with ``--record-admm``) they count the ADMM messages the coordinator saw;
+      without, they come from telemetry: ``messages_sent`` (so its control is counted too)
+      and ``rounds - 1``.
     - ``events``: ``(t_ns, level, text)`` in recording order.
     - ``params``: at least ``d_min`` (m), ``alpha1``, ``alpha2`` (1/s), ``u_max`` (m/s^2),
       ``dt`` (s), ``n_robots``, ``dim``, plus ``run_id``, ``mode``, ``seed``,
@@ -140,6 +166,11 @@ class LoadedRun:
     admm_messages: IntArray
     admm_max_round: IntArray
     events: tuple[tuple[int, str, str], ...]
+    messages_sent: IntArray
+    messages_received: IntArray
+    messages_dropped_injected: IntArray
+    messages_rejected: IntArray
+    admm_recorded: bool
     commands: tuple[Command, ...] = ()  # runtime formation/goal commands, in arrival order
     age_bound_s: FloatArray | None = None  # (T,) each tick's age bound (s); NaN: not received
 
@@ -191,12 +222,19 @@ def assemble_run(store: RecordStore, scenario: Scenario, *, run_id: str, mode: s
             arr[k, i] = math.nan if msg.get(name) is None else float(msg[name])
         infeasible[k, i] |= bool(msg.get("infeasible", False))
         fallback[k, i] |= bool(msg.get("fallback", False))
-    admm_messages = np.zeros((n_t, n), dtype=np.int64)
-    admm_round = np.full((n_t, n), -1, dtype=np.int64)
-    for (k, i), agg in store.admm.items():
-        if k < n_t:
-            admm_messages[k, i] = agg["messages"]
-            admm_round[k, i] = agg["max_round"]
+    counts = telemetry_counts(store, n_t, n)
+    admm_recorded = bool(store.admm)
+    if admm_recorded:
+        admm_messages = np.zeros((n_t, n), dtype=np.int64)
+        admm_round = np.full((n_t, n), -1, dtype=np.int64)
+        for (k, i), agg in store.admm.items():
+            if k < n_t:
+                admm_messages[k, i] = agg["messages"]
+                admm_round[k, i] = agg["max_round"]
+    else:
+        admm_messages = np.maximum(counts["messages_sent"], 0)
+        admm_round = np.where(np.isfinite(tel["rounds"]), np.nan_to_num(tel["rounds"]) - 1,
+                              -1).astype(np.int64)
     latency = np.asarray([store.step_latency_ms(k, n) for k in range(n_t)], dtype=np.float64)
     if params.get("latency_measured") is False:
         latency[:] = np.nan
@@ -210,10 +248,28 @@ def assemble_run(store: RecordStore, scenario: Scenario, *, run_id: str, mode: s
         active_collision_rows=tel["active_collision_rows"], infeasible=infeasible,
         fallback=fallback, admm_messages=admm_messages, admm_max_round=admm_round,
         events=tuple(store.events), commands=tuple(store.commands),
+        messages_sent=counts["messages_sent"], messages_received=counts["messages_received"],
+        messages_dropped_injected=counts["messages_dropped_injected"],
+        messages_rejected=counts["messages_rejected"], admm_recorded=admm_recorded,
         age_bound_s=np.asarray([float(store.ticks[k][0].get("age_bound_s", 0.0))
                                 if k in store.ticks else math.nan for k in range(n_t)],
                                dtype=np.float64),
     )
+
+
+def telemetry_counts(store: RecordStore, n_ticks: int, n_robots: int) -> dict[str, IntArray]:
+    """Each robot's per-step message counts (``TELEMETRY_COUNTERS``, (T, N), -1 where it sent
+    no telemetry): its cumulative counters differenced in step order (``counter_deltas``)."""
+    out = {name: np.full((n_ticks, n_robots), -1, dtype=np.int64)
+           for name in TELEMETRY_COUNTERS}
+    previous: dict[int, dict[str, Any]] = {}
+    for k, i in sorted(store.telemetry):
+        msg = store.telemetry[(k, i)][0]
+        if k < n_ticks and i < n_robots:
+            for name, value in counter_deltas(msg, previous.get(i)).items():
+                out[name][k, i] = value
+        previous[i] = msg
+    return out
 
 
 # --------------------------------------------------------------------------- loader

@@ -8,10 +8,17 @@ The recorder only records. The caller summarises: ``stop()`` returns what was re
 A recorder made with ``latency_measured=False`` (a replayed in-memory run, which has no
 message latency) records step latency as unknown (``null`` / NaN) instead of a fabricated 0.
 
-ADMM traffic is aggregated (count, neighbours, last round, flags) because it is O(rounds x
-neighbours) messages a step and would dominate the file; the aggregate of step k is written
-once tick k+2 arrives (or at close), and messages of a step already written are counted as
-late and otherwise ignored.
+Ticks, controls and telemetry are all recorded. The per-step ADMM figures (rounds,
+residuals, messages sent, received, dropped and rejected) are the robots' telemetry, read back
+by ``coordinator.record.reader``; the ADMM messages themselves are recorded only with
+``record_admm`` (``safeform run --record-admm``, for debugging: the coordinator then also
+subscribes to them), aggregated per step and robot by
+``coordinator.record.admm_messages.AdmmMessageLog``.
+
+The channels drawn from the ticks for viewing (the 3D scene, the robots' poses and the live
+metrics) are written at ``scene_hz`` of sim time (every k-th step), and always for step 0 and
+the last tick: they cost more to build than everything else the recorder writes, and the
+summary and ``load_run`` work from the ticks, controls and telemetry, never from them.
 
 The writer flushes a chunk about every second, so a coordinator that dies mid-run leaves a
 readable prefix: ``load_run`` then returns what was recorded with ``complete = False``.
@@ -24,7 +31,6 @@ import math
 import os
 import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +40,9 @@ from mcap.writer import CompressionType, Writer
 from agent.schedules import FormationSchedule
 from coordinator.analysis.summary import formation_errors_m, json_safe, pair_distance_m
 from coordinator.record import foxglove
+from coordinator.record.admm_messages import AdmmMessageLog
 from coordinator.record.channels import (
+    DEFAULT_SCENE_HZ,
     FOXGLOVE_LEVEL,
     MCAP_NAME,
     MISSING_STATUS,
@@ -47,7 +55,13 @@ from coordinator.record.channels import (
     TOPIC_SUMMARY,
     EventLevel,
 )
-from coordinator.record.reader import LoadedRun, RecordStore, assemble_run, floats
+from coordinator.record.reader import (
+    LoadedRun,
+    RecordStore,
+    assemble_run,
+    counter_deltas,
+    floats,
+)
 from protocol import keys
 from protocol.messages import Command, Control, ShareRound, Telemetry, Tick
 from protocol.scenario import Scenario
@@ -67,18 +81,15 @@ def _encode(payload: dict[str, Any]) -> bytes:
         return json.dumps(json_safe(payload), separators=(",", ":"), allow_nan=False).encode()
 
 
+def scene_stride_steps(scene_hz: float, dt_s: float) -> int:
+    """Every how many steps the scene, poses and metrics are drawn for ``scene_hz`` of sim
+    time (at least every step). Raises ValueError for a rate that is not a positive number."""
+    if not (math.isfinite(scene_hz) and scene_hz > 0.0):
+        raise ValueError(f"scene rate must be a positive number of Hz, not {scene_hz}")
+    return max(1, round(1.0 / (scene_hz * dt_s)))
+
+
 # --------------------------------------------------------------------------- recorder
-
-
-@dataclass
-class _AdmmAggregate:
-    first_recv_ns: int
-    last_recv_ns: int
-    messages: int = 0
-    neighbours: set[int] = field(default_factory=set)
-    max_round: int = -1
-    settled: bool = False
-    done_messages: int = 0
 
 
 class RunRecorder:
@@ -93,10 +104,14 @@ class RunRecorder:
     """
 
     def __init__(self, out_dir: Path, scenario: Scenario, *, scenario_path: str, run_id: str,
-                 mode: str, seed: int, latency_measured: bool = True) -> None:
+                 mode: str, seed: int, latency_measured: bool = True,
+                 record_admm: bool = False, scene_hz: float = DEFAULT_SCENE_HZ) -> None:
         """``scenario_path`` is the TOML file the scenario came from ("" for none: the record
         then holds the validated model only). ``latency_measured=False`` marks a run without
-        message latency (a replayed in-memory run): step latency is recorded as unknown."""
+        message latency (a replayed in-memory run): step latency is recorded as unknown.
+        ``record_admm``: record the ADMM messages ``on_admm`` is handed (else they are only
+        counted, ``admm_ignored``). ``scene_hz``: the rate (Hz of sim time) of the scene,
+        poses and live metrics (``scene_stride_steps``)."""
         self.out_dir = Path(out_dir)
         self.scenario = scenario
         self.run_id = keys.check_run_id(run_id)
@@ -113,16 +128,24 @@ class RunRecorder:
         self._heading = [foxglove.IDENTITY] * self._n
         self._lock = threading.Lock()
         self._store = RecordStore()
-        self._admm_pending: dict[tuple[int, int], _AdmmAggregate] = {}
-        self._admm_flushed_below = 0  # aggregates of steps below this are written
+        self._admm_log = AdmmMessageLog(self._n, self._write_admm) if record_admm else None
+        self._scene_stride = scene_stride_steps(scene_hz, self._dt)
+        self._scene_hz = scene_hz
         self._metrics_done: set[int] = set()
+        self._viz_done: set[int] = set()
+        self._newest_tick: tuple[Tick, int] | None = None  # drawn at stop if it was not
+        # Per step and robot, what the robot counted since its previous telemetry (live
+        # metrics), and each robot's newest telemetry counters to difference against.
+        self._tel_deltas: dict[tuple[int, int], dict[str, int]] = {}
+        self._tel_newest: dict[int, tuple[int, dict[str, Any]]] = {}
         self._closed = False  # stopped: messages are no longer recorded
         self._stopped: LoadedRun | None = None
         self._finished = False  # the MCAP has its footer
         self.summary: dict[str, object] | None = None  # as written by close
         self.counts: dict[str, int] = {
             "tick": 0, "control": 0, "telemetry": 0, "admm": 0, "event": 0, "command": 0,
-            "duplicates": 0, "invalid": 0, "late_admm": 0, "after_close": 0,
+            "duplicates": 0, "invalid": 0, "late_admm": 0, "admm_ignored": 0,
+            "after_close": 0,
         }
         self._reported: set[str] = set()
         self._schema_ids: dict[str, int] = {}
@@ -174,11 +197,17 @@ class RunRecorder:
             self._store.ticks[tick.step] = (payload, t_recv_ns)
             self._write(keys.sim_tick(self.run_id), "safeform.Tick", payload, t_recv_ns,
                         _sim_ns(tick.t_s))
-            self._write_viz(tick, t_recv_ns)
+            if self._newest_tick is None or tick.step > self._newest_tick[0].step:
+                self._newest_tick = (tick, t_recv_ns)
+            if self._scene_due(tick.step, tick.final):
+                self._write_viz(tick, t_recv_ns)
             prev = tick.step - 1
-            if prev in self._store.ticks and prev not in self._metrics_done:
+            prev_tick = self._store.ticks.get(prev)
+            if prev_tick is not None and prev not in self._metrics_done \
+                    and self._scene_due(prev, prev_tick[0]["final"]):
                 self._write_metrics(prev)
-            self._flush_admm(below=tick.step - 1)
+            if self._admm_log is not None:
+                self._admm_log.flush(below=tick.step - 1)
             self._maybe_flush_file()
 
     def on_control(self, control: Control, t_recv_ns: int) -> None:
@@ -215,32 +244,31 @@ class RunRecorder:
                 return
             payload = telemetry.model_dump(mode="json")
             self._store.telemetry[key] = (payload, t_recv_ns)
+            newest = self._tel_newest.get(telemetry.robot)
+            before = self._store.telemetry.get((telemetry.step - 1, telemetry.robot))
+            if before is None and newest is not None and newest[0] < telemetry.step:
+                before = (newest[1], 0)  # steps in between sent no telemetry
+            self._tel_deltas[key] = counter_deltas(payload, None if before is None
+                                                   else before[0])
+            if newest is None or telemetry.step > newest[0]:
+                self._tel_newest[telemetry.robot] = (telemetry.step, payload)
             self._write(keys.robot_telemetry(self.run_id, telemetry.robot),
                         "safeform.Telemetry", payload, t_recv_ns,
                         self._step_ns(telemetry.step))
 
     def on_admm(self, msg: ShareRound, t_recv_ns: int) -> None:
+        """An ADMM message: aggregated only when recording them (``record_admm``)."""
         with self._lock:
-            if not self._accept("admm"):
+            if self._admm_log is None and not self._closed:
+                self.counts["admm_ignored"] += 1  # not subscribed: a stray one, not recorded
                 return
-            if msg.src >= self._n or msg.dst >= self._n:
-                self._invalid("admm", f"ADMM message {msg.src} -> {msg.dst}: no such robot",
-                              t_recv_ns)
+            if not self._accept("admm") or self._admm_log is None:
                 return
-            if msg.step < self._admm_flushed_below:
-                self.counts["late_admm"] += 1
-                return
-            agg = self._admm_pending.get((msg.step, msg.src))
-            if agg is None:
-                agg = self._admm_pending[(msg.step, msg.src)] = _AdmmAggregate(t_recv_ns,
-                                                                               t_recv_ns)
-            agg.messages += 1
-            agg.neighbours.add(msg.dst)
-            agg.max_round = max(agg.max_round, msg.round)
-            agg.settled = agg.settled or msg.settled
-            agg.done_messages += int(msg.done)
-            agg.first_recv_ns = min(agg.first_recv_ns, t_recv_ns)
-            agg.last_recv_ns = max(agg.last_recv_ns, t_recv_ns)
+            late = self._admm_log.late
+            problem = self._admm_log.on_message(msg, t_recv_ns)
+            if problem is not None:
+                self._invalid("admm", problem, t_recv_ns)
+            self.counts["late_admm"] += self._admm_log.late - late
 
     def on_command(self, command: Command, t_recv_ns: int) -> None:
         """A runtime command (``formation``, ``goal``, ``stop``) on ``.../cmd/<name>``; the
@@ -264,16 +292,23 @@ class RunRecorder:
     def stop(self) -> LoadedRun:
         """Stop recording and return what was recorded, for the caller to summarise.
 
-        Writes the ADMM aggregates and live metrics still pending; every later message is
+        Writes the ADMM aggregates and live metrics still pending, and the scene of the
+        newest tick if it was not drawn (a run that ended early); every later message is
         ignored (counted ``after_close``). Calling again returns the same run. The MCAP stays
         open until ``close``, so the summary can still go into it."""
         with self._lock:
             if self._stopped is None:
                 self._closed = True
-                self._flush_admm(below=None)
+                if self._admm_log is not None:
+                    self._admm_log.flush(below=None)
+                newest = max(self._store.ticks, default=None)
                 for k in sorted(self._store.ticks):
-                    if k not in self._metrics_done:
+                    if k not in self._metrics_done and (
+                            k == newest or self._scene_due(k, self._store.ticks[k][0]["final"])):
                         self._write_metrics(k)
+                if self._newest_tick is not None \
+                        and self._newest_tick[0].step not in self._viz_done:
+                    self._write_viz(*self._newest_tick)
                 # Stopped: no callback mutates the store any more.
                 self._stopped = assemble_run(
                     self._store, self.scenario, run_id=self.run_id, mode=self.mode,
@@ -370,24 +405,20 @@ class RunRecorder:
             self._writer.flush()  # type: ignore[no-untyped-call]  # mcap leaves it unannotated
             self._last_flush = now
 
-    def _flush_admm(self, below: int | None) -> None:
-        ready = sorted(k for k in self._admm_pending if below is None or k[0] < below)
-        for key in ready:
-            agg = self._admm_pending.pop(key)
-            payload: dict[str, Any] = {
-                "step": key[0], "robot": key[1], "messages": agg.messages,
-                "neighbours": sorted(agg.neighbours), "max_round": agg.max_round,
-                "settled": agg.settled, "done_messages": agg.done_messages,
-                "first_recv_ns": agg.first_recv_ns, "last_recv_ns": agg.last_recv_ns}
-            self._store.admm[key] = payload
-            self._write(keys.robot_admm(self.run_id, key[1]), "safeform.AdmmStep", payload,
-                        agg.first_recv_ns, self._step_ns(key[0]))
-        if below is None:
-            below = max([k[0] + 1 for k in self._store.admm] + [self._admm_flushed_below])
-        self._admm_flushed_below = max(self._admm_flushed_below, below)
+    def _write_admm(self, step: int, robot: int, payload: dict[str, Any],
+                    log_time_ns: int) -> None:
+        """One step's aggregate of a robot's ADMM messages (``AdmmMessageLog``)."""
+        self._store.admm[(step, robot)] = payload
+        self._write(keys.robot_admm(self.run_id, robot), "safeform.AdmmStep", payload,
+                    log_time_ns, self._step_ns(step))
+
+    def _scene_due(self, step: int, final: bool) -> bool:
+        """Whether the scene, poses and metrics of ``step`` are drawn (``scene_hz``)."""
+        return final or step % self._scene_stride == 0
 
     def _write_viz(self, tick: Tick, t_recv_ns: int) -> None:
         """Foxglove channels of one tick: the 3D scene and every robot's pose."""
+        self._viz_done.add(tick.step)
         p, v = tick.positions(), tick.velocities()
         ref = self._schedule.at(float(tick.t_s)) if math.isfinite(tick.t_s) else None
         if ref is not None:
@@ -425,8 +456,8 @@ class RunRecorder:
                                             p[None])[0])
         tels = [self._store.telemetry[(step, i)][0] for i in range(self._n)
                 if (step, i) in self._store.telemetry]
-        admm = sum(a["messages"] for (s, _), a in self._store.admm.items() if s == step)
-        admm += sum(a.messages for (s, _), a in self._admm_pending.items() if s == step)
+        deltas = [self._tel_deltas[(step, i)] for i in range(self._n)
+                  if (step, i) in self._tel_deltas]
         payload: dict[str, Any] = {
             "step": step, "t_s": tick["t_s"], "formation_error_m": form_err,
             "min_pair_distance_m": dist,
@@ -437,7 +468,11 @@ class RunRecorder:
             "max_rounds": max((t["rounds"] for t in tels), default=None),
             "max_primal_residual_mps2": max((t["primal_residual_mps2"] for t in tels),
                                             default=None),
-            "admm_messages": admm,
+            "messages_sent": sum(d["messages_sent"] for d in deltas) if deltas else None,
+            "messages_received": sum(d["messages_received"] for d in deltas)
+            if deltas else None,
+            "admm_messages": None if self._admm_log is None
+            else self._admm_log.messages_of_step(step),
             "messages_dropped_injected_total": sum(t["messages_dropped_injected"] for t in tels)
             if tels else None,
             "messages_rejected_total": sum(t["messages_rejected"] for t in tels)
@@ -465,6 +500,8 @@ class RunRecorder:
             # rejects.
             "scenario": _nonfinite_as_strings(sc.model_dump(mode="json")),
             "t_start_ns": self._t_start_ns, "latency_measured": self._latency_measured,
+            "record_admm": self._admm_log is not None, "scene_hz": self._scene_hz,
+            "scene_stride_steps": self._scene_stride,
         }
 
 

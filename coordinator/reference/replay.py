@@ -11,8 +11,10 @@ What the in-memory record does not carry is recorded as unknown or zero, never i
 
 - step latency: unknown (the recorder is made with ``latency_measured=False``); the in-memory
   bus runs on a virtual clock, so there is no message latency to report;
-- ADMM traffic: no ``.../admm`` aggregates (the record has no per-step message counts); the
-  run's totals are in ``summary.json["messages"]``;
+- ADMM traffic: no ``.../admm`` aggregates of ADMM messages (as in a real run without
+  ``--record-admm``), and the per-step message counts ``load_run`` derives from telemetry are
+  0 (the record has no per-step message counts); the run's totals are in
+  ``summary.json["messages"]``;
 - telemetry fields the record lacks (dual residual, solve and step times, per-robot collision
   rows and message counters) are 0, as the Telemetry model has no "unknown" value;
 - runtime commands (``record.commands``): the record format has no channel for them yet; a
@@ -33,6 +35,7 @@ from agent.step import control_status
 from coordinator.analysis.recorded import summarize_and_close
 from coordinator.analysis.sampling import DEFAULT_CENTRAL_STEPS, CentralSteps
 from coordinator.analysis.summary import summarize
+from coordinator.record.channels import DEFAULT_SCENE_HZ
 from coordinator.record.writer import RunRecorder
 from coordinator.reference.inmemory import RunRecord
 from protocol.messages import Control, Telemetry, Tick, pack
@@ -43,13 +46,15 @@ INMEMORY_MODE = "inmemory"
 def record_inmemory(record: RunRecord, out_dir: Path, *, scenario_path: str | None = None,
                     run_id: str = "inmemory", seed: int | None = None,
                     t0_ns: int | None = None,
-                    central_steps: CentralSteps = DEFAULT_CENTRAL_STEPS) -> Path:
+                    central_steps: CentralSteps = DEFAULT_CENTRAL_STEPS,
+                    scene_hz: float | None = None) -> Path:
     """Write ``record`` to ``out_dir`` (``run.mcap`` and ``summary.json``); return ``out_dir``.
 
     ``scenario_path``: the TOML file the scenario came from, stored in the record (None: the
     record holds the validated scenario model only). ``seed`` defaults to the scenario's (the
     one ``run_inmemory`` uses unless told otherwise), ``t0_ns`` to now; ``central_steps``:
-    the steps the summary's central comparison re-solves.
+    the steps the summary's central comparison re-solves; ``scene_hz``: the recorder's scene
+    and metrics rate (None: its default).
     """
     out_dir = Path(out_dir)
     sc = record.scenario
@@ -66,7 +71,8 @@ def record_inmemory(record: RunRecord, out_dir: Path, *, scenario_path: str | No
     t0 = time.time_ns() if t0_ns is None else int(t0_ns)
     recorder = RunRecorder(out_dir, sc, scenario_path=scenario_path or "", run_id=run_id,
                            mode=INMEMORY_MODE, seed=sc.seed if seed is None else seed,
-                           latency_measured=False)
+                           latency_measured=False,
+                           scene_hz=DEFAULT_SCENE_HZ if scene_hz is None else scene_hz)
     exit_reason = "error"
     try:
         recorder.on_event("replayed from an in-memory run (coordinator.reference.inmemory)", t0)

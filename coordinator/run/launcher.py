@@ -1,9 +1,10 @@
 """Start and supervise one distributed run: the Zenoh router, the sim and N agents.
 
 The coordinator opens an embedded Zenoh session in router mode on ``tcp/127.0.0.1:<free
-port>`` (or connects as a client to ``--router``), subscribes to ticks, controls, telemetry,
-ADMM traffic and commands (feeding the ``RunRecorder``, through bounded queues drained in
-batches: ``Intake``) and to liveliness, and only then starts the sim and
+port>`` (or connects as a client to ``--router``), subscribes to ticks, controls, telemetry
+and commands, and with ``record_admm`` to the ADMM traffic (feeding the ``RunRecorder``,
+through bounded queues drained in batches: ``Intake``) and to liveliness, and only then
+starts the sim and
 one ``python -m agent`` per robot as subprocesses (never a fork after ``zenoh.open``). Each
 child's output goes to ``<out>/logs/<name>.log``; the sim writes its counters to
 ``<out>/logs/sim-stats.json``.
@@ -130,6 +131,10 @@ class LaunchOptions:
     # The steps whose central QP and half split the summary re-solves: at most this many,
     # evenly spaced, or "all" (coordinator.analysis.sampling).
     central_steps: CentralSteps = DEFAULT_CENTRAL_STEPS
+    # Debugging: also subscribe to the robots' ADMM messages and record them (the recorder's
+    # record_admm); off, the coordinator never decodes them.
+    record_admm: bool = False
+    scene_hz: float | None = None  # the recorder's scene and metrics rate; None: its default
 
 
 @dataclass(frozen=True, slots=True)
@@ -316,9 +321,9 @@ def open_coordinator_session(router: str | None, loop: asyncio.AbstractEventLoop
 
 class Intake:
     """The coordinator's subscriptions: the run's ticks in one bounded queue, everything
-    else it records (controls, telemetry, ADMM messages, commands) in another, each drained
-    by its own task. Robot states are not subscribed: the record does not hold them (the
-    sim's ticks are the truth)."""
+    else it records (controls, telemetry, commands; ADMM messages only with ``record_admm``)
+    in another, each drained by its own task. Robot states are not subscribed: the record
+    does not hold them (the sim's ticks are the truth)."""
 
     def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
         self.ticks = SampleQueue(loop)
@@ -327,15 +332,21 @@ class Intake:
         self._handler: Callable[[str, bytes, int], None] | None = None
 
     @staticmethod
-    def subscriptions_of(run: str) -> tuple[tuple[str, list[str]], ...]:
-        """The key expressions the coordinator reads: ticks, and the rest."""
+    def subscriptions_of(run: str, *, record_admm: bool = False
+                         ) -> tuple[tuple[str, list[str]], ...]:
+        """The key expressions the coordinator reads: ticks, and the rest. The ADMM keys only
+        with ``record_admm``: they carry most of a run's messages, and decoding them was most
+        of the coordinator's work per step."""
+        admm = [keys.all_robots(run, "admm")] if record_admm else []
         return (("ticks", [keys.sim_tick(run)]),
                 ("traffic", [keys.all_robots(run, "control"), keys.all_robots(run, "telemetry"),
-                             keys.all_robots(run, "admm"), keys.all_commands(run)]))
+                             *admm, keys.all_commands(run)]))
 
-    def subscriptions(self, run: str) -> list[tuple[SampleQueue, list[str]]]:
+    def subscriptions(self, run: str, *, record_admm: bool = False
+                      ) -> list[tuple[SampleQueue, list[str]]]:
         queues = {"ticks": self.ticks, "traffic": self.traffic}
-        return [(queues[name], exprs) for name, exprs in self.subscriptions_of(run)]
+        return [(queues[name], exprs)
+                for name, exprs in self.subscriptions_of(run, record_admm=record_admm)]
 
     def start(self, handler: Callable[[str, bytes, int], None]) -> None:
         self._handler = handler
@@ -580,8 +591,8 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
                      interrupt: asyncio.Event) -> RunOutcome:
     """Run ``scenario`` (as loaded from ``options.scenario_path``, CLI overrides not yet
     applied) end to end; setting ``interrupt`` stops it. ``recorder_factory`` is called like
-    ``RunRecorder(out_dir, scenario, scenario_path=, run_id=, mode=, seed=)`` with the
-    effective scenario.
+    ``RunRecorder(out_dir, scenario, scenario_path=, run_id=, mode=, seed=, record_admm=)``
+    (and ``scene_hz=`` when the options set it) with the effective scenario.
 
     The record is summarised and closed (``summary.json`` written) whatever happens, also
     when this raises.
@@ -605,8 +616,10 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
     endpoint, connect = open_coordinator_session(
         options.router, loop, listen=None if options.launch else DEFAULT_CONNECT, user=user)
     try:
+        scene = {} if options.scene_hz is None else {"scene_hz": options.scene_hz}
         recorder = recorder_factory(out_dir, eff, scenario_path=str(scenario_path), run_id=run,
-                                    mode=eff.mode, seed=eff.seed)
+                                    mode=eff.mode, seed=eff.seed,
+                                    record_admm=options.record_admm, **scene)
     except BaseException:
         endpoint.close()
         raise
@@ -628,7 +641,7 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
             # go through bounded queues drained in batches (``SampleQueue``): a flood on the
             # run's keys costs bounded work per loop iteration, and ticks have their own
             # queue, so the final tick is seen and the run ends whatever else arrives.
-            for queue, key_exprs in intake.subscriptions(run):
+            for queue, key_exprs in intake.subscriptions(run, record_admm=options.record_admm):
                 for key_expr in key_exprs:
                     endpoint.subscribe_queued(key_expr, queue)
             intake.start(monitor.on_sample)

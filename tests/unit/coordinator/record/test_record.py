@@ -12,7 +12,7 @@ from mcap.reader import make_reader
 
 import coordinator.record.writer as record_mod
 from coordinator.analysis.recorded import summarize_and_close
-from coordinator.record.reader import load_run
+from coordinator.record.reader import RecordStore, counter_deltas, load_run, telemetry_counts
 from coordinator.record.writer import RunRecorder
 from coordinator.reference.inmemory import run_inmemory
 from coordinator.reference.replay import summary_from_record
@@ -59,11 +59,20 @@ def _synthetic(scenario: Scenario, steps: int = STEPS
     return ticks, controls, us
 
 
+# Per step, each synthetic robot sends 6 ADMM messages and its control, and receives the
+# tick and 6 ADMM messages; fault injection drops one message of every step after the first.
+SENT_PER_STEP = 7
+RECEIVED_PER_STEP = 7
+
+
 def _telemetry(step: int, robot: int) -> Telemetry:
     return Telemetry(step=step, robot=robot, rounds=3 + step + robot,
                      primal_residual_mps2=1e-3 * (robot + 1), dual_residual_mps2=2e-4,
                      solve_time_s=1e-4, step_time_s=2e-3, active_collision_rows=0,
-                     infeasible=(step, robot) == (1, 0))
+                     infeasible=(step, robot) == (1, 0),
+                     messages_sent=SENT_PER_STEP * (step + 1),
+                     messages_received=RECEIVED_PER_STEP * (step + 1),
+                     messages_dropped_injected=step, messages_rejected=0)
 
 
 def _share(step: int, src: int, dst: int, rnd: int, done: bool = False) -> ShareRound:
@@ -72,11 +81,14 @@ def _share(step: int, src: int, dst: int, rnd: int, done: bool = False) -> Share
 
 
 def _record(out: Path, scenario: Scenario, *, skip: tuple[int, int] | None = None,
-            duplicate: bool = False) -> tuple[RunRecorder, dict[str, object], np.ndarray]:
-    """Record a synthetic run; every message of step k arrives at T0 + k * 50 ms + offset."""
+            duplicate: bool = False, record_admm: bool = False,
+            scene_hz: float = record_mod.DEFAULT_SCENE_HZ
+            ) -> tuple[RunRecorder, dict[str, object], np.ndarray]:
+    """Record a synthetic run; every message of step k arrives at T0 + k * 50 ms + offset.
+    The recorder is handed every ADMM message; it keeps them only with ``record_admm``."""
     ticks, controls, us = _synthetic(scenario)
     rec = RunRecorder(out, scenario, scenario_path=str(EX1), run_id=RUN, mode="lockstep",
-                      seed=11)
+                      seed=11, record_admm=record_admm, scene_hz=scene_hz)
     rec.on_event("robot/0 joined", T0_NS - 1000)
     for k, tick in enumerate(ticks):
         base = T0_NS + k * STEP_NS
@@ -131,9 +143,17 @@ def test_round_trip_arrays_and_params(tmp_path: Path, scenario: Scenario) -> Non
     np.testing.assert_array_equal(run.step_latency_ms[:-1], np.full(STEPS, float(n)))
     assert math.isnan(run.step_latency_ms[-1])
     np.testing.assert_array_equal(run.tick_recv_ns, T0_NS + STEP_NS * np.arange(STEPS + 1))
-    # ADMM: 3 rounds to 2 neighbours per robot and step, aggregated into one record.
-    np.testing.assert_array_equal(run.admm_messages[:-1], np.full((STEPS, n), 6))
-    np.testing.assert_array_equal(run.admm_max_round[:-1], np.full((STEPS, n), 2))
+    # ADMM, by default from telemetry: the counters' per-step increase, rounds - 1.
+    assert not run.admm_recorded and not run.params["record_admm"]
+    np.testing.assert_array_equal(run.messages_sent[:-1], np.full((STEPS, n), SENT_PER_STEP))
+    np.testing.assert_array_equal(run.messages_received[:-1],
+                                  np.full((STEPS, n), RECEIVED_PER_STEP))
+    np.testing.assert_array_equal(run.messages_dropped_injected[:-1, 0], [0, 1, 1, 1])
+    np.testing.assert_array_equal(run.messages_rejected[:-1], np.zeros((STEPS, n)))
+    assert np.all(run.messages_sent[-1] == -1)  # the final tick has no telemetry
+    np.testing.assert_array_equal(run.admm_messages[:-1], run.messages_sent[:-1])
+    np.testing.assert_array_equal(run.admm_max_round[:-1], want_rounds.astype(int) - 1)
+    assert np.all(run.admm_max_round[-1] == -1)
     assert run.events[0] == (T0_NS - 1000, "info", "robot/0 joined")
 
     sc = scenario.safety
@@ -147,8 +167,40 @@ def test_round_trip_arrays_and_params(tmp_path: Path, scenario: Scenario) -> Non
     assert run.u.shape == run.u_des.shape == (STEPS + 1, n, dim)
 
 
-def test_mcap_channels_schemas_and_counts(tmp_path: Path, scenario: Scenario) -> None:
-    _record(tmp_path, scenario)
+def test_record_admm_aggregates_the_admm_messages(tmp_path: Path, scenario: Scenario) -> None:
+    rec, _, _ = _record(tmp_path, scenario, record_admm=True)
+    run = load_run(tmp_path)
+    n = scenario.n_robots
+    assert run.admm_recorded and run.params["record_admm"]
+    # 3 rounds to 2 neighbours per robot and step, aggregated into one record.
+    np.testing.assert_array_equal(run.admm_messages[:-1], np.full((STEPS, n), 6))
+    np.testing.assert_array_equal(run.admm_max_round[:-1], np.full((STEPS, n), 2))
+    # The telemetry counts are there as without the flag.
+    np.testing.assert_array_equal(run.messages_sent[:-1], np.full((STEPS, n), SENT_PER_STEP))
+    assert rec.counts["admm"] == STEPS * n * 6 and rec.counts["admm_ignored"] == 0
+    with open(tmp_path / "run.mcap", "rb") as f:
+        metrics = [json.loads(m.data) for _, _, m in
+                   make_reader(f).iter_messages(topics=["/metrics/step"])]
+    assert [m["admm_messages"] for m in metrics] == [6 * n, 6 * n, 0]
+
+
+def test_without_record_admm_no_admm_message_is_recorded(tmp_path: Path,
+                                                         scenario: Scenario) -> None:
+    rec, summary, _ = _record(tmp_path, scenario)
+    n = scenario.n_robots
+    assert rec.counts["admm"] == 0 and rec.counts["admm_ignored"] == STEPS * n * 6
+    with open(tmp_path / "run.mcap", "rb") as f:
+        topics = {ch.topic for ch in make_reader(f).get_summary().channels.values()}
+    assert not any(t.endswith("/admm") for t in topics)
+    recorder_counts = summary["recorder"]
+    assert isinstance(recorder_counts, dict) and recorder_counts["admm_ignored"] == STEPS * n * 6
+
+
+@pytest.mark.parametrize("record_admm", [False, True])
+def test_mcap_channels_schemas_and_counts(tmp_path: Path, scenario: Scenario,
+                                          record_admm: bool) -> None:
+    # Every tick drawn (a rate above 1/dt), to count one message per tick on every channel.
+    _record(tmp_path, scenario, record_admm=record_admm, scene_hz=2.0 / scenario.dt_s)
     n = scenario.n_robots
     with open(tmp_path / "run.mcap", "rb") as f:
         reader = make_reader(f)
@@ -173,7 +225,8 @@ def test_mcap_channels_schemas_and_counts(tmp_path: Path, scenario: Scenario) ->
         expected[f"/viz/robot/{i}/pose"] = STEPS + 1  # Foxglove channels, one per tick
         expected[keys.robot_control(RUN, i)] = STEPS
         expected[keys.robot_telemetry(RUN, i)] = STEPS
-        expected[keys.robot_admm(RUN, i)] = STEPS  # one aggregate per step and robot
+        if record_admm:
+            expected[keys.robot_admm(RUN, i)] = STEPS  # one aggregate per step and robot
     assert counts == expected
     assert by_topic["/run/events"].schema_id in mcap_summary.schemas
     assert mcap_summary.schemas[by_topic["/run/events"].schema_id].name == "foxglove.Log"
@@ -182,6 +235,77 @@ def test_mcap_channels_schemas_and_counts(tmp_path: Path, scenario: Scenario) ->
     metrics = payloads["/metrics/step"]
     assert [m["controls_received"] for m in metrics] == [n] * STEPS + [0]
     assert metrics[0]["step_latency_ms"] == float(n)
+    assert [m["messages_sent"] for m in metrics] == [SENT_PER_STEP * n] * STEPS + [None]
+    assert [m["admm_messages"] for m in metrics] == \
+        ([6 * n] * STEPS + [0] if record_admm else [None] * (STEPS + 1))
+
+
+def _drawn_steps(path: Path) -> dict[str, list[int]]:
+    """Per drawn channel, the steps it was drawn at (from the publish time, sim time)."""
+    out: dict[str, list[int]] = {}
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            if channel.topic.startswith("/viz/") or channel.topic == "/metrics/step":
+                out.setdefault(channel.topic, []).append(round(message.publish_time / STEP_NS))
+    return out
+
+
+def test_scene_and_metrics_at_the_scene_rate_last_tick_always(tmp_path: Path,
+                                                               scenario: Scenario) -> None:
+    # 10 Hz at dt 0.05 s: every 2nd step; 4 Hz: every 5th, so of ticks 0..4 only 0, and the
+    # final tick 4, which is always drawn.
+    assert record_mod.scene_stride_steps(10.0, 0.05) == 2
+    assert record_mod.scene_stride_steps(4.0, 0.05) == 5
+    assert record_mod.scene_stride_steps(1000.0, 0.05) == 1
+    for hz, want in ((10.0, [0, 2, 4]), (4.0, [0, 4])):
+        out = tmp_path / f"hz{hz:g}"
+        _record(out, scenario, scene_hz=hz)
+        drawn = _drawn_steps(out / "run.mcap")
+        assert drawn["/viz/scene"] == want and drawn["/metrics/step"] == want
+        assert all(drawn[f"/viz/robot/{i}/pose"] == want for i in range(scenario.n_robots))
+        run = load_run(out)  # every tick, control and telemetry is still recorded
+        assert run.n_ticks == STEPS + 1 and np.all(run.tick_received)
+        assert run.params["scene_hz"] == hz
+        assert np.isfinite(run.rounds[:-1]).all()
+
+
+def test_a_run_that_ends_early_draws_its_last_tick(tmp_path: Path, scenario: Scenario) -> None:
+    ticks, _, _ = _synthetic(scenario)
+    rec = RunRecorder(tmp_path, scenario, scenario_path=str(EX1), run_id=RUN, mode="lockstep",
+                      seed=0, scene_hz=4.0)  # every 5th step
+    for k in range(3):  # ticks 0..2, none final: the run was interrupted
+        rec.on_tick(ticks[k], T0_NS + k * STEP_NS)
+    summarize_and_close(rec, exit_reason="interrupted", wall_time_s=0.1, messages={})
+    drawn = _drawn_steps(tmp_path / "run.mcap")
+    assert drawn["/viz/scene"] == [0, 2] and drawn["/metrics/step"] == [0, 2]
+
+
+def test_scene_rate_must_be_positive(tmp_path: Path, scenario: Scenario) -> None:
+    for bad in (0.0, -1.0, math.nan, math.inf):
+        with pytest.raises(ValueError, match="scene rate"):
+            RunRecorder(tmp_path, scenario, scenario_path=str(EX1), run_id=RUN,
+                        mode="lockstep", seed=0, scene_hz=bad)
+
+
+def test_counter_deltas_difference_and_restart() -> None:
+    first = {"messages_sent": 5, "messages_received": 4, "messages_dropped_injected": 1,
+             "messages_rejected": 0}
+    assert counter_deltas(first, None) == first
+    later = {"messages_sent": 12, "messages_received": 10, "messages_dropped_injected": 1,
+             "messages_rejected": 2}
+    assert counter_deltas(later, first) == {"messages_sent": 7, "messages_received": 6,
+                                            "messages_dropped_injected": 0,
+                                            "messages_rejected": 2}
+    # A restarted robot counts from 0 again: its new counts are the step's.
+    restarted = {"messages_sent": 3, "messages_received": 2, "messages_dropped_injected": 0,
+                 "messages_rejected": 0}
+    assert counter_deltas(restarted, later) == restarted
+    # Telemetry of a gap: the next one is differenced against the last before it.
+    store = RecordStore()
+    for step, msg in ((0, first), (3, later)):
+        store.telemetry[(step, 0)] = ({"step": step, **msg}, 0)
+    counts = telemetry_counts(store, 5, 1)
+    np.testing.assert_array_equal(counts["messages_sent"][:, 0], [5, -1, -1, 7, -1])
 
 
 def test_log_and_publish_times(tmp_path: Path, scenario: Scenario) -> None:
