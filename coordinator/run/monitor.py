@@ -36,6 +36,10 @@ if TYPE_CHECKING:  # the reader pulls in mcap; only its type is needed here
     from coordinator.record.reader import LoadedRun
 
 MESSAGE_COUNTERS = ("sent", "received", "dropped_injected", "rejected")
+# Keys whose owner and kind the monitor remembers: a run has a few per robot; the bound keeps a
+# flood of made-up keys under a subscribed pattern from growing the cache without end.
+_ROUTE_CACHE_MAX = 4096
+Route = tuple[tuple[str, ...], tuple[int, str] | None]  # owners, (robot, leaf) of a key
 EventLevel = Literal["debug", "info", "warning", "error"]
 
 
@@ -142,7 +146,8 @@ class RunMonitor:
     """Decodes the run's traffic for the recorder and keeps what the launcher needs to know.
 
     It takes every key it records (``on_sample``, fed in bounded batches by
-    ``coordinator.run.launcher.Intake``): a message is accepted only from the process that owns
+    ``coordinator.run.launcher.Intake``, which subscribes to the ADMM keys only when they are
+    recorded, ``--record-admm``): a message is accepted only from the process that owns
     its key (``protocol.keys.owners_of``) and, for a robot's key, only when
     the body's ``robot`` / ``src`` is that robot; everything else is rejected and counted.
     Liveliness changes are dated when they reached the Zenoh thread (``t_ns``), so a loss is
@@ -167,31 +172,43 @@ class RunMonitor:
         self._present: set[tuple[str, str]] = set()
         self._latest_telemetry: dict[int, Telemetry] = {}
         self._waiting: set[int] = set()
+        # Every sample is routed on its key: its owners and kind are computed once per key.
+        self._tick_key = keys.sim_tick(run)
+        self._routes: dict[str, Route] = {}
+        self._handlers: dict[str, Callable[..., None]] = {
+            "control": self.on_control_payload, "telemetry": self.on_telemetry_payload,
+            "state": self.on_state_payload}
 
     # ------------------------------------------------------------------ traffic
 
     def on_sample(self, key: str, payload: bytes, t_recv_ns: int) -> None:
         """Any sample on the run's keys: dispatch on the key, check the sender owns it."""
-        owners = keys.owners_of(self.run, key)
-        robot = keys.parse_robot_key(self.run, key)
+        owners, robot = self._route(key)
         if not owners:
             self._reject(RejectReason.unknown_sender, f"a message on {key!r}, which no "
                          "process of the run publishes")
             return
-        if key == keys.sim_tick(self.run):
+        if key == self._tick_key:
             self.on_tick_payload(payload, t_recv_ns, sender="sim")
         elif robot is not None:
-            handler = {"control": self.on_control_payload, "telemetry": self.on_telemetry_payload,
-                       "admm": self.on_admm_payload, "state": self.on_state_payload}.get(robot[1])
-            if handler is None:
-                self._reject(RejectReason.unknown_kind, f"a message on {key!r}")
-            elif robot[1] == "admm":
+            handler = self._handlers.get(robot[1])
+            if robot[1] == "admm":  # subscribed only with --record-admm
                 self.on_admm_payload(payload, t_recv_ns, sender=owners[0],
                                      dsts=keys.admm_destinations(key))
+            elif handler is None:
+                self._reject(RejectReason.unknown_kind, f"a message on {key!r}")
             else:
                 handler(payload, t_recv_ns, sender=owners[0])
         else:
             self.on_command_payload(payload, t_recv_ns, senders=owners)
+
+    def _route(self, key: str) -> Route:
+        route = self._routes.get(key)
+        if route is None:
+            route = (keys.owners_of(self.run, key), keys.parse_robot_key(self.run, key))
+            if len(self._routes) < _ROUTE_CACHE_MAX:
+                self._routes[key] = route
+        return route
 
     def _reject(self, reason: RejectReason, detail: str) -> None:
         self.inbound.reject(Rejection(reason, detail))
