@@ -13,6 +13,7 @@ interrupted with SIGINT.
 
 from __future__ import annotations
 
+import json
 import math
 import signal
 import time
@@ -106,6 +107,36 @@ async def test_distributed_run_reproduces_the_inmemory_reference(
     if name != FULL_LENGTH:
         assert run.n_steps == round(CUT_S / scenario.dt_s)
     assert_reproduces_reference(run)  # the scenario that ran: the file, or its cut
+
+
+async def test_default_record_holds_no_admm_messages_and_counts_from_telemetry(
+        paper_runs: dict[str, CoordinatorProcess]) -> None:
+    coord = paper_runs[FULL_LENGTH]
+    run = _loaded(coord)
+    summary = coord.summary()
+    assert not run.admm_recorded and not run.params["record_admm"]
+    assert summary["recorder"]["admm"] == 0 and summary["recorder"]["admm_ignored"] == 0
+    # The per-step counts differenced from telemetry add up to the robots' last counters,
+    # which the summary's totals hold together with the sim's.
+    sim_stats = json.loads((coord.out_dir / "logs" / "sim-stats.json").read_text())
+    sent = run.messages_sent[:-1]
+    assert np.all(sent > 0), "a step without telemetry or without messages"
+    assert int(sent.sum()) == summary["messages"]["sent"] - sim_stats["sent"]
+    assert np.all(run.admm_max_round[:-1] == run.rounds[:-1] - 1)
+
+
+async def test_record_admm_records_every_admm_message(launcher: Launcher,
+                                                      tmp_path: Path) -> None:
+    short = with_duration(SCENARIOS / "paper_ex1_rigid.toml", 1.0, tmp_path / "ex1_1s.toml")
+    code, coord = await launcher.run("admm", str(short), "--record-admm", "--no-report",
+                                     timeout_s=60.0)
+    assert code == 0, coord.output
+    run = _loaded(coord)
+    assert run.admm_recorded and run.params["record_admm"]
+    assert np.all(run.admm_messages[:-1] > 0) and np.all(run.admm_max_round[:-1] >= 0)
+    # The coordinator saw at most what the robots sent (their counts include the controls).
+    assert int(run.admm_messages.sum()) < int(run.messages_sent[:-1].sum())
+    assert coord.summary()["recorder"]["admm"] > 0
 
 
 async def test_run_with_drops_and_latency_completes_without_collision(

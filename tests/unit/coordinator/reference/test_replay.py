@@ -40,8 +40,10 @@ def record(scenario: Scenario) -> RunRecord:
 
 @pytest.fixture(scope="module")
 def run_dir(record: RunRecord, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    # The scene drawn at every tick (a rate of 1/dt), so every tick's scene, poses and
+    # metrics can be checked against the arrays; the default rate is tested with the recorder.
     return record_inmemory(record, tmp_path_factory.mktemp("replay"), scenario_path=str(EX3),
-                           t0_ns=1_000_000_000)
+                           t0_ns=1_000_000_000, scene_hz=1.0 / record.scenario.dt_s)
 
 
 @pytest.fixture(scope="module")
