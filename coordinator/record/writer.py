@@ -244,12 +244,13 @@ class RunRecorder:
                 return
             payload = telemetry.model_dump(mode="json")
             self._store.telemetry[key] = (payload, t_recv_ns)
+            # Differenced against the robot's telemetry of the step before, else its newest
+            # older one (steps in between sent none); the reader does the same in step order.
             newest = self._tel_newest.get(telemetry.robot)
             before = self._store.telemetry.get((telemetry.step - 1, telemetry.robot))
-            if before is None and newest is not None and newest[0] < telemetry.step:
-                before = (newest[1], 0)  # steps in between sent no telemetry
-            self._tel_deltas[key] = counter_deltas(payload, None if before is None
-                                                   else before[0])
+            previous = before[0] if before is not None else (
+                newest[1] if newest is not None and newest[0] < telemetry.step else None)
+            self._tel_deltas[key] = counter_deltas(payload, previous)
             if newest is None or telemetry.step > newest[0]:
                 self._tel_newest[telemetry.robot] = (telemetry.step, payload)
             self._write(keys.robot_telemetry(self.run_id, telemetry.robot),
