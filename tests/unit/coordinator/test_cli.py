@@ -9,6 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from coordinator.cli import app
+from coordinator.record.reader import load_run
 from coordinator.reference.inmemory import run_inmemory
 from coordinator.reference.replay import record_inmemory
 from protocol.scenario import load_scenario
@@ -93,3 +94,28 @@ def test_central_steps_is_all_or_a_count(run_dir: Path, tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["central_comparison"]["selection"] == "all"  # 40 steps: all of them
+
+
+def test_run_refuses_a_scene_rate_that_is_not_positive(tmp_path: Path) -> None:
+    for bad in ("0", "-5", "nan"):
+        result = runner.invoke(app, ["run", "--scene-hz", bad, "--out", str(tmp_path / "x")])
+        assert result.exit_code == 2, (bad, result.output)
+        assert "--scene-hz must be a positive number" in result.output
+    assert not (tmp_path / "x").exists()  # nothing launched, nothing written
+
+
+def test_run_in_memory_refuses_record_admm(tmp_path: Path) -> None:
+    result = runner.invoke(app, ["run", "--in-memory", "--record-admm", "--out",
+                                 str(tmp_path / "x")])
+    assert result.exit_code == 2
+    assert "--record-admm" in result.output
+
+
+def test_run_in_memory_draws_the_scene_at_scene_hz(tmp_path: Path) -> None:
+    scenario = with_duration(SCENARIOS / "paper_ex1_rigid.toml", 1.0, tmp_path / "ex1.toml")
+    out = tmp_path / "run"
+    result = runner.invoke(app, ["run", str(scenario), "--in-memory", "--no-report",
+                                 "--scene-hz", "5", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    run = load_run(out)
+    assert run.params["scene_hz"] == 5.0 and run.params["scene_stride_steps"] == 4
