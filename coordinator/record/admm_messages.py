@@ -5,7 +5,9 @@ per-step ADMM figures come from the robots' telemetry (``coordinator.record.read
 ``AdmmMessageLog`` is the one place that knows the ADMM message's shape: it aggregates the
 messages each robot sent in a step (count, destinations, last round, flags, receive times)
 into one ``safeform.AdmmStep`` message on ``.../robot/<i>/admm``, because the raw traffic is
-O(rounds x neighbours) a step and would dominate the file. The aggregate of step k is written
+O(rounds x neighbours) a step and would dominate the file. It takes the per-partner rounds
+(``ShareRound``) the monitor unpacks from each ``ShareBundle`` publication, so ``messages``
+counts entries, one per round and partner. The aggregate of step k is written
 once tick k+2 arrives (or at the end); a message of a step already written is counted late.
 
 Only ``on_message`` reads the message; when the wire's ADMM message changes, it is the one

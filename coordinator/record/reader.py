@@ -119,11 +119,13 @@ class LoadedRun:
       (``fallback`` includes ``brake``).
     - per-step message counts (T, N) int, from each robot's telemetry (its cumulative
       counters, differenced between its consecutive telemetry messages; -1: no telemetry):
-      ``messages_sent`` (its ADMM messages and its control), ``messages_received``,
+      ``messages_sent`` (its publications: ADMM bundles and its control),
+      ``messages_received``,
       ``messages_dropped_injected`` and ``messages_rejected``.
     - ADMM aggregates (T, N) int: ``admm_messages`` sent by robot i in step k and
       ``admm_max_round``, the last round index (-1: none). With ``admm_recorded`` (a run
-      recorded with ``--record-admm``) they count the ADMM messages the coordinator saw;
+      recorded with ``--record-admm``) they count the ADMM entries (one per round and
+      partner) the coordinator saw;
       without, they come from telemetry: ``messages_sent`` (so its control is counted too)
       and ``rounds - 1``.
     - ``events``: ``(t_ns, level, text)`` in recording order.

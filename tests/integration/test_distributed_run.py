@@ -134,9 +134,8 @@ async def test_record_admm_records_every_admm_message(launcher: Launcher,
     run = _loaded(coord)
     assert run.admm_recorded and run.params["record_admm"]
     assert np.all(run.admm_messages[:-1] > 0) and np.all(run.admm_max_round[:-1] >= 0)
-    # The coordinator saw at most what the robots sent (their counts include the controls).
-    assert int(run.admm_messages.sum()) < int(run.messages_sent[:-1].sum())
-    assert coord.summary()["recorder"]["admm"] > 0
+    assert coord.summary()["recorder"]["admm"] == int(run.admm_messages.sum()) \
+        + coord.summary()["recorder"]["late_admm"]
 
 
 async def test_run_with_drops_and_latency_completes_without_collision(

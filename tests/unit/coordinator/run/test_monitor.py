@@ -18,7 +18,7 @@ from coordinator.run import launcher
 from coordinator.run.launcher import Intake, LaunchOptions, launch_run
 from coordinator.run.monitor import PlainProgress, RunMonitor
 from protocol import keys
-from protocol.messages import Control, ShareRound, Telemetry, Tick, pack
+from protocol.messages import Control, ShareBundle, ShareRound, Telemetry, Tick, pack
 from protocol.scenario import Scenario, load_scenario
 from protocol.transport import Inbound, Outbound, SampleQueue
 
@@ -28,7 +28,8 @@ RUN = "monitor-test"
 
 
 def _admm_keys(n: int) -> list[str]:
-    return [keys.robot_admm_to(RUN, i, j) for i in range(n) for j in range(n) if i != j] \
+    return [keys.robot_admm_to(RUN, i, [j]) for i in range(n) for j in range(n) if i != j] \
+        + [keys.robot_admm_to(RUN, i, [j for j in range(n) if j != i]) for i in range(n)] \
         + [keys.robot_admm(RUN, i) for i in range(n)]
 
 
@@ -103,7 +104,8 @@ def test_launch_run_declares_admm_subscriptions_only_with_the_flag(
 
 def _feed_run(monitor: RunMonitor, scenario: Scenario, steps: int) -> None:
     """Ticks, controls, telemetry and ring ADMM traffic of ``steps`` steps, as samples on
-    their keys (every robot sends 2 rounds to each of its two ring neighbours a step)."""
+    their keys (every robot publishes 2 rounds a step, each one bundle with an entry for each
+    of its two ring neighbours)."""
     n, dim = scenario.n_robots, scenario.dim
     p, v = scenario.initial_state()
     sim = Outbound("sim", key=None)
@@ -122,11 +124,11 @@ def _feed_run(monitor: RunMonitor, scenario: Scenario, steps: int) -> None:
         if k == steps:
             break
         for i in range(n):
+            partners = ((i + 1) % n, (i - 1) % n)
             for rnd in range(2):
-                for j in ((i + 1) % n, (i - 1) % n):
-                    sample(keys.robot_admm_to(RUN, i, j), robots[i], ShareRound(
-                        step=k, src=i, dst=j, history=((rnd, (0.0,)),), ack=rnd - 1,
-                        converged=(False,), done=rnd == 1))
+                sample(keys.robot_admm_to(RUN, i, partners), robots[i], ShareBundle.of([
+                    ShareRound(step=k, src=i, dst=j, history=((rnd, (0.0,)),), ack=rnd - 1,
+                               converged=(False,), done=rnd == 1) for j in partners]))
             sample(keys.robot_control(RUN, i), robots[i],
                    Control(step=k, robot=i, u=pack(np.zeros(dim)), u_des=pack(np.zeros(dim))))
             sample(keys.robot_telemetry(RUN, i), robots[i], Telemetry(
@@ -151,7 +153,7 @@ def test_record_admm_records_every_admm_message(tmp_path: Path, record_admm: boo
     run = load_run(tmp_path)
     np.testing.assert_array_equal(run.messages_sent[:-1], np.full((steps, n), 5))
     assert run.admm_recorded == record_admm
-    if record_admm:  # 2 rounds to 2 neighbours: 4 messages, last round 1
+    if record_admm:  # 2 rounds to 2 neighbours: 4 entries, last round 1
         np.testing.assert_array_equal(run.admm_messages[:-1], np.full((steps, n), 4))
         np.testing.assert_array_equal(run.admm_max_round[:-1], np.full((steps, n), 1))
         assert rec.counts["admm"] == 4 * n * steps
