@@ -1,14 +1,17 @@
 """The envelope codec: every payload on the wire is one msgpack map
 
-    {v: 1, kind, sender, seq, t_send_ns, body, mac}
+    {v: 2, kind, sender, seq, t_send_ns, body, mac}
 
-``body`` is the message model's ``model_dump()`` (packed float vectors are float64 LE bytes).
-``mac`` is HMAC-SHA256 over the canonical msgpack of ``[v, kind, sender, seq, t_send_ns,
-body]`` when the run has a key, else the plain SHA-256 digest of the same bytes. Canonical
-means: maps with their keys sorted by the keys' msgpack bytes, integers in their shortest form,
-floats as float64, strings as str and bytes as bin. The receiver recomputes it from what it
-unpacked, so a peer written in another language only has to follow that rule, not reproduce
-our map order.
+``body`` is a bin: the msgpack of the message model's ``model_dump()`` (a map; packed float
+vectors in it are float64 LE bytes). ``mac`` is HMAC-SHA256, when the run has a key, over the
+msgpack array ``[v, kind, sender, seq, t_send_ns]`` followed by ``body``'s bytes exactly as
+they travel; without a key it is the plain SHA-256 digest of the same bytes. The array is
+packed in msgpack's shortest forms (integers in their shortest encoding, strings as str), so
+a peer written in another language computes the same bytes from the fields; the body is
+signed as it is, so nobody has to reproduce anybody's map order, and the receiver never
+rebuilds or repacks it. (Version 1 signed a canonical form of the unpacked body, re-sorted
+and re-packed on every send and receive: ~15 us a message, half of a decode. A version-1
+payload is rejected ``wrong_version`` with a detail that says so.)
 
 What is protected. With a run key: authenticity and integrity (nobody without the key can
 make a payload any receiver accepts) and, with ``ReplayGuard``, no replays. Without a key the
@@ -17,12 +20,12 @@ cannot move a receiver's replay window), but it is no defence against forgery: a
 router can compute it, and a well-formed forged message is accepted like a genuine one. What
 still holds without a key is that forged input cannot crash a receiver, put a non-finite
 number into its math (``non_finite``), or push a sender's replay window more than
-``MAX_SEQ_LEAD_US`` beyond the receiver's clock.
+``MAX_SEQ_LEAD_US`` beyond the receiver's clock. Without a key no HMAC is computed.
 
 Pure: no IO. ``decode`` never raises; it returns an ``Envelope`` or a ``Rejection`` naming the
 first check that failed, in this order: size, msgpack, version, envelope fields, mac, kind,
-expected kind, body, finite. The mac is checked before the body is parsed, so an
-unauthenticated sender never reaches pydantic.
+expected kind, body msgpack, body, finite. The mac is checked before the body is even
+unpacked, so an unauthenticated sender never reaches the body's parser or pydantic.
 """
 
 from __future__ import annotations
@@ -31,10 +34,12 @@ import hashlib
 import hmac
 import logging
 import math
+import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from enum import StrEnum
+from functools import lru_cache
 from typing import Any, Final
 
 import msgpack
@@ -42,7 +47,7 @@ from pydantic import BaseModel, ValidationError
 
 from protocol.messages import MESSAGE_TYPES, Message
 
-VERSION: Final = 1
+VERSION: Final = 2
 DEFAULT_MAX_BYTES: Final = 1 << 20
 MAC_BYTES: Final = hashlib.sha256().digest_size
 UINT64_MAX: Final = (1 << 64) - 1
@@ -51,8 +56,9 @@ _REQUIRED_FIELDS: Final = ("v", "kind", "sender", "seq", "t_send_ns", "body")
 _REQUIRED_SET: Final = frozenset(_REQUIRED_FIELDS)
 _ALL_FIELDS: Final = frozenset((*_REQUIRED_FIELDS, "mac"))
 _DETAIL_CHARS: Final = 200  # details may quote attacker-chosen text: keep log lines short
-# Real envelopes nest 5 levels at most (envelope, body, history, entry, values); the limit keeps
-# the recursive canonical form and pydantic far from Python's recursion limit.
+# Real bodies nest 3 levels at most (body, history, entry); the limit keeps pydantic and
+# ``first_non_finite`` far from Python's recursion limit. The envelope itself holds only
+# scalars and bins (checked field by field), so only the body is measured.
 MAX_NESTING: Final = 32
 # ``Outbound`` starts a sender's seq at its wall clock in microseconds and counts one per
 # message, so no sender sending fewer than a million messages a second is ahead of its clock.
@@ -66,7 +72,7 @@ logger = logging.getLogger("safeform.codec")
 
 class RejectReason(StrEnum):
     too_large = "too_large"
-    malformed = "malformed"  # not msgpack, not a map, trailing bytes, truncated
+    malformed = "malformed"  # not msgpack, not a map, trailing bytes, truncated (or its body)
     wrong_version = "wrong_version"
     unknown_kind = "unknown_kind"
     bad_field = "bad_field"  # an envelope field is missing, unexpected or of the wrong type
@@ -110,6 +116,20 @@ class Envelope:
 # --------------------------------------------------------------------------- encode
 
 
+_packers = threading.local()
+
+
+def _packb(obj: object) -> bytes:
+    """``msgpack.packb`` with one reused ``Packer`` per thread: building a Packer is most of
+    packing a small object (0.55 of 0.8 us for a header). A Packer is not safe to share
+    between threads, hence one each."""
+    packer = getattr(_packers, "packer", None)
+    if packer is None:
+        packer = _packers.packer = msgpack.Packer(use_bin_type=True)
+    packed: bytes = packer.pack(obj)
+    return packed
+
+
 def encode(
     message: Message,
     sender: str,
@@ -126,50 +146,50 @@ def encode(
     kind = message.KIND
     if MESSAGE_TYPES.get(kind) is not type(message):
         raise ValueError(f"{type(message).__name__} is not a registered message type")
+    return seal(kind, sender, seq, _packb(message.model_dump()), key=key, t_send_ns=t_send_ns)
+
+
+def seal(kind: str, sender: str, seq: int, body: bytes, *, key: bytes | None = None,
+         t_send_ns: int | None = None, version: int = VERSION) -> bytes:
+    """An envelope around ``body``, packed bytes taken as they are (not checked against any
+    model), with its mac: ``encode`` after the body is packed, and what tests and tools use
+    to make a payload with any body a sender could sign. Raises ValueError for an empty
+    ``sender`` or a ``seq`` / ``t_send_ns`` outside 0..2^64-1."""
     if not sender:
         raise ValueError("sender must be a non-empty string")
     t_ns = time.time_ns() if t_send_ns is None else t_send_ns
     for name, value in (("seq", seq), ("t_send_ns", t_ns)):
         if not 0 <= value <= UINT64_MAX:
             raise ValueError(f"{name} = {value} is outside 0..2^64-1")
-    body = message.model_dump()
-    mac = _mac(key, VERSION, kind, sender, seq, t_ns, body)
-    envelope = {
-        "v": VERSION,
+    return _packb({
+        "v": version,
         "kind": kind,
         "sender": sender,
         "seq": seq,
         "t_send_ns": t_ns,
         "body": body,
-        "mac": mac,
-    }
-    packed: bytes = msgpack.packb(envelope, use_bin_type=True)
-    return packed
+        "mac": _mac(key, version, kind, sender, seq, t_ns, body),
+    })
 
 
-def _packed_key(key: object) -> bytes:
-    packed: bytes = msgpack.packb(key, use_bin_type=True)
-    return packed
-
-
-def _canonical(obj: Any) -> Any:
-    """``obj`` with every map rebuilt in sorted key order (msgpack keeps insertion order)."""
-    if isinstance(obj, dict):
-        return {k: _canonical(obj[k]) for k in sorted(obj, key=_packed_key)}
-    if isinstance(obj, list | tuple):
-        return [_canonical(x) for x in obj]
-    return obj
+@lru_cache(maxsize=8)
+def _keyed(key: bytes) -> Any:
+    """HMAC-SHA256 with ``key`` and no message yet: the key's inner and outer pads hashed once
+    per key, then ``copy()`` per message (1 us less than ``hmac.new`` each time)."""
+    return hmac.new(key, digestmod=hashlib.sha256)
 
 
 def _mac(key: bytes | None, version: int, kind: str, sender: str, seq: int, t_send_ns: int,
-         body: Any) -> bytes:
-    """HMAC-SHA256 with ``key``; without a key the plain SHA-256 digest (integrity only)."""
-    signed = msgpack.packb(
-        [version, kind, sender, seq, t_send_ns, _canonical(body)], use_bin_type=True
-    )
-    if key is None:
-        return hashlib.sha256(signed).digest()
-    return hmac.new(key, signed, hashlib.sha256).digest()
+         body: bytes) -> bytes:
+    """HMAC-SHA256 with ``key``; without a key the plain SHA-256 digest (integrity only) and
+    no HMAC work. Over the header array, then the body's bytes as they are (no copy)."""
+    header = _packb([version, kind, sender, seq, t_send_ns])
+    h = hashlib.sha256(header) if key is None else _keyed(key).copy()
+    if key is not None:
+        h.update(header)
+    h.update(body)
+    digest: bytes = h.digest()
+    return digest
 
 
 # --------------------------------------------------------------------------- decode
@@ -252,11 +272,19 @@ def _nesting_exceeds(obj: Any, limit: int) -> bool:
     return False
 
 
+def _version_detail(version: int) -> str:
+    if version == 1:
+        return (f"version 1 (an older safeform's envelope, with the body as a map and a mac "
+                f"over its canonical form), expected {VERSION}: every process of a run must "
+                f"run the same safeform")
+    return f"version {version}, expected {VERSION}"
+
+
 def _decode(payload: object, key: bytes | None, expect_kind: str | None,
             max_bytes: int) -> Envelope | Rejection:
     if not isinstance(payload, bytes | bytearray | memoryview):
         return _reject(RejectReason.malformed, f"payload is {type(payload).__name__}, not bytes")
-    size = memoryview(payload).nbytes
+    size = len(payload) if type(payload) is bytes else memoryview(payload).nbytes
     if size > max_bytes:
         return _reject(RejectReason.too_large, f"{size} bytes > limit {max_bytes}")
     try:
@@ -265,8 +293,6 @@ def _decode(payload: object, key: bytes | None, expect_kind: str | None,
         return _reject(RejectReason.malformed, str(err))
     if not isinstance(obj, dict):
         return _reject(RejectReason.malformed, f"envelope is a {type(obj).__name__}, not a map")
-    if _nesting_exceeds(obj, MAX_NESTING):
-        return _reject(RejectReason.malformed, f"nested too deeply (> {MAX_NESTING} levels)")
 
     # Version first: another version may lay the envelope out differently.
     if "v" not in obj:
@@ -275,7 +301,7 @@ def _decode(payload: object, key: bytes | None, expect_kind: str | None,
     if not _is_int(version):
         return _reject(RejectReason.bad_field, f"'v' is {type(version).__name__}, not int")
     if version != VERSION:
-        return _reject(RejectReason.wrong_version, f"version {version}, expected {VERSION}")
+        return _reject(RejectReason.wrong_version, _version_detail(version))
 
     # Set comparisons first: the lists that name the culprits are only built for a reject.
     if not obj.keys() >= _REQUIRED_SET:
@@ -285,30 +311,33 @@ def _decode(payload: object, key: bytes | None, expect_kind: str | None,
         extra = sorted(repr(k) for k in obj if k not in _ALL_FIELDS)
         return _reject(RejectReason.bad_field, f"unexpected field(s) {', '.join(extra)}")
     kind, sender, seq = obj["kind"], obj["sender"], obj["seq"]
-    t_send_ns, body, mac = obj["t_send_ns"], obj["body"], obj.get("mac")
-    if not isinstance(kind, str):
+    t_send_ns, packed_body, mac = obj["t_send_ns"], obj["body"], obj.get("mac")
+    # Exact type tests: msgpack makes exactly str, int, bytes (and bool, which is no int here).
+    if type(kind) is not str:
         return _reject(RejectReason.bad_field, f"'kind' is {type(kind).__name__}, not str")
-    if not isinstance(sender, str) or not sender:
+    if type(sender) is not str or not sender:
         return _reject(RejectReason.bad_field, "'sender' is not a non-empty str")
-    if not _is_int(seq) or not 0 <= seq <= UINT64_MAX:
+    if type(seq) is not int or not 0 <= seq <= UINT64_MAX:
         return _reject(RejectReason.bad_field, "'seq' is not an int in 0..2^64-1")
-    if not _is_int(t_send_ns) or not 0 <= t_send_ns <= UINT64_MAX:
+    if type(t_send_ns) is not int or not 0 <= t_send_ns <= UINT64_MAX:
         return _reject(RejectReason.bad_field, "'t_send_ns' is not an int in 0..2^64-1")
-    if not isinstance(body, dict):
-        return _reject(RejectReason.bad_field, f"'body' is {type(body).__name__}, not a map")
-    if mac is not None and not isinstance(mac, bytes):
+    if type(packed_body) is not bytes:
+        return _reject(RejectReason.bad_field,
+                       f"'body' is {type(packed_body).__name__}, not bin (packed msgpack)")
+    if mac is not None and type(mac) is not bytes:
         return _reject(RejectReason.bad_field, f"'mac' is {type(mac).__name__}, not bin")
 
     if key is not None and mac is None:
         return _reject(RejectReason.missing_mac, f"no mac from {sender!r}")
     if mac is not None:
-        expected = _mac(key, version, kind, sender, seq, t_send_ns, body)
+        expected = _mac(key, version, kind, sender, seq, t_send_ns, packed_body)
         if not hmac.compare_digest(expected, mac):
             if key is None:
                 return _reject(RejectReason.bad_mac, f"digest mismatch from {sender!r}")
             # Only on a reject: tell an unsigned sender (a run started without the key) from
             # a wrong key or a tampered payload.
-            if hmac.compare_digest(_mac(None, version, kind, sender, seq, t_send_ns, body), mac):
+            unsigned = _mac(None, version, kind, sender, seq, t_send_ns, packed_body)
+            if hmac.compare_digest(unsigned, mac):
                 return _reject(RejectReason.missing_mac, f"no mac from {sender!r} (unsigned)")
             return _reject(RejectReason.bad_mac, f"mac mismatch from {sender!r}")
 
@@ -317,6 +346,33 @@ def _decode(payload: object, key: bytes | None, expect_kind: str | None,
         return _reject(RejectReason.unknown_kind, f"kind {kind!r}")
     if expect_kind is not None and kind != expect_kind:
         return _reject(RejectReason.wrong_kind, f"kind {kind!r}, expected {expect_kind!r}")
+    try:
+        body = _unpack(packed_body)
+    except _Malformed as err:
+        return _reject(RejectReason.malformed, f"{kind} body: {err}", sender=sender)
+    if not isinstance(body, dict):
+        return _reject(RejectReason.bad_field, f"'body' holds a {type(body).__name__}, not a map",
+                       sender=sender)
+    message = body_message(model, body, sender)
+    if isinstance(message, Rejection):
+        return message
+    return Envelope(version, kind, sender, seq, t_send_ns, message, mac)
+
+
+def body_message(model: type[Message], body: dict[Any, Any],
+                 sender: str | None = None) -> Message | Rejection:
+    """The message of an unpacked body (``validated_body``)."""
+    return validated_body(model, body, sender)
+
+
+def validated_body(model: type[Message], body: dict[Any, Any],
+                   sender: str | None = None) -> Message | Rejection:
+    """The message of an unpacked body through pydantic and ``first_non_finite``: the
+    reference the fast check agrees with, and where every rejection's text comes from."""
+    kind = model.KIND
+    if _nesting_exceeds(body, MAX_NESTING):
+        return _reject(RejectReason.malformed, f"{kind} body nested too deeply "
+                       f"(> {MAX_NESTING} levels)", sender=sender)
     try:
         message = model.model_validate(body)
     except ValidationError as err:
@@ -337,7 +393,7 @@ def _decode(payload: object, key: bytes | None, expect_kind: str | None,
     if bad_path is not None:
         return _reject(RejectReason.non_finite, f"{kind}: {bad_path} is not a finite number",
                        sender=sender, body=body)
-    return Envelope(version, kind, sender, seq, t_send_ns, message, mac)
+    return message
 
 
 def first_non_finite(message: BaseModel) -> str | None:

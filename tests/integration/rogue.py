@@ -175,29 +175,30 @@ class Rogue:
         if choice == 2:
             env["seq"] = env.get("seq", 0) + self.rng.randrange(1, 10_000)  # mac now wrong
             return msgpack.packb(env, use_bin_type=True), "edited_seq"
-        env["v"] = 2
+        env["v"] = codec.VERSION + 1
         return msgpack.packb(env, use_bin_type=True), "wrong_version"
 
     def _resealed(self, env: dict[str, Any]) -> bytes:
-        """``env`` packed with a fresh plain digest (what anyone without the key can
-        compute): with no run key it passes the integrity check, so the body's own checks
-        are what must reject it."""
-        env = dict(env)
-        env["mac"] = codec._mac(None, env["v"], env["kind"], env["sender"], env["seq"],
-                                env["t_send_ns"], env["body"])
-        packed: bytes = msgpack.packb(env, use_bin_type=True)
-        return packed
+        """``env`` (its body a map) packed with a fresh plain digest (what anyone without the
+        key can compute): with no run key it passes the integrity check, so the body's own
+        checks are what must reject it."""
+        body: bytes = msgpack.packb(env["body"], use_bin_type=True)
+        return codec.seal(env["kind"], env["sender"], env["seq"], body,
+                          t_send_ns=env["t_send_ns"], version=env["v"])
 
     @staticmethod
     def _unpacked(payload: bytes) -> dict[str, Any] | None:
+        """The envelope with its body unpacked into a map, or None."""
         try:
             env = msgpack.unpackb(payload, raw=False)
+            needed = ("v", "kind", "sender", "seq", "t_send_ns", "body")
+            if not isinstance(env, dict) or not all(k in env for k in needed) \
+                    or not isinstance(env["body"], bytes):
+                return None
+            env["body"] = msgpack.unpackb(env["body"], raw=False)
         except ValueError:
             return None
-        needed = ("v", "kind", "sender", "seq", "t_send_ns", "body")
-        ok = isinstance(env, dict) and all(k in env for k in needed) \
-            and isinstance(env["body"], dict)
-        return env if ok else None
+        return env if isinstance(env["body"], dict) else None
 
     def nan_filled(self, payload: bytes) -> bytes | None:
         """A captured message with every float of its body NaN or inf (packed vectors
@@ -260,7 +261,8 @@ class Rogue:
                 nested = [nested]
             return msgpack.packb(nested), "deep_nesting"
         if choice == 2:
-            return msgpack.packb({"v": 1, "kind": self.rng.choice(["tick", "ctl", 7]),
+            return msgpack.packb({"v": codec.VERSION,
+                                  "kind": self.rng.choice(["tick", "ctl", 7]),
                                   "sender": "robot/99", "seq": -1, "t_send_ns": 0,
                                   "body": {}, "mac": b"\x00"}, use_bin_type=True), "bad_envelope"
         return msgpack.packb(self.rng.random()), "not_a_map"

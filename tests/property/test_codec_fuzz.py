@@ -8,7 +8,7 @@ import msgpack
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from protocol.codec import Envelope, Rejection, decode, encode
+from protocol.codec import VERSION, Envelope, Rejection, decode, encode, seal
 from tests.support import one_of_each_message
 
 KEY = b"fuzz-key"
@@ -82,6 +82,23 @@ _body_keys = st.sampled_from(["step", "t_s", "p", "v", "robot", "dim", "n_robots
 _kinds = st.sampled_from(["tick", "state", "admm", "control", "telemetry", "cmd", "nope"])
 
 
+def _packed(obj: object) -> bytes:
+    packed: bytes = msgpack.packb(obj, use_bin_type=True)
+    return packed
+
+
+@st.composite
+def scrambled_body(draw: st.DrawFn) -> tuple[int, dict[str, Any]]:
+    """Mostly a real body with a field or two scrambled, or a map of body-like keys."""
+    index = draw(st.integers(0, len(MESSAGES) - 1))
+    body = MESSAGES[index].model_dump()
+    for key in draw(st.lists(st.sampled_from(sorted(body)), max_size=2)):
+        body[key] = draw(_values)
+    if draw(st.integers(0, 4)) == 0:
+        body = draw(st.dictionaries(_body_keys, _values, max_size=8))
+    return index, body
+
+
 @st.composite
 def envelope_like(draw: st.DrawFn) -> dict[str, Any]:
     """Maps that look like envelopes: real field names, each value plausible unless (1 in 8)
@@ -90,17 +107,15 @@ def envelope_like(draw: st.DrawFn) -> dict[str, Any]:
     def field(plausible: st.SearchStrategy[Any]) -> Any:
         return draw(_values if draw(st.integers(0, 19)) == 0 else plausible)
 
-    index = draw(st.integers(0, len(MESSAGES) - 1))
-    body = MESSAGES[index].model_dump()
-    for key in draw(st.lists(st.sampled_from(sorted(body)), max_size=2)):
-        body[key] = draw(_values)  # mostly a real body with a field or two scrambled
+    index, body = draw(scrambled_body())
     obj: dict[str, Any] = {
-        "v": field(st.just(1)),
+        "v": field(st.just(VERSION)),
         "kind": field(st.just(MESSAGES[index].KIND) | _kinds),
         "sender": field(st.sampled_from(["sim", "robot/1"])),
         "seq": field(st.integers(0, 10)),
         "t_send_ns": field(st.integers(0, 2**63)),
-        "body": field(st.just(body) | st.dictionaries(_body_keys, _values, max_size=8)),
+        # The body travels as its own msgpack bytes; a map or junk bytes must be refused too.
+        "body": field(st.just(_packed(body)) | st.just(body) | st.binary(max_size=40)),
         "mac": field(st.none() | st.binary(min_size=32, max_size=32)),
     }
     if draw(st.integers(0, 9)) == 0:
@@ -114,3 +129,17 @@ def test_arbitrary_envelope_maps(obj: dict[str, Any]) -> None:
     payload = msgpack.packb(obj, use_bin_type=True)
     _check(decode(payload))
     _check(decode(payload, key=KEY, expect_kind="tick"))
+
+
+@SETTINGS
+@given(scrambled_body(), st.sampled_from([None, KEY]), st.booleans())
+def test_signed_scrambled_bodies(case: tuple[int, dict[str, Any]], key: bytes | None,
+                                 expect: bool) -> None:
+    # The mac is right, so the body's parser and checks are all that stand in the way.
+    index, body = case
+    kind = MESSAGES[index].KIND
+    payload = seal(kind, "robot/1", 7, _packed(body), key=key, t_send_ns=123)
+    result = _check(decode(payload, key=key, expect_kind=kind if expect else None))
+    if isinstance(result, Envelope):
+        # Whatever is taken is what pydantic makes of that body.
+        assert result.body == type(MESSAGES[index]).model_validate(body)

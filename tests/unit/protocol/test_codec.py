@@ -12,6 +12,7 @@ import pytest
 from protocol.codec import (
     MAC_BYTES,
     MAX_NESTING,
+    VERSION,
     Envelope,
     Rejection,
     RejectionCounter,
@@ -19,6 +20,7 @@ from protocol.codec import (
     ReplayGuard,
     decode,
     encode,
+    seal,
 )
 from protocol.messages import (
     MESSAGE_TYPES,
@@ -72,6 +74,25 @@ def _repack(obj: object) -> bytes:
     return packed
 
 
+def _body_of(raw: dict[str, Any]) -> dict[str, Any]:
+    """The body map of an unpacked envelope (it travels as its own msgpack bytes)."""
+    assert isinstance(raw["body"], bytes)
+    body = msgpack.unpackb(raw["body"], raw=False)
+    assert isinstance(body, dict)
+    return body
+
+
+def _with_body(raw: dict[str, Any], body: object) -> dict[str, Any]:
+    return raw | {"body": _repack(body)}
+
+
+def _signed(body: object, key: bytes | None, *, kind: str = "tick", sender: str = "sim",
+            seq: int = 11) -> bytes:
+    """An envelope around any body, with a right mac (a digest without ``key``): what a
+    sender that signs whatever it has can make."""
+    return seal(kind, sender, seq, _repack(body), key=key, t_send_ns=T_NS)
+
+
 def _valid_payload(key: bytes | None = None) -> bytes:
     """A tick envelope; without ``key`` one with a nil mac (no digest), so tests can change
     its fields and still reach the check they are about."""
@@ -102,7 +123,7 @@ def test_round_trip(message: Message, key: bytes | None) -> None:
     env = decode(payload, key=key, expect_kind=message.KIND)
     assert isinstance(env, Envelope), env
     assert (env.version, env.kind, env.sender, env.seq, env.t_send_ns) == (
-        1, message.KIND, "robot/3", 42, T_NS
+        VERSION, message.KIND, "robot/3", 42, T_NS
     )
     assert type(env.body) is type(message)
     assert env.body == message
@@ -125,15 +146,15 @@ def test_packed_arrays_are_bit_exact() -> None:
 
 def test_packed_floats_travel_as_float64_le_bytes() -> None:
     p = _rng_array((5, 2), 1)
-    body = _raw(_valid_payload())["body"]
+    body = _body_of(_raw(_valid_payload()))
     assert isinstance(body["p"], bytes)
     assert body["p"] == p.astype("<f8").tobytes()
 
 
 def test_plain_float_lists_are_accepted_in_bodies() -> None:
     raw = _raw(_valid_payload())
-    raw["body"]["p"] = [float(x) for x in _rng_array((5, 2), 1).ravel()]
-    env = decode(_repack(raw))
+    body = _body_of(raw) | {"p": [float(x) for x in _rng_array((5, 2), 1).ravel()]}
+    env = decode(_repack(_with_body(raw, body)))
     assert isinstance(env, Envelope) and isinstance(env.body, Tick)
     np.testing.assert_array_equal(env.body.positions(), _rng_array((5, 2), 1))
 
@@ -152,11 +173,27 @@ def test_a_keyed_mac_is_a_bad_digest_without_a_key() -> None:
 
 
 def test_mac_does_not_depend_on_map_order() -> None:
-    # Another implementation may write the body's keys in any order; the canonical form sorts.
-    raw = _raw(_valid_payload(KEY))
-    raw["body"] = dict(reversed(list(raw["body"].items())))
-    raw = dict(reversed(list(raw.items())))
-    assert isinstance(decode(_repack(raw), key=KEY), Envelope)
+    # Another implementation may write the envelope's and the body's keys in any order: the
+    # header is signed as a fixed array of its fields, the body as the bytes that travel.
+    tick = examples()[0]
+    body = dict(reversed(list(tick.model_dump().items())))
+    raw = dict(reversed(list(_raw(_signed(body, KEY)).items())))
+    env = decode(_repack(raw), key=KEY)
+    assert isinstance(env, Envelope)
+    assert env.body == tick
+
+
+def test_the_mac_covers_the_body_bytes_and_the_header_fields() -> None:
+    # The signed bytes: the msgpack array of the header fields, then the body bytes as sent.
+    import hashlib
+    import hmac
+
+    payload = _valid_payload(KEY)
+    raw = _raw(payload)
+    header = _repack([raw["v"], raw["kind"], raw["sender"], raw["seq"], raw["t_send_ns"]])
+    assert raw["mac"] == hmac.new(KEY, header + raw["body"], hashlib.sha256).digest()
+    unsigned = _raw(encode(examples()[0], "sim", 11, t_send_ns=T_NS))
+    assert unsigned["mac"] == hashlib.sha256(header + unsigned["body"]).digest()
 
 
 def test_bytearray_and_memoryview_payloads() -> None:
@@ -208,18 +245,27 @@ def test_deeply_nested_body_is_malformed(key: bytes | None) -> None:
     nest: Any = 1.0
     for _ in range(600):
         nest = {"a": nest}
-    raw = _raw(encode(Command(name="stop"), "sim", 1, key=key)) | {"body": {"name": "stop",
-                                                                           "args": nest}}
-    result = decode(_repack(raw), key=key)
+    result = decode(_signed({"name": "stop", "args": nest}, key, kind="cmd"), key=key)
+    assert "nested too deeply" in _rejected(result, RejectReason.malformed).detail
+
+
+@pytest.mark.parametrize("key", [None, KEY], ids=["no-key", "key"])
+def test_a_body_deeper_than_msgpack_takes_is_malformed(key: bytes | None) -> None:
+    body = b"\x82\xa4name\xa4stop\xa4args" + b"\x91" * 100_000 + b"\x01"
+    result = decode(seal("cmd", "sim", 1, body, key=key), key=key)
     assert "nested too deeply" in _rejected(result, RejectReason.malformed).detail
 
 
 def test_nesting_up_to_the_limit_is_not_malformed() -> None:
-    nest: Any = 1.0
-    for _ in range(MAX_NESTING - 3):  # envelope, body and args take 3 levels
-        nest = {"a": nest}
-    raw = _raw(_valid_payload()) | {"body": {"name": "stop", "args": {"x": nest}}, "kind": "cmd"}
-    _rejected(decode(_repack(raw)), RejectReason.invalid_body)
+    def body(levels: int) -> dict[str, Any]:
+        nest: Any = 1.0
+        for _ in range(levels):
+            nest = {"a": nest}
+        return {"name": "stop", "args": {"x": nest}}
+
+    at_limit = MAX_NESTING - 2  # the body and args take 2 levels
+    _rejected(decode(_signed(body(at_limit), None, kind="cmd")), RejectReason.invalid_body)
+    _rejected(decode(_signed(body(at_limit + 1), None, kind="cmd")), RejectReason.malformed)
 
 
 def test_non_bytes_payload_is_malformed() -> None:
@@ -242,7 +288,8 @@ def test_every_truncation_is_malformed() -> None:
 @pytest.mark.parametrize(
     ("change", "reason"),
     [
-        ({"v": 2}, RejectReason.wrong_version),
+        ({"v": VERSION + 1}, RejectReason.wrong_version),
+        ({"v": 1}, RejectReason.wrong_version),
         ({"v": 0}, RejectReason.wrong_version),
         ({"v": "1"}, RejectReason.bad_field),
         ({"v": True}, RejectReason.bad_field),
@@ -259,6 +306,8 @@ def test_every_truncation_is_malformed() -> None:
         ({"t_send_ns": -5}, RejectReason.bad_field),
         ({"body": [1, 2]}, RejectReason.bad_field),
         ({"body": None}, RejectReason.bad_field),
+        ({"body": {"step": 1}}, RejectReason.bad_field),  # a map: version 1's body
+        ({"body": "text"}, RejectReason.bad_field),
         ({"mac": "not-bytes"}, RejectReason.bad_field),
         ({"extra": 1}, RejectReason.bad_field),
     ],
@@ -284,8 +333,17 @@ def test_mac_field_may_be_absent_without_a_key() -> None:
 
 def test_version_is_checked_before_the_layout() -> None:
     # A future version may have other fields: report the version, not the fields.
-    result = decode(_repack({"v": 2, "payload": b"..."}))
+    result = decode(_repack({"v": VERSION + 1, "payload": b"..."}))
     _rejected(result, RejectReason.wrong_version)
+
+
+@pytest.mark.parametrize("key", [None, KEY], ids=["no-key", "key"])
+def test_a_version_1_payload_is_rejected_saying_why(key: bytes | None) -> None:
+    # What an older safeform sends: the body as a map, a mac over its canonical form.
+    old = {"v": 1, "kind": "tick", "sender": "sim", "seq": 11, "t_send_ns": T_NS,
+           "body": examples()[0].model_dump(), "mac": b"\x00" * MAC_BYTES}
+    result = _rejected(decode(_repack(old), key=key), RejectReason.wrong_version)
+    assert "version 1" in result.detail and "older safeform" in result.detail
 
 
 @pytest.mark.parametrize(
@@ -300,15 +358,41 @@ def test_version_is_checked_before_the_layout() -> None:
 )
 def test_invalid_body(body_change: dict[str, Any], where: str) -> None:
     raw = _raw(_valid_payload())
-    raw["body"] = raw["body"] | body_change
-    result = _rejected(decode(_repack(raw)), RejectReason.invalid_body)
+    result = _rejected(decode(_repack(_with_body(raw, _body_of(raw) | body_change))),
+                       RejectReason.invalid_body)
     assert where in result.detail
+    # Whose message for which step: the body's own claim (unchanged or the bad one).
+    assert (result.sender, result.step) == ("sim", body_change.get("step", 7))
 
 
 def test_body_missing_a_required_field() -> None:
     raw = _raw(_valid_payload())
-    del raw["body"]["step"]
-    assert "step" in _rejected(decode(_repack(raw)), RejectReason.invalid_body).detail
+    body = _body_of(raw)
+    del body["step"]
+    assert "step" in _rejected(decode(_repack(_with_body(raw, body))),
+                               RejectReason.invalid_body).detail
+
+
+@pytest.mark.parametrize("key", [None, KEY], ids=["no-key", "key"])
+@pytest.mark.parametrize(
+    ("body", "reason", "needle"),
+    [
+        (b"", RejectReason.malformed, "truncated"),
+        (b"\xc1", RejectReason.malformed, "not msgpack"),
+        (b"\x81\xa4step", RejectReason.malformed, "truncated"),
+        (b"\x80\x00", RejectReason.malformed, "trailing"),
+        (b"\x81\x01\x02", RejectReason.malformed, "not msgpack"),  # int map key
+        (b"\x92\x01\x02", RejectReason.bad_field, "not a map"),
+        (b"\xa3abc", RejectReason.bad_field, "not a map"),
+    ],
+)
+def test_a_signed_body_that_is_not_a_msgpack_map(body: bytes, reason: RejectReason,
+                                                 needle: str, key: bytes | None) -> None:
+    # The mac is right (a sender's bug, or a forger without a key): the body's own bytes are
+    # what is wrong, and they are rejected as such.
+    result = _rejected(decode(seal("tick", "sim", 11, body, key=key), key=key), reason)
+    assert needle in result.detail and "body" in result.detail
+    assert result.sender == "sim"
 
 
 def test_missing_mac_when_a_key_is_set() -> None:
@@ -337,17 +421,33 @@ def test_tampered_envelope_is_bad_mac(tamper: dict[str, Any]) -> None:
 
 def test_tampered_body_is_bad_mac() -> None:
     raw = _raw(_valid_payload(KEY))
-    p = bytearray(raw["body"]["p"])
+    body = _body_of(raw)
+    p = bytearray(body["p"])
     p[0] ^= 0x01  # one bit of one float
-    raw["body"]["p"] = bytes(p)
-    _rejected(decode(_repack(raw), key=KEY), RejectReason.bad_mac)
+    _rejected(decode(_repack(_with_body(raw, body | {"p": bytes(p)})), key=KEY),
+              RejectReason.bad_mac)
+    # The same body in another key order is other bytes: not what was signed.
+    reordered = dict(reversed(list(body.items())))
+    _rejected(decode(_repack(_with_body(raw, reordered)), key=KEY), RejectReason.bad_mac)
+    for bit in range(8 * len(raw["body"])):  # any one bit of the body's bytes
+        flipped = bytearray(raw["body"])
+        flipped[bit // 8] ^= 1 << (bit % 8)
+        _rejected(decode(_repack(raw | {"body": bytes(flipped)}), key=KEY),
+                  RejectReason.bad_mac)
 
 
 def test_mac_is_checked_before_the_body() -> None:
-    # An unauthenticated payload never reaches the body validator.
+    # An unauthenticated payload never reaches the body's parser or validator.
     raw = _raw(_valid_payload(KEY))
-    raw["body"]["dim"] = 4
-    _rejected(decode(_repack(raw), key=KEY), RejectReason.bad_mac)
+    _rejected(decode(_repack(_with_body(raw, _body_of(raw) | {"dim": 4})), key=KEY),
+              RejectReason.bad_mac)
+    _rejected(decode(_repack(raw | {"body": b"\xc1"}), key=KEY), RejectReason.bad_mac)
+
+
+def test_an_unsigned_body_is_missing_mac_not_bad_mac_with_a_key() -> None:
+    # A run started without the key: its digests are recognised as such.
+    payload = encode(examples()[0], "sim", 11, t_send_ns=T_NS)
+    assert "unsigned" in _rejected(decode(payload, key=KEY), RejectReason.missing_mac).detail
 
 
 def test_oversized_payload() -> None:
@@ -373,7 +473,7 @@ def test_long_details_are_cut() -> None:
 
 
 def _env(sender: str, seq: int) -> Envelope:
-    return Envelope(1, "cmd", sender, seq, T_NS, Command(name="stop"), None)
+    return Envelope(VERSION, "cmd", sender, seq, T_NS, Command(name="stop"), None)
 
 
 def _verdict(guard: ReplayGuard, sender: str, seq: int) -> RejectReason | None:
@@ -520,28 +620,20 @@ def test_every_float_of_every_message_is_finite_or_rejected(bad: float,
                                                             key: bytes | None) -> None:
     covered: dict[str, set[str]] = {}
     for message in examples():
-        body = _raw(encode(message, "robot/2", 5, key=key, t_send_ns=T_NS))["body"]
+        body = _body_of(_raw(encode(message, "robot/2", 5, key=key, t_send_ns=T_NS)))
         slots = _float_slots(body)
         assert slots, message.KIND
         for slot in slots:
             raw_body = _with_value(body, slot, bad)
             # A sender that signs the bad body (a robot with a NaN in its math): the mac is
             # right, the numbers are not.
-            mac = _mac_for(key, message.KIND, raw_body)
-            payload = _repack({"v": 1, "kind": message.KIND, "sender": "robot/2", "seq": 5,
-                               "t_send_ns": T_NS, "body": raw_body, "mac": mac})
+            payload = _signed(raw_body, key, kind=message.KIND, sender="robot/2", seq=5)
             result = _rejected(decode(payload, key=key), RejectReason.non_finite)
             assert str(slot[0]) in result.detail
             covered.setdefault(message.KIND, set()).add(str(slot[0]))
     # The walk reached every field that can hold a float, in every message type.
     for kind, model in MESSAGE_TYPES.items():
         assert _float_fields(model) <= covered.get(kind, set()), kind
-
-
-def _mac_for(key: bytes | None, kind: str, body: Any) -> bytes:
-    from protocol.codec import _mac  # the canonical form the receiver recomputes
-
-    return _mac(key, 1, kind, "robot/2", 5, T_NS, body)
 
 
 def test_finite_extremes_are_accepted() -> None:
