@@ -26,6 +26,11 @@ Pure: no IO. ``decode`` never raises; it returns an ``Envelope`` or a ``Rejectio
 first check that failed, in this order: size, msgpack, version, envelope fields, mac, kind,
 expected kind, body msgpack, body, finite. The mac is checked before the body is even
 unpacked, so an unauthenticated sender never reaches the body's parser or pydantic.
+
+The body of a kind whose model ``protocol.fastbody`` can express (every hot kind: ticks, ADMM
+messages, controls, telemetry) is checked directly on the unpacked map and built with
+``model_construct``; whatever fails that check is validated in full by pydantic, so a
+rejection has the same reason and text either way.
 """
 
 from __future__ import annotations
@@ -45,6 +50,7 @@ from typing import Any, Final
 import msgpack
 from pydantic import BaseModel, ValidationError
 
+from protocol.fastbody import BodyCheck, compile_body
 from protocol.messages import MESSAGE_TYPES, Message
 
 VERSION: Final = 2
@@ -359,9 +365,29 @@ def _decode(payload: object, key: bytes | None, expect_kind: str | None,
     return Envelope(version, kind, sender, seq, t_send_ns, message, mac)
 
 
+_FAST: dict[type[Message], BodyCheck | None] = {}
+
+
+def fast_check(model: type[Message]) -> BodyCheck | None:
+    """``model``'s fast body check (``protocol.fastbody``), made on first use (a kind added to
+    ``MESSAGE_TYPES`` gets one with no code here), or None: that kind is always validated."""
+    try:
+        return _FAST[model]
+    except KeyError:
+        check = _FAST[model] = compile_body(model, max_depth=MAX_NESTING)
+        return check
+
+
 def body_message(model: type[Message], body: dict[Any, Any],
                  sender: str | None = None) -> Message | Rejection:
-    """The message of an unpacked body (``validated_body``)."""
+    """The message of an unpacked body: the fast check, and full validation for whatever it
+    does not take (``validated_body``: the same answer, slower)."""
+    check = fast_check(model)
+    if check is not None:
+        message = check(body)
+        if message is not None:
+            assert isinstance(message, model)
+            return message
     return validated_body(model, body, sender)
 
 
