@@ -5,11 +5,12 @@ This is the only module in ``protocol`` that touches the network, and it does so
 ``ZenohEndpoint``; the rest (configs, ``Inbound``, ``Outbound``) is plain data handling.
 
 Rules it enforces (docs/ARCHITECTURE.md): Zenoh callbacks run on Zenoh's threads and only copy the
-payload and hand it to the loop with ``call_soon_threadsafe``; they never call Zenoh, block or
-raise. Sessions listen on loopback only and multicast scouting is off, unless a
-``--zenoh-config`` file says otherwise (``protocol.zconfig``: settings and their precedence,
-including the 1 s lease that drops a hung process). ``close`` undeclares everything and always
-closes the session (a callback subscriber left open hangs the interpreter at exit).
+payload and hand it to the loop (``LoopFeed``: one ``call_soon_threadsafe`` per burst, not
+per sample); they never call Zenoh, block or raise. Sessions listen on loopback only and
+multicast scouting is off, unless a ``--zenoh-config`` file says otherwise
+(``protocol.zconfig``: settings and their precedence, including the 1 s lease that drops a
+hung process). ``close`` undeclares everything and always closes the session (a callback
+subscriber left open hangs the interpreter at exit).
 
 The run key (HMAC-SHA256, ``protocol.codec``) comes from ``--key-file`` or ``$SAFEFORM_KEY``
 and reaches child processes through their environment only (``child_environment``).
@@ -299,6 +300,75 @@ class SampleQueue:
             await asyncio.sleep(0)  # one batch per loop iteration: the loop stays live
 
 
+# --------------------------------------------------------------------------- hand-over
+
+
+Call = tuple[Callable[..., None], tuple[object, ...]]
+
+
+class LoopFeed:
+    """Calls handed from Zenoh's threads to one asyncio loop, one loop wake-up per burst.
+
+    ``push`` (any thread) appends ``handler(*args)`` to a deque and wakes the loop with
+    ``call_soon_threadsafe`` only when no drain is pending: the samples of a burst cost one
+    wake-up (one self-pipe write on the Zenoh thread, one read and one loop pass on the loop)
+    instead of one each. The drain runs, in arrival order, the calls queued when it starts;
+    if more came meanwhile it schedules itself again with ``call_soon``, so timers and IO
+    still run between bursts as they did between one-per-sample callbacks, and a flood cannot
+    hold the loop. A handler that raises is reported to the loop's exception handler and the
+    others still run, as with one callback each.
+
+    No lock: ``deque.append`` and ``popleft`` are atomic, and the flag is cleared before the
+    drain looks at the deque a last time, so a call pushed while a drain ends is either seen
+    by that drain or wakes a new one (at worst two drains are scheduled; the second finds
+    what is left, still in order, or nothing). After ``close`` nothing is queued and what is
+    queued is dropped: the session is going."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+        self._calls: collections.deque[Call] = collections.deque()
+        self._pending = False  # a drain is scheduled or running
+        self.closed = False
+
+    def push(self, handler: Callable[..., None], *args: object) -> None:
+        """Queue ``handler(*args)`` on the loop (any thread; never blocks on the loop)."""
+        if self.closed:
+            return
+        self._calls.append((handler, args))
+        if not self._pending:
+            self._pending = True
+            try:
+                self._loop.call_soon_threadsafe(self._drain)
+            except RuntimeError:  # the loop closed under us during shutdown: nobody to deliver to
+                self._calls.clear()
+
+    def _drain(self) -> None:
+        calls = self._calls
+        for _ in range(len(calls)):  # what is queued now; later arrivals wait one loop pass
+            if self.closed:
+                calls.clear()
+                break
+            handler, args = calls.popleft()
+            try:
+                handler(*args)
+            except (SystemExit, KeyboardInterrupt):
+                self._loop.call_soon(self._drain)  # what is left still runs
+                raise
+            except BaseException as err:  # as asyncio's own callback handles do
+                self._loop.call_exception_handler({
+                    "message": f"exception in a Zenoh hand-over to {handler!r}",
+                    "exception": err,
+                })
+        self._pending = False
+        if calls and not self.closed:  # pushed before the flag cleared: it saw a drain pending
+            self._pending = True
+            self._loop.call_soon(self._drain)
+
+    def close(self) -> None:
+        self.closed = True
+        self._calls.clear()
+
+
 # --------------------------------------------------------------------------- session owner
 
 
@@ -315,6 +385,7 @@ class ZenohEndpoint:
         self._loop = loop
         self._declared: list[Any] = []  # subscribers, publishers, tokens: all have undeclare()
         self._closing = False
+        self._feed = LoopFeed(loop)
 
     @classmethod
     def open(cls, config: zenoh.Config, loop: asyncio.AbstractEventLoop) -> ZenohEndpoint:
@@ -323,11 +394,8 @@ class ZenohEndpoint:
 
     def _hand_over(self, handler: Callable[..., None], *args: object) -> None:
         """On a Zenoh thread: queue ``handler(*args)`` on the loop; drop it once closing."""
-        if self._closing:
-            return
-        # RuntimeError: the loop closed under us during shutdown; nothing to deliver to.
-        with contextlib.suppress(RuntimeError):
-            self._loop.call_soon_threadsafe(handler, *args)
+        if not self._closing:
+            self._feed.push(handler, *args)
 
     def subscribe(self, key_expr: str, handler: PayloadHandler, *,
                   only_tag: bytes | None = None) -> None:
@@ -402,6 +470,7 @@ class ZenohEndpoint:
     def close(self) -> None:
         """Undeclare everything (newest first) and close the session; safe to call twice."""
         self._closing = True
+        self._feed.close()
         while self._declared:
             entity = self._declared.pop()
             try:
