@@ -3,7 +3,8 @@
 ``compile_body(model)`` turns a message model's fields into a plain-Python check of the body as
 msgpack unpacked it: exact types (``int``, ``float``, ``bool``, ``str``, ``None``, ``Literal``,
 tuples, ``PackedFloats``, nested models, ``X | None``), the ``ge``/``gt``/``le``/``lt`` bounds
-of ``Field``, and every float finite (packed float64 vectors included). A body that passes is
+of ``Field`` and its ``min_length``/``max_length`` on tuples and packed vectors, and every
+float finite (packed float64 vectors included). A body that passes is
 built with ``model_construct`` and is equal, field for field and in ``model_fields_set``, to
 what ``model_validate`` returns for it.
 
@@ -109,6 +110,34 @@ def _plain_field(info: FieldInfo) -> None:
         raise _Unsupported("field with an alias, a discriminator or a validated default")
 
 
+def _lengths(metadata: list[Any]) -> tuple[list[Any], int, int | None]:
+    """``metadata`` without its length limits, and the limits (min, max or None)."""
+    rest: list[Any] = []
+    low, high = 0, None
+    for item in metadata:
+        if isinstance(item, annotated_types.MinLen):
+            low = max(low, item.min_length)
+        elif isinstance(item, annotated_types.MaxLen):
+            high = item.max_length if high is None else min(high, item.max_length)
+        else:
+            rest.append(item)
+    return rest, low, high
+
+
+def _sized(conv: Converter, low: int, high: int | None) -> Converter:
+    """``conv`` whose result (a tuple) must have ``low`` to ``high`` items."""
+    if low == 0 and high is None:
+        return conv
+
+    def sized(v: Any) -> Any:
+        out = conv(v)
+        if out is _NO or len(out) < low or (high is not None and len(out) > high):
+            return _NO
+        return out
+
+    return sized
+
+
 def _bounds(metadata: list[Any]) -> list[tuple[str, Any]]:
     """The numeric bounds of a field's metadata; anything else in it is unsupported."""
     out: list[tuple[str, Any]] = []
@@ -150,9 +179,15 @@ def _converter(annotation: Any, metadata: list[Any], depth: int,
     if origin is typing.Annotated:
         base, *extra = typing.get_args(annotation)
         return _converter(base, [*extra, *metadata], depth, inside)
-    if annotation == _FLOAT_TUPLE and tuple(metadata[:len(_PACKED_METADATA)]) \
-            == _PACKED_METADATA:
-        return _packed(_bounds(metadata[len(_PACKED_METADATA):]))
+    if annotation == _FLOAT_TUPLE and all(m in metadata for m in _PACKED_METADATA):
+        # A ``Field``'s limits may come before or after the alias's own metadata.
+        rest, low, high = _lengths([m for m in metadata if m not in _PACKED_METADATA])
+        return _sized(_packed(_bounds(rest)), low, high)
+    if origin is tuple:
+        rest, low, high = _lengths(metadata)
+        if _bounds(rest):
+            raise _Unsupported(f"bounds on {annotation!r}")
+        return _sized(_tuple(typing.get_args(annotation), depth, inside), low, high)
     bounds = _bounds(metadata)
     if annotation is int or annotation is float:
         return _number(annotation, _within(bounds))
@@ -175,8 +210,6 @@ def _converter(annotation: Any, metadata: list[Any], depth: int,
             raise _Unsupported(f"{annotation!r}: only X | None")
         inner = _converter(members[0], [], depth, inside)
         return lambda v: None if v is None else inner(v)
-    if origin is tuple:
-        return _tuple(typing.get_args(annotation), depth, inside)
     if isinstance(annotation, type) and issubclass(annotation, BaseModel):
         check = _model_check(annotation, depth, inside)
         return lambda v: _NO if type(v) is not dict or (m := check(v)) is None else m
@@ -245,9 +278,9 @@ def _tuple(args: tuple[Any, ...], depth: int, inside: frozenset[type]) -> Conver
         raise _Unsupported("too deep")
     if len(args) == 2 and args[1] is Ellipsis:
         item = args[0]
-        if item is bool:  # converged flags: one type test per item, no call
+        if item is bool or item is int:  # flags, robot ids: one type test per item, no call
             return lambda v: tuple(v) if type(v) is list and all(
-                type(x) is bool for x in v) else _NO
+                type(x) is item for x in v) else _NO
         if item is float:
             return lambda v: t if type(v) is list and all(type(x) is float for x in v) \
                 and _all_finite(t := tuple(v)) else _NO

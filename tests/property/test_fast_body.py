@@ -38,12 +38,15 @@ class PairShare(BaseModel):
 
 
 class RoundShares(Message):
-    """Not on the wire: a stand-in for a new kind made of nested models."""
+    """Not on the wire: a stand-in for a new kind made of nested models, with length limits
+    (the shape of the per-robot ADMM bundle)."""
 
     KIND: ClassVar[str] = "test_round_shares"
     step: int = Field(ge=0)
     src: int = Field(ge=0)
-    shares: tuple[PairShare, ...]
+    shares: tuple[PairShare, ...] = Field(min_length=1)
+    robots: tuple[int, ...] = ()
+    offsets: PackedFloats = Field(default=(), max_length=3)
     mode: Literal["run", "done"] = "run"
     scale: float = Field(default=1.0, gt=0, le=10)
     done: bool = False
@@ -60,10 +63,15 @@ def _wire(annotation: Any, metadata: list[Any]) -> st.SearchStrategy[Any]:
     if typing.get_origin(annotation) is typing.Annotated:
         base, *extra = typing.get_args(annotation)
         return _wire(base, [*extra, *metadata])
+    low = max([m.min_length for m in metadata if isinstance(m, annotated_types.MinLen)],
+              default=0)
+    high = min([m.max_length for m in metadata if isinstance(m, annotated_types.MaxLen)],
+               default=4)
     packed = typing.get_args(PackedFloats)
     if annotation == packed[0] and tuple(metadata[:2]) == packed[1:]:
         return st.lists(st.floats(allow_nan=False, allow_infinity=False, width=64),
-                        max_size=8).map(lambda xs: struct.pack(f"<{len(xs)}d", *xs))
+                        min_size=low, max_size=min(high, 8)).map(
+            lambda xs: struct.pack(f"<{len(xs)}d", *xs))
     lo: float | None = None
     hi: float | None = None
     for item in metadata:  # the models' bounds are numbers
@@ -90,7 +98,7 @@ def _wire(annotation: Any, metadata: list[Any]) -> st.SearchStrategy[Any]:
     if origin is tuple:
         args = typing.get_args(annotation)
         if len(args) == 2 and args[1] is Ellipsis:
-            return st.lists(_wire(args[0], []), max_size=4)
+            return st.lists(_wire(args[0], []), min_size=low, max_size=max(high, low))
         return st.tuples(*(_wire(a, []) for a in args)).map(list)
     if isinstance(annotation, type) and issubclass(annotation, BaseModel):
         return _bodies(annotation)
