@@ -181,7 +181,8 @@ def seal(kind: str, sender: str, seq: int, body: bytes, *, key: bytes | None = N
 @lru_cache(maxsize=8)
 def _keyed(key: bytes) -> Any:
     """HMAC-SHA256 with ``key`` and no message yet: the key's inner and outer pads hashed once
-    per key, then ``copy()`` per message (1 us less than ``hmac.new`` each time)."""
+    per key, then ``copy()`` per message (1 us less than ``hmac.new`` each time). The cached
+    object is never updated itself, so copying it from any thread is safe."""
     return hmac.new(key, digestmod=hashlib.sha256)
 
 
