@@ -71,6 +71,10 @@ from sim.coupling import CouplingTracker
 from sim.dynamics import braking_mps2
 from sim.reach import could_bind, pair_distance_m
 
+# Rows taken alone a robot's QPs have room for at first, per coupling neighbour (grown when a
+# step needs more: ``RobotAdmm._fit_local_slots``).
+NONCOOP_SLOTS_PER_NEIGHBOUR = 2
+
 
 @dataclass(slots=True)
 class _Pair:
@@ -149,15 +153,15 @@ class RobotAdmm:
         polytope = input_polytope(self.dim, self.safety.input_facets, self.safety.u_max_mps2)
         self.kc, self.kf = scenario.max_neighbours(), len(self.f_neighbours)
         self.n_obstacles = len(scenario.obstacles)
-        # Robots handled alone (uncoupled but close, or lost): padded like the shares, one slot
-        # for every other robot, so no row that could bind is ever left out. Fewer slots
-        # (2 kc) overflowed in dense jams: by 1 row in a 20-robot antipodal swap and by up to
-        # 29 at 50 robots (kc = 6). A slot costs one QP row; the rows are computed anyway.
-        self.n_noncoop = self.n - 1
-        n_local = self.n_obstacles + self.n_noncoop
-        w_slack = self.safety.formation_slack_weight
-        self.local = LocalQP(self.dim, self.kc, self.kf, polytope, self.rho, w_slack, n_local)
-        self.commit_qp = CommitQP(self.dim, self.kc, self.kf, polytope, w_slack, n_local)
+        # Robots handled alone (uncoupled but close, or lost): padded like the shares, so the
+        # QPs' sparsity stays fixed, and grown (the QPs rebuilt) on the step that needs more
+        # (``_fit_local_slots``), so no row that could bind is ever left out. A fixed 2 kc
+        # overflowed in dense jams (by 1 row in a 20-robot antipodal swap, by up to 29 at 50
+        # robots, kc = 6); one slot per other robot made every QP grow with N (49 empty rows
+        # a round at 50 robots). Start there, double when short, never shrink.
+        self._polytope = polytope
+        self.n_noncoop = min(self.n - 1, NONCOOP_SLOTS_PER_NEIGHBOUR * max(self.kc, 1))
+        self._build_qps()
         self.coupling = CouplingTracker(scenario.coupling, self.kc)
         self.disturbance_mps2 = scenario.disturbance.max_mps2
         self.local_rows: list[LocalRow] = []
@@ -180,6 +184,19 @@ class RobotAdmm:
         self._nominal_failed = False
 
     # ------------------------------------------------------------------ step set-up
+
+    def _build_qps(self) -> None:
+        n_local = self.n_obstacles + self.n_noncoop
+        w_slack = self.safety.formation_slack_weight
+        self.local = LocalQP(self.dim, self.kc, self.kf, self._polytope, self.rho, w_slack,
+                             n_local)
+        self.commit_qp = CommitQP(self.dim, self.kc, self.kf, self._polytope, w_slack, n_local)
+
+    def _fit_local_slots(self, needed: int) -> None:
+        """Rebuild the QPs with room for ``needed`` rows taken alone, if they have less."""
+        if needed > self.n_noncoop:
+            self.n_noncoop = min(self.n - 1, max(needed, 2 * self.n_noncoop))
+            self._build_qps()
 
     def begin_step(self, step: int, t_s: float, p: FloatArray, v: FloatArray,
                    uncooperative: Collection[int] = (),
@@ -330,6 +347,7 @@ class RobotAdmm:
             if row_could_bind(b - worst_other + self.disturbance_mps2, u_max):
                 alone.append(LocalRow(i, "noncooperative", j, g, b, h))
         alone.sort(key=lambda r: -r.b)  # most demanding first, as before slots were per robot
+        self._fit_local_slots(len(alone))
         self.local_rows = rows + alone
         slots: list[SlotRow | None] = [SlotRow(r.g, 1.0, r.b) for r in rows]
         slots += [SlotRow(r.g, 1.0, r.b) for r in alone]

@@ -70,9 +70,9 @@ def test_coupling_is_symmetric_bounded_and_hysteretic() -> None:
 
 
 def test_a_dense_crowd_keeps_every_row_that_could_bind() -> None:
-    """Eight robots closing on one another with one coupling slot each: every uncoupled robot
-    gets its own row slot, so none of the rows that could bind is left out (with 2 kc slots
-    a dense jam overflowed them: 29 rows at 50 robots)."""
+    """Eight robots closing on one another with one coupling slot each: the QPs start with
+    2 kc slots for rows taken alone and grow to fit, so none of the rows that could bind is
+    left out (a fixed 2 kc overflowed in a dense jam: 29 rows at 50 robots)."""
     from pathlib import Path
 
     from agent.admm import RobotAdmm
@@ -86,10 +86,13 @@ def test_a_dense_crowd_keeps_every_row_that_could_bind() -> None:
     p = 0.8 * np.stack([np.cos(angles), np.sin(angles)], axis=1)  # 0.61 m apart on a ring
     v = -0.5 * p  # all heading for the centre
     machine = RobotAdmm(0, sc)
+    assert machine.n_noncoop == 2 * machine.kc
     machine.begin_step(0, 0.0, p, v, uncooperative=[], u_des=None, age_s=0.0)
     taken_alone = [r for r in machine.local_rows if r.kind == "noncooperative"]
-    assert machine.n_noncoop == sc.n_robots - 1
-    assert len(taken_alone) > 2 * machine.kc  # more than the former slot count
+    assert len(taken_alone) > 2 * machine.kc  # more than the slots it started with
+    assert machine.n_noncoop >= len(taken_alone)
+    assert machine.local.n_local == machine.commit_qp.n_local \
+        == machine.n_obstacles + machine.n_noncoop
     # Every robot it shares no row with is in the filter, by a row of its own.
     uncoupled = set(range(1, sc.n_robots)) - set(machine.pairs)
     assert {r.source for r in taken_alone} >= uncoupled
