@@ -61,27 +61,27 @@ _ADMM_PUBLISHERS_MAX = 256  # declared publishers kept per robot, one per destin
 
 
 def view_problem(tick: Tick, robot: int, scenario: Scenario, needed: Set[int]) -> str | None:
-    """Why ``tick`` cannot be robot ``robot``'s tick (None: it can). A full tick must hold
-    every robot; a view must be this robot's, hold ``needed`` (itself and its formation
+    """Why ``tick`` cannot be robot ``robot``'s tick (None: it can). It must be this robot's
+    view (a full tick, or another robot's view, is authentic sim content on the wrong key: a
+    replay moved there), hold ``needed`` (itself and its formation
     neighbours), list distinct robots in ascending order with their states, and couple it only
     with robots it holds, at most the scenario's neighbour limit (the QP has that many slots)."""
     n, dim = scenario.n_robots, scenario.dim
     if tick.n_robots != n or tick.dim != dim:
         return f"does not fit {n} robots in {dim}D"
     held = tick.held()
-    if tick.is_view:
-        if tick.view_of != robot:
-            return f"is robot {tick.view_of}'s view"
-        if list(held) != sorted(set(held)) or (held and not 0 <= held[0] <= held[-1] < n):
-            return "lists its robots out of order, twice or out of range"
-        if not needed <= set(held):
-            return f"leaves out robots {sorted(needed - set(held))}"
-        if not set(tick.coupled) <= set(held) - {robot}:
-            return f"couples robot {robot} with robots it does not hold"
-        if len(set(tick.coupled)) > scenario.max_neighbours():
-            return f"couples robot {robot} with more than {scenario.max_neighbours()} robots"
-    elif tick.robots or tick.coupled:
-        return "is a full tick with a view's fields"
+    if not tick.is_view:
+        return f"is a full tick, not robot {robot}'s view"
+    if tick.view_of != robot:
+        return f"is robot {tick.view_of}'s view"
+    if list(held) != sorted(set(held)) or (held and not 0 <= held[0] <= held[-1] < n):
+        return "lists its robots out of order, twice or out of range"
+    if not needed <= set(held):
+        return f"leaves out robots {sorted(needed - set(held))}"
+    if not set(tick.coupled) <= set(held) - {robot}:
+        return f"couples robot {robot} with robots it does not hold"
+    if len(set(tick.coupled)) > scenario.max_neighbours():
+        return f"couples robot {robot} with more than {scenario.max_neighbours()} robots"
     if len(tick.p) != len(held) * dim or len(tick.v) != len(held) * dim:
         return f"holds states of the wrong size for {len(held)} robots in {dim}D"
     return None

@@ -215,11 +215,14 @@ class RunMonitor:
 
     def _accept(self, payload: bytes, kind: str, sender: str | None,
                 robot_of: Callable[[Message], int] | None = None,
-                dsts: tuple[int, ...] | None = None) -> Envelope | None:
+                dsts: tuple[int, ...] | None = None, full_tick: bool = False
+                ) -> Envelope | None:
         """Decode; with ``sender`` (the key's owner), reject an envelope from anyone else, and
-        with ``robot_of``, one whose body is about another robot than the key's. The checks run
-        before the replay window records the envelope (``Inbound.accept(check=)``), so a
-        message that fails one never moves it."""
+        with ``robot_of``, one whose body is about another robot than the key's; with
+        ``full_tick``, a robot's view (authentic, but moved from its own key: it would record
+        NaN for every robot the view leaves out). The checks run before the replay window
+        records the envelope (``Inbound.accept(check=)``), so a message that fails one never
+        moves it."""
         def check(env: Envelope) -> Rejection | None:
             if sender is not None and env.sender != sender:
                 return Rejection(RejectReason.unknown_sender,
@@ -233,13 +236,16 @@ class RunMonitor:
                     and env.body.destinations() != dsts:
                 return Rejection(RejectReason.unknown_sender, f"ADMM bundle to "
                                  f"{list(env.body.destinations())} on the key to {list(dsts)}")
+            if full_tick and isinstance(env.body, Tick) and env.body.is_view:
+                return Rejection(RejectReason.invalid_body, f"robot {env.body.view_of}'s view "
+                                 "on the full tick's key")
             return None
 
         return self.inbound.accept(payload, kind, check=check)
 
     def on_tick_payload(self, payload: bytes, t_recv_ns: int, sender: str | None = None
                         ) -> None:
-        env = self._accept(payload, Tick.KIND, sender)
+        env = self._accept(payload, Tick.KIND, sender, full_tick=True)
         if env is None or not isinstance(env.body, Tick):
             return
         tick = env.body

@@ -32,6 +32,7 @@ from sim import checkpoint as ckpt
 from sim.channel import ChannelModel
 from sim.dynamics import braking_mps2
 from sim.node import SimNode
+from sim.views import ViewBuilder
 from tests.support import make_scenario
 
 RUN = "unit"
@@ -94,6 +95,11 @@ def _tick(sc: Scenario, step: int, v: float = 0.0, age_bound_s: float = 0.0) -> 
 SIM = Outbound("sim", key=None)
 
 
+def _view(sc: Scenario, tick: Tick, robot: int) -> Tick:
+    """Robot ``robot``'s view of ``tick``, as the sim sends it."""
+    return ViewBuilder(sc).views(tick)[robot]
+
+
 # --------------------------------------------------------------------------- agent
 
 
@@ -103,19 +109,19 @@ async def test_a_lost_sim_makes_the_robot_wait_then_brake_to_rest() -> None:
     sc = _scenario(1)
     node, out = _robot(sc, 0, loop)
     node.on_liveliness(keys.alive(RUN, "sim", 0), True)
-    node.on_tick_payload(SIM.encode(_tick(sc, 0, v=0.5)))
+    node.on_tick_payload(SIM.encode(_view(sc, _tick(sc, 0, v=0.5), node.robot)))
     await out.until(lambda: len(out.controls) == 1, 2.0)
     assert out.controls[0].status == "ok"
     node.on_liveliness(keys.alive(RUN, "sim", 0), False)
     assert node.step.waiting and out.telemetry_sent[-1].waiting
     # The restarted sim resumes from its checkpoint: the same tick again. The robot plans it
     # afresh (no cached answer) with a braking nominal.
-    node.on_tick_payload(SIM.encode(_tick(sc, 0, v=0.5)))
+    node.on_tick_payload(SIM.encode(_view(sc, _tick(sc, 0, v=0.5), node.robot)))
     await out.until(lambda: len(out.controls) == 2, 2.0)
     assert not node.step.waiting and out.controls[1].step == 0
     assert out.controls[1].status == "brake"
     np.testing.assert_allclose(out.controls[1].u_des, [-1.4, -1.4])
-    node.on_tick_payload(SIM.encode(_tick(sc, 1, v=0.0)))  # at rest: the formation again
+    node.on_tick_payload(SIM.encode(_view(sc, _tick(sc, 1, v=0.0), node.robot)))  # at rest
     await out.until(lambda: len(out.controls) == 3, 2.0)
     assert out.controls[2].status == "ok" and not node.step.rest_brake.active
     node.stop("test over")
@@ -133,6 +139,11 @@ async def test_a_robot_takes_messages_only_from_their_owners() -> None:
     node.on_command_payload(Outbound("robot/1", key=None).encode(Command(name="stop")))
     node.on_tick_payload(Outbound("coordinator", key=None).encode(_tick(sc, 0)))
     assert node.inbound.rejections.counts == {RejectReason.unknown_sender: 4}
+    # Authentic sim content on the wrong key (a replay moved there): the full tick, or
+    # another robot's view.
+    node.on_tick_payload(SIM.encode(_tick(sc, 0)))
+    node.on_tick_payload(SIM.encode(_view(sc, _tick(sc, 0), 1)))
+    assert node.inbound.rejections.counts[RejectReason.invalid_body] == 2
     assert not node.stopped.is_set() and node.machine.step == -1
     node.on_command_payload(Outbound("operator", key=None).encode(Command(name="stop")))
     assert node.stopped.is_set()
@@ -340,6 +351,7 @@ async def test_the_monitor_records_only_what_came_from_the_keys_owner() -> None:
            (keys.robot_admm_to(RUN, 1, [2]), r1.encode(msg)),  # to 0 on the key to 2
            (keys.robot_state(RUN, 2), r2.encode(state)),
            (keys.sim_tick(RUN), r1.encode(_tick(sc, 0))),
+           (keys.sim_tick(RUN), SIM.encode(_view(sc, _tick(sc, 0), 1))),  # a view, moved
            (keys.command(RUN, "stop"), r1.encode(Command(name="stop"))),
            (keys.run_root(RUN) + "/elsewhere", r1.encode(ctl)),
            (keys.robot_telemetry(RUN, 1), b"\x93garbage")]

@@ -21,6 +21,7 @@ from protocol.scenario import Scenario, load_scenario
 from protocol.transport import Inbound, Outbound
 from sim.channel import ChannelModel
 from sim.node import SimNode
+from sim.views import ViewBuilder
 
 SCENARIOS = Path(__file__).resolve().parents[3] / "scenarios"
 RUN = "unit"
@@ -240,8 +241,9 @@ async def test_a_message_a_robot_refuses_never_moves_its_replay_window() -> None
     sc = load_scenario(SCENARIOS / "paper_ex1_rigid.toml")
     robot = _robot(sc, 1, LoopBus(loop), loop)
     n, dim = sc.n_robots, sc.dim
-    tick = Tick(step=0, t_s=0.0, n_robots=n, dim=dim, p=pack(np.zeros(n * dim)),
+    full = Tick(step=0, t_s=0.0, n_robots=n, dim=dim, p=pack(np.zeros(n * dim)),
                 v=pack(np.zeros(n * dim)))
+    tick = ViewBuilder(sc).views(full)[1]  # robot 1's view: what its key carries
     sim_out = Outbound("sim", key=None)
     high = sim_out._seq + 1_000  # ahead of the genuine sender, within the allowed skew
     robot.on_tick_payload(encode(tick.model_copy(update={"p": (0.0,)}), "sim", high))
