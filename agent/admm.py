@@ -65,11 +65,13 @@ from agent.local_qp import CommitQP, LocalQP, SlotRow
 from agent.nominal import formation_neighbours, nominal_control
 from agent.schedules import FormationSchedule
 from protocol.arrays import FloatArray
-from protocol.messages import Command, ShareRound
+from protocol.messages import Command, ShareEntry, ShareRound
 from protocol.scenario import Scenario
 from sim.coupling import CouplingTracker
 from sim.dynamics import braking_mps2
 from sim.reach import could_bind, pair_distance_m
+
+_ROUND_FIELDS = frozenset(ShareRound.model_fields)  # every one given when the machine builds one
 
 # Rows taken alone a robot's QPs have room for at first, per coupling neighbour (grown when a
 # step needs more: ``RobotAdmm._fit_local_slots``).
@@ -168,7 +170,7 @@ class RobotAdmm:
         self._stuck_s = 0.0
         self._goal = scenario.goal_positions()[robot]
         self._memory: dict[int, _Memory] = {}
-        self._future: list[ShareRound] = []
+        self._future: list[tuple[int, int, ShareRound | ShareEntry]] = []  # (step, src, entry)
         self._settled: dict[int, bool] = {}
         self.step = -1
         self.round = -1
@@ -286,8 +288,8 @@ class RobotAdmm:
             return out
         out = self._start_round(0)
         pending, self._future = self._future, []
-        for msg in pending:
-            out += self.on_message(msg)
+        for step_src_entry in pending:
+            out += self.on_entry(*step_src_entry)
         return out
 
     def apply_command(self, command: Command) -> str | None:
@@ -390,7 +392,8 @@ class RobotAdmm:
         # tuple, Python floats from tolist()), so pydantic's validation on construction was
         # pure overhead on the hot path (a fifth of a round's CPU); the fields are the same.
         msg = ShareRound.model_construct(
-            step=int(self.step), src=int(self.robot), dst=int(pair.neighbour),
+            _fields_set=set(_ROUND_FIELDS), step=int(self.step), src=int(self.robot),
+            dst=int(pair.neighbour),
             history=tuple((r, tuple(pair.own_v[r].tolist())) for r in rounds),
             ack=pair.latest_computed(), converged=pair.own_flags.get(k, ()),
             settled=self._settled.get(k, False), done=done,
@@ -410,14 +413,19 @@ class RobotAdmm:
 
     def on_message(self, msg: ShareRound) -> list[ShareRound]:
         """Take a neighbour's round message; returns whatever this robot sends in response."""
+        return self.on_entry(msg.step, msg.src, msg)
+
+    def on_entry(self, step: int, src: int, msg: ShareRound | ShareEntry) -> list[ShareRound]:
+        """``on_message`` for one entry of robot ``src``'s bundle of step ``step`` (read in
+        place: a bundle's entries need no message of their own)."""
         if msg.dst != self.robot:
             return []
-        if msg.step > self.step:
-            self._future.append(msg)
+        if step > self.step:
+            self._future.append((step, src, msg))
             return []
-        if msg.step < self.step:
+        if step < self.step:
             return []
-        pair = self.pairs.get(msg.src)
+        pair = self.pairs.get(src)
         if pair is None:
             return []
         n_rows = len(pair.rows)
@@ -427,7 +435,7 @@ class RobotAdmm:
                 if np.all(np.isfinite(arr)):
                     pair.theirs[k] = arr
         if msg.history:
-            pair.their_settled[msg.round] = msg.settled
+            pair.their_settled[msg.history[-1][0]] = msg.settled
         if msg.ack >= 0:
             pair.acks.add(msg.ack)
         self._try_compute(pair)

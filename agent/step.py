@@ -545,10 +545,13 @@ class RobotStep:
         if self.phase is Phase.STOPPED:
             return
         self.received += 1
-        for msg in bundle.rounds_for(self.robot):
+        for entry in bundle.entries:
+            if entry.dst != self.robot:
+                continue
             machine = self.machine
             before = machine.round
-            self._send(machine.on_message(msg))  # after commit this may still answer "done"
+            # After commit this may still answer "done".
+            self._send(machine.on_entry(bundle.step, bundle.src, entry))
             if self.phase is Phase.ROUNDS:
                 self._progress(before, now)
 

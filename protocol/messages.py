@@ -178,9 +178,10 @@ class ShareBundle(Message):
         # model_construct: the rounds are validated models already; the hot path builds one
         # bundle per round of every step.
         entries = tuple(ShareEntry.model_construct(
-            dst=r.dst, history=r.history, ack=r.ack, converged=r.converged, settled=r.settled,
-            done=r.done) for r in rounds)
-        return ShareBundle.model_construct(step=first.step, src=first.src, entries=entries)
+            _fields_set=set(_SHARE_ENTRY_FIELDS), dst=r.dst, history=r.history, ack=r.ack,
+            converged=r.converged, settled=r.settled, done=r.done) for r in rounds)
+        return ShareBundle.model_construct(_fields_set={"step", "src", "entries"},
+                                           step=first.step, src=first.src, entries=entries)
 
     def destinations(self) -> tuple[int, ...]:
         """Every robot an entry is for, ascending, once each."""
@@ -188,13 +189,22 @@ class ShareBundle(Message):
 
     def rounds(self) -> list[ShareRound]:
         """Every entry, in order, as the ADMM machine takes it."""
-        return [ShareRound.model_construct(
-            step=self.step, src=self.src, dst=e.dst, history=e.history, ack=e.ack,
-            converged=e.converged, settled=e.settled, done=e.done) for e in self.entries]
+        return [self._round(e) for e in self.entries]
 
     def rounds_for(self, robot: int) -> list[ShareRound]:
         """The entries for ``robot``, in order."""
-        return [r for r in self.rounds() if r.dst == robot]
+        return [self._round(e) for e in self.entries if e.dst == robot]
+
+    def _round(self, e: ShareEntry) -> ShareRound:
+        # Every field given: model_construct then skips working out which were set.
+        return ShareRound.model_construct(
+            _fields_set=set(_SHARE_ROUND_FIELDS), step=self.step, src=self.src, dst=e.dst,
+            history=e.history, ack=e.ack, converged=e.converged, settled=e.settled,
+            done=e.done)
+
+
+_SHARE_ROUND_FIELDS = frozenset(ShareRound.model_fields)
+_SHARE_ENTRY_FIELDS = frozenset(ShareEntry.model_fields)
 
 
 # What a Control's status can say: the robot's ADMM commit (ok, infeasible) or why it is not
