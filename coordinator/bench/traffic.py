@@ -18,9 +18,11 @@ class TrafficCounter:
     """Counts payloads and payload bytes per robot on the Zenoh threads of the bench's own
     session: nothing is decoded or handed over, so the run is not slowed down by it.
 
-    ADMM keys may carry the destination (``robot/<src>/admm/<dst>``) or not
-    (``robot/<src>/admm``, every other robot subscribes); "delivered" follows the routing.
-    Counting only starts once ``start`` is called and stops at ``stop``.
+    An ADMM bundle's key names its destinations (``robot/<src>/admm/to-<d1>-<d2>-``): the
+    router delivers it to each of them once. A key without destinations (``robot/<src>/admm``,
+    an older layout) reaches every other robot. Each robot gets its own view of a tick
+    (``sim/view/<i>``); without views, every robot gets the full tick. "Delivered" follows the
+    routing. Counting only starts once ``start`` is called and stops at ``stop``.
     """
 
     def __init__(self, n_robots: int) -> None:
@@ -33,6 +35,7 @@ class TrafficCounter:
         self.admm_unaddressed = np.zeros((n, 2))  # published without a destination in the key
         self.other_out = np.zeros((n, 2))  # control + telemetry
         self.ticks = np.zeros(2)
+        self.views = np.zeros((n, 2))  # msgs, bytes of robot i's views
 
     def start(self) -> None:
         with self._lock:
@@ -48,23 +51,34 @@ class TrafficCounter:
                 table[row, 0] += 1
                 table[row, 1] += size
 
+    def count_robot_key(self, tail: str, size: int) -> None:
+        """One payload of ``size`` bytes on ``robot/<i>/<leaf>[/<dsts>]`` (the key below the
+        run's root)."""
+        parts = tail.split("/")
+        if len(parts) < 3 or parts[0] != "robot" or not parts[1].isdigit():
+            return
+        src = int(parts[1])
+        if parts[2] == "admm":
+            self._add(self.admm_out, src, size)
+            dsts = keys.admm_destinations(parts[3]) if len(parts) == 4 else None
+            if dsts is None:
+                self._add(self.admm_unaddressed, src, size)
+            for dst in dsts or ():
+                self._add(self.admm_to, dst, size)
+        else:
+            self._add(self.other_out, src, size)
+
+    def count_view_key(self, key: str, size: int) -> None:
+        """One view of ``size`` bytes on ``sim/view/<i>``."""
+        robot = key.rsplit("/", 1)[-1]
+        if robot.isdigit():
+            self._add(self.views, int(robot), size)
+
     def declare(self, session: zenoh.Session, run: str) -> list[Any]:
         root = keys.run_root(run)
 
         def on_robot(sample: zenoh.Sample) -> None:
-            parts = str(sample.key_expr)[len(root) + 1:].split("/")  # robot/<i>/<leaf>[/<dst>]
-            size = len(sample.payload)
-            if len(parts) < 3 or not parts[1].isdigit():
-                return
-            src = int(parts[1])
-            if parts[2] == "admm":
-                self._add(self.admm_out, src, size)
-                if len(parts) == 4 and parts[3].isdigit():
-                    self._add(self.admm_to, int(parts[3]), size)
-                else:
-                    self._add(self.admm_unaddressed, src, size)
-            else:
-                self._add(self.other_out, src, size)
+            self.count_robot_key(str(sample.key_expr)[len(root) + 1:], len(sample.payload))
 
         def on_tick(sample: zenoh.Sample) -> None:
             with self._lock:
@@ -72,8 +86,13 @@ class TrafficCounter:
                     self.ticks[0] += 1
                     self.ticks[1] += len(sample.payload)
 
+        def on_view(sample: zenoh.Sample) -> None:
+            self.count_view_key(str(sample.key_expr), len(sample.payload))
+
         return [session.declare_subscriber(f"{root}/robot/**", on_robot),
-                session.declare_subscriber(keys.sim_tick(run), on_tick)]
+                session.declare_subscriber(keys.sim_tick(run), on_tick),
+                session.declare_subscriber(keys.sim_view(run, 0).rsplit("/", 1)[0] + "/*",
+                                           on_view)]
 
     def per_robot(self, steps: int) -> Traffic:
         """Median over robots, per step."""
@@ -87,8 +106,10 @@ class TrafficCounter:
             admm_in = self.admm_to + (unaddressed[None, :] - self.admm_unaddressed)
             msgs_out = self.admm_out[:, 0] + self.other_out[:, 0]
             bytes_out = self.admm_out[:, 1] + self.other_out[:, 1]
-            msgs_in = admm_in[:, 0] + self.ticks[0]
-            bytes_in = admm_in[:, 1] + self.ticks[1]
+            ticks_in = self.views if self.views[:, 0].any() \
+                else np.broadcast_to(self.ticks, self.views.shape)
+            msgs_in = admm_in[:, 0] + ticks_in[:, 0]
+            bytes_in = admm_in[:, 1] + ticks_in[:, 1]
             return Traffic(
                 msgs_out=float(np.median(msgs_out)) / steps,
                 msgs_in=float(np.median(msgs_in)) / steps,

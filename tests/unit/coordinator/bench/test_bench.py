@@ -128,6 +128,23 @@ def test_traffic_counter_follows_the_routing() -> None:
     assert t.msgs_in == 2.0
 
 
+def test_traffic_counter_reads_bundle_keys_and_views() -> None:
+    """A bundle on ``to-1-2-`` reaches robots 1 and 2 once each; views count per robot and
+    replace the full tick."""
+    counter = TrafficCounter(3)
+    counter.start()
+    counter.count_robot_key("robot/0/admm/to-1-2-", 300)
+    counter.count_robot_key("robot/1/admm/to-0-", 100)
+    counter.count_robot_key("robot/2/control", 40)
+    counter.ticks += [1, 900]  # the full tick: the coordinator's, not a robot's
+    for robot, size in ((0, 60), (1, 70), (2, 80)):
+        counter.count_view_key(f"safeform/v1/r/sim/view/{robot}", size)
+    t = counter.per_robot(steps=1)
+    # in: 100 + 60, 300 + 70, 300 + 80 -> median 370; out: 300, 100, 40 -> median 100.
+    assert (t.bytes_in, t.msgs_in, t.bytes_out) == (370.0, 2.0, 100.0)
+    assert counter.admm_unaddressed.sum() == 0
+
+
 def test_traffic_counter_without_destinations_delivers_everything_to_everyone() -> None:
     counter = TrafficCounter(3)
     counter.start()
