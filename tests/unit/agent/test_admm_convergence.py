@@ -15,7 +15,7 @@ from coordinator.reference.central import (
 from tests.support import admm_step, random_case
 
 CASES_PER_SIZE = 17  # the full study (pytest -m slow)
-CASES_PER_SIZE_DEFAULT = 8  # the default suite: the same sizes on fewer states
+CASES_PER_SIZE_DEFAULT = 4  # the default suite: the same sizes on fewer states
 # The default suite's study: every size up to 12 robots in full, 20 robots on one state per
 # dimension. The full study at 20 robots (17 states each, about 4 minutes on 2 cores) is
 # ``pytest -m slow``; run it when changing agent/admm.py or agent/local_qp.py.
