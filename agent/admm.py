@@ -170,7 +170,7 @@ class RobotAdmm:
         self._stuck_s = 0.0
         self._goal = scenario.goal_positions()[robot]
         self._memory: dict[int, _Memory] = {}
-        self._future: list[tuple[int, int, ShareRound | ShareEntry]] = []  # (step, src, entry)
+        self._future: list[tuple[int, int, ShareEntry]] = []  # (step, src, entry)
         self._settled: dict[int, bool] = {}
         self.step = -1
         self.round = -1
@@ -415,7 +415,7 @@ class RobotAdmm:
         """Take a neighbour's round message; returns whatever this robot sends in response."""
         return self.on_entry(msg.step, msg.src, msg)
 
-    def on_entry(self, step: int, src: int, msg: ShareRound | ShareEntry) -> list[ShareRound]:
+    def on_entry(self, step: int, src: int, msg: ShareEntry) -> list[ShareRound]:
         """``on_message`` for one entry of robot ``src``'s bundle of step ``step`` (read in
         place: a bundle's entries need no message of their own)."""
         if msg.dst != self.robot:

@@ -114,7 +114,24 @@ class RobotState(Message):
     v: PackedFloats
 
 
-class ShareRound(BaseModel):
+class ShareEntry(BaseModel):
+    """One ADMM round's share values for robot ``dst``: an entry of a ``ShareBundle`` (the
+    bundle holds the step and the sender; ``ShareRound`` is the same with them)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    dst: int = Field(ge=0)
+    history: tuple[tuple[int, PackedFloats], ...]
+    ack: int = Field(ge=-1)
+    converged: tuple[bool, ...]
+    settled: bool = False
+    done: bool = False
+
+    @property
+    def round(self) -> int:
+        return self.history[-1][0] if self.history else -1
+
+
+class ShareRound(ShareEntry):
     """One ADMM round's share values from ``src`` to ``dst`` (``agent.admm``): the unit the
     ADMM machine sends and takes. On the wire a robot sends all of a round's ``ShareRound``
     in one ``ShareBundle``.
@@ -129,31 +146,8 @@ class ShareRound(BaseModel):
     rounds for this step and will send no more (this message repeats its last values).
     """
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
     step: int = Field(ge=0)
     src: int = Field(ge=0)
-    dst: int = Field(ge=0)
-    history: tuple[tuple[int, PackedFloats], ...]
-    ack: int = Field(ge=-1)
-    converged: tuple[bool, ...]
-    settled: bool = False
-    done: bool = False
-
-    @property
-    def round(self) -> int:
-        return self.history[-1][0] if self.history else -1
-
-
-class ShareEntry(BaseModel):
-    """One ``ShareRound`` inside a ``ShareBundle`` (the bundle holds its step and sender)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-    dst: int = Field(ge=0)
-    history: tuple[tuple[int, PackedFloats], ...]
-    ack: int = Field(ge=-1)
-    converged: tuple[bool, ...]
-    settled: bool = False
-    done: bool = False
 
 
 class ShareBundle(Message):

@@ -22,9 +22,14 @@ from protocol.scenario import load_scenario
 SCENARIOS = Path(__file__).resolve().parents[4] / "scenarios"
 
 
+# Steps run where the scenario's own length only holds still at the end: the goal swap's
+# robots are all at their goals from step 291 of 600 (measured) and stay there.
+STEPS = {"goal_swap_8": 400}
+
+
 @cache
 def _run(name: str) -> tuple[RunRecord, dict[str, Any]]:
-    record = run_inmemory(load_scenario(SCENARIOS / f"{name}.toml"))
+    record = run_inmemory(load_scenario(SCENARIOS / f"{name}.toml"), steps=STEPS.get(name))
     # No optimality gaps: nothing here reads them, and they re-solve every step's central QP.
     summary = summary_from_record(record, compute_gaps=False)
     assert summary["exit"] == "completed"
