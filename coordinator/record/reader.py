@@ -119,14 +119,14 @@ class LoadedRun:
       (``fallback`` includes ``brake``).
     - per-step message counts (T, N) int, from each robot's telemetry (its cumulative
       counters, differenced between its consecutive telemetry messages; -1: no telemetry):
-      ``messages_sent`` (its publications: ADMM bundles and its control),
+      ``messages_sent`` (its publications: ADMM bundles, its control and telemetry),
       ``messages_received``,
       ``messages_dropped_injected`` and ``messages_rejected``.
     - ADMM aggregates (T, N) int: ``admm_messages`` sent by robot i in step k and
       ``admm_max_round``, the last round index (-1: none). With ``admm_recorded`` (a run
       recorded with ``--record-admm``) they count the ADMM entries (one per round and
       partner) the coordinator saw;
-      without, they come from telemetry: ``messages_sent`` (so its control is counted too)
+      without, they come from telemetry: ``messages_sent`` (its control and telemetry too)
       and ``rounds - 1``.
     - ``events``: ``(t_ns, level, text)`` in recording order.
     - ``params``: at least ``d_min`` (m), ``alpha1``, ``alpha2`` (1/s), ``u_max`` (m/s^2),
