@@ -62,6 +62,12 @@ def admm_inbox(run: str, dst: int) -> str:
     return f"{run_root(run)}/robot/*/admm/to$*-{dst}-$*"
 
 
+# Parsed keys are cached: a receiver parses the key of every sample, and a run's keys repeat
+# (bounded, so a flood of made-up keys cannot grow it).
+_PARSED_KEYS_CACHED = 4096
+
+
+@functools.lru_cache(maxsize=_PARSED_KEYS_CACHED)
 def admm_destinations(key: str) -> tuple[int, ...] | None:
     """The destinations a ``robot_admm_to`` key names, or None if it names none properly."""
     chunk = key.rsplit("/", 1)[-1]
@@ -126,6 +132,7 @@ def parse_alive(key: str) -> tuple[str, str] | None:
     return None
 
 
+@functools.lru_cache(maxsize=_PARSED_KEYS_CACHED)
 def parse_robot_key(run: str, key: str) -> tuple[int, str] | None:
     """``(robot, leaf)`` of a key built by ``robot_<leaf>(run, robot)``, or None."""
     root = run_root(run) + "/robot/"
