@@ -25,8 +25,10 @@ def _is_zombie(pid: int) -> bool:
     """Exited but not reaped yet (Linux ``/proc``): dead without the loop's help."""
     try:
         stat = Path(f"/proc/{pid}/stat").read_text()
-    except FileNotFoundError:
-        return True  # reaped already
+    except (FileNotFoundError, ProcessLookupError):
+        # Reaped already (asyncio's child watcher thread reaps it while the loop is blocked);
+        # an entry read while it goes away raises ESRCH.
+        return True
     return stat.rsplit(")", 1)[1].split()[0] == "Z"
 
 
