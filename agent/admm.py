@@ -62,12 +62,12 @@ from agent.hocbf import (
     row_could_bind,
 )
 from agent.local_qp import CommitQP, LocalQP, SlotRow
-from agent.nominal import formation_neighbours, nominal_control
+from agent.nominal import nominal_control
 from agent.schedules import FormationSchedule
 from protocol.arrays import FloatArray
 from protocol.messages import Command, ShareEntry, ShareRound
 from protocol.scenario import Scenario
-from sim.coupling import CouplingTracker
+from sim.coupling import CouplingTracker, formation_neighbours
 from sim.dynamics import braking_mps2
 from sim.reach import could_bind, pair_distance_m
 

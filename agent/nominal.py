@@ -40,12 +40,3 @@ def saturate(u: FloatArray, limit: float) -> FloatArray:
     """Scale ``u`` down to norm ``limit`` if it is longer."""
     n = float(np.linalg.norm(u))
     return u * (limit / n) if n > limit else u
-
-
-def formation_neighbours(edges: list[tuple[int, int]], n_robots: int) -> list[list[int]]:
-    """Adjacency lists of the formation graph."""
-    adj: list[list[int]] = [[] for _ in range(n_robots)]
-    for a, b in edges:
-        adj[a].append(b)
-        adj[b].append(a)
-    return [sorted(x) for x in adj]

@@ -57,3 +57,12 @@ class CouplingTracker:
         if self.matrix is None:
             return []
         return [int(j) for j in np.flatnonzero(self.matrix[robot])]
+
+
+def formation_neighbours(edges: list[tuple[int, int]], n_robots: int) -> list[list[int]]:
+    """Adjacency lists of the formation graph."""
+    adj: list[list[int]] = [[] for _ in range(n_robots)]
+    for a, b in edges:
+        adj[a].append(b)
+        adj[b].append(a)
+    return [sorted(x) for x in adj]

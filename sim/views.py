@@ -28,21 +28,12 @@ import numpy as np
 
 from protocol.messages import Tick, pack
 from protocol.scenario import Scenario
-from sim.coupling import CouplingTracker
+from sim.coupling import CouplingTracker, formation_neighbours
 from sim.reach import could_bind
 
 # The most steps a robot plans on after its last tick before it waits (``agent.step``'s
 # MAX_MISSED_STEPS; a view must cover them).
 MISSED_STEPS_COVERED = 2
-
-
-def formation_adjacency(scenario: Scenario) -> list[set[int]]:
-    """Each robot's formation neighbours (both directions of every edge)."""
-    adjacency: list[set[int]] = [set() for _ in range(scenario.n_robots)]
-    for i, j in scenario.formation_edges():
-        adjacency[i].add(j)
-        adjacency[j].add(i)
-    return adjacency
 
 
 class ViewBuilder:
@@ -56,7 +47,8 @@ class ViewBuilder:
         self._a1 = safety.alpha1_per_s + safety.alpha2_per_s
         self._a2 = safety.alpha1_per_s * safety.alpha2_per_s
         self.coupling = CouplingTracker(scenario.coupling, scenario.max_neighbours())
-        self.formation = formation_adjacency(scenario)
+        self.formation = [set(adj) for adj in
+                          formation_neighbours(scenario.formation_edges(), self.n)]
         self._last: tuple[int, list[Tick]] | None = None
 
     def views(self, tick: Tick) -> list[Tick]:

@@ -11,11 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.nominal import formation_neighbours
 from protocol.arrays import FloatArray
 from protocol.scenario import PolygonShape, Scenario, load_scenario
 from protocol.scenario_toml import revised, scenario_toml, write_scenario
-from sim.coupling import coupled_pairs
+from sim.coupling import coupled_pairs, formation_neighbours
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 SCENARIO_DIR = REPO_ROOT / "scenarios"

@@ -18,10 +18,11 @@ import scipy.sparse as sp
 
 from agent.hocbf import CouplingRow, HocbfGains, LocalRow, input_polytope, obstacle_rows, pair_rows
 from agent.local_qp import OSQP_SETTINGS, CommitQP, SlotRow
-from agent.nominal import formation_neighbours, nominal_control
+from agent.nominal import nominal_control
 from agent.schedules import FormationReference, FormationSchedule
 from protocol.arrays import FloatArray
 from protocol.scenario import Scenario
+from sim.coupling import formation_neighbours
 
 GAP_COST_FLOOR = 1e-6
 
