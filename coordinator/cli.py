@@ -245,6 +245,19 @@ def run(
         help="rate (Hz of sim time) of the Foxglove scene, poses and live metrics in the "
         f"record (default {DEFAULT_SCENE_HZ:g}; the last tick is always drawn)",
         show_default=False)] = None,
+    hosts: Annotated[bool, typer.Option(
+        "--hosts", help="run across Linux network namespaces, as on several machines: the "
+        "router, the coordinator, the sim and every robot each in its own, linked to the "
+        "router's bridge by a veth, all Zenoh clients of the router (needs root; the "
+        "namespaces are removed at the end)")] = False,
+    partition: Annotated[list[str] | None, typer.Option(
+        "--partition", metavar="ROBOT@T:DURATION", help="with --hosts: take robot ROBOT's "
+        "link down at T s of run time for DURATION s (repeatable)", show_default=False)
+    ] = None,
+    router_restart: Annotated[list[str] | None, typer.Option(
+        "--router-restart", metavar="T", help="with --hosts: kill the router at T s of run "
+        "time and start it again on the same address (repeatable)", show_default=False)
+    ] = None,
 ) -> None:
     """Launch the sim and one agent per robot over Zenoh, record the run, print a summary.
 
@@ -280,6 +293,14 @@ def run(
     except ValueError as exc:
         err.print(f"error: {exc}", highlight=False, markup=False)
         raise typer.Exit(EXIT_USAGE) from None
+    if (partition or router_restart) and not hosts:
+        err.print("error: --partition and --router-restart act on the links of a --hosts run",
+                  highlight=False, markup=False)
+        raise typer.Exit(EXIT_USAGE)
+    if hosts and (in_memory or router is not None or no_launch):
+        err.print("error: --hosts starts its own router and every process: it takes none of "
+                  "--in-memory, --router, --no-launch", highlight=False, markup=False)
+        raise typer.Exit(EXIT_USAGE)
     if in_memory:
         if router is not None or no_launch or restart_crashed or key_file is not None \
                 or zenoh_config is not None or record_admm:
@@ -305,21 +326,102 @@ def run(
         restart_crashed=restart_crashed, key_file=key_file, zenoh_config=zenoh_config,
         unsafe_start=tuple(unsafe), central_steps=central, record_admm=record_admm,
         scene_hz=scene_hz)
+    if hosts:
+        raise typer.Exit(_run_on_hosts(options, effective_scenario(loaded, seed=seed),
+                                       partition or [], router_restart or [], err,
+                                       no_report=no_report, gif=gif))
+    raise typer.Exit(_launch(options, loaded, console, err, no_report=no_report, gif=gif))
+
+
+def _launch(options: LaunchOptions, loaded: Scenario, console: Console, err: Console, *,
+            no_report: bool, gif: bool) -> int:
+    """Run, print the summary, write the report; returns the exit code."""
     progress = make_progress(console)
     try:
         outcome = asyncio.run(_run_async(options, loaded, progress))
     except zenoh.ZError as exc:
         err.print(f"error: zenoh: {exc}", highlight=False, markup=False)
-        raise typer.Exit(1) from None
+        return 1
     _print_summary(console, outcome)
     if not no_report and outcome.interrupted:
         # Interrupted: the prompt back first; the figures and the central comparison can be
         # made from the record at leisure.
-        console.print(f"  report skipped (interrupted): safeform report {out_dir}",
+        console.print(f"  report skipped (interrupted): safeform report {options.out_dir}",
                       highlight=False, markup=False)
     elif not no_report:
-        _report(console, err, out_dir, gif=gif)
-    raise typer.Exit(outcome.exit_code)
+        _report(console, err, options.out_dir, gif=gif)
+    return outcome.exit_code
+
+
+def _run_on_hosts(options: LaunchOptions, scenario: Scenario, partition: list[str],
+                  router_restart: list[str], err: Console, *, no_report: bool,
+                  gif: bool) -> int:
+    """``safeform run --hosts``: the namespaces, and the coordinator inside its own
+    (``run-in-namespace``); exit 2 with one line where namespaces cannot be made."""
+    import os
+    from dataclasses import replace
+
+    from coordinator.run import hosts as hostnet
+    from coordinator.run.netplan import parse_partition, parse_router_restart, plan_hosts
+
+    def say(text: str) -> None:
+        err.print(text, highlight=False, markup=False)
+
+    try:
+        partitions = tuple(parse_partition(p, scenario.n_robots) for p in partition)
+        restarts = tuple(parse_router_restart(t) for t in router_restart)
+        plan = plan_hosts(scenario.n_robots, os.getpid())
+    except ValueError as exc:
+        say(f"error: {exc}")
+        return EXIT_USAGE
+    try:
+        hostnet.check_available()
+    except hostnet.HostsUnavailable as exc:
+        say(f"error: --hosts: network namespaces unavailable: {exc}")
+        return EXIT_USAGE
+    out_dir = options.out_dir.resolve()
+    options = replace(options, scenario_path=options.scenario_path.resolve(), out_dir=out_dir,
+                      key_file=None if options.key_file is None else options.key_file.resolve(),
+                      zenoh_config=None if options.zenoh_config is None
+                      else options.zenoh_config.resolve(),
+                      hosts=plan, partitions=partitions, router_restarts=restarts)
+    job = out_dir / hostnet.JOB_NAME
+    hostnet.write_job(job, options, no_report=no_report, gif=gif)
+    try:
+        return hostnet.run_across_namespaces(plan, job, say)
+    except hostnet.HostsUnavailable as exc:
+        say(f"error: --hosts: network namespaces unavailable: {exc}")
+        return EXIT_USAGE
+
+
+@app.command("run-in-namespace", hidden=True)
+def run_in_namespace(
+    job: Annotated[Path, typer.Argument(help="the job file safeform run --hosts wrote")],
+) -> None:
+    """The coordinator of a ``--hosts`` run, started inside its namespace by ``safeform run
+    --hosts`` (not meant to be called by hand)."""
+    from coordinator.run.hosts import read_job
+
+    console = Console(soft_wrap=True)
+    err = Console(stderr=True, soft_wrap=True)
+    options, extra = read_job(job)
+    loaded = load_scenario(options.scenario_path)
+    raise typer.Exit(_launch(options, loaded, console, err, no_report=bool(extra["no_report"]),
+                             gif=bool(extra["gif"])))
+
+
+@app.command()
+def router(
+    listen: Annotated[str, typer.Option(help="endpoint to listen on, e.g. tcp/0.0.0.0:7447")],
+    zenoh_config: Annotated[Path | None, typer.Option(
+        help="JSON5 Zenoh settings (TLS, user/password, lease) over safeform's defaults")
+    ] = None,
+) -> None:
+    """A Zenoh router for a run across machines (no zenohd needed): the sim, the robots and
+    ``safeform run --router`` connect to it. Stops on Ctrl-C or SIGTERM."""
+    from coordinator.run.router import serve
+
+    raise typer.Exit(serve(listen, zenoh_config))
 
 
 def _run_in_memory(scenario: Scenario, path: Path, out_dir: Path, run_id: str,

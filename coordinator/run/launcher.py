@@ -52,20 +52,21 @@ import json
 import logging
 import os
 import signal
-import sys
 import time
-import weakref
 from collections.abc import Awaitable, Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, Protocol
+from typing import Any, Protocol
 
 import zenoh
 
 from coordinator.analysis.recorded import summarize_and_close
 from coordinator.analysis.sampling import DEFAULT_CENTRAL_STEPS, CentralSteps
 from coordinator.run.monitor import ProgressView, Recorder, RunMonitor
+from coordinator.run.netfaults import NetworkControl
+from coordinator.run.netplan import HostsPlan, Partition
 from coordinator.run.registry import advertise_run, withdraw_run
+from coordinator.run.supervisor import Child, Supervisor, live_supervisors
 from protocol import keys, zconfig
 from protocol.codec import Rejection, RejectReason
 from protocol.messages import Command
@@ -94,7 +95,6 @@ EXIT_INTERRUPTED = 130
 SETTLE_S = 2.0  # after a child exits, time for the final tick to land
 COMPLETED_GRACE_S = 5.0  # after the final tick, time for the children to leave on their own
 STOPPED_GRACE_S = 1.0  # after a stop command
-TERM_GRACE_S = 3.0  # after SIGTERM, before SIGKILL
 # On an interrupt: SIGTERM at once, SIGKILL once a child's token is gone or after this.
 # A child stops on SIGTERM within milliseconds; what takes time is closing its Zenoh
 # session, more than 2 s with 20 robots on 2 busy cores, and a process killed there loses
@@ -135,6 +135,12 @@ class LaunchOptions:
     # record_admm); off, the coordinator never decodes them.
     record_admm: bool = False
     scene_hz: float | None = None  # the recorder's scene and metrics rate; None: its default
+    # A run across network namespaces (``safeform run --hosts``, coordinator.run.hosts): where
+    # each process lives. The launcher then starts the router in its namespace, connects to
+    # it as a client, starts every process in its own, and plays the network faults.
+    hosts: HostsPlan | None = None
+    partitions: tuple[Partition, ...] = ()
+    router_restarts: tuple[float, ...] = ()  # run times (s) of planned router restarts
 
 
 @dataclass(frozen=True, slots=True)
@@ -170,125 +176,6 @@ def default_timeout_s(scenario: Scenario) -> float:
     """A bound no healthy run reaches: every step at the sim's lock-step deadline."""
     return 60.0 + scenario.steps * (2.0 * scenario.admm.step_deadline_s + scenario.dt_s)
 
-
-# --------------------------------------------------------------------------- children
-
-
-@dataclass
-class _Child:
-    name: str
-    process: asyncio.subprocess.Process
-    log: IO[bytes]
-    waiter: asyncio.Task[int]
-    started_ns: int = 0  # time.time_ns() at spawn
-
-
-class Supervisor:
-    """Child processes of one run: spawn, watch, stop, reap."""
-
-    def __init__(self, log_dir: Path) -> None:
-        self.log_dir = log_dir
-        self.children: dict[str, _Child] = {}
-        self.changed = asyncio.Event()  # some child exited
-        self._reported: set[str] = set()
-        _SUPERVISORS.add(self)  # signals_handled forwards a stop to its children
-
-    def forward_stop(self) -> None:
-        """SIGTERM every child not yet reaped, by pid: safe inside a signal handler (no
-        ``Popen.poll``, whose ``waitpid`` could race the child watcher's). A pid stays the
-        child's until it is reaped, which is when its waiter is done."""
-        for child in list(self.children.values()):
-            if not child.waiter.done():
-                with contextlib.suppress(ProcessLookupError, PermissionError):
-                    os.kill(child.process.pid, signal.SIGTERM)
-
-    async def spawn(self, name: str, args: list[str],
-                    env: dict[str, str] | None = None) -> int:
-        """Start ``python <args>`` (the same interpreter) with ``env`` (default: ours); returns
-        its pid. Spawning a name again (a restart) appends to its log."""
-        self.log_dir.mkdir(parents=True, exist_ok=True)
-        old = self.children.get(name)
-        if old is not None:
-            if not old.waiter.done():
-                raise RuntimeError(f"{name} is still running")
-            old.log.close()
-            self._reported.discard(name)
-        log = open(self.log_dir / f"{name}.log",  # noqa: SIM115 - closed in shutdown()
-                   "ab" if old is not None else "wb")
-        env = {**(os.environ if env is None else env), "PYTHONUNBUFFERED": "1"}
-        try:
-            proc = await asyncio.create_subprocess_exec(
-                sys.executable, *args, stdin=asyncio.subprocess.DEVNULL, stdout=log,
-                stderr=asyncio.subprocess.STDOUT, env=env)
-        except BaseException:
-            log.close()
-            raise
-        waiter = asyncio.create_task(self._watch(proc), name=f"wait-{name}")
-        self.children[name] = _Child(name, proc, log, waiter, time.time_ns())
-        return proc.pid
-
-    async def _watch(self, proc: asyncio.subprocess.Process) -> int:
-        code = await proc.wait()
-        self.changed.set()
-        return code
-
-    def new_exits(self) -> list[tuple[str, int]]:
-        """Children that exited since the last call, with their exit codes."""
-        out = []
-        for name, child in self.children.items():
-            if child.waiter.done() and name not in self._reported:
-                self._reported.add(name)
-                out.append((name, child.waiter.result()))
-        return out
-
-    def running(self) -> list[_Child]:
-        return [c for c in self.children.values() if not c.waiter.done()]
-
-    def kill(self, name: str) -> None:
-        """SIGKILL one child (a hung one); its exit is then reported like any other."""
-        child = self.children.get(name)
-        if child is not None and not child.waiter.done():
-            with contextlib.suppress(ProcessLookupError):
-                child.process.send_signal(signal.SIGKILL)
-
-    async def wait_all(self, timeout_s: float | None) -> bool:
-        """Whether every child exited within ``timeout_s``."""
-        pending = [c.waiter for c in self.running()]
-        if not pending:
-            return True
-        _, still = await asyncio.wait(pending, timeout=timeout_s)
-        return not still
-
-    def _signal(self, sig: signal.Signals) -> None:
-        for child in self.running():
-            with contextlib.suppress(ProcessLookupError):  # exited meanwhile
-                child.process.send_signal(sig)
-
-    def terminate(self) -> None:
-        """SIGTERM every running child (each stops on it as on the stop command)."""
-        self._signal(signal.SIGTERM)
-
-    def close_logs(self) -> None:
-        for child in self.children.values():
-            child.log.close()
-
-    async def shutdown(self, *, grace_s: float, term_s: float = TERM_GRACE_S) -> None:
-        """Wait ``grace_s`` for the children to exit, then SIGTERM, then SIGKILL after
-        ``term_s``; returns only when every child is reaped."""
-        try:
-            if not await self.wait_all(grace_s):
-                logger.warning("sending SIGTERM to %s", [c.name for c in self.running()])
-                self._signal(signal.SIGTERM)
-                if not await self.wait_all(term_s):
-                    logger.warning("sending SIGKILL to %s", [c.name for c in self.running()])
-                    self._signal(signal.SIGKILL)
-                    await self.wait_all(None)
-        finally:
-            self.close_logs()
-
-
-# Every live Supervisor, for signals_handled: a signal stops their children at once.
-_SUPERVISORS: weakref.WeakSet[Supervisor] = weakref.WeakSet()
 
 
 # --------------------------------------------------------------------------- the run
@@ -427,10 +314,12 @@ Restarter = Callable[[str], Awaitable[int]]
 
 async def _supervise(monitor: RunMonitor, supervisor: Supervisor, interrupt: asyncio.Event,
                      timeout_s: float, *, restart: Restarter | None = None,
-                     faults: Faults | None = None) -> str:
-    """Until the final tick, an interrupt, the timeout or a fatal exit; handles crashed and
-    hung processes on the way (see the module docstring). ``restart``: start a process again
-    by name and return its pid (None: no restarts)."""
+                     faults: Faults | None = None, network: NetworkControl | None = None
+                     ) -> str:
+    """Until the final tick, an interrupt, the timeout or a fatal exit (also of the router,
+    across namespaces); handles crashed and hung processes on the way (see the module
+    docstring). ``restart``: start a process again by name and return its pid (None: no
+    restarts). ``network``: a process cut off by a network fault is not hung."""
     loop = asyncio.get_running_loop()
     deadline = loop.time() + timeout_s
     faults = faults if faults is not None else Faults()
@@ -440,6 +329,8 @@ async def _supervise(monitor: RunMonitor, supervisor: Supervisor, interrupt: asy
             return "completed"
         if interrupt.is_set():
             return "interrupted"
+        if network is not None and network.failed is not None:
+            return network.failed
         for name, code in supervisor.new_exits():
             if code == 0 or (name == "sim" and code == SIM_EXIT_STOPPED):
                 # Children leave when they see the final tick, which the coordinator may not
@@ -487,6 +378,10 @@ async def _supervise(monitor: RunMonitor, supervisor: Supervisor, interrupt: asy
                 if name not in running or name in killing or joined_ns is None \
                         or joined_ns < running[name]:
                     continue
+                if network is not None and network.excused(name, now_ns):
+                    # Cut off by the network: look again once the fault's grace is over.
+                    next_check = min(next_check or HUNG_GRACE_S, HUNG_GRACE_S)
+                    continue
                 left_s = HUNG_GRACE_S - (now_ns - lost_ns) / 1e9
                 if left_s <= 0.0:
                     faults.hung.append(name)
@@ -503,7 +398,8 @@ async def _supervise(monitor: RunMonitor, supervisor: Supervisor, interrupt: asy
         monitor.liveliness_changed.clear()
         wait_s = remaining if next_check is None else min(remaining, next_check)
         await _wait_any([monitor.final, interrupt, supervisor.changed,
-                         monitor.liveliness_changed], wait_s)
+                         monitor.liveliness_changed,
+                         *([network.failure] if network is not None else [])], wait_s)
 
 
 class Liveliness(Protocol):
@@ -526,7 +422,7 @@ async def end_children_on_interrupt(supervisor: Supervisor, monitor: Liveliness,
     deadline = loop.time() + grace_s
     supervisor.terminate()
 
-    def closing(child: _Child) -> bool:
+    def closing(child: Child) -> bool:
         # Only this very process's token: a restarted one's predecessor may have left too.
         return any(_process_name(role, ident) == child.name and lost_ns >= child.started_ns
                    for (role, ident), lost_ns in monitor.lost_at_ns.items())
@@ -573,7 +469,7 @@ def signals_handled(handler: Callable[[str], None]) -> Iterator[None]:
     loop = asyncio.get_running_loop()
 
     def on_signal(signum: int, _frame: object) -> None:
-        for supervisor in list(_SUPERVISORS):
+        for supervisor in live_supervisors():
             supervisor.forward_stop()
         with contextlib.suppress(RuntimeError):  # the loop closed meanwhile: nothing to tell
             loop.call_soon_threadsafe(handler, signal.Signals(signum).name)
@@ -612,9 +508,26 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
     scenario_path = options.scenario_path.resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
     stats_path.unlink(missing_ok=True)  # never read an earlier run's counters
-    # Processes started by hand find an embedded router at the default address.
-    endpoint, connect = open_coordinator_session(
-        options.router, loop, listen=None if options.launch else DEFAULT_CONNECT, user=user)
+    zenoh_config = None if options.zenoh_config is None else options.zenoh_config.resolve()
+    network: NetworkControl | None = None
+    if options.hosts is not None:
+        # Across namespaces the router is a process of its own, in its own namespace, and
+        # the coordinator one of its clients, as on several machines.
+        network = NetworkControl(options.hosts, log_dir, env=child_env,
+                                 zenoh_config=zenoh_config,
+                                 restart_crashed=options.restart_crashed)
+        await network.start_router()
+        try:
+            endpoint, connect = open_coordinator_session(options.hosts.router_endpoint, loop,
+                                                         user=user)
+        except BaseException:
+            await network.stop_router()
+            raise
+    else:
+        # Processes started by hand find an embedded router at the default address.
+        endpoint, connect = open_coordinator_session(
+            options.router, loop, listen=None if options.launch else DEFAULT_CONNECT,
+            user=user)
     try:
         scene = {} if options.scene_hz is None else {"scene_hz": options.scene_hz}
         recorder = recorder_factory(out_dir, eff, scenario_path=str(scenario_path), run_id=run,
@@ -622,6 +535,8 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
                                     record_admm=options.record_admm, **scene)
     except BaseException:
         endpoint.close()
+        if network is not None:
+            await network.stop_router()
         raise
     senders = ["sim", *keys.COMMAND_SENDERS, *(f"robot/{i}" for i in range(eff.n_robots))]
     monitor = RunMonitor(eff.n_robots, eff.steps, recorder, progress,
@@ -656,8 +571,11 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
             child_args = RunArgs(scenario_path=scenario_path, run=run, connect=connect,
                                  seed=options.seed, mode=options.mode, drop=options.drop,
                                  latency_ms=options.latency_ms,
-                                 zenoh_config=None if options.zenoh_config is None
-                                 else options.zenoh_config.resolve()).to_argv()
+                                 zenoh_config=zenoh_config).to_argv()
+            hosts = options.hosts
+
+            def prefix_of(name: str) -> list[str]:
+                return [] if hosts is None else hosts.exec_prefix(name)
 
             def argv_of(name: str) -> list[str]:
                 if name == "sim":
@@ -669,22 +587,26 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
                 return ["-m", "agent", "--id", name.removeprefix("robot-"), *child_args]
 
             async def restart(name: str) -> int:
-                pids[name] = await supervisor.spawn(name, argv_of(name), env=child_env)
+                pids[name] = await supervisor.spawn(name, argv_of(name), env=child_env,
+                                                    prefix=prefix_of(name))
                 return pids[name]
 
             if options.launch:
-                pids["sim"] = await supervisor.spawn("sim", argv_of("sim"), env=child_env)
-                for i in range(eff.n_robots):
-                    name = f"robot-{i}"
-                    pids[name] = await supervisor.spawn(name, argv_of(name), env=child_env)
+                for name in ["sim", *(f"robot-{i}" for i in range(eff.n_robots))]:
+                    await restart(name)
+                where = "" if hosts is None else \
+                    f" (each in its own network namespace, {hosts.router.netns} the router's)"
                 monitor.event("started " + ", ".join(f"{n} (pid {p})" for n, p in pids.items())
-                              + f"; router {connect}")
+                              + f"; router {connect}{where}")
             else:
                 monitor.event(f"recording run {run!r} on {connect}; waiting for the sim and "
                               f"{eff.n_robots} robots (not launching them)")
+            if network is not None:
+                network.start_schedule(monitor, eff.dt_s, options.partitions,
+                                       options.router_restarts)
             timeout_s = options.timeout_s or default_timeout_s(eff)
             exit_reason = await _supervise(
-                monitor, supervisor, interrupt, timeout_s, faults=faults,
+                monitor, supervisor, interrupt, timeout_s, faults=faults, network=network,
                 restart=restart if options.launch and options.restart_crashed else None)
         finally:
             try:
@@ -717,6 +639,8 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
                     pauser.cancel()
                 withdraw_run(run)
                 endpoint.close()  # children are gone (or the router is not ours): close now
+                if network is not None:
+                    await network.stop_router()  # last: everyone closed through it
                 await intake.stop(monitor, budget_s=INTERRUPT_FLUSH_S
                                   if exit_reason == "interrupted" else INTAKE_FLUSH_S)
                 progress.stop()
@@ -734,7 +658,9 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
             messages=monitor.message_totals(read_json_object(stats_path)),
             compute_gaps=options.summary_gaps and exit_reason != "interrupted",
             central_steps=options.central_steps,
-            extra={"faults": faults.as_dict(), "rejections": monitor.rejection_counts(),
+            extra={"faults": faults.as_dict() if network is None else
+                   {**faults.as_dict(), **network.summary(monitor.presence_log)},
+                   "rejections": monitor.rejection_counts(),
                    "signed": key is not None, "unsafe_start": list(options.unsafe_start)})
     return RunOutcome(exit_reason=exit_reason, completed=exit_reason == "completed",
                       interrupted=exit_reason == "interrupted", summary=summary,

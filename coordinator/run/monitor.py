@@ -169,6 +169,8 @@ class RunMonitor:
         self.liveliness_changed = asyncio.Event()
         self.lost_at_ns: dict[tuple[str, str], int] = {}  # present before, gone now
         self.joined_at_ns: dict[tuple[str, str], int] = {}  # its latest join
+        # Every change of presence, in order: (t_ns, (role, ident), alive).
+        self.presence_log: list[tuple[int, tuple[str, str], bool]] = []
         self._present: set[tuple[str, str]] = set()
         self._latest_telemetry: dict[int, Telemetry] = {}
         self._waiting: set[int] = set()
@@ -321,6 +323,7 @@ class RunMonitor:
         role, ident = parsed
         if alive == (parsed in self._present):
             return
+        self.presence_log.append((time.time_ns() if t_ns is None else t_ns, parsed, alive))
         if alive:
             self._present.add(parsed)
             self.lost_at_ns.pop(parsed, None)
