@@ -169,7 +169,8 @@ class RunMonitor:
         self.liveliness_changed = asyncio.Event()
         self.lost_at_ns: dict[tuple[str, str], int] = {}  # present before, gone now
         self.joined_at_ns: dict[tuple[str, str], int] = {}  # its latest join
-        # Every change of presence, in order: (t_ns, (role, ident), alive).
+        # Every change of presence until the final tick (leaving after it is the normal
+        # end), in order: (t_ns, (role, ident), alive).
         self.presence_log: list[tuple[int, tuple[str, str], bool]] = []
         self._present: set[tuple[str, str]] = set()
         self._latest_telemetry: dict[int, Telemetry] = {}
@@ -323,7 +324,8 @@ class RunMonitor:
         role, ident = parsed
         if alive == (parsed in self._present):
             return
-        self.presence_log.append((time.time_ns() if t_ns is None else t_ns, parsed, alive))
+        if not self.final.is_set():
+            self.presence_log.append((time.time_ns() if t_ns is None else t_ns, parsed, alive))
         if alive:
             self._present.add(parsed)
             self.lost_at_ns.pop(parsed, None)

@@ -67,9 +67,11 @@ class CoordinatorProcess:
     or the coordinator blocks on its next progress line and the run stalls.
     """
 
-    def __init__(self, process: asyncio.subprocess.Process, out_dir: Path) -> None:
+    def __init__(self, process: asyncio.subprocess.Process, out_dir: Path,
+                 args: tuple[str, ...] = ()) -> None:
         self.process = process
         self.out_dir = out_dir
+        self.args = args
         self.lines: list[str] = []
         self._changed = asyncio.Condition()
         self._eof = False
@@ -172,7 +174,7 @@ class Launcher:
             sys.executable, "-m", "coordinator", "run", *args, "--out", str(out_dir),
             stdin=asyncio.subprocess.DEVNULL, stdout=asyncio.subprocess.PIPE,
             stderr=asyncio.subprocess.STDOUT, env=env, start_new_session=True)
-        coord = CoordinatorProcess(proc, out_dir)
+        coord = CoordinatorProcess(proc, out_dir, args)
         self.started.append(coord)
         return coord
 
@@ -186,6 +188,11 @@ class Launcher:
     async def close(self) -> None:
         for coord in self.started:
             await _kill_group(coord)
+        if any("--hosts" in coord.args for coord in self.started):
+            # A --hosts run killed here could not remove its namespaces: do it for it.
+            from coordinator.run.hosts import sweep_stale
+
+            sweep_stale()
 
 
 # A lock-step run over a perfect channel is deterministic: the processes must reproduce the

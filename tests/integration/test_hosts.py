@@ -1,0 +1,219 @@
+"""``safeform run --hosts`` for real: every process in its own network namespace, linked to
+the router's by a veth, faults on those links (issue 15).
+
+- A lock-step paper scenario across namespaces equals the loopback run to 1e-9.
+- A 1 s partition of a robot in a real-time run: zero collisions, the robot's controls stop
+  reaching the sim and come back, the summary's ``faults`` lists it.
+- A router restart (killed and started again on the same address): the run completes.
+- Ctrl-C, and a crash of the coordinator: the namespaces go all the same.
+
+After every run: no namespace of it is left (``ip netns list``), no veth appeared in this
+namespace, no process is left. Skipped, with the reason, where namespaces cannot be made
+(not root, no ``ip``).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import signal
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from coordinator.record.reader import load_run
+from coordinator.run.hosts import (
+    HostsUnavailable,
+    check_available,
+    list_namespaces,
+    run_ip,
+    sweep_stale,
+)
+from coordinator.run.netplan import owner_of
+from protocol.scenario_toml import with_duration
+from tests.integration.harness import (
+    REPRODUCTION_TOLERANCE_M,
+    SCENARIOS,
+    CoordinatorProcess,
+    Launcher,
+    group_alive,
+)
+
+RUN_TIMEOUT_S = 150.0
+EX3 = SCENARIOS / "paper_ex3_circle_to_triangle.toml"
+
+
+@functools.cache
+def namespaces_unavailable() -> str | None:
+    """Why namespaces cannot be made here, or None (one made and removed to be sure)."""
+    try:
+        check_available()
+        probe = f"sfprobe{os.getpid()}"
+        run_ip(["ip", "netns", "add", probe])
+        run_ip(["ip", "netns", "del", probe])
+    except HostsUnavailable as err:
+        return f"network namespaces unavailable: {err}"
+    return None
+
+
+pytestmark = [
+    pytest.mark.integration,
+    pytest.mark.asyncio(loop_scope="module"),
+    pytest.mark.skipif(namespaces_unavailable() is not None,
+                       reason=str(namespaces_unavailable())),
+]
+
+
+def _veths() -> set[str]:
+    out = run_ip(["ip", "-o", "link", "show", "type", "veth"], check=False).stdout
+    return {line.split(":")[1].strip() for line in out.splitlines() if ":" in line}
+
+
+def _namespaces_of(pid: int) -> list[str]:
+    return [n for n in list_namespaces() if owner_of(n) == pid]
+
+
+def _assert_nothing_left(coord: CoordinatorProcess, veths_before: set[str]) -> None:
+    assert _namespaces_of(coord.pgid) == [], f"namespaces left:\n{coord.output}"
+    assert _veths() <= veths_before, "a veth appeared in the caller's namespace"
+    assert not group_alive(coord.pgid), f"processes left behind:\n{coord.output}"
+
+
+def _short(tmp_path: Path, duration_s: float) -> Path:
+    return with_duration(EX3, duration_s, tmp_path / f"ex3_{duration_s:g}s.toml")
+
+
+async def _hosts_run(launcher: Launcher, name: str, scenario: Path,
+                     *args: str) -> tuple[int, CoordinatorProcess]:
+    before = _veths()
+    code, coord = await launcher.run(name, str(scenario), "--hosts", "--no-report", *args,
+                                     timeout_s=RUN_TIMEOUT_S)
+    _assert_nothing_left(coord, before)
+    assert "each in its own network namespace" in coord.output
+    return code, coord
+
+
+async def test_a_lockstep_run_across_namespaces_equals_the_loopback_run(
+        launcher: Launcher, tmp_path: Path) -> None:
+    scenario = _short(tmp_path, 4.0)  # the morph's first second: collision rows bind
+    code, loop_coord = await launcher.run("loopback", str(scenario), "--no-report",
+                                          timeout_s=RUN_TIMEOUT_S)
+    assert code == 0, loop_coord.output
+    code, coord = await _hosts_run(launcher, "hosts", scenario)
+    assert code == 0, coord.output
+    router_log = (coord.out_dir / "logs" / "router.log").read_text()
+    assert "router listening on tcp/10.77.0.1:7447" in router_log
+    on_loopback, across = load_run(loop_coord.out_dir), load_run(coord.out_dir)
+    assert across.n_steps == on_loopback.n_steps == 80
+    assert bool(across.tick_received.all())
+    worst = float(np.max(np.abs(across.p - on_loopback.p)))
+    assert worst <= REPRODUCTION_TOLERANCE_M, f"positions differ by up to {worst:.3g} m"
+    np.testing.assert_allclose(across.u[:-1], on_loopback.u[:-1], rtol=0,
+                               atol=REPRODUCTION_TOLERANCE_M)
+    assert np.array_equal(across.rounds[:-1], on_loopback.rounds[:-1])
+    assert int(np.nanmax(across.rounds[:-1])) > 2, "no hard step: the test proves little"
+
+
+async def test_a_partitioned_robot_is_braked_avoided_and_rejoins(
+        launcher: Launcher, tmp_path: Path) -> None:
+    code, coord = await _hosts_run(launcher, "partition", _short(tmp_path, 6.0),
+                                   "--mode", "realtime", "--partition", "2@2.5:1")
+    summary = coord.summary()
+    assert code == 0, coord.output
+    assert summary["exit"] == "completed" and summary["collisions"] == 0
+    [part] = summary["faults"]["partitions"]
+    assert part["robot"] == 2 and part["played"] is True and part["rejoined"] is True, part
+    assert part["down_for_s"] >= 1.0
+    down, up = int(part["down_step"]), int(part["up_step"])
+    assert up > down
+    run = load_run(coord.out_dir)
+    # While its link was down, robot 2's controls reached nobody (the sim braked it).
+    assert "missing" in run.status[down + 1: up + 1, 2], run.status[:, 2]
+    # It rejoined: its controls (its brake to rest first) arrive again, to the end.
+    back = [k for k in range(up + 1, run.n_steps) if run.status[k, 2] != "missing"]
+    assert back, run.status[:, 2]
+    assert all(run.status[k, 2] != "missing" for k in range(back[0], run.n_steps - 1)), \
+        run.status[:, 2]
+    assert summary["min_pair_distance_m"] >= run.scenario.safety.d_min_m
+    if part["session_lost"]:  # the usual case: the 1 s lease ran out
+        logs = [(coord.out_dir / "logs" / f"robot-{i}.log").read_text() for i in (0, 1, 3, 4)]
+        assert all("robot 2 left the run: its rows are taken whole" in log for log in logs)
+    assert "partition: robot-2's link is down" in coord.output
+    assert "partition: robot-2's link is up again" in coord.output
+
+
+async def test_a_router_restart_is_survived_by_every_process(
+        launcher: Launcher, tmp_path: Path) -> None:
+    code, coord = await _hosts_run(launcher, "router-restart", _short(tmp_path, 6.0),
+                                   "--mode", "realtime", "--router-restart", "2.5")
+    summary = coord.summary()
+    assert code == 0, coord.output
+    assert summary["exit"] == "completed" and summary["collisions"] == 0
+    [restart] = summary["faults"]["router_restarts"]
+    assert restart["played"] is True and restart["all_back"] is True, restart
+    assert restart["sessions_lost"] == 6  # the sim and the five robots
+    assert summary["faults"]["router_crashes"] == []
+    router_log = (coord.out_dir / "logs" / "router.log").read_text()
+    assert router_log.count("router listening on") == 2
+    run = load_run(coord.out_dir)
+    # The coordinator reconnected too: it recorded the run to its end.
+    assert bool(run.tick_received[-20:].all())
+    assert all(any(run.status[k, i] == "ok" for k in range(run.n_steps - 20, run.n_steps))
+               for i in range(run.scenario.n_robots))
+
+
+async def _started(launcher: Launcher, name: str, scenario: Path) -> CoordinatorProcess:
+    coord = await launcher.start(name, str(scenario), "--hosts", "--no-report", "--mode",
+                                 "realtime", "--timeout-s", str(RUN_TIMEOUT_S))
+    await coord.read_until(r"all 5 robots and the sim are up", timeout_s=90)
+    assert _namespaces_of(coord.pgid), "no namespaces while the run is on"
+    return coord
+
+
+def _children_of(pid: int) -> list[int]:
+    out = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(entry.name))
+    return out
+
+
+async def test_ctrl_c_removes_every_namespace(launcher: Launcher, tmp_path: Path) -> None:
+    before = _veths()
+    coord = await _started(launcher, "ctrl-c", _short(tmp_path, 30.0))
+    os.killpg(coord.pgid, signal.SIGINT)  # what a terminal sends to the foreground group
+    code = await coord.finish(60.0)
+    assert code == 130, coord.output
+    assert "hosts: removed the" in coord.output
+    _assert_nothing_left(coord, before)
+
+
+async def test_a_crashed_coordinator_leaves_nothing_behind(
+        launcher: Launcher, tmp_path: Path) -> None:
+    before = _veths()
+    coord = await _started(launcher, "crash", _short(tmp_path, 30.0))
+    [inner] = _children_of(coord.pgid)  # the coordinator inside its namespace
+    os.kill(inner, signal.SIGKILL)
+    code = await coord.finish(60.0)
+    assert code == 1, coord.output
+    assert "the coordinator died (SIGKILL)" in coord.output
+    _assert_nothing_left(coord, before)
+
+
+async def test_namespaces_whose_owner_died_are_swept() -> None:
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    name = f"sf{dead.pid}-robot-0"
+    run_ip(["ip", "netns", "add", name])
+    try:
+        assert name in sweep_stale()
+        assert name not in list_namespaces()
+    finally:
+        run_ip(["ip", "netns", "del", name], check=False)
