@@ -510,13 +510,14 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
     stats_path.unlink(missing_ok=True)  # never read an earlier run's counters
     zenoh_config = None if options.zenoh_config is None else options.zenoh_config.resolve()
     network: NetworkControl | None = None
+    pids: dict[str, int] = {}
     if options.hosts is not None:
         # Across namespaces the router is a process of its own, in its own namespace, and
         # the coordinator one of its clients, as on several machines.
         network = NetworkControl(options.hosts, log_dir, env=child_env,
                                  zenoh_config=zenoh_config,
                                  restart_crashed=options.restart_crashed)
-        await network.start_router()
+        pids["router"] = await network.start_router()
         try:
             endpoint, connect = open_coordinator_session(options.hosts.router_endpoint, loop,
                                                          user=user)
@@ -546,7 +547,6 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
     faults = Faults()
     checkpoint_path = out_dir / CHECKPOINT_NAME
     checkpoint_path.unlink(missing_ok=True)  # never resume from an earlier run's state
-    pids: dict[str, int] = {}
     exit_reason = "failed to start"
     stop_pub: zenoh.Publisher | None = None
     pauser: asyncio.Task[None] | None = None

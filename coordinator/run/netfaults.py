@@ -121,8 +121,12 @@ class NetworkControl:
                 self.failure.set()
                 return
             self._crashes += 1
+            # Every session lost the router, none of them hangs.
+            window = _Window(frozenset({ROUTER}), time.time_ns())
+            self._windows.append(window)
             await self.routers.spawn(ROUTER, self._router_argv(), env=self.env,
                                      prefix=self.plan.exec_prefix(ROUTER))
+            window.end_ns = time.time_ns()
 
     async def stop_router(self) -> None:
         """Once every other process is gone: stop the router and reap it."""

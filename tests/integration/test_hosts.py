@@ -164,9 +164,10 @@ async def test_a_router_restart_is_survived_by_every_process(
                for i in range(run.scenario.n_robots))
 
 
-async def _started(launcher: Launcher, name: str, scenario: Path) -> CoordinatorProcess:
+async def _started(launcher: Launcher, name: str, scenario: Path,
+                   *args: str) -> CoordinatorProcess:
     coord = await launcher.start(name, str(scenario), "--hosts", "--no-report", "--mode",
-                                 "realtime", "--timeout-s", str(RUN_TIMEOUT_S))
+                                 "realtime", "--timeout-s", str(RUN_TIMEOUT_S), *args)
     await coord.read_until(r"all 5 robots and the sim are up", timeout_s=90)
     assert _namespaces_of(coord.pgid), "no namespaces while the run is on"
     return coord
@@ -217,3 +218,25 @@ async def test_namespaces_whose_owner_died_are_swept() -> None:
         assert name not in list_namespaces()
     finally:
         run_ip(["ip", "netns", "del", name], check=False)
+
+
+@pytest.mark.parametrize("restart", [False, True], ids=["alone", "restart-crashed"])
+async def test_a_crashed_router_ends_the_run_unless_it_is_restarted(
+        launcher: Launcher, tmp_path: Path, restart: bool) -> None:
+    before = _veths()
+    coord = await _started(launcher, f"router-crash-{restart}", _short(tmp_path, 6.0),
+                           *(["--restart-crashed"] if restart else []))
+    os.kill(coord.pids()["router"], signal.SIGKILL)
+    code = await coord.finish(RUN_TIMEOUT_S + 30.0)
+    _assert_nothing_left(coord, before)
+    summary = coord.summary()
+    [crash] = summary["faults"]["router_crashes"]
+    assert crash["code"] == -signal.SIGKILL
+    if restart:
+        assert code == 0, coord.output
+        assert summary["exit"] == "completed" and summary["collisions"] == 0
+        # Every session lost the router: none of them is hung, none is restarted.
+        assert summary["faults"]["hung"] == [] and summary["faults"]["crashed"] == []
+    else:
+        assert code == 1, coord.output
+        assert summary["exit"] == "the router exited (code -9) before the end"
