@@ -16,6 +16,7 @@ collision, 1 otherwise, 2 and 130 likewise.
 from __future__ import annotations
 
 import asyncio
+import json
 import math
 import re
 import time
@@ -392,6 +393,8 @@ def _run_on_hosts(options: LaunchOptions, scenario: Scenario, partition: list[st
     except hostnet.HostsUnavailable as exc:
         say(f"error: --hosts: network namespaces unavailable: {exc}")
         return EXIT_USAGE
+    except KeyboardInterrupt:  # Ctrl-C while the namespaces were being made (and removed)
+        return hostnet.EXIT_INTERRUPTED
 
 
 @app.command("run-in-namespace", hidden=True)
@@ -545,7 +548,12 @@ def _cmd_root(
 
 def _send(ctx: typer.Context, name: str, args: dict[str, float | int | str | list[float]]
           ) -> None:
-    from coordinator.run.command import CommandError, send_command
+    from coordinator.run.command import (
+        CommandError,
+        inside_netns,
+        send_command,
+        send_from_netns,
+    )
     from coordinator.run.registry import lookup_run
 
     run_id, router, lead_steps = ctx.obj
@@ -557,6 +565,17 @@ def _send(ctx: typer.Context, name: str, args: dict[str, float | int | str | lis
                       markup=False)
             raise typer.Exit(EXIT_USAGE)
         router = str(entry["connect"])
+        netns = entry.get("netns")
+        if isinstance(netns, str) and not inside_netns(netns):
+            # A --hosts run: its router is reachable from its namespaces only.
+            done = send_from_netns(netns, run_id, router, name, args, lead_steps=lead_steps)
+            if done.returncode != 0:
+                err.print(done.stderr.strip() or f"error: could not reach run {run_id!r} in "
+                          f"{netns}", highlight=False, markup=False)
+                raise typer.Exit(1)
+            sent_json = json.loads(done.stdout.strip().splitlines()[-1])
+            print(f"sent {sent_json['name']} {sent_json['args']} to run {run_id}")
+            return
     try:
         sent = asyncio.run(send_command(run_id, router, name, args, lead_steps=lead_steps))
     except (CommandError, zenoh.ZError, ValueError) as exc:

@@ -8,7 +8,12 @@ from the sim's ticks; the router from the run's advertisement (``coordinator.run
 
 from __future__ import annotations
 
+import argparse
 import asyncio
+import json
+import os
+import subprocess
+import sys
 
 from protocol import keys
 from protocol.messages import Command, Tick
@@ -59,3 +64,48 @@ async def send_command(run: str, connect: str, name: str, args: dict[str, float 
         return command
     finally:
         endpoint.close()
+
+
+# --------------------------------------------------------------------------- across namespaces
+
+
+def inside_netns(netns: str) -> bool:
+    """Whether this process is in the named network namespace (``ip netns`` names)."""
+    try:
+        ours = os.stat("/proc/self/ns/net")
+        theirs = os.stat(f"/run/netns/{netns}")
+    except OSError:
+        return False
+    return (ours.st_dev, ours.st_ino) == (theirs.st_dev, theirs.st_ino)
+
+
+def send_from_netns(netns: str, run: str, connect: str, name: str,
+                    args: dict[str, float | int | str | list[float]], *,
+                    lead_steps: int) -> subprocess.CompletedProcess[str]:
+    """``send_command`` from inside ``netns`` (a ``--hosts`` run's router is reachable from
+    its namespaces only): the same function in a child process there, which prints the
+    command as sent (JSON) on its last line."""
+    job = json.dumps({"run": run, "connect": connect, "name": name, "args": args,
+                      "lead_steps": lead_steps})
+    return subprocess.run(["ip", "netns", "exec", netns, sys.executable, "-m",
+                           "coordinator.run.command", job], capture_output=True, text=True,
+                          timeout=60, check=False)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m coordinator.run.command",
+                                     description="send_command from a JSON job (internal)")
+    parser.add_argument("job")
+    job = json.loads(parser.parse_args(argv).job)
+    try:
+        sent = asyncio.run(send_command(job["run"], job["connect"], job["name"], job["args"],
+                                        lead_steps=job["lead_steps"]))
+    except (CommandError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    print(json.dumps({"name": sent.name, "args": dict(sent.args)}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

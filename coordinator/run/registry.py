@@ -3,7 +3,8 @@
 ``safeform cmd --run RUN ...`` must find the run's router without the user copying a port
 number; the launcher advertises ``{run, connect, out_dir, pid}`` in a per-user directory
 (``$SAFEFORM_RUNS_DIR``, default ``<tmp>/safeform-<uid>``) and in ``out_dir/router.json``, and
-withdraws the first when the run ends.
+withdraws the first when the run ends. A coordinator inside a network namespace (``safeform
+run --hosts``) adds ``netns``: the router is reachable from there only.
 """
 
 from __future__ import annotations
@@ -20,8 +21,11 @@ def registry_dir() -> Path:
     return Path(base) if base else Path(tempfile.gettempdir()) / f"safeform-{os.getuid()}"
 
 
-def advertise_run(run: str, connect: str, out_dir: Path) -> None:
-    entry = {"run": run, "connect": connect, "out_dir": str(out_dir), "pid": os.getpid()}
+def advertise_run(run: str, connect: str, out_dir: Path, *, netns: str | None = None) -> None:
+    entry: dict[str, object] = {"run": run, "connect": connect, "out_dir": str(out_dir),
+                                "pid": os.getpid()}
+    if netns is not None:
+        entry["netns"] = netns
     text = json.dumps(entry, indent=2)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "router.json").write_text(text)

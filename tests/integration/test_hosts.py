@@ -14,10 +14,12 @@ namespace, no process is left. Skipped, with the reason, where namespaces cannot
 
 from __future__ import annotations
 
+import asyncio
 import functools
 import os
 import signal
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -186,14 +188,23 @@ def _children_of(pid: int) -> list[int]:
     return out
 
 
-async def test_ctrl_c_removes_every_namespace(launcher: Launcher, tmp_path: Path) -> None:
+async def test_a_command_reaches_the_run_and_ctrl_c_removes_every_namespace(
+        launcher: Launcher, tmp_path: Path) -> None:
     before = _veths()
     coord = await _started(launcher, "ctrl-c", _short(tmp_path, 30.0))
+    # safeform cmd from this namespace: the run's router is reachable from its own only.
+    cmd = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "coordinator", "cmd", "--run", "ctrl-c", "formation", "triangle",
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT)
+    said, _ = await asyncio.wait_for(cmd.communicate(), 60.0)
+    assert cmd.returncode == 0, said.decode()
+    assert "sent formation" in said.decode()
     os.killpg(coord.pgid, signal.SIGINT)  # what a terminal sends to the foreground group
     code = await coord.finish(60.0)
     assert code == 130, coord.output
     assert "hosts: removed the" in coord.output
     _assert_nothing_left(coord, before)
+    assert "formation" in [c.name for c in load_run(coord.out_dir).commands]
 
 
 async def test_a_crashed_coordinator_leaves_nothing_behind(
