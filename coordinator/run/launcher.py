@@ -39,6 +39,13 @@ without ``restart_crashed`` it ends the run.
 Each process is restarted at most ``MAX_RESTARTS`` times. The summary's ``faults`` lists what
 crashed and what was restarted; a run with a process that crashed and stayed down exits 1.
 
+Across network namespaces (``hosts``, ``safeform run --hosts``: ``coordinator.run.hosts`` made
+them and started this process in the coordinator's): the router is a child of its own in its
+namespace, started first and stopped last (``coordinator.run.netfaults``), the coordinator is
+its client, every other child starts in its own namespace and connects to the router's
+address, and the partitions and router restarts play on the run's clock; the summary's
+``faults`` adds what each did.
+
 Keys and settings. The run key (``--key-file`` or ``$SAFEFORM_KEY``) reaches the children in
 their environment only; ``--zenoh-config`` is passed on to every child and applied to the
 coordinator's own session too (an embedded router listens where the file says, if it says).

@@ -70,7 +70,8 @@ class NetworkControl:
     def __init__(self, plan: HostsPlan, log_dir: Path, *, env: dict[str, str],
                  zenoh_config: Path | None, restart_crashed: bool) -> None:
         self.plan = plan
-        self.routers = Supervisor(log_dir)
+        # The router goes last, after everyone closed their session through it.
+        self.routers = Supervisor(log_dir, stop_on_signal=False)
         self.env = env
         self.zenoh_config = zenoh_config
         self.restart_crashed = restart_crashed

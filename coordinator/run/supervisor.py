@@ -34,12 +34,15 @@ class Child:
 class Supervisor:
     """Child processes of one run: spawn, watch, stop, reap."""
 
-    def __init__(self, log_dir: Path) -> None:
+    def __init__(self, log_dir: Path, *, stop_on_signal: bool = True) -> None:
+        """``stop_on_signal``: a SIGINT/SIGTERM of the run stops these children at once
+        (``live_supervisors``); off for what must outlive the others (the router)."""
         self.log_dir = log_dir
         self.children: dict[str, Child] = {}
         self.changed = asyncio.Event()  # some child exited
         self._reported: set[str] = set()
-        _LIVE.add(self)  # signals_handled forwards a stop to its children
+        if stop_on_signal:
+            _LIVE.add(self)  # signals_handled forwards a stop to its children
 
     def forward_stop(self) -> None:
         """SIGTERM every child not yet reaped, by pid: safe inside a signal handler (no
