@@ -246,15 +246,15 @@ def partition_outcome(presence_log: PresenceLog, process: tuple[str, str], down_
     """What a partition did to ``process``'s session. ``session_lost``: its token went
     between the link going down and ``grace_ns`` after it came back (the lease can run out
     after a short partition is over, when the keep-alives TCP held back arrive too late);
-    ``rejoined``: its token was back after the last such loss (or never went). The delays
-    are seconds from the link going down to the loss, and from the link coming back to the
-    rejoin (negative: it was back before, the session had reconnected through a link
-    that was already up)."""
+    ``rejoined``: its token was back after that loss (or never went; a later loss, e.g. a
+    robot that leaves at its final tick before the coordinator saw it, is not this
+    partition's). The delays are seconds from the link going down to the loss, and from the
+    link coming back to the rejoin."""
     changes = [(t, alive) for t, who, alive in presence_log if who == process and t >= down_ns]
     losses = [t for t, alive in changes if not alive and t <= up_ns + grace_ns]
     if not losses:
         return {"session_lost": False, "rejoined": True}
-    back = [t for t, alive in changes if alive and t > losses[-1]]
+    back = [t for t, alive in changes if alive and t > losses[0]]
     out: dict[str, object] = {"session_lost": True, "rejoined": bool(back),
                               "lost_after_down_s": (losses[0] - down_ns) / 1e9}
     if back:

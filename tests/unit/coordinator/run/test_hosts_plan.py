@@ -160,9 +160,15 @@ def test_a_partition_that_never_cost_the_session_and_one_that_never_came_back() 
     gone = [(1 * S, robot, True), (int(10.9 * S), robot, False)]
     out = partition_outcome(gone, robot, 10 * S, 11 * S, 10 * S)
     assert out["session_lost"] is True and out["rejoined"] is False
-    # A loss long after the grace is not the partition's.
+    # A loss long after the grace is not the partition's, nor one after it rejoined (a robot
+    # that leaves at its final tick before the coordinator saw that tick).
     late = [(1 * S, robot, True), (30 * S, robot, False)]
     assert partition_outcome(late, robot, 10 * S, 11 * S, 10 * S)["session_lost"] is False
+    again = [(1 * S, robot, True), (int(11.2 * S), robot, False), (int(11.3 * S), robot, True),
+             (15 * S, robot, False)]
+    out = partition_outcome(again, robot, 10 * S, 11 * S, 10 * S)
+    assert out["session_lost"] is True and out["rejoined"] is True
+    assert out["rejoined_after_up_s"] == pytest.approx(0.3)
 
 
 def test_a_router_restart_reports_when_the_last_session_was_back() -> None:
