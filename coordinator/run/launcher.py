@@ -73,7 +73,7 @@ from coordinator.run.monitor import ProgressView, Recorder, RunMonitor
 from coordinator.run.netfaults import NetworkControl
 from coordinator.run.netplan import HostsPlan, Partition
 from coordinator.run.registry import advertise_run, withdraw_run
-from coordinator.run.supervisor import Child, Supervisor, live_supervisors
+from coordinator.run.supervisor import Child, Supervisor, cancel_tasks, live_supervisors
 from protocol import keys, zconfig
 from protocol.codec import Rejection, RejectReason
 from protocol.messages import Command
@@ -252,11 +252,7 @@ class Intake:
         counted as overflow) and ``stop`` reads them. On an interrupt the backlog of a busy
         run (every loop iteration handing a batch per queue to the recorder) would otherwise
         slow every step of the shutdown to one batch's time."""
-        for task in self._tasks:
-            task.cancel()
-        for task in self._tasks:
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+        await cancel_tasks(self._tasks)
         self._tasks = []
 
     async def stop(self, monitor: RunMonitor, *, budget_s: float = INTAKE_FLUSH_S) -> None:

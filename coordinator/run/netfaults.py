@@ -32,7 +32,7 @@ from typing import Protocol
 
 from coordinator.run.monitor import EventLevel
 from coordinator.run.netplan import ROUTER, HostsPlan, Partition, link_command, robot_name
-from coordinator.run.supervisor import Child, Supervisor
+from coordinator.run.supervisor import Child, Supervisor, cancel_tasks
 
 REJOIN_GRACE_S = 10.0  # after a fault: time for the sessions it cut to reconnect
 POLL_S = 0.02  # how often the schedule looks at the run's clock
@@ -132,11 +132,7 @@ class NetworkControl:
     async def stop_router(self) -> None:
         """Once every other process is gone: stop the router and reap it."""
         self._stopping = True
-        for task in self._tasks:
-            task.cancel()
-        for task in self._tasks:
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+        await cancel_tasks(self._tasks)
         self._tasks = []
         self.routers.terminate()
         await self.routers.shutdown(grace_s=2.0)
@@ -214,9 +210,10 @@ class NetworkControl:
         self._windows.append(window)
         child = self._router()
         self._planned.add(child.process.pid)
+        # Dated before the kill: the sessions see the router go before this loop sees it exit.
+        killed_ns = time.time_ns()
         self.routers.kill(ROUTER)
         await asyncio.shield(child.waiter)
-        killed_ns = time.time_ns()
         clock.event(f"router killed at step {step} (a planned restart)", "warning")
         self.routers.new_exits()  # planned: not a crash
         pid = await self.routers.spawn(ROUTER, self._router_argv(), env=self.env,

@@ -146,3 +146,12 @@ _LIVE: weakref.WeakSet[Supervisor] = weakref.WeakSet()
 
 def live_supervisors() -> list[Supervisor]:
     return list(_LIVE)
+
+
+async def cancel_tasks(tasks: Sequence[asyncio.Task[None]]) -> None:
+    """Cancel the run's helper tasks and wait until each has ended."""
+    for task in tasks:
+        task.cancel()
+    for task in tasks:
+        with contextlib.suppress(asyncio.CancelledError):
+            await task

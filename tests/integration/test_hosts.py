@@ -21,6 +21,7 @@ import signal
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -118,13 +119,22 @@ async def test_a_lockstep_run_across_namespaces_equals_the_loopback_run(
     assert int(np.nanmax(across.rounds[:-1])) > 2, "no hard step: the test proves little"
 
 
-async def test_a_partitioned_robot_is_braked_avoided_and_rejoins(
-        launcher: Launcher, tmp_path: Path) -> None:
-    code, coord = await _hosts_run(launcher, "partition", _short(tmp_path, 6.0),
-                                   "--mode", "realtime", "--partition", "2@2.5:1")
+async def _completed_realtime_run(launcher: Launcher, name: str, tmp_path: Path,
+                                  *fault: str) -> tuple[CoordinatorProcess, dict[str, Any]]:
+    """A 6 s cut of example 3 (the morph from 3 s) in real time across namespaces, with
+    ``fault`` at 2.5 s; it must complete with no collision."""
+    code, coord = await _hosts_run(launcher, name, _short(tmp_path, 6.0), "--mode",
+                                   "realtime", *fault)
     summary = coord.summary()
     assert code == 0, coord.output
     assert summary["exit"] == "completed" and summary["collisions"] == 0
+    return coord, summary
+
+
+async def test_a_partitioned_robot_is_braked_avoided_and_rejoins(
+        launcher: Launcher, tmp_path: Path) -> None:
+    coord, summary = await _completed_realtime_run(launcher, "partition", tmp_path,
+                                                   "--partition", "2@2.5:1")
     [part] = summary["faults"]["partitions"]
     assert part["robot"] == 2 and part["played"] is True and part["rejoined"] is True, part
     assert part["down_for_s"] >= 1.0
@@ -147,11 +157,8 @@ async def test_a_partitioned_robot_is_braked_avoided_and_rejoins(
 
 async def test_a_router_restart_is_survived_by_every_process(
         launcher: Launcher, tmp_path: Path) -> None:
-    code, coord = await _hosts_run(launcher, "router-restart", _short(tmp_path, 6.0),
-                                   "--mode", "realtime", "--router-restart", "2.5")
-    summary = coord.summary()
-    assert code == 0, coord.output
-    assert summary["exit"] == "completed" and summary["collisions"] == 0
+    coord, summary = await _completed_realtime_run(launcher, "router-restart", tmp_path,
+                                                   "--router-restart", "2.5")
     [restart] = summary["faults"]["router_restarts"]
     assert restart["played"] is True and restart["all_back"] is True, restart
     assert restart["sessions_lost"] == 6  # the sim and the five robots
