@@ -429,6 +429,8 @@ class RobotStep:
             logger.warning("ticks are back at step %d: braking to rest, then following the "
                            "formation again", tick.step)
         step = tick.step
+        if self.realtime:
+            self._keep_time(step, now)
         if self.phase is Phase.ROUNDS and step == self.machine.step:
             return  # the sim re-published the tick of the step in progress
         last = self._last_control
@@ -480,6 +482,16 @@ class RobotStep:
         self._arm(_Timer.DEADLINE, now + self.timing.step_deadline_s, step=step)
         self._send(out)
         self._progress(None, now)
+
+    def _keep_time(self, step: int, now: float) -> None:
+        """Real time: the next tick is due ``dt`` after the newest one *arrived*. A tick of a
+        step already planned without it (late) moves the missed-tick timer too: kept on the
+        old phase, a sim that moved its clock once (it fell behind: the world waits) would
+        have every later tick come after its timer, planned without, and ignored."""
+        arm = self._timers.get(_Timer.MISSED_TICK)
+        if arm is not None and arm.step == step + 1:
+            self._arm(_Timer.MISSED_TICK, max(arm.at, now + MISSED_TICK_FACTOR *
+                                              self.scenario.dt_s), step=step + 1)
 
     def _on_missed_tick(self, step: int, at: float, now: float) -> None:
         """Real time: tick ``step`` did not come; plan the step without it."""

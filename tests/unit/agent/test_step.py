@@ -74,6 +74,32 @@ def test_a_missed_tick_is_planned_alone_braking_with_every_row_whole() -> None:
     assert [c.step for c in controls] == [2] and controls[0].status == "ok"
 
 
+def test_a_sim_clock_that_moved_once_costs_one_missed_tick_not_every_one() -> None:
+    """The sim fell behind at step 0 and moved its clock: from tick 1 on every tick comes
+    0.6 dt later than tick 0 promised. The first is missed (planned without it); then the
+    robot keeps time from the ticks that do come, and takes every later one. (It used to keep
+    its timer on tick 0's phase and planned all of them without their ticks, braking to the
+    end: a run across namespaces on a loaded machine never moved.)"""
+    sc = _scenario(3, "realtime")
+    robot = _machine(sc)
+    for other in ("1", "2"):  # alone: every step's control goes out with its tick
+        robot.liveliness("robot", other, True, 0.0)
+        robot.liveliness("robot", other, False, 0.0)
+    robot.receive_tick(_tick(sc, 0), 0.0)
+    late_s = 0.6 * DT
+    statuses: dict[int, str] = {}
+    for k in range(1, 30):
+        arrival = k * DT + late_s
+        while (due := robot.get_timer()) is not None and due <= arrival:
+            robot.handle_timer(due)
+        robot.receive_tick(_tick(sc, k), arrival)
+        for c in _of(robot.take_outputs(), Control):
+            statuses.setdefault(c.step, c.status)
+    assert robot.missed_ticks == 1, robot.missed_ticks
+    assert statuses[1] == "brake"
+    assert all(statuses[k] == "ok" for k in range(2, 30)), statuses
+
+
 def test_a_silent_neighbour_costs_a_round_timeout_then_the_deadline_commits() -> None:
     sc = _scenario(2, "lockstep", **{"network.all_links.drop_probability": 0.0001})
     robot = _machine(sc)
