@@ -17,6 +17,7 @@ reference, in the same order, so the rows agree bit for bit.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from dataclasses import dataclass
@@ -259,13 +260,24 @@ def input_polytope(dim: int, facets: int, u_max_mps2: float) -> tuple[FloatArray
         return normals, np.full(facets, u_max_mps2 * math.cos(math.pi / facets))
     if facets < 6:
         raise ValueError(f"a 3D input polytope needs at least 6 facets, got {facets}")
+    normals = _fibonacci_normals(facets)
+    return normals, np.full(facets, u_max_mps2 / _unit_vertex_radius(facets))
+
+
+def _fibonacci_normals(facets: int) -> FloatArray:
     k = np.arange(facets) + 0.5
     polar = np.arccos(1 - 2 * k / facets)
     azimuth = math.pi * (1 + math.sqrt(5.0)) * k
-    normals = np.stack([np.cos(azimuth) * np.sin(polar), np.sin(azimuth) * np.sin(polar),
-                        np.cos(polar)], axis=1)
-    radius = _max_vertex_norm(normals)
-    return normals, np.full(facets, u_max_mps2 / radius)
+    return np.stack([np.cos(azimuth) * np.sin(polar), np.sin(azimuth) * np.sin(polar),
+                     np.cos(polar)], axis=1)
+
+
+@functools.cache
+def _unit_vertex_radius(facets: int) -> float:
+    """``_max_vertex_norm`` of the ``facets`` Fibonacci normals: it depends on the facet count
+    alone, and its enumeration over every facet triple (about 8 ms at 14 facets) ran for every
+    robot machine made, so it is computed once per count."""
+    return _max_vertex_norm(_fibonacci_normals(facets))
 
 
 def _max_vertex_norm(normals: FloatArray) -> float:
