@@ -23,6 +23,8 @@ import numpy as np
 
 from coordinator.record.reader import LoadedRun
 from coordinator.reference.inmemory import run_inmemory
+from protocol.scenario import load_scenario
+from protocol.scenario_toml import revised, write_scenario
 
 REPO = Path(__file__).resolve().parents[2]
 SCENARIOS = REPO / "scenarios"
@@ -30,6 +32,23 @@ PAPER_SCENARIOS = ("paper_ex1_rigid", "paper_ex2_scale_rotate", "paper_ex3_circl
 _PIDS = re.compile(r"started (.*); router ")
 _PID = re.compile(r"([\w-]+) \(pid (\d+)\)")
 _ROUTER = re.compile(r"started .*; router (\S+)")
+
+
+EX3 = SCENARIOS / "paper_ex3_circle_to_triangle.toml"
+
+
+def ex3_morph_early(morph_start_s: float, duration_s: float, out_path: Path) -> Path:
+    """Example 3 with its circle-to-triangle morph from ``morph_start_s`` instead of 3 s, cut
+    to ``duration_s``; every other field as in the file. The morph is where collision rows
+    bind (in the reference from the step after it starts, for four steps, wherever it
+    starts), so a run with faults reaches them after ``morph_start_s`` rather than after 3 s
+    of plain travel. A test using it asserts that rows did bind."""
+    sc = load_scenario(EX3)
+    assert sc.formation is not None and sc.formation.morph is not None
+    morph = sc.formation.morph.model_copy(update={"start_s": morph_start_s})
+    early = revised(sc, duration_s=duration_s,
+                    formation=sc.formation.model_copy(update={"morph": morph}))
+    return write_scenario(early, out_path)
 
 
 def group_alive(pgid: int) -> bool:

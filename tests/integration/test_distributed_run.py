@@ -7,8 +7,9 @@ examples 1 and 2 cut to their first ``CUT_S`` seconds. Two tests read those runs
 meets the paper's goals, and every run's trajectory is the in-memory reference's (of the same
 cut) to 1e-9 at every tick, so the processes compute what the reference does; the reference
 itself reaches every paper goal (tests/unit/coordinator/reference/test_paper_scenarios.py).
-A shortened example 3 runs with 20% drops and 10 ms latency on the ADMM links, and a run is
-interrupted with SIGINT.
+Example 3 with its morph moved to 0.5 s and cut 0.4 s later (the four steps where rows bind
+and three more, as the cut of the file at 3.4 s had them) runs with 20% drops and 10 ms
+latency on the ADMM links, and a run is interrupted with SIGINT.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from tests.integration.harness import (
     CoordinatorProcess,
     Launcher,
     assert_reproduces_reference,
+    ex3_morph_early,
     group_alive,
     pid_alive,
 )
@@ -45,10 +47,12 @@ PAPER_RUN_TIMEOUT_S = 120.0
 # The one paper scenario that runs at full length with real processes.
 FULL_LENGTH = "paper_ex3_circle_to_triangle"
 CUT_S = 4.0  # the other paper scenarios: their first 4 s (80 steps)
-# Example 3 up to 3.4 s: its first collision rows bind from 3.05 s (step 61) as the morph
-# starts; with 20% drops a step takes ~0.6 s (round timeouts), so the full 24 s would take
-# ~5 minutes.
-FAULTY_DURATION_S = 3.4
+# With 20% drops a step takes ~0.6 s (round timeouts; up to the 1 s deadline where rows bind).
+# Example 3's first collision rows bind from one step after its morph starts (at 3 s: steps
+# 61-64), so the faulty run moves the morph to 0.5 s (the formation already under way) and
+# stops 0.4 s later, with the same binding steps (11-14) and three more: 18 steps, not 68.
+FAULTY_MORPH_START_S = 0.5
+FAULTY_DURATION_S = 0.9
 
 
 @pytest_asyncio.fixture(loop_scope="module", scope="module")
@@ -140,8 +144,8 @@ async def test_record_admm_records_every_admm_message(launcher: Launcher,
 
 async def test_run_with_drops_and_latency_completes_without_collision(
         launcher: Launcher, tmp_path: Path) -> None:
-    short = with_duration(SCENARIOS / "paper_ex3_circle_to_triangle.toml", FAULTY_DURATION_S,
-                          tmp_path / "ex3_short.toml")
+    short = ex3_morph_early(FAULTY_MORPH_START_S, FAULTY_DURATION_S,
+                            tmp_path / "ex3_early_morph.toml")
     code, coord = await launcher.run("faulty", str(short), "--drop", "0.2",
                                      "--latency-ms", "10", timeout_s=150.0)
     summary = coord.summary()
