@@ -1,6 +1,7 @@
 """``safeform experiment`` with real processes (issue 4): a 2 x 2 grid of latency and drop
-rate in real-time mode, one seed, on a shortened example 3; every cell must be
-collision-free, and the CSV, the markdown table and the heat map must be written."""
+rate in real-time mode, one seed, on example 3 with its morph (where collision rows bind)
+moved to 0.5 s and cut at 1 s; every cell must be collision-free, and the CSV, the markdown
+table and the heat map must be written."""
 
 from __future__ import annotations
 
@@ -13,18 +14,20 @@ from pathlib import Path
 import pytest
 
 from coordinator.experiment.table import CSV_NAME, FIGURE_NAME, MD_NAME
-from protocol.scenario_toml import with_duration
-from tests.integration.harness import SCENARIOS, group_alive
+from tests.integration.harness import ex3_morph_early, group_alive
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
 
-DURATION_S = 3.5  # the morph starts at 3 s: collision rows begin to bind
+# Real time: a cell lasts its sim time, plus ~6 s of starting and stopping its processes.
+# The file's morph starts at 3 s, so a 3.5 s cut spent 3 s of every cell in plain travel
+# before the rows began to bind; moved to 0.5 s, 1 s holds the same binding steps.
+MORPH_START_S = 0.5
+DURATION_S = 1.0
 TIMEOUT_S = 240.0
 
 
 async def test_a_small_realtime_grid_is_collision_free_in_every_cell(tmp_path: Path) -> None:
-    scenario = with_duration(SCENARIOS / "paper_ex3_circle_to_triangle.toml", DURATION_S,
-                             tmp_path / "ex3_short.toml")
+    scenario = ex3_morph_early(MORPH_START_S, DURATION_S, tmp_path / "ex3_early_morph.toml")
     out = tmp_path / "exp"
     env = {**os.environ, "CI": "1", "PYTHONUNBUFFERED": "1"}
     proc = await asyncio.create_subprocess_exec(
