@@ -1,26 +1,38 @@
 """Issue 5 with real processes: obstacles, proximity neighbourhoods, 3D, goal swaps and
 disturbances, each a ``safeform run`` in lock-step over Zenoh on loopback.
 
-Each scenario runs cut to its first ``CUT_S`` seconds: enough for every feature to be on the
-wire (obstacle rows, proximity coupling as the robots start to move, 3D vectors, goals, the
-sim's disturbance), and the run must reproduce the in-memory reference of the same cut to
-1e-9 at every tick. The full-length outcomes (goals reached, obstacles never touched, the
-formation recovered) are the reference's, tested in
-tests/unit/coordinator/reference/test_beyond_paper_scenarios.py.
+Each scenario runs cut to its first ``CUT_S`` seconds (random_start_proximity to
+``PROXIMITY_CUT_S``): enough for every feature to be on the wire (obstacle rows, proximity
+coupling changing as the robots gather, 3D vectors, goals, the sim's disturbance), and the run
+must reproduce the in-memory reference of the same cut to 1e-9 at every tick. The
+full-length outcomes (goals reached, obstacles never touched, the formation recovered) are the
+reference's, tested in tests/unit/coordinator/reference/test_beyond_paper_scenarios.py.
 """
 
 from __future__ import annotations
 
+import itertools
+
+import numpy as np
 import pytest
 
 from coordinator.record.reader import load_run
+from protocol.arrays import FloatArray
+from protocol.scenario import Scenario
 from protocol.scenario_toml import with_duration
+from sim.coupling import CouplingTracker
 from tests.integration.harness import SCENARIOS, Launcher, assert_reproduces_reference
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
 
 RUN_TIMEOUT_S = 150.0
 CUT_S = 3.0
+# random_start_proximity's eight robots gather from random places with rows binding at every
+# step (30 ADMM rounds each): its 3 s cut cost twice the others. The coupling changes at steps
+# 3, 25, 30, 34 and 44 (sim.coupling on the reference's states); 35 steps hold four of those.
+PROXIMITY_CUT_S = 1.75
+MIN_COUPLING_CHANGES = 3
+CUTS = {"random_start_proximity": PROXIMITY_CUT_S}
 # Polygon obstacles (corridor), a moving disc, proximity coupling from random starts, 3D with a
 # sphere, individual goals, a disturbance. obstacle_field (static discs) adds nothing on the
 # wire that moving_obstacle does not; its outcome is tested in memory.
@@ -33,7 +45,8 @@ BEYOND_PAPER = (
 @pytest.mark.parametrize("name", BEYOND_PAPER)
 async def test_a_short_cut_runs_safely_and_reproduces_the_inmemory_reference(
         module_launcher: Launcher, name: str) -> None:
-    cut = with_duration(SCENARIOS / f"{name}.toml", CUT_S,
+    cut_s = CUTS.get(name, CUT_S)
+    cut = with_duration(SCENARIOS / f"{name}.toml", cut_s,
                         module_launcher.base_dir / f"{name}_cut.toml")
     code, coord = await module_launcher.run(name, str(cut), "--no-report",
                                             timeout_s=RUN_TIMEOUT_S)
@@ -46,5 +59,14 @@ async def test_a_short_cut_runs_safely_and_reproduces_the_inmemory_reference(
         assert summary["obstacle_contacts"] == 0
     run = load_run(coord.out_dir)
     assert run.complete and bool(run.tick_received.all())
-    assert run.n_steps == round(CUT_S / run.scenario.dt_s)
+    assert run.n_steps == round(cut_s / run.scenario.dt_s)
+    if run.scenario.coupling.radius_m is not None:  # the cut holds coupling changes
+        assert _coupling_changes(run.scenario, run.p[:-1]) >= MIN_COUPLING_CHANGES
     assert_reproduces_reference(run, rounds=False)
+
+
+def _coupling_changes(scenario: Scenario, p: FloatArray) -> int:
+    """How many steps after the first change the coupled pair set (the sim's rule)."""
+    tracker = CouplingTracker(scenario.coupling, scenario.max_neighbours())
+    matrices = [tracker.update(positions).copy() for positions in p]
+    return sum(not np.array_equal(a, b) for a, b in itertools.pairwise(matrices))
