@@ -5,6 +5,7 @@ from __future__ import annotations
 import heapq
 import itertools
 import typing
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -13,9 +14,10 @@ from pydantic import BaseModel
 
 from agent.admm import RobotAdmm, StepResult
 from coordinator.reference.central import StepProblem, build_problem
+from coordinator.reference.inmemory import RunRecord, run_inmemory
 from protocol import messages as wire
 from protocol.arrays import FloatArray
-from protocol.messages import ShareRound
+from protocol.messages import Command, ShareRound
 from protocol.scenario import Scenario, parse_scenario
 from sim.channel import ChannelModel
 
@@ -56,6 +58,22 @@ def scenario_dict(n: int, dim: int, positions: FloatArray | None = None,
 
 def make_scenario(n: int, dim: int, positions: FloatArray | None = None, **over: Any) -> Scenario:
     return parse_scenario(scenario_dict(n, dim, positions, **over))
+
+
+_REFERENCES: dict[str, RunRecord] = {}
+
+
+def reference_run(scenario: Scenario, commands: Sequence[Command] = ()) -> RunRecord:
+    """``run_inmemory(scenario, commands=commands)``, computed once per test session: the
+    in-memory run is a pure function of the scenario (its seed included) and the commands,
+    and several tests need the same one (the full-length example 3 is the paper test's and
+    the distributed run's reference, example 3's 4 s cut that of three integration runs).
+    The record is shared: read it, never modify it. Its wall and CPU times are the first
+    computation's."""
+    key = "\n".join([scenario.model_dump_json(), *(c.model_dump_json() for c in commands)])
+    if key not in _REFERENCES:
+        _REFERENCES[key] = run_inmemory(scenario, commands=commands)
+    return _REFERENCES[key]
 
 
 @dataclass(frozen=True)

@@ -22,9 +22,9 @@ from typing import Any
 import numpy as np
 
 from coordinator.record.reader import LoadedRun
-from coordinator.reference.inmemory import run_inmemory
 from protocol.scenario import load_scenario
 from protocol.scenario_toml import revised, write_scenario
+from tests.support import reference_run
 
 REPO = Path(__file__).resolve().parents[2]
 SCENARIOS = REPO / "scenarios"
@@ -216,7 +216,7 @@ def assert_reproduces_reference(run: LoadedRun, *, rounds: bool = True) -> None:
     """``run`` (loaded from its record) equals the in-memory reference of the scenario that ran,
     with its runtime commands: positions at every tick and the applied accelerations to
     ``REPRODUCTION_TOLERANCE_M``, and (``rounds``) every robot's ADMM round count."""
-    ref = run_inmemory(run.scenario, commands=run.commands)
+    ref = reference_run(run.scenario, run.commands)
     assert run.p.shape == ref.p.shape, (run.p.shape, ref.p.shape)
     worst = float(np.max(np.abs(run.p - ref.p)))
     assert worst <= REPRODUCTION_TOLERANCE_M, f"positions differ by up to {worst:.3g} m"

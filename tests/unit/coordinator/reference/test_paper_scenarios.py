@@ -2,22 +2,22 @@
 
 from __future__ import annotations
 
-from functools import cache
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from coordinator.reference.inmemory import RunRecord, run_inmemory
+from coordinator.reference.inmemory import RunRecord
 from protocol.scenario import load_scenario
+from tests.support import reference_run
 
 SCENARIOS = Path(__file__).resolve().parents[4] / "scenarios"
 PAPER = ("paper_ex1_rigid", "paper_ex2_scale_rotate", "paper_ex3_circle_to_triangle")
 
 
-@cache
 def _run(name: str) -> RunRecord:
-    return run_inmemory(load_scenario(SCENARIOS / f"{name}.toml"))
+    # Shared with the distributed run of the same file (its reference).
+    return reference_run(load_scenario(SCENARIOS / f"{name}.toml"))
 
 
 @pytest.mark.parametrize("name", PAPER)
