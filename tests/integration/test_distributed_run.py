@@ -3,10 +3,12 @@ processes over Zenoh on loopback (issue 3).
 
 The three paper scenarios run once each (module fixture) in lock-step with no faults: example
 3, the default scenario, at full length (the suite's one full-length paper run end to end),
-examples 1 and 2 cut to their first ``CUT_S`` seconds. Two tests read those runs: example 3
-meets the paper's goals, and every run's trajectory is the in-memory reference's (of the same
-cut) to 1e-9 at every tick, so the processes compute what the reference does; the reference
-itself reaches every paper goal (tests/unit/coordinator/reference/test_paper_scenarios.py).
+examples 1 and 2 cut to their first ``CUT_S`` seconds, example 1 with ``--record-admm``. The
+tests read those runs: example 3 meets the paper's goals, its default record holds no ADMM
+messages, example 1's holds every one, and every run's trajectory is the in-memory
+reference's (of the same cut) to 1e-9 at every tick, so the processes compute what the
+reference does (recording the ADMM traffic included); the reference itself reaches every
+paper goal (tests/unit/coordinator/reference/test_paper_scenarios.py).
 Example 3 with its morph moved to 0.5 s and cut 0.4 s later (the four steps where rows bind
 and three more, as the cut of the file at 3.4 s had them) runs with 20% drops and 10 ms
 latency on the ADMM links, and a run is interrupted with SIGINT.
@@ -47,6 +49,8 @@ PAPER_RUN_TIMEOUT_S = 120.0
 # The one paper scenario that runs at full length with real processes.
 FULL_LENGTH = "paper_ex3_circle_to_triangle"
 CUT_S = 4.0  # the other paper scenarios: their first 4 s (80 steps)
+# The cut recorded with --record-admm (one run fewer than a separate recording run).
+RECORDS_ADMM = "paper_ex1_rigid"
 # With 20% drops a step takes ~0.6 s (round timeouts; up to the 1 s deadline where rows bind).
 # Example 3's first collision rows bind from one step after its morph starts (at 3 s: steps
 # 61-64), so the faulty run moves the morph to 0.5 s (the formation already under way) and
@@ -58,7 +62,7 @@ FAULTY_DURATION_S = 0.9
 @pytest_asyncio.fixture(loop_scope="module", scope="module")
 async def paper_runs(module_launcher: Launcher) -> dict[str, CoordinatorProcess]:
     """Each paper scenario, run once in lock-step with no faults: ``FULL_LENGTH`` from its
-    real file, the others cut to ``CUT_S``."""
+    real file, the others cut to ``CUT_S``, ``RECORDS_ADMM`` recording the ADMM messages."""
     runs: dict[str, CoordinatorProcess] = {}
     for name in PAPER_SCENARIOS:
         path = SCENARIOS / f"{name}.toml"
@@ -66,6 +70,8 @@ async def paper_runs(module_launcher: Launcher) -> dict[str, CoordinatorProcess]
         if name != FULL_LENGTH:  # the full run is the user's: with its report; cuts without
             path = with_duration(path, CUT_S, module_launcher.base_dir / f"{name}_cut.toml")
             extra = ("--no-report",)
+        if name == RECORDS_ADMM:
+            extra += ("--record-admm",)
         code, coord = await module_launcher.run(
             name, str(path), *extra, timeout_s=PAPER_RUN_TIMEOUT_S)
         assert code == 0, f"{name}: exit {code}\n{coord.output}"
@@ -129,12 +135,9 @@ async def test_default_record_holds_no_admm_messages_and_counts_from_telemetry(
     assert np.all(run.admm_max_round[:-1] == run.rounds[:-1] - 1)
 
 
-async def test_record_admm_records_every_admm_message(launcher: Launcher,
-                                                      tmp_path: Path) -> None:
-    short = with_duration(SCENARIOS / "paper_ex1_rigid.toml", 1.0, tmp_path / "ex1_1s.toml")
-    code, coord = await launcher.run("admm", str(short), "--record-admm", "--no-report",
-                                     timeout_s=60.0)
-    assert code == 0, coord.output
+async def test_record_admm_records_every_admm_message(
+        paper_runs: dict[str, CoordinatorProcess]) -> None:
+    coord = paper_runs[RECORDS_ADMM]
     run = _loaded(coord)
     assert run.admm_recorded and run.params["record_admm"]
     assert np.all(run.admm_messages[:-1] > 0) and np.all(run.admm_max_round[:-1] >= 0)
