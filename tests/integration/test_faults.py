@@ -4,7 +4,9 @@ killed sim is restarted from its checkpoint and the robots, which waited, brake 
 finish the run.
 
 Both runs are a shortened example 3 (the morph, where collision rows bind, starts at 3 s) in
-lock-step, with the kill at 20 % of the steps (1.6 s of sim time: the formation is moving).
+lock-step, cut at 6 s, with the kill at 20 % of the steps (1.2 s of sim time: the formation is
+moving). The killed robot rejoins (or the robots stop braking after the sim's resume) about
+20-40 steps after the kill, around the morph's start; the morph then takes half of the run.
 """
 
 from __future__ import annotations
@@ -25,14 +27,22 @@ from tests.integration.harness import SCENARIOS, CoordinatorProcess, Launcher, g
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
 
-DURATION_S = 8.0
+# Measured at 8 s: robot 2 killed at step 32 was back at step 66 (1 s of wall time after the
+# kill: without it the steps are fast), the robots braked from step 32 to 51 after the sim's
+# resume; the 96 steps of the morph took 13 of the run's 20 s. At 6 s (kill at step 24) robot
+# 2 was back at step 68 of 120: the morph's 60 steps leave the rejoin ~8 s of wall time more.
+DURATION_S = 6.0
+# The hung robot is dropped about 1 s after its SIGSTOP and restarted about 1 s later, while
+# the others run fast steps: 6 s leaves the morph's 60 slow steps for that (3 s was too few:
+# the restart came 15 steps before the end).
+HUNG_DURATION_S = 6.0
 LOSS_REPORT_S = 0.100
 RUN_TIMEOUT_S = 150.0
 
 
 def _short(tmp_path: Path) -> Path:
     return with_duration(SCENARIOS / "paper_ex3_circle_to_triangle.toml", DURATION_S,
-                         tmp_path / "ex3_8s.toml")
+                         tmp_path / "ex3_6s.toml")
 
 
 async def _kill_at_20_percent(launcher: Launcher, name: str, target: str,
@@ -154,7 +164,7 @@ async def test_a_hung_robot_is_dropped_by_the_lease_killed_and_restarted(
         launcher: Launcher, tmp_path: Path) -> None:
     """SIGSTOP: the process lives on but sends nothing, keep-alives included. The 1 s lease
     drops its token; the coordinator kills and restarts it."""
-    scenario = with_duration(SCENARIOS / "paper_ex3_circle_to_triangle.toml", 6.0,
+    scenario = with_duration(SCENARIOS / "paper_ex3_circle_to_triangle.toml", HUNG_DURATION_S,
                              tmp_path / "ex3_6s.toml")
     coord = await launcher.start("hung-robot", str(scenario), "--restart-crashed", "--no-report",
                                  "--timeout-s", str(RUN_TIMEOUT_S))
