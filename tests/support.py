@@ -114,12 +114,15 @@ def admm_step(case: RandomCase, *, max_rounds: int, channel: ChannelModel | None
 def admm_step_at(sc: Scenario, p: FloatArray, v: FloatArray, u_des: FloatArray, *,
                  max_rounds: int, channel: ChannelModel | None = None,
                  round_timeout_s: float = 0.01, deadline_s: float = 1e6,
-                 step: int = 0) -> list[StepResult]:
+                 step: int = 0, robots: Sequence[RobotAdmm] | None = None) -> list[StepResult]:
     """One filter step of every robot's ADMM machine on a virtual clock: messages through the
     channel model, round timeouts, a deadline; each robot commits as soon as its own rounds
     are over (or at the deadline) and goes on answering whatever still arrives, as a robot
-    process does."""
-    robots = [RobotAdmm(i, sc, max_rounds=max_rounds) for i in range(sc.n_robots)]
+    process does. ``robots``: the machines of the steps before (a robot process keeps its
+    machine from step to step, warm starts included); None: new machines (made with
+    ``max_rounds``)."""
+    if robots is None:
+        robots = [RobotAdmm(i, sc, max_rounds=max_rounds) for i in range(sc.n_robots)]
     channel = channel or ChannelModel(sc.network, sc.seed)
     queue: list[tuple[float, int, str, Any]] = []
     order = itertools.count()

@@ -14,6 +14,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from numpy.typing import NDArray
 
+from agent.admm import RobotAdmm
 from protocol.scenario import Safety
 from sim.dynamics import zoh_step
 from sim.reach import pair_distance_m
@@ -102,8 +103,10 @@ def test_the_continuous_distance_never_goes_below_d_min(dt_s: float, fraction: f
     v = np.stack([0.5 * w, -0.5 * w])
     u_des = np.array([[push_mps2, 0.0], [-push_mps2, 0.0]])  # both drive at each other
     worst = math.inf
+    # The two robots' machines live through the run, as in a robot process.
+    robots = [RobotAdmm(i, sc, max_rounds=30) for i in range(sc.n_robots)]
     for k in range(sc.steps):
-        results = admm_step_at(sc, p, v, u_des, max_rounds=30, step=k)
+        results = admm_step_at(sc, p, v, u_des, max_rounds=30, step=k, robots=robots)
         u = np.stack([r.u for r in results])
         worst = min(worst, segment_min_distance_m(p[0] - p[1], v[0] - v[1], u[0] - u[1], dt_s))
         p, v = zoh_step(p, v, u, dt_s)
