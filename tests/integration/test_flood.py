@@ -23,11 +23,10 @@ import pytest
 from coordinator.record.reader import load_run
 from protocol import keys
 from protocol.scenario import load_scenario
-from protocol.scenario_toml import with_duration
 from tests.integration.harness import (
-    SCENARIOS,
     Launcher,
     assert_reproduces_reference,
+    ex3_morph_early,
     group_alive,
 )
 from tests.integration.rogue import Rogue
@@ -37,6 +36,11 @@ pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
 RUN_TIMEOUT_S = 300.0  # a flooded lock-step run on a loaded 2-core machine
 BURST = 15  # payloads per burst; bursts are paced below
 BURST_PERIOD_S = 0.005  # pacing the attack, not synchronisation
+# Example 3 with its morph, where collision rows bind, at 0.5 s instead of 3 s, cut at 1 s:
+# the rows bind (steps 11-14) as in the file's 4 s cut (61-64), without 3 s of plain travel.
+# The flood starts as the processes do, so it still sends thousands of payloads.
+MORPH_START_S = 0.5
+DURATION_S = 1.0
 
 
 def _flood(rogue: Rogue) -> None:
@@ -68,8 +72,7 @@ def _flood(rogue: Rogue) -> None:
 @pytest.mark.parametrize("signed", [False, True], ids=["no-key", "key"])
 async def test_a_flooded_run_completes_unchanged_and_counts_every_rejection(
         launcher: Launcher, tmp_path: Path, signed: bool) -> None:
-    scenario = with_duration(SCENARIOS / "paper_ex3_circle_to_triangle.toml", 4.0,
-                             tmp_path / "ex3_4s.toml")
+    scenario = ex3_morph_early(MORPH_START_S, DURATION_S, tmp_path / "ex3_early_morph.toml")
     extra: list[str] = []
     if signed:
         key_file = tmp_path / "run.key"

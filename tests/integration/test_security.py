@@ -35,6 +35,11 @@ pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
 
 RUN_TIMEOUT_S = 120.0
 ROGUE_PERIOD_S = 0.004  # about 250 payloads a second
+# The targeted and fuzzed runs: example 3 with its morph, where collision rows bind, at 0.5 s
+# instead of 3 s, cut at 1 s: the rows bind (steps 11-14) as in the file's 4 s cut (61-64),
+# without 3 s of plain travel. The rogue starts as the processes do.
+MORPH_START_S = 0.5
+DURATION_S = 1.0
 
 
 def _key_file(tmp_path: Path) -> Path:
@@ -92,8 +97,8 @@ def _targeted(rogue: Rogue) -> None:
 
 async def test_forged_and_replayed_messages_are_rejected_and_change_nothing(
         launcher: Launcher, tmp_path: Path) -> None:
-    scenario = with_duration(SCENARIOS / "paper_ex3_circle_to_triangle.toml", 4.0,
-                             tmp_path / "ex3_4s.toml")
+    scenario = harness.ex3_morph_early(MORPH_START_S, DURATION_S,
+                                       tmp_path / "ex3_early_morph.toml")
     code, coord, rogue = await _run_with_rogue(launcher, "forged", scenario,
                                                _key_file(tmp_path), _targeted)
     summary = coord.summary()
@@ -146,8 +151,8 @@ def _fuzz(rogue: Rogue) -> None:
 
 async def test_a_fuzzed_realtime_run_rejects_everything_and_stays_safe(
         launcher: Launcher, tmp_path: Path) -> None:
-    scenario = with_duration(SCENARIOS / "paper_ex3_circle_to_triangle.toml", 4.0,
-                             tmp_path / "ex3_4s.toml")
+    scenario = harness.ex3_morph_early(MORPH_START_S, DURATION_S,
+                                       tmp_path / "ex3_early_morph.toml")
     code, coord, rogue = await _run_with_rogue(launcher, "fuzzed", scenario,
                                                _key_file(tmp_path), _fuzz, "--mode", "realtime")
     summary = coord.summary()
