@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 from pydantic import BaseModel
 
 from agent.admm import RobotAdmm, StepResult
@@ -60,20 +61,59 @@ def make_scenario(n: int, dim: int, positions: FloatArray | None = None, **over:
     return parse_scenario(scenario_dict(n, dim, positions, **over))
 
 
-_REFERENCES: dict[str, RunRecord] = {}
+# Lock-step in-memory references of this session, by everything that decides them but the
+# duration (scenario and commands): a list of (steps, record).
+_REFERENCES: dict[str, list[tuple[int, RunRecord]]] = {}
 
 
-def reference_run(scenario: Scenario, commands: Sequence[Command] = ()) -> RunRecord:
-    """``run_inmemory(scenario, commands=commands)``, computed once per test session: the
-    in-memory run is a pure function of the scenario (its seed included) and the commands,
-    and several tests need the same one (the full-length example 3 is the paper test's and
-    the distributed run's reference, example 3's 4 s cut that of three integration runs).
-    The record is shared: read it, never modify it. Its wall and CPU times are the first
-    computation's."""
-    key = "\n".join([scenario.model_dump_json(), *(c.model_dump_json() for c in commands)])
-    if key not in _REFERENCES:
-        _REFERENCES[key] = run_inmemory(scenario, commands=commands)
-    return _REFERENCES[key]
+@dataclass(frozen=True)
+class Reference:
+    """The first ``steps`` steps of an in-memory run: states (steps + 1), applied controls and
+    ADMM rounds (steps)."""
+
+    p: FloatArray
+    u_applied: FloatArray
+    rounds: NDArray[np.int64]
+
+
+def reference_run(scenario: Scenario, commands: Sequence[Command] = (), *,
+                  steps: int | None = None) -> RunRecord:
+    """``run_inmemory(scenario, commands=commands, steps=steps)``, computed once per test
+    session: the in-memory run is a pure function of these (the seed is the scenario's), and
+    several tests need the same one (the full-length example 3 is the paper test's and the
+    distributed run's reference). The record is shared: read it, never modify it; its wall
+    and CPU times are the first computation's."""
+    n_steps = scenario.steps if steps is None else steps
+    runs = _REFERENCES.setdefault(_reference_key(scenario, commands), [])
+    for have, record in runs:
+        if have == n_steps and record.scenario == scenario:
+            return record
+    record = run_inmemory(scenario, commands=commands, steps=steps)
+    runs.append((n_steps, record))
+    return record
+
+
+def reference_prefix(scenario: Scenario, commands: Sequence[Command] = ()) -> Reference:
+    """The in-memory run of ``scenario`` (lock-step) with ``commands``, all its steps; taken
+    from a longer run of the same scenario this session if there is one (a full-length run a
+    test already made of the file a short cut comes from), else run. A lock-step run's first
+    k steps do not depend on its duration: nothing in the robots' or the sim's rules reads it
+    before the end (the ``run_inmemory`` of the cut and the first k steps of the long run are
+    the same arrays; a distributed run compared with the wrong one would fail, not pass)."""
+    n = scenario.steps
+    if scenario.mode == "lockstep":
+        runs = _REFERENCES.get(_reference_key(scenario, commands), [])
+        longer = [record for have, record in runs if have >= n]
+        if longer:
+            record = longer[0]
+            return Reference(record.p[:n + 1], record.u_applied[:n], record.rounds[:n])
+    record = reference_run(scenario, commands)
+    return Reference(record.p, record.u_applied, record.rounds)
+
+
+def _reference_key(scenario: Scenario, commands: Sequence[Command]) -> str:
+    return "\n".join([scenario.model_dump_json(exclude={"duration_s"}),
+                      *(c.model_dump_json() for c in commands)])
 
 
 @dataclass(frozen=True)

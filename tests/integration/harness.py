@@ -24,7 +24,7 @@ import numpy as np
 from coordinator.record.reader import LoadedRun
 from protocol.scenario import load_scenario
 from protocol.scenario_toml import revised, write_scenario
-from tests.support import reference_run
+from tests.support import reference_prefix
 
 REPO = Path(__file__).resolve().parents[2]
 SCENARIOS = REPO / "scenarios"
@@ -215,8 +215,10 @@ REPRODUCTION_TOLERANCE_M = 1e-9
 def assert_reproduces_reference(run: LoadedRun, *, rounds: bool = True) -> None:
     """``run`` (loaded from its record) equals the in-memory reference of the scenario that ran,
     with its runtime commands: positions at every tick and the applied accelerations to
-    ``REPRODUCTION_TOLERANCE_M``, and (``rounds``) every robot's ADMM round count."""
-    ref = reference_run(run.scenario, run.commands)
+    ``REPRODUCTION_TOLERANCE_M``, and (``rounds``) every robot's ADMM round count. The
+    reference of a short cut is the start of the full-length run of its file where a unit
+    test made that one already (``tests.support.reference_prefix``)."""
+    ref = reference_prefix(run.scenario, run.commands)
     assert run.p.shape == ref.p.shape, (run.p.shape, ref.p.shape)
     worst = float(np.max(np.abs(run.p - ref.p)))
     assert worst <= REPRODUCTION_TOLERANCE_M, f"positions differ by up to {worst:.3g} m"

@@ -2,7 +2,8 @@
 disturbances) at full length in the in-memory reference: safe, on goal, in shape.
 
 Real processes run short cuts of the same scenarios and must reproduce this reference tick
-for tick (tests/integration/test_beyond_paper.py), so these outcomes are theirs too.
+for tick (tests/integration/test_beyond_paper.py, which runs after this module and compares
+with the first steps of these very runs), so these outcomes are theirs too.
 """
 
 from __future__ import annotations
@@ -15,9 +16,10 @@ import numpy as np
 import pytest
 
 from coordinator.analysis.summary import robot_goal_errors_m
-from coordinator.reference.inmemory import RunRecord, run_inmemory
+from coordinator.reference.inmemory import RunRecord
 from coordinator.reference.replay import summary_from_record
 from protocol.scenario import load_scenario
+from tests.support import reference_run
 
 SCENARIOS = Path(__file__).resolve().parents[4] / "scenarios"
 
@@ -29,7 +31,8 @@ STEPS = {"goal_swap_8": 400}
 
 @cache
 def _run(name: str) -> tuple[RunRecord, dict[str, Any]]:
-    record = run_inmemory(load_scenario(SCENARIOS / f"{name}.toml"), steps=STEPS.get(name))
+    # Shared: the distributed short cuts of these files compare with its first steps.
+    record = reference_run(load_scenario(SCENARIOS / f"{name}.toml"), steps=STEPS.get(name))
     # No optimality gaps: nothing here reads them, and they re-solve every step's central QP.
     summary = summary_from_record(record, compute_gaps=False)
     assert summary["exit"] == "completed"
