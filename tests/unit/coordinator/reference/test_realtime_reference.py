@@ -2,7 +2,13 @@
 latch and age bound, 20 ms on every link and 30 % of all messages (ticks, ADMM rounds,
 controls) lost, on the three paper scenarios. No collision, and every pair of committed
 shares satisfies its row; the faults demonstrably happened (drops, missed ticks, held
-controls), so the run is not a quiet one that passes by luck. Seeded: the same every time."""
+controls), so the run is not a quiet one that passes by luck. Seeded: the same every time.
+
+Each runs until what can go wrong is over, not to the end of its file, where the formation
+holds still at its goal: examples 2 and 3 for 1.5 s more than their last step with a binding
+collision row and their closest approach (measured on these seeded runs at full length: ex2
+rows to step 175, closest at 220; ex3 rows to 344, closest at 174), example 1 (rigid: no row
+ever binds, closest at step 117) for 8 s, its faults as on every other step."""
 
 from __future__ import annotations
 
@@ -18,13 +24,16 @@ from sim.channel import ChannelModel
 SCENARIOS = Path(__file__).resolve().parents[4] / "scenarios"
 
 
-@pytest.mark.parametrize("name", ["paper_ex1_rigid", "paper_ex2_scale_rotate",
-                                  "paper_ex3_circle_to_triangle"])
+STEPS = {"paper_ex1_rigid": 160, "paper_ex2_scale_rotate": 250,
+         "paper_ex3_circle_to_triangle": 375}
+
+
+@pytest.mark.parametrize("name", list(STEPS))
 def test_simulated_real_time_with_latency_and_loss_is_collision_free(name: str) -> None:
     sc = load_scenario(SCENARIOS / f"{name}.toml").model_copy(update={"mode": "realtime"})
     channel = ChannelModel(sc.network, 7).with_overrides(drop_probability=0.3,
                                                          latency=FixedLatency(ms=20.0))
-    record = run_inmemory(sc, channel=channel, seed=7)
+    record = run_inmemory(sc, channel=channel, seed=7, steps=STEPS[name])
     d_min = sc.safety.d_min_m
     assert float(record.min_pair_distance.min()) >= d_min, (
         f"{name}: pair distance {record.min_pair_distance.min():.3f} m < d_min {d_min} m")
@@ -34,3 +43,5 @@ def test_simulated_real_time_with_latency_and_loss_is_collision_free(name: str) 
     assert np.count_nonzero(record.status == "brake") > 0
     assert record.sim_counts["held"] > 0
     assert np.all(np.isfinite(record.p))
+    if name != "paper_ex1_rigid":  # the rows still bind in the run
+        assert np.count_nonzero(record.active_collision_rows) >= 20
