@@ -25,7 +25,11 @@ from tests.integration.harness import SCENARIOS, Launcher, assert_reproduces_ref
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
 
-DURATION_S = 16.0
+# The command lands some steps after every process is up (at step 11 measured on an idle
+# machine); the 3 s morph back to the circle must be over and settled before the end, and the
+# end late enough that, uncommanded, the formation would be most of the way to the triangle
+# (its morph runs from 3 to 11 s). 10 s takes a command as late as step ~120.
+DURATION_S = 10.0
 LEAD_STEPS = 10  # safeform cmd's default
 
 

@@ -41,7 +41,9 @@ def test_a_running_formation_morphs_and_retargets_on_command() -> None:
     sc = load_scenario(SCENARIOS / "paper_ex1_rigid.toml")
     data = sc.model_dump()
     data["formation"]["shapes"]["triangle"] = {"shape": {"kind": "triangle", "radius_m": 2.0}}
-    data["duration_s"] = 30.0
+    # The triangle is in place from step 287, the commanded goal reached at step 328 (measured);
+    # 400 steps leave 72 more for both to hold.
+    data["duration_s"] = 20.0
     from protocol.scenario import parse_scenario
 
     sc = parse_scenario(data)
