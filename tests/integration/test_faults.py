@@ -3,10 +3,12 @@ reported within 100 ms, the others stay apart, and with ``--restart-crashed`` it
 killed sim is restarted from its checkpoint and the robots, which waited, brake to rest and
 finish the run.
 
-Both runs are a shortened example 3 (the morph, where collision rows bind, starts at 3 s) in
-lock-step, cut at 6 s, with the kill at 20 % of the steps (1.2 s of sim time: the formation is
-moving). The killed robot rejoins (or the robots stop braking after the sim's resume) about
-20-40 steps after the kill, around the morph's start; the morph then takes half of the run.
+Both runs are a shortened example 3 in lock-step with the kill at 20 % of the steps (the
+formation is moving). The robot's run is cut at 6 s (kill at 1.2 s): it rejoins about 40 steps
+after the kill, around the morph's start (3 s, where collision rows bind), and the morph then
+takes half of the run. The sim's run has the morph from 1.5 s, cut at 3.5 s (kill at 0.7 s):
+the robots wait for the restarted sim, brake to rest (about 10 steps), then go on through the
+morph with its binding rows, as they did in the file's 8 s cut.
 """
 
 from __future__ import annotations
@@ -23,7 +25,13 @@ import pytest
 from coordinator.record.reader import LoadedRun, load_run
 from protocol.scenario_toml import with_duration
 from sim.dynamics import segment_min_distance
-from tests.integration.harness import SCENARIOS, CoordinatorProcess, Launcher, group_alive
+from tests.integration.harness import (
+    SCENARIOS,
+    CoordinatorProcess,
+    Launcher,
+    ex3_morph_early,
+    group_alive,
+)
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
 
@@ -36,6 +44,8 @@ DURATION_S = 6.0
 # the others run fast steps: 6 s leaves the morph's 60 slow steps for that (3 s was too few:
 # the restart came 15 steps before the end).
 HUNG_DURATION_S = 6.0
+SIM_KILL_MORPH_START_S = 1.5
+SIM_KILL_DURATION_S = 3.5
 LOSS_REPORT_S = 0.100
 RUN_TIMEOUT_S = 150.0
 
@@ -122,7 +132,9 @@ async def test_a_killed_robot_is_reported_at_once_avoided_and_restarted(
 
 async def test_a_killed_sim_resumes_from_its_checkpoint_and_the_robots_brake_to_rest(
         launcher: Launcher, tmp_path: Path) -> None:
-    coord, code, _ = await _kill_at_20_percent(launcher, "kill-sim", "sim", _short(tmp_path))
+    scenario = ex3_morph_early(SIM_KILL_MORPH_START_S, SIM_KILL_DURATION_S,
+                               tmp_path / "ex3_early_morph.toml")
+    coord, code, _ = await _kill_at_20_percent(launcher, "kill-sim", "sim", scenario)
     summary = coord.summary()
     assert code == 0, coord.output
     assert summary["exit"] == "completed" and summary["collisions"] == 0
