@@ -40,9 +40,10 @@ EX3 = SCENARIOS / "paper_ex3_circle_to_triangle.toml"
 def ex3_morph_early(morph_start_s: float, duration_s: float, out_path: Path) -> Path:
     """Example 3 with its circle-to-triangle morph from ``morph_start_s`` instead of 3 s, cut
     to ``duration_s``; every other field as in the file. The morph is where collision rows
-    bind (in the reference from the step after it starts, for four steps, wherever it
-    starts), so a run with faults reaches them after ``morph_start_s`` rather than after 3 s
-    of plain travel. A test using it asserts that rows did bind."""
+    bind (in the lock-step reference from the step after it starts, for four steps, whether
+    it starts at 0, 0.5, 1 or 3 s), so a run with faults reaches them after ``morph_start_s``
+    rather than after 3 s of plain travel. The lock-step tests that read it (drops, forged
+    messages) assert that rows did bind."""
     sc = load_scenario(EX3)
     assert sc.formation is not None and sc.formation.morph is not None
     morph = sc.formation.morph.model_copy(update={"start_s": morph_start_s})
