@@ -3,6 +3,7 @@ with views is the run every robot would make from every state."""
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +11,7 @@ import numpy as np
 from coordinator.reference.inmemory import run_inmemory
 from protocol.messages import Tick, pack
 from protocol.scenario import load_scenario
-from sim.coupling import coupled_pairs
+from sim.coupling import CouplingTracker, coupled_pairs
 from sim.views import ViewBuilder
 from tests.support import make_scenario
 
@@ -68,12 +69,21 @@ def test_far_fast_robots_are_in_each_others_views() -> None:
     assert fast[2].robots == (2,)
 
 
+# The goal swap's robots close in from step 47 (the coupling changes, rows bind from step 49,
+# taken whole); 64 steps hold that and 15 steps of the jam (100 held one more change, at 99).
+VIEW_STEPS = 64
+
+
 def test_views_change_nothing_in_a_lock_step_run() -> None:
     """The 20-robot goal swap (dense jam, coupling changes, rows taken whole): with views every
     control is bit for bit the control of the run where every robot gets every state."""
     sc = load_scenario(SCENARIOS / "goal_swap_20.toml")
-    with_views = run_inmemory(sc, steps=100)
-    full = run_inmemory(sc, steps=100, full_ticks=True)
-    assert (with_views.active_collision_rows > 0).any()  # rows bind: not a trivial run
+    with_views = run_inmemory(sc, steps=VIEW_STEPS)
+    full = run_inmemory(sc, steps=VIEW_STEPS, full_ticks=True)
+    assert np.count_nonzero(with_views.active_collision_rows) >= 10  # rows bind: not trivial
+    tracker = CouplingTracker(sc.coupling, sc.max_neighbours())
+    coupled = [tracker.update(p).copy() for p in with_views.p[:-1]]
+    assert any(not np.array_equal(a, b) for a, b in itertools.pairwise(coupled)), \
+        "the coupling never changed: the views' coupled lists were never tested"
     np.testing.assert_array_equal(with_views.u, full.u)
     np.testing.assert_array_equal(with_views.p, full.p)
