@@ -164,13 +164,17 @@ def admm_step_at(sc: Scenario, p: FloatArray, v: FloatArray, u_des: FloatArray, 
     if robots is None:
         robots = [RobotAdmm(i, sc, max_rounds=max_rounds) for i in range(sc.n_robots)]
     channel = channel or ChannelModel(sc.network, sc.seed)
+    # Without faults every link delivers at once, whatever its streams (``Link.transmit``):
+    # no link is made and drawn from (a tenth of the ADMM convergence study).
+    perfect = channel.is_perfect
     queue: list[tuple[float, int, str, Any]] = []
     order = itertools.count()
     results: dict[int, StepResult] = {}
 
     def send(now: float, messages: list[ShareRound]) -> None:
         for m in messages:
-            latency = channel.link(f"robot/{m.src}", f"robot/{m.dst}").transmit()
+            latency = 0.0 if perfect else \
+                channel.link(f"robot/{m.src}", f"robot/{m.dst}").transmit()
             if latency is not None:
                 heapq.heappush(queue, (now + latency, next(order), "msg", m))
 
