@@ -5,17 +5,20 @@ from __future__ import annotations
 import heapq
 import itertools
 import typing
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 from pydantic import BaseModel
 
 from agent.admm import RobotAdmm, StepResult
 from coordinator.reference.central import StepProblem, build_problem
+from coordinator.reference.inmemory import RunRecord, run_inmemory
 from protocol import messages as wire
 from protocol.arrays import FloatArray
-from protocol.messages import ShareRound
+from protocol.messages import Command, ShareRound
 from protocol.scenario import Scenario, parse_scenario
 from sim.channel import ChannelModel
 
@@ -58,6 +61,61 @@ def make_scenario(n: int, dim: int, positions: FloatArray | None = None, **over:
     return parse_scenario(scenario_dict(n, dim, positions, **over))
 
 
+# Lock-step in-memory references of this session, by everything that decides them but the
+# duration (scenario and commands): a list of (steps, record).
+_REFERENCES: dict[str, list[tuple[int, RunRecord]]] = {}
+
+
+@dataclass(frozen=True)
+class Reference:
+    """The first ``steps`` steps of an in-memory run: states (steps + 1), applied controls and
+    ADMM rounds (steps)."""
+
+    p: FloatArray
+    u_applied: FloatArray
+    rounds: NDArray[np.int64]
+
+
+def reference_run(scenario: Scenario, commands: Sequence[Command] = (), *,
+                  steps: int | None = None) -> RunRecord:
+    """``run_inmemory(scenario, commands=commands, steps=steps)``, computed once per test
+    session: the in-memory run is a pure function of these (the seed is the scenario's), and
+    several tests need the same one (the full-length example 3 is the paper test's and the
+    distributed run's reference). The record is shared: read it, never modify it; its wall
+    and CPU times are the first computation's."""
+    n_steps = scenario.steps if steps is None else steps
+    runs = _REFERENCES.setdefault(_reference_key(scenario, commands), [])
+    for have, record in runs:
+        if have == n_steps and record.scenario == scenario:
+            return record
+    record = run_inmemory(scenario, commands=commands, steps=steps)
+    runs.append((n_steps, record))
+    return record
+
+
+def reference_prefix(scenario: Scenario, commands: Sequence[Command] = ()) -> Reference:
+    """The in-memory run of ``scenario`` (lock-step) with ``commands``, all its steps; taken
+    from a longer run of the same scenario this session if there is one (a full-length run a
+    test already made of the file a short cut comes from), else run. A lock-step run's first
+    k steps do not depend on its duration: nothing in the robots' or the sim's rules reads it
+    before the end (the ``run_inmemory`` of the cut and the first k steps of the long run are
+    the same arrays; a distributed run compared with the wrong one would fail, not pass)."""
+    n = scenario.steps
+    if scenario.mode == "lockstep":
+        runs = _REFERENCES.get(_reference_key(scenario, commands), [])
+        longer = [record for have, record in runs if have >= n]
+        if longer:
+            record = longer[0]
+            return Reference(record.p[:n + 1], record.u_applied[:n], record.rounds[:n])
+    record = reference_run(scenario, commands)
+    return Reference(record.p, record.u_applied, record.rounds)
+
+
+def _reference_key(scenario: Scenario, commands: Sequence[Command]) -> str:
+    return "\n".join([scenario.model_dump_json(exclude={"duration_s"}),
+                      *(c.model_dump_json() for c in commands)])
+
+
 @dataclass(frozen=True)
 class RandomCase:
     scenario: Scenario
@@ -96,20 +154,27 @@ def admm_step(case: RandomCase, *, max_rounds: int, channel: ChannelModel | None
 def admm_step_at(sc: Scenario, p: FloatArray, v: FloatArray, u_des: FloatArray, *,
                  max_rounds: int, channel: ChannelModel | None = None,
                  round_timeout_s: float = 0.01, deadline_s: float = 1e6,
-                 step: int = 0) -> list[StepResult]:
+                 step: int = 0, robots: Sequence[RobotAdmm] | None = None) -> list[StepResult]:
     """One filter step of every robot's ADMM machine on a virtual clock: messages through the
     channel model, round timeouts, a deadline; each robot commits as soon as its own rounds
     are over (or at the deadline) and goes on answering whatever still arrives, as a robot
-    process does."""
-    robots = [RobotAdmm(i, sc, max_rounds=max_rounds) for i in range(sc.n_robots)]
+    process does. ``robots``: the machines of the steps before (a robot process keeps its
+    machine from step to step, warm starts included); None: new machines (made with
+    ``max_rounds``)."""
+    if robots is None:
+        robots = [RobotAdmm(i, sc, max_rounds=max_rounds) for i in range(sc.n_robots)]
     channel = channel or ChannelModel(sc.network, sc.seed)
+    # Without faults every link delivers at once, whatever its streams (``Link.transmit``):
+    # no link is made and drawn from (a tenth of the ADMM convergence study).
+    perfect = channel.is_perfect
     queue: list[tuple[float, int, str, Any]] = []
     order = itertools.count()
     results: dict[int, StepResult] = {}
 
     def send(now: float, messages: list[ShareRound]) -> None:
         for m in messages:
-            latency = channel.link(f"robot/{m.src}", f"robot/{m.dst}").transmit()
+            latency = 0.0 if perfect else \
+                channel.link(f"robot/{m.src}", f"robot/{m.dst}").transmit()
             if latency is not None:
                 heapq.heappush(queue, (now + latency, next(order), "msg", m))
 

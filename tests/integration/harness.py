@@ -22,7 +22,9 @@ from typing import Any
 import numpy as np
 
 from coordinator.record.reader import LoadedRun
-from coordinator.reference.inmemory import run_inmemory
+from protocol.scenario import load_scenario
+from protocol.scenario_toml import revised, write_scenario
+from tests.support import reference_prefix
 
 REPO = Path(__file__).resolve().parents[2]
 SCENARIOS = REPO / "scenarios"
@@ -30,6 +32,24 @@ PAPER_SCENARIOS = ("paper_ex1_rigid", "paper_ex2_scale_rotate", "paper_ex3_circl
 _PIDS = re.compile(r"started (.*); router ")
 _PID = re.compile(r"([\w-]+) \(pid (\d+)\)")
 _ROUTER = re.compile(r"started .*; router (\S+)")
+
+
+EX3 = SCENARIOS / "paper_ex3_circle_to_triangle.toml"
+
+
+def ex3_morph_early(morph_start_s: float, duration_s: float, out_path: Path) -> Path:
+    """Example 3 with its circle-to-triangle morph from ``morph_start_s`` instead of 3 s, cut
+    to ``duration_s``; every other field as in the file. The morph is where collision rows
+    bind (in the lock-step reference from the step after it starts, for four steps, whether
+    it starts at 0, 0.5, 1 or 3 s), so a run with faults reaches them after ``morph_start_s``
+    rather than after 3 s of plain travel. The lock-step tests that read it (drops, forged
+    messages) assert that rows did bind."""
+    sc = load_scenario(EX3)
+    assert sc.formation is not None and sc.formation.morph is not None
+    morph = sc.formation.morph.model_copy(update={"start_s": morph_start_s})
+    early = revised(sc, duration_s=duration_s,
+                    formation=sc.formation.model_copy(update={"morph": morph}))
+    return write_scenario(early, out_path)
 
 
 def group_alive(pgid: int) -> bool:
@@ -203,8 +223,10 @@ REPRODUCTION_TOLERANCE_M = 1e-9
 def assert_reproduces_reference(run: LoadedRun, *, rounds: bool = True) -> None:
     """``run`` (loaded from its record) equals the in-memory reference of the scenario that ran,
     with its runtime commands: positions at every tick and the applied accelerations to
-    ``REPRODUCTION_TOLERANCE_M``, and (``rounds``) every robot's ADMM round count."""
-    ref = run_inmemory(run.scenario, commands=run.commands)
+    ``REPRODUCTION_TOLERANCE_M``, and (``rounds``) every robot's ADMM round count. The
+    reference of a short cut is the start of the full-length run of its file where a unit
+    test made that one already (``tests.support.reference_prefix``)."""
+    ref = reference_prefix(run.scenario, run.commands)
     assert run.p.shape == ref.p.shape, (run.p.shape, ref.p.shape)
     worst = float(np.max(np.abs(run.p - ref.p)))
     assert worst <= REPRODUCTION_TOLERANCE_M, f"positions differ by up to {worst:.3g} m"
