@@ -242,7 +242,8 @@ def partition_outcome(presence_log: PresenceLog, process: tuple[str, str], down_
                       up_ns: int, grace_ns: int) -> dict[str, object]:
     """What a partition did to ``process``'s session. ``session_lost``: its token went
     between the link going down and ``grace_ns`` after it came back (the lease can run out
-    after a short partition is over, when the keep-alives TCP held back arrive too late);
+    after a short partition is over: a 0.25 s one cost the session about 1 s after the link
+    went down);
     ``rejoined``: its token was back after that loss (or never went; a later loss, e.g. a
     robot that leaves at its final tick before the coordinator saw it, is not this
     partition's). The delays are seconds from the link going down to the loss, and from the

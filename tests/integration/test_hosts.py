@@ -41,6 +41,7 @@ from tests.integration.harness import (
     SCENARIOS,
     CoordinatorProcess,
     Launcher,
+    ex3_morph_early,
     group_alive,
 )
 
@@ -88,6 +89,12 @@ def _short(tmp_path: Path, duration_s: float) -> Path:
     return with_duration(EX3, duration_s, tmp_path / f"ex3_{duration_s:g}s.toml")
 
 
+def _morph_at_1s(tmp_path: Path) -> Path:
+    """Example 3 with its morph (where collision rows bind) from 1 s, cut at 4 s: a fault at
+    1 s cuts a robot off while its rows bind, with 2 s after it to rejoin in."""
+    return ex3_morph_early(1.0, 4.0, tmp_path / "ex3_morph_1s.toml")
+
+
 async def _hosts_run(launcher: Launcher, name: str, scenario: Path,
                      *args: str) -> tuple[int, CoordinatorProcess]:
     before = _veths()
@@ -100,7 +107,8 @@ async def _hosts_run(launcher: Launcher, name: str, scenario: Path,
 
 async def test_a_lockstep_run_across_namespaces_equals_the_loopback_run(
         launcher: Launcher, tmp_path: Path) -> None:
-    scenario = _short(tmp_path, 4.0)  # the morph's first second: collision rows bind
+    # The morph from 0.5 s, cut at 1 s: collision rows bind at steps 11-14.
+    scenario = ex3_morph_early(0.5, 1.0, tmp_path / "ex3_morph_0.5s.toml")
     code, loop_coord = await launcher.run("loopback", str(scenario), "--no-report",
                                           timeout_s=RUN_TIMEOUT_S)
     assert code == 0, loop_coord.output
@@ -109,7 +117,7 @@ async def test_a_lockstep_run_across_namespaces_equals_the_loopback_run(
     router_log = (coord.out_dir / "logs" / "router.log").read_text()
     assert "router listening on tcp/10.77.0.1:7447" in router_log
     on_loopback, across = load_run(loop_coord.out_dir), load_run(coord.out_dir)
-    assert across.n_steps == on_loopback.n_steps == 80
+    assert across.n_steps == on_loopback.n_steps == 20
     assert bool(across.tick_received.all())
     worst = float(np.max(np.abs(across.p - on_loopback.p)))
     assert worst <= REPRODUCTION_TOLERANCE_M, f"positions differ by up to {worst:.3g} m"
@@ -121,9 +129,9 @@ async def test_a_lockstep_run_across_namespaces_equals_the_loopback_run(
 
 async def _completed_realtime_run(launcher: Launcher, name: str, tmp_path: Path,
                                   *fault: str) -> tuple[CoordinatorProcess, dict[str, Any]]:
-    """A 6 s cut of example 3 (the morph from 3 s) in real time across namespaces, with
-    ``fault`` at 2.5 s; it must complete with no collision."""
-    code, coord = await _hosts_run(launcher, name, _short(tmp_path, 6.0), "--mode",
+    """``_morph_at_1s`` in real time across namespaces, with ``fault`` at 1 s; it must
+    complete with no collision."""
+    code, coord = await _hosts_run(launcher, name, _morph_at_1s(tmp_path), "--mode",
                                    "realtime", *fault)
     summary = coord.summary()
     assert code == 0, coord.output
@@ -134,7 +142,7 @@ async def _completed_realtime_run(launcher: Launcher, name: str, tmp_path: Path,
 async def test_a_partitioned_robot_is_braked_avoided_and_rejoins(
         launcher: Launcher, tmp_path: Path) -> None:
     coord, summary = await _completed_realtime_run(launcher, "partition", tmp_path,
-                                                   "--partition", "2@2.5:1")
+                                                   "--partition", "2@1:1")
     [part] = summary["faults"]["partitions"]
     assert part["robot"] == 2 and part["played"] is True and part["rejoined"] is True, part
     assert part["down_for_s"] >= 1.0
@@ -158,7 +166,7 @@ async def test_a_partitioned_robot_is_braked_avoided_and_rejoins(
 async def test_a_router_restart_is_survived_by_every_process(
         launcher: Launcher, tmp_path: Path) -> None:
     coord, summary = await _completed_realtime_run(launcher, "router-restart", tmp_path,
-                                                   "--router-restart", "2.5")
+                                                   "--router-restart", "1")
     [restart] = summary["faults"]["router_restarts"]
     assert restart["played"] is True and restart["all_back"] is True, restart
     assert restart["sessions_lost"] == 6  # the sim and the five robots
@@ -242,7 +250,7 @@ async def test_namespaces_whose_owner_died_are_swept() -> None:
 async def test_a_crashed_router_ends_the_run_unless_it_is_restarted(
         launcher: Launcher, tmp_path: Path, restart: bool) -> None:
     before = _veths()
-    coord = await _started(launcher, f"router-crash-{restart}", _short(tmp_path, 6.0),
+    coord = await _started(launcher, f"router-crash-{restart}", _morph_at_1s(tmp_path),
                            *(["--restart-crashed"] if restart else []))
     os.kill(coord.pids()["router"], signal.SIGKILL)
     code = await coord.finish(RUN_TIMEOUT_S + 30.0)
