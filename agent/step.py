@@ -36,7 +36,9 @@ Missed ticks (real time). When the next tick has not come ``MISSED_TICK_FACTOR *
 last one, the robot plans that step without it (``agent.fallback``): propagated state, age =
 time since its last tick plus that tick's bound, every other robot uncooperative, a braking
 nominal, status ``brake``; it tells its neighbours it is out of the step's rounds (a
-withdrawal). A tick that comes after its step was planned that way is ignored. At most
+withdrawal). A tick that comes after its step was planned that way is not used for that step,
+but the robot keeps time from it: the next tick is due ``dt`` after it arrived (a sim that
+moved its clock once must not have every later tick come after the timer). At most
 ``MAX_MISSED_STEPS`` steps in a row are planned so: a longer silence is a slow or lost sim.
 
 Lost neighbours. A robot whose token goes away is uncooperative (its rows taken whole, against
