@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import functools
+import json
 import os
 import signal
 import subprocess
@@ -149,8 +150,10 @@ async def test_a_partitioned_robot_is_braked_avoided_and_rejoins(
     down, up = int(part["down_step"]), int(part["up_step"])
     assert up > down
     run = load_run(coord.out_dir)
-    # While its link was down, robot 2's controls reached nobody (the sim braked it).
+    # While its link was down, robot 2's controls reached nobody, and the sim braked it.
     assert "missing" in run.status[down + 1: up + 1, 2], run.status[:, 2]
+    stats = json.loads((coord.out_dir / "logs" / "sim-stats.json").read_text())
+    assert stats["braked"] > 0
     # It rejoined: its controls (its brake to rest first) arrive again. (Not every step's: on
     # a loaded machine a real-time robot may miss a tick anywhere.)
     after = run.status[up + 1: run.n_steps - 1, 2]
