@@ -52,12 +52,18 @@ EX3 = SCENARIOS / "paper_ex3_circle_to_triangle.toml"
 
 @functools.cache
 def namespaces_unavailable() -> str | None:
-    """Why namespaces cannot be made here, or None (one made and removed to be sure)."""
+    """Why the topology cannot be made here, or None (a namespace with a bridge and a veth
+    made and removed to be sure)."""
     try:
         check_available()
         probe = f"sfprobe{os.getpid()}"
         run_ip(["ip", "netns", "add", probe])
-        run_ip(["ip", "netns", "del", probe])
+        try:
+            run_ip(["ip", "-n", probe, "link", "add", "br0", "type", "bridge"])
+            run_ip(["ip", "-n", probe, "link", "add", "probe0", "type", "veth", "peer", "name",
+                    "probe1"])
+        finally:
+            run_ip(["ip", "netns", "del", probe], check=False)
     except HostsUnavailable as err:
         return f"network namespaces unavailable: {err}"
     return None
