@@ -376,19 +376,16 @@ def _run_on_hosts(options: LaunchOptions, scenario: Scenario, partition: list[st
         say(f"error: {exc}")
         return EXIT_USAGE
     try:
-        hostnet.check_available()
-    except hostnet.HostsUnavailable as exc:
-        say(f"error: --hosts: network namespaces unavailable: {exc}")
-        return EXIT_USAGE
-    out_dir = options.out_dir.resolve()
-    options = replace(options, scenario_path=options.scenario_path.resolve(), out_dir=out_dir,
-                      key_file=None if options.key_file is None else options.key_file.resolve(),
-                      zenoh_config=None if options.zenoh_config is None
-                      else options.zenoh_config.resolve(),
-                      hosts=plan, partitions=partitions, router_restarts=restarts)
-    job = out_dir / hostnet.JOB_NAME
-    hostnet.write_job(job, options, no_report=no_report, gif=gif)
-    try:
+        hostnet.check_available()  # before anything is written
+        out_dir = options.out_dir.resolve()
+        options = replace(
+            options, scenario_path=options.scenario_path.resolve(), out_dir=out_dir,
+            key_file=None if options.key_file is None else options.key_file.resolve(),
+            zenoh_config=None if options.zenoh_config is None
+            else options.zenoh_config.resolve(),
+            hosts=plan, partitions=partitions, router_restarts=restarts)
+        job = out_dir / hostnet.JOB_NAME
+        hostnet.write_job(job, options, no_report=no_report, gif=gif)
         return hostnet.run_across_namespaces(plan, job, say)
     except hostnet.HostsUnavailable as exc:
         say(f"error: --hosts: network namespaces unavailable: {exc}")

@@ -89,15 +89,16 @@ class NetworkControl:
 
     # ------------------------------------------------------------------ the router
 
-    def _router_argv(self) -> list[str]:
+    async def _spawn_router(self) -> int:
+        """Start the router in its namespace (again, on a restart: its log is appended)."""
         argv = ["-m", "coordinator.run.router", "--listen", self.plan.router_endpoint]
         if self.zenoh_config is not None:
             argv += ["--zenoh-config", str(self.zenoh_config)]
-        return argv
+        return await self.routers.spawn(ROUTER, argv, env=self.env,
+                                        prefix=self.plan.exec_prefix(ROUTER))
 
     async def start_router(self) -> int:
-        pid = await self.routers.spawn(ROUTER, self._router_argv(), env=self.env,
-                                       prefix=self.plan.exec_prefix(ROUTER))
+        pid = await self._spawn_router()
         self._tasks.append(asyncio.create_task(self._watch_router(), name="router-watch"))
         return pid
 
@@ -125,8 +126,7 @@ class NetworkControl:
             # Every session lost the router, none of them hangs.
             window = _Window(frozenset({ROUTER}), time.time_ns())
             self._windows.append(window)
-            await self.routers.spawn(ROUTER, self._router_argv(), env=self.env,
-                                     prefix=self.plan.exec_prefix(ROUTER))
+            await self._spawn_router()
             window.end_ns = time.time_ns()
 
     async def stop_router(self) -> None:
@@ -216,8 +216,7 @@ class NetworkControl:
         await asyncio.shield(child.waiter)
         clock.event(f"router killed at step {step} (a planned restart)", "warning")
         self.routers.new_exits()  # planned: not a crash
-        pid = await self.routers.spawn(ROUTER, self._router_argv(), env=self.env,
-                                       prefix=self.plan.exec_prefix(ROUTER))
+        pid = await self._spawn_router()
         window.end_ns = time.time_ns()
         record.update(played=True, step=step, pid=pid,
                       started_again_after_s=(window.end_ns - killed_ns) / 1e9)
