@@ -40,6 +40,21 @@ ends ``ok``).
 Received values must be finite: a non-finite share would make ``max``/``min`` of the
 candidates meaningless, so a history entry with a non-finite value is ignored like a lost one
 (the codec rejects such messages first; this is the second line).
+
+Who shares rows, decided by the pair alone. Each robot decides its coupling from the states it
+holds (``sim.coupling``'s rule over them) and builds a pair's rows from the two robots'
+states with their *stamps* (the steps they were measured at, ``agent.peers``). Every message
+carries the sender's stamps for the pair. The candidate rule above needs both ends to hold
+the same row bit for bit, which they do exactly when both built it from the same states:
+the pair *agrees* at an end once that end got a message of the other's with the same stamps,
+both of the step itself, and the same number of rows (the same coupling decision). An end
+whose pair does not agree (nothing came, other stamps, another coupling decision, the other
+end withdrew) takes every row of the pair whole: the first end enforces ``g.u_i >= b +
+u_max``, the second ``g.u_j <= -u_max - b``, which keeps the row against any control of the
+other within its bound, whatever the other end enforces. So a pair that disagrees, or whose
+ends hold states of different ages, is safe at both ends; only an agreeing pair trades the
+row. A message for a pair this end does not hold (it decided not to couple) is answered with
+a withdrawal, so the other end stops waiting for it and takes the row whole.
 """
 
 from __future__ import annotations
@@ -51,6 +66,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from agent.fallback import withdrawal
 from agent.hocbf import (
     CouplingRow,
     HocbfGains,
@@ -100,9 +116,19 @@ class _Pair:
     frozen_at: int | None = None
     peer_done: bool = False
     committed: bool = False  # frozen at commit: no round is computed after it (the invariant)
+    stamps: tuple[int, int] = (-1, -1)  # the steps of the states (lower id first) rows use
+    agreed: bool = False  # the other end built the same rows (module docstring)
+    disagreed: bool = False  # the other end built other rows, or none: never agrees
 
     def half_split(self) -> FloatArray:
         return self.b / 2.0
+
+    def whole_share(self, u_max_mps2: float) -> FloatArray:
+        """The share that keeps every row whatever the other end does within ``u_max``."""
+        if self.first:
+            share: FloatArray = self.b + u_max_mps2
+            return share
+        return np.full(len(self.b), -u_max_mps2)
 
     def latest_computed(self) -> int:
         return max(self.computed) if self.computed else -1
@@ -183,6 +209,7 @@ class RobotAdmm:
         self._solve_time_s = 0.0
         self._residuals = (0.0, 0.0)
         self._v_self = np.zeros(self.dim)
+        self._ages_s = np.zeros(self.n)  # per robot: the age its state's rows are built for
         self._nominal_failed = False
 
     # ------------------------------------------------------------------ step set-up
@@ -204,18 +231,21 @@ class RobotAdmm:
                    uncooperative: Collection[int] = (),
                    u_des: FloatArray | None = None, age_s: float = 0.0, *,
                    visible: Collection[int] | None = None,
-                   coupled: Collection[int] | None = None) -> list[ShareRound]:
-        """Start step ``step`` from the tick's states (N, dim); returns round-0 messages.
+                   stamps: NDArray[np.int64] | None = None,
+                   staleness_s: FloatArray | None = None) -> list[ShareRound]:
+        """Start step ``step`` from the states (N, dim) this robot holds; returns round-0
+        messages.
 
         ``uncooperative``: robots not to share rows with (lost, crashed); their rows are taken
         whole, against their worst case. ``u_des``: the nominal control to filter (default:
-        the formation-tracking controller). ``age_s``: the bound on the states' age the tick
-        carries (real-time mode), for the dynamic safety margin; the same at every robot.
+        the formation-tracking controller). ``age_s``: the bound on the states' age the sensor
+        sample carries (real-time mode), for the dynamic safety margin; the same at every
+        robot for one step.
 
-        ``visible``: the robots whose states ``p``, ``v`` hold (a tick's view, ``sim.views``);
-        the others' rows are not read (None: all). ``coupled``: this robot's coupled robots as
-        the view says (the sim decides them for everyone from all states, so both ends of a
-        pair agree); None: decide here from ``p`` (every state must then be present).
+        ``visible``: the robots whose states ``p``, ``v`` hold (None: all). ``stamps``: the
+        step each state was measured at (None: all of ``step``); ``staleness_s``: how much
+        older than the step each state is (s; None: 0), added to ``age_s`` for the rows built
+        from it (``agent.peers``). The coupling is decided here from the states held.
         """
         self.step = step
         self.round = -1
@@ -228,8 +258,11 @@ class RobotAdmm:
         self._settled = {}
         ref = self.schedule.at(t_s)
         self._v_self = v[self.robot].copy()
+        # The robots whose states this robot holds: nothing is built from any other.
+        held = set(range(self.n)) if visible is None else set(visible)
         if u_des is None:
-            u_des = nominal_control(self.robot, p, v, ref, self.f_neighbours,
+            u_des = nominal_control(self.robot, p, v, ref,
+                                    [j for j in self.f_neighbours if j in held],
                                     self.scenario.nominal, self.safety.u_max_mps2)
             if self.scenario.goals is not None:
                 u_des = u_des + self._deadlock_push(t_s, p[self.robot], v[self.robot])
@@ -240,10 +273,14 @@ class RobotAdmm:
         if self._nominal_failed:
             self.u_des = braking_mps2(v[self.robot], self.scenario.nominal.kd_per_s,
                                       self.safety.u_max_mps2)
-        if coupled is None:
-            self.coupling.update(p)
-            coupled = self.coupling.neighbours_of(self.robot)
-        away = set(uncooperative)
+        if stamps is None:
+            stamps = np.full(self.n, step, dtype=np.int64)
+        if staleness_s is None:
+            staleness_s = np.zeros(self.n)
+        self._ages_s = age_s + np.asarray(staleness_s, dtype=np.float64)
+        self.coupling.update(p)
+        coupled = self.coupling.neighbours_of(self.robot)
+        away = set(uncooperative) | (set(range(self.n)) - held)
         partners_coupled = [j for j in sorted(coupled) if j not in away]
         partners = sorted((set(partners_coupled) | set(self.f_neighbours)) - away)
         self.pairs = {}
@@ -257,7 +294,8 @@ class RobotAdmm:
             rows = pair_rows(lo, hi, p, v, self.safety, self.gains, offsets if is_edge else None,
                              collision=j in partners_coupled,
                              disturbance_mps2=self.disturbance_mps2,
-                             age_s=age_s, dt_s=self.scenario.dt_s)
+                             age_s=max(self._ages_s[lo], self._ages_s[hi]),
+                             dt_s=self.scenario.dt_s)
             first = self.robot == lo
             sign = 1.0 if first else -1.0
             slots = [partners_coupled.index(j) if r.kind == "collision"
@@ -277,16 +315,26 @@ class RobotAdmm:
                 z0, w0 = mem.z + (b - mem.b) / 2.0, mem.w.copy()
             else:
                 z0, w0 = b / 2.0, np.zeros(len(b))
-            self.pairs[j] = _Pair(j, first, rows, slots, b, z0, w0,
-                                  converged=np.zeros(len(rows), dtype=bool))
-        local = self._local_rows(t_s, p, v, set(partners_coupled), age_s, visible)
+            pair_stamps = (int(stamps[lo]), int(stamps[hi]))
+            pair = _Pair(j, first, rows, slots, b, z0, w0,
+                         converged=np.zeros(len(rows), dtype=bool), stamps=pair_stamps)
+            if pair_stamps != (step, step):
+                # Built from an older state: no rows to trade (the other end cannot have
+                # built the same ones); taken whole, and the other end is told at once.
+                pair.disagreed = True
+                pair.frozen_at = -1
+                pair.z = pair.whole_share(self.safety.u_max_mps2)
+                pair.w = np.zeros(len(rows))
+            self.pairs[j] = pair
+        local = self._local_rows(t_s, p, v, set(partners_coupled), visible)
         self.local.load_step(self.u_des, hard, soft, local)
         self.commit_qp.load_step(self.u_des, hard, soft, local)
-        out: list[ShareRound] = []
+        out: list[ShareRound] = [self._message(pr, -1, done=True)
+                                 for pr in self.pairs.values() if pr.disagreed]
         if self.max_rounds == 0 or not self.pairs:
             self.finished = True
             return out
-        out = self._start_round(0)
+        out += self._start_round(0)
         pending, self._future = self._future, []
         for step_src_entry in pending:
             out += self.on_entry(*step_src_entry)
@@ -323,10 +371,11 @@ class RobotAdmm:
         return push
 
     def _local_rows(self, t_s: float, p: FloatArray, v: FloatArray, coupled: set[int],
-                    age_s: float, visible: Collection[int] | None) -> list[SlotRow | None]:
+                    visible: Collection[int] | None) -> list[SlotRow | None]:
         """Obstacle rows, then the rows of every uncoupled robot that could still collide."""
         i = self.robot
-        rows = obstacle_rows(i, t_s, p[i], v[i], self.scenario, self.gains, age_s)
+        ages = self._ages_s
+        rows = obstacle_rows(i, t_s, p[i], v[i], self.scenario, self.gains, float(ages[i]))
         u_max = self.safety.u_max_mps2
         # The other robot may also be pushed by the disturbance: its worst is u_max + dist.
         worst_other = u_max + self.disturbance_mps2
@@ -337,12 +386,16 @@ class RobotAdmm:
         candidates = [j for j in others if j not in coupled]
         if candidates:
             ids = np.asarray(candidates)
+            # One age for the vectorised test, the oldest: it only ever keeps more robots.
+            oldest_s = float(np.max(np.maximum(ages[ids], ages[i])))
             keep = could_bind(p[i] - p[ids], v[i] - v[ids], self.safety, self.gains.a1,
-                              self.gains.a2, self.disturbance_mps2, age_s, self.scenario.dt_s)
+                              self.gains.a2, self.disturbance_mps2, oldest_s,
+                              self.scenario.dt_s)
             candidates = [int(j) for j in ids[keep]]
         alone: list[LocalRow] = []
         for j in candidates:
-            d_pair = pair_distance_m(self.safety, v[i] - v[j], age_s, self.scenario.dt_s)
+            pair_age_s = float(max(ages[i], ages[j]))
+            d_pair = pair_distance_m(self.safety, v[i] - v[j], pair_age_s, self.scenario.dt_s)
             g, b, h = noncooperative_row(i, j, p, v, d_pair, self.gains, worst_other)
             b += self.disturbance_mps2
             # b - worst_other + dist is the shared row's b with its 2 * dist margin.
@@ -396,7 +449,7 @@ class RobotAdmm:
             dst=int(pair.neighbour),
             history=tuple((r, tuple(pair.own_v[r].tolist())) for r in rounds),
             ack=pair.latest_computed(), converged=pair.own_flags.get(k, ()),
-            settled=self._settled.get(k, False), done=done,
+            settled=self._settled.get(k, False), done=done, stamps=pair.stamps,
         )
         self.messages_sent += 1
         return msg
@@ -427,8 +480,18 @@ class RobotAdmm:
             return []
         pair = self.pairs.get(src)
         if pair is None:
-            return []
+            # No pair with ``src`` here (this end decided not to couple, or took it whole as
+            # lost): say so, so it takes the rows whole instead of waiting for rounds.
+            if msg.done or not 0 <= src < self.n or src == self.robot:
+                return []
+            self.messages_sent += 1
+            return withdrawal(self.robot, self.step, [src])
         n_rows = len(pair.rows)
+        if msg.stamps != pair.stamps or pair.stamps != (step, step) \
+                or any(len(values) != n_rows for _, values in msg.history):
+            return self._disagree(pair, msg)
+        if msg.history:
+            pair.agreed = True
         for k, values in msg.history:
             if len(values) == n_rows and k not in pair.theirs and 0 <= k < self.max_rounds:
                 arr = np.asarray(values, dtype=np.float64)
@@ -451,6 +514,27 @@ class RobotAdmm:
         if stopped and not msg.done and pair.own_v:
             # The neighbour is still going: tell it where this end stopped.
             out.append(self._message(pair, max(pair.own_v), done=True))
+        if self.closing:
+            self._check_closed()
+        elif not self.finished:
+            out += self._try_advance()
+        return out
+
+    def _disagree(self, pair: _Pair, msg: ShareEntry) -> list[ShareRound]:
+        """The other end built other rows (or none): take them whole, and tell it once."""
+        out: list[ShareRound] = []
+        if not pair.disagreed:
+            pair.disagreed = True
+            pair.agreed = False
+            pair.theirs.clear()
+            pair.computed.clear()
+            if pair.frozen_at is None:
+                pair.frozen_at = -1
+            pair.z = pair.whole_share(self.safety.u_max_mps2)
+            if not msg.done and not pair.committed:
+                out.append(self._message(pair, max(pair.own_v, default=-1), done=True))
+        if msg.done:
+            pair.peer_done = True
         if self.closing:
             self._check_closed()
         elif not self.finished:
@@ -512,7 +596,7 @@ class RobotAdmm:
         return out
 
     def _check_closed(self) -> None:
-        if self.closing and all(p.peer_done for p in self.pairs.values()):
+        if self.closing and all(p.peer_done or p.disagreed for p in self.pairs.values()):
             self.finished = True
 
     def abort(self) -> None:
@@ -522,7 +606,10 @@ class RobotAdmm:
     # ------------------------------------------------------------------ commit
 
     def committed_share(self, pair: _Pair) -> FloatArray:
-        """The share this end enforces for ``pair`` under the anytime-safe rule."""
+        """The share this end enforces for ``pair`` under the anytime-safe rule: the whole
+        row where the pair does not agree (module docstring)."""
+        if pair.disagreed or not pair.agreed:
+            return pair.whole_share(self.safety.u_max_mps2)
         computed = pair.computed
         if computed:
             b_round = max(computed)
@@ -561,7 +648,10 @@ class RobotAdmm:
                     u = np.zeros(self.dim)
             status = "infeasible"
         for j, pair in self.pairs.items():
-            self._memory[j] = _Memory(shares[j].copy(), pair.w.copy(), pair.b.copy())
+            if pair.agreed and not pair.disagreed:
+                self._memory[j] = _Memory(shares[j].copy(), pair.w.copy(), pair.b.copy())
+            else:
+                self._memory.pop(j, None)  # a whole row is no warm start for a shared one
         for j in list(self._memory):
             if j not in self.pairs:
                 del self._memory[j]

@@ -1,28 +1,21 @@
-"""What a robot does without a fresh tick, as pure functions (``agent.step``
-calls them and owns the timing).
+"""What a robot does without a fresh sensor sample, or without its partners, as pure
+functions (``agent.step`` calls them and owns the timing).
 
-Missed tick (real time: tick m did not come when expected). The robot does not guess: it
-builds the state of step m from the last tick it has (step k) — itself propagated exactly
-(``sim.dynamics.zoh_step``) with the controls the sim applied to it meanwhile as far as it
-knows them, every other robot moved on at its last velocity — and plans against it with
-
-- age ``(m - k) dt + age_bound_k``: the time since that tick plus the latch delay the sim
-  announced with it, so the dynamic margin covers both the other robots' unknown
-  accelerations since tick k (their positions drift from the straight line by at most
-  ``u_max tau^2 / 2``) and the time until the control takes effect;
-- every other robot uncooperative: their rows are taken whole, against any control of theirs
-  within ``u_max``, so nothing depends on what they do with this robot's rows;
-- the nominal ``-kd v``: it brakes;
-
-and publishes that control with status ``brake``. It also tells every neighbour it is out of
-this step's rounds (``withdrawal``: a ``done`` message with no values), so they close their
-pair with it at once, at their half of the split: their half plus this robot's whole row is at
-least the row.
+Missed sample (real time: the sample of step m did not come when expected). The robot builds
+its own state of step m from its last sample (step k), propagated exactly
+(``sim.dynamics.zoh_step``, ``propagate_own``) with the controls the sim applied to it
+meanwhile as far as it knows them, and plans on with its formation nominal; that state is
+``(m - k) dt`` older than the step, and the rows built from it carry the margin of that age
+(``agent.peers``, ``agent.admm``).
 
 Which of its own controls the sim applied over step j: the sim latches a control at the first
 tick boundary after it arrives (``sim.age``), so over step j it normally applies the robot's
 control of step j - 1 (``applied_over``). When that control was lost or late the sim held an
 older one; the age margin covers the difference.
+
+A robot out of a step's rounds with some partners (they left the run, or a resumed sim
+replays a step) tells them (``withdrawal``: a ``done`` message with no values), so they close
+their pair with it at once and take its rows whole.
 
 After the sim was lost (``agent.step``, phase WAITING) the robot brakes to rest when ticks come
 back: ``RestBrake`` keeps the nominal at ``-kd v`` until the robot is slower than
@@ -54,28 +47,16 @@ def applied_over(own_controls: Mapping[int, FloatArray], step: int, dim: int) ->
     return np.asarray(own_controls[max(earlier)], dtype=np.float64)
 
 
-def propagate_missed(p: FloatArray, v: FloatArray, robot: int, own_u: Sequence[FloatArray],
-                     dt_s: float) -> tuple[FloatArray, FloatArray]:
-    """States (N, dim) ``len(own_u)`` steps after a tick with ``p``, ``v``: robot ``robot``
-    integrated exactly with ``own_u[s]`` over step s, the others at constant velocity."""
-    p_out = np.array(p, dtype=np.float64)
-    v_out = np.array(v, dtype=np.float64)
-    n_steps = len(own_u)
-    p_out += v_out * (n_steps * dt_s)  # everyone at its last velocity ...
-    p_self, v_self = p[robot:robot + 1].astype(np.float64), v[robot:robot + 1].astype(np.float64)
-    for u in own_u:  # ... but this robot, which knows its own controls
+def propagate_own(p: FloatArray, v: FloatArray, own_u: Sequence[FloatArray],
+                  dt_s: float) -> tuple[FloatArray, FloatArray]:
+    """A robot's own state (dim,) ``len(own_u)`` steps after a sample with ``p``, ``v``,
+    integrated exactly with ``own_u[s]`` over step s (the controls it knows it applied)."""
+    p_self = np.asarray(p, dtype=np.float64)[None, :]
+    v_self = np.asarray(v, dtype=np.float64)[None, :]
+    for u in own_u:
         p_self, v_self = zoh_step(p_self, v_self, np.asarray(u, dtype=np.float64)[None, :],
                                   dt_s)
-    p_out[robot], v_out[robot] = p_self[0], v_self[0]
-    return p_out, v_out
-
-
-def missed_age_s(steps_since_tick: int, dt_s: float, tick_age_bound_s: float) -> float:
-    """The state age a missed-tick step plans with (see the module docstring)."""
-    if steps_since_tick < 1:
-        raise ValueError(f"a missed tick is at least one step after the last one, got "
-                         f"{steps_since_tick}")
-    return steps_since_tick * dt_s + max(tick_age_bound_s, dt_s)
+    return p_self[0], v_self[0]
 
 
 def braking_nominal(v_self: FloatArray, kd_per_s: float) -> FloatArray:

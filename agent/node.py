@@ -1,15 +1,16 @@
 """One robot: the asyncio + Zenoh shell around ``agent.step.RobotStep``.
 
-Everything a robot decides (ticks, rounds, timeouts, deadlines, missed ticks, lost neighbours,
-the sim's silence, the rest brake, fault injection on its receiving links) is in the sans-IO
-machine ``agent.step.RobotStep``; the in-memory runner drives the same machine. This shell
-only
+Everything a robot decides (sensor samples, the others' states, rounds, timeouts, deadlines,
+missed samples, lost neighbours, the sim's silence, the rest brake, fault injection on its
+receiving links) is in the sans-IO machine ``agent.step.RobotStep``; the in-memory runner
+drives the same machine. This shell only
 
-- decodes and authenticates payloads: ticks (this robot's view, ``sim.views``) are taken from
-  ``sim`` only and only when they fit (``view_problem``), commands from the coordinator or the
-  operator only, and an ADMM bundle only when it came on its sender's own key, its ``src`` is
-  that sender and the key names exactly its destinations, this robot among them; anything
-  else is rejected and counted
+- decodes and authenticates payloads: sensor samples (this robot's own state) are taken from
+  ``sim`` only and only when they fit (``sensor_problem``), another robot's state only from
+  that robot on its own key, commands from the coordinator or the operator only, and an ADMM
+  bundle only when it came on its sender's own key, its ``src`` is that sender and the key
+  names exactly its destinations, this robot among them; anything else is rejected and
+  counted
   (``protocol.transport.Inbound``), never passed on. These checks run before the replay
   window records the envelope (``Inbound.accept(check=)``), so a message that fails one never
   moves the window;
@@ -26,7 +27,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from collections.abc import Callable, Set
+from collections.abc import Callable
 from typing import Protocol
 
 import zenoh
@@ -35,7 +36,7 @@ from agent.admm import RobotAdmm
 from agent.step import ORPHAN_GRACE_S, RobotStep
 from protocol import keys, zconfig
 from protocol.codec import Envelope, Rejection, RejectReason
-from protocol.messages import Command, Control, ShareBundle, Telemetry, Tick
+from protocol.messages import Command, Control, RobotState, ShareBundle, Telemetry, Tick
 from protocol.scenario import Scenario
 from protocol.transport import (
     Inbound,
@@ -53,6 +54,7 @@ class AgentOutbox(Protocol):
     """Where a robot's messages go (Zenoh in a run, a list in a test)."""
 
     def admm(self, message: ShareBundle) -> None: ...
+    def state(self, message: RobotState) -> None: ...
     def control(self, message: Control) -> None: ...
     def telemetry(self, message: Telemetry) -> None: ...
 
@@ -60,30 +62,33 @@ class AgentOutbox(Protocol):
 _ADMM_PUBLISHERS_MAX = 256  # declared publishers kept per robot, one per destination set
 
 
-def view_problem(tick: Tick, robot: int, scenario: Scenario, needed: Set[int]) -> str | None:
-    """Why ``tick`` cannot be robot ``robot``'s tick (None: it can). It must be this robot's
-    view (a full tick, or another robot's view, is authentic sim content on the wrong key: a
-    replay moved there), hold ``needed`` (itself and its formation
-    neighbours), list distinct robots in ascending order with their states, and couple it only
-    with robots it holds, at most the scenario's neighbour limit (the QP has that many slots)."""
+def sensor_problem(tick: Tick, robot: int, scenario: Scenario) -> str | None:
+    """Why ``tick`` cannot be robot ``robot``'s sensor sample (None: it can). It must be this
+    robot's own sample (a full tick, or another robot's sample, is authentic sim content on
+    the wrong key: a replay moved there) and hold one state of the run's dimension."""
     n, dim = scenario.n_robots, scenario.dim
     if tick.n_robots != n or tick.dim != dim:
         return f"does not fit {n} robots in {dim}D"
-    held = tick.held()
     if not tick.is_view:
-        return f"is a full tick, not robot {robot}'s view"
-    if tick.view_of != robot:
-        return f"is robot {tick.view_of}'s view"
-    if list(held) != sorted(set(held)) or (held and not 0 <= held[0] <= held[-1] < n):
-        return "lists its robots out of order, twice or out of range"
-    if not needed <= set(held):
-        return f"leaves out robots {sorted(needed - set(held))}"
-    if not set(tick.coupled) <= set(held) - {robot}:
-        return f"couples robot {robot} with robots it does not hold"
-    if len(set(tick.coupled)) > scenario.max_neighbours():
-        return f"couples robot {robot} with more than {scenario.max_neighbours()} robots"
-    if len(tick.p) != len(held) * dim or len(tick.v) != len(held) * dim:
-        return f"holds states of the wrong size for {len(held)} robots in {dim}D"
+        return f"is a full tick, not robot {robot}'s sensor sample"
+    if tick.view_of != robot or tick.robots != (robot,):
+        return f"is not robot {robot}'s own sample (robots {list(tick.robots)})"
+    if len(tick.p) != dim or len(tick.v) != dim:
+        return f"holds a state of the wrong size for {dim}D"
+    return None
+
+
+def state_problem(state: RobotState, sender: str, key_robot: int | None,
+                  scenario: Scenario) -> Rejection | None:
+    """Why a ``RobotState`` must be refused: it must come from the robot it describes, on that
+    robot's key, with one state of the run's dimension (finite: the codec checked)."""
+    if sender != f"robot/{state.robot}" or state.robot >= scenario.n_robots \
+            or (key_robot is not None and key_robot != state.robot):
+        return Rejection(RejectReason.unknown_sender, f"state of robot {state.robot} from "
+                         f"{sender!r} on the key of robot {key_robot}")
+    if len(state.p) != scenario.dim or len(state.v) != scenario.dim:
+        return Rejection(RejectReason.invalid_body, f"state of robot {state.robot} is not "
+                         f"{scenario.dim}D", sender, state.step)
     return None
 
 
@@ -109,8 +114,6 @@ class RobotNode:
                               else orphan_grace_s,
                               rejected=lambda: self.inbound.rejected)
         self.stopped = asyncio.Event()
-        # A view must hold this robot and its formation neighbours (its nominal reads them).
-        self._needed = frozenset({robot_id, *self.step.machine.f_neighbours})
         self._timer: asyncio.TimerHandle | None = None
         self._timer_at: float | None = None
 
@@ -136,7 +139,7 @@ class RobotNode:
         assert isinstance(tick, Tick)
         if env.sender != "sim":
             return Rejection(RejectReason.unknown_sender, f"tick from {env.sender!r}")
-        problem = view_problem(tick, self.robot, self.scenario, self._needed)
+        problem = sensor_problem(tick, self.robot, self.scenario)
         if problem is not None:  # finite numbers: the codec checked them
             return Rejection(RejectReason.invalid_body, f"tick {tick.step}: {problem}")
         return None
@@ -175,6 +178,22 @@ class RobotNode:
         self.step.receive_share(env.body, self.loop.time())
         self._service()
 
+    def on_state_payload(self, payload: bytes, key_robot: int | None = None) -> None:
+        """Robot ``key_robot``'s own state, from its state key (None: the key is not known)."""
+        if self.stopped.is_set():
+            return
+
+        def check(env: Envelope) -> Rejection | None:
+            assert isinstance(env.body, RobotState)
+            return state_problem(env.body, env.sender, key_robot, self.scenario)
+
+        env = self.inbound.accept(payload, RobotState.KIND, check=check)
+        if env is None:
+            return
+        assert isinstance(env.body, RobotState)
+        self.step.receive_state(env.body, self.loop.time())
+        self._service()
+
     def on_command_payload(self, payload: bytes) -> None:
         env = self.inbound.accept(payload, Command.KIND, check=_check_command_sender)
         if env is None:
@@ -208,6 +227,8 @@ class RobotNode:
                 self.outbox.admm(out)
             elif isinstance(out, Control):
                 self.outbox.control(out)
+            elif isinstance(out, RobotState):
+                self.outbox.state(out)
             else:
                 self.outbox.telemetry(out)
         if self.step.stopped:
@@ -240,6 +261,7 @@ class ZenohAgentOutbox:
         self._out = outbound
         self._admm: dict[tuple[int, ...], zenoh.Publisher] = {}
         self._control = endpoint.publisher(keys.robot_control(run, robot_id))
+        self._state = endpoint.publisher(keys.robot_state(run, robot_id))
         self._telemetry = endpoint.publisher(keys.robot_telemetry(run, robot_id))
 
     def admm(self, message: ShareBundle) -> None:
@@ -256,6 +278,9 @@ class ZenohAgentOutbox:
             pub = self._admm[dsts] = self._endpoint.publisher(
                 keys.robot_admm_to(self._run, self._robot, dsts))
         pub.put(self._out.encode(message))
+
+    def state(self, message: RobotState) -> None:
+        self._state.put(self._out.encode(message))
 
     def control(self, message: Control) -> None:
         self._control.put(self._out.encode(message))
@@ -293,6 +318,16 @@ def _admm_handler(node: RobotNode, run: str) -> Callable[[str, bytes, int], None
     return handle
 
 
+def _state_handler(node: RobotNode, run: str) -> Callable[[str, bytes, int], None]:
+    """State samples, with the robot whose key they came on."""
+    def handle(key: str, payload: bytes, _t_recv_ns: int) -> None:
+        robot = keys.parse_robot_key(run, key)
+        node.on_state_payload(payload, -1 if robot is None or robot[1] != "state"
+                              else robot[0])
+
+    return handle
+
+
 async def _serve(robot_id: int, scenario: Scenario, run: str, key: bytes | None,
                  endpoint: ZenohEndpoint, signals: SignalLatch) -> str:
     n = scenario.n_robots
@@ -304,7 +339,9 @@ async def _serve(robot_id: int, scenario: Scenario, run: str, key: bytes | None,
                      loop=asyncio.get_running_loop())
     signals.forward_to(node.stop)
     # Subscribers first, token last: whoever sees the token can reach this robot.
-    endpoint.subscribe(keys.sim_view(run, robot_id), node.on_tick_payload)
+    endpoint.subscribe(keys.sim_sensor(run, robot_id), node.on_tick_payload)
+    # Every robot's state: O(N) per robot and step (see docs/ARCHITECTURE.md, "Scale").
+    endpoint.subscribe_keyed(keys.all_robots(run, "state"), _state_handler(node, run))
     endpoint.subscribe_keyed(keys.admm_inbox(run, robot_id), _admm_handler(node, run))
     endpoint.subscribe(keys.all_commands(run), node.on_command_payload)
     endpoint.watch_liveliness(keys.all_alive(run), node.on_liveliness)

@@ -13,11 +13,20 @@ Phases (``Phase``): ``IDLE`` (no step in progress: before the first tick, or com
 waiting for the next one), ``ROUNDS`` (a step's ADMM rounds, until commit), ``WAITING`` (the
 sim is lost: no step until ticks come back), ``STOPPED``.
 
+What a robot knows. Its own state is its sensor: the sim's sample of step k
+(``Tick.sensor_sample``, the link ``sim -> robot/i``, reliable unless ``network.sensor`` asks
+for faults). On it the robot sends its own state to the others (``RobotState``) and waits for
+theirs (``agent.peers``): for every robot it heard last step and its formation neighbours (all
+robots at the first step), until they are in or ``state_wait_s`` has passed; then it plans
+with the freshest state it holds of each, each at its age. A state that did not come costs the
+rows built from it margin and sharing (``agent.admm``), not the step.
+
 Faults. The receiving end of every link applies the seeded channel model (``sim.channel``):
-ADMM messages (link ``robot/j -> robot/i``) always, ticks (``sim -> robot/i``) in real time
-only. A delayed message is held in the machine's own queue and delivered by ``handle_timer``;
-messages queued before the robot entered ``WAITING`` are discarded (they belong to rounds the
-robot gave up). The final tick and commands are control plane and never faulted.
+states and ADMM messages (link ``robot/j -> robot/i``) always, sensor samples
+(``sim -> robot/i``) in real time only. A delayed message is held in the machine's own queue
+and delivered by ``handle_timer``; messages queued before the robot entered ``WAITING`` are
+discarded (they belong to rounds the robot gave up). The final tick and commands are control
+plane and never faulted.
 
 Timing (``StepTiming``). The round timeout is ``admm.round_timeout_s`` and the step deadline
 ``admm.step_deadline_s`` from the tick's arrival; in real time the deadline is capped at
@@ -32,14 +41,17 @@ time the bound ``sim.age`` derives from the measured control delays) to the ADMM
 inflates every barrier distance by ``sim.reach.dynamic_margin_m`` for that age; all robots
 read it from the same tick, so both ends of every row agree.
 
-Missed ticks (real time). When the next tick has not come ``MISSED_TICK_FACTOR * dt`` after the
-last one, the robot plans that step without it (``agent.fallback``): propagated state, age =
-time since its last tick plus that tick's bound, every other robot uncooperative, a braking
-nominal, status ``brake``; it tells its neighbours it is out of the step's rounds (a
-withdrawal). A tick that comes after its step was planned that way is not used for that step,
-but the robot keeps time from it: the next tick is due ``dt`` after it arrived (a sim that
-moved its clock once must not have every later tick come after the timer). At most
-``MAX_MISSED_STEPS`` steps in a row are planned so: a longer silence is a slow or lost sim.
+Missed sensor samples (real time). When the next sample has not come ``MISSED_TICK_FACTOR *
+dt`` after the last one, the robot plans that step without it: its own state propagated from
+its last sample with the controls it applied (exact for a double integrator when the sim
+applied them; the age margin covers a control the sim held instead), the others' freshest
+states, its formation nominal as usual. Its own state is then older than the step, so every
+pair takes its rows whole (``agent.admm``), with the margin of that age: a lost sample costs
+margin, not motion. A sample that comes after its step was planned that way is not used for
+that step, but the robot keeps time from it: the next one is due ``dt`` after it arrived (a
+sim that moved its clock once must not have every later sample come after the timer). It
+plans so while its own state is at most ``OWN_STATE_MAX_AGE_S`` old; a longer silence is a
+slow or lost sim, and it waits.
 
 Lost neighbours. A robot whose token goes away is uncooperative (its rows taken whole, against
 its worst case) from the next step on, until its token is back; if it goes during a step, its
@@ -54,7 +66,9 @@ taken part in before it lost the sim (the resumed sim replays it) is planned wit
 robot uncooperative: the fresh machine's rounds would not be the ones its neighbours acked.
 
 Orphans. When the coordinator's token goes away after it was seen and stays away for
-``orphan_grace_s``, the robot stops (nobody would stop it otherwise).
+``orphan_grace_s`` plus the run's remaining time (a robot cut off from everyone waits, and
+must still be there to rejoin when its links come back), the robot stops: the run is over, and
+nobody would stop it otherwise.
 
 Counters (cumulative): ``sent`` publications (ADMM bundles, controls, telemetry), counted
 when taken, ``received`` ticks and ADMM bundles delivered after fault injection, ``dropped``
@@ -73,15 +87,18 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+from numpy.typing import NDArray
 
 from agent import fallback
 from agent.admm import RobotAdmm, StepResult
+from agent.peers import PeerStates
 from protocol.arrays import FloatArray
 from protocol.messages import (
     CONTROL_STATUSES,
     Command,
     Control,
     ControlStatus,
+    RobotState,
     ShareBundle,
     ShareRound,
     Telemetry,
@@ -90,22 +107,24 @@ from protocol.messages import (
 )
 from protocol.scenario import Scenario
 from sim.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
-from sim.views import MISSED_STEPS_COVERED
 
 logger = logging.getLogger("safeform.agent")
 
 REALTIME_DEADLINE_FRACTION = 0.8
 REALTIME_ROUND_FRACTION = 0.5  # of the real-time step deadline
 MISSED_TICK_FACTOR = 1.5  # a tick is missed when it is half a step late
-# Planned steps in a row without a tick: beyond that the sim is slow or gone, not dropping
-# ticks, and planning further ahead of it would only replace real ticks by guesses. The sim's
-# views hold every robot that may matter over that many steps, so they are one number.
-MAX_MISSED_STEPS = MISSED_STEPS_COVERED
+# How old a robot's own state may get while it plans on without samples (s): with u_max =
+# 2 m/s^2 the margin of that age is 0.3 |w| + 0.18 m; beyond it the sim is slow or gone, not
+# dropping samples, and planning further ahead of it would only replace samples by guesses.
+OWN_STATE_MAX_AGE_S = 0.3
+# Real time: how long a robot waits for the others' states of a step after its own sample,
+# as a fraction of the step deadline (the rest is for the rounds).
+REALTIME_STATE_WAIT_FRACTION = 0.5
 SIM_SILENCE_STEPS = 20
 SIM_SILENCE_MIN_S = 1.0
 ORPHAN_GRACE_S = 5.0  # the coordinator's token gone this long: nobody will stop us, stop
 _OWN_CONTROLS_KEPT = 16
-Output = ShareBundle | Control | Telemetry
+Output = ShareBundle | Control | Telemetry | RobotState
 
 
 class Phase(enum.Enum):
@@ -120,6 +139,7 @@ class StepTiming:
     round_timeout_s: float
     step_deadline_s: float
     sim_silence_s: float  # no tick for this long: the sim is lost
+    state_wait_s: float  # the most a step waits for the others' states
 
     @staticmethod
     def for_run(scenario: Scenario, channel: ChannelModel) -> StepTiming:
@@ -137,11 +157,13 @@ class StepTiming:
             # ticks keep coming while it waits: a silence of a few republish periods (or the
             # sim's token going away) is a lost sim.
             silence_s = 2.0 * admm.step_deadline_s + SIM_SILENCE_MIN_S
+        state_wait_s = REALTIME_STATE_WAIT_FRACTION * deadline_s \
+            if scenario.mode == "realtime" else round_s
         if is_deterministic(scenario.mode, channel):
             deadline_s = max(deadline_s, DETERMINISTIC_STEP_DEADLINE_S)
-            round_s = deadline_s
+            round_s = state_wait_s = deadline_s
         return StepTiming(round_timeout_s=round_s, step_deadline_s=deadline_s,
-                          sim_silence_s=silence_s)
+                          sim_silence_s=silence_s, state_wait_s=state_wait_s)
 
 
 def control_status(status: str) -> ControlStatus:
@@ -173,6 +195,7 @@ def forced_collision_rows(machine: RobotAdmm, result: StepResult) -> int:
 
 
 class _Timer(enum.Enum):
+    STATES = "states"
     ROUND = "round"
     DEADLINE = "deadline"
     MISSED_TICK = "missed_tick"
@@ -210,6 +233,9 @@ class RobotStep:
         self.orphan_grace_s = orphan_grace_s
         self._max_rounds = max_rounds
         self.machine = RobotAdmm(robot_id, scenario, max_rounds=max_rounds)
+        self.peers = PeerStates(scenario.n_robots, scenario.dim, scenario.dt_s,
+                                scenario.nominal.kd_per_s, scenario.safety.u_max_mps2)
+        self.stale_states = 0  # steps planned with some expected state missing
         self.phase = Phase.IDLE
         self.stop_reason = ""
         self.sent = self.received = self.dropped = 0
@@ -218,10 +244,13 @@ class RobotStep:
         self.lost_robots: set[int] = set()
         self._rejected = rejected
         self._on_commit = on_commit
-        self._outputs: list[ShareRound | Control | Telemetry] = []
+        self._outputs: list[ShareRound | Control | Telemetry | RobotState] = []
         self._timers: dict[_Timer, _Arm] = {}
         # Delayed deliveries: (at, order, epoch, item); order keeps equal times FIFO.
-        self._queue: list[tuple[float, int, int, Tick | ShareBundle]] = []
+        self._queue: list[tuple[float, int, int, Tick | ShareBundle | RobotState]] = []
+        self._pending: Tick | None = None  # a sample whose step waits for the others' states
+        self._own_state: RobotState | None = None  # the last own state sent
+        self._expected: set[int] = set()  # the robots whose states that step waits for
         self._order = itertools.count()
         self._epoch = 0  # bumped on entering WAITING: older deliveries are discarded
         self._step_status: ControlStatus | None = None  # overrides "ok" for the step
@@ -298,7 +327,12 @@ class RobotStep:
             self._timers.pop(timer, None)
 
     def _fire(self, timer: _Timer, arm: _Arm, now: float) -> None:
-        if timer is _Timer.ROUND:
+        if timer is _Timer.STATES:
+            pending = self._pending
+            if pending is not None and pending.step == arm.step:
+                self.stale_states += 1
+                self._start_pending(now)
+        elif timer is _Timer.ROUND:
             self._on_round_timeout(arm.step, arm.round_index, now)
         elif timer is _Timer.DEADLINE:
             if self.phase is Phase.ROUNDS and self.machine.step == arm.step:
@@ -312,7 +346,7 @@ class RobotStep:
         elif timer is _Timer.SIM_SILENCE:
             self._enter_waiting(f"no tick for {self.timing.sim_silence_s:.2f} s", now)
         else:
-            self.stop("coordinator left the run")
+            self.stop("coordinator left the run and the run's time is over")
 
     # ------------------------------------------------------------------ inputs
 
@@ -324,6 +358,11 @@ class RobotStep:
             self._through_link("sim", tick, now)
         else:
             self._on_tick(tick, now)
+
+    def receive_state(self, state: RobotState, now: float) -> None:
+        """Another robot's own state (authenticated and checked for shape by the shell)."""
+        if self.phase is not Phase.STOPPED and state.robot != self.robot:
+            self._through_link(f"robot/{state.robot}", state, now)
 
     def receive_share(self, msg: ShareBundle | ShareRound, now: float) -> None:
         """ADMM messages from robot ``msg.src``: a bundle (this robot takes the entries
@@ -368,7 +407,9 @@ class RobotStep:
                 self._disarm(_Timer.ORPHAN)
         elif token in self._seen_alive:
             if role == "coordinator" and _Timer.ORPHAN not in self._timers:
-                self._arm(_Timer.ORPHAN, now + self.orphan_grace_s)
+                remaining_s = max(self.scenario.steps - max(self.machine.step, 0), 0) \
+                    * self.scenario.dt_s
+                self._arm(_Timer.ORPHAN, now + self.orphan_grace_s + remaining_s)
             elif role == "sim":
                 self._enter_waiting("the sim's token went away", now)
 
@@ -390,7 +431,8 @@ class RobotStep:
 
     # ------------------------------------------------------------------ plumbing
 
-    def _through_link(self, src: str, item: Tick | ShareBundle, now: float) -> None:
+    def _through_link(self, src: str, item: Tick | ShareBundle | RobotState,
+                      now: float) -> None:
         """Apply the channel model of ``src -> self`` to one decoded message."""
         latency_s = self.channel.link(src, self.name).transmit()
         if latency_s is None:
@@ -400,9 +442,11 @@ class RobotStep:
         else:
             self._deliver(item, now)  # at once: keeps the arrival order, as a delayed one
 
-    def _deliver(self, item: Tick | ShareBundle, now: float) -> None:
+    def _deliver(self, item: Tick | ShareBundle | RobotState, now: float) -> None:
         if isinstance(item, Tick):
             self._on_tick(item, now)
+        elif isinstance(item, RobotState):
+            self._on_state(item, now)
         else:
             self._on_bundle(item, now)
 
@@ -433,14 +477,21 @@ class RobotStep:
         step = tick.step
         if self.realtime:
             self._keep_time(step, now)
-        if self.phase is Phase.ROUNDS and step == self.machine.step:
-            return  # the sim re-published the tick of the step in progress
+        pending = self._pending
+        if (pending is not None and step == pending.step) \
+                or (self.phase is Phase.ROUNDS and step == self.machine.step):
+            self._resend_state(step)  # the sim re-published the tick of the step in progress
+            return
+        if pending is not None and step > pending.step:
+            self._pending = None  # real time: its states never came, and its step is over
         last = self._last_control
         if last is not None and step <= last.step:
             if self._last_tick is None or step > self._last_tick.step:
                 self._last_tick = tick  # planned without it, but the best base from now on
             if step == last.step and not self.realtime:
-                # The sim re-publishes a tick while controls are missing (start-up races).
+                # The sim re-publishes a tick while controls are missing (start-up races):
+                # whoever missed our state or control gets it again.
+                self._resend_state(step)
                 self._outputs.append(last)
             return  # real time: a tick whose step was planned without it, or a delayed one
         if self.phase is Phase.ROUNDS:
@@ -448,11 +499,56 @@ class RobotStep:
                 return  # a delayed old tick
             self._finish_step(now)  # real time: the next tick came first; this control is late
         self._last_tick = tick
+        self._pending = tick
+        own_p, own_v = tick.positions()[self.robot], tick.velocities()[self.robot]
+        self.peers.store(self.robot, step, own_p, own_v)
+        self._own_state = RobotState(step=step, t_s=tick.t_s, robot=self.robot,
+                                     p=pack(own_p), v=pack(own_v))
+        self._outputs.append(self._own_state)
+        heard = self.peers.heard_since(step - 1) - {self.robot}
+        if heard:
+            expected = heard | set(self.machine.f_neighbours)
+        else:  # the first step, or back from waiting: everyone
+            expected = set(range(self.scenario.n_robots))
+        self._expected = expected - self.lost_robots - {self.robot}
+        if self.realtime:
+            at = now + MISSED_TICK_FACTOR * self.scenario.dt_s
+            self._arm(_Timer.MISSED_TICK, at, step=step + 1)
+        self._arm(_Timer.STATES, now + self.timing.state_wait_s, step=step)
+        self._maybe_start(now)
+
+    def _resend_state(self, step: int) -> None:
+        if self._own_state is not None and self._own_state.step == step:
+            self._outputs.append(self._own_state)
+
+    def _on_state(self, state: RobotState, now: float) -> None:
+        if self.phase is Phase.STOPPED:
+            return
+        self.received += 1
+        self.peers.store(state.robot, state.step, np.asarray(state.p, dtype=np.float64),
+                         np.asarray(state.v, dtype=np.float64))
+        self._maybe_start(now)
+
+    def _maybe_start(self, now: float) -> None:
+        """Start the pending step once every state it waits for is in."""
+        pending = self._pending
+        if pending is None or any(self.peers.latest_step(j) < pending.step
+                                  for j in self._expected):
+            return
+        self._start_pending(now)
+
+    def _start_pending(self, now: float) -> None:
+        tick = self._pending
+        assert tick is not None
+        self._pending = None
+        self._disarm(_Timer.STATES)
+        step = tick.step
         v_self = tick.velocities()[self.robot]
         braking = self.rest_brake.step(v_self)
         u_des = fallback.braking_nominal(v_self, self.scenario.nominal.kd_per_s) \
             if braking else None
-        held = tick.held()
+        states = self.peers.assemble(step, self.lost_robots)
+        held = states.held()
         if step <= self._replayed_through:
             # A resumed sim replays a step this robot may have taken part in before: the fresh
             # machine's rounds are not the ones its neighbours acked then. Take every row whole.
@@ -463,24 +559,21 @@ class RobotStep:
             # A neighbour may not know yet that we take its rows whole: tell it we are out of
             # our pair's rounds, so it does not wait for them.
             self._send(fallback.withdrawal(self.robot, step, uncooperative))
-        self._begin(step, tick.t_s, tick.positions(), tick.velocities(), now,
+        self._begin(step, tick.t_s, states.p, states.v, now,
                     uncooperative=uncooperative, u_des=u_des, age_s=tick.age_bound_s,
                     status="brake" if braking else None, visible=held,
-                    coupled=tick.coupled if tick.is_view else None)
-        if self.realtime:
-            at = now + MISSED_TICK_FACTOR * self.scenario.dt_s
-            self._arm(_Timer.MISSED_TICK, at, step=step + 1)
+                    stamps=states.stamps, staleness_s=states.staleness_s)
 
     def _begin(self, step: int, t_s: float, p: FloatArray, v: FloatArray, now: float, *,
                uncooperative: list[int], u_des: FloatArray | None, age_s: float,
                status: ControlStatus | None, visible: tuple[int, ...],
-               coupled: tuple[int, ...] | None) -> None:
+               stamps: NDArray[np.int64], staleness_s: FloatArray) -> None:
         self.phase = Phase.ROUNDS
         self._step_status = status
         self._step_t0 = now
         out = self.machine.begin_step(step, t_s, p, v, uncooperative=uncooperative,
                                       u_des=u_des, age_s=age_s, visible=visible,
-                                      coupled=coupled)
+                                      stamps=stamps, staleness_s=staleness_s)
         self._arm(_Timer.DEADLINE, now + self.timing.step_deadline_s, step=step)
         self._send(out)
         self._progress(None, now)
@@ -496,29 +589,37 @@ class RobotStep:
                                               self.scenario.dt_s), step=step + 1)
 
     def _on_missed_tick(self, step: int, at: float, now: float) -> None:
-        """Real time: tick ``step`` did not come; plan the step without it."""
+        """Real time: sample ``step`` did not come; plan the step without it."""
         last = self._last_tick
         if self.phase in (Phase.STOPPED, Phase.WAITING) or last is None \
                 or last.step >= step or step >= self.scenario.steps:
             return  # the final tick is late: no step to plan
-        if step - last.step > MAX_MISSED_STEPS:
-            return  # wait for the next tick (or the silence watchdog)
-        if self.phase is Phase.ROUNDS:
-            self._finish_step(now)  # our previous step ran late; its control goes out now
         sc = self.scenario
         since = step - last.step
+        if since * sc.dt_s > OWN_STATE_MAX_AGE_S + 1e-9:
+            return  # wait for the next sample (or the silence watchdog)
+        if self._pending is not None:
+            self._start_pending(now)  # the last sample's step, with what came
+        if self.phase is Phase.ROUNDS:
+            self._finish_step(now)  # our previous step ran late; its control goes out now
         own_u = [fallback.applied_over(self._own_controls, last.step + s, sc.dim)
                  for s in range(since)]
-        p_hat, v_hat = fallback.propagate_missed(last.positions(), last.velocities(),
-                                                 self.robot, own_u, sc.dt_s)
+        p_own, v_own = fallback.propagate_own(last.positions()[self.robot],
+                                              last.velocities()[self.robot], own_u, sc.dt_s)
         self.missed_ticks += 1
-        held = last.held()  # the view covers the steps planned on from it (``sim.views``)
-        others = [j for j in held if j != self.robot]
-        self._send(fallback.withdrawal(self.robot, step, others))
-        self._begin(step, step * sc.dt_s, p_hat, v_hat, now, uncooperative=others,
-                    u_des=fallback.braking_nominal(v_hat[self.robot], sc.nominal.kd_per_s),
-                    age_s=fallback.missed_age_s(since, sc.dt_s, last.age_bound_s),
-                    status="brake", visible=held, coupled=())
+        states = self.peers.assemble(step, self.lost_robots)
+        p, v = states.p.copy(), states.v.copy()
+        p[self.robot], v[self.robot] = p_own, v_own
+        stamps = states.stamps.copy()
+        stamps[self.robot] = last.step
+        staleness = states.staleness_s.copy()
+        staleness[self.robot] = since * sc.dt_s
+        uncooperative = sorted(self.lost_robots)
+        if uncooperative:
+            self._send(fallback.withdrawal(self.robot, step, uncooperative))
+        self._begin(step, step * sc.dt_s, p, v, now, uncooperative=uncooperative,
+                    u_des=None, age_s=last.age_bound_s, status=None, visible=states.held(),
+                    stamps=stamps, staleness_s=staleness)
         self._arm(_Timer.MISSED_TICK, at + sc.dt_s, step=step + 1)
 
     def _close_pair_with(self, lost: int, now: float) -> None:
@@ -542,6 +643,8 @@ class RobotStep:
         self._replayed_through = max(self._replayed_through, last_step)
         self._last_control = None
         self._last_tick = None
+        self._pending = None
+        self.peers.forget()
         self._own_controls.clear()
         # A fresh machine: rounds of the dropped step must not mix with the resumed run's.
         # The formation schedule (with any runtime commands applied to it) carries over.

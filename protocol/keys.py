@@ -100,9 +100,9 @@ def sim_tick(run: str) -> str:
     return f"{run_root(run)}/sim/tick"
 
 
-def sim_view(run: str, robot: int) -> str:
-    """The tick as robot ``robot`` gets it: the states it needs (``sim.views``)."""
-    return f"{run_root(run)}/sim/view/{robot}"
+def sim_sensor(run: str, robot: int) -> str:
+    """Robot ``robot``'s sensor samples: its own state every step (``Tick.sensor_sample``)."""
+    return f"{run_root(run)}/sim/sensor/{robot}"
 
 
 def command(run: str, name: str) -> str:
@@ -157,7 +157,7 @@ def owners_of(run: str, key: str) -> tuple[str, ...]:
     robot = parse_robot_key(run, key)
     if robot is not None:
         return (f"robot/{robot[0]}",)
-    if key == sim_tick(run) or key.startswith(run_root(run) + "/sim/view/"):
+    if key == sim_tick(run) or key.startswith(run_root(run) + "/sim/sensor/"):
         return ("sim",)
     if key.startswith(run_root(run) + "/cmd/") and key.count("/") == run_root(run).count("/") + 2:
         return COMMAND_SENDERS

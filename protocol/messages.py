@@ -49,21 +49,21 @@ class Message(BaseModel):
 
 
 class Tick(Message):
-    """The sim's clock: step ``step`` at sim time ``t_s`` with every robot's state.
+    """The sim's clock: step ``step`` at sim time ``t_s`` with robots' states.
 
-    ``p`` and ``v`` are (n_robots, dim) flattened row-major (m, m/s). ``u_applied`` is the
-    control (m/s^2) the sim applied over the step that led here (empty on step 0), which can
-    differ from a robot's committed control when it arrived late or not at all.
-    ``age_bound_s``: how stale (s) the sim lets the state of this tick be by the time a control
-    computed from it is applied (0 in lock-step); every robot inflates its barrier distances by
-    the same dynamic margin from it. ``final``: the run is over, this is the last state.
+    ``p`` and ``v`` are flattened row-major (m, m/s). ``u_applied`` is the control (m/s^2) the
+    sim applied over the step that led here (empty on step 0), which can differ from a robot's
+    committed control when it arrived late or not at all. ``age_bound_s``: how stale (s) the
+    sim lets a state of this tick be by the time a control computed from it is applied (0 in
+    lock-step); every robot inflates its barrier distances by the dynamic margin of it.
+    ``final``: the run is over, this is the last state.
 
-    A *view* is the tick one robot gets (``view_of`` >= 0, built by ``sim.views``): ``p`` and
-    ``v`` hold only the robots in ``robots`` (ascending; the ones whose rows it may build),
-    ``coupled`` are the robots it shares rows with this step, and ``u_applied`` is empty. A
-    full tick (``view_of`` = -1) holds every robot and leaves ``robots`` and ``coupled``
-    empty. ``positions()`` and ``velocities()`` are (n_robots, dim) either way, NaN for a
-    robot a view does not hold.
+    Two forms. The *full tick* (``view_of`` = -1, on ``keys.sim_tick``) holds every robot's
+    state, for the coordinator's record. A *sensor sample* (``view_of`` = i, on
+    ``keys.sim_sensor``) is what robot ``i``'s own sensors measure: ``robots`` = ``(i,)``,
+    ``p`` and ``v`` its own state, ``u_applied`` empty. A robot learns the other robots' states
+    from the robots themselves (``RobotState``), never from the sim. ``positions()`` and
+    ``velocities()`` are (n_robots, dim) either way, NaN for a robot a sample does not hold.
     """
 
     KIND: ClassVar[str] = "tick"
@@ -78,7 +78,6 @@ class Tick(Message):
     final: bool = False
     view_of: int = Field(default=-1, ge=-1)
     robots: tuple[int, ...] = ()
-    coupled: tuple[int, ...] = ()
 
     @property
     def is_view(self) -> bool:
@@ -94,6 +93,14 @@ class Tick(Message):
     def velocities(self) -> FloatArray:
         return self._per_robot(self.v)
 
+    def sensor_sample(self, robot: int) -> Tick:
+        """Robot ``robot``'s sensor sample of this full tick: its own state only."""
+        sl = slice(robot * self.dim, (robot + 1) * self.dim)
+        return Tick.model_construct(
+            step=self.step, t_s=self.t_s, n_robots=self.n_robots, dim=self.dim,
+            p=self.p[sl], v=self.v[sl], u_applied=(), age_bound_s=self.age_bound_s,
+            final=self.final, view_of=robot, robots=(robot,))
+
     def _per_robot(self, flat: tuple[float, ...]) -> FloatArray:
         values = np.asarray(flat, dtype=np.float64)
         if not self.is_view:
@@ -104,7 +111,9 @@ class Tick(Message):
 
 
 class RobotState(Message):
-    """One robot's state (m, m/s) at ``step``."""
+    """One robot's own state (m, m/s) as its sensor sample of ``step`` measured it, sent to
+    the robots that may need it (``keys.robot_state``); a receiver keeps the freshest one of
+    every robot and plans with it at its age."""
 
     KIND: ClassVar[str] = "state"
     step: int = Field(ge=0)
@@ -125,6 +134,7 @@ class ShareEntry(BaseModel):
     converged: tuple[bool, ...]
     settled: bool = False
     done: bool = False
+    stamps: tuple[int, int] = (-1, -1)
 
     @property
     def round(self) -> int:
@@ -144,6 +154,9 @@ class ShareRound(ShareEntry):
     below tolerance at the sender after the round before ``history[-1]``; ``settled`` says that
     of every row the sender has, with every neighbour. ``done``: the sender has stopped its
     rounds for this step and will send no more (this message repeats its last values).
+    ``stamps``: the steps of the two robots' states (lower id first) the sender built the
+    pair's rows from, with its coupling decision: the pair shares its rows only when both ends
+    report the same stamps, both of the step itself, and the same rows (``agent.admm``).
     """
 
     step: int = Field(ge=0)
@@ -173,7 +186,8 @@ class ShareBundle(Message):
         # bundle per round of every step.
         entries = tuple(ShareEntry.model_construct(
             _fields_set=set(_SHARE_ENTRY_FIELDS), dst=r.dst, history=r.history, ack=r.ack,
-            converged=r.converged, settled=r.settled, done=r.done) for r in rounds)
+            converged=r.converged, settled=r.settled, done=r.done, stamps=r.stamps)
+            for r in rounds)
         return ShareBundle.model_construct(_fields_set={"step", "src", "entries"},
                                            step=first.step, src=first.src, entries=entries)
 
@@ -194,7 +208,7 @@ class ShareBundle(Message):
         return ShareRound.model_construct(
             _fields_set=set(_SHARE_ROUND_FIELDS), step=self.step, src=self.src, dst=e.dst,
             history=e.history, ack=e.ack, converged=e.converged, settled=e.settled,
-            done=e.done)
+            done=e.done, stamps=e.stamps)
 
 
 _SHARE_ROUND_FIELDS = frozenset(ShareRound.model_fields)

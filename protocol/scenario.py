@@ -418,8 +418,14 @@ class LinkOverride(LinkFaults):
 
 
 class Network(_Model):
+    """Message faults on the receiving side of every link. ``all_links`` and ``links`` are the
+    network between processes (robots' states and ADMM messages, controls); ``sensor`` is each
+    robot's own sensor link (``sim -> robot/<i>``: its own state every step), a local link that
+    is reliable unless a sensor fault is asked for here (the network faults never touch it)."""
+
     all_links: LinkFaults = Field(default_factory=LinkFaults)
     links: list[LinkOverride] = Field(default_factory=list)
+    sensor: LinkFaults = Field(default_factory=LinkFaults)
 
 
 class Scenario(_Model):

@@ -4,6 +4,8 @@ Endpoints are ``"sim"``, ``"coordinator"`` and ``"robot/<i>"``. A link's faults 
 ``network.all_links`` unless an override in ``network.links`` matches the link; override
 patterns are an exact endpoint, ``*`` or ``robot/*``, and the last matching override wins
 (as a whole: fields it does not set take the ``LinkFaults`` defaults, not ``all_links``).
+The sensor links ``sim -> robot/<i>`` (a robot's own state) are not part of the network:
+their faults are ``network.sensor`` alone, reliable by default.
 
 Every link draws from its own random streams, seeded from ``(seed, src, dst)`` with
 ``zlib.crc32`` of the endpoint names (Python's ``hash()`` of a str is salted per process), so a
@@ -170,6 +172,8 @@ class ChannelModel:
         """The faults configured for ``src -> dst`` (last matching override, else all_links)."""
         check_endpoint(src)
         check_endpoint(dst)
+        if src == "sim" and dst.startswith("robot/"):
+            return self.network.sensor
         chosen: LinkFaults = self.network.all_links
         for override in self.network.links:
             if pattern_matches(override.src, src) and pattern_matches(override.dst, dst):
@@ -192,7 +196,7 @@ class ChannelModel:
         """True when no link anywhere can delay or drop a message."""
         return faults_are_perfect(self.network.all_links) and all(
             faults_are_perfect(o) for o in self.network.links
-        )
+        ) and faults_are_perfect(self.network.sensor)
 
     def with_overrides(
         self,
@@ -215,7 +219,8 @@ class ChannelModel:
                      for o in self.network.links]
         except ValidationError as err:
             raise ValueError(f"invalid channel override: {err.errors()[0]['msg']}") from None
-        return ChannelModel(Network(all_links=all_links, links=links), self.seed)
+        return ChannelModel(Network(all_links=all_links, links=links,
+                                    sensor=self.network.sensor), self.seed)
 
 
 def parse_latency_spec(spec: str) -> FixedLatency | UniformLatency | LognormalLatency:

@@ -5,8 +5,10 @@ a ``SimOutbox``. ``run_sim`` wires it to a Zenoh session.
 
 It waits until every robot's liveliness token is present, then publishes tick 0 (all states;
 ``u_applied`` is the control applied over the previous step, empty at step 0). Every tick goes
-out twice: in full on ``keys.sim_tick`` (the coordinator records it) and as one view per robot
-on ``keys.sim_view`` (``sim.views``: the states that robot needs and whom it is coupled with).
+out in full on ``keys.sim_tick`` (the coordinator records it) and as one sensor sample per
+robot on ``keys.sim_sensor`` (``Tick.sensor_sample``: that robot's own state, what its own
+sensors measure). The sim hands no robot another robot's state and decides nothing for the
+robots: they exchange their states themselves (``agent.peers``).
 
 - Lock-step (default, deterministic): the sim integrates step k (``zoh_step``) once the controls
   of step k of every robot that was present at tick k (and still is) arrived, then publishes
@@ -97,7 +99,6 @@ from sim.age import AgeBound
 from sim.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
 from sim.dynamics import braking_mps2, disturbance_mps2, zoh_step
 from sim.latch import RealtimeLatch, SimCounters
-from sim.views import ViewBuilder
 
 logger = logging.getLogger("safeform.sim")
 
@@ -118,8 +119,8 @@ _T = TypeVar("_T")
 
 
 class SimOutbox(Protocol):
-    def tick(self, message: Tick, views: list[Tick]) -> None:
-        """Publish the full tick (for the coordinator) and each robot's view of it."""
+    def tick(self, message: Tick) -> None:
+        """Publish the full tick (for the coordinator) and each robot's sensor sample of it."""
 
 
 async def _wait(event: asyncio.Event, timeout_s: float) -> bool:
@@ -164,7 +165,6 @@ class SimNode:
                                        f"{self.dim}D")
         self.resume = resume
         self.counters = SimCounters()
-        self.views = ViewBuilder(scenario)
         if resume is not None:
             for name, value in resume.counters.items():
                 if hasattr(self.counters, name):
@@ -319,7 +319,7 @@ class SimNode:
 
     def _publish(self, tick: Tick) -> None:
         self._tick = tick
-        self.outbox.tick(tick, self.views.views(tick))
+        self.outbox.tick(tick)
         self.counters.ticks_published += 1
         self.counters.sent += self.n
 
@@ -557,12 +557,12 @@ class ZenohSimOutbox:
                  n_robots: int) -> None:
         self._out = outbound
         self._tick = endpoint.publisher(keys.sim_tick(run))
-        self._views = [endpoint.publisher(keys.sim_view(run, i)) for i in range(n_robots)]
+        self._sensors = [endpoint.publisher(keys.sim_sensor(run, i)) for i in range(n_robots)]
 
-    def tick(self, message: Tick, views: list[Tick]) -> None:
+    def tick(self, message: Tick) -> None:
         self._tick.put(self._out.encode(message))
-        for pub, view in zip(self._views, views, strict=True):
-            pub.put(self._out.encode(view))
+        for robot, pub in enumerate(self._sensors):
+            pub.put(self._out.encode(message.sensor_sample(robot)))
 
 
 async def run_sim(scenario: Scenario, *, run: str, connect: str, key: bytes | None,

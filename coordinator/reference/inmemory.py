@@ -48,13 +48,12 @@ from coordinator.reference.central import (
     solve_central,
 )
 from protocol.arrays import FloatArray
-from protocol.messages import Command, Control, ShareBundle, Telemetry, Tick, pack
+from protocol.messages import Command, Control, RobotState, ShareBundle, Telemetry, Tick, pack
 from protocol.scenario import Scenario
 from sim.age import AgeBound
 from sim.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
 from sim.dynamics import braking_mps2, disturbance_mps2, segment_min_distance, zoh_step
 from sim.latch import RealtimeLatch, SimCounters
-from sim.views import ViewBuilder
 
 LOCKSTEP_DEADLINE_FACTOR = 2.0  # as the sim process: robots' deadline plus commit and transport
 
@@ -108,6 +107,7 @@ class _Commit:
     result: StepResult
     first: dict[int, bool]  # neighbour -> whether this robot is the pair's first end
     rows: dict[int, list[tuple[FloatArray, float]]]  # neighbour -> collision rows (g, b)
+    agreed: dict[int, bool]  # neighbour -> whether the pair traded its rows (``agent.admm``)
     status: str = ""  # the status the robot published with it (brake, fallback, ...)
 
 
@@ -115,13 +115,8 @@ class InMemoryWorld:
     """The robots' step machines and the sim on one virtual clock (see the module docstring)."""
 
     def __init__(self, scenario: Scenario, channel: ChannelModel, *,
-                 max_rounds: int | None = None, realtime: bool = False,
-                 full_ticks: bool = False) -> None:
-        """``full_ticks``: every robot gets every state and decides the coupling itself, as
-        before the sim sent views (``sim.views``); the views must not change a lock-step run
-        (a test compares the two)."""
+                 max_rounds: int | None = None, realtime: bool = False) -> None:
         self.scenario = scenario
-        self.full_ticks = full_ticks
         self.channel = channel
         self.realtime = realtime
         run_scenario = scenario.model_copy(update={"mode": "realtime" if realtime
@@ -133,8 +128,8 @@ class InMemoryWorld:
         self.controls: dict[int, dict[int, Control]] = {}  # step -> robot -> control received
         self.telemetry: list[Telemetry] = []
         self.counts = SimCounters()
-        self._inflight: deque[tuple[int, ShareBundle]] = deque()  # (destination, bundle)
-        self.views = ViewBuilder(scenario)
+        # (destination, message): bundles to their partners, states to every other robot.
+        self._inflight: deque[tuple[int, ShareBundle | RobotState]] = deque()
         # Real time: controls on their way to the sim (arrival, order, control).
         self._to_sim: list[tuple[float, int, Control]] = []
         self._order = itertools.count()
@@ -155,7 +150,9 @@ class InMemoryWorld:
         rows = {j: [(r.g, r.b) for r in pair.rows if r.kind == "collision"]
                 for j, pair in machine.pairs.items()}
         first = {j: pair.first for j, pair in machine.pairs.items()}
-        self.commits.setdefault(result.step, {})[machine.robot] = _Commit(result, first, rows)
+        agreed = {j: pair.agreed and not pair.disagreed for j, pair in machine.pairs.items()}
+        self.commits.setdefault(result.step, {})[machine.robot] = _Commit(result, first, rows,
+                                                                          agreed)
 
     # ------------------------------------------------------------------ routing
 
@@ -163,6 +160,9 @@ class InMemoryWorld:
         for out in robot.take_outputs():
             if isinstance(out, ShareBundle):
                 self._inflight.extend((dst, out) for dst in out.destinations())
+            elif isinstance(out, RobotState):
+                self._inflight.extend((dst, out) for dst in range(len(self.robots))
+                                      if dst != out.robot)
             elif isinstance(out, Control):
                 commit = self.commits.get(out.step, {}).get(out.robot)
                 if commit is not None and not commit.status:
@@ -190,9 +190,12 @@ class InMemoryWorld:
 
     def _drain(self) -> None:
         while self._inflight:
-            dst, bundle = self._inflight.popleft()
+            dst, msg = self._inflight.popleft()
             robot = self.robots[dst]
-            robot.receive_share(bundle, self.now)
+            if isinstance(msg, RobotState):
+                robot.receive_state(msg, self.now)
+            else:
+                robot.receive_share(msg, self.now)
             self._route(robot)
 
     def _next_event(self) -> float | None:
@@ -227,17 +230,19 @@ class InMemoryWorld:
 
     def publish(self, tick: Tick) -> None:
         self._current_step = tick.step
-        views = [tick] * len(self.robots) if self.full_ticks else self.views.views(tick)
-        for robot, view in zip(self.robots, views, strict=True):
-            robot.receive_tick(view, self.now)
+        for i, robot in enumerate(self.robots):
+            robot.receive_tick(tick.sensor_sample(i), self.now)
             self._route(robot)
             self._drain()
 
     # ------------------------------------------------------------------ checks
 
     def share_violation_mps2(self, step: int) -> float:
-        """Worst miss (m/s^2, 0 if none) of a collision row at ``step``: the two committed
-        shares out of order, or the committed controls of two ``ok`` robots off the row."""
+        """Worst miss (m/s^2, 0 if none) of a collision row at ``step``. A pair that traded
+        its rows at both ends: its two committed shares out of order, or the committed
+        controls of two ``ok`` robots off the row. Any other pair (its ends built other rows,
+        or one took them whole): the controls of two ``ok`` robots off the rows of *both*
+        ends (one end's rows kept is the pair kept, ``agent.admm``)."""
         commits = self.commits.get(step, {})
         worst = 0.0
         for i, ci in commits.items():
@@ -245,35 +250,44 @@ class InMemoryWorld:
                 cj = commits.get(j)
                 if not first or cj is None or i not in cj.first:
                     continue  # each pair once, from its first end, when both ends committed
-                ti, tj = ci.result.shares[j], cj.result.shares[i]
-                n_coll = len(ci.rows[j])
-                if n_coll:
-                    worst = max(worst, float(np.max(tj[:n_coll] - ti[:n_coll])))
-                if ci.result.status == "ok" and cj.result.status == "ok":
-                    for g, b in ci.rows[j]:
-                        slack = float(g @ (ci.result.u - cj.result.u)) - b
-                        worst = max(worst, -slack - COMMIT_FEASIBILITY_TOL_MPS2)
+                both_ok = ci.result.status == "ok" and cj.result.status == "ok"
+                du = ci.result.u - cj.result.u
+                if ci.agreed[j] and cj.agreed[i]:
+                    ti, tj = ci.result.shares[j], cj.result.shares[i]
+                    n_coll = len(ci.rows[j])
+                    if n_coll:
+                        worst = max(worst, float(np.max(tj[:n_coll] - ti[:n_coll])))
+                    if both_ok:
+                        worst = max(worst, _row_miss(ci.rows[j], du))
+                elif both_ok and ci.rows[j] and cj.rows[i]:
+                    worst = max(worst, min(_row_miss(ci.rows[j], du),
+                                           _row_miss(cj.rows[i], du)))
         return max(worst, 0.0)
+
+
+def _row_miss(rows: list[tuple[FloatArray, float]], du: FloatArray) -> float:
+    """How far (m/s^2) ``g.(u_i - u_j) >= b`` misses for the worst of ``rows``, beyond the
+    commit's feasibility tolerance (<= 0: every row holds)."""
+    return max((b - float(g @ du) - COMMIT_FEASIBILITY_TOL_MPS2 for g, b in rows),
+               default=0.0)
 
 
 def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
                  compare_central: bool = False, seed: int | None = None,
                  channel: ChannelModel | None = None, steps: int | None = None,
-                 commands: Sequence[Command] = (), realtime: bool | None = None,
-                 full_ticks: bool = False) -> RunRecord:
+                 commands: Sequence[Command] = (), realtime: bool | None = None) -> RunRecord:
     """Run ``scenario`` end to end in one process; deterministic for a given seed.
 
     ``realtime``: simulated real time (default: the scenario's mode). ``commands`` are runtime
     formation/goal commands (each names its ``at_step``), delivered to every robot before the
-    run starts, as a reliable command channel would. ``full_ticks``: see ``InMemoryWorld``."""
+    run starts, as a reliable command channel would."""
     wall0 = time.perf_counter()
     n, dim, dt = scenario.n_robots, scenario.dim, scenario.dt_s
     n_steps = scenario.steps if steps is None else steps
     run_seed = scenario.seed if seed is None else seed
     channel = channel or ChannelModel(scenario.network, run_seed)
     is_realtime = scenario.mode == "realtime" if realtime is None else realtime
-    world = InMemoryWorld(scenario, channel, max_rounds=max_rounds, realtime=is_realtime,
-                          full_ticks=full_ticks)
+    world = InMemoryWorld(scenario, channel, max_rounds=max_rounds, realtime=is_realtime)
     schedule = FormationSchedule(scenario)
     for cmd in commands:
         for r in world.robots:

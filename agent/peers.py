@@ -1,0 +1,120 @@
+"""What a robot knows of the other robots: the freshest state each one sent, and its age.
+Pure: numbers in, numbers out, no clock.
+
+Every robot sends its own state (``RobotState``, the sensor sample of a step) to the others;
+a receiver keeps the freshest one of every robot (``PeerStates.store``). To plan step ``k`` it
+assembles (``PeerStates.assemble``) one state per robot it has heard of, each with its
+*stamp* (the step it was measured at):
+
+- a state of step ``k`` is used as is;
+- an older one (step ``s < k``: a lost or late message) is moved on to ``t_k`` at constant
+  velocity, and its age ``(k - s) dt`` is added to the margins of the rows built from it
+  (``sim.reach.dynamic_margin_m``: whatever the robot did meanwhile within ``u_max``, the
+  distance falls short of the straight-line prediction by at most that);
+- a robot that left the run (its liveliness token went away) gets no controls any more, and
+  a robot without controls is braked by the world (``-kd v`` within ``u_max``: the sim's rule,
+  a real robot's low-level watchdog), so its state is moved on with that braking law, and its
+  age counts only up to ``LOST_AGE_CAP_S`` (when exactly the braking started is not known).
+
+A pair shares its rows only when both ends used states of the step itself (``agent.admm``);
+anything else is taken whole at both ends, so a stale state costs margin and optimality, not
+safety.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Collection
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from protocol.arrays import FloatArray
+
+# The most a lost robot's last state is aged for its margin (s): braking starts within a
+# couple of steps of its last control, and is then the known law.
+LOST_AGE_CAP_S = 0.3
+
+IntArray = NDArray[np.int64]
+
+
+@dataclass(frozen=True, slots=True)
+class Assembled:
+    """One step's states as a robot plans with them: (N, dim) arrays, NaN for a robot it has
+    not heard of; ``stamps`` the step each state was measured at (-1: none);
+    ``staleness_s`` how much older than the step each state is (s, 0 for a fresh one)."""
+
+    p: FloatArray
+    v: FloatArray
+    stamps: IntArray
+    staleness_s: FloatArray
+
+    def held(self) -> tuple[int, ...]:
+        return tuple(int(j) for j in np.flatnonzero(self.stamps >= 0))
+
+
+def brake_propagate(p: FloatArray, v: FloatArray, steps: int, dt_s: float, kd_per_s: float,
+                    u_max_mps2: float) -> tuple[FloatArray, FloatArray]:
+    """``steps`` steps of the world's braking law ``clip(-kd v, u_max)``, held per step."""
+    for _ in range(steps):
+        u = -kd_per_s * v
+        norm = float(np.linalg.norm(u))
+        if norm > u_max_mps2 > 0.0:
+            u = u * (u_max_mps2 / norm)
+        p = p + v * dt_s + 0.5 * u * dt_s * dt_s
+        v = v + u * dt_s
+    return p, v
+
+
+class PeerStates:
+    """The freshest state of every other robot (see the module docstring)."""
+
+    def __init__(self, n_robots: int, dim: int, dt_s: float, kd_per_s: float,
+                 u_max_mps2: float) -> None:
+        self.n = n_robots
+        self.dim = dim
+        self.dt_s = dt_s
+        self.kd_per_s = kd_per_s
+        self.u_max_mps2 = u_max_mps2
+        self._step = np.full(n_robots, -1, dtype=np.int64)
+        self._p = np.full((n_robots, dim), np.nan)
+        self._v = np.full((n_robots, dim), np.nan)
+
+    def store(self, robot: int, step: int, p: FloatArray, v: FloatArray) -> bool:
+        """Keep ``robot``'s state of ``step`` if it is fresher than the one held (True)."""
+        if not 0 <= robot < self.n or step <= self._step[robot]:
+            return False
+        self._step[robot] = step
+        self._p[robot] = p
+        self._v[robot] = v
+        return True
+
+    def latest_step(self, robot: int) -> int:
+        return int(self._step[robot])
+
+    def forget(self) -> None:
+        """Drop everything (the robot lost the sim: the run it knew is gone)."""
+        self._step[:] = -1
+        self._p[:] = np.nan
+        self._v[:] = np.nan
+
+    def heard_since(self, step: int) -> set[int]:
+        """The robots whose freshest state is of ``step`` or later."""
+        return {int(j) for j in np.flatnonzero(self._step >= step)}
+
+    def assemble(self, step: int, lost: Collection[int] = ()) -> Assembled:
+        """States for planning ``step`` (see the module docstring); ``lost``: robots whose
+        token went away (moved on by the braking law)."""
+        p, v = self._p.copy(), self._v.copy()
+        stamps = self._step.copy()
+        steps_old = np.where(stamps >= 0, np.maximum(step - stamps, 0), 0)
+        staleness = steps_old * self.dt_s
+        for j in np.flatnonzero(steps_old > 0):
+            k = int(steps_old[j])
+            if int(j) in lost:
+                p[j], v[j] = brake_propagate(p[j], v[j], k, self.dt_s, self.kd_per_s,
+                                             self.u_max_mps2)
+                staleness[j] = min(staleness[j], LOST_AGE_CAP_S)
+            else:
+                p[j] = p[j] + v[j] * (k * self.dt_s)
+        return Assembled(p, v, stamps, staleness)
