@@ -60,7 +60,7 @@ a withdrawal, so the other end stops waiting for it and takes the row whole.
 from __future__ import annotations
 
 import time
-from collections.abc import Collection
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -87,7 +87,10 @@ from sim.coupling import CouplingTracker, formation_neighbours
 from sim.dynamics import braking_mps2
 from sim.reach import could_bind, pair_distance_m
 
-_ROUND_FIELDS = frozenset(ShareRound.model_fields)  # every one given when the machine builds one
+_ROUND_FIELDS = frozenset(ShareRound.model_fields)
+# (lo, hi, step) -> the pair's states of a common step: ``agent.peers.PeerStates.common``.
+PairStates = Callable[[int, int, int],
+                      "tuple[int, FloatArray, FloatArray, FloatArray, FloatArray] | None"]  # every one given when the machine builds one
 
 # Rows taken alone a robot's QPs have room for at first, per coupling neighbour (grown when a
 # step needs more: ``RobotAdmm._fit_local_slots``).
@@ -124,11 +127,13 @@ class _Pair:
         return self.b / 2.0
 
     def whole_share(self, u_max_mps2: float) -> FloatArray:
-        """The share that keeps every row whatever the other end does within ``u_max``."""
-        if self.first:
-            share: FloatArray = self.b + u_max_mps2
-            return share
-        return np.full(len(self.b), -u_max_mps2)
+        """The share that keeps every collision row whatever the other end does within
+        ``u_max``; a soft formation row keeps its half split (it yields anyway, and taken
+        whole at both ends it would pull the pair apart with all it has)."""
+        hard = np.array([r.kind == "collision" for r in self.rows], dtype=bool)
+        whole = self.b + u_max_mps2 if self.first else np.full(len(self.b), -u_max_mps2)
+        share: FloatArray = np.where(hard, whole, self.half_split())
+        return share
 
     def latest_computed(self) -> int:
         return max(self.computed) if self.computed else -1
@@ -232,7 +237,8 @@ class RobotAdmm:
                    u_des: FloatArray | None = None, age_s: float = 0.0, *,
                    visible: Collection[int] | None = None,
                    stamps: NDArray[np.int64] | None = None,
-                   staleness_s: FloatArray | None = None) -> list[ShareRound]:
+                   staleness_s: FloatArray | None = None,
+                   common: PairStates | None = None) -> list[ShareRound]:
         """Start step ``step`` from the states (N, dim) this robot holds; returns round-0
         messages.
 
@@ -246,6 +252,9 @@ class RobotAdmm:
         step each state was measured at (None: all of ``step``); ``staleness_s``: how much
         older than the step each state is (s; None: 0), added to ``age_s`` for the rows built
         from it (``agent.peers``). The coupling is decided here from the states held.
+        ``common(lo, hi, step)``: the pair's states of the latest step both robots' states
+        are held at (``PeerStates.common``); a pair's rows are built from them, so both ends
+        build the same rows when they hold the same freshest states (None: from ``p``, ``v``).
         """
         self.step = step
         self.round = -1
@@ -291,10 +300,19 @@ class RobotAdmm:
         for j in partners:
             lo, hi = min(self.robot, j), max(self.robot, j)
             is_edge = j in self.f_neighbours
-            rows = pair_rows(lo, hi, p, v, self.safety, self.gains, offsets if is_edge else None,
-                             collision=j in partners_coupled,
-                             disturbance_mps2=self.disturbance_mps2,
-                             age_s=max(self._ages_s[lo], self._ages_s[hi]),
+            pair_p, pair_v = p, v
+            pair_stamps = (int(stamps[lo]), int(stamps[hi]))
+            pair_age_s = float(max(self._ages_s[lo], self._ages_s[hi]))
+            shared = common(lo, hi, step) if common is not None else None
+            if shared is not None:
+                s_common, p_lo, v_lo, p_hi, v_hi = shared
+                pair_p, pair_v = p.copy(), v.copy()
+                pair_p[lo], pair_v[lo], pair_p[hi], pair_v[hi] = p_lo, v_lo, p_hi, v_hi
+                pair_stamps = (s_common, s_common)
+                pair_age_s = age_s + (step - s_common) * self.scenario.dt_s
+            rows = pair_rows(lo, hi, pair_p, pair_v, self.safety, self.gains,
+                             offsets if is_edge else None, collision=j in partners_coupled,
+                             disturbance_mps2=self.disturbance_mps2, age_s=pair_age_s,
                              dt_s=self.scenario.dt_s)
             first = self.robot == lo
             sign = 1.0 if first else -1.0
@@ -315,10 +333,9 @@ class RobotAdmm:
                 z0, w0 = mem.z + (b - mem.b) / 2.0, mem.w.copy()
             else:
                 z0, w0 = b / 2.0, np.zeros(len(b))
-            pair_stamps = (int(stamps[lo]), int(stamps[hi]))
             pair = _Pair(j, first, rows, slots, b, z0, w0,
                          converged=np.zeros(len(rows), dtype=bool), stamps=pair_stamps)
-            if pair_stamps != (step, step):
+            if pair_stamps[0] != pair_stamps[1]:
                 # Built from an older state: no rows to trade (the other end cannot have
                 # built the same ones); taken whole, and the other end is told at once.
                 pair.disagreed = True
@@ -487,7 +504,7 @@ class RobotAdmm:
             self.messages_sent += 1
             return withdrawal(self.robot, self.step, [src])
         n_rows = len(pair.rows)
-        if msg.stamps != pair.stamps or pair.stamps != (step, step) \
+        if msg.stamps != pair.stamps or pair.stamps[0] != pair.stamps[1] \
                 or any(len(values) != n_rows for _, values in msg.history):
             return self._disagree(pair, msg)
         if msg.history:

@@ -36,6 +36,8 @@ from protocol.arrays import FloatArray
 LOST_AGE_CAP_S = 0.3
 
 IntArray = NDArray[np.int64]
+# Steps of states kept per robot, for the rows of a pair built from a common older step.
+HISTORY_STEPS = 4
 
 
 @dataclass(frozen=True, slots=True)
@@ -79,6 +81,8 @@ class PeerStates:
         self._step = np.full(n_robots, -1, dtype=np.int64)
         self._p = np.full((n_robots, dim), np.nan)
         self._v = np.full((n_robots, dim), np.nan)
+        self._history: list[dict[int, tuple[FloatArray, FloatArray]]] = [
+            {} for _ in range(n_robots)]
 
     def store(self, robot: int, step: int, p: FloatArray, v: FloatArray) -> bool:
         """Keep ``robot``'s state of ``step`` if it is fresher than the one held (True)."""
@@ -87,6 +91,10 @@ class PeerStates:
         self._step[robot] = step
         self._p[robot] = p
         self._v[robot] = v
+        kept = self._history[robot]
+        kept[step] = (np.array(p, dtype=np.float64), np.array(v, dtype=np.float64))
+        for old in [s for s in kept if s <= step - HISTORY_STEPS]:
+            del kept[old]
         return True
 
     def latest_step(self, robot: int) -> int:
@@ -97,6 +105,8 @@ class PeerStates:
         self._step[:] = -1
         self._p[:] = np.nan
         self._v[:] = np.nan
+        for kept in self._history:
+            kept.clear()
 
     def heard_since(self, step: int) -> set[int]:
         """The robots whose freshest state is of ``step`` or later."""
@@ -118,3 +128,17 @@ class PeerStates:
             else:
                 p[j] = p[j] + v[j] * (k * self.dt_s)
         return Assembled(p, v, stamps, staleness)
+
+    def common(self, lo: int, hi: int, step: int
+               ) -> tuple[int, FloatArray, FloatArray, FloatArray, FloatArray] | None:
+        """The states of robots ``lo`` and ``hi`` of the latest step both were measured at
+        as this robot holds them (``s`` = the older of the two freshest), moved on to
+        ``t_step`` at constant velocity: ``(s, p_lo, v_lo, p_hi, v_hi)``. Both ends of a pair
+        that hold the same freshest states get the very same numbers (None: no such step)."""
+        s = int(min(self._step[lo], self._step[hi]))
+        if s < 0 or s not in self._history[lo] or s not in self._history[hi]:
+            return None
+        dt = (step - s) * self.dt_s
+        p_lo, v_lo = self._history[lo][s]
+        p_hi, v_hi = self._history[hi][s]
+        return s, p_lo + v_lo * dt, v_lo, p_hi + v_hi * dt, v_hi

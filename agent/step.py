@@ -119,7 +119,7 @@ MISSED_TICK_FACTOR = 1.5  # a tick is missed when it is half a step late
 OWN_STATE_MAX_AGE_S = 0.3
 # Real time: how long a robot waits for the others' states of a step after its own sample,
 # as a fraction of the step deadline (the rest is for the rounds).
-REALTIME_STATE_WAIT_FRACTION = 0.5
+REALTIME_STATE_WAIT_FRACTION = 0.2
 SIM_SILENCE_STEPS = 20
 SIM_SILENCE_MIN_S = 1.0
 ORPHAN_GRACE_S = 5.0  # the coordinator's token gone this long: nobody will stop us, stop
@@ -573,7 +573,8 @@ class RobotStep:
         self._step_t0 = now
         out = self.machine.begin_step(step, t_s, p, v, uncooperative=uncooperative,
                                       u_des=u_des, age_s=age_s, visible=visible,
-                                      stamps=stamps, staleness_s=staleness_s)
+                                      stamps=stamps, staleness_s=staleness_s,
+                                      common=self.peers.common)
         self._arm(_Timer.DEADLINE, now + self.timing.step_deadline_s, step=step)
         self._send(out)
         self._progress(None, now)
