@@ -88,9 +88,10 @@ from sim.dynamics import braking_mps2
 from sim.reach import could_bind, pair_distance_m
 
 _ROUND_FIELDS = frozenset(ShareRound.model_fields)
-# (lo, hi, step) -> the pair's states of a common step: ``agent.peers.PeerStates.common``.
-PairStates = Callable[[int, int, int],
-                      "tuple[int, FloatArray, FloatArray, FloatArray, FloatArray] | None"]  # every one given when the machine builds one
+# (lo, hi, step, common step) -> both robots' states of the common step moved on to the step,
+# or None when not held: ``agent.peers.PeerStates.common``.
+PairStates = Callable[[int, int, int, int],
+                      "tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None"]  # every one given when the machine builds one
 
 # Rows taken alone a robot's QPs have room for at first, per coupling neighbour (grown when a
 # step needs more: ``RobotAdmm._fit_local_slots``).
@@ -122,6 +123,7 @@ class _Pair:
     stamps: tuple[int, int] = (-1, -1)  # the steps of the states (lower id first) rows use
     agreed: bool = False  # the other end built the same rows (module docstring)
     disagreed: bool = False  # the other end built other rows, or none: never agrees
+    renegotiating: bool = False  # moving to the other end's older states: rounds wait
 
     def half_split(self) -> FloatArray:
         return self.b / 2.0
@@ -137,6 +139,20 @@ class _Pair:
 
     def latest_computed(self) -> int:
         return max(self.computed) if self.computed else -1
+
+
+@dataclass(frozen=True, slots=True)
+class _StepStates:
+    """What a step's pairs are built from (kept for rebuilding one mid-step)."""
+
+    step: int
+    p: FloatArray
+    v: FloatArray
+    stamps: NDArray[np.int64]
+    offsets: tuple[FloatArray, FloatArray, FloatArray]
+    partners_coupled: list[int]
+    age_s: float
+    common: PairStates | None
 
 
 @dataclass(frozen=True, slots=True)
@@ -209,6 +225,10 @@ class RobotAdmm:
         self.finished = True
         self.closing = False
         self.pairs: dict[int, _Pair] = {}
+        self._built: _StepStates | None = None
+        self._hard: list[SlotRow | None] = []
+        self._soft: list[SlotRow | None] = []
+        self._local_slots: list[SlotRow | None] = []
         self.u_des = np.zeros(self.dim)
         self.messages_sent = 0
         self._solve_time_s = 0.0
@@ -293,61 +313,27 @@ class RobotAdmm:
         partners_coupled = [j for j in sorted(coupled) if j not in away]
         partners = sorted((set(partners_coupled) | set(self.f_neighbours)) - away)
         self.pairs = {}
-        kc, kf = self.kc, self.kf
-        hard: list[SlotRow | None] = [None] * kc
-        soft: list[SlotRow | None] = [None] * kf
-        offsets = (ref.offsets, ref.offsets_d1, ref.offsets_d2)
+        self._hard = [None] * self.kc
+        self._soft = [None] * self.kf
+        self._built = _StepStates(step, p, v, stamps, (ref.offsets, ref.offsets_d1,
+                                                        ref.offsets_d2),
+                                  partners_coupled, age_s, common)
         for j in partners:
-            lo, hi = min(self.robot, j), max(self.robot, j)
-            is_edge = j in self.f_neighbours
-            pair_p, pair_v = p, v
-            pair_stamps = (int(stamps[lo]), int(stamps[hi]))
-            pair_age_s = float(max(self._ages_s[lo], self._ages_s[hi]))
-            shared = common(lo, hi, step) if common is not None else None
-            if shared is not None:
-                s_common, p_lo, v_lo, p_hi, v_hi = shared
-                pair_p, pair_v = p.copy(), v.copy()
-                pair_p[lo], pair_v[lo], pair_p[hi], pair_v[hi] = p_lo, v_lo, p_hi, v_hi
-                pair_stamps = (s_common, s_common)
-                pair_age_s = age_s + (step - s_common) * self.scenario.dt_s
-            rows = pair_rows(lo, hi, pair_p, pair_v, self.safety, self.gains,
-                             offsets if is_edge else None, collision=j in partners_coupled,
-                             disturbance_mps2=self.disturbance_mps2, age_s=pair_age_s,
-                             dt_s=self.scenario.dt_s)
-            first = self.robot == lo
-            sign = 1.0 if first else -1.0
-            slots = [partners_coupled.index(j) if r.kind == "collision"
-                     else kc + self.f_neighbours.index(j) for r in rows]
-            for r, s in zip(rows, slots, strict=True):
-                slot_row = SlotRow(r.g, sign, 0.0 if first else r.b)
-                if r.kind == "collision":
-                    hard[s] = slot_row
-                else:
-                    soft[s - kc] = slot_row
-            b = np.array([r.b for r in rows])
-            mem = self._memory.get(j)
-            if mem is not None and len(mem.b) == len(b):
-                # Warm start: last step's consensus, shifted by half the change of b.
-                # Both halves measured on the paper scenarios: shifting z and keeping w needs
-                # the fewest rounds (ex2: mean 4.4 vs 7.1 from a cold half split).
-                z0, w0 = mem.z + (b - mem.b) / 2.0, mem.w.copy()
-            else:
-                z0, w0 = b / 2.0, np.zeros(len(b))
-            pair = _Pair(j, first, rows, slots, b, z0, w0,
-                         converged=np.zeros(len(rows), dtype=bool), stamps=pair_stamps)
-            if pair_stamps[0] != pair_stamps[1]:
-                # Built from an older state: no rows to trade (the other end cannot have
-                # built the same ones); taken whole, and the other end is told at once.
-                pair.disagreed = True
-                pair.frozen_at = -1
-                pair.z = pair.whole_share(self.safety.u_max_mps2)
-                pair.w = np.zeros(len(rows))
+            common_step = None
+            if common is not None:
+                common_step = min(int(stamps[self.robot]), int(stamps[j]))
+            pair = self._build_pair(j, common_step)
+            if pair is None:
+                pair = self._build_pair(j, None)
+            assert pair is not None
+            if pair.stamps[0] != pair.stamps[1]:
+                # Built from states of two steps: the other end cannot have built the same
+                # rows; taken whole, and the other end is told at once.
+                self._give_up(pair)
             self.pairs[j] = pair
-        local = self._local_rows(t_s, p, v, set(partners_coupled), visible)
-        self.local.load_step(self.u_des, hard, soft, local)
-        self.commit_qp.load_step(self.u_des, hard, soft, local)
-        out: list[ShareRound] = [self._message(pr, -1, done=True)
-                                 for pr in self.pairs.values() if pr.disagreed]
+        self._local_slots = self._local_rows(t_s, p, v, set(partners_coupled), visible)
+        self._load_qps()
+        out = [self._message(pr, -1, done=True) for pr in self.pairs.values() if pr.disagreed]
         if self.max_rounds == 0 or not self.pairs:
             self.finished = True
             return out
@@ -356,6 +342,70 @@ class RobotAdmm:
         for step_src_entry in pending:
             out += self.on_entry(*step_src_entry)
         return out
+
+    def _build_pair(self, j: int, common_step: int | None) -> _Pair | None:
+        """Pair ``j``'s rows from this step's states (``common_step`` None) or from both
+        robots' states of ``common_step`` (None if they are not held); fills its QP slots."""
+        st = self._built
+        assert st is not None
+        lo, hi = min(self.robot, j), max(self.robot, j)
+        pair_p, pair_v = st.p, st.v
+        stamps = (int(st.stamps[lo]), int(st.stamps[hi]))
+        age_s = float(max(self._ages_s[lo], self._ages_s[hi]))
+        if common_step is not None:
+            assert st.common is not None
+            shared = st.common(lo, hi, st.step, common_step)
+            if shared is None:
+                return None
+            p_lo, v_lo, p_hi, v_hi = shared
+            pair_p, pair_v = st.p.copy(), st.v.copy()
+            pair_p[lo], pair_v[lo], pair_p[hi], pair_v[hi] = p_lo, v_lo, p_hi, v_hi
+            stamps = (common_step, common_step)
+            age_s = st.age_s + (st.step - common_step) * self.scenario.dt_s
+        is_edge = j in self.f_neighbours
+        rows = pair_rows(lo, hi, pair_p, pair_v, self.safety, self.gains,
+                         st.offsets if is_edge else None,
+                         collision=j in st.partners_coupled,
+                         disturbance_mps2=self.disturbance_mps2, age_s=age_s,
+                         dt_s=self.scenario.dt_s)
+        kc = self.kc
+        first = self.robot == lo
+        sign = 1.0 if first else -1.0
+        slots = [st.partners_coupled.index(j) if r.kind == "collision"
+                 else kc + self.f_neighbours.index(j) for r in rows]
+        for r, slot in zip(rows, slots, strict=True):
+            slot_row = SlotRow(r.g, sign, 0.0 if first else r.b)
+            if r.kind == "collision":
+                self._hard[slot] = slot_row
+            else:
+                self._soft[slot - kc] = slot_row
+        b = np.array([r.b for r in rows])
+        mem = self._memory.get(j)
+        if mem is not None and len(mem.b) == len(b):
+            # Warm start: last step's consensus, shifted by half the change of b.
+            # Both halves measured on the paper scenarios: shifting z and keeping w needs
+            # the fewest rounds (ex2: mean 4.4 vs 7.1 from a cold half split).
+            z0, w0 = mem.z + (b - mem.b) / 2.0, mem.w.copy()
+        else:
+            z0, w0 = b / 2.0, np.zeros(len(b))
+        return _Pair(j, first, rows, slots, b, z0, w0,
+                     converged=np.zeros(len(rows), dtype=bool), stamps=stamps)
+
+    def _load_qps(self) -> None:
+        self.local.load_step(self.u_des, self._hard, self._soft, self._local_slots)
+        self.commit_qp.load_step(self.u_des, self._hard, self._soft, self._local_slots)
+
+    def _give_up(self, pair: _Pair) -> None:
+        """No rows to trade with this pair this step: its rows are taken whole."""
+        pair.disagreed = True
+        pair.agreed = False
+        pair.renegotiating = False
+        pair.theirs.clear()
+        pair.computed.clear()
+        if pair.frozen_at is None:
+            pair.frozen_at = -1
+        pair.z = pair.whole_share(self.safety.u_max_mps2)
+        pair.w = np.zeros(len(pair.rows))
 
     def apply_command(self, command: Command) -> str | None:
         """A runtime ``formation``/``goal`` command (see ``FormationSchedule.apply_command``);
@@ -503,12 +553,25 @@ class RobotAdmm:
                 return []
             self.messages_sent += 1
             return withdrawal(self.robot, self.step, [src])
+        if msg.stamps != pair.stamps and not pair.disagreed and not msg.done \
+                and msg.stamps[0] == msg.stamps[1] >= 0:
+            other = msg.stamps[0]
+            if other > pair.stamps[0]:
+                # Built from newer states than ours: the other end moves to ours when it
+                # reads our messages; wait for its rounds from them.
+                pair.renegotiating = True
+                return []
+            if not pair.committed and not self.finished and not self.closing:
+                moved = self._build_pair(src, other)
+                if moved is not None:
+                    pair = self._move_pair(pair, moved)
         n_rows = len(pair.rows)
         if msg.stamps != pair.stamps or pair.stamps[0] != pair.stamps[1] \
                 or any(len(values) != n_rows for _, values in msg.history):
             return self._disagree(pair, msg)
         if msg.history:
             pair.agreed = True
+            pair.renegotiating = False
         for k, values in msg.history:
             if len(values) == n_rows and k not in pair.theirs and 0 <= k < self.max_rounds:
                 arr = np.asarray(values, dtype=np.float64)
@@ -537,17 +600,21 @@ class RobotAdmm:
             out += self._try_advance()
         return out
 
+    def _move_pair(self, old: _Pair, moved: _Pair) -> _Pair:
+        """The pair rebuilt from the other end's (older) states: nothing of its rounds so far
+        carries over (they were for other rows), the QPs take its new rows, and it takes part
+        in the rounds again once a message for the new rows came."""
+        moved.renegotiating = True
+        moved.peer_done = old.peer_done
+        self.pairs[old.neighbour] = moved
+        self._load_qps()
+        return moved
+
     def _disagree(self, pair: _Pair, msg: ShareEntry) -> list[ShareRound]:
         """The other end built other rows (or none): take them whole, and tell it once."""
         out: list[ShareRound] = []
         if not pair.disagreed:
-            pair.disagreed = True
-            pair.agreed = False
-            pair.theirs.clear()
-            pair.computed.clear()
-            if pair.frozen_at is None:
-                pair.frozen_at = -1
-            pair.z = pair.whole_share(self.safety.u_max_mps2)
+            self._give_up(pair)
             if not msg.done and not pair.committed:
                 out.append(self._message(pair, max(pair.own_v, default=-1), done=True))
         if msg.done:
@@ -561,7 +628,7 @@ class RobotAdmm:
     def _try_advance(self) -> list[ShareRound]:
         k = self.round
         for pair in self.pairs.values():
-            if pair.frozen_at is None and k not in pair.computed:
+            if pair.frozen_at is None and not pair.renegotiating and k not in pair.computed:
                 return []
         return self._close_round(k)
 

@@ -129,16 +129,15 @@ class PeerStates:
                 p[j] = p[j] + v[j] * (k * self.dt_s)
         return Assembled(p, v, stamps, staleness)
 
-    def common(self, lo: int, hi: int, step: int
-               ) -> tuple[int, FloatArray, FloatArray, FloatArray, FloatArray] | None:
-        """The states of robots ``lo`` and ``hi`` of the latest step both were measured at
-        as this robot holds them (``s`` = the older of the two freshest), moved on to
-        ``t_step`` at constant velocity: ``(s, p_lo, v_lo, p_hi, v_hi)``. Both ends of a pair
-        that hold the same freshest states get the very same numbers (None: no such step)."""
-        s = int(min(self._step[lo], self._step[hi]))
-        if s < 0 or s not in self._history[lo] or s not in self._history[hi]:
+    def common(self, lo: int, hi: int, step: int, common_step: int
+               ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None:
+        """Robots ``lo`` and ``hi``'s states of ``common_step`` as this robot holds them,
+        moved on to ``t_step`` at constant velocity: ``(p_lo, v_lo, p_hi, v_hi)`` (None: not
+        both held). Both ends of a pair that use the same step get the very same numbers:
+        each state is bit for bit the one its robot sent."""
+        if common_step not in self._history[lo] or common_step not in self._history[hi]:
             return None
-        dt = (step - s) * self.dt_s
-        p_lo, v_lo = self._history[lo][s]
-        p_hi, v_hi = self._history[hi][s]
-        return s, p_lo + v_lo * dt, v_lo, p_hi + v_hi * dt, v_hi
+        dt = (step - common_step) * self.dt_s
+        p_lo, v_lo = self._history[lo][common_step]
+        p_hi, v_hi = self._history[hi][common_step]
+        return p_lo + v_lo * dt, v_lo, p_hi + v_hi * dt, v_hi

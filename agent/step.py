@@ -269,19 +269,20 @@ class RobotStep:
         publishes once per round, not once per partner."""
         out: list[Output] = []
         run: list[ShareRound] = []
+        own = self._own_state
         for item in self._outputs:
             if isinstance(item, ShareRound):
                 if run and run[0].step != item.step:
-                    out.append(ShareBundle.of(run))
+                    out.append(ShareBundle.of(run, own))
                     run = []
                 run.append(item)
                 continue
             if run:
-                out.append(ShareBundle.of(run))
+                out.append(ShareBundle.of(run, own))
                 run = []
             out.append(item)
         if run:
-            out.append(ShareBundle.of(run))
+            out.append(ShareBundle.of(run, own))
         self._outputs = []
         self.sent += len(out)
         return out
@@ -521,10 +522,10 @@ class RobotStep:
         if self._own_state is not None and self._own_state.step == step:
             self._outputs.append(self._own_state)
 
-    def _on_state(self, state: RobotState, now: float) -> None:
+    def _on_state(self, state: RobotState, now: float, counted: bool = True) -> None:
         if self.phase is Phase.STOPPED:
             return
-        self.received += 1
+        self.received += counted
         self.peers.store(state.robot, state.step, np.asarray(state.p, dtype=np.float64),
                          np.asarray(state.v, dtype=np.float64))
         self._maybe_start(now)
@@ -663,6 +664,9 @@ class RobotStep:
         if self.phase is Phase.STOPPED:
             return
         self.received += 1
+        state = bundle.sender_state()
+        if state is not None and len(state.p) == len(state.v) == self.scenario.dim:
+            self._on_state(state, now, counted=False)
         for entry in bundle.entries:
             if entry.dst != self.robot:
                 continue

@@ -169,16 +169,24 @@ class ShareBundle(Message):
     destination, so each partner gets it once and reads its own entries). ``entries`` are in
     the order the sender produced them; a destination may appear more than once (a round and
     the next, when both came out of one event), and a receiver takes its entries in order.
+
+    ``state_step``, ``p``, ``v``: the sender's own latest measured state (its sensor sample of
+    ``state_step``; -1 and empty: none), repeated in every bundle, so a lost ``RobotState``
+    costs a partner nothing once any bundle of the step reaches it.
     """
 
     KIND: ClassVar[str] = "admm"
     step: int = Field(ge=0)
     src: int = Field(ge=0)
     entries: tuple[ShareEntry, ...] = Field(min_length=1)
+    state_step: int = Field(default=-1, ge=-1)
+    p: PackedFloats = ()
+    v: PackedFloats = ()
 
     @staticmethod
-    def of(rounds: list[ShareRound]) -> ShareBundle:
-        """The bundle of ``rounds`` (all of one step and one sender, at least one)."""
+    def of(rounds: list[ShareRound], state: RobotState | None = None) -> ShareBundle:
+        """The bundle of ``rounds`` (all of one step and one sender, at least one), with the
+        sender's own ``state`` when given."""
         first = rounds[0]
         if any(r.step != first.step or r.src != first.src for r in rounds):
             raise ValueError("a bundle holds rounds of one step and one sender")
@@ -188,8 +196,20 @@ class ShareBundle(Message):
             _fields_set=set(_SHARE_ENTRY_FIELDS), dst=r.dst, history=r.history, ack=r.ack,
             converged=r.converged, settled=r.settled, done=r.done, stamps=r.stamps)
             for r in rounds)
-        return ShareBundle.model_construct(_fields_set={"step", "src", "entries"},
-                                           step=first.step, src=first.src, entries=entries)
+        if state is None:
+            return ShareBundle.model_construct(_fields_set={"step", "src", "entries"},
+                                               step=first.step, src=first.src,
+                                               entries=entries)
+        return ShareBundle.model_construct(
+            _fields_set={"step", "src", "entries", "state_step", "p", "v"}, step=first.step,
+            src=first.src, entries=entries, state_step=state.step, p=state.p, v=state.v)
+
+    def sender_state(self) -> RobotState | None:
+        """The sender's own state the bundle carries, as a ``RobotState`` (None: none)."""
+        if self.state_step < 0:
+            return None
+        return RobotState.model_construct(step=self.state_step, t_s=0.0, robot=self.src,
+                                          p=self.p, v=self.v)
 
     def destinations(self) -> tuple[int, ...]:
         """Every robot an entry is for, ascending, once each."""
