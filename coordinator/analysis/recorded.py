@@ -6,6 +6,7 @@ per-step QP re-solves run here, where the caller can choose to skip them.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
@@ -27,9 +28,11 @@ class Recording(Protocol):
 def summarize_run(run: LoadedRun, *, wall_time_s: float, messages: dict[str, int],
                   exit_reason: str, compute_gaps: bool = True,
                   extra: dict[str, object] | None = None,
-                  central_steps: CentralSteps = DEFAULT_CENTRAL_STEPS) -> dict[str, object]:
+                  central_steps: CentralSteps = DEFAULT_CENTRAL_STEPS,
+                  sim_controls: Mapping[str, object] | None = None) -> dict[str, object]:
     """``coordinator.analysis.summary.summarize`` on a recorded run: steps are the ticks but
-    the last (the final tick starts no step)."""
+    the last (the final tick starts no step). ``sim_controls``: the sim's counters (None:
+    unknown)."""
     # On first use: the summary pulls in the reference QPs (scipy, OSQP), and the launcher
     # that imports this module is also imported by light commands (`safeform cmd`).
     from coordinator.analysis.summary import summarize
@@ -49,14 +52,15 @@ def summarize_run(run: LoadedRun, *, wall_time_s: float, messages: dict[str, int
         infeasible=run.infeasible[:k], fallback=run.fallback[:k], mode=run.mode, seed=run.seed,
         wall_time_s=wall_time_s, messages=messages, exit_reason=exit_reason,
         compute_gaps=compute_gaps, extra=extra, commands=run.commands,
-        central_steps=central_steps,
+        central_steps=central_steps, sim_controls=sim_controls,
     )
 
 
 def summarize_and_close(recorder: Recording, *, exit_reason: str, wall_time_s: float,
                         messages: dict[str, int], compute_gaps: bool = True,
                         extra: dict[str, object] | None = None,
-                        central_steps: CentralSteps = DEFAULT_CENTRAL_STEPS
+                        central_steps: CentralSteps = DEFAULT_CENTRAL_STEPS,
+                        sim_controls: Mapping[str, object] | None = None
                         ) -> dict[str, object]:
     """Stop ``recorder``, summarise what it recorded, write the summary into the record and
     ``summary.json``, close it; return the summary.
@@ -66,8 +70,10 @@ def summarize_and_close(recorder: Recording, *, exit_reason: str, wall_time_s: f
     the QPs of ``central_steps`` steps (a count, evenly spaced, or ``"all"``), about 5 ms a
     step at 5 robots and 0.1 s at 20; ``compute_gaps=False`` skips them (``safeform report``
     can still compute them from the record). ``extra`` is added to the
-    summary as is (the launcher's fault and rejection reports). If summarising fails the
-    record is still closed, with a minimal summary naming the error, and the error is raised.
+    summary as is (the launcher's fault and rejection reports); ``sim_controls``: the sim's
+    counters (held, braked, ...; None: unknown), for ``fallback_fraction``. If summarising
+    fails the record is still closed, with a minimal summary naming the error, and the error
+    is raised.
     """
     run = recorder.stop()
     error: Exception | None = None
@@ -76,7 +82,8 @@ def summarize_and_close(recorder: Recording, *, exit_reason: str, wall_time_s: f
         summary = summarize_run(run, wall_time_s=wall_time_s, messages=messages,
                                 exit_reason=exit_reason,
                                 extra={**recorder.record_stats(run), **(extra or {})},
-                                compute_gaps=compute_gaps, central_steps=central_steps)
+                                compute_gaps=compute_gaps, central_steps=central_steps,
+                                sim_controls=sim_controls)
     except Exception as err:  # keep the record: write a minimal summary, then re-raise
         from coordinator.analysis.summary import json_safe
 

@@ -14,7 +14,10 @@ Array conventions (K control steps, N robots, n = dim):
 - ``rounds``, ``primal_residual_mps2`` (K, N): per robot and step, NaN where unknown.
 - ``step_latency_ms`` (K,): NaN where unknown; ``None`` when the run does not measure it
   (the in-memory runner has no wall-clock message latency).
-- ``infeasible``, ``fallback`` (K, N): booleans.
+- ``infeasible``, ``fallback`` (K, N): booleans (``fallback``: status ``fallback`` or
+  ``brake``).
+- ``sim_controls``: the sim's counters (``sim.latch.SimCounters``: ``held``, ``braked``, ...)
+  or None when they are unknown (the sim left none).
 
 Every statistic is ``{"median", "p99", "max"}`` over the finite values, each ``None`` when
 there are none; NaN and infinities never reach the JSON (they become ``None``).
@@ -269,6 +272,7 @@ def summarize(
     u_committed_mps2: FloatArray | None = None,
     commands: Sequence[Command] = (),
     central_steps: CentralSteps = DEFAULT_CENTRAL_STEPS,
+    sim_controls: Mapping[str, object] | None = None,
 ) -> dict[str, object]:
     """The run summary (see the module docstring for the array shapes).
 
@@ -283,6 +287,8 @@ def summarize(
     cost about 5 ms a step at 5 robots and 0.1 s at 20. ``compute_gaps=False`` skips both.
     ``u_mps2`` is the acceleration the world integrated (control plus any disturbance);
     ``u_committed_mps2``, when given, is what the robots committed, and the gaps use it.
+    ``fallback_fraction``: the share of robot-steps that ran no planned control (see the
+    function of that name; ``fallback_robot_steps`` is its status part).
     """
     n_steps = len(t_s) - 1  # the ticks define the steps; every other array must fit them
     n_robots, dim, dt = scenario.n_robots, scenario.dim, scenario.dt_s
@@ -345,6 +351,8 @@ def summarize(
         "messages": {k: int(messages.get(k, 0)) for k in MESSAGE_COUNTERS},
         "infeasible_steps": int(np.sum(np.any(infeasible, axis=1))) if n_steps else 0,
         "fallback_steps": int(np.sum(np.any(fallback, axis=1))) if n_steps else 0,
+        "fallback_robot_steps": int(np.sum(fallback)),
+        "fallback_fraction": fallback_fraction(fallback, sim_controls),
         "exit": exit_reason,
     }
     if scenario.obstacles:
@@ -357,6 +365,25 @@ def summarize(
         summary.update(extra)
     out: dict[str, object] = json_safe(summary)
     return out
+
+
+def fallback_fraction(fallback: BoolArray, sim_controls: Mapping[str, object] | None
+                      ) -> float | None:
+    """The share (0..1) of robot-steps that did not run the robots' planned control: those
+    whose control status is ``brake`` or ``fallback`` (``fallback``, (K, N)), plus the
+    (step, robot) pairs the sim integrated with a held or a braking control
+    (``sim_controls["held"]`` and ``["braked"]``), over all K N robot-steps. A robot-step
+    that fell back and whose control was then also held counts twice (the counters are
+    totals), so this is an upper bound when both happen. None without robot-steps, or when
+    the sim's counters are unknown (``sim_controls`` None)."""
+    robot_steps = int(fallback.size)
+    if robot_steps == 0 or sim_controls is None:
+        return None
+    sim_counts = 0
+    for name in ("held", "braked"):
+        value = sim_controls.get(name, 0)
+        sim_counts += value if isinstance(value, int) and not isinstance(value, bool) else 0
+    return (int(np.sum(fallback)) + sim_counts) / robot_steps
 
 
 def _check_shapes(n_steps: int, n: int, dim: int, t_s: FloatArray, p_m: FloatArray,

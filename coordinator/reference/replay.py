@@ -20,6 +20,10 @@ What the in-memory record does not carry is recorded as unknown or zero, never i
 - runtime commands (``record.commands``): the record format has no channel for them yet; a
   warning event says they were left out.
 
+The sim's counters (``record.sim_counts``: held, braked, late, stale controls; kept in real
+time only) go to the summary as the sim process's do, for ``fallback_fraction``; in lock-step a
+control a robot never committed is braked and shows as that robot-step's status.
+
 Receive times: tick k is "received" at ``t0_ns + t_k`` (sim time in ns), so the MCAP plays back
 in Foxglove at sim speed; a step's controls and telemetry carry the same time.
 """
@@ -108,7 +112,7 @@ def record_inmemory(record: RunRecord, out_dir: Path, *, scenario_path: str | No
         # Close even on error: a half-fed recorder still leaves a readable record.
         summarize_and_close(recorder, exit_reason=exit_reason,
                             wall_time_s=record.wall_time_s, messages=dict(record.messages),
-                            central_steps=central_steps)
+                            central_steps=central_steps, sim_controls=record.sim_counts)
     return out_dir
 
 
@@ -142,4 +146,5 @@ def summary_from_record(record: RunRecord, mode: str = "inmemory", seed: int | N
         compute_gaps=compute_gaps,
         commands=record.commands,
         central_steps=central_steps,
+        sim_controls=record.sim_counts,
     )

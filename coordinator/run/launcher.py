@@ -657,11 +657,12 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
         progress.note(f"{exit_reason}; writing the record and summary to {out_dir}")
         # After Ctrl-C the user wants the prompt back: skip the per-step QP re-solves (the
         # summary says none were compared; `safeform report` can compare them later).
+        sim_stats = read_json_object(stats_path)
         summary = summarize_and_close(
             recorder, exit_reason=exit_reason, wall_time_s=wall_time_s,
-            messages=monitor.message_totals(read_json_object(stats_path)),
+            messages=monitor.message_totals(sim_stats),
             compute_gaps=options.summary_gaps and exit_reason != "interrupted",
-            central_steps=options.central_steps,
+            central_steps=options.central_steps, sim_controls=sim_stats,
             extra={"faults": faults.as_dict() if network is None else
                    {**faults.as_dict(), **network.summary(monitor.presence_log)},
                    "rejections": monitor.rejection_counts(),
