@@ -10,7 +10,8 @@ collision or an obstacle contact or lost a process for good, 2 for a bad scenari
 (including a start outside a barrier's safe set, unless ``--allow-unsafe-start``), key file,
 Zenoh config or options, 130 when
 interrupted (Ctrl-C / SIGTERM). ``safeform experiment``: 0 when every run completed with no
-collision, 1 otherwise, 2 and 130 likewise.
+collision (and, in memory, no committed share off its collision row), 1 otherwise, 2 and
+130 likewise.
 """
 
 from __future__ import annotations
@@ -630,8 +631,17 @@ def experiment(
         help="run key file for every run (default: $SAFEFORM_KEY)")] = None,
     zenoh_config: Annotated[Path | None, typer.Option(
         help="JSON5 Zenoh settings for every session")] = None,
+    in_memory: Annotated[bool, typer.Option(
+        "--in-memory", help="run every cell and seed through the in-memory reference (the "
+        "robots' step machines and the sim's rules on a virtual clock, no processes), "
+        "recorded and summarised as a real run; deterministic: the same command gives the "
+        "same table")] = False,
+    jobs: Annotated[int, typer.Option(
+        help="runs at once, each in a worker process (with --in-memory only; the table is "
+        "the same whatever N)")] = 1,
 ) -> None:
-    """Sweep a latency x drop grid with real processes; write experiment.csv/.md/.png."""
+    """Sweep a latency x drop grid with real processes (or in memory); write
+    experiment.csv/.md/.png."""
     from coordinator.experiment.grid import (
         ExperimentOptions,
         estimate_s,
@@ -652,14 +662,15 @@ def experiment(
             out_dir=out if out is not None else Path("experiments") / default_out_dir(
                 loaded).name,
             report=not no_report, timeout_s=timeout_s or None, key_file=key_file,
-            zenoh_config=zenoh_config)
+            zenoh_config=zenoh_config, in_memory=in_memory, jobs=jobs)
         check_run_inputs(key_file, zenoh_config)
     except (ScenarioError, ValueError) as exc:
         err.print(f"error: {exc}", highlight=False, markup=False)
         raise typer.Exit(EXIT_USAGE) from None
     runs = len(options.cells()) * options.seeds
+    how = f"{options.mode}, in memory, {jobs} at once" if in_memory else options.mode
     console.print(f"experiment {loaded.name}: {len(options.cells())} cells x {seeds} seed(s) "
-                  f"= {runs} runs ({options.mode}), about "
+                  f"= {runs} runs ({how}), about "
                   f"{estimate_s(loaded, options) / 60:.0f} min; writing {options.out_dir}",
                   highlight=False, markup=False)
 
@@ -685,7 +696,8 @@ def experiment(
         console.print(f"  {name}: {path}", highlight=False, markup=False)
     if result.interrupted:
         raise typer.Exit(130)
-    ok = all(r.get("completed") for r in result.rows) and result.collisions == 0
+    ok = all(r.get("completed") for r in result.rows) and result.collisions == 0 \
+        and not any(r.get("share_violation_max_mps2") for r in result.rows)
     raise typer.Exit(0 if ok else 1)
 
 

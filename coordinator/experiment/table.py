@@ -15,7 +15,7 @@ import numpy as np
 
 from coordinator.analysis.figures import new_figure, save_png
 from coordinator.analysis.numbers import fmt
-from coordinator.experiment.grid import ExperimentOptions
+from coordinator.experiment.grid import ExperimentOptions, Runner
 from coordinator.record.reader import load_run
 
 CSV_NAME = "experiment.csv"
@@ -25,15 +25,23 @@ HEATMAP_SIZE_IN = (11.0, 4.2)
 HEATMAP_DPI = 120
 
 RUN_FIELDS = (
-    "scenario", "mode", "latency_ms", "drop", "seed", "exit", "completed", "wall_time_s",
-    "steps", "min_pair_distance_m", "collisions", "active_collision_steps",
-    "final_goal_error_m", "final_formation_error_m", "max_formation_error_m",
-    "admm_rounds_median", "admm_rounds_max", "optimality_gap_median", "optimality_gap_p99",
-    "fallback_steps", "brake_steps", "infeasible_steps", "step_latency_median_ms",
+    "scenario", "mode", "runner", "latency_ms", "drop", "seed", "exit", "completed",
+    "wall_time_s", "steps", "min_pair_distance_m", "collisions", "active_collision_steps",
+    "share_violation_max_mps2", "final_goal_error_m", "final_formation_error_m",
+    "max_formation_error_m", "admm_rounds_median", "admm_rounds_max",
+    "optimality_gap_median", "optimality_gap_p99", "fallback_steps", "fallback_fraction",
+    "brake_steps", "infeasible_steps", "step_latency_median_ms",
     "step_latency_p99_ms", "age_bound_max_s", "held", "late", "stale", "braked",
     "messages_sent", "messages_dropped_injected", "messages_rejected", "load_avg_1m",
     "run_dir",
 )
+# Columns added after tables were committed: an older table without them still reads, as
+# real-process runs (the only runner then) with these unmeasured.
+_LATER_FIELDS: dict[str, Any] = {"runner": "processes", "share_violation_max_mps2": None,
+                                 "fallback_fraction": None}
+# What a run measures of its machine, not of the formation: the only fields that may differ
+# between two sweeps of the same in-memory grid (and ``run_dir``, where it was written).
+MEASURED_FIELDS = frozenset({"wall_time_s", "load_avg_1m", "run_dir"})
 
 
 # --------------------------------------------------------------------------- one run's row
@@ -54,19 +62,26 @@ def _num(summary: Mapping[str, Any], key: str) -> float | None:
 def run_row(summary: Mapping[str, Any], *, latency_ms: str, drop: float, seed: int,
             brake_steps: int | None, age_bound_max_s: float | None,
             sim_stats: Mapping[str, Any] | None, run_dir: str,
-            load_avg_1m: float | None = None) -> dict[str, Any]:
-    """One CSV row from a run's summary and what its record adds."""
+            load_avg_1m: float | None = None, runner: Runner = "processes",
+            mode: str | None = None, share_violation_max_mps2: float | None = None
+            ) -> dict[str, Any]:
+    """One CSV row from a run's summary and what its record adds. ``mode``: the clock mode
+    (None: the summary's; an in-memory summary says ``inmemory``);
+    ``share_violation_max_mps2``: the worst miss of a collision row by committed shares (the
+    in-memory reference checks every commit; None: not checked)."""
     messages = summary.get("messages") if isinstance(summary.get("messages"), dict) else {}
     assert isinstance(messages, dict)
     stats = sim_stats or {}
     return {
-        "scenario": summary.get("scenario"), "mode": summary.get("mode"),
+        "scenario": summary.get("scenario"),
+        "mode": summary.get("mode") if mode is None else mode, "runner": runner,
         "latency_ms": latency_ms, "drop": drop, "seed": seed, "exit": summary.get("exit"),
         "completed": summary.get("exit") == "completed",
         "wall_time_s": _num(summary, "wall_time_s"), "steps": summary.get("steps"),
         "min_pair_distance_m": _num(summary, "min_pair_distance_m"),
         "collisions": summary.get("collisions"),
         "active_collision_steps": summary.get("active_collision_steps"),
+        "share_violation_max_mps2": share_violation_max_mps2,
         "final_goal_error_m": _num(summary, "final_goal_error_m"),
         "final_formation_error_m": _num(summary, "final_formation_error_m"),
         "max_formation_error_m": _num(summary, "max_formation_error_m"),
@@ -74,7 +89,8 @@ def run_row(summary: Mapping[str, Any], *, latency_ms: str, drop: float, seed: i
         "admm_rounds_max": _stat(summary, "admm_rounds", "max"),
         "optimality_gap_median": _stat(summary, "optimality_gap", "median"),
         "optimality_gap_p99": _stat(summary, "optimality_gap", "p99"),
-        "fallback_steps": summary.get("fallback_steps"), "brake_steps": brake_steps,
+        "fallback_steps": summary.get("fallback_steps"),
+        "fallback_fraction": _num(summary, "fallback_fraction"), "brake_steps": brake_steps,
         "infeasible_steps": summary.get("infeasible_steps"),
         "step_latency_median_ms": _stat(summary, "step_latency_ms", "median"),
         "step_latency_p99_ms": _stat(summary, "step_latency_ms", "p99"),
@@ -134,11 +150,14 @@ def aggregate(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
             "completed": sum(1 for r in group if r.get("completed")),
             "min_pair_distance_m": min(dist) if dist else None,
             "collisions": int(sum(collisions)) if collisions else None,
+            "share_violation_max_mps2": max(_values(group, "share_violation_max_mps2"),
+                                            default=None),
             "final_goal_error_m": _mean(_values(group, "final_goal_error_m")),
             "final_formation_error_m": _mean(_values(group, "final_formation_error_m")),
             "admm_rounds_median": _mean(_values(group, "admm_rounds_median")),
             "optimality_gap_median": _mean(_values(group, "optimality_gap_median")),
             "fallback_steps": _mean(_values(group, "fallback_steps")),
+            "fallback_fraction": _mean(_values(group, "fallback_fraction")),
             "brake_steps": _mean(_values(group, "brake_steps")),
             "step_latency_median_ms": _mean(_values(group, "step_latency_median_ms")),
             "step_latency_p99_ms": max(p99) if p99 else None,
@@ -157,6 +176,8 @@ MD_COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("ADMM rounds (median)", "admm_rounds_median", ".1f"),
     ("optimality gap (median)", "optimality_gap_median", ".2%"),
     ("fallback steps", "fallback_steps", ".1f"), ("brake steps", "brake_steps", ".1f"),
+    ("braked or fallback robot-steps (status brake/fallback, or held/braked by the sim)",
+     "fallback_fraction", ".1%"),
     ("step latency median (ms)", "step_latency_median_ms", ".1f"),
     ("step latency p99 (ms)", "step_latency_p99_ms", ".1f"),
     ("max age bound (s)", "age_bound_max_s", ".2f"),
@@ -197,14 +218,16 @@ def markdown_report(scenario: str, options: ExperimentOptions,
     lats = ",".join(options.latencies_ms)
     drops = ",".join(f"{d:g}" for d in options.drops)
     first = f" --first-seed {options.first_seed}" if options.first_seed else ""
+    memory = " --in-memory" if options.in_memory else ""
     covered = list(seeds) if seeds is not None else list(
         range(options.first_seed, options.first_seed + options.seeds))
     lines = [
         f"# Experiment: {scenario}", "",
         f"`safeform experiment {options.scenario_path} --latency-ms {lats} --drop {drops} "
-        f"--seeds {options.seeds}{first} --mode {options.mode}`", "",
+        f"--seeds {options.seeds}{first} --mode {options.mode}{memory}`", "",
         f"{len(cells)} cells, {_seed_text(covered)} "
         f"({sum(int(c.get('runs') or 0) for c in cells)} runs), {options.mode} mode, "
+        f"{RUNNER_TEXT[options.runner]}, "
         f"{wall_time_s / 60:.1f} min wall for this sweep. Latency and drops on every link. "
         + _HOW_TO_READ, "",
         markdown_table(cells), verdict(cells), "",
@@ -217,13 +240,19 @@ _HOW_TO_READ = ("Per cell the smallest minimum pair distance and the total colli
 
 
 def verdict(cells: Sequence[Mapping[str, Any]]) -> str:
-    """The table's last line: total collisions, and the cells that had any."""
+    """The table's last line: total collisions, and the cells that had any; where the runs
+    checked their committed shares (in memory), the worst miss of a collision row."""
     total = sum(int(c.get("collisions") or 0) for c in cells)
     unsafe = [f"{c['latency_ms']} ms / {c['drop']:g}" for c in cells
               if (c.get("collisions") or 0) > 0]
-    return (f"Collisions in total: {total}"
+    text = (f"Collisions in total: {total}"
             + (f" (cells: {', '.join(unsafe)})" if unsafe else " (every cell is collision-free)")
             + ".")
+    misses = _values(cells, "share_violation_max_mps2")
+    if misses:
+        text += (f" Committed shares, checked at every commit: worst miss of a collision row "
+                 f"{max(misses):.2e} m/s^2.")
+    return text
 
 
 # --------------------------------------------------------------------------- files
@@ -237,7 +266,7 @@ def write_csv(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
             writer.writerow({k: "" if row.get(k) is None else row.get(k) for k in RUN_FIELDS})
 
 
-_TEXT_FIELDS = frozenset({"scenario", "mode", "latency_ms", "exit", "run_dir"})
+_TEXT_FIELDS = frozenset({"scenario", "mode", "runner", "latency_ms", "exit", "run_dir"})
 _INT_FIELDS = frozenset({
     "seed", "steps", "collisions", "active_collision_steps", "fallback_steps", "brake_steps",
     "infeasible_steps", "held", "late", "stale", "braked", "messages_sent",
@@ -253,7 +282,7 @@ def read_csv(path: Path) -> list[dict[str, Any]]:
     try:
         with open(path, newline="") as stream:
             reader = csv.DictReader(stream)
-            missing = set(RUN_FIELDS) - set(reader.fieldnames or ())
+            missing = set(RUN_FIELDS) - set(reader.fieldnames or ()) - set(_LATER_FIELDS)
             if missing:
                 raise ExperimentFileError(f"{path}: not an experiment table (no column "
                                           f"{', '.join(sorted(missing))})")
@@ -261,6 +290,9 @@ def read_csv(path: Path) -> list[dict[str, Any]]:
             for line, raw in enumerate(reader, start=2):
                 row: dict[str, Any] = {}
                 for name in RUN_FIELDS:
+                    if name not in raw and name in _LATER_FIELDS:
+                        row[name] = _LATER_FIELDS[name]
+                        continue
                     text = raw.get(name) or ""
                     try:
                         row[name] = _parse_cell(name, text)
@@ -292,19 +324,33 @@ def run_key(row: Mapping[str, Any]) -> tuple[str, float, int]:
     return str(row["latency_ms"]), float(row["drop"]), int(row["seed"])
 
 
+def sweep_kind(row: Mapping[str, Any]) -> tuple[str, str, str]:
+    """What a table holds one of: (scenario, clock mode, runner)."""
+    return str(row.get("scenario")), str(row.get("mode")), str(row.get("runner"))
+
+
+def describe_kind(kind: tuple[str, str, str]) -> str:
+    scenario, mode, runner = kind
+    return f"{scenario} ({mode}, {RUNNER_TEXT.get(runner, runner)})"
+
+
+RUNNER_TEXT = {"processes": "real processes", "inmemory": "in memory"}
+
+
 def merge_rows(earlier: Sequence[Mapping[str, Any]], later: Sequence[Mapping[str, Any]]
                ) -> list[dict[str, Any]]:
     """Rows of several sweeps of one scenario as one table: a run (cell and seed) that is in
-    both is taken from ``later``; raises ExperimentFileError when scenarios or modes differ."""
+    both is taken from ``later``; raises ExperimentFileError when scenarios, modes or runners
+    (real processes or in memory: one table compares like with like) differ."""
     out: dict[tuple[str, float, int], dict[str, Any]] = {}
     kinds = set()
     for row in [*earlier, *later]:
-        kinds.add((row.get("scenario"), row.get("mode")))
+        kinds.add(sweep_kind(row))
         out[run_key(row)] = dict(row)
     if len(kinds) > 1:
-        listed = ", ".join(f"{s} ({m})" for s, m in sorted(kinds, key=str))
-        raise ExperimentFileError(f"cannot merge sweeps of different scenarios or modes: "
-                                  f"{listed}")
+        listed = ", ".join(describe_kind(k) for k in sorted(kinds))
+        raise ExperimentFileError(f"cannot merge sweeps of different scenarios, modes or "
+                                  f"runners: {listed}")
     return list(out.values())
 
 
@@ -390,13 +436,13 @@ def merge_tables(sources: Sequence[Path], out_dir: Path) -> dict[str, Path]:
     if not rows:
         raise ExperimentFileError(f"no runs in {', '.join(map(str, paths))}")
     cells = aggregate(rows)
-    scenario, mode = str(rows[0]["scenario"]), str(rows[0]["mode"])
+    scenario, mode, runner = sweep_kind(rows[0])
     wall_min = sum(float(r.get("wall_time_s") or 0.0) for r in rows) / 60.0
     text = "\n".join([
         f"# Experiment: {scenario}", "",
         "Merged from " + ", ".join(f"`{p}`" for p in paths) + ".", "",
         f"{len(cells)} cells, {_seed_text(seeds_of(rows))} ({len(rows)} runs), {mode} mode, "
-        f"{wall_min:.1f} min of runs. " + _HOW_TO_READ, "",
+        f"{RUNNER_TEXT.get(runner, runner)}, {wall_min:.1f} min of runs. " + _HOW_TO_READ, "",
         markdown_table(cells), verdict(cells), ""])
     return _write_tables(out_dir, rows, cells, text, scenario, mode)
 
