@@ -670,8 +670,8 @@ def experiment(
     runs = len(options.cells()) * options.seeds
     how = f"{options.mode}, in memory, {jobs} at once" if in_memory else options.mode
     console.print(f"experiment {loaded.name}: {len(options.cells())} cells x {seeds} seed(s) "
-                  f"= {runs} runs ({how}), about "
-                  f"{estimate_s(loaded, options) / 60:.0f} min; writing {options.out_dir}",
+                  f"= {runs} runs ({how}), about {_duration_text(estimate_s(loaded, options))}; "
+                  f"writing {options.out_dir}",
                   highlight=False, markup=False)
 
     def report_run(run_dir: Path) -> object:
@@ -699,6 +699,10 @@ def experiment(
     ok = all(r.get("completed") for r in result.rows) and result.collisions == 0 \
         and not any(r.get("share_violation_max_mps2") for r in result.rows)
     raise typer.Exit(0 if ok else 1)
+
+
+def _duration_text(seconds: float) -> str:
+    return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.0f} min"
 
 
 @app.command("experiment-table")

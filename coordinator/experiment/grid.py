@@ -132,22 +132,26 @@ def planned_runs(options: ExperimentOptions, scenario_name: str) -> list[Planned
     return out
 
 
-# One in-memory run of example 3 (5 robots, 480 steps, real time, 20 ms, 10 % drops), its
-# record and its summary comparing every step with the central QP, on a 2-core machine.
-INMEMORY_S_PER_ROBOT_STEP = 0.003
+# One in-memory run of example 3 (5 robots, 480 steps, real time, 20 ms, 10 % drops) on a
+# busy 2-core machine: 8.5 s for the run, its record and its summary comparing every step with
+# the central QP; its figures and report.md 13 s more.
+INMEMORY_S_PER_ROBOT_STEP = 0.0035
+INMEMORY_REPORT_S = 13.0
 
 
 def estimate_s(scenario: Scenario, options: ExperimentOptions,
                overhead_s: float = 12.0) -> float:
     """A rough wall-time estimate of the sweep: per real-process run the sim time (real time)
     plus start-up, summary and report (``overhead_s``, measured on a 2-core machine); per
-    in-memory run ``INMEMORY_S_PER_ROBOT_STEP`` a robot-step, ``jobs`` runs at once (at most
-    one per core)."""
+    in-memory run ``INMEMORY_S_PER_ROBOT_STEP`` a robot-step and ``INMEMORY_REPORT_S`` for its
+    report, ``jobs`` runs at once (at most one per core)."""
     runs = len(options.cells()) * options.seeds
     if options.in_memory:
         at_once = min(options.jobs, os.cpu_count() or 1)
         robot_steps = scenario.steps * scenario.n_robots
-        return runs * INMEMORY_S_PER_ROBOT_STEP * robot_steps / at_once
+        per_run = INMEMORY_S_PER_ROBOT_STEP * robot_steps + (
+            INMEMORY_REPORT_S if options.report else 0.0)
+        return runs * per_run / at_once
     per_run = (scenario.duration_s if options.mode == "realtime" else 0.5 * scenario.duration_s)
     return runs * (per_run + overhead_s)
 

@@ -171,7 +171,8 @@ def _run_in_memory(options: ExperimentOptions, scenario: Scenario, plans: list[P
         pool = ProcessPoolExecutor(max_workers=options.jobs,
                                    mp_context=multiprocessing.get_context("spawn"),
                                    initializer=_ignore_interrupts)
-        futures = [pool.submit(run_in_memory, options, scenario, plan) for plan in plans]
+        with _single_threaded_children():
+            futures = [pool.submit(run_in_memory, options, scenario, plan) for plan in plans]
         try:
             for future in as_completed(futures):
                 one_done(future.result())
@@ -186,6 +187,26 @@ def _run_in_memory(options: ExperimentOptions, scenario: Scenario, plans: list[P
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
         return False
+
+
+# The numerical libraries' thread pools: the workers are the parallelism, one run each.
+_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@contextlib.contextmanager
+def _single_threaded_children() -> Iterator[None]:
+    """While inside, processes started inherit one thread per numerical library (unless the
+    user set a number): N workers with a BLAS pool each would oversubscribe the cores."""
+    previous = {name: os.environ.get(name) for name in _THREAD_VARIABLES}
+    for name, value in previous.items():
+        if value is None:
+            os.environ[name] = "1"
+    try:
+        yield
+    finally:
+        for name, value in previous.items():
+            if value is None:
+                os.environ.pop(name, None)
 
 
 def _ignore_interrupts() -> None:
