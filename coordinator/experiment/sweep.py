@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import multiprocessing
 import os
 import signal
@@ -45,6 +46,10 @@ from protocol.scenario import Scenario
 # --------------------------------------------------------------------------- the sweep
 
 
+# A real-process run lasts longer: its tables are written after every run.
+OUTPUTS_EVERY_S = 10.0
+
+
 class _RunLog(PlainProgress):
     """A run's progress lines go to its own log file, not the experiment's console."""
 
@@ -66,8 +71,10 @@ def run_experiment(options: ExperimentOptions, scenario: Scenario, *,
                    interrupt: asyncio.Event | None = None,
                    report: Callable[[Path], object] | None = None) -> ExperimentResult:
     """Run every cell and seed: real processes one after the other, or in memory
-    (``options.in_memory``) ``options.jobs`` at a time; write the outputs after every run (so
-    an interrupted sweep leaves the tables of what ran), the rows in the sweep's order
+    (``options.in_memory``) ``options.jobs`` at a time; write the outputs after a run at most
+    every ``OUTPUTS_EVERY_S`` and at the end (so a sweep stopped by anything leaves the tables
+    of what ran, and a stream of in-memory runs is not held up by redrawing the heat map), the
+    rows in the sweep's order
     whatever order the runs finished in. ``report``: called with each real run's directory
     when ``options.report`` (the CLI passes ``coordinator.analysis.report.write_report``; an
     in-memory run writes its own report where it runs)."""
@@ -78,6 +85,7 @@ def run_experiment(options: ExperimentOptions, scenario: Scenario, *,
     t0 = time.perf_counter()
     plans = planned_runs(options, scenario.name)
     done: dict[int, dict[str, Any]] = {}
+    written_at = -math.inf
 
     def finished(plan: PlannedRun, row: dict[str, Any], wall_s: float | None) -> None:
         done[plan.index] = row
@@ -87,9 +95,13 @@ def run_experiment(options: ExperimentOptions, scenario: Scenario, *,
             f"seed {plan.seed}: {row['exit']}; min distance "
             f"{fmt(row['min_pair_distance_m'], '.3f')} m, collisions {row['collisions']}, "
             f"braked or fallback {fmt(row['fallback_fraction'], '.1%')} of robot-steps{wall}")
-        result.wall_time_s = time.perf_counter() - t0
-        result.outputs = write_outputs(options, scenario.name,
-                                       merge_rows(earlier, result.rows), result.wall_time_s)
+        nonlocal written_at
+        now = time.perf_counter()
+        result.wall_time_s = now - t0
+        if now - written_at >= OUTPUTS_EVERY_S:
+            result.outputs = write_outputs(options, scenario.name,
+                                           merge_rows(earlier, result.rows), result.wall_time_s)
+            written_at = time.perf_counter()
 
     if options.in_memory:
         result.interrupted = _run_in_memory(options, scenario, plans, finished, say)
@@ -149,7 +161,8 @@ def _run_in_memory(options: ExperimentOptions, scenario: Scenario, plans: list[P
                    finished: _Finished, say: Callable[[str], None]) -> bool:
     """Each planned run in memory: in this process with one job, else in ``options.jobs``
     spawned worker processes; returns whether the sweep was interrupted (Ctrl-C or SIGTERM:
-    the runs under way finish and are kept, the others are not started)."""
+    the runs under way, and the few the pool already queued to its workers, finish and are
+    kept; the others are not started)."""
     delivered: set[int] = set()
 
     def one_done(outcome: CellOutcome) -> None:
@@ -177,7 +190,7 @@ def _run_in_memory(options: ExperimentOptions, scenario: Scenario, plans: list[P
             for future in as_completed(futures):
                 one_done(future.result())
         except KeyboardInterrupt:
-            # The workers ignore the signal: the runs under way finish, and are kept.
+            # The workers ignore the signal: what they hold finishes, and is kept.
             pool.shutdown(wait=True, cancel_futures=True)
             for future in futures:
                 if future.done() and not future.cancelled() and future.exception() is None \
