@@ -132,6 +132,16 @@ def test_the_fallback_fraction_counts_statuses_and_the_sims_held_and_braked_cont
     assert _summarize(sc, arrays, {})["fallback_fraction"] == pytest.approx(2 / 4)
 
 
+def test_an_in_memory_records_fallback_fraction_counts_its_sims_controls() -> None:
+    record = run_inmemory(_scenario("paper_ex1_rigid"), steps=4)
+    n = record.scenario.n_robots
+    record.status[1, 0], record.status[2, 1] = "brake", "fallback"
+    record.sim_counts = {"held": 3, "braked": 1, "late": 9, "stale": 9}
+    summary = summary_from_record(record, compute_gaps=False)
+    assert summary["fallback_robot_steps"] == 2
+    assert summary["fallback_fraction"] == pytest.approx((2 + 3 + 1) / (4 * n))
+
+
 def test_shape_mismatch_is_an_error() -> None:
     sc = _scenario("paper_ex1_rigid")
     n, dim = sc.n_robots, sc.dim
