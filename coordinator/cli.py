@@ -609,7 +609,9 @@ def cmd_stop(ctx: typer.Context) -> None:
 
 @app.command()
 def experiment(
-    scenario: Annotated[Path, typer.Argument(help="scenario TOML")],
+    scenarios: Annotated[list[Path], typer.Argument(
+        help="scenario TOML(s); with several, each gets its own table in <out>/<scenario "
+        "name>", show_default=False)],
     latency_ms: Annotated[str, typer.Option(
         help="latencies on every link, comma-separated ('0,5,20,50'; each as run "
         "--latency-ms takes it)")] = "0,5,20,50",
@@ -621,8 +623,8 @@ def experiment(
     mode: Annotated[ModeChoice, typer.Option(help="clock mode of every run")
                     ] = ModeChoice.realtime,
     out: Annotated[Path | None, typer.Option(
-        help="experiment directory (default: experiments/<scenario>-<timestamp>)",
-        show_default=False)] = None,
+        help="experiment directory (default: experiments/<scenario>-<timestamp>, with "
+        "several scenarios experiments/experiment-<timestamp>)", show_default=False)] = None,
     no_report: Annotated[bool, typer.Option(
         "--no-report", help="skip each run's figures and report.md")] = False,
     timeout_s: Annotated[float | None, typer.Option(
@@ -641,38 +643,47 @@ def experiment(
         "the same whatever N)")] = 1,
 ) -> None:
     """Sweep a latency x drop grid with real processes (or in memory); write
-    experiment.csv/.md/.png."""
+    experiment.csv/.md/.png (one table per scenario)."""
+    from dataclasses import replace
+
     from coordinator.experiment.grid import (
         ExperimentOptions,
         estimate_s,
         parse_drop_list,
         parse_latency_list,
     )
-    from coordinator.experiment.sweep import run_experiment
+    from coordinator.experiment.sweep import ExperimentResult, earlier_rows, run_experiment
     from coordinator.experiment.table import ExperimentFileError
 
     console = Console(soft_wrap=True)
     err = Console(stderr=True, soft_wrap=True)
     try:
-        loaded = load_scenario(scenario)
-        options = ExperimentOptions(
-            scenario_path=scenario, latencies_ms=tuple(parse_latency_list(latency_ms)),
+        loaded = [(path, load_scenario(path)) for path in scenarios]
+        names = [sc.name for _, sc in loaded]
+        if len(set(names)) < len(names):
+            raise ValueError(f"scenarios of the same name ({', '.join(names)}): each needs a "
+                             "table of its own")
+        if out is not None:
+            base = out
+        elif len(loaded) == 1:
+            base = Path("experiments") / default_out_dir(loaded[0][1]).name
+        else:
+            base = Path("experiments") / f"experiment-{time.strftime('%Y%m%d-%H%M%S')}"
+        grid = ExperimentOptions(
+            scenario_path=scenarios[0], latencies_ms=tuple(parse_latency_list(latency_ms)),
             drops=tuple(parse_drop_list(drop)), seeds=seeds, first_seed=first_seed,
-            mode=_MODES[mode],
-            out_dir=out if out is not None else Path("experiments") / default_out_dir(
-                loaded).name,
+            mode=_MODES[mode], out_dir=base,
             report=not no_report, timeout_s=timeout_s or None, key_file=key_file,
             zenoh_config=zenoh_config, in_memory=in_memory, jobs=jobs)
+        sweeps = [(replace(grid, scenario_path=path,
+                           out_dir=base if len(loaded) == 1 else base / sc.name), sc)
+                  for path, sc in loaded]
         check_run_inputs(key_file, zenoh_config)
-    except (ScenarioError, ValueError) as exc:
+        for options, sc in sweeps:  # a directory holding another sweep: before any run
+            earlier_rows(options, sc.name)
+    except (ScenarioError, ValueError) as exc:  # ExperimentFileError is a ValueError
         err.print(f"error: {exc}", highlight=False, markup=False)
         raise typer.Exit(EXIT_USAGE) from None
-    runs = len(options.cells()) * options.seeds
-    how = f"{options.mode}, in memory, {jobs} at once" if in_memory else options.mode
-    console.print(f"experiment {loaded.name}: {len(options.cells())} cells x {seeds} seed(s) "
-                  f"= {runs} runs ({how}), about {_duration_text(estimate_s(loaded, options))}; "
-                  f"writing {options.out_dir}",
-                  highlight=False, markup=False)
 
     def report_run(run_dir: Path) -> object:
         from coordinator.analysis.report import (
@@ -684,20 +695,29 @@ def experiment(
     def say(text: str) -> None:
         console.print(text, highlight=False, markup=False)
 
-    try:
-        result = run_experiment(options, loaded, say=say, report=report_run)
-    except zenoh.ZError as exc:
-        err.print(f"error: zenoh: {exc}", highlight=False, markup=False)
-        raise typer.Exit(1) from None
-    except ExperimentFileError as exc:
-        err.print(f"error: {exc}", highlight=False, markup=False)
-        raise typer.Exit(EXIT_USAGE) from None
-    for name, path in result.outputs.items():
-        console.print(f"  {name}: {path}", highlight=False, markup=False)
-    if result.interrupted:
-        raise typer.Exit(130)
-    ok = all(r.get("completed") for r in result.rows) and result.collisions == 0 \
-        and not any(r.get("share_violation_max_mps2") for r in result.rows)
+    how = f"{grid.mode}, in memory, {jobs} at once" if in_memory else grid.mode
+    results: list[ExperimentResult] = []
+    for options, sc in sweeps:
+        runs = len(options.cells()) * options.seeds
+        say(f"experiment {sc.name}: {len(options.cells())} cells x {seeds} seed(s) = {runs} "
+            f"runs ({how}), about {_duration_text(estimate_s(sc, options))}; writing "
+            f"{options.out_dir}")
+        try:
+            result = run_experiment(options, sc, say=say, report=report_run)
+        except zenoh.ZError as exc:
+            err.print(f"error: zenoh: {exc}", highlight=False, markup=False)
+            raise typer.Exit(1) from None
+        except ExperimentFileError as exc:
+            err.print(f"error: {exc}", highlight=False, markup=False)
+            raise typer.Exit(EXIT_USAGE) from None
+        for name, path in result.outputs.items():
+            say(f"  {name}: {path}")
+        if result.interrupted:
+            raise typer.Exit(130)
+        results.append(result)
+    rows = [row for result in results for row in result.rows]
+    ok = all(r.get("completed") for r in rows) and not any(r.get("collisions") for r in rows) \
+        and not any(r.get("share_violation_max_mps2") for r in rows)
     raise typer.Exit(0 if ok else 1)
 
 

@@ -26,9 +26,11 @@ from coordinator.experiment.table import (
     write_csv,
 )
 from protocol.scenario import load_scenario
+from protocol.scenario_toml import with_duration
 from tests.integration.harness import ex3_morph_early
 
 runner = CliRunner()
+SCENARIOS = Path(__file__).resolve().parents[4] / "scenarios"
 LATENCIES_MS = ("20",)
 DROPS = (0.3,)
 SEEDS = 2
@@ -117,6 +119,22 @@ def test_the_cli_runs_a_grid_in_memory_and_the_table_has_the_fallback_column(
     assert "worst miss of a collision row 0.00e+00 m/s^2" in md
 
 
+def test_several_scenarios_get_a_table_each(short_ex3: Path, tmp_path: Path) -> None:
+    rigid = with_duration(SCENARIOS / "paper_ex1_rigid.toml", 0.5, tmp_path / "ex1.toml")
+    out = tmp_path / "exp"
+    result = runner.invoke(app, ["experiment", str(short_ex3), str(rigid), "--latency-ms",
+                                 "20", "--drop", "0.3", "--seeds", "1", "--in-memory",
+                                 "--no-report", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    for path in (short_ex3, rigid):
+        name = load_scenario(path).name
+        rows = read_csv(out / name / CSV_NAME)
+        assert [(r["scenario"], r["runner"]) for r in rows] == [(name, "inmemory")]
+    twice = runner.invoke(app, ["experiment", str(rigid), str(rigid), "--in-memory",
+                                "--out", str(tmp_path / "twice")])
+    assert twice.exit_code == 2 and "scenarios of the same name" in twice.output
+
+
 @pytest.mark.parametrize(("args", "message"), [
     (["--jobs", "0"], "--jobs must be at least 1, not 0"),
     (["--jobs", "-3", "--in-memory"], "--jobs must be at least 1, not -3"),
@@ -146,7 +164,7 @@ def test_in_memory_and_real_process_sweeps_stay_apart(
 
 
 def test_a_table_from_before_the_runner_column_reads_as_real_processes() -> None:
-    old = Path(__file__).resolve().parents[4] / "docs" / "experiments" / "paper_ex1_rigid"
+    old = SCENARIOS.parent / "docs" / "experiments" / "paper_ex1_rigid"
     rows = read_csv(old / CSV_NAME)
     assert rows and all(r["runner"] == "processes" and r["fallback_fraction"] is None
                         for r in rows)
