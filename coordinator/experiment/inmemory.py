@@ -9,12 +9,17 @@ compared with the central QP, as a real sweep does), and turned into the same ta
 
 It is a module-level function of picklable arguments so that ``--jobs N`` can run it in
 worker processes; it depends on nothing but its arguments (the in-memory run is
-deterministic for a given seed), so a sweep's table is the same whatever N.
+deterministic for a given seed), so a sweep's table is the same whatever N. What the robots'
+machines log goes to the run's ``logs/inmemory.log``.
 """
 
 from __future__ import annotations
 
+import contextlib
+import logging
+from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from coordinator.experiment.grid import ExperimentOptions, PlannedRun
@@ -24,6 +29,25 @@ from coordinator.reference.replay import record_inmemory
 from coordinator.run.launcher import read_json_object
 from protocol.scenario import Scenario
 from sim.options import effective_scenario
+
+LOG_NAME = "inmemory.log"
+
+
+@contextlib.contextmanager
+def _logs_to(path: Path) -> Iterator[None]:
+    """While inside, what the robots' machines log (logger ``safeform``: round timeouts,
+    deadlines, ...) goes to ``path``, as a real run's processes write their own log files,
+    instead of to the sweep's console (thousands of lines in a lossy lock-step run)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(path)
+    handler.setFormatter(logging.Formatter("%(name)s %(levelname)s %(message)s"))
+    logger = logging.getLogger("safeform")
+    logger.addHandler(handler)
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+        handler.close()
 
 
 @dataclass(frozen=True)
@@ -41,8 +65,8 @@ def run_in_memory(options: ExperimentOptions, scenario: Scenario,
     """Run, record and summarise ``plan`` in this process (see the module docstring)."""
     effective = effective_scenario(scenario, seed=plan.seed, mode=options.mode,
                                    drop=plan.drop, latency_ms=plan.latency_ms)
-    record = run_inmemory(effective)
-    plan.run_dir.mkdir(parents=True, exist_ok=True)
+    with _logs_to(plan.run_dir / "logs" / LOG_NAME):
+        record = run_inmemory(effective)
     # Every step compared with the central QP, as the real-process sweep does.
     record_inmemory(record, plan.run_dir, scenario_path=str(options.scenario_path),
                     run_id=plan.run_id, central_steps="all")
