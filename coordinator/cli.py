@@ -716,7 +716,7 @@ def experiment(
             raise typer.Exit(130)
         results.append(result)
     rows = [row for result in results for row in result.rows]
-    ok = all(r.get("completed") for r in rows) and not any(r.get("collisions") for r in rows) \
+    ok = all(r.get("completed") for r in rows) and sum(r.collisions for r in results) == 0 \
         and not any(r.get("share_violation_max_mps2") for r in rows)
     raise typer.Exit(0 if ok else 1)
 

@@ -46,7 +46,8 @@ from protocol.scenario import Scenario
 # --------------------------------------------------------------------------- the sweep
 
 
-# A real-process run lasts longer: its tables are written after every run.
+# The tables are rewritten after a run at most this often (s); a real-process run lasts
+# longer, so its sweep writes them after every run.
 OUTPUTS_EVERY_S = 10.0
 
 
@@ -71,13 +72,13 @@ def run_experiment(options: ExperimentOptions, scenario: Scenario, *,
                    interrupt: asyncio.Event | None = None,
                    report: Callable[[Path], object] | None = None) -> ExperimentResult:
     """Run every cell and seed: real processes one after the other, or in memory
-    (``options.in_memory``) ``options.jobs`` at a time; write the outputs after a run at most
-    every ``OUTPUTS_EVERY_S`` and at the end (so a sweep stopped by anything leaves the tables
-    of what ran, and a stream of in-memory runs is not held up by redrawing the heat map), the
-    rows in the sweep's order
-    whatever order the runs finished in. ``report``: called with each real run's directory
-    when ``options.report`` (the CLI passes ``coordinator.analysis.report.write_report``; an
-    in-memory run writes its own report where it runs)."""
+    (``options.in_memory``) ``options.jobs`` at a time. The outputs are written after a run
+    at most every ``OUTPUTS_EVERY_S`` (a stream of in-memory runs is not held up redrawing
+    the heat map) and at the end, also when the sweep is interrupted or fails, so it leaves
+    the tables of what ran; the rows are in the sweep's order whatever order the runs
+    finished in. ``report``: called with each real run's directory when ``options.report``
+    (the CLI passes ``coordinator.analysis.report.write_report``; an in-memory run writes its
+    own report where it runs)."""
     result = ExperimentResult()
     earlier = earlier_rows(options, scenario.name)
     if earlier:
@@ -88,6 +89,7 @@ def run_experiment(options: ExperimentOptions, scenario: Scenario, *,
     written_at = -math.inf
 
     def finished(plan: PlannedRun, row: dict[str, Any], wall_s: float | None) -> None:
+        nonlocal written_at
         done[plan.index] = row
         result.rows = [done[k] for k in sorted(done)]
         wall = f", {wall_s:.1f} s" if wall_s is not None else ""
@@ -95,7 +97,6 @@ def run_experiment(options: ExperimentOptions, scenario: Scenario, *,
             f"seed {plan.seed}: {row['exit']}; min distance "
             f"{fmt(row['min_pair_distance_m'], '.3f')} m, collisions {row['collisions']}, "
             f"braked or fallback {fmt(row['fallback_fraction'], '.1%')} of robot-steps{wall}")
-        nonlocal written_at
         now = time.perf_counter()
         result.wall_time_s = now - t0
         if now - written_at >= OUTPUTS_EVERY_S:
@@ -103,17 +104,19 @@ def run_experiment(options: ExperimentOptions, scenario: Scenario, *,
                                            merge_rows(earlier, result.rows), result.wall_time_s)
             written_at = time.perf_counter()
 
-    if options.in_memory:
-        result.interrupted = _run_in_memory(options, scenario, plans, finished, say)
-    else:
-        result.interrupted = _run_processes(options, scenario, plans, finished, say, interrupt,
-                                            report)
+    try:
+        if options.in_memory:
+            result.interrupted = _run_in_memory(options, scenario, plans, finished, say)
+        else:
+            result.interrupted = _run_processes(options, scenario, plans, finished, say,
+                                                interrupt, report)
+    finally:
+        result.wall_time_s = time.perf_counter() - t0
+        if result.rows:
+            result.outputs = write_outputs(options, scenario.name,
+                                           merge_rows(earlier, result.rows), result.wall_time_s)
     if result.interrupted:
         say(f"interrupted after {len(done)} of {len(plans)} runs")
-    result.wall_time_s = time.perf_counter() - t0
-    if result.rows:
-        result.outputs = write_outputs(options, scenario.name, merge_rows(earlier, result.rows),
-                                       result.wall_time_s)
     return result
 
 

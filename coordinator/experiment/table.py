@@ -35,8 +35,8 @@ RUN_FIELDS = (
     "messages_sent", "messages_dropped_injected", "messages_rejected", "load_avg_1m",
     "run_dir",
 )
-# Columns added after tables were committed: an older table without them still reads, as
-# real-process runs (the only runner then) with these unmeasured.
+# Columns an older table may lack: it reads as real-process runs (the only runner it can
+# hold) with these unmeasured.
 _LATER_FIELDS: dict[str, Any] = {"runner": "processes", "share_violation_max_mps2": None,
                                  "fallback_fraction": None}
 # What a run measures of its machine, not of the formation: the only fields that may differ
