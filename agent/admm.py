@@ -258,7 +258,9 @@ class RobotAdmm:
                    visible: Collection[int] | None = None,
                    stamps: NDArray[np.int64] | None = None,
                    staleness_s: FloatArray | None = None,
-                   common: PairStates | None = None) -> list[ShareRound]:
+                   common: PairStates | None = None,
+                   nominal_at: tuple[float, FloatArray, FloatArray] | None = None
+                   ) -> list[ShareRound]:
         """Start step ``step`` from the states (N, dim) this robot holds; returns round-0
         messages.
 
@@ -275,6 +277,12 @@ class RobotAdmm:
         ``common(lo, hi, step)``: the pair's states of the latest step both robots' states
         are held at (``PeerStates.common``); a pair's rows are built from them, so both ends
         build the same rows when they hold the same freshest states (None: from ``p``, ``v``).
+        ``nominal_at``: ``(t, p_own, v_own)``, the time the control will take effect and this
+        robot's own state then (real time: a control is applied a latch delay after its
+        sample); the nominal control is computed for that moment, the others moved on to it
+        at constant velocity, so a delay does not turn the formation's PD into an
+        oscillation. The rows stay those of the step's states with the margin of their age,
+        which covers the delay. None: the step's time and states.
         """
         self.step = step
         self.round = -1
@@ -290,11 +298,19 @@ class RobotAdmm:
         # The robots whose states this robot holds: nothing is built from any other.
         held = set(range(self.n)) if visible is None else set(visible)
         if u_des is None:
-            u_des = nominal_control(self.robot, p, v, ref,
+            t_nom, p_nom, v_nom, ref_nom = t_s, p, v, ref
+            if nominal_at is not None:
+                t_nom = nominal_at[0]
+                p_nom = p + v * (t_nom - t_s)
+                v_nom = v.copy()
+                p_nom[self.robot], v_nom[self.robot] = nominal_at[1], nominal_at[2]
+                ref_nom = self.schedule.at(t_nom)
+            u_des = nominal_control(self.robot, p_nom, v_nom, ref_nom,
                                     [j for j in self.f_neighbours if j in held],
                                     self.scenario.nominal, self.safety.u_max_mps2)
             if self.scenario.goals is not None:
-                u_des = u_des + self._deadlock_push(t_s, p[self.robot], v[self.robot])
+                u_des = u_des + self._deadlock_push(t_nom, p_nom[self.robot],
+                                                    v_nom[self.robot])
         self.u_des = np.asarray(u_des, dtype=np.float64).copy()
         # A non-finite nominal (a gain overflow, a broken schedule) must not reach the QP:
         # brake instead and say so at commit.
@@ -569,7 +585,7 @@ class RobotAdmm:
         if msg.stamps != pair.stamps or pair.stamps[0] != pair.stamps[1] \
                 or any(len(values) != n_rows for _, values in msg.history):
             return self._disagree(pair, msg)
-        if msg.history:
+        if msg.history and not pair.committed:  # what the commit used stays what it used
             pair.agreed = True
             pair.renegotiating = False
         for k, values in msg.history:

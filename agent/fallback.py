@@ -59,6 +59,24 @@ def propagate_own(p: FloatArray, v: FloatArray, own_u: Sequence[FloatArray],
     return p_self[0], v_self[0]
 
 
+def latch_delay_steps(age_bound_s: float, dt_s: float) -> int:
+    """How many steps after its sample a control takes effect, from the bound the sample
+    carries (``sim.age``: a control is latched at the first boundary after it arrives; 0 in
+    lock-step, where the sim integrates once the controls are in)."""
+    return max(0, round(age_bound_s / dt_s))
+
+
+def predict_own(p: FloatArray, v: FloatArray, own_controls: Mapping[int, FloatArray],
+                step: int, delay_steps: int, dt_s: float) -> tuple[FloatArray, FloatArray]:
+    """A robot's own state when its control of ``step`` takes effect, ``delay_steps`` after
+    its state ``p``, ``v`` of ``step``: over step ``step + m`` the sim applies its control
+    of ``step + m - delay_steps`` (``applied_over`` the one before it when that one is not
+    known), integrated exactly."""
+    own_u = [applied_over(own_controls, step + m - delay_steps + 1, len(p))
+             for m in range(delay_steps)]
+    return propagate_own(p, v, own_u, dt_s)
+
+
 def braking_nominal(v_self: FloatArray, kd_per_s: float) -> FloatArray:
     """The nominal control of a braking robot (the safety filter still bounds it)."""
     out: FloatArray = -kd_per_s * np.asarray(v_self, dtype=np.float64)

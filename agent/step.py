@@ -565,6 +565,16 @@ class RobotStep:
                     status="brake" if braking else None, visible=held,
                     stamps=states.stamps, staleness_s=states.staleness_s)
 
+    def _nominal_at(self, step: int, p_own: FloatArray, v_own: FloatArray,
+                    age_bound_s: float) -> tuple[float, FloatArray, FloatArray] | None:
+        """Real time: when this step's control takes effect, and this robot's state then."""
+        dt = self.scenario.dt_s
+        delay = fallback.latch_delay_steps(age_bound_s, dt)
+        if not self.realtime or delay == 0:
+            return None
+        p_at, v_at = fallback.predict_own(p_own, v_own, self._own_controls, step, delay, dt)
+        return (step + delay) * dt, p_at, v_at
+
     def _begin(self, step: int, t_s: float, p: FloatArray, v: FloatArray, now: float, *,
                uncooperative: list[int], u_des: FloatArray | None, age_s: float,
                status: ControlStatus | None, visible: tuple[int, ...],
@@ -572,10 +582,11 @@ class RobotStep:
         self.phase = Phase.ROUNDS
         self._step_status = status
         self._step_t0 = now
+        nominal_at = self._nominal_at(step, p[self.robot], v[self.robot], age_s)
         out = self.machine.begin_step(step, t_s, p, v, uncooperative=uncooperative,
                                       u_des=u_des, age_s=age_s, visible=visible,
                                       stamps=stamps, staleness_s=staleness_s,
-                                      common=self.peers.common)
+                                      common=self.peers.common, nominal_at=nominal_at)
         self._arm(_Timer.DEADLINE, now + self.timing.step_deadline_s, step=step)
         self._send(out)
         self._progress(None, now)

@@ -229,9 +229,10 @@ def one_of_each_message() -> list[wire.Message]:
                   v=pack(rng.normal(size=6))),
         wire.RobotState(step=1, t_s=0.05, robot=0, p=pack([1.0, 2.0]), v=pack([0.0, 0.0])),
         wire.ShareBundle(step=1, src=0, entries=(wire.ShareEntry(
-            dst=1, history=((0, pack([0.5])), (1, pack([0.25]))), ack=0, converged=(False,)),)),
-        wire.Tick(step=1, t_s=0.05, n_robots=3, dim=2, p=pack(rng.normal(size=4)),
-                  v=pack(rng.normal(size=4)), view_of=2, robots=(0, 2), coupled=(0,)),
+            dst=1, history=((0, pack([0.5])), (1, pack([0.25]))), ack=0, converged=(False,),
+            stamps=(1, 1)),), state_step=1, p=pack([1.0, 2.0]), v=pack([0.0, 0.0])),
+        wire.Tick(step=1, t_s=0.05, n_robots=3, dim=2, p=pack(rng.normal(size=2)),
+                  v=pack(rng.normal(size=2)), view_of=2, robots=(2,)),
         wire.Control(step=1, robot=1, u=pack([0.1, -0.1]), u_des=pack([0.2, 0.0])),
         wire.Telemetry(step=1, robot=1, rounds=3, primal_residual_mps2=0.0,
                        dual_residual_mps2=0.0, solve_time_s=0.0, step_time_s=0.0,

@@ -20,9 +20,10 @@ class TrafficCounter:
 
     An ADMM bundle's key names its destinations (``robot/<src>/admm/to-<d1>-<d2>-``): the
     router delivers it to each of them once. A key without destinations (``robot/<src>/admm``,
-    an older layout) reaches every other robot. Each robot gets its own view of a tick
-    (``sim/view/<i>``); without views, every robot gets the full tick. "Delivered" follows the
-    routing. Counting only starts once ``start`` is called and stops at ``stop``.
+    an older layout) reaches every other robot, and so does a robot's state
+    (``robot/<src>/state``: every robot subscribes to every state). Each robot gets its own
+    sensor sample of a tick (``sim/sensor/<i>``). "Delivered" follows the routing. Counting
+    only starts once ``start`` is called and stops at ``stop``.
     """
 
     def __init__(self, n_robots: int) -> None:
@@ -33,9 +34,10 @@ class TrafficCounter:
         self.admm_out = np.zeros((n, 2))  # msgs, bytes published by robot i
         self.admm_to = np.zeros((n, 2))  # msgs, bytes addressed (by key) to robot i
         self.admm_unaddressed = np.zeros((n, 2))  # published without a destination in the key
-        self.other_out = np.zeros((n, 2))  # control + telemetry
+        self.other_out = np.zeros((n, 2))  # states, controls and telemetry
+        self.states_out = np.zeros((n, 2))  # msgs, bytes of robot i's states (to every robot)
         self.ticks = np.zeros(2)
-        self.views = np.zeros((n, 2))  # msgs, bytes of robot i's views
+        self.sensor = np.zeros((n, 2))  # msgs, bytes of robot i's sensor samples
 
     def start(self) -> None:
         with self._lock:
@@ -67,12 +69,14 @@ class TrafficCounter:
                 self._add(self.admm_to, dst, size)
         else:
             self._add(self.other_out, src, size)
+            if parts[2] == "state":
+                self._add(self.states_out, src, size)
 
-    def count_view_key(self, key: str, size: int) -> None:
-        """One view of ``size`` bytes on ``sim/view/<i>``."""
+    def count_sensor_key(self, key: str, size: int) -> None:
+        """One sensor sample of ``size`` bytes on ``sim/sensor/<i>``."""
         robot = key.rsplit("/", 1)[-1]
         if robot.isdigit():
-            self._add(self.views, int(robot), size)
+            self._add(self.sensor, int(robot), size)
 
     def declare(self, session: zenoh.Session, run: str) -> list[Any]:
         root = keys.run_root(run)
@@ -86,13 +90,13 @@ class TrafficCounter:
                     self.ticks[0] += 1
                     self.ticks[1] += len(sample.payload)
 
-        def on_view(sample: zenoh.Sample) -> None:
-            self.count_view_key(str(sample.key_expr), len(sample.payload))
+        def on_sensor(sample: zenoh.Sample) -> None:
+            self.count_sensor_key(str(sample.key_expr), len(sample.payload))
 
         return [session.declare_subscriber(f"{root}/robot/**", on_robot),
                 session.declare_subscriber(keys.sim_tick(run), on_tick),
-                session.declare_subscriber(keys.sim_view(run, 0).rsplit("/", 1)[0] + "/*",
-                                           on_view)]
+                session.declare_subscriber(keys.sim_sensor(run, 0).rsplit("/", 1)[0] + "/*",
+                                           on_sensor)]
 
     def per_robot(self, steps: int) -> Traffic:
         """Median over robots, per step."""
@@ -106,10 +110,9 @@ class TrafficCounter:
             admm_in = self.admm_to + (unaddressed[None, :] - self.admm_unaddressed)
             msgs_out = self.admm_out[:, 0] + self.other_out[:, 0]
             bytes_out = self.admm_out[:, 1] + self.other_out[:, 1]
-            ticks_in = self.views if self.views[:, 0].any() \
-                else np.broadcast_to(self.ticks, self.views.shape)
-            msgs_in = admm_in[:, 0] + ticks_in[:, 0]
-            bytes_in = admm_in[:, 1] + ticks_in[:, 1]
+            states_in = self.states_out.sum(axis=0)[None, :] - self.states_out
+            msgs_in = admm_in[:, 0] + self.sensor[:, 0] + states_in[:, 0]
+            bytes_in = admm_in[:, 1] + self.sensor[:, 1] + states_in[:, 1]
             return Traffic(
                 msgs_out=float(np.median(msgs_out)) / steps,
                 msgs_in=float(np.median(msgs_in)) / steps,

@@ -125,7 +125,7 @@ class Rogue:
         run, out = self.run, [keys.sim_tick(self.run)]
         for i in range(self.n):
             out += [keys.robot_control(run, i), keys.robot_telemetry(run, i),
-                    keys.robot_state(run, i), keys.sim_view(run, i)]
+                    keys.robot_state(run, i), keys.sim_sensor(run, i)]
             others = [j for j in range(self.n) if j != i]
             out += [keys.robot_admm_to(run, i, [j]) for j in others]
             out.append(keys.robot_admm_to(run, i, others))

@@ -6,7 +6,13 @@ are routed on. Whatever the order, no collision row is violated while both of it
 what the second relies on).
 
 This is the test that finds the ack-after-commit hole (``agent.admm``'s docstring): with the
-freeze removed it fails within a few dozen examples."""
+freeze removed it fails within a few dozen examples.
+
+The second test gives every robot its own knowledge of the others: states of different ages
+(some lost, some a step or three old), so the ends of a pair may build their rows from other
+states, renegotiate mid-step to the older ones, decide the coupling differently, or take a
+lost neighbour whole. Whatever each end knows and whatever the order of events, every
+collision row an end built holds for the committed controls while both ends report ``ok``."""
 
 from __future__ import annotations
 
@@ -16,6 +22,7 @@ from hypothesis import strategies as st
 
 from agent.admm import RobotAdmm, StepResult
 from agent.local_qp import COMMIT_FEASIBILITY_TOL_MPS2
+from agent.peers import PeerStates
 from protocol.messages import ShareRound
 from tests.support import random_case
 
@@ -24,16 +31,10 @@ MAX_EVENTS = 250
 _ACTIONS = ("deliver", "deliver", "deliver", "deliver", "duplicate", "drop", "timeout", "commit")
 
 
-@settings(max_examples=EXAMPLES, deadline=None,
-          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-@given(data=st.data(), seed=st.integers(0, 2**31 - 1), n=st.integers(2, 5),
-       dim=st.sampled_from([2, 3]), budget=st.integers(0, 12),
-       speed=st.sampled_from([0.4, 1.5]))
-def test_no_interleaving_breaks_a_row_while_both_ends_report_ok(
-        data: st.DataObject, seed: int, n: int, dim: int, budget: int, speed: float) -> None:
-    case = random_case(np.random.default_rng(seed), n, dim, speed_mps=speed)
-    robots = [RobotAdmm(i, case.scenario, max_rounds=budget) for i in range(n)]
-    pool: list[ShareRound] = []
+def _play(data: st.DataObject, robots: list[RobotAdmm], pool: list[ShareRound]
+          ) -> dict[int, StepResult]:
+    """Every event of a step in an order hypothesis picks; messages go on after commits."""
+    n = len(robots)
     results: dict[int, StepResult] = {}
 
     def settle(robot: RobotAdmm) -> None:
@@ -42,7 +43,6 @@ def test_no_interleaving_breaks_a_row_while_both_ends_report_ok(
             results[robot.robot] = robot.commit()
 
     for r in robots:
-        pool += r.begin_step(0, 0.0, case.p, case.v, u_des=case.u_des[r.robot])
         settle(r)
     for _ in range(MAX_EVENTS):
         if not pool and len(results) == n:
@@ -77,6 +77,37 @@ def test_no_interleaving_breaks_a_row_while_both_ends_report_ok(
             break
         msg = pool.pop(data.draw(st.integers(0, len(pool) - 1)))
         pool += robots[msg.dst].on_message(msg)
+    return results
+
+
+def _assert_agreeing_shares_ordered(robots: list[RobotAdmm],
+                                    results: dict[int, StepResult]) -> None:
+    for i, robot in enumerate(robots):
+        for j, share in results[i].shares.items():
+            pair, other_pair = robot.pairs[j], robots[j].pairs.get(i)
+            if i > j or other_pair is None or j not in results or i not in results[j].shares:
+                continue
+            if not (pair.agreed and not pair.disagreed
+                    and other_pair.agreed and not other_pair.disagreed):
+                continue  # not traded: each end keeps its rows alone (checked by the caller)
+            other = results[j].shares[i]
+            n_coll = sum(1 for r in pair.rows if r.kind == "collision")
+            assert np.all(share[:n_coll] >= other[:n_coll]), (i, j, share, other)
+
+
+@settings(max_examples=EXAMPLES, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@given(data=st.data(), seed=st.integers(0, 2**31 - 1), n=st.integers(2, 5),
+       dim=st.sampled_from([2, 3]), budget=st.integers(0, 12),
+       speed=st.sampled_from([0.4, 1.5]))
+def test_no_interleaving_breaks_a_row_while_both_ends_report_ok(
+        data: st.DataObject, seed: int, n: int, dim: int, budget: int, speed: float) -> None:
+    case = random_case(np.random.default_rng(seed), n, dim, speed_mps=speed)
+    robots = [RobotAdmm(i, case.scenario, max_rounds=budget) for i in range(n)]
+    pool: list[ShareRound] = []
+    for r in robots:
+        pool += r.begin_step(0, 0.0, case.p, case.v, u_des=case.u_des[r.robot])
+    results = _play(data, robots, pool)
 
     u = np.stack([results[i].u for i in range(n)])
     for row in case.problem.rows:
@@ -86,9 +117,62 @@ def test_no_interleaving_breaks_a_row_while_both_ends_report_ok(
         slack = float(row.g @ (u[row.i] - u[row.j])) - row.b
         assert slack >= -2 * COMMIT_FEASIBILITY_TOL_MPS2, (
             f"row ({row.i}, {row.j}) violated by {-slack:.3e} m/s^2, both ends ok")
-    for i in range(n):
-        for j, share in results[i].shares.items():
-            if i < j and i in results[j].shares:
-                other = results[j].shares[i]
-                n_coll = sum(1 for r in robots[i].pairs[j].rows if r.kind == "collision")
-                assert np.all(share[:n_coll] >= other[:n_coll]), (i, j, share, other)
+    _assert_agreeing_shares_ordered(robots, results)
+
+
+STEP = 3  # the step planned; states of steps 0..3 exist
+
+
+@settings(max_examples=EXAMPLES, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@given(data=st.data(), seed=st.integers(0, 2**31 - 1), n=st.integers(2, 5),
+       dim=st.sampled_from([2, 3]), budget=st.integers(0, 12),
+       speed=st.sampled_from([0.4, 1.5]))
+def test_states_of_different_ages_and_disagreeing_ends_break_no_row(
+        data: st.DataObject, seed: int, n: int, dim: int, budget: int, speed: float) -> None:
+    rng = np.random.default_rng(seed)
+    case = random_case(rng, n, dim, speed_mps=speed)
+    sc = case.scenario
+    dt = sc.dt_s
+    # Every robot's measured states of steps 0..STEP: the last one is the case's; before it,
+    # the robot came there under random accelerations within u_max.
+    u_max = sc.safety.u_max_mps2
+    history_p = {STEP: case.p.copy()}
+    history_v = {STEP: case.v.copy()}
+    for s in range(STEP - 1, -1, -1):
+        a = rng.uniform(-u_max, u_max, size=(n, dim)) / np.sqrt(dim)
+        v_prev = history_v[s + 1] - a * dt
+        history_p[s] = history_p[s + 1] - v_prev * dt - 0.5 * a * dt * dt
+        history_v[s] = v_prev
+    robots = [RobotAdmm(i, sc, max_rounds=budget) for i in range(n)]
+    pool: list[ShareRound] = []
+    for r in robots:
+        i = r.robot
+        peers = PeerStates(n, dim, dt, sc.nominal.kd_per_s, u_max)
+        for j in range(n):
+            # Which of robot j's states reached robot i (its own: all of them).
+            got = range(STEP + 1) if j == i else \
+                [s for s in range(STEP + 1) if data.draw(st.booleans())]
+            for s in got:
+                peers.store(j, s, history_p[s][j], history_v[s][j])
+        lost = [j for j in range(n) if j != i and data.draw(st.booleans())
+                and data.draw(st.booleans())]  # a quarter: its token went away
+        states = peers.assemble(STEP, lost)
+        pool += r.begin_step(STEP, STEP * dt, states.p, states.v, uncooperative=lost,
+                             u_des=case.u_des[i], visible=states.held(), stamps=states.stamps,
+                             staleness_s=states.staleness_s, common=peers.common)
+    results = _play(data, robots, pool)
+
+    for i, robot in enumerate(robots):
+        for j, pair in robot.pairs.items():
+            if results[i].status != "ok" or results[j].status != "ok":
+                continue
+            du = results[i].u - results[j].u if pair.first else results[j].u - results[i].u
+            for row in pair.rows:
+                if row.kind != "collision":
+                    continue
+                slack = float(row.g @ du) - row.b
+                assert slack >= -2 * COMMIT_FEASIBILITY_TOL_MPS2, (
+                    f"robot {i}'s row with {j} (stamps {pair.stamps}, agreed {pair.agreed}, "
+                    f"disagreed {pair.disagreed}) violated by {-slack:.3e} m/s^2, both ok")
+    _assert_agreeing_shares_ordered(robots, results)

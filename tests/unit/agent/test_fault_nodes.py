@@ -32,7 +32,6 @@ from sim import checkpoint as ckpt
 from sim.channel import ChannelModel
 from sim.dynamics import braking_mps2
 from sim.node import SimNode
-from sim.views import ViewBuilder
 from tests.support import make_scenario
 
 RUN = "unit"
@@ -44,6 +43,7 @@ class Recorded:
 
     def __init__(self) -> None:
         self.admm_sent: list[ShareBundle] = []
+        self.states_sent: list[RobotState] = []
         self.controls: list[Control] = []
         self.telemetry_sent: list[Telemetry] = []
         self.ticks: list[Tick] = []
@@ -52,6 +52,9 @@ class Recorded:
     def admm(self, message: ShareBundle) -> None:
         self.admm_sent.append(message)
 
+    def state(self, message: RobotState) -> None:
+        self.states_sent.append(message)
+
     def control(self, message: Control) -> None:
         self.controls.append(message)
         self.changed.set()
@@ -59,7 +62,7 @@ class Recorded:
     def telemetry(self, message: Telemetry) -> None:
         self.telemetry_sent.append(message)
 
-    def tick(self, message: Tick, views: list[Tick] | None = None) -> None:
+    def tick(self, message: Tick) -> None:
         self.ticks.append(message)
         self.changed.set()
 
@@ -96,8 +99,8 @@ SIM = Outbound("sim", key=None)
 
 
 def _view(sc: Scenario, tick: Tick, robot: int) -> Tick:
-    """Robot ``robot``'s view of ``tick``, as the sim sends it."""
-    return ViewBuilder(sc).views(tick)[robot]
+    """Robot ``robot``'s sensor sample of ``tick``, as the sim sends it."""
+    return tick.sensor_sample(robot)
 
 
 # --------------------------------------------------------------------------- agent
@@ -179,7 +182,7 @@ class _SimOutbox(Recorded):
         super().__init__()
         self.listener: _Answering | None = None
 
-    def tick(self, message: Tick, views: list[Tick] | None = None) -> None:
+    def tick(self, message: Tick) -> None:
         super().tick(message)
         if self.listener is not None:
             self.listener.on_tick(message)

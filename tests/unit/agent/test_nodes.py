@@ -16,12 +16,19 @@ import zenoh
 from agent.node import RobotNode
 from coordinator.reference.inmemory import run_inmemory
 from protocol import keys
-from protocol.messages import Control, ShareBundle, ShareRound, Telemetry, Tick, pack
+from protocol.messages import (
+    Control,
+    RobotState,
+    ShareBundle,
+    ShareRound,
+    Telemetry,
+    Tick,
+    pack,
+)
 from protocol.scenario import Scenario, load_scenario
 from protocol.transport import Inbound, Outbound
 from sim.channel import ChannelModel
 from sim.node import SimNode
-from sim.views import ViewBuilder
 
 SCENARIOS = Path(__file__).resolve().parents[3] / "scenarios"
 RUN = "unit"
@@ -58,6 +65,9 @@ class BusRobotOutbox:
         self.bus.put(keys.robot_admm_to(RUN, self.robot, message.destinations()),
                      self.out.encode(message))
 
+    def state(self, message: RobotState) -> None:
+        self.bus.put(keys.robot_state(RUN, self.robot), self.out.encode(message))
+
     def control(self, message: Control) -> None:
         self.bus.put(keys.robot_control(RUN, self.robot), self.out.encode(message))
 
@@ -71,11 +81,11 @@ class BusSimOutbox:
         self.out = Outbound("sim", key=None)
         self.ticks: list[Tick] = []
 
-    def tick(self, message: Tick, views: list[Tick]) -> None:
+    def tick(self, message: Tick) -> None:
         self.ticks.append(message)
         self.bus.put(keys.sim_tick(RUN), self.out.encode(message))
-        for i, view in enumerate(views):
-            self.bus.put(keys.sim_view(RUN, i), self.out.encode(view))
+        for i in range(message.n_robots):
+            self.bus.put(keys.sim_sensor(RUN, i), self.out.encode(message.sensor_sample(i)))
 
 
 def _robot(sc: Scenario, i: int, bus: LoopBus, loop: asyncio.AbstractEventLoop) -> RobotNode:
@@ -92,7 +102,8 @@ async def _run_world(sc: Scenario) -> tuple[BusSimOutbox, list[RobotNode]]:
                   inbound=Inbound("sim", key=None), loop=loop, linger_s=1.0)
     robots = [_robot(sc, i, bus, loop) for i in range(sc.n_robots)]
     for i, node in enumerate(robots):
-        bus.subscribe(keys.sim_view(RUN, i), node.on_tick_payload)
+        bus.subscribe(keys.sim_sensor(RUN, i), node.on_tick_payload)
+        bus.subscribe(keys.all_robots(RUN, "state"), node.on_state_payload)
         bus.subscribe(keys.admm_inbox(RUN, i), node.on_admm_payload)
         bus.subscribe(keys.robot_control(RUN, i), sim.on_control_payload)
 
@@ -170,7 +181,10 @@ async def test_malformed_and_forged_payloads_are_counted_not_raised() -> None:
 @pytest.mark.asyncio
 async def test_liveliness_marks_lost_robots_waits_when_the_sim_leaves() -> None:
     loop = asyncio.get_running_loop()
-    sc = load_scenario(SCENARIOS / "paper_ex1_rigid.toml")
+    # A run of 0.5 s: a robot whose coordinator is gone stops after its grace plus the run's
+    # remaining time (a robot cut off from everyone must still be there to rejoin).
+    sc = load_scenario(SCENARIOS / "paper_ex1_rigid.toml").model_copy(
+        update={"duration_s": 0.5})
     robot = _robot(sc, 0, LoopBus(loop), loop)
     robot.on_liveliness(keys.alive(RUN, "sim", 0), False)  # never seen: start-up, not a loss
     robot.on_liveliness(keys.alive(RUN, "robot", 3), False)
@@ -188,11 +202,11 @@ async def test_liveliness_marks_lost_robots_waits_when_the_sim_leaves() -> None:
     robot.on_liveliness(keys.alive(RUN, "coordinator", 0), True)
     robot.on_liveliness(keys.alive(RUN, "coordinator", 0), False)  # a lapsed lease ...
     robot.on_liveliness(keys.alive(RUN, "coordinator", 0), True)  # ... that came back
-    await asyncio.sleep(0.1)  # longer than the grace: the grace timer must have been cancelled
+    await asyncio.sleep(0.7)  # longer than grace + run: the timer must have been cancelled
     assert not robot.stopped.is_set()
     robot.on_liveliness(keys.alive(RUN, "coordinator", 0), False)  # gone for good
-    await asyncio.wait_for(robot.stopped.wait(), 2.0)
-    assert robot.step.stop_reason == "coordinator left the run"
+    await asyncio.wait_for(robot.stopped.wait(), 5.0)
+    assert robot.step.stop_reason == "coordinator left the run and the run's time is over"
 
 
 @pytest.mark.asyncio
@@ -243,7 +257,7 @@ async def test_a_message_a_robot_refuses_never_moves_its_replay_window() -> None
     n, dim = sc.n_robots, sc.dim
     full = Tick(step=0, t_s=0.0, n_robots=n, dim=dim, p=pack(np.zeros(n * dim)),
                 v=pack(np.zeros(n * dim)))
-    tick = ViewBuilder(sc).views(full)[1]  # robot 1's view: what its key carries
+    tick = full.sensor_sample(1)  # robot 1's own sample: what its key carries
     sim_out = Outbound("sim", key=None)
     high = sim_out._seq + 1_000  # ahead of the genuine sender, within the allowed skew
     robot.on_tick_payload(encode(tick.model_copy(update={"p": (0.0,)}), "sim", high))
@@ -255,5 +269,5 @@ async def test_a_message_a_robot_refuses_never_moves_its_replay_window() -> None
     robot.on_tick_payload(sim_out.encode(tick))
     robot.on_admm_payload(r0.encode(msg), 0)
     assert robot.inbound.rejected == 2, robot.inbound.rejections.counts
-    assert robot.machine.step == 0
+    assert robot.step.received == 2  # the sample and the bundle reached the machine
     robot.stop("test over")

@@ -55,17 +55,18 @@ def examples() -> list[Message]:
         ShareBundle(step=7, src=1, entries=(
             ShareEntry(dst=4, history=((3, pack(_rng_array((2,), 5))),
                                        (4, pack(_rng_array((2,), 6)))),
-                       ack=3, converged=(True, False), done=False),
+                       ack=3, converged=(True, False), done=False, stamps=(7, 7)),
             ShareEntry(dst=0, history=((4, pack(_rng_array((1,), 9))),), ack=4,
-                       converged=(True,), settled=True))),
+                       converged=(True,), settled=True)), state_step=7,
+                    p=pack(_rng_array((2,), 10)), v=pack(_rng_array((2,), 11))),
         Control(step=7, robot=2, u=pack(_rng_array((2,), 7)), u_des=pack(_rng_array((2,), 8)),
                 status="fallback"),
         Telemetry(step=7, robot=2, rounds=12, primal_residual_mps2=1e-6, dual_residual_mps2=2e-6,
                   solve_time_s=0.001, step_time_s=0.02, active_collision_rows=1,
                   messages_sent=40, messages_received=38, messages_dropped_injected=2),
         Command(name="goal", args={"x_m": 3.5, "label": "west", "point_m": [1.0, -2.0], "n": 2}),
-        Tick(step=7, t_s=0.35, n_robots=5, dim=2, p=pack(p[[1, 3]]), v=pack(v[[1, 3]]),
-             view_of=3, robots=(1, 3), coupled=(1,)),
+        Tick(step=7, t_s=0.35, n_robots=5, dim=2, p=pack(p[3]), v=pack(v[3]),
+             view_of=3, robots=(3,)),
     ]
 
 

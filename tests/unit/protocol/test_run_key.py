@@ -86,7 +86,7 @@ def test_every_key_has_its_owners() -> None:
     assert keys.owners_of(run, keys.robot_control(run, 3)) == ("robot/3",)
     assert keys.owners_of(run, keys.robot_admm_to(run, 3, [1])) == ("robot/3",)
     assert keys.owners_of(run, keys.robot_admm_to(run, 3, [4, 1, 12])) == ("robot/3",)
-    assert keys.owners_of(run, keys.sim_view(run, 2)) == ("sim",)
+    assert keys.owners_of(run, keys.sim_sensor(run, 2)) == ("sim",)
     assert keys.owners_of(run, keys.robot_state(run, 0)) == ("robot/0",)
     assert keys.owners_of(run, keys.sim_tick(run)) == ("sim",)
     assert keys.owners_of(run, keys.command(run, "stop")) == keys.COMMAND_SENDERS

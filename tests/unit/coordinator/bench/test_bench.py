@@ -117,31 +117,33 @@ def test_traffic_counter_follows_the_routing() -> None:
     counter._add(counter.admm_to, 2, 50)
     counter._add(counter.admm_out, 1, 80)
     counter._add(counter.admm_to, 0, 80)
-    counter.ticks += [1, 400]
+    for robot in range(3):
+        counter._add(counter.sensor, robot, 400)  # each robot's own sensor sample
     counter.stop()
     counter._add(counter.admm_out, 2, 10_000)  # after stop: not counted
     t = counter.per_robot(steps=1)
     # out: robot 0 sent 250 bytes in 3 msgs, robot 1 80 in 1, robot 2 nothing: median 80.
     assert (t.admm_msgs_out, t.admm_bytes_out) == (1.0, 80.0)
-    # in: ADMM delivered 80 / 200 / 50 plus a 400-byte tick each: 480, 600, 450.
+    # in: ADMM delivered 80 / 200 / 50 plus a 400-byte sensor sample each: 480, 600, 450.
     assert t.bytes_in == 480.0
     assert t.msgs_in == 2.0
 
 
-def test_traffic_counter_reads_bundle_keys_and_views() -> None:
-    """A bundle on ``to-1-2-`` reaches robots 1 and 2 once each; views count per robot and
-    replace the full tick."""
+def test_traffic_counter_reads_bundle_keys_states_and_sensor_samples() -> None:
+    """A bundle on ``to-1-2-`` reaches robots 1 and 2 once each; a state reaches every other
+    robot; sensor samples count per robot; the full tick is the coordinator's."""
     counter = TrafficCounter(3)
     counter.start()
     counter.count_robot_key("robot/0/admm/to-1-2-", 300)
     counter.count_robot_key("robot/1/admm/to-0-", 100)
     counter.count_robot_key("robot/2/control", 40)
+    counter.count_robot_key("robot/2/state", 50)
     counter.ticks += [1, 900]  # the full tick: the coordinator's, not a robot's
     for robot, size in ((0, 60), (1, 70), (2, 80)):
-        counter.count_view_key(f"safeform/v1/r/sim/view/{robot}", size)
+        counter.count_sensor_key(f"safeform/v1/r/sim/sensor/{robot}", size)
     t = counter.per_robot(steps=1)
-    # in: 100 + 60, 300 + 70, 300 + 80 -> median 370; out: 300, 100, 40 -> median 100.
-    assert (t.bytes_in, t.msgs_in, t.bytes_out) == (370.0, 2.0, 100.0)
+    # in: 100 + 60 + 50, 300 + 70 + 50, 300 + 80 -> median 380; out: 300, 100, 90 -> 100.
+    assert (t.bytes_in, t.msgs_in, t.bytes_out) == (380.0, 3.0, 100.0)
     assert counter.admm_unaddressed.sum() == 0
 
 
