@@ -1,5 +1,7 @@
 """What ``run.mcap`` holds: the run directory's file names, the record's own topics, and the
-JSON schema of every channel. Shared by the writer and the reader (``coordinator.record``).
+JSON schema of every safeform channel. Shared by the writer and the reader
+(``coordinator.record``); the Foxglove channels' schemas are the Foxglove SDK's
+(``coordinator.record.foxglove``).
 
 The schemas of messages recorded as the model sends them (Control, Telemetry, Command) are
 generated from the ``protocol.messages`` models, so a new field is described where it is
@@ -8,10 +10,13 @@ arrays the recorder writes.
 
 A run directory holds ``run.mcap`` and, once the recorder is closed, ``summary.json``.
 
-Channels of ``run.mcap`` (message encoding ``json``, schema encoding ``jsonschema``; Foxglove
-and ``mcap.reader.make_reader`` read it as is). Each message's ``log_time`` is the time the
-coordinator received it (ns, the clock of the ``t_recv_ns`` arguments); ``publish_time`` is the
-sim time of its step (ns since the start of the run) where known.
+Channels of ``run.mcap``: safeform's own in message encoding ``json`` with schema encoding
+``jsonschema``; Foxglove's well-known ones (``foxglove.*`` schemas) in ``protobuf``, with the
+SDK's descriptors as schemas (records of format version 1 wrote them as JSON too, and
+``load_run`` reads both). Foxglove and ``mcap.reader.make_reader`` read it as is. Each
+message's ``log_time`` is the time the coordinator received it (ns, the clock of the
+``t_recv_ns`` arguments); ``publish_time`` is the sim time of its step (ns since the start of
+the run) where known.
 
 Topics, each ``topic`` (schema): one message per ...
 
@@ -27,8 +32,9 @@ Topics, each ``topic`` (schema): one message per ...
   ``--record-admm`` (``params["record_admm"]``): step and sending robot, the ADMM messages
   it sent as the coordinator saw them, aggregated.
 - ``/metrics/step`` (safeform.StepMetrics): derived live metrics (formation error, segment
-  minimum distance, step latency, ADMM rounds and primal residual, messages sent and
-  received, ADMM messages seen, run totals of injected drops and rejected messages) at the
+  minimum distance, step latency, controls received, braking and not applied as committed,
+  ADMM rounds and primal residual, messages sent and received, ADMM messages seen, run
+  totals of injected drops and rejected messages) at the
   scene rate (below); each field plots directly in Foxglove's Plot panel
   (``/metrics/step.min_pair_distance_m``).
 - ``/viz/scene`` (foxglove.SceneUpdate): the 3D scene (robots, safety discs of radius
@@ -41,23 +47,25 @@ The scene rate (``params["scene_hz"]``, ``--scene-hz``, 10 Hz of sim time by def
 one tick every ``params["scene_stride_steps"]`` steps, step 0 and the last tick always; the
 ticks themselves are all recorded, and everything ``load_run`` returns comes from them, the
 controls and the telemetry.
-- ``/run/events`` (foxglove.Log): event (liveliness joins and losses, warnings).
+- ``/run/events`` (foxglove.Log): event (liveliness joins and losses, crashes, restarts,
+  network faults, commands, warnings).
 - ``/run/summary`` (safeform.RunSummary): run, written last (also in ``summary.json``).
 
-Vectors are JSON arrays; a state or control of N robots is N arrays of ``dim`` numbers.
-Non-finite numbers are written as ``null`` (JSON has no NaN) and read back as NaN.
+In the JSON channels vectors are JSON arrays; a state or control of N robots is N arrays of
+``dim`` numbers. Non-finite numbers are written as ``null`` (JSON has no NaN) and read back
+as NaN.
 """
 
 from __future__ import annotations
 
 from typing import Any, Literal
 
-from coordinator.record import foxglove
 from protocol.messages import Command, Control, Telemetry, Tick
 
 MCAP_NAME = "run.mcap"
 SUMMARY_NAME = "summary.json"
-RECORD_FORMAT_VERSION = 1
+# 2: the Foxglove channels (scene, poses, events) in protobuf through the Foxglove SDK.
+RECORD_FORMAT_VERSION = 2
 
 TOPIC_PARAMS = "/run/params"
 TOPIC_SUMMARY = "/run/summary"
@@ -148,7 +156,10 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "safeform.StepMetrics",
         "Live metrics at a tick: formation error (m), smallest pair distance over the step's "
         "segment (m; at the tick itself if the step's control is unknown), step latency (ms, "
-        "tick received to last control received; null if not measured), the largest ADMM "
+        "tick received to last control received; null if not measured), the controls "
+        "received, those braking (status brake or fallback) and those the sim did not apply "
+        "as committed (held after a loss or lateness, braked for a missing one, or "
+        "disturbed; null until the next tick), the largest ADMM "
         "round count and primal residual (m/s^2) over the robots' telemetry, the messages the "
         "robots sent and received in the step (their telemetry counters' increase: ADMM "
         "messages, controls, ticks), the ADMM messages the coordinator saw (null unless "
@@ -157,6 +168,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "without telemetry).",
         {"step": _INT, "t_s": _NUMBER, "formation_error_m": _NUMBER,
          "min_pair_distance_m": _NUMBER, "step_latency_ms": _NUMBER, "controls_received": _INT,
+         "braking_controls": _INT, "overridden_controls": {"type": ["integer", "null"]},
          "max_rounds": {"type": ["integer", "null"]}, "max_primal_residual_mps2": _NUMBER,
          "messages_sent": {"type": ["integer", "null"]},
          "messages_received": {"type": ["integer", "null"]},
@@ -167,16 +179,6 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "safeform.RunSummary": {"title": "safeform.RunSummary", "type": "object",
                             "description": "coordinator.analysis.summary.summarize output",
                             "additionalProperties": True},
-    "foxglove.Log": _object(
-        "foxglove.Log", "A log message",
-        {"timestamp": {"type": "object", "properties": {
-            "sec": {"type": "integer", "minimum": 0},
-            "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}},
-         "level": {"type": "integer", "enum": [0, 1, 2, 3, 4, 5]},
-         "message": {"type": "string"}, "name": {"type": "string"},
-         "file": {"type": "string"}, "line": {"type": "integer", "minimum": 0}},
-    ),
-    **foxglove.SCHEMAS,
 }
 
 

@@ -13,16 +13,18 @@ import json
 import math
 import struct
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import zstandard
+from google.protobuf.message import DecodeError
 from mcap.exceptions import McapError
-from mcap.records import Channel, Footer, Message
+from mcap.records import Channel, Footer, Message, Schema
 from mcap.stream_reader import StreamReader
+from mcap_protobuf.decoder import DecoderFactory
 from numpy.typing import NDArray
 
 from coordinator.record.channels import (
@@ -279,27 +281,53 @@ def telemetry_counts(store: RecordStore, n_ticks: int, n_robots: int) -> dict[st
 
 def _read_mcap(path: Path) -> tuple[list[tuple[str, dict[str, Any], int]], bool]:
     """Every message as ``(topic, payload, log_time_ns)`` in file order, and whether the file
-    is complete. A truncated file (coordinator killed) yields what precedes the damage."""
+    is complete. A truncated file (coordinator killed) yields what precedes the damage.
+
+    JSON channels are decoded as they are; of the protobuf ones (Foxglove's) only the events
+    are read (``_log_payload``), the scene and poses are skipped: they are drawn from the
+    ticks, and decoding them would only cost time."""
     out: list[tuple[str, dict[str, Any], int]] = []
     channels: dict[int, Channel] = {}
+    schemas: dict[int, Schema] = {}
+    decoders: dict[int, Callable[[bytes], Any]] = {}
+    protobuf = DecoderFactory()  # per file: it caches its decoders by the file's schema ids
     complete = False
     with open(path, "rb") as f:
         try:
             for record in StreamReader(f).records:
-                if isinstance(record, Channel):
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
                     channels[record.id] = record
                 elif isinstance(record, Message) and record.channel_id in channels:
-                    topic = channels[record.channel_id].topic
-                    if topic.startswith(VIZ_PREFIX):
-                        continue  # derived from the ticks; decoding it would only cost time
-                    out.append((topic, json.loads(record.data), record.log_time))
+                    channel = channels[record.channel_id]
+                    if channel.topic.startswith(VIZ_PREFIX):
+                        continue
+                    if channel.message_encoding == "json":
+                        out.append((channel.topic, json.loads(record.data), record.log_time))
+                    elif channel.topic == TOPIC_EVENTS:
+                        decode = decoders.get(channel.id)
+                        if decode is None:
+                            decode = protobuf.decoder_for(channel.message_encoding,
+                                                           schemas.get(channel.schema_id))
+                            if decode is None:
+                                continue  # an encoding no decoder knows: not ours
+                            decoders[channel.id] = decode
+                        out.append((channel.topic, _log_payload(decode(record.data)),
+                                    record.log_time))
                 elif isinstance(record, Footer):
                     complete = True
-        except (McapError, EOFError, ValueError, OSError, struct.error, zstandard.ZstdError):
+        except (McapError, EOFError, ValueError, OSError, struct.error, zstandard.ZstdError,
+                DecodeError):
             # Truncated or damaged tail: what came before is still a valid prefix.
             complete = False
     return out, complete
 
+
+def _log_payload(log: Any) -> dict[str, Any]:
+    """A decoded ``foxglove.Log`` (protobuf) as the JSON ``foxglove.Log`` of older records."""
+    return {"timestamp": {"sec": int(log.timestamp.seconds), "nsec": int(log.timestamp.nanos)},
+            "level": int(log.level), "message": str(log.message), "name": str(log.name)}
 
 
 def _robot_of(topic: str) -> int:

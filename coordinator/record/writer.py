@@ -43,7 +43,6 @@ from coordinator.record import foxglove
 from coordinator.record.admm_messages import AdmmMessageLog
 from coordinator.record.channels import (
     DEFAULT_SCENE_HZ,
-    FOXGLOVE_LEVEL,
     MCAP_NAME,
     MISSING_STATUS,
     RECORD_FORMAT_VERSION,
@@ -55,6 +54,7 @@ from coordinator.record.channels import (
     TOPIC_SUMMARY,
     EventLevel,
 )
+from coordinator.record.live import ChannelSchema, LiveSink
 from coordinator.record.reader import (
     LoadedRun,
     RecordStore,
@@ -105,13 +105,15 @@ class RunRecorder:
 
     def __init__(self, out_dir: Path, scenario: Scenario, *, scenario_path: str, run_id: str,
                  mode: str, seed: int, latency_measured: bool = True,
-                 record_admm: bool = False, scene_hz: float = DEFAULT_SCENE_HZ) -> None:
+                 record_admm: bool = False, scene_hz: float = DEFAULT_SCENE_HZ,
+                 live: LiveSink | None = None) -> None:
         """``scenario_path`` is the TOML file the scenario came from ("" for none: the record
         then holds the validated model only). ``latency_measured=False`` marks a run without
         message latency (a replayed in-memory run): step latency is recorded as unknown.
         ``record_admm``: record the ADMM messages ``on_admm`` is handed (else they are only
         counted, ``admm_ignored``). ``scene_hz``: the rate (Hz of sim time) of the scene,
-        poses and live metrics (``scene_stride_steps``)."""
+        poses and live metrics (``scene_stride_steps``). ``live``: a live view
+        (``coordinator.record.live``) handed every message written on a channel it shows."""
         self.out_dir = Path(out_dir)
         self.scenario = scenario
         self.run_id = keys.check_run_id(run_id)
@@ -148,8 +150,10 @@ class RunRecorder:
             "after_close": 0,
         }
         self._reported: set[str] = set()
+        self._live = live
         self._schema_ids: dict[str, int] = {}
         self._channel_ids: dict[str, int] = {}
+        self._channel_schemas: dict[str, ChannelSchema] = {}
 
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.path = self.out_dir / MCAP_NAME
@@ -161,6 +165,8 @@ class RunRecorder:
         self._t_start_ns = time.time_ns()
         toml_text = self._read_toml(scenario_path)
         self.params = self._params(toml_text)
+        if live is not None:
+            live.set_params(self.params)
         self._writer.add_metadata("safeform", {
             "run_id": run_id, "mode": mode, "seed": str(seed), "scenario": scenario.name,
             "scenario_path": scenario_path, "format_version": str(RECORD_FORMAT_VERSION)})
@@ -282,6 +288,9 @@ class RunRecorder:
             payload = command.model_dump(mode="json")
             self._write(keys.command(self.run_id, command.name), "safeform.Command", payload,
                         t_recv_ns, 0)
+            # Also an event: a viewer's log shows when the operator steered the run.
+            args = " ".join(f"{k}={v}" for k, v in sorted(command.args.items()))
+            self._event_locked(f"command {command.name} {args}".rstrip(), t_recv_ns, "info")
 
     def on_event(self, text: str, t_ns: int, level: EventLevel = "info") -> None:
         """A free-text event (liveliness join/loss, warning) on ``/run/events``."""
@@ -375,10 +384,8 @@ class RunRecorder:
     def _event_locked(self, text: str, t_ns: int, level: EventLevel) -> None:
         t_ns = max(0, int(t_ns))
         self._store.events.append((t_ns, level, text))
-        payload = {"timestamp": {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000},
-                   "level": FOXGLOVE_LEVEL[level], "message": text, "name": "coordinator",
-                   "file": "", "line": 0}
-        self._write(TOPIC_EVENTS, "foxglove.Log", payload, t_ns, 0)
+        self._write_foxglove(TOPIC_EVENTS, foxglove.LOG_SCHEMA,
+                             foxglove.log_message(text, t_ns, level), t_ns, 0)
 
     def _step_ns(self, step: int) -> int:
         tick = self._store.ticks.get(step)
@@ -386,19 +393,45 @@ class RunRecorder:
 
     def _write(self, topic: str, schema: str, payload: dict[str, Any], log_time_ns: int,
                publish_time_ns: int) -> None:
+        """One message of a safeform channel (JSON, ``channels.SCHEMAS[schema]``)."""
+        channel_schema = self._channel_schemas.get(schema)
+        if channel_schema is None:
+            channel_schema = ChannelSchema(schema, "jsonschema",
+                                           json.dumps(SCHEMAS[schema]).encode(), "json")
+            self._channel_schemas[schema] = channel_schema
+        self._write_bytes(topic, channel_schema, _encode(payload), log_time_ns,
+                          publish_time_ns)
+
+    def _write_foxglove(self, topic: str, schema: str, message: foxglove.FoxgloveMessage,
+                        log_time_ns: int, publish_time_ns: int) -> None:
+        """One message of a Foxglove channel: the SDK's typed message, encoded once (protobuf)
+        for the file and the live view alike."""
+        channel_schema = self._channel_schemas.get(schema)
+        if channel_schema is None:
+            sdk = foxglove.SCHEMAS[schema]
+            channel_schema = ChannelSchema(sdk.name, sdk.encoding, sdk.data,
+                                           foxglove.MESSAGE_ENCODING)
+            self._channel_schemas[schema] = channel_schema
+        self._write_bytes(topic, channel_schema, message.encode(), log_time_ns,
+                          publish_time_ns)
+
+    def _write_bytes(self, topic: str, schema: ChannelSchema, data: bytes, log_time_ns: int,
+                     publish_time_ns: int) -> None:
         channel = self._channel_ids.get(topic)
         if channel is None:
-            schema_id = self._schema_ids.get(schema)
+            schema_id = self._schema_ids.get(schema.name)
             if schema_id is None:
                 schema_id = int(self._writer.register_schema(
-                    name=schema, encoding="jsonschema",
-                    data=json.dumps(SCHEMAS[schema]).encode()))
-                self._schema_ids[schema] = schema_id
+                    name=schema.name, encoding=schema.encoding, data=schema.data))
+                self._schema_ids[schema.name] = schema_id
             channel = int(self._writer.register_channel(
-                topic=topic, message_encoding="json", schema_id=schema_id))
+                topic=topic, message_encoding=schema.message_encoding, schema_id=schema_id))
             self._channel_ids[topic] = channel
-        self._writer.add_message(channel_id=channel, log_time=max(0, int(log_time_ns)),
-                                 data=_encode(payload), publish_time=max(0, publish_time_ns))
+        log_time_ns = max(0, int(log_time_ns))
+        self._writer.add_message(channel_id=channel, log_time=log_time_ns, data=data,
+                                 publish_time=max(0, publish_time_ns))
+        if self._live is not None and self._live.shows(topic):
+            self._live.publish(topic, schema, data, log_time_ns)
 
     def _maybe_flush_file(self) -> None:
         now = time.monotonic()
@@ -429,17 +462,17 @@ class RunRecorder:
                 reference_m=ref.positions,
                 reference_centre_m=ref.centre if self.scenario.formation is not None else None,
                 obstacles=self.scenario.obstacles)
-            self._write(foxglove.TOPIC_SCENE, "foxglove.SceneUpdate", scene, t_recv_ns,
-                        _sim_ns(tick.t_s))
+            self._write_foxglove(foxglove.TOPIC_SCENE, foxglove.SCENE_SCHEMA, scene,
+                                 t_recv_ns, _sim_ns(tick.t_s))
         for i in range(self._n):
             if not np.all(np.isfinite(p[i])):
-                continue  # JSON has no NaN; a pose of null coordinates helps no one
+                continue  # a pose of NaN coordinates helps no one
             heading = foxglove.heading_quaternion(v[i]) if np.all(np.isfinite(v[i])) else None
             if heading is not None:
                 self._heading[i] = heading
-            self._write(foxglove.robot_pose_topic(i), "foxglove.PoseInFrame",
-                        foxglove.pose_in_frame(p[i], self._heading[i], t_recv_ns), t_recv_ns,
-                        _sim_ns(tick.t_s))
+            self._write_foxglove(foxglove.robot_pose_topic(i), foxglove.POSE_SCHEMA,
+                                 foxglove.pose_in_frame(p[i], self._heading[i], t_recv_ns),
+                                 t_recv_ns, _sim_ns(tick.t_s))
 
     def _write_metrics(self, step: int) -> None:
         """Live metrics of tick ``step``; its segment needs the next tick's ``u_applied``."""
@@ -466,6 +499,12 @@ class RunRecorder:
             if self._latency_measured else None,
             "controls_received": sum(1 for i in range(self._n)
                                      if (step, i) in self._store.controls),
+            "braking_controls": sum(1 for i in range(self._n)
+                                    if (step, i) in self._store.controls
+                                    and self._store.controls[(step, i)][0]["status"]
+                                    in BRAKING_STATUSES),
+            "overridden_controls": _overridden(self._store, step, self._n,
+                                               None if nxt is None else nxt[0]),
             "max_rounds": max((t["rounds"] for t in tels), default=None),
             "max_primal_residual_mps2": max((t["primal_residual_mps2"] for t in tels),
                                             default=None),
@@ -504,6 +543,30 @@ class RunRecorder:
             "record_admm": self._admm_log is not None, "scene_hz": self._scene_hz,
             "scene_stride_steps": self._scene_stride,
         }
+
+
+# A control with one of these statuses brakes instead of following the formation.
+BRAKING_STATUSES = ("brake", "fallback")
+# The applied control matches the committed one to the tick's float round trip.
+_APPLIED_TOLERANCE_MPS2 = 1e-9
+
+
+def _overridden(store: RecordStore, step: int, n_robots: int,
+                next_tick: dict[str, Any] | None) -> int | None:
+    """How many robots' applied control over ``step`` (the next tick's ``u_applied``) is not
+    the one they committed for it: held after a lost or late control, braked by the sim for
+    a missing one, or with a scenario's disturbance added. None while the next tick is
+    unknown."""
+    if next_tick is None or not len(next_tick["u_applied"]):
+        return None
+    applied = floats(next_tick["u_applied"])
+    count = 0
+    for i in range(n_robots):
+        control = store.controls.get((step, i))
+        if control is None or not np.allclose(applied[i], floats(control[0]["u"]),
+                                              rtol=0.0, atol=_APPLIED_TOLERANCE_MPS2):
+            count += 1
+    return count
 
 
 def _nonfinite_as_strings(value: Any) -> Any:

@@ -211,8 +211,11 @@ def test_mcap_channels_schemas_and_counts(tmp_path: Path, scenario: Scenario,
                   for cid, ch in mcap_summary.channels.items()}
         payloads: dict[str, list[dict[str, object]]] = {}
         for schema, channel, message in reader.iter_messages():
-            assert schema is not None and schema.encoding == "jsonschema"
-            assert channel.message_encoding == "json"
+            assert schema is not None
+            if schema.name.startswith("foxglove."):  # the SDK's: tests/.../test_foxglove_record
+                assert (schema.encoding, channel.message_encoding) == ("protobuf", "protobuf")
+                continue
+            assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
             payload = json.loads(message.data)
             spec = json.loads(schema.data)
             if spec.get("additionalProperties") is False:
@@ -234,6 +237,9 @@ def test_mcap_channels_schemas_and_counts(tmp_path: Path, scenario: Scenario,
     assert [t["step"] for t in ticks] == list(range(STEPS + 1)) and ticks[0]["u_applied"] == []
     metrics = payloads["/metrics/step"]
     assert [m["controls_received"] for m in metrics] == [n] * STEPS + [0]
+    # The synthetic sim applies every committed control; robot 3 falls back in step 2.
+    assert [m["overridden_controls"] for m in metrics] == [0] * STEPS + [None]
+    assert [m["braking_controls"] for m in metrics] == [0, 0, 1, 0, 0]
     assert metrics[0]["step_latency_ms"] == float(n)
     assert [m["messages_sent"] for m in metrics] == [SENT_PER_STEP * n] * STEPS + [None]
     assert [m["admm_messages"] for m in metrics] == \

@@ -21,11 +21,13 @@ from coordinator.reference.replay import record_inmemory, summary_from_record
 from protocol import keys
 from protocol.messages import Command
 from protocol.scenario import DiscObstacle, PolygonObstacle, Scenario, load_scenario
+from tests.foxglove_support import encoded, record_messages
 
 ROOT = Path(__file__).resolve().parents[4]
 EX3 = ROOT / "scenarios" / "paper_ex3_circle_to_triangle.toml"
 STEPS = 60
 RUN_ID = "inmemory"
+LINE_LOOP, LINE_LIST = 1, 2  # foxglove.LinePrimitive.Type as a client decodes it
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +57,7 @@ def _messages(run_dir: Path) -> tuple[dict[str, tuple[str, int]],
                                       dict[str, list[tuple[dict[str, Any], int]]],
                                       dict[str, dict[str, Any]]]:
     """Per topic: (schema name, message count), the decoded payloads with log times, and
-    the schemas by name."""
+    the JSON schemas by name (safeform's channels; Foxglove's are the SDK's protobuf)."""
     channels: dict[str, tuple[str, int]] = {}
     payloads: dict[str, list[tuple[dict[str, Any], int]]] = {}
     schemas: dict[str, dict[str, Any]] = {}
@@ -65,13 +67,15 @@ def _messages(run_dir: Path) -> tuple[dict[str, tuple[str, int]],
         assert summary is not None and summary.statistics is not None
         for cid, ch in summary.channels.items():
             schema = summary.schemas[ch.schema_id]
-            assert schema.encoding == "jsonschema" and ch.message_encoding == "json"
+            if schema.name.startswith("foxglove."):
+                assert schema.encoding == "protobuf" and ch.message_encoding == "protobuf"
+            else:
+                assert schema.encoding == "jsonschema" and ch.message_encoding == "json"
+                schemas[schema.name] = json.loads(schema.data)
             channels[ch.topic] = (schema.name,
                                   summary.statistics.channel_message_counts[cid])
-            schemas[schema.name] = json.loads(schema.data)
-        for _, channel, message in reader.iter_messages():
-            payloads.setdefault(channel.topic, []).append(
-                (json.loads(message.data), message.log_time))
+    for topic, _, _, payload, log_ns, _ in record_messages(run_dir / "run.mcap"):
+        payloads.setdefault(topic, []).append((payload, log_ns))
     return channels, payloads, schemas
 
 
@@ -205,16 +209,18 @@ def test_mcap_channels_schemas_and_counts(run_dir: Path, scenario: Scenario) -> 
 def test_every_message_conforms_to_its_schema(run_dir: Path) -> None:
     channels, payloads, schemas = _messages(run_dir)
     for topic, messages in payloads.items():
+        if channels[topic][0].startswith("foxglove."):
+            continue  # protobuf: the SDK's encoder wrote it to its own schema
         schema = schemas[channels[topic][0]]
         for payload, _ in messages[:3] + messages[-2:]:
             _conforms(payload, schema, topic)
-    # The checker itself bites: a scene without entities, a colour out of range.
+    # The checker itself bites: a tick without its fields, a step that is not an integer.
     with pytest.raises(AssertionError, match="missing"):
-        _conforms({"deletions": []}, schemas["foxglove.SceneUpdate"])
-    scene = json.loads(json.dumps(payloads["/viz/scene"][0][0]))
-    scene["entities"][0]["spheres"][0]["color"]["a"] = 2.0
-    with pytest.raises(AssertionError, match=r"color\.a"):
-        _conforms(scene, schemas["foxglove.SceneUpdate"])
+        _conforms({"step": 0}, schemas["safeform.Tick"])
+    tick = json.loads(json.dumps(payloads[keys.sim_tick(RUN_ID)][0][0]))
+    tick["step"] = 0.5
+    with pytest.raises(AssertionError, match=r"step"):
+        _conforms(tick, schemas["safeform.Tick"])
 
 
 def test_scene_shows_robots_discs_edges_and_reference(run_dir: Path, run: LoadedRun,
@@ -236,9 +242,9 @@ def test_scene_shows_robots_discs_edges_and_reference(run_dir: Path, run: Loaded
             assert disc["size"]["x"] == disc["size"]["y"] == d_min  # radius d_min/2
             assert 0 < disc["color"]["a"] < 1
             assert robot["texts"][0]["text"] == str(i)
-            assert robot["timestamp"] == foxglove.timestamp(log_ns)
+            assert robot["timestamp"] == {"sec": log_ns // 10**9, "nsec": log_ns % 10**9}
         (lines,) = by_id["formation_edges"]["lines"]
-        assert lines["type"] == foxglove.LINE_LIST and len(lines["points"]) == 2 * len(edges)
+        assert lines["type"] == LINE_LIST and len(lines["points"]) == 2 * len(edges)
         first = lines["points"][0]
         assert [first["x"], first["y"]] == list(run.p[k, edges[0][0]])
         assert len(by_id["reference"]["spheres"]) == n
@@ -291,18 +297,18 @@ def test_scene_draws_obstacles_and_3d_safety_spheres() -> None:
     obstacles = [DiscObstacle(centre_m=[1.0, 2.0, 0.0], radius_m=0.5, velocity_mps=[1.0, 0, 0]),
                  DiscObstacle(centre_m=[0.0, 0.0, 1.0], radius_m=0.2)]
     p = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.5]])
-    scene = foxglove.scene_update(t_ns=5, t_s=2.0, p_m=p, v_mps=np.zeros((2, 3)), d_min_m=0.4,
-                                  edges=[(0, 1)], reference_m=p, reference_centre_m=p[0],
-                                  obstacles=obstacles)
+    scene = encoded(foxglove.scene_update(
+        t_ns=5, t_s=2.0, p_m=p, v_mps=np.zeros((2, 3)), d_min_m=0.4, edges=[(0, 1)],
+        reference_m=p, reference_centre_m=p[0], obstacles=obstacles))
     by_id = {e["id"]: e for e in scene["entities"]}
     assert len(by_id["robot/0"]["spheres"]) == 2 and not by_id["robot/0"]["cylinders"]
     assert by_id["robot/0"]["spheres"][1]["size"]["x"] == 0.4
     moved = by_id["obstacles"]["spheres"][0]["pose"]["position"]
     assert (moved["x"], moved["y"]) == (3.0, 2.0)  # centre + velocity * t
     polygon = PolygonObstacle(vertices_m=[[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
-    flat = foxglove.scene_update(t_ns=5, t_s=0.0, p_m=p[:, :2], v_mps=np.zeros((2, 2)),
-                                 d_min_m=0.4, edges=[], reference_m=p[:, :2],
-                                 reference_centre_m=p[0, :2], obstacles=[polygon])
+    flat = encoded(foxglove.scene_update(
+        t_ns=5, t_s=0.0, p_m=p[:, :2], v_mps=np.zeros((2, 2)), d_min_m=0.4, edges=[],
+        reference_m=p[:, :2], reference_centre_m=p[0, :2], obstacles=[polygon]))
     (loop,) = {e["id"]: e for e in flat["entities"]}["obstacles"]["lines"]
-    assert loop["type"] == foxglove.LINE_LOOP and len(loop["points"]) == 3
+    assert loop["type"] == LINE_LOOP and len(loop["points"]) == 3
     assert {e["id"]: e for e in flat["entities"]}["formation_edges"]["lines"] == []
