@@ -16,13 +16,14 @@ collision, 1 otherwise, 2 and 130 likewise.
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import math
 import re
 import time
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 import zenoh
@@ -45,6 +46,9 @@ from protocol.transport import resolve_run_key
 from protocol.zconfig import load_user_config
 from sim.channel import parse_latency_spec
 from sim.options import Mode, effective_scenario
+
+if TYPE_CHECKING:  # the live view pulls in the Foxglove SDK; only --live needs it
+    from coordinator.record.live import LiveView
 
 EXIT_USAGE = 2
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -178,7 +182,7 @@ def _print_summary(console: Console, outcome: RunOutcome) -> None:
 
 
 async def _run_async(options: LaunchOptions, scenario: Scenario,
-                     progress: ProgressView) -> RunOutcome:
+                     progress: ProgressView, live: LiveView | None = None) -> RunOutcome:
     # Local: the recorder pulls in the analysis (scipy, OSQP), which `safeform cmd` and the
     # other light commands do not need at start-up.
     from coordinator.record.writer import RunRecorder
@@ -191,7 +195,9 @@ async def _run_async(options: LaunchOptions, scenario: Scenario,
             interrupt.set()
 
     with signals_handled(on_signal):
-        return await launch_run(options, scenario, progress, recorder_factory=RunRecorder,
+        # The live view is fed by the recorder, from what the coordinator receives anyway.
+        factory = RunRecorder if live is None else functools.partial(RunRecorder, live=live)
+        return await launch_run(options, scenario, progress, recorder_factory=factory,
                                 interrupt=interrupt)
 
 
@@ -259,6 +265,11 @@ def run(
         "--router-restart", metavar="T", help="with --hosts: kill the router at T s of run "
         "time and start it again on the same address (repeatable)", show_default=False)
     ] = None,
+    live: Annotated[int | None, typer.Option(
+        "--live", metavar="PORT", min=0, max=65535, help="watch the run in Foxglove while it "
+        "goes: serve the record's scene, poses, metrics, events and parameters over the "
+        "Foxglove WebSocket protocol on ws://localhost:PORT (8765 is Foxglove's default; 0: "
+        "any free port, printed)", show_default=False)] = None,
 ) -> None:
     """Launch the sim and one agent per robot over Zenoh, record the run, print a summary.
 
@@ -302,44 +313,77 @@ def run(
         err.print("error: --hosts starts its own router and every process: it takes none of "
                   "--in-memory, --router, --no-launch", highlight=False, markup=False)
         raise typer.Exit(EXIT_USAGE)
-    if in_memory:
-        if router is not None or no_launch or restart_crashed or key_file is not None \
-                or zenoh_config is not None or record_admm:
-            err.print("error: --in-memory runs no processes: it takes none of --router, "
-                      "--no-launch, --restart-crashed, --key-file, --zenoh-config, "
-                      "--record-admm", highlight=False, markup=False)
-            raise typer.Exit(EXIT_USAGE)
-        effective = effective_scenario(loaded, seed=seed,
-                                       mode=None if mode is None else _MODES[mode],
-                                       drop=drop, latency_ms=latency_ms)
-        outcome, worst_share_mps2 = _run_in_memory(effective, path, out_dir, rid, central,
-                                                   scene_hz)
-        _print_summary(console, outcome)
-        console.print(f"  committed shares: worst row miss {worst_share_mps2:.2e} m/s^2",
-                      highlight=False, markup=False)
-        if not no_report:
-            _report(console, err, out_dir, gif=gif)
-        raise typer.Exit(outcome.exit_code if worst_share_mps2 == 0.0 else 1)
-    options = LaunchOptions(
-        scenario_path=path, out_dir=out_dir, run_id=rid, seed=seed,
-        mode=None if mode is None else _MODES[mode], drop=drop, latency_ms=latency_ms,
-        router=router, timeout_s=timeout_s or None, launch=not no_launch,
-        restart_crashed=restart_crashed, key_file=key_file, zenoh_config=zenoh_config,
-        unsafe_start=tuple(unsafe), central_steps=central, record_admm=record_admm,
-        scene_hz=scene_hz)
-    if hosts:
-        raise typer.Exit(_run_on_hosts(options, effective_scenario(loaded, seed=seed),
-                                       partition or [], router_restart or [], err,
-                                       no_report=no_report, gif=gif))
-    raise typer.Exit(_launch(options, loaded, console, err, no_report=no_report, gif=gif))
+    if hosts and live is not None:
+        # The coordinator of a --hosts run lives in a namespace of its own, whose loopback
+        # the caller's Foxglove cannot reach.
+        err.print("error: --live is not available with --hosts (the coordinator runs in a "
+                  "network namespace of its own)", highlight=False, markup=False)
+        raise typer.Exit(EXIT_USAGE)
+    if in_memory and (router is not None or no_launch or restart_crashed
+                      or key_file is not None or zenoh_config is not None or record_admm):
+        err.print("error: --in-memory runs no processes: it takes none of --router, "
+                  "--no-launch, --restart-crashed, --key-file, --zenoh-config, "
+                  "--record-admm", highlight=False, markup=False)
+        raise typer.Exit(EXIT_USAGE)
+    # Before anything starts: a port in use stops here.
+    view = _open_live(live, loaded.n_robots, console, err)
+    try:
+        if in_memory:
+            effective = effective_scenario(loaded, seed=seed,
+                                           mode=None if mode is None else _MODES[mode],
+                                           drop=drop, latency_ms=latency_ms)
+            outcome, worst_share_mps2 = _run_in_memory(effective, path, out_dir, rid, central,
+                                                       scene_hz, live=view)
+            _print_summary(console, outcome)
+            console.print(f"  committed shares: worst row miss {worst_share_mps2:.2e} m/s^2",
+                          highlight=False, markup=False)
+            if not no_report:
+                _report(console, err, out_dir, gif=gif)
+            raise typer.Exit(outcome.exit_code if worst_share_mps2 == 0.0 else 1)
+        options = LaunchOptions(
+            scenario_path=path, out_dir=out_dir, run_id=rid, seed=seed,
+            mode=None if mode is None else _MODES[mode], drop=drop, latency_ms=latency_ms,
+            router=router, timeout_s=timeout_s or None, launch=not no_launch,
+            restart_crashed=restart_crashed, key_file=key_file, zenoh_config=zenoh_config,
+            unsafe_start=tuple(unsafe), central_steps=central, record_admm=record_admm,
+            scene_hz=scene_hz)
+        if hosts:
+            raise typer.Exit(_run_on_hosts(options, effective_scenario(loaded, seed=seed),
+                                           partition or [], router_restart or [], err,
+                                           no_report=no_report, gif=gif))
+        raise typer.Exit(_launch(options, loaded, console, err, no_report=no_report, gif=gif,
+                                 live=view))
+    finally:
+        if view is not None:
+            view.close()
+
+
+def _open_live(port: int | None, n_robots: int, console: Console, err: Console
+               ) -> LiveView | None:
+    """``--live PORT``: the live view's server with the run's channels, started before the
+    run (None without the option); a port it cannot serve on ends the command with one line
+    (exit 2)."""
+    if port is None:
+        return None
+    from coordinator.record.live import LiveUnavailable, LiveView
+    from coordinator.record.writer import live_channels
+
+    try:
+        view = LiveView(port, channels=live_channels(n_robots))
+    except LiveUnavailable as exc:
+        err.print(f"error: {exc}", highlight=False, markup=False)
+        raise typer.Exit(EXIT_USAGE) from None
+    console.print(f"live view: {view.url} (Foxglove: Open connection, Foxglove WebSocket; "
+                  "layout docs/foxglove_layout.json)", highlight=False, markup=False)
+    return view
 
 
 def _launch(options: LaunchOptions, loaded: Scenario, console: Console, err: Console, *,
-            no_report: bool, gif: bool) -> int:
+            no_report: bool, gif: bool, live: LiveView | None = None) -> int:
     """Run, print the summary, write the report; returns the exit code."""
     progress = make_progress(console)
     try:
-        outcome = asyncio.run(_run_async(options, loaded, progress))
+        outcome = asyncio.run(_run_async(options, loaded, progress, live))
     except zenoh.ZError as exc:
         err.print(f"error: zenoh: {exc}", highlight=False, markup=False)
         return 1
@@ -425,16 +469,18 @@ def router(
 
 
 def _run_in_memory(scenario: Scenario, path: Path, out_dir: Path, run_id: str,
-                   central_steps: CentralSteps, scene_hz: float | None = None
-                   ) -> tuple[RunOutcome, float]:
+                   central_steps: CentralSteps, scene_hz: float | None = None, *,
+                   live: LiveView | None = None) -> tuple[RunOutcome, float]:
     """``safeform run --in-memory``: the in-memory reference, recorded like a real run; also
-    returns the worst miss of a collision row by committed shares (m/s^2, 0 when safe)."""
+    returns the worst miss of a collision row by committed shares (m/s^2, 0 when safe). With
+    a live view the record is replayed at the sim's pace (``record_inmemory(paced=)``)."""
     from coordinator.reference.inmemory import run_inmemory
     from coordinator.reference.replay import record_inmemory
 
     record = run_inmemory(scenario)
     record_inmemory(record, out_dir, scenario_path=str(path), run_id=run_id,
-                    central_steps=central_steps, scene_hz=scene_hz)
+                    central_steps=central_steps, scene_hz=scene_hz, live=live,
+                    paced=live is not None)
     summary = read_json_object(out_dir / "summary.json") or {}
     outcome = RunOutcome(exit_reason="completed", completed=True, interrupted=False,
                          summary=summary, out_dir=out_dir, wall_time_s=record.wall_time_s)

@@ -19,13 +19,13 @@ from __future__ import annotations
 
 import math
 import threading
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 import foxglove
 from foxglove import Channel, Context, Parameter, Schema
-from foxglove.websocket import Capability, ChannelView, Client, ServerListener
+from foxglove.websocket import Capability, Client, ServerListener
 
 from coordinator.record.channels import (
     TOPIC_EVENTS,
@@ -64,6 +64,7 @@ class LiveSink(Protocol):
     """What the recorder needs of a live view."""
 
     def shows(self, topic: str) -> bool: ...
+    def advertise(self, topic: str, schema: ChannelSchema) -> None: ...
     def publish(self, topic: str, schema: ChannelSchema, data: bytes,
                 log_time_ns: int) -> None: ...
     def set_params(self, params: Mapping[str, Any]) -> None: ...
@@ -91,26 +92,15 @@ def _parameters(params: Mapping[str, Any]) -> list[Parameter]:
 
 
 class _Listener(ServerListener):
-    """The SDK server's callbacks (on its threads): serves the parameters; counts
-    subscriptions so a caller can wait until a client listens."""
+    """The SDK server's callbacks (on its threads): it serves the run's parameters."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._params: list[Parameter] = []
-        self.subscriptions: dict[str, int] = {}
 
     def set_params(self, params: list[Parameter]) -> None:
         with self._lock:
             self._params = params
-
-    def on_subscribe(self, client: Client, channel: ChannelView) -> None:
-        with self._lock:
-            self.subscriptions[channel.topic] = self.subscriptions.get(channel.topic, 0) + 1
-
-    def on_unsubscribe(self, client: Client, channel: ChannelView) -> None:
-        with self._lock:
-            self.subscriptions[channel.topic] = max(
-                0, self.subscriptions.get(channel.topic, 0) - 1)
 
     def on_get_parameters(self, client: Client, param_names: list[str],
                           request_id: str | None = None) -> list[Parameter]:
@@ -121,14 +111,22 @@ class _Listener(ServerListener):
 
 class LiveView:
     """A Foxglove WebSocket server on ``host:port`` (0: any free port) with a context of its
-    own: only what the recorder hands it is served. ``close`` stops it (idempotent)."""
+    own: only what the recorder hands it is served. ``close`` stops it (idempotent).
 
-    def __init__(self, port: int = DEFAULT_LIVE_PORT, *, host: str = LIVE_HOST) -> None:
+    ``channels`` (``coordinator.record.writer.live_channels``) are made before the server
+    accepts a client, so every client finds them at its connection: a channel made while a
+    client is connecting can race the server's own bookkeeping (the SDK then refuses the
+    client's subscription as to an unknown channel)."""
+
+    def __init__(self, port: int = DEFAULT_LIVE_PORT, *, host: str = LIVE_HOST,
+                 channels: Iterable[tuple[str, ChannelSchema]] = ()) -> None:
         self._context = Context()
         self._listener = _Listener()
         self._lock = threading.Lock()
         self._channels: dict[str, Channel] = {}
         self._closed = False
+        for topic, schema in channels:
+            self.advertise(topic, schema)
         try:
             self._server = foxglove.start_server(
                 name=SERVER_NAME, host=host, port=port, context=self._context,
@@ -145,30 +143,35 @@ class LiveView:
     def shows(self, topic: str) -> bool:
         return not self._closed and shows_topic(topic)
 
-    def subscribers(self, topic: str) -> int:
-        """Clients subscribed to ``topic`` now."""
-        with self._listener._lock:
-            return self._listener.subscriptions.get(topic, 0)
+    def listened(self, topic: str) -> bool:
+        """Whether a client is subscribed to ``topic`` now."""
+        channel = self._channels.get(topic)
+        return channel is not None and channel.has_sinks()
+
+    def advertise(self, topic: str, schema: ChannelSchema) -> None:
+        """Make ``topic``'s channel (once), so clients see it and can subscribe."""
+        self._channel(topic, schema)
 
     def publish(self, topic: str, schema: ChannelSchema, data: bytes, log_time_ns: int) -> None:
         """Send one record message to the clients subscribed to ``topic`` (nothing to do,
         and nothing encoded, without one)."""
-        channel = self._channels.get(topic)
-        if channel is None:
-            with self._lock:
-                if self._closed:
-                    return
-                channel = self._channels.get(topic)
-                if channel is None:
-                    # Made on the topic's first message and advertised to every client.
-                    channel = Channel(topic, schema=Schema(name=schema.name,
-                                                           encoding=schema.encoding,
-                                                           data=schema.data),
-                                      message_encoding=schema.message_encoding,
-                                      context=self._context)
-                    self._channels[topic] = channel
-        if channel.has_sinks():
+        channel = self._channels.get(topic) or self._channel(topic, schema)
+        if channel is not None and channel.has_sinks():
             channel.log(data, log_time=max(0, int(log_time_ns)))
+
+    def _channel(self, topic: str, schema: ChannelSchema) -> Channel | None:
+        with self._lock:
+            if self._closed:
+                return None
+            channel = self._channels.get(topic)
+            if channel is None:
+                channel = Channel(topic, schema=Schema(name=schema.name,
+                                                       encoding=schema.encoding,
+                                                       data=schema.data),
+                                  message_encoding=schema.message_encoding,
+                                  context=self._context)
+                self._channels[topic] = channel
+            return channel
 
     def set_params(self, params: Mapping[str, Any]) -> None:
         """The run's parameters, served to clients that ask for them."""

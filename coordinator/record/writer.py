@@ -26,6 +26,7 @@ readable prefix: ``load_run`` then returns what was recorded with ``complete = F
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -79,6 +80,26 @@ def _encode(payload: dict[str, Any]) -> bytes:
         return json.dumps(payload, separators=(",", ":"), allow_nan=False).encode()
     except (TypeError, ValueError):  # numpy values, NaN or inf: make them JSON first
         return json.dumps(json_safe(payload), separators=(",", ":"), allow_nan=False).encode()
+
+
+@functools.cache
+def channel_schema(schema: str) -> ChannelSchema:
+    """How channels of ``schema`` are encoded: a Foxglove schema is the SDK's (protobuf), any
+    other one of safeform's JSON schemas (``channels.SCHEMAS``)."""
+    sdk = foxglove.SCHEMAS.get(schema)
+    if sdk is None:
+        return ChannelSchema(schema, "jsonschema", json.dumps(SCHEMAS[schema]).encode(), "json")
+    return ChannelSchema(sdk.name, sdk.encoding, sdk.data, foxglove.MESSAGE_ENCODING)
+
+
+def live_channels(n_robots: int) -> list[tuple[str, ChannelSchema]]:
+    """The channels a live view shows for a run of ``n_robots``: ``(topic, schema)``."""
+    named = [(TOPIC_PARAMS, "safeform.RunParams"), (TOPIC_EVENTS, foxglove.LOG_SCHEMA),
+             (TOPIC_METRICS, "safeform.StepMetrics"),
+             (foxglove.TOPIC_SCENE, foxglove.SCENE_SCHEMA),
+             *((foxglove.robot_pose_topic(i), foxglove.POSE_SCHEMA) for i in range(n_robots)),
+             (TOPIC_SUMMARY, "safeform.RunSummary")]
+    return [(topic, channel_schema(schema)) for topic, schema in named]
 
 
 def scene_stride_steps(scene_hz: float, dt_s: float) -> int:
@@ -153,7 +174,6 @@ class RunRecorder:
         self._live = live
         self._schema_ids: dict[str, int] = {}
         self._channel_ids: dict[str, int] = {}
-        self._channel_schemas: dict[str, ChannelSchema] = {}
 
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.path = self.out_dir / MCAP_NAME
@@ -167,6 +187,10 @@ class RunRecorder:
         self.params = self._params(toml_text)
         if live is not None:
             live.set_params(self.params)
+            # Every channel the view shows exists from the start, so a client subscribes
+            # to them before the first tick (a robot's pose before the robot is first drawn).
+            for topic, schema in live_channels(self._n):
+                live.advertise(topic, schema)
         self._writer.add_metadata("safeform", {
             "run_id": run_id, "mode": mode, "seed": str(seed), "scenario": scenario.name,
             "scenario_path": scenario_path, "format_version": str(RECORD_FORMAT_VERSION)})
@@ -394,25 +418,14 @@ class RunRecorder:
     def _write(self, topic: str, schema: str, payload: dict[str, Any], log_time_ns: int,
                publish_time_ns: int) -> None:
         """One message of a safeform channel (JSON, ``channels.SCHEMAS[schema]``)."""
-        channel_schema = self._channel_schemas.get(schema)
-        if channel_schema is None:
-            channel_schema = ChannelSchema(schema, "jsonschema",
-                                           json.dumps(SCHEMAS[schema]).encode(), "json")
-            self._channel_schemas[schema] = channel_schema
-        self._write_bytes(topic, channel_schema, _encode(payload), log_time_ns,
+        self._write_bytes(topic, channel_schema(schema), _encode(payload), log_time_ns,
                           publish_time_ns)
 
     def _write_foxglove(self, topic: str, schema: str, message: foxglove.FoxgloveMessage,
                         log_time_ns: int, publish_time_ns: int) -> None:
         """One message of a Foxglove channel: the SDK's typed message, encoded once (protobuf)
         for the file and the live view alike."""
-        channel_schema = self._channel_schemas.get(schema)
-        if channel_schema is None:
-            sdk = foxglove.SCHEMAS[schema]
-            channel_schema = ChannelSchema(sdk.name, sdk.encoding, sdk.data,
-                                           foxglove.MESSAGE_ENCODING)
-            self._channel_schemas[schema] = channel_schema
-        self._write_bytes(topic, channel_schema, message.encode(), log_time_ns,
+        self._write_bytes(topic, channel_schema(schema), message.encode(), log_time_ns,
                           publish_time_ns)
 
     def _write_bytes(self, topic: str, schema: ChannelSchema, data: bytes, log_time_ns: int,

@@ -22,6 +22,12 @@ What the in-memory record does not carry is recorded as unknown or zero, never i
 
 Receive times: tick k is "received" at ``t0_ns + t_k`` (sim time in ns), so the MCAP plays back
 in Foxglove at sim speed; a step's controls and telemetry carry the same time.
+
+A live view (``live``, ``safeform run --in-memory --live``) is fed by the same recorder. The
+in-memory run is computed before it is replayed, in a fraction of its sim time, so a live
+replay is paced (``paced``): tick k is handed to the recorder ``t_k`` of wall-clock time after
+the replay started, and a viewer sees the fleet move at its own speed. Pacing changes when
+messages are written, never what they hold.
 """
 
 from __future__ import annotations
@@ -36,6 +42,7 @@ from coordinator.analysis.recorded import summarize_and_close
 from coordinator.analysis.sampling import DEFAULT_CENTRAL_STEPS, CentralSteps
 from coordinator.analysis.summary import summarize
 from coordinator.record.channels import DEFAULT_SCENE_HZ
+from coordinator.record.live import LiveSink
 from coordinator.record.writer import RunRecorder
 from coordinator.reference.inmemory import RunRecord
 from protocol.messages import Control, Telemetry, Tick, pack
@@ -47,14 +54,16 @@ def record_inmemory(record: RunRecord, out_dir: Path, *, scenario_path: str | No
                     run_id: str = "inmemory", seed: int | None = None,
                     t0_ns: int | None = None,
                     central_steps: CentralSteps = DEFAULT_CENTRAL_STEPS,
-                    scene_hz: float | None = None) -> Path:
+                    scene_hz: float | None = None, live: LiveSink | None = None,
+                    paced: bool = False) -> Path:
     """Write ``record`` to ``out_dir`` (``run.mcap`` and ``summary.json``); return ``out_dir``.
 
     ``scenario_path``: the TOML file the scenario came from, stored in the record (None: the
     record holds the validated scenario model only). ``seed`` defaults to the scenario's (the
     one ``run_inmemory`` uses unless told otherwise), ``t0_ns`` to now; ``central_steps``:
     the steps the summary's central comparison re-solves; ``scene_hz``: the recorder's scene
-    and metrics rate (None: its default).
+    and metrics rate (None: its default); ``live``: a live view the recorder feeds;
+    ``paced``: replay at the sim's pace (see the module docstring).
     """
     out_dir = Path(out_dir)
     sc = record.scenario
@@ -72,7 +81,9 @@ def record_inmemory(record: RunRecord, out_dir: Path, *, scenario_path: str | No
     recorder = RunRecorder(out_dir, sc, scenario_path=scenario_path or "", run_id=run_id,
                            mode=INMEMORY_MODE, seed=sc.seed if seed is None else seed,
                            latency_measured=False,
-                           scene_hz=DEFAULT_SCENE_HZ if scene_hz is None else scene_hz)
+                           scene_hz=DEFAULT_SCENE_HZ if scene_hz is None else scene_hz,
+                           live=live)
+    wall0_s = time.monotonic()
     exit_reason = "error"
     try:
         recorder.on_event("replayed from an in-memory run (coordinator.reference.inmemory)", t0)
@@ -83,6 +94,8 @@ def record_inmemory(record: RunRecord, out_dir: Path, *, scenario_path: str | No
                               "are not recorded; formation errors and references in this "
                               "record ignore them", t0, "warning")
         for k in range(n_steps + 1):
+            if paced:
+                time.sleep(max(0.0, wall0_s + float(record.t[k]) - time.monotonic()))
             t_ns = t0 + round(float(record.t[k]) * 1e9)
             recorder.on_tick(Tick(step=k, t_s=float(record.t[k]), n_robots=n, dim=dim,
                                   p=pack(record.p[k]), v=pack(record.v[k]),
