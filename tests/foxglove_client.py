@@ -81,7 +81,7 @@ class FoxgloveClient:
             async with asyncio.timeout(timeout_s):
                 async for raw in self.ws:
                     await self._handle(raw)
-        except TimeoutError:
+        except (TimeoutError, websockets.ConnectionClosed):
             pass
 
     async def wait_for(self, what: str, done: Any, timeout_s: float) -> None:
