@@ -49,6 +49,7 @@ from sim.options import Mode, effective_scenario
 
 if TYPE_CHECKING:  # the live view pulls in the Foxglove SDK; only --live needs it
     from coordinator.record.live import LiveView
+    from coordinator.run.liveforward import LiveForward
 
 EXIT_USAGE = 2
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -313,20 +314,16 @@ def run(
         err.print("error: --hosts starts its own router and every process: it takes none of "
                   "--in-memory, --router, --no-launch", highlight=False, markup=False)
         raise typer.Exit(EXIT_USAGE)
-    if hosts and live is not None:
-        # The coordinator of a --hosts run lives in a namespace of its own, whose loopback
-        # the caller's Foxglove cannot reach.
-        err.print("error: --live is not available with --hosts (the coordinator runs in a "
-                  "network namespace of its own)", highlight=False, markup=False)
-        raise typer.Exit(EXIT_USAGE)
     if in_memory and (router is not None or no_launch or restart_crashed
                       or key_file is not None or zenoh_config is not None or record_admm):
         err.print("error: --in-memory runs no processes: it takes none of --router, "
                   "--no-launch, --restart-crashed, --key-file, --zenoh-config, "
                   "--record-admm", highlight=False, markup=False)
         raise typer.Exit(EXIT_USAGE)
-    # Before anything starts: a port in use stops here.
-    view = _open_live(live, loaded.n_robots, console, err)
+    # Before anything starts: a port in use stops here. A --hosts coordinator serves its
+    # view in its own namespace; this process forwards the port to it.
+    view = None if hosts else _open_live(live, loaded.n_robots, console, err)
+    forward = _open_live_forward(live, console, err) if hosts else None
     try:
         if in_memory:
             effective = effective_scenario(loaded, seed=seed,
@@ -350,12 +347,14 @@ def run(
         if hosts:
             raise typer.Exit(_run_on_hosts(options, effective_scenario(loaded, seed=seed),
                                            partition or [], router_restart or [], err,
-                                           no_report=no_report, gif=gif))
+                                           no_report=no_report, gif=gif, live=forward))
         raise typer.Exit(_launch(options, loaded, console, err, no_report=no_report, gif=gif,
                                  live=view))
     finally:
         if view is not None:
             view.close()
+        if forward is not None:
+            forward.close()
 
 
 def _open_live(port: int | None, n_robots: int, console: Console, err: Console
@@ -376,6 +375,26 @@ def _open_live(port: int | None, n_robots: int, console: Console, err: Console
     console.print(f"live view: {view.url} (Foxglove: Open connection, Foxglove WebSocket; "
                   "layout docs/foxglove_layout.json)", highlight=False, markup=False)
     return view
+
+
+def _open_live_forward(port: int | None, console: Console, err: Console
+                       ) -> LiveForward | None:
+    """``--hosts --live PORT``: the port bound here, forwarded into the coordinator's
+    namespace once it exists (``coordinator.run.liveforward``); a port in use: one line,
+    exit 2."""
+    if port is None:
+        return None
+    from coordinator.record.live import LiveUnavailable
+    from coordinator.run.liveforward import LiveForward
+
+    try:
+        forward = LiveForward(port)
+    except LiveUnavailable as exc:
+        err.print(f"error: {exc}", highlight=False, markup=False)
+        raise typer.Exit(EXIT_USAGE) from None
+    console.print(f"live view: {forward.url} (forwarded into the coordinator's namespace)",
+                  highlight=False, markup=False)
+    return forward
 
 
 def _launch(options: LaunchOptions, loaded: Scenario, console: Console, err: Console, *,
@@ -400,7 +419,7 @@ def _launch(options: LaunchOptions, loaded: Scenario, console: Console, err: Con
 
 def _run_on_hosts(options: LaunchOptions, scenario: Scenario, partition: list[str],
                   router_restart: list[str], err: Console, *, no_report: bool,
-                  gif: bool) -> int:
+                  gif: bool, live: LiveForward | None = None) -> int:
     """``safeform run --hosts``: the namespaces, and the coordinator inside its own
     (``run-in-namespace``); exit 2 with one line where namespaces cannot be made."""
     import os
@@ -429,7 +448,10 @@ def _run_on_hosts(options: LaunchOptions, scenario: Scenario, partition: list[st
             else options.zenoh_config.resolve(),
             hosts=plan, partitions=partitions, router_restarts=restarts)
         job = out_dir / hostnet.JOB_NAME
-        hostnet.write_job(job, options, no_report=no_report, gif=gif)
+        hostnet.write_job(job, options, no_report=no_report, gif=gif,
+                          live_port=None if live is None else live.port)
+        if live is not None:
+            live.target(plan.host("coordinator").netns)
         return hostnet.run_across_namespaces(plan, job, say)
     except hostnet.HostsUnavailable as exc:
         say(f"error: --hosts: network namespaces unavailable: {exc}")
@@ -450,8 +472,16 @@ def run_in_namespace(
     err = Console(stderr=True, soft_wrap=True)
     options, extra = read_job(job)
     loaded = load_scenario(options.scenario_path)
-    raise typer.Exit(_launch(options, loaded, console, err, no_report=bool(extra["no_report"]),
-                             gif=bool(extra["gif"])))
+    live_port = extra.get("live_port")
+    view = _open_live(live_port if isinstance(live_port, int) else None, loaded.n_robots,
+                      console, err)
+    try:
+        raise typer.Exit(_launch(options, loaded, console, err,
+                                 no_report=bool(extra["no_report"]), gif=bool(extra["gif"]),
+                                 live=view))
+    finally:
+        if view is not None:
+            view.close()
 
 
 @app.command()

@@ -47,7 +47,8 @@ class FoxgloveClient:
                     ws = await websockets.connect(url, subprotocols=[SUBPROTOCOL],
                                                   open_timeout=timeout_s)
                     break
-                except OSError:
+                except (OSError, websockets.InvalidHandshake, websockets.ConnectionClosed):
+                    # Not up yet (a --hosts forwarder closes what it cannot pass on).
                     await asyncio.sleep(0.05)
             info = json.loads(await ws.recv())
             assert info["op"] == "serverInfo", info

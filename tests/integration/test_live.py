@@ -1,6 +1,8 @@
-"""``safeform run --live`` with real processes (lock-step): a Foxglove WebSocket client that
-connects while the run starts receives the scene and the metrics as the run goes, and every
-message it received is the record's, byte for byte, at the same log time.
+"""``safeform run --live`` with real processes (lock-step), on loopback and across network
+namespaces (``--hosts``, through the forwarder into the coordinator's namespace): a Foxglove
+WebSocket client that connects while the run starts receives the scene and the metrics as
+the run goes, and every message it received is the record's, byte for byte, at the same log
+time. The ``--hosts`` tests are skipped, with the reason, where namespaces cannot be made.
 
 The client connects as soon as the coordinator prints the live view's address, before it
 starts the sim and the robots, so it is subscribed seconds before the first tick; the checks
@@ -9,6 +11,10 @@ do not depend on how fast the run goes.
 
 from __future__ import annotations
 
+import asyncio
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -16,6 +22,8 @@ from mcap.reader import make_reader
 
 from coordinator.record.channels import TOPIC_METRICS, TOPIC_SUMMARY
 from coordinator.record.foxglove import TOPIC_SCENE
+from coordinator.run.hosts import HostsUnavailable, check_available, list_namespaces, run_ip
+from coordinator.run.liveforward import LiveForward
 from protocol.scenario_toml import with_duration
 from tests.foxglove_client import FoxgloveClient
 from tests.integration.harness import SCENARIOS, Launcher
@@ -27,11 +35,13 @@ CONNECT_TIMEOUT_S = 60.0
 RUN_TIMEOUT_S = 120.0
 
 
-async def test_a_live_client_sees_the_run_as_it_goes(launcher: Launcher, tmp_path: Path) -> None:
+async def _watch_run(launcher: Launcher, tmp_path: Path, name: str, *extra: str) -> None:
+    """Run ex1 cut short with ``--live 0`` (and ``extra``), a client subscribed from before
+    the first tick; every scene, metrics and summary message it got is the record's."""
     scenario = with_duration(SCENARIOS / "paper_ex1_rigid.toml", DURATION_S,
                              tmp_path / "ex1_cut.toml")
-    coord = await launcher.start("live", str(scenario), "--live", "0", "--no-report",
-                                 "--timeout-s", str(RUN_TIMEOUT_S))
+    coord = await launcher.start(name, str(scenario), "--live", "0", "--no-report",
+                                 "--timeout-s", str(RUN_TIMEOUT_S), *extra)
     line = await coord.read_until(r"live view: ws://\S+", timeout_s=CONNECT_TIMEOUT_S)
     url = line.split("live view: ")[1].split()[0]
     client = await FoxgloveClient.connect(url, CONNECT_TIMEOUT_S)
@@ -54,3 +64,70 @@ async def test_a_live_client_sees_the_run_as_it_goes(launcher: Launcher, tmp_pat
         assert got == recorded[topic], topic
     assert [(r.log_time_ns, r.data) for r in client.of(TOPIC_SUMMARY)] == \
         recorded[TOPIC_SUMMARY]
+
+
+async def test_a_live_client_sees_the_run_as_it_goes(launcher: Launcher, tmp_path: Path) -> None:
+    await _watch_run(launcher, tmp_path, "live")
+
+
+def _netns_unavailable() -> str | None:
+    try:
+        check_available()
+    except HostsUnavailable as err:
+        return f"network namespaces unavailable: {err}"
+    return None
+
+
+@pytest.mark.skipif(_netns_unavailable() is not None, reason=str(_netns_unavailable()))
+async def test_the_hosts_forwarder_reaches_the_coordinators_namespace() -> None:
+    """``--hosts --live``: the port bound here is forwarded to the same port on the loopback
+    of another namespace (where a --hosts coordinator's view listens); an echo server
+    stands in for the view."""
+    netns = f"sflive{os.getpid()}"
+    forward = LiveForward(0)
+    echo: subprocess.Popen[bytes] | None = None
+    try:
+        run_ip(["ip", "netns", "add", netns])
+        run_ip(["ip", "-n", netns, "link", "set", "lo", "up"])
+        echo = subprocess.Popen(
+            ["ip", "netns", "exec", netns, sys.executable, "-c", _ECHO_SERVER,
+             str(forward.port)], stdout=subprocess.PIPE)
+        assert echo.stdout is not None
+        ready = await asyncio.wait_for(asyncio.to_thread(echo.stdout.readline), 30.0)
+        assert ready.strip() == b"listening", "the echo server in the namespace did not start"
+        forward.target(netns)
+        reader, writer = await asyncio.wait_for(
+            asyncio.open_connection("127.0.0.1", forward.port), 10.0)
+        try:
+            writer.write(b"safeform\n")
+            await writer.drain()
+            answer = await asyncio.wait_for(reader.readline(), 10.0)
+        finally:
+            writer.close()
+        assert answer == b"safeform\n"
+    finally:
+        forward.close()
+        if echo is not None:
+            echo.kill()
+            echo.wait()
+        run_ip(["ip", "netns", "del", netns], check=False)
+    assert netns not in list_namespaces()
+
+
+@pytest.mark.skipif(_netns_unavailable() is not None, reason=str(_netns_unavailable()))
+async def test_a_live_client_sees_a_hosts_run(launcher: Launcher, tmp_path: Path) -> None:
+    """The coordinator in its namespace, its view reached through the forwarder."""
+    await _watch_run(launcher, tmp_path, "live-hosts", "--hosts")
+
+
+# One connection: echo one line, then exit. Prints "listening" once bound.
+_ECHO_SERVER = """
+import socket, sys
+s = socket.socket()
+s.bind(("127.0.0.1", int(sys.argv[1])))
+s.listen()
+print("listening", flush=True)
+c, _ = s.accept()
+c.sendall(c.makefile("rb").readline())
+c.close()
+"""

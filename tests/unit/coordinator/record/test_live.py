@@ -6,6 +6,7 @@ port in use is refused before anything starts."""
 from __future__ import annotations
 
 import asyncio
+import json
 import socket
 import threading
 from collections.abc import Callable, Iterator, Mapping
@@ -20,6 +21,7 @@ from typer.testing import CliRunner
 from coordinator.cli import app
 from coordinator.record.channels import TOPIC_EVENTS, TOPIC_METRICS, TOPIC_SUMMARY
 from coordinator.record.foxglove import TOPIC_SCENE, robot_pose_topic
+from coordinator.record.layout import layout_json
 from coordinator.record.live import ChannelSchema, LiveUnavailable, LiveView
 from coordinator.record.reader import load_run
 from coordinator.record.writer import live_channels
@@ -181,3 +183,12 @@ def test_a_port_in_use_is_refused_in_one_line_before_anything_starts(tmp_path: P
     lines = [line for line in result.output.splitlines() if line.strip()]
     assert len(lines) == 1 and "--live" in lines[0] and str(port) in lines[0], result.output
     assert not out.exists()  # nothing started
+
+
+def test_the_shipped_layout_is_the_generated_one() -> None:
+    shipped = (ROOT / "docs" / "foxglove_layout.json").read_text()
+    assert shipped == layout_json(), "regenerate: python -m coordinator.record.layout"
+    panels = json.dumps(json.loads(shipped))
+    for needed in ('"panelType": "ThreeDee"', '"panelType": "Plot"', '"panelType": "Log"',
+                   TOPIC_SCENE, f"{TOPIC_METRICS}.min_pair_distance_m", TOPIC_EVENTS):
+        assert needed in panels, needed
