@@ -322,7 +322,8 @@ def run(
         raise typer.Exit(EXIT_USAGE)
     # Before anything starts: a port in use stops here. A --hosts coordinator serves its
     # view in its own namespace; this process forwards the port to it.
-    view = None if hosts else _open_live(live, loaded.n_robots, console, err)
+    view = None if hosts else _open_live(live, loaded.n_robots, console, err,
+                                         commands=not in_memory)
     forward = _open_live_forward(live, console, err) if hosts else None
     try:
         if in_memory:
@@ -357,18 +358,18 @@ def run(
             forward.close()
 
 
-def _open_live(port: int | None, n_robots: int, console: Console, err: Console
-               ) -> LiveView | None:
+def _open_live(port: int | None, n_robots: int, console: Console, err: Console, *,
+               commands: bool) -> LiveView | None:
     """``--live PORT``: the live view's server with the run's channels, started before the
     run (None without the option); a port it cannot serve on ends the command with one line
-    (exit 2)."""
+    (exit 2). ``commands``: it will offer the run's commands (a run of processes)."""
     if port is None:
         return None
     from coordinator.record.live import LiveUnavailable, LiveView
     from coordinator.record.writer import live_channels
 
     try:
-        view = LiveView(port, channels=live_channels(n_robots))
+        view = LiveView(port, channels=live_channels(n_robots), services=commands)
     except LiveUnavailable as exc:
         err.print(f"error: {exc}", highlight=False, markup=False)
         raise typer.Exit(EXIT_USAGE) from None
@@ -400,6 +401,13 @@ def _open_live_forward(port: int | None, console: Console, err: Console
 def _launch(options: LaunchOptions, loaded: Scenario, console: Console, err: Console, *,
             no_report: bool, gif: bool, live: LiveView | None = None) -> int:
     """Run, print the summary, write the report; returns the exit code."""
+    if live is not None:
+        # The view's formation, goal and stop, authenticated and sent as safeform cmd.
+        from coordinator.run.viewcommands import command_services, registry_sender
+
+        key = resolve_run_key(options.key_file)
+        live.add_services(command_services(key, registry_sender(options.run_id, key,
+                                                                options.router)))
     progress = make_progress(console)
     try:
         outcome = asyncio.run(_run_async(options, loaded, progress, live))
@@ -474,7 +482,7 @@ def run_in_namespace(
     loaded = load_scenario(options.scenario_path)
     live_port = extra.get("live_port")
     view = _open_live(live_port if isinstance(live_port, int) else None, loaded.n_robots,
-                      console, err)
+                      console, err, commands=True)
     try:
         raise typer.Exit(_launch(options, loaded, console, err,
                                  no_report=bool(extra["no_report"]), gif=bool(extra["gif"]),

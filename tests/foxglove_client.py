@@ -19,6 +19,10 @@ import websockets
 from coordinator.record.live import SUBPROTOCOL
 
 _MESSAGE_DATA = 0x01  # binary opcode: subscription id u32, log time u64, payload (little end.)
+# Service call request (client) and response (server): service id u32, call id u32, encoding
+# length u32, encoding, payload.
+_SERVICE_CALL_REQUEST = 0x02
+_SERVICE_CALL_RESPONSE = 0x03
 
 
 @dataclass
@@ -35,6 +39,9 @@ class FoxgloveClient:
     channels: dict[str, dict[str, Any]] = field(default_factory=dict)  # by topic
     received: list[Received] = field(default_factory=list)
     parameters: list[dict[str, Any]] | None = None
+    services: dict[str, dict[str, Any]] = field(default_factory=dict)  # by name
+    # Per call id: the response payload, or the failure's message.
+    responses: dict[int, bytes | str] = field(default_factory=dict)
     _subscriptions: dict[int, str] = field(default_factory=dict)
     _next_id: int = 1
 
@@ -65,6 +72,9 @@ class FoxgloveClient:
             if raw[0] == _MESSAGE_DATA:
                 sub_id, log_time = struct.unpack_from("<IQ", raw, 1)
                 self.received.append(Received(self._subscriptions[sub_id], log_time, raw[13:]))
+            elif raw[0] == _SERVICE_CALL_RESPONSE:
+                _, call_id, n = struct.unpack_from("<III", raw, 1)
+                self.responses[call_id] = raw[13 + n:]
             return
         msg = json.loads(raw)
         if msg["op"] == "advertise":
@@ -75,6 +85,11 @@ class FoxgloveClient:
             self.channels = {t: c for t, c in self.channels.items() if c["id"] not in gone}
         elif msg["op"] == "parameterValues":
             self.parameters = msg["parameters"]
+        elif msg["op"] == "advertiseServices":
+            for service in msg["services"]:
+                self.services[service["name"]] = service
+        elif msg["op"] == "serviceCallFailure":
+            self.responses[msg["callId"]] = msg["message"]
 
     async def pump(self, timeout_s: float) -> None:
         """Handle what arrives for up to ``timeout_s`` (or until the server closes)."""
@@ -115,6 +130,22 @@ class FoxgloveClient:
                             timeout_s)
         assert self.parameters is not None
         return self.parameters
+
+    async def call(self, service: str, request: dict[str, Any], timeout_s: float
+                   ) -> bytes | str:
+        """Call ``service`` with a JSON request: the response's payload (bytes), or the
+        failure's message (str)."""
+        await self.wait_for(f"the server to advertise the service {service!r}",
+                            lambda: service in self.services, timeout_s)
+        call_id = self._next_id
+        self._next_id += 1
+        encoding = b"json"
+        await self.ws.send(struct.pack("<BIII", _SERVICE_CALL_REQUEST,
+                                       self.services[service]["id"], call_id, len(encoding))
+                           + encoding + json.dumps(request).encode())
+        await self.wait_for(f"the answer to the {service!r} call",
+                            lambda: call_id in self.responses, timeout_s)
+        return self.responses[call_id]
 
     def of(self, topic: str) -> list[Received]:
         return [r for r in self.received if r.topic == topic]

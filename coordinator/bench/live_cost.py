@@ -10,6 +10,12 @@ every thread of the process), is what ``--live`` can add. The client is a proces
 dev extra), so its CPU is not counted.
 
     python -m coordinator.bench.live_cost scenarios/goal_swap_20.toml --steps 400 --repeats 5
+
+``--processes`` measures a whole ``safeform run`` instead (real processes, lock-step as the
+scenario says): the coordinator process's CPU time (every thread, from ``/proc``) without
+``--live``, with it and no client, and with one client.
+
+    python -m coordinator.bench.live_cost scenarios/goal_swap_20.toml --processes --repeats 2
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -105,6 +112,59 @@ def measure(scenario_path: Path, steps: int | None, repeats: int, scene_hz: floa
     return out
 
 
+def _coordinator_cpu_s(scenario_path: Path, out: Path, live: bool, client: bool) -> float:
+    """CPU seconds of one ``safeform run`` coordinator (sampled until it exits)."""
+    import re
+
+    from coordinator.bench.proc import read_proc_sample
+
+    argv = [sys.executable, "-m", "coordinator", "run", str(scenario_path), "--no-report",
+            "--central-steps", "0", "--out", str(out), *(["--live", "0"] if live else [])]
+    coord = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    watcher: subprocess.Popen[str] | None = None
+    cpu_s = 0.0
+    try:
+        assert coord.stdout is not None
+        if client:
+            for line in coord.stdout:
+                found = re.search(r"live view: (ws://\S+)", line)
+                if found:
+                    topics = [t for t, _ in live_channels(load_scenario(scenario_path)
+                                                          .n_robots)]
+                    watcher = subprocess.Popen(
+                        [sys.executable, "-m", "coordinator.bench.live_cost", "--client",
+                         found.group(1), *topics], stdout=subprocess.PIPE, text=True)
+                    break
+        drain = threading.Thread(target=coord.stdout.read, daemon=True)
+        drain.start()
+        while coord.poll() is None:
+            sample = read_proc_sample(coord.pid)
+            if sample is not None:
+                cpu_s = sample.cpu_s
+            time.sleep(0.02)
+    finally:
+        if coord.poll() is None:
+            coord.kill()
+        coord.wait()
+        if watcher is not None:
+            watcher.wait(CLIENT_TIMEOUT_S)
+    return cpu_s
+
+
+def measure_processes(scenario_path: Path, repeats: int) -> dict[str, list[float]]:
+    """Coordinator CPU seconds of each run, per setting."""
+    out: dict[str, list[float]] = {"run": [], "run_live_no_client": [],
+                                   "run_live_one_client": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for k in range(repeats):
+            for name, live, client in (("run", False, False),
+                                       ("run_live_no_client", True, False),
+                                       ("run_live_one_client", True, True)):
+                out[name].append(_coordinator_cpu_s(scenario_path, Path(tmp) / f"{name}{k}",
+                                                    live, client))
+    return out
+
+
 async def _client(url: str, topics: list[str]) -> int:
     """Subscribe to ``topics`` and count the messages until the server closes."""
     import websockets  # the dev extra: only this client needs it
@@ -133,6 +193,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--scene-hz", type=float, default=None,
                         help="default: every tick (1/dt), the most a view is sent")
+    parser.add_argument("--processes", action="store_true",
+                        help="measure whole safeform runs (the coordinator process)")
     parser.add_argument("--client", nargs="+", metavar=("URL", "TOPIC"),
                         help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -141,9 +203,11 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.scenario is None:
         parser.error("a scenario is needed")
-    result = measure(args.scenario, args.steps, args.repeats, args.scene_hz)
+    result = measure_processes(args.scenario, args.repeats) if args.processes \
+        else measure(args.scenario, args.steps, args.repeats, args.scene_hz)
     for name, values in result.items():
-        unit = "us per scene message" if name.startswith("publish") else "s recorder CPU"
+        unit = ("us per scene message" if name.startswith("publish") else
+                "s coordinator CPU" if args.processes else "s recorder CPU")
         print(f"{name:22s} min {min(values):.3f} median {statistics.median(values):.3f} "
               f"{unit} (runs: {', '.join(f'{v:.3f}' for v in values)})")
     return 0

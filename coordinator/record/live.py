@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 import foxglove
-from foxglove import Channel, Context, Parameter, Schema
+from foxglove import Channel, Context, Parameter, Schema, Service
 from foxglove.websocket import Capability, Client, ServerListener
 
 from coordinator.record.channels import (
@@ -116,10 +116,12 @@ class LiveView:
     ``channels`` (``coordinator.record.writer.live_channels``) are made before the server
     accepts a client, so every client finds them at its connection: a channel made while a
     client is connecting can race the server's own bookkeeping (the SDK then refuses the
-    client's subscription as to an unknown channel)."""
+    client's subscription as to an unknown channel). ``services``: the server offers
+    services (``add_services``: the run's commands, ``coordinator.run.viewcommands``)."""
 
     def __init__(self, port: int = DEFAULT_LIVE_PORT, *, host: str = LIVE_HOST,
-                 channels: Iterable[tuple[str, ChannelSchema]] = ()) -> None:
+                 channels: Iterable[tuple[str, ChannelSchema]] = (),
+                 services: bool = False) -> None:
         self._context = Context()
         self._listener = _Listener()
         self._lock = threading.Lock()
@@ -130,7 +132,10 @@ class LiveView:
         try:
             self._server = foxglove.start_server(
                 name=SERVER_NAME, host=host, port=port, context=self._context,
-                capabilities=[Capability.Parameters], server_listener=self._listener)
+                capabilities=[Capability.Parameters,
+                              *([Capability.Services] if services else [])],
+                supported_encodings=["json"] if services else None,
+                server_listener=self._listener)
         except RuntimeError as err:  # the SDK's FoxgloveError: bind failures and the like
             raise LiveUnavailable(f"--live: cannot serve on {host}:{port}: {err}") from None
         self.host = host
@@ -172,6 +177,10 @@ class LiveView:
                                   context=self._context)
                 self._channels[topic] = channel
             return channel
+
+    def add_services(self, services: list[Service]) -> None:
+        """Offer ``services`` to clients (the view was made with ``services=True``)."""
+        self._server.add_services(services)
 
     def set_params(self, params: Mapping[str, Any]) -> None:
         """The run's parameters, served to clients that ask for them."""

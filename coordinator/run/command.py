@@ -33,10 +33,12 @@ class CommandError(RuntimeError):
 
 
 async def send_command(run: str, connect: str, name: str, args: dict[str, float | int | str |
-                       list[float]], *, lead_steps: int, wait_s: float = 10.0) -> Command:
-    """Publish ``name`` to run ``run`` via ``connect``; returns the command as sent."""
+                       list[float]], *, lead_steps: int, wait_s: float = 10.0,
+                       key: bytes | None = None) -> Command:
+    """Publish ``name`` to run ``run`` via ``connect``, signed with ``key`` (None: the one in
+    ``$SAFEFORM_KEY``, if any); returns the command as sent."""
     loop = asyncio.get_running_loop()
-    key = run_key_from_env()
+    key = run_key_from_env() if key is None else key
     endpoint = ZenohEndpoint.open(client_config(connect), loop)
     try:
         steps: asyncio.Queue[int] = asyncio.Queue()

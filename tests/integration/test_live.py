@@ -12,6 +12,7 @@ do not depend on how fast the run goes.
 from __future__ import annotations
 
 import asyncio
+import json
 import os
 import subprocess
 import sys
@@ -22,6 +23,7 @@ from mcap.reader import make_reader
 
 from coordinator.record.channels import TOPIC_METRICS, TOPIC_SUMMARY
 from coordinator.record.foxglove import TOPIC_SCENE
+from coordinator.record.reader import load_run
 from coordinator.run.hosts import HostsUnavailable, check_available, list_namespaces, run_ip
 from coordinator.run.liveforward import LiveForward
 from protocol.scenario_toml import with_duration
@@ -68,6 +70,37 @@ async def _watch_run(launcher: Launcher, tmp_path: Path, name: str, *extra: str)
 
 async def test_a_live_client_sees_the_run_as_it_goes(launcher: Launcher, tmp_path: Path) -> None:
     await _watch_run(launcher, tmp_path, "live")
+
+
+async def test_a_command_from_the_view_reaches_the_run(
+        launcher: Launcher, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The view's ``formation`` service, called once every process is up: sent as
+    ``safeform cmd`` sends it (the router from the run registry), the run records it."""
+    registry = str(tmp_path / "registry")
+    monkeypatch.setenv("SAFEFORM_RUNS_DIR", registry)
+    scenario = with_duration(SCENARIOS / "paper_ex3_circle_to_triangle.toml", 6.0,
+                             tmp_path / "ex3_cut.toml")
+    coord = await launcher.start("live-cmd", str(scenario), "--live", "0", "--no-report",
+                                 "--run-id", "live-cmd", "--timeout-s", str(RUN_TIMEOUT_S),
+                                 env_extra={"SAFEFORM_RUNS_DIR": registry})
+    line = await coord.read_until(r"live view: ws://\S+", timeout_s=CONNECT_TIMEOUT_S)
+    client = await FoxgloveClient.connect(line.split("live view: ")[1].split()[0],
+                                          CONNECT_TIMEOUT_S)
+    try:
+        await coord.read_until(r"all \d+ robots and the sim are up", timeout_s=RUN_TIMEOUT_S)
+        answer = await client.call("formation", {"shape": "circle", "over_s": 2.0},
+                                   CONNECT_TIMEOUT_S)
+    finally:
+        await client.close()
+    assert isinstance(answer, bytes), answer  # a failure's message otherwise
+    sent = json.loads(answer)
+    assert sent["name"] == "formation" and sent["args"]["shape"] == "circle"
+    code = await coord.finish(timeout_s=RUN_TIMEOUT_S + 30.0)
+    assert code == 0, coord.output
+    run = load_run(coord.out_dir)
+    assert [(c.name, c.args["at_step"]) for c in run.commands] == \
+        [("formation", sent["args"]["at_step"])]
+    assert any(text.startswith("command formation") for _, _, text in run.events)
 
 
 def _netns_unavailable() -> str | None:

@@ -27,6 +27,13 @@ from coordinator.record.reader import load_run
 from coordinator.record.writer import live_channels
 from coordinator.reference.inmemory import RunRecord, run_inmemory
 from coordinator.reference.replay import record_inmemory
+from coordinator.run.viewcommands import (
+    CommandArgs,
+    CommandRefused,
+    command_services,
+    parse_request,
+)
+from protocol.messages import Command
 from protocol.scenario import load_scenario
 from tests.foxglove_client import FoxgloveClient
 from tests.foxglove_support import record_messages
@@ -192,3 +199,42 @@ def test_the_shipped_layout_is_the_generated_one() -> None:
     for needed in ('"panelType": "ThreeDee"', '"panelType": "Plot"', '"panelType": "Log"',
                    TOPIC_SCENE, f"{TOPIC_METRICS}.min_pair_distance_m", TOPIC_EVENTS):
         assert needed in panels, needed
+
+
+@pytest.mark.asyncio
+async def test_commands_from_the_view_need_the_run_key_of_a_signed_run() -> None:
+    run_key = b"k" * 32
+    sent: list[tuple[str, dict[str, Any]]] = []
+
+    def send(name: str, args: CommandArgs) -> Command:
+        sent.append((name, dict(args)))
+        return Command(name=name, args={**args, "at_step": 42})  # type: ignore[arg-type]
+
+    with LiveView(0, services=True) as live:
+        live.add_services(command_services(run_key, send))
+        client = await FoxgloveClient.connect(live.url, TIMEOUT_S)
+        try:
+            refused = await client.call("formation", {"shape": "circle"}, TIMEOUT_S)
+            wrong = await client.call("goal", {"goal_m": [1, 2], "key": "x" * 32}, TIMEOUT_S)
+            bad = await client.call("goal", {"goal_m": "far", "key": run_key.decode()},
+                                    TIMEOUT_S)
+            answer = await client.call("formation", {"shape": "circle", "over_s": 3,
+                                                     "key": run_key.decode()}, TIMEOUT_S)
+        finally:
+            await client.close()
+    assert isinstance(refused, str) and "run key" in refused
+    assert isinstance(wrong, str) and "run key" in wrong
+    assert isinstance(bad, str) and "goal_m" in bad
+    assert sent == [("formation", {"shape": "circle", "over_s": 3.0})]  # only that one
+    assert isinstance(answer, bytes)
+    assert json.loads(answer) == {"name": "formation",
+                                  "args": {"shape": "circle", "over_s": 3.0, "at_step": 42}}
+
+
+def test_an_unsigned_run_takes_a_command_without_a_key() -> None:
+    assert parse_request("stop", b"{}", None) == {}
+    assert parse_request("goal", b'{"goal_m": [1, 2.5]}', None) == {"goal_m": [1.0, 2.5]}
+    with pytest.raises(CommandRefused, match="unknown fields"):
+        parse_request("stop", b'{"now": true}', None)
+    with pytest.raises(CommandRefused, match="not JSON"):
+        parse_request("stop", b"{", None)
