@@ -77,9 +77,6 @@ DEFAULT_SCENE_HZ = 10.0
 
 MISSING_STATUS = "missing"
 EventLevel = Literal["debug", "info", "warning", "error"]
-# foxglove.Log levels: UNKNOWN=0, DEBUG=1, INFO=2, WARNING=3, ERROR=4, FATAL=5.
-FOXGLOVE_LEVEL: dict[str, int] = {"debug": 1, "info": 2, "warning": 3, "error": 4}
-LEVEL_NAME = {v: k for k, v in FOXGLOVE_LEVEL.items()}
 
 # Channels derived from the ticks (Foxglove's 3D scene and poses); a reader may skip them.
 VIZ_PREFIX = "/viz/"

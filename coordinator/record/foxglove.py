@@ -77,6 +77,8 @@ FoxgloveMessage = SceneUpdate | PoseInFrame | Log
 # foxglove.Log levels, by safeform's event level (coordinator.record.channels.EventLevel).
 _LOG_LEVELS: dict[str, LogLevel] = {"debug": LogLevel.Debug, "info": LogLevel.Info,
                                     "warning": LogLevel.Warning, "error": LogLevel.Error}
+# And back, from a decoded foxglove.Log's level number (older records' JSON ones too).
+LEVEL_NAME: dict[int, str] = {int(level.value): name for name, level in _LOG_LEVELS.items()}
 
 
 def robot_pose_topic(robot: int) -> str:

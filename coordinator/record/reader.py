@@ -28,7 +28,6 @@ from mcap_protobuf.decoder import DecoderFactory
 from numpy.typing import NDArray
 
 from coordinator.record.channels import (
-    LEVEL_NAME,
     MCAP_NAME,
     MISSING_STATUS,
     SUMMARY_NAME,
@@ -37,6 +36,7 @@ from coordinator.record.channels import (
     TOPIC_SUMMARY,
     VIZ_PREFIX,
 )
+from coordinator.record.foxglove import LEVEL_NAME
 from protocol.arrays import BoolArray, FloatArray, IntArray
 from protocol.messages import Command
 from protocol.scenario import Scenario, ScenarioError, parse_scenario
