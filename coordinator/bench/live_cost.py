@@ -15,7 +15,8 @@ dev extra), so its CPU is not counted.
 scenario says): the coordinator process's CPU time (every thread, from ``/proc``) without
 ``--live``, with it and no client, and with one client.
 
-    python -m coordinator.bench.live_cost scenarios/goal_swap_20.toml --processes --repeats 2
+    python -m coordinator.bench.live_cost scenarios/goal_swap_20.toml --processes \
+        --duration-s 10 --repeats 2
 """
 
 from __future__ import annotations
@@ -151,11 +152,17 @@ def _coordinator_cpu_s(scenario_path: Path, out: Path, live: bool, client: bool)
     return cpu_s
 
 
-def measure_processes(scenario_path: Path, repeats: int) -> dict[str, list[float]]:
-    """Coordinator CPU seconds of each run, per setting."""
+def measure_processes(scenario_path: Path, repeats: int, duration_s: float | None
+                      ) -> dict[str, list[float]]:
+    """Coordinator CPU seconds of each run, per setting (the scenario cut to
+    ``duration_s`` of sim time if given)."""
+    from protocol.scenario_toml import with_duration
+
     out: dict[str, list[float]] = {"run": [], "run_live_no_client": [],
                                    "run_live_one_client": []}
     with tempfile.TemporaryDirectory() as tmp:
+        if duration_s is not None:
+            scenario_path = with_duration(scenario_path, duration_s, Path(tmp) / "cut.toml")
         for k in range(repeats):
             for name, live, client in (("run", False, False),
                                        ("run_live_no_client", True, False),
@@ -195,6 +202,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="default: every tick (1/dt), the most a view is sent")
     parser.add_argument("--processes", action="store_true",
                         help="measure whole safeform runs (the coordinator process)")
+    parser.add_argument("--duration-s", type=float, default=None,
+                        help="with --processes: cut the scenario to this much sim time")
     parser.add_argument("--client", nargs="+", metavar=("URL", "TOPIC"),
                         help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -203,7 +212,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.scenario is None:
         parser.error("a scenario is needed")
-    result = measure_processes(args.scenario, args.repeats) if args.processes \
+    result = measure_processes(args.scenario, args.repeats, args.duration_s) \
+        if args.processes \
         else measure(args.scenario, args.steps, args.repeats, args.scene_hz)
     for name, values in result.items():
         unit = ("us per scene message" if name.startswith("publish") else
