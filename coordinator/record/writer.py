@@ -20,6 +20,11 @@ metrics) are written at ``scene_hz`` of sim time (every k-th step), and always f
 the last tick: they cost more to build than everything else the recorder writes, and the
 summary and ``load_run`` work from the ticks, controls and telemetry, never from them.
 
+Foxglove's channels (scene, poses, events) are the Foxglove SDK's typed messages, encoded
+once (``coordinator.record.foxglove``); with a live view (``live``, ``safeform run --live``)
+every message on a channel the view shows is handed to it as written
+(``coordinator.record.live``), so a viewer sees the record itself.
+
 The writer flushes a chunk about every second, so a coordinator that dies mid-run leaves a
 readable prefix: ``load_run`` then returns what was recorded with ``complete = False``.
 """
