@@ -20,12 +20,18 @@ metrics) are written at ``scene_hz`` of sim time (every k-th step), and always f
 the last tick: they cost more to build than everything else the recorder writes, and the
 summary and ``load_run`` work from the ticks, controls and telemetry, never from them.
 
+Foxglove's channels (scene, poses, events) are the Foxglove SDK's typed messages, encoded
+once (``coordinator.record.foxglove``); with a live view (``live``, ``safeform run --live``)
+every message on a channel the view shows is handed to it as written
+(``coordinator.record.live``), so a viewer sees the record itself.
+
 The writer flushes a chunk about every second, so a coordinator that dies mid-run leaves a
 readable prefix: ``load_run`` then returns what was recorded with ``complete = False``.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -43,7 +49,6 @@ from coordinator.record import foxglove
 from coordinator.record.admm_messages import AdmmMessageLog
 from coordinator.record.channels import (
     DEFAULT_SCENE_HZ,
-    FOXGLOVE_LEVEL,
     MCAP_NAME,
     MISSING_STATUS,
     RECORD_FORMAT_VERSION,
@@ -55,6 +60,7 @@ from coordinator.record.channels import (
     TOPIC_SUMMARY,
     EventLevel,
 )
+from coordinator.record.live import ChannelSchema, LiveSink
 from coordinator.record.reader import (
     LoadedRun,
     RecordStore,
@@ -81,6 +87,26 @@ def _encode(payload: dict[str, Any]) -> bytes:
         return json.dumps(json_safe(payload), separators=(",", ":"), allow_nan=False).encode()
 
 
+@functools.cache
+def channel_schema(schema: str) -> ChannelSchema:
+    """How channels of ``schema`` are encoded: a Foxglove schema is the SDK's (protobuf), any
+    other one of safeform's JSON schemas (``channels.SCHEMAS``)."""
+    sdk = foxglove.SCHEMAS.get(schema)
+    if sdk is None:
+        return ChannelSchema(schema, "jsonschema", json.dumps(SCHEMAS[schema]).encode(), "json")
+    return ChannelSchema(sdk.name, sdk.encoding, sdk.data, foxglove.MESSAGE_ENCODING)
+
+
+def live_channels(n_robots: int) -> list[tuple[str, ChannelSchema]]:
+    """The channels a live view shows for a run of ``n_robots``: ``(topic, schema)``."""
+    named = [(TOPIC_PARAMS, "safeform.RunParams"), (TOPIC_EVENTS, foxglove.LOG_SCHEMA),
+             (TOPIC_METRICS, "safeform.StepMetrics"),
+             (foxglove.TOPIC_SCENE, foxglove.SCENE_SCHEMA),
+             *((foxglove.robot_pose_topic(i), foxglove.POSE_SCHEMA) for i in range(n_robots)),
+             (TOPIC_SUMMARY, "safeform.RunSummary")]
+    return [(topic, channel_schema(schema)) for topic, schema in named]
+
+
 def scene_stride_steps(scene_hz: float, dt_s: float) -> int:
     """Every how many steps the scene, poses and metrics are drawn for ``scene_hz`` of sim
     time (at least every step). Raises ValueError for a rate that is not a positive number."""
@@ -105,13 +131,15 @@ class RunRecorder:
 
     def __init__(self, out_dir: Path, scenario: Scenario, *, scenario_path: str, run_id: str,
                  mode: str, seed: int, latency_measured: bool = True,
-                 record_admm: bool = False, scene_hz: float = DEFAULT_SCENE_HZ) -> None:
+                 record_admm: bool = False, scene_hz: float = DEFAULT_SCENE_HZ,
+                 live: LiveSink | None = None) -> None:
         """``scenario_path`` is the TOML file the scenario came from ("" for none: the record
         then holds the validated model only). ``latency_measured=False`` marks a run without
         message latency (a replayed in-memory run): step latency is recorded as unknown.
         ``record_admm``: record the ADMM messages ``on_admm`` is handed (else they are only
         counted, ``admm_ignored``). ``scene_hz``: the rate (Hz of sim time) of the scene,
-        poses and live metrics (``scene_stride_steps``)."""
+        poses and live metrics (``scene_stride_steps``). ``live``: a live view
+        (``coordinator.record.live``) handed every message written on a channel it shows."""
         self.out_dir = Path(out_dir)
         self.scenario = scenario
         self.run_id = keys.check_run_id(run_id)
@@ -148,6 +176,7 @@ class RunRecorder:
             "after_close": 0,
         }
         self._reported: set[str] = set()
+        self._live = live
         self._schema_ids: dict[str, int] = {}
         self._channel_ids: dict[str, int] = {}
 
@@ -161,6 +190,12 @@ class RunRecorder:
         self._t_start_ns = time.time_ns()
         toml_text = self._read_toml(scenario_path)
         self.params = self._params(toml_text)
+        if live is not None:
+            live.set_params(self.params)
+            # Every channel the view shows exists from the start, so a client subscribes
+            # to them before the first tick (a robot's pose before the robot is first drawn).
+            for topic, schema in live_channels(self._n):
+                live.advertise(topic, schema)
         self._writer.add_metadata("safeform", {
             "run_id": run_id, "mode": mode, "seed": str(seed), "scenario": scenario.name,
             "scenario_path": scenario_path, "format_version": str(RECORD_FORMAT_VERSION)})
@@ -282,6 +317,9 @@ class RunRecorder:
             payload = command.model_dump(mode="json")
             self._write(keys.command(self.run_id, command.name), "safeform.Command", payload,
                         t_recv_ns, 0)
+            # Also an event: a viewer's log shows when the operator steered the run.
+            args = " ".join(f"{k}={v}" for k, v in sorted(command.args.items()))
+            self._event_locked(f"command {command.name} {args}".rstrip(), t_recv_ns, "info")
 
     def on_event(self, text: str, t_ns: int, level: EventLevel = "info") -> None:
         """A free-text event (liveliness join/loss, warning) on ``/run/events``."""
@@ -375,10 +413,8 @@ class RunRecorder:
     def _event_locked(self, text: str, t_ns: int, level: EventLevel) -> None:
         t_ns = max(0, int(t_ns))
         self._store.events.append((t_ns, level, text))
-        payload = {"timestamp": {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000},
-                   "level": FOXGLOVE_LEVEL[level], "message": text, "name": "coordinator",
-                   "file": "", "line": 0}
-        self._write(TOPIC_EVENTS, "foxglove.Log", payload, t_ns, 0)
+        self._write_foxglove(TOPIC_EVENTS, foxglove.LOG_SCHEMA,
+                             foxglove.log_message(text, t_ns, level), t_ns, 0)
 
     def _step_ns(self, step: int) -> int:
         tick = self._store.ticks.get(step)
@@ -386,19 +422,34 @@ class RunRecorder:
 
     def _write(self, topic: str, schema: str, payload: dict[str, Any], log_time_ns: int,
                publish_time_ns: int) -> None:
+        """One message of a safeform channel (JSON, ``channels.SCHEMAS[schema]``)."""
+        self._write_bytes(topic, channel_schema(schema), _encode(payload), log_time_ns,
+                          publish_time_ns)
+
+    def _write_foxglove(self, topic: str, schema: str, message: foxglove.FoxgloveMessage,
+                        log_time_ns: int, publish_time_ns: int) -> None:
+        """One message of a Foxglove channel: the SDK's typed message, encoded once (protobuf)
+        for the file and the live view alike."""
+        self._write_bytes(topic, channel_schema(schema), message.encode(), log_time_ns,
+                          publish_time_ns)
+
+    def _write_bytes(self, topic: str, schema: ChannelSchema, data: bytes, log_time_ns: int,
+                     publish_time_ns: int) -> None:
         channel = self._channel_ids.get(topic)
         if channel is None:
-            schema_id = self._schema_ids.get(schema)
+            schema_id = self._schema_ids.get(schema.name)
             if schema_id is None:
                 schema_id = int(self._writer.register_schema(
-                    name=schema, encoding="jsonschema",
-                    data=json.dumps(SCHEMAS[schema]).encode()))
-                self._schema_ids[schema] = schema_id
+                    name=schema.name, encoding=schema.encoding, data=schema.data))
+                self._schema_ids[schema.name] = schema_id
             channel = int(self._writer.register_channel(
-                topic=topic, message_encoding="json", schema_id=schema_id))
+                topic=topic, message_encoding=schema.message_encoding, schema_id=schema_id))
             self._channel_ids[topic] = channel
-        self._writer.add_message(channel_id=channel, log_time=max(0, int(log_time_ns)),
-                                 data=_encode(payload), publish_time=max(0, publish_time_ns))
+        log_time_ns = max(0, int(log_time_ns))
+        self._writer.add_message(channel_id=channel, log_time=log_time_ns, data=data,
+                                 publish_time=max(0, publish_time_ns))
+        if self._live is not None and self._live.shows(topic):
+            self._live.publish(topic, schema, data, log_time_ns)
 
     def _maybe_flush_file(self) -> None:
         now = time.monotonic()
@@ -429,17 +480,17 @@ class RunRecorder:
                 reference_m=ref.positions,
                 reference_centre_m=ref.centre if self.scenario.formation is not None else None,
                 obstacles=self.scenario.obstacles)
-            self._write(foxglove.TOPIC_SCENE, "foxglove.SceneUpdate", scene, t_recv_ns,
-                        _sim_ns(tick.t_s))
+            self._write_foxglove(foxglove.TOPIC_SCENE, foxglove.SCENE_SCHEMA, scene,
+                                 t_recv_ns, _sim_ns(tick.t_s))
         for i in range(self._n):
             if not np.all(np.isfinite(p[i])):
-                continue  # JSON has no NaN; a pose of null coordinates helps no one
+                continue  # a pose of NaN coordinates helps no one
             heading = foxglove.heading_quaternion(v[i]) if np.all(np.isfinite(v[i])) else None
             if heading is not None:
                 self._heading[i] = heading
-            self._write(foxglove.robot_pose_topic(i), "foxglove.PoseInFrame",
-                        foxglove.pose_in_frame(p[i], self._heading[i], t_recv_ns), t_recv_ns,
-                        _sim_ns(tick.t_s))
+            self._write_foxglove(foxglove.robot_pose_topic(i), foxglove.POSE_SCHEMA,
+                                 foxglove.pose_in_frame(p[i], self._heading[i], t_recv_ns),
+                                 t_recv_ns, _sim_ns(tick.t_s))
 
     def _write_metrics(self, step: int) -> None:
         """Live metrics of tick ``step``; its segment needs the next tick's ``u_applied``."""
@@ -466,6 +517,12 @@ class RunRecorder:
             if self._latency_measured else None,
             "controls_received": sum(1 for i in range(self._n)
                                      if (step, i) in self._store.controls),
+            "braking_controls": sum(1 for i in range(self._n)
+                                    if (step, i) in self._store.controls
+                                    and self._store.controls[(step, i)][0]["status"]
+                                    in BRAKING_STATUSES),
+            "overridden_controls": _overridden(self._store, step, self._n,
+                                               None if nxt is None else nxt[0]),
             "max_rounds": max((t["rounds"] for t in tels), default=None),
             "max_primal_residual_mps2": max((t["primal_residual_mps2"] for t in tels),
                                             default=None),
@@ -504,6 +561,30 @@ class RunRecorder:
             "record_admm": self._admm_log is not None, "scene_hz": self._scene_hz,
             "scene_stride_steps": self._scene_stride,
         }
+
+
+# A control with one of these statuses brakes instead of following the formation.
+BRAKING_STATUSES = ("brake", "fallback")
+# The applied control matches the committed one to the tick's float round trip.
+_APPLIED_TOLERANCE_MPS2 = 1e-9
+
+
+def _overridden(store: RecordStore, step: int, n_robots: int,
+                next_tick: dict[str, Any] | None) -> int | None:
+    """How many robots' applied control over ``step`` (the next tick's ``u_applied``) is not
+    the one they committed for it: held after a lost or late control, braked by the sim for
+    a missing one, or with a scenario's disturbance added. None while the next tick is
+    unknown."""
+    if next_tick is None or not len(next_tick["u_applied"]):
+        return None
+    applied = floats(next_tick["u_applied"])
+    count = 0
+    for i in range(n_robots):
+        control = store.controls.get((step, i))
+        if control is None or not np.allclose(applied[i], floats(control[0]["u"]),
+                                              rtol=0.0, atol=_APPLIED_TOLERANCE_MPS2):
+            count += 1
+    return count
 
 
 def _nonfinite_as_strings(value: Any) -> Any:
