@@ -17,13 +17,14 @@ collision (and, in memory, no committed share off its collision row), 1 otherwis
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import math
 import re
 import time
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 import zenoh
@@ -46,6 +47,10 @@ from protocol.transport import resolve_run_key
 from protocol.zconfig import load_user_config
 from sim.channel import parse_latency_spec
 from sim.options import Mode, effective_scenario
+
+if TYPE_CHECKING:  # the live view pulls in the Foxglove SDK; only --live needs it
+    from coordinator.record.live import LiveView
+    from coordinator.run.liveforward import LiveForward
 
 EXIT_USAGE = 2
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -179,7 +184,7 @@ def _print_summary(console: Console, outcome: RunOutcome) -> None:
 
 
 async def _run_async(options: LaunchOptions, scenario: Scenario,
-                     progress: ProgressView) -> RunOutcome:
+                     progress: ProgressView, live: LiveView | None = None) -> RunOutcome:
     # Local: the recorder pulls in the analysis (scipy, OSQP), which `safeform cmd` and the
     # other light commands do not need at start-up.
     from coordinator.record.writer import RunRecorder
@@ -192,7 +197,9 @@ async def _run_async(options: LaunchOptions, scenario: Scenario,
             interrupt.set()
 
     with signals_handled(on_signal):
-        return await launch_run(options, scenario, progress, recorder_factory=RunRecorder,
+        # The live view is fed by the recorder, from what the coordinator receives anyway.
+        factory = RunRecorder if live is None else functools.partial(RunRecorder, live=live)
+        return await launch_run(options, scenario, progress, recorder_factory=factory,
                                 interrupt=interrupt)
 
 
@@ -260,6 +267,11 @@ def run(
         "--router-restart", metavar="T", help="with --hosts: kill the router at T s of run "
         "time and start it again on the same address (repeatable)", show_default=False)
     ] = None,
+    live: Annotated[int | None, typer.Option(
+        "--live", metavar="PORT", min=0, max=65535, help="watch the run in Foxglove while it "
+        "goes: serve the record's scene, poses, metrics, events and parameters over the "
+        "Foxglove WebSocket protocol on ws://localhost:PORT (8765 is Foxglove's default; 0: "
+        "any free port, printed)", show_default=False)] = None,
 ) -> None:
     """Launch the sim and one agent per robot over Zenoh, record the run, print a summary.
 
@@ -303,44 +315,103 @@ def run(
         err.print("error: --hosts starts its own router and every process: it takes none of "
                   "--in-memory, --router, --no-launch", highlight=False, markup=False)
         raise typer.Exit(EXIT_USAGE)
-    if in_memory:
-        if router is not None or no_launch or restart_crashed or key_file is not None \
-                or zenoh_config is not None or record_admm:
-            err.print("error: --in-memory runs no processes: it takes none of --router, "
-                      "--no-launch, --restart-crashed, --key-file, --zenoh-config, "
-                      "--record-admm", highlight=False, markup=False)
-            raise typer.Exit(EXIT_USAGE)
-        effective = effective_scenario(loaded, seed=seed,
-                                       mode=None if mode is None else _MODES[mode],
-                                       drop=drop, latency_ms=latency_ms)
-        outcome, worst_share_mps2 = _run_in_memory(effective, path, out_dir, rid, central,
-                                                   scene_hz)
-        _print_summary(console, outcome)
-        console.print(f"  committed shares: worst row miss {worst_share_mps2:.2e} m/s^2",
-                      highlight=False, markup=False)
-        if not no_report:
-            _report(console, err, out_dir, gif=gif)
-        raise typer.Exit(outcome.exit_code if worst_share_mps2 == 0.0 else 1)
-    options = LaunchOptions(
-        scenario_path=path, out_dir=out_dir, run_id=rid, seed=seed,
-        mode=None if mode is None else _MODES[mode], drop=drop, latency_ms=latency_ms,
-        router=router, timeout_s=timeout_s or None, launch=not no_launch,
-        restart_crashed=restart_crashed, key_file=key_file, zenoh_config=zenoh_config,
-        unsafe_start=tuple(unsafe), central_steps=central, record_admm=record_admm,
-        scene_hz=scene_hz)
-    if hosts:
-        raise typer.Exit(_run_on_hosts(options, effective_scenario(loaded, seed=seed),
-                                       partition or [], router_restart or [], err,
-                                       no_report=no_report, gif=gif))
-    raise typer.Exit(_launch(options, loaded, console, err, no_report=no_report, gif=gif))
+    if in_memory and (router is not None or no_launch or restart_crashed
+                      or key_file is not None or zenoh_config is not None or record_admm):
+        err.print("error: --in-memory runs no processes: it takes none of --router, "
+                  "--no-launch, --restart-crashed, --key-file, --zenoh-config, "
+                  "--record-admm", highlight=False, markup=False)
+        raise typer.Exit(EXIT_USAGE)
+    # Before anything starts: a port in use stops here. A --hosts coordinator serves its
+    # view in its own namespace; this process forwards the port to it.
+    view = None if hosts else _open_live(live, loaded.n_robots, console, err,
+                                         commands=not in_memory)
+    forward = _open_live_forward(live, console, err) if hosts else None
+    try:
+        if in_memory:
+            effective = effective_scenario(loaded, seed=seed,
+                                           mode=None if mode is None else _MODES[mode],
+                                           drop=drop, latency_ms=latency_ms)
+            outcome, worst_share_mps2 = _run_in_memory(effective, path, out_dir, rid, central,
+                                                       scene_hz, live=view)
+            _print_summary(console, outcome)
+            console.print(f"  committed shares: worst row miss {worst_share_mps2:.2e} m/s^2",
+                          highlight=False, markup=False)
+            if not no_report:
+                _report(console, err, out_dir, gif=gif)
+            raise typer.Exit(outcome.exit_code if worst_share_mps2 == 0.0 else 1)
+        options = LaunchOptions(
+            scenario_path=path, out_dir=out_dir, run_id=rid, seed=seed,
+            mode=None if mode is None else _MODES[mode], drop=drop, latency_ms=latency_ms,
+            router=router, timeout_s=timeout_s or None, launch=not no_launch,
+            restart_crashed=restart_crashed, key_file=key_file, zenoh_config=zenoh_config,
+            unsafe_start=tuple(unsafe), central_steps=central, record_admm=record_admm,
+            scene_hz=scene_hz)
+        if hosts:
+            raise typer.Exit(_run_on_hosts(options, effective_scenario(loaded, seed=seed),
+                                           partition or [], router_restart or [], err,
+                                           no_report=no_report, gif=gif, live=forward))
+        raise typer.Exit(_launch(options, loaded, console, err, no_report=no_report, gif=gif,
+                                 live=view))
+    finally:
+        if view is not None:
+            view.close()
+        if forward is not None:
+            forward.close()
+
+
+def _open_live(port: int | None, n_robots: int, console: Console, err: Console, *,
+               commands: bool) -> LiveView | None:
+    """``--live PORT``: the live view's server with the run's channels, started before the
+    run (None without the option); a port it cannot serve on ends the command with one line
+    (exit 2). ``commands``: it will offer the run's commands (a run of processes)."""
+    if port is None:
+        return None
+    from coordinator.record.live import LiveUnavailable, LiveView
+    from coordinator.record.writer import live_channels
+
+    try:
+        view = LiveView(port, channels=live_channels(n_robots), services=commands)
+    except LiveUnavailable as exc:
+        err.print(f"error: {exc}", highlight=False, markup=False)
+        raise typer.Exit(EXIT_USAGE) from None
+    console.print(f"live view: {view.url} (Foxglove: Open connection, Foxglove WebSocket; "
+                  "layout docs/foxglove_layout.json)", highlight=False, markup=False)
+    return view
+
+
+def _open_live_forward(port: int | None, console: Console, err: Console
+                       ) -> LiveForward | None:
+    """``--hosts --live PORT``: the port bound here, forwarded into the coordinator's
+    namespace once it exists (``coordinator.run.liveforward``); a port in use: one line,
+    exit 2."""
+    if port is None:
+        return None
+    from coordinator.record.live import LiveUnavailable
+    from coordinator.run.liveforward import LiveForward
+
+    try:
+        forward = LiveForward(port)
+    except LiveUnavailable as exc:
+        err.print(f"error: {exc}", highlight=False, markup=False)
+        raise typer.Exit(EXIT_USAGE) from None
+    console.print(f"live view: {forward.url} (forwarded into the coordinator's namespace)",
+                  highlight=False, markup=False)
+    return forward
 
 
 def _launch(options: LaunchOptions, loaded: Scenario, console: Console, err: Console, *,
-            no_report: bool, gif: bool) -> int:
+            no_report: bool, gif: bool, live: LiveView | None = None) -> int:
     """Run, print the summary, write the report; returns the exit code."""
+    if live is not None:
+        # The view's formation, goal and stop, authenticated and sent as safeform cmd.
+        from coordinator.run.viewcommands import command_services, registry_sender
+
+        key = resolve_run_key(options.key_file)
+        live.add_services(command_services(key, registry_sender(options.run_id, key,
+                                                                options.router)))
     progress = make_progress(console)
     try:
-        outcome = asyncio.run(_run_async(options, loaded, progress))
+        outcome = asyncio.run(_run_async(options, loaded, progress, live))
     except zenoh.ZError as exc:
         err.print(f"error: zenoh: {exc}", highlight=False, markup=False)
         return 1
@@ -357,7 +428,7 @@ def _launch(options: LaunchOptions, loaded: Scenario, console: Console, err: Con
 
 def _run_on_hosts(options: LaunchOptions, scenario: Scenario, partition: list[str],
                   router_restart: list[str], err: Console, *, no_report: bool,
-                  gif: bool) -> int:
+                  gif: bool, live: LiveForward | None = None) -> int:
     """``safeform run --hosts``: the namespaces, and the coordinator inside its own
     (``run-in-namespace``); exit 2 with one line where namespaces cannot be made."""
     import os
@@ -386,7 +457,10 @@ def _run_on_hosts(options: LaunchOptions, scenario: Scenario, partition: list[st
             else options.zenoh_config.resolve(),
             hosts=plan, partitions=partitions, router_restarts=restarts)
         job = out_dir / hostnet.JOB_NAME
-        hostnet.write_job(job, options, no_report=no_report, gif=gif)
+        hostnet.write_job(job, options, no_report=no_report, gif=gif,
+                          live_port=None if live is None else live.port)
+        if live is not None:
+            live.target(plan.host("coordinator").netns)
         return hostnet.run_across_namespaces(plan, job, say)
     except hostnet.HostsUnavailable as exc:
         say(f"error: --hosts: network namespaces unavailable: {exc}")
@@ -407,8 +481,16 @@ def run_in_namespace(
     err = Console(stderr=True, soft_wrap=True)
     options, extra = read_job(job)
     loaded = load_scenario(options.scenario_path)
-    raise typer.Exit(_launch(options, loaded, console, err, no_report=bool(extra["no_report"]),
-                             gif=bool(extra["gif"])))
+    live_port = extra.get("live_port")
+    view = _open_live(live_port if isinstance(live_port, int) else None, loaded.n_robots,
+                      console, err, commands=True)
+    try:
+        raise typer.Exit(_launch(options, loaded, console, err,
+                                 no_report=bool(extra["no_report"]), gif=bool(extra["gif"]),
+                                 live=view))
+    finally:
+        if view is not None:
+            view.close()
 
 
 @app.command()
@@ -426,16 +508,18 @@ def router(
 
 
 def _run_in_memory(scenario: Scenario, path: Path, out_dir: Path, run_id: str,
-                   central_steps: CentralSteps, scene_hz: float | None = None
-                   ) -> tuple[RunOutcome, float]:
+                   central_steps: CentralSteps, scene_hz: float | None = None, *,
+                   live: LiveView | None = None) -> tuple[RunOutcome, float]:
     """``safeform run --in-memory``: the in-memory reference, recorded like a real run; also
-    returns the worst miss of a collision row by committed shares (m/s^2, 0 when safe)."""
+    returns the worst miss of a collision row by committed shares (m/s^2, 0 when safe). With
+    a live view the record is replayed at the sim's pace (``record_inmemory(paced=)``)."""
     from coordinator.reference.inmemory import run_inmemory
     from coordinator.reference.replay import record_inmemory
 
     record = run_inmemory(scenario)
     record_inmemory(record, out_dir, scenario_path=str(path), run_id=run_id,
-                    central_steps=central_steps, scene_hz=scene_hz)
+                    central_steps=central_steps, scene_hz=scene_hz, live=live,
+                    paced=live is not None)
     summary = read_json_object(out_dir / "summary.json") or {}
     outcome = RunOutcome(exit_reason="completed", completed=True, interrupted=False,
                          summary=summary, out_dir=out_dir, wall_time_s=record.wall_time_s)
