@@ -155,8 +155,8 @@ class ShareRound(ShareEntry):
     of every row the sender has, with every neighbour. ``done``: the sender has stopped its
     rounds for this step and will send no more (this message repeats its last values).
     ``stamps``: the steps of the two robots' states (lower id first) the sender built the
-    pair's rows from, with its coupling decision: the pair shares its rows only when both ends
-    report the same stamps, both of the step itself, and the same rows (``agent.admm``).
+    pair's rows from: the ends trade a pair's rows when they report the same stamps and the
+    same rows (``agent.admm``).
     """
 
     step: int = Field(ge=0)

@@ -1,5 +1,6 @@
-"""A robot without a fresh tick (``agent.fallback``): missed-tick state propagation, the
-withdrawal that closes its pairs, brake-to-rest after a lost sim."""
+"""A robot without a fresh sample or without its partners (``agent.fallback``): its own state
+propagated, the state its control takes effect at, the withdrawal that closes its pairs,
+brake-to-rest after a lost sim."""
 
 from __future__ import annotations
 
@@ -16,20 +17,30 @@ from tests.support import make_scenario
 DT = 0.05
 
 
-def test_missed_state_propagates_itself_exactly_and_others_at_their_last_velocity() -> None:
+def test_a_missed_sample_propagates_the_robot_itself_exactly() -> None:
     rng = np.random.default_rng(4)
-    p, v = rng.normal(size=(4, 2)), rng.normal(size=(4, 2))
+    p, v = rng.normal(size=2), rng.normal(size=2)
     own = [rng.normal(size=2) for _ in range(3)]
-    p_hat, v_hat = fallback.propagate_missed(p, v, 2, own, DT)
-    p2, v2 = p[2:3].copy(), v[2:3].copy()
+    p_hat, v_hat = fallback.propagate_own(p, v, own, DT)
+    p2, v2 = p[None].copy(), v[None].copy()
     for u in own:
         p2, v2 = zoh_step(p2, v2, u[None], DT)
-    np.testing.assert_allclose(p_hat[2], p2[0], rtol=0, atol=1e-15)
-    np.testing.assert_allclose(v_hat[2], v2[0], rtol=0, atol=1e-15)
-    others = [0, 1, 3]
-    np.testing.assert_allclose(p_hat[others], p[others] + 3 * DT * v[others], atol=1e-15)
-    np.testing.assert_array_equal(v_hat[others], v[others])
-    assert not np.shares_memory(p_hat, p)  # the tick's arrays are left alone
+    np.testing.assert_allclose(p_hat, p2[0], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(v_hat, v2[0], rtol=0, atol=1e-15)
+    assert not np.shares_memory(p_hat, p)  # the sample's arrays are left alone
+
+
+def test_the_state_a_control_takes_effect_at_follows_the_controls_before_it() -> None:
+    """With a latch delay of 2 steps, over steps 10 and 11 the sim applies the controls of
+    steps 8 and 9; the control of step 10 takes effect at step 12."""
+    assert fallback.latch_delay_steps(0.0, DT) == 0  # lock-step
+    assert fallback.latch_delay_steps(0.1, DT) == 2
+    own = {8: np.array([1.0, 0.0]), 9: np.array([0.0, -1.0])}
+    p, v = np.array([0.0, 0.0]), np.array([0.5, 0.5])
+    p_at, v_at = fallback.predict_own(p, v, own, 10, 2, DT)
+    p2, v2 = fallback.propagate_own(p, v, [own[8], own[9]], DT)
+    np.testing.assert_array_equal(p_at, p2)
+    np.testing.assert_array_equal(v_at, v2)
 
 
 def test_the_applied_control_is_the_newest_of_an_earlier_step() -> None:
@@ -40,16 +51,9 @@ def test_the_applied_control_is_the_newest_of_an_earlier_step() -> None:
     np.testing.assert_array_equal(fallback.applied_over(own, 9, 2), [0.0, 1.0])
 
 
-def test_missed_age_is_the_time_since_the_tick_plus_its_latch_delay() -> None:
-    assert fallback.missed_age_s(1, DT, 0.10) == pytest.approx(0.15)
-    assert fallback.missed_age_s(3, DT, 0.0) == pytest.approx(0.20)  # at least one step latch
-    with pytest.raises(ValueError):
-        fallback.missed_age_s(0, DT, 0.1)
-
-
-def test_a_withdrawn_neighbour_leaves_the_pair_at_the_half_split_and_the_row_holds() -> None:
-    """Robot 1 missed the tick: it takes every row whole and withdraws. Robot 0 closes its
-    pair at once, with its half of the split; together the row holds."""
+def test_a_withdrawn_neighbour_leaves_the_pair_whole_at_both_ends_and_the_row_holds() -> None:
+    """Robot 1 takes every row whole and withdraws. Robot 0 closes its pair at once and,
+    with no rows traded, takes its rows whole too; each end's row holds alone."""
     positions = np.array([[0.0, 0.0], [1.5, 0.0], [5.0, 5.0]])
     sc = make_scenario(3, 2, positions)
     v = np.array([[0.2, 0.0], [-0.2, 0.0], [0.0, 0.0]])
@@ -63,7 +67,8 @@ def test_a_withdrawn_neighbour_leaves_the_pair_at_the_half_split_and_the_row_hol
     res0 = robot0.commit()
     gains = HocbfGains.from_safety(sc.safety)
     row = pair_rows(0, 1, positions, v, sc.safety, gains, None, dt_s=sc.dt_s)[0]
-    np.testing.assert_allclose(res0.shares[1][0], row.b / 2.0)  # the half split (collision)
+    # Not traded: robot 0's whole share, which keeps the row against any control of robot 1.
+    np.testing.assert_allclose(res0.shares[1][0], row.b + sc.safety.u_max_mps2)
     robot1 = RobotAdmm(1, sc)
     robot1.begin_step(0, 0.0, positions, v, uncooperative=[0, 2],
                       u_des=fallback.braking_nominal(v[1], sc.nominal.kd_per_s), age_s=0.1)
@@ -71,7 +76,7 @@ def test_a_withdrawn_neighbour_leaves_the_pair_at_the_half_split_and_the_row_hol
     res1 = robot1.commit()
     assert res1.status == "ok"
     # Robot 1's whole row (against any control of robot 0) holds, so the pair row holds
-    # whatever robot 0 applied; and robot 0 keeps its half.
+    # whatever robot 0 applied; and robot 0's whole share holds it too.
     g1, b1, _ = noncooperative_row(1, 0, positions, v, pair_distance_m(sc.safety, v[1] - v[0],
                                    0.1, sc.dt_s), gains, sc.safety.u_max_mps2)
     assert b1 > 0.0  # the row binds: robot 1 must act

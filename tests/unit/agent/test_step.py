@@ -1,7 +1,7 @@
 """The robot's step machine (``agent.step.RobotStep``) on a virtual clock: no event loop, no
 wall time, so every timer is exercised exactly and nothing depends on how busy the machine
-is. Missed ticks, round timeouts and deadlines, lost neighbours, the sim's silence, orphans,
-deliveries after a commit, and a non-finite nominal."""
+is. Missed samples, the others' states, round timeouts and deadlines, lost neighbours, the
+sim's silence, orphans, deliveries after a commit, and a non-finite nominal."""
 
 from __future__ import annotations
 
@@ -9,7 +9,16 @@ import numpy as np
 import pytest
 
 from agent.step import MISSED_TICK_FACTOR, Phase, RobotStep
-from protocol.messages import Command, Control, ShareBundle, ShareRound, Telemetry, Tick, pack
+from protocol.messages import (
+    Command,
+    Control,
+    RobotState,
+    ShareBundle,
+    ShareRound,
+    Telemetry,
+    Tick,
+    pack,
+)
 from protocol.scenario import Scenario, parse_scenario
 from sim.channel import ChannelModel
 from tests.support import make_scenario, scenario_dict
@@ -33,6 +42,19 @@ def _tick(sc: Scenario, step: int, v: float = 0.0, age_bound_s: float = 0.0,
                 v=pack(vel + v), age_bound_s=age_bound_s, final=final)
 
 
+def _sample(sc: Scenario, robot: int, step: int, v: float = 0.0,
+            age_bound_s: float = 0.0) -> Tick:
+    """Robot ``robot``'s own sensor sample of ``step``."""
+    return _tick(sc, step, v, age_bound_s).sensor_sample(robot)
+
+
+def _state(sc: Scenario, robot: int, step: int, v: float = 0.0) -> RobotState:
+    """Robot ``robot``'s own state of ``step``, as it sends it to the others."""
+    p, vel = sc.initial_state()
+    return RobotState(step=step, t_s=step * sc.dt_s, robot=robot, p=pack(p[robot]),
+                      v=pack(vel[robot] + v))
+
+
 def _of(outputs: list[object], kind: type) -> list:  # type: ignore[type-arg]
     """The outputs of ``kind``; for ``ShareRound`` every entry of every bundle, in order."""
     if kind is ShareRound:
@@ -40,36 +62,38 @@ def _of(outputs: list[object], kind: type) -> list:  # type: ignore[type-arg]
     return [o for o in outputs if isinstance(o, kind)]
 
 
-def test_a_missed_tick_is_planned_alone_braking_with_every_row_whole() -> None:
+def test_a_missed_sample_is_planned_on_from_the_propagated_state_not_braked() -> None:
     sc = _scenario(3, "realtime")
     robot = _machine(sc)
     robot.liveliness("robot", "1", True, 0.0)
     robot.liveliness("robot", "2", True, 0.0)
     robot.liveliness("robot", "1", False, 0.0)  # its neighbours are gone: no rounds at step 0
     robot.liveliness("robot", "2", False, 0.0)
-    robot.receive_tick(_tick(sc, 0, v=0.4, age_bound_s=0.1), 0.0)
+    robot.receive_tick(_sample(sc, 0, 0, v=0.4, age_bound_s=0.1), 0.0)
     out = robot.take_outputs()
+    assert [s.step for s in _of(out, RobotState)] == [0]  # its own state, to the others
     assert [c.step for c in _of(out, Control)] == [0] and robot.phase is Phase.IDLE
-    # Tick 1 never comes: at 1.5 dt the machine wants to run, and plans step 1 alone.
+    # Sample 1 never comes: at 1.5 dt the machine wants to run, and plans step 1 without it.
     due = robot.get_timer()
     assert due == pytest.approx(MISSED_TICK_FACTOR * DT)
     robot.handle_timer(due - 1e-6)
     assert not robot.take_outputs()  # not a moment early
     robot.handle_timer(due)
     out = robot.take_outputs()
-    brake = _of(out, Control)[0]
-    assert brake.step == 1 and brake.status == "brake"
+    control = _of(out, Control)[0]
+    assert control.step == 1 and control.status == "ok"  # a lost sample is not a brake
     assert robot.missed_ticks == 1 and not robot.machine.pairs
-    np.testing.assert_allclose(brake.u_des, -sc.nominal.kd_per_s * np.array([0.4, 0.4]),
-                               atol=0.05)  # nominal -kd v at the propagated velocity
-    withdrawals = _of(out, ShareRound)
+    braking = -sc.nominal.kd_per_s * np.array([0.4, 0.4])
+    assert np.linalg.norm(np.asarray(control.u_des) - braking) > 0.1  # the formation's
+    assert not _of(out, RobotState)  # no measured state to send
+    withdrawals = _of(out, ShareRound)  # the lost neighbours are still told
     assert sorted(m.dst for m in withdrawals) == [1, 2]
     assert all(m.done and m.history == () for m in withdrawals)
-    assert _of(out, Telemetry)[-1].fallback
-    # The late tick 1 changes nothing; tick 2 is a normal step.
-    robot.receive_tick(_tick(sc, 1), due + 0.001)
+    assert not _of(out, Telemetry)[-1].fallback
+    # The late sample 1 changes nothing; sample 2 is a normal step.
+    robot.receive_tick(_sample(sc, 0, 1), due + 0.001)
     assert not _of(robot.take_outputs(), Control)
-    robot.receive_tick(_tick(sc, 2), 2 * DT)
+    robot.receive_tick(_sample(sc, 0, 2), 2 * DT)
     controls = _of(robot.take_outputs(), Control)
     assert [c.step for c in controls] == [2] and controls[0].status == "ok"
 
@@ -78,26 +102,25 @@ def test_a_sim_clock_that_moved_once_costs_one_missed_tick_not_every_one() -> No
     """The sim fell behind at step 0 and moved its clock: from tick 1 on every tick comes
     0.6 dt later than tick 0 promised. The first is missed (planned without it); then the
     robot keeps time from the ticks that do come, and takes every later one. (It used to keep
-    its timer on tick 0's phase and planned all of them without their ticks, braking to the
-    end: a run across namespaces on a loaded machine never moved.)"""
+    its timer on tick 0's phase and planned all of them without their ticks: a run across
+    namespaces on a loaded machine never moved.)"""
     sc = _scenario(3, "realtime")
     robot = _machine(sc)
     for other in ("1", "2"):  # alone: every step's control goes out with its tick
         robot.liveliness("robot", other, True, 0.0)
         robot.liveliness("robot", other, False, 0.0)
-    robot.receive_tick(_tick(sc, 0), 0.0)
+    robot.receive_tick(_sample(sc, 0, 0), 0.0)
     late_s = 0.6 * DT
     statuses: dict[int, str] = {}
     for k in range(1, 30):
         arrival = k * DT + late_s
         while (due := robot.get_timer()) is not None and due <= arrival:
             robot.handle_timer(due)
-        robot.receive_tick(_tick(sc, k), arrival)
+        robot.receive_tick(_sample(sc, 0, k), arrival)
         for c in _of(robot.take_outputs(), Control):
             statuses.setdefault(c.step, c.status)
     assert robot.missed_ticks == 1, robot.missed_ticks
-    assert statuses[1] == "brake"
-    assert all(statuses[k] == "ok" for k in range(2, 30)), statuses
+    assert all(statuses[k] == "ok" for k in range(1, 30)), statuses
 
 
 def test_a_silent_neighbour_costs_a_round_timeout_then_the_deadline_commits() -> None:
@@ -105,7 +128,9 @@ def test_a_silent_neighbour_costs_a_round_timeout_then_the_deadline_commits() ->
     robot = _machine(sc)
     timing = robot.timing  # lossy channel: the scenario's own timeouts
     assert timing.round_timeout_s == sc.admm.round_timeout_s
-    robot.receive_tick(_tick(sc, 0), 10.0)
+    robot.receive_tick(_sample(sc, 0, 0), 10.0)
+    assert robot.phase is Phase.IDLE  # waiting for robot 1's state
+    robot.receive_state(_state(sc, 1, 0), 10.0)  # it comes, but robot 1 sends no rounds
     out = robot.take_outputs()
     assert robot.phase is Phase.ROUNDS and len(_of(out, ShareRound)) == 1
     assert robot.get_timer() == pytest.approx(10.0 + timing.round_timeout_s)
@@ -124,8 +149,10 @@ def test_a_silent_neighbour_costs_a_round_timeout_then_the_deadline_commits() ->
 def test_messages_after_a_commit_are_answered_with_done_and_no_new_ack() -> None:
     sc = _scenario(2, **{"network.all_links.drop_probability": 0.0001})  # 1 s deadlines
     r0, r1 = _machine(sc, 0), _machine(sc, 1)
-    r0.receive_tick(_tick(sc, 0), 0.0)
-    r1.receive_tick(_tick(sc, 0), 0.0)
+    r0.receive_tick(_sample(sc, 0, 0), 0.0)
+    r1.receive_tick(_sample(sc, 1, 0), 0.0)
+    r1.receive_state(_state(sc, 0, 0), 0.0)
+    r0.receive_state(_state(sc, 1, 0), 0.0)
     to_1 = _of(r0.take_outputs(), ShareRound)
     to_0 = _of(r1.take_outputs(), ShareRound)
     r1.handle_timer(r1.timing.step_deadline_s)  # robot 1 hits its deadline and commits
@@ -146,13 +173,15 @@ def test_a_lost_sim_then_ticks_again_brakes_to_rest_and_takes_replayed_steps_alo
     sc = _scenario(2)
     robot = _machine(sc)
     robot.liveliness("sim", "0", True, 0.0)
-    robot.receive_tick(_tick(sc, 0, v=0.5), 0.0)
+    robot.receive_tick(_sample(sc, 0, 0, v=0.5), 0.0)
+    robot.receive_state(_state(sc, 1, 0, v=0.5), 0.0)
     robot.take_outputs()
     robot.liveliness("sim", "0", False, 0.1)
     assert robot.phase is Phase.WAITING
     assert _of(robot.take_outputs(), Telemetry)[-1].waiting
     # The resumed sim replays step 0: taken alone (rows whole), braking to rest.
-    robot.receive_tick(_tick(sc, 0, v=0.5), 1.0)
+    robot.receive_tick(_sample(sc, 0, 0, v=0.5), 1.0)
+    robot.receive_state(_state(sc, 1, 0, v=0.5), 1.0)
     out = robot.take_outputs()
     assert robot.phase is Phase.IDLE and not robot.machine.pairs
     assert [m.dst for m in _of(out, ShareRound) if m.done and m.history == ()] == [1]
@@ -162,14 +191,16 @@ def test_a_lost_sim_then_ticks_again_brakes_to_rest_and_takes_replayed_steps_alo
 def test_no_tick_for_the_silence_bound_means_waiting() -> None:
     sc = _scenario(1)
     robot = _machine(sc)
-    robot.receive_tick(_tick(sc, 0), 0.0)
+    robot.receive_tick(_sample(sc, 0, 0), 0.0)
     robot.take_outputs()
     assert robot.get_timer() == pytest.approx(robot.timing.sim_silence_s)
     robot.handle_timer(robot.timing.sim_silence_s)
     assert robot.phase is Phase.WAITING
 
 
-def test_the_coordinator_gone_past_the_grace_stops_the_robot_a_lapse_does_not() -> None:
+def test_the_coordinator_gone_past_grace_and_run_stops_the_robot_a_lapse_does_not() -> None:
+    """A robot cut off for long must still be there to rejoin: it stops only once the
+    coordinator has been gone for its grace plus the run's remaining time (2 s here)."""
     sc = _scenario(1)
     robot = _machine(sc)
     robot.liveliness("coordinator", "0", True, 0.0)
@@ -178,8 +209,11 @@ def test_the_coordinator_gone_past_the_grace_stops_the_robot_a_lapse_does_not() 
     robot.handle_timer(10.0)
     assert robot.phase is not Phase.STOPPED
     robot.liveliness("coordinator", "0", False, 11.0)
-    robot.handle_timer(11.0 + 1.0)
-    assert robot.phase is Phase.STOPPED and robot.stop_reason == "coordinator left the run"
+    robot.handle_timer(11.0 + 1.0 + 2.0 - 1e-6)
+    assert robot.phase is not Phase.STOPPED  # an 8 s partition or a lost lease: it waits
+    robot.handle_timer(11.0 + 1.0 + 2.0)
+    assert robot.phase is Phase.STOPPED
+    assert robot.stop_reason == "coordinator left the run and the run's time is over"
 
 
 def test_a_stop_command_and_a_final_tick_stop_the_machine() -> None:
@@ -188,7 +222,7 @@ def test_a_stop_command_and_a_final_tick_stop_the_machine() -> None:
     robot.receive_command(Command(name="stop"), "operator")
     assert robot.stopped and "operator" in robot.stop_reason
     other = _machine(sc)
-    other.receive_tick(_tick(sc, 40, final=True), 0.0)
+    other.receive_tick(_tick(sc, 40, final=True).sensor_sample(0), 0.0)
     assert other.stopped and other.get_timer() is None
 
 
@@ -200,7 +234,7 @@ def test_a_non_finite_nominal_brakes_and_reports_infeasible() -> None:
     # A gain overflow inside the nominal controller: inf * 0 is nan.
     robot.machine.scenario = sc.model_copy(update={"nominal": sc.nominal.model_copy(
         update={"kp_per_s2": float("inf")})})
-    robot.receive_tick(_tick(sc, 0, v=0.5), 0.0)
+    robot.receive_tick(_sample(sc, 0, 0, v=0.5), 0.0)
     control = _of(robot.take_outputs(), Control)[0]
     assert control.status == "infeasible"
     assert np.all(np.isfinite(control.u)) and np.all(np.isfinite(control.u_des))

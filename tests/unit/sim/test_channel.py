@@ -59,8 +59,8 @@ def test_other_seed_other_fates() -> None:
 
 
 def test_negative_seed_is_accepted_and_distinct() -> None:
-    a = ChannelModel(LOSSY, seed=-5).link("sim", "robot/0")
-    b = ChannelModel(LOSSY, seed=5).link("sim", "robot/0")
+    a = ChannelModel(LOSSY, seed=-5).link("robot/9", "robot/0")
+    b = ChannelModel(LOSSY, seed=5).link("robot/9", "robot/0")
     assert _fates(a, 200) != _fates(b, 200)
 
 
@@ -70,7 +70,7 @@ def test_links_are_independent_of_use_of_other_links() -> None:
     expected = _fates(alone.link("robot/0", "sim"), 500)
     got = []
     for _ in range(500):
-        busy.link("sim", "robot/0").transmit()  # interleaved traffic on other links
+        busy.link("robot/9", "robot/0").transmit()  # interleaved traffic on other links
         busy.link("robot/1", "sim").transmit()
         got.append(busy.link("robot/0", "sim").transmit())
     assert got == expected
@@ -122,16 +122,16 @@ def test_empirical_drop_rate() -> None:
 
 
 def test_drop_probability_extremes() -> None:
-    never = ChannelModel(_net(drop=0.0), seed=1).link("sim", "robot/0")
-    always = ChannelModel(_net(drop=1.0), seed=1).link("sim", "robot/0")
+    never = ChannelModel(_net(drop=0.0), seed=1).link("robot/9", "robot/0")
+    always = ChannelModel(_net(drop=1.0), seed=1).link("robot/9", "robot/0")
     assert all(f is not None for f in _fates(never, 2000))
     assert all(f is None for f in _fates(always, 2000))
     assert (never.dropped, always.dropped) == (0, 2000)
 
 
 def test_more_drop_probability_only_adds_drops() -> None:
-    low = _drops(_fates(ChannelModel(_net(drop=0.1), seed=3).link("sim", "robot/1"), 5000))
-    high = _drops(_fates(ChannelModel(_net(drop=0.2), seed=3).link("sim", "robot/1"), 5000))
+    low = _drops(_fates(ChannelModel(_net(drop=0.1), seed=3).link("robot/9", "robot/1"), 5000))
+    high = _drops(_fates(ChannelModel(_net(drop=0.2), seed=3).link("robot/9", "robot/1"), 5000))
     assert np.all(high[low])
     assert high.sum() > low.sum()
 
@@ -152,7 +152,7 @@ def test_gilbert_elliott_bursts() -> None:
 
 def test_burst_and_bernoulli_drops_add_up() -> None:
     burst = BurstDrops(p_enter=0.05, p_exit=0.25, drop_probability=0.5)
-    link = ChannelModel(_net(drop=0.1, burst=burst), seed=2).link("sim", "robot/2")
+    link = ChannelModel(_net(drop=0.1, burst=burst), seed=2).link("robot/9", "robot/2")
     rate = _drops(_fates(link, N_SAMPLES)).mean()
     bad = 0.05 / 0.30
     expected = 1 - (1 - 0.1) * (1 - bad * 0.5)
@@ -163,7 +163,7 @@ def test_burst_and_bernoulli_drops_add_up() -> None:
 
 
 def test_fixed_latency_is_in_seconds() -> None:
-    link = ChannelModel(_net(latency=FixedLatency(ms=10)), seed=0).link("sim", "robot/0")
+    link = ChannelModel(_net(latency=FixedLatency(ms=10)), seed=0).link("robot/9", "robot/0")
     assert _fates(link, 10) == [0.010] * 10
 
 
@@ -188,8 +188,8 @@ def test_lognormal_latency_median_and_spread() -> None:
 
 def test_latency_draws_do_not_depend_on_drops() -> None:
     lat = UniformLatency(low_ms=1, high_ms=9)
-    clean = _fates(ChannelModel(_net(latency=lat), seed=4).link("sim", "robot/0"), 3000)
-    lossy = _fates(ChannelModel(_net(drop=0.4, latency=lat), seed=4).link("sim", "robot/0"), 3000)
+    clean = _fates(ChannelModel(_net(latency=lat), seed=4).link("robot/9", "robot/0"), 3000)
+    lossy = _fates(ChannelModel(_net(drop=0.4, latency=lat), seed=4).link("robot/9", "robot/0"), 3000)
     assert all(b is None or a == b for a, b in zip(clean, lossy, strict=True))
 
 
@@ -205,29 +205,48 @@ def test_overrides_last_match_wins() -> None:
     assert model.faults_for("robot/2", "sim") == robot2_out  # both match: the later one
     assert model.faults_for("robot/2", "robot/5") == robot2_out
     assert model.faults_for("robot/2", "coordinator") == to_coord
-    assert model.faults_for("sim", "robot/1").drop_probability == 0.05  # all_links
+    assert model.faults_for("robot/3", "robot/1").drop_probability == 0.05  # all_links
     assert model.faults_for("robot/12", "robot/1").drop_probability == 0.05  # not robot/1*
     reordered = ChannelModel(_net(drop=0.05, links=[robot2_out, robots_to_sim]), seed=0)
     assert reordered.faults_for("robot/2", "sim") == robots_to_sim
 
 
 def test_an_override_replaces_all_links_as_a_whole() -> None:
-    override = LinkOverride(src="sim", dst="*", drop_probability=0.5)
+    override = LinkOverride(src="robot/3", dst="*", drop_probability=0.5)
     model = ChannelModel(_net(latency=FixedLatency(ms=7), links=[override]), seed=0)
-    assert model.faults_for("sim", "robot/0").latency == FixedLatency(ms=0)
+    assert model.faults_for("robot/3", "robot/0").latency == FixedLatency(ms=0)
     assert model.faults_for("robot/0", "sim").latency == FixedLatency(ms=7)
 
 
+def test_a_sensor_link_has_the_sensor_faults_alone() -> None:
+    """A robot's own sensor (``sim -> robot/<i>``) is no network link: neither all_links nor
+    an override that matches it touches it; ``network.sensor`` does."""
+    everywhere = LinkOverride(src="*", dst="*", drop_probability=0.5)
+    net = _net(drop=0.3, latency=FixedLatency(ms=7), links=[everywhere])
+    model = ChannelModel(net, seed=0)
+    assert model.faults_for("sim", "robot/2") == LinkFaults()
+    assert model.faults_for("robot/2", "sim") == everywhere
+    assert model.is_perfect is False
+    sensing = net.model_copy(update={"sensor": LinkFaults(drop_probability=0.2)})
+    assert ChannelModel(sensing, seed=0).faults_for("sim", "robot/0").drop_probability == 0.2
+    clean = ChannelModel(_net(), seed=0)
+    assert clean.is_perfect
+    lossy_sensor = _net().model_copy(update={"sensor": LinkFaults(drop_probability=0.1)})
+    assert not ChannelModel(lossy_sensor, seed=0).is_perfect
+    kept = ChannelModel(lossy_sensor, seed=0).with_overrides(drop_probability=0.4)
+    assert kept.faults_for("sim", "robot/1").drop_probability == 0.1  # CLI faults: network
+
+
 def test_link_is_cached_and_uses_its_faults() -> None:
-    override = LinkOverride(src="sim", dst="robot/1", drop_probability=1.0)
+    override = LinkOverride(src="robot/3", dst="robot/1", drop_probability=1.0)
     model = ChannelModel(_net(links=[override]), seed=0)
-    link = model.link("sim", "robot/1")
-    assert model.link("sim", "robot/1") is link
+    link = model.link("robot/3", "robot/1")
+    assert model.link("robot/3", "robot/1") is link
     assert link.faults == override
     assert link.transmit() is None
-    assert model.link("sim", "robot/0").transmit() == 0.0
+    assert model.link("robot/3", "robot/0").transmit() == 0.0
     used = [(x.src, x.dst) for x in model.active_links()]
-    assert used == [("sim", "robot/1"), ("sim", "robot/0")]
+    assert used == [("robot/3", "robot/1"), ("robot/3", "robot/0")]
 
 
 @pytest.mark.parametrize(

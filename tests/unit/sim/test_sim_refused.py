@@ -53,7 +53,7 @@ class _Outbox:
         self.ticks: list[Tick] = []
         self.robots: _Robots | None = None
 
-    def tick(self, message: Tick, views: list[Tick]) -> None:
+    def tick(self, message: Tick) -> None:
         self.ticks.append(message)
         if self.robots is not None:
             self.robots.tick(message)

@@ -1,7 +1,8 @@
 """The in-memory reference in simulated real time: the robots' own step machines, the sim's
-latch and age bound, 20 ms on every link and 30 % of all messages (ticks, ADMM rounds,
-controls) lost, on the three paper scenarios. No collision, and every pair of committed
-shares satisfies its row; the faults demonstrably happened (drops, missed ticks, held
+latch and age bound, 20 ms on every link of the network and 30 % of its messages (states,
+ADMM rounds, controls) lost, on the three paper scenarios (each robot's own sensor is
+reliable). No collision, every pair of committed shares satisfies its row, and no robot
+braked or fell back for a lost message; the faults demonstrably happened (drops, held
 controls), so the run is not a quiet one that passes by luck. Seeded: the same every time.
 
 Each runs until what can go wrong is over, not to the end of its file, where the formation
@@ -38,10 +39,11 @@ def test_simulated_real_time_with_latency_and_loss_is_collision_free(name: str) 
     assert float(record.min_pair_distance.min()) >= d_min, (
         f"{name}: pair distance {record.min_pair_distance.min():.3f} m < d_min {d_min} m")
     assert float(record.share_violation_mps2.max()) == 0.0
-    # The faults were real: messages lost, ticks missed (brake), controls held by the sim.
+    # The faults were real (messages lost, controls held by the sim), and a lost message cost
+    # margin, not motion: no robot braked or fell back for it.
     assert record.messages["dropped_injected"] > 0.2 * record.messages["sent"]
-    assert np.count_nonzero(record.status == "brake") > 0
     assert record.sim_counts["held"] > 0
+    assert np.count_nonzero(np.isin(record.status, ["brake", "fallback"])) == 0
     assert np.all(np.isfinite(record.p))
     if name != "paper_ex1_rigid":  # the rows still bind in the run
         assert np.count_nonzero(record.active_collision_rows) >= 20
