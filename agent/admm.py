@@ -48,15 +48,13 @@ carries the sender's stamps for the pair. The candidate rule above needs both en
 the same row bit for bit, which they do exactly when both built it from the same states:
 the pair *agrees* at an end once that end got a message of the other's with the same stamps
 and the same number of rows (the same coupling decision). An end whose pair agrees commits
-by the rule above. So does an end whose pair was built from both states of the step itself
-(stamps ``(k, k)``) and heard nothing to the contrary: those two states are one set of
-numbers (each robot's own sample of step k), so the other end either built the very same
-rows (and, having computed nothing this end acked, holds the half split among its
-candidates) or built them from older states and takes them whole. Any other end (older
-stamps and no agreement, other stamps or rows heard, the other end withdrew) takes every row
-of the pair whole: the first end enforces ``g.u_i >= b + u_max``, the second
-``g.u_j <= -u_max - b``, which keeps the row against any control of the other within its
-bound, whatever the other end enforces. An end that gets older stamps than its own rebuilds
+by the rule above. Any other end (nothing came, other stamps or rows heard, the other end
+withdrew) takes every row of the pair whole: the first end enforces ``g.u_i >= b + u_max``,
+the second ``g.u_j <= -u_max - b``, which keeps the row against any control of the other
+within its bound, whatever the other end enforces. Not even a pair built from both states of
+the step itself may keep the half split without a message: the other end may hold no state
+of this robot at all (every one lost), and then it has no row with it to take
+(``tests/property/test_interleavings.py`` found that case: 1.07 m/s^2 of violation). An end that gets older stamps than its own rebuilds
 the pair from them (``PeerStates`` keeps a few steps of every robot), so the two usually
 agree within a message; one that gets newer stamps waits for the other to do so. A message
 for a pair this end does not hold (it decided not to couple) is answered with a withdrawal,
@@ -713,8 +711,8 @@ class RobotAdmm:
 
     def committed_share(self, pair: _Pair) -> FloatArray:
         """The share this end enforces for ``pair`` under the anytime-safe rule: the whole
-        row where the pair cannot be known to hold the same rows (module docstring)."""
-        if pair.disagreed or (not pair.agreed and pair.stamps != (self.step, self.step)):
+        row where the pair did not agree (module docstring)."""
+        if pair.disagreed or not pair.agreed:
             return pair.whole_share(self.safety.u_max_mps2)
         computed = pair.computed
         if computed:

@@ -287,8 +287,9 @@ def summarize(
     cost about 5 ms a step at 5 robots and 0.1 s at 20. ``compute_gaps=False`` skips both.
     ``u_mps2`` is the acceleration the world integrated (control plus any disturbance);
     ``u_committed_mps2``, when given, is what the robots committed, and the gaps use it.
-    ``fallback_fraction``: the share of robot-steps that ran no planned control (see the
-    function of that name; ``fallback_robot_steps`` is its status part).
+    ``fallback_fraction``: the share of robot-steps that braked instead of following their plan
+    (see the function of that name): ``braked_robot_steps`` is its status part,
+    ``fallback_robot_steps`` the ``brake`` and ``fallback`` statuses alone.
     """
     n_steps = len(t_s) - 1  # the ticks define the steps; every other array must fit them
     n_robots, dim, dt = scenario.n_robots, scenario.dim, scenario.dt_s
@@ -352,7 +353,8 @@ def summarize(
         "infeasible_steps": int(np.sum(np.any(infeasible, axis=1))) if n_steps else 0,
         "fallback_steps": int(np.sum(np.any(fallback, axis=1))) if n_steps else 0,
         "fallback_robot_steps": int(np.sum(fallback)),
-        "fallback_fraction": fallback_fraction(fallback, sim_controls),
+        "braked_robot_steps": int(np.sum(fallback | infeasible)),
+        "fallback_fraction": fallback_fraction(fallback | infeasible, sim_controls),
         "exit": exit_reason,
     }
     if scenario.obstacles:
@@ -367,23 +369,22 @@ def summarize(
     return out
 
 
-def fallback_fraction(fallback: BoolArray, sim_controls: Mapping[str, object] | None
+def fallback_fraction(braked: BoolArray, sim_controls: Mapping[str, object] | None
                       ) -> float | None:
-    """The share (0..1) of robot-steps that did not run the robots' planned control: those
-    whose control status is ``brake`` or ``fallback`` (``fallback``, (K, N)), plus the
-    (step, robot) pairs the sim integrated with a held or a braking control
-    (``sim_controls["held"]`` and ``["braked"]``), over all K N robot-steps. A robot-step
-    that fell back and whose control was then also held counts twice (the counters are
-    totals), so this is an upper bound when both happen. None without robot-steps, or when
-    the sim's counters are unknown (``sim_controls`` None)."""
-    robot_steps = int(fallback.size)
+    """The share (0..1) of robot-steps that braked instead of following their plan: those
+    whose control status is ``brake``, ``fallback`` or ``infeasible`` (``braked``, (K, N):
+    an infeasible commit minimises its violation leaning towards braking), plus the
+    (step, robot) pairs the sim integrated with its braking control for want of one
+    (``sim_controls["braked"]``), over all K N robot-steps. A control the sim *held* (the
+    robot's previous one went on acting, its new one lost or late on the way) is the
+    network's loss, not a brake: the summary's sim counters report those. None without
+    robot-steps, or when the sim's counters are unknown (``sim_controls`` None)."""
+    robot_steps = int(braked.size)
     if robot_steps == 0 or sim_controls is None:
         return None
-    sim_counts = 0
-    for name in ("held", "braked"):
-        value = sim_controls.get(name, 0)
-        sim_counts += value if isinstance(value, int) and not isinstance(value, bool) else 0
-    return (int(np.sum(fallback)) + sim_counts) / robot_steps
+    value = sim_controls.get("braked", 0)
+    sim_braked = value if isinstance(value, int) and not isinstance(value, bool) else 0
+    return (int(np.sum(braked)) + sim_braked) / robot_steps
 
 
 def _check_shapes(n_steps: int, n: int, dim: int, t_s: FloatArray, p_m: FloatArray,

@@ -176,7 +176,7 @@ MD_COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("ADMM rounds (median)", "admm_rounds_median", ".1f"),
     ("optimality gap (median)", "optimality_gap_median", ".2%"),
     ("fallback steps", "fallback_steps", ".1f"), ("brake steps", "brake_steps", ".1f"),
-    ("braked or fallback robot-steps (status brake/fallback, or held/braked by the sim)",
+    ("braked or fallback robot-steps (status brake/fallback/infeasible, or braked by the sim)",
      "fallback_fraction", ".1%"),
     ("step latency median (ms)", "step_latency_median_ms", ".1f"),
     ("step latency p99 (ms)", "step_latency_p99_ms", ".1f"),

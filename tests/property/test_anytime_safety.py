@@ -46,9 +46,13 @@ def test_committed_controls_satisfy_every_collision_row(seed: int, n: int, dim: 
             f"row ({row.i}, {row.j}) violated by {-slack:.2e} m/s^2 with budget {budget}, "
             f"drop {drop:.2f}")
     # The shares themselves are ordered: the first end promises at least what the second relies
-    # on, which is what makes the row hold.
+    # on, which is what makes the row hold. Two ends that traded nothing take the row whole
+    # (b + u_max and -u_max), which are out of order only for a row no control can break.
+    u_max = case.scenario.safety.u_max_mps2
+    b_of = {(row.i, row.j): row.b for row in case.problem.rows if row.kind == "collision"}
     for i, r in enumerate(results):
         for j, share in r.shares.items():
-            if i < j:
+            if i < j and (i, j) in b_of:
                 other = results[j].shares[i]
-                assert np.all(share[:1] >= other[:1]), (i, j, share, other)
+                assert share[0] >= other[0] or b_of[(i, j)] <= -2.0 * u_max, (
+                    i, j, share, other)

@@ -21,7 +21,7 @@ REQUIRED = {
     "d_min_m", "min_pair_distance_m", "collisions", "active_collision_steps",
     "final_goal_error_m", "final_formation_error_m", "max_formation_error_m", "admm_rounds",
     "step_latency_ms", "optimality_gap", "half_split_gap", "messages", "infeasible_steps",
-    "fallback_steps", "fallback_robot_steps", "fallback_fraction", "exit",
+    "fallback_steps", "fallback_robot_steps", "braked_robot_steps", "fallback_fraction", "exit",
 }
 STAT_FIELDS = ("admm_rounds", "step_latency_ms", "optimality_gap", "half_split_gap")
 
@@ -93,7 +93,8 @@ def _summarize(sc: Scenario, arrays: dict[str, np.ndarray],
     return summarize(sc, t_s=arrays["t_s"], p_m=arrays["p_m"], v_mps=arrays["v_mps"],
                      u_mps2=arrays["u_mps2"], u_des_mps2=None, rounds=np.full((k, n), np.nan),
                      primal_residual_mps2=np.zeros((k, n)), step_latency_ms=np.array([3.0, 5.0]),
-                     infeasible=np.zeros((k, n), bool), fallback=np.eye(k, n, dtype=bool),
+                     infeasible=arrays.get("infeasible", np.zeros((k, n), bool)),
+                     fallback=np.eye(k, n, dtype=bool),
                      mode="lockstep", seed=0, wall_time_s=1.0, messages={"sent": 3},
                      exit_reason="completed", compute_gaps=False, sim_controls=sim_controls)
 
@@ -117,7 +118,7 @@ def test_collisions_count_a_pass_inside_the_segment() -> None:
     assert close_pass["optimality_gap"] == {"median": None, "p99": None, "max": None}
 
 
-def test_the_fallback_fraction_counts_statuses_and_the_sims_held_and_braked_controls() -> None:
+def test_the_fallback_fraction_counts_braking_statuses_and_the_sims_braked_controls() -> None:
     base = _scenario("paper_ex1_rigid")
     sc = base.model_copy(update={"robots": base.robots.model_copy(update={"count": 2})})
     arrays = _two_robot_arrays(sc, 2.0 * sc.safety.d_min_m)
@@ -126,7 +127,11 @@ def test_the_fallback_fraction_counts_statuses_and_the_sims_held_and_braked_cont
     assert by_status["fallback_robot_steps"] == 2 and by_status["fallback_steps"] == 2
     assert by_status["fallback_fraction"] == pytest.approx(2 / 4)  # late and stale: not counted
     with_sim = _summarize(sc, arrays, {"held": 1, "braked": 1})
-    assert with_sim["fallback_fraction"] == pytest.approx((2 + 1 + 1) / 4)
+    assert with_sim["fallback_fraction"] == pytest.approx((2 + 1) / 4)  # held: not a brake
+    infeasible = dict(arrays, infeasible=np.array([[False, True], [False, False]]))
+    with_infeasible = _summarize(sc, infeasible, {"held": 0, "braked": 0})
+    assert with_infeasible["braked_robot_steps"] == 3
+    assert with_infeasible["fallback_fraction"] == pytest.approx(3 / 4)
     # Without the sim's counters the fraction is unknown, not the statuses' part alone.
     assert _summarize(sc, arrays)["fallback_fraction"] is None
     assert _summarize(sc, arrays, {})["fallback_fraction"] == pytest.approx(2 / 4)
@@ -139,7 +144,7 @@ def test_an_in_memory_records_fallback_fraction_counts_its_sims_controls() -> No
     record.sim_counts = {"held": 3, "braked": 1, "late": 9, "stale": 9}
     summary = summary_from_record(record, compute_gaps=False)
     assert summary["fallback_robot_steps"] == 2
-    assert summary["fallback_fraction"] == pytest.approx((2 + 3 + 1) / (4 * n))
+    assert summary["fallback_fraction"] == pytest.approx((2 + 1) / (4 * n))  # held 3: no
 
 
 def test_shape_mismatch_is_an_error() -> None:

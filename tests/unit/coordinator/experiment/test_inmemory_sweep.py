@@ -72,9 +72,10 @@ def test_the_same_in_memory_grid_gives_the_same_table(
     assert len(first) == len(DROPS) * SEEDS
     assert _results(first) == _results(again)
     assert markdown_table(aggregate(first)) == markdown_table(aggregate(again))
-    # Not trivially equal: the runs dropped messages and fell back, each seed its own way.
+    # Not trivially equal: the runs dropped messages and the sim held controls, each seed its
+    # own way.
     assert all(r["messages_dropped_injected"] > 0 for r in first)
-    assert all(r["fallback_fraction"] > 0 for r in first)
+    assert all(r["held"] > 0 for r in first)
     assert [r["seed"] for r in first] == [0, 1]
     assert first[0]["messages_dropped_injected"] != first[1]["messages_dropped_injected"]
 
@@ -97,9 +98,9 @@ def test_in_memory_rows_are_summarised_as_real_runs(
         assert row["age_bound_max_s"] is None and row["load_avg_1m"] is None  # not measured
         summary = json.loads((Path(row["run_dir"]) / "summary.json").read_text())
         robot_steps = summary["steps"] * summary["n_robots"]
-        # The summary's fraction: the statuses plus the sim's held and braked controls.
+        # The summary's fraction: the braking statuses plus the sim's braked controls.
         assert summary["fallback_fraction"] * robot_steps == pytest.approx(
-            summary["fallback_robot_steps"] + row["held"] + row["braked"])
+            summary["braked_robot_steps"] + row["braked"])
         assert row["fallback_fraction"] == summary["fallback_fraction"]
 
 
