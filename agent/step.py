@@ -19,7 +19,9 @@ for faults). On it the robot sends its own state to the others (``RobotState``) 
 theirs (``agent.peers``): for every robot it heard last step and its formation neighbours (all
 robots at the first step), until they are in or ``state_wait_s`` has passed; then it plans
 with the freshest state it holds of each, each at its age. A state that did not come costs the
-rows built from it margin and sharing (``agent.admm``), not the step.
+rows built from it margin and sharing (``agent.admm``), not the step. A robot of the run of
+which no state ever came (at the start, or after a lost sim) could be anywhere, and neither end
+has a row for that pair: until it is heard, the robot brakes (status ``brake``).
 
 Faults. The receiving end of every link applies the seeded channel model (``sim.channel``):
 states and ADMM messages (link ``robot/j -> robot/i``) always, sensor samples
@@ -545,7 +547,9 @@ class RobotStep:
         self._disarm(_Timer.STATES)
         step = tick.step
         v_self = tick.velocities()[self.robot]
-        braking = self.rest_brake.step(v_self)
+        # A robot of the run it has never heard of could be anywhere, and no row of either
+        # end keeps that pair: brake until it is heard (at the start, after a lost sim).
+        braking = self.rest_brake.step(v_self) | bool(self._never_heard())
         u_des = fallback.braking_nominal(v_self, self.scenario.nominal.kd_per_s) \
             if braking else None
         states = self.peers.assemble(step, self.lost_robots)
@@ -564,6 +568,11 @@ class RobotStep:
                     uncooperative=uncooperative, u_des=u_des, age_s=tick.age_bound_s,
                     status="brake" if braking else None, visible=held,
                     stamps=states.stamps, staleness_s=states.staleness_s)
+
+    def _never_heard(self) -> list[int]:
+        """The robots of the run, not known to have left it, of which no state ever came."""
+        return [j for j in range(self.scenario.n_robots) if j != self.robot
+                and j not in self.lost_robots and self.peers.latest_step(j) < 0]
 
     def _nominal_at(self, step: int, p_own: FloatArray, v_own: FloatArray,
                     age_bound_s: float) -> tuple[float, FloatArray, FloatArray] | None:
@@ -630,9 +639,11 @@ class RobotStep:
         uncooperative = sorted(self.lost_robots)
         if uncooperative:
             self._send(fallback.withdrawal(self.robot, step, uncooperative))
+        unheard = bool(self._never_heard())
         self._begin(step, step * sc.dt_s, p, v, now, uncooperative=uncooperative,
-                    u_des=None, age_s=last.age_bound_s, status=None, visible=states.held(),
-                    stamps=stamps, staleness_s=staleness)
+                    u_des=fallback.braking_nominal(v_own, sc.nominal.kd_per_s) if unheard
+                    else None, age_s=last.age_bound_s, status="brake" if unheard else None,
+                    visible=states.held(), stamps=stamps, staleness_s=staleness)
         self._arm(_Timer.MISSED_TICK, at + sc.dt_s, step=step + 1)
 
     def _close_pair_with(self, lost: int, now: float) -> None:
