@@ -16,6 +16,8 @@ collision row an end built holds for the committed controls while both ends repo
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -29,6 +31,18 @@ from tests.support import random_case
 EXAMPLES = 300
 MAX_EVENTS = 250
 _ACTIONS = ("deliver", "deliver", "deliver", "deliver", "duplicate", "drop", "timeout", "commit")
+
+
+# Every step a test plays: hypothesis picks the robots, the round budget and every event.
+_SETTINGS = settings(max_examples=EXAMPLES, deadline=None,
+                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+_CASES = given(data=st.data(), seed=st.integers(0, 2**31 - 1), n=st.integers(2, 5),
+               dim=st.sampled_from([2, 3]), budget=st.integers(0, 12),
+               speed=st.sampled_from([0.4, 1.5]))
+
+
+def _played_steps(test: Callable[..., None]) -> Callable[..., None]:
+    return _SETTINGS(_CASES(test))
 
 
 def _play(data: st.DataObject, robots: list[RobotAdmm], pool: list[ShareRound]
@@ -95,11 +109,7 @@ def _assert_agreeing_shares_ordered(robots: list[RobotAdmm],
             assert np.all(share[:n_coll] >= other[:n_coll]), (i, j, share, other)
 
 
-@settings(max_examples=EXAMPLES, deadline=None,
-          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-@given(data=st.data(), seed=st.integers(0, 2**31 - 1), n=st.integers(2, 5),
-       dim=st.sampled_from([2, 3]), budget=st.integers(0, 12),
-       speed=st.sampled_from([0.4, 1.5]))
+@_played_steps
 def test_no_interleaving_breaks_a_row_while_both_ends_report_ok(
         data: st.DataObject, seed: int, n: int, dim: int, budget: int, speed: float) -> None:
     case = random_case(np.random.default_rng(seed), n, dim, speed_mps=speed)
@@ -123,11 +133,7 @@ def test_no_interleaving_breaks_a_row_while_both_ends_report_ok(
 STEP = 3  # the step planned; states of steps 0..3 exist
 
 
-@settings(max_examples=EXAMPLES, deadline=None,
-          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-@given(data=st.data(), seed=st.integers(0, 2**31 - 1), n=st.integers(2, 5),
-       dim=st.sampled_from([2, 3]), budget=st.integers(0, 12),
-       speed=st.sampled_from([0.4, 1.5]))
+@_played_steps
 def test_states_of_different_ages_and_disagreeing_ends_break_no_row(
         data: st.DataObject, seed: int, n: int, dim: int, budget: int, speed: float) -> None:
     rng = np.random.default_rng(seed)
