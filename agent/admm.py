@@ -54,11 +54,12 @@ the second ``g.u_j <= -u_max - b``, which keeps the row against any control of t
 within its bound, whatever the other end enforces. Not even a pair built from both states of
 the step itself may keep the half split without a message: the other end may hold no state
 of this robot at all (every one lost), and then it has no row with it to take
-(``tests/property/test_interleavings.py`` found that case: 1.07 m/s^2 of violation). An end that gets older stamps than its own rebuilds
-the pair from them (``PeerStates`` keeps a few steps of every robot), so the two usually
-agree within a message; one that gets newer stamps waits for the other to do so. A message
-for a pair this end does not hold (it decided not to couple) is answered with a withdrawal,
-so the other end stops waiting for it and takes the row whole.
+(``tests/property/test_interleavings.py`` found that case: 1.07 m/s^2 of violation). An
+end that gets older stamps than its own rebuilds the pair from them (``PeerStates`` keeps a
+few steps of every robot), so the two usually agree within a message; one that gets newer
+stamps waits for the other to do so. A message for a pair this end does not hold (it decided
+not to couple) is answered with a withdrawal, so the other end stops waiting for it and takes
+the row whole.
 """
 
 from __future__ import annotations

@@ -404,6 +404,8 @@ class RobotStep:
                 logger.warning("robot %d left the run: its rows are taken whole from now on",
                                other)
                 self._close_pair_with(other, now)
+                self._expected.discard(other)  # no state will come from it: do not wait
+                self._maybe_start(now)
         if alive:
             self._seen_alive.add(token)
             if role == "coordinator":

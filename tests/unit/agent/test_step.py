@@ -238,3 +238,22 @@ def test_a_non_finite_nominal_brakes_and_reports_infeasible() -> None:
     control = _of(robot.take_outputs(), Control)[0]
     assert control.status == "infeasible"
     assert np.all(np.isfinite(control.u)) and np.all(np.isfinite(control.u_des))
+
+
+def test_a_neighbour_that_leaves_while_its_state_is_awaited_is_not_waited_for() -> None:
+    """Robot 0 waits for robot 1's state of the step; robot 1's token goes away (it crashed):
+    robot 0 plans at once, taking robot 1 whole, instead of waiting out the state wait (a
+    lock-step world would otherwise wait with it for the dead robot's restart)."""
+    sc = _scenario(2, "lockstep", **{"network.all_links.drop_probability": 0.0001})
+    robot = _machine(sc)
+    robot.liveliness("robot", "1", True, 0.0)
+    robot.receive_tick(_sample(sc, 0, 0), 0.0)
+    robot.receive_state(_state(sc, 1, 0), 0.0)
+    robot.take_outputs()
+    robot.handle_timer(robot.timing.step_deadline_s)  # step 0 ends without robot 1's rounds
+    robot.take_outputs()
+    robot.receive_tick(_sample(sc, 0, 1), 1.0)
+    assert robot.phase is Phase.IDLE and not _of(robot.take_outputs(), Control)  # waits
+    robot.liveliness("robot", "1", False, 1.1)
+    controls = _of(robot.take_outputs(), Control)
+    assert [c.step for c in controls] == [1]
