@@ -14,6 +14,7 @@ import zenoh
 
 from agent.node import run_agent
 from protocol.scenario import ScenarioError, load_scenario
+from protocol.scenario_catalog import find_scenario
 from protocol.transport import resolve_connect, resolve_run_key
 from protocol.zconfig import ConfigError, load_user_config
 from sim.options import RunArgs, add_run_arguments, apply_run_args
@@ -32,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO,
                         format=f"%(asctime)s robot/{ns.id} %(levelname)s %(message)s")
     try:
-        scenario = apply_run_args(load_scenario(args.scenario_path), args)
+        scenario = apply_run_args(load_scenario(find_scenario(args.scenario_path)), args)
         key = resolve_run_key(ns.key_file)
         user = None if args.zenoh_config is None else load_user_config(args.zenoh_config)
     except (ScenarioError, ConfigError, ValueError) as err:

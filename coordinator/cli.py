@@ -42,14 +42,13 @@ from coordinator.run.launcher import (
 from coordinator.run.monitor import ProgressView, make_progress
 from protocol import keys
 from protocol.scenario import Scenario, ScenarioError, load_scenario
+from protocol.scenario_catalog import DEFAULT_SCENARIO_NAME, find_scenario, shipped_descriptions
 from protocol.transport import resolve_run_key
 from protocol.zconfig import load_user_config
 from sim.channel import parse_latency_spec
 from sim.options import Mode, effective_scenario
 
 EXIT_USAGE = 2
-REPO_ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_SCENARIO = REPO_ROOT / "scenarios" / "paper_ex3_circle_to_triangle.toml"
 
 app = typer.Typer(
     name="safeform",
@@ -199,7 +198,9 @@ async def _run_async(options: LaunchOptions, scenario: Scenario,
 @app.command()
 def run(
     scenario: Annotated[Path | None, typer.Argument(
-        help="scenario TOML (default: the paper's example 3)", show_default=False)] = None,
+        help="scenario TOML file, or the name of a shipped scenario (safeform scenarios; "
+        f"default: {DEFAULT_SCENARIO_NAME}, the paper's example 3)", show_default=False)
+    ] = None,
     out: Annotated[Path | None, typer.Option(
         help="run directory (default: runs/<scenario>-<timestamp>)", show_default=False)] = None,
     seed: Annotated[int | None, typer.Option(help="channel model seed override")] = None,
@@ -267,9 +268,9 @@ def run(
     was recorded is written (without the central comparison), the figures are skipped."""
     console = Console(soft_wrap=True)  # a summary line is one line, also in a log file
     err = Console(stderr=True, soft_wrap=True)
-    path = scenario if scenario is not None else DEFAULT_SCENARIO
     central = _central_steps(central_steps)
     try:
+        path = find_scenario(scenario if scenario is not None else DEFAULT_SCENARIO_NAME)
         loaded = load_scenario(path)
         if latency_ms is not None:
             parse_latency_spec(latency_ms)
@@ -409,6 +410,16 @@ def run_in_namespace(
     loaded = load_scenario(options.scenario_path)
     raise typer.Exit(_launch(options, loaded, console, err, no_report=bool(extra["no_report"]),
                              gif=bool(extra["gif"])))
+
+
+@app.command()
+def scenarios() -> None:
+    """List the shipped scenarios: what ``safeform run NAME`` takes."""
+    console = Console(soft_wrap=True)
+    descriptions = shipped_descriptions()
+    width = max(map(len, descriptions))
+    for name, description in descriptions.items():
+        console.print(f"{name:<{width}}  {description}", highlight=False, markup=False)
 
 
 @app.command()
@@ -610,8 +621,8 @@ def cmd_stop(ctx: typer.Context) -> None:
 @app.command()
 def experiment(
     scenarios: Annotated[list[Path], typer.Argument(
-        help="scenario TOML(s); with several, each gets its own table in <out>/<scenario "
-        "name>", show_default=False)],
+        help="scenario TOML file(s), or the names of shipped scenarios; with several, each "
+        "gets its own table in <out>/<scenario name>", show_default=False)],
     latency_ms: Annotated[str, typer.Option(
         help="latencies on every link, comma-separated ('0,5,20,50'; each as run "
         "--latency-ms takes it)")] = "0,5,20,50",
@@ -658,6 +669,7 @@ def experiment(
     console = Console(soft_wrap=True)
     err = Console(stderr=True, soft_wrap=True)
     try:
+        scenarios = [find_scenario(path) for path in scenarios]
         loaded = [(path, load_scenario(path)) for path in scenarios]
         names = [sc.name for _, sc in loaded]
         if len(set(names)) < len(names):

@@ -20,6 +20,7 @@ from pathlib import Path
 import zenoh
 
 from protocol.scenario import ScenarioError, load_scenario
+from protocol.scenario_catalog import find_scenario
 from protocol.transport import resolve_connect, resolve_run_key
 from protocol.zconfig import ConfigError, load_user_config
 from sim import checkpoint as ckpt
@@ -44,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     args = RunArgs.from_namespace(ns)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s sim %(levelname)s %(message)s")
     try:
-        scenario = apply_run_args(load_scenario(args.scenario_path), args)
+        scenario = apply_run_args(load_scenario(find_scenario(args.scenario_path)), args)
         key = resolve_run_key(ns.key_file)
         user = None if args.zenoh_config is None else load_user_config(args.zenoh_config)
         resume = None if ns.resume is None else ckpt.read(ns.resume)

@@ -87,7 +87,8 @@ def _latency(text: str) -> str:
 
 
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scenario", required=True, help="scenario TOML file")
+    parser.add_argument("--scenario", required=True,
+                        help="scenario TOML file, or the name of a shipped scenario")
     parser.add_argument("--run", required=True, type=_run_id, help="run id (key namespace)")
     parser.add_argument("--connect", default=None,
                         help="Zenoh router endpoint (default: $SAFEFORM_ZENOH_CONNECT or "

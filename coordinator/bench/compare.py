@@ -25,7 +25,7 @@ from coordinator.bench.results import (
     floor_ms,
     floor_ratio,
 )
-from coordinator.bench.scenarios import SCENARIO_DIR, mean_partners
+from coordinator.bench.scenarios import mean_partners
 from coordinator.record.reader import LoadedRun
 from coordinator.reference.central import (
     build_problem,
@@ -37,6 +37,7 @@ from coordinator.reference.central import (
 from coordinator.reference.inmemory import run_inmemory
 from protocol.arrays import FloatArray
 from protocol.scenario import load_scenario
+from protocol.scenario_catalog import shipped_path
 
 # Real time "keeps up" when at most this fraction of (step, robot) controls missed its tick.
 KEEP_UP_HELD_FRACTION = 0.01
@@ -146,7 +147,7 @@ def analyse_run(run: LoadedRun, *, mode: str, one_hop_ms: float, usage: dict[str
 
 def paper_check(name: str) -> PaperCheck:
     """Rounds and gap of the warm-started ADMM on a paper scenario (in-memory runner)."""
-    scenario = load_scenario(SCENARIO_DIR / f"{name}.toml")
+    scenario = load_scenario(shipped_path(name))
     record = run_inmemory(scenario)
     _, gap, _ = step_comparisons(scenario, np.asarray(record.t, dtype=np.float64), record.p,
                                  record.v, record.u, record.u_des)

@@ -11,7 +11,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
+HERE = Path(__file__).resolve()
 
 
 def load_average() -> tuple[float, float, float]:
@@ -43,9 +43,15 @@ def machine_info() -> dict[str, Any]:
 
 
 def git_commit() -> str:
-    """The checked-out commit (read only), with "+changes" when the tree differs."""
+    """The commit of the checkout this code runs from (read only); "unknown" for an installed
+    wheel. Git is asked about this very file, so a wheel installed into a venv that happens
+    to sit inside some git repository does not report that repository's commit."""
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(HERE.parent), *args], capture_output=True,
+                              text=True, check=True).stdout.strip()
+
     try:
-        return subprocess.run(["git", "-C", str(REPO_ROOT), "rev-parse", "--short", "HEAD"],
-                              capture_output=True, text=True, check=True).stdout.strip()
+        git("ls-files", "--error-unmatch", HERE.name)
+        return git("rev-parse", "--short", "HEAD")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"

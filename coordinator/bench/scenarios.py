@@ -13,13 +13,12 @@ import numpy as np
 
 from protocol.arrays import FloatArray
 from protocol.scenario import PolygonShape, Scenario, load_scenario
+from protocol.scenario_catalog import shipped_path
 from protocol.scenario_toml import revised, scenario_toml, write_scenario
 from sim.coupling import coupled_pairs, formation_neighbours
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-SCENARIO_DIR = REPO_ROOT / "scenarios"
-PAPER_EX3 = SCENARIO_DIR / "paper_ex3_circle_to_triangle.toml"
-FORMATION_TEMPLATE = SCENARIO_DIR / "scale_20_formation.toml"
+PAPER_EX3 = "paper_ex3_circle_to_triangle"  # shipped scenarios (protocol.scenario_catalog)
+FORMATION_TEMPLATE = "scale_20_formation"
 PAPER_SCENARIOS = ("paper_ex1_rigid", "paper_ex2_scale_rotate", "paper_ex3_circle_to_triangle")
 PAPER_ROBOTS = 5
 RING_SPACING_M = 1.2  # neighbour spacing of the scale_* rings (20 robots on radius 3.82 m)
@@ -64,9 +63,9 @@ def bench_scenario(n_robots: int, steps: int, *, ring: bool = False) -> Scenario
     example 3 for 5 robots unless ``ring``, else the ring formation. Only the top-level
     duration changes with ``steps`` (a morph or a ramp keeps its own)."""
     if bench_workload(n_robots, ring=ring) == "paper_ex3":
-        base = load_scenario(PAPER_EX3)
+        base = load_scenario(shipped_path(PAPER_EX3))
     else:
-        base = _ring(load_scenario(FORMATION_TEMPLATE), n_robots)
+        base = _ring(load_scenario(shipped_path(FORMATION_TEMPLATE)), n_robots)
     scenario = revised(base, duration_s=steps * base.dt_s)
     if scenario.n_robots != n_robots or scenario.steps != steps:
         raise ValueError(f"bench scenario has {scenario.n_robots} robots and {scenario.steps} "

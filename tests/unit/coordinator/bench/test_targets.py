@@ -21,7 +21,7 @@ from coordinator.bench.results import (
     workload_of_scenario,
 )
 from coordinator.bench.runner import BenchOptions, needs_ring_reference
-from coordinator.bench.scenarios import REPO_ROOT, bench_scenario
+from coordinator.bench.scenarios import bench_scenario
 from coordinator.bench.targets import (
     TARGETS,
     evaluate_targets,
@@ -31,6 +31,8 @@ from coordinator.bench.targets import (
 )
 from coordinator.reference.inmemory import run_inmemory
 from tests.unit.coordinator.bench.synthetic import report, size_result
+
+ROOT = Path(__file__).resolve().parents[4]  # the checkout: its committed bench reports
 
 # A bench of the default kind: example 3 at 5 robots in both modes, the 5-robot ring
 # reference, rings at 10 and 50.
@@ -177,7 +179,7 @@ def test_bench_json_holds_ratios_and_targets_and_reads_back(tmp_path: Path) -> N
 @pytest.mark.parametrize("name", ["bench-after.json", "bench-before.json", "bench-ring-5.json",
                                   "bench-ring-50.json"])
 def test_old_reports_still_read_and_render(name: str) -> None:
-    old = load_report(REPO_ROOT / "docs" / "figures" / "bench" / name)
+    old = load_report(ROOT / "docs" / "figures" / "bench" / name)
     assert old.sizes
     for r in old.sizes:
         assert r.workload == ("paper_ex3" if r.scenario.startswith("paper_ex3") else "ring")
@@ -191,7 +193,7 @@ def test_old_reports_still_read_and_render(name: str) -> None:
 def test_a_report_of_an_old_ring_bench_gives_its_ratios() -> None:
     # bench-ring-5.json: the 5-robot ring (4.64 ms, 2252 bytes in) and a 50-robot ring run
     # that never started (its zero costs are no measurement).
-    old = load_report(REPO_ROOT / "docs" / "figures" / "bench" / "bench-ring-5.json")
+    old = load_report(ROOT / "docs" / "figures" / "bench" / "bench-ring-5.json")
     ratios = report_ratios(old.sizes)
     assert ratios[0].cpu_per_robot_vs_5 == 1.0
     assert math.isnan(ratios[1].bytes_in_per_robot_vs_5)
