@@ -19,6 +19,8 @@ and reaches child processes through their environment only (``child_environment`
 from __future__ import annotations
 
 import asyncio
+import base64
+import binascii
 import collections
 import contextlib
 import logging
@@ -41,8 +43,14 @@ ENV_CONNECT = "SAFEFORM_ZENOH_CONNECT"
 ENV_RUN_KEY = "SAFEFORM_KEY"
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 CONNECT_TIMEOUT_MS = zconfig.CONNECT_TIMEOUT_MS
-# HMAC-SHA256 takes any key length; below 16 bytes (128 bits) a key can be guessed.
-MIN_KEY_BYTES = 16
+# A run key is random bytes written as hex or base64, at least as long as HMAC-SHA256's
+# output: below that a key is easier to guess than the MAC it makes.
+MIN_KEY_BYTES = 32
+# 32 random bytes have fewer than 16 distinct values with a probability below 1e-14; a key
+# that does is a pattern ("ffff...", "0123...cdef" repeated), not a random one.
+MIN_DISTINCT_KEY_BYTES = 16
+MAKE_KEY_HINT = "make one with: python -c 'import secrets; print(secrets.token_hex(32))'"
+_HEX_DIGITS = frozenset("0123456789abcdefABCDEF")
 
 logger = logging.getLogger("safeform.transport")
 
@@ -91,28 +99,54 @@ def resolve_connect(cli_value: str | None) -> str:
 # --------------------------------------------------------------------------- run key
 
 
+def key_entropy_bytes(text: str) -> bytes | None:
+    """The random bytes a key's text writes: hex digits (an even number), or base64 (standard
+    or URL-safe alphabet, padding optional); None when it is neither."""
+    if text and len(text) % 2 == 0 and set(text) <= _HEX_DIGITS:
+        return bytes.fromhex(text)
+    body = text.rstrip("=")
+    if not body or len(text) - len(body) > 2:
+        return None
+    standard = body.replace("-", "+").replace("_", "/")
+    if ("+" in body and "-" in body) or ("/" in body and "_" in body):
+        return None  # one alphabet or the other, not both
+    try:
+        return base64.b64decode(standard + "=" * (-len(standard) % 4), validate=True)
+    except binascii.Error:
+        return None
+
+
 def parse_run_key(text: str, source: str) -> bytes:
     """The run's HMAC key from its text form (surrounding whitespace, e.g. the newline at the
-    end of a key file, is not part of it). Raises ValueError for a key shorter than
-    ``MIN_KEY_BYTES`` bytes; ``source`` names where it came from in that message."""
-    key = text.strip().encode()
-    if len(key) < MIN_KEY_BYTES:
-        raise ValueError(f"the run key from {source} has {len(key)} bytes; it needs at least "
-                         f"{MIN_KEY_BYTES} (e.g. 64 hex digits: python -c 'import secrets; "
-                         f"print(secrets.token_hex(32))')")
-    return key
+    end of a key file, is not part of it). The key is the text's bytes as written; the text
+    must write at least ``MIN_KEY_BYTES`` random bytes as hex (64 digits or more) or base64.
+    Raises ValueError (one line, never the key itself) otherwise; ``source`` names where it
+    came from."""
+    key = text.strip()
+    decoded = key_entropy_bytes(key)
+    if decoded is None:
+        problem = "is neither hex nor base64"
+    elif len(decoded) < MIN_KEY_BYTES:
+        problem = f"writes {len(decoded)} bytes"
+    elif len(set(decoded)) < MIN_DISTINCT_KEY_BYTES:
+        problem = f"is a pattern, not random ({len(set(decoded))} distinct byte values)"
+    else:
+        return key.encode()
+    raise ValueError(f"the run key from {source} ({len(key)} characters) {problem}: it needs "
+                     f"at least {MIN_KEY_BYTES} random bytes as hex ({2 * MIN_KEY_BYTES} "
+                     f"digits or more) or base64; {MAKE_KEY_HINT}")
 
 
 def run_key_from_env(environ: Mapping[str, str] | None = None) -> bytes | None:
     """The run's HMAC key (``$SAFEFORM_KEY``, UTF-8 text), or None: payloads are then
-    unsigned. Raises ValueError for a key that is set but too short."""
+    unsigned. Raises ValueError for a key that is set but weak (``parse_run_key``)."""
     text = (os.environ if environ is None else environ).get(ENV_RUN_KEY)
     return parse_run_key(text, f"${ENV_RUN_KEY}") if text else None
 
 
 def load_key_file(path: Path) -> bytes:
     """The run key from a key file (UTF-8 text). Raises ValueError for an unreadable file or
-    a short key; logs a warning when others may read the file."""
+    a weak key (``parse_run_key``); logs a warning when others may read the file."""
     try:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as err:

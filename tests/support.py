@@ -22,6 +22,11 @@ from protocol.messages import Command, ShareRound
 from protocol.scenario import Scenario, parse_scenario
 from sim.channel import ChannelModel
 
+# Run keys as ``secrets.token_hex(32)`` makes them (fixed, so a failure reproduces): the text
+# is the HMAC key (``protocol.transport.parse_run_key``).
+RUN_KEY = "ab2932440489a2c24f676e8fd364e1dd132bf2c53e6366ab30fd90d75e06282e"
+OTHER_RUN_KEY = "ea7c7a7a77f8bc1468c5f6471d10266f26b8c41cb80f74f04e329924b9a5eb18"
+
 
 def scenario_dict(n: int, dim: int, positions: FloatArray | None = None,
                   **over: Any) -> dict[str, Any]:

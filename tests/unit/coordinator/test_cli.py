@@ -119,3 +119,29 @@ def test_run_in_memory_draws_the_scene_at_scene_hz(tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     run = load_run(out)
     assert run.params["scene_hz"] == 5.0 and run.params["scene_stride_steps"] == 4
+
+
+@pytest.mark.parametrize("weak", ["${SAFEFORM_KEY:-}", "0123456789abcdef0123456789abcdef"])
+def test_a_weak_run_key_is_refused_in_one_line_before_anything_starts(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, weak: str) -> None:
+    from agent.__main__ import main as agent_main
+    from sim.__main__ import main as sim_main
+
+    monkeypatch.setenv("SAFEFORM_KEY", weak)
+    result = runner.invoke(app, ["run", str(SCENARIOS / "paper_ex1_rigid.toml"), "--out",
+                                 str(tmp_path / "out")])
+    assert result.exit_code == 2
+    (line,) = result.output.strip().splitlines()
+    assert line.startswith("error: the run key from $SAFEFORM_KEY") and weak not in line
+    assert not (tmp_path / "out").exists()  # nothing launched, nothing written
+    key_file = tmp_path / "run.key"
+    key_file.write_text(weak + "\n")
+    key_file.chmod(0o600)
+    monkeypatch.delenv("SAFEFORM_KEY")
+    result = runner.invoke(app, ["run", str(SCENARIOS / "paper_ex1_rigid.toml"), "--key-file",
+                                 str(key_file), "--out", str(tmp_path / "out")])
+    assert result.exit_code == 2 and str(key_file) in result.output
+    monkeypatch.setenv("SAFEFORM_KEY", weak)
+    args = ["--scenario", "paper_ex1_rigid", "--run", "r", "--connect", "tcp/127.0.0.1:9"]
+    assert agent_main(["--id", "0", *args]) == 2
+    assert sim_main(args) == 2

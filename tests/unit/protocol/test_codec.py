@@ -34,8 +34,9 @@ from protocol.messages import (
     Tick,
     pack,
 )
+from tests.support import OTHER_RUN_KEY, RUN_KEY
 
-KEY = b"run-key-for-tests"
+KEY = RUN_KEY.encode()
 T_NS = 1_700_000_000_123_456_789
 
 
@@ -406,7 +407,7 @@ def test_missing_mac_when_a_key_is_set() -> None:
 
 
 def test_wrong_key_is_bad_mac() -> None:
-    _rejected(decode(_valid_payload(KEY), key=b"another key"), RejectReason.bad_mac)
+    _rejected(decode(_valid_payload(KEY), key=OTHER_RUN_KEY.encode()), RejectReason.bad_mac)
 
 
 @pytest.mark.parametrize(

@@ -25,14 +25,39 @@ from protocol.transport import (
     run_key_from_env,
 )
 from sim.options import RunArgs
+from tests.support import OTHER_RUN_KEY, RUN_KEY
 
-KEY = "0123456789abcdef0123456789abcdef"
+KEY = RUN_KEY
+# 32 random bytes in base64, standard and URL-safe (secrets.token_urlsafe(32)).
+BASE64_KEY = "jElxMaoHTeMm0Q0i2ifdTA6beBt/G/AOrBxTUP55+lA="
+URLSAFE_KEY = "p_j2mxd2ui9DkInrHpTlsqylzVt52UlkWtTjbw8mVhM"
 
 
 def test_a_key_is_its_text_without_surrounding_whitespace() -> None:
     assert parse_run_key(f"  {KEY}\n", "test") == KEY.encode()
-    with pytest.raises(ValueError, match=f"at least {MIN_KEY_BYTES}"):
-        parse_run_key("short\n", "test")
+    assert parse_run_key(KEY.upper(), "test") == KEY.upper().encode()
+    assert parse_run_key(BASE64_KEY, "test") == BASE64_KEY.encode()
+    assert parse_run_key(URLSAFE_KEY + "\n", "test") == URLSAFE_KEY.encode()
+
+
+@pytest.mark.parametrize("weak, problem", [
+    ("short", "neither hex nor base64"),
+    ("${SAFEFORM_KEY:-}", "neither hex nor base64"),  # what podman-compose 1.0.3 passed on
+    ("0123456789abcdef0123456789abcdef", "writes 16 bytes"),  # 32 hex digits
+    (RUN_KEY[:62], "writes 31 bytes"),
+    (URLSAFE_KEY[:40], "writes 30 bytes"),
+    ("f" * 64, "a pattern"),
+    ("0123456789abcdef" * 4, "a pattern"),
+    ("a" * 100, "a pattern"),
+    ("correct horse battery staple, correct horse battery staple", "neither hex nor base64"),
+])
+def test_a_key_without_32_random_bytes_is_refused_in_one_line(weak: str, problem: str) -> None:
+    with pytest.raises(ValueError) as err:
+        parse_run_key(weak, "$SAFEFORM_KEY")
+    text = str(err.value)
+    assert problem in text and f"at least {MIN_KEY_BYTES}" in text and "token_hex" in text
+    assert "\n" not in text and "$SAFEFORM_KEY" in text
+    assert weak not in text  # the key itself is never printed
 
 
 def test_key_file_wins_over_the_environment(tmp_path: Path,
@@ -40,9 +65,9 @@ def test_key_file_wins_over_the_environment(tmp_path: Path,
     path = tmp_path / "run.key"
     path.write_text(KEY + "\n")
     path.chmod(0o600)
-    env = {ENV_RUN_KEY: "f" * 32}
+    env = {ENV_RUN_KEY: OTHER_RUN_KEY}
     assert resolve_run_key(path, env) == KEY.encode()
-    assert resolve_run_key(None, env) == b"f" * 32
+    assert resolve_run_key(None, env) == OTHER_RUN_KEY.encode()
     assert resolve_run_key(None, {}) is None
     assert run_key_from_env({ENV_RUN_KEY: ""}) is None  # empty: unsigned
     with pytest.raises(ValueError):
@@ -56,7 +81,7 @@ def test_key_file_wins_over_the_environment(tmp_path: Path,
 
 
 def test_children_get_the_key_in_their_environment_never_on_the_command_line() -> None:
-    base = {"PATH": os.environ.get("PATH", ""), ENV_RUN_KEY: "stale-key-from-the-shell!!"}
+    base = {"PATH": os.environ.get("PATH", ""), ENV_RUN_KEY: OTHER_RUN_KEY}  # the shell's
     env = child_environment(base, KEY.encode())
     assert env[ENV_RUN_KEY] == KEY and env["PATH"] == base["PATH"]
     assert ENV_RUN_KEY not in child_environment(base, None)  # an unsigned run stays unsigned
@@ -74,7 +99,8 @@ def test_signed_payloads_pass_and_forged_or_replayed_ones_are_rejected() -> None
     assert inbound.accept(payload, Control.KIND) is not None
     assert inbound.accept(payload, Control.KIND) is None  # replayed
     assert inbound.accept(Outbound("robot/1", key=None).encode(ctl), Control.KIND) is None
-    assert inbound.accept(Outbound("robot/1", key=b"x" * 32).encode(ctl), Control.KIND) is None
+    other = Outbound("robot/1", key=OTHER_RUN_KEY.encode())
+    assert inbound.accept(other.encode(ctl), Control.KIND) is None
     assert inbound.accept(Outbound("robot/7", key=key).encode(ctl), Control.KIND) is None
     assert inbound.rejections.counts == {
         RejectReason.replayed: 1, RejectReason.missing_mac: 1, RejectReason.bad_mac: 1,

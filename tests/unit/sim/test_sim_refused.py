@@ -22,11 +22,11 @@ from protocol.transport import Inbound, Outbound
 from sim.channel import ChannelModel
 from sim.dynamics import braking_mps2
 from sim.node import FAILED_PREFIX, MISSED_STEPS_LIMIT, REFUSED_STEPS_LIMIT, SimNode
-from tests.support import make_scenario
+from tests.support import RUN_KEY, make_scenario
 
 RUN = "refused"
 DT = 0.05
-KEY = b"a run key of at least sixteen bytes"
+KEY = RUN_KEY.encode()
 
 
 class _Robots:
