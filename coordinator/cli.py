@@ -167,7 +167,7 @@ def _print_summary(console: Console, outcome: RunOutcome) -> None:
         console.print("  messages " + ", ".join(f"{k} {v}" for k, v in msgs.items()),
                       highlight=False, markup=False)
     faults = s.get("faults")
-    if isinstance(faults, dict) and (faults.get("crashed") or faults.get("hung")):
+    if isinstance(faults, dict) and any(faults.get(k) for k in ("crashed", "hung", "down")):
         crashed = faults.get("crashed") or []
         names = [str(c.get("process")) for c in crashed if isinstance(c, dict)]
         console.print(f"  faults: crashed {', '.join(names) or 'none'}; restarted "

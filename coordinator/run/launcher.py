@@ -38,6 +38,9 @@ healthy process whose lease lapsed from being killed the moment it is back). The
 without ``restart_crashed`` it ends the run.
 Each process is restarted at most ``MAX_RESTARTS`` times. The summary's ``faults`` lists what
 crashed and what was restarted; a run with a process that crashed and stayed down exits 1.
+A run whose processes were started elsewhere (``launch=False``) has no exits to see: its
+``faults`` are read off liveliness and controls instead (``unlaunched_faults``), with the same
+exit status.
 
 Across network namespaces (``hosts``, ``safeform run --hosts``: ``coordinator.run.hosts`` made
 them and started this process in the coordinator's): the router is a child of its own in its
@@ -57,6 +60,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import math
 import os
 import signal
 import time
@@ -299,6 +303,51 @@ class Faults:
     def as_dict(self) -> dict[str, object]:
         return {"crashed": self.crashed, "restarted": self.restarted, "hung": self.hung,
                 "down": sorted(self.down)}
+
+
+def control_silence_steps(dt_s: float) -> int:
+    """Steps without a control after which a robot of a run not launched here counts as lost:
+    one Zenoh lease (a process silent that long on its connection would have lost its
+    token), at least 2 steps (a robot need not answer the final tick)."""
+    return max(2, math.ceil(zconfig.LEASE_MS / 1000.0 / dt_s))
+
+
+def unlaunched_faults(monitor: RunMonitor, n_robots: int, silence_steps: int) -> Faults:
+    """The ``faults`` of a run whose processes were started elsewhere (``--no-launch``), read
+    off the monitor as a launched run reads its children's exits: every loss of a robot's or
+    the sim's liveliness token before the final tick is a crash (``code`` None: the exit code
+    is not ours to see), a token that came back is a restart (by compose's restart policy, or
+    a reconnect), and a process is down at the end when its token went and did not come back,
+    never came, or (a robot) its controls stopped for ``silence_steps`` before the last tick
+    while its token stayed."""
+    faults = Faults()
+    last_step = monitor.last_step
+    processes = [("sim", "0"), *(("robot", str(i)) for i in range(n_robots))]
+    for who in processes:
+        name = _process_name(*who)
+        losses = monitor.loss_steps.get(who, [])
+        faults.crashed += [{"process": name, "code": None, "step": step} for step in losses]
+        gone = who in monitor.lost_at_ns
+        faults.restarted += [name] * (len(losses) - (1 if gone else 0))
+        if gone or who not in monitor.joined_at_ns:
+            faults.down.add(name)
+        elif who[0] == "robot" and last_step >= 0:
+            last_control = monitor.last_control_step.get(int(who[1]), -1)
+            if last_control < last_step - silence_steps:
+                faults.down.add(name)
+    return faults
+
+
+def _describe_down(name: str, monitor: RunMonitor) -> str:
+    who = ("sim", "0") if name == "sim" else ("robot", name.removeprefix("robot-"))
+    if who in monitor.lost_at_ns:
+        return (f"{name} is down at the end: its token went at step "
+                f"{monitor.loss_steps[who][-1]} and did not come back")
+    if who not in monitor.joined_at_ns:
+        return f"{name} is down at the end: it never joined"
+    last = monitor.last_control_step.get(int(who[1]), -1)
+    return (f"{name} is down at the end: its token stayed but its controls stopped "
+            + ("before the first step" if last < 0 else f"after step {last}"))
 
 
 def _exit_text(code: int) -> str:
@@ -612,6 +661,11 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
             exit_reason = await _supervise(
                 monitor, supervisor, interrupt, timeout_s, faults=faults, network=network,
                 restart=restart if options.launch and options.restart_crashed else None)
+            if not options.launch:
+                faults = unlaunched_faults(monitor, eff.n_robots,
+                                           control_silence_steps(eff.dt_s))
+                for name in sorted(faults.down):
+                    monitor.event(_describe_down(name, monitor), "error")
         finally:
             try:
                 completed = exit_reason == "completed"

@@ -172,6 +172,11 @@ class RunMonitor:
         # Every change of presence until the final tick (leaving after it is the normal
         # end), in order: (t_ns, (role, ident), alive).
         self.presence_log: list[tuple[int, tuple[str, str], bool]] = []
+        # The step at which each process's token went, every time it went before the final
+        # tick; and each robot's latest control step. What a run it did not launch can tell
+        # about lost processes (``coordinator.run.launcher.unlaunched_faults``).
+        self.loss_steps: dict[tuple[str, str], list[int]] = {}
+        self.last_control_step: dict[int, int] = {}
         self._present: set[tuple[str, str]] = set()
         self._latest_telemetry: dict[int, Telemetry] = {}
         self._waiting: set[int] = set()
@@ -265,6 +270,9 @@ class RunMonitor:
         env = self._accept(payload, Control.KIND, sender, _robot_field)
         if env is not None and isinstance(env.body, Control):
             self.recorder.on_control(env.body, t_recv_ns)
+            control = env.body
+            if control.step > self.last_control_step.get(control.robot, -1):
+                self.last_control_step[control.robot] = control.step
 
     def on_telemetry_payload(self, payload: bytes, t_recv_ns: int,
                              sender: str | None = None) -> None:
@@ -335,6 +343,7 @@ class RunMonitor:
             self._present.discard(parsed)
             if not self.final.is_set():
                 self.lost_at_ns[parsed] = time.time_ns() if t_ns is None else t_ns
+                self.loss_steps.setdefault(parsed, []).append(max(self.last_step, 0))
             text = f"{role} {ident} left" + ("" if self.final.is_set() else
                                              f" at step {max(self.last_step, 0)}")
         lost = not alive and not self.final.is_set()

@@ -161,3 +161,88 @@ def test_record_admm_records_every_admm_message(tmp_path: Path, record_admm: boo
         np.testing.assert_array_equal(run.admm_messages[:-1], np.full((steps, n), 5))
         assert rec.counts["admm"] == 0 and rec.counts["admm_ignored"] == 4 * n * steps
 
+
+
+def _unlaunched_run(tmp_path: Path, steps: int, *, token_lost: dict[int, int],
+                    token_back: dict[int, int], controls_stop: dict[int, int]) -> RunMonitor:
+    """A run started elsewhere as the monitor sees it: every token comes up, then ticks and
+    controls; robot ``i``'s token goes at step ``token_lost[i]`` (back at ``token_back[i]``),
+    its controls stop after step ``controls_stop[i]`` (and resume when its token is back)."""
+    scenario = load_scenario(EX1)
+    n, dim = scenario.n_robots, scenario.dim
+    rec = RunRecorder(tmp_path, scenario, scenario_path=str(EX1), run_id=RUN,
+                      mode="lockstep", seed=0)
+    progress = PlainProgress(open("/dev/null", "w"))  # noqa: SIM115
+    progress.start(steps, "test")
+    monitor = RunMonitor(n, steps, rec, progress, inbound=Inbound("coordinator", key=None),
+                         run=RUN)
+    sim = Outbound("sim", key=None)
+    robots = [Outbound(f"robot/{i}", key=None) for i in range(n)]
+    p, v = scenario.initial_state()
+    monitor.on_liveliness(keys.alive(RUN, "sim", 0), True, 1)
+    for i in range(n):
+        monitor.on_liveliness(keys.alive(RUN, "robot", i), True, 1)
+    for k in range(steps + 1):
+        t_ns = 1_000 * (k + 2)
+        monitor.on_sample(keys.sim_tick(RUN), sim.encode(Tick(
+            step=k, t_s=k * scenario.dt_s, n_robots=n, dim=dim, p=pack(p), v=pack(v),
+            u_applied=pack(np.zeros((n, dim))) if k else (), final=k == steps)), t_ns)
+        for i in range(n):
+            if token_lost.get(i) == k:
+                monitor.on_liveliness(keys.alive(RUN, "robot", i), False, t_ns)
+            if token_back.get(i) == k:
+                monitor.on_liveliness(keys.alive(RUN, "robot", i), True, t_ns)
+            sending = k <= controls_stop.get(i, steps) or k >= token_back.get(i, steps + 1)
+            if k < steps and sending:
+                monitor.on_sample(keys.robot_control(RUN, i), robots[i].encode(Control(
+                    step=k, robot=i, u=pack(np.zeros(dim)), u_des=pack(np.zeros(dim)))), t_ns)
+    # After the final tick every process leaves: the normal end, not a fault.
+    for i in range(n):
+        monitor.on_liveliness(keys.alive(RUN, "robot", i), False, 1_000 * (steps + 3))
+    monitor.on_liveliness(keys.alive(RUN, "sim", 0), False, 1_000 * (steps + 3))
+    return monitor
+
+
+def test_a_run_not_launched_here_reports_lost_robots_as_a_launched_one(tmp_path: Path) -> None:
+    """Robot 2 killed at step 21 (token gone, controls stopped); robot 3 lost at 10 and back
+    at 15 (a restart); robot 4 hung with its token up (controls stop after 30)."""
+    steps = 60
+    monitor = _unlaunched_run(tmp_path, steps, token_lost={2: 21, 3: 10}, token_back={3: 15},
+                              controls_stop={2: 20, 3: 9, 4: 30})
+    silence = launcher.control_silence_steps(load_scenario(EX1).dt_s)
+    assert silence == 20  # one 1 s lease at dt 0.05 s
+    faults = launcher.unlaunched_faults(monitor, 5, silence).as_dict()
+    assert faults["crashed"] == [{"process": "robot-2", "code": None, "step": 21},
+                                 {"process": "robot-3", "code": None, "step": 10}]
+    assert faults["restarted"] == ["robot-3"]
+    assert faults["down"] == ["robot-2", "robot-4"]
+    assert launcher.RunOutcome(
+        exit_reason="completed", completed=True, interrupted=False,
+        summary={"collisions": 0}, out_dir=tmp_path, wall_time_s=1.0,
+        down=tuple(faults["down"])).exit_code == launcher.EXIT_FAILED  # type: ignore[arg-type]
+
+
+def test_a_clean_run_not_launched_here_has_no_faults(tmp_path: Path) -> None:
+    steps = 60
+    monitor = _unlaunched_run(tmp_path, steps, token_lost={}, token_back={}, controls_stop={})
+    faults = launcher.unlaunched_faults(monitor, 5, launcher.control_silence_steps(0.05))
+    assert faults.as_dict() == {"crashed": [], "restarted": [], "hung": [], "down": []}
+
+
+def test_a_no_launch_run_that_nobody_joined_has_every_process_down(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    endpoint = _FakeEndpoint()
+    monkeypatch.setenv("SAFEFORM_RUNS_DIR", str(tmp_path / "registry"))
+    monkeypatch.setattr(launcher, "open_coordinator_session",
+                        lambda *a, **k: (endpoint, "tcp/127.0.0.1:1"))
+    options = LaunchOptions(scenario_path=EX1, out_dir=tmp_path / "run", run_id=RUN,
+                            launch=False, timeout_s=0.01, summary_gaps=False)
+    outcome = asyncio.run(launch_run(options, load_scenario(EX1),
+                                     PlainProgress(open("/dev/null", "w")),  # noqa: SIM115
+                                     recorder_factory=RunRecorder, interrupt=asyncio.Event()))
+    faults = outcome.summary["faults"]
+    assert isinstance(faults, dict)
+    assert faults["down"] == ["robot-0", "robot-1", "robot-2", "robot-3", "robot-4", "sim"]
+    assert outcome.down == tuple(faults["down"]) and outcome.exit_code == launcher.EXIT_FAILED
+    events = [text for _, _, text in load_run(tmp_path / "run").events]
+    assert "robot-3 is down at the end: it never joined" in events
