@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import heapq
 import itertools
+import shutil
 import typing
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -26,6 +28,19 @@ from sim.channel import ChannelModel
 # is the HMAC key (``protocol.transport.parse_run_key``).
 RUN_KEY = "ab2932440489a2c24f676e8fd364e1dd132bf2c53e6366ab30fd90d75e06282e"
 OTHER_RUN_KEY = "ea7c7a7a77f8bc1468c5f6471d10266f26b8c41cb80f74f04e329924b9a5eb18"
+
+CHECKOUT = Path(__file__).resolve().parents[1]
+# What a build never reads: git data, venvs, records, caches, old builds, docs and tests.
+NOT_SOURCE = (".git", ".venv", "venv", "runs", "build", "dist", "*.egg-info", "__pycache__",
+              ".*_cache", ".hypothesis", "docs", "tests")
+
+
+def copy_source_tree(dest: Path) -> Path:
+    """A copy of the checkout's buildable files at ``dest``: a wheel or an image is built from
+    it, never in the checkout (pip builds in its source tree, and a stale ``build/`` there
+    would ship modules deleted since)."""
+    shutil.copytree(CHECKOUT, dest, symlinks=True, ignore=shutil.ignore_patterns(*NOT_SOURCE))
+    return dest
 
 
 def scenario_dict(n: int, dim: int, positions: FloatArray | None = None,

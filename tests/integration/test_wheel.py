@@ -15,7 +15,6 @@ from __future__ import annotations
 import email.parser
 import json
 import os
-import shutil
 import subprocess
 import sys
 import sysconfig
@@ -27,6 +26,7 @@ import pytest
 from packaging.requirements import Requirement
 
 from protocol.scenario_catalog import shipped_names
+from tests.support import copy_source_tree
 
 pytestmark = pytest.mark.integration
 
@@ -34,9 +34,6 @@ ROOT = Path(__file__).resolve().parents[2]
 CODE_PACKAGES = ("agent", "coordinator", "protocol", "sim")
 CUT_SCENARIO = "paper_ex2_scale_rotate"
 CUT_DURATION_S = 1.0  # 20 steps: every process starts, ticks, controls and stops
-# What a build never reads: the checkout's git data, venvs, records, caches, old builds.
-NOT_SOURCE = (".git", ".venv", "venv", "runs", "build", "dist", "*.egg-info", "__pycache__",
-              ".*_cache", ".hypothesis", "docs", "tests")
 COMMAND_TIMEOUT_S = 240.0  # a real-process run on a loaded 2-core machine, with headroom
 
 
@@ -61,10 +58,7 @@ def _own_entries(site_packages: Path) -> set[str]:
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory: pytest.TempPathFactory) -> Installed:
     base = tmp_path_factory.mktemp("wheel")
-    # Built from a copy: pip builds in the source tree, and setuptools' build/ directory
-    # there would keep modules deleted since, which the next wheel would ship.
-    source = base / "source"
-    shutil.copytree(ROOT, source, symlinks=True, ignore=shutil.ignore_patterns(*NOT_SOURCE))
+    source = copy_source_tree(base / "source")
     dist = base / "dist"
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--quiet", "-w",
                     str(dist), str(source)], check=True, capture_output=True, text=True)
