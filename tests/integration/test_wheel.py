@@ -6,8 +6,9 @@ reached through a directory of links to every entry of the dev venv's site-packa
 safeform's own (the editable install's finder and metadata), so nothing is downloaded or
 reinstalled and nothing of the checkout can be imported. What that leaves untested, whether
 pip resolves the wheel's requirements, is checked against the versions visible there.
-Cost, measured on a loaded 2-core machine: build about 5 s, venv and install 2 s, the
-in-memory run about 9 s, the cut run with real processes about 15 s.
+Cost, measured on the shared 2-core machine: about 30 s in all (building the wheel 6 s, the
+venv and the install 1 s, the in-memory run 9 s, the cut run with real processes 9 s, the
+rest 3 s); installing the dependencies anew would download and unpack about 350 MB of them.
 """
 
 from __future__ import annotations

@@ -110,10 +110,11 @@ def test_agent_and_sim_commands_parse(services: dict[str, dict[str, Any]], modul
 
 
 def test_coordinator_command_parses_with_no_launch(services: dict[str, dict[str, Any]],
-                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+                                                   monkeypatch: pytest.MonkeyPatch,
+                                                   tmp_path: Path) -> None:
     cli = importlib.import_module("coordinator.cli")
     (cmd,) = _clients(services, ["safeform", "run"]).values()
-    monkeypatch.chdir(ROOT / "docs")  # no scenarios/ here, as in the image
+    monkeypatch.chdir(tmp_path)  # no source tree here, as in the image
     group = typer.main.get_command(cli.app)
     root_ctx = group.make_context("safeform", cmd[1:])
     run = group.get_command(root_ctx, cmd[1])  # type: ignore[attr-defined]
@@ -129,6 +130,7 @@ def test_coordinator_command_parses_with_no_launch(services: dict[str, dict[str,
     assert params["run_id"] == "compose"
     assert str(params["out"]).startswith("/runs")
     assert str(params["scenario"]) == DEFAULT_SCENARIO_NAME
+    assert find_scenario(params["scenario"]).is_file()  # found by name, from anywhere
 
 
 def test_the_image_installs_the_wheel_runs_as_a_user_and_checks_outside_any_source() -> None:
