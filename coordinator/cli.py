@@ -412,8 +412,8 @@ def run_in_namespace(
                              gif=bool(extra["gif"])))
 
 
-@app.command()
-def scenarios() -> None:
+@app.command("scenarios")
+def list_scenarios() -> None:
     """List the shipped scenarios: what ``safeform run NAME`` takes."""
     console = Console(soft_wrap=True)
     descriptions = shipped_descriptions()
