@@ -314,39 +314,50 @@ def control_silence_steps(dt_s: float) -> int:
 
 def unlaunched_faults(monitor: RunMonitor, n_robots: int, silence_steps: int) -> Faults:
     """The ``faults`` of a run whose processes were started elsewhere (``--no-launch``), read
-    off the monitor as a launched run reads its children's exits: every loss of a robot's or
-    the sim's liveliness token before the final tick is a crash (``code`` None: the exit code
-    is not ours to see), a token that came back is a restart (by compose's restart policy, or
-    a reconnect), and a process is down at the end when its token went and did not come back,
-    never came, or (a robot) its controls stopped for ``silence_steps`` before the last tick
-    while its token stayed."""
+    off the monitor as a launched run reads its children's exits.
+
+    Every loss of a process's liveliness token before the final tick was read is a crash
+    (``code`` None: the exit code is not ours to see), except a robot's last one when it
+    answered to the end (its controls reach the last ``silence_steps`` steps): that robot left
+    when the final tick reached it, before the coordinator read that tick; likewise the sim's
+    last one in a completed run. A token that came back is a restart (compose's restart
+    policy, or a reconnect). Down at the end: a process that never joined, a robot whose
+    controls stopped ``silence_steps`` or more before the last tick (its token gone or not:
+    a live process that stopped answering is as lost), and the sim gone before the end."""
     faults = Faults()
-    last_step = monitor.last_step
-    processes = [("sim", "0"), *(("robot", str(i)) for i in range(n_robots))]
-    for who in processes:
+    end = monitor.last_step
+    completed = monitor.final_step is not None
+    for who in [("sim", "0"), *(("robot", str(i)) for i in range(n_robots))]:
         name = _process_name(*who)
         losses = monitor.loss_steps.get(who, [])
-        faults.crashed += [{"process": name, "code": None, "step": step} for step in losses]
         gone = who in monitor.lost_at_ns
+        if who[0] == "robot":
+            answered = end >= 0 and monitor.last_control_step.get(int(who[1]), -1) >= \
+                end - silence_steps
+            lost = not answered if end >= 0 else gone
+            departed = gone and answered
+        else:
+            departed, lost = gone and completed, gone and not completed
+        if who not in monitor.joined_at_ns:
+            lost = True
+        crashes = losses[:-1] if departed else losses
+        faults.crashed += [{"process": name, "code": None, "step": step} for step in crashes]
         faults.restarted += [name] * (len(losses) - (1 if gone else 0))
-        if gone or who not in monitor.joined_at_ns:
+        if lost:
             faults.down.add(name)
-        elif who[0] == "robot" and last_step >= 0:
-            last_control = monitor.last_control_step.get(int(who[1]), -1)
-            if last_control < last_step - silence_steps:
-                faults.down.add(name)
     return faults
 
 
 def _describe_down(name: str, monitor: RunMonitor) -> str:
     who = ("sim", "0") if name == "sim" else ("robot", name.removeprefix("robot-"))
-    if who in monitor.lost_at_ns:
-        return (f"{name} is down at the end: its token went at step "
-                f"{monitor.loss_steps[who][-1]} and did not come back")
     if who not in monitor.joined_at_ns:
         return f"{name} is down at the end: it never joined"
+    token = (f"its token went at step {monitor.loss_steps[who][-1]} and did not come back"
+             if who in monitor.lost_at_ns else "its token stayed")
+    if who[0] == "sim":
+        return f"{name} is down at the end: {token}"
     last = monitor.last_control_step.get(int(who[1]), -1)
-    return (f"{name} is down at the end: its token stayed but its controls stopped "
+    return (f"{name} is down at the end: {token}; its controls stopped "
             + ("before the first step" if last < 0 else f"after step {last}"))
 
 

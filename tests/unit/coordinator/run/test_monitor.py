@@ -164,10 +164,13 @@ def test_record_admm_records_every_admm_message(tmp_path: Path, record_admm: boo
 
 
 def _unlaunched_run(tmp_path: Path, steps: int, *, token_lost: dict[int, int],
-                    token_back: dict[int, int], controls_stop: dict[int, int]) -> RunMonitor:
+                    token_back: dict[int, int], controls_stop: dict[int, int],
+                    leave_first: bool = False) -> RunMonitor:
     """A run started elsewhere as the monitor sees it: every token comes up, then ticks and
     controls; robot ``i``'s token goes at step ``token_lost[i]`` (back at ``token_back[i]``),
-    its controls stop after step ``controls_stop[i]`` (and resume when its token is back)."""
+    its controls stop after step ``controls_stop[i]`` (and resume when its token is back).
+    At the end every process leaves, after the coordinator read the final tick or, with
+    ``leave_first``, before (the final tick reached them first)."""
     scenario = load_scenario(EX1)
     n, dim = scenario.n_robots, scenario.dim
     rec = RunRecorder(tmp_path, scenario, scenario_path=str(EX1), run_id=RUN,
@@ -182,8 +185,15 @@ def _unlaunched_run(tmp_path: Path, steps: int, *, token_lost: dict[int, int],
     monitor.on_liveliness(keys.alive(RUN, "sim", 0), True, 1)
     for i in range(n):
         monitor.on_liveliness(keys.alive(RUN, "robot", i), True, 1)
+    def leave(t_ns: int) -> None:
+        for i in range(n):
+            monitor.on_liveliness(keys.alive(RUN, "robot", i), False, t_ns)
+        monitor.on_liveliness(keys.alive(RUN, "sim", 0), False, t_ns)
+
     for k in range(steps + 1):
         t_ns = 1_000 * (k + 2)
+        if leave_first and k == steps:
+            leave(t_ns)
         monitor.on_sample(keys.sim_tick(RUN), sim.encode(Tick(
             step=k, t_s=k * scenario.dt_s, n_robots=n, dim=dim, p=pack(p), v=pack(v),
             u_applied=pack(np.zeros((n, dim))) if k else (), final=k == steps)), t_ns)
@@ -196,10 +206,8 @@ def _unlaunched_run(tmp_path: Path, steps: int, *, token_lost: dict[int, int],
             if k < steps and sending:
                 monitor.on_sample(keys.robot_control(RUN, i), robots[i].encode(Control(
                     step=k, robot=i, u=pack(np.zeros(dim)), u_des=pack(np.zeros(dim)))), t_ns)
-    # After the final tick every process leaves: the normal end, not a fault.
-    for i in range(n):
-        monitor.on_liveliness(keys.alive(RUN, "robot", i), False, 1_000 * (steps + 3))
-    monitor.on_liveliness(keys.alive(RUN, "sim", 0), False, 1_000 * (steps + 3))
+    if not leave_first:
+        leave(1_000 * (steps + 3))
     return monitor
 
 
@@ -222,11 +230,25 @@ def test_a_run_not_launched_here_reports_lost_robots_as_a_launched_one(tmp_path:
         down=tuple(faults["down"])).exit_code == launcher.EXIT_FAILED  # type: ignore[arg-type]
 
 
-def test_a_clean_run_not_launched_here_has_no_faults(tmp_path: Path) -> None:
+@pytest.mark.parametrize("leave_first", [False, True], ids=["after", "before-final-read"])
+def test_a_clean_run_not_launched_here_has_no_faults(tmp_path: Path, leave_first: bool
+                                                     ) -> None:
+    """Leaving at the end is no fault, also when the final tick reached the processes before
+    the coordinator read it (their tokens went while it still saw step 59)."""
     steps = 60
-    monitor = _unlaunched_run(tmp_path, steps, token_lost={}, token_back={}, controls_stop={})
+    monitor = _unlaunched_run(tmp_path, steps, token_lost={}, token_back={}, controls_stop={},
+                              leave_first=leave_first)
+    assert bool(monitor.loss_steps) == leave_first
     faults = launcher.unlaunched_faults(monitor, 5, launcher.control_silence_steps(0.05))
     assert faults.as_dict() == {"crashed": [], "restarted": [], "hung": [], "down": []}
+
+
+def test_a_lost_robot_is_down_also_when_the_others_leave_first(tmp_path: Path) -> None:
+    monitor = _unlaunched_run(tmp_path, 60, token_lost={2: 21}, token_back={},
+                              controls_stop={2: 20}, leave_first=True)
+    faults = launcher.unlaunched_faults(monitor, 5, launcher.control_silence_steps(0.05))
+    assert faults.as_dict() == {"crashed": [{"process": "robot-2", "code": None, "step": 21}],
+                                "restarted": [], "hung": [], "down": ["robot-2"]}
 
 
 def test_a_no_launch_run_that_nobody_joined_has_every_process_down(
