@@ -5,7 +5,10 @@ it crashed, was restarted by compose, and that the run completed without a colli
 It needs a container engine with Compose v2.17 or later and the two base images
 (``python:3.11-slim``, the ``eclipse/zenoh`` image of docker-compose.yml), present or
 pullable; without them it is skipped, saying which is missing. Where it runs it builds the
-image and runs the whole default scenario: minutes, not seconds.
+image and runs the whole default scenario: about a minute once the image is built (30 s of
+run on a loaded 2-core machine, measured under podman 4.3 with podman-compose 1.0.3 and local
+stand-ins for the base images, where `up -d` then `podman wait` replaced the README's two
+docker compose commands, which podman-compose 1.0.3 lacks).
 """
 
 from __future__ import annotations
@@ -26,6 +29,10 @@ from tests.support import CHECKOUT, copy_source_tree
 pytestmark = pytest.mark.integration
 
 KILLED_ROBOT = "agent-2"
+# The uid the image runs as (it writes the record): the Dockerfile's default SAFEFORM_UID.
+_UID_ARG = re.search(r"^ARG SAFEFORM_UID=(\d+)$", (CHECKOUT / "Dockerfile").read_text(), re.M)
+assert _UID_ARG is not None, "the Dockerfile no longer says its uid"
+IMAGE_UID = int(_UID_ARG.group(1))
 BASE_IMAGE = "python:3.11-slim"
 BUILD_TIMEOUT_S = 1200.0  # the image's pip install from the package index, on a slow link
 RUN_TIMEOUT_S = 900.0  # the default scenario in lock-step across containers, loaded machine
@@ -121,6 +128,9 @@ def test_the_readme_stack_survives_a_robot_killed_mid_run(engine: None, tmp_path
     env.pop("SAFEFORM_KEY", None)
     try:
         for command in commands[:up + 1]:
+            if command.startswith("docker compose up") and os.getuid() != IMAGE_UID:
+                # What the README asks of a user whose uid is not the image's.
+                os.chown(stack / "runs" / "compose", IMAGE_UID, IMAGE_UID)
             done = _run(command, stack, env, BUILD_TIMEOUT_S)
             assert done.returncode == 0, f"{command}: {done.stderr[-2000:]}"
         _wait_for_everyone_up(stack, env)
