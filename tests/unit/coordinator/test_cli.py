@@ -13,6 +13,7 @@ from coordinator.record.reader import load_run
 from coordinator.reference.inmemory import run_inmemory
 from coordinator.reference.replay import record_inmemory
 from protocol.scenario import load_scenario
+from protocol.scenario_catalog import DEFAULT_SCENARIO_NAME, shipped_descriptions, shipped_names
 from protocol.scenario_toml import with_duration
 
 SCENARIOS = Path(__file__).resolve().parents[3] / "scenarios"
@@ -145,3 +146,23 @@ def test_a_weak_run_key_is_refused_in_one_line_before_anything_starts(
     args = ["--scenario", "paper_ex1_rigid", "--run", "r", "--connect", "tcp/127.0.0.1:9"]
     assert agent_main(["--id", "0", *args]) == 2
     assert sim_main(args) == 2
+
+
+def test_the_scenarios_command_lists_each_name_with_its_description() -> None:
+    result = runner.invoke(app, ["scenarios"])
+    assert result.exit_code == 0, result.output
+    rows = [line.split(None, 1) for line in result.output.splitlines()]
+    assert [name for name, _ in rows] == shipped_names()
+    described = shipped_descriptions()
+    assert all(text == described[name] and text for name, text in rows)
+    assert described["paper_ex2_scale_rotate"] == load_scenario(
+        SCENARIOS / "paper_ex2_scale_rotate.toml").description
+
+
+def test_run_with_an_unknown_name_exits_2_before_anything_runs(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    result = runner.invoke(app, ["run", "no_such_scenario", "--out", "out"])
+    assert result.exit_code == 2
+    assert "no shipped scenario" in result.output and DEFAULT_SCENARIO_NAME in result.output
+    assert not (tmp_path / "out").exists()

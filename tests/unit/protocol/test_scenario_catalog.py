@@ -1,4 +1,4 @@
-"""Shipped scenarios by name (``protocol.scenario_catalog``) and ``safeform scenarios``."""
+"""Shipped scenarios by name (``protocol.scenario_catalog``)."""
 
 from __future__ import annotations
 
@@ -6,15 +6,12 @@ from importlib import resources
 from pathlib import Path
 
 import pytest
-from typer.testing import CliRunner
 
-from coordinator.cli import app
 from protocol.scenario import ScenarioError, load_scenario
 from protocol.scenario_catalog import (
     DEFAULT_SCENARIO_NAME,
     SCENARIO_PACKAGE,
     find_scenario,
-    shipped_descriptions,
     shipped_names,
     shipped_path,
 )
@@ -68,23 +65,3 @@ def test_an_unknown_name_is_one_line_naming_every_shipped_scenario(
     text = str(err.value)
     assert "\n" not in text and text.startswith("paper_ex9: ")
     assert all(name in text for name in shipped_names())
-
-
-def test_the_scenarios_command_lists_each_name_with_its_description() -> None:
-    result = CliRunner().invoke(app, ["scenarios"])
-    assert result.exit_code == 0, result.output
-    rows = [line.split(None, 1) for line in result.output.splitlines()]
-    assert [name for name, _ in rows] == shipped_names()
-    described = shipped_descriptions()
-    assert all(text == described[name] and text for name, text in rows)
-    assert described["paper_ex2_scale_rotate"] == load_scenario(
-        SCENARIOS / "paper_ex2_scale_rotate.toml").description
-
-
-def test_run_with_an_unknown_name_exits_2_before_anything_runs(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.chdir(tmp_path)
-    result = CliRunner().invoke(app, ["run", "no_such_scenario", "--out", "out"])
-    assert result.exit_code == 2
-    assert "no shipped scenario" in result.output and DEFAULT_SCENARIO_NAME in result.output
-    assert not (tmp_path / "out").exists()
