@@ -13,6 +13,7 @@ from coordinator.record.reader import load_run
 from coordinator.reference.inmemory import run_inmemory
 from coordinator.reference.replay import record_inmemory
 from protocol.scenario import load_scenario
+from protocol.scenario_catalog import DEFAULT_SCENARIO_NAME, shipped_descriptions, shipped_names
 from protocol.scenario_toml import with_duration
 
 SCENARIOS = Path(__file__).resolve().parents[3] / "scenarios"
@@ -119,3 +120,49 @@ def test_run_in_memory_draws_the_scene_at_scene_hz(tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     run = load_run(out)
     assert run.params["scene_hz"] == 5.0 and run.params["scene_stride_steps"] == 4
+
+
+@pytest.mark.parametrize("weak", ["${SAFEFORM_KEY:-}", "0123456789abcdef0123456789abcdef"])
+def test_a_weak_run_key_is_refused_in_one_line_before_anything_starts(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, weak: str) -> None:
+    from agent.__main__ import main as agent_main
+    from sim.__main__ import main as sim_main
+
+    monkeypatch.setenv("SAFEFORM_KEY", weak)
+    result = runner.invoke(app, ["run", str(SCENARIOS / "paper_ex1_rigid.toml"), "--out",
+                                 str(tmp_path / "out")])
+    assert result.exit_code == 2
+    (line,) = result.output.strip().splitlines()
+    assert line.startswith("error: the run key from $SAFEFORM_KEY") and weak not in line
+    assert not (tmp_path / "out").exists()  # nothing launched, nothing written
+    key_file = tmp_path / "run.key"
+    key_file.write_text(weak + "\n")
+    key_file.chmod(0o600)
+    monkeypatch.delenv("SAFEFORM_KEY")
+    result = runner.invoke(app, ["run", str(SCENARIOS / "paper_ex1_rigid.toml"), "--key-file",
+                                 str(key_file), "--out", str(tmp_path / "out")])
+    assert result.exit_code == 2 and str(key_file) in result.output
+    monkeypatch.setenv("SAFEFORM_KEY", weak)
+    args = ["--scenario", "paper_ex1_rigid", "--run", "r", "--connect", "tcp/127.0.0.1:9"]
+    assert agent_main(["--id", "0", *args]) == 2
+    assert sim_main(args) == 2
+
+
+def test_the_scenarios_command_lists_each_name_with_its_description() -> None:
+    result = runner.invoke(app, ["scenarios"])
+    assert result.exit_code == 0, result.output
+    rows = [line.split(None, 1) for line in result.output.splitlines()]
+    assert [name for name, _ in rows] == shipped_names()
+    described = shipped_descriptions()
+    assert all(text == described[name] and text for name, text in rows)
+    assert described["paper_ex2_scale_rotate"] == load_scenario(
+        SCENARIOS / "paper_ex2_scale_rotate.toml").description
+
+
+def test_run_with_an_unknown_name_exits_2_before_anything_runs(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    result = runner.invoke(app, ["run", "no_such_scenario", "--out", "out"])
+    assert result.exit_code == 2
+    assert "no shipped scenario" in result.output and DEFAULT_SCENARIO_NAME in result.output
+    assert not (tmp_path / "out").exists()
