@@ -508,7 +508,7 @@ class Scenario(_Model):
         points = points - points.mean(axis=0)
         if spec.assignment is not None:
             points = points[np.asarray(spec.assignment)]
-        return points
+        return np.asarray(points, dtype=np.float64)  # numpy's stubs type an indexed array Any
 
     def initial_state(self) -> tuple[FloatArray, FloatArray]:
         """Initial positions and velocities (N, dim)."""
@@ -561,14 +561,14 @@ def shape_points(shape: PolygonShape | TriangleShape | LineShape | PointsShape, 
         planar = shape.length_m * s[:, None] * direction[None, :]
     if dim == 3:
         planar = np.hstack([planar, np.zeros((count, 1))])
-    return planar
+    return np.asarray(planar, dtype=np.float64)
 
 
 def _triangle_points(radius_m: float, rotation_rad: float, count: int) -> FloatArray:
     ang = rotation_rad + 2 * math.pi * np.arange(3) / 3
     corners = radius_m * np.stack([np.cos(ang), np.sin(ang)], axis=1)
     if count <= 3:
-        return corners[:count]
+        return np.asarray(corners[:count], dtype=np.float64)
     extra = count - 3
     per_edge = [extra // 3 + (1 if e < extra % 3 else 0) for e in range(3)]
     points = [corners[k] for k in range(3)]
