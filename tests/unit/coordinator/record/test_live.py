@@ -37,6 +37,7 @@ from protocol.messages import Command
 from protocol.scenario import load_scenario
 from tests.foxglove_client import FoxgloveClient
 from tests.foxglove_support import record_messages
+from tests.support import OTHER_RUN_KEY, RUN_KEY
 
 ROOT = Path(__file__).resolve().parents[4]
 EX1 = ROOT / "scenarios" / "paper_ex1_rigid.toml"
@@ -203,7 +204,7 @@ def test_the_shipped_layout_is_the_generated_one() -> None:
 
 @pytest.mark.asyncio
 async def test_commands_from_the_view_need_the_run_key_of_a_signed_run() -> None:
-    run_key = b"k" * 32
+    run_key = RUN_KEY.encode()
     sent: list[tuple[str, dict[str, Any]]] = []
 
     def send(name: str, args: CommandArgs) -> Command:
@@ -215,7 +216,8 @@ async def test_commands_from_the_view_need_the_run_key_of_a_signed_run() -> None
         client = await FoxgloveClient.connect(live.url, TIMEOUT_S)
         try:
             refused = await client.call("formation", {"shape": "circle"}, TIMEOUT_S)
-            wrong = await client.call("goal", {"goal_m": [1, 2], "key": "x" * 32}, TIMEOUT_S)
+            wrong = await client.call("goal", {"goal_m": [1, 2], "key": OTHER_RUN_KEY},
+                                      TIMEOUT_S)
             bad = await client.call("goal", {"goal_m": "far", "key": run_key.decode()},
                                     TIMEOUT_S)
             answer = await client.call("formation", {"shape": "circle", "over_s": 3,
