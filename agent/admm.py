@@ -92,11 +92,11 @@ from sim.coupling import CouplingTracker, formation_neighbours
 from sim.dynamics import braking_mps2
 from sim.reach import could_bind, pair_distance_m
 
-_ROUND_FIELDS = frozenset(ShareRound.model_fields)
+_ROUND_FIELDS = frozenset(ShareRound.model_fields)  # every one given when the machine builds one
 # (lo, hi, step, common step) -> both robots' states of the common step moved on to the step,
 # or None when not held: ``agent.peers.PeerStates.common``.
 PairStates = Callable[[int, int, int, int],
-                      "tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None"]  # every one given when the machine builds one
+                      "tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None"]
 
 # Rows taken alone a robot's QPs have room for at first, per coupling neighbour (grown when a
 # step needs more: ``RobotAdmm._fit_local_slots``).

@@ -5,7 +5,6 @@ brake-to-rest after a lost sim."""
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from agent import fallback
 from agent.admm import RobotAdmm
