@@ -189,7 +189,8 @@ def test_lognormal_latency_median_and_spread() -> None:
 def test_latency_draws_do_not_depend_on_drops() -> None:
     lat = UniformLatency(low_ms=1, high_ms=9)
     clean = _fates(ChannelModel(_net(latency=lat), seed=4).link("robot/9", "robot/0"), 3000)
-    lossy = _fates(ChannelModel(_net(drop=0.4, latency=lat), seed=4).link("robot/9", "robot/0"), 3000)
+    lossy = _fates(ChannelModel(_net(drop=0.4, latency=lat), seed=4).link("robot/9", "robot/0"),
+                   3000)
     assert all(b is None or a == b for a, b in zip(clean, lossy, strict=True))
 
 
