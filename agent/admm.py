@@ -40,17 +40,38 @@ ends ``ok``).
 Received values must be finite: a non-finite share would make ``max``/``min`` of the
 candidates meaningless, so a history entry with a non-finite value is ignored like a lost one
 (the codec rejects such messages first; this is the second line).
+
+Who shares rows, decided by the pair alone. Each robot decides its coupling from the states it
+holds (``sim.coupling``'s rule over them) and builds a pair's rows from the two robots'
+states with their *stamps* (the steps they were measured at, ``agent.peers``). Every message
+carries the sender's stamps for the pair. The candidate rule above needs both ends to hold
+the same row bit for bit, which they do exactly when both built it from the same states:
+the pair *agrees* at an end once that end got a message of the other's with the same stamps
+and the same number of rows (the same coupling decision). An end whose pair agrees commits
+by the rule above. Any other end (nothing came, other stamps or rows heard, the other end
+withdrew) takes every row of the pair whole: the first end enforces ``g.u_i >= b + u_max``,
+the second ``g.u_j <= -u_max - b``, which keeps the row against any control of the other
+within its bound, whatever the other end enforces. Not even a pair built from both states of
+the step itself may keep the half split without a message: the other end may hold no state
+of this robot at all (every one lost), and then it has no row with it to take
+(``tests/property/test_interleavings.py`` found that case: 1.07 m/s^2 of violation). An
+end that gets older stamps than its own rebuilds the pair from them (``PeerStates`` keeps a
+few steps of every robot), so the two usually agree within a message; one that gets newer
+stamps waits for the other to do so. A message for a pair this end does not hold (it decided
+not to couple) is answered with a withdrawal, so the other end stops waiting for it and takes
+the row whole.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Collection
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
+from agent.fallback import withdrawal
 from agent.hocbf import (
     CouplingRow,
     HocbfGains,
@@ -72,6 +93,10 @@ from sim.dynamics import braking_mps2
 from sim.reach import could_bind, pair_distance_m
 
 _ROUND_FIELDS = frozenset(ShareRound.model_fields)  # every one given when the machine builds one
+# (lo, hi, step, common step) -> both robots' states of the common step moved on to the step,
+# or None when not held: ``agent.peers.PeerStates.common``.
+PairStates = Callable[[int, int, int, int],
+                      "tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None"]
 
 # Rows taken alone a robot's QPs have room for at first, per coupling neighbour (grown when a
 # step needs more: ``RobotAdmm._fit_local_slots``).
@@ -100,12 +125,39 @@ class _Pair:
     frozen_at: int | None = None
     peer_done: bool = False
     committed: bool = False  # frozen at commit: no round is computed after it (the invariant)
+    stamps: tuple[int, int] = (-1, -1)  # the steps of the states (lower id first) rows use
+    agreed: bool = False  # the other end built the same rows (module docstring)
+    disagreed: bool = False  # the other end built other rows, or none: never agrees
+    renegotiating: bool = False  # moving to the other end's older states: rounds wait
 
     def half_split(self) -> FloatArray:
         return self.b / 2.0
 
+    def whole_share(self, u_max_mps2: float) -> FloatArray:
+        """The share that keeps every collision row whatever the other end does within
+        ``u_max``; a soft formation row keeps its half split (it yields anyway, and taken
+        whole at both ends it would pull the pair apart with all it has)."""
+        hard = np.array([r.kind == "collision" for r in self.rows], dtype=bool)
+        whole = self.b + u_max_mps2 if self.first else np.full(len(self.b), -u_max_mps2)
+        share: FloatArray = np.where(hard, whole, self.half_split())
+        return share
+
     def latest_computed(self) -> int:
         return max(self.computed) if self.computed else -1
+
+
+@dataclass(frozen=True, slots=True)
+class _StepStates:
+    """What a step's pairs are built from (kept for rebuilding one mid-step)."""
+
+    step: int
+    p: FloatArray
+    v: FloatArray
+    stamps: NDArray[np.int64]
+    offsets: tuple[FloatArray, FloatArray, FloatArray]
+    partners_coupled: list[int]
+    age_s: float
+    common: PairStates | None
 
 
 @dataclass(frozen=True, slots=True)
@@ -178,11 +230,16 @@ class RobotAdmm:
         self.finished = True
         self.closing = False
         self.pairs: dict[int, _Pair] = {}
+        self._built: _StepStates | None = None
+        self._hard: list[SlotRow | None] = []
+        self._soft: list[SlotRow | None] = []
+        self._local_slots: list[SlotRow | None] = []
         self.u_des = np.zeros(self.dim)
         self.messages_sent = 0
         self._solve_time_s = 0.0
         self._residuals = (0.0, 0.0)
         self._v_self = np.zeros(self.dim)
+        self._ages_s = np.zeros(self.n)  # per robot: the age its state's rows are built for
         self._nominal_failed = False
 
     # ------------------------------------------------------------------ step set-up
@@ -204,18 +261,33 @@ class RobotAdmm:
                    uncooperative: Collection[int] = (),
                    u_des: FloatArray | None = None, age_s: float = 0.0, *,
                    visible: Collection[int] | None = None,
-                   coupled: Collection[int] | None = None) -> list[ShareRound]:
-        """Start step ``step`` from the tick's states (N, dim); returns round-0 messages.
+                   stamps: NDArray[np.int64] | None = None,
+                   staleness_s: FloatArray | None = None,
+                   common: PairStates | None = None,
+                   nominal_at: tuple[float, FloatArray, FloatArray] | None = None
+                   ) -> list[ShareRound]:
+        """Start step ``step`` from the states (N, dim) this robot holds; returns round-0
+        messages.
 
         ``uncooperative``: robots not to share rows with (lost, crashed); their rows are taken
         whole, against their worst case. ``u_des``: the nominal control to filter (default:
-        the formation-tracking controller). ``age_s``: the bound on the states' age the tick
-        carries (real-time mode), for the dynamic safety margin; the same at every robot.
+        the formation-tracking controller). ``age_s``: the bound on the states' age the sensor
+        sample carries (real-time mode), for the dynamic safety margin; the same at every
+        robot for one step.
 
-        ``visible``: the robots whose states ``p``, ``v`` hold (a tick's view, ``sim.views``);
-        the others' rows are not read (None: all). ``coupled``: this robot's coupled robots as
-        the view says (the sim decides them for everyone from all states, so both ends of a
-        pair agree); None: decide here from ``p`` (every state must then be present).
+        ``visible``: the robots whose states ``p``, ``v`` hold (None: all). ``stamps``: the
+        step each state was measured at (None: all of ``step``); ``staleness_s``: how much
+        older than the step each state is (s; None: 0), added to ``age_s`` for the rows built
+        from it (``agent.peers``). The coupling is decided here from the states held.
+        ``common(lo, hi, step)``: the pair's states of the latest step both robots' states
+        are held at (``PeerStates.common``); a pair's rows are built from them, so both ends
+        build the same rows when they hold the same freshest states (None: from ``p``, ``v``).
+        ``nominal_at``: ``(t, p_own, v_own)``, the time the control will take effect and this
+        robot's own state then (real time: a control is applied a latch delay after its
+        sample); the nominal control is computed for that moment, the others moved on to it
+        at constant velocity, so a delay does not turn the formation's PD into an
+        oscillation. The rows stay those of the step's states with the margin of their age,
+        which covers the delay. None: the step's time and states.
         """
         self.step = step
         self.round = -1
@@ -228,11 +300,22 @@ class RobotAdmm:
         self._settled = {}
         ref = self.schedule.at(t_s)
         self._v_self = v[self.robot].copy()
+        # The robots whose states this robot holds: nothing is built from any other.
+        held = set(range(self.n)) if visible is None else set(visible)
         if u_des is None:
-            u_des = nominal_control(self.robot, p, v, ref, self.f_neighbours,
+            t_nom, p_nom, v_nom, ref_nom = t_s, p, v, ref
+            if nominal_at is not None:
+                t_nom = nominal_at[0]
+                p_nom = p + v * (t_nom - t_s)
+                v_nom = v.copy()
+                p_nom[self.robot], v_nom[self.robot] = nominal_at[1], nominal_at[2]
+                ref_nom = self.schedule.at(t_nom)
+            u_des = nominal_control(self.robot, p_nom, v_nom, ref_nom,
+                                    [j for j in self.f_neighbours if j in held],
                                     self.scenario.nominal, self.safety.u_max_mps2)
             if self.scenario.goals is not None:
-                u_des = u_des + self._deadlock_push(t_s, p[self.robot], v[self.robot])
+                u_des = u_des + self._deadlock_push(t_nom, p_nom[self.robot],
+                                                    v_nom[self.robot])
         self.u_des = np.asarray(u_des, dtype=np.float64).copy()
         # A non-finite nominal (a gain overflow, a broken schedule) must not reach the QP:
         # brake instead and say so at commit.
@@ -240,57 +323,110 @@ class RobotAdmm:
         if self._nominal_failed:
             self.u_des = braking_mps2(v[self.robot], self.scenario.nominal.kd_per_s,
                                       self.safety.u_max_mps2)
-        if coupled is None:
-            self.coupling.update(p)
-            coupled = self.coupling.neighbours_of(self.robot)
-        away = set(uncooperative)
+        if stamps is None:
+            stamps = np.full(self.n, step, dtype=np.int64)
+        if staleness_s is None:
+            staleness_s = np.zeros(self.n)
+        self._ages_s = age_s + np.asarray(staleness_s, dtype=np.float64)
+        self.coupling.update(p)
+        coupled = self.coupling.neighbours_of(self.robot)
+        away = set(uncooperative) | (set(range(self.n)) - held)
         partners_coupled = [j for j in sorted(coupled) if j not in away]
         partners = sorted((set(partners_coupled) | set(self.f_neighbours)) - away)
         self.pairs = {}
-        kc, kf = self.kc, self.kf
-        hard: list[SlotRow | None] = [None] * kc
-        soft: list[SlotRow | None] = [None] * kf
-        offsets = (ref.offsets, ref.offsets_d1, ref.offsets_d2)
+        self._hard = [None] * self.kc
+        self._soft = [None] * self.kf
+        self._built = _StepStates(step, p, v, stamps, (ref.offsets, ref.offsets_d1,
+                                                        ref.offsets_d2),
+                                  partners_coupled, age_s, common)
         for j in partners:
-            lo, hi = min(self.robot, j), max(self.robot, j)
-            is_edge = j in self.f_neighbours
-            rows = pair_rows(lo, hi, p, v, self.safety, self.gains, offsets if is_edge else None,
-                             collision=j in partners_coupled,
-                             disturbance_mps2=self.disturbance_mps2,
-                             age_s=age_s, dt_s=self.scenario.dt_s)
-            first = self.robot == lo
-            sign = 1.0 if first else -1.0
-            slots = [partners_coupled.index(j) if r.kind == "collision"
-                     else kc + self.f_neighbours.index(j) for r in rows]
-            for r, s in zip(rows, slots, strict=True):
-                slot_row = SlotRow(r.g, sign, 0.0 if first else r.b)
-                if r.kind == "collision":
-                    hard[s] = slot_row
-                else:
-                    soft[s - kc] = slot_row
-            b = np.array([r.b for r in rows])
-            mem = self._memory.get(j)
-            if mem is not None and len(mem.b) == len(b):
-                # Warm start: last step's consensus, shifted by half the change of b.
-                # Both halves measured on the paper scenarios: shifting z and keeping w needs
-                # the fewest rounds (ex2: mean 4.4 vs 7.1 from a cold half split).
-                z0, w0 = mem.z + (b - mem.b) / 2.0, mem.w.copy()
-            else:
-                z0, w0 = b / 2.0, np.zeros(len(b))
-            self.pairs[j] = _Pair(j, first, rows, slots, b, z0, w0,
-                                  converged=np.zeros(len(rows), dtype=bool))
-        local = self._local_rows(t_s, p, v, set(partners_coupled), age_s, visible)
-        self.local.load_step(self.u_des, hard, soft, local)
-        self.commit_qp.load_step(self.u_des, hard, soft, local)
-        out: list[ShareRound] = []
+            common_step = None
+            if common is not None:
+                common_step = min(int(stamps[self.robot]), int(stamps[j]))
+            pair = self._build_pair(j, common_step)
+            if pair is None:
+                pair = self._build_pair(j, None)
+            assert pair is not None
+            if pair.stamps[0] != pair.stamps[1]:
+                # Built from states of two steps: the other end cannot have built the same
+                # rows; taken whole, and the other end is told at once.
+                self._give_up(pair)
+            self.pairs[j] = pair
+        self._local_slots = self._local_rows(t_s, p, v, set(partners_coupled), visible)
+        self._load_qps()
+        out = [self._message(pr, -1, done=True) for pr in self.pairs.values() if pr.disagreed]
         if self.max_rounds == 0 or not self.pairs:
             self.finished = True
             return out
-        out = self._start_round(0)
+        out += self._start_round(0)
         pending, self._future = self._future, []
         for step_src_entry in pending:
             out += self.on_entry(*step_src_entry)
         return out
+
+    def _build_pair(self, j: int, common_step: int | None) -> _Pair | None:
+        """Pair ``j``'s rows from this step's states (``common_step`` None) or from both
+        robots' states of ``common_step`` (None if they are not held); fills its QP slots."""
+        st = self._built
+        assert st is not None
+        lo, hi = min(self.robot, j), max(self.robot, j)
+        pair_p, pair_v = st.p, st.v
+        stamps = (int(st.stamps[lo]), int(st.stamps[hi]))
+        age_s = float(max(self._ages_s[lo], self._ages_s[hi]))
+        if common_step is not None:
+            assert st.common is not None
+            shared = st.common(lo, hi, st.step, common_step)
+            if shared is None:
+                return None
+            p_lo, v_lo, p_hi, v_hi = shared
+            pair_p, pair_v = st.p.copy(), st.v.copy()
+            pair_p[lo], pair_v[lo], pair_p[hi], pair_v[hi] = p_lo, v_lo, p_hi, v_hi
+            stamps = (common_step, common_step)
+            age_s = st.age_s + (st.step - common_step) * self.scenario.dt_s
+        is_edge = j in self.f_neighbours
+        rows = pair_rows(lo, hi, pair_p, pair_v, self.safety, self.gains,
+                         st.offsets if is_edge else None,
+                         collision=j in st.partners_coupled,
+                         disturbance_mps2=self.disturbance_mps2, age_s=age_s,
+                         dt_s=self.scenario.dt_s)
+        kc = self.kc
+        first = self.robot == lo
+        sign = 1.0 if first else -1.0
+        slots = [st.partners_coupled.index(j) if r.kind == "collision"
+                 else kc + self.f_neighbours.index(j) for r in rows]
+        for r, slot in zip(rows, slots, strict=True):
+            slot_row = SlotRow(r.g, sign, 0.0 if first else r.b)
+            if r.kind == "collision":
+                self._hard[slot] = slot_row
+            else:
+                self._soft[slot - kc] = slot_row
+        b = np.array([r.b for r in rows])
+        mem = self._memory.get(j)
+        if mem is not None and len(mem.b) == len(b):
+            # Warm start: last step's consensus, shifted by half the change of b.
+            # Both halves measured on the paper scenarios: shifting z and keeping w needs
+            # the fewest rounds (ex2: mean 4.4 vs 7.1 from a cold half split).
+            z0, w0 = mem.z + (b - mem.b) / 2.0, mem.w.copy()
+        else:
+            z0, w0 = b / 2.0, np.zeros(len(b))
+        return _Pair(j, first, rows, slots, b, z0, w0,
+                     converged=np.zeros(len(rows), dtype=bool), stamps=stamps)
+
+    def _load_qps(self) -> None:
+        self.local.load_step(self.u_des, self._hard, self._soft, self._local_slots)
+        self.commit_qp.load_step(self.u_des, self._hard, self._soft, self._local_slots)
+
+    def _give_up(self, pair: _Pair) -> None:
+        """No rows to trade with this pair this step: its rows are taken whole."""
+        pair.disagreed = True
+        pair.agreed = False
+        pair.renegotiating = False
+        pair.theirs.clear()
+        pair.computed.clear()
+        if pair.frozen_at is None:
+            pair.frozen_at = -1
+        pair.z = pair.whole_share(self.safety.u_max_mps2)
+        pair.w = np.zeros(len(pair.rows))
 
     def apply_command(self, command: Command) -> str | None:
         """A runtime ``formation``/``goal`` command (see ``FormationSchedule.apply_command``);
@@ -323,10 +459,11 @@ class RobotAdmm:
         return push
 
     def _local_rows(self, t_s: float, p: FloatArray, v: FloatArray, coupled: set[int],
-                    age_s: float, visible: Collection[int] | None) -> list[SlotRow | None]:
+                    visible: Collection[int] | None) -> list[SlotRow | None]:
         """Obstacle rows, then the rows of every uncoupled robot that could still collide."""
         i = self.robot
-        rows = obstacle_rows(i, t_s, p[i], v[i], self.scenario, self.gains, age_s)
+        ages = self._ages_s
+        rows = obstacle_rows(i, t_s, p[i], v[i], self.scenario, self.gains, float(ages[i]))
         u_max = self.safety.u_max_mps2
         # The other robot may also be pushed by the disturbance: its worst is u_max + dist.
         worst_other = u_max + self.disturbance_mps2
@@ -337,12 +474,16 @@ class RobotAdmm:
         candidates = [j for j in others if j not in coupled]
         if candidates:
             ids = np.asarray(candidates)
+            # One age for the vectorised test, the oldest: it only ever keeps more robots.
+            oldest_s = float(np.max(np.maximum(ages[ids], ages[i])))
             keep = could_bind(p[i] - p[ids], v[i] - v[ids], self.safety, self.gains.a1,
-                              self.gains.a2, self.disturbance_mps2, age_s, self.scenario.dt_s)
+                              self.gains.a2, self.disturbance_mps2, oldest_s,
+                              self.scenario.dt_s)
             candidates = [int(j) for j in ids[keep]]
         alone: list[LocalRow] = []
         for j in candidates:
-            d_pair = pair_distance_m(self.safety, v[i] - v[j], age_s, self.scenario.dt_s)
+            pair_age_s = float(max(ages[i], ages[j]))
+            d_pair = pair_distance_m(self.safety, v[i] - v[j], pair_age_s, self.scenario.dt_s)
             g, b, h = noncooperative_row(i, j, p, v, d_pair, self.gains, worst_other)
             b += self.disturbance_mps2
             # b - worst_other + dist is the shared row's b with its 2 * dist margin.
@@ -396,7 +537,7 @@ class RobotAdmm:
             dst=int(pair.neighbour),
             history=tuple((r, tuple(pair.own_v[r].tolist())) for r in rounds),
             ack=pair.latest_computed(), converged=pair.own_flags.get(k, ()),
-            settled=self._settled.get(k, False), done=done,
+            settled=self._settled.get(k, False), done=done, stamps=pair.stamps,
         )
         self.messages_sent += 1
         return msg
@@ -427,8 +568,31 @@ class RobotAdmm:
             return []
         pair = self.pairs.get(src)
         if pair is None:
-            return []
+            # No pair with ``src`` here (this end decided not to couple, or took it whole as
+            # lost): say so, so it takes the rows whole instead of waiting for rounds.
+            if msg.done or not 0 <= src < self.n or src == self.robot:
+                return []
+            self.messages_sent += 1
+            return withdrawal(self.robot, self.step, [src])
+        if msg.stamps != pair.stamps and not pair.disagreed and not msg.done \
+                and msg.stamps[0] == msg.stamps[1] >= 0:
+            other = msg.stamps[0]
+            if other > pair.stamps[0]:
+                # Built from newer states than ours: the other end moves to ours when it
+                # reads our messages; wait for its rounds from them.
+                pair.renegotiating = True
+                return []
+            if not pair.committed and not self.finished and not self.closing:
+                moved = self._build_pair(src, other)
+                if moved is not None:
+                    pair = self._move_pair(pair, moved)
         n_rows = len(pair.rows)
+        if msg.stamps != pair.stamps or pair.stamps[0] != pair.stamps[1] \
+                or any(len(values) != n_rows for _, values in msg.history):
+            return self._disagree(pair, msg)
+        if msg.history and not pair.committed:  # what the commit used stays what it used
+            pair.agreed = True
+            pair.renegotiating = False
         for k, values in msg.history:
             if len(values) == n_rows and k not in pair.theirs and 0 <= k < self.max_rounds:
                 arr = np.asarray(values, dtype=np.float64)
@@ -457,10 +621,35 @@ class RobotAdmm:
             out += self._try_advance()
         return out
 
+    def _move_pair(self, old: _Pair, moved: _Pair) -> _Pair:
+        """The pair rebuilt from the other end's (older) states: nothing of its rounds so far
+        carries over (they were for other rows), the QPs take its new rows, and it takes part
+        in the rounds again once a message for the new rows came."""
+        moved.renegotiating = True
+        moved.peer_done = old.peer_done
+        self.pairs[old.neighbour] = moved
+        self._load_qps()
+        return moved
+
+    def _disagree(self, pair: _Pair, msg: ShareEntry) -> list[ShareRound]:
+        """The other end built other rows (or none): take them whole, and tell it once."""
+        out: list[ShareRound] = []
+        if not pair.disagreed:
+            self._give_up(pair)
+            if not msg.done and not pair.committed:
+                out.append(self._message(pair, max(pair.own_v, default=-1), done=True))
+        if msg.done:
+            pair.peer_done = True
+        if self.closing:
+            self._check_closed()
+        elif not self.finished:
+            out += self._try_advance()
+        return out
+
     def _try_advance(self) -> list[ShareRound]:
         k = self.round
         for pair in self.pairs.values():
-            if pair.frozen_at is None and k not in pair.computed:
+            if pair.frozen_at is None and not pair.renegotiating and k not in pair.computed:
                 return []
         return self._close_round(k)
 
@@ -512,7 +701,7 @@ class RobotAdmm:
         return out
 
     def _check_closed(self) -> None:
-        if self.closing and all(p.peer_done for p in self.pairs.values()):
+        if self.closing and all(p.peer_done or p.disagreed for p in self.pairs.values()):
             self.finished = True
 
     def abort(self) -> None:
@@ -522,7 +711,10 @@ class RobotAdmm:
     # ------------------------------------------------------------------ commit
 
     def committed_share(self, pair: _Pair) -> FloatArray:
-        """The share this end enforces for ``pair`` under the anytime-safe rule."""
+        """The share this end enforces for ``pair`` under the anytime-safe rule: the whole
+        row where the pair did not agree (module docstring)."""
+        if pair.disagreed or not pair.agreed:
+            return pair.whole_share(self.safety.u_max_mps2)
         computed = pair.computed
         if computed:
             b_round = max(computed)
@@ -561,7 +753,10 @@ class RobotAdmm:
                     u = np.zeros(self.dim)
             status = "infeasible"
         for j, pair in self.pairs.items():
-            self._memory[j] = _Memory(shares[j].copy(), pair.w.copy(), pair.b.copy())
+            if pair.agreed and not pair.disagreed:
+                self._memory[j] = _Memory(shares[j].copy(), pair.w.copy(), pair.b.copy())
+            else:
+                self._memory.pop(j, None)  # a whole row is no warm start for a shared one
         for j in list(self._memory):
             if j not in self.pairs:
                 del self._memory[j]

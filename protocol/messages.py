@@ -49,21 +49,21 @@ class Message(BaseModel):
 
 
 class Tick(Message):
-    """The sim's clock: step ``step`` at sim time ``t_s`` with every robot's state.
+    """The sim's clock: step ``step`` at sim time ``t_s`` with robots' states.
 
-    ``p`` and ``v`` are (n_robots, dim) flattened row-major (m, m/s). ``u_applied`` is the
-    control (m/s^2) the sim applied over the step that led here (empty on step 0), which can
-    differ from a robot's committed control when it arrived late or not at all.
-    ``age_bound_s``: how stale (s) the sim lets the state of this tick be by the time a control
-    computed from it is applied (0 in lock-step); every robot inflates its barrier distances by
-    the same dynamic margin from it. ``final``: the run is over, this is the last state.
+    ``p`` and ``v`` are flattened row-major (m, m/s). ``u_applied`` is the control (m/s^2) the
+    sim applied over the step that led here (empty on step 0), which can differ from a robot's
+    committed control when it arrived late or not at all. ``age_bound_s``: how stale (s) the
+    sim lets a state of this tick be by the time a control computed from it is applied (0 in
+    lock-step); every robot inflates its barrier distances by the dynamic margin of it.
+    ``final``: the run is over, this is the last state.
 
-    A *view* is the tick one robot gets (``view_of`` >= 0, built by ``sim.views``): ``p`` and
-    ``v`` hold only the robots in ``robots`` (ascending; the ones whose rows it may build),
-    ``coupled`` are the robots it shares rows with this step, and ``u_applied`` is empty. A
-    full tick (``view_of`` = -1) holds every robot and leaves ``robots`` and ``coupled``
-    empty. ``positions()`` and ``velocities()`` are (n_robots, dim) either way, NaN for a
-    robot a view does not hold.
+    Two forms. The *full tick* (``view_of`` = -1, on ``keys.sim_tick``) holds every robot's
+    state, for the coordinator's record. A *sensor sample* (``view_of`` = i, on
+    ``keys.sim_sensor``) is what robot ``i``'s own sensors measure: ``robots`` = ``(i,)``,
+    ``p`` and ``v`` its own state, ``u_applied`` empty. A robot learns the other robots' states
+    from the robots themselves (``RobotState``), never from the sim. ``positions()`` and
+    ``velocities()`` are (n_robots, dim) either way, NaN for a robot a sample does not hold.
     """
 
     KIND: ClassVar[str] = "tick"
@@ -78,7 +78,6 @@ class Tick(Message):
     final: bool = False
     view_of: int = Field(default=-1, ge=-1)
     robots: tuple[int, ...] = ()
-    coupled: tuple[int, ...] = ()
 
     @property
     def is_view(self) -> bool:
@@ -94,6 +93,14 @@ class Tick(Message):
     def velocities(self) -> FloatArray:
         return self._per_robot(self.v)
 
+    def sensor_sample(self, robot: int) -> Tick:
+        """Robot ``robot``'s sensor sample of this full tick: its own state only."""
+        sl = slice(robot * self.dim, (robot + 1) * self.dim)
+        return Tick.model_construct(
+            step=self.step, t_s=self.t_s, n_robots=self.n_robots, dim=self.dim,
+            p=self.p[sl], v=self.v[sl], u_applied=(), age_bound_s=self.age_bound_s,
+            final=self.final, view_of=robot, robots=(robot,))
+
     def _per_robot(self, flat: tuple[float, ...]) -> FloatArray:
         values = np.asarray(flat, dtype=np.float64)
         if not self.is_view:
@@ -104,7 +111,9 @@ class Tick(Message):
 
 
 class RobotState(Message):
-    """One robot's state (m, m/s) at ``step``."""
+    """One robot's own state (m, m/s) as its sensor sample of ``step`` measured it, sent to
+    the robots that may need it (``keys.robot_state``); a receiver keeps the freshest one of
+    every robot and plans with it at its age."""
 
     KIND: ClassVar[str] = "state"
     step: int = Field(ge=0)
@@ -125,6 +134,7 @@ class ShareEntry(BaseModel):
     converged: tuple[bool, ...]
     settled: bool = False
     done: bool = False
+    stamps: tuple[int, int] = (-1, -1)
 
     @property
     def round(self) -> int:
@@ -144,6 +154,9 @@ class ShareRound(ShareEntry):
     below tolerance at the sender after the round before ``history[-1]``; ``settled`` says that
     of every row the sender has, with every neighbour. ``done``: the sender has stopped its
     rounds for this step and will send no more (this message repeats its last values).
+    ``stamps``: the steps of the two robots' states (lower id first) the sender built the
+    pair's rows from: the ends trade a pair's rows when they report the same stamps and the
+    same rows (``agent.admm``).
     """
 
     step: int = Field(ge=0)
@@ -156,16 +169,24 @@ class ShareBundle(Message):
     destination, so each partner gets it once and reads its own entries). ``entries`` are in
     the order the sender produced them; a destination may appear more than once (a round and
     the next, when both came out of one event), and a receiver takes its entries in order.
+
+    ``state_step``, ``p``, ``v``: the sender's own latest measured state (its sensor sample of
+    ``state_step``; -1 and empty: none), repeated in every bundle, so a lost ``RobotState``
+    costs a partner nothing once any bundle of the step reaches it.
     """
 
     KIND: ClassVar[str] = "admm"
     step: int = Field(ge=0)
     src: int = Field(ge=0)
     entries: tuple[ShareEntry, ...] = Field(min_length=1)
+    state_step: int = Field(default=-1, ge=-1)
+    p: PackedFloats = ()
+    v: PackedFloats = ()
 
     @staticmethod
-    def of(rounds: list[ShareRound]) -> ShareBundle:
-        """The bundle of ``rounds`` (all of one step and one sender, at least one)."""
+    def of(rounds: list[ShareRound], state: RobotState | None = None) -> ShareBundle:
+        """The bundle of ``rounds`` (all of one step and one sender, at least one), with the
+        sender's own ``state`` when given."""
         first = rounds[0]
         if any(r.step != first.step or r.src != first.src for r in rounds):
             raise ValueError("a bundle holds rounds of one step and one sender")
@@ -173,9 +194,22 @@ class ShareBundle(Message):
         # bundle per round of every step.
         entries = tuple(ShareEntry.model_construct(
             _fields_set=set(_SHARE_ENTRY_FIELDS), dst=r.dst, history=r.history, ack=r.ack,
-            converged=r.converged, settled=r.settled, done=r.done) for r in rounds)
-        return ShareBundle.model_construct(_fields_set={"step", "src", "entries"},
-                                           step=first.step, src=first.src, entries=entries)
+            converged=r.converged, settled=r.settled, done=r.done, stamps=r.stamps)
+            for r in rounds)
+        if state is None:
+            return ShareBundle.model_construct(_fields_set={"step", "src", "entries"},
+                                               step=first.step, src=first.src,
+                                               entries=entries)
+        return ShareBundle.model_construct(
+            _fields_set={"step", "src", "entries", "state_step", "p", "v"}, step=first.step,
+            src=first.src, entries=entries, state_step=state.step, p=state.p, v=state.v)
+
+    def sender_state(self) -> RobotState | None:
+        """The sender's own state the bundle carries, as a ``RobotState`` (None: none)."""
+        if self.state_step < 0:
+            return None
+        return RobotState.model_construct(step=self.state_step, t_s=0.0, robot=self.src,
+                                          p=self.p, v=self.v)
 
     def destinations(self) -> tuple[int, ...]:
         """Every robot an entry is for, ascending, once each."""
@@ -194,7 +228,7 @@ class ShareBundle(Message):
         return ShareRound.model_construct(
             _fields_set=set(_SHARE_ROUND_FIELDS), step=self.step, src=self.src, dst=e.dst,
             history=e.history, ack=e.ack, converged=e.converged, settled=e.settled,
-            done=e.done)
+            done=e.done, stamps=e.stamps)
 
 
 _SHARE_ROUND_FIELDS = frozenset(ShareRound.model_fields)
