@@ -25,6 +25,8 @@ from sim.channel import ChannelModel
 SCENARIOS = Path(__file__).resolve().parents[4] / "scenarios"
 
 
+# Steps within which every robot has heard every other at least once (measured: 2).
+FIRST_STATES_STEPS = 5
 STEPS = {"paper_ex1_rigid": 160, "paper_ex2_scale_rotate": 250,
          "paper_ex3_circle_to_triangle": 375}
 
@@ -40,10 +42,12 @@ def test_simulated_real_time_with_latency_and_loss_is_collision_free(name: str) 
         f"{name}: pair distance {record.min_pair_distance.min():.3f} m < d_min {d_min} m")
     assert float(record.share_violation_mps2.max()) == 0.0
     # The faults were real (messages lost, controls held by the sim), and a lost message cost
-    # margin, not motion: no robot braked or fell back for it.
+    # margin, not motion: no robot braked or fell back for it. A robot brakes only while some
+    # robot's first state has not come (at 20 ms, steps 0 and 1 in these seeded runs).
     assert record.messages["dropped_injected"] > 0.2 * record.messages["sent"]
     assert record.sim_counts["held"] > 0
-    assert np.count_nonzero(np.isin(record.status, ["brake", "fallback"])) == 0
+    braked_steps = np.flatnonzero(np.isin(record.status, ["brake", "fallback"]).any(axis=1))
+    assert set(braked_steps.tolist()) <= set(range(FIRST_STATES_STEPS)), braked_steps
     assert np.all(np.isfinite(record.p))
     if name != "paper_ex1_rigid":  # the rows still bind in the run
         assert np.count_nonzero(record.active_collision_rows) >= 20
