@@ -115,8 +115,9 @@ def test_the_cli_runs_a_grid_in_memory_and_the_table_has_the_fallback_column(
     md = (out / "experiment.md").read_text()
     assert "--in-memory`" in md and "realtime mode, in memory" in md
     header = next(line for line in md.splitlines() if line.startswith("| latency"))
-    assert "braked or fallback robot-steps (status brake/fallback, or held/braked by the sim)" \
-        in header and "optimality gap (median)" in header
+    column = ("braked or fallback robot-steps (status brake/fallback/infeasible, or braked "
+              "by the sim)")
+    assert column in header and "optimality gap (median)" in header
     assert "worst miss of a collision row 0.00e+00 m/s^2" in md
 
 
