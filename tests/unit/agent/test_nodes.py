@@ -159,7 +159,8 @@ async def test_malformed_and_forged_payloads_are_counted_not_raised() -> None:
     assert sim.inbound.rejected == len(garbage)
 
     # Well-formed but forged or misfit: a control claiming another robot, a tick from a robot,
-    # a tick of the wrong size, an ADMM message whose src is not its sender.
+    # a tick of the wrong size, an ADMM message whose src is not its sender, states that are
+    # not their sender's own.
     n, dim = sc.n_robots, sc.dim
     forged = Outbound("robot/2", key=None)
     sim.on_control_payload(forged.encode(Control(step=0, robot=3, u=(0.0, 0.0),
@@ -172,8 +173,16 @@ async def test_malformed_and_forged_payloads_are_counted_not_raised() -> None:
         tick.model_copy(update={"p": (0.0,)})))
     robot.on_admm_payload(forged.encode(ShareBundle.of([ShareRound(
         step=0, src=0, dst=1, history=((0, (0.0,)),), ack=-1, converged=(False,))])))
+    # A state claiming another robot, one on another robot's key, one of the wrong size.
+    robot.on_state_payload(forged.encode(RobotState(step=0, t_s=0.0, robot=3, p=(0.0, 0.0),
+                                                    v=(0.0, 0.0))), 3)
+    robot.on_state_payload(forged.encode(RobotState(step=0, t_s=0.0, robot=2, p=(0.0, 0.0),
+                                                    v=(0.0, 0.0))), 4)
+    robot.on_state_payload(forged.encode(RobotState(step=0, t_s=0.0, robot=2, p=(0.0,),
+                                                    v=(0.0,))), 2)
     assert sim.inbound.rejected == len(garbage) + 2
-    assert robot.inbound.rejected == 3 * len(garbage) + 3
+    assert robot.inbound.rejected == 3 * len(garbage) + 6
+    assert robot.step.peers.latest_step(2) == robot.step.peers.latest_step(3) == -1
     assert robot.machine.step == -1  # nothing reached the machine
     assert not robot.stopped.is_set()
 
