@@ -237,7 +237,6 @@ class RobotStep:
         self.machine = RobotAdmm(robot_id, scenario, max_rounds=max_rounds)
         self.peers = PeerStates(scenario.n_robots, scenario.dim, scenario.dt_s,
                                 scenario.nominal.kd_per_s, scenario.safety.u_max_mps2)
-        self.stale_states = 0  # steps planned with some expected state missing
         self.phase = Phase.IDLE
         self.stop_reason = ""
         self.sent = self.received = self.dropped = 0
@@ -333,7 +332,6 @@ class RobotStep:
         if timer is _Timer.STATES:
             pending = self._pending
             if pending is not None and pending.step == arm.step:
-                self.stale_states += 1
                 self._start_pending(now)
         elif timer is _Timer.ROUND:
             self._on_round_timeout(arm.step, arm.round_index, now)

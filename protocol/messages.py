@@ -83,10 +83,6 @@ class Tick(Message):
     def is_view(self) -> bool:
         return self.view_of >= 0
 
-    def held(self) -> tuple[int, ...]:
-        """The robots whose states this tick holds, ascending."""
-        return self.robots if self.is_view else tuple(range(self.n_robots))
-
     def positions(self) -> FloatArray:
         return self._per_robot(self.p)
 
