@@ -16,9 +16,10 @@ assembles (``PeerStates.assemble``) one state per robot it has heard of, each wi
   a real robot's low-level watchdog), so its state is moved on with that braking law, and its
   age counts only up to ``LOST_AGE_CAP_S`` (when exactly the braking started is not known).
 
-A pair shares its rows only when both ends used states of the step itself (``agent.admm``);
-anything else is taken whole at both ends, so a stale state costs margin and optimality, not
-safety.
+A pair's rows are built from both robots' states of one step (``PeerStates.common``, a few
+steps of each robot are kept), and the two ends trade them only when they built them from the
+same states (``agent.admm``); anything else is taken whole, so a stale state costs margin and
+optimality, not safety.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from protocol.arrays import FloatArray
+from sim.dynamics import braking_mps2, zoh_step
 
 # The most a lost robot's last state is aged for its margin (s): braking starts within a
 # couple of steps of its last control, and is then the known law.
@@ -57,15 +59,12 @@ class Assembled:
 
 def brake_propagate(p: FloatArray, v: FloatArray, steps: int, dt_s: float, kd_per_s: float,
                     u_max_mps2: float) -> tuple[FloatArray, FloatArray]:
-    """``steps`` steps of the world's braking law ``clip(-kd v, u_max)``, held per step."""
+    """One robot's state (dim,) after ``steps`` steps of the world's braking law
+    (``sim.dynamics.braking_mps2``, held per step, integrated exactly)."""
+    p_out, v_out = p[None, :], v[None, :]
     for _ in range(steps):
-        u = -kd_per_s * v
-        norm = float(np.linalg.norm(u))
-        if norm > u_max_mps2 > 0.0:
-            u = u * (u_max_mps2 / norm)
-        p = p + v * dt_s + 0.5 * u * dt_s * dt_s
-        v = v + u * dt_s
-    return p, v
+        p_out, v_out = zoh_step(p_out, v_out, braking_mps2(v_out, kd_per_s, u_max_mps2), dt_s)
+    return p_out[0], v_out[0]
 
 
 class PeerStates:

@@ -1,0 +1,62 @@
+"""What a robot knows of the others (``agent.peers``): the freshest state of each, its age,
+a lost robot moved on by the braking law, and a pair's states of one common step."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agent.peers import LOST_AGE_CAP_S, PeerStates
+from sim.dynamics import braking_mps2, zoh_step
+
+DT = 0.05
+
+
+def _peers() -> PeerStates:
+    return PeerStates(3, 2, DT, kd_per_s=2.0, u_max_mps2=2.0)
+
+
+def test_the_freshest_state_is_kept_and_an_older_one_is_moved_on_with_its_age() -> None:
+    peers = _peers()
+    assert peers.store(1, 5, np.array([1.0, 0.0]), np.array([0.5, 0.0]))
+    assert not peers.store(1, 4, np.array([9.0, 9.0]), np.zeros(2))  # older: ignored
+    assert not peers.store(1, 5, np.array([9.0, 9.0]), np.zeros(2))  # a repeat: ignored
+    peers.store(0, 7, np.zeros(2), np.zeros(2))
+    states = peers.assemble(7)
+    assert states.held() == (0, 1) and list(states.stamps) == [7, 5, -1]
+    np.testing.assert_allclose(states.p[1], [1.0 + 0.5 * 2 * DT, 0.0])  # constant velocity
+    np.testing.assert_allclose(states.staleness_s, [0.0, 2 * DT, 0.0])
+    assert np.all(np.isnan(states.p[2]))  # never heard of
+    assert peers.heard_since(6) == {0} and peers.heard_since(5) == {0, 1}
+    peers.forget()
+    assert peers.assemble(7).held() == ()
+
+
+def test_a_lost_robot_is_moved_on_by_the_braking_law_and_aged_at_most_the_cap() -> None:
+    peers = _peers()
+    p0, v0 = np.array([0.0, 0.0]), np.array([1.5, 0.0])
+    peers.store(2, 0, p0, v0)
+    states = peers.assemble(20, lost=[2])
+    p, v = p0[None], v0[None]
+    for _ in range(20):
+        p, v = zoh_step(p, v, braking_mps2(v, 2.0, 2.0), DT)
+    np.testing.assert_allclose(states.p[2], p[0])
+    np.testing.assert_allclose(states.v[2], v[0])
+    assert states.staleness_s[2] == pytest.approx(LOST_AGE_CAP_S)
+
+
+def test_both_ends_get_the_same_numbers_for_a_common_step() -> None:
+    """Robot 0 and robot 1 each hold both states of step 3 (each its own, the other's as it
+    sent it): a pair built from step 3 is the same at both ends, bit for bit."""
+    a, b = _peers(), _peers()
+    s0 = (np.array([0.1, 0.2]), np.array([0.3, -0.1]))
+    s1 = (np.array([1.7, 0.4]), np.array([-0.2, 0.05]))
+    for peers in (a, b):
+        peers.store(0, 3, *s0)
+        peers.store(1, 3, *s1)
+    a.store(0, 4, np.ones(2), np.ones(2))  # robot 0 has its own newer state too
+    got_a, got_b = a.common(0, 1, 5, 3), b.common(0, 1, 5, 3)
+    assert got_a is not None and got_b is not None
+    for x, y in zip(got_a, got_b, strict=True):
+        assert np.array_equal(x, y)
+    assert a.common(0, 1, 5, 2) is None  # a step not held: no such rows
