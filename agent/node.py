@@ -169,6 +169,10 @@ class RobotNode:
             if any(d >= self.scenario.n_robots or d == msg.src for d in dsts):
                 return Rejection(RejectReason.invalid_body,
                                  f"ADMM bundle from robot {msg.src} to robots {list(dsts)}")
+            dim = self.scenario.dim
+            if msg.state_step >= 0 and (len(msg.p) != dim or len(msg.v) != dim):
+                return Rejection(RejectReason.invalid_body, f"ADMM bundle from robot "
+                                 f"{msg.src} carries a state that is not {dim}D")
             return None
 
         env = self.inbound.accept(payload, ShareBundle.KIND, check=check)

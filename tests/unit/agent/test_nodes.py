@@ -180,8 +180,12 @@ async def test_malformed_and_forged_payloads_are_counted_not_raised() -> None:
                                                     v=(0.0, 0.0))), 4)
     robot.on_state_payload(forged.encode(RobotState(step=0, t_s=0.0, robot=2, p=(0.0,),
                                                     v=(0.0,))), 2)
+    # An ADMM bundle of robot 2's whose own state is of the wrong size.
+    robot.on_admm_payload(forged.encode(ShareBundle.of([ShareRound(
+        step=0, src=2, dst=1, history=((0, (0.0,)),), ack=-1, converged=(False,))],
+        RobotState(step=0, t_s=0.0, robot=2, p=(0.0,), v=(0.0,)))), 2, (1,))
     assert sim.inbound.rejected == len(garbage) + 2
-    assert robot.inbound.rejected == 3 * len(garbage) + 6
+    assert robot.inbound.rejected == 3 * len(garbage) + 7
     assert robot.step.peers.latest_step(2) == robot.step.peers.latest_step(3) == -1
     assert robot.machine.step == -1  # nothing reached the machine
     assert not robot.stopped.is_set()
