@@ -524,12 +524,18 @@ class RobotStep:
         if self._own_state is not None and self._own_state.step == step:
             self._outputs.append(self._own_state)
 
-    def _on_state(self, state: RobotState, now: float, counted: bool = True) -> None:
+    def _on_state(self, state: RobotState, now: float) -> None:
         if self.phase is Phase.STOPPED:
             return
-        self.received += counted
-        self.peers.store(state.robot, state.step, np.asarray(state.p, dtype=np.float64),
-                         np.asarray(state.v, dtype=np.float64))
+        self.received += 1
+        self._store_state(state.robot, state.step, state.p, state.v, now)
+
+    def _store_state(self, robot: int, step: int, p: tuple[float, ...], v: tuple[float, ...],
+                     now: float) -> None:
+        """Robot ``robot``'s own state of ``step`` (from its state message, or repeated in
+        one of its ADMM bundles)."""
+        self.peers.store(robot, step, np.asarray(p, dtype=np.float64),
+                         np.asarray(v, dtype=np.float64))
         self._maybe_start(now)
 
     def _maybe_start(self, now: float) -> None:
@@ -686,9 +692,8 @@ class RobotStep:
         if self.phase is Phase.STOPPED:
             return
         self.received += 1
-        state = bundle.sender_state()
-        if state is not None and len(state.p) == len(state.v) == self.scenario.dim:
-            self._on_state(state, now, counted=False)
+        if bundle.state_step >= 0 and len(bundle.p) == len(bundle.v) == self.scenario.dim:
+            self._store_state(bundle.src, bundle.state_step, bundle.p, bundle.v, now)
         for entry in bundle.entries:
             if entry.dst != self.robot:
                 continue

@@ -200,12 +200,6 @@ class ShareBundle(Message):
             _fields_set={"step", "src", "entries", "state_step", "p", "v"}, step=first.step,
             src=first.src, entries=entries, state_step=state.step, p=state.p, v=state.v)
 
-    def sender_state(self) -> RobotState | None:
-        """The sender's own state the bundle carries, as a ``RobotState`` (None: none)."""
-        if self.state_step < 0:
-            return None
-        return RobotState.model_construct(step=self.state_step, t_s=0.0, robot=self.src,
-                                          p=self.p, v=self.v)
 
     def destinations(self) -> tuple[int, ...]:
         """Every robot an entry is for, ascending, once each."""
