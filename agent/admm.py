@@ -60,12 +60,28 @@ few steps of every robot), so the two usually agree within a message; one that g
 stamps waits for the other to do so. A message for a pair this end does not hold (it decided
 not to couple) is answered with a withdrawal, so the other end stops waiting for it and takes
 the row whole.
+
+Rows agreed ahead. When a message takes a step or more to arrive, no message of a step comes
+back within it, and every pair above would be taken whole. So every message also names the
+steps of the receiver's own states the sender holds (``ShareEntry.holds``). A robot that does
+not hold both states of the step, but heard from the other end (in a message of step
+``k - L`` or later, ``L = admm.agreement_lag_steps``) that it holds this robot's state of step
+``k - L``, and holds both states of ``k - L`` itself, builds the pair from those and counts it
+agreed before any message: it commits by the rule above (with nothing computed, the half
+split). Why that is safe: the other end then holds a state of this robot (it said so, and keeps
+``L`` plus a few steps of every robot), so it has a row with it. Either it built the same pair
+from the same states (it heard the same of ours: the very same row, both ends commit by the
+rule), or it took the row whole against this robot's worst case, or alone (uncoupled), or found
+it cannot bind from its own states with their ages: each of those keeps the row whatever this
+end does. The one way to have no row, holding no state of this robot, is what the ack rules
+out: a robot forgets states only when it loses the sim, which takes far longer than ``L``
+steps of silence (``agent.step``) or its token going, and the others then drop what it said.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Collection
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -241,6 +257,7 @@ class RobotAdmm:
         self._v_self = np.zeros(self.dim)
         self._ages_s = np.zeros(self.n)  # per robot: the age its state's rows are built for
         self._nominal_failed = False
+        self._holds: Callable[[int], tuple[int, ...]] | None = None
 
     # ------------------------------------------------------------------ step set-up
 
@@ -264,7 +281,9 @@ class RobotAdmm:
                    stamps: NDArray[np.int64] | None = None,
                    staleness_s: FloatArray | None = None,
                    common: PairStates | None = None,
-                   nominal_at: tuple[float, FloatArray, FloatArray] | None = None
+                   nominal_at: tuple[float, FloatArray, FloatArray] | None = None,
+                   holds: Callable[[int], tuple[int, ...]] | None = None,
+                   held_by: Mapping[int, Collection[int]] | None = None
                    ) -> list[ShareRound]:
         """Start step ``step`` from the states (N, dim) this robot holds; returns round-0
         messages.
@@ -288,6 +307,14 @@ class RobotAdmm:
         at constant velocity, so a delay does not turn the formation's PD into an
         oscillation. The rows stay those of the step's states with the margin of their age,
         which covers the delay. None: the step's time and states.
+
+        ``holds(j)``: the steps of robot ``j``'s states this robot holds, named in every
+        message to ``j`` (None: none named). ``held_by[j]``: the steps of this robot's own
+        states robot ``j`` said it holds, in a message of step ``step - agreement_lag_steps``
+        or later; a pair whose states of this step are not both held is then built from both
+        states of that step and is agreed before any message (module docstring). None: no
+        pair is agreed ahead (a step planned without its sample: its age bound is not the
+        step's).
         """
         self.step = step
         self.round = -1
@@ -339,11 +366,20 @@ class RobotAdmm:
         self._built = _StepStates(step, p, v, stamps, (ref.offsets, ref.offsets_d1,
                                                         ref.offsets_d2),
                                   partners_coupled, age_s, common)
+        self._holds = holds
+        ahead = step - self.scenario.admm.agreement_lag_steps
         for j in partners:
             common_step = None
+            pair = None
             if common is not None:
                 common_step = min(int(stamps[self.robot]), int(stamps[j]))
-            pair = self._build_pair(j, common_step)
+                if common_step < step and held_by is not None and ahead >= 0 \
+                        and ahead in held_by.get(j, ()):
+                    pair = self._build_pair(j, ahead)
+                    if pair is not None:
+                        pair.agreed = True  # agreed ahead: the other end holds these states
+            if pair is None:
+                pair = self._build_pair(j, common_step)
             if pair is None:
                 pair = self._build_pair(j, None)
             assert pair is not None
@@ -538,6 +574,7 @@ class RobotAdmm:
             history=tuple((r, tuple(pair.own_v[r].tolist())) for r in rounds),
             ack=pair.latest_computed(), converged=pair.own_flags.get(k, ()),
             settled=self._settled.get(k, False), done=done, stamps=pair.stamps,
+            holds=() if self._holds is None else self._holds(pair.neighbour),
         )
         self.messages_sent += 1
         return msg

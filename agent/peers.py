@@ -38,8 +38,10 @@ from sim.dynamics import braking_mps2, zoh_step
 LOST_AGE_CAP_S = 0.3
 
 IntArray = NDArray[np.int64]
-# Steps of states kept per robot, for the rows of a pair built from a common older step.
-HISTORY_STEPS = 4
+# Steps of states kept per robot beyond the agreement lag, for the rows of a pair built from
+# a common older step: a state of ``k - lag`` must outlive a fresher one of ``k + 1`` (a robot
+# a step ahead) and still be there when step ``k`` is planned.
+HISTORY_MARGIN_STEPS = 3
 
 
 @dataclass(frozen=True, slots=True)
@@ -71,8 +73,9 @@ class PeerStates:
     """The freshest state of every other robot (see the module docstring)."""
 
     def __init__(self, n_robots: int, dim: int, dt_s: float, kd_per_s: float,
-                 u_max_mps2: float) -> None:
+                 u_max_mps2: float, lag_steps: int = 1) -> None:
         self.n = n_robots
+        self.history_steps = lag_steps + HISTORY_MARGIN_STEPS
         self.dim = dim
         self.dt_s = dt_s
         self.kd_per_s = kd_per_s
@@ -92,12 +95,16 @@ class PeerStates:
         self._v[robot] = v
         kept = self._history[robot]
         kept[step] = (np.array(p, dtype=np.float64), np.array(v, dtype=np.float64))
-        for old in [s for s in kept if s <= step - HISTORY_STEPS]:
+        for old in [s for s in kept if s <= step - self.history_steps]:
             del kept[old]
         return True
 
     def latest_step(self, robot: int) -> int:
         return int(self._step[robot])
+
+    def held_steps(self, robot: int) -> tuple[int, ...]:
+        """The steps of ``robot``'s states kept, ascending (what an ack of them names)."""
+        return tuple(sorted(self._history[robot]))
 
     def forget(self) -> None:
         """Drop everything (the robot lost the sim: the run it knew is gone)."""

@@ -236,7 +236,11 @@ class RobotStep:
         self._max_rounds = max_rounds
         self.machine = RobotAdmm(robot_id, scenario, max_rounds=max_rounds)
         self.peers = PeerStates(scenario.n_robots, scenario.dim, scenario.dt_s,
-                                scenario.nominal.kd_per_s, scenario.safety.u_max_mps2)
+                                scenario.nominal.kd_per_s, scenario.safety.u_max_mps2,
+                                lag_steps=scenario.admm.agreement_lag_steps)
+        # Per robot: the step of its newest message to this robot, and the steps of this
+        # robot's own states it said it holds then (``agent.admm``: rows agreed ahead).
+        self._held_by: dict[int, tuple[int, tuple[int, ...]]] = {}
         self.phase = Phase.IDLE
         self.stop_reason = ""
         self.sent = self.received = self.dropped = 0
@@ -399,6 +403,7 @@ class RobotStep:
                 self.lost_robots.discard(other)
             elif token in self._seen_alive and other not in self.lost_robots:
                 self.lost_robots.add(other)
+                self._held_by.pop(other, None)  # it may come back having forgotten us
                 logger.warning("robot %d left the run: its rows are taken whole from now on",
                                other)
                 self._close_pair_with(other, now)
@@ -573,7 +578,13 @@ class RobotStep:
         self._begin(step, tick.t_s, states.p, states.v, now,
                     uncooperative=uncooperative, u_des=u_des, age_s=tick.age_bound_s,
                     status="brake" if braking else None, visible=held,
-                    stamps=states.stamps, staleness_s=states.staleness_s)
+                    stamps=states.stamps, staleness_s=states.staleness_s,
+                    held_by=self._held_by_since(step - self.scenario.admm.agreement_lag_steps))
+
+    def _held_by_since(self, step: int) -> dict[int, tuple[int, ...]]:
+        """What each robot said it holds of this robot's states, in a message of ``step``
+        or later."""
+        return {j: holds for j, (said_step, holds) in self._held_by.items() if said_step >= step}
 
     def _never_heard(self) -> list[int]:
         """The robots of the run, not known to have left it, of which no state ever came."""
@@ -593,7 +604,8 @@ class RobotStep:
     def _begin(self, step: int, t_s: float, p: FloatArray, v: FloatArray, now: float, *,
                uncooperative: list[int], u_des: FloatArray | None, age_s: float,
                status: ControlStatus | None, visible: tuple[int, ...],
-               stamps: NDArray[np.int64], staleness_s: FloatArray) -> None:
+               stamps: NDArray[np.int64], staleness_s: FloatArray,
+               held_by: dict[int, tuple[int, ...]] | None = None) -> None:
         self.phase = Phase.ROUNDS
         self._step_status = status
         self._step_t0 = now
@@ -601,7 +613,8 @@ class RobotStep:
         out = self.machine.begin_step(step, t_s, p, v, uncooperative=uncooperative,
                                       u_des=u_des, age_s=age_s, visible=visible,
                                       stamps=stamps, staleness_s=staleness_s,
-                                      common=self.peers.common, nominal_at=nominal_at)
+                                      common=self.peers.common, nominal_at=nominal_at,
+                                      holds=self.peers.held_steps, held_by=held_by)
         self._arm(_Timer.DEADLINE, now + self.timing.step_deadline_s, step=step)
         self._send(out)
         self._progress(None, now)
@@ -675,6 +688,7 @@ class RobotStep:
         self._last_tick = None
         self._pending = None
         self.peers.forget()
+        self._held_by.clear()
         self._own_controls.clear()
         # A fresh machine: rounds of the dropped step must not mix with the resumed run's.
         # The formation schedule (with any runtime commands applied to it) carries over.
@@ -697,6 +711,9 @@ class RobotStep:
         for entry in bundle.entries:
             if entry.dst != self.robot:
                 continue
+            said = self._held_by.get(bundle.src)
+            if said is None or bundle.step >= said[0]:
+                self._held_by[bundle.src] = (bundle.step, entry.holds)
             machine = self.machine
             before = machine.round
             # After commit this may still answer "done".

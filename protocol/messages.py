@@ -131,6 +131,7 @@ class ShareEntry(BaseModel):
     settled: bool = False
     done: bool = False
     stamps: tuple[int, int] = (-1, -1)
+    holds: tuple[Annotated[int, Field(ge=0)], ...] = Field(default=(), max_length=16)
 
     @property
     def round(self) -> int:
@@ -152,7 +153,9 @@ class ShareRound(ShareEntry):
     rounds for this step and will send no more (this message repeats its last values).
     ``stamps``: the steps of the two robots' states (lower id first) the sender built the
     pair's rows from: the ends trade a pair's rows when they report the same stamps and the
-    same rows (``agent.admm``).
+    same rows (``agent.admm``). ``holds``: the steps of ``dst``'s own states the sender holds
+    as it sends, so ``dst`` knows which of its states the sender can build the pair's rows from
+    at a later step (``agent.admm``: rows agreed ahead).
     """
 
     step: int = Field(ge=0)
@@ -190,7 +193,8 @@ class ShareBundle(Message):
         # bundle per round of every step.
         entries = tuple(ShareEntry.model_construct(
             _fields_set=set(_SHARE_ENTRY_FIELDS), dst=r.dst, history=r.history, ack=r.ack,
-            converged=r.converged, settled=r.settled, done=r.done, stamps=r.stamps)
+            converged=r.converged, settled=r.settled, done=r.done, stamps=r.stamps,
+            holds=r.holds)
             for r in rounds)
         if state is None:
             return ShareBundle.model_construct(_fields_set={"step", "src", "entries"},
@@ -218,7 +222,7 @@ class ShareBundle(Message):
         return ShareRound.model_construct(
             _fields_set=set(_SHARE_ROUND_FIELDS), step=self.step, src=self.src, dst=e.dst,
             history=e.history, ack=e.ack, converged=e.converged, settled=e.settled,
-            done=e.done, stamps=e.stamps)
+            done=e.done, stamps=e.stamps, holds=e.holds)
 
 
 _SHARE_ROUND_FIELDS = frozenset(ShareRound.model_fields)

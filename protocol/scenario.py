@@ -303,6 +303,11 @@ class Admm(_Model):
     round_timeout_s: float = Field(default=0.05, gt=0)
     step_deadline_s: float = Field(default=1.0, gt=0)
     history_rounds: int = Field(default=3, ge=1, le=16)
+    # A pair whose states of this step are not both in yet builds its rows from both robots'
+    # states of this many steps ago, when each end has heard from the other that it holds
+    # them: such rows are agreed before any message of the step (``agent.admm``). Enough when
+    # an ack makes the round trip in time: lag >= 1 + 2 (one-way latency) / dt.
+    agreement_lag_steps: int = Field(default=3, ge=1, le=8)
 
 
 # --------------------------------------------------------------------------- world

@@ -11,8 +11,12 @@ freeze removed it fails within a few dozen examples.
 The second test gives every robot its own knowledge of the others: states of different ages
 (some lost, some a step or three old), so the ends of a pair may build their rows from other
 states, renegotiate mid-step to the older ones, decide the coupling differently, or take a
-lost neighbour whole. Whatever each end knows and whatever the order of events, every
-collision row an end built holds for the committed controls while both ends report ``ok``."""
+lost neighbour whole; each knows, from acks some of which are lost, which of its states the
+others hold, so some pairs are agreed ahead from older states. Whatever each end knows and
+whatever the order of events, every pair is kept while both ends report ``ok``: either the
+collision rows one end built hold for the committed controls, or that end took the half split
+of rows agreed ahead and the other end's own rows (or its reach test, for a state it holds)
+keep the pair."""
 
 from __future__ import annotations
 
@@ -25,6 +29,7 @@ from hypothesis import strategies as st
 from agent.admm import RobotAdmm, StepResult
 from agent.local_qp import COMMIT_FEASIBILITY_TOL_MPS2
 from agent.peers import PeerStates
+from protocol.arrays import FloatArray
 from protocol.messages import ShareRound
 from tests.support import random_case
 
@@ -138,7 +143,9 @@ def test_states_of_different_ages_and_disagreeing_ends_break_no_row(
         data: st.DataObject, seed: int, n: int, dim: int, budget: int, speed: float) -> None:
     rng = np.random.default_rng(seed)
     case = random_case(rng, n, dim, speed_mps=speed)
-    sc = case.scenario
+    lag = data.draw(st.integers(1, STEP))
+    sc = case.scenario.model_copy(update={
+        "admm": case.scenario.admm.model_copy(update={"agreement_lag_steps": lag})})
     dt = sc.dt_s
     # Every robot's measured states of steps 0..STEP: the last one is the case's; before it,
     # the robot came there under random accelerations within u_max.
@@ -151,34 +158,56 @@ def test_states_of_different_ages_and_disagreeing_ends_break_no_row(
         history_p[s] = history_p[s + 1] - v_prev * dt - 0.5 * a * dt * dt
         history_v[s] = v_prev
     robots = [RobotAdmm(i, sc, max_rounds=budget) for i in range(n)]
+    peers = [PeerStates(n, dim, dt, sc.nominal.kd_per_s, u_max, lag_steps=lag)
+             for _ in range(n)]
+    for i in range(n):
+        for j in range(n):
+            # Which of robot j's states reached robot i (its own: all of them); none at all
+            # as often as some, the case where only an ack stands between a half split and
+            # an end with no row.
+            heard = "all" if j == i else data.draw(st.sampled_from(["all", "none", "some"]))
+            got = [s for s in range(STEP + 1)
+                   if heard == "all" or (heard == "some" and data.draw(st.booleans()))]
+            for s in got:
+                peers[i].store(j, s, history_p[s][j], history_v[s][j])
     pool: list[ShareRound] = []
+    held = []
     for r in robots:
         i = r.robot
-        peers = PeerStates(n, dim, dt, sc.nominal.kd_per_s, u_max)
-        for j in range(n):
-            # Which of robot j's states reached robot i (its own: all of them).
-            got = range(STEP + 1) if j == i else \
-                [s for s in range(STEP + 1) if data.draw(st.booleans())]
-            for s in got:
-                peers.store(j, s, history_p[s][j], history_v[s][j])
         lost = [j for j in range(n) if j != i and data.draw(st.booleans())
                 and data.draw(st.booleans())]  # a quarter: its token went away
-        states = peers.assemble(STEP, lost)
+        # What robot j said it holds of robot i's states: true, but acks get lost.
+        held_by = {j: [s for s in peers[j].held_steps(i) if data.draw(st.booleans())]
+                   for j in range(n) if j != i}
+        states = peers[i].assemble(STEP, lost)
+        held.append(set(states.held()))
         pool += r.begin_step(STEP, STEP * dt, states.p, states.v, uncooperative=lost,
                              u_des=case.u_des[i], visible=states.held(), stamps=states.stamps,
-                             staleness_s=states.staleness_s, common=peers.common)
+                             staleness_s=states.staleness_s, common=peers[i].common,
+                             holds=peers[i].held_steps, held_by=held_by)
     results = _play(data, robots, pool)
+
+    def keeps(robot: RobotAdmm, j: int, du: FloatArray) -> bool:
+        """Whether ``robot``'s own rows keep its pair with ``j`` (``du = u_lo - u_hi``)."""
+        pair = robot.pairs.get(j)
+        rows = [] if pair is None else [r for r in pair.rows if r.kind == "collision"]
+        if rows:
+            return all(float(r.g @ du) - r.b >= -2 * COMMIT_FEASIBILITY_TOL_MPS2 for r in rows)
+        # A row taken alone is enforced by its own commit; none at all, though it holds a
+        # state of j: its reach test (with the state's age) found no row that could bind.
+        return j in held[robot.robot]
 
     for i, robot in enumerate(robots):
         for j, pair in robot.pairs.items():
             if results[i].status != "ok" or results[j].status != "ok":
                 continue
             du = results[i].u - results[j].u if pair.first else results[j].u - results[i].u
-            for row in pair.rows:
-                if row.kind != "collision":
-                    continue
-                slack = float(row.g @ du) - row.b
-                assert slack >= -2 * COMMIT_FEASIBILITY_TOL_MPS2, (
-                    f"robot {i}'s row with {j} (stamps {pair.stamps}, agreed {pair.agreed}, "
-                    f"disagreed {pair.disagreed}) violated by {-slack:.3e} m/s^2, both ok")
+            if keeps(robot, j, du):
+                continue
+            # This end's row does not hold: it took the half split of rows agreed ahead, and
+            # the other end built other ones. Its own must keep the pair.
+            assert pair.agreed and keeps(robots[j], i, du), (
+                f"robot {i}'s row with {j} (stamps {pair.stamps}, agreed {pair.agreed}, "
+                f"disagreed {pair.disagreed}) violated, and robot {j}'s rows do not keep the "
+                "pair; both ok")
     _assert_agreeing_shares_ordered(robots, results)
