@@ -8,11 +8,13 @@ publishing happens on the test's event loop. ``close`` undeclares and closes the
 
 from __future__ import annotations
 
+import asyncio
 import collections
 import math
 import random
 import struct
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -68,11 +70,35 @@ class Rogue:
         self.counts = RogueCounts()
         self.captured: collections.deque[Captured] = collections.deque(maxlen=400)
         self.final_seen = threading.Event()
+        self.newest_step = -1  # of the run's ticks seen (read on the test's loop; an int write)
         self._lock = threading.Lock()
         self._own: set[bytes] = set()
+        self.routed = 0  # of the rogue's payloads, those the router has passed on
         self.session = zenoh.open(client_config(connect))
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._sub = self.session.declare_subscriber(keys.run_root(run) + "/**", self._on_sample)
+        # A second session sees what the router passed on (a session's own puts reach its own
+        # subscribers directly): the attack keeps a bounded number in flight, so what it sent
+        # is what reached the run, not a backlog the end of the run cuts off.
+        self._witness = zenoh.open(client_config(connect))
+        self._witness_sub = self._witness.declare_subscriber(keys.run_root(run) + "/**",
+                                                             self._on_routed)
+
+    def _on_routed(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        with self._lock:
+            if payload in self._own:
+                self.routed += 1
+
+    def in_flight(self) -> int:
+        """Payloads put that the router has not passed on yet."""
+        with self._lock:
+            return self.counts.total - self.routed
+
+    async def paced(self, limit: int, give_up: Callable[[], bool]) -> None:
+        """Wait until at most ``limit`` payloads are in flight (or ``give_up()``)."""
+        while self.in_flight() > limit and not give_up():
+            await asyncio.sleep(0.002)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
@@ -84,16 +110,22 @@ class Rogue:
             # No key: the rogue cannot check macs (decode without the key takes a signed
             # run's mac for a wrong digest), only read the envelope.
             env = self._unpacked(payload)
-            if env is not None and env["kind"] == Tick.KIND and env["body"].get("final") is True:
-                self.final_seen.set()
+            if env is not None and env["kind"] == Tick.KIND:
+                step = env["body"].get("step")
+                if isinstance(step, int):
+                    self.newest_step = max(self.newest_step, step)
+                if env["body"].get("final") is True:
+                    self.final_seen.set()
 
     def close(self) -> None:
         try:
             self._sub.undeclare()  # type: ignore[no-untyped-call]  # the zenoh stub lacks it
+            self._witness_sub.undeclare()  # type: ignore[no-untyped-call]
             for pub in self._publishers.values():
                 pub.undeclare()  # type: ignore[no-untyped-call]
         finally:
             self.session.close()  # type: ignore[no-untyped-call]
+            self._witness.close()  # type: ignore[no-untyped-call]
 
     # ------------------------------------------------------------------ publishing
 
@@ -105,9 +137,9 @@ class Rogue:
                 key, congestion_control=zenoh.CongestionControl.BLOCK)
         with self._lock:
             self._own.add(payload)
+            self.counts.by_kind[kind] += 1
+            self.counts.by_key[key] += 1
         pub.put(payload)
-        self.counts.by_kind[kind] += 1
-        self.counts.by_key[key] += 1
 
     def sent_to_coordinator(self) -> int:
         """How many of the rogue's payloads went to keys the coordinator reads."""

@@ -36,6 +36,8 @@ pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
 RUN_TIMEOUT_S = 300.0  # a flooded lock-step run on a loaded 2-core machine
 BURST = 15  # payloads per burst; bursts are paced below
 BURST_PERIOD_S = 0.005  # pacing the attack, not synchronisation
+QUIET_FROM = 0.8  # of the run's steps: the flood pauses at the tick of this step
+MAX_IN_FLIGHT = 4 * BURST  # payloads put and not yet passed on by the router
 # Example 3 with its morph, where collision rows bind, at 0.5 s instead of 3 s, cut at 1 s:
 # the rows bind (steps 11-14) as in the file's 4 s cut (61-64), without 3 s of plain travel.
 # The flood starts as the processes do, so it still sends thousands of payloads.
@@ -87,12 +89,19 @@ async def test_a_flooded_run_completes_unchanged_and_counts_every_rejection(
                   seed=12)
     finish = asyncio.create_task(coord.finish(RUN_TIMEOUT_S + 60.0))
     t0 = time.monotonic()
+    quiet_from = round(QUIET_FROM * sc.steps)
     try:
-        while not rogue.final_seen.is_set() and not finish.done():
+        while rogue.newest_step < quiet_from and not rogue.final_seen.is_set() \
+                and not finish.done():
             _flood(rogue)
             await asyncio.sleep(BURST_PERIOD_S)
+            await rogue.paced(MAX_IN_FLIGHT, finish.done)
         flood_s = time.monotonic() - t0
-        sent_before_final = rogue.sent_to_coordinator()
+        # Quiet until the final tick: the last payloads reach the run while it goes on.
+        await rogue.paced(0, lambda: finish.done() or rogue.final_seen.is_set())
+        sent_in_run = rogue.sent_to_coordinator()
+        while not rogue.final_seen.is_set() and not finish.done():
+            await asyncio.sleep(BURST_PERIOD_S)
         # The flood goes on past the final tick, while the coordinator shuts the run down and
         # writes its summary: it must end anyway, within its usual bound.
         t_final = time.monotonic()
@@ -108,7 +117,7 @@ async def test_a_flooded_run_completes_unchanged_and_counts_every_rejection(
     summary = coord.summary()
     assert summary["exit"] == "completed" and summary["collisions"] == 0
     assert summary["signed"] is signed
-    print(f"flood: {sent_before_final} payloads to the coordinator's keys in {flood_s:.1f} s "
+    print(f"flood: {sent_in_run} payloads to the coordinator's keys in {flood_s:.1f} s "
           f"of run, {rogue.counts.total} in all ({rogue.counts.total / (flood_s + end_s):.0f}"
           f"/s); run ended {end_s:.1f} s after its final tick; {dict(rogue.counts.by_kind)}; "
           f"coordinator rejections {summary['rejections']['coordinator']}; sent per key "
@@ -119,11 +128,11 @@ async def test_a_flooded_run_completes_unchanged_and_counts_every_rejection(
     assert end_s < 60.0, f"the coordinator took {end_s:.0f} s after the final tick"
     reasons = summary["rejections"]["coordinator"]
     # One rejection per payload on the keys the coordinator reads, for everything sent
-    # before the final tick (it reads until its session closes, after the children are
-    # gone; what it could not read in time would be counted as overflow). Of the payloads
-    # sent after the final tick, those that came before the close are counted too.
+    # during the run (it reads until its session closes, after the children are gone; what
+    # it could not read in time would be counted as overflow). Of the payloads sent after
+    # the final tick, those that came before the close are counted too.
     counted = sum(reasons.values())
-    assert sent_before_final <= counted <= rogue.sent_to_coordinator(), (reasons, rogue.counts)
+    assert sent_in_run <= counted <= rogue.sent_to_coordinator(), (reasons, rogue.counts)
     expected = {"malformed", "bad_mac", "replayed"}
     expected |= {"missing_mac"} if signed else {"non_finite", "invalid_body"}
     assert expected <= set(reasons), reasons

@@ -35,6 +35,8 @@ pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
 
 RUN_TIMEOUT_S = 120.0
 ROGUE_PERIOD_S = 0.004  # about 250 payloads a second
+QUIET_FROM = 0.8  # of the run's steps: the attack stops at the tick of this step
+MAX_IN_FLIGHT = 50  # payloads put and not yet passed on by the router
 # The targeted and fuzzed runs: example 3 with its morph, where collision rows bind, at 0.5 s
 # instead of 3 s, cut at 1 s: the rows bind (steps 11-14) as in the file's 4 s cut (61-64),
 # without 3 s of plain travel. The rogue starts as the processes do.
@@ -59,10 +61,16 @@ async def _run_with_rogue(launcher: Launcher, name: str, scenario: Path, key_fil
     rogue = Rogue(coord.router(), keys.check_run_id(coord.out_dir.name), sc.n_robots, sc.dim,
                   seed=11)
     finish = asyncio.create_task(coord.finish(RUN_TIMEOUT_S + 30.0))
+    quiet_from = round(QUIET_FROM * sc.steps)
     try:
-        while not rogue.final_seen.is_set() and not finish.done():
+        # The attack stops a while before the end, so everything it sent is in before the
+        # coordinator closes its session, however loaded the machine.
+        while rogue.newest_step < quiet_from and not rogue.final_seen.is_set() \
+                and not finish.done():
             attack(rogue)
             await asyncio.sleep(ROGUE_PERIOD_S)  # pacing the attack, not synchronisation
+            await rogue.paced(MAX_IN_FLIGHT, finish.done)
+        await rogue.paced(0, lambda: finish.done() or rogue.final_seen.is_set())
         code = await finish
     finally:
         rogue.close()
