@@ -19,8 +19,6 @@ from __future__ import annotations
 import asyncio
 import functools
 import json
-import math
-import re
 import time
 from enum import StrEnum
 from pathlib import Path
@@ -30,7 +28,6 @@ import typer
 import zenoh
 from rich.console import Console
 
-from agent.start_check import describe, start_violations
 from coordinator.analysis.sampling import DEFAULT_CENTRAL_STEPS, CentralSteps, parse_central_steps
 from coordinator.record.channels import DEFAULT_SCENE_HZ
 from coordinator.run.launcher import (
@@ -41,13 +38,18 @@ from coordinator.run.launcher import (
     signals_handled,
 )
 from coordinator.run.monitor import ProgressView, make_progress
-from protocol import keys
+from coordinator.run.request import (
+    PreparedRun,
+    RunRequest,
+    RunRequestError,
+    check_run_inputs,
+    default_out_dir,
+    prepare_run,
+)
 from protocol.scenario import Scenario, ScenarioError, load_scenario
 from protocol.scenario_catalog import DEFAULT_SCENARIO_NAME, find_scenario, shipped_descriptions
 from protocol.transport import resolve_run_key
-from protocol.zconfig import load_user_config
-from sim.channel import parse_latency_spec
-from sim.options import Mode, effective_scenario
+from sim.options import Mode
 
 if TYPE_CHECKING:  # the live view pulls in the Foxglove SDK; only --live needs it
     from coordinator.record.live import LiveView
@@ -90,41 +92,6 @@ def _central_steps(text: str) -> CentralSteps:
         return parse_central_steps(text)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
-
-
-def default_out_dir(scenario: Scenario, now: float | None = None) -> Path:
-    """``runs/<scenario-name>-<timestamp>``, with a counter if that exists already."""
-    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(now))
-    base = Path("runs") / f"{scenario.name}-{stamp}"
-    candidate, k = base, 2
-    while candidate.exists():
-        candidate, k = base.with_name(f"{base.name}-{k}"), k + 1
-    return candidate
-
-
-def run_id_for(out_dir: Path) -> str:
-    """A valid run id (letters, digits, '-', '_') from the run directory's name."""
-    text = re.sub(r"[^A-Za-z0-9_-]+", "-", out_dir.resolve().name).strip("-") or "run"
-    return text[-64:]
-
-
-def check_run_inputs(key_file: Path | None, zenoh_config: Path | None) -> None:
-    """Fail early (ValueError) on a bad key or Zenoh config, before any process starts."""
-    resolve_run_key(key_file)
-    if zenoh_config is not None:
-        load_user_config(zenoh_config)
-
-
-def start_check(scenario: Scenario, path: Path, *, allow_unsafe: bool) -> list[str]:
-    """Refuse (ScenarioError, one line naming the file) a start outside a barrier's safe set;
-    with ``allow_unsafe``, return what was found instead (empty: the start is safe).
-
-    ``scenario`` has the CLI's seed applied: it places random starts."""
-    found = start_violations(scenario)
-    if found and not allow_unsafe:
-        raise ScenarioError(f"{path}: unsafe start: {describe(found)}; fix the scenario, or "
-                            "pass --allow-unsafe-start to study recovery")
-    return [v.text for v in found]
 
 
 def _print_summary(console: Console, outcome: RunOutcome) -> None:
@@ -280,48 +247,26 @@ def run(
     was recorded is written (without the central comparison), the figures are skipped."""
     console = Console(soft_wrap=True)  # a summary line is one line, also in a log file
     err = Console(stderr=True, soft_wrap=True)
-    central = _central_steps(central_steps)
+    request = RunRequest(
+        scenario=scenario if scenario is not None else DEFAULT_SCENARIO_NAME, out=out,
+        seed=seed, mode=None if mode is None else _MODES[mode], drop=drop,
+        latency_ms=latency_ms, router=router, run_id=run_id, timeout_s=timeout_s,
+        no_launch=no_launch, restart_crashed=restart_crashed, key_file=key_file,
+        zenoh_config=zenoh_config, in_memory=in_memory, allow_unsafe_start=allow_unsafe_start,
+        central_steps=_central_steps(central_steps), record_admm=record_admm,
+        scene_hz=scene_hz, hosts=hosts, partition=tuple(partition or ()),
+        router_restart=tuple(router_restart or ()))
     try:
-        path = find_scenario(scenario if scenario is not None else DEFAULT_SCENARIO_NAME)
-        loaded = load_scenario(path)
-        if latency_ms is not None:
-            parse_latency_spec(latency_ms)
-        # --seed also moves random placements: check the start the sim will use.
-        unsafe = start_check(effective_scenario(loaded, seed=seed), path,
-                             allow_unsafe=allow_unsafe_start)
-        if scene_hz is not None and not (math.isfinite(scene_hz) and scene_hz > 0.0):
-            raise ValueError(f"--scene-hz must be a positive number of Hz, not {scene_hz}")
-    except (ScenarioError, ValueError) as exc:
+        prepared = prepare_run(request)
+    except RunRequestError as exc:
         err.print(f"error: {exc}", highlight=False, markup=False)
         raise typer.Exit(EXIT_USAGE) from None
-    if unsafe:
-        err.print(f"warning: {path}: {unsafe[0]} (--allow-unsafe-start: running anyway)",
-                  highlight=False, markup=False)
-    out_dir = out if out is not None else default_out_dir(loaded)
-    try:
-        rid = keys.check_run_id(run_id if run_id is not None else run_id_for(out_dir))
-    except ValueError as exc:
-        err.print(f"error: {exc}", highlight=False, markup=False)
-        raise typer.Exit(EXIT_USAGE) from None
-    try:
-        check_run_inputs(key_file, zenoh_config)
-    except ValueError as exc:
-        err.print(f"error: {exc}", highlight=False, markup=False)
-        raise typer.Exit(EXIT_USAGE) from None
-    if (partition or router_restart) and not hosts:
-        err.print("error: --partition and --router-restart act on the links of a --hosts run",
-                  highlight=False, markup=False)
-        raise typer.Exit(EXIT_USAGE)
-    if hosts and (in_memory or router is not None or no_launch):
-        err.print("error: --hosts starts its own router and every process: it takes none of "
-                  "--in-memory, --router, --no-launch", highlight=False, markup=False)
-        raise typer.Exit(EXIT_USAGE)
-    if in_memory and (router is not None or no_launch or restart_crashed
-                      or key_file is not None or zenoh_config is not None or record_admm):
-        err.print("error: --in-memory runs no processes: it takes none of --router, "
-                  "--no-launch, --restart-crashed, --key-file, --zenoh-config, "
-                  "--record-admm", highlight=False, markup=False)
-        raise typer.Exit(EXIT_USAGE)
+    if prepared.unsafe_start:
+        err.print(f"warning: {prepared.path}: {prepared.unsafe_start[0]} "
+                  "(--allow-unsafe-start: running anyway)", highlight=False, markup=False)
+    loaded, path, out_dir, rid = (prepared.scenario, prepared.path, prepared.out_dir,
+                                  prepared.run_id)
+    central = request.central_steps
     # Before anything starts: a port in use stops here. A --hosts coordinator serves its
     # view in its own namespace; this process forwards the port to it.
     view = None if hosts else _open_live(live, loaded.n_robots, console, err,
@@ -329,28 +274,18 @@ def run(
     forward = _open_live_forward(live, console, err) if hosts else None
     try:
         if in_memory:
-            effective = effective_scenario(loaded, seed=seed,
-                                           mode=None if mode is None else _MODES[mode],
-                                           drop=drop, latency_ms=latency_ms)
-            outcome, worst_share_mps2 = _run_in_memory(effective, path, out_dir, rid, central,
-                                                       scene_hz, live=view)
+            outcome, worst_share_mps2 = _run_in_memory(prepared.effective, path, out_dir, rid,
+                                                       central, scene_hz, live=view)
             _print_summary(console, outcome)
             console.print(f"  committed shares: worst row miss {worst_share_mps2:.2e} m/s^2",
                           highlight=False, markup=False)
             if not no_report:
                 _report(console, err, out_dir, gif=gif)
             raise typer.Exit(outcome.exit_code if worst_share_mps2 == 0.0 else 1)
-        options = LaunchOptions(
-            scenario_path=path, out_dir=out_dir, run_id=rid, seed=seed,
-            mode=None if mode is None else _MODES[mode], drop=drop, latency_ms=latency_ms,
-            router=router, timeout_s=timeout_s or None, launch=not no_launch,
-            restart_crashed=restart_crashed, key_file=key_file, zenoh_config=zenoh_config,
-            unsafe_start=tuple(unsafe), central_steps=central, record_admm=record_admm,
-            scene_hz=scene_hz)
+        options = prepared.launch_options()
         if hosts:
-            raise typer.Exit(_run_on_hosts(options, effective_scenario(loaded, seed=seed),
-                                           partition or [], router_restart or [], err,
-                                           no_report=no_report, gif=gif, live=forward))
+            raise typer.Exit(_run_on_hosts(prepared, err, no_report=no_report, gif=gif,
+                                           live=forward))
         raise typer.Exit(_launch(options, loaded, console, err, no_report=no_report, gif=gif,
                                  live=view))
     finally:
@@ -427,42 +362,27 @@ def _launch(options: LaunchOptions, loaded: Scenario, console: Console, err: Con
     return outcome.exit_code
 
 
-def _run_on_hosts(options: LaunchOptions, scenario: Scenario, partition: list[str],
-                  router_restart: list[str], err: Console, *, no_report: bool,
-                  gif: bool, live: LiveForward | None = None) -> int:
+def _run_on_hosts(prepared: PreparedRun, err: Console, *, no_report: bool, gif: bool,
+                  live: LiveForward | None = None) -> int:
     """``safeform run --hosts``: the namespaces, and the coordinator inside its own
     (``run-in-namespace``); exit 2 with one line where namespaces cannot be made."""
     import os
-    from dataclasses import replace
 
     from coordinator.run import hosts as hostnet
-    from coordinator.run.netplan import parse_partition, parse_router_restart, plan_hosts
 
     def say(text: str) -> None:
         err.print(text, highlight=False, markup=False)
 
     try:
-        partitions = tuple(parse_partition(p, scenario.n_robots) for p in partition)
-        restarts = tuple(parse_router_restart(t) for t in router_restart)
-        plan = plan_hosts(scenario.n_robots, os.getpid())
-    except ValueError as exc:
-        say(f"error: {exc}")
-        return EXIT_USAGE
-    try:
         hostnet.check_available()  # before anything is written
-        out_dir = options.out_dir.resolve()
-        options = replace(
-            options, scenario_path=options.scenario_path.resolve(), out_dir=out_dir,
-            key_file=None if options.key_file is None else options.key_file.resolve(),
-            zenoh_config=None if options.zenoh_config is None
-            else options.zenoh_config.resolve(),
-            hosts=plan, partitions=partitions, router_restarts=restarts)
-        job = out_dir / hostnet.JOB_NAME
+        options = prepared.hosts_options(os.getpid())
+        assert options.hosts is not None
+        job = options.out_dir / hostnet.JOB_NAME
         hostnet.write_job(job, options, no_report=no_report, gif=gif,
                           live_port=None if live is None else live.port)
         if live is not None:
-            live.target(plan.host("coordinator").netns)
-        return hostnet.run_across_namespaces(plan, job, say)
+            live.target(options.hosts.host("coordinator").netns)
+        return hostnet.run_across_namespaces(options.hosts, job, say)
     except hostnet.HostsUnavailable as exc:
         say(f"error: --hosts: network namespaces unavailable: {exc}")
         return EXIT_USAGE
