@@ -183,6 +183,19 @@ class RunOutcome:
         return EXIT_FAILED
 
 
+@dataclass(frozen=True, slots=True)
+class StartedRun:
+    """A run whose processes are up, for a caller that acts on it while it goes
+    (``coordinator.api``): where its processes connect, its run key, and its children
+    (``pids`` is updated when one is restarted)."""
+
+    run_id: str
+    connect: str
+    key: bytes | None
+    supervisor: Supervisor
+    pids: dict[str, int]
+
+
 def default_timeout_s(scenario: Scenario) -> float:
     """A bound no healthy run reaches: every step at the sim's lock-step deadline."""
     return 60.0 + scenario.steps * (2.0 * scenario.admm.step_deadline_s + scenario.dt_s)
@@ -547,11 +560,15 @@ def signals_handled(handler: Callable[[str], None]) -> Iterator[None]:
 
 async def launch_run(options: LaunchOptions, scenario: Scenario, progress: ProgressView, *,
                      recorder_factory: Callable[..., Recorder],
-                     interrupt: asyncio.Event) -> RunOutcome:
+                     interrupt: asyncio.Event,
+                     on_started: Callable[[StartedRun], None] | None = None) -> RunOutcome:
     """Run ``scenario`` (as loaded from ``options.scenario_path``, CLI overrides not yet
     applied) end to end; setting ``interrupt`` stops it. ``recorder_factory`` is called like
     ``RunRecorder(out_dir, scenario, scenario_path=, run_id=, mode=, seed=, record_admm=)``
     (and ``scene_hz=`` when the options set it) with the effective scenario.
+
+    ``on_started`` is called once every process is started (or, with ``launch=False``,
+    once the coordinator listens).
 
     The record is summarised and closed (``summary.json`` written) whatever happens, also
     when this raises.
@@ -665,6 +682,9 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
             else:
                 monitor.event(f"recording run {run!r} on {connect}; waiting for the sim and "
                               f"{eff.n_robots} robots (not launching them)")
+            if on_started is not None:
+                on_started(StartedRun(run_id=run, connect=connect, key=key,
+                                      supervisor=supervisor, pids=pids))
             if network is not None:
                 network.start_schedule(monitor, eff.dt_s, options.partitions,
                                        options.router_restarts)

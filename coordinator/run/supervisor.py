@@ -98,10 +98,16 @@ class Supervisor:
 
     def kill(self, name: str) -> None:
         """SIGKILL one child (a hung one); its exit is then reported like any other."""
+        self.send(name, signal.SIGKILL)
+
+    def send(self, name: str, sig: signal.Signals) -> bool:
+        """Send ``sig`` to the running child ``name``; whether there was one."""
         child = self.children.get(name)
-        if child is not None and not child.waiter.done():
-            with contextlib.suppress(ProcessLookupError):
-                child.process.send_signal(signal.SIGKILL)
+        if child is None or child.waiter.done():
+            return False
+        with contextlib.suppress(ProcessLookupError):
+            child.process.send_signal(sig)
+        return True
 
     async def wait_all(self, timeout_s: float | None) -> bool:
         """Whether every child exited within ``timeout_s``."""

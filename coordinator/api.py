@@ -1,0 +1,769 @@
+"""The Python API of a run: start it, follow it live, act on it, await its end.
+
+    async with start_run("paper_ex2_scale_rotate", out=tmp_path / "ex2", drop=0.2) as run:
+        async for step in run.steps():
+            ...                                  # states, controls, statuses, ADMM figures
+        result = await run.finished()            # the summary and the loaded record
+
+``start_run`` takes what ``safeform run`` takes (``coordinator.run.request.RunRequest``: one
+model for both): a scenario file, a shipped scenario's name or a ``Scenario`` built in
+Python, the mode, the faults, the key, the router, ``in_memory``, ... A request the command
+line would refuse raises ``RunRequestError`` with the line it prints after ``error:``,
+before anything starts.
+
+A run of processes is launched in this process's event loop by the launcher of ``safeform
+run`` (``coordinator.run.launcher.launch_run``: the embedded router on a free loopback port,
+multicast scouting off, the sim and one process per robot), recorded to ``run.mcap`` and
+summarised as the command line's. While it goes, ``steps()`` and ``events()`` yield what the
+coordinator receives, and ``command``, ``kill_robot``, ``hang_robot``, ``resume_robot`` and
+``restart_robot`` act on it. An in-memory run (``in_memory=True``) is computed before it is
+shown: it is recorded as the command line records it and then replayed to ``steps()``; it
+takes no action while it goes.
+
+Leaving the ``async with`` block ends a run still going (as Ctrl-C ends ``safeform run``:
+every process stopped and reaped, the session closed, the record written), also on an
+exception or a cancelled task. Every wait is bounded and its timeout names what it waited
+for (``RunTimeout``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import logging
+import re
+import signal
+import time
+from collections.abc import AsyncIterator, Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import zenoh
+
+from coordinator.record.reader import LoadedRun, load_run
+from coordinator.reference.inmemory import RunRecord
+from coordinator.run.launcher import (
+    LaunchOptions,
+    RunOutcome,
+    StartedRun,
+    default_timeout_s,
+    launch_run,
+    read_json_object,
+)
+from coordinator.run.monitor import EventLevel, Recorder
+from coordinator.run.request import PreparedRun, RunRequest, RunRequestError, prepare_run
+from protocol.arrays import FloatArray
+from protocol.messages import Command, Control, ShareRound, Telemetry, Tick
+from protocol.scenario import Scenario, load_scenario
+from protocol.scenario_catalog import find_scenario
+from protocol.scenario_toml import revised
+
+__all__ = [
+    "RobotControl",
+    "RunActionError",
+    "RunError",
+    "RunEvent",
+    "RunRequest",
+    "RunRequestError",
+    "RunResult",
+    "RunStartError",
+    "RunTimeout",
+    "SafeformRun",
+    "Step",
+    "load",
+    "shortened",
+    "start_run",
+]
+
+logger = logging.getLogger("safeform.api")
+
+STARTUP_TIMEOUT_S = 60.0  # every process spawned and the session open
+END_MARGIN_S = 60.0  # past the launcher's own timeout: the record and the summary
+CLOSE_TIMEOUT_S = 60.0  # leaving the block: time for the run to stop and write its record
+COMMAND_LEAD_STEPS = 10  # safeform cmd's default
+RESTART_TIMEOUT_S = 30.0
+
+EventKind = Literal["started", "joined", "lost", "crash", "hang", "restart", "partition",
+                    "partition_end", "router_restart", "info"]
+
+
+# --------------------------------------------------------------------------- errors
+
+
+class RunError(Exception):
+    """Something a run could not do (the message says what, in one line)."""
+
+
+class RunStartError(RunError):
+    """The run could not start (Zenoh, network namespaces): the command line's line."""
+
+
+class RunTimeout(RunError, TimeoutError):
+    """A bounded wait ran out; the message names what was waited for."""
+
+
+class RunActionError(RunError):
+    """An action this run does not allow (a command to an in-memory run, a restart of a run
+    without ``restart_crashed``, an unknown robot)."""
+
+
+# --------------------------------------------------------------------------- what a run shows
+
+
+@dataclass(frozen=True, slots=True)
+class RobotControl:
+    """One robot's control of one step and its ADMM figures (from its telemetry; None where
+    its telemetry had not reached the coordinator)."""
+
+    robot: int
+    step: int
+    u_mps2: FloatArray
+    u_des_mps2: FloatArray
+    status: str
+    rounds: int | None = None
+    primal_residual_mps2: float | None = None
+    dual_residual_mps2: float | None = None
+    active_collision_rows: int | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Step:
+    """Tick ``step``: every robot's state at ``t_s``, the accelerations the sim applied over
+    the step before (``u_applied_mps2``, zeros at step 0) and the robots' controls of that
+    step as they had reached the coordinator when the tick did (the record, ``RunResult``,
+    has them all)."""
+
+    step: int
+    t_s: float
+    p_m: FloatArray  # (N, dim)
+    v_mps: FloatArray
+    u_applied_mps2: FloatArray
+    controls: dict[int, RobotControl]
+    min_pair_distance_m: float  # at the tick
+    final: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class RunEvent:
+    """An event of the run's record (``/run/events``): a join, a loss, a crash, a restart, a
+    partition, ... ``process`` is the process it is about (``robot-3``, ``sim``), if any."""
+
+    t_ns: int
+    level: EventLevel
+    text: str
+    kind: EventKind
+    process: str | None = None
+
+
+# The launcher's, the monitor's and the network faults' event lines, by kind.
+_EVENT_PATTERNS: tuple[tuple[str, EventKind], ...] = (
+        (r"^started sim \(pid", "started"),
+        (r"^(?P<p>robot-\d+|sim) crashed", "crash"),
+        (r"^(?P<p>robot-\d+|sim) is hung", "hang"),
+        (r"^restarted (?P<p>robot-\d+|sim)", "restart"),
+        (r"^partition: (?P<p>robot-\d+)'s link is down", "partition"),
+        (r"^partition: (?P<p>robot-\d+)'s link is up", "partition_end"),
+        (r"^router (killed|started again)", "router_restart"),
+        (r"^(?P<r>robot|sim) (?P<i>\d+) joined", "joined"),
+        (r"^(?P<r>robot|sim) (?P<i>\d+) left at step", "lost"),
+)
+_EVENT_KINDS = tuple((re.compile(pattern), kind) for pattern, kind in _EVENT_PATTERNS)
+
+
+def classify_event(text: str) -> tuple[EventKind, str | None]:
+    """The kind of an event line and the process it is about."""
+    for pattern, kind in _EVENT_KINDS:
+        match = pattern.search(text)
+        if match is None:
+            continue
+        groups = match.groupdict()
+        if groups.get("p"):
+            return kind, groups["p"]
+        if groups.get("r"):
+            return kind, "sim" if groups["r"] == "sim" else f"robot-{groups['i']}"
+        return kind, None
+    return "info", None
+
+
+def _min_pair_distance_m(p: FloatArray) -> float:
+    if len(p) < 2 or not np.all(np.isfinite(p)):
+        return float("nan")
+    iu, ju = np.triu_indices(len(p), k=1)
+    return float(np.min(np.linalg.norm(p[iu] - p[ju], axis=1)))
+
+
+@dataclass(frozen=True, slots=True)
+class RunResult:
+    """A run that ended: how (``outcome``: exit reason, completed, exit code, faults left
+    down), its ``summary`` (``summary.json``) and its ``record`` (``load_run`` of
+    ``run.mcap``). An in-memory run also holds its ``reference`` (the in-memory arrays) and
+    the worst miss of a collision row by committed shares (m/s^2, 0 when safe)."""
+
+    outcome: RunOutcome
+    record: LoadedRun
+    reference: RunRecord | None = None
+    worst_share_miss_mps2: float | None = None
+
+    @property
+    def summary(self) -> dict[str, Any]:
+        return dict(self.outcome.summary)
+
+    @property
+    def out_dir(self) -> Path:
+        return self.outcome.out_dir
+
+    @property
+    def completed(self) -> bool:
+        return self.outcome.completed
+
+    @property
+    def exit_code(self) -> int:
+        """``safeform run``'s exit status for this run."""
+        if self.worst_share_miss_mps2:
+            return 1
+        return self.outcome.exit_code
+
+
+# --------------------------------------------------------------------------- the feed
+
+class _Feed:
+    """Everything a run showed, in order, for any number of followers: a follower reads
+    from the start and waits for more until the feed is closed."""
+
+    def __init__(self) -> None:
+        self.items: list[Step | RunEvent] = []
+        self.closed = False
+        self._more: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+
+    def put(self, item: Step | RunEvent) -> None:
+        self.items.append(item)
+        self._wake()
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            self._wake()
+
+    def _wake(self) -> None:
+        if not self._more.done():
+            self._more.set_result(None)
+        self._more = asyncio.get_running_loop().create_future()
+
+    async def follow(self) -> AsyncIterator[Step | RunEvent]:
+        i = 0
+        while True:
+            while i < len(self.items):
+                yield self.items[i]
+                i += 1
+            if self.closed:
+                return
+            await asyncio.shield(self._more)
+
+
+class _Tap:
+    """A recorder in front of the run's ``RunRecorder``: everything goes on to it, and the
+    ticks, controls, telemetry and events also to the feed."""
+
+    def __init__(self, inner: Recorder, feed: _Feed) -> None:
+        self.inner = inner
+        self.feed = feed
+        self._last_step = -1
+        self._controls: dict[int, dict[int, Control]] = {}
+        self._telemetry: dict[int, dict[int, Telemetry]] = {}
+
+    def on_tick(self, tick: Tick, t_recv_ns: int) -> None:
+        self.inner.on_tick(tick, t_recv_ns)
+        if tick.step <= self._last_step:  # a resumed sim's checkpointed tick, again
+            return
+        self._last_step = tick.step
+        prev = tick.step - 1
+        controls = self._controls.pop(prev, {})
+        telemetry = self._telemetry.pop(prev, {})
+        for book in (self._controls, self._telemetry):
+            for old in [k for k in book if k < prev]:
+                del book[old]
+        p, v = tick.positions(), tick.velocities()
+        u = np.asarray(tick.u_applied, dtype=float).reshape(p.shape) if tick.u_applied \
+            else np.zeros_like(p)
+        self.feed.put(Step(step=tick.step, t_s=tick.t_s, p_m=p, v_mps=v, u_applied_mps2=u,
+                           controls={i: _robot_control(c, telemetry.get(i))
+                                     for i, c in sorted(controls.items())},
+                           min_pair_distance_m=_min_pair_distance_m(p), final=tick.final))
+
+    def on_control(self, control: Control, t_recv_ns: int) -> None:
+        self.inner.on_control(control, t_recv_ns)
+        if control.step >= self._last_step:
+            self._controls.setdefault(control.step, {})[control.robot] = control
+
+    def on_telemetry(self, telemetry: Telemetry, t_recv_ns: int) -> None:
+        self.inner.on_telemetry(telemetry, t_recv_ns)
+        if telemetry.step >= self._last_step:
+            self._telemetry.setdefault(telemetry.step, {})[telemetry.robot] = telemetry
+
+    def on_admm(self, msg: ShareRound, t_recv_ns: int) -> None:
+        self.inner.on_admm(msg, t_recv_ns)
+
+    def on_command(self, command: Command, t_recv_ns: int) -> None:
+        self.inner.on_command(command, t_recv_ns)
+
+    def on_event(self, text: str, t_ns: int, level: EventLevel = "info") -> None:
+        self.inner.on_event(text, t_ns, level)
+        kind, process = classify_event(text)
+        self.feed.put(RunEvent(t_ns=t_ns, level=level, text=text, kind=kind, process=process))
+
+    def stop(self) -> LoadedRun:
+        return self.inner.stop()
+
+    def record_stats(self, run: LoadedRun) -> dict[str, object]:
+        return self.inner.record_stats(run)
+
+    def close(self, summary: dict[str, object] | None = None) -> None:
+        self.inner.close(summary)
+
+
+def _robot_control(control: Control, telemetry: Telemetry | None) -> RobotControl:
+    return RobotControl(
+        robot=control.robot, step=control.step, u_mps2=np.asarray(control.u, dtype=float),
+        u_des_mps2=np.asarray(control.u_des, dtype=float), status=control.status,
+        rounds=None if telemetry is None else telemetry.rounds,
+        primal_residual_mps2=None if telemetry is None else telemetry.primal_residual_mps2,
+        dual_residual_mps2=None if telemetry is None else telemetry.dual_residual_mps2,
+        active_collision_rows=None if telemetry is None else telemetry.active_collision_rows)
+
+
+def _replayed_steps(record: RunRecord) -> list[Step]:
+    """An in-memory run's ticks as the feed shows a run of processes'."""
+    n_steps = len(record.u)
+    applied = record.u_applied if record.u_applied.size else record.u
+    out = []
+    for k in range(n_steps + 1):
+        controls = {} if k == 0 else {
+            i: RobotControl(robot=i, step=k - 1, u_mps2=record.u[k - 1, i],
+                            u_des_mps2=record.u_des[k - 1, i],
+                            status=str(record.status[k - 1, i]),
+                            rounds=int(record.rounds[k - 1, i]),
+                            primal_residual_mps2=float(record.primal_residual[k - 1, i]),
+                            active_collision_rows=None)
+            for i in range(record.scenario.n_robots)}
+        out.append(Step(step=k, t_s=float(record.t[k]), p_m=record.p[k], v_mps=record.v[k],
+                        u_applied_mps2=np.zeros_like(record.p[k]) if k == 0
+                        else applied[k - 1], controls=controls,
+                        min_pair_distance_m=_min_pair_distance_m(record.p[k]),
+                        final=k == n_steps))
+    return out
+
+
+class _QuietProgress:
+    """The launcher's progress view, to the log: a test or a program prints what it wants."""
+
+    def start(self, total_steps: int, label: str) -> None:
+        logger.debug("%s: %d steps", label, total_steps)
+
+    def advance(self, step: int) -> None:
+        pass
+
+    def note(self, text: str) -> None:
+        logger.debug("%s", text)
+
+    def stop(self) -> None:
+        pass
+
+
+# --------------------------------------------------------------------------- the run
+
+
+class SafeformRun:
+    """One run, as an async context manager (``start_run``). See the module docstring."""
+
+    def __init__(self, prepared: PreparedRun, *,
+                 startup_timeout_s: float = STARTUP_TIMEOUT_S) -> None:
+        self.prepared = prepared
+        self.startup_timeout_s = startup_timeout_s
+        self._feed: _Feed | None = None
+        self._task: asyncio.Task[RunResult] | None = None
+        self._interrupt: asyncio.Event | None = None
+        self._started: StartedRun | None = None
+        self._started_event: asyncio.Event | None = None
+        self._entered = False
+
+    # ------------------------------------------------------------------ identity
+
+    @property
+    def run_id(self) -> str:
+        return self.prepared.run_id
+
+    @property
+    def out_dir(self) -> Path:
+        return self.prepared.out_dir
+
+    @property
+    def scenario(self) -> Scenario:
+        """The scenario as it runs (the request's seed, mode and faults applied)."""
+        return self.prepared.effective
+
+    @property
+    def in_memory(self) -> bool:
+        return self.prepared.request.in_memory
+
+    @property
+    def connect(self) -> str:
+        """The router endpoint the run's processes connect to."""
+        return self._require_started().connect
+
+    @property
+    def pids(self) -> dict[str, int]:
+        """The run's processes by name (``sim``, ``robot-<i>``), restarts included."""
+        return dict(self._require_started().pids)
+
+    # ------------------------------------------------------------------ lifecycle
+
+    async def __aenter__(self) -> SafeformRun:
+        if self._entered:
+            raise RunActionError(f"run {self.run_id!r} was started already")
+        self._entered = True
+        self._feed = _Feed()
+        self._interrupt = asyncio.Event()
+        self._started_event = asyncio.Event()
+        if self.prepared.request.hosts:
+            raise RunActionError("--hosts runs the coordinator in a network namespace of its "
+                                 "own, outside this process: use safeform run --hosts")
+        body = self._in_memory() if self.in_memory else self._launched()
+        self._task = asyncio.create_task(body, name=f"safeform-run-{self.run_id}")
+        if not self.in_memory:
+            try:
+                await self._until_started()
+            except BaseException:
+                await self._close()
+                raise
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self._close()
+
+    async def _until_started(self) -> None:
+        assert self._task is not None and self._started_event is not None
+        waiter = asyncio.ensure_future(self._started_event.wait())
+        try:
+            await asyncio.wait([waiter, self._task], timeout=self.startup_timeout_s,
+                               return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            waiter.cancel()
+        if self._started_event.is_set():
+            return
+        if self._task.done():
+            self._task.result()  # raises what stopped it (RunStartError, ...)
+            raise RunStartError(f"run {self.run_id!r} ended before its processes started")
+        raise RunTimeout(f"run {self.run_id!r}: its processes were not started within "
+                         f"{self.startup_timeout_s:g} s")
+
+    async def _close(self) -> None:
+        """Stop a run still going and wait until it has ended, whatever else is cancelled
+        meanwhile: every process reaped, the session closed, the record written."""
+        task, interrupt = self._task, self._interrupt
+        if task is None or interrupt is None:
+            return
+        interrupt.set()
+        cancelled = False
+        deadline = time.monotonic() + CLOSE_TIMEOUT_S
+        while not task.done():
+            left = deadline - time.monotonic()
+            if left <= 0.0:
+                task.cancel()  # the launcher's own cleanup still runs (finally blocks)
+                deadline = time.monotonic() + CLOSE_TIMEOUT_S
+            try:
+                await asyncio.wait([task], timeout=max(left, 0.1))
+            except asyncio.CancelledError:
+                cancelled = True  # ours was cancelled: finish the cleanup, then pass it on
+        with contextlib.suppress(BaseException):
+            task.result()
+        if self._feed is not None:
+            self._feed.close()
+        if cancelled:
+            raise asyncio.CancelledError
+
+    async def _launched(self) -> RunResult:
+        from coordinator.record.writer import RunRecorder  # scipy, OSQP: only for a run
+
+        assert self._feed is not None and self._interrupt is not None
+        feed = self._feed
+        options: LaunchOptions = self.prepared.launch_options()
+
+        def recorder(*args: Any, **kwargs: Any) -> Recorder:
+            return _Tap(RunRecorder(*args, **kwargs), feed)
+
+        def started(run: StartedRun) -> None:
+            self._started = run
+            assert self._started_event is not None
+            self._started_event.set()
+
+        try:
+            outcome = await launch_run(options, self.prepared.scenario, _QuietProgress(),
+                                       recorder_factory=recorder, interrupt=self._interrupt,
+                                       on_started=started)
+        except zenoh.ZError as exc:
+            raise RunStartError(f"zenoh: {exc}") from None
+        finally:
+            feed.close()
+        record = await asyncio.to_thread(load_run, outcome.out_dir)
+        return RunResult(outcome=outcome, record=record)
+
+    async def _in_memory(self) -> RunResult:
+        from coordinator.reference.inmemory import run_inmemory
+        from coordinator.reference.replay import record_inmemory
+
+        assert self._feed is not None
+        feed = self._feed
+        prepared = self.prepared
+        try:
+            reference = await asyncio.to_thread(run_inmemory, prepared.effective)
+            await asyncio.to_thread(
+                record_inmemory, reference, prepared.out_dir,
+                scenario_path=str(prepared.path), run_id=prepared.run_id,
+                central_steps=prepared.request.central_steps,
+                scene_hz=prepared.request.scene_hz)
+            for step in _replayed_steps(reference):
+                feed.put(step)
+        finally:
+            feed.close()
+        summary = read_json_object(prepared.out_dir / "summary.json") or {}
+        outcome = RunOutcome(exit_reason="completed", completed=True, interrupted=False,
+                             summary=summary, out_dir=prepared.out_dir,
+                             wall_time_s=reference.wall_time_s)
+        record = await asyncio.to_thread(load_run, prepared.out_dir)
+        return RunResult(outcome=outcome, record=record, reference=reference,
+                         worst_share_miss_mps2=float(
+                             reference.share_violation_mps2.max(initial=0.0)))
+
+    def _require_started(self) -> StartedRun:
+        if self.in_memory:
+            raise RunActionError("an in-memory run is computed before it is shown: it has "
+                                 "no processes to act on")
+        if self._started is None:
+            raise RunActionError(f"run {self.run_id!r} is not started: use async with "
+                                 "start_run(...)")
+        return self._started
+
+    def _require_going(self) -> StartedRun:
+        started = self._require_started()
+        if self._task is None or self._task.done():
+            raise RunActionError(f"run {self.run_id!r} has ended")
+        return started
+
+    # ------------------------------------------------------------------ following
+
+    def updates(self) -> AsyncIterator[Step | RunEvent]:
+        """Every step and event, in the order the coordinator got them, from the start of
+        the run until its end (each call follows from the start)."""
+        if self._feed is None:
+            raise RunActionError(f"run {self.run_id!r} is not started: use async with "
+                                 "start_run(...)")
+        return self._feed.follow()
+
+    async def steps(self) -> AsyncIterator[Step]:
+        """Every step (``Step``), from the first tick to the last."""
+        async for item in self.updates():
+            if isinstance(item, Step):
+                yield item
+
+    async def events(self) -> AsyncIterator[RunEvent]:
+        """Every event (``RunEvent``) of the record, from the start."""
+        async for item in self.updates():
+            if isinstance(item, RunEvent):
+                yield item
+
+    async def _first(self, what: str, match: Callable[[Step | RunEvent], bool],
+                     timeout_s: float) -> Step | RunEvent:
+        async def scan() -> Step | RunEvent | None:
+            async for item in self.updates():
+                if match(item):
+                    return item
+            return None
+
+        try:
+            found = await asyncio.wait_for(scan(), timeout_s)
+        except TimeoutError:
+            raise RunTimeout(f"run {self.run_id!r}: no {what} within {timeout_s:g} s "
+                             f"(last step {self._last_step()})") from None
+        if found is None:
+            raise RunTimeout(f"run {self.run_id!r} ended without {what} (last step "
+                             f"{self._last_step()})")
+        return found
+
+    def _last_step(self) -> int:
+        feed = self._feed
+        steps = [] if feed is None else [i.step for i in feed.items if isinstance(i, Step)]
+        return steps[-1] if steps else -1
+
+    async def wait_for_step(self, step: int, *, timeout_s: float = 60.0) -> Step:
+        """The first tick at or after ``step``; RunTimeout if none comes within
+        ``timeout_s`` or the run ends first."""
+        found = await self._first(f"tick of step {step}",
+                                  lambda i: isinstance(i, Step) and i.step >= step, timeout_s)
+        assert isinstance(found, Step)
+        return found
+
+    async def wait_for_event(self, kind: EventKind, *, process: str | None = None,
+                             timeout_s: float = 60.0) -> RunEvent:
+        """The first event of ``kind`` (about ``process``, if given), from the start of the
+        run; RunTimeout if none comes within ``timeout_s`` or the run ends first."""
+        what = f"{kind} event" + (f" of {process}" if process else "")
+        found = await self._first(
+            what, lambda i: isinstance(i, RunEvent) and i.kind == kind
+            and (process is None or i.process == process), timeout_s)
+        assert isinstance(found, RunEvent)
+        return found
+
+    async def finished(self, *, timeout_s: float | None = None) -> RunResult:
+        """The run's end: its outcome, summary and loaded record. ``timeout_s`` (default:
+        the launcher's own bound for the scenario, plus time to write the record); a
+        RunTimeout leaves the run going (leaving the block ends it)."""
+        if self._task is None:
+            raise RunActionError(f"run {self.run_id!r} is not started: use async with "
+                                 "start_run(...)")
+        if timeout_s is None:
+            timeout_s = (self.prepared.request.timeout_s
+                         or default_timeout_s(self.prepared.effective)) + END_MARGIN_S
+        done, _ = await asyncio.wait([self._task], timeout=timeout_s)
+        if not done:
+            raise RunTimeout(f"run {self.run_id!r} did not end within {timeout_s:g} s (last "
+                             f"step {self._last_step()} of {self.scenario.steps})")
+        return self._task.result()
+
+    # ------------------------------------------------------------------ acting
+
+    async def command(self, name: Literal["formation", "goal", "stop"], *,
+                      lead_steps: int = COMMAND_LEAD_STEPS, wait_s: float = 10.0,
+                      **args: float | int | str | list[float]) -> Command:
+        """Send a runtime command as ``safeform cmd`` does (every robot applies it at the
+        current step + ``lead_steps``); returns it as sent, ``at_step`` included."""
+        from coordinator.run.command import CommandError, send_command
+
+        started = self._require_going()
+        try:
+            return await send_command(started.run_id, started.connect, name, dict(args),
+                                      lead_steps=lead_steps, wait_s=wait_s, key=started.key)
+        except CommandError as exc:
+            raise RunActionError(str(exc)) from None
+        except ValueError as exc:  # the command's own validation
+            raise RunActionError(f"command {name}: {exc}") from None
+
+    async def formation(self, shape: str, *, over_s: float = 5.0,
+                        lead_steps: int = COMMAND_LEAD_STEPS) -> Command:
+        """``safeform cmd formation SHAPE --over OVER_S``."""
+        return await self.command("formation", shape=shape, over_s=over_s,
+                                  lead_steps=lead_steps)
+
+    async def goal(self, *goal_m: float, lead_steps: int = COMMAND_LEAD_STEPS) -> Command:
+        """``safeform cmd goal X Y [Z]``."""
+        return await self.command("goal", goal_m=list(goal_m), lead_steps=lead_steps)
+
+    async def stop(self) -> Command:
+        """``safeform cmd stop``: every process exits; the run ends early."""
+        return await self.command("stop")
+
+    def _robot_name(self, robot: int) -> str:
+        if not 0 <= robot < self.scenario.n_robots:
+            raise RunActionError(f"no robot {robot}: the run has robots 0.."
+                                 f"{self.scenario.n_robots - 1}")
+        return f"robot-{robot}"
+
+    def _signal(self, robot: int, sig: signal.Signals) -> str:
+        started = self._require_going()
+        name = self._robot_name(robot)
+        if not started.supervisor.send(name, sig):
+            raise RunActionError(f"{name} is not running")
+        return name
+
+    async def kill_robot(self, robot: int) -> None:
+        """SIGKILL robot ``robot``'s process (a crash): the others take its rows whole, the
+        sim brakes it, and with ``restart_crashed`` the coordinator starts it again."""
+        self._signal(robot, signal.SIGKILL)
+
+    async def hang_robot(self, robot: int) -> None:
+        """SIGSTOP robot ``robot``'s process (a hang): its lease lapses and it is lost; with
+        ``restart_crashed`` the coordinator kills and restarts it."""
+        self._signal(robot, signal.SIGSTOP)
+
+    async def resume_robot(self, robot: int) -> None:
+        """SIGCONT a robot stopped by ``hang_robot``."""
+        self._signal(robot, signal.SIGCONT)
+
+    async def restart_robot(self, robot: int, *,
+                            timeout_s: float = RESTART_TIMEOUT_S) -> RunEvent:
+        """Kill robot ``robot`` and wait until the coordinator has started it again (needs
+        ``restart_crashed``); returns the restart's event."""
+        if not self.prepared.request.restart_crashed:
+            raise RunActionError("restarting a robot needs restart_crashed=True (the "
+                                 "coordinator restarts what crashed)")
+        name = self._robot_name(robot)
+        before = sum(1 for i in self._feed.items if isinstance(i, RunEvent)
+                     and i.kind == "restart" and i.process == name) if self._feed else 0
+        self._signal(robot, signal.SIGKILL)
+        count = 0
+
+        def nth_restart(item: Step | RunEvent) -> bool:
+            nonlocal count
+            if isinstance(item, RunEvent) and item.kind == "restart" and item.process == name:
+                count += 1
+                return count > before
+            return False
+
+        found = await self._first(f"restart of {name}", nth_restart, timeout_s)
+        assert isinstance(found, RunEvent)
+        return found
+
+    async def partition(self, robot: int, duration_s: float) -> None:
+        """Partitions are real link faults of a ``--hosts`` run, planned when it starts
+        (``partition=("ROBOT@T:DURATION",)``); a run in this process has no links to cut."""
+        raise RunActionError(f"partition of robot {robot} for {duration_s:g} s: a partition "
+                             "takes a --hosts run (its links are real), planned with "
+                             "--partition ROBOT@T:DURATION; this run has no links to cut")
+
+
+# --------------------------------------------------------------------------- entry points
+
+_FIELDS = frozenset(f.name for f in dataclasses.fields(RunRequest))
+
+
+def start_run(scenario: Path | str | Scenario | None = None, *,
+              startup_timeout_s: float = STARTUP_TIMEOUT_S, **options: Any) -> SafeformRun:
+    """A run of ``scenario`` (a TOML file, a shipped name or a model; default: the default
+    scenario) with ``options`` as ``safeform run`` takes them (``RunRequest``'s fields:
+    ``out``, ``seed``, ``mode``, ``drop``, ``latency_ms``, ``in_memory``, ``key_file``,
+    ``restart_crashed``, ...); use it as ``async with start_run(...) as run``.
+    RunRequestError, before anything starts, for what ``safeform run`` would refuse."""
+    unknown = sorted(set(options) - _FIELDS - {"scenario"})
+    if unknown:
+        raise RunRequestError(f"no such option: {', '.join(unknown)} (options: "
+                              f"{', '.join(sorted(_FIELDS - {'scenario'}))})")
+    if scenario is not None:
+        options["scenario"] = scenario
+    for name in ("out", "key_file", "zenoh_config"):
+        if isinstance(options.get(name), str):
+            options[name] = Path(options[name])
+    for name in ("partition", "router_restart"):
+        if name in options:
+            options[name] = tuple(options[name])
+    return SafeformRun(prepare_run(RunRequest(**options)), startup_timeout_s=startup_timeout_s)
+
+
+def load(scenario: Path | str) -> Scenario:
+    """A scenario file or a shipped scenario's name, loaded and validated (RunRequestError
+    with the command line's line)."""
+    try:
+        return load_scenario(find_scenario(scenario))
+    except ValueError as exc:  # ScenarioError is one
+        raise RunRequestError(str(exc)) from None
+
+
+def shortened(scenario: Path | str | Scenario, duration_s: float) -> Scenario:
+    """``scenario`` cut (or stretched) to ``duration_s`` of sim time, every other field as it
+    is: a short run of a long scenario, for a test."""
+    model = scenario if isinstance(scenario, Scenario) else load(scenario)
+    try:
+        return revised(model, duration_s=duration_s)
+    except ValueError as exc:
+        raise RunRequestError(str(exc)) from None
