@@ -32,7 +32,6 @@ import asyncio
 import contextlib
 import dataclasses
 import logging
-import re
 import signal
 import time
 from collections.abc import AsyncIterator, Callable
@@ -45,6 +44,7 @@ import zenoh
 
 from coordinator.record.reader import LoadedRun, load_run
 from coordinator.reference.inmemory import RunRecord
+from coordinator.run.events import EventKind, classify_event
 from coordinator.run.launcher import (
     LaunchOptions,
     RunOutcome,
@@ -85,10 +85,6 @@ END_MARGIN_S = 60.0  # past the launcher's own timeout: the record and the summa
 CLOSE_TIMEOUT_S = 60.0  # leaving the block: time for the run to stop and write its record
 COMMAND_LEAD_STEPS = 10  # safeform cmd's default
 RESTART_TIMEOUT_S = 30.0
-
-EventKind = Literal["started", "joined", "lost", "crash", "hang", "restart", "partition",
-                    "partition_end", "router_restart", "info"]
-
 
 # --------------------------------------------------------------------------- errors
 
@@ -156,36 +152,6 @@ class RunEvent:
     text: str
     kind: EventKind
     process: str | None = None
-
-
-# The launcher's, the monitor's and the network faults' event lines, by kind.
-_EVENT_PATTERNS: tuple[tuple[str, EventKind], ...] = (
-        (r"^started sim \(pid", "started"),
-        (r"^(?P<p>robot-\d+|sim) crashed", "crash"),
-        (r"^(?P<p>robot-\d+|sim) is hung", "hang"),
-        (r"^restarted (?P<p>robot-\d+|sim)", "restart"),
-        (r"^partition: (?P<p>robot-\d+)'s link is down", "partition"),
-        (r"^partition: (?P<p>robot-\d+)'s link is up", "partition_end"),
-        (r"^router (killed|started again)", "router_restart"),
-        (r"^(?P<r>robot|sim) (?P<i>\d+) joined", "joined"),
-        (r"^(?P<r>robot|sim) (?P<i>\d+) left at step", "lost"),
-)
-_EVENT_KINDS = tuple((re.compile(pattern), kind) for pattern, kind in _EVENT_PATTERNS)
-
-
-def classify_event(text: str) -> tuple[EventKind, str | None]:
-    """The kind of an event line and the process it is about."""
-    for pattern, kind in _EVENT_KINDS:
-        match = pattern.search(text)
-        if match is None:
-            continue
-        groups = match.groupdict()
-        if groups.get("p"):
-            return kind, groups["p"]
-        if groups.get("r"):
-            return kind, "sim" if groups["r"] == "sim" else f"robot-{groups['i']}"
-        return kind, None
-    return "info", None
 
 
 def _min_pair_distance_m(p: FloatArray) -> float:
@@ -536,6 +502,18 @@ class SafeformRun:
         return RunResult(outcome=outcome, record=record, reference=reference,
                          worst_share_miss_mps2=float(
                              reference.share_violation_mps2.max(initial=0.0)))
+
+    @property
+    def going(self) -> bool:
+        """Started and not ended yet."""
+        return self._task is not None and not self._task.done()
+
+    def kill_processes(self) -> None:
+        """SIGKILL every process of the run still running (a last resort, from sync code,
+        for a run that was never closed: ``async with`` ends a run properly)."""
+        if self._started is not None:
+            for child in self._started.supervisor.running():
+                self._started.supervisor.kill(child.name)
 
     def _require_started(self) -> StartedRun:
         if self.in_memory:

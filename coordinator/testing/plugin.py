@@ -1,0 +1,198 @@
+"""safeform's pytest plugin, loaded by pytest wherever safeform is installed (the ``pytest11``
+entry point ``safeform``).
+
+Fixtures:
+
+- ``safeform_runs``: a ``RunFactory`` for the test, its run directories under the test's
+  ``tmp_path``. ``async with safeform_runs.start(scenario, **options) as run`` starts a run
+  (``coordinator.api.start_run``) to follow and act on; ``await safeform_runs.run(...)``
+  runs one to its end; ``safeform_runs.complete(...)`` does the same from sync code (a
+  fixture of any scope).
+- ``safeform_module_runs``: the same for a module, so several tests read one run.
+- ``safeform_reference``: the in-memory reference (``run_inmemory``), computed once per
+  session for each scenario and command list.
+
+Runs are deterministic unless a test asks otherwise: lock-step (whatever the scenario
+says) unless the test passes ``mode="realtime"``, which it may only when marked
+``@pytest.mark.safeform_realtime``; such tests are slow and run only with
+``--safeform-realtime`` (or ``SAFEFORM_REALTIME=1``). Faults are seeded by the scenario or
+``seed=``. Every run's processes are started by the launcher on a loopback endpoint of its
+own, multicast scouting off.
+
+The plugin is imported by every pytest process where safeform is installed, so this module
+imports nothing of Zenoh, OSQP or numpy: the API is imported when a fixture is first used.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import os
+import re
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import pytest
+
+if TYPE_CHECKING:
+    from coordinator.api import RunResult, SafeformRun
+    from coordinator.reference.inmemory import RunRecord
+    from protocol.messages import Command
+    from protocol.scenario import Scenario
+
+REALTIME_MARKER = "safeform_realtime"
+REALTIME_OPTION = "--safeform-realtime"
+REALTIME_ENV = "SAFEFORM_REALTIME"
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    group = parser.getgroup("safeform")
+    group.addoption(REALTIME_OPTION, action="store_true", default=False,
+                    help="also run the tests marked safeform_realtime (real-time runs: slow, "
+                    "timed by the wall clock)")
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line(
+        "markers", f"{REALTIME_MARKER}: a safeform run in real time (slow, timed by the wall "
+        f"clock); runs only with {REALTIME_OPTION} or {REALTIME_ENV}=1")
+
+
+def _realtime_enabled(config: pytest.Config) -> bool:
+    return bool(config.getoption(REALTIME_OPTION)) or os.environ.get(REALTIME_ENV) == "1"
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    if _realtime_enabled(config):
+        return
+    skip = pytest.mark.skip(reason=f"a real-time run: pass {REALTIME_OPTION} to run it")
+    for item in items:
+        if item.get_closest_marker(REALTIME_MARKER) is not None:
+            item.add_marker(skip)
+
+
+class RunFactory:
+    """Runs for one test (or module): each in a directory of its own under ``base_dir``,
+    deterministic by default (see the module docstring). Every run it started has ended
+    when the fixture is torn down; one left going fails the test there."""
+
+    def __init__(self, base_dir: Path, *, allow_realtime: bool, owner: str) -> None:
+        self.base_dir = base_dir
+        self.allow_realtime = allow_realtime
+        self.owner = owner
+        self.started: list[SafeformRun] = []
+        self._count = itertools.count(1)
+
+    def _options(self, scenario: Path | str | Scenario | None, name: str | None,
+                 options: dict[str, Any]) -> dict[str, Any]:
+        mode = options.setdefault("mode", "lockstep")
+        if mode == "realtime" and not self.allow_realtime:
+            pytest.fail(f"{self.owner}: a real-time run is slow and timed by the wall clock: "
+                        f"mark the test @pytest.mark.{REALTIME_MARKER}", pytrace=False)
+        if name is None:
+            stem = Path(str(scenario or "run")).stem if isinstance(scenario, str | Path) \
+                or scenario is None else scenario.name
+            name = f"{stem}-{next(self._count)}"
+        slug = re.sub(r"[^A-Za-z0-9_-]+", "-", name).strip("-") or "run"
+        options.setdefault("out", self.base_dir / slug)
+        # Unique on this machine: the run registry is shared by every run here.
+        options.setdefault("run_id", f"{slug[:40]}-{os.getpid()}")
+        options.setdefault("central_steps", 0)
+        return options
+
+    def start(self, scenario: Path | str | Scenario | None = None, *,
+              name: str | None = None, **options: Any) -> SafeformRun:
+        """A run to follow and act on: ``async with factory.start(...) as run``. Options as
+        ``coordinator.api.start_run`` takes them; by default lock-step, no central
+        comparison in the summary (``central_steps=0``; pass it to have one)."""
+        from coordinator.api import start_run
+
+        run = start_run(scenario, **self._options(scenario, name, options))
+        self.started.append(run)
+        return run
+
+    async def run(self, scenario: Path | str | Scenario | None = None, *,
+                  name: str | None = None, timeout_s: float | None = None,
+                  **options: Any) -> RunResult:
+        """Run to the end and return the result (``finished(timeout_s=)``)."""
+        async with self.start(scenario, name=name, **options) as run:
+            return await run.finished(timeout_s=timeout_s)
+
+    def complete(self, scenario: Path | str | Scenario | None = None, *,
+                 name: str | None = None, timeout_s: float | None = None,
+                 **options: Any) -> RunResult:
+        """``run`` from sync code (a sync test or fixture, of any scope), in an event loop
+        of its own."""
+        try:
+            asyncio.get_running_loop()
+        except RuntimeError:
+            return asyncio.run(self.run(scenario, name=name, timeout_s=timeout_s, **options))
+        raise RuntimeError("complete() runs its own event loop: in async code, await "
+                           "run(...) instead")
+
+    def left_going(self) -> list[SafeformRun]:
+        return [run for run in self.started if run.going]
+
+    def close(self) -> None:
+        """Kill what a run left going (a run not used with ``async with``), then fail."""
+        going = self.left_going()
+        for run in going:
+            run.kill_processes()
+        if going:
+            pytest.fail(f"{self.owner}: runs left going ({', '.join(r.run_id for r in going)})"
+                        ": start a run with async with factory.start(...)", pytrace=False)
+
+
+def _factory(request: pytest.FixtureRequest, base_dir: Path) -> Iterator[RunFactory]:
+    node = request.node
+    factory = RunFactory(base_dir, allow_realtime=node.get_closest_marker(REALTIME_MARKER)
+                         is not None, owner=node.nodeid)
+    yield factory
+    factory.close()
+
+
+@pytest.fixture
+def safeform_runs(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[RunFactory]:
+    """Runs for this test, under its ``tmp_path`` (``RunFactory``)."""
+    yield from _factory(request, tmp_path)
+
+
+@pytest.fixture(scope="module")
+def safeform_module_runs(request: pytest.FixtureRequest,
+                         tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunFactory]:
+    """Runs shared by this module's tests (``RunFactory``; real time needs the module's
+    ``pytestmark`` to hold the marker)."""
+    yield from _factory(request, tmp_path_factory.mktemp("safeform-runs"))
+
+
+class ReferenceRuns:
+    """In-memory references (``coordinator.reference.inmemory.run_inmemory``) of this
+    session, each computed once: a run is a pure function of its scenario (the seed
+    included), its commands and its length. A record is shared: read it, never modify it."""
+
+    def __init__(self) -> None:
+        self._runs: dict[str, RunRecord] = {}
+
+    def run(self, scenario: Path | str | Scenario, commands: Sequence[Command] = (), *,
+            steps: int | None = None) -> RunRecord:
+        from coordinator.api import load
+        from coordinator.reference.inmemory import run_inmemory
+        from protocol.scenario import Scenario
+
+        model = scenario if isinstance(scenario, Scenario) else load(scenario)
+        key = "\n".join([model.model_dump_json(), str(steps),
+                         *(c.model_dump_json() for c in commands)])
+        record = self._runs.get(key)
+        if record is None:
+            record = self._runs[key] = run_inmemory(model, commands=commands, steps=steps)
+        return record
+
+
+_REFERENCES = ReferenceRuns()
+
+
+@pytest.fixture(scope="session")
+def safeform_reference() -> ReferenceRuns:
+    """The session's in-memory references (``ReferenceRuns.run``)."""
+    return _REFERENCES
