@@ -9,6 +9,10 @@ after the kill, around the morph's start (3 s, where collision rows bind), and t
 takes half of the run. The sim's run has the morph from 1.5 s, cut at 3.5 s (kill at 0.7 s):
 the robots wait for the restarted sim, brake to rest (about 10 steps), then go on through the
 morph with its binding rows, as they did in the file's 8 s cut.
+
+The robots' runs go through the pytest plugin (``safeform_runs``: the coordinator in this
+process, the robot killed or stopped through the API); the sim's through the harness's
+``safeform run`` process, which the API has no kill for.
 """
 
 from __future__ import annotations
@@ -23,6 +27,8 @@ import numpy as np
 import pytest
 
 from coordinator.record.reader import LoadedRun, load_run
+from coordinator.testing.asserts import assert_completed, assert_rejoined, assert_safe
+from coordinator.testing.plugin import RunFactory
 from protocol.scenario_toml import with_duration
 from sim.dynamics import segment_min_distance
 from tests.integration.harness import (
@@ -31,6 +37,7 @@ from tests.integration.harness import (
     Launcher,
     ex3_morph_early,
     group_alive,
+    pid_alive,
 )
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
@@ -92,41 +99,46 @@ def _event(run: LoadedRun, needle: str) -> tuple[int, str]:
 
 
 async def test_a_killed_robot_is_reported_at_once_avoided_and_restarted(
-        launcher: Launcher, tmp_path: Path) -> None:
-    coord, code, t_kill_ns = await _kill_at_20_percent(launcher, "kill-robot", "robot-2",
-                                                       _short(tmp_path))
-    summary = coord.summary()
-    assert code == 0, coord.output
-    assert summary["exit"] == "completed"
-    run = load_run(coord.out_dir)
-    assert bool(run.tick_received.all()) and run.n_steps == round(DURATION_S / 0.05)
-    # Reported within 100 ms of the kill, on the record and on the console.
-    t_lost_ns, text = _event(run, "robot 2 left at step")
-    assert "lost" in text
+        safeform_runs: RunFactory, tmp_path: Path) -> None:
+    scenario = _short(tmp_path)
+    async with safeform_runs.start(scenario, name="kill-robot", restart_crashed=True,
+                                   timeout_s=RUN_TIMEOUT_S) as run:
+        await run.wait_for_step(run.scenario.steps // 5, timeout_s=90)
+        t_kill_ns = time.time_ns()
+        await run.kill_robot(2)
+        lost = await run.wait_for_event("lost", process="robot-2", timeout_s=30)
+        restarted = await run.wait_for_event("restart", process="robot-2", timeout_s=30)
+        result = await run.finished()
+        pids = run.pids
+    assert not [name for name, pid in pids.items() if pid_alive(pid)], "processes left behind"
+    summary = result.summary
+    assert result.exit_code == 0, summary
+    assert_completed(result)
+    run_record = result.record
+    assert bool(run_record.tick_received.all()) and run_record.n_steps == round(DURATION_S / 0.05)
+    # Reported within 100 ms of the kill, on the record and live.
+    t_lost_ns, text = _event(run_record, "robot 2 left at step")
+    assert "lost" in text and (lost.t_ns, lost.text) == (t_lost_ns, text)
     assert 0 <= t_lost_ns - t_kill_ns <= LOSS_REPORT_S * 1e9, \
         f"loss reported {(t_lost_ns - t_kill_ns) / 1e6:.1f} ms after the kill"
-    assert "robot 2 left at step" in coord.output and "restarted robot-2" in coord.output
     # Every pair stays apart; the ones without robot 2 are what the issue requires, and
     # robot 2's (braked by the sim, taken whole by the others) hold as well.
-    d_min = run.scenario.safety.d_min_m
-    distances = _pair_min_distances(run)
+    d_min = run_record.scenario.safety.d_min_m
+    distances = _pair_min_distances(run_record)
     others = {pair: d for pair, d in distances.items() if 2 not in pair}
     assert min(others.values()) >= d_min, others
-    assert min(distances.values()) >= d_min, distances
+    assert_safe(result)
     assert summary["collisions"] == 0
-    # The restarted robot rejoined: it commits controls again before the end.
-    t_restart_ns, _ = _event(run, "restarted robot-2")
+    # The restarted robot rejoined: it commits controls again before the end, and the dead
+    # one's could not have arrived meanwhile.
     step_killed = int(text.split("at step ")[1].split()[0])
-    after = run.status[step_killed + 1: run.n_steps, 2]
-    assert "missing" in after, "the dead robot's controls cannot have arrived"
-    rejoined = [k for k in range(step_killed + 1, run.n_steps) if run.status[k, 2] == "ok"]
-    assert rejoined, "robot 2 never committed a control after its restart"
-    assert all(run.status[k, 2] != "missing" for k in range(rejoined[0], run.n_steps))
-    assert t_restart_ns >= t_lost_ns - 50_000_000
+    assert "missing" in run_record.status[step_killed + 1: run_record.n_steps, 2]
+    assert_rejoined(result, 2)
+    assert restarted.t_ns >= t_lost_ns - 50_000_000
     faults = summary["faults"]
     assert [c["process"] for c in faults["crashed"]] == ["robot-2"]
     assert faults["restarted"] == ["robot-2"] and faults["down"] == []
-    stats = json.loads((coord.out_dir / "logs" / "sim-stats.json").read_text())
+    stats = json.loads((result.out_dir / "logs" / "sim-stats.json").read_text())
     assert stats["braked"] > 0  # the sim braked robot 2 while it was away
 
 
@@ -173,28 +185,28 @@ async def test_a_killed_sim_resumes_from_its_checkpoint_and_the_robots_brake_to_
 
 
 async def test_a_hung_robot_is_dropped_by_the_lease_killed_and_restarted(
-        launcher: Launcher, tmp_path: Path) -> None:
+        safeform_runs: RunFactory, tmp_path: Path) -> None:
     """SIGSTOP: the process lives on but sends nothing, keep-alives included. The 1 s lease
     drops its token; the coordinator kills and restarts it."""
     scenario = with_duration(SCENARIOS / "paper_ex3_circle_to_triangle.toml", HUNG_DURATION_S,
                              tmp_path / "ex3_6s.toml")
-    coord = await launcher.start("hung-robot", str(scenario), "--restart-crashed", "--no-report",
-                                 "--timeout-s", str(RUN_TIMEOUT_S))
-    await coord.read_until(r"started sim \(pid", timeout_s=60)
-    pid = coord.pids()["robot-3"]
-    await coord.read_until(r"step \d+/\d+ \(20%\)", timeout_s=90)
-    t_stop_ns = time.time_ns()
-    os.kill(pid, signal.SIGSTOP)
-    code = await coord.finish(RUN_TIMEOUT_S + 30.0)
-    assert not group_alive(coord.pgid), f"processes left behind:\n{coord.output}"
-    assert code == 0, coord.output
-    summary = coord.summary()
+    async with safeform_runs.start(scenario, name="hung-robot", restart_crashed=True,
+                                   timeout_s=RUN_TIMEOUT_S) as run:
+        await run.wait_for_step(run.scenario.steps // 5, timeout_s=90)
+        t_stop_ns = time.time_ns()
+        await run.hang_robot(3)
+        result = await run.finished()
+        pids = run.pids
+    assert not [name for name, pid in pids.items() if pid_alive(pid)], "processes left behind"
+    assert result.exit_code == 0, result.summary
+    summary = result.summary
     assert summary["exit"] == "completed" and summary["collisions"] == 0
-    run = load_run(coord.out_dir)
-    t_lost_ns, _ = _event(run, "robot 3 left at step")
+    record = result.record
+    t_lost_ns, _ = _event(record, "robot 3 left at step")
     lost_after_s = (t_lost_ns - t_stop_ns) / 1e9
     assert 0.5 <= lost_after_s <= 2.0, f"hung robot detected after {lost_after_s:.2f} s"
-    _event(run, "robot-3 is hung")
-    _event(run, "restarted robot-3")
+    _event(record, "robot-3 is hung")
+    _event(record, "restarted robot-3")
+    assert_rejoined(result, 3)
     assert summary["faults"]["hung"] == ["robot-3"]
     assert summary["faults"]["restarted"] == ["robot-3"] and summary["faults"]["down"] == []
