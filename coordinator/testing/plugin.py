@@ -13,9 +13,10 @@ Fixtures:
   session for each scenario and command list.
 
 Runs are deterministic unless a test asks otherwise: lock-step (whatever the scenario
-says) unless the test passes ``mode="realtime"``, which it may only when marked
-``@pytest.mark.safeform_realtime``; such tests are slow and run only with
-``--safeform-realtime`` (or ``SAFEFORM_REALTIME=1``). Faults are seeded by the scenario or
+says) unless the test passes ``mode="realtime"``, which a run of processes takes only in a
+test marked ``@pytest.mark.safeform_realtime``; such tests are slow and run only with
+``--safeform-realtime`` (or ``SAFEFORM_REALTIME=1``). An in-memory run in real time needs no
+marker: its clock is virtual. Faults are seeded by the scenario or
 ``seed=``. Every run's processes are started by the launcher on a loopback endpoint of its
 own, multicast scouting off.
 
@@ -87,7 +88,8 @@ class RunFactory:
     def _options(self, scenario: Path | str | Scenario | None, name: str | None,
                  options: dict[str, Any]) -> dict[str, Any]:
         mode = options.setdefault("mode", "lockstep")
-        if mode == "realtime" and not self.allow_realtime:
+        # In memory, real time runs on a virtual clock: as deterministic as lock-step.
+        if mode == "realtime" and not options.get("in_memory") and not self.allow_realtime:
             pytest.fail(f"{self.owner}: a real-time run is slow and timed by the wall clock: "
                         f"mark the test @pytest.mark.{REALTIME_MARKER}", pytrace=False)
         if name is None:

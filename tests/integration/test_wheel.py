@@ -6,9 +6,12 @@ reached through a directory of links to every entry of the dev venv's site-packa
 safeform's own (the editable install's finder and metadata), so nothing is downloaded or
 reinstalled and nothing of the checkout can be imported. What that leaves untested, whether
 pip resolves the wheel's requirements, is checked against the versions visible there.
+The README's example tests (``docs/examples/tests``) run there too, as a user who copied
+them runs them: pytest finds safeform's plugin through the wheel's entry point.
 Cost, measured on the shared 2-core machine: about 30 s in all (building the wheel 6 s, the
 venv and the install 1 s, the in-memory run 9 s, the cut run with real processes 9 s, the
-rest 3 s); installing the dependencies anew would download and unpack about 350 MB of them.
+rest 3 s), and the example tests 15 to 30 s (two short runs of processes, two in memory);
+installing the dependencies anew would download and unpack about 350 MB of them.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from __future__ import annotations
 import email.parser
 import json
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -33,6 +37,7 @@ pytestmark = pytest.mark.integration
 
 ROOT = Path(__file__).resolve().parents[2]
 CODE_PACKAGES = ("agent", "coordinator", "protocol", "sim")
+EXAMPLE_TESTS = ROOT / "docs" / "examples" / "tests"
 CUT_SCENARIO = "paper_ex2_scale_rotate"
 CUT_DURATION_S = 1.0  # 20 steps: every process starts, ticks, controls and stops
 COMMAND_TIMEOUT_S = 240.0  # a real-process run on a loaded 2-core machine, with headroom
@@ -193,3 +198,16 @@ def test_a_shipped_scenario_cut_short_runs_with_real_processes(installed: Instal
     _check_record(tmp_path / "record")
     assert sorted(p.name for p in (tmp_path / "record" / "logs").glob("*.log")) == sorted(
         ["sim.log", *(f"robot-{i}.log" for i in range(5))])
+
+
+def test_the_readmes_example_tests_pass_against_the_wheel(installed: Installed,
+                                                          tmp_path: Path) -> None:
+    examples = shutil.copytree(EXAMPLE_TESTS, tmp_path / "tests",
+                               ignore=shutil.ignore_patterns("__pycache__"))
+    out = installed.run([str(installed.python), "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                         str(examples)], tmp_path)
+    assert out.returncode == 0, out.stdout + out.stderr
+    collected = sorted(p.name for p in examples.glob("test_*.py"))
+    assert collected == ["test_command_applied.py", "test_crash_survived.py",
+                         "test_formation_kept.py", "test_safe_under_loss.py"]
+    assert "5 passed" in out.stdout, out.stdout
