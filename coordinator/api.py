@@ -18,7 +18,11 @@ summarised as the command line's. While it goes, ``steps()`` and ``events()`` yi
 coordinator receives, and ``command``, ``kill_robot``, ``hang_robot``, ``resume_robot`` and
 ``restart_robot`` act on it. An in-memory run (``in_memory=True``) is computed before it is
 shown: it is recorded as the command line records it and then replayed to ``steps()``; it
-takes no action while it goes.
+takes no action while it goes. A ``--hosts`` run (``hosts=True``) is run by a process of its
+own (``python -m coordinator.run.hosts``: the namespaces must outlive the coordinator), as
+``safeform run --hosts`` runs it: the coordinator's lines are its events while it goes, its
+steps come from the record at its end, its commands are sent from the coordinator's
+namespace and its partitions are planned when it starts.
 
 Leaving the ``async with`` block ends a run still going (as Ctrl-C ends ``safeform run``:
 every process stopped and reaped, the session closed, the record written), also on an
@@ -32,7 +36,9 @@ import asyncio
 import contextlib
 import dataclasses
 import logging
+import os
 import signal
+import sys
 import time
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
@@ -44,7 +50,7 @@ import zenoh
 
 from coordinator.record.reader import LoadedRun, load_run
 from coordinator.reference.inmemory import RunRecord
-from coordinator.run.events import EventKind, classify_event
+from coordinator.run.events import PROGRESS, EventKind, classify_event, started_pids
 from coordinator.run.launcher import (
     LaunchOptions,
     RunOutcome,
@@ -55,11 +61,13 @@ from coordinator.run.launcher import (
 )
 from coordinator.run.monitor import EventLevel, Recorder
 from coordinator.run.request import PreparedRun, RunRequest, RunRequestError, prepare_run
+from coordinator.run.supervisor import Supervisor
 from protocol.arrays import FloatArray
 from protocol.messages import Command, Control, ShareRound, Telemetry, Tick
 from protocol.scenario import Scenario, load_scenario
 from protocol.scenario_catalog import find_scenario
 from protocol.scenario_toml import revised
+from protocol.transport import resolve_run_key
 
 __all__ = [
     "RobotControl",
@@ -300,6 +308,32 @@ def _robot_control(control: Control, telemetry: Telemetry | None) -> RobotContro
         active_collision_rows=None if telemetry is None else telemetry.active_collision_rows)
 
 
+def _recorded_steps(record: LoadedRun) -> list[Step]:
+    """A record's ticks as the feed shows them live (a ``--hosts`` run's, at its end)."""
+    out = []
+    n = record.scenario.n_robots
+    for k in range(record.n_ticks):
+        if not record.tick_received[k]:
+            continue
+        controls = {} if k == 0 else {
+            i: RobotControl(
+                robot=i, step=k - 1, u_mps2=record.u_committed[k - 1, i],
+                u_des_mps2=record.u_des[k - 1, i], status=str(record.status[k - 1, i]),
+                rounds=None if np.isnan(record.rounds[k - 1, i])
+                else int(record.rounds[k - 1, i]),
+                primal_residual_mps2=float(record.primal_residual[k - 1, i]),
+                dual_residual_mps2=float(record.dual_residual[k - 1, i]),
+                active_collision_rows=None if np.isnan(record.active_collision_rows[k - 1, i])
+                else int(record.active_collision_rows[k - 1, i]))
+            for i in range(n) if record.status[k - 1, i] != "missing"}
+        u = record.u[k - 1] if k > 0 else np.zeros_like(record.p[k])
+        out.append(Step(step=k, t_s=float(record.t[k]), p_m=record.p[k], v_mps=record.v[k],
+                        u_applied_mps2=u, controls=controls,
+                        min_pair_distance_m=_min_pair_distance_m(record.p[k]),
+                        final=k == record.n_ticks - 1))
+    return out
+
+
 def _replayed_steps(record: RunRecord) -> list[Step]:
     """An in-memory run's ticks as the feed shows a run of processes'."""
     n_steps = len(record.u)
@@ -320,6 +354,41 @@ def _replayed_steps(record: RunRecord) -> list[Step]:
                         min_pair_distance_m=_min_pair_distance_m(record.p[k]),
                         final=k == n_steps))
     return out
+
+
+@dataclass
+class _Processes:
+    """A run's processes as the API acts on them: children of this process's launcher
+    (``supervisor``), or of a ``--hosts`` coordinator in the namespace ``netns`` (signalled
+    by pid; the pid namespace is the machine's)."""
+
+    run_id: str
+    connect: str
+    key: bytes | None
+    pids: dict[str, int]
+    supervisor: Supervisor | None = None
+    netns: str | None = None
+
+    def send(self, name: str, sig: signal.Signals) -> bool:
+        """Send ``sig`` to process ``name`` if it runs; whether it did."""
+        if self.supervisor is not None:
+            return self.supervisor.send(name, sig)
+        pid = self.pids.get(name)
+        if pid is None:
+            return False
+        try:
+            os.kill(pid, sig)
+        except ProcessLookupError:
+            return False
+        return True
+
+    def kill_all(self) -> None:
+        if self.supervisor is not None:
+            for child in self.supervisor.running():
+                self.supervisor.kill(child.name)
+        else:
+            for name in self.pids:
+                self.send(name, signal.SIGKILL)
 
 
 class _QuietProgress:
@@ -351,7 +420,7 @@ class SafeformRun:
         self._feed: _Feed | None = None
         self._task: asyncio.Task[RunResult] | None = None
         self._interrupt: asyncio.Event | None = None
-        self._started: StartedRun | None = None
+        self._started: _Processes | None = None
         self._started_event: asyncio.Event | None = None
         self._entered = False
 
@@ -393,10 +462,8 @@ class SafeformRun:
         self._feed = _Feed()
         self._interrupt = asyncio.Event()
         self._started_event = asyncio.Event()
-        if self.prepared.request.hosts:
-            raise RunActionError("--hosts runs the coordinator in a network namespace of its "
-                                 "own, outside this process: use safeform run --hosts")
-        body = self._in_memory() if self.in_memory else self._launched()
+        body = self._in_memory() if self.in_memory else \
+            self._across_namespaces() if self.prepared.request.hosts else self._launched()
         self._task = asyncio.create_task(body, name=f"safeform-run-{self.run_id}")
         if not self.in_memory:
             try:
@@ -461,7 +528,8 @@ class SafeformRun:
             return _Tap(RunRecorder(*args, **kwargs), feed)
 
         def started(run: StartedRun) -> None:
-            self._started = run
+            self._started = _Processes(run_id=run.run_id, connect=run.connect, key=run.key,
+                                       pids=run.pids, supervisor=run.supervisor)
             assert self._started_event is not None
             self._started_event.set()
 
@@ -512,10 +580,99 @@ class SafeformRun:
         """SIGKILL every process of the run still running (a last resort, from sync code,
         for a run that was never closed: ``async with`` ends a run properly)."""
         if self._started is not None:
-            for child in self._started.supervisor.running():
-                self._started.supervisor.kill(child.name)
+            self._started.kill_all()
 
-    def _require_started(self) -> StartedRun:
+    async def _across_namespaces(self) -> RunResult:
+        """A ``--hosts`` run: ``python -m coordinator.run.hosts`` makes the namespaces, runs
+        the coordinator in its own and removes them, whatever happens, as ``safeform run
+        --hosts`` does. The coordinator's lines are the run's events; its steps are read
+        from the record at the end."""
+        from coordinator.run import hosts as hostnet
+
+        assert self._feed is not None and self._interrupt is not None
+        feed = self._feed
+        wall0 = time.perf_counter()
+        try:
+            try:
+                hostnet.check_available()
+            except hostnet.HostsUnavailable as exc:
+                raise RunStartError(f"--hosts: network namespaces unavailable: {exc}") from None
+            options = self.prepared.hosts_options(os.getpid())
+            plan = options.hosts
+            assert plan is not None
+            job = options.out_dir / hostnet.JOB_NAME
+            hostnet.write_job(job, options, no_report=True, gif=False, live_port=None)
+            child = await asyncio.create_subprocess_exec(
+                sys.executable, "-m", "coordinator.run.hosts", str(job),
+                stdin=asyncio.subprocess.DEVNULL, stdout=asyncio.subprocess.PIPE,
+                stderr=asyncio.subprocess.STDOUT, env={**os.environ, "CI": "1"})
+            processes = _Processes(run_id=self.run_id, connect=plan.router_endpoint,
+                                   key=resolve_run_key(options.key_file), pids={},
+                                   netns=plan.host("coordinator").netns)
+            lines: list[str] = []
+            reader = asyncio.create_task(self._read_lines(child, processes, lines))
+            interrupt = asyncio.create_task(self._interrupt.wait())
+            try:
+                await asyncio.wait([reader, interrupt], return_when=asyncio.FIRST_COMPLETED)
+                if interrupt.done() and child.returncode is None:
+                    child.send_signal(signal.SIGTERM)  # passed on: the run stops as on Ctrl-C
+                try:
+                    code = await asyncio.wait_for(child.wait(), hostnet.STOP_GRACE_S + 30.0)
+                except TimeoutError:
+                    child.kill()
+                    code = await child.wait()
+                await reader
+            finally:
+                interrupt.cancel()
+                if child.returncode is None:
+                    child.kill()
+                    await child.wait()
+                # The child removes its namespaces; a child that died cannot have.
+                hostnet.remove_namespaces([n for n in plan.namespaces()
+                                           if n in hostnet.list_namespaces()])
+            summary = read_json_object(options.out_dir / "summary.json")
+            if summary is None:
+                tail = "".join(lines[-5:]).strip()
+                raise RunStartError(tail.splitlines()[-1] if tail else
+                                    f"--hosts run {self.run_id!r} wrote no summary")
+            record = await asyncio.to_thread(load_run, options.out_dir)
+            for step in _recorded_steps(record):
+                feed.put(step)
+        finally:
+            feed.close()
+        exit_reason = str(summary.get("exit", "unknown"))
+        faults = summary.get("faults")
+        down = tuple(faults.get("down") or ()) if isinstance(faults, dict) else ()
+        outcome = RunOutcome(exit_reason=exit_reason, completed=exit_reason == "completed",
+                             interrupted=code == hostnet.EXIT_INTERRUPTED, summary=summary,
+                             out_dir=options.out_dir,
+                             wall_time_s=time.perf_counter() - wall0,
+                             pids=dict(processes.pids), down=down)
+        return RunResult(outcome=outcome, record=record)
+
+    async def _read_lines(self, child: asyncio.subprocess.Process, processes: _Processes,
+                          lines: list[str]) -> None:
+        """The ``--hosts`` coordinator's output: every event line to the feed, the pids of
+        the processes it started (and restarted)."""
+        assert child.stdout is not None and self._feed is not None
+        async for raw in child.stdout:
+            text = raw.decode(errors="replace").rstrip("\n")
+            lines.append(text + "\n")
+            if not text or PROGRESS.search(text):
+                continue
+            pids = started_pids(text)
+            if pids:
+                processes.pids.update(pids)
+                if self._started is None:
+                    self._started = processes
+                    assert self._started_event is not None
+                    self._started_event.set()
+            kind, process = classify_event(text)
+            level: EventLevel = "error" if text.startswith("error") else "info"
+            self._feed.put(RunEvent(t_ns=time.time_ns(), level=level, text=text, kind=kind,
+                                    process=process))
+
+    def _require_started(self) -> _Processes:
         if self.in_memory:
             raise RunActionError("an in-memory run is computed before it is shown: it has "
                                  "no processes to act on")
@@ -524,7 +681,7 @@ class SafeformRun:
                                  "start_run(...)")
         return self._started
 
-    def _require_going(self) -> StartedRun:
+    def _require_going(self) -> _Processes:
         started = self._require_started()
         if self._task is None or self._task.done():
             raise RunActionError(f"run {self.run_id!r} has ended")
@@ -620,6 +777,8 @@ class SafeformRun:
         from coordinator.run.command import CommandError, send_command
 
         started = self._require_going()
+        if started.netns is not None:
+            return await self._command_from_netns(started, name, dict(args), lead_steps)
         try:
             return await send_command(started.run_id, started.connect, name, dict(args),
                                       lead_steps=lead_steps, wait_s=wait_s, key=started.key)
@@ -627,6 +786,27 @@ class SafeformRun:
             raise RunActionError(str(exc)) from None
         except ValueError as exc:  # the command's own validation
             raise RunActionError(f"command {name}: {exc}") from None
+
+    @staticmethod
+    async def _command_from_netns(started: _Processes, name: str,
+                                  args: dict[str, float | int | str | list[float]],
+                                  lead_steps: int) -> Command:
+        """A ``--hosts`` run's router is reachable from its namespaces only: ``send_command``
+        in a child process in the coordinator's, as ``safeform cmd`` sends it (the key from
+        ``$SAFEFORM_KEY``)."""
+        import json
+
+        from coordinator.run.command import send_from_netns
+
+        assert started.netns is not None
+        done = await asyncio.to_thread(send_from_netns, started.netns, started.run_id,
+                                       started.connect, name, args, lead_steps=lead_steps)
+        if done.returncode != 0:
+            raise RunActionError(done.stderr.strip().removeprefix("error: ")
+                                 or f"could not reach run {started.run_id!r} in "
+                                 f"{started.netns}")
+        sent = json.loads(done.stdout.strip().splitlines()[-1])
+        return Command.model_validate(sent)
 
     async def formation(self, shape: str, *, over_s: float = 5.0,
                         lead_steps: int = COMMAND_LEAD_STEPS) -> Command:
@@ -651,7 +831,7 @@ class SafeformRun:
     def _signal(self, robot: int, sig: signal.Signals) -> str:
         started = self._require_going()
         name = self._robot_name(robot)
-        if not started.supervisor.send(name, sig):
+        if not started.send(name, sig):
             raise RunActionError(f"{name} is not running")
         return name
 
@@ -694,11 +874,14 @@ class SafeformRun:
         return found
 
     async def partition(self, robot: int, duration_s: float) -> None:
-        """Partitions are real link faults of a ``--hosts`` run, planned when it starts
-        (``partition=("ROBOT@T:DURATION",)``); a run in this process has no links to cut."""
-        raise RunActionError(f"partition of robot {robot} for {duration_s:g} s: a partition "
-                             "takes a --hosts run (its links are real), planned with "
-                             "--partition ROBOT@T:DURATION; this run has no links to cut")
+        """Partitions are real link faults of a ``--hosts`` run, played on the run's clock by
+        its coordinator as planned when it starts (``partition=("ROBOT@T:DURATION",)``);
+        none can be added while it goes, and a run on loopback has no links to cut."""
+        where = "planned when a --hosts run starts" if self.prepared.request.hosts else \
+            "a --hosts run's only (its links are real; this run's are loopback)"
+        raise RunActionError(f"partition of robot {robot} for {duration_s:g} s: partitions "
+                             f"are {where}: start_run(..., hosts=True, "
+                             "partition=['ROBOT@T:DURATION'])")
 
 
 # --------------------------------------------------------------------------- entry points

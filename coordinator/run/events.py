@@ -51,3 +51,19 @@ def event_step(text: str) -> int | None:
     """The step an event line names (``... at step 24 ...``), if any."""
     match = _AT_STEP.search(text)
     return None if match is None else int(match.group(1))
+
+
+_STARTED = re.compile(r"^started (.*); router ")
+_PID = re.compile(r"([\w-]+) \(pid (\d+)\)")
+_RESTARTED = re.compile(r"^restarted (robot-\d+|sim) \(pid (\d+)\)")
+PROGRESS = re.compile(r": step (\d+)/(\d+) \(\d+%\)$")  # the launcher's plain progress lines
+
+
+def started_pids(text: str) -> dict[str, int]:
+    """The processes and pids a ``started sim (pid N), robot-0 (pid M), ...`` line names, or
+    a ``restarted robot-2 (pid N)`` line (empty: neither)."""
+    match = _STARTED.search(text)
+    if match is not None:
+        return {name: int(pid) for name, pid in _PID.findall(match.group(1))}
+    again = _RESTARTED.search(text)
+    return {} if again is None else {again.group(1): int(again.group(2))}

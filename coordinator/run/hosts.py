@@ -256,3 +256,32 @@ def run_across_namespaces(plan: HostsPlan, job_path: Path,
             say(f"could not remove the namespaces {', '.join(left)}")
         else:
             say(f"hosts: removed the {len(plan.namespaces())} network namespaces")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m coordinator.run.hosts JOB``: ``run_across_namespaces`` for a job whose
+    options hold their plan (``coordinator.api``'s ``--hosts`` runs: the namespaces need a
+    process that outlives the coordinator, and signal handlers of its own)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m coordinator.run.hosts",
+                                     description="a --hosts run from its job file (internal)")
+    parser.add_argument("job", type=Path)
+    job = parser.parse_args(argv).job
+    options, _ = read_job(job)
+
+    def say(text: str) -> None:
+        print(text, file=sys.stderr, flush=True)
+
+    if options.hosts is None:
+        say(f"error: {job}: the job has no hosts plan")
+        return 2
+    try:
+        return run_across_namespaces(options.hosts, job, say)
+    except HostsUnavailable as exc:
+        say(f"error: --hosts: network namespaces unavailable: {exc}")
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from coordinator.api import RunActionError
 from coordinator.record.reader import load_run
 from coordinator.run.hosts import (
     HostsUnavailable,
@@ -36,6 +37,8 @@ from coordinator.run.hosts import (
     sweep_stale,
 )
 from coordinator.run.netplan import owner_of
+from coordinator.testing.asserts import assert_completed, assert_safe
+from coordinator.testing.plugin import RunFactory
 from protocol.scenario_toml import with_duration
 from tests.integration.harness import (
     REPRODUCTION_TOLERANCE_M,
@@ -44,7 +47,9 @@ from tests.integration.harness import (
     Launcher,
     ex3_morph_early,
     group_alive,
+    pid_alive,
 )
+from tests.support import make_scenario
 
 RUN_TIMEOUT_S = 150.0
 EX3 = SCENARIOS / "paper_ex3_circle_to_triangle.toml"
@@ -277,3 +282,31 @@ async def test_a_crashed_router_ends_the_run_unless_it_is_restarted(
     else:
         assert code == 1, coord.output
         assert summary["exit"] == "the router exited (code -9) before the end"
+
+
+async def test_an_api_run_across_namespaces_shows_its_events_and_leaves_nothing(
+        safeform_runs: RunFactory) -> None:
+    """The API's ``hosts=True``: the namespaces made by a process of its own, the
+    coordinator's lines as the run's events while it goes (a robot killed by its pid, from
+    this namespace), the steps from the record at the end, every namespace removed."""
+    before = _veths()
+    scenario = make_scenario(2, 2, **{"duration_s": 4.0})
+    async with safeform_runs.start(scenario, name="api-hosts", hosts=True) as run:
+        everyone = await run.wait_for_event("joined", process="robot-1", timeout_s=60)
+        assert set(run.pids) == {"router", "sim", "robot-0", "robot-1"}
+        await run.kill_robot(1)
+        crash = await run.wait_for_event("crash", process="robot-1", timeout_s=30)
+        with pytest.raises(RunActionError, match="planned when a --hosts run starts"):
+            await run.partition(0, 1.0)
+        result = await run.finished()
+        steps = [s async for s in run.steps()]
+        pids = run.pids
+    assert everyone.t_ns <= crash.t_ns
+    assert _namespaces_of(os.getpid()) == [], "namespaces left"
+    assert _veths() <= before, "a veth appeared in the caller's namespace"
+    assert not [n for n, pid in pids.items() if pid_alive(pid)], "processes left behind"
+    assert_completed(result)
+    assert_safe(result)
+    assert result.summary["faults"]["down"] == ["robot-1"] and result.exit_code == 1
+    assert [s.step for s in steps] == list(range(result.record.n_ticks))
+    np.testing.assert_array_equal(np.stack([s.p_m for s in steps]), result.record.p)
