@@ -12,12 +12,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 from pydantic import BaseModel
 
 from agent.admm import RobotAdmm, StepResult
 from coordinator.reference.central import StepProblem, build_problem
-from coordinator.reference.inmemory import RunRecord, run_inmemory
+from coordinator.reference.inmemory import RunRecord
+from coordinator.testing.plugin import SESSION_REFERENCES, ReferencePrefix
 from protocol import messages as wire
 from protocol.arrays import FloatArray
 from protocol.messages import Command, ShareRound
@@ -81,59 +81,25 @@ def make_scenario(n: int, dim: int, positions: FloatArray | None = None, **over:
     return parse_scenario(scenario_dict(n, dim, positions, **over))
 
 
-# Lock-step in-memory references of this session, by everything that decides them but the
-# duration (scenario and commands): a list of (steps, record).
-_REFERENCES: dict[str, list[tuple[int, RunRecord]]] = {}
-
-
-@dataclass(frozen=True)
-class Reference:
-    """The first ``steps`` steps of an in-memory run: states (steps + 1), applied controls and
-    ADMM rounds (steps)."""
-
-    p: FloatArray
-    u_applied: FloatArray
-    rounds: NDArray[np.int64]
+# The in-memory references of this session: the pytest plugin's (``safeform_reference``), so
+# the suite's own tests and those that use the fixture share every run.
+Reference = ReferencePrefix
 
 
 def reference_run(scenario: Scenario, commands: Sequence[Command] = (), *,
                   steps: int | None = None) -> RunRecord:
     """``run_inmemory(scenario, commands=commands, steps=steps)``, computed once per test
-    session: the in-memory run is a pure function of these (the seed is the scenario's), and
-    several tests need the same one (the full-length example 3 is the paper test's and the
-    distributed run's reference). The record is shared: read it, never modify it; its wall
-    and CPU times are the first computation's."""
-    n_steps = scenario.steps if steps is None else steps
-    runs = _REFERENCES.setdefault(_reference_key(scenario, commands), [])
-    for have, record in runs:
-        if have == n_steps and record.scenario == scenario:
-            return record
-    record = run_inmemory(scenario, commands=commands, steps=steps)
-    runs.append((n_steps, record))
-    return record
+    session (``coordinator.testing.plugin.ReferenceRuns.run``): several tests need the same
+    one (the full-length example 3 is the paper test's and the distributed run's reference).
+    The record is shared: read it, never modify it."""
+    return SESSION_REFERENCES.run(scenario, commands, steps=steps)
 
 
 def reference_prefix(scenario: Scenario, commands: Sequence[Command] = ()) -> Reference:
-    """The in-memory run of ``scenario`` (lock-step) with ``commands``, all its steps; taken
-    from a longer run of the same scenario this session if there is one (a full-length run a
-    test already made of the file a short cut comes from), else run. A lock-step run's first
-    k steps do not depend on its duration: nothing in the robots' or the sim's rules reads it
-    before the end (the ``run_inmemory`` of the cut and the first k steps of the long run are
-    the same arrays; a distributed run compared with the wrong one would fail, not pass)."""
-    n = scenario.steps
-    if scenario.mode == "lockstep":
-        runs = _REFERENCES.get(_reference_key(scenario, commands), [])
-        longer = [record for have, record in runs if have >= n]
-        if longer:
-            record = longer[0]
-            return Reference(record.p[:n + 1], record.u_applied[:n], record.rounds[:n])
-    record = reference_run(scenario, commands)
-    return Reference(record.p, record.u_applied, record.rounds)
-
-
-def _reference_key(scenario: Scenario, commands: Sequence[Command]) -> str:
-    return "\n".join([scenario.model_dump_json(exclude={"duration_s"}),
-                      *(c.model_dump_json() for c in commands)])
+    """The in-memory run of ``scenario`` with ``commands``, all its steps; in lock-step taken
+    from a longer run of the same scenario this session if there is one
+    (``ReferenceRuns.prefix``)."""
+    return SESSION_REFERENCES.prefix(scenario, commands)
 
 
 @dataclass(frozen=True)

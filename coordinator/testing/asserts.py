@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -22,7 +22,7 @@ from sim.dynamics import segment_min_distance
 if TYPE_CHECKING:
     from coordinator.api import RunResult
     from coordinator.record.reader import LoadedRun
-    from coordinator.reference.inmemory import RunRecord
+    from protocol.arrays import FloatArray, IntArray
 
 __all__ = [
     "assert_command_applied",
@@ -180,32 +180,44 @@ def assert_command_applied(run: RunResult | LoadedRun, name: str, **args: object
                              f"{absent} committed no control then")
 
 
-def assert_reproduces(run: RunResult | LoadedRun, reference: RunRecord, *,
+class ReferenceArrays(Protocol):
+    """What a reproduction is compared with: an in-memory run's states (T + 1), applied
+    accelerations and ADMM rounds (T) (``RunRecord``, or the plugin's ``ReferencePrefix``)."""
+
+    @property
+    def p(self) -> FloatArray: ...
+    @property
+    def u_applied(self) -> FloatArray: ...
+    @property
+    def rounds(self) -> IntArray: ...
+
+
+def assert_reproduces(run: RunResult | LoadedRun, reference: ReferenceArrays, *,
                       tolerance_m: float = 1e-9, rounds: bool = True,
                       steps: Sequence[int] | None = None) -> None:
     """The run's positions and applied accelerations equal the in-memory ``reference`` to
     ``tolerance_m`` at every tick (``steps``: those only), and with ``rounds`` every
     robot's ADMM round count: what a lock-step run over a perfect channel must do."""
     record = _record(run)
-    n_steps = len(reference.u)
+    n_steps = len(reference.p) - 1
     if record.p.shape != reference.p.shape:
         raise AssertionError(f"the run has {record.p.shape[0]} ticks of {record.p.shape[1:]} "
                              f"states, the reference {reference.p.shape[0]} of "
                              f"{reference.p.shape[1:]}")
     ticks = list(range(n_steps + 1)) if steps is None else list(steps)
-    diff = np.abs(record.p[ticks] - reference.p[ticks])
-    worst = float(np.nanmax(diff)) if diff.size else 0.0
+    # A missing tick (NaN) is a difference, not something to skip.
+    diff = np.nan_to_num(np.abs(record.p[ticks] - reference.p[ticks]), nan=np.inf)
+    worst = float(np.max(diff)) if diff.size else 0.0
     if not worst <= tolerance_m:
-        k, i, _ = np.unravel_index(int(np.nanargmax(diff)), diff.shape)
+        k, i, _ = np.unravel_index(int(np.argmax(diff)), diff.shape)
         raise AssertionError(f"positions differ from the in-memory reference by up to "
                              f"{worst:.3g} m (robot {i} at step {ticks[k]}), over "
                              f"{tolerance_m:g} m")
-    applied = reference.u_applied if reference.u_applied.size else reference.u
-    udiff = np.abs(record.u[:-1] - applied)
-    if udiff.size and not float(np.nanmax(udiff)) <= tolerance_m:
-        k, i, _ = np.unravel_index(int(np.nanargmax(udiff)), udiff.shape)
+    udiff = np.nan_to_num(np.abs(record.u[:-1] - reference.u_applied), nan=np.inf)
+    if udiff.size and not float(np.max(udiff)) <= tolerance_m:
+        k, i, _ = np.unravel_index(int(np.argmax(udiff)), udiff.shape)
         raise AssertionError(f"applied accelerations differ from the in-memory reference by "
-                             f"up to {float(np.nanmax(udiff)):.3g} m/s^2 (robot {i} at step "
+                             f"up to {float(np.max(udiff)):.3g} m/s^2 (robot {i} at step "
                              f"{k})")
     if rounds and not np.array_equal(record.rounds[:-1], reference.rounds):
         k, i = np.argwhere(record.rounds[:-1] != reference.rounds)[0]

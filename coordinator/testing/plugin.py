@@ -31,6 +31,7 @@ import itertools
 import os
 import re
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -39,6 +40,7 @@ import pytest
 if TYPE_CHECKING:
     from coordinator.api import RunResult, SafeformRun
     from coordinator.reference.inmemory import RunRecord
+    from protocol.arrays import FloatArray, IntArray
     from protocol.messages import Command
     from protocol.scenario import Scenario
 
@@ -168,33 +170,77 @@ def safeform_module_runs(request: pytest.FixtureRequest,
     yield from _factory(request, tmp_path_factory.mktemp("safeform-runs"))
 
 
+@dataclass(frozen=True)
+class ReferencePrefix:
+    """The first ``steps`` steps of an in-memory run: states (steps + 1), applied controls and
+    ADMM rounds (steps); what ``coordinator.testing.asserts.assert_reproduces`` compares."""
+
+    p: FloatArray
+    u_applied: FloatArray
+    rounds: IntArray
+
+
 class ReferenceRuns:
     """In-memory references (``coordinator.reference.inmemory.run_inmemory``) of this
     session, each computed once: a run is a pure function of its scenario (the seed
-    included), its commands and its length. A record is shared: read it, never modify it."""
+    included), its commands and its length. A record is shared: read it, never modify it;
+    its wall and CPU times are the first computation's."""
 
     def __init__(self) -> None:
-        self._runs: dict[str, RunRecord] = {}
+        # By everything that decides a run but its duration: a list of (steps, record).
+        self._runs: dict[str, list[tuple[int, RunRecord]]] = {}
 
     def run(self, scenario: Path | str | Scenario, commands: Sequence[Command] = (), *,
             steps: int | None = None) -> RunRecord:
-        from coordinator.api import load
+        """``run_inmemory(scenario, commands=commands, steps=steps)``, computed once."""
         from coordinator.reference.inmemory import run_inmemory
-        from protocol.scenario import Scenario
 
-        model = scenario if isinstance(scenario, Scenario) else load(scenario)
-        key = "\n".join([model.model_dump_json(), str(steps),
-                         *(c.model_dump_json() for c in commands)])
-        record = self._runs.get(key)
-        if record is None:
-            record = self._runs[key] = run_inmemory(model, commands=commands, steps=steps)
+        model = _model(scenario)
+        n_steps = model.steps if steps is None else steps
+        runs = self._runs.setdefault(_reference_key(model, commands), [])
+        for have, record in runs:
+            if have == n_steps and record.scenario == model:
+                return record
+        record = run_inmemory(model, commands=commands, steps=steps)
+        runs.append((n_steps, record))
         return record
 
+    def prefix(self, scenario: Path | str | Scenario,
+               commands: Sequence[Command] = ()) -> ReferencePrefix:
+        """The reference of ``scenario`` with ``commands``, all its steps; in lock-step taken
+        from a longer run of the same scenario this session if there is one, else run. A
+        lock-step run's first k steps do not depend on its duration: nothing in the robots'
+        or the sim's rules reads it before the end (a run compared with the wrong one would
+        fail, not pass)."""
+        model = _model(scenario)
+        n = model.steps
+        if model.mode == "lockstep":
+            longer = [record for have, record in self._runs.get(
+                _reference_key(model, commands), []) if have >= n]
+            if longer:
+                record = longer[0]
+                return ReferencePrefix(record.p[:n + 1], record.u_applied[:n],
+                                       record.rounds[:n])
+        record = self.run(model, commands)
+        return ReferencePrefix(record.p, record.u_applied, record.rounds)
 
-_REFERENCES = ReferenceRuns()
+
+def _model(scenario: Path | str | Scenario) -> Scenario:
+    from coordinator.api import load
+    from protocol.scenario import Scenario
+
+    return scenario if isinstance(scenario, Scenario) else load(scenario)
+
+
+def _reference_key(scenario: Scenario, commands: Sequence[Command]) -> str:
+    return "\n".join([scenario.model_dump_json(exclude={"duration_s"}),
+                      *(c.model_dump_json() for c in commands)])
+
+
+SESSION_REFERENCES = ReferenceRuns()
 
 
 @pytest.fixture(scope="session")
 def safeform_reference() -> ReferenceRuns:
     """The session's in-memory references (``ReferenceRuns.run``)."""
-    return _REFERENCES
+    return SESSION_REFERENCES

@@ -19,9 +19,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from coordinator.record.reader import LoadedRun
+from coordinator.testing.asserts import assert_reproduces
 from protocol.scenario import load_scenario
 from protocol.scenario_toml import revised, write_scenario
 from tests.support import reference_prefix
@@ -226,11 +225,5 @@ def assert_reproduces_reference(run: LoadedRun, *, rounds: bool = True) -> None:
     ``REPRODUCTION_TOLERANCE_M``, and (``rounds``) every robot's ADMM round count. The
     reference of a short cut is the start of the full-length run of its file where a unit
     test made that one already (``tests.support.reference_prefix``)."""
-    ref = reference_prefix(run.scenario, run.commands)
-    assert run.p.shape == ref.p.shape, (run.p.shape, ref.p.shape)
-    worst = float(np.max(np.abs(run.p - ref.p)))
-    assert worst <= REPRODUCTION_TOLERANCE_M, f"positions differ by up to {worst:.3g} m"
-    np.testing.assert_allclose(run.u[:-1], ref.u_applied, rtol=0,
-                               atol=REPRODUCTION_TOLERANCE_M)
-    if rounds:
-        assert np.array_equal(run.rounds[:-1], ref.rounds), "ADMM round counts differ"
+    assert_reproduces(run, reference_prefix(run.scenario, run.commands),
+                      tolerance_m=REPRODUCTION_TOLERANCE_M, rounds=rounds)
