@@ -89,7 +89,9 @@ class RunFactory:
 
     def _options(self, scenario: Path | str | Scenario | None, name: str | None,
                  options: dict[str, Any]) -> dict[str, Any]:
-        mode = options.setdefault("mode", "lockstep")
+        if options.get("mode") is None:  # not the scenario's: lock-step unless asked
+            options["mode"] = "lockstep"
+        mode = options["mode"]
         # In memory, real time runs on a virtual clock: as deterministic as lock-step.
         if mode == "realtime" and not options.get("in_memory") and not self.allow_realtime:
             pytest.fail(f"{self.owner}: a real-time run is slow and timed by the wall clock: "
