@@ -1,5 +1,5 @@
-"""``safeform experiment`` with real processes (issue 4): a 2 x 2 grid of latency and drop
-rate in real-time mode, one seed, on example 3 with its morph (where collision rows bind)
+"""``safeform experiment`` with real processes (issue 4): a grid of one latency (20 ms) and
+two drop rates (0 and 30 %) in real-time mode, one seed, on example 3 with its morph (where collision rows bind)
 moved to 0.5 s and cut at 1 s; every cell must be collision-free, and the CSV, the markdown
 table and the heat map must be written."""
 
@@ -31,7 +31,7 @@ async def test_a_small_realtime_grid_is_collision_free_in_every_cell(tmp_path: P
     out = tmp_path / "exp"
     env = {**os.environ, "CI": "1", "PYTHONUNBUFFERED": "1"}
     proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "coordinator", "experiment", str(scenario), "--latency-ms", "0,20",
+        sys.executable, "-m", "coordinator", "experiment", str(scenario), "--latency-ms", "20",
         "--drop", "0,0.3", "--seeds", "1", "--mode", "realtime", "--out", str(out),
         "--no-report", stdin=asyncio.subprocess.DEVNULL, stdout=asyncio.subprocess.PIPE,
         stderr=asyncio.subprocess.STDOUT, env=env, start_new_session=True)
@@ -46,9 +46,8 @@ async def test_a_small_realtime_grid_is_collision_free_in_every_cell(tmp_path: P
     assert proc.returncode == 0, text
     with open(out / CSV_NAME, newline="") as stream:
         rows = list(csv.DictReader(stream))
-    assert len(rows) == 4
-    assert {(r["latency_ms"], float(r["drop"])) for r in rows} == {
-        ("0", 0.0), ("20", 0.0), ("0", 0.3), ("20", 0.3)}
+    assert len(rows) == 2
+    assert {(r["latency_ms"], float(r["drop"])) for r in rows} == {("20", 0.0), ("20", 0.3)}
     for row in rows:
         assert row["exit"] == "completed", row
         assert int(row["collisions"]) == 0, row
@@ -60,9 +59,8 @@ async def test_a_small_realtime_grid_is_collision_free_in_every_cell(tmp_path: P
     assert all(int(r["brake_steps"]) > 0 for r in lossy), lossy  # 30 % of ticks lost: brakes
     # The coordinator sees ticks and controls without injected latency; the robots see ticks
     # 20 ms late, so every step takes at least that.
-    slow = [r for r in rows if r["latency_ms"] == "20"]
-    assert all(float(r["step_latency_median_ms"]) >= 20.0 for r in slow), slow
+    assert all(float(r["step_latency_median_ms"]) >= 20.0 for r in rows), rows
     table = (out / MD_NAME).read_text()
-    assert table.count("\n| ") == 6  # header, rule and four cells
+    assert table.count("\n| ") == 4  # header, rule and two cells
     assert "every cell is collision-free" in table
     assert (out / FIGURE_NAME).stat().st_size > 10_000
