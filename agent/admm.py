@@ -42,24 +42,25 @@ candidates meaningless, so a history entry with a non-finite value is ignored li
 (the codec rejects such messages first; this is the second line).
 
 Who shares rows, decided by the pair alone. Each robot decides its coupling from the states it
-holds (``sim.coupling``'s rule over them) and builds a pair's rows from the two robots'
-states with their *stamps* (the steps they were measured at, ``agent.peers``). Every message
-carries the sender's stamps for the pair. The candidate rule above needs both ends to hold
-the same row bit for bit, which they do exactly when both built it from the same states:
-the pair *agrees* at an end once that end got a message of the other's with the same stamps
-and the same number of rows (the same coupling decision). An end whose pair agrees commits
-by the rule above. Any other end (nothing came, other stamps or rows heard, the other end
-withdrew) takes every row of the pair whole: the first end enforces ``g.u_i >= b + u_max``,
-the second ``g.u_j <= -u_max - b``, which keeps the row against any control of the other
-within its bound, whatever the other end enforces. Not even a pair built from both states of
-the step itself may keep the half split without a message: the other end may hold no state
+holds (``sim.coupling``'s rule over them) and builds a pair's rows from the two robots' states
+with their *stamps* (the steps they were measured at, ``agent.peers``). Every message carries
+the sender's stamps for the pair. The candidate rule above needs both ends to hold the same row
+bit for bit, which they do exactly when both built it from the same states: the pair *agrees*
+at an end once that end got a message of the other's with the same stamps, the same age (the
+sample's age bound plus the states' age: a robot that missed its sample plans with the last
+bound it got) and the same number of rows (the same coupling decision). An end whose pair
+agrees commits by the rule above. Any other end (nothing came, other stamps or rows heard, the
+other end withdrew) takes every row of the pair whole: the first end enforces ``g.u_i >= b +
+u_max``, the second ``g.u_j <= -u_max - b``, which keeps the row against any control of the
+other within its bound, whatever the other end enforces. Not even a pair built from both states
+of the step itself may keep the half split without a message: the other end may hold no state
 of this robot at all (every one lost), and then it has no row with it to take
-(``tests/property/test_interleavings.py`` found that case: 1.07 m/s^2 of violation). An
-end that gets older stamps than its own rebuilds the pair from them (``PeerStates`` keeps a
-few steps of every robot), so the two usually agree within a message; one that gets newer
-stamps waits for the other to do so. A message for a pair this end does not hold (it decided
-not to couple) is answered with a withdrawal, so the other end stops waiting for it and takes
-the row whole.
+(``tests/property/test_interleavings.py`` found that case: 1.07 m/s^2 of violation). An end
+that gets older stamps than its own rebuilds the pair from them (``PeerStates`` keeps a few
+steps of every robot), so the two usually agree within a message; one that gets newer stamps
+waits for the other to do so. A message for a pair this end does not hold (it decided not to
+couple) is answered with a withdrawal, so the other end stops waiting for it and takes the row
+whole.
 
 Rows agreed ahead. When a message takes a step or more to arrive, no message of a step comes
 back within it, and every pair above would be taken whole. So every message also names the
@@ -142,6 +143,7 @@ class _Pair:
     peer_done: bool = False
     committed: bool = False  # frozen at commit: no round is computed after it (the invariant)
     stamps: tuple[int, int] = (-1, -1)  # the steps of the states (lower id first) rows use
+    age_s: float = 0.0  # the age the rows' margins are for (sample bound + states' age)
     agreed: bool = False  # the other end built the same rows (module docstring)
     disagreed: bool = False  # the other end built other rows, or none: never agrees
     renegotiating: bool = False  # moving to the other end's older states: rounds wait
@@ -446,7 +448,7 @@ class RobotAdmm:
         else:
             z0, w0 = b / 2.0, np.zeros(len(b))
         return _Pair(j, first, rows, slots, b, z0, w0,
-                     converged=np.zeros(len(rows), dtype=bool), stamps=stamps)
+                     converged=np.zeros(len(rows), dtype=bool), stamps=stamps, age_s=age_s)
 
     def _load_qps(self) -> None:
         self.local.load_step(self.u_des, self._hard, self._soft, self._local_slots)
@@ -575,6 +577,7 @@ class RobotAdmm:
             ack=pair.latest_computed(), converged=pair.own_flags.get(k, ()),
             settled=self._settled.get(k, False), done=done, stamps=pair.stamps,
             holds=() if self._holds is None else self._holds(pair.neighbour),
+            age_s=pair.age_s,
         )
         self.messages_sent += 1
         return msg
@@ -625,6 +628,7 @@ class RobotAdmm:
                     pair = self._move_pair(pair, moved)
         n_rows = len(pair.rows)
         if msg.stamps != pair.stamps or pair.stamps[0] != pair.stamps[1] \
+                or msg.age_s != pair.age_s \
                 or any(len(values) != n_rows for _, values in msg.history):
             return self._disagree(pair, msg)
         if msg.history and not pair.committed:  # what the commit used stays what it used

@@ -132,6 +132,7 @@ class ShareEntry(BaseModel):
     done: bool = False
     stamps: tuple[int, int] = (-1, -1)
     holds: tuple[Annotated[int, Field(ge=0)], ...] = Field(default=(), max_length=16)
+    age_s: float = Field(default=0.0, ge=0.0, allow_inf_nan=False)
 
     @property
     def round(self) -> int:
@@ -155,7 +156,9 @@ class ShareRound(ShareEntry):
     pair's rows from: the ends trade a pair's rows when they report the same stamps and the
     same rows (``agent.admm``). ``holds``: the steps of ``dst``'s own states the sender holds
     as it sends, so ``dst`` knows which of its states the sender can build the pair's rows from
-    at a later step (``agent.admm``: rows agreed ahead).
+    at a later step (``agent.admm``: rows agreed ahead). ``age_s``: the age (s) the sender's
+    rows of the pair were built for (the sample's age bound plus the states' age): the ends
+    trade rows only when it is the same too.
     """
 
     step: int = Field(ge=0)
@@ -194,7 +197,7 @@ class ShareBundle(Message):
         entries = tuple(ShareEntry.model_construct(
             _fields_set=set(_SHARE_ENTRY_FIELDS), dst=r.dst, history=r.history, ack=r.ack,
             converged=r.converged, settled=r.settled, done=r.done, stamps=r.stamps,
-            holds=r.holds)
+            holds=r.holds, age_s=r.age_s)
             for r in rounds)
         if state is None:
             return ShareBundle.model_construct(_fields_set={"step", "src", "entries"},
@@ -222,7 +225,7 @@ class ShareBundle(Message):
         return ShareRound.model_construct(
             _fields_set=set(_SHARE_ROUND_FIELDS), step=self.step, src=self.src, dst=e.dst,
             history=e.history, ack=e.ack, converged=e.converged, settled=e.settled,
-            done=e.done, stamps=e.stamps, holds=e.holds)
+            done=e.done, stamps=e.stamps, holds=e.holds, age_s=e.age_s)
 
 
 _SHARE_ROUND_FIELDS = frozenset(ShareRound.model_fields)

@@ -12,7 +12,8 @@ The second test gives every robot its own knowledge of the others: states of dif
 (some lost, some a step or three old), so the ends of a pair may build their rows from other
 states, renegotiate mid-step to the older ones, decide the coupling differently, or take a
 lost neighbour whole; each knows, from acks some of which are lost, which of its states the
-others hold, so some pairs are agreed ahead from older states. Whatever each end knows and
+others hold, so some pairs are agreed ahead from older states; a robot that missed its sample
+plans with an older age bound than the others. Whatever each end knows and
 whatever the order of events, every pair is kept while both ends report ``ok``: either the
 collision rows one end built hold for the committed controls, or that end took the half split
 of rows agreed ahead and the other end's own rows (or its reach test, for a state it holds)
@@ -181,10 +182,14 @@ def test_states_of_different_ages_and_disagreeing_ends_break_no_row(
                    for j in range(n) if j != i}
         states = peers[i].assemble(STEP, lost)
         held.append(set(states.held()))
+        # The sample's age bound: one per step, but a robot that missed the step's sample
+        # plans with the last one it got (and agrees nothing ahead).
+        missed = data.draw(st.booleans()) and data.draw(st.booleans())
         pool += r.begin_step(STEP, STEP * dt, states.p, states.v, uncooperative=lost,
-                             u_des=case.u_des[i], visible=states.held(), stamps=states.stamps,
+                             u_des=case.u_des[i], age_s=2 * dt if missed else dt,
+                             visible=states.held(), stamps=states.stamps,
                              staleness_s=states.staleness_s, common=peers[i].common,
-                             holds=peers[i].held_steps, held_by=held_by)
+                             holds=peers[i].held_steps, held_by=None if missed else held_by)
     results = _play(data, robots, pool)
 
     def keeps(robot: RobotAdmm, j: int, du: FloatArray) -> bool:
