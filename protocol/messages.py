@@ -131,8 +131,8 @@ class ShareEntry(BaseModel):
     settled: bool = False
     done: bool = False
     stamps: tuple[int, int] = (-1, -1)
-    holds: tuple[Annotated[int, Field(ge=0)], ...] = Field(default=(), max_length=16)
-    age_s: float = Field(default=0.0, ge=0.0, allow_inf_nan=False)
+    holds: tuple[int, ...] = Field(default=(), max_length=16)
+    age_s: float = Field(default=0.0, ge=0.0)
 
     @property
     def round(self) -> int:

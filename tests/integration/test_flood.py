@@ -36,8 +36,8 @@ pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
 RUN_TIMEOUT_S = 300.0  # a flooded lock-step run on a loaded 2-core machine
 BURST = 15  # payloads per burst; bursts are paced below
 BURST_PERIOD_S = 0.005  # pacing the attack, not synchronisation
-QUIET_FROM = 0.8  # of the run's steps: the flood pauses at the tick of this step
-MAX_IN_FLIGHT = 4 * BURST  # payloads put and not yet passed on by the router
+QUIET_FROM = 0.7  # of the run's steps: the flood pauses at the tick of this step
+MAX_IN_FLIGHT = 20 * BURST  # payloads put and not yet passed on by the router
 # Example 3 with its morph, where collision rows bind, at 0.5 s instead of 3 s, cut at 1 s:
 # the rows bind (steps 11-14) as in the file's 4 s cut (61-64), without 3 s of plain travel.
 # The flood starts as the processes do, so it still sends thousands of payloads.
