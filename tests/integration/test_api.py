@@ -1,7 +1,7 @@
 """The API's run of processes ends completely however its block is left: an exception in the
 block, or the task running it cancelled, stops the run as Ctrl-C stops ``safeform run``
 (every process reaped, the record and the summary written, ``exit: interrupted``), and
-nothing of it is left running. Two robots in lock-step, the block left at step 5 of 600."""
+nothing of it is left running. Two robots in lock-step, the block left at step 5 of 12,000."""
 
 from __future__ import annotations
 
@@ -18,8 +18,10 @@ from tests.support import make_scenario
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
 
-# Long enough that the run is still going when the block is left at step 5.
-DURATION_S = 30.0
+# Long enough that the run is still going when the block is left at step 5, however loaded
+# the machine (two robots in lock-step run hundreds of steps a second; 600 were once done
+# before the block saw step 5).
+DURATION_S = 600.0
 
 
 class Boom(Exception):
