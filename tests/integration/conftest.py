@@ -1,4 +1,6 @@
-"""Fixtures of the integration tests (the harness is in ``harness.py``)."""
+"""Fixtures of the integration tests (the harness is in ``harness.py``), and their one
+``xdist_group``: under ``pytest -n 2 --dist loadgroup`` they run one at a time on one worker
+(each keeps about a core busy with its processes), while the other worker takes the rest."""
 
 from __future__ import annotations
 
@@ -6,6 +8,7 @@ from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
 
+import pytest
 import pytest_asyncio
 
 from tests.integration.harness import Launcher
@@ -27,3 +30,10 @@ async def launcher(tmp_path: Path) -> AsyncIterator[Launcher]:
         yield launcher
     finally:
         await launcher.close()
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    here = Path(__file__).parent
+    for item in items:
+        if item.path.is_relative_to(here):
+            item.add_marker(pytest.mark.xdist_group("processes"))

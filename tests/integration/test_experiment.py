@@ -1,7 +1,7 @@
 """``safeform experiment`` with real processes (issue 4): a grid of one latency (20 ms) and
-two drop rates (0 and 30 %) in real-time mode, one seed, on example 3 with its morph (where collision rows bind)
-moved to 0.5 s and cut at 1 s; every cell must be collision-free, and the CSV, the markdown
-table and the heat map must be written."""
+two drop rates (0 and 30 %) in real-time mode, one seed, on example 3 with its morph (where
+collision rows bind) moved to 0.5 s and cut at 1 s; every cell must be collision-free, and
+the CSV, the markdown table and the heat map must be written."""
 
 from __future__ import annotations
 
