@@ -14,8 +14,10 @@ Commit rule (safe at any round count and under any loss, delay, duplication or r
 per pair, ``B`` is the latest round whose ``z`` this end computed, ``A`` the latest computed
 round the other end has acked (an ack names the one round the acker has *computed* ``z`` for
 last, so both ends hold ``z^A``, bit for bit: both add the same two values in the same order).
-Candidates ``S = {z^k : A <= k <= B}``, or, with no ``A``, every computed ``z^k`` plus the half
-split ``b/2``. The first end enforces ``max(S)``, the second ``min(S)``.
+Candidates ``S = {z^k : A <= k <= B}``, or, with no ``A``, every computed ``z^k`` plus the
+initial split (``agent.hocbf.initial_split``: ``b`` in proportion to the two robots' input
+bounds, ``b/2`` between robots of one bound). The first end enforces ``max(S)``, the second
+``min(S)``.
 
 Invariant: every ack an end ever sends names a round it computed before its commit, so at most
 the ``B`` its commit uses. (An early ack may name a round below that end's ``A``; the proof
@@ -24,7 +26,8 @@ exists). ``A_i`` is a round ``j`` acked, so ``j`` computed it before its commit 
 ``A_i <= B_j``; with ``A_j <= A_i`` it lies in ``S_j = [A_j, B_j]`` (or ``S_j`` holds every
 computed round). It lies in ``S_i`` by definition. So both sets hold ``z^{A_i}``, the first end
 enforces at least it and the second at most it: ``t_first >= t_second``, and the row holds
-whatever each end's own slack. With no ``A`` at either end both sets hold the half split.
+whatever each end's own slack. With no ``A`` at either end both sets hold the initial split
+(both ends compute it from the same row and the same two bounds).
 
 How the invariant is kept. Before a commit, an ack names the latest computed round, which is at
 most the ``B`` the commit will use (``computed`` only grows). At ``commit`` the machine freezes
@@ -49,10 +52,11 @@ the same row bit for bit, which they do exactly when both built it from the same
 the pair *agrees* at an end once that end got a message of the other's with the same stamps
 and the same number of rows (the same coupling decision). An end whose pair agrees commits
 by the rule above. Any other end (nothing came, other stamps or rows heard, the other end
-withdrew) takes every row of the pair whole: the first end enforces ``g.u_i >= b + u_max``,
-the second ``g.u_j <= -u_max - b``, which keeps the row against any control of the other
-within its bound, whatever the other end enforces. Not even a pair built from both states of
-the step itself may keep the half split without a message: the other end may hold no state
+withdrew) takes every row of the pair whole: the first end enforces ``g.u_i >= b + u_max_j``,
+the second ``g.u_j <= -u_max_i - b`` (each assumes the other's own bound,
+``protocol.fleet``), which keeps the row against any control of the other within its bound,
+whatever the other end enforces. Not even a pair built from both states of the step itself
+may keep the initial split without a message: the other end may hold no state
 of this robot at all (every one lost), and then it has no row with it to take
 (``tests/property/test_interleavings.py`` found that case: 1.07 m/s^2 of violation). An
 end that gets older stamps than its own rebuilds the pair from them (``PeerStates`` keeps a
@@ -76,6 +80,7 @@ from agent.hocbf import (
     CouplingRow,
     HocbfGains,
     LocalRow,
+    initial_split,
     input_polytope,
     noncooperative_row,
     obstacle_rows,
@@ -114,6 +119,8 @@ class _Pair:
     b: FloatArray
     z: FloatArray
     w: FloatArray
+    split: FloatArray  # the initial split of ``b`` by authority (``hocbf.initial_split``)
+    other_u_max_mps2: float  # the other robot's own input bound, for a row taken whole
     own_t: dict[int, FloatArray] = field(default_factory=dict)
     own_v: dict[int, FloatArray] = field(default_factory=dict)
     own_flags: dict[int, tuple[bool, ...]] = field(default_factory=dict)
@@ -130,16 +137,14 @@ class _Pair:
     disagreed: bool = False  # the other end built other rows, or none: never agrees
     renegotiating: bool = False  # moving to the other end's older states: rounds wait
 
-    def half_split(self) -> FloatArray:
-        return self.b / 2.0
-
-    def whole_share(self, u_max_mps2: float) -> FloatArray:
-        """The share that keeps every collision row whatever the other end does within
-        ``u_max``; a soft formation row keeps its half split (it yields anyway, and taken
+    def whole_share(self) -> FloatArray:
+        """The share that keeps every collision row whatever the other end does within its
+        own bound; a soft formation row keeps its initial split (it yields anyway, and taken
         whole at both ends it would pull the pair apart with all it has)."""
         hard = np.array([r.kind == "collision" for r in self.rows], dtype=bool)
-        whole = self.b + u_max_mps2 if self.first else np.full(len(self.b), -u_max_mps2)
-        share: FloatArray = np.where(hard, whole, self.half_split())
+        u_other = self.other_u_max_mps2
+        whole = self.b + u_other if self.first else np.full(len(self.b), -u_other)
+        share: FloatArray = np.where(hard, whole, self.split)
         return share
 
     def latest_computed(self) -> int:
@@ -204,7 +209,9 @@ class RobotAdmm:
         self.formation_adj = formation_neighbours(scenario.formation_edges(), self.n)
         self.f_neighbours = self.formation_adj[robot]
         self.others = [j for j in range(self.n) if j != robot]
-        polytope = input_polytope(self.dim, self.safety.input_facets, self.safety.u_max_mps2)
+        self.fleet = scenario.fleet()
+        self.u_max_mps2 = float(self.fleet.u_max_mps2[robot])  # this robot's own bound
+        polytope = input_polytope(self.dim, self.safety.input_facets, self.u_max_mps2)
         self.kc, self.kf = scenario.max_neighbours(), len(self.f_neighbours)
         self.n_obstacles = len(scenario.obstacles)
         # Robots handled alone (uncoupled but close, or lost): padded like the shares, so the
@@ -312,7 +319,7 @@ class RobotAdmm:
                 ref_nom = self.schedule.at(t_nom)
             u_des = nominal_control(self.robot, p_nom, v_nom, ref_nom,
                                     [j for j in self.f_neighbours if j in held],
-                                    self.scenario.nominal, self.safety.u_max_mps2)
+                                    self.scenario.nominal, self.u_max_mps2)
             if self.scenario.goals is not None:
                 u_des = u_des + self._deadlock_push(t_nom, p_nom[self.robot],
                                                     v_nom[self.robot])
@@ -322,7 +329,7 @@ class RobotAdmm:
         self._nominal_failed = not bool(np.all(np.isfinite(self.u_des)))
         if self._nominal_failed:
             self.u_des = braking_mps2(v[self.robot], self.scenario.nominal.kd_per_s,
-                                      self.safety.u_max_mps2)
+                                      self.u_max_mps2)
         if stamps is None:
             stamps = np.full(self.n, step, dtype=np.int64)
         if staleness_s is None:
@@ -384,11 +391,12 @@ class RobotAdmm:
             stamps = (common_step, common_step)
             age_s = st.age_s + (st.step - common_step) * self.scenario.dt_s
         is_edge = j in self.f_neighbours
+        bounds = self.fleet.pair(lo, hi)
         rows = pair_rows(lo, hi, pair_p, pair_v, self.safety, self.gains,
                          st.offsets if is_edge else None,
                          collision=j in st.partners_coupled,
                          disturbance_mps2=self.disturbance_mps2, age_s=age_s,
-                         dt_s=self.scenario.dt_s)
+                         dt_s=self.scenario.dt_s, pair=bounds)
         kc = self.kc
         first = self.robot == lo
         sign = 1.0 if first else -1.0
@@ -401,6 +409,7 @@ class RobotAdmm:
             else:
                 self._soft[slot - kc] = slot_row
         b = np.array([r.b for r in rows])
+        split = initial_split(b, bounds)
         mem = self._memory.get(j)
         if mem is not None and len(mem.b) == len(b):
             # Warm start: last step's consensus, shifted by half the change of b.
@@ -408,8 +417,8 @@ class RobotAdmm:
             # the fewest rounds (ex2: mean 4.4 vs 7.1 from a cold half split).
             z0, w0 = mem.z + (b - mem.b) / 2.0, mem.w.copy()
         else:
-            z0, w0 = b / 2.0, np.zeros(len(b))
-        return _Pair(j, first, rows, slots, b, z0, w0,
+            z0, w0 = split.copy(), np.zeros(len(b))
+        return _Pair(j, first, rows, slots, b, z0, w0, split, float(self.fleet.u_max_mps2[j]),
                      converged=np.zeros(len(rows), dtype=bool), stamps=stamps)
 
     def _load_qps(self) -> None:
@@ -425,7 +434,7 @@ class RobotAdmm:
         pair.computed.clear()
         if pair.frozen_at is None:
             pair.frozen_at = -1
-        pair.z = pair.whole_share(self.safety.u_max_mps2)
+        pair.z = pair.whole_share()
         pair.w = np.zeros(len(pair.rows))
 
     def apply_command(self, command: Command) -> str | None:
@@ -463,10 +472,8 @@ class RobotAdmm:
         """Obstacle rows, then the rows of every uncoupled robot that could still collide."""
         i = self.robot
         ages = self._ages_s
-        rows = obstacle_rows(i, t_s, p[i], v[i], self.scenario, self.gains, float(ages[i]))
-        u_max = self.safety.u_max_mps2
-        # The other robot may also be pushed by the disturbance: its worst is u_max + dist.
-        worst_other = u_max + self.disturbance_mps2
+        rows = obstacle_rows(i, t_s, p[i], v[i], self.scenario, self.gains, self.fleet,
+                             float(ages[i]))
         others = self.others if visible is None else sorted(set(visible) - {i})
         # The one loop over every other robot: a vectorised conservative test first
         # (``sim.reach.could_bind``), exact rows only for the robots it keeps. It never drops a
@@ -478,16 +485,23 @@ class RobotAdmm:
             oldest_s = float(np.max(np.maximum(ages[ids], ages[i])))
             keep = could_bind(p[i] - p[ids], v[i] - v[ids], self.safety, self.gains.a1,
                               self.gains.a2, self.disturbance_mps2, oldest_s,
-                              self.scenario.dt_s)
+                              self.scenario.dt_s, barrier_m=self.fleet.barrier_to_m(i, ids),
+                              closing_accel_mps2=self.fleet.closing_to_mps2(i, ids))
             candidates = [int(j) for j in ids[keep]]
         alone: list[LocalRow] = []
         for j in candidates:
             pair_age_s = float(max(ages[i], ages[j]))
-            d_pair = pair_distance_m(self.safety, v[i] - v[j], pair_age_s, self.scenario.dt_s)
+            bounds = self.fleet.pair(i, j)
+            d_pair = pair_distance_m(self.safety, v[i] - v[j], pair_age_s, self.scenario.dt_s,
+                                     bounds)
+            # The other robot may also be pushed by the disturbance: its worst is its own
+            # u_max + dist.
+            worst_other = bounds.u_max_j_mps2 + self.disturbance_mps2
             g, b, h = noncooperative_row(i, j, p, v, d_pair, self.gains, worst_other)
             b += self.disturbance_mps2
             # b - worst_other + dist is the shared row's b with its 2 * dist margin.
-            if row_could_bind(b - worst_other + self.disturbance_mps2, u_max):
+            if row_could_bind(b - worst_other + self.disturbance_mps2,
+                              bounds.closing_accel_mps2):
                 alone.append(LocalRow(i, "noncooperative", j, g, b, h))
         alone.sort(key=lambda r: -r.b)  # most demanding first, as before slots were per robot
         self._fit_local_slots(len(alone))
@@ -714,7 +728,7 @@ class RobotAdmm:
         """The share this end enforces for ``pair`` under the anytime-safe rule: the whole
         row where the pair did not agree (module docstring)."""
         if pair.disagreed or not pair.agreed:
-            return pair.whole_share(self.safety.u_max_mps2)
+            return pair.whole_share()
         computed = pair.computed
         if computed:
             b_round = max(computed)
@@ -723,9 +737,9 @@ class RobotAdmm:
                 a_round = max(acked)
                 cands = [computed[k] for k in computed if a_round <= k <= b_round]
             else:
-                cands = [*computed.values(), pair.half_split()]
+                cands = [*computed.values(), pair.split]
         else:
-            cands = [pair.half_split()]
+            cands = [pair.split]
         stack: FloatArray = np.stack(cands)
         share: FloatArray = stack.max(axis=0) if pair.first else stack.min(axis=0)
         return share
@@ -748,7 +762,7 @@ class RobotAdmm:
             # Never a non-finite control: brake within the input bound, reported infeasible.
             if not np.all(np.isfinite(u)):
                 u = braking_mps2(self._v_self, self.scenario.nominal.kd_per_s,
-                                 self.safety.u_max_mps2)
+                                 self.u_max_mps2)
                 if not np.all(np.isfinite(u)):
                     u = np.zeros(self.dim)
             status = "infeasible"

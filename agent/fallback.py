@@ -86,8 +86,8 @@ def braking_nominal(v_self: FloatArray, kd_per_s: float) -> FloatArray:
 def withdrawal(robot: int, step: int, others: Sequence[int]) -> list[ShareRound]:
     """``done`` messages with no values: this robot takes no part in step ``step``'s rounds.
     A receiver freezes its pair with this robot before any round is computed and enforces its
-    half of the split (``agent.admm``: no computed round, so the half split is the only
-    candidate)."""
+    share of the initial split (``agent.admm``: no computed round, so the initial split is
+    the only candidate)."""
     return [ShareRound(step=step, src=robot, dst=j, history=(), ack=-1, converged=(),
                        done=True) for j in others if j != robot]
 

@@ -13,6 +13,11 @@ the row with u_max = 2 m/s^2.
 
 Both ends of a pair compute its rows with this module from the same tick's states and the same
 reference, in the same order, so the rows agree bit for bit.
+
+Robots that differ (``protocol.fleet``): a pair's rows keep its own barrier distance (the two
+radii plus the clearance) with margins sized by the two robots' own input bounds, an obstacle
+row keeps the robot's own radius and bound, and a row taken alone assumes the other robot's
+own bound; ``initial_split`` splits a shared row by the two robots' authority.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from typing import Literal
 import numpy as np
 
 from protocol.arrays import FloatArray
+from protocol.fleet import Fleet, PairBounds
 from protocol.profiles import disc_centre_m
 from protocol.scenario import DiscObstacle, Safety, Scenario
 from sim.reach import blind_interval_s, dynamic_margin_m, pair_distance_m
@@ -100,7 +106,7 @@ def formation_row(d: FloatArray, w: FloatArray, delta: FloatArray, delta_d1: Flo
 def pair_rows(i: int, j: int, p: FloatArray, v: FloatArray, safety: Safety, gains: HocbfGains,
               offsets: tuple[FloatArray, FloatArray, FloatArray] | None,
               collision: bool = True, disturbance_mps2: float = 0.0,
-              age_s: float = 0.0, *, dt_s: float) -> list[CouplingRow]:
+              age_s: float = 0.0, *, dt_s: float, pair: PairBounds) -> list[CouplingRow]:
     """The rows of pair ``(i, j)``, ``i < j``, in canonical order: collision (when the pair is
     coupled), then formation.
 
@@ -109,7 +115,8 @@ def pair_rows(i: int, j: int, p: FloatArray, v: FloatArray, safety: Safety, gain
     row then asks for ``2 * disturbance`` more, so it holds for any disturbance in the bound.
     ``age_s`` bounds the age of the states (real-time mode): see ``dynamic_margin_m``. Both
     ends must pass the same value (it comes with the tick), or their rows would differ.
-    ``dt_s``: the control period, for the sampling margin (``blind_interval_s``).
+    ``dt_s``: the control period, for the sampling margin (``blind_interval_s``). ``pair``:
+    the pair's barrier distance and input bounds (``Fleet.pair(i, j)``).
     """
     if not i < j:
         raise ValueError(f"pair rows are built lower id first, got ({i}, {j})")
@@ -117,7 +124,7 @@ def pair_rows(i: int, j: int, p: FloatArray, v: FloatArray, safety: Safety, gain
     w = v[i] - v[j]
     rows = []
     if collision:
-        g, b, h = collision_row(d, w, pair_distance_m(safety, w, age_s, dt_s), gains)
+        g, b, h = collision_row(d, w, pair_distance_m(safety, w, age_s, dt_s, pair), gains)
         rows.append(CouplingRow(i, j, "collision", g, b + 2.0 * disturbance_mps2, h))
     if offsets is not None:
         r0, r1, r2 = offsets
@@ -195,7 +202,8 @@ def noncooperative_row(i: int, j: int, p: FloatArray, v: FloatArray, distance_m:
                        gains: HocbfGains, u_max_other_mps2: float) -> tuple[FloatArray, float,
                                                                             float]:
     """Robot ``i`` enforcing the pair row with ``j`` alone: ``j`` may do anything within its
-    input bound, so ``i`` takes the whole row plus ``max g.u_j = u_max`` (``|g| = 1``)."""
+    own input bound, so ``i`` takes the whole row plus ``max g.u_j = u_max_other_mps2``
+    (``|g| = 1``; ``j``'s own bound, plus its disturbance when there is one)."""
     lo, hi = min(i, j), max(i, j)
     g, b, h = collision_row(p[lo] - p[hi], v[lo] - v[hi], distance_m, gains)
     sign = 1.0 if i == lo else -1.0
@@ -203,17 +211,18 @@ def noncooperative_row(i: int, j: int, p: FloatArray, v: FloatArray, distance_m:
 
 
 def obstacle_rows(robot: int, t_s: float, p: FloatArray, v: FloatArray, scenario: Scenario,
-                  gains: HocbfGains, age_s: float = 0.0) -> list[LocalRow]:
+                  gains: HocbfGains, fleet: Fleet, age_s: float = 0.0) -> list[LocalRow]:
     """One row per obstacle of the scenario, for robot ``robot`` at ``p, v`` (its own state).
 
-    Robots are discs of diameter ``d_min``: the clearance to an obstacle's surface is
-    ``d_min / 2`` plus the constant allowance plus what the robot can close over its blind
-    interval (``blind_interval_s``: the state's age and one step). Moving discs are at
-    ``centre + velocity t``. The disturbance bound adds its margin (the obstacle itself is not
-    disturbed).
+    Robots are discs of their own radius (``fleet``; ``d_min / 2`` by default): the clearance
+    to an obstacle's surface is that radius plus the constant allowance plus what the robot
+    can close over its blind interval (``blind_interval_s``: the state's age and one step)
+    within its own bound. Moving discs are at ``centre + velocity t``. The disturbance bound
+    adds its margin (the obstacle itself is not disturbed).
     """
     safety = scenario.safety
-    robot_radius = safety.d_min_m / 2.0 + safety.sampling_margin_m
+    robot_radius = float(fleet.radius_m[robot]) + safety.sampling_margin_m
+    u_max = float(fleet.u_max_mps2[robot])
     blind_s = blind_interval_s(age_s, scenario.dt_s)
     rows = []
     for k, obs in enumerate(scenario.obstacles):
@@ -221,21 +230,32 @@ def obstacle_rows(robot: int, t_s: float, p: FloatArray, v: FloatArray, scenario
             vel = np.zeros(scenario.dim) if obs.velocity_mps is None else np.asarray(
                 obs.velocity_mps, dtype=np.float64)
             centre = disc_centre_m(obs, t_s)
-            margin = dynamic_margin_m(float(np.linalg.norm(v - vel)), blind_s, safety.u_max_mps2)
+            margin = dynamic_margin_m(float(np.linalg.norm(v - vel)), blind_s, u_max)
             g, b, h = disc_obstacle_row(p, v, centre, vel,
                                         obs.radius_m + robot_radius + margin, gains)
         else:
-            margin = dynamic_margin_m(float(np.linalg.norm(v)), blind_s, safety.u_max_mps2)
+            margin = dynamic_margin_m(float(np.linalg.norm(v)), blind_s, u_max)
             g, b, h = polygon_obstacle_row(p, v, np.asarray(obs.vertices_m, dtype=np.float64),
                                            robot_radius + margin, gains)
         rows.append(LocalRow(robot, "obstacle", k, g, b + scenario.disturbance.max_mps2, h))
     return rows
 
 
-def row_could_bind(b: float, u_max_mps2: float) -> bool:
-    """A pair row ``g.(u_i - u_j) >= b`` holds for *any* controls within ``u_max`` when
-    ``b <= -2 u_max``; otherwise some controls could break it."""
-    return b > -2.0 * u_max_mps2
+def row_could_bind(b: float, closing_accel_mps2: float) -> bool:
+    """A pair row ``g.(u_i - u_j) >= b`` holds for *any* controls within the two robots' bounds
+    when ``b <= -(u_max_i + u_max_j)`` (``closing_accel_mps2``); otherwise some controls
+    could break it."""
+    return b > -closing_accel_mps2
+
+
+def initial_split(b: FloatArray, pair: PairBounds) -> FloatArray:
+    """The share ``t`` of rows ``g.(u_i - u_j) >= b`` (``i < j``, ``pair = Fleet.pair(i, j)``)
+    before any round: by authority, ``t = b u_max_i / (u_max_i + u_max_j)``, so ``i`` takes
+    ``t`` and ``j`` takes ``b - t`` in proportion to what each can do (``b / 2``, the half
+    split, between robots of one bound: ``u / (u + u) == 0.5`` exactly). Both ends compute
+    it from the same row and the same bounds, so it is the same number at both."""
+    out: FloatArray = np.asarray(b, dtype=np.float64) * pair.authority_i
+    return out
 
 
 def row_slack(row: CouplingRow, u_i: FloatArray, u_j: FloatArray) -> float:

@@ -12,9 +12,10 @@ assembles (``PeerStates.assemble``) one state per robot it has heard of, each wi
   (``sim.reach.dynamic_margin_m``: whatever the robot did meanwhile within ``u_max``, the
   distance falls short of the straight-line prediction by at most that);
 - a robot that left the run (its liveliness token went away) gets no controls any more, and
-  a robot without controls is braked by the world (``-kd v`` within ``u_max``: the sim's rule,
-  a real robot's low-level watchdog), so its state is moved on with that braking law, and its
-  age counts only up to ``LOST_AGE_CAP_S`` (when exactly the braking started is not known).
+  a robot without controls is braked by the world (``-kd v`` within its own ``u_max``: the
+  sim's rule, a real robot's low-level watchdog), so its state is moved on with that braking
+  law, and its age counts only up to ``LOST_AGE_CAP_S`` (when exactly the braking started is
+  not known).
 
 A pair's rows are built from both robots' states of one step (``PeerStates.common``, a few
 steps of each robot are kept), and the two ends trade them only when they built them from the
@@ -71,12 +72,14 @@ class PeerStates:
     """The freshest state of every other robot (see the module docstring)."""
 
     def __init__(self, n_robots: int, dim: int, dt_s: float, kd_per_s: float,
-                 u_max_mps2: float) -> None:
+                 u_max_mps2: float | FloatArray) -> None:
+        """``u_max_mps2``: every robot's input bound (N,), or one for all."""
         self.n = n_robots
         self.dim = dim
         self.dt_s = dt_s
         self.kd_per_s = kd_per_s
-        self.u_max_mps2 = u_max_mps2
+        self.u_max_mps2 = np.broadcast_to(np.asarray(u_max_mps2, dtype=np.float64),
+                                          (n_robots,))
         self._step = np.full(n_robots, -1, dtype=np.int64)
         self._p = np.full((n_robots, dim), np.nan)
         self._v = np.full((n_robots, dim), np.nan)
@@ -122,7 +125,7 @@ class PeerStates:
             k = int(steps_old[j])
             if int(j) in lost:
                 p[j], v[j] = brake_propagate(p[j], v[j], k, self.dt_s, self.kd_per_s,
-                                             self.u_max_mps2)
+                                             float(self.u_max_mps2[j]))
                 staleness[j] = min(staleness[j], LOST_AGE_CAP_S)
             else:
                 p[j] = p[j] + v[j] * (k * self.dt_s)

@@ -7,8 +7,9 @@ fast enough collide while every row reports feasible. So the launcher refuses su
 load time (``safeform run --allow-unsafe-start`` runs it anyway, for recovery studies).
 
 The rows are those of ``agent.hocbf`` at step 0: the pair distance with its margins
-(``sim.reach.pair_distance_m``, age 0: nothing is stale before the first tick, plus one held step)
-and the obstacle rows with their clearance (``hocbf.obstacle_rows``). This module lives in
+(``sim.reach.pair_distance_m``, age 0: nothing is stale before the first tick, plus one held step;
+each pair's own barrier distance and bounds, ``protocol.fleet``) and the obstacle rows with
+their clearance (``hocbf.obstacle_rows``, each robot's own radius). This module lives in
 ``agent`` because it needs that math; ``protocol`` may not import it.
 """
 
@@ -21,6 +22,7 @@ import numpy as np
 
 from agent import hocbf
 from protocol.arrays import FloatArray
+from protocol.fleet import Fleet, PairBounds
 from protocol.scenario import DiscObstacle, Scenario
 from sim import reach
 
@@ -43,7 +45,8 @@ def _closing(d: FloatArray, w: FloatArray) -> float:
     return -float(d @ w) / norm if norm > 0 else 0.0
 
 
-def _fastest_safe_closing_mps(d: FloatArray, w: FloatArray, sc: Scenario) -> float:
+def _fastest_safe_closing_mps(d: FloatArray, w: FloatArray, sc: Scenario,
+                              pair: PairBounds) -> float:
     """The largest closing speed, with ``w``'s other components kept, at which the pair still
     starts inside the safe set (the margins grow with ``|w|``, so it is found by bisection:
     ``psi1`` only falls as the closing speed grows)."""
@@ -52,7 +55,7 @@ def _fastest_safe_closing_mps(d: FloatArray, w: FloatArray, sc: Scenario) -> flo
 
     def psi1(closing: float) -> float:
         w_c = across - closing * unit
-        dist = reach.pair_distance_m(sc.safety, w_c, 0.0, sc.dt_s)
+        dist = reach.pair_distance_m(sc.safety, w_c, 0.0, sc.dt_s, pair)
         h = float(d @ d) - dist * dist
         return 2.0 * float(d @ w_c) + sc.safety.alpha1_per_s * h
 
@@ -65,27 +68,36 @@ def _fastest_safe_closing_mps(d: FloatArray, w: FloatArray, sc: Scenario) -> flo
     return lo
 
 
-def _pair(i: int, j: int, p: FloatArray, v: FloatArray, sc: Scenario) -> StartViolation | None:
+def _pair(i: int, j: int, p: FloatArray, v: FloatArray, sc: Scenario,
+          fleet: Fleet) -> StartViolation | None:
     safety = sc.safety
     alpha1 = safety.alpha1_per_s
     d, w = p[i] - p[j], v[i] - v[j]
-    distance_m = reach.pair_distance_m(safety, w, 0.0, sc.dt_s)
+    bounds = fleet.pair(i, j)
+    distance_m = reach.pair_distance_m(safety, w, 0.0, sc.dt_s, bounds)
     h = float(d @ d) - distance_m * distance_m
     psi1 = 2.0 * float(d @ w) + alpha1 * h
     if h >= 0.0 and psi1 >= 0.0:
         return None
     dist = math.sqrt(float(d @ d))
-    margin_m = distance_m - safety.d_min_m
+    margin_m = distance_m - bounds.barrier_m
     if h < 0.0:
         need_d_min = dist - margin_m
-        need = (f"they need to start at least {distance_m:.3f} m apart (d_min_m "
-                f"{safety.d_min_m:g} + {margin_m:.3f} m of margins)")
-        need += (f", or safety.d_min_m <= {need_d_min:.3f}" if need_d_min > 0 else "")
+        if fleet.homogeneous and safety.clearance_m == 0.0 \
+                and bounds.barrier_m == safety.d_min_m:
+            need = (f"they need to start at least {distance_m:.3f} m apart (d_min_m "
+                    f"{safety.d_min_m:g} + {margin_m:.3f} m of margins)")
+            need += (f", or safety.d_min_m <= {need_d_min:.3f}" if need_d_min > 0 else "")
+        else:
+            need = (f"they need to start at least {distance_m:.3f} m apart (barrier distance "
+                    f"{bounds.barrier_m:g} m: radii {float(fleet.radius_m[i]):g} + "
+                    f"{float(fleet.radius_m[j]):g} + clearance {safety.clearance_m:g}, + "
+                    f"{margin_m:.3f} m of margins)")
         text = (f"robots {i} and {j} start {dist:.3f} m apart, inside the barrier "
                 f"(h = {h:.3g} m^2 < 0): {need}")
     else:
         closing = _closing(d, w)
-        max_closing = _fastest_safe_closing_mps(d, w, sc)
+        max_closing = _fastest_safe_closing_mps(d, w, sc, bounds)
         text = (f"robots {i} and {j} start {dist:.3f} m apart closing at {closing:.3f} m/s, "
                 f"outside the barrier's safe set (h' + alpha1 h = {psi1:.3g} m^2/s < 0 with "
                 f"h = {h:.3g} m^2, h' = {2.0 * float(d @ w):.3g} m^2/s): their closing speed "
@@ -94,11 +106,12 @@ def _pair(i: int, j: int, p: FloatArray, v: FloatArray, sc: Scenario) -> StartVi
     return StartViolation("pair", (i, j), h, psi1, text)
 
 
-def _obstacles(i: int, p: FloatArray, v: FloatArray, sc: Scenario) -> list[StartViolation]:
+def _obstacles(i: int, p: FloatArray, v: FloatArray, sc: Scenario,
+               fleet: Fleet) -> list[StartViolation]:
     gains = hocbf.HocbfGains.from_safety(sc.safety)
     alpha1 = sc.safety.alpha1_per_s
     out = []
-    for row in hocbf.obstacle_rows(i, 0.0, p[i], v[i], sc, gains, age_s=0.0):
+    for row in hocbf.obstacle_rows(i, 0.0, p[i], v[i], sc, gains, fleet, age_s=0.0):
         obs = sc.obstacles[row.source]
         if isinstance(obs, DiscObstacle):
             centre = np.asarray(obs.centre_m, dtype=np.float64)
@@ -123,8 +136,8 @@ def _obstacles(i: int, p: FloatArray, v: FloatArray, sc: Scenario) -> list[Start
         elif row.h < 0.0:
             where = (f"starts {gap_m:.3f} m from {what}, inside its barrier (h = "
                      f"{row.h:.3g} < 0): it needs a clearance of at least "
-                     f"{sc.safety.d_min_m / 2.0 + sc.safety.sampling_margin_m:.3f} m "
-                     f"(d_min_m / 2 + sampling margin)")
+                     f"{float(fleet.radius_m[i]) + sc.safety.sampling_margin_m:.3f} m "
+                     f"(its radius + sampling margin)")
         else:
             where = (f"starts {gap_m:.3f} m from {what} moving towards it too fast (h' + "
                      f"alpha1 h = {psi1:.3g} < 0 with h = {row.h:.3g}): it must approach "
@@ -141,9 +154,10 @@ def start_violations(sc: Scenario) -> list[StartViolation]:
     if p.shape != (n, sc.dim) or v.shape != (n, sc.dim):  # the scenario validators ensure it
         raise ValueError(f"initial state has shape {p.shape} / {v.shape}, expected "
                          f"({n}, {sc.dim})")
+    fleet = sc.fleet()
     pairs = [x for i in range(n) for j in range(i + 1, n)
-             if (x := _pair(i, j, p, v, sc)) is not None]
-    obstacles = [x for i in range(n) for x in _obstacles(i, p, v, sc)]
+             if (x := _pair(i, j, p, v, sc, fleet)) is not None]
+    obstacles = [x for i in range(n) for x in _obstacles(i, p, v, sc, fleet)]
     pairs.sort(key=lambda x: min(x.h, x.psi1))
     obstacles.sort(key=lambda x: min(x.h, x.psi1))
     return pairs + obstacles

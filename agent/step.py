@@ -236,7 +236,7 @@ class RobotStep:
         self._max_rounds = max_rounds
         self.machine = RobotAdmm(robot_id, scenario, max_rounds=max_rounds)
         self.peers = PeerStates(scenario.n_robots, scenario.dim, scenario.dt_s,
-                                scenario.nominal.kd_per_s, scenario.safety.u_max_mps2)
+                                scenario.nominal.kd_per_s, scenario.fleet().u_max_mps2)
         self.phase = Phase.IDLE
         self.stop_reason = ""
         self.sent = self.received = self.dropped = 0

@@ -24,6 +24,7 @@ from pydantic import (
 )
 
 from protocol.arrays import FloatArray
+from protocol.fleet import Fleet
 from protocol.profiles import ScaleRotate, formation_goal_positions_m
 
 
@@ -231,12 +232,37 @@ class RandomPlacement(_Model):
     min_separation_m: float = Field(gt=0)
 
 
+PositiveFloat = Annotated[float, Field(gt=0)]
+
+
+class RobotClass(_Model):
+    """``count`` robots of one kind: a body radius and an input bound (each defaults to the
+    scenario's: ``safety.d_min_m / 2`` and ``safety.u_max_mps2``)."""
+
+    name: str = Field(min_length=1)
+    count: int = Field(ge=1)
+    radius_m: float | None = Field(default=None, gt=0)
+    u_max_mps2: float | None = Field(default=None, gt=0)
+
+
 class Robots(_Model):
+    """How many robots, where they start, and how they differ.
+
+    A fleet of different robots gives either per-robot lists (``radius_m``, ``u_max_mps2``:
+    one value per robot, in robot order) or named ``classes`` (robot ids in class order: the
+    first class's ``count`` robots are 0.., the next class's follow); not both. A robot given
+    nothing has radius ``safety.d_min_m / 2`` and bound ``safety.u_max_mps2``
+    (``protocol.fleet``: a homogeneous scenario keeps its barrier distance ``d_min_m``).
+    """
+
     count: int = Field(ge=1, le=200)
     initial: InitialShape | None = None
     positions_m: list[list[float]] | None = None
     random: RandomPlacement | None = None
     velocities_mps: list[list[float]] | None = None
+    radius_m: list[PositiveFloat] | None = None
+    u_max_mps2: list[PositiveFloat] | None = None
+    classes: list[RobotClass] | None = None
 
     @model_validator(mode="after")
     def _one_placement(self) -> Robots:
@@ -244,6 +270,23 @@ class Robots(_Model):
         if given != 1:
             raise ValueError("give exactly one of 'initial' (a named shape), 'positions_m' or "
                              "'random'")
+        for name in ("radius_m", "u_max_mps2"):
+            values = getattr(self, name)
+            if values is not None and len(values) != self.count:
+                raise ValueError(f"robots.{name} has {len(values)} values, robots.count is "
+                                 f"{self.count}")
+        if self.classes is not None:
+            if self.radius_m is not None or self.u_max_mps2 is not None:
+                raise ValueError("give robots.classes or per-robot robots.radius_m / "
+                                 "robots.u_max_mps2, not both")
+            total = sum(c.count for c in self.classes)
+            if total != self.count:
+                counts = " + ".join(f"{c.count} ({c.name})" for c in self.classes)
+                raise ValueError(f"robots.classes count {counts} = {total} robots, "
+                                 f"robots.count is {self.count}")
+            names = [c.name for c in self.classes]
+            if len(set(names)) != len(names):
+                raise ValueError(f"robots.classes names repeat: {names}")
         if self.positions_m is not None and len(self.positions_m) != self.count:
             raise ValueError(f"positions_m has {len(self.positions_m)} rows, count is {self.count}")
         if self.velocities_mps is not None and len(self.velocities_mps) != self.count:
@@ -262,12 +305,15 @@ class Safety(_Model):
     The collision HOCBF is ``psi2 = h'' + (alpha1 + alpha2) h' + alpha1 alpha2 h >= 0`` with
     ``h = |p_i - p_j|^2 - d^2``: two first-order class-K stages with gains ``alpha1`` and
     ``alpha2`` (1/s). ``alpha1 = alpha2`` makes the barrier dynamics critically damped.
-    ``d`` is ``d_min_m + sampling_margin_m`` plus what the pair can close over one held step
+    ``d`` is the pair's barrier distance (``protocol.fleet``: the two robots' radii plus
+    ``clearance_m``; ``d_min_m`` for two robots of the default radius ``d_min_m / 2``) plus
+    ``sampling_margin_m`` plus what the pair can close over one held step
     (and the state's age in real time) at its relative speed: the condition is imposed at the
     samples, the dt-derived margin covers what a zero-order-held control can do between them
     (``sim.reach.blind_interval_s``). ``sampling_margin_m`` is a constant allowance on top
-    (robot size tolerance, round-off). A ``dt_s`` whose margin at rest (``u_max dt^2``) exceeds
-    a quarter of ``d_min`` is refused.
+    (robot size tolerance, round-off). A ``dt_s`` whose margin at rest (``u_max dt^2``, with
+    the pair's mean bound) exceeds a quarter of some pair's barrier distance is refused.
+    ``u_max_mps2`` is the input bound of every robot not given its own (``Robots``).
     """
 
     d_min_m: float = Field(gt=0)
@@ -283,6 +329,9 @@ class Safety(_Model):
                     "row yields where holding it would cost more than W per m/s^2")
     u_max_mps2: float = Field(gt=0)
     input_facets: int = Field(default=16, ge=3, le=64)
+    clearance_m: float = Field(
+        default=0.0, ge=0,
+        description="gap (m) every pair of robot bodies keeps on top of their two radii")
 
 
 class Nominal(_Model):
@@ -484,6 +533,33 @@ class Scenario(_Model):
     def steps(self) -> int:
         return round(self.duration_s / self.dt_s)
 
+    def fleet(self) -> Fleet:
+        """Every robot's body radius and input bound (``protocol.fleet``)."""
+        n, safety = self.robots.count, self.safety
+        radius = np.full(n, safety.d_min_m / 2.0)
+        u_max = np.full(n, safety.u_max_mps2)
+        if self.robots.radius_m is not None:
+            radius = np.asarray(self.robots.radius_m, dtype=np.float64)
+        if self.robots.u_max_mps2 is not None:
+            u_max = np.asarray(self.robots.u_max_mps2, dtype=np.float64)
+        start = 0
+        for cls in self.robots.classes or []:
+            if cls.radius_m is not None:
+                radius[start:start + cls.count] = cls.radius_m
+            if cls.u_max_mps2 is not None:
+                u_max[start:start + cls.count] = cls.u_max_mps2
+            start += cls.count
+        return Fleet(radius, u_max, safety.clearance_m)
+
+    def robot_class(self, robot: int) -> str | None:
+        """The name of the class robot ``robot`` belongs to (None: no classes)."""
+        start = 0
+        for cls in self.robots.classes or []:
+            if start <= robot < start + cls.count:
+                return cls.name
+            start += cls.count
+        return None
+
     def max_neighbours(self) -> int:
         """Collision share slots per robot (the padding of the OSQP problems)."""
         others = self.robots.count - 1
@@ -662,8 +738,30 @@ MAX_SAMPLING_MARGIN_FRACTION = 0.25
 
 
 def _check_sampling_margin(sc: Scenario) -> None:
-    """A ``dt_s`` so long that the dt-derived sampling margin (``agent.hocbf``) swamps
-    ``d_min`` even between robots at rest is refused, with the longest dt that would do."""
+    """A ``dt_s`` so long that the dt-derived sampling margin (``agent.hocbf``) swamps a pair's
+    barrier distance even between robots at rest is refused, with the longest dt that would
+    do (the pair closing fastest for its barrier distance decides)."""
+    robots = sc.robots
+    default_fleet = (robots.radius_m is None and robots.u_max_mps2 is None
+                     and robots.classes is None and sc.safety.clearance_m == 0.0)
+    fleet = sc.fleet()
+    if not default_fleet and fleet.n >= 2:
+        closing = fleet.u_max_mps2[:, None] + fleet.u_max_mps2[None, :]
+        ratio = 0.5 * closing / fleet.barrier_matrix_m()
+        np.fill_diagonal(ratio, 0.0)
+        i, j = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
+        pair = fleet.pair(int(i), int(j))
+        margin_m = 0.5 * pair.closing_accel_mps2 * sc.dt_s * sc.dt_s
+        limit_m = MAX_SAMPLING_MARGIN_FRACTION * pair.barrier_m
+        if margin_m > limit_m:
+            longest_s = (limit_m / (0.5 * pair.closing_accel_mps2)) ** 0.5
+            raise ValueError(
+                f"dt_s = {sc.dt_s} s is too long for robots {min(i, j)} and {max(i, j)} "
+                f"(barrier distance {pair.barrier_m:.3f} m, u_max {pair.u_max_i_mps2:g} and "
+                f"{pair.u_max_j_mps2:g} m/s^2): one held step closes {margin_m:.3f} m between "
+                f"them at rest (the sampling margin), more than "
+                f"{MAX_SAMPLING_MARGIN_FRACTION:.0%} of it; use dt_s <= {longest_s:.3f} s")
+        return
     margin_m = sc.safety.u_max_mps2 * sc.dt_s * sc.dt_s
     limit_m = MAX_SAMPLING_MARGIN_FRACTION * sc.safety.d_min_m
     if margin_m > limit_m:

@@ -100,3 +100,17 @@ def segment_min_distance(p: FloatArray, v: FloatArray, u: FloatArray, dt_s: floa
     tau = (dt_s * np.arange(substeps + 1) / substeps)[:, None, None]
     q = p[None] + v[None] * tau + 0.5 * u[None] * tau * tau
     return float(np.linalg.norm(q[:, iu] - q[:, ju], axis=2).min())
+
+
+def segment_min_gap(p: FloatArray, v: FloatArray, u: FloatArray, dt_s: float,
+                    barrier_m: FloatArray, substeps: int = 8) -> float:
+    """Smallest ``|p_i - p_j| - barrier_m[i, j]`` over one ZOH step, at the instants of
+    ``segment_min_distance``: how far the closest pair came to its own barrier distance
+    (negative: inside it). ``barrier_m`` (N, N): each pair's (``protocol.fleet``)."""
+    iu, ju = np.triu_indices(len(p), k=1)
+    if len(iu) == 0:
+        return math.inf
+    tau = (dt_s * np.arange(substeps + 1) / substeps)[:, None, None]
+    q = p[None] + v[None] * tau + 0.5 * u[None] * tau * tau
+    gaps = np.linalg.norm(q[:, iu] - q[:, ju], axis=2) - barrier_m[iu, ju][None, :]
+    return float(gaps.min())

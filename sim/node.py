@@ -148,6 +148,7 @@ class SimNode:
         self.run_id = run
         self.n = scenario.n_robots
         self.dim = scenario.dim
+        self._u_max_mps2 = scenario.fleet().u_max_mps2  # each robot's own, for braking
         self.mode = scenario.mode
         self.channel = channel
         self.outbox = outbox
@@ -171,7 +172,7 @@ class SimNode:
                     setattr(self.counters, name, value)
         self.age = AgeBound(scenario.dt_s)
         self.latch = RealtimeLatch(self.n, scenario.dt_s, self.age,
-                                   lambda _robot, v_robot: self._braking(v_robot))
+                                   lambda robot, v_robot: self._braking(robot, v_robot))
         self.stopping = asyncio.Event()
         self.stop_reason = ""
         self._wake = asyncio.Event()  # a control arrived, a robot left, or stop
@@ -343,9 +344,10 @@ class SimNode:
         sc = self.scenario
         return disturbance_mps2(sc.seed, step, self.n, self.dim, sc.disturbance.max_mps2)
 
-    def _braking(self, v_robot: FloatArray) -> FloatArray:
+    def _braking(self, robot: int, v_robot: FloatArray) -> FloatArray:
+        """The world's braking control of ``robot``, within that robot's own bound."""
         sc = self.scenario
-        return braking_mps2(v_robot, sc.nominal.kd_per_s, sc.safety.u_max_mps2)
+        return braking_mps2(v_robot, sc.nominal.kd_per_s, float(self._u_max_mps2[robot]))
 
     # ------------------------------------------------------------------ the clock
 
@@ -525,7 +527,7 @@ class SimNode:
             if ctl is None:
                 self.counters.braked += 1
                 self.counters.refused += robot in self._refused
-                u[robot] = self._braking(v[robot])
+                u[robot] = self._braking(robot, v[robot])
             else:
                 u[robot] = np.asarray(ctl.u, dtype=np.float64)
         return u

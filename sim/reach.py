@@ -1,21 +1,21 @@
 """How far two robots can close while nobody acts, and beyond which separation a collision
 row between them cannot bind: the kinematics behind the barrier margins, pure numpy.
 
-The robots' barrier rows (``agent.hocbf``) keep every pair at ``pair_distance_m``: ``d_min``
-plus a constant allowance plus what the pair can close over its blind interval. The sim uses
-the same numbers to decide which states each robot needs (``sim.views``), and a robot uses
-``could_bind`` to skip, before computing a single row, every robot that is too far away to
-matter (its one O(N) loop); both only ever skip robots whose rows cannot bind, so neither
-changes a row that is built.
+The robots' barrier rows (``agent.hocbf``) keep every pair at ``pair_distance_m``: the pair's
+barrier distance (``protocol.fleet``: the two radii plus the clearance, ``d_min`` for two
+robots of the default size) plus a constant allowance plus what the pair can close over its
+blind interval with each robot within its own input bound. A robot uses ``could_bind`` to
+skip, before computing a single row, every robot that is too far away to matter (its one O(N)
+loop); it only ever skips robots whose rows cannot bind, so it changes no row that is built.
 
 Why a row cannot bind beyond ``reach_m``. A robot ``i`` that takes the collision row with
-``j`` alone enforces ``g.u_i >= b + u_max + delta`` with (``agent.hocbf.collision_row``)
+``j`` alone enforces ``g.u_i >= b + u_max_j + delta`` with (``agent.hocbf.collision_row``)
 ``b = (-2|w|^2 - a1 2 d.w - a2 (|d|^2 - D^2)) / (2 |d|) + 2 delta``; the row can bind only if
-``b > -2 u_max`` (below that any two controls within ``u_max`` satisfy it). Since
-``-2|w|^2 <= 0`` and ``-2 d.w <= 2 |d| |w|``, binding needs
-``a2 |d|^2 - (2 a1 |w| + 4 (u_max + delta)) |d| - a2 D^2 < 0``, i.e. ``|d|`` below the positive
-root of that quadratic: ``reach_m``. Both the root and ``D`` grow with ``|w|`` and with the
-state's age, so bounds on those give a conservative test.
+``b > -(u_max_i + u_max_j)`` (below that any two controls within their bounds satisfy it).
+Since ``-2|w|^2 <= 0`` and ``-2 d.w <= 2 |d| |w|``, binding needs
+``a2 |d|^2 - (2 a1 |w| + 2 (u_max_i + u_max_j) + 4 delta) |d| - a2 D^2 < 0``, i.e. ``|d|``
+below the positive root of that quadratic: ``reach_m``. Both the root and ``D`` grow with
+``|w|`` and with the state's age, so bounds on those give a conservative test.
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from protocol.arrays import FloatArray
+from protocol.fleet import PairBounds
 from protocol.scenario import Safety
 
 BoolArray = NDArray[np.bool_]
@@ -55,30 +56,35 @@ def blind_interval_s(age_s: float, dt_s: float) -> float:
 
 def dynamic_margin_m(relative_speed_mps: float, age_s: float, accel_bound_mps2: float) -> float:
     """How far a distance can shrink while nobody acts on a state ``age_s`` old:
-    ``|w| tau + a tau^2 / 2``, with ``a`` the bound on the relative acceleration (``2 u_max``
-    between two robots, ``u_max`` against an obstacle). Inflating the barrier distance by this
-    keeps the true distance above ``d_min`` when the state a row was built from is stale by up
-    to ``age_s`` and the controls applied meanwhile are any within their bound. It is a bound
-    on the blind interval's displacement, not a barrier proof with a time-varying radius."""
+    ``|w| tau + a tau^2 / 2``, with ``a`` the bound on the relative acceleration (``u_max_i +
+    u_max_j`` between two robots, ``u_max_i`` against an obstacle). Inflating the barrier
+    distance by this keeps the true distance above it when the state a row was built from is
+    stale by up to ``age_s`` and the controls applied meanwhile are any within their bound. It
+    is a bound on the blind interval's displacement, not a barrier proof with a time-varying
+    radius."""
     return relative_speed_mps * age_s + 0.5 * accel_bound_mps2 * age_s * age_s
 
 
-def pair_distance_m(safety: Safety, w: FloatArray, age_s: float, dt_s: float) -> float:
-    """The distance a pair row keeps (m): ``d_min`` + the constant allowance + what the pair
-    can close over its blind interval (``blind_interval_s``) at relative speed ``|w|``."""
+def pair_distance_m(safety: Safety, w: FloatArray, age_s: float, dt_s: float,
+                    pair: PairBounds) -> float:
+    """The distance a pair row keeps (m): the pair's barrier distance + the constant allowance
+    + what the pair can close over its blind interval (``blind_interval_s``) at relative speed
+    ``|w|``, each robot within its own bound."""
     margin = dynamic_margin_m(math.sqrt(float(w @ w)), blind_interval_s(age_s, dt_s),
-                              2.0 * safety.u_max_mps2)
-    return safety.d_min_m + safety.sampling_margin_m + margin
+                              pair.closing_accel_mps2)
+    return pair.barrier_m + safety.sampling_margin_m + margin
 
 
 def reach_m(speed_mps: FloatArray, distance_m: FloatArray, a1_per_s: float, a2_per_s2: float,
-            u_max_mps2: float, disturbance_mps2: float) -> FloatArray:
+            closing_accel_mps2: FloatArray, disturbance_mps2: float) -> FloatArray:
     """The separation (m) below which a collision row kept at ``distance_m`` between robots
-    closing at most at ``speed_mps`` can bind (module docstring); elementwise. Infinite when
-    ``a2`` is not positive (no bound: everything may bind)."""
+    closing at most at ``speed_mps``, with input bounds summing to ``closing_accel_mps2``, can
+    bind (module docstring); elementwise. Infinite when ``a2`` is not positive (no bound:
+    everything may bind)."""
     if a2_per_s2 <= 0.0:
         return np.full(np.shape(speed_mps), np.inf)
-    beta = 2.0 * a1_per_s * np.asarray(speed_mps) + 4.0 * (u_max_mps2 + disturbance_mps2)
+    beta = 2.0 * a1_per_s * np.asarray(speed_mps) + 2.0 * (np.asarray(closing_accel_mps2)
+                                                          + 2.0 * disturbance_mps2)
     root: FloatArray = (beta + np.sqrt(beta * beta + 4.0 * a2_per_s2 * a2_per_s2
                                        * np.asarray(distance_m) ** 2)) / (2.0 * a2_per_s2)
     return root
@@ -86,9 +92,12 @@ def reach_m(speed_mps: FloatArray, distance_m: FloatArray, a1_per_s: float, a2_p
 
 def could_bind(d_m: FloatArray, w_mps: FloatArray, safety: Safety, a1_per_s: float,
                a2_per_s2: float, disturbance_mps2: float, age_s: float, dt_s: float,
-               horizon_s: float = 0.0, drift_accel_mps2: float = 0.0) -> BoolArray:
+               horizon_s: float = 0.0, drift_accel_mps2: float = 0.0, *,
+               barrier_m: FloatArray, closing_accel_mps2: FloatArray) -> BoolArray:
     """Which pairs (rows of ``d_m = p_i - p_j`` and ``w_mps = v_i - v_j``, (M, dim)) may have
     a binding collision row: a conservative test, never False for a row that binds.
+    ``barrier_m`` and ``closing_accel_mps2`` (M,): each pair's barrier distance and the sum
+    of its two input bounds (``protocol.fleet``).
 
     ``horizon_s``: also for any state up to that long after this one in which the pair moves on
     at constant relative velocity plus a relative acceleration of at most
@@ -99,8 +108,9 @@ def could_bind(d_m: FloatArray, w_mps: FloatArray, safety: Safety, a1_per_s: flo
     separation = np.sqrt(np.einsum("ij,ij->i", d_m, d_m))
     closest = separation - speed * horizon_s - 0.5 * drift_accel_mps2 * horizon_s * horizon_s
     blind_s = blind_interval_s(age_s + horizon_s, dt_s)
-    kept_m = (safety.d_min_m + safety.sampling_margin_m + speed * blind_s
-              + safety.u_max_mps2 * blind_s * blind_s)
-    reach = reach_m(speed, kept_m, a1_per_s, a2_per_s2, safety.u_max_mps2, disturbance_mps2)
+    closing = np.asarray(closing_accel_mps2, dtype=np.float64)
+    kept_m = (np.asarray(barrier_m, dtype=np.float64) + safety.sampling_margin_m
+              + speed * blind_s + 0.5 * closing * blind_s * blind_s)
+    reach = reach_m(speed, kept_m, a1_per_s, a2_per_s2, closing, disturbance_mps2)
     mask: BoolArray = closest < reach * (1.0 + _REACH_SLACK) + _REACH_SLACK_M
     return mask

@@ -36,7 +36,9 @@ from coordinator.analysis.sampling import CentralSteps, central_sample_steps, re
 from coordinator.analysis.summary import (
     comparable_steps,
     formation_errors_m,
+    pair_barrier_gap_m,
     pair_distance_m,
+    segment_barrier_gaps_m,
     segment_min_distances_m,
     step_comparisons,
 )
@@ -79,6 +81,9 @@ class StepSeries:
     - ``max_rounds``, ``mean_rounds`` (T,): ADMM rounds over the robots;
       ``max_primal_residual_mps2`` (T,): largest primal residual (m/s^2); NaN where no robot
       reported.
+    - ``min_barrier_gap_m`` (T,): smallest pair distance minus that pair's own barrier
+      distance (``protocol.fleet``; negative: inside it), over the segment as
+      ``min_pair_distance_m``; the one to read in a fleet of different robots.
     """
 
     step: IntArray
@@ -92,6 +97,7 @@ class StepSeries:
     max_rounds: FloatArray
     mean_rounds: FloatArray
     max_primal_residual_mps2: FloatArray
+    min_barrier_gap_m: FloatArray
     # Not a table column: the steps whose QPs were re-solved, and those that could have been.
     compared_steps: IntArray | None = None
     comparable: NDArray[np.bool_] | None = None
@@ -116,11 +122,15 @@ def step_series(run: LoadedRun, *, compute_gaps: bool = True,
     sc = run.scenario
     n_t, k = run.n_ticks, run.n_steps
     dist = np.full(n_t, np.nan)
+    barrier_gap = np.full(n_t, np.nan)
+    barrier = sc.fleet().barrier_matrix_m()
     if k:
         dist[:k] = segment_min_distances_m(run.p, run.v, run.u[:k], sc.dt_s)
+        barrier_gap[:k] = segment_barrier_gaps_m(run.p, run.v, run.u[:k], sc.dt_s, barrier)
     for i in range(n_t):  # no segment: the distance at the tick
         if np.isnan(dist[i]) and np.all(np.isfinite(run.p[i])):
             dist[i] = pair_distance_m(run.p[i])
+            barrier_gap[i] = pair_barrier_gap_m(run.p[i], barrier)
     active = np.full(n_t, -1, dtype=np.int64)
     gap = np.full(n_t, np.nan)
     half = np.full(n_t, np.nan)
@@ -144,7 +154,7 @@ def step_series(run: LoadedRun, *, compute_gaps: bool = True,
         active_collision_rows=active, max_rounds=_row_reduce(run.rounds, "max"),
         mean_rounds=_row_reduce(run.rounds, "mean"),
         max_primal_residual_mps2=_row_reduce(run.primal_residual, "max"),
-        compared_steps=compared, comparable=comparable)
+        min_barrier_gap_m=barrier_gap, compared_steps=compared, comparable=comparable)
 
 
 # --------------------------------------------------------------------------- tables

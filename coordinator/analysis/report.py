@@ -5,14 +5,17 @@
 and writes, to ``out_dir`` (default: ``run_dir``):
 
 =========================  ==================================================================
-``formation_initial.png``  robots at the first tick, safety discs of radius ``d_min/2`` (two
-                           discs touch exactly at distance ``d_min``), formation edges, the
-                           formation reference ``c(t) + r_i(t)``, obstacles
+``formation_initial.png``  robots at the first tick, each a disc of its own radius
+                           (``d_min/2`` by default: two discs touch exactly at ``d_min``),
+                           formation edges, the formation reference ``c(t) + r_i(t)``,
+                           obstacles
 ``formation_final.png``    the same at the last tick
 ``trajectories.png``       every robot's path with start and end, formation snapshots, the
                            reference centre path ``c(t)`` and the goal
 ``min_distance.png``       smallest pair distance per step vs ``d_min`` (and the barrier's
-                           ``d_min + sampling margin``); shaded where the filter acted
+                           ``d_min + sampling margin``); with robots that differ, the
+                           smallest distance minus the pair's own barrier distance vs 0;
+                           shaded where the filter acted
 ``formation_error.png``    ``max_i |(p_i - centroid) - r_i(t)|`` over time
 ``admm.png``               ADMM rounds (max and mean over robots) and the largest primal
                            residual per step
@@ -136,6 +139,13 @@ def summary_rows(summary: dict[str, Any], *, goals: bool = False) -> list[tuple[
         tolerance = quantity(get("goal_tolerance_m"), " m")
         rows.insert(8, (f"robots not within {tolerance} of their goal",
                         ", ".join(map(str, missed)) if missed else "none"))
+    if "fleet" in summary:  # robots that differ: each pair against its own barrier distance
+        rows[5] = ("collisions (segments inside a pair's barrier distance)",
+                   quantity(get("collisions")))
+        rows.insert(6, ("smallest gap to a pair's own barrier distance",
+                        quantity(get("min_barrier_gap_m"), " m")))
+        rows.insert(7, ("largest |u_i| / u_max_i (each robot's own bound)",
+                        quantity(get("max_input_ratio"), "", 4)))
     return rows
 
 

@@ -104,12 +104,24 @@ def _outside_legend(fig: Figure, handles: list[Any] | None = None, ncols: int = 
                frameon=False)
 
 
+def _keeps_d_min(scenario: Scenario) -> bool:
+    """Every robot alike with barrier distance ``d_min`` (``Fleet.keeps_d_min``): the figures
+    speak of ``d_min``; otherwise of each robot's radius and each pair's barrier distance."""
+    return scenario.fleet().keeps_d_min(scenario.safety.d_min_m)
+
+
+def _disc_label(scenario: Scenario) -> str:
+    if _keeps_d_min(scenario):
+        return f"safety disc (radius d_min/2 = {scenario.safety.d_min_m / 2:.2f} m)"
+    radius = scenario.fleet().radius_m
+    return (f"body disc (each robot's own radius, {float(radius.min()):.2f}-"
+            f"{float(radius.max()):.2f} m)")
+
+
 def _formation_legend(fig: Figure, scenario: Scenario) -> None:
-    d_min_m = scenario.safety.d_min_m
     handles: list[Any] = [
         Line2D([], [], marker="o", color="0.3", linestyle="", label="robot"),
-        Patch(facecolor="0.6", alpha=0.3, edgecolor="0.3",
-              label=f"safety disc (radius d_min/2 = {d_min_m / 2:.2f} m)"),
+        Patch(facecolor="0.6", alpha=0.3, edgecolor="0.3", label=_disc_label(scenario)),
     ]
     if scenario.formation is not None:
         handles += [
@@ -137,6 +149,7 @@ def draw_formation(ax: Axes, scenario: Scenario, p_m: FloatArray, t_s: float,
     if label_robots is None:
         label_robots = scenario.n_robots <= MAX_LABELLED_ROBOTS
     d_min = scenario.safety.d_min_m
+    radius = scenario.fleet().radius_m
     ref = FormationSchedule(scenario).at(t_s)
     ref_xy, p_xy = _xy(ref.positions), _xy(p_m)
     edges = scenario.formation_edges()
@@ -151,7 +164,7 @@ def draw_formation(ax: Axes, scenario: Scenario, p_m: FloatArray, t_s: float,
         ax.plot(*ref.centre[:2], marker="+", color="k", markersize=8, zorder=2)
     for i, (x, y) in enumerate(p_xy):
         rgb = robot_colour(i)
-        ax.add_patch(Circle((float(x), float(y)), d_min / 2, facecolor=rgb, alpha=0.25,
+        ax.add_patch(Circle((float(x), float(y)), float(radius[i]), facecolor=rgb, alpha=0.25,
                             edgecolor=rgb, zorder=3))
         ax.plot(x, y, marker="o", color=rgb, markersize=6, zorder=4)
         if label_robots:
@@ -276,6 +289,18 @@ def min_distance_figure(run: LoadedRun, s: StepSeries, dpi: int) -> Figure:
         no_data(ax, "fewer than two robots" if run.scenario.n_robots < 2 else "no data")
         return fig
     _shade_filter_active(ax, s)
+    if not _keeps_d_min(run.scenario):
+        # Robots of different sizes: each pair has its own barrier distance, so the figure
+        # shows how close the closest pair came to its own.
+        ax.set_ylabel("smallest pair distance - its barrier distance (m)")
+        ax.plot(s.t_s, s.min_barrier_gap_m, color="tab:blue",
+                label="over each step's segment")
+        ax.axhline(0.0, color="tab:red", label="barrier distance (radii + clearance)")
+        if safety.sampling_margin_m > 0:
+            ax.axhline(safety.sampling_margin_m, color="tab:red", ls=":",
+                       label="+ sampling margin (barrier)")
+        _outside_legend(fig, ncols=2)
+        return fig
     ax.plot(s.t_s, s.min_pair_distance_m, color="tab:blue", label="over each step's segment")
     ax.axhline(safety.d_min_m, color="tab:red", label=f"d_min = {safety.d_min_m:.2f} m")
     if safety.sampling_margin_m > 0:
@@ -425,7 +450,9 @@ def write_gif(run: LoadedRun, path: Path, *, dpi: int = DEFAULT_GIF_DPI,
                           color="0.55", zorder=2)
     trails = [ax.plot([], [], color=robot_colour(i), lw=1.0, alpha=0.7, zorder=2)[0]
               for i in range(n)]
-    discs = [Circle((0.0, 0.0), d_min / 2, facecolor=robot_colour(i), alpha=0.25,
+    radius = sc.fleet().radius_m
+    keeps_d_min = _keeps_d_min(sc)
+    discs = [Circle((0.0, 0.0), float(radius[i]), facecolor=robot_colour(i), alpha=0.25,
                     edgecolor=robot_colour(i), zorder=3) for i in range(n)]
     for disc in discs:
         ax.add_patch(disc)
@@ -447,9 +474,13 @@ def write_gif(run: LoadedRun, path: Path, *, dpi: int = DEFAULT_GIF_DPI,
         for patch, obs in zip(obstacle_discs, disc_obstacles, strict=True):
             c = disc_centre_m(obs, float(run.t[k]))
             patch.set_center((float(c[0]), float(c[1])))
-        dist = series.min_pair_distance_m[k]
-        label.set_text(f"t = {run.t[k]:6.2f} s   min distance {dist:.3f} m"
-                       f" (d_min {d_min:.2f})")
+        if keeps_d_min:
+            dist = series.min_pair_distance_m[k]
+            label.set_text(f"t = {run.t[k]:6.2f} s   min distance {dist:.3f} m"
+                           f" (d_min {d_min:.2f})")
+        else:
+            gap = series.min_barrier_gap_m[k]
+            label.set_text(f"t = {run.t[k]:6.2f} s   min gap to barrier {gap:.3f} m")
 
     draw(0, frames[0])
     fig.canvas.draw()

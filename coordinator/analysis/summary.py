@@ -52,7 +52,7 @@ from protocol.arrays import BoolArray, FloatArray
 from protocol.messages import Command
 from protocol.profiles import disc_centre_m
 from protocol.scenario import DiscObstacle, Scenario
-from sim.dynamics import segment_min_distance
+from sim.dynamics import segment_min_distance, segment_min_gap
 
 MESSAGE_COUNTERS = ("sent", "received", "dropped_injected", "rejected")
 
@@ -106,12 +106,13 @@ def formation_errors_m(scenario: Scenario, t_s: FloatArray, p_m: FloatArray,
 
 
 def obstacle_clearances_m(scenario: Scenario, t_s: FloatArray, p_m: FloatArray) -> FloatArray:
-    """Per tick: the smallest gap (m) between a robot's disc (radius ``d_min/2``) and an
-    obstacle's surface; negative means contact; inf without obstacles, NaN for unknown ticks."""
+    """Per tick: the smallest gap (m) between a robot's disc (its own radius,
+    ``protocol.fleet``) and an obstacle's surface; negative means contact; inf without
+    obstacles, NaN for unknown ticks."""
     out = np.full(len(t_s), np.inf if not scenario.obstacles else np.nan)
     if not scenario.obstacles:
         return out
-    robot_radius = scenario.safety.d_min_m / 2.0
+    robot_radius = scenario.fleet().radius_m
     for k, t in enumerate(t_s):
         if not (np.isfinite(t) and np.all(np.isfinite(p_m[k]))):
             continue
@@ -123,7 +124,7 @@ def obstacle_clearances_m(scenario: Scenario, t_s: FloatArray, p_m: FloatArray) 
             else:
                 verts = np.asarray(obs.vertices_m, dtype=np.float64)
                 gaps = np.array([polygon_signed_distance_m(q, verts) for q in p_m[k]])
-            best = min(best, float(gaps.min()) - robot_radius)
+            best = min(best, float((gaps - robot_radius).min()))
         out[k] = best
     return out
 
@@ -158,6 +159,16 @@ def pair_distance_m(p_m: FloatArray) -> float:
     return float(np.min(np.linalg.norm(p_m[iu] - p_m[ju], axis=1)))
 
 
+def pair_barrier_gap_m(p_m: FloatArray, barrier_m: FloatArray) -> float:
+    """Smallest ``|p_i - p_j| - barrier_m[i, j]`` at one instant (inf with fewer than two
+    robots): how close the closest pair is to its own barrier distance."""
+    n = len(p_m)
+    if n < 2:
+        return math.inf
+    iu, ju = np.triu_indices(n, k=1)
+    return float(np.min(np.linalg.norm(p_m[iu] - p_m[ju], axis=1) - barrier_m[iu, ju]))
+
+
 def segment_min_distances_m(p_m: FloatArray, v_mps: FloatArray, u_mps2: FloatArray,
                             dt_s: float) -> FloatArray:
     """Per step k: smallest pair distance over the ZOH segment from tick k under ``u[k]``.
@@ -172,6 +183,29 @@ def segment_min_distances_m(p_m: FloatArray, v_mps: FloatArray, u_mps2: FloatArr
             out[k] = (segment_min_distance(p_m[k], v_mps[k], u_mps2[k], dt_s)
                       if p_m.shape[1] > 1 else math.inf)
     return out
+
+
+def segment_barrier_gaps_m(p_m: FloatArray, v_mps: FloatArray, u_mps2: FloatArray,
+                           dt_s: float, barrier_m: FloatArray) -> FloatArray:
+    """Per step k: how close the closest pair came to its own barrier distance over the ZOH
+    segment from tick k (``sim.dynamics.segment_min_gap``; negative: inside it). NaN where
+    the state or control is unknown; inf with fewer than two robots."""
+    n_steps = len(u_mps2)
+    out = np.full(n_steps, np.nan)
+    for k in range(n_steps):
+        if np.all(np.isfinite(p_m[k])) and np.all(np.isfinite(v_mps[k])) \
+                and np.all(np.isfinite(u_mps2[k])):
+            out[k] = (segment_min_gap(p_m[k], v_mps[k], u_mps2[k], dt_s, barrier_m)
+                      if p_m.shape[1] > 1 else math.inf)
+    return out
+
+
+def input_bound_ratio(u_mps2: FloatArray, u_max_mps2: FloatArray) -> float:
+    """The largest ``|u_i| / u_max_i`` over every known robot-step (NaN: none known): above 1
+    a robot used more than its own input bound."""
+    norms = np.linalg.norm(u_mps2, axis=2) / u_max_mps2[None, :]
+    finite = norms[np.isfinite(norms)]
+    return float(finite.max()) if finite.size else math.nan
 
 
 def comparable_steps(t_s: FloatArray, p_m: FloatArray, v_mps: FloatArray,
@@ -276,12 +310,17 @@ def summarize(
 ) -> dict[str, object]:
     """The run summary (see the module docstring for the array shapes).
 
-    ``collisions`` counts steps whose continuous segment has a pair closer than ``d_min``
-    (the barrier itself uses ``d_min + sampling_margin``, so any count above 0 is a real
-    failure). ``active_collision_steps`` counts steps where the nominal controls would have
-    violated a collision row, i.e. the filter had to act. ``optimality_gap`` compares the
-    applied joint control with the centralized QP on the same recorded state, step by step;
-    ``half_split_gap`` does the same for the no-communication half split, as the baseline.
+    ``collisions`` counts steps whose continuous segment has a pair closer than its own barrier
+    distance (``protocol.fleet``: ``d_min`` for robots of the default size; the barrier itself
+    keeps that plus ``sampling_margin``, so any count above 0 is a real failure);
+    ``min_barrier_gap_m`` is how close any pair came to it (negative: inside).
+    ``max_input_ratio`` is the largest ``|u_i| / u_max_i`` of the committed controls (the
+    oracle's input bound, each robot's own). ``fleet`` (robots that differ only): every
+    robot's radius, bound and class. ``active_collision_steps`` counts steps where the
+    nominal controls would have violated a collision row, i.e. the filter had to act.
+    ``optimality_gap`` compares the applied joint control with the centralized QP on the same
+    recorded state, step by step; ``half_split_gap`` does the same for the no-communication half
+    split, as the baseline.
     Both are re-solved on ``central_steps`` steps (at most that many, evenly spaced, or
     ``"all"``; ``coordinator.analysis.sampling``), which ``central_comparison`` reports; they
     cost about 5 ms a step at 5 robots and 0.1 s at 20. ``compute_gaps=False`` skips both.
@@ -305,7 +344,16 @@ def summarize(
     inst = [pair_distance_m(p_m[k]) for k in range(len(p_m)) if np.all(np.isfinite(p_m[k]))]
     all_dist = np.concatenate([seg[~np.isnan(seg)], np.asarray(inst)])
     min_dist = float(np.min(all_dist)) if all_dist.size else math.nan
-    collisions = int(np.sum(seg < d_min))
+    fleet = scenario.fleet()
+    barrier = fleet.barrier_matrix_m()
+    gap_seg = segment_barrier_gaps_m(p_m, v_mps, u_mps2, dt, barrier)
+    gap_inst = [pair_barrier_gap_m(p_m[k], barrier) for k in range(len(p_m))
+                if np.all(np.isfinite(p_m[k]))]
+    all_gaps = np.concatenate([gap_seg[~np.isnan(gap_seg)], np.asarray(gap_inst)])
+    min_gap = float(np.min(all_gaps)) if all_gaps.size else math.nan
+    # gap < 0 exactly when a distance is below its barrier (x - y < 0 iff x < y in IEEE
+    # arithmetic), so a homogeneous run counts what ``seg < d_min`` counts.
+    collisions = int(np.sum(gap_seg < 0.0))
 
     u_chosen = u_mps2 if u_committed_mps2 is None else u_committed_mps2
     comparable = comparable_steps(t_s, p_m, v_mps, u_chosen)
@@ -339,6 +387,8 @@ def summarize(
         "d_min_m": d_min,
         "min_pair_distance_m": min_dist,
         "collisions": collisions,
+        "min_barrier_gap_m": min_gap,
+        "max_input_ratio": input_bound_ratio(u_chosen, fleet.u_max_mps2),
         "active_collision_steps": int(np.sum(active > 0)),
         "final_goal_error_m": final_goal_err,
         "final_formation_error_m": final_form_err,
@@ -363,6 +413,10 @@ def summarize(
             np.isfinite(clear)) else math.nan
         goal_extra["obstacle_contacts"] = int(np.sum(clear < 0))
     summary.update(goal_extra)
+    if not fleet.keeps_d_min(d_min):  # robots that differ: what each one is
+        summary["fleet"] = {"radius_m": fleet.radius_m, "u_max_mps2": fleet.u_max_mps2,
+                            "clearance_m": fleet.clearance_m,
+                            "classes": [scenario.robot_class(i) for i in range(n_robots)]}
     if extra:
         summary.update(extra)
     out: dict[str, object] = json_safe(summary)

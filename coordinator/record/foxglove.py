@@ -6,7 +6,7 @@ in Foxglove with a ready 3D scene, and hands the same bytes to the live view
 (``coordinator.record.live``):
 
 - ``/viz/scene`` (``foxglove.SceneUpdate``), one per drawn tick: entity ``robot/<i>`` per
-  robot (a sphere, its safety disc of radius ``d_min/2`` as a translucent flat cylinder in 2D
+  robot (a sphere, its body disc of its own radius, ``d_min/2`` by default, as a flat cylinder in 2D
   or a translucent sphere in 3D, a velocity arrow of length ``|v| * 1 s`` and a label),
   ``formation_edges`` (a line list over the scenario's formation graph), ``reference`` (the
   formation reference ``c(t) + r_i(t)``: grey spheres, its edges and a cube at the reference
@@ -216,13 +216,16 @@ def _obstacle_entity(obstacles: Sequence[DiscObstacle | PolygonObstacle], t_s: f
 def scene_update(*, t_ns: int, t_s: float, p_m: FloatArray, v_mps: FloatArray,
                  d_min_m: float, edges: Sequence[tuple[int, int]],
                  reference_m: FloatArray, reference_centre_m: FloatArray | None,
-                 obstacles: Sequence[DiscObstacle | PolygonObstacle] = ()) -> SceneUpdate:
+                 obstacles: Sequence[DiscObstacle | PolygonObstacle] = (),
+                 radius_m: FloatArray | None = None) -> SceneUpdate:
     """The 3D scene at one tick (see the module docstring). ``reference_m`` (N, dim): each
     robot's reference position; ``reference_centre_m``: the formation's reference centre, None
-    in a goals scenario (each robot has its own reference line). Robots whose state is not
-    finite are left out (Foxglove would draw them at the origin or not at all)."""
+    in a goals scenario (each robot has its own reference line). ``radius_m`` (N,): each
+    robot's body radius, its disc's (None: ``d_min_m / 2`` for every robot). Robots whose
+    state is not finite are left out (Foxglove would draw them at the origin or not at all)."""
     n, dim = p_m.shape
     marker = ROBOT_MARKER_FRACTION * d_min_m
+    diameter_m = [d_min_m if radius_m is None else 2.0 * float(radius_m[i]) for i in range(n)]
     finite = [bool(np.all(np.isfinite(p_m[i]))) for i in range(n)]
     entities: list[SceneEntity] = []
     for i in range(n):
@@ -234,11 +237,13 @@ def scene_update(*, t_ns: int, t_s: float, p_m: FloatArray, v_mps: FloatArray,
         cylinders: list[CylinderPrimitive] = []
         if dim == 3:
             spheres.append(SpherePrimitive(pose=_pose_of(p),
-                                           size=_size(d_min_m, d_min_m, d_min_m),
+                                           size=_size(diameter_m[i], diameter_m[i],
+                                                      diameter_m[i]),
                                            color=_rgba(rgb, SAFETY_DISC_ALPHA)))
         else:
             cylinders.append(CylinderPrimitive(
-                pose=_pose_of(p), size=_size(d_min_m, d_min_m, SAFETY_DISC_THICKNESS_M),
+                pose=_pose_of(p),
+                size=_size(diameter_m[i], diameter_m[i], SAFETY_DISC_THICKNESS_M),
                 bottom_scale=1.0, top_scale=1.0, color=_rgba(rgb, SAFETY_DISC_ALPHA)))
         arrows: list[ArrowPrimitive] = []
         heading = heading_quaternion(v_mps[i]) if np.all(np.isfinite(v_mps[i])) else None

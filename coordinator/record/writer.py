@@ -152,6 +152,7 @@ class RunRecorder:
         self._schedule = FormationSchedule(scenario)
         self._latency_measured = latency_measured
         self._edges = scenario.formation_edges()
+        self._radius_m = scenario.fleet().radius_m  # each robot's disc in the scene
         # Last heading per robot, so a robot that stops keeps facing where it went.
         self._heading = [foxglove.IDENTITY] * self._n
         self._lock = threading.Lock()
@@ -479,7 +480,7 @@ class RunRecorder:
                 d_min_m=self.scenario.safety.d_min_m, edges=self._edges,
                 reference_m=ref.positions,
                 reference_centre_m=ref.centre if self.scenario.formation is not None else None,
-                obstacles=self.scenario.obstacles)
+                obstacles=self.scenario.obstacles, radius_m=self._radius_m)
             self._write_foxglove(foxglove.TOPIC_SCENE, foxglove.SCENE_SCHEMA, scene,
                                  t_recv_ns, _sim_ns(tick.t_s))
         for i in range(self._n):

@@ -3,8 +3,10 @@
 The centralized QP is the problem the edge-share ADMM solves in pieces:
 ``min sum_i |u_i - u_des_i|^2/2 + W sum_r (sigma_ri + sigma_rj)`` subject to every
 collision row (hard), every formation row with one slack per end (soft), and every robot's
-input polytope. The half split is the classic decentralized barrier certificate: each robot
-takes half of every row, with no rounds.
+input polytope (each robot's own bound). The half split is the classic decentralized barrier
+certificate: each robot takes its part of every row, with no rounds; the part is the robots'
+initial split (``agent.hocbf.initial_split``: by authority, exactly half between robots of
+one bound), so it is what the ADMM starts from.
 """
 
 from __future__ import annotations
@@ -16,7 +18,15 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from agent.hocbf import CouplingRow, HocbfGains, LocalRow, input_polytope, obstacle_rows, pair_rows
+from agent.hocbf import (
+    CouplingRow,
+    HocbfGains,
+    LocalRow,
+    initial_split,
+    input_polytope,
+    obstacle_rows,
+    pair_rows,
+)
 from agent.local_qp import OSQP_SETTINGS, CommitQP, SlotRow
 from agent.nominal import nominal_control
 from agent.schedules import FormationReference, FormationSchedule
@@ -50,6 +60,7 @@ def build_problem(scenario: Scenario, t_s: float, p: FloatArray, v: FloatArray,
     edges = set(scenario.formation_edges())
     adj = formation_neighbours(sorted(edges), n)
     gains = HocbfGains.from_safety(scenario.safety)
+    fleet = scenario.fleet()
     offsets = (ref.offsets, ref.offsets_d1, ref.offsets_d2)
     rows: list[CouplingRow] = []
     for i in range(n):
@@ -57,13 +68,14 @@ def build_problem(scenario: Scenario, t_s: float, p: FloatArray, v: FloatArray,
             rows += pair_rows(i, j, p, v, scenario.safety, gains,
                               offsets if (i, j) in edges else None,
                               disturbance_mps2=scenario.disturbance.max_mps2,
-                              dt_s=scenario.dt_s)
+                              dt_s=scenario.dt_s, pair=fleet.pair(i, j))
     local_rows: list[LocalRow] = []
     for i in range(n):
-        local_rows += obstacle_rows(i, t_s, p[i], v[i], scenario, gains)
+        local_rows += obstacle_rows(i, t_s, p[i], v[i], scenario, gains, fleet)
     if u_des is None:
         u_des = np.stack([
-            nominal_control(i, p, v, ref, adj[i], scenario.nominal, scenario.safety.u_max_mps2)
+            nominal_control(i, p, v, ref, adj[i], scenario.nominal,
+                            float(fleet.u_max_mps2[i]))
             for i in range(n)
         ])
     return StepProblem(p, v, np.asarray(u_des, dtype=np.float64), rows, ref, local_rows)
@@ -109,7 +121,7 @@ class CentralResult:
 def solve_central(scenario: Scenario, problem: StepProblem) -> CentralResult:
     """The centralized QP over all robots with the same rows."""
     n, dim = scenario.n_robots, scenario.dim
-    c_in, h_in = input_polytope(dim, scenario.safety.input_facets, scenario.safety.u_max_mps2)
+    u_max = scenario.fleet().u_max_mps2
     w_slack = scenario.safety.formation_slack_weight
     soft = [r for r in problem.rows if r.soft]
     n_u = n * dim
@@ -140,6 +152,7 @@ def solve_central(scenario: Scenario, problem: StepProblem) -> CentralResult:
         lower.append(0.0)
         upper.append(np.inf)
     for i in range(n):
+        c_in, h_in = input_polytope(dim, scenario.safety.input_facets, float(u_max[i]))
         for f in range(len(h_in)):
             k = len(lower)
             for d in range(dim):
@@ -170,10 +183,11 @@ class HalfSplitResult:
 
 
 def solve_half_split(scenario: Scenario, problem: StepProblem) -> HalfSplitResult:
-    """Each robot enforces half of every row (``t = b/2``) with the robots' own commit QP."""
+    """Each robot enforces its initial split of every row (``t = b/2`` between robots of one
+    bound, by authority otherwise) with the robots' own commit QP."""
     n, dim = scenario.n_robots, scenario.dim
     safety = scenario.safety
-    polytope = input_polytope(dim, safety.input_facets, safety.u_max_mps2)
+    fleet = scenario.fleet()
     adj = formation_neighbours(scenario.formation_edges(), n)
     by_pair: dict[tuple[int, int], list[CouplingRow]] = {}
     for r in problem.rows:
@@ -197,8 +211,9 @@ def solve_half_split(scenario: Scenario, problem: StepProblem) -> HalfSplitResul
                 else:
                     slot = kc + adj[i].index(j)
                     soft[slot - kc] = row
-                t[slot] = r.b / 2.0
+                t[slot] = float(initial_split(np.array([r.b]), fleet.pair(lo, hi))[0])
         mine = [SlotRow(r.g, 1.0, r.b) for r in problem.local_rows if r.robot == i]
+        polytope = input_polytope(dim, safety.input_facets, float(fleet.u_max_mps2[i]))
         qp = CommitQP(dim, kc, kf, polytope, safety.formation_slack_weight, len(mine))
         qp.load_step(problem.u_des[i], hard, soft, list(mine))
         res = qp.solve(t, np.zeros(dim))

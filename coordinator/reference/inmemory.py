@@ -135,16 +135,17 @@ class InMemoryWorld:
         self._order = itertools.count()
         self._current_step = -1
         self.latch = RealtimeLatch(scenario.n_robots, scenario.dt_s, AgeBound(scenario.dt_s),
-                                   lambda _robot, v: self.braking(v))
+                                   lambda robot, v: self.braking(robot, v))
         deadline_s = scenario.admm.step_deadline_s
         if is_deterministic(run_scenario.mode, channel):
             deadline_s = max(deadline_s, DETERMINISTIC_STEP_DEADLINE_S)
         self.lockstep_deadline_s = LOCKSTEP_DEADLINE_FACTOR * deadline_s
 
-    def braking(self, v: FloatArray) -> FloatArray:
-        """The sim's braking control of one robot (m/s^2), for a missing control."""
+    def braking(self, robot: int, v: FloatArray) -> FloatArray:
+        """The sim's braking control of ``robot`` (m/s^2, within its own bound), for a missing
+        control."""
         sc = self.scenario
-        return braking_mps2(v, sc.nominal.kd_per_s, sc.safety.u_max_mps2)
+        return braking_mps2(v, sc.nominal.kd_per_s, float(sc.fleet().u_max_mps2[robot]))
 
     def _record_commit(self, machine: RobotAdmm, result: StepResult) -> None:
         rows = {j: [(r.g, r.b) for r in pair.rows if r.kind == "collision"]
@@ -329,7 +330,7 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
             world.run_until(world.now + world.lockstep_deadline_s,
                             functools.partial(world.has_every_control, k))
             u = np.stack([np.asarray(got[i].u, dtype=np.float64) if i in got
-                          else world.braking(v[i]) for i in range(n)])
+                          else world.braking(i, v[i]) for i in range(n)])
         u_world = u + disturbance_mps2(run_seed, k, n, dim, scenario.disturbance.max_mps2)
         applied[k] = u_world
         u_applied_prev = u_world

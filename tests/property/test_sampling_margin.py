@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 from numpy.typing import NDArray
 
 from agent.admm import RobotAdmm
+from protocol.fleet import PairBounds
 from protocol.scenario import Safety
 from sim.dynamics import zoh_step
 from sim.reach import pair_distance_m
@@ -57,7 +58,8 @@ def test_within_a_step_a_held_control_closes_at_most_the_margin(
     acc = np.array(a)
     norm = float(np.linalg.norm(acc))
     acc = acc / norm * 2 * U_MAX_MPS2 if norm > 1e-9 else acc  # at the bound
-    margin = pair_distance_m(sc.safety, w0, 0.0, dt_s) - sc.safety.d_min_m \
+    margin = pair_distance_m(sc.safety, w0, 0.0, dt_s, sc.fleet().pair(0, 1)) \
+        - sc.safety.d_min_m \
         - sc.safety.sampling_margin_m
     tau = tau_fraction * dt_s
     moved = d0 + w0 * tau + 0.5 * acc * tau * tau
@@ -70,7 +72,8 @@ def fastest_safe_closing_mps(safety: Safety, d: FloatArray, heading: FloatArray,
     barrier's safe set (``h >= 0`` and ``h' + alpha1 h >= 0``, with the margins of step 0)."""
     def inside(speed: float) -> bool:
         w = -speed * heading
-        dist = pair_distance_m(safety, w, 0.0, dt_s)
+        dist = pair_distance_m(safety, w, 0.0, dt_s,
+                               PairBounds(safety.d_min_m, safety.u_max_mps2, safety.u_max_mps2))
         h = float(d @ d) - dist * dist
         return h >= 0 and 2 * float(d @ w) + safety.alpha1_per_s * h >= 0
 

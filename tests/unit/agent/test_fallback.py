@@ -65,7 +65,9 @@ def test_a_withdrawn_neighbour_leaves_the_pair_whole_at_both_ends_and_the_row_ho
     robot0.abort()
     res0 = robot0.commit()
     gains = HocbfGains.from_safety(sc.safety)
-    row = pair_rows(0, 1, positions, v, sc.safety, gains, None, dt_s=sc.dt_s)[0]
+    fleet = sc.fleet()
+    row = pair_rows(0, 1, positions, v, sc.safety, gains, None, dt_s=sc.dt_s,
+                    pair=fleet.pair(0, 1))[0]
     # Not traded: robot 0's whole share, which keeps the row against any control of robot 1.
     np.testing.assert_allclose(res0.shares[1][0], row.b + sc.safety.u_max_mps2)
     robot1 = RobotAdmm(1, sc)
@@ -77,7 +79,7 @@ def test_a_withdrawn_neighbour_leaves_the_pair_whole_at_both_ends_and_the_row_ho
     # Robot 1's whole row (against any control of robot 0) holds, so the pair row holds
     # whatever robot 0 applied; and robot 0's whole share holds it too.
     g1, b1, _ = noncooperative_row(1, 0, positions, v, pair_distance_m(sc.safety, v[1] - v[0],
-                                   0.1, sc.dt_s), gains, sc.safety.u_max_mps2)
+                                   0.1, sc.dt_s, fleet.pair(1, 0)), gains, sc.safety.u_max_mps2)
     assert b1 > 0.0  # the row binds: robot 1 must act
     assert float(g1 @ res1.u) >= b1 - 1e-6
     assert float(row.g @ (res0.u - res1.u)) >= row.b - 1e-6

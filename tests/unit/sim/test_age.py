@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from protocol.fleet import PairBounds
 from protocol.scenario import Safety
 from sim.age import AGE_CAP_S, AgeBound, latch_age_s, steps_old
 from sim.reach import dynamic_margin_m, pair_distance_m
@@ -73,11 +74,12 @@ def test_the_age_inflates_the_pair_distance_by_the_dynamic_margin() -> None:
     safety = Safety(d_min_m=0.5, u_max_mps2=2.0)
     w = np.array([0.6, -0.8])  # 1 m/s relative speed
     dt_s = 0.05
-    base = pair_distance_m(safety, w, 0.0, dt_s)
+    pair = PairBounds(safety.d_min_m, safety.u_max_mps2, safety.u_max_mps2)
+    base = pair_distance_m(safety, w, 0.0, dt_s, pair)
     # d_min + the constant allowance + one held step: |w| dt + (2 u_max) dt^2 / 2.
     assert base == pytest.approx(0.52 + 1.0 * dt_s + 2.0 * dt_s**2)
     for age_s in (0.05, 0.15, AGE_CAP_S):
-        inflated = pair_distance_m(safety, w, age_s, dt_s)
+        inflated = pair_distance_m(safety, w, age_s, dt_s, pair)
         # |w| tau + (2 u_max) tau^2 / 2 over the blind interval tau = age + dt: what the pair
         # can close with any controls before and while its control acts.
         tau = age_s + dt_s

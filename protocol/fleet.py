@@ -1,0 +1,94 @@
+"""Robots that differ: each robot's body radius and input bound, and what a pair's barrier
+rests on. Pure numpy; ``protocol.scenario`` builds it from a scenario (``Scenario.fleet``).
+
+A pair's barrier distance is the sum of the two bodies' radii plus the scenario's clearance
+(``Safety.clearance_m``). A robot without a radius of its own has radius ``d_min_m / 2`` and
+one without a bound of its own ``Safety.u_max_mps2``; the clearance defaults to 0. So a
+scenario that names no robot's size or strength (every homogeneous one) keeps ``d_min_m`` as
+its barrier distance bit for bit (``d/2 + d/2 + 0.0 == d`` in floating point), and every
+margin below reduces to the homogeneous one exactly: ``u + u == 2 u``, ``u / (u + u) == 0.5``.
+
+Per pair ``(i, j)``:
+
+- ``barrier_m = r_i + r_j + clearance``: what the two bodies need between their centres;
+- ``closing_accel_mps2 = u_max_i + u_max_j``: the most their relative acceleration can be,
+  which sizes the sampling and age margins (``sim.reach.dynamic_margin_m``) and says when a
+  row can bind at all (``agent.hocbf.row_could_bind``);
+- ``authority_i = u_max_i / (u_max_i + u_max_j)``: the share of a shared row robot ``i``
+  takes before any ADMM round (``agent.admm``'s initial split), so a strong robot starts with
+  the larger part of the work and a weak one is not asked for more than it has.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from protocol.arrays import FloatArray
+
+
+@dataclass(frozen=True, slots=True)
+class PairBounds:
+    """What the barrier of robots ``i`` and ``j`` rests on (module docstring)."""
+
+    barrier_m: float
+    u_max_i_mps2: float
+    u_max_j_mps2: float
+
+    @property
+    def closing_accel_mps2(self) -> float:
+        """The bound on ``|u_i - u_j|``: each robot within its own ``u_max``."""
+        return self.u_max_i_mps2 + self.u_max_j_mps2
+
+    @property
+    def authority_i(self) -> float:
+        """The fraction of a shared row that robot ``i`` takes in the initial split."""
+        return self.u_max_i_mps2 / (self.u_max_i_mps2 + self.u_max_j_mps2)
+
+
+@dataclass(frozen=True, slots=True)
+class Fleet:
+    """Every robot's body radius (m) and input bound (m/s^2), (N,) each, and the clearance
+    (m) every pair of bodies keeps on top of their radii."""
+
+    radius_m: FloatArray
+    u_max_mps2: FloatArray
+    clearance_m: float
+
+    @property
+    def n(self) -> int:
+        return len(self.radius_m)
+
+    def pair(self, i: int, j: int) -> PairBounds:
+        """The bounds of pair ``(i, j)``, in that order."""
+        return PairBounds(float(self.radius_m[i]) + float(self.radius_m[j]) + self.clearance_m,
+                          float(self.u_max_mps2[i]), float(self.u_max_mps2[j]))
+
+    def barrier_to_m(self, i: int, others: FloatArray | list[int]) -> FloatArray:
+        """``barrier_m`` of robot ``i`` with each robot of ``others`` (vectorised)."""
+        ids = np.asarray(others, dtype=np.int64)
+        out: FloatArray = self.radius_m[i] + self.radius_m[ids] + self.clearance_m
+        return out
+
+    def closing_to_mps2(self, i: int, others: FloatArray | list[int]) -> FloatArray:
+        """``closing_accel_mps2`` of robot ``i`` with each robot of ``others``."""
+        ids = np.asarray(others, dtype=np.int64)
+        out: FloatArray = self.u_max_mps2[i] + self.u_max_mps2[ids]
+        return out
+
+    def barrier_matrix_m(self) -> FloatArray:
+        """``barrier_m`` of every pair, (N, N) (the diagonal means nothing)."""
+        out: FloatArray = self.radius_m[:, None] + self.radius_m[None, :] + self.clearance_m
+        return out
+
+    def keeps_d_min(self, d_min_m: float) -> bool:
+        """Every robot of one bound, and every pair's barrier distance ``d_min_m``: what a
+        scenario that names no robot's size or strength has, and reads as before."""
+        return self.homogeneous and self.pair(0, 0).barrier_m == d_min_m
+
+    @property
+    def homogeneous(self) -> bool:
+        """Every robot of one size and one bound."""
+        return bool(np.all(self.radius_m == self.radius_m[0])
+                    and np.all(self.u_max_mps2 == self.u_max_mps2[0]))
