@@ -146,21 +146,32 @@ class RandomCase:
 
 
 def random_case(rng: np.random.Generator, n: int, dim: int, *, tolerance: float = 1e-5,
-                max_rounds: int = 30, speed_mps: float = 0.4) -> RandomCase:
-    """Robots packed densely (rows bind), moving at random, with random nominal controls."""
+                max_rounds: int = 30, speed_mps: float = 0.4,
+                mixed: bool = False) -> RandomCase:
+    """Robots packed densely (rows bind), moving at random, with random nominal controls.
+    ``mixed``: every robot of its own radius (0.1-0.5 m) and input bound (0.5-3 m/s^2),
+    with a clearance of 0.05 m (robots that differ, ``protocol.fleet``)."""
     d_min = 0.5
-    extent = 0.9 * d_min * max(n, 2) ** (1.0 / dim) + 0.5
+    over: dict[str, Any] = {}
+    radius = np.full(n, d_min / 2.0)
+    if mixed:
+        radius = rng.uniform(0.1, 0.5, size=n)
+        over = {"robots.radius_m": radius.tolist(),
+                "robots.u_max_mps2": rng.uniform(0.5, 3.0, size=n).tolist(),
+                "safety.clearance_m": 0.05}
+    extent = 0.9 * 2.0 * float(radius.max()) * max(n, 2) ** (1.0 / dim) + 0.5
     p = np.zeros((n, dim))
     placed = 0
     while placed < n:
         cand = rng.uniform(-extent, extent, size=dim)
-        if placed == 0 or np.min(np.linalg.norm(p[:placed] - cand, axis=1)) > d_min + 0.1:
+        barrier = radius[:placed] + radius[placed] + (0.05 if mixed else 0.0)
+        if placed == 0 or np.all(np.linalg.norm(p[:placed] - cand, axis=1) > barrier + 0.1):
             p[placed] = cand
             placed += 1
     v = rng.normal(scale=speed_mps, size=(n, dim))
     u_des = rng.normal(scale=1.0, size=(n, dim))
     sc = make_scenario(n, dim, p, **{"admm.tolerance_mps2": tolerance,
-                                     "admm.max_rounds": max_rounds})
+                                     "admm.max_rounds": max_rounds, **over})
     return RandomCase(sc, p, v, u_des, build_problem(sc, 0.0, p, v, u_des=u_des))
 
 

@@ -1,6 +1,10 @@
 """Anytime safety of the commit rule (docs/ARCHITECTURE.md, "One step"): whatever the round
 budget (0 and 1 included) and whatever messages are lost, every committed joint control
-satisfies every collision row, unless a robot reports its commit infeasible (never silently)."""
+satisfies every collision row, unless a robot reports its commit infeasible (never silently),
+and no robot's control exceeds its own input bound. Half the cases are fleets of robots that
+differ (each its own radius and bound, ``protocol.fleet``): every pair's rows keep its own
+barrier distance, a row taken whole assumes the other's own bound, and shared rows start
+split by authority."""
 
 from __future__ import annotations
 
@@ -23,12 +27,14 @@ from tests.support import admm_step, random_case
     drop=st.one_of(st.just(0.0), st.floats(0.0, 0.5)),
     jitter=st.booleans(),
     speed=st.sampled_from([0.4, 1.5]),
+    mixed=st.booleans(),
 )
 def test_committed_controls_satisfy_every_collision_row(seed: int, n: int, dim: int,
                                                        budget: int, drop: float,
-                                                       jitter: bool, speed: float) -> None:
+                                                       jitter: bool, speed: float,
+                                                       mixed: bool) -> None:
     rng = np.random.default_rng(seed)
-    case = random_case(rng, n, dim, speed_mps=speed)
+    case = random_case(rng, n, dim, speed_mps=speed, mixed=mixed)
     latency = UniformLatency(low_ms=0.0, high_ms=8.0) if jitter else FixedLatency(ms=0.0)
     channel = ChannelModel(Network(all_links=LinkFaults(latency=latency,
                                                         drop_probability=drop)), seed)
@@ -36,6 +42,11 @@ def test_committed_controls_satisfy_every_collision_row(seed: int, n: int, dim: 
     u = np.stack([r.u for r in results])
     infeasible = {i for i, r in enumerate(results) if r.status != "ok"}
     event(f"infeasible commits: {'some' if infeasible else 'none'}")
+    event(f"fleet: {'mixed' if mixed else 'alike'}")
+    fleet = case.scenario.fleet()
+    for i, r in enumerate(results):  # each robot within its own bound, whatever its status
+        assert float(np.linalg.norm(r.u)) <= fleet.u_max_mps2[i] * (1 + 1e-6) + 1e-9, (
+            i, r.u, fleet.u_max_mps2[i])
     for row in case.problem.rows:
         if row.kind != "collision":
             continue
@@ -47,12 +58,12 @@ def test_committed_controls_satisfy_every_collision_row(seed: int, n: int, dim: 
             f"drop {drop:.2f}")
     # The shares themselves are ordered: the first end promises at least what the second relies
     # on, which is what makes the row hold. Two ends that traded nothing take the row whole
-    # (b + u_max and -u_max), which are out of order only for a row no control can break.
-    u_max = case.scenario.safety.u_max_mps2
+    # (b + u_max_j and -u_max_i), which are out of order only for a row no control can break.
     b_of = {(row.i, row.j): row.b for row in case.problem.rows if row.kind == "collision"}
     for i, r in enumerate(results):
         for j, share in r.shares.items():
             if i < j and (i, j) in b_of:
                 other = results[j].shares[i]
-                assert share[0] >= other[0] or b_of[(i, j)] <= -2.0 * u_max, (
+                closing = fleet.pair(i, j).closing_accel_mps2
+                assert share[0] >= other[0] or b_of[(i, j)] <= -closing, (
                     i, j, share, other)

@@ -12,7 +12,10 @@ The second test gives every robot its own knowledge of the others: states of dif
 (some lost, some a step or three old), so the ends of a pair may build their rows from other
 states, renegotiate mid-step to the older ones, decide the coupling differently, or take a
 lost neighbour whole. Whatever each end knows and whatever the order of events, every
-collision row an end built holds for the committed controls while both ends report ``ok``."""
+collision row an end built holds for the committed controls while both ends report ``ok``.
+
+Both tests draw fleets of robots that differ as often as fleets of one kind (each robot its
+own radius and input bound, ``protocol.fleet``)."""
 
 from __future__ import annotations
 
@@ -38,7 +41,7 @@ _SETTINGS = settings(max_examples=EXAMPLES, deadline=None,
                      suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 _CASES = given(data=st.data(), seed=st.integers(0, 2**31 - 1), n=st.integers(2, 5),
                dim=st.sampled_from([2, 3]), budget=st.integers(0, 12),
-               speed=st.sampled_from([0.4, 1.5]))
+               speed=st.sampled_from([0.4, 1.5]), mixed=st.booleans())
 
 
 def _played_steps(test: Callable[..., None]) -> Callable[..., None]:
@@ -111,8 +114,9 @@ def _assert_agreeing_shares_ordered(robots: list[RobotAdmm],
 
 @_played_steps
 def test_no_interleaving_breaks_a_row_while_both_ends_report_ok(
-        data: st.DataObject, seed: int, n: int, dim: int, budget: int, speed: float) -> None:
-    case = random_case(np.random.default_rng(seed), n, dim, speed_mps=speed)
+        data: st.DataObject, seed: int, n: int, dim: int, budget: int, speed: float,
+        mixed: bool) -> None:
+    case = random_case(np.random.default_rng(seed), n, dim, speed_mps=speed, mixed=mixed)
     robots = [RobotAdmm(i, case.scenario, max_rounds=budget) for i in range(n)]
     pool: list[ShareRound] = []
     for r in robots:
@@ -135,14 +139,15 @@ STEP = 3  # the step planned; states of steps 0..3 exist
 
 @_played_steps
 def test_states_of_different_ages_and_disagreeing_ends_break_no_row(
-        data: st.DataObject, seed: int, n: int, dim: int, budget: int, speed: float) -> None:
+        data: st.DataObject, seed: int, n: int, dim: int, budget: int, speed: float,
+        mixed: bool) -> None:
     rng = np.random.default_rng(seed)
-    case = random_case(rng, n, dim, speed_mps=speed)
+    case = random_case(rng, n, dim, speed_mps=speed, mixed=mixed)
     sc = case.scenario
     dt = sc.dt_s
     # Every robot's measured states of steps 0..STEP: the last one is the case's; before it,
-    # the robot came there under random accelerations within u_max.
-    u_max = sc.safety.u_max_mps2
+    # the robot came there under random accelerations within its own u_max.
+    u_max = sc.fleet().u_max_mps2[:, None]
     history_p = {STEP: case.p.copy()}
     history_v = {STEP: case.v.copy()}
     for s in range(STEP - 1, -1, -1):
@@ -154,7 +159,7 @@ def test_states_of_different_ages_and_disagreeing_ends_break_no_row(
     pool: list[ShareRound] = []
     for r in robots:
         i = r.robot
-        peers = PeerStates(n, dim, dt, sc.nominal.kd_per_s, u_max)
+        peers = PeerStates(n, dim, dt, sc.nominal.kd_per_s, sc.fleet().u_max_mps2)
         for j in range(n):
             # Which of robot j's states reached robot i (its own: all of them).
             got = range(STEP + 1) if j == i else \
