@@ -1,5 +1,6 @@
 """Issue 5 with real processes: obstacles, proximity neighbourhoods, 3D, goal swaps and
-disturbances, each a ``safeform run`` in lock-step over Zenoh on loopback.
+disturbances, and a fleet of robots that differ (issue 25), each a ``safeform run`` in
+lock-step over Zenoh on loopback.
 
 Each scenario runs cut to its first ``CUT_S`` seconds (random_start_proximity to
 ``PROXIMITY_CUT_S``): enough for every feature to be on the wire (obstacle rows, proximity
@@ -33,12 +34,17 @@ CUT_S = 3.0
 PROXIMITY_CUT_S = 1.75
 MIN_COUPLING_CHANGES = 3
 CUTS = {"random_start_proximity": PROXIMITY_CUT_S}
+# goal_swap_mixed's pairs of different robots bind from step 31 (the carriers close in first):
+# 50 steps hold 20 binding ones.
+MIXED_CUT_S = 2.5
+CUTS = {**CUTS, "goal_swap_mixed": MIXED_CUT_S}
 # Polygon obstacles (corridor), a moving disc, proximity coupling from random starts, 3D with a
-# sphere, individual goals, a disturbance. obstacle_field (static discs) adds nothing on the
-# wire that moving_obstacle does not; its outcome is tested in memory.
+# sphere, individual goals, a disturbance, a fleet of robots that differ. obstacle_field
+# (static discs) adds nothing on the wire that moving_obstacle does not; its outcome is tested
+# in memory.
 BEYOND_PAPER = (
     "corridor", "moving_obstacle", "random_start_proximity", "formation_3d", "goal_swap_8",
-    "disturbed_morph",
+    "disturbed_morph", "goal_swap_mixed",
 )
 
 
@@ -54,7 +60,11 @@ async def test_a_short_cut_runs_safely_and_reproduces_the_inmemory_reference(
     summary = coord.summary()
     assert summary["exit"] == "completed"
     assert summary["collisions"] == 0
-    assert float(summary["min_pair_distance_m"]) >= float(summary["d_min_m"])
+    if "fleet" in summary:  # robots that differ: each pair against its own barrier distance
+        assert float(summary["min_barrier_gap_m"]) >= 0.0
+        assert float(summary["max_input_ratio"]) <= 1.0 + 1e-6
+    else:
+        assert float(summary["min_pair_distance_m"]) >= float(summary["d_min_m"])
     if "obstacle_contacts" in summary:
         assert summary["obstacle_contacts"] == 0
     run = load_run(coord.out_dir)
