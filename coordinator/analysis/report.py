@@ -144,8 +144,10 @@ def summary_rows(summary: dict[str, Any], *, goals: bool = False) -> list[tuple[
                    quantity(get("collisions")))
         rows.insert(6, ("smallest gap to a pair's own barrier distance",
                         quantity(get("min_barrier_gap_m"), " m")))
-        rows.insert(7, ("largest |u_i| / u_max_i (each robot's own bound)",
+        rows.insert(7, ("largest control over its bound, max of norm(u_i) / u_max_i",
                         quantity(get("max_input_ratio"), "", 4)))
+        rows = [("initial-split gap (by authority), median / p99 / max", value)
+                if name.startswith("half-split gap") else (name, value) for name, value in rows]
     return rows
 
 

@@ -16,7 +16,7 @@ from matplotlib.patches import Circle
 from PIL import Image
 
 from coordinator.analysis.figures import figure_size_px
-from coordinator.analysis.report import FIGURES, ReportResult, write_report
+from coordinator.analysis.report import FIGURES, ReportResult, summary_rows, write_report
 from coordinator.analysis.run_figures import (
     GIF_SIZE_IN,
     MAX_GIF_FRAMES,
@@ -24,7 +24,7 @@ from coordinator.analysis.run_figures import (
     gif_frames,
 )
 from coordinator.record.reader import load_run
-from protocol.scenario import DiscObstacle, PolygonObstacle
+from protocol.scenario import DiscObstacle, PolygonObstacle, load_scenario
 from tests.unit.coordinator.analysis.conftest import STEPS
 
 GIF_DPI = 50  # small frames keep the test fast; the size still has to match
@@ -138,3 +138,22 @@ def test_report_without_a_recorder_summary_key_is_still_written(run_dir: Path,
     text = write_report(tmp_path, dpi=40, compute_gaps=False).report_md.read_text()
     assert "| exit | aborted |" in text and "| collisions (segments closer than d_min) | n/a |" \
         in text
+
+
+def test_robots_that_differ_are_drawn_at_their_own_radius_and_reported_by_their_barrier(
+        ) -> None:
+    sc = load_scenario(Path(__file__).resolve().parents[4] / "scenarios"
+                       / "goal_swap_mixed.toml")
+    p, _ = sc.initial_state()
+    fig = Figure()
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    draw_formation(ax, sc, p, 0.0, [])
+    radii = [round(patch.get_radius(), 12) for patch in ax.patches if isinstance(patch, Circle)]
+    assert radii == [0.45, 0.45, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2]
+    rows = dict(summary_rows({"collisions": 0, "min_barrier_gap_m": 0.023,
+                              "max_input_ratio": 0.99, "fleet": {}, "steps": 3}, goals=True))
+    assert rows["collisions (segments inside a pair's barrier distance)"] == "0"
+    assert rows["smallest gap to a pair's own barrier distance"] == "0.023 m"
+    assert "initial-split gap (by authority), median / p99 / max" in rows
+    assert all("|" not in name for name in rows)  # a Markdown table cell

@@ -312,3 +312,13 @@ def test_scene_draws_obstacles_and_3d_safety_spheres() -> None:
     (loop,) = {e["id"]: e for e in flat["entities"]}["obstacles"]["lines"]
     assert loop["type"] == LINE_LOOP and len(loop["points"]) == 3
     assert {e["id"]: e for e in flat["entities"]}["formation_edges"]["lines"] == []
+
+
+def test_scene_draws_each_robots_disc_at_its_own_radius() -> None:
+    p = np.array([[0.0, 0.0], [2.0, 0.0], [0.0, 2.0]])
+    scene = encoded(foxglove.scene_update(
+        t_ns=5, t_s=0.0, p_m=p, v_mps=np.zeros((3, 2)), d_min_m=0.5, edges=[],
+        reference_m=p, reference_centre_m=None, radius_m=np.array([0.45, 0.2, 0.25])))
+    by_id = {e["id"]: e for e in scene["entities"]}
+    sizes = [by_id[f"robot/{i}"]["cylinders"][0]["size"]["x"] for i in range(3)]
+    assert sizes == pytest.approx([0.9, 0.4, 0.5])
