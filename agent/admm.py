@@ -68,6 +68,7 @@ the row whole.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
@@ -86,12 +87,13 @@ from agent.hocbf import (
     obstacle_rows,
     pair_rows,
     row_could_bind,
+    speed_cap_row,
 )
 from agent.local_qp import CommitQP, LocalQP, SlotRow
 from agent.nominal import nominal_control
 from agent.schedules import FormationSchedule
 from protocol.arrays import FloatArray
-from protocol.messages import Command, ShareEntry, ShareRound
+from protocol.messages import Command, ShareEntry, ShareRound, Tick
 from protocol.scenario import Scenario
 from sim.coupling import CouplingTracker, formation_neighbours
 from sim.dynamics import braking_mps2
@@ -213,7 +215,12 @@ class RobotAdmm:
         self.u_max_mps2 = float(self.fleet.u_max_mps2[robot])  # this robot's own bound
         polytope = input_polytope(self.dim, self.safety.input_facets, self.u_max_mps2)
         self.kc, self.kf = scenario.max_neighbours(), len(self.f_neighbours)
-        self.n_obstacles = len(scenario.obstacles)
+        # A robot with a sensing range builds rows only for the obstacles it sensed
+        # (``sense``) and keeps its speed cap (one more local row).
+        self.sensing = not math.isinf(float(self.fleet.sensing_range_m[robot]))
+        self.speed_cap_mps = float(scenario.speed_caps_mps()[robot])
+        self._sighted: dict[int, tuple[FloatArray, FloatArray, float]] = {}
+        self.n_obstacles = len(scenario.obstacles) + (1 if self.sensing else 0)
         # Robots handled alone (uncoupled but close, or lost): padded like the shares, so the
         # QPs' sparsity stays fixed, and grown (the QPs rebuilt) on the step that needs more
         # (``_fit_local_slots``), so no row that could bind is ever left out. A fixed 2 kc
@@ -263,6 +270,12 @@ class RobotAdmm:
         if needed > self.n_noncoop:
             self.n_noncoop = min(self.n - 1, max(needed, 2 * self.n_noncoop))
             self._build_qps()
+
+    def sense(self, sample: Tick) -> None:
+        """Remember what the robot's sensor detected in ``sample`` (``protocol.sensing``):
+        each obstacle where it was seen, with its velocity then and the time."""
+        for k, (centre, velocity) in sample.sightings().items():
+            self._sighted[k] = (centre, velocity, float(sample.t_s))
 
     def begin_step(self, step: int, t_s: float, p: FloatArray, v: FloatArray,
                    uncooperative: Collection[int] = (),
@@ -472,8 +485,16 @@ class RobotAdmm:
         """Obstacle rows, then the rows of every uncoupled robot that could still collide."""
         i = self.robot
         ages = self._ages_s
+        known = None
+        if self.sensing:  # what it sensed, moved on from where it was seen at its velocity
+            known = {k: (centre + velocity * (t_s - seen_s), velocity)
+                     for k, (centre, velocity, seen_s) in self._sighted.items()}
         rows = obstacle_rows(i, t_s, p[i], v[i], self.scenario, self.gains, self.fleet,
-                             float(ages[i]))
+                             float(ages[i]), known=known)
+        if self.sensing:
+            cap = speed_cap_row(v[i], self.speed_cap_mps, self.u_max_mps2, self.scenario.dt_s)
+            if cap is not None:
+                rows.append(LocalRow(i, "speed", -1, *cap))
         others = self.others if visible is None else sorted(set(visible) - {i})
         # The one loop over every other robot: a vectorised conservative test first
         # (``sim.reach.could_bind``), exact rows only for the robots it keeps. It never drops a

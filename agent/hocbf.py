@@ -25,6 +25,7 @@ from __future__ import annotations
 import functools
 import itertools
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Literal
 
@@ -34,6 +35,7 @@ from protocol.arrays import FloatArray
 from protocol.fleet import Fleet, PairBounds
 from protocol.profiles import disc_centre_m
 from protocol.scenario import DiscObstacle, Safety, Scenario
+from protocol.sensing import nearest_on_polygon
 from sim.reach import blind_interval_s, dynamic_margin_m, pair_distance_m
 
 # Below this distance (m) a row's direction is numerically meaningless; the floor keeps g finite.
@@ -140,7 +142,7 @@ class LocalRow:
     not coupled with this step, taken at its worst (``source`` is the obstacle index or robot)."""
 
     robot: int
-    kind: Literal["obstacle", "noncooperative"]
+    kind: Literal["obstacle", "noncooperative", "speed"]
     source: int
     g: FloatArray
     b: float
@@ -160,42 +162,10 @@ def polygon_obstacle_row(p: FloatArray, v: FloatArray, vertices: FloatArray, cle
     to the robot, ``h = n.(p - q) - clearance`` (linear, relative degree two:
     ``h'' = n.u``). For a convex polygon the distance is at least ``n.(p - q)``, so keeping
     this ``h >= 0`` keeps the robot clear; the plane is chosen afresh every step."""
-    q, n = _nearest_on_polygon(p, vertices)
+    q, n = nearest_on_polygon(p, vertices)
     h = float(n @ (p - q)) - clearance_m
     b = -gains.a1 * float(n @ v) - gains.a2 * h
     return n, b, h
-
-
-def _nearest_on_polygon(p: FloatArray, vertices: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Nearest boundary point ``q`` of a convex polygon and the unit normal ``n`` pointing from
-    the polygon to ``p`` (the outward edge normal when ``p`` is inside)."""
-    centroid = vertices.mean(axis=0)
-    best: tuple[float, FloatArray, FloatArray] | None = None
-    inside = True
-    for k in range(len(vertices)):
-        a, b = vertices[k], vertices[(k + 1) % len(vertices)]
-        ab = b - a
-        normal = np.array([ab[1], -ab[0]]) / float(np.linalg.norm(ab))
-        if normal @ (a - centroid) < 0:
-            normal = -normal
-        if normal @ (p - a) > 0:
-            inside = False
-        s = float(np.clip((p - a) @ ab / (ab @ ab), 0.0, 1.0))
-        q = a + s * ab
-        dist = float(np.linalg.norm(p - q))
-        if best is None or dist < best[0]:
-            best = (dist, q, normal)
-    assert best is not None
-    dist, q, normal = best
-    if inside or dist < _DIRECTION_FLOOR_M:
-        return q, normal
-    return q, (p - q) / dist
-
-
-def polygon_signed_distance_m(p: FloatArray, vertices: FloatArray) -> float:
-    """Distance from ``p`` to a convex polygon, negative inside."""
-    q, n = _nearest_on_polygon(p, vertices)
-    return float(n @ (p - q))
 
 
 def noncooperative_row(i: int, j: int, p: FloatArray, v: FloatArray, distance_m: float,
@@ -211,8 +181,13 @@ def noncooperative_row(i: int, j: int, p: FloatArray, v: FloatArray, distance_m:
 
 
 def obstacle_rows(robot: int, t_s: float, p: FloatArray, v: FloatArray, scenario: Scenario,
-                  gains: HocbfGains, fleet: Fleet, age_s: float = 0.0) -> list[LocalRow]:
+                  gains: HocbfGains, fleet: Fleet, age_s: float = 0.0,
+                  known: Mapping[int, tuple[FloatArray, FloatArray]] | None = None
+                  ) -> list[LocalRow]:
     """One row per obstacle of the scenario, for robot ``robot`` at ``p, v`` (its own state).
+    ``known``: the obstacles the robot has sensed (``protocol.sensing``), each with where it
+    is at ``t_s`` and its velocity as last seen; only those get a row (None: every obstacle
+    of the scenario, where the scenario's motion puts it).
 
     Robots are discs of their own radius (``fleet``; ``d_min / 2`` by default): the clearance
     to an obstacle's surface is that radius plus the constant allowance plus what the robot
@@ -226,10 +201,15 @@ def obstacle_rows(robot: int, t_s: float, p: FloatArray, v: FloatArray, scenario
     blind_s = blind_interval_s(age_s, scenario.dt_s)
     rows = []
     for k, obs in enumerate(scenario.obstacles):
+        if known is not None and k not in known:
+            continue  # not sensed: no row (the speed cap covers its appearance)
         if isinstance(obs, DiscObstacle):
-            vel = np.zeros(scenario.dim) if obs.velocity_mps is None else np.asarray(
-                obs.velocity_mps, dtype=np.float64)
-            centre = disc_centre_m(obs, t_s)
+            if known is not None:
+                centre, vel = known[k]
+            else:
+                vel = np.zeros(scenario.dim) if obs.velocity_mps is None else np.asarray(
+                    obs.velocity_mps, dtype=np.float64)
+                centre = disc_centre_m(obs, t_s)
             margin = dynamic_margin_m(float(np.linalg.norm(v - vel)), blind_s, u_max)
             g, b, h = disc_obstacle_row(p, v, centre, vel,
                                         obs.radius_m + robot_radius + margin, gains)
@@ -239,6 +219,23 @@ def obstacle_rows(robot: int, t_s: float, p: FloatArray, v: FloatArray, scenario
                                            robot_radius + margin, gains)
         rows.append(LocalRow(robot, "obstacle", k, g, b + scenario.disturbance.max_mps2, h))
     return rows
+
+
+def speed_cap_row(v: FloatArray, cap_mps: float, u_max_mps2: float,
+                  dt_s: float) -> tuple[FloatArray, float, float] | None:
+    """Robot speed at most ``cap_mps`` at every instant (the cap a sensing range allows,
+    ``protocol.fleet.speed_cap_mps``): ``2 dt v.u <= v_lim^2 - |v|^2`` with
+    ``v_lim = cap - u_max dt``, as ``g.u >= b`` with ``g = -v / |v|``; returns ``(g, b, h)``,
+    ``h = v_lim^2 - |v|^2``, or None when no control within ``u_max`` can exceed the cap over
+    the step. Held over the step, ``|v + u tau|`` is largest at an end, and
+    ``|v + u dt|^2 = |v|^2 + 2 dt v.u + dt^2 |u|^2 <= v_lim^2 + (u_max dt)^2``, so the speed
+    never exceeds ``v_lim + u_max dt = cap``."""
+    speed = math.sqrt(float(v @ v))
+    if speed + u_max_mps2 * dt_s <= cap_mps:
+        return None
+    v_lim = cap_mps - u_max_mps2 * dt_s
+    h = v_lim * v_lim - speed * speed
+    return -v / speed, -h / (2.0 * dt_s * speed), h
 
 
 def row_could_bind(b: float, closing_accel_mps2: float) -> bool:

@@ -24,6 +24,7 @@ from agent import hocbf
 from protocol.arrays import FloatArray
 from protocol.fleet import Fleet, PairBounds
 from protocol.scenario import DiscObstacle, Scenario
+from protocol.sensing import polygon_signed_distance_m
 from sim import reach
 
 
@@ -126,7 +127,7 @@ def _obstacles(i: int, p: FloatArray, v: FloatArray, sc: Scenario,
             # Polygon rows are the half-plane n.(p - q) >= clearance: h' = n.v, n = g.
             h1 = float(row.g @ v[i])
             what = f"polygon obstacle {row.source}"
-            gap_m = hocbf.polygon_signed_distance_m(
+            gap_m = polygon_signed_distance_m(
                 p[i], np.asarray(obs.vertices_m, dtype=np.float64))
         psi1 = h1 + alpha1 * row.h
         if row.h >= 0.0 and psi1 >= 0.0:

@@ -503,6 +503,7 @@ class RobotStep:
             self._finish_step(now)  # real time: the next tick came first; this control is late
         self._last_tick = tick
         self._pending = tick
+        self.machine.sense(tick)
         own_p, own_v = tick.positions()[self.robot], tick.velocities()[self.robot]
         self.peers.store(self.robot, step, own_p, own_v)
         self._own_state = RobotState(step=step, t_s=tick.t_s, robot=self.robot,

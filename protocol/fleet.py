@@ -49,12 +49,19 @@ class PairBounds:
 
 @dataclass(frozen=True, slots=True)
 class Fleet:
-    """Every robot's body radius (m) and input bound (m/s^2), (N,) each, and the clearance
-    (m) every pair of bodies keeps on top of their radii."""
+    """Every robot's body radius (m), input bound (m/s^2) and sensing range (m, inf: it
+    knows every obstacle), (N,) each, and the clearance (m) every pair of bodies keeps on top
+    of their radii."""
 
     radius_m: FloatArray
     u_max_mps2: FloatArray
     clearance_m: float
+    sensing_range_m: FloatArray
+
+    @property
+    def senses_all(self) -> bool:
+        """No robot has a sensing range: every robot knows every obstacle."""
+        return bool(np.all(np.isinf(self.sensing_range_m)))
 
     @property
     def n(self) -> int:
@@ -92,3 +99,22 @@ class Fleet:
         """Every robot of one size and one bound."""
         return bool(np.all(self.radius_m == self.radius_m[0])
                     and np.all(self.u_max_mps2 == self.u_max_mps2[0]))
+
+
+def speed_cap_mps(range_m: float, radius_m: float, u_max_mps2: float, dt_s: float,
+                  alpha1_per_s: float, allowance_m: float, obstacle_speed_mps: float) -> float:
+    """The fastest a robot may go for an obstacle first detected at the edge of its range to
+    start inside its barrier's safe set (``protocol.sensing``'s docstring has the proof);
+    negative when no speed is."""
+    closing = (range_m - radius_m - allowance_m - 0.5 * u_max_mps2 * dt_s * dt_s) / (
+        2.0 * dt_s + 2.0 / alpha1_per_s)
+    return closing - obstacle_speed_mps
+
+
+def range_for_speed_m(speed_mps: float, radius_m: float, u_max_mps2: float, dt_s: float,
+                      alpha1_per_s: float, allowance_m: float,
+                      obstacle_speed_mps: float) -> float:
+    """The shortest range at which a robot may go at ``speed_mps`` (``speed_cap_mps``
+    inverted)."""
+    return (radius_m + allowance_m + 0.5 * u_max_mps2 * dt_s * dt_s
+            + (speed_mps + obstacle_speed_mps) * (2.0 * dt_s + 2.0 / alpha1_per_s))

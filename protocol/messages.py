@@ -64,6 +64,9 @@ class Tick(Message):
     ``p`` and ``v`` its own state, ``u_applied`` empty. A robot learns the other robots' states
     from the robots themselves (``RobotState``), never from the sim. ``positions()`` and
     ``velocities()`` are (n_robots, dim) either way, NaN for a robot a sample does not hold.
+    A robot with a sensing range gets what its sensor detects of the obstacles in its sample
+    (``protocol.sensing``): ``seen`` the obstacles' indices, ``seen_p`` and ``seen_v`` their
+    centres and velocities (flat, ``dim`` each); empty for a robot without a range.
     """
 
     KIND: ClassVar[str] = "tick"
@@ -78,6 +81,9 @@ class Tick(Message):
     final: bool = False
     view_of: int = Field(default=-1, ge=-1)
     robots: tuple[int, ...] = ()
+    seen: tuple[int, ...] = ()
+    seen_p: PackedFloats = ()
+    seen_v: PackedFloats = ()
 
     @property
     def is_view(self) -> bool:
@@ -89,13 +95,31 @@ class Tick(Message):
     def velocities(self) -> FloatArray:
         return self._per_robot(self.v)
 
-    def sensor_sample(self, robot: int) -> Tick:
-        """Robot ``robot``'s sensor sample of this full tick: its own state only."""
+    def sensor_sample(self, robot: int,
+                      sighted: tuple[tuple[int, ...], FloatArray, FloatArray] | None = None
+                      ) -> Tick:
+        """Robot ``robot``'s sensor sample of this full tick: its own state, and ``sighted``
+        (``protocol.sensing.sightings``: the obstacles it detects, their centres and
+        velocities) when it has a sensing range."""
         sl = slice(robot * self.dim, (robot + 1) * self.dim)
+        seen: tuple[int, ...] = ()
+        seen_p: tuple[float, ...] = ()
+        seen_v: tuple[float, ...] = ()
+        if sighted is not None:
+            seen = tuple(int(k) for k in sighted[0])
+            seen_p = tuple(float(x) for x in np.ravel(sighted[1]))
+            seen_v = tuple(float(x) for x in np.ravel(sighted[2]))
         return Tick.model_construct(
             step=self.step, t_s=self.t_s, n_robots=self.n_robots, dim=self.dim,
             p=self.p[sl], v=self.v[sl], u_applied=(), age_bound_s=self.age_bound_s,
-            final=self.final, view_of=robot, robots=(robot,))
+            final=self.final, view_of=robot, robots=(robot,), seen=seen, seen_p=seen_p,
+            seen_v=seen_v)
+
+    def sightings(self) -> dict[int, tuple[FloatArray, FloatArray]]:
+        """What the sample's sensor detected: obstacle index -> (centre, velocity)."""
+        p = np.asarray(self.seen_p, dtype=np.float64).reshape(-1, self.dim)
+        v = np.asarray(self.seen_v, dtype=np.float64).reshape(-1, self.dim)
+        return {k: (p[m], v[m]) for m, k in enumerate(self.seen)}
 
     def _per_robot(self, flat: tuple[float, ...]) -> FloatArray:
         values = np.asarray(flat, dtype=np.float64)

@@ -24,7 +24,7 @@ from pydantic import (
 )
 
 from protocol.arrays import FloatArray
-from protocol.fleet import Fleet
+from protocol.fleet import Fleet, range_for_speed_m, speed_cap_mps
 from protocol.profiles import ScaleRotate, formation_goal_positions_m
 
 
@@ -243,6 +243,7 @@ class RobotClass(_Model):
     count: int = Field(ge=1)
     radius_m: float | None = Field(default=None, gt=0)
     u_max_mps2: float | None = Field(default=None, gt=0)
+    sensing_range_m: float | None = Field(default=None, gt=0)
 
 
 class Robots(_Model):
@@ -253,6 +254,12 @@ class Robots(_Model):
     first class's ``count`` robots are 0.., the next class's follow); not both. A robot given
     nothing has radius ``safety.d_min_m / 2`` and bound ``safety.u_max_mps2``
     (``protocol.fleet``: a homogeneous scenario keeps its barrier distance ``d_min_m``).
+
+    ``sensing_range_m`` (per robot, or per class): how far a robot's own sensor detects
+    obstacles (``protocol.sensing``); a robot without one knows every obstacle of the
+    scenario. A range too short for the speed the scenario asks for is refused at load with
+    the shortest that would do; a robot with a range is capped at the speed its range allows
+    (``agent.hocbf.speed_cap_row``).
     """
 
     count: int = Field(ge=1, le=200)
@@ -262,6 +269,7 @@ class Robots(_Model):
     velocities_mps: list[list[float]] | None = None
     radius_m: list[PositiveFloat] | None = None
     u_max_mps2: list[PositiveFloat] | None = None
+    sensing_range_m: list[PositiveFloat] | None = None
     classes: list[RobotClass] | None = None
 
     @model_validator(mode="after")
@@ -270,15 +278,16 @@ class Robots(_Model):
         if given != 1:
             raise ValueError("give exactly one of 'initial' (a named shape), 'positions_m' or "
                              "'random'")
-        for name in ("radius_m", "u_max_mps2"):
+        for name in ("radius_m", "u_max_mps2", "sensing_range_m"):
             values = getattr(self, name)
             if values is not None and len(values) != self.count:
                 raise ValueError(f"robots.{name} has {len(values)} values, robots.count is "
                                  f"{self.count}")
         if self.classes is not None:
-            if self.radius_m is not None or self.u_max_mps2 is not None:
+            if self.radius_m is not None or self.u_max_mps2 is not None \
+                    or self.sensing_range_m is not None:
                 raise ValueError("give robots.classes or per-robot robots.radius_m / "
-                                 "robots.u_max_mps2, not both")
+                                 "robots.u_max_mps2 / robots.sensing_range_m, not both")
             total = sum(c.count for c in self.classes)
             if total != self.count:
                 counts = " + ".join(f"{c.count} ({c.name})" for c in self.classes)
@@ -504,6 +513,7 @@ class Scenario(_Model):
         _check_edges(self)
         _check_scale_positive(self)
         _check_sampling_margin(self)
+        _check_sensing(self)
         return self
 
     def goal_positions(self) -> FloatArray:
@@ -542,14 +552,44 @@ class Scenario(_Model):
             radius = np.asarray(self.robots.radius_m, dtype=np.float64)
         if self.robots.u_max_mps2 is not None:
             u_max = np.asarray(self.robots.u_max_mps2, dtype=np.float64)
+        sensing = np.full(n, math.inf)
+        if self.robots.sensing_range_m is not None:
+            sensing = np.asarray(self.robots.sensing_range_m, dtype=np.float64)
         start = 0
         for cls in self.robots.classes or []:
             if cls.radius_m is not None:
                 radius[start:start + cls.count] = cls.radius_m
             if cls.u_max_mps2 is not None:
                 u_max[start:start + cls.count] = cls.u_max_mps2
+            if cls.sensing_range_m is not None:
+                sensing[start:start + cls.count] = cls.sensing_range_m
             start += cls.count
-        return Fleet(radius, u_max, safety.clearance_m)
+        return Fleet(radius, u_max, safety.clearance_m, sensing)
+
+    def reference_speed_mps(self) -> float:
+        """The fastest the scenario's references move: the formation centre's or the goal
+        lines' top speed."""
+        if self.formation is not None:
+            return self.formation.trajectory.max_speed_mps
+        assert self.goals is not None
+        return self.goals.max_speed_mps
+
+    def fastest_obstacle_mps(self) -> float:
+        """The largest obstacle speed (0 without moving ones)."""
+        return max((math.hypot(*o.velocity_mps) for o in self.obstacles
+                    if isinstance(o, DiscObstacle) and o.velocity_mps is not None),
+                   default=0.0)
+
+    def speed_caps_mps(self) -> FloatArray:
+        """Each robot's speed cap from its sensing range (``protocol.fleet.speed_cap_mps``;
+        inf for a robot that knows every obstacle)."""
+        fleet, safety = self.fleet(), self.safety
+        return np.array([
+            math.inf if math.isinf(float(fleet.sensing_range_m[i])) else speed_cap_mps(
+                float(fleet.sensing_range_m[i]), float(fleet.radius_m[i]),
+                float(fleet.u_max_mps2[i]), self.dt_s, safety.alpha1_per_s,
+                safety.sampling_margin_m, self.fastest_obstacle_mps())
+            for i in range(fleet.n)])
 
     def robot_class(self, robot: int) -> str | None:
         """The name of the class robot ``robot`` belongs to (None: no classes)."""
@@ -771,6 +811,38 @@ def _check_sampling_margin(sc: Scenario) -> None:
             f"u_max_mps2 = {sc.safety.u_max_mps2}: one held step closes {margin_m:.3f} m "
             f"between robots at rest (the sampling margin), more than "
             f"{MAX_SAMPLING_MARGIN_FRACTION:.0%} of d_min; use dt_s <= {longest_s:.3f} s")
+
+
+def _check_sensing(sc: Scenario) -> None:
+    """A sensing range too short for the scenario's reference speed is refused, with the
+    shortest range that would do (``protocol.sensing``: an obstacle first detected at the
+    edge of the range must start inside its barrier's safe set at the speed cap)."""
+    fleet = sc.fleet()
+    if fleet.senses_all:
+        return
+    if sc.mode != "lockstep":
+        raise ValueError("robots' sensing_range_m is for lock-step runs: the speed cap it "
+                         "sets covers one held step, not the age of a real-time state")
+    need_mps = sc.reference_speed_mps()
+    caps = sc.speed_caps_mps()
+    for i in range(fleet.n):
+        range_m = float(fleet.sensing_range_m[i])
+        if math.isinf(range_m):
+            continue
+        u_max = float(fleet.u_max_mps2[i])
+        speed = max(need_mps, u_max * sc.dt_s)  # the cap's row needs room for one held step
+        if caps[i] < speed:
+            shortest = range_for_speed_m(speed, float(fleet.radius_m[i]), u_max, sc.dt_s,
+                                         sc.safety.alpha1_per_s, sc.safety.sampling_margin_m,
+                                         sc.fastest_obstacle_mps())
+            cls = sc.robot_class(i)
+            field = f"robots.classes ({cls!r}).sensing_range_m" if cls is not None \
+                else "robots.sensing_range_m"
+            raise ValueError(
+                f"{field}: robot {i} senses {range_m:g} m, too short to stop for an obstacle "
+                f"it first sees at that range at the reference speed {speed:g} m/s (obstacles "
+                f"up to {sc.fastest_obstacle_mps():g} m/s): its range allows "
+                f"{max(caps[i], 0.0):.3f} m/s; use sensing_range_m >= {shortest:.3f}")
 
 
 def _check_edges(sc: Scenario) -> None:

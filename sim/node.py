@@ -93,6 +93,7 @@ from protocol.arrays import FloatArray
 from protocol.codec import Envelope, Rejection, RejectReason
 from protocol.messages import Command, Control, Tick, pack
 from protocol.scenario import Scenario
+from protocol.sensing import Sensors
 from protocol.transport import Inbound, Outbound, SignalLatch, ZenohEndpoint, client_config
 from sim import checkpoint as ckpt
 from sim.age import AgeBound
@@ -556,15 +557,17 @@ class SimNode:
 
 class ZenohSimOutbox:
     def __init__(self, endpoint: ZenohEndpoint, run: str, outbound: Outbound,
-                 n_robots: int) -> None:
+                 sensors: Sensors) -> None:
         self._out = outbound
         self._tick = endpoint.publisher(keys.sim_tick(run))
-        self._sensors = [endpoint.publisher(keys.sim_sensor(run, i)) for i in range(n_robots)]
+        self._model = sensors
+        self._sensors = [endpoint.publisher(keys.sim_sensor(run, i))
+                         for i in range(len(sensors.ranges_m))]
 
     def tick(self, message: Tick) -> None:
         self._tick.put(self._out.encode(message))
         for robot, pub in enumerate(self._sensors):
-            pub.put(self._out.encode(message.sensor_sample(robot)))
+            pub.put(self._out.encode(self._model.sample(message, robot)))
 
 
 async def run_sim(scenario: Scenario, *, run: str, connect: str, key: bytes | None,
@@ -582,7 +585,8 @@ async def run_sim(scenario: Scenario, *, run: str, connect: str, key: bytes | No
                        *(f"robot/{i}" for i in range(scenario.n_robots))]
             node = SimNode(scenario, channel=ChannelModel(scenario.network, scenario.seed),
                            outbox=ZenohSimOutbox(endpoint, run, Outbound("sim", key=key),
-                                                 scenario.n_robots),
+                                                 Sensors(scenario.obstacles,
+                                                         scenario.fleet().sensing_range_m)),
                            inbound=Inbound("sim", key=key, senders=senders), loop=loop,
                            run=run, checkpoint_path=checkpoint_path, resume=resume)
             signals.forward_to(node.stop)

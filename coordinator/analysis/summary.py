@@ -32,7 +32,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.hocbf import polygon_signed_distance_m
 from agent.schedules import FormationSchedule
 from coordinator.analysis.sampling import (
     DEFAULT_CENTRAL_STEPS,
@@ -52,6 +51,7 @@ from protocol.arrays import BoolArray, FloatArray
 from protocol.messages import Command
 from protocol.profiles import disc_centre_m
 from protocol.scenario import DiscObstacle, Scenario
+from protocol.sensing import polygon_signed_distance_m
 from sim.dynamics import segment_min_distance, segment_min_gap
 
 MESSAGE_COUNTERS = ("sent", "received", "dropped_injected", "rejected")

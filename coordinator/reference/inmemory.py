@@ -50,6 +50,7 @@ from coordinator.reference.central import (
 from protocol.arrays import FloatArray
 from protocol.messages import Command, Control, RobotState, ShareBundle, Telemetry, Tick, pack
 from protocol.scenario import Scenario
+from protocol.sensing import Sensors
 from sim.age import AgeBound
 from sim.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
 from sim.dynamics import braking_mps2, disturbance_mps2, segment_min_distance, zoh_step
@@ -133,6 +134,7 @@ class InMemoryWorld:
         # Real time: controls on their way to the sim (arrival, order, control).
         self._to_sim: list[tuple[float, int, Control]] = []
         self._order = itertools.count()
+        self.sensors = Sensors(scenario.obstacles, scenario.fleet().sensing_range_m)
         self._current_step = -1
         self.latch = RealtimeLatch(scenario.n_robots, scenario.dt_s, AgeBound(scenario.dt_s),
                                    lambda robot, v: self.braking(robot, v))
@@ -232,7 +234,7 @@ class InMemoryWorld:
     def publish(self, tick: Tick) -> None:
         self._current_step = tick.step
         for i, robot in enumerate(self.robots):
-            robot.receive_tick(tick.sensor_sample(i), self.now)
+            robot.receive_tick(self.sensors.sample(tick, i), self.now)
             self._route(robot)
             self._drain()
 

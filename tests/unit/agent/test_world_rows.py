@@ -10,9 +10,9 @@ from agent.hocbf import (
     collision_row,
     noncooperative_row,
     polygon_obstacle_row,
-    polygon_signed_distance_m,
 )
 from protocol.scenario import Coupling
+from protocol.sensing import polygon_signed_distance_m
 from sim.coupling import coupled_pairs
 from sim.reach import dynamic_margin_m
 

@@ -68,6 +68,10 @@ def examples() -> list[Message]:
         Command(name="goal", args={"x_m": 3.5, "label": "west", "point_m": [1.0, -2.0], "n": 2}),
         Tick(step=7, t_s=0.35, n_robots=5, dim=2, p=pack(p[3]), v=pack(v[3]),
              view_of=3, robots=(3,)),
+        # A sample of a robot with a sensing range: the obstacles its sensor detected.
+        Tick(step=7, t_s=0.35, n_robots=5, dim=2, p=pack(p[3]), v=pack(v[3]),
+             view_of=3, robots=(3,), seen=(0, 2), seen_p=pack(_rng_array((2, 2), 12)),
+             seen_v=pack(_rng_array((2, 2), 13))),
     ]
 
 

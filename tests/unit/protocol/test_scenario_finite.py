@@ -91,6 +91,18 @@ def _sources() -> list[tuple[str, dict[str, Any]]]:
                   "stuck_speed_mps": 0.05, "stuck_after_s": 1.0, "push_mps2": 0.6},
         "safety": {"d_min_m": 0.5, "u_max_mps2": 2.0},
     }))
+    # Robots that differ: per-robot lists, and the same by classes.
+    lists = copy.deepcopy(out[-1][1])
+    lists["name"] = "fleet_lists"
+    lists["robots"].update({"radius_m": [0.2, 0.3], "u_max_mps2": [1.0, 2.0],
+                            "sensing_range_m": [5.0, 5.0]})
+    out.append(("fleet_lists", lists))
+    classes = copy.deepcopy(out[-2][1])
+    classes["name"] = "fleet_classes"
+    classes["robots"]["classes"] = [{"name": "big", "count": 1, "radius_m": 0.4,
+                                     "u_max_mps2": 1.0, "sensing_range_m": 5.0},
+                                    {"name": "small", "count": 1}]
+    out.append(("fleet_classes", classes))
     return out
 
 
