@@ -102,13 +102,32 @@ class Fleet:
 
 
 def speed_cap_mps(range_m: float, radius_m: float, u_max_mps2: float, dt_s: float,
-                  alpha1_per_s: float, allowance_m: float, obstacle_speed_mps: float) -> float:
+                  alpha1_per_s: float, allowance_m: float, obstacle_speed_mps: float,
+                  alpha2_per_s: float, inner_accel_mps2: float, disturbance_mps2: float) -> float:
     """The fastest a robot may go for an obstacle first detected at the edge of its range to
-    start inside its barrier's safe set (``protocol.sensing``'s docstring has the proof);
-    negative when no speed is."""
-    closing = (range_m - radius_m - allowance_m - 0.5 * u_max_mps2 * dt_s * dt_s) / (
+    start inside its barrier's safe set, and for the obstacle's row to stay within what the
+    robot can do (``protocol.sensing``'s docstring has both); negative when no speed is.
+    ``inner_accel_mps2``: the acceleration the robot's input polygon allows in every
+    direction."""
+    return min(range_closing_mps(range_m, radius_m, u_max_mps2, dt_s, alpha1_per_s,
+                                 allowance_m),
+               authority_closing_mps(alpha1_per_s, alpha2_per_s, inner_accel_mps2,
+                                     disturbance_mps2)) - obstacle_speed_mps
+
+
+def range_closing_mps(range_m: float, radius_m: float, u_max_mps2: float, dt_s: float,
+                      alpha1_per_s: float, allowance_m: float) -> float:
+    """The closing speed at which an obstacle first detected at ``range_m`` starts inside
+    its barrier's safe set."""
+    return (range_m - radius_m - allowance_m - 0.5 * u_max_mps2 * dt_s * dt_s) / (
         2.0 * dt_s + 2.0 / alpha1_per_s)
-    return closing - obstacle_speed_mps
+
+
+def authority_closing_mps(alpha1_per_s: float, alpha2_per_s: float, inner_accel_mps2: float,
+                          disturbance_mps2: float) -> float:
+    """The closing speed up to which an obstacle row ``g.u >= b`` is always within the
+    robot's reach: ``b <= (alpha1 + alpha2) c + disturbance`` while ``h >= 0``."""
+    return (inner_accel_mps2 - disturbance_mps2) / (alpha1_per_s + alpha2_per_s)
 
 
 def range_for_speed_m(speed_mps: float, radius_m: float, u_max_mps2: float, dt_s: float,

@@ -24,7 +24,7 @@ from pydantic import (
 )
 
 from protocol.arrays import FloatArray
-from protocol.fleet import Fleet, range_for_speed_m, speed_cap_mps
+from protocol.fleet import Fleet, authority_closing_mps, range_for_speed_m, speed_cap_mps
 from protocol.profiles import ScaleRotate, formation_goal_positions_m
 
 
@@ -580,6 +580,12 @@ class Scenario(_Model):
                     if isinstance(o, DiscObstacle) and o.velocity_mps is not None),
                    default=0.0)
 
+    def inner_accel_mps2(self, robot: int) -> float:
+        """The acceleration robot ``robot``'s input polygon (2D: ``input_facets`` facets
+        inscribed in its ``u_max`` disc) allows in every direction."""
+        return float(self.fleet().u_max_mps2[robot]) * math.cos(
+            math.pi / self.safety.input_facets)
+
     def speed_caps_mps(self) -> FloatArray:
         """Each robot's speed cap from its sensing range (``protocol.fleet.speed_cap_mps``;
         inf for a robot that knows every obstacle)."""
@@ -588,7 +594,8 @@ class Scenario(_Model):
             math.inf if math.isinf(float(fleet.sensing_range_m[i])) else speed_cap_mps(
                 float(fleet.sensing_range_m[i]), float(fleet.radius_m[i]),
                 float(fleet.u_max_mps2[i]), self.dt_s, safety.alpha1_per_s,
-                safety.sampling_margin_m, self.fastest_obstacle_mps())
+                safety.sampling_margin_m, self.fastest_obstacle_mps(), safety.alpha2_per_s,
+                self.inner_accel_mps2(i), self.disturbance.max_mps2)
             for i in range(fleet.n)])
 
     def robot_class(self, robot: int) -> str | None:
@@ -814,15 +821,17 @@ def _check_sampling_margin(sc: Scenario) -> None:
 
 
 def _check_sensing(sc: Scenario) -> None:
-    """A sensing range too short for the scenario's reference speed is refused, with the
-    shortest range that would do (``protocol.sensing``: an obstacle first detected at the
-    edge of the range must start inside its barrier's safe set at the speed cap)."""
+    """A sensing range too short for the scenario's reference speed (or to outrun its
+    fastest obstacle) is refused, with the shortest range that would do
+    (``protocol.sensing``: an obstacle first detected at the edge of the range must start
+    inside its barrier's safe set at the speed cap)."""
     fleet = sc.fleet()
     if fleet.senses_all:
         return
-    if sc.mode != "lockstep":
-        raise ValueError("robots' sensing_range_m is for lock-step runs: the speed cap it "
-                         "sets covers one held step, not the age of a real-time state")
+    if sc.mode != "lockstep" or sc.dim != 2:
+        raise ValueError("robots' sensing_range_m is for 2D lock-step runs: the speed cap "
+                         "it sets covers one held step, not the age of a real-time state, "
+                         "and the reach of a 2D input polygon")
     need_mps = sc.reference_speed_mps()
     caps = sc.speed_caps_mps()
     for i in range(fleet.n):
@@ -830,18 +839,32 @@ def _check_sensing(sc: Scenario) -> None:
         if math.isinf(range_m):
             continue
         u_max = float(fleet.u_max_mps2[i])
-        speed = max(need_mps, u_max * sc.dt_s)  # the cap's row needs room for one held step
+        # The reference speed, and faster than any obstacle by what one held step adds: a
+        # robot an obstacle comes at must be able to get away from it under its cap.
+        speed = max(need_mps, sc.fastest_obstacle_mps() + u_max * sc.dt_s)
         if caps[i] < speed:
-            shortest = range_for_speed_m(speed, float(fleet.radius_m[i]), u_max, sc.dt_s,
-                                         sc.safety.alpha1_per_s, sc.safety.sampling_margin_m,
-                                         sc.fastest_obstacle_mps())
             cls = sc.robot_class(i)
             field = f"robots.classes ({cls!r}).sensing_range_m" if cls is not None \
                 else "robots.sensing_range_m"
+            authority = authority_closing_mps(
+                sc.safety.alpha1_per_s, sc.safety.alpha2_per_s, sc.inner_accel_mps2(i),
+                sc.disturbance.max_mps2) - sc.fastest_obstacle_mps()
+            if authority < speed:
+                raise ValueError(
+                    f"{field}: robot {i} (u_max {u_max:g} m/s^2) cannot hold an obstacle's "
+                    f"row at {speed:g} m/s (the reference speed, or faster than obstacles of "
+                    f"up to "
+                    f"{sc.fastest_obstacle_mps():g} m/s, at any range: with a sensing range "
+                    f"it goes at most {max(authority, 0.0):.3f} m/s; lower the reference "
+                    f"speed or raise its u_max")
+            shortest = range_for_speed_m(speed, float(fleet.radius_m[i]), u_max, sc.dt_s,
+                                         sc.safety.alpha1_per_s, sc.safety.sampling_margin_m,
+                                         sc.fastest_obstacle_mps())
             raise ValueError(
                 f"{field}: robot {i} senses {range_m:g} m, too short to stop for an obstacle "
-                f"it first sees at that range at the reference speed {speed:g} m/s (obstacles "
-                f"up to {sc.fastest_obstacle_mps():g} m/s): its range allows "
+                f"it first sees at that range at {speed:g} m/s (the reference speed, or "
+                f"faster than obstacles of up to {sc.fastest_obstacle_mps():g} m/s): its "
+                f"range allows "
                 f"{max(caps[i], 0.0):.3f} m/s; use sensing_range_m >= {shortest:.3f}")
 
 

@@ -18,10 +18,21 @@ keeps ``h`` non-negative from any start inside the safe set ``h >= 0``,
 ``h' >= -2 |d| c``, ``psi1 >= |d| (alpha1 (s - E) - 2 c)``, because
 ``|d|^2 - D^2 >= |d| (|d| - D)``. So a detection at ``s >= E + 2 c / alpha1`` starts inside
 the safe set whatever the obstacle's size, and ``R >= E + c dt + 2 c / alpha1`` guarantees
-it: that is ``protocol.fleet.speed_cap_mps`` solved for ``c``. (A polygon's row is linear, ``psi1 >=
-alpha1 (s - E) - c``: weaker.) ``agent.hocbf.speed_cap_row`` keeps each robot at most that
-fast between samples too, and ``tests/property/test_sensing.py`` drives robots at obstacles
-that appear at the edge of their range.
+it: that is ``protocol.fleet.range_closing_mps`` solved for ``c``. (A polygon's row is
+linear, ``psi1 >= alpha1 (s - E) - c``: weaker.)
+
+Within reach. Inside the safe set (``h >= 0``) an obstacle row ``g.u >= b`` has
+``b <= (alpha1 + alpha2) c`` (plus the disturbance margin), so a closing speed
+``c <= inner / (alpha1 + alpha2)``, ``inner`` the acceleration the input polygon allows in
+every direction, keeps every obstacle row within the robot's reach
+(``protocol.fleet.authority_closing_mps``); the cap is the smaller of the two, less the
+fastest obstacle's speed. And a robot an obstacle comes at must be able to get away: the
+scenario's check asks the cap to exceed the fastest obstacle by what one held step adds.
+``agent.hocbf.speed_cap_row`` keeps each robot at most that fast between samples too, and
+``tests/property/test_sensing.py`` drives robots at obstacles that appear at the edge of
+their range. This is an argument for one obstacle at a time; several at once, or other
+robots' rows with it, may leave no control within ``u_max`` (the robot then says
+``infeasible``, as everywhere).
 """
 
 from __future__ import annotations
