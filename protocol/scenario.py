@@ -854,7 +854,7 @@ def _check_sensing(sc: Scenario) -> None:
                     f"{field}: robot {i} (u_max {u_max:g} m/s^2) cannot hold an obstacle's "
                     f"row at {speed:g} m/s (the reference speed, or faster than obstacles of "
                     f"up to "
-                    f"{sc.fastest_obstacle_mps():g} m/s, at any range: with a sensing range "
+                    f"{sc.fastest_obstacle_mps():g} m/s) at any range: with a sensing range "
                     f"it goes at most {max(authority, 0.0):.3f} m/s; lower the reference "
                     f"speed or raise its u_max")
             shortest = range_for_speed_m(speed, float(fleet.radius_m[i]), u_max, sc.dt_s,

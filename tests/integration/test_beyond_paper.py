@@ -1,6 +1,6 @@
 """Issue 5 with real processes: obstacles, proximity neighbourhoods, 3D, goal swaps and
-disturbances, and a fleet of robots that differ (issue 25), each a ``safeform run`` in
-lock-step over Zenoh on loopback.
+disturbances, a fleet of robots that differ and robots that sense their obstacles (issue 25),
+each a ``safeform run`` in lock-step over Zenoh on loopback.
 
 Each scenario runs cut to its first ``CUT_S`` seconds (random_start_proximity to
 ``PROXIMITY_CUT_S``): enough for every feature to be on the wire (obstacle rows, proximity
@@ -37,14 +37,16 @@ CUTS = {"random_start_proximity": PROXIMITY_CUT_S}
 # goal_swap_mixed's pairs of different robots bind from step 31 (the carriers close in first):
 # 50 steps hold 20 binding ones.
 MIXED_CUT_S = 2.5
-CUTS = {**CUTS, "goal_swap_mixed": MIXED_CUT_S}
+# moving_field_sensed: robots that sense their obstacles (two discs within range from step 0)
+# and a sensor link that carries what each robot's sensor detects.
+CUTS = {**CUTS, "goal_swap_mixed": MIXED_CUT_S, "moving_field_sensed": MIXED_CUT_S}
 # Polygon obstacles (corridor), a moving disc, proximity coupling from random starts, 3D with a
 # sphere, individual goals, a disturbance, a fleet of robots that differ. obstacle_field
 # (static discs) adds nothing on the wire that moving_obstacle does not; its outcome is tested
 # in memory.
 BEYOND_PAPER = (
     "corridor", "moving_obstacle", "random_start_proximity", "formation_3d", "goal_swap_8",
-    "disturbed_morph", "goal_swap_mixed",
+    "disturbed_morph", "goal_swap_mixed", "moving_field_sensed",
 )
 
 

@@ -94,11 +94,13 @@ def _sources() -> list[tuple[str, dict[str, Any]]]:
     # Robots that differ: per-robot lists, and the same by classes.
     lists = copy.deepcopy(out[-1][1])
     lists["name"] = "fleet_lists"
+    lists["goals"]["max_speed_mps"] = 0.2  # within what a sensing robot may go
     lists["robots"].update({"radius_m": [0.2, 0.3], "u_max_mps2": [1.0, 2.0],
                             "sensing_range_m": [5.0, 5.0]})
     out.append(("fleet_lists", lists))
     classes = copy.deepcopy(out[-2][1])
     classes["name"] = "fleet_classes"
+    classes["goals"]["max_speed_mps"] = 0.2
     classes["robots"]["classes"] = [{"name": "big", "count": 1, "radius_m": 0.4,
                                      "u_max_mps2": 1.0, "sensing_range_m": 5.0},
                                     {"name": "small", "count": 1}]
