@@ -45,32 +45,49 @@ candidates meaningless, so a history entry with a non-finite value is ignored li
 (the codec rejects such messages first; this is the second line).
 
 Who shares rows, decided by the pair alone. Each robot decides its coupling from the states it
-holds (``sim.coupling``'s rule over them) and builds a pair's rows from the two robots'
-states with their *stamps* (the steps they were measured at, ``agent.peers``). Every message
-carries the sender's stamps for the pair. The candidate rule above needs both ends to hold
-the same row bit for bit, which they do exactly when both built it from the same states:
-the pair *agrees* at an end once that end got a message of the other's with the same stamps
-and the same number of rows (the same coupling decision). An end whose pair agrees commits
-by the rule above. Any other end (nothing came, other stamps or rows heard, the other end
-withdrew) takes every row of the pair whole: the first end enforces ``g.u_i >= b + u_max_j``,
-the second ``g.u_j <= -u_max_i - b`` (each assumes the other's own bound,
+holds (``sim.coupling``'s rule over them) and builds a pair's rows from the two robots' states
+with their *stamps* (the steps they were measured at, ``agent.peers``). Every message carries
+the sender's stamps for the pair. The candidate rule above needs both ends to hold the same row
+bit for bit, which they do exactly when both built it from the same states: the pair *agrees*
+at an end once that end got a message of the other's with the same stamps, the same age (the
+sample's age bound plus the states' age: a robot that missed its sample plans with the last
+bound it got) and the same number of rows (the same coupling decision). An end whose pair
+agrees commits by the rule above. Any other end (nothing came, other stamps or rows heard, the
+other end withdrew) takes every row of the pair whole: the first end enforces ``g.u_i >= b +
+u_max_j``, the second ``g.u_j <= -u_max_i - b`` (each assumes the other's own bound,
 ``protocol.fleet``), which keeps the row against any control of the other within its bound,
-whatever the other end enforces. Not even a pair built from both states of the step itself
-may keep the initial split without a message: the other end may hold no state
+whatever the other end enforces. Not even a pair built from both states of the step itself may
+keep the initial split without a message: the other end may hold no state
 of this robot at all (every one lost), and then it has no row with it to take
-(``tests/property/test_interleavings.py`` found that case: 1.07 m/s^2 of violation). An
-end that gets older stamps than its own rebuilds the pair from them (``PeerStates`` keeps a
-few steps of every robot), so the two usually agree within a message; one that gets newer
-stamps waits for the other to do so. A message for a pair this end does not hold (it decided
-not to couple) is answered with a withdrawal, so the other end stops waiting for it and takes
-the row whole.
+(``tests/property/test_interleavings.py`` found that case: 1.07 m/s^2 of violation). An end
+that gets older stamps than its own rebuilds the pair from them (``PeerStates`` keeps a few
+steps of every robot), so the two usually agree within a message; one that gets newer stamps
+waits for the other to do so. A message for a pair this end does not hold (it decided not to
+couple) is answered with a withdrawal, so the other end stops waiting for it and takes the row
+whole.
+
+Rows agreed ahead. When a message takes a step or more to arrive, no message of a step comes
+back within it, and every pair above would be taken whole. So every message also names the
+steps of the receiver's own states the sender holds (``ShareEntry.holds``). A robot that does
+not hold both states of the step, but heard from the other end (in a message of step
+``k - L`` or later, ``L = admm.agreement_lag_steps``) that it holds this robot's state of step
+``k - L``, and holds both states of ``k - L`` itself, builds the pair from those and counts it
+agreed before any message: it commits by the rule above (with nothing computed, the initial
+split). Why that is safe: the other end then holds a state of this robot (it said so, and keeps
+``L`` plus a few steps of every robot), so it has a row with it. Either it built the same pair
+from the same states (it heard the same of ours: the very same row, both ends commit by the
+rule), or it took the row whole against this robot's worst case, or alone (uncoupled), or found
+it cannot bind from its own states with their ages: each of those keeps the row whatever this
+end does. The one way to have no row, holding no state of this robot, is what the ack rules
+out: a robot forgets states only when it loses the sim, which takes far longer than ``L``
+steps of silence (``agent.step``) or its token going, and the others then drop what it said.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Collection
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -135,6 +152,7 @@ class _Pair:
     peer_done: bool = False
     committed: bool = False  # frozen at commit: no round is computed after it (the invariant)
     stamps: tuple[int, int] = (-1, -1)  # the steps of the states (lower id first) rows use
+    age_s: float = 0.0  # the age the rows' margins are for (sample bound + states' age)
     agreed: bool = False  # the other end built the same rows (module docstring)
     disagreed: bool = False  # the other end built other rows, or none: never agrees
     renegotiating: bool = False  # moving to the other end's older states: rounds wait
@@ -255,6 +273,7 @@ class RobotAdmm:
         self._v_self = np.zeros(self.dim)
         self._ages_s = np.zeros(self.n)  # per robot: the age its state's rows are built for
         self._nominal_failed = False
+        self._holds: Callable[[int], tuple[int, ...]] | None = None
 
     # ------------------------------------------------------------------ step set-up
 
@@ -284,7 +303,9 @@ class RobotAdmm:
                    stamps: NDArray[np.int64] | None = None,
                    staleness_s: FloatArray | None = None,
                    common: PairStates | None = None,
-                   nominal_at: tuple[float, FloatArray, FloatArray] | None = None
+                   nominal_at: tuple[float, FloatArray, FloatArray] | None = None,
+                   holds: Callable[[int], tuple[int, ...]] | None = None,
+                   held_by: Mapping[int, Collection[int]] | None = None
                    ) -> list[ShareRound]:
         """Start step ``step`` from the states (N, dim) this robot holds; returns round-0
         messages.
@@ -308,6 +329,14 @@ class RobotAdmm:
         at constant velocity, so a delay does not turn the formation's PD into an
         oscillation. The rows stay those of the step's states with the margin of their age,
         which covers the delay. None: the step's time and states.
+
+        ``holds(j)``: the steps of robot ``j``'s states this robot holds, named in every
+        message to ``j`` (None: none named). ``held_by[j]``: the steps of this robot's own
+        states robot ``j`` said it holds, in a message of step ``step - agreement_lag_steps``
+        or later; a pair whose states of this step are not both held is then built from both
+        states of that step and is agreed before any message (module docstring). None: no
+        pair is agreed ahead (a step planned without its sample: its age bound is not the
+        step's).
         """
         self.step = step
         self.round = -1
@@ -359,11 +388,20 @@ class RobotAdmm:
         self._built = _StepStates(step, p, v, stamps, (ref.offsets, ref.offsets_d1,
                                                         ref.offsets_d2),
                                   partners_coupled, age_s, common)
+        self._holds = holds
+        ahead = step - self.scenario.admm.agreement_lag_steps
         for j in partners:
             common_step = None
+            pair = None
             if common is not None:
                 common_step = min(int(stamps[self.robot]), int(stamps[j]))
-            pair = self._build_pair(j, common_step)
+                if common_step < step and held_by is not None and ahead >= 0 \
+                        and ahead in held_by.get(j, ()):
+                    pair = self._build_pair(j, ahead)
+                    if pair is not None:
+                        pair.agreed = True  # agreed ahead: the other end holds these states
+            if pair is None:
+                pair = self._build_pair(j, common_step)
             if pair is None:
                 pair = self._build_pair(j, None)
             assert pair is not None
@@ -432,7 +470,7 @@ class RobotAdmm:
         else:
             z0, w0 = split.copy(), np.zeros(len(b))
         return _Pair(j, first, rows, slots, b, z0, w0, split, float(self.fleet.u_max_mps2[j]),
-                     converged=np.zeros(len(rows), dtype=bool), stamps=stamps)
+                     converged=np.zeros(len(rows), dtype=bool), stamps=stamps, age_s=age_s)
 
     def _load_qps(self) -> None:
         self.local.load_step(self.u_des, self._hard, self._soft, self._local_slots)
@@ -573,6 +611,8 @@ class RobotAdmm:
             history=tuple((r, tuple(pair.own_v[r].tolist())) for r in rounds),
             ack=pair.latest_computed(), converged=pair.own_flags.get(k, ()),
             settled=self._settled.get(k, False), done=done, stamps=pair.stamps,
+            holds=() if self._holds is None else self._holds(pair.neighbour),
+            age_s=pair.age_s,
         )
         self.messages_sent += 1
         return msg
@@ -623,6 +663,7 @@ class RobotAdmm:
                     pair = self._move_pair(pair, moved)
         n_rows = len(pair.rows)
         if msg.stamps != pair.stamps or pair.stamps[0] != pair.stamps[1] \
+                or msg.age_s != pair.age_s \
                 or any(len(values) != n_rows for _, values in msg.history):
             return self._disagree(pair, msg)
         if msg.history and not pair.committed:  # what the commit used stays what it used
