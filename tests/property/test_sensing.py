@@ -103,5 +103,8 @@ def test_an_obstacle_appearing_at_the_edge_of_range_is_never_hit(
             break  # past it
     event(f"seen: {'yes' if seen_at is not None else 'no'}")
     event(f"infeasible commits: {'some' if infeasible else 'none'}")
-    assert seen_at is not None and seen_at > 0  # it appeared at the edge, not at the start
+    # It appeared at the edge, not at the start; one that passes wide of a slow robot may
+    # never come within its range (then it never came nearer than that either).
+    assert seen_at is None or seen_at > 0
+    assert seen_at is not None or worst > range_m - radius_m
     assert worst >= -1e-9, f"the robot's body came {-worst:.4f} m into the obstacle"
