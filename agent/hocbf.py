@@ -13,6 +13,11 @@ the row with u_max = 2 m/s^2.
 
 Both ends of a pair compute its rows with this module from the same tick's states and the same
 reference, in the same order, so the rows agree bit for bit.
+
+Robots that differ (``protocol.fleet``): a pair's rows keep its own barrier distance (the two
+radii plus the clearance) with margins sized by the two robots' own input bounds, an obstacle
+row keeps the robot's own radius and bound, and a row taken alone assumes the other robot's
+own bound; ``initial_split`` splits a shared row by the two robots' authority.
 """
 
 from __future__ import annotations
@@ -20,14 +25,17 @@ from __future__ import annotations
 import functools
 import itertools
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 
 from protocol.arrays import FloatArray
+from protocol.fleet import Fleet, PairBounds
 from protocol.profiles import disc_centre_m
 from protocol.scenario import DiscObstacle, Safety, Scenario
+from protocol.sensing import nearest_on_polygon
 from sim.reach import blind_interval_s, dynamic_margin_m, pair_distance_m
 
 # Below this distance (m) a row's direction is numerically meaningless; the floor keeps g finite.
@@ -100,7 +108,7 @@ def formation_row(d: FloatArray, w: FloatArray, delta: FloatArray, delta_d1: Flo
 def pair_rows(i: int, j: int, p: FloatArray, v: FloatArray, safety: Safety, gains: HocbfGains,
               offsets: tuple[FloatArray, FloatArray, FloatArray] | None,
               collision: bool = True, disturbance_mps2: float = 0.0,
-              age_s: float = 0.0, *, dt_s: float) -> list[CouplingRow]:
+              age_s: float = 0.0, *, dt_s: float, pair: PairBounds) -> list[CouplingRow]:
     """The rows of pair ``(i, j)``, ``i < j``, in canonical order: collision (when the pair is
     coupled), then formation.
 
@@ -109,7 +117,8 @@ def pair_rows(i: int, j: int, p: FloatArray, v: FloatArray, safety: Safety, gain
     row then asks for ``2 * disturbance`` more, so it holds for any disturbance in the bound.
     ``age_s`` bounds the age of the states (real-time mode): see ``dynamic_margin_m``. Both
     ends must pass the same value (it comes with the tick), or their rows would differ.
-    ``dt_s``: the control period, for the sampling margin (``blind_interval_s``).
+    ``dt_s``: the control period, for the sampling margin (``blind_interval_s``). ``pair``:
+    the pair's barrier distance and input bounds (``Fleet.pair(i, j)``).
     """
     if not i < j:
         raise ValueError(f"pair rows are built lower id first, got ({i}, {j})")
@@ -117,7 +126,7 @@ def pair_rows(i: int, j: int, p: FloatArray, v: FloatArray, safety: Safety, gain
     w = v[i] - v[j]
     rows = []
     if collision:
-        g, b, h = collision_row(d, w, pair_distance_m(safety, w, age_s, dt_s), gains)
+        g, b, h = collision_row(d, w, pair_distance_m(safety, w, age_s, dt_s, pair), gains)
         rows.append(CouplingRow(i, j, "collision", g, b + 2.0 * disturbance_mps2, h))
     if offsets is not None:
         r0, r1, r2 = offsets
@@ -133,7 +142,7 @@ class LocalRow:
     not coupled with this step, taken at its worst (``source`` is the obstacle index or robot)."""
 
     robot: int
-    kind: Literal["obstacle", "noncooperative"]
+    kind: Literal["obstacle", "noncooperative", "speed"]
     source: int
     g: FloatArray
     b: float
@@ -153,49 +162,18 @@ def polygon_obstacle_row(p: FloatArray, v: FloatArray, vertices: FloatArray, cle
     to the robot, ``h = n.(p - q) - clearance`` (linear, relative degree two:
     ``h'' = n.u``). For a convex polygon the distance is at least ``n.(p - q)``, so keeping
     this ``h >= 0`` keeps the robot clear; the plane is chosen afresh every step."""
-    q, n = _nearest_on_polygon(p, vertices)
+    q, n = nearest_on_polygon(p, vertices)
     h = float(n @ (p - q)) - clearance_m
     b = -gains.a1 * float(n @ v) - gains.a2 * h
     return n, b, h
-
-
-def _nearest_on_polygon(p: FloatArray, vertices: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Nearest boundary point ``q`` of a convex polygon and the unit normal ``n`` pointing from
-    the polygon to ``p`` (the outward edge normal when ``p`` is inside)."""
-    centroid = vertices.mean(axis=0)
-    best: tuple[float, FloatArray, FloatArray] | None = None
-    inside = True
-    for k in range(len(vertices)):
-        a, b = vertices[k], vertices[(k + 1) % len(vertices)]
-        ab = b - a
-        normal = np.array([ab[1], -ab[0]]) / float(np.linalg.norm(ab))
-        if normal @ (a - centroid) < 0:
-            normal = -normal
-        if normal @ (p - a) > 0:
-            inside = False
-        s = float(np.clip((p - a) @ ab / (ab @ ab), 0.0, 1.0))
-        q = a + s * ab
-        dist = float(np.linalg.norm(p - q))
-        if best is None or dist < best[0]:
-            best = (dist, q, normal)
-    assert best is not None
-    dist, q, normal = best
-    if inside or dist < _DIRECTION_FLOOR_M:
-        return q, normal
-    return q, (p - q) / dist
-
-
-def polygon_signed_distance_m(p: FloatArray, vertices: FloatArray) -> float:
-    """Distance from ``p`` to a convex polygon, negative inside."""
-    q, n = _nearest_on_polygon(p, vertices)
-    return float(n @ (p - q))
 
 
 def noncooperative_row(i: int, j: int, p: FloatArray, v: FloatArray, distance_m: float,
                        gains: HocbfGains, u_max_other_mps2: float) -> tuple[FloatArray, float,
                                                                             float]:
     """Robot ``i`` enforcing the pair row with ``j`` alone: ``j`` may do anything within its
-    input bound, so ``i`` takes the whole row plus ``max g.u_j = u_max`` (``|g| = 1``)."""
+    own input bound, so ``i`` takes the whole row plus ``max g.u_j = u_max_other_mps2``
+    (``|g| = 1``; ``j``'s own bound, plus its disturbance when there is one)."""
     lo, hi = min(i, j), max(i, j)
     g, b, h = collision_row(p[lo] - p[hi], v[lo] - v[hi], distance_m, gains)
     sign = 1.0 if i == lo else -1.0
@@ -203,39 +181,78 @@ def noncooperative_row(i: int, j: int, p: FloatArray, v: FloatArray, distance_m:
 
 
 def obstacle_rows(robot: int, t_s: float, p: FloatArray, v: FloatArray, scenario: Scenario,
-                  gains: HocbfGains, age_s: float = 0.0) -> list[LocalRow]:
+                  gains: HocbfGains, fleet: Fleet, age_s: float = 0.0,
+                  known: Mapping[int, tuple[FloatArray, FloatArray]] | None = None
+                  ) -> list[LocalRow]:
     """One row per obstacle of the scenario, for robot ``robot`` at ``p, v`` (its own state).
+    ``known``: the obstacles the robot has sensed (``protocol.sensing``), each with where it
+    is at ``t_s`` and its velocity as last seen; only those get a row (None: every obstacle
+    of the scenario, where the scenario's motion puts it).
 
-    Robots are discs of diameter ``d_min``: the clearance to an obstacle's surface is
-    ``d_min / 2`` plus the constant allowance plus what the robot can close over its blind
-    interval (``blind_interval_s``: the state's age and one step). Moving discs are at
-    ``centre + velocity t``. The disturbance bound adds its margin (the obstacle itself is not
-    disturbed).
+    Robots are discs of their own radius (``fleet``; ``d_min / 2`` by default): the clearance
+    to an obstacle's surface is that radius plus the constant allowance plus what the robot
+    can close over its blind interval (``blind_interval_s``: the state's age and one step)
+    within its own bound. Moving discs are at ``centre + velocity t``. The disturbance bound
+    adds its margin (the obstacle itself is not disturbed).
     """
     safety = scenario.safety
-    robot_radius = safety.d_min_m / 2.0 + safety.sampling_margin_m
+    robot_radius = float(fleet.radius_m[robot]) + safety.sampling_margin_m
+    u_max = float(fleet.u_max_mps2[robot])
     blind_s = blind_interval_s(age_s, scenario.dt_s)
     rows = []
     for k, obs in enumerate(scenario.obstacles):
+        if known is not None and k not in known:
+            continue  # not sensed: no row (the speed cap covers its appearance)
         if isinstance(obs, DiscObstacle):
-            vel = np.zeros(scenario.dim) if obs.velocity_mps is None else np.asarray(
-                obs.velocity_mps, dtype=np.float64)
-            centre = disc_centre_m(obs, t_s)
-            margin = dynamic_margin_m(float(np.linalg.norm(v - vel)), blind_s, safety.u_max_mps2)
+            if known is not None:
+                centre, vel = known[k]
+            else:
+                vel = np.zeros(scenario.dim) if obs.velocity_mps is None else np.asarray(
+                    obs.velocity_mps, dtype=np.float64)
+                centre = disc_centre_m(obs, t_s)
+            margin = dynamic_margin_m(float(np.linalg.norm(v - vel)), blind_s, u_max)
             g, b, h = disc_obstacle_row(p, v, centre, vel,
                                         obs.radius_m + robot_radius + margin, gains)
         else:
-            margin = dynamic_margin_m(float(np.linalg.norm(v)), blind_s, safety.u_max_mps2)
+            margin = dynamic_margin_m(float(np.linalg.norm(v)), blind_s, u_max)
             g, b, h = polygon_obstacle_row(p, v, np.asarray(obs.vertices_m, dtype=np.float64),
                                            robot_radius + margin, gains)
         rows.append(LocalRow(robot, "obstacle", k, g, b + scenario.disturbance.max_mps2, h))
     return rows
 
 
-def row_could_bind(b: float, u_max_mps2: float) -> bool:
-    """A pair row ``g.(u_i - u_j) >= b`` holds for *any* controls within ``u_max`` when
-    ``b <= -2 u_max``; otherwise some controls could break it."""
-    return b > -2.0 * u_max_mps2
+def speed_cap_row(v: FloatArray, cap_mps: float, u_max_mps2: float,
+                  dt_s: float) -> tuple[FloatArray, float, float] | None:
+    """Robot speed at most ``cap_mps`` at every instant (the cap a sensing range allows,
+    ``protocol.fleet.speed_cap_mps``): ``2 dt v.u <= v_lim^2 - |v|^2`` with
+    ``v_lim = cap - u_max dt``, as ``g.u >= b`` with ``g = -v / |v|``; returns ``(g, b, h)``,
+    ``h = v_lim^2 - |v|^2``, or None when no control within ``u_max`` can exceed the cap over
+    the step. Held over the step, ``|v + u tau|`` is largest at an end, and
+    ``|v + u dt|^2 = |v|^2 + 2 dt v.u + dt^2 |u|^2 <= v_lim^2 + (u_max dt)^2``, so the speed
+    never exceeds ``v_lim + u_max dt = cap``."""
+    speed = math.sqrt(float(v @ v))
+    if speed + u_max_mps2 * dt_s <= cap_mps:
+        return None
+    v_lim = cap_mps - u_max_mps2 * dt_s
+    h = v_lim * v_lim - speed * speed
+    return -v / speed, -h / (2.0 * dt_s * speed), h
+
+
+def row_could_bind(b: float, closing_accel_mps2: float) -> bool:
+    """A pair row ``g.(u_i - u_j) >= b`` holds for *any* controls within the two robots' bounds
+    when ``b <= -(u_max_i + u_max_j)`` (``closing_accel_mps2``); otherwise some controls
+    could break it."""
+    return b > -closing_accel_mps2
+
+
+def initial_split(b: FloatArray, pair: PairBounds) -> FloatArray:
+    """The share ``t`` of rows ``g.(u_i - u_j) >= b`` (``i < j``, ``pair = Fleet.pair(i, j)``)
+    before any round: by authority, ``t = b u_max_i / (u_max_i + u_max_j)``, so ``i`` takes
+    ``t`` and ``j`` takes ``b - t`` in proportion to what each can do (``b / 2``, the half
+    split, between robots of one bound: ``u / (u + u) == 0.5`` exactly). Both ends compute
+    it from the same row and the same bounds, so it is the same number at both."""
+    out: FloatArray = np.asarray(b, dtype=np.float64) * pair.authority_i
+    return out
 
 
 def row_slack(row: CouplingRow, u_i: FloatArray, u_j: FloatArray) -> float:

@@ -236,7 +236,7 @@ class RobotStep:
         self._max_rounds = max_rounds
         self.machine = RobotAdmm(robot_id, scenario, max_rounds=max_rounds)
         self.peers = PeerStates(scenario.n_robots, scenario.dim, scenario.dt_s,
-                                scenario.nominal.kd_per_s, scenario.safety.u_max_mps2,
+                                scenario.nominal.kd_per_s, scenario.fleet().u_max_mps2,
                                 lag_steps=scenario.admm.agreement_lag_steps)
         # Per robot: the step of its newest message to this robot, and the steps of this
         # robot's own states it said it holds then (``agent.admm``: rows agreed ahead).
@@ -508,6 +508,7 @@ class RobotStep:
             self._finish_step(now)  # real time: the next tick came first; this control is late
         self._last_tick = tick
         self._pending = tick
+        self.machine.sense(tick)
         own_p, own_v = tick.positions()[self.robot], tick.velocities()[self.robot]
         self.peers.store(self.robot, step, own_p, own_v)
         self._own_state = RobotState(step=step, t_s=tick.t_s, robot=self.robot,

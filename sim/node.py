@@ -93,6 +93,7 @@ from protocol.arrays import FloatArray
 from protocol.codec import Envelope, Rejection, RejectReason
 from protocol.messages import Command, Control, Tick, pack
 from protocol.scenario import Scenario
+from protocol.sensing import Sensors
 from protocol.transport import Inbound, Outbound, SignalLatch, ZenohEndpoint, client_config
 from sim import checkpoint as ckpt
 from sim.age import AgeBound
@@ -148,6 +149,7 @@ class SimNode:
         self.run_id = run
         self.n = scenario.n_robots
         self.dim = scenario.dim
+        self._u_max_mps2 = scenario.fleet().u_max_mps2  # each robot's own, for braking
         self.mode = scenario.mode
         self.channel = channel
         self.outbox = outbox
@@ -171,7 +173,7 @@ class SimNode:
                     setattr(self.counters, name, value)
         self.age = AgeBound(scenario.dt_s)
         self.latch = RealtimeLatch(self.n, scenario.dt_s, self.age,
-                                   lambda _robot, v_robot: self._braking(v_robot))
+                                   lambda robot, v_robot: self._braking(robot, v_robot))
         self.stopping = asyncio.Event()
         self.stop_reason = ""
         self._wake = asyncio.Event()  # a control arrived, a robot left, or stop
@@ -343,9 +345,10 @@ class SimNode:
         sc = self.scenario
         return disturbance_mps2(sc.seed, step, self.n, self.dim, sc.disturbance.max_mps2)
 
-    def _braking(self, v_robot: FloatArray) -> FloatArray:
+    def _braking(self, robot: int, v_robot: FloatArray) -> FloatArray:
+        """The world's braking control of ``robot``, within that robot's own bound."""
         sc = self.scenario
-        return braking_mps2(v_robot, sc.nominal.kd_per_s, sc.safety.u_max_mps2)
+        return braking_mps2(v_robot, sc.nominal.kd_per_s, float(self._u_max_mps2[robot]))
 
     # ------------------------------------------------------------------ the clock
 
@@ -525,7 +528,7 @@ class SimNode:
             if ctl is None:
                 self.counters.braked += 1
                 self.counters.refused += robot in self._refused
-                u[robot] = self._braking(v[robot])
+                u[robot] = self._braking(robot, v[robot])
             else:
                 u[robot] = np.asarray(ctl.u, dtype=np.float64)
         return u
@@ -554,15 +557,17 @@ class SimNode:
 
 class ZenohSimOutbox:
     def __init__(self, endpoint: ZenohEndpoint, run: str, outbound: Outbound,
-                 n_robots: int) -> None:
+                 sensors: Sensors) -> None:
         self._out = outbound
         self._tick = endpoint.publisher(keys.sim_tick(run))
-        self._sensors = [endpoint.publisher(keys.sim_sensor(run, i)) for i in range(n_robots)]
+        self._model = sensors
+        self._sensors = [endpoint.publisher(keys.sim_sensor(run, i))
+                         for i in range(len(sensors.ranges_m))]
 
     def tick(self, message: Tick) -> None:
         self._tick.put(self._out.encode(message))
         for robot, pub in enumerate(self._sensors):
-            pub.put(self._out.encode(message.sensor_sample(robot)))
+            pub.put(self._out.encode(self._model.sample(message, robot)))
 
 
 async def run_sim(scenario: Scenario, *, run: str, connect: str, key: bytes | None,
@@ -580,7 +585,8 @@ async def run_sim(scenario: Scenario, *, run: str, connect: str, key: bytes | No
                        *(f"robot/{i}" for i in range(scenario.n_robots))]
             node = SimNode(scenario, channel=ChannelModel(scenario.network, scenario.seed),
                            outbox=ZenohSimOutbox(endpoint, run, Outbound("sim", key=key),
-                                                 scenario.n_robots),
+                                                 Sensors(scenario.obstacles,
+                                                         scenario.fleet().sensing_range_m)),
                            inbound=Inbound("sim", key=key, senders=senders), loop=loop,
                            run=run, checkpoint_path=checkpoint_path, resume=resume)
             signals.forward_to(node.stop)

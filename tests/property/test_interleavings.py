@@ -15,9 +15,12 @@ lost neighbour whole; each knows, from acks some of which are lost, which of its
 others hold, so some pairs are agreed ahead from older states; a robot that missed its sample
 plans with an older age bound than the others. Whatever each end knows and
 whatever the order of events, every pair is kept while both ends report ``ok``: either the
-collision rows one end built hold for the committed controls, or that end took the half split
-of rows agreed ahead and the other end's own rows (or its reach test, for a state it holds)
-keep the pair."""
+collision rows one end built hold for the committed controls, or that end took the initial
+split of rows agreed ahead and the other end's own rows (or its reach test, for a state it
+holds) keep the pair.
+
+Both tests draw fleets of robots that differ as often as fleets of one kind (each robot its
+own radius and input bound, ``protocol.fleet``)."""
 
 from __future__ import annotations
 
@@ -44,7 +47,7 @@ _SETTINGS = settings(max_examples=EXAMPLES, deadline=None,
                      suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 _CASES = given(data=st.data(), seed=st.integers(0, 2**31 - 1), n=st.integers(2, 5),
                dim=st.sampled_from([2, 3]), budget=st.integers(0, 12),
-               speed=st.sampled_from([0.4, 1.5]))
+               speed=st.sampled_from([0.4, 1.5]), mixed=st.booleans())
 
 
 def _played_steps(test: Callable[..., None]) -> Callable[..., None]:
@@ -117,8 +120,9 @@ def _assert_agreeing_shares_ordered(robots: list[RobotAdmm],
 
 @_played_steps
 def test_no_interleaving_breaks_a_row_while_both_ends_report_ok(
-        data: st.DataObject, seed: int, n: int, dim: int, budget: int, speed: float) -> None:
-    case = random_case(np.random.default_rng(seed), n, dim, speed_mps=speed)
+        data: st.DataObject, seed: int, n: int, dim: int, budget: int, speed: float,
+        mixed: bool) -> None:
+    case = random_case(np.random.default_rng(seed), n, dim, speed_mps=speed, mixed=mixed)
     robots = [RobotAdmm(i, case.scenario, max_rounds=budget) for i in range(n)]
     pool: list[ShareRound] = []
     for r in robots:
@@ -141,16 +145,17 @@ STEP = 3  # the step planned; states of steps 0..3 exist
 
 @_played_steps
 def test_states_of_different_ages_and_disagreeing_ends_break_no_row(
-        data: st.DataObject, seed: int, n: int, dim: int, budget: int, speed: float) -> None:
+        data: st.DataObject, seed: int, n: int, dim: int, budget: int, speed: float,
+        mixed: bool) -> None:
     rng = np.random.default_rng(seed)
-    case = random_case(rng, n, dim, speed_mps=speed)
+    case = random_case(rng, n, dim, speed_mps=speed, mixed=mixed)
     lag = data.draw(st.integers(1, STEP))
     sc = case.scenario.model_copy(update={
         "admm": case.scenario.admm.model_copy(update={"agreement_lag_steps": lag})})
     dt = sc.dt_s
     # Every robot's measured states of steps 0..STEP: the last one is the case's; before it,
-    # the robot came there under random accelerations within u_max.
-    u_max = sc.safety.u_max_mps2
+    # the robot came there under random accelerations within its own u_max.
+    u_max = sc.fleet().u_max_mps2[:, None]
     history_p = {STEP: case.p.copy()}
     history_v = {STEP: case.v.copy()}
     for s in range(STEP - 1, -1, -1):
@@ -159,12 +164,12 @@ def test_states_of_different_ages_and_disagreeing_ends_break_no_row(
         history_p[s] = history_p[s + 1] - v_prev * dt - 0.5 * a * dt * dt
         history_v[s] = v_prev
     robots = [RobotAdmm(i, sc, max_rounds=budget) for i in range(n)]
-    peers = [PeerStates(n, dim, dt, sc.nominal.kd_per_s, u_max, lag_steps=lag)
+    peers = [PeerStates(n, dim, dt, sc.nominal.kd_per_s, sc.fleet().u_max_mps2, lag_steps=lag)
              for _ in range(n)]
     for i in range(n):
         for j in range(n):
             # Which of robot j's states reached robot i (its own: all of them); none at all
-            # as often as some, the case where only an ack stands between a half split and
+            # as often as some, the case where only an ack stands between an initial split and
             # an end with no row.
             heard = "all" if j == i else data.draw(st.sampled_from(["all", "none", "some"]))
             got = [s for s in range(STEP + 1)
@@ -209,7 +214,7 @@ def test_states_of_different_ages_and_disagreeing_ends_break_no_row(
             du = results[i].u - results[j].u if pair.first else results[j].u - results[i].u
             if keeps(robot, j, du):
                 continue
-            # This end's row does not hold: it took the half split of rows agreed ahead, and
+            # This end's row does not hold: it took the initial split of rows agreed ahead, and
             # the other end built other ones. Its own must keep the pair.
             assert pair.agreed and keeps(robots[j], i, du), (
                 f"robot {i}'s row with {j} (stamps {pair.stamps}, agreed {pair.agreed}, "
