@@ -50,7 +50,7 @@ import zenoh
 
 from coordinator.record.reader import LoadedRun, load_run
 from coordinator.reference.inmemory import RunRecord
-from coordinator.run.events import PROGRESS, EventKind, classify_event, started_pids
+from coordinator.run.events import EventKind, classify_event, started_pids
 from coordinator.run.launcher import (
     LaunchOptions,
     RunOutcome,
@@ -658,7 +658,7 @@ class SafeformRun:
         async for raw in child.stdout:
             text = raw.decode(errors="replace").rstrip("\n")
             lines.append(text + "\n")
-            if not text or PROGRESS.search(text):
+            if not text:
                 continue
             pids = started_pids(text)
             if pids:

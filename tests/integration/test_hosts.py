@@ -294,6 +294,9 @@ async def test_an_api_run_across_namespaces_shows_its_events_and_leaves_nothing(
     async with safeform_runs.start(scenario, name="api-hosts", hosts=True) as run:
         everyone = await run.wait_for_event("joined", process="robot-1", timeout_s=60)
         assert set(run.pids) == {"router", "sim", "robot-0", "robot-1"}
+        # The sim starts stepping once every robot's token is there at once: a robot killed
+        # the moment it joined could leave it waiting for good.
+        await run.wait_for_event("progress", timeout_s=60)
         await run.kill_robot(1)
         crash = await run.wait_for_event("crash", process="robot-1", timeout_s=30)
         with pytest.raises(RunActionError, match="planned when a --hosts run starts"):
