@@ -5,7 +5,13 @@ promises ``g.u_i >= t``, ``j`` promises ``g.u_j <= t - b``. Each end keeps its o
 ``t`` and consensus ADMM drives the two together. Messages carry ``t + w`` (the local share plus
 the scaled dual), so ``z = ((t_i + w_i) + (t_j + w_j)) / 2`` is the textbook consensus update;
 with both values present it also re-centres the duals, which keeps the ends consistent after a
-lost message.
+lost message. With over-relaxation (``admm.relaxation`` = alpha) each end sends
+``alpha t + (1 - alpha) z + w`` instead: still one value per end, so both compute the same ``z``.
+
+Rounds stop when this robot and every neighbour still in them say "settled" for a round: every
+row's residuals below tolerance after the round before (round 0: every share where the warm
+start put it, and this robot's round-0 residuals below tolerance too), so a step that barely
+moved the rows costs one solve.
 
 The machine takes numbers and messages in and gives messages and a control out; timing (round
 timeouts, deadlines) belongs to the caller (``agent.step``), which calls ``on_round_timeout``.
@@ -222,6 +228,7 @@ class RobotAdmm:
         self.safety = scenario.safety
         self.gains = HocbfGains.from_safety(scenario.safety)
         self.rho = scenario.admm.rho
+        self.alpha = scenario.admm.relaxation
         self.tol = scenario.admm.tolerance_mps2
         self.history = scenario.admm.history_rounds
         self.max_rounds = scenario.admm.max_rounds if max_rounds is None else max_rounds
@@ -588,13 +595,23 @@ class RobotAdmm:
         _, t, _ = self.local.solve_round(z, w)
         self._solve_time_s += time.perf_counter() - t0
         active = [p for p in self.pairs.values() if p.frozen_at is None]
-        # Settled: every row of this robot converged after the previous round.
-        self._settled[k] = k > 0 and all(bool(p.converged.all()) for p in active)
+        if k == 0:
+            # Round 0's flags: the share already sits at the warm start (a fixed point of the
+            # rounds when both ends say so), so a step that changed little ends after one.
+            for pair in active:
+                pair.converged = np.abs(t[pair.slots] - pair.z) < self.tol
+        # Settled: every row of this robot converged after the previous round (round 0: at
+        # the warm start).
+        self._settled[k] = all(bool(p.converged.all()) for p in active)
         out = []
         for pair in active:
             t_rows = t[pair.slots]
             pair.own_t[k] = t_rows
-            pair.own_v[k] = t_rows + pair.w
+            # Over-relaxed: the value sent is alpha t + (1 - alpha) z + w; the dual update
+            # at close (w <- value - z^k) is then the relaxed one too.
+            relaxed = t_rows if self.alpha == 1.0 else \
+                self.alpha * t_rows + (1.0 - self.alpha) * pair.z
+            pair.own_v[k] = relaxed + pair.w
             pair.own_flags[k] = tuple(bool(c) for c in pair.converged)
             out.append(self._message(pair, k))
             self._try_compute(pair)
@@ -749,7 +766,7 @@ class RobotAdmm:
                 continue
             r_primal = np.abs(pair.own_t[k] - zk)
             r_dual = self.rho * np.abs(zk - pair.z)
-            pair.w = pair.w + pair.own_t[k] - zk
+            pair.w = pair.own_v[k] - zk
             pair.z = zk
             pair.converged = (r_primal < self.tol) & (r_dual < self.tol)
             primal = max(primal, float(r_primal.max()))
@@ -759,7 +776,10 @@ class RobotAdmm:
         # Stop together: this robot and every neighbour still in the rounds said "settled" in
         # round k (with all-to-all coupling that is global convergence). A neighbour that goes
         # on anyway is answered with a "done" message and freezes the pair.
-        everyone_settled = self._settled.get(k, False) and all(
+        # After round 0 this robot's own residuals must pass as well: the flags it and its
+        # neighbours sent only said each share sat at the warm start.
+        own_ok = k > 0 or all(bool(p.converged.all()) for p in active)
+        everyone_settled = own_ok and self._settled.get(k, False) and all(
             p.their_settled.get(k, False) for p in active)
         if k + 1 >= self.max_rounds or not active or everyone_settled:
             return self._enter_closing(k)

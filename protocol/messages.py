@@ -173,7 +173,8 @@ class ShareRound(ShareEntry):
     ``values`` follows the canonical row order of the pair (collision row
     first, then the formation row if the pair has one). ``ack`` is the one round of ``dst``'s
     values ``src`` holds last (-1: none). ``converged[r]`` says row ``r`` had both residuals
-    below tolerance at the sender after the round before ``history[-1]``; ``settled`` says that
+    below tolerance at the sender after the round before ``history[-1]`` (in round 0: that the
+    row's share sits at the warm start); ``settled`` says that
     of every row the sender has, with every neighbour. ``done``: the sender has stopped its
     rounds for this step and will send no more (this message repeats its last values).
     ``stamps``: the steps of the two robots' states (lower id first) the sender built the
