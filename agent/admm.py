@@ -116,13 +116,12 @@ from agent.local_qp import CommitQP, LocalQP, SlotRow
 from agent.nominal import nominal_control
 from agent.schedules import FormationSchedule
 from protocol.arrays import FloatArray
-from protocol.messages import Command, ShareEntry, ShareRound, Tick
+from protocol.messages import Command, ShareEntry, ShareRound, Tick, trusted
 from protocol.scenario import Scenario
 from sim.coupling import CouplingTracker, formation_neighbours
 from sim.dynamics import braking_mps2
 from sim.reach import could_bind, pair_distance_m
 
-_ROUND_FIELDS = frozenset(ShareRound.model_fields)  # every one given when the machine builds one
 # (lo, hi, step, common step) -> both robots' states of the common step moved on to the step,
 # or None when not held: ``agent.peers.PeerStates.common``.
 PairStates = Callable[[int, int, int, int],
@@ -149,6 +148,7 @@ class _Pair:
     own_t: dict[int, FloatArray] = field(default_factory=dict)
     own_v: dict[int, FloatArray] = field(default_factory=dict)
     own_flags: dict[int, tuple[bool, ...]] = field(default_factory=dict)
+    own_sent: list[tuple[int, tuple[float, ...]]] = field(default_factory=list)  # own_v, sent
     theirs: dict[int, FloatArray] = field(default_factory=dict)
     their_settled: dict[int, bool] = field(default_factory=dict)
     computed: dict[int, FloatArray] = field(default_factory=dict)
@@ -612,25 +612,24 @@ class RobotAdmm:
             relaxed = t_rows if self.alpha == 1.0 else \
                 self.alpha * t_rows + (1.0 - self.alpha) * pair.z
             pair.own_v[k] = relaxed + pair.w
-            pair.own_flags[k] = tuple(bool(c) for c in pair.converged)
+            pair.own_sent.append((k, tuple(pair.own_v[k].tolist())))
+            pair.own_flags[k] = tuple(pair.converged.tolist())
             out.append(self._message(pair, k))
             self._try_compute(pair)
         return out
 
     def _message(self, pair: _Pair, k: int, done: bool = False) -> ShareRound:
-        rounds = sorted(r for r in pair.own_v if r <= k)[-self.history :]
-        # model_construct: every value is already of its field's exact type (ints, a bool
-        # tuple, Python floats from tolist()), so pydantic's validation on construction was
-        # pure overhead on the hot path (a fifth of a round's CPU); the fields are the same.
-        msg = ShareRound.model_construct(
-            _fields_set=set(_ROUND_FIELDS), step=int(self.step), src=int(self.robot),
-            dst=int(pair.neighbour),
-            history=tuple((r, tuple(pair.own_v[r].tolist())) for r in rounds),
-            ack=pair.latest_computed(), converged=pair.own_flags.get(k, ()),
-            settled=self._settled.get(k, False), done=done, stamps=pair.stamps,
-            holds=() if self._holds is None else self._holds(pair.neighbour),
-            age_s=pair.age_s,
-        )
+        # Rounds are started in order, so own_sent is sorted: the newest up to k, last.
+        upto = [entry for entry in pair.own_sent if entry[0] <= k]
+        # trusted: every value is already of its field's exact type (ints, a bool tuple,
+        # Python floats from tolist()); validation here was pure overhead on the hot path.
+        msg = trusted(ShareRound, {
+            "dst": int(pair.neighbour),
+            "history": tuple(upto[-self.history:]),
+            "ack": pair.latest_computed(), "converged": pair.own_flags.get(k, ()),
+            "settled": self._settled.get(k, False), "done": done, "stamps": pair.stamps,
+            "holds": () if self._holds is None else self._holds(pair.neighbour),
+            "age_s": pair.age_s, "step": int(self.step), "src": int(self.robot)})
         self.messages_sent += 1
         return msg
 
@@ -687,10 +686,9 @@ class RobotAdmm:
             pair.agreed = True
             pair.renegotiating = False
         for k, values in msg.history:
-            if len(values) == n_rows and k not in pair.theirs and 0 <= k < self.max_rounds:
-                arr = np.asarray(values, dtype=np.float64)
-                if np.all(np.isfinite(arr)):
-                    pair.theirs[k] = arr
+            if len(values) == n_rows and k not in pair.theirs and 0 <= k < self.max_rounds \
+                    and all(map(math.isfinite, values)):
+                pair.theirs[k] = np.array(values, dtype=np.float64)
         if msg.history:
             pair.their_settled[msg.history[-1][0]] = msg.settled
         if msg.ack >= 0:

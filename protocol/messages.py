@@ -8,7 +8,7 @@ the envelope's ``kind`` field.
 from __future__ import annotations
 
 import struct
-from typing import Annotated, Any, ClassVar, Literal, get_args
+from typing import Annotated, Any, ClassVar, Literal, TypeVar, get_args
 
 import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, PlainSerializer
@@ -29,6 +29,24 @@ def _unpack_floats(value: Any) -> Any:
 
 def _pack_floats(value: tuple[float, ...]) -> bytes:
     return struct.pack(f"<{len(value)}d", *value)
+
+
+_M = TypeVar("_M", bound=BaseModel)
+_set_attr = object.__setattr__
+
+
+def trusted(model: type[_M], values: dict[str, Any]) -> _M:
+    """An instance of ``model`` from ``values``: every field, each already of its field's
+    exact type (the machine's own output, never wire input). What pydantic's
+    ``model_construct`` leaves behind, without its per-field loop: on the hot path, where a
+    round builds one of these per partner, that loop cost several times the rest of the
+    construction. ``tests/unit/protocol/test_trusted.py`` holds it equal to validation."""
+    instance = model.__new__(model)
+    _set_attr(instance, "__dict__", values)
+    _set_attr(instance, "__pydantic_fields_set__", set(values))
+    _set_attr(instance, "__pydantic_extra__", None)
+    _set_attr(instance, "__pydantic_private__", None)
+    return instance
 
 
 PackedFloats = Annotated[
@@ -217,21 +235,18 @@ class ShareBundle(Message):
         first = rounds[0]
         if any(r.step != first.step or r.src != first.src for r in rounds):
             raise ValueError("a bundle holds rounds of one step and one sender")
-        # model_construct: the rounds are validated models already; the hot path builds one
-        # bundle per round of every step.
-        entries = tuple(ShareEntry.model_construct(
-            _fields_set=set(_SHARE_ENTRY_FIELDS), dst=r.dst, history=r.history, ack=r.ack,
-            converged=r.converged, settled=r.settled, done=r.done, stamps=r.stamps,
-            holds=r.holds, age_s=r.age_s)
-            for r in rounds)
+        # trusted: the rounds are models already; the hot path builds one bundle per round of
+        # every step.
+        entries = tuple(trusted(ShareEntry, {
+            "dst": r.dst, "history": r.history, "ack": r.ack, "converged": r.converged,
+            "settled": r.settled, "done": r.done, "stamps": r.stamps, "holds": r.holds,
+            "age_s": r.age_s}) for r in rounds)
         if state is None:
-            return ShareBundle.model_construct(_fields_set={"step", "src", "entries"},
-                                               step=first.step, src=first.src,
-                                               entries=entries)
-        return ShareBundle.model_construct(
-            _fields_set={"step", "src", "entries", "state_step", "p", "v"}, step=first.step,
-            src=first.src, entries=entries, state_step=state.step, p=state.p, v=state.v)
-
+            return trusted(ShareBundle, {"step": first.step, "src": first.src,
+                                         "entries": entries, "state_step": -1, "p": (),
+                                         "v": ()})
+        return trusted(ShareBundle, {"step": first.step, "src": first.src, "entries": entries,
+                                     "state_step": state.step, "p": state.p, "v": state.v})
 
     def destinations(self) -> tuple[int, ...]:
         """Every robot an entry is for, ascending, once each."""
@@ -246,15 +261,12 @@ class ShareBundle(Message):
         return [self._round(e) for e in self.entries if e.dst == robot]
 
     def _round(self, e: ShareEntry) -> ShareRound:
-        # Every field given: model_construct then skips working out which were set.
-        return ShareRound.model_construct(
-            _fields_set=set(_SHARE_ROUND_FIELDS), step=self.step, src=self.src, dst=e.dst,
-            history=e.history, ack=e.ack, converged=e.converged, settled=e.settled,
-            done=e.done, stamps=e.stamps, holds=e.holds, age_s=e.age_s)
+        return trusted(ShareRound, {
+            "dst": e.dst, "history": e.history, "ack": e.ack, "converged": e.converged,
+            "settled": e.settled, "done": e.done, "stamps": e.stamps, "holds": e.holds,
+            "age_s": e.age_s, "step": self.step, "src": self.src})
 
 
-_SHARE_ROUND_FIELDS = frozenset(ShareRound.model_fields)
-_SHARE_ENTRY_FIELDS = frozenset(ShareEntry.model_fields)
 
 
 # What a Control's status can say: the robot's ADMM commit (ok, infeasible) or why it is not
