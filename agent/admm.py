@@ -114,6 +114,7 @@ from agent.hocbf import (
 )
 from agent.local_qp import CommitQP, LocalQP, SlotRow
 from agent.nominal import nominal_control
+from agent.rows import HeldRows, OwnRow, local_row, share_row
 from agent.schedules import FormationSchedule
 from protocol.arrays import FloatArray
 from protocol.messages import Command, ShareEntry, ShareRound, Tick, trusted
@@ -823,6 +824,22 @@ class RobotAdmm:
         stack: FloatArray = np.stack(cands)
         share: FloatArray = stack.max(axis=0) if pair.first else stack.min(axis=0)
         return share
+
+    def held_rows(self) -> HeldRows:
+        """The rows of this step as its commit held them (``agent.rows``): the pairs that
+        agreed as shared rows, every other pair at the share it enforced alone (whole, or a
+        formation row at its split), and the local rows."""
+        shared: list[CouplingRow] = []
+        own: list[OwnRow] = []
+        for pair in self.pairs.values():
+            if pair.agreed and not pair.disagreed:
+                shared += pair.rows
+                continue
+            own += [share_row(r, pair.first, float(t))
+                    for r, t in zip(pair.rows, pair.whole_share(), strict=True)]
+        own += [local_row(r) for r in self.local_rows]
+        return HeldRows(self.robot, self.u_des.copy(), self.u_max_mps2, tuple(shared),
+                        tuple(own))
 
     def commit(self) -> StepResult:
         """Solve the commit QP with every share fixed; remember the shares for next step."""

@@ -357,8 +357,9 @@ class Admm(_Model):
 
     rho: float = Field(default=1.0, gt=0)
     # Over-relaxation alpha of the share update (1: plain ADMM). 1.6 measured on the paper
-    # scenarios and goal_swap_8: 20-35 % fewer rounds than 1, the same or a smaller gap. Each end sends alpha t + (1 - alpha) z + w, so both still compute the same
-    # z from the same two values (``agent.admm``).
+    # scenarios and goal_swap_8: 20-35 % fewer rounds than 1, the same or a smaller gap.
+    # Each end sends alpha t + (1 - alpha) z + w, so both still compute the same z from the
+    # same two values (``agent.admm``).
     relaxation: float = Field(default=1.6, gt=0, lt=2)
     max_rounds: int = Field(default=30, ge=0, le=1000)
     tolerance_mps2: float = Field(default=1e-5, gt=0)

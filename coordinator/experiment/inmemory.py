@@ -66,7 +66,7 @@ def run_in_memory(options: ExperimentOptions, scenario: Scenario,
     effective = effective_scenario(scenario, seed=plan.seed, mode=options.mode,
                                    drop=plan.drop, latency_ms=plan.latency_ms)
     with _logs_to(plan.run_dir / "logs" / LOG_NAME):
-        record = run_inmemory(effective)
+        record = run_inmemory(effective, compare_held=True)
     # Every step compared with the central QP, as the real-process sweep does.
     record_inmemory(record, plan.run_dir, scenario_path=str(options.scenario_path),
                     run_id=plan.run_id, central_steps="all")

@@ -29,7 +29,8 @@ RUN_FIELDS = (
     "wall_time_s", "steps", "min_pair_distance_m", "collisions", "active_collision_steps",
     "share_violation_max_mps2", "final_goal_error_m", "final_formation_error_m",
     "max_formation_error_m", "admm_rounds_median", "admm_rounds_max",
-    "optimality_gap_median", "optimality_gap_p99", "fallback_steps", "fallback_fraction",
+    "optimality_gap_median", "optimality_gap_p99", "held_gap_median", "held_gap_p99",
+    "fallback_steps", "fallback_fraction",
     "brake_steps", "infeasible_steps", "step_latency_median_ms",
     "step_latency_p99_ms", "age_bound_max_s", "held", "late", "stale", "braked",
     "messages_sent", "messages_dropped_injected", "messages_rejected", "load_avg_1m",
@@ -38,7 +39,8 @@ RUN_FIELDS = (
 # Columns an older table may lack: it reads as real-process runs (the only runner it can
 # hold) with these unmeasured.
 _LATER_FIELDS: dict[str, Any] = {"runner": "processes", "share_violation_max_mps2": None,
-                                 "fallback_fraction": None}
+                                 "fallback_fraction": None, "held_gap_median": None,
+                                 "held_gap_p99": None}
 # What a run measures of its machine, not of the formation: the only fields that may differ
 # between two sweeps of the same in-memory grid (and ``run_dir``, where it was written).
 MEASURED_FIELDS = frozenset({"wall_time_s", "load_avg_1m", "run_dir"})
@@ -89,6 +91,9 @@ def run_row(summary: Mapping[str, Any], *, latency_ms: str, drop: float, seed: i
         "admm_rounds_max": _stat(summary, "admm_rounds", "max"),
         "optimality_gap_median": _stat(summary, "optimality_gap", "median"),
         "optimality_gap_p99": _stat(summary, "optimality_gap", "p99"),
+        # Like for like: to the central QP of the rows the robots held (in-memory runs only).
+        "held_gap_median": _stat(summary, "optimality_gap_held", "median"),
+        "held_gap_p99": _stat(summary, "optimality_gap_held", "p99"),
         "fallback_steps": summary.get("fallback_steps"),
         "fallback_fraction": _num(summary, "fallback_fraction"), "brake_steps": brake_steps,
         "infeasible_steps": summary.get("infeasible_steps"),
@@ -156,6 +161,7 @@ def aggregate(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
             "final_formation_error_m": _mean(_values(group, "final_formation_error_m")),
             "admm_rounds_median": _mean(_values(group, "admm_rounds_median")),
             "optimality_gap_median": _mean(_values(group, "optimality_gap_median")),
+            "held_gap_median": _mean(_values(group, "held_gap_median")),
             "fallback_steps": _mean(_values(group, "fallback_steps")),
             "fallback_fraction": _mean(_values(group, "fallback_fraction")),
             "brake_steps": _mean(_values(group, "brake_steps")),
@@ -175,6 +181,7 @@ MD_COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("formation error (m)", "final_formation_error_m", ".3f"),
     ("ADMM rounds (median)", "admm_rounds_median", ".1f"),
     ("optimality gap (median)", "optimality_gap_median", ".2%"),
+    ("gap to the rows held (median)", "held_gap_median", ".2%"),
     ("fallback steps", "fallback_steps", ".1f"), ("brake steps", "brake_steps", ".1f"),
     ("braked or fallback robot-steps (status brake/fallback/infeasible, or braked by the sim)",
      "fallback_fraction", ".1%"),

@@ -1,6 +1,14 @@
 """Baselines on the same rows as the robots: the centralized QP and the half-split filter.
 
-The centralized QP is the problem the edge-share ADMM solves in pieces:
+Two central problems, assembled by one function (``solve_rows``): the *full-information* one
+(``solve_central``: every pair's rows from the true states, no age margins, every pair
+coupled), and the one of the rows the robots *held* (``solve_held``, ``agent.rows``: their
+margins, their coupling, their rows taken whole), which is what their ADMM solves in pieces
+and so the like-for-like yardstick of a faulty, real-time or proximity-coupled run. With no
+faults in lock-step and every pair coupled they have the same optimum (a robot leaves out
+only rows its reach test proves cannot bind).
+
+The full-information QP:
 ``min sum_i |u_i - u_des_i|^2/2 + W sum_r (sigma_ri + sigma_rj)`` subject to every
 collision row (hard), every formation row with one slack per end (soft), and every robot's
 input polytope (each robot's own bound). The half split is the classic decentralized barrier
@@ -12,6 +20,7 @@ one bound), so it is what the ADMM starts from.
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -29,6 +38,7 @@ from agent.hocbf import (
 )
 from agent.local_qp import OSQP_SETTINGS, CommitQP, SlotRow
 from agent.nominal import nominal_control
+from agent.rows import HeldRows, OwnRow, local_row
 from agent.schedules import FormationReference, FormationSchedule
 from protocol.arrays import FloatArray
 from protocol.scenario import Scenario
@@ -83,11 +93,7 @@ def build_problem(scenario: Scenario, t_s: float, p: FloatArray, v: FloatArray,
 
 def joint_cost(u: FloatArray, problem: StepProblem, slack_weight: float) -> float:
     """The centralized objective at ``u`` with the best slacks for it."""
-    cost = 0.5 * float(np.sum((u - problem.u_des) ** 2))
-    for r in problem.rows:
-        if r.soft:
-            cost += slack_weight * max(0.0, r.b - float(r.g @ (u[r.i] - u[r.j])))
-    return cost
+    return rows_cost(u, rows_of(problem), slack_weight)
 
 
 def collision_violation(u: FloatArray, rows: list[CouplingRow]) -> float:
@@ -118,19 +124,75 @@ class CentralResult:
         return self.status.startswith("solved")
 
 
+@dataclass(frozen=True, slots=True)
+class CentralRows:
+    """A joint problem: every robot's nominal control (N, dim), the rows coupling two robots
+    and the rows on one robot's control, as ``(robot, row)``."""
+
+    u_des: FloatArray
+    coupling: list[CouplingRow]
+    own: list[tuple[int, OwnRow]]
+
+
+def rows_of(problem: StepProblem) -> CentralRows:
+    """The full-information problem: every pair's rows from the true states, and every
+    robot's obstacle rows."""
+    return CentralRows(problem.u_des, list(problem.rows),
+                       [(r.robot, local_row(r)) for r in problem.local_rows])
+
+
+def held_problem(held: Sequence[HeldRows]) -> CentralRows:
+    """The robots' own problem from what each held (``agent.rows``; one entry a robot, in
+    robot order): a pair's rows once, from an end that traded them (both ends that did built
+    the very same rows), and every row each robot enforced on its own control."""
+    coupling: dict[tuple[int, int, str], CouplingRow] = {}
+    own: list[tuple[int, OwnRow]] = []
+    for rows in held:
+        for r in rows.shared:
+            coupling.setdefault((r.i, r.j, r.kind), r)
+        own += [(rows.robot, r) for r in rows.own]
+    u_des = np.stack([rows.u_des for rows in held])
+    return CentralRows(u_des, list(coupling.values()), own)
+
+
+def rows_cost(u: FloatArray, rows: CentralRows, slack_weight: float) -> float:
+    """The objective of ``rows`` at the joint control ``u`` with the best slacks for it."""
+    cost = 0.5 * float(np.sum((u - rows.u_des) ** 2))
+    for r in rows.coupling:
+        if r.soft:
+            cost += slack_weight * max(0.0, r.b - float(r.g @ (u[r.i] - u[r.j])))
+    for robot, o in rows.own:
+        if o.soft:
+            cost += slack_weight * max(0.0, o.lower - float(o.a @ u[robot]))
+    return cost
+
+
 def solve_central(scenario: Scenario, problem: StepProblem) -> CentralResult:
     """The centralized QP over all robots with the same rows."""
+    return solve_rows(scenario, rows_of(problem))
+
+
+def solve_held(scenario: Scenario, held: Sequence[HeldRows]) -> CentralResult:
+    """The centralized QP of the rows the robots held (``held_problem``): what the robots'
+    ADMM solves in pieces, to compare their joint control with like for like."""
+    return solve_rows(scenario, held_problem(held))
+
+
+def solve_rows(scenario: Scenario, rows: CentralRows) -> CentralResult:
+    """``min sum_i |u_i - u_des_i|^2/2 + W (slacks)`` subject to ``rows`` and every robot's
+    input polytope (its own bound): a coupling row soft with one slack per end, as the two
+    ends' local QPs hold it, an own row soft with one slack."""
     n, dim = scenario.n_robots, scenario.dim
     u_max = scenario.fleet().u_max_mps2
     w_slack = scenario.safety.formation_slack_weight
-    soft = [r for r in problem.rows if r.soft]
+    n_slack = sum(2 for r in rows.coupling if r.soft) + sum(1 for _, o in rows.own if o.soft)
     n_u = n * dim
-    n_var = n_u + 2 * len(soft)
+    n_var = n_u + n_slack
     a_rows: list[tuple[int, int, float]] = []
     lower: list[float] = []
     upper: list[float] = []
     slack_col = n_u
-    for r in problem.rows:
+    for r in rows.coupling:
         k = len(lower)
         for d in range(dim):
             a_rows.append((k, r.i * dim + d, float(r.g[d])))
@@ -141,13 +203,16 @@ def solve_central(scenario: Scenario, problem: StepProblem) -> CentralResult:
             slack_col += 2
         lower.append(r.b)
         upper.append(np.inf)
-    for lr in problem.local_rows:
+    for robot, o in rows.own:
         k = len(lower)
         for d in range(dim):
-            a_rows.append((k, lr.robot * dim + d, float(lr.g[d])))
-        lower.append(lr.b)
+            a_rows.append((k, robot * dim + d, float(o.a[d])))
+        if o.soft:
+            a_rows.append((k, slack_col, 1.0))
+            slack_col += 1
+        lower.append(o.lower)
         upper.append(np.inf)
-    for s in range(2 * len(soft)):
+    for s in range(n_slack):
         a_rows.append((len(lower), n_u + s, 1.0))
         lower.append(0.0)
         upper.append(np.inf)
@@ -161,8 +226,8 @@ def solve_central(scenario: Scenario, problem: StepProblem) -> CentralResult:
             upper.append(float(h_in[f]))
     ri, ci, vals = zip(*a_rows, strict=True)
     a_mat = sp.csc_matrix((vals, (ri, ci)), shape=(len(lower), n_var))
-    p_mat = sp.diags(np.concatenate([np.ones(n_u), np.zeros(2 * len(soft))]), format="csc")
-    q = np.concatenate([-problem.u_des.ravel(), np.full(2 * len(soft), w_slack)])
+    p_mat = sp.diags(np.concatenate([np.ones(n_u), np.zeros(n_slack)]), format="csc")
+    q = np.concatenate([-rows.u_des.ravel(), np.full(n_slack, w_slack)])
     solver = osqp.OSQP()
     solver.setup(p_mat, q, a_mat, np.asarray(lower), np.asarray(upper), **OSQP_SETTINGS)
     t0 = time.perf_counter()
@@ -170,9 +235,9 @@ def solve_central(scenario: Scenario, problem: StepProblem) -> CentralResult:
     elapsed = time.perf_counter() - t0
     status = str(res.info.status)
     if res.x is None or not status.startswith("solved"):
-        return CentralResult(problem.u_des.copy(), float("nan"), status, elapsed)
+        return CentralResult(rows.u_des.copy(), float("nan"), status, elapsed)
     u = res.x[:n_u].reshape(n, dim).copy()
-    return CentralResult(u, joint_cost(u, problem, w_slack), status, elapsed)
+    return CentralResult(u, rows_cost(u, rows, w_slack), status, elapsed)
 
 
 @dataclass(frozen=True, slots=True)

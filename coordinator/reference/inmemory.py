@@ -38,14 +38,18 @@ from numpy.typing import NDArray
 
 from agent.admm import RobotAdmm, StepResult
 from agent.local_qp import COMMIT_FEASIBILITY_TOL_MPS2
+from agent.rows import HeldRows
 from agent.schedules import FormationSchedule
 from agent.step import RobotStep
 from coordinator.reference.central import (
     active_collision_rows,
     build_problem,
+    held_problem,
     joint_cost,
     optimality_gap,
+    rows_cost,
     solve_central,
+    solve_held,
 )
 from protocol.arrays import FloatArray
 from protocol.messages import Command, Control, RobotState, ShareBundle, Telemetry, Tick, pack
@@ -75,7 +79,7 @@ class RunRecord:
     status: NDArray[np.str_]
     min_pair_distance: FloatArray  # per step, over the continuous segment
     active_collision_rows: NDArray[np.int64]
-    optimality_gap: FloatArray  # nan where not computed
+    optimality_gap: FloatArray  # to the full-information central QP; nan where not computed
     messages: dict[str, int] = field(default_factory=dict)
     wall_time_s: float = 0.0
     commands: tuple[Command, ...] = ()
@@ -88,6 +92,9 @@ class RunRecord:
     # robot's machine and the sim's rules), without the bookkeeping after the loop, so
     # ``safeform bench`` can compare it with a distributed robot's CPU per step.
     step_cpu_s: FloatArray = field(default_factory=lambda: np.zeros(0))
+    # Per step: the gap to the central QP of the rows the robots held (``central.solve_held``,
+    # like for like); nan where not computed or where a robot did not commit.
+    held_gap: FloatArray = field(default_factory=lambda: np.zeros(0))
 
     def final_goal_error_m(self) -> float:
         """See ``coordinator.analysis.summary.final_goal_error_m``."""
@@ -109,6 +116,7 @@ class _Commit:
     first: dict[int, bool]  # neighbour -> whether this robot is the pair's first end
     rows: dict[int, list[tuple[FloatArray, float]]]  # neighbour -> collision rows (g, b)
     agreed: dict[int, bool]  # neighbour -> whether the pair traded its rows (``agent.admm``)
+    held: HeldRows  # every row the commit held (``agent.rows``), for the like-for-like gap
     status: str = ""  # the status the robot published with it (brake, fallback, ...)
 
 
@@ -154,8 +162,8 @@ class InMemoryWorld:
                 for j, pair in machine.pairs.items()}
         first = {j: pair.first for j, pair in machine.pairs.items()}
         agreed = {j: pair.agreed and not pair.disagreed for j, pair in machine.pairs.items()}
-        self.commits.setdefault(result.step, {})[machine.robot] = _Commit(result, first, rows,
-                                                                          agreed)
+        self.commits.setdefault(result.step, {})[machine.robot] = _Commit(
+            result, first, rows, agreed, machine.held_rows())
 
     # ------------------------------------------------------------------ routing
 
@@ -278,12 +286,15 @@ def _row_miss(rows: list[tuple[FloatArray, float]], du: FloatArray) -> float:
 def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
                  compare_central: bool = False, seed: int | None = None,
                  channel: ChannelModel | None = None, steps: int | None = None,
-                 commands: Sequence[Command] = (), realtime: bool | None = None) -> RunRecord:
+                 commands: Sequence[Command] = (), realtime: bool | None = None,
+                 compare_held: bool = False) -> RunRecord:
     """Run ``scenario`` end to end in one process; deterministic for a given seed.
 
     ``realtime``: simulated real time (default: the scenario's mode). ``commands`` are runtime
     formation/goal commands (each names its ``at_step``), delivered to every robot before the
-    run starts, as a reliable command channel would."""
+    run starts, as a reliable command channel would. ``compare_central``: every step's gap
+    to the full-information central QP and to the QP of the rows the robots held
+    (``held_gap``); ``compare_held``: the latter alone."""
     wall0 = time.perf_counter()
     n, dim, dt = scenario.n_robots, scenario.dim, scenario.dt_s
     n_steps = scenario.steps if steps is None else steps
@@ -308,6 +319,7 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
     dmin = np.zeros(n_steps)
     active = np.zeros(n_steps, dtype=np.int64)
     gaps = np.full(n_steps, np.nan)
+    held_gaps = np.full(n_steps, np.nan)
     violations = np.zeros(n_steps)
     u_applied_prev: FloatArray | None = None
     u_latched = np.zeros((n, dim))
@@ -361,6 +373,8 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
             central = solve_central(scenario, problem)
             cost = joint_cost(us[k], problem, scenario.safety.formation_slack_weight)
             gaps[k] = optimality_gap(cost, central.cost)
+        if (compare_central or compare_held) and len(commits) == n:
+            held_gaps[k] = _held_gap(scenario, us[k], [commits[i] for i in range(n)])
     sent = sum(r.sent for r in world.robots)
     received = sum(r.received for r in world.robots)
     dropped = sum(r.dropped for r in world.robots) + world.counts.dropped_injected
@@ -374,7 +388,16 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
         messages={"sent": sent, "received": received, "dropped_injected": dropped},
         wall_time_s=time.perf_counter() - wall0, u_applied=applied, commands=tuple(commands),
         share_violation_mps2=violations, sim_counts=sim_counts, step_cpu_s=step_cpu,
+        held_gap=held_gaps,
     )
+
+
+def _held_gap(scenario: Scenario, u: FloatArray, commits: list[_Commit]) -> float:
+    """The committed joint control's gap to the central QP of what the robots held."""
+    held = [c.held for c in commits]
+    central = solve_held(scenario, held)
+    cost = rows_cost(u, held_problem(held), scenario.safety.formation_slack_weight)
+    return optimality_gap(cost, central.cost)
 
 
 def _tick(scenario: Scenario, step: int, p: FloatArray, v: FloatArray,

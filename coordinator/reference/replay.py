@@ -44,7 +44,7 @@ import numpy as np
 from agent.step import control_status
 from coordinator.analysis.recorded import summarize_and_close
 from coordinator.analysis.sampling import DEFAULT_CENTRAL_STEPS, CentralSteps
-from coordinator.analysis.summary import summarize
+from coordinator.analysis.summary import stats, summarize
 from coordinator.record.channels import DEFAULT_SCENE_HZ
 from coordinator.record.live import LiveSink
 from coordinator.record.writer import RunRecorder
@@ -123,9 +123,13 @@ def record_inmemory(record: RunRecord, out_dir: Path, *, scenario_path: str | No
         exit_reason = "completed"
     finally:
         # Close even on error: a half-fed recorder still leaves a readable record.
+        held = record.held_gap
+        extra: dict[str, object] | None = (
+            {"optimality_gap_held": stats(held)} if np.any(np.isfinite(held)) else None)
         summarize_and_close(recorder, exit_reason=exit_reason,
                             wall_time_s=record.wall_time_s, messages=dict(record.messages),
-                            central_steps=central_steps, sim_controls=record.sim_counts)
+                            central_steps=central_steps, sim_controls=record.sim_counts,
+                            extra=extra)
     return out_dir
 
 

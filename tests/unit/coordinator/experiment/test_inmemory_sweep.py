@@ -78,6 +78,8 @@ def test_the_same_in_memory_grid_gives_the_same_table(
     assert all(r["held"] > 0 for r in first)
     assert [r["seed"] for r in first] == [0, 1]
     assert first[0]["messages_dropped_injected"] != first[1]["messages_dropped_injected"]
+    # Like for like too: every in-memory run's gap to the rows its robots held.
+    assert all(isinstance(r["held_gap_median"], float) for r in first)
 
 
 def test_two_jobs_give_the_table_of_one(sweeps: dict[str, list[dict[str, Any]]]) -> None:
