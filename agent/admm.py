@@ -51,7 +51,7 @@ candidates meaningless, so a history entry with a non-finite value is ignored li
 (the codec rejects such messages first; this is the second line).
 
 Who shares rows, decided by the pair alone. Each robot decides its coupling from the states it
-holds (``sim.coupling``'s rule over them) and builds a pair's rows from the two robots' states
+holds (``agent.coupling``'s rule over them) and builds a pair's rows from the two robots' states
 with their *stamps* (the steps they were measured at, ``agent.peers``). Every message carries
 the sender's stamps for the pair. The candidate rule above needs both ends to hold the same row
 bit for bit, which they do exactly when both built it from the same states: the pair *agrees*
@@ -99,6 +99,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from agent.coupling import CouplingTracker, formation_neighbours
 from agent.fallback import withdrawal
 from agent.hocbf import (
     CouplingRow,
@@ -117,11 +118,10 @@ from agent.nominal import nominal_control
 from agent.rows import HeldRows, OwnRow, local_row, share_row
 from agent.schedules import FormationSchedule
 from protocol.arrays import FloatArray
+from protocol.dynamics import braking_mps2
 from protocol.messages import Command, ShareEntry, ShareRound, Tick, trusted
+from protocol.reach import could_bind, pair_distance_m
 from protocol.scenario import Scenario
-from sim.coupling import CouplingTracker, formation_neighbours
-from sim.dynamics import braking_mps2
-from sim.reach import could_bind, pair_distance_m
 
 # (lo, hi, step, common step) -> both robots' states of the common step moved on to the step,
 # or None when not held: ``agent.peers.PeerStates.common``.
@@ -543,7 +543,7 @@ class RobotAdmm:
                 rows.append(LocalRow(i, "speed", -1, *cap))
         others = self.others if visible is None else sorted(set(visible) - {i})
         # The one loop over every other robot: a vectorised conservative test first
-        # (``sim.reach.could_bind``), exact rows only for the robots it keeps. It never drops a
+        # (``protocol.reach.could_bind``), exact rows only for the robots it keeps. It never drops a
         # row that binds, so the rows (and their order) are the ones the full loop builds.
         candidates = [j for j in others if j not in coupled]
         if candidates:

@@ -3,7 +3,7 @@ functions (``agent.step`` calls them and owns the timing).
 
 Missed sample (real time: the sample of step m did not come when expected). The robot builds
 its own state of step m from its last sample (step k), propagated exactly
-(``sim.dynamics.zoh_step``, ``propagate_own``) with the controls the sim applied to it
+(``protocol.dynamics.zoh_step``, ``propagate_own``) with the controls the sim applied to it
 meanwhile as far as it knows them, and plans on with its formation nominal; that state is
 ``(m - k) dt`` older than the step, and the rows built from it carry the margin of that age
 (``agent.peers``, ``agent.admm``).
@@ -31,8 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from protocol.arrays import FloatArray
+from protocol.dynamics import zoh_step
 from protocol.messages import ShareRound
-from sim.dynamics import zoh_step
 
 REST_SPEED_MPS = 0.05
 REST_BRAKE_MAX_S = 3.0  # long enough to stop from 2 m/s at kd = 2.8 1/s (e^-8.4 of it left)

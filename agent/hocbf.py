@@ -34,9 +34,9 @@ import numpy as np
 from protocol.arrays import FloatArray
 from protocol.fleet import Fleet, PairBounds
 from protocol.profiles import disc_centre_m
+from protocol.reach import blind_interval_s, dynamic_margin_m, pair_distance_m
 from protocol.scenario import DiscObstacle, Safety, Scenario
 from protocol.sensing import nearest_on_polygon
-from sim.reach import blind_interval_s, dynamic_margin_m, pair_distance_m
 
 # Below this distance (m) a row's direction is numerically meaningless; the floor keeps g finite.
 _DIRECTION_FLOOR_M = 1e-9

@@ -35,6 +35,7 @@ import zenoh
 from agent.admm import RobotAdmm
 from agent.step import ORPHAN_GRACE_S, RobotStep
 from protocol import keys, zconfig
+from protocol.channel import ChannelModel
 from protocol.codec import Envelope, Rejection, RejectReason
 from protocol.messages import Command, Control, RobotState, ShareBundle, Telemetry, Tick
 from protocol.scenario import Scenario
@@ -45,7 +46,6 @@ from protocol.transport import (
     ZenohEndpoint,
     client_config,
 )
-from sim.channel import ChannelModel
 
 logger = logging.getLogger("safeform.agent")
 
@@ -296,7 +296,7 @@ class ZenohAgentOutbox:
 async def run_agent(robot_id: int, scenario: Scenario, *, run: str, connect: str,
                     key: bytes | None, zenoh_user: zconfig.JsonDict | None = None) -> str:
     """Run one robot until it stops; returns why it stopped. ``scenario`` has the CLI
-    overrides applied (``sim.options.effective_scenario``)."""
+    overrides applied (``protocol.run_options.effective_scenario``)."""
     loop = asyncio.get_running_loop()
     signals = SignalLatch(loop)
     try:

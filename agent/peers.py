@@ -9,7 +9,7 @@ assembles (``PeerStates.assemble``) one state per robot it has heard of, each wi
 - a state of step ``k`` is used as is;
 - an older one (step ``s < k``: a lost or late message) is moved on to ``t_k`` at constant
   velocity, and its age ``(k - s) dt`` is added to the margins of the rows built from it
-  (``sim.reach.dynamic_margin_m``: whatever the robot did meanwhile within ``u_max``, the
+  (``protocol.reach.dynamic_margin_m``: whatever the robot did meanwhile within ``u_max``, the
   distance falls short of the straight-line prediction by at most that);
 - a robot that left the run (its liveliness token went away) gets no controls any more, and
   a robot without controls is braked by the world (``-kd v`` within its own ``u_max``: the
@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from protocol.arrays import FloatArray
-from sim.dynamics import braking_mps2, zoh_step
+from protocol.dynamics import braking_mps2, zoh_step
 
 # The most a lost robot's last state is aged for its margin (s): braking starts within a
 # couple of steps of its last control, and is then the known law.
@@ -63,7 +63,7 @@ class Assembled:
 def brake_propagate(p: FloatArray, v: FloatArray, steps: int, dt_s: float, kd_per_s: float,
                     u_max_mps2: float) -> tuple[FloatArray, FloatArray]:
     """One robot's state (dim,) after ``steps`` steps of the world's braking law
-    (``sim.dynamics.braking_mps2``, held per step, integrated exactly)."""
+    (``protocol.dynamics.braking_mps2``, held per step, integrated exactly)."""
     p_out, v_out = p[None, :], v[None, :]
     for _ in range(steps):
         p_out, v_out = zoh_step(p_out, v_out, braking_mps2(v_out, kd_per_s, u_max_mps2), dt_s)

@@ -7,9 +7,9 @@ fast enough collide while every row reports feasible. So the launcher refuses su
 load time (``safeform run --allow-unsafe-start`` runs it anyway, for recovery studies).
 
 The rows are those of ``agent.hocbf`` at step 0: the pair distance with its margins
-(``sim.reach.pair_distance_m``, age 0: nothing is stale before the first tick, plus one held step;
-each pair's own barrier distance and bounds, ``protocol.fleet``) and the obstacle rows with
-their clearance (``hocbf.obstacle_rows``, each robot's own radius). This module lives in
+(``protocol.reach.pair_distance_m``, age 0: nothing is stale before the first tick, plus one
+held step; each pair's own barrier distance and bounds, ``protocol.fleet``) and the obstacle
+rows with their clearance (``hocbf.obstacle_rows``, each robot's own radius). This module lives in
 ``agent`` because it needs that math; ``protocol`` may not import it.
 """
 
@@ -21,11 +21,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent import hocbf
+from protocol import reach
 from protocol.arrays import FloatArray
 from protocol.fleet import Fleet, PairBounds
 from protocol.scenario import DiscObstacle, Scenario
 from protocol.sensing import polygon_signed_distance_m
-from sim import reach
 
 
 @dataclass(frozen=True, slots=True)

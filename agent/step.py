@@ -23,7 +23,7 @@ rows built from it margin and sharing (``agent.admm``), not the step. A robot of
 which no state ever came (at the start, or after a lost sim) could be anywhere, and neither end
 has a row for that pair: until it is heard, the robot brakes (status ``brake``).
 
-Faults. The receiving end of every link applies the seeded channel model (``sim.channel``):
+Faults. The receiving end of every link applies the seeded channel model (``protocol.channel``):
 states and ADMM messages (link ``robot/j -> robot/i``) always, sensor samples
 (``sim -> robot/i``) in real time only. A delayed message is held in the machine's own queue
 and delivered by ``handle_timer``; messages queued before the robot entered ``WAITING`` are
@@ -40,7 +40,7 @@ would make the run differ from the in-memory reference: both are at least
 
 Dynamic safety margin. Every step passes the tick's ``age_bound_s`` (0 in lock-step; in real
 time the bound ``sim.age`` derives from the measured control delays) to the ADMM machine, which
-inflates every barrier distance by ``sim.reach.dynamic_margin_m`` for that age; all robots
+inflates every barrier distance by ``protocol.reach.dynamic_margin_m`` for that age; all robots
 read it from the same tick, so both ends of every row agree.
 
 Missed sensor samples (real time). When the next sample has not come ``MISSED_TICK_FACTOR *
@@ -95,6 +95,7 @@ from agent import fallback
 from agent.admm import RobotAdmm, StepResult
 from agent.peers import PeerStates
 from protocol.arrays import FloatArray
+from protocol.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
 from protocol.messages import (
     CONTROL_STATUSES,
     Command,
@@ -108,7 +109,6 @@ from protocol.messages import (
     pack,
 )
 from protocol.scenario import Scenario
-from sim.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
 
 logger = logging.getLogger("safeform.agent")
 

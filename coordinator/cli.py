@@ -46,10 +46,10 @@ from coordinator.run.request import (
     default_out_dir,
     prepare_run,
 )
+from protocol.run_options import Mode
 from protocol.scenario import Scenario, ScenarioError, load_scenario
 from protocol.scenario_catalog import DEFAULT_SCENARIO_NAME, find_scenario, shipped_descriptions
 from protocol.transport import resolve_run_key
-from sim.options import Mode
 
 if TYPE_CHECKING:  # the live view pulls in the Foxglove SDK; only --live needs it
     from coordinator.record.live import LiveView

@@ -12,7 +12,7 @@ Per pair ``(i, j)``:
 
 - ``barrier_m = r_i + r_j + clearance``: what the two bodies need between their centres;
 - ``closing_accel_mps2 = u_max_i + u_max_j``: the most their relative acceleration can be,
-  which sizes the sampling and age margins (``sim.reach.dynamic_margin_m``) and says when a
+  which sizes the sampling and age margins (``protocol.reach.dynamic_margin_m``) and says when a
   row can bind at all (``agent.hocbf.row_could_bind``);
 - ``authority_i = u_max_i / (u_max_i + u_max_j)``: the share of a shared row robot ``i``
   takes before any ADMM round (``agent.admm``'s initial split), so a strong robot starts with

@@ -319,7 +319,7 @@ class Safety(_Model):
     ``sampling_margin_m`` plus what the pair can close over one held step
     (and the state's age in real time) at its relative speed: the condition is imposed at the
     samples, the dt-derived margin covers what a zero-order-held control can do between them
-    (``sim.reach.blind_interval_s``). ``sampling_margin_m`` is a constant allowance on top
+    (``protocol.reach.blind_interval_s``). ``sampling_margin_m`` is a constant allowance on top
     (robot size tolerance, round-off). A ``dt_s`` whose margin at rest (``u_max dt^2``, with
     the pair's mean bound) exceeds a quarter of some pair's barrier distance is refused.
     ``u_max_mps2`` is the input bound of every robot not given its own (``Robots``).

@@ -25,7 +25,7 @@ latch age would exceed the bound its tick announced is not applied (counted ``la
 control that grows older than its tick's bound cannot be replaced by a fresher one (there is
 none); those (step, robot) pairs are counted ``stale``: the part of the run the margin did not
 cover, reported rather than hidden. The robots inflate their barrier distances by the dynamic
-margin of the bound (``sim.reach.dynamic_margin_m``). The cap keeps the margin bounded: with
+margin of the bound (``protocol.reach.dynamic_margin_m``). The cap keeps the margin bounded: with
 ``u_max = 2 m/s^2`` a 0.3 s age inflates the pair distance by ``0.3 |w| + 0.18 m``; a control
 later than that is worth less than holding the last one.
 """

@@ -18,8 +18,8 @@ robots: they exchange their states themselves (``agent.peers``).
   goes on. Over a perfect channel both deadlines are at least ``DETERMINISTIC_STEP_DEADLINE_S``:
   there the run must equal the in-memory runner, and a busy machine must slow it down, not
   change it. A missing control (robot lost or late) is replaced by that robot's **braking
-  control** ``-kd v`` clipped to ``u_max`` (``sim.dynamics.braking_mps2``), not by its last one:
-  a lost robot is an obstacle every other robot takes whole against any control within
+  control** ``-kd v`` clipped to ``u_max`` (``protocol.dynamics.braking_mps2``), not by its
+  last one: a lost robot is an obstacle every other robot takes whole against any control within
   ``u_max``, and braking brings it to rest instead of sending it on along a plan nobody shares
   any more. While controls are missing and none arrived for ``republish_s``, the current tick is
   re-published: a robot whose subscription was not routed yet when it was first sent (start-up
@@ -41,7 +41,7 @@ robots: they exchange their states themselves (``agent.peers``).
   margin.
 
 Disturbance: with ``scenario.disturbance.max_mps2`` set, every step adds the seeded
-disturbance (``sim.dynamics.disturbance_mps2``, the same draw as the in-memory reference) to
+disturbance (``protocol.dynamics.disturbance_mps2``, the same draw as the in-memory reference) to
 the controls it integrates; ``u_applied`` in the next tick includes it.
 
 Faults: the channel model is applied to controls (link ``robot/i -> sim``) in real time only;
@@ -90,15 +90,15 @@ import numpy as np
 
 from protocol import keys, zconfig
 from protocol.arrays import FloatArray
+from protocol.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
 from protocol.codec import Envelope, Rejection, RejectReason
+from protocol.dynamics import braking_mps2, disturbance_mps2, zoh_step
 from protocol.messages import Command, Control, Tick, pack
 from protocol.scenario import Scenario
 from protocol.sensing import Sensors
 from protocol.transport import Inbound, Outbound, SignalLatch, ZenohEndpoint, client_config
 from sim import checkpoint as ckpt
 from sim.age import AgeBound
-from sim.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
-from sim.dynamics import braking_mps2, disturbance_mps2, zoh_step
 from sim.latch import RealtimeLatch, SimCounters
 
 logger = logging.getLogger("safeform.sim")

@@ -20,9 +20,9 @@ from coordinator.reference.inmemory import RunRecord
 from coordinator.testing.plugin import SESSION_REFERENCES, ReferencePrefix
 from protocol import messages as wire
 from protocol.arrays import FloatArray
+from protocol.channel import ChannelModel
 from protocol.messages import Command, ShareRound
 from protocol.scenario import Scenario, parse_scenario
-from sim.channel import ChannelModel
 
 # Run keys as ``secrets.token_hex(32)`` makes them (fixed, so a failure reproduces): the text
 # is the HMAC key (``protocol.transport.parse_run_key``).

@@ -48,11 +48,11 @@ from coordinator.reference.central import (
     solve_half_split,
 )
 from protocol.arrays import BoolArray, FloatArray
+from protocol.dynamics import segment_min_distance, segment_min_gap
 from protocol.messages import Command
 from protocol.profiles import disc_centre_m
 from protocol.scenario import DiscObstacle, Scenario
 from protocol.sensing import polygon_signed_distance_m
-from sim.dynamics import segment_min_distance, segment_min_gap
 
 MESSAGE_COUNTERS = ("sent", "received", "dropped_injected", "rejected")
 
@@ -188,7 +188,7 @@ def segment_min_distances_m(p_m: FloatArray, v_mps: FloatArray, u_mps2: FloatArr
 def segment_barrier_gaps_m(p_m: FloatArray, v_mps: FloatArray, u_mps2: FloatArray,
                            dt_s: float, barrier_m: FloatArray) -> FloatArray:
     """Per step k: how close the closest pair came to its own barrier distance over the ZOH
-    segment from tick k (``sim.dynamics.segment_min_gap``; negative: inside it). NaN where
+    segment from tick k (``protocol.dynamics.segment_min_gap``; negative: inside it). NaN where
     the state or control is unknown; inf with fewer than two robots."""
     n_steps = len(u_mps2)
     out = np.full(n_steps, np.nan)

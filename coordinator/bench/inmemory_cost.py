@@ -26,8 +26,8 @@ from coordinator.analysis.summary import json_safe
 from coordinator.bench.machine import load_average
 from coordinator.bench.results import InMemoryCost
 from coordinator.reference.inmemory import RunRecord, run_inmemory
+from protocol.run_options import Mode
 from protocol.scenario import Scenario, load_scenario
-from sim.options import Mode
 
 INMEMORY_TIMEOUT_S = 900.0  # 50 robots x 200 steps take about a minute on a loaded core
 

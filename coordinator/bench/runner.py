@@ -39,8 +39,8 @@ from coordinator.run.launcher import (
     signals_handled,
 )
 from coordinator.run.monitor import PlainProgress
+from protocol.run_options import Mode
 from protocol.scenario import Scenario, load_scenario
-from sim.options import Mode
 
 DEFAULT_ROBOTS = (5, 10, 20, 50)
 DEFAULT_STEPS = 200

@@ -11,11 +11,11 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.coupling import coupled_pairs, formation_neighbours
 from protocol.arrays import FloatArray
 from protocol.scenario import PolygonShape, Scenario, load_scenario
 from protocol.scenario_catalog import shipped_path
 from protocol.scenario_toml import revised, scenario_toml, write_scenario
-from sim.coupling import coupled_pairs, formation_neighbours
 
 PAPER_EX3 = "paper_ex3_circle_to_triangle"  # shipped scenarios (protocol.scenario_catalog)
 FORMATION_TEMPLATE = "scale_20_formation"

@@ -10,9 +10,9 @@ from pathlib import Path
 from typing import Literal
 
 from protocol import keys
+from protocol.channel import parse_latency_spec
+from protocol.run_options import Mode
 from protocol.scenario import Scenario
-from sim.channel import parse_latency_spec
-from sim.options import Mode
 
 # --------------------------------------------------------------------------- the grid
 

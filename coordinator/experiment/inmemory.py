@@ -2,7 +2,7 @@
 
 ``run_in_memory`` is what ``safeform run --in-memory`` does for one cell and seed: the
 scenario with the cell's latency, drop probability, seed and clock mode
-(``sim.options.effective_scenario``, as a real run's processes apply them), run by
+(``protocol.run_options.effective_scenario``, as a real run's processes apply them), run by
 ``coordinator.reference.inmemory.run_inmemory`` on its virtual clock, written by
 ``coordinator.reference.replay.record_inmemory`` (``run.mcap`` and ``summary.json``, every step
 compared with the central QP, as a real sweep does), and turned into the same table row.
@@ -27,8 +27,8 @@ from coordinator.experiment.table import record_extras, run_row
 from coordinator.reference.inmemory import run_inmemory
 from coordinator.reference.replay import record_inmemory
 from coordinator.run.launcher import read_json_object
+from protocol.run_options import effective_scenario
 from protocol.scenario import Scenario
-from sim.options import effective_scenario
 
 LOG_NAME = "inmemory.log"
 

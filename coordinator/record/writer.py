@@ -69,9 +69,9 @@ from coordinator.record.reader import (
     floats,
 )
 from protocol import keys
+from protocol.dynamics import segment_min_distance
 from protocol.messages import Command, Control, ShareRound, Telemetry, Tick
 from protocol.scenario import Scenario
-from sim.dynamics import segment_min_distance
 
 # A chunk is written at most this often; smaller means less lost when the coordinator dies.
 _FLUSH_PERIOD_S = 1.0

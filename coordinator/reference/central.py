@@ -27,6 +27,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from agent.coupling import formation_neighbours
 from agent.hocbf import (
     CouplingRow,
     HocbfGains,
@@ -42,7 +43,6 @@ from agent.rows import HeldRows, OwnRow, local_row
 from agent.schedules import FormationReference, FormationSchedule
 from protocol.arrays import FloatArray
 from protocol.scenario import Scenario
-from sim.coupling import formation_neighbours
 
 GAP_COST_FLOOR = 1e-6
 

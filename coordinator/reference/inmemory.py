@@ -4,7 +4,7 @@ processes, on a virtual clock.
 Each robot is an ``agent.step.RobotStep``, the very machine a robot process runs; the sim is
 reproduced here with the sim process's own rules (lock-step collection with braking for a
 missing control; in real time ``sim.latch`` at tick boundaries with ``sim.age``'s bound).
-Every receiving end applies the seeded channel model itself (``sim.channel``), as in a run, so
+Every receiving end applies the seeded channel model itself (``protocol.channel``), as in a run, so
 latency, drops, bursts, round timeouts, deadlines and missed ticks behave as in a real run but
 reproducibly, and a real-time run with faults can be replayed and debugged without processes.
 
@@ -52,12 +52,12 @@ from coordinator.reference.central import (
     solve_held,
 )
 from protocol.arrays import FloatArray
+from protocol.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
+from protocol.dynamics import braking_mps2, disturbance_mps2, segment_min_distance, zoh_step
 from protocol.messages import Command, Control, RobotState, ShareBundle, Telemetry, Tick, pack
 from protocol.scenario import Scenario
 from protocol.sensing import Sensors
 from sim.age import AgeBound
-from sim.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
-from sim.dynamics import braking_mps2, disturbance_mps2, segment_min_distance, zoh_step
 from sim.latch import RealtimeLatch, SimCounters
 
 LOCKSTEP_DEADLINE_FACTOR = 2.0  # as the sim process: robots' deadline plus commit and transport

@@ -81,6 +81,7 @@ from coordinator.run.supervisor import Child, Supervisor, cancel_tasks, live_sup
 from protocol import keys, zconfig
 from protocol.codec import Rejection, RejectReason
 from protocol.messages import Command
+from protocol.run_options import Mode, RunArgs, effective_scenario
 from protocol.scenario import Scenario
 from protocol.transport import (
     DEFAULT_CONNECT,
@@ -95,7 +96,6 @@ from protocol.transport import (
     router_config,
 )
 from sim.node import EXIT_STOPPED as SIM_EXIT_STOPPED
-from sim.options import Mode, RunArgs, effective_scenario
 
 logger = logging.getLogger("safeform.launcher")
 _STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)

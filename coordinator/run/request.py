@@ -27,13 +27,13 @@ from coordinator.run.netplan import (
     plan_hosts,
 )
 from protocol import keys
+from protocol.channel import parse_latency_spec
+from protocol.run_options import Mode, effective_scenario
 from protocol.scenario import Scenario, ScenarioError, load_scenario
 from protocol.scenario_catalog import DEFAULT_SCENARIO_NAME, find_scenario
 from protocol.scenario_toml import write_scenario
 from protocol.transport import resolve_run_key
 from protocol.zconfig import load_user_config
-from sim.channel import parse_latency_spec
-from sim.options import Mode, effective_scenario
 
 SCENARIO_FILE = "scenario.toml"  # a scenario built in Python, written into its run directory
 

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from coordinator.run.events import LOSS_KINDS, classify_event, event_step
-from sim.dynamics import segment_min_distance
+from protocol.dynamics import segment_min_distance
 
 if TYPE_CHECKING:
     from coordinator.api import RunResult

@@ -17,11 +17,11 @@ import itertools
 import numpy as np
 import pytest
 
+from agent.coupling import CouplingTracker
 from coordinator.record.reader import load_run
 from protocol.arrays import FloatArray
 from protocol.scenario import Scenario
 from protocol.scenario_toml import with_duration
-from sim.coupling import CouplingTracker
 from tests.integration.harness import SCENARIOS, Launcher, assert_reproduces_reference
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
@@ -30,7 +30,7 @@ RUN_TIMEOUT_S = 150.0
 CUT_S = 3.0
 # random_start_proximity's eight robots gather from random places with rows binding at every
 # step (30 ADMM rounds each): its 3 s cut cost twice the others. The coupling changes at steps
-# 3, 25, 30, 34 and 44 (sim.coupling on the reference's states); 35 steps hold four of those.
+# 3, 25, 30, 34 and 44 (agent.coupling on the reference's states); 35 steps hold four of those.
 PROXIMITY_CUT_S = 1.75
 MIN_COUPLING_CHANGES = 3
 CUTS = {"random_start_proximity": PROXIMITY_CUT_S}

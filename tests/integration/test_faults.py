@@ -29,8 +29,8 @@ import pytest
 from coordinator.record.reader import LoadedRun, load_run
 from coordinator.testing.asserts import assert_completed, assert_rejoined, assert_safe
 from coordinator.testing.plugin import RunFactory
+from protocol.dynamics import segment_min_distance
 from protocol.scenario_toml import with_duration
-from sim.dynamics import segment_min_distance
 from tests.integration.harness import (
     SCENARIOS,
     CoordinatorProcess,
@@ -158,7 +158,7 @@ async def test_a_killed_sim_resumes_from_its_checkpoint_and_the_robots_brake_to_
     assert "resuming at step" in sim_log
     resumed = int(sim_log.split("resuming at step ")[1].split()[0])
     # The state goes on exactly: the world froze with the sim, and the checkpoint kept it.
-    from sim.dynamics import zoh_step
+    from protocol.dynamics import zoh_step
 
     for k in range(run.n_steps):
         p, v = zoh_step(run.p[k], run.v[k], run.u[k], run.scenario.dt_s)

@@ -13,8 +13,8 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from agent.local_qp import COMMIT_FEASIBILITY_TOL_MPS2
+from protocol.channel import ChannelModel
 from protocol.scenario import FixedLatency, LinkFaults, Network, UniformLatency
-from sim.channel import ChannelModel
 from tests.support import admm_step, random_case
 
 

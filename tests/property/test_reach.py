@@ -1,4 +1,4 @@
-"""``sim.reach.could_bind`` never skips a robot whose collision row binds: the exact row
+"""``protocol.reach.could_bind`` never skips a robot whose collision row binds: the exact row
 (``agent.hocbf.noncooperative_row`` and ``row_could_bind``, as a robot builds it) is checked
 against the vectorised test for random pairs, ages, gains, disturbances, barrier distances and
 input bounds (two robots of different sizes and strengths), at the state itself and, with a
@@ -12,8 +12,8 @@ from hypothesis import strategies as st
 
 from agent.hocbf import HocbfGains, noncooperative_row, row_could_bind
 from protocol.fleet import PairBounds
+from protocol.reach import could_bind, pair_distance_m
 from protocol.scenario import Safety
-from sim.reach import could_bind, pair_distance_m
 
 Case = tuple[np.ndarray, np.ndarray, Safety, PairBounds, float, float, float]
 

@@ -15,10 +15,10 @@ from hypothesis import strategies as st
 from numpy.typing import NDArray
 
 from agent.admm import RobotAdmm
+from protocol.dynamics import zoh_step
 from protocol.fleet import PairBounds
+from protocol.reach import pair_distance_m
 from protocol.scenario import Safety
-from sim.dynamics import zoh_step
-from sim.reach import pair_distance_m
 from tests.support import admm_step_at, make_scenario
 
 FloatArray = NDArray[np.float64]

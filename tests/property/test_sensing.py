@@ -18,12 +18,12 @@ from hypothesis import strategies as st
 
 from agent.admm import RobotAdmm
 from agent.local_qp import COMMIT_FEASIBILITY_TOL_MPS2
+from protocol.dynamics import zoh_step
 from protocol.fleet import authority_closing_mps, range_for_speed_m
 from protocol.messages import Tick, pack
 from protocol.profiles import disc_centre_m
 from protocol.scenario import DiscObstacle
 from protocol.sensing import Sensors
-from sim.dynamics import zoh_step
 from tests.support import make_scenario
 
 SUBSTEPS = 32  # instants per held step at which the gap is measured

@@ -3,8 +3,8 @@
 Every import counts, including those inside function bodies (a cycle hidden in a function is
 still a cycle: it only fails later, at call time). Imports under ``if TYPE_CHECKING:`` do not:
 they never run. Layers, lowest first (docs/ARCHITECTURE.md, "Layers"): ``protocol`` (the wire
-and scenario contract), ``sim`` (the world), ``agent`` (one robot), ``coordinator`` (the
-operator's side).
+and scenario contract), ``sim`` (the world), ``agent`` (one robot: it imports ``protocol``
+alone, never the sim), ``coordinator`` (the operator's side).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ PACKAGES = ("protocol", "sim", "agent", "coordinator")
 ALLOWED: dict[str, frozenset[str]] = {
     "protocol": frozenset(),
     "sim": frozenset({"protocol"}),
-    "agent": frozenset({"protocol", "sim"}),
+    "agent": frozenset({"protocol"}),  # a robot on real hardware has no sim
     "coordinator": frozenset({"protocol", "sim", "agent"}),
 }
 
@@ -143,7 +143,7 @@ def test_the_checks_catch_what_they_look_for() -> None:
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert find_cycle({"a": {"b"}, "b": set(), "c": {"b"}}) is None
     assert upward_imports({"protocol.scenario": {"agent.schedules"},
-                           "agent.node": {"sim.dynamics", "protocol.keys"}}) == [
+                           "agent.node": {"protocol.dynamics", "protocol.keys"}}) == [
         "protocol.scenario -> agent.schedules"]
 
 

@@ -9,8 +9,8 @@ import numpy as np
 from agent import fallback
 from agent.admm import RobotAdmm
 from agent.hocbf import HocbfGains, noncooperative_row, pair_rows
-from sim.dynamics import braking_mps2, zoh_step
-from sim.reach import pair_distance_m
+from protocol.dynamics import braking_mps2, zoh_step
+from protocol.reach import pair_distance_m
 from tests.support import make_scenario
 
 DT = 0.05

@@ -15,7 +15,9 @@ import pytest
 from agent.node import RobotNode
 from coordinator.run.monitor import PlainProgress, RunMonitor
 from protocol import keys
+from protocol.channel import ChannelModel
 from protocol.codec import RejectReason
+from protocol.dynamics import braking_mps2
 from protocol.messages import (
     Command,
     Control,
@@ -29,8 +31,6 @@ from protocol.messages import (
 from protocol.scenario import Scenario
 from protocol.transport import Inbound, Outbound
 from sim import checkpoint as ckpt
-from sim.channel import ChannelModel
-from sim.dynamics import braking_mps2
 from sim.node import SimNode
 from tests.support import make_scenario
 

@@ -14,8 +14,8 @@ import pytest
 from agent.admm import RobotAdmm
 from agent.hocbf import HocbfGains, noncooperative_row, obstacle_rows, pair_rows
 from agent.start_check import describe, start_violations
+from protocol.reach import blind_interval_s, dynamic_margin_m, pair_distance_m
 from protocol.scenario import Scenario
-from sim.reach import blind_interval_s, dynamic_margin_m, pair_distance_m
 from tests.support import make_scenario
 
 RADIUS = [0.5, 0.15, 0.2]

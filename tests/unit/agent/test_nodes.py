@@ -16,6 +16,7 @@ import zenoh
 from agent.node import RobotNode
 from coordinator.reference.inmemory import run_inmemory
 from protocol import keys
+from protocol.channel import ChannelModel
 from protocol.messages import (
     Control,
     RobotState,
@@ -27,7 +28,6 @@ from protocol.messages import (
 )
 from protocol.scenario import Scenario, load_scenario
 from protocol.transport import Inbound, Outbound
-from sim.channel import ChannelModel
 from sim.node import SimNode
 
 SCENARIOS = Path(__file__).resolve().parents[3] / "scenarios"
@@ -228,7 +228,7 @@ async def test_deterministic_runs_never_cut_admm_short() -> None:
     machine is: no round timeout or step deadline a slow step could reach. With faults, or in
     real time, the scenario's (or the step's) deadlines hold."""
     from agent.step import REALTIME_DEADLINE_FRACTION, StepTiming
-    from sim.channel import DETERMINISTIC_STEP_DEADLINE_S, is_deterministic
+    from protocol.channel import DETERMINISTIC_STEP_DEADLINE_S, is_deterministic
     from sim.node import LOCKSTEP_DEADLINE_FACTOR
 
     sc = load_scenario(SCENARIOS / "paper_ex3_circle_to_triangle.toml")

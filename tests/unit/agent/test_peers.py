@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from agent.peers import LOST_AGE_CAP_S, PeerStates
-from sim.dynamics import braking_mps2, zoh_step
+from protocol.dynamics import braking_mps2, zoh_step
 
 DT = 0.05
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from agent.step import MISSED_TICK_FACTOR, Phase, RobotStep
+from protocol.channel import ChannelModel
 from protocol.messages import (
     Command,
     Control,
@@ -20,7 +21,6 @@ from protocol.messages import (
     pack,
 )
 from protocol.scenario import Scenario, parse_scenario
-from sim.channel import ChannelModel
 from tests.support import make_scenario, scenario_dict
 
 DT = 0.05

@@ -5,16 +5,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from agent.coupling import coupled_pairs
 from agent.hocbf import (
     HocbfGains,
     collision_row,
     noncooperative_row,
     polygon_obstacle_row,
 )
+from protocol.reach import dynamic_margin_m
 from protocol.scenario import Coupling
 from protocol.sensing import polygon_signed_distance_m
-from sim.coupling import coupled_pairs
-from sim.reach import dynamic_margin_m
 
 GAINS = HocbfGains(a1=3.0, a2=2.25)
 SQUARE = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]])

@@ -13,6 +13,7 @@ import zenoh
 from protocol import keys
 from protocol.codec import Rejection, RejectReason, encode
 from protocol.messages import Control
+from protocol.run_options import RunArgs
 from protocol.transport import (
     ENV_RUN_KEY,
     MIN_KEY_BYTES,
@@ -24,7 +25,6 @@ from protocol.transport import (
     resolve_run_key,
     run_key_from_env,
 )
-from sim.options import RunArgs
 from tests.support import OTHER_RUN_KEY, RUN_KEY
 
 KEY = RUN_KEY

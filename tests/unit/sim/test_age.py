@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from protocol.fleet import PairBounds
+from protocol.reach import dynamic_margin_m, pair_distance_m
 from protocol.scenario import Safety
 from sim.age import AGE_CAP_S, AgeBound, latch_age_s, steps_old
-from sim.reach import dynamic_margin_m, pair_distance_m
 
 DT = 0.05
 

@@ -15,12 +15,12 @@ import numpy as np
 import pytest
 
 from protocol import keys
+from protocol.channel import ChannelModel
 from protocol.codec import RejectReason
+from protocol.dynamics import braking_mps2
 from protocol.messages import Control, Tick
 from protocol.scenario import Scenario
 from protocol.transport import Inbound, Outbound
-from sim.channel import ChannelModel
-from sim.dynamics import braking_mps2
 from sim.node import FAILED_PREFIX, MISSED_STEPS_LIMIT, REFUSED_STEPS_LIMIT, SimNode
 from tests.support import RUN_KEY, make_scenario
 

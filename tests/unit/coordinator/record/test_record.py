@@ -17,9 +17,9 @@ from coordinator.record.writer import RunRecorder
 from coordinator.reference.inmemory import run_inmemory
 from coordinator.reference.replay import summary_from_record
 from protocol import keys
+from protocol.dynamics import zoh_step
 from protocol.messages import Control, ShareRound, Telemetry, Tick, pack
 from protocol.scenario import Scenario, load_scenario
-from sim.dynamics import zoh_step
 
 ROOT = Path(__file__).resolve().parents[4]
 EX1 = ROOT / "scenarios" / "paper_ex1_rigid.toml"

@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 
 from coordinator.reference.inmemory import run_inmemory
+from protocol.channel import ChannelModel
 from protocol.scenario import FixedLatency, load_scenario
-from sim.channel import ChannelModel
 
 SCENARIOS = Path(__file__).resolve().parents[4] / "scenarios"
 

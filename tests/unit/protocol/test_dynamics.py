@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from sim.dynamics import segment_min_distance, zoh_matrices, zoh_step
+from protocol.dynamics import segment_min_distance, zoh_matrices, zoh_step
 
 
 def _continuous(dim: int) -> tuple[np.ndarray, np.ndarray]:

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from protocol.channel import ChannelModel, Link, parse_latency_spec
 from protocol.scenario import (
     BurstDrops,
     FixedLatency,
@@ -21,7 +22,6 @@ from protocol.scenario import (
     UniformLatency,
     load_scenario,
 )
-from sim.channel import ChannelModel, Link, parse_latency_spec
 
 N_SAMPLES = 20_000
 
@@ -92,7 +92,7 @@ def test_endpoint_names_do_not_collide_in_the_seed() -> None:
 _CHILD = """
 import json, sys
 from protocol.scenario import Network, LinkFaults, UniformLatency
-from sim.channel import ChannelModel
+from protocol.channel import ChannelModel
 net = Network(all_links=LinkFaults(latency=UniformLatency(low_ms=1, high_ms=30),
                                    drop_probability=0.3))
 link = ChannelModel(net, seed=5).link("robot/1", "robot/2")

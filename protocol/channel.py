@@ -38,7 +38,9 @@ from protocol.scenario import (
 
 _ENDPOINT: Final = re.compile(r"^(sim|coordinator|robot/(0|[1-9][0-9]*))$")
 _PATTERN: Final = re.compile(r"^(\*|sim|coordinator|robot/\*|robot/(0|[1-9][0-9]*))$")
-_DOMAIN: Final = zlib.crc32(b"safeform.sim.channel")  # keeps these streams apart from other uses
+# Keeps these streams apart from other uses. The bytes name the module where the model first
+# lived: changing them would change every seeded fault pattern.
+_DOMAIN: Final = zlib.crc32(b"safeform.sim.channel")
 
 
 def check_endpoint(name: str) -> str:

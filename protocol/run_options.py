@@ -16,8 +16,8 @@ from pathlib import Path
 from typing import Literal, cast
 
 from protocol import keys
+from protocol.channel import ChannelModel, parse_latency_spec
 from protocol.scenario import Scenario
-from sim.channel import ChannelModel, parse_latency_spec
 
 Mode = Literal["lockstep", "realtime"]
 MODES: tuple[Mode, ...] = ("lockstep", "realtime")
