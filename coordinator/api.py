@@ -20,9 +20,19 @@ coordinator receives, and ``command``, ``kill_robot``, ``hang_robot``, ``resume_
 shown: it is recorded as the command line records it and then replayed to ``steps()``; it
 takes no action while it goes. A ``--hosts`` run (``hosts=True``) is run by a process of its
 own (``python -m coordinator.run.hosts``: the namespaces must outlive the coordinator), as
-``safeform run --hosts`` runs it: the coordinator's lines are its events while it goes, its
-steps come from the record at its end, its commands are sent from the coordinator's
-namespace and its partitions are planned when it starts.
+``safeform run --hosts`` runs it, its coordinator linked back to this process
+(``coordinator.run.apilink``): what that coordinator records comes over the link as it
+records it (``steps()`` and ``events()`` live, as for a run in this loop), commands are sent
+from its namespace, and ``partition`` takes a robot's link down while the run goes (only a
+``--hosts`` run has links to cut), played as a planned one (``partition=[...]``).
+
+What a step or an event means in time: it is shown once the coordinator has handled it,
+and the coordinator is not in the robots' loop. In lock-step the sim waits for every
+robot's control, never for the coordinator, so on a busy machine the coordinator (running
+in this event loop, for a run of processes) can be many steps behind the sim (about 90 was
+seen on two loaded cores), and an action taken after ``wait_for_step(k)`` lands at step k or
+later, not at k. What must happen at an exact step is a runtime command (every robot
+applies it at its ``at_step``).
 
 Leaving the ``async with`` block ends a run still going (as Ctrl-C ends ``safeform run``:
 every process stopped and reaped, the session closed, the record written), also on an
@@ -35,15 +45,18 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import itertools
 import logging
+import math
 import os
 import signal
+import socket
 import sys
 import time
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 import zenoh
@@ -237,19 +250,19 @@ class _Feed:
             await asyncio.shield(self._more)
 
 
-class _Tap:
-    """A recorder in front of the run's ``RunRecorder``: everything goes on to it, and the
-    ticks, controls, telemetry and events also to the feed."""
+class _Steps:
+    """What the coordinator is handed, as the feed shows it: a tick becomes a ``Step`` with
+    the controls (and telemetry) of the step before that had reached the coordinator; an
+    event line a ``RunEvent``. Fed by ``_Tap`` in a run of this loop, by the link of a
+    ``--hosts`` run (``coordinator.run.apilink``) otherwise."""
 
-    def __init__(self, inner: Recorder, feed: _Feed) -> None:
-        self.inner = inner
+    def __init__(self, feed: _Feed) -> None:
         self.feed = feed
         self._last_step = -1
         self._controls: dict[int, dict[int, Control]] = {}
         self._telemetry: dict[int, dict[int, Telemetry]] = {}
 
-    def on_tick(self, tick: Tick, t_recv_ns: int) -> None:
-        self.inner.on_tick(tick, t_recv_ns)
+    def on_tick(self, tick: Tick) -> None:
         if tick.step <= self._last_step:  # a resumed sim's checkpointed tick, again
             return
         self._last_step = tick.step
@@ -267,15 +280,41 @@ class _Tap:
                                      for i, c in sorted(controls.items())},
                            min_pair_distance_m=_min_pair_distance_m(p), final=tick.final))
 
-    def on_control(self, control: Control, t_recv_ns: int) -> None:
-        self.inner.on_control(control, t_recv_ns)
+    def on_control(self, control: Control) -> None:
         if control.step >= self._last_step:
             self._controls.setdefault(control.step, {})[control.robot] = control
 
-    def on_telemetry(self, telemetry: Telemetry, t_recv_ns: int) -> None:
-        self.inner.on_telemetry(telemetry, t_recv_ns)
+    def on_telemetry(self, telemetry: Telemetry) -> None:
         if telemetry.step >= self._last_step:
             self._telemetry.setdefault(telemetry.step, {})[telemetry.robot] = telemetry
+
+    def on_event(self, text: str, t_ns: int, level: EventLevel) -> RunEvent:
+        kind, process = classify_event(text)
+        event = RunEvent(t_ns=t_ns, level=level, text=text, kind=kind, process=process)
+        self.feed.put(event)
+        return event
+
+
+class _Tap:
+    """A recorder in front of the run's ``RunRecorder``: everything goes on to it, and the
+    ticks, controls, telemetry and events also to the feed, first (a follower waits for
+    the coordinator's handling of a tick, not for its recording as well)."""
+
+    def __init__(self, inner: Recorder, feed: _Feed) -> None:
+        self.inner = inner
+        self.steps = _Steps(feed)
+
+    def on_tick(self, tick: Tick, t_recv_ns: int) -> None:
+        self.steps.on_tick(tick)
+        self.inner.on_tick(tick, t_recv_ns)
+
+    def on_control(self, control: Control, t_recv_ns: int) -> None:
+        self.steps.on_control(control)
+        self.inner.on_control(control, t_recv_ns)
+
+    def on_telemetry(self, telemetry: Telemetry, t_recv_ns: int) -> None:
+        self.steps.on_telemetry(telemetry)
+        self.inner.on_telemetry(telemetry, t_recv_ns)
 
     def on_admm(self, msg: ShareRound, t_recv_ns: int) -> None:
         self.inner.on_admm(msg, t_recv_ns)
@@ -285,8 +324,7 @@ class _Tap:
 
     def on_event(self, text: str, t_ns: int, level: EventLevel = "info") -> None:
         self.inner.on_event(text, t_ns, level)
-        kind, process = classify_event(text)
-        self.feed.put(RunEvent(t_ns=t_ns, level=level, text=text, kind=kind, process=process))
+        self.steps.on_event(text, t_ns, level)
 
     def stop(self) -> LoadedRun:
         return self.inner.stop()
@@ -306,32 +344,6 @@ def _robot_control(control: Control, telemetry: Telemetry | None) -> RobotContro
         primal_residual_mps2=None if telemetry is None else telemetry.primal_residual_mps2,
         dual_residual_mps2=None if telemetry is None else telemetry.dual_residual_mps2,
         active_collision_rows=None if telemetry is None else telemetry.active_collision_rows)
-
-
-def _recorded_steps(record: LoadedRun) -> list[Step]:
-    """A record's ticks as the feed shows them live (a ``--hosts`` run's, at its end)."""
-    out = []
-    n = record.scenario.n_robots
-    for k in range(record.n_ticks):
-        if not record.tick_received[k]:
-            continue
-        controls = {} if k == 0 else {
-            i: RobotControl(
-                robot=i, step=k - 1, u_mps2=record.u_committed[k - 1, i],
-                u_des_mps2=record.u_des[k - 1, i], status=str(record.status[k - 1, i]),
-                rounds=None if np.isnan(record.rounds[k - 1, i])
-                else int(record.rounds[k - 1, i]),
-                primal_residual_mps2=float(record.primal_residual[k - 1, i]),
-                dual_residual_mps2=float(record.dual_residual[k - 1, i]),
-                active_collision_rows=None if np.isnan(record.active_collision_rows[k - 1, i])
-                else int(record.active_collision_rows[k - 1, i]))
-            for i in range(n) if record.status[k - 1, i] != "missing"}
-        u = record.u[k - 1] if k > 0 else np.zeros_like(record.p[k])
-        out.append(Step(step=k, t_s=float(record.t[k]), p_m=record.p[k], v_mps=record.v[k],
-                        u_applied_mps2=u, controls=controls,
-                        min_pair_distance_m=_min_pair_distance_m(record.p[k]),
-                        final=k == record.n_ticks - 1))
-    return out
 
 
 def _replayed_steps(record: RunRecord) -> list[Step]:
@@ -356,6 +368,52 @@ def _replayed_steps(record: RunRecord) -> list[Step]:
     return out
 
 
+_LEVELS: frozenset[str] = frozenset(get_args(EventLevel))
+
+
+class _HostsLink:
+    """This process's end of a ``--hosts`` run's link (``coordinator.run.apilink``): a
+    request goes out with an id, and its reply comes back with it."""
+
+    def __init__(self, writer: asyncio.StreamWriter) -> None:
+        self.writer = writer
+        self._ids = itertools.count(1)
+        self._pending: dict[int, asyncio.Future[dict[str, Any]]] = {}
+
+    async def request(self, what: str, body: dict[str, Any], *, timeout_s: float,
+                      run_id: str) -> dict[str, Any]:
+        """Send request ``what``; its reply (RunActionError for a reply with an error)."""
+        from coordinator.run.apilink import encode
+
+        if self.writer.is_closing():
+            raise RunActionError(f"run {run_id!r} has ended")
+        ident = next(self._ids)
+        answer = asyncio.get_running_loop().create_future()
+        self._pending[ident] = answer
+        try:
+            self.writer.write(encode({"id": ident, what: body}))
+            reply: dict[str, Any] = await asyncio.wait_for(answer, timeout_s)
+        except TimeoutError:
+            raise RunTimeout(f"run {run_id!r}: no answer to {what} within {timeout_s:g} s") \
+                from None
+        finally:
+            self._pending.pop(ident, None)
+        if reply.get("error"):
+            raise RunActionError(f"{what}: {reply['error']}")
+        return reply
+
+    def on_reply(self, item: dict[str, Any]) -> None:
+        answer = self._pending.get(item.get("id"))  # type: ignore[arg-type]
+        if answer is not None and not answer.done():
+            answer.set_result(item)
+
+    def close(self) -> None:
+        for answer in self._pending.values():
+            if not answer.done():
+                answer.set_result({"error": "the run ended first"})
+        self.writer.close()
+
+
 @dataclass
 class _Processes:
     """A run's processes as the API acts on them: children of this process's launcher
@@ -368,6 +426,7 @@ class _Processes:
     pids: dict[str, int]
     supervisor: Supervisor | None = None
     netns: str | None = None
+    link: _HostsLink | None = None  # a --hosts run's
 
     def send(self, name: str, sig: signal.Signals) -> bool:
         """Send ``sig`` to process ``name`` if it runs; whether it did."""
@@ -584,14 +643,16 @@ class SafeformRun:
 
     async def _across_namespaces(self) -> RunResult:
         """A ``--hosts`` run: ``python -m coordinator.run.hosts`` makes the namespaces, runs
-        the coordinator in its own and removes them, whatever happens, as ``safeform run
-        --hosts`` does. The coordinator's lines are the run's events; its steps are read
-        from the record at the end."""
+        the coordinator in its own (``coordinator.run.apilink``: the launcher of ``safeform
+        run --hosts``, linked back to this process by a socket pair) and removes them,
+        whatever happens. What the coordinator records comes over the link as it records
+        it: the run's steps and events, live; partitions go the other way."""
         from coordinator.run import hosts as hostnet
 
         assert self._feed is not None and self._interrupt is not None
         feed = self._feed
         wall0 = time.perf_counter()
+        link: _HostsLink | None = None
         try:
             try:
                 hostnet.check_available()
@@ -600,20 +661,29 @@ class SafeformRun:
             options = self.prepared.hosts_options(os.getpid())
             plan = options.hosts
             assert plan is not None
-            job = options.out_dir / hostnet.JOB_NAME
-            hostnet.write_job(job, options, no_report=True, gif=False, live_port=None)
-            child = await asyncio.create_subprocess_exec(
-                sys.executable, "-m", "coordinator.run.hosts", str(job),
-                stdin=asyncio.subprocess.DEVNULL, stdout=asyncio.subprocess.PIPE,
-                stderr=asyncio.subprocess.STDOUT, env={**os.environ, "CI": "1"})
+            ours, theirs = socket.socketpair()
+            try:
+                job = options.out_dir / hostnet.JOB_NAME
+                hostnet.write_job(job, options, no_report=True, gif=False, live_port=None,
+                                  link_fd=theirs.fileno())
+                child = await asyncio.create_subprocess_exec(
+                    sys.executable, "-m", "coordinator.run.hosts", str(job),
+                    stdin=asyncio.subprocess.DEVNULL, stdout=asyncio.subprocess.PIPE,
+                    stderr=asyncio.subprocess.STDOUT, env={**os.environ, "CI": "1"},
+                    pass_fds=(theirs.fileno(),))
+            finally:
+                theirs.close()  # the child's now
+            reader, writer = await asyncio.open_connection(sock=ours)
+            link = _HostsLink(writer)
             processes = _Processes(run_id=self.run_id, connect=plan.router_endpoint,
                                    key=resolve_run_key(options.key_file), pids={},
-                                   netns=plan.host("coordinator").netns)
+                                   netns=plan.host("coordinator").netns, link=link)
             lines: list[str] = []
-            reader = asyncio.create_task(self._read_lines(child, processes, lines))
+            output = asyncio.create_task(self._read_lines(child, lines))
+            linked = asyncio.create_task(self._read_link(reader, processes, _Steps(feed)))
             interrupt = asyncio.create_task(self._interrupt.wait())
             try:
-                await asyncio.wait([reader, interrupt], return_when=asyncio.FIRST_COMPLETED)
+                await asyncio.wait([output, interrupt], return_when=asyncio.FIRST_COMPLETED)
                 if interrupt.done() and child.returncode is None:
                     child.send_signal(signal.SIGTERM)  # passed on: the run stops as on Ctrl-C
                 try:
@@ -621,9 +691,13 @@ class SafeformRun:
                 except TimeoutError:
                     child.kill()
                     code = await child.wait()
-                await reader
+                await output
+                # Every end of the link but ours is closed once the child is gone.
+                await asyncio.wait_for(linked, hostnet.STOP_GRACE_S)
             finally:
                 interrupt.cancel()
+                linked.cancel()
+                link.close()
                 if child.returncode is None:
                     child.kill()
                     await child.wait()
@@ -636,9 +710,9 @@ class SafeformRun:
                 raise RunStartError(tail.splitlines()[-1] if tail else
                                     f"--hosts run {self.run_id!r} wrote no summary")
             record = await asyncio.to_thread(load_run, options.out_dir)
-            for step in _recorded_steps(record):
-                feed.put(step)
         finally:
+            if link is not None:
+                link.close()
             feed.close()
         exit_reason = str(summary.get("exit", "unknown"))
         faults = summary.get("faults")
@@ -650,27 +724,48 @@ class SafeformRun:
                              pids=dict(processes.pids), down=down)
         return RunResult(outcome=outcome, record=record)
 
-    async def _read_lines(self, child: asyncio.subprocess.Process, processes: _Processes,
-                          lines: list[str]) -> None:
-        """The ``--hosts`` coordinator's output: every event line to the feed, the pids of
-        the processes it started (and restarted)."""
-        assert child.stdout is not None and self._feed is not None
+    @staticmethod
+    async def _read_lines(child: asyncio.subprocess.Process, lines: list[str]) -> None:
+        """The ``--hosts`` processes' own output (the namespaces made and removed, the
+        coordinator's lines): to the log, and kept for the error of a run that could not
+        start."""
+        assert child.stdout is not None
         async for raw in child.stdout:
             text = raw.decode(errors="replace").rstrip("\n")
             lines.append(text + "\n")
-            if not text:
-                continue
-            pids = started_pids(text)
-            if pids:
-                processes.pids.update(pids)
+            logger.debug("%s", text)
+
+    async def _read_link(self, reader: asyncio.StreamReader, processes: _Processes,
+                         steps: _Steps) -> None:
+        """What the ``--hosts`` coordinator sends (``coordinator.run.apilink``): its ticks,
+        controls, telemetry and events to the feed, as its recorder gets them; the pids of
+        the processes it started (and restarted); the replies to requests."""
+        from coordinator.run import apilink
+
+        assert processes.link is not None
+        async for item in apilink.read_items(reader):
+            kind = item.get("k")
+            if kind == "tick" or kind == "control" or kind == "telemetry":
+                message = apilink.message_of(item)
+                if isinstance(message, Tick):
+                    steps.on_tick(message)
+                elif isinstance(message, Control):
+                    steps.on_control(message)
+                else:
+                    steps.on_telemetry(message)
+            elif kind == "event":
+                level = item.get("level", "info")
+                event = steps.on_event(str(item.get("text", "")), int(item.get("t", 0)),
+                                       level if level in _LEVELS else "info")
+                processes.pids.update(started_pids(event.text))  # restarts
+            elif kind == "started":
+                processes.pids.update({str(n): int(p) for n, p in item["pids"].items()})
                 if self._started is None:
                     self._started = processes
                     assert self._started_event is not None
                     self._started_event.set()
-            kind, process = classify_event(text)
-            level: EventLevel = "error" if text.startswith("error") else "info"
-            self._feed.put(RunEvent(t_ns=time.time_ns(), level=level, text=text, kind=kind,
-                                    process=process))
+            elif kind == "reply":
+                processes.link.on_reply(item)
 
     def _require_started(self) -> _Processes:
         if self.in_memory:
@@ -733,8 +828,13 @@ class SafeformRun:
         return steps[-1] if steps else -1
 
     async def wait_for_step(self, step: int, *, timeout_s: float = 60.0) -> Step:
-        """The first tick at or after ``step``; RunTimeout if none comes within
-        ``timeout_s`` or the run ends first."""
+        """The first tick at or after ``step`` the coordinator has handled (shown before it
+        is recorded); RunTimeout if none comes within ``timeout_s`` or the run ends first.
+
+        It guarantees that the sim has published tick ``step`` and the run has not ended
+        before the coordinator handled it; not that the sim is still at ``step`` when this
+        returns: in lock-step it may be any number of steps ahead (see the module
+        docstring). An action after it happens at ``step`` or later."""
         found = await self._first(f"tick of step {step}",
                                   lambda i: isinstance(i, Step) and i.step >= step, timeout_s)
         assert isinstance(found, Step)
@@ -857,31 +957,61 @@ class SafeformRun:
             raise RunActionError("restarting a robot needs restart_crashed=True (the "
                                  "coordinator restarts what crashed)")
         name = self._robot_name(robot)
-        before = sum(1 for i in self._feed.items if isinstance(i, RunEvent)
-                     and i.kind == "restart" and i.process == name) if self._feed else 0
+        before = self._count_events("restart", name)
         self._signal(robot, signal.SIGKILL)
+        return await self._nth_event("restart", name, before, timeout_s, f"restart of {name}")
+
+    async def partition(self, robot: int, duration_s: float, *,
+                        timeout_s: float = 30.0) -> RunEvent:
+        """Take robot ``robot``'s link down now, for ``duration_s`` wall-clock seconds: a
+        ``--hosts`` run's only, whose links are real. Its coordinator plays it as it plays
+        a planned partition (``partition=["ROBOT@T:DURATION"]``): the robot's session is
+        lost when its lease runs out, the hang watch leaves it alone, its session comes
+        back when the link does, and the summary's ``faults.partitions`` lists it
+        (``planned`` false). Returns the partition's event (its text names the step the
+        link went down at). RunActionError for any other run, a robot the run does not
+        have, a duration that is not a positive number of seconds, or a link already down."""
+        what = f"partition of robot {robot}"
+        if self.in_memory or not self.prepared.request.hosts:
+            this = "is in memory" if self.in_memory else \
+                "has its processes on this machine's loopback"
+            raise RunActionError(f"{what}: only a --hosts run (hosts=True) has links to cut; "
+                                 f"this run {this}")
+        name = self._robot_name(robot)
+        if not (math.isfinite(duration_s) and duration_s > 0.0):
+            raise RunActionError(f"{what}: the duration must be a positive number of "
+                                 f"seconds, not {duration_s!r}")
+        started = self._require_going()
+        assert started.link is not None
+        before = self._count_events("partition", name)
+        reply = await started.link.request("partition", {"robot": robot,
+                                                          "duration_s": float(duration_s)},
+                                           timeout_s=timeout_s, run_id=self.run_id)
+        return await self._nth_event("partition", name, before, timeout_s,
+                                     f"partition event of {name} (down at step "
+                                     f"{reply.get('step')})")
+
+    def _count_events(self, kind: EventKind, process: str) -> int:
+        feed = self._feed
+        return 0 if feed is None else sum(
+            1 for i in feed.items if isinstance(i, RunEvent) and i.kind == kind
+            and i.process == process)
+
+    async def _nth_event(self, kind: EventKind, process: str, before: int, timeout_s: float,
+                         what: str) -> RunEvent:
+        """The first event of ``kind`` about ``process`` after the ``before`` there were."""
         count = 0
 
-        def nth_restart(item: Step | RunEvent) -> bool:
+        def next_one(item: Step | RunEvent) -> bool:
             nonlocal count
-            if isinstance(item, RunEvent) and item.kind == "restart" and item.process == name:
+            if isinstance(item, RunEvent) and item.kind == kind and item.process == process:
                 count += 1
                 return count > before
             return False
 
-        found = await self._first(f"restart of {name}", nth_restart, timeout_s)
+        found = await self._first(what, next_one, timeout_s)
         assert isinstance(found, RunEvent)
         return found
-
-    async def partition(self, robot: int, duration_s: float) -> None:
-        """Partitions are real link faults of a ``--hosts`` run, played on the run's clock by
-        its coordinator as planned when it starts (``partition=("ROBOT@T:DURATION",)``);
-        none can be added while it goes, and a run on loopback has no links to cut."""
-        where = "planned when a --hosts run starts" if self.prepared.request.hosts else \
-            "a --hosts run's only (its links are real; this run's are loopback)"
-        raise RunActionError(f"partition of robot {robot} for {duration_s:g} s: partitions "
-                             f"are {where}: start_run(..., hosts=True, "
-                             "partition=['ROBOT@T:DURATION'])")
 
 
 # --------------------------------------------------------------------------- entry points

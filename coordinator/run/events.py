@@ -9,7 +9,7 @@ import re
 from typing import Literal
 
 EventKind = Literal["started", "joined", "lost", "crash", "hang", "restart", "partition",
-                    "partition_end", "router_restart", "progress", "info"]
+                    "partition_end", "router_restart", "info"]
 # The kinds that take a process away from the run, as a sentence names them.
 LOSS_KINDS: dict[EventKind, str] = {"crash": "crash", "hang": "hang", "lost": "loss",
                                     "partition": "partition"}
@@ -25,9 +25,6 @@ _EVENT_PATTERNS: tuple[tuple[str, EventKind], ...] = (
     (r"^router (killed|started again)", "router_restart"),
     (r"^(?P<r>robot|sim) (?P<i>\d+) joined", "joined"),
     (r"^(?P<r>robot|sim) (?P<i>\d+) left at step", "lost"),
-    # The launcher's plain progress lines (about every 10 % of the steps): a --hosts run's
-    # only live sign that its sim is stepping.
-    (r": step \d+/\d+ \(\d+%\)$", "progress"),
 )
 _EVENT_KINDS = tuple((re.compile(pattern), kind) for pattern, kind in _EVENT_PATTERNS)
 
@@ -47,13 +44,13 @@ def classify_event(text: str) -> tuple[EventKind, str | None]:
     return "info", None
 
 
-_AT_STEP = re.compile(r"at step (\d+)|: step (\d+)/\d+ \(\d+%\)$")
+_AT_STEP = re.compile(r"at step (\d+)")
 
 
 def event_step(text: str) -> int | None:
     """The step an event line names (``... at step 24 ...``), if any."""
     match = _AT_STEP.search(text)
-    return None if match is None else int(match.group(1) or match.group(2))
+    return None if match is None else int(match.group(1))
 
 
 _STARTED = re.compile(r"^started (.*); router ")

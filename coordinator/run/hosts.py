@@ -205,11 +205,20 @@ def read_job(path: Path) -> tuple[LaunchOptions, dict[str, Any]]:
     return options, data
 
 
-def run_across_namespaces(plan: HostsPlan, job_path: Path,
-                          say: Callable[[str], None]) -> int:
-    """Build ``plan``'s topology, run the job's coordinator in its namespace, remove the
-    topology; returns the coordinator's exit code (1 if it died of a signal, 130 if it did
-    after a stop was passed on). Raises HostsUnavailable if the topology cannot be built."""
+# The coordinator inside its namespace: the command line's (``safeform run-in-namespace``),
+# or, with a link to ``coordinator.api``, ``coordinator.run.apilink``'s.
+CLI_COORDINATOR: tuple[str, ...] = ("-m", "coordinator", "run-in-namespace")
+API_COORDINATOR: tuple[str, ...] = ("-m", "coordinator.run.apilink")
+
+
+def run_across_namespaces(plan: HostsPlan, job_path: Path, say: Callable[[str], None], *,
+                          coordinator: Sequence[str] = CLI_COORDINATOR,
+                          pass_fds: Sequence[int] = ()) -> int:
+    """Build ``plan``'s topology, run the job's coordinator (``python`` + ``coordinator`` +
+    the job) in its namespace, remove the topology; returns the coordinator's exit code (1
+    if it died of a signal, 130 if it did after a stop was passed on). ``pass_fds`` go to
+    the coordinator (and are closed here once it has them). Raises HostsUnavailable if the
+    topology cannot be built."""
     stale = sweep_stale()
     if stale:
         say(f"removed {len(stale)} namespaces left by an earlier run: {', '.join(stale)}")
@@ -231,8 +240,10 @@ def run_across_namespaces(plan: HostsPlan, job_path: Path,
     try:
         say(f"hosts: {len(plan.namespaces())} network namespaces, router at "
             f"{plan.router_endpoint} in {plan.router.netns}")
-        child = subprocess.Popen([*plan.exec_prefix("coordinator"), sys.executable, "-m",
-                                  "coordinator", "run-in-namespace", str(job_path)])
+        child = subprocess.Popen([*plan.exec_prefix("coordinator"), sys.executable,
+                                  *coordinator, str(job_path)], pass_fds=tuple(pass_fds))
+        for fd in pass_fds:  # the coordinator's now: its end closes when it exits
+            os.close(fd)
         while True:
             try:
                 code = child.wait(timeout=0.2)
@@ -261,14 +272,17 @@ def run_across_namespaces(plan: HostsPlan, job_path: Path,
 def main(argv: list[str] | None = None) -> int:
     """``python -m coordinator.run.hosts JOB``: ``run_across_namespaces`` for a job whose
     options hold their plan (``coordinator.api``'s ``--hosts`` runs: the namespaces need a
-    process that outlives the coordinator, and signal handlers of its own)."""
+    process that outlives the coordinator, and signal handlers of its own). A job with a
+    ``link_fd`` (the API's end of its link, inherited) runs ``coordinator.run.apilink``'s
+    coordinator with that descriptor."""
     import argparse
 
     parser = argparse.ArgumentParser(prog="python -m coordinator.run.hosts",
                                      description="a --hosts run from its job file (internal)")
     parser.add_argument("job", type=Path)
     job = parser.parse_args(argv).job
-    options, _ = read_job(job)
+    options, extra = read_job(job)
+    link_fd = extra.get("link_fd")
 
     def say(text: str) -> None:
         print(text, file=sys.stderr, flush=True)
@@ -277,6 +291,9 @@ def main(argv: list[str] | None = None) -> int:
         say(f"error: {job}: the job has no hosts plan")
         return 2
     try:
+        if isinstance(link_fd, int):
+            return run_across_namespaces(options.hosts, job, say, coordinator=API_COORDINATOR,
+                                         pass_fds=(link_fd,))
         return run_across_namespaces(options.hosts, job, say)
     except HostsUnavailable as exc:
         say(f"error: --hosts: network namespaces unavailable: {exc}")

@@ -186,14 +186,16 @@ class RunOutcome:
 @dataclass(frozen=True, slots=True)
 class StartedRun:
     """A run whose processes are up, for a caller that acts on it while it goes
-    (``coordinator.api``): where its processes connect, its run key, and its children
-    (``pids`` is updated when one is restarted)."""
+    (``coordinator.api``, ``coordinator.run.apilink``): where its processes connect, its run
+    key, its children (``pids`` is updated when one is restarted) and, across namespaces,
+    its network (``partition_now``)."""
 
     run_id: str
     connect: str
     key: bytes | None
     supervisor: Supervisor
     pids: dict[str, int]
+    network: NetworkControl | None = None
 
 
 def default_timeout_s(scenario: Scenario) -> float:
@@ -682,12 +684,12 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
             else:
                 monitor.event(f"recording run {run!r} on {connect}; waiting for the sim and "
                               f"{eff.n_robots} robots (not launching them)")
-            if on_started is not None:
-                on_started(StartedRun(run_id=run, connect=connect, key=key,
-                                      supervisor=supervisor, pids=pids))
-            if network is not None:
+            if network is not None:  # before on_started: a caller may add a partition
                 network.start_schedule(monitor, eff.dt_s, options.partitions,
                                        options.router_restarts)
+            if on_started is not None:
+                on_started(StartedRun(run_id=run, connect=connect, key=key,
+                                      supervisor=supervisor, pids=pids, network=network))
             timeout_s = options.timeout_s or default_timeout_s(eff)
             exit_reason = await _supervise(
                 monitor, supervisor, interrupt, timeout_s, faults=faults, network=network,

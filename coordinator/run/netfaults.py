@@ -6,7 +6,9 @@ it crashes (with ``--restart-crashed``; without, a crashed router ends the run: 
 through any more), and plays the fault schedule:
 
 - a partition takes a robot's link down at run time T (the sim's clock, from the ticks the
-  coordinator sees) for DURATION wall-clock seconds. Nothing else is done to the robot: its
+  coordinator sees) for DURATION wall-clock seconds; one asked for while the run goes
+  (``partition_now``: the API's, through ``coordinator.run.apilink``) is the same partition
+  played at once. Nothing else is done to the robot: its
   Zenoh session loses the router when the lease runs out (``protocol.zconfig``), its liveliness
   token goes, the others take its rows whole and the sim brakes it; when the link is back its
   session reconnects by itself and it rejoins from the next tick.
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -86,6 +89,8 @@ class NetworkControl:
         # Partitions played, for the summary: (record, process, link down, link up).
         self._pending: list[tuple[dict[str, object], tuple[str, str], int, int]] = []
         self._restarts: list[tuple[dict[str, object], int]] = []  # (record, killed at)
+        self._clock: RunClock | None = None  # set by start_schedule
+        self._dt_s = 0.0
 
     # ------------------------------------------------------------------ the router
 
@@ -148,6 +153,7 @@ class NetworkControl:
 
     def start_schedule(self, clock: RunClock, dt_s: float, partitions: Sequence[Partition],
                        router_restarts: Sequence[float]) -> None:
+        self._clock, self._dt_s = clock, dt_s
         for part in partitions:
             self._tasks.append(asyncio.create_task(
                 self._partition(clock, dt_s, part), name=f"partition-{part.spec}"))
@@ -170,25 +176,70 @@ class NetworkControl:
         if proc.returncode != 0:
             raise RuntimeError(f"{' '.join(argv)}: {err.decode(errors='replace').strip()}")
 
-    async def _partition(self, clock: RunClock, dt_s: float, part: Partition) -> None:
+    def link_down(self, name: str) -> bool:
+        """Whether a partition holds ``name``'s link down now."""
+        return any(name in w.names and w.end_ns is None for w in self._windows)
+
+    async def partition_now(self, robot: int, duration_s: float) -> int:
+        """Robot ``robot``'s link down now, for ``duration_s`` wall-clock seconds: played by
+        the task that plays a planned partition (the hang watch excuses the robot, the
+        summary lists it, with ``planned`` false). Returns the step at which the link went
+        down (the newest the coordinator had seen); ValueError for a robot the run does not
+        have, a duration that is not a positive number of seconds, a link already down, or
+        a run whose schedule has not started; RuntimeError if ``ip`` failed."""
+        if self._clock is None:
+            raise ValueError("the run's network schedule has not started")
+        name = robot_name(robot)
+        try:
+            self.plan.host(name)
+        except KeyError:
+            raise ValueError(f"no robot {robot} in this run") from None
+        if not (math.isfinite(duration_s) and duration_s > 0.0):
+            raise ValueError(f"a partition lasts a positive number of seconds, not "
+                             f"{duration_s!r}")
+        if self.link_down(name):
+            raise ValueError(f"{name}'s link is down already (a partition is on)")
+        clock = self._clock
+        part = Partition(robot, max(clock.last_step, 0) * self._dt_s, duration_s)
+        down: asyncio.Future[int] = asyncio.get_running_loop().create_future()
+        self._tasks.append(asyncio.create_task(
+            self._partition(clock, self._dt_s, part, planned=False, down=down),
+            name=f"partition-{part.spec}-now"))
+        return await down
+
+    async def _partition(self, clock: RunClock, dt_s: float, part: Partition, *,
+                         planned: bool = True, down: asyncio.Future[int] | None = None
+                         ) -> None:
+        """Play one partition; ``down`` (a live one's) gets the step its link went down at,
+        or the error."""
         name = robot_name(part.robot)
         record: dict[str, object] = {"robot": part.robot, "at_s": part.at_s,
-                                     "duration_s": part.duration_s, "played": False}
+                                     "duration_s": part.duration_s, "planned": planned,
+                                     "played": False}
         self.report.partitions.append(record)
-        step = await self._at(clock, dt_s, part.at_s)
-        window = _Window(frozenset({name}), time.time_ns())
-        self._windows.append(window)
         try:
-            await self._ip(link_command(self.plan, name, up=False))
-        except RuntimeError as err:
-            window.end_ns = time.time_ns()
-            record["error"] = str(err)
-            clock.event(f"partition of {name} failed: {err}", "error")
-            return
+            step = await self._at(clock, dt_s, part.at_s)
+            window = _Window(frozenset({name}), time.time_ns())
+            self._windows.append(window)
+            try:
+                await self._ip(link_command(self.plan, name, up=False))
+            except RuntimeError as err:
+                window.end_ns = time.time_ns()
+                record["error"] = str(err)
+                clock.event(f"partition of {name} failed: {err}", "error")
+                if down is not None and not down.done():
+                    down.set_exception(err)
+                return
+        except BaseException:
+            if down is not None and not down.done():  # cancelled: the run ended first
+                down.set_exception(RuntimeError("the run ended before the link went down"))
+            raise
         down_ns = time.time_ns()
         record.update(played=True, down_step=step)
         clock.event(f"partition: {name}'s link is down at step {step} for "
                     f"{part.duration_s:g} s", "warning")
+        if down is not None:
+            down.set_result(step)
         try:
             await asyncio.sleep(part.duration_s)
         finally:

@@ -1,7 +1,8 @@
 """The API's run of processes ends completely however its block is left: an exception in the
 block, or the task running it cancelled, stops the run as Ctrl-C stops ``safeform run``
 (every process reaped, the record and the summary written, ``exit: interrupted``), and
-nothing of it is left running. Two robots in lock-step, the block left at step 5 of 12,000."""
+nothing of it is left running. Two robots in lock-step, the block left at step 5 of 12,000.
+On the way, a partition is refused: only a ``--hosts`` run has links to cut."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from coordinator.api import SafeformRun
+from coordinator.api import RunActionError, SafeformRun
 from coordinator.record.reader import load_run
 from coordinator.testing.plugin import RunFactory
 from tests.integration.harness import pid_alive
@@ -45,6 +46,9 @@ async def test_an_exception_in_the_block_ends_the_run(safeform_runs: RunFactory)
         async with start as run:
             await run.wait_for_step(5, timeout_s=60)
             pids = run.pids
+            with pytest.raises(RunActionError, match="this run has its processes "
+                               "on this machine's loopback"):
+                await run.partition(1, 1.0)
             raise Boom
     _ended(start, pids, start.out_dir)
 

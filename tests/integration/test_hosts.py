@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from coordinator.api import RunActionError
+from coordinator.api import RunActionError, RunEvent, SafeformRun, Step, load
 from coordinator.record.reader import load_run
 from coordinator.run.hosts import (
     HostsUnavailable,
@@ -284,32 +284,96 @@ async def test_a_crashed_router_ends_the_run_unless_it_is_restarted(
         assert summary["exit"] == "the router exited (code -9) before the end"
 
 
-async def test_an_api_run_across_namespaces_shows_its_events_and_leaves_nothing(
+# The API's run across namespaces is left (an interrupt) once everything was seen; it must
+# still be going then, however fast two lock-step robots step while one of them is cut off.
+API_DURATION_S = 600.0
+# Past the 1 s lease and the hang watch's 1 s grace on top: a robot cut off this long whose
+# partition the hang watch did not know of would be killed as hung.
+API_PARTITION_S = 3.0
+
+
+async def _controls_again(run: SafeformRun, robot: int, after: RunEvent) -> Step:
+    """The first step after event ``after`` that holds a control of ``robot``."""
+    seen = False
+    async for item in run.updates():
+        seen = seen or item == after
+        if seen and isinstance(item, Step) and robot in item.controls:
+            return item
+    raise AssertionError(f"the run ended before robot {robot}'s controls came back")
+
+
+async def test_an_api_run_across_namespaces_is_followed_and_partitioned_live(
         safeform_runs: RunFactory) -> None:
-    """The API's ``hosts=True``: the namespaces made by a process of its own, the
-    coordinator's lines as the run's events while it goes (a robot killed by its pid, from
-    this namespace), the steps from the record at the end, every namespace removed."""
+    """The API's ``hosts=True``: the namespaces made by a process of its own; the run's
+    steps and events live, over its coordinator's link; a partition of robot 0's link asked
+    for while it goes, played as a planned one (the hang watch leaves the robot alone, its
+    session comes back, the summary lists it); robot 1 restarted by its pid from this
+    namespace; when the block is left, every namespace removed and nothing left running."""
     before = _veths()
-    scenario = make_scenario(2, 2, **{"duration_s": 4.0})
-    async with safeform_runs.start(scenario, name="api-hosts", hosts=True) as run:
-        everyone = await run.wait_for_event("joined", process="robot-1", timeout_s=60)
+    scenario = make_scenario(2, 2, **{"duration_s": API_DURATION_S})
+    async with safeform_runs.start(scenario, name="api-hosts", hosts=True,
+                                   restart_crashed=True) as run:
         assert set(run.pids) == {"router", "sim", "robot-0", "robot-1"}
-        # The sim starts stepping once every robot's token is there at once: a robot killed
-        # the moment it joined could leave it waiting for good.
-        await run.wait_for_event("progress", timeout_s=60)
-        await run.kill_robot(1)
-        crash = await run.wait_for_event("crash", process="robot-1", timeout_s=30)
-        with pytest.raises(RunActionError, match="planned when a --hosts run starts"):
+        early = await run.wait_for_step(5, timeout_s=60)
+        assert run.going and set(early.controls) == {0, 1}  # live, not from the record
+        with pytest.raises(RunActionError, match="positive number of seconds"):
+            await run.partition(0, 0.0)
+        cut = await run.partition(0, API_PARTITION_S)
+        assert cut.kind == "partition" and cut.process == "robot-0"
+        with pytest.raises(RunActionError, match="down already"):
             await run.partition(0, 1.0)
-        result = await run.finished()
-        steps = [s async for s in run.steps()]
+        back = await run.wait_for_event("partition_end", process="robot-0", timeout_s=30)
+        again = await asyncio.wait_for(_controls_again(run, 0, back), 30)
+        old_pid = run.pids["robot-1"]
+        restarted = await run.restart_robot(1)
+        assert run.pids["robot-1"] != old_pid and str(run.pids["robot-1"]) in restarted.text
         pids = run.pids
-    assert everyone.t_ns <= crash.t_ns
+    result = await run.finished()
+    steps = [s async for s in run.steps()]
+    events = [e async for e in run.events()]
     assert _namespaces_of(os.getpid()) == [], "namespaces left"
     assert _veths() <= before, "a veth appeared in the caller's namespace"
     assert not [n for n, pid in pids.items() if pid_alive(pid)], "processes left behind"
+    assert result.summary["exit"] == "interrupted"
+    assert_safe(result)
+    faults = result.summary["faults"]
+    [part] = faults["partitions"]
+    assert part["robot"] == 0 and part["planned"] is False and part["played"] is True, part
+    assert part["down_step"] <= again.step and part["session_lost"] is True, part
+    assert part["rejoined"] is True, part
+    assert faults["hung"] == [] and faults["restarted"] == ["robot-1"], faults
+    # What was shown live is the record: its ticks, and its events in order (but the lines
+    # it writes for the commands it received: those are ``record.commands``).
+    record = result.record
+    assert [s.step for s in steps] == [int(k) for k in np.flatnonzero(record.tick_received)]
+    np.testing.assert_array_equal(np.stack([s.p_m for s in steps]),
+                                  record.p[[s.step for s in steps]])
+    assert [(e.t_ns, e.text) for e in events] == [
+        (t, text) for t, _, text in record.events if not text.startswith("command ")]
+
+
+@pytest.mark.safeform_realtime
+async def test_a_live_partition_of_a_realtime_api_run_is_survived(
+        safeform_runs: RunFactory, tmp_path: Path) -> None:
+    """Real time, where the sim waits for nobody: example 3 with its morph (binding rows)
+    from 1 s, cut at 4 s, across namespaces; robot 2's link cut through the API once the
+    coordinator has seen 1 s of run time, for 1 s. The run completes with no collision,
+    the sim brakes robot 2 while its controls are missing, and they come back; the summary
+    lists the partition as played and rejoined."""
+    scenario = load(_morph_at_1s(tmp_path))
+    async with safeform_runs.start(scenario, name="api-rt-partition", hosts=True,
+                                   mode="realtime", timeout_s=RUN_TIMEOUT_S) as run:
+        await run.wait_for_step(round(1.0 / scenario.dt_s), timeout_s=90)
+        cut = await run.partition(2, 1.0)
+        result = await run.finished()
     assert_completed(result)
     assert_safe(result)
-    assert result.summary["faults"]["down"] == ["robot-1"] and result.exit_code == 1
-    assert [s.step for s in steps] == list(range(result.record.n_ticks))
-    np.testing.assert_array_equal(np.stack([s.p_m for s in steps]), result.record.p)
+    [part] = result.summary["faults"]["partitions"]
+    assert part["planned"] is False and part["rejoined"] is True, part
+    down, up = int(part["down_step"]), int(part["up_step"])
+    assert str(down) in cut.text and up > down
+    status = result.record.status
+    assert "missing" in status[down + 1: up + 1, 2], status[:, 2]
+    # How soon they are back is the network's and the machine's doing; that they are is
+    # what the design guarantees.
+    assert np.any(status[up + 1: result.record.n_steps - 1, 2] != "missing"), status[:, 2]

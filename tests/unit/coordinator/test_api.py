@@ -72,6 +72,9 @@ def test_an_in_memory_run_of_a_model_is_followed_and_recorded(tmp_path: Path) ->
             steps = [s async for s in run.steps()]
             with pytest.raises(RunActionError, match="in-memory"):
                 await run.goal(1.0, 1.0)
+            with pytest.raises(RunActionError, match=r"only a --hosts run \(hosts=True\) has "
+                               "links to cut; this run is in memory"):
+                await run.partition(0, 1.0)
             return steps, await run.finished(timeout_s=60)
 
     steps, result = asyncio.run(go())

@@ -23,7 +23,6 @@ from coordinator.run.events import classify_event, event_step
     ("robot 2 left at step 24 (liveliness token gone: lost)", "lost", "robot-2", 24),
     ("sim 0 left at step 7 (liveliness token gone: lost)", "lost", "sim", 7),
     ("all 5 robots and the sim are up", "info", None, None),
-    ("api-hosts-8925: step 8/80 (10%)", "progress", None, 8),
 ])
 def test_an_event_line_is_read_as_what_it_says(text: str, kind: str, process: str | None,
                                                step: int | None) -> None:

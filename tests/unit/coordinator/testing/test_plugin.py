@@ -1,6 +1,7 @@
 """The pytest plugin: registered by the package's ``pytest11`` entry point, loaded in this
 very suite, cheap to import (no Zenoh, OSQP or numpy), and what a user's test gets from it:
-fixtures and the real-time marker (skipped unless asked for, refused to a test without it).
+fixtures and the real-time marker (skipped unless asked for, run with --safeform-realtime,
+refused to a test without it).
 The assertions' messages: test_asserts.py."""
 
 from __future__ import annotations
@@ -60,8 +61,10 @@ import pytest
 
 
 @pytest.mark.safeform_realtime
-def test_slow():
-    raise AssertionError("a real-time test ran without --safeform-realtime")
+def test_slow(safeform_runs, pytestconfig):
+    if not pytestconfig.getoption("--safeform-realtime"):
+        raise AssertionError("a real-time test ran without --safeform-realtime")
+    assert safeform_runs.allow_realtime  # its runs may be real-time ones
 
 
 def test_fixtures(safeform_runs, safeform_module_runs, safeform_reference, tmp_path):
@@ -78,3 +81,7 @@ def test_a_users_test_gets_the_fixtures_and_the_marker(tmp_path: Path) -> None:
                          capture_output=True, text=True, timeout=240, check=False)
     assert "1 passed, 1 skipped" in out.stdout, out.stdout + out.stderr
     assert "pass --safeform-realtime to run it" in out.stdout
+    selected = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                               "--safeform-realtime", "test_user.py"], cwd=tmp_path, env=env,
+                              capture_output=True, text=True, timeout=240, check=False)
+    assert "2 passed" in selected.stdout, selected.stdout + selected.stderr
