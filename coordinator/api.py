@@ -26,13 +26,18 @@ records it (``steps()`` and ``events()`` live, as for a run in this loop), comma
 from its namespace, and ``partition`` takes a robot's link down while the run goes (only a
 ``--hosts`` run has links to cut), played as a planned one (``partition=[...]``).
 
-What a step or an event means in time: it is shown once the coordinator has handled it,
-and the coordinator is not in the robots' loop. In lock-step the sim waits for every
-robot's control, never for the coordinator, so on a busy machine the coordinator (running
-in this event loop, for a run of processes) can be many steps behind the sim (about 90 was
-seen on two loaded cores), and an action taken after ``wait_for_step(k)`` lands at step k or
-later, not at k. What must happen at an exact step is a runtime command (every robot
-applies it at its ``at_step``).
+What a step or an event means in time: it is shown once the coordinator has handled it
+(before it records it), and the coordinator is not in the robots' loop: in lock-step the
+sim waits for every robot's control, never for the coordinator. A run of processes is
+coordinated in this event loop, so whatever holds the loop holds the coordinator while the
+sim steps on. Measured here (BENCHMARKS.md, "How far behind the sim a wait returns"): with
+the loop free the coordinator had handled the sim's newest tick at each of 40 samples, with
+two busy loops beside the run; a 0.5 s blocking call in the loop let the sim go on 20 to 98
+steps, and the coordinator then handed on what had queued at once. So
+``wait_for_step(k)`` returns the newest step handled, which is where the run is as far as
+the coordinator knows (0 or 1 step behind the sim after that block), and an action taken
+then lands at that step or later, never before k. What must happen at an exact step is a
+runtime command (every robot applies it at its ``at_step``).
 
 Leaving the ``async with`` block ends a run still going (as Ctrl-C ends ``safeform run``:
 every process stopped and reaped, the session closed, the record written), also on an
@@ -693,7 +698,8 @@ class SafeformRun:
                     code = await child.wait()
                 await output
                 # Every end of the link but ours is closed once the child is gone.
-                await asyncio.wait_for(linked, hostnet.STOP_GRACE_S)
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(linked, hostnet.STOP_GRACE_S)
             finally:
                 interrupt.cancel()
                 linked.cancel()
@@ -822,23 +828,35 @@ class SafeformRun:
                              f"{self._last_step()})")
         return found
 
+    def _newest_step(self) -> Step | None:
+        """The newest step the coordinator has handled."""
+        for item in reversed(self._feed.items if self._feed is not None else ()):
+            if isinstance(item, Step):
+                return item
+        return None
+
     def _last_step(self) -> int:
-        feed = self._feed
-        steps = [] if feed is None else [i.step for i in feed.items if isinstance(i, Step)]
-        return steps[-1] if steps else -1
+        newest = self._newest_step()
+        return -1 if newest is None else newest.step
 
     async def wait_for_step(self, step: int, *, timeout_s: float = 60.0) -> Step:
-        """The first tick at or after ``step`` the coordinator has handled (shown before it
-        is recorded); RunTimeout if none comes within ``timeout_s`` or the run ends first.
+        """Once the coordinator has handled a tick at or after ``step``: the newest tick it
+        has handled then (``.step`` >= ``step``; shown before it is recorded). RunTimeout if
+        none comes within ``timeout_s`` or the run ends first.
 
-        It guarantees that the sim has published tick ``step`` and the run has not ended
-        before the coordinator handled it; not that the sim is still at ``step`` when this
-        returns: in lock-step it may be any number of steps ahead (see the module
-        docstring). An action after it happens at ``step`` or later."""
-        found = await self._first(f"tick of step {step}",
-                                  lambda i: isinstance(i, Step) and i.step >= step, timeout_s)
-        assert isinstance(found, Step)
-        return found
+        The newest, not the first at or after ``step``: after the coordinator was held up
+        (this event loop busy elsewhere: a run of processes is coordinated in it) it hands
+        on what queued meanwhile at once, and the newest of that is where the run is as far
+        as it knows, so an action taken on the step returned is taken there. The sim may
+        still be ahead of it: in lock-step it waits for the robots, never for the
+        coordinator (see the module docstring); what must happen at an exact step is a
+        runtime command (applied by every robot at its ``at_step``). Every step is in
+        ``steps()``."""
+        await self._first(f"tick of step {step}",
+                          lambda i: isinstance(i, Step) and i.step >= step, timeout_s)
+        newest = self._newest_step()
+        assert newest is not None and newest.step >= step
+        return newest
 
     async def wait_for_event(self, kind: EventKind, *, process: str | None = None,
                              timeout_s: float = 60.0) -> RunEvent:
