@@ -18,7 +18,8 @@ test marked ``@pytest.mark.safeform_realtime``; such tests are slow and run only
 ``--safeform-realtime`` (or ``SAFEFORM_REALTIME=1``). An in-memory run in real time needs no
 marker: its clock is virtual. Faults are seeded by the scenario or
 ``seed=``. Every run's processes are started by the launcher on a loopback endpoint of its
-own, multicast scouting off.
+own, multicast scouting off (with ``hosts=True``, as root, across network namespaces of
+their own instead).
 
 The plugin is imported by every pytest process where safeform is installed, so this module
 imports nothing of Zenoh, OSQP or numpy: the API is imported when a fixture is first used.

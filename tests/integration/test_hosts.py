@@ -6,6 +6,9 @@ the router's by a veth, faults on those links (issue 15).
   reaching the sim and come back, the summary's ``faults`` lists it.
 - A router restart (killed and started again on the same address): the run completes.
 - Ctrl-C, and a crash of the coordinator: the namespaces go all the same.
+- The Python API's ``hosts=True``: steps and events live over the coordinator's link, a
+  partition asked for while the run goes (lock-step; and, marked ``safeform_realtime``, in
+  real time), a restart, the block left with nothing behind.
 
 After every run: no namespace of it is left (``ip netns list``), no veth appeared in this
 namespace, no process is left. Skipped, with the reason, where namespaces cannot be made
