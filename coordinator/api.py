@@ -29,8 +29,9 @@ from its namespace, and ``partition`` takes a robot's link down while the run go
 What a step or an event means in time: it is shown once the coordinator has handled it
 (before it records it), and the coordinator is not in the robots' loop: in lock-step the
 sim waits for every robot's control, never for the coordinator. A run of processes is
-coordinated in this event loop, so whatever holds the loop holds the coordinator while the
-sim steps on. Measured here (BENCHMARKS.md, "How far behind the sim a wait returns"): with
+coordinated in this event loop (a ``--hosts`` run's coordinator is a process of its own:
+then only what reaches this one waits), so whatever holds the loop holds the coordinator
+while the sim steps on. Measured here (BENCHMARKS.md, "How far behind the sim a wait returns"): with
 the loop free the coordinator had handled the sim's newest tick at each of 40 samples, with
 two busy loops beside the run; a 0.5 s blocking call in the loop let the sim go on 20 to 98
 steps, and the coordinator then handed on what had queued at once. So
