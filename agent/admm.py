@@ -288,9 +288,14 @@ class RobotAdmm:
     def _build_qps(self) -> None:
         n_local = self.n_obstacles + self.n_noncoop
         w_slack = self.safety.formation_slack_weight
-        self.local = LocalQP(self.dim, self.kc, self.kf, self._polytope, self.rho, w_slack,
-                             n_local)
-        self.commit_qp = CommitQP(self.dim, self.kc, self.kf, self._polytope, w_slack, n_local)
+        local = LocalQP(self.dim, self.kc, self.kf, self._polytope, self.rho, w_slack, n_local)
+        commit_qp = CommitQP(self.dim, self.kc, self.kf, self._polytope, w_slack, n_local)
+        previous: LocalQP | None = getattr(self, "local", None)
+        previous_commit: CommitQP | None = getattr(self, "commit_qp", None)
+        if previous is not None and previous_commit is not None:  # rebuilt: the counts go on
+            local.stats, commit_qp.stats = previous.stats, previous_commit.stats
+        self.local: LocalQP = local
+        self.commit_qp: CommitQP = commit_qp
 
     def _fit_local_slots(self, needed: int) -> None:
         """Rebuild the QPs with room for ``needed`` rows taken alone, if they have less."""

@@ -70,11 +70,16 @@ class SlotRow:
 
 @dataclass(slots=True)
 class SolveStats:
+    """Per solver: solves, wall time inside ``solve``, iterations, failures, statuses, and
+    ``native_cpu_s``: this thread's CPU time inside OSQP's compiled update and solve calls
+    (the yardstick of what a robot-step costs beyond its solves: ``safeform bench``)."""
+
     solves: int = 0
     total_time_s: float = 0.0
     iterations: int = 0
     failures: int = 0
     statuses: dict[str, int] = field(default_factory=dict)
+    native_cpu_s: float = 0.0
 
     def add(self, status: str, iters: int, seconds: float) -> None:
         self.solves += 1
@@ -218,7 +223,9 @@ class LocalQP(_SlotProblem):
         self._load_rows(hard, soft, local)
         self.lower[: self.n_share] = self.share_lower
         self.q[: self.dim] = -u_des
+        c0 = time.thread_time()
         self._solver.update(Ax=self.ax, l=self.lower, u=self.upper)
+        self.stats.native_cpu_s += time.thread_time() - c0
 
     def solve_round(self, z: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatArray, str]:
         """One ADMM local step: returns ``(u, t, status)``; only ``q`` changes."""
@@ -229,12 +236,15 @@ class LocalQP(_SlotProblem):
             # The same two calls into OSQP that ``update(q=)`` and ``solve()`` make, without
             # the wrapper's per-call bookkeeping (derivative cache, an info namespace built
             # by reflection): that was more than the solve itself on these tiny problems.
+            c0 = time.thread_time()
             raw.update_data_vec(q=self.q, l=None, u=None)
             t0 = time.perf_counter()
             raw.solve()
+            t1 = time.perf_counter()
+            self.stats.native_cpu_s += time.thread_time() - c0
             info = raw.info
             status = str(info.status)
-            self.stats.add(status, int(info.iter), time.perf_counter() - t0)
+            self.stats.add(status, int(info.iter), t1 - t0)
             x = raw.solution.x
         else:
             self._solver.update(q=self.q)
@@ -275,6 +285,8 @@ class CommitQP(_SlotProblem):
         self._solver = osqp.OSQP()
         self._solver.setup(self._p, self.q, self.a_matrix, self.lower, self.upper,
                            **OSQP_SETTINGS)
+        self._infinity = float(self._solver.constant("OSQP_INFTY"))
+        self._upper = np.minimum(self.upper, self._infinity)  # the upper bounds never change
         self._rows_hard: list[SlotRow | None] = []
 
     def load_step(self, u_des: FloatArray, hard: list[SlotRow | None],
@@ -282,7 +294,9 @@ class CommitQP(_SlotProblem):
         self._load_rows(hard, soft, local)
         self._rows_hard = list(hard)
         self.q[: self.dim] = -u_des
+        c0 = time.thread_time()
         self._solver.update(q=self.q, Ax=self.ax)
+        self.stats.native_cpu_s += time.thread_time() - c0
 
     def solve(self, t: FloatArray, brake_u: FloatArray) -> CommitResult:
         """Apply with shares ``t`` fixed.
@@ -298,15 +312,11 @@ class CommitQP(_SlotProblem):
         lower = self.lower.copy()
         share_l = self.share_lower + self.signs * t + tightening
         lower[: self.n_share] = np.where(self.used, share_l, UNUSED_LOWER)
-        self._solver.update(l=lower, u=self.upper)
-        t0 = time.perf_counter()
-        res = self._solver.solve(raise_error=False)
-        status = str(res.info.status)
-        self.stats.add(status, int(res.info.iter), time.perf_counter() - t0)
-        if res.x is not None and status.startswith("solved") and np.all(np.isfinite(res.x)):
-            u = res.x[: self.dim].copy()
+        x, status = self._solve_bounds(lower)
+        if x is not None and status.startswith("solved") and np.all(np.isfinite(x)):
+            u = x[: self.dim].copy()
             if self._hard_violation(u, t) <= 1e-9:
-                return CommitResult(u, "ok", 0.0, res.x[self.col_s :].copy())
+                return CommitResult(u, "ok", 0.0, x[self.col_s :].copy())
         self.stats.failures += 1
         u_des = -self.q[: self.dim]
         u, viol = self._least_violation(t, u_des)
@@ -314,6 +324,30 @@ class CommitQP(_SlotProblem):
             return CommitResult(u, "ok", viol, np.zeros(self.kf))
         u, viol = self._least_violation(t, brake_u)
         return CommitResult(u, "infeasible", viol, np.zeros(self.kf))
+
+    def _solve_bounds(self, lower: FloatArray) -> tuple[FloatArray | None, str]:
+        """Solve with the row lower bounds ``lower``: ``(x, status)``. Through the compiled
+        solver where it has the calls (as ``LocalQP.solve_round``), with the bounds clipped
+        to OSQP's infinity as its wrapper does."""
+        raw = _extension_solver(self._solver)
+        c0 = time.thread_time()
+        if raw is not None:
+            raw.update_data_vec(q=None, l=np.maximum(lower, -self._infinity), u=self._upper)
+            t0 = time.perf_counter()
+            raw.solve()
+            t1 = time.perf_counter()
+            self.stats.native_cpu_s += time.thread_time() - c0
+            info = raw.info
+            status, iters, x = str(info.status), int(info.iter), raw.solution.x
+        else:
+            self._solver.update(l=lower, u=self.upper)
+            t0 = time.perf_counter()
+            res = self._solver.solve(raise_error=False)
+            t1 = time.perf_counter()
+            self.stats.native_cpu_s += time.thread_time() - c0
+            status, iters, x = str(res.info.status), int(res.info.iter), res.x
+        self.stats.add(status, iters, t1 - t0)
+        return x, status
 
     def _hard_constraints(self, t: FloatArray) -> list[tuple[FloatArray, float]]:
         """Every hard row as ``(a, lo)``: ``a.u >= lo`` (shares with ``t`` fixed, local rows)."""

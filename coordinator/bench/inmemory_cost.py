@@ -43,10 +43,13 @@ def window_cost(record: RunRecord, mode: str, first: int, last: int,
     if steps == 0 or n == 0:
         return InMemoryCost.missing(mode)
     cpu_s = float(np.sum(record.step_cpu_s[first:stop]))
+    solver_s = float(np.sum(record.solver_cpu_s[first:stop])) \
+        if len(record.solver_cpu_s) >= stop else float("nan")
     rounds = float(np.mean(record.rounds[first:stop]))
     return InMemoryCost(mode=mode, cpu_ms_per_robot_step=cpu_s * 1e3 / (steps * n),
                         measured_steps=steps, rounds_mean=rounds,
-                        load_1min_start=load_1min[0], load_1min_end=load_1min[1])
+                        load_1min_start=load_1min[0], load_1min_end=load_1min[1],
+                        solver_cpu_ms_per_robot_step=solver_s * 1e3 / (steps * n))
 
 
 def measure(scenario: Scenario, mode: Mode, first: int, last: int) -> InMemoryCost:

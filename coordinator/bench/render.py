@@ -124,15 +124,22 @@ def render_ratios(results: Sequence[SizeResult]) -> str:
 def _target_value(t: TargetResult) -> str:
     if not math.isfinite(t.measured):
         return t.source
-    value = f"{t.measured:.2f}x" if t.unit == "x" else f"{t.measured:.1f} %"
-    return f"{value} ({t.source})"
+    return f"{_with_unit(t.measured, t.unit, '.2f')} ({t.source})"
+
+
+def _with_unit(value: float, unit: str, spec: str) -> str:
+    if unit == "x":
+        return f"{value:{spec}}x"
+    if unit == "rounds":
+        return f"{value:{spec}} rounds"
+    return f"{value:{'.1f' if spec != 'g' else 'g'}} %"
 
 
 def render_targets(targets: Sequence[TargetResult]) -> str:
     """The issue's targets against this bench: figure, measured, target, met?"""
     lines = ["| figure | measured | target | met? |", "| --- | --- | --- | --- |"]
     for t in targets:
-        limit = f"<= {t.limit:g}x" if t.unit == "x" else f"<= {t.limit:g} %"
+        limit = f"<= {_with_unit(t.limit, t.unit, 'g')}"
         met = "n/a" if t.met is None else ("yes" if t.met else "**no**")
         lines.append(f"| {t.figure} | {_target_value(t)} | {limit} | {met} |")
     return "\n".join(lines) + "\n"

@@ -92,7 +92,9 @@ class InMemoryCost:
     """The in-memory runner (``coordinator.reference.inmemory``) on the same scenario, clock
     mode and step window as one distributed run, in a process of its own: the CPU time of
     its run loop per robot-step, the work that the distributed run spreads over processes
-    without the IO. ``rounds_mean`` (per robot-step) says whether both did the same work."""
+    without the IO. ``rounds_mean`` (per robot-step) says whether both did the same work.
+    ``solver_cpu_ms_per_robot_step``: the part of it inside OSQP's compiled calls (NaN: not
+    measured, an older report)."""
 
     mode: str
     cpu_ms_per_robot_step: float
@@ -100,12 +102,13 @@ class InMemoryCost:
     rounds_mean: float
     load_1min_start: float
     load_1min_end: float
+    solver_cpu_ms_per_robot_step: float = math.nan
 
     @staticmethod
     def missing(mode: str) -> InMemoryCost:
         """Not measured (an old report, an interrupted bench, a failed child)."""
         nan = math.nan
-        return InMemoryCost(mode, nan, 0, nan, nan, nan)
+        return InMemoryCost(mode, nan, 0, nan, nan, nan, nan)
 
     @staticmethod
     def from_json(data: Any, mode: str) -> InMemoryCost:
@@ -117,7 +120,9 @@ class InMemoryCost:
                             measured_steps=int(data.get("measured_steps") or 0),
                             rounds_mean=_number(data.get("rounds_mean")),
                             load_1min_start=_number(data.get("load_1min_start")),
-                            load_1min_end=_number(data.get("load_1min_end")))
+                            load_1min_end=_number(data.get("load_1min_end")),
+                            solver_cpu_ms_per_robot_step=_number(
+                                data.get("solver_cpu_ms_per_robot_step")))
 
 
 @dataclass(frozen=True, slots=True)

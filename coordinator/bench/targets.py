@@ -24,8 +24,9 @@ BASE_ROBOTS = 5
 BASE_MODE = "lockstep"
 
 Metric = Literal["io_overhead", "coordinator_cpu_in_robot_steps", "step_over_floor",
-                 "cpu_per_robot_vs_5", "bytes_in_per_robot_vs_5", "held_percent"]
-Unit = Literal["x", "%"]
+                 "cpu_per_robot_vs_5", "bytes_in_per_robot_vs_5", "held_percent",
+                 "inmemory_over_solver", "inmemory_rounds"]
+Unit = Literal["x", "%", "rounds"]
 
 
 def safe_ratio(numerator: float, denominator: float) -> float:
@@ -58,6 +59,10 @@ class SizeRatios:
     cpu_per_robot_vs_5: float
     bytes_in_per_robot_vs_5: float
     held_percent: float  # real time: controls that missed their tick, %; NaN in lock-step
+    # The in-memory runner's CPU per robot-step over the part of it inside OSQP's compiled
+    # calls: what the step machine costs beyond its solves.
+    inmemory_over_solver: float
+    inmemory_rounds: float  # the in-memory runner's mean ADMM rounds per robot-step
 
 
 def ring_base(sizes: Sequence[SizeResult]) -> SizeResult | None:
@@ -87,6 +92,9 @@ def size_ratios(result: SizeResult, base: SizeResult | None) -> SizeRatios:
                                  if comparable and base is not None else math.nan),
         held_percent=(100.0 * result.held_fraction if result.mode == "realtime"
                       else math.nan),
+        inmemory_over_solver=safe_ratio(in_memory_ms,
+                                        result.inmemory.solver_cpu_ms_per_robot_step),
+        inmemory_rounds=result.inmemory.rounds_mean,
     )
 
 
@@ -113,6 +121,10 @@ class Target:
 
 # The targets, the only place their numbers are written down.
 TARGETS: tuple[Target, ...] = (
+    Target("in-memory CPU per robot-step / its time inside OSQP's compiled calls, 5 robots "
+           "lock-step", "inmemory_over_solver", 5, "lockstep", False, 4.0, "x"),
+    Target("mean ADMM rounds per robot-step, in memory, 5 robots lock-step",
+           "inmemory_rounds", 5, "lockstep", False, 3.0, "rounds"),
     Target("IO overhead, 5 robots lock-step", "io_overhead", 5, "lockstep", False, 1.5, "x"),
     Target("coordinator CPU per step, in in-memory robot-steps (lock-step, worst N)",
            "coordinator_cpu_in_robot_steps", None, "lockstep", False, 1.0, "x"),
@@ -126,8 +138,10 @@ TARGETS: tuple[Target, ...] = (
            "%"),
     Target("real time, controls held, 10 robots", "held_percent", 10, "realtime", False, 1.0,
            "%"),
-    Target("real time, controls held, 20 robots", "held_percent", 20, "realtime", False, 5.0,
+    Target("real time, controls held, 20 robots", "held_percent", 20, "realtime", False, 2.0,
            "%"),
+    Target("real time, controls held, 50 robots (ring)", "held_percent", 50, "realtime", True,
+           10.0, "%"),
 )
 
 
@@ -159,7 +173,8 @@ def _missing(target: Target, base_present: bool) -> str:
         return ("not available: no 5-robot ring lock-step run in this bench (example 3 is "
                 "not compared with a ring; run N > 5 with the ring reference on)")
     needs = " with an in-memory measurement" \
-        if target.metric in ("io_overhead", "coordinator_cpu_in_robot_steps") else ""
+        if target.metric in ("io_overhead", "coordinator_cpu_in_robot_steps",
+                             "inmemory_over_solver", "inmemory_rounds") else ""
     who = "" if target.n_robots is None else f"N={target.n_robots} "
     ring = "ring " if target.ring else ""
     return f"not available: no completed {who}{ring}{_mode_label(target.mode)} run{needs}"

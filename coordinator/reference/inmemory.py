@@ -92,6 +92,9 @@ class RunRecord:
     # robot's machine and the sim's rules), without the bookkeeping after the loop, so
     # ``safeform bench`` can compare it with a distributed robot's CPU per step.
     step_cpu_s: FloatArray = field(default_factory=lambda: np.zeros(0))
+    # Per step: the CPU time of that iteration inside OSQP's compiled calls, every robot's
+    # (``agent.local_qp.SolveStats.native_cpu_s``): what the step would cost with no Python.
+    solver_cpu_s: FloatArray = field(default_factory=lambda: np.zeros(0))
     # Per step: the gap to the central QP of the rows the robots held (``central.solve_held``,
     # like for like); nan where not computed or where a robot did not commit.
     held_gap: FloatArray = field(default_factory=lambda: np.zeros(0))
@@ -236,6 +239,11 @@ class InMemoryWorld:
                     self._drain()
         self.now = max(self.now, until_s)
 
+    def solver_cpu_s(self) -> float:
+        """CPU time (s) every robot's QPs have spent inside OSQP's compiled calls so far."""
+        return sum(r.machine.local.stats.native_cpu_s + r.machine.commit_qp.stats.native_cpu_s
+                   for r in self.robots)
+
     def has_every_control(self, step: int) -> bool:
         return len(self.controls.get(step, {})) == self.scenario.n_robots
 
@@ -326,6 +334,8 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
     source = [-1] * n
     everyone = set(range(n))
     step_cpu = np.zeros(n_steps)
+    solver_cpu = np.zeros(n_steps)
+    solver_before_s = world.solver_cpu_s()
     for k in range(n_steps):
         cpu0_s = time.process_time()
         t_s = k * dt
@@ -354,6 +364,8 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
         vs.append(v.copy())
         world.controls.pop(k - 2, None)
         step_cpu[k] = time.process_time() - cpu0_s
+        solver_now_s = world.solver_cpu_s()
+        solver_cpu[k], solver_before_s = solver_now_s - solver_before_s, solver_now_s
     if is_realtime:  # the last step's commits (they come after its tick, by the tick latency)
         world.run_until(world.now + scenario.dt_s)
     for k in range(n_steps):
@@ -388,7 +400,7 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
         messages={"sent": sent, "received": received, "dropped_injected": dropped},
         wall_time_s=time.perf_counter() - wall0, u_applied=applied, commands=tuple(commands),
         share_violation_mps2=violations, sim_counts=sim_counts, step_cpu_s=step_cpu,
-        held_gap=held_gaps,
+        held_gap=held_gaps, solver_cpu_s=solver_cpu,
     )
 
 

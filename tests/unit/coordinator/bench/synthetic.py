@@ -32,7 +32,8 @@ def size_result(n: int, mode: str = "realtime", keeps_up: bool = True, *,
                 cpu_ms: float = 1.25, inmemory_ms: float = 0.5,
                 coordinator_ms: float = 2.0, bytes_in: float = 2500.0,
                 held_fraction: float | None = None, floor_ratio: float = 3.3,
-                completed: bool = True) -> SizeResult:
+                completed: bool = True, solver_ms: float = 0.25,
+                inmemory_rounds: float = 2.0) -> SizeResult:
     held = (0.0 if keeps_up else 0.25) if held_fraction is None else held_fraction
     return SizeResult(
         n_robots=n, mode=mode, scenario="s",
@@ -49,7 +50,7 @@ def size_result(n: int, mode: str = "realtime", keeps_up: bool = True, *,
         peak_rss_mib_sim=70.0, peak_rss_mib_coordinator=NAN, collisions=0,
         min_pair_distance_m=0.8, wall_time_s=10.0, run_dir="runs/x",
         load_1min_start=1.5, load_1min_end=2.5,
-        inmemory=InMemoryCost(mode, inmemory_ms, 94, 2.0, 2.5, 2.75))
+        inmemory=InMemoryCost(mode, inmemory_ms, 94, inmemory_rounds, 2.5, 2.75, solver_ms))
 
 
 def report(sizes: list[SizeResult]) -> BenchReport:

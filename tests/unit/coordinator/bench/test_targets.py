@@ -99,6 +99,8 @@ def test_a_ring_run_that_stopped_early_is_no_base() -> None:
 def test_targets_table_holds_the_issues_numbers() -> None:
     table = {(t.metric, t.n_robots, t.mode, t.ring): (t.limit, t.unit) for t in TARGETS}
     assert table == {
+        ("inmemory_over_solver", 5, "lockstep", False): (4.0, "x"),
+        ("inmemory_rounds", 5, "lockstep", False): (3.0, "rounds"),
         ("io_overhead", 5, "lockstep", False): (1.5, "x"),
         ("coordinator_cpu_in_robot_steps", None, "lockstep", False): (1.0, "x"),
         ("step_over_floor", 5, "lockstep", False): (5.0, "x"),
@@ -106,7 +108,8 @@ def test_targets_table_holds_the_issues_numbers() -> None:
         ("bytes_in_per_robot_vs_5", 50, "lockstep", True): (1.5, "x"),
         ("held_percent", 5, "realtime", False): (1.0, "%"),
         ("held_percent", 10, "realtime", False): (1.0, "%"),
-        ("held_percent", 20, "realtime", False): (5.0, "%"),
+        ("held_percent", 20, "realtime", False): (2.0, "%"),
+        ("held_percent", 50, "realtime", True): (10.0, "%"),
     }
     assert len({t.figure for t in TARGETS}) == len(TARGETS)
 
@@ -138,7 +141,8 @@ def test_a_bench_that_meets_every_target() -> None:
         size_result(5, "lockstep", workload="ring", reference=True, cpu_ms=1.0,
                     inmemory_ms=1.0, coordinator_ms=0.5, bytes_in=1000.0),
         size_result(10, "realtime", held_fraction=0.01),
-        size_result(20, "realtime", held_fraction=0.05),
+        size_result(20, "realtime", held_fraction=0.02),
+        size_result(50, "realtime", held_fraction=0.1),
         size_result(50, "lockstep", cpu_ms=1.3, inmemory_ms=1.0, coordinator_ms=1.0,
                     bytes_in=1500.0),
     ]
@@ -147,8 +151,12 @@ def test_a_bench_that_meets_every_target() -> None:
     text = render_targets(results)
     assert "| IO overhead, 5 robots lock-step | 1.20x (N=5 lock-step, paper_ex3) | <= 1.5x " \
            "| yes |" in text
-    assert "| real time, controls held, 20 robots | 5.0 % (N=20 real time, ring) | <= 5 % " \
+    assert "| real time, controls held, 20 robots | 2.0 % (N=20 real time, ring) | <= 2 % " \
            "| yes |" in text
+    assert "| mean ADMM rounds per robot-step, in memory, 5 robots lock-step | 2.00 rounds " \
+           "(N=5 lock-step, paper_ex3) | <= 3 rounds | yes |" in text
+    assert "| in-memory CPU per robot-step / its time inside OSQP's compiled calls, 5 robots " \
+           "lock-step | 4.00x (N=5 lock-step, paper_ex3) | <= 4x | yes |" in text
     assert "**no**" not in text
 
 
@@ -167,7 +175,8 @@ def test_bench_json_holds_ratios_and_targets_and_reads_back(tmp_path: Path) -> N
     assert len(data["ratios"]) == len(DEFAULT_BENCH)
     assert data["ratios"][0]["reference"] is True
     assert [t["figure"] for t in data["targets"]] == [t.figure for t in TARGETS]
-    assert data["targets"][0]["measured"] == pytest.approx(6.0)
+    io = next(t for t in data["targets"] if t["figure"] == "IO overhead, 5 robots lock-step")
+    assert io["measured"] == pytest.approx(6.0)
     assert data["sizes"][2]["inmemory"]["cpu_ms_per_robot_step"] == 1.5
     assert data["sizes"][2]["load_1min_start"] == 1.5
     loaded = load_report(json_path)
@@ -239,10 +248,14 @@ def test_window_cost_of_an_in_memory_record() -> None:
     assert record.step_cpu_s.shape == (8,)
     assert np.all(record.step_cpu_s > 0.0)  # every step's loop costs some CPU
     # The window's arithmetic on known per-step times: steps 2..5, 3 robots.
+    assert record.solver_cpu_s.shape == (8,)
+    assert np.all(record.solver_cpu_s > 0.0) and np.all(record.solver_cpu_s < record.step_cpu_s)
     known = replace(record, step_cpu_s=np.array([9.0, 9.0, 0.3, 0.3, 0.6, 0.6, 9.0, 9.0]),
+                    solver_cpu_s=np.array([1.0, 1.0, 0.1, 0.1, 0.2, 0.2, 1.0, 1.0]),
                     rounds=np.tile(np.array([[1], [1], [2], [2], [4], [4], [1], [1]]), (1, 3)))
     cost = window_cost(known, "lockstep", 2, 6, (1.0, 2.0))
-    assert cost == InMemoryCost("lockstep", pytest.approx(1.8 * 1e3 / 12), 4, 3.0, 1.0, 2.0)
+    assert cost == InMemoryCost("lockstep", pytest.approx(1.8 * 1e3 / 12), 4, 3.0, 1.0, 2.0,
+                                pytest.approx(0.6 * 1e3 / 12))
     assert math.isnan(window_cost(known, "lockstep", 6, 6, (1.0, 2.0)).cpu_ms_per_robot_step)
 
 
