@@ -123,7 +123,8 @@ class Target:
 TARGETS: tuple[Target, ...] = (
     Target("in-memory CPU per robot-step / its time inside OSQP's compiled calls, 5 robots "
            "lock-step", "inmemory_over_solver", 5, "lockstep", False, 4.0, "x"),
-    Target("mean ADMM rounds per robot-step, in memory, 5 robots lock-step",
+    Target("mean ADMM rounds per robot-step over the bench's steps, in memory, 5 robots "
+           "lock-step",
            "inmemory_rounds", 5, "lockstep", False, 3.0, "rounds"),
     Target("IO overhead, 5 robots lock-step", "io_overhead", 5, "lockstep", False, 1.5, "x"),
     Target("coordinator CPU per step, in in-memory robot-steps (lock-step, worst N)",

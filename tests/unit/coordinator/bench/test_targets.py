@@ -153,7 +153,8 @@ def test_a_bench_that_meets_every_target() -> None:
            "| yes |" in text
     assert "| real time, controls held, 20 robots | 2.0 % (N=20 real time, ring) | <= 2 % " \
            "| yes |" in text
-    assert "| mean ADMM rounds per robot-step, in memory, 5 robots lock-step | 2.00 rounds " \
+    assert "| mean ADMM rounds per robot-step over the bench's steps, in memory, 5 robots " \
+           "lock-step | 2.00 rounds " \
            "(N=5 lock-step, paper_ex3) | <= 3 rounds | yes |" in text
     assert "| in-memory CPU per robot-step / its time inside OSQP's compiled calls, 5 robots " \
            "lock-step | 4.00x (N=5 lock-step, paper_ex3) | <= 4x | yes |" in text
