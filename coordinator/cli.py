@@ -533,8 +533,15 @@ def bench(
     ring_reference: Annotated[bool, typer.Option(
         help="with some N > 5, also run the 5-robot ring in lock-step (if not already run) "
         "for the N-vs-5 ratios")] = True,
+    solve_cost: Annotated[bool, typer.Option(
+        "--solve-cost", help="only measure what one OSQP solve costs for candidate settings, "
+        "on example 3's first --steps steps (in memory): solve_cost.md and .json")] = False,
 ) -> None:
     """Benchmark step time, rounds, optimality, CPU, traffic and memory against N."""
+    if solve_cost:
+        from coordinator.bench.solve_cost import solve_cost_command
+
+        raise typer.Exit(solve_cost_command(out, steps))
     from coordinator.bench.runner import bench_command  # heavy imports only for this command
 
     raise typer.Exit(bench_command(robots, steps, out, _MODES[mode], paper, ring,
