@@ -56,6 +56,13 @@ OSQP_SETTINGS: dict[str, object] = {
     "polishing": False,
     "warm_starting": True,
     "check_termination": 10,
+    # Adapt rho every 120 iterations, not osqp's 50: rho carries over from solve to solve, and
+    # on these warm-started problems adapting it sooner cost iterations, the commit QP's (its
+    # bounds move every step) most. Measured by `safeform bench --solve-cost` on every solve
+    # of the first 200 steps of examples 2 and 3 and goal_swap_8 (BENCHMARKS.md, "What a
+    # solve costs"): 22-35 % less time inside OSQP at the same accuracy, and no goal_swap_8
+    # solve at max_iter (14 at 50).
+    "adaptive_rho_interval": 120,
 }
 
 
