@@ -44,5 +44,7 @@ counter), ``probe`` (the measured window), ``compare`` (from a record to the num
 ``inmemory_cost`` (the in-memory runner's CPU per robot-step and its child process),
 ``results`` (the data and its JSON), ``targets`` (the target ratios and the table of target
 numbers), ``render`` and ``plots`` (``bench.md``, ``bench.png``), ``machine`` (the machine and
-the commit). The pure parts are unit-tested; benchmarks are never run as timed tests.
+the commit), ``solve_cost`` (``--solve-cost``: what one OSQP solve costs, per candidate
+setting, against a dense active-set reference). The pure parts are unit-tested; benchmarks are
+never run as timed tests.
 """
