@@ -4,7 +4,9 @@ timing is asserted: timing belongs to ``safeform bench --solve-cost``)."""
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import osqp
@@ -19,11 +21,13 @@ from coordinator.bench.solve_cost import (
     SolveCostReport,
     capture,
     exact_optima,
+    measure,
     pick,
     render_markdown,
     replay,
     solve_active_set,
     summarise,
+    write_outputs,
 )
 
 INF = math.inf
@@ -180,3 +184,17 @@ def test_markdown_has_one_table_row_per_setting() -> None:
     assert "| b | 1.0 | 2.0 | 4.0 |" in text
     assert "fastest adequate setting (least total time, every solve solved and adequate): b" \
         in text
+
+
+def test_measure_writes_the_json_and_the_table(tmp_path: Path) -> None:
+    candidates: dict[str, dict[str, object]] = {"robots' setting": {},
+                                                "eps 1e-6": {"eps_abs": 1e-6, "eps_rel": 1e-6}}
+    report = measure(steps=2, candidates=candidates)
+    assert report.replay_matches_run == sum(report.solves.values())
+    assert report.reference_status == {"solved": sum(report.solves.values())}
+    json_path, md_path = write_outputs(report, tmp_path)
+    data = json.loads(json_path.read_text())
+    assert {r["setting"] for r in data["rows"]} == {*candidates, REFERENCE_NAME}
+    assert data["base_settings"] == json.loads(json.dumps(local_qp.OSQP_SETTINGS))
+    text = md_path.read_text()
+    assert "| robots' setting |" in text and "| eps 1e-6 |" in text
