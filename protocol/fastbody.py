@@ -4,9 +4,10 @@
 msgpack unpacked it: exact types (``int``, ``float``, ``bool``, ``str``, ``None``, ``Literal``,
 tuples, ``PackedFloats``, nested models, ``X | None``), the ``ge``/``gt``/``le``/``lt`` bounds
 of ``Field`` and its ``min_length``/``max_length`` on tuples and packed vectors, and every
-float finite (packed float64 vectors included). A body that passes is
-built with ``model_construct`` and is equal, field for field and in ``model_fields_set``, to
-what ``model_validate`` returns for it.
+float finite (packed float64 vectors included). The check of each model is generated Python
+source, compiled once (``_Generator``). A body that passes is built as ``model_construct``
+builds it and is equal, field for field and in ``model_fields_set``, to what
+``model_validate`` returns for it.
 
 A body that fails, or that takes anything other than the plain way (a lax conversion such as
 an int for a float, a missing required field, an extra one, a non-finite float, a float sum
@@ -18,7 +19,9 @@ None) and always goes through pydantic. A new message kind made of the types abo
 fast check with no code here.
 
 Why: validating through pydantic and then walking the model for non-finite floats was ~24 us
-of a ~30 us ADMM message decode; this check and ``model_construct`` take a few.
+of a ~30 us ADMM message decode. A check made of one closure per value, with
+``model_construct`` per entry, still took about 12 us per entry of a bundle (four entries in
+example 3); the generated one takes about 3 (BENCHMARKS.md, "Per-message cost").
 """
 
 from __future__ import annotations
@@ -36,10 +39,6 @@ from pydantic.fields import FieldInfo
 from protocol.messages import PackedFloats
 
 BodyCheck = Callable[[dict[Any, Any]], BaseModel | None]
-
-# The one value no converter returns for a good input: "not the plain way, ask pydantic".
-_NO: Final = object()
-Converter = Callable[[Any], Any]
 
 # Settings a model may have and keep the check exact: they do not change how input is parsed.
 _NEUTRAL_CONFIG: Final = frozenset({"extra", "frozen", "title", "json_schema_extra",
@@ -59,47 +58,9 @@ def compile_body(model: type[BaseModel], *, max_depth: int) -> BodyCheck | None:
     caller lets through; a model that can nest deeper gets no check, so anything the check
     accepts is within the caller's nesting limit."""
     try:
-        return _model_check(model, max_depth, frozenset())
+        return _Generator().model_check(model, max_depth, frozenset())
     except _Unsupported:
         return None
-
-
-def _model_check(model: type[BaseModel], depth: int, inside: frozenset[type]) -> BodyCheck:
-    if depth < 1 or model in inside:  # too deep, or a recursive model
-        raise _Unsupported(model.__name__)
-    decorators = model.__pydantic_decorators__
-    if (decorators.validators or decorators.field_validators or decorators.root_validators
-            or decorators.model_validators):
-        raise _Unsupported(f"{model.__name__} has validators")
-    if not set(model.model_config) <= _NEUTRAL_CONFIG:
-        raise _Unsupported(f"{model.__name__} config {sorted(model.model_config)}")
-    if model.__pydantic_post_init__ or model.__private_attributes__ \
-            or model.__pydantic_root_model__:
-        raise _Unsupported(f"{model.__name__} is not a plain model")
-    inside = inside | {model}
-    fields: list[tuple[str, Converter, bool]] = []
-    for name, info in model.model_fields.items():
-        _plain_field(info)
-        conv = _converter(info.annotation, list(info.metadata), depth - 1, inside)
-        fields.append((name, conv, info.is_required()))
-    names = frozenset(name for name, _, _ in fields)
-    required = frozenset(name for name, _, req in fields if req)
-    construct = model.model_construct
-
-    def check(body: dict[Any, Any]) -> BaseModel | None:
-        keys = body.keys()
-        if not keys <= names or not keys >= required:
-            return None
-        values: dict[str, Any] = {}
-        for name, conv, _ in fields:
-            if name in body:
-                value = conv(body[name])
-                if value is _NO:
-                    return None
-                values[name] = value
-        return construct(**values)
-
-    return check
 
 
 def _plain_field(info: FieldInfo) -> None:
@@ -124,108 +85,22 @@ def _lengths(metadata: list[Any]) -> tuple[list[Any], int, int | None]:
     return rest, low, high
 
 
-def _sized(conv: Converter, low: int, high: int | None) -> Converter:
-    """``conv`` whose result (a tuple) must have ``low`` to ``high`` items."""
-    if low == 0 and high is None:
-        return conv
-
-    def sized(v: Any) -> Any:
-        out = conv(v)
-        if out is _NO or len(out) < low or (high is not None and len(out) > high):
-            return _NO
-        return out
-
-    return sized
-
-
 def _bounds(metadata: list[Any]) -> list[tuple[str, Any]]:
-    """The numeric bounds of a field's metadata; anything else in it is unsupported."""
+    """The numeric bounds of a field's metadata (as comparison operators); anything else in
+    it is unsupported."""
     out: list[tuple[str, Any]] = []
     for item in metadata:
         if isinstance(item, annotated_types.Ge):
-            out.append(("ge", item.ge))
+            out.append((">=", item.ge))
         elif isinstance(item, annotated_types.Gt):
-            out.append(("gt", item.gt))
+            out.append((">", item.gt))
         elif isinstance(item, annotated_types.Le):
-            out.append(("le", item.le))
+            out.append(("<=", item.le))
         elif isinstance(item, annotated_types.Lt):
-            out.append(("lt", item.lt))
+            out.append(("<", item.lt))
         else:
             raise _Unsupported(f"metadata {item!r}")
     return out
-
-
-def _within(bounds: list[tuple[str, Any]]) -> Callable[[Any], bool] | None:
-    if not bounds:
-        return None
-    if len(bounds) == 1 and bounds[0][0] == "ge":
-        lo = bounds[0][1]
-        return lambda v: bool(v >= lo)
-
-    def ok(v: Any) -> bool:
-        for op, limit in bounds:
-            if (op == "ge" and not v >= limit) or (op == "gt" and not v > limit) \
-                    or (op == "le" and not v <= limit) or (op == "lt" and not v < limit):
-                return False
-        return True
-
-    return ok
-
-
-def _converter(annotation: Any, metadata: list[Any], depth: int,
-               inside: frozenset[type]) -> Converter:
-    """The converter of one value: the value as the model holds it, or ``_NO``."""
-    origin = typing.get_origin(annotation)
-    if origin is typing.Annotated:
-        base, *extra = typing.get_args(annotation)
-        return _converter(base, [*extra, *metadata], depth, inside)
-    if annotation == _FLOAT_TUPLE and all(m in metadata for m in _PACKED_METADATA):
-        # A ``Field``'s limits may come before or after the alias's own metadata.
-        rest, low, high = _lengths([m for m in metadata if m not in _PACKED_METADATA])
-        return _sized(_packed(_bounds(rest)), low, high)
-    if origin is tuple:
-        rest, low, high = _lengths(metadata)
-        if _bounds(rest):
-            raise _Unsupported(f"bounds on {annotation!r}")
-        return _sized(_tuple(typing.get_args(annotation), depth, inside), low, high)
-    bounds = _bounds(metadata)
-    if annotation is int or annotation is float:
-        return _number(annotation, _within(bounds))
-    if bounds:
-        raise _Unsupported(f"bounds on {annotation!r}")
-    if annotation is bool or annotation is str:
-        kind = annotation
-        return lambda v: v if type(v) is kind else _NO
-    if annotation is None or annotation is type(None):
-        return lambda v: v if v is None else _NO
-    if origin is Literal:
-        allowed = frozenset((type(x), x) for x in typing.get_args(annotation))
-        kinds = frozenset(kind for kind, _ in allowed)
-        if not kinds <= {int, str, bool}:
-            raise _Unsupported(f"{annotation!r}")
-        return lambda v: v if type(v) in kinds and (type(v), v) in allowed else _NO
-    if origin is Union or origin is types.UnionType:
-        members = [a for a in typing.get_args(annotation) if a is not type(None)]
-        if len(members) != 1 or len(typing.get_args(annotation)) != 2:
-            raise _Unsupported(f"{annotation!r}: only X | None")
-        inner = _converter(members[0], [], depth, inside)
-        return lambda v: None if v is None else inner(v)
-    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
-        check = _model_check(annotation, depth, inside)
-        return lambda v: _NO if type(v) is not dict or (m := check(v)) is None else m
-    raise _Unsupported(f"{annotation!r}")
-
-
-def _number(kind: type, within: Callable[[Any], bool] | None) -> Converter:
-    # Exact types only: bool is an int to Python, and an int for a float field is converted by
-    # pydantic (both go the slow way). ``v - v == 0.0`` is false exactly for NaN and +-inf.
-    if kind is int:
-        if within is None:
-            return lambda v: v if type(v) is int else _NO
-        return lambda v: v if type(v) is int and within(v) else _NO
-    if within is None:
-        return lambda v: v if type(v) is float and v - v == 0.0 else _NO
-    return lambda v: v if type(v) is float and v - v == 0.0 and within(v) else _NO
 
 
 # Unpackers of packed vectors by their length in bytes (a multiple of 8).
@@ -241,90 +116,217 @@ def _le_float64(size: int) -> struct.Struct:
     return unpacker
 
 
-def _all_finite(values: tuple[float, ...]) -> bool:
-    # A NaN or an infinity anywhere makes the sum NaN or infinite; a finite sum means every
-    # value is finite. (A sum that overflows only sends the body the slow way.)
-    total = sum(values)
-    return bool(total - total == 0.0)
+class _Generator:
+    """Writes each model's check as the source of one plain function (straight-line type
+    tests, a loop per variable-length tuple, a call per nested model) and compiles it: a
+    chain of one closure per value cost a call each, most of a bundle's check.
 
+    Every value is tested the one plain way: ``type(v) is int`` (bool is an int to Python,
+    and an int for a float field is converted by pydantic: both go the slow way), a float
+    ``v - v == 0.0`` (false exactly for NaN and +-inf), a float vector by its sum (a NaN or
+    an infinity anywhere makes it non-finite; a sum that overflows only sends the body the
+    slow way). A failed test returns None from the whole check. The model is built as
+    ``model_construct`` builds it (``__dict__`` in field order, the fields set, no extra, no
+    private), without its per-field bookkeeping; a body that leaves out a field with a default
+    goes through ``model_construct`` itself."""
 
-def _packed(bounds: list[tuple[str, Any]]) -> Converter:
-    """``PackedFloats``: little-endian float64 bytes (what we send) or a list of floats."""
-    if bounds:
-        raise _Unsupported("bounds on a packed vector")
-    structs = _STRUCTS
+    def __init__(self) -> None:
+        self.namespace: dict[str, Any] = {
+            "_structs": _STRUCTS, "_le_float64": _le_float64, "_new": object.__new__,
+            "_set": object.__setattr__, "_dict": dict, "_list": list, "_bytes": bytes,
+            "_float": float, "_int": int, "_bool": bool, "_str": str, "_tuple": tuple,
+            "_len": len, "_sum": sum, "_type": type, "_fset": set,
+        }
+        self._names = 0
 
-    def conv(v: Any) -> Any:
-        if type(v) is bytes:
-            n = len(v)
-            unpacker = structs.get(n)
-            if unpacker is None:
-                if n & 7:
-                    return _NO
-                unpacker = _le_float64(n)
-            values = unpacker.unpack(v)
-        elif type(v) is list and all(type(x) is float for x in v):
-            values = tuple(v)
-        else:
-            return _NO
-        total = sum(values)  # finite iff every value is (see ``_all_finite``)
-        return values if total - total == 0.0 else _NO
+    def name(self, hint: str, value: Any = None) -> str:
+        """A fresh name in the generated code (bound to ``value`` when given)."""
+        self._names += 1
+        name = f"_{hint}{self._names}"
+        if value is not None:
+            self.namespace[name] = value
+        return name
 
-    return conv
+    def model_check(self, model: type[BaseModel], depth: int,
+                    inside: frozenset[type]) -> BodyCheck:
+        if depth < 1 or model in inside:  # too deep, or a recursive model
+            raise _Unsupported(model.__name__)
+        decorators = model.__pydantic_decorators__
+        if (decorators.validators or decorators.field_validators or decorators.root_validators
+                or decorators.model_validators):
+            raise _Unsupported(f"{model.__name__} has validators")
+        if not set(model.model_config) <= _NEUTRAL_CONFIG:
+            raise _Unsupported(f"{model.__name__} config {sorted(model.model_config)}")
+        if model.__pydantic_post_init__ or model.__private_attributes__ \
+                or model.__pydantic_root_model__:
+            raise _Unsupported(f"{model.__name__} is not a plain model")
+        inside = inside | {model}
+        fields = model.model_fields
+        names = self.name("names", frozenset(fields))
+        required = self.name("required", frozenset(n for n, f in fields.items()
+                                                   if f.is_required()))
+        cls = self.name("cls", model)
+        construct = self.name("construct", model.model_construct)
+        # What ``model_construct`` keeps of extra input: an empty dict when extra is allowed.
+        extra = f"{self.name('extra', {})}.copy()" \
+            if model.model_config.get("extra") == "allow" else "None"
+        func = self.name("check")
+        lines = [f"def {func}(body):",
+                 "    keys = body.keys()",
+                 f"    if not keys <= {names} or not keys >= {required}:",
+                 "        return None",
+                 "    values = {}"]
+        for name, info in fields.items():
+            _plain_field(info)
+            indent = "    "
+            if not info.is_required():
+                lines.append(f"    if {name!r} in body:")
+                indent = "        "
+            value, out = self.name("v"), self.name("x")
+            lines.append(f"{indent}{value} = body[{name!r}]")
+            self.value(info.annotation, list(info.metadata), depth - 1, inside, value, out,
+                       lines, indent)
+            lines.append(f"{indent}values[{name!r}] = {out}")
+        lines += [f"    if _len(values) != {len(fields)}:",
+                  f"        return {construct}(**values)",
+                  f"    m = _new({cls})",
+                  "    _set(m, '__dict__', values)",
+                  "    _set(m, '__pydantic_fields_set__', _fset(keys))",
+                  f"    _set(m, '__pydantic_extra__', {extra})",
+                  "    _set(m, '__pydantic_private__', None)",
+                  "    return m"]
+        exec("\n".join(lines), self.namespace)  # our own code, from the model
+        check: BodyCheck = self.namespace[func]
+        return check
 
+    def value(self, annotation: Any, metadata: list[Any], depth: int, inside: frozenset[type],
+              src: str, dst: str, lines: list[str], indent: str) -> None:
+        """Append the lines that test ``src`` and set ``dst`` to the value as the model holds
+        it (or return None from the check)."""
+        fail = f"{indent}    return None"
+        origin = typing.get_origin(annotation)
+        if origin is typing.Annotated:
+            base, *extra = typing.get_args(annotation)
+            self.value(base, [*extra, *metadata], depth, inside, src, dst, lines, indent)
+            return
+        if annotation == _FLOAT_TUPLE and all(m in metadata for m in _PACKED_METADATA):
+            # A ``Field``'s limits may come before or after the alias's own metadata.
+            rest, low, high = _lengths([m for m in metadata if m not in _PACKED_METADATA])
+            if _bounds(rest):
+                raise _Unsupported("bounds on a packed vector")
+            unpacker, total = self.name("u"), self.name("s")
+            lines += [f"{indent}if _type({src}) is _bytes:",
+                      f"{indent}    {unpacker} = _structs.get(_len({src}))",
+                      f"{indent}    if {unpacker} is None:",
+                      f"{indent}        if _len({src}) & 7:",
+                      f"{indent}            return None",
+                      f"{indent}        {unpacker} = _le_float64(_len({src}))",
+                      f"{indent}    {dst} = {unpacker}.unpack({src})",
+                      f"{indent}elif _type({src}) is _list:",
+                      *self._all_of(src, "_float", indent + "    "),
+                      f"{indent}    {dst} = _tuple({src})",
+                      f"{indent}else:",
+                      fail,
+                      f"{indent}{total} = _sum({dst})",
+                      f"{indent}if not {total} - {total} == 0.0:",
+                      fail]
+            self._sized(dst, low, high, lines, indent)
+            return
+        if origin is tuple:
+            rest, low, high = _lengths(metadata)
+            if _bounds(rest):
+                raise _Unsupported(f"bounds on {annotation!r}")
+            self._tuple(typing.get_args(annotation), depth, inside, src, dst, lines, indent)
+            self._sized(dst, low, high, lines, indent)
+            return
+        bounds = _bounds(metadata)
+        if annotation is int or annotation is float:
+            test = f"_type({src}) is not _int" if annotation is int else \
+                f"_type({src}) is not _float or not {src} - {src} == 0.0"
+            for op, limit in bounds:
+                test += f" or not {src} {op} {self.name('limit', limit)}"
+            lines += [f"{indent}if {test}:", fail, f"{indent}{dst} = {src}"]
+            return
+        if bounds:
+            raise _Unsupported(f"bounds on {annotation!r}")
+        if annotation is bool or annotation is str:
+            kind = "_bool" if annotation is bool else "_str"
+            lines += [f"{indent}if _type({src}) is not {kind}:", fail, f"{indent}{dst} = {src}"]
+            return
+        if annotation is None or annotation is type(None):
+            lines += [f"{indent}if {src} is not None:", fail, f"{indent}{dst} = None"]
+            return
+        if origin is Literal:
+            allowed = frozenset((type(x), x) for x in typing.get_args(annotation))
+            kinds = frozenset(kind for kind, _ in allowed)
+            if not kinds <= {int, str, bool}:
+                raise _Unsupported(f"{annotation!r}")
+            kind = self.name("kind")
+            lines += [f"{indent}{kind} = _type({src})",
+                      f"{indent}if {kind} not in {self.name('kinds', kinds)} "
+                      f"or ({kind}, {src}) not in {self.name('allowed', allowed)}:",
+                      fail, f"{indent}{dst} = {src}"]
+            return
+        if origin is Union or origin is types.UnionType:
+            members = [a for a in typing.get_args(annotation) if a is not type(None)]
+            if len(members) != 1 or len(typing.get_args(annotation)) != 2:
+                raise _Unsupported(f"{annotation!r}: only X | None")
+            lines += [f"{indent}if {src} is None:", f"{indent}    {dst} = None",
+                      f"{indent}else:"]
+            self.value(members[0], [], depth, inside, src, dst, lines, indent + "    ")
+            return
+        if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+            check = self.name("model", self.model_check(annotation, depth, inside))
+            lines += [f"{indent}if _type({src}) is not _dict:", fail,
+                      f"{indent}{dst} = {check}({src})",
+                      f"{indent}if {dst} is None:", fail]
+            return
+        raise _Unsupported(f"{annotation!r}")
 
-def _tuple(args: tuple[Any, ...], depth: int, inside: frozenset[type]) -> Converter:
-    if depth < 1:
-        raise _Unsupported("too deep")
-    if len(args) == 2 and args[1] is Ellipsis:
-        item = args[0]
-        if item is bool or item is int:  # flags, robot ids: one type test per item, no call
-            return lambda v: tuple(v) if type(v) is list and all(
-                type(x) is item for x in v) else _NO
-        if item is float:
-            return lambda v: t if type(v) is list and all(type(x) is float for x in v) \
-                and _all_finite(t := tuple(v)) else _NO
-        conv = _converter(item, [], depth - 1, inside)
+    @staticmethod
+    def _all_of(src: str, kind: str, indent: str) -> list[str]:
+        """Lines that return None unless every item of the list ``src`` is exactly ``kind``."""
+        return [f"{indent}for _item in {src}:",
+                f"{indent}    if _type(_item) is not {kind}:",
+                f"{indent}        return None"]
 
-        def var(v: Any) -> Any:
-            if type(v) is not list:
-                return _NO
-            out = []
-            for x in v:
-                y = conv(x)
-                if y is _NO:
-                    return _NO
-                out.append(y)
-            return tuple(out)
+    @staticmethod
+    def _sized(dst: str, low: int, high: int | None, lines: list[str], indent: str) -> None:
+        tests = ([f"_len({dst}) < {low}"] if low else []) \
+            + ([f"_len({dst}) > {high}"] if high is not None else [])
+        if tests:
+            lines += [f"{indent}if {' or '.join(tests)}:", f"{indent}    return None"]
 
-        return var
-    if not args or Ellipsis in args:
-        raise _Unsupported(f"tuple{list(args)}")
-    convs = [_converter(a, [], depth - 1, inside) for a in args]
-    if len(convs) == 2:  # a (round, values) pair of an ADMM history: unrolled, no loop
-        first, second = convs
-
-        def pair(v: Any) -> Any:
-            if type(v) is not list or len(v) != 2:
-                return _NO
-            a = first(v[0])
-            if a is _NO:
-                return _NO
-            b = second(v[1])
-            return _NO if b is _NO else (a, b)
-
-        return pair
-    size = len(convs)
-
-    def fixed(v: Any) -> Any:
-        if type(v) is not list or len(v) != size:
-            return _NO
-        out = []
-        for c, x in zip(convs, v, strict=True):
-            y = c(x)
-            if y is _NO:
-                return _NO
-            out.append(y)
-        return tuple(out)
-
-    return fixed
+    def _tuple(self, args: tuple[Any, ...], depth: int, inside: frozenset[type], src: str,
+               dst: str, lines: list[str], indent: str) -> None:
+        if depth < 1:
+            raise _Unsupported("too deep")
+        fail = f"{indent}    return None"
+        if len(args) == 2 and args[1] is Ellipsis:
+            item = args[0]
+            lines += [f"{indent}if _type({src}) is not _list:", fail]
+            if item is bool or item is int or item is float:
+                # Flags, robot ids, plain floats: one type test per item, no call.
+                lines += self._all_of(src, {bool: "_bool", int: "_int", float: "_float"}[item],
+                                      indent)
+                lines.append(f"{indent}{dst} = _tuple({src})")
+                if item is float:
+                    total = self.name("s")
+                    lines += [f"{indent}{total} = _sum({dst})",
+                              f"{indent}if not {total} - {total} == 0.0:", fail]
+                return
+            out, each, conv = self.name("out"), self.name("e"), self.name("c")
+            lines += [f"{indent}{out} = []", f"{indent}for {each} in {src}:"]
+            self.value(item, [], depth - 1, inside, each, conv, lines, indent + "    ")
+            lines += [f"{indent}    {out}.append({conv})", f"{indent}{dst} = _tuple({out})"]
+            return
+        if not args or Ellipsis in args:
+            raise _Unsupported(f"tuple{list(args)}")
+        lines += [f"{indent}if _type({src}) is not _list or _len({src}) != {len(args)}:", fail]
+        parts = []
+        for k, arg in enumerate(args):
+            each, conv = self.name("e"), self.name("c")
+            lines.append(f"{indent}{each} = {src}[{k}]")
+            self.value(arg, [], depth - 1, inside, each, conv, lines, indent)
+            parts.append(conv)
+        lines.append(f"{indent}{dst} = ({', '.join(parts)},)")
