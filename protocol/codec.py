@@ -50,7 +50,7 @@ from typing import Any, Final
 import msgpack
 from pydantic import BaseModel, ValidationError
 
-from protocol.fastbody import BodyCheck, compile_body
+from protocol.fastbody import BodyCheck, BodyDump, compile_body, compile_dump
 from protocol.messages import MESSAGE_TYPES, Message
 
 VERSION: Final = 2
@@ -150,9 +150,11 @@ def encode(
     ``t_send_ns`` outside 0..2^64-1 (programming errors, not wire input).
     """
     kind = message.KIND
-    if MESSAGE_TYPES.get(kind) is not type(message):
-        raise ValueError(f"{type(message).__name__} is not a registered message type")
-    return seal(kind, sender, seq, _packb(message.model_dump()), key=key, t_send_ns=t_send_ns)
+    model = type(message)
+    if MESSAGE_TYPES.get(kind) is not model:
+        raise ValueError(f"{model.__name__} is not a registered message type")
+    return seal(kind, sender, seq, _packb(body_dump(model)(message)), key=key,
+                t_send_ns=t_send_ns)
 
 
 def seal(kind: str, sender: str, seq: int, body: bytes, *, key: bytes | None = None,
@@ -367,6 +369,17 @@ def _decode(payload: object, key: bytes | None, expect_kind: str | None,
 
 
 _FAST: dict[type[Message], BodyCheck | None] = {}
+_DUMPS: dict[type[BaseModel], BodyDump] = {}
+
+
+def body_dump(model: type[Message]) -> BodyDump:
+    """``model``'s ``model_dump`` for the wire: the generated one (``protocol.fastbody``,
+    the same map) where the model allows it, else pydantic's."""
+    try:
+        return _DUMPS[model]
+    except KeyError:
+        dump = _DUMPS[model] = compile_dump(model) or model.model_dump
+        return dump
 
 
 def fast_check(model: type[Message]) -> BodyCheck | None:

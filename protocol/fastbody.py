@@ -330,3 +330,97 @@ class _Generator:
             self.value(arg, [], depth - 1, inside, each, conv, lines, indent)
             parts.append(conv)
         lines.append(f"{indent}{dst} = ({', '.join(parts)},)")
+
+
+# --------------------------------------------------------------------------- dump
+
+BodyDump = Callable[[BaseModel], dict[str, Any]]
+
+
+def compile_dump(model: type[BaseModel]) -> BodyDump | None:
+    """``model``'s ``model_dump()`` as generated source, or None when the model has a field
+    it does not reproduce (a dict, a union, anything ``compile_body`` would not take).
+
+    The dump is the same map with the same values in the same order (packed vectors as
+    float64 LE bytes, nested models as maps, tuples as tuples), so its msgpack is the same
+    bytes; it reads the model's attributes directly instead of running pydantic's
+    serializer, which called back into Python for every packed vector (a bundle's dump was
+    most of its 16 us encode)."""
+    if compile_body(model, max_depth=1 << 10) is None:  # the same field types, any depth
+        return None
+    try:
+        return _Dumper().model_dump(model)
+    except _Unsupported:
+        return None
+
+
+def _float64_le(values: tuple[float, ...]) -> bytes:
+    """A float vector as ``PackedFloats`` serialises it."""
+    packed: bytes = _le_float64(len(values) << 3).pack(*values)
+    return packed
+
+
+class _Dumper:
+    """Writes each model's dump as one function returning a dict display."""
+
+    def __init__(self) -> None:
+        self.namespace: dict[str, Any] = {"_pack": _float64_le, "_tuple": tuple}
+        self._names = 0
+        self._done: dict[type, str] = {}
+
+    def name(self, hint: str) -> str:
+        self._names += 1
+        return f"_{hint}{self._names}"
+
+    def model_dump(self, model: type[BaseModel]) -> BodyDump:
+        func = self._model(model)
+        dump: BodyDump = self.namespace[func]
+        return dump
+
+    def _model(self, model: type[BaseModel]) -> str:
+        done = self._done.get(model)
+        if done is not None:
+            return done
+        decorators = model.__pydantic_decorators__
+        if decorators.field_serializers or decorators.model_serializers \
+                or model.model_computed_fields:
+            raise _Unsupported(f"{model.__name__} serialises its own way")
+        func = self._done[model] = self.name("dump")
+        items = []
+        for name, info in model.model_fields.items():
+            if info.exclude is not None:
+                raise _Unsupported(f"{model.__name__}.{name} is excluded")
+            value = f"d[{name!r}]"
+            items.append(f"{name!r}: {self.value(info.annotation, list(info.metadata), value)}")
+        source = f"def {func}(m):\n    d = m.__dict__\n    return {{{', '.join(items)}}}"
+        exec(source, self.namespace)  # our own code, from the model
+        return func
+
+    def value(self, annotation: Any, metadata: list[Any], src: str) -> str:
+        """The expression of ``src``'s dumped value."""
+        origin = typing.get_origin(annotation)
+        if origin is typing.Annotated:
+            base, *extra = typing.get_args(annotation)
+            return self.value(base, [*extra, *metadata], src)
+        if annotation == _FLOAT_TUPLE and all(m in metadata for m in _PACKED_METADATA):
+            return f"_pack({src})"
+        if origin is tuple:
+            args = typing.get_args(annotation)
+            if len(args) == 2 and args[1] is Ellipsis:
+                item = self.name("e")
+                inner = self.value(args[0], [], item)
+                return src if inner == item else \
+                    f"_tuple([{inner} for {item} in {src}])"
+            parts = [self.value(arg, [], f"{src}[{k}]") for k, arg in enumerate(args)]
+            if all(part == f"{src}[{k}]" for k, part in enumerate(parts)):
+                return src
+            return f"({', '.join(parts)},)"
+        if origin is Union or origin is types.UnionType:
+            members = [a for a in typing.get_args(annotation) if a is not type(None)]
+            inner = self.value(members[0], [], src)
+            return src if inner == src else f"(None if {src} is None else {inner})"
+        if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+            return f"{self._model(annotation)}({src})"
+        if annotation in (int, float, bool, str, None, type(None)) or origin is Literal:
+            return src
+        raise _Unsupported(f"{annotation!r}")

@@ -14,11 +14,11 @@ import msgpack
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_serializer, field_validator
 
 from protocol import codec
 from protocol.codec import Envelope, Rejection, body_message, fast_check, validated_body
-from protocol.fastbody import compile_body
+from protocol.fastbody import compile_body, compile_dump
 from protocol.messages import MESSAGE_TYPES, Message, PackedFloats
 from tests.support import one_of_each_message
 
@@ -291,3 +291,35 @@ def test_what_the_fast_check_cannot_reproduce_gets_no_fast_check() -> None:
         assert compile_body(model, max_depth=codec.MAX_NESTING) is None, model.__name__
     assert compile_body(Deep, max_depth=3) is None  # body + 3 tuples: deeper than the limit
     assert compile_body(Deep, max_depth=4) is not None
+
+
+@pytest.mark.parametrize("model", FAST_MODELS, ids=lambda m: m.KIND)
+@SETTINGS
+@given(data=st.data())
+def test_the_generated_dump_is_model_dump(model: type[Message], data: st.DataObject) -> None:
+    message = validated_body(model, data.draw(_bodies(model)))
+    if isinstance(message, Rejection):
+        return  # a body pydantic refuses is no message to send
+    dump = compile_dump(model)
+    assert dump is not None
+    ours, theirs = dump(message), message.model_dump()
+    assert ours == theirs
+    assert msgpack.packb(ours, use_bin_type=True) == msgpack.packb(theirs, use_bin_type=True)
+
+
+def test_a_model_that_serialises_its_own_way_keeps_pydantic_dump() -> None:
+    class Serialised(Message):
+        KIND: ClassVar[str] = "test_serialised"
+        step: int
+
+        @field_serializer("step")
+        def _twice(self, v: int) -> int:
+            return 2 * v
+
+    class Excluded(Message):
+        KIND: ClassVar[str] = "test_excluded"
+        step: int = Field(exclude=True)
+
+    for model in (Serialised, Excluded):
+        assert compile_dump(model) is None, model.__name__
+    assert compile_dump(MESSAGE_TYPES["cmd"]) is None  # a dict field
