@@ -135,7 +135,7 @@ class _Generator:
             "_structs": _STRUCTS, "_le_float64": _le_float64, "_new": object.__new__,
             "_set": object.__setattr__, "_dict": dict, "_list": list, "_bytes": bytes,
             "_float": float, "_int": int, "_bool": bool, "_str": str, "_tuple": tuple,
-            "_len": len, "_sum": sum, "_type": type, "_fset": set,
+            "_len": len, "_sum": sum, "_type": type, "_fset": set, "_absent": object(),
         }
         self._names = 0
 
@@ -178,12 +178,14 @@ class _Generator:
                  "    values = {}"]
         for name, info in fields.items():
             _plain_field(info)
-            indent = "    "
-            if not info.is_required():
-                lines.append(f"    if {name!r} in body:")
-                indent = "        "
             value, out = self.name("v"), self.name("x")
-            lines.append(f"{indent}{value} = body[{name!r}]")
+            indent = "    "
+            if info.is_required():
+                lines.append(f"{indent}{value} = body[{name!r}]")
+            else:  # one lookup, not two
+                lines += [f"{indent}{value} = body.get({name!r}, _absent)",
+                          f"{indent}if {value} is not _absent:"]
+                indent = "        "
             self.value(info.annotation, list(info.metadata), depth - 1, inside, value, out,
                        lines, indent)
             lines.append(f"{indent}values[{name!r}] = {out}")
