@@ -28,9 +28,10 @@ expected kind, body msgpack, body, finite. The mac is checked before the body is
 unpacked, so an unauthenticated sender never reaches the body's parser or pydantic.
 
 The body of a kind whose model ``protocol.fastbody`` can express (every hot kind: ticks, ADMM
-messages, controls, telemetry) is checked directly on the unpacked map and built with
-``model_construct``; whatever fails that check is validated in full by pydantic, so a
-rejection has the same reason and text either way.
+messages, controls, telemetry) is checked on the unpacked map by a function generated from the
+model and built as ``model_construct`` builds it; whatever fails that check is validated in
+full by pydantic, so a rejection has the same reason and text either way. Such a body is also
+dumped for sending by a generated ``model_dump`` (the same map, so the same bytes).
 """
 
 from __future__ import annotations

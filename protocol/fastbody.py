@@ -18,6 +18,10 @@ config that changes parsing, a nested ``Field``) gets no check at all (``compile
 None) and always goes through pydantic. A new message kind made of the types above gets the
 fast check with no code here.
 
+``compile_dump(model)`` is the other direction: ``model_dump()`` as generated source, for the
+same field types (pydantic's serializer, which called back into Python for every packed
+vector, was most of an encode).
+
 Why: validating through pydantic and then walking the model for non-finite floats was ~24 us
 of a ~30 us ADMM message decode. A check made of one closure per value, with
 ``model_construct`` per entry, still took about 12 us per entry of a bundle (four entries in
