@@ -435,11 +435,13 @@ class ZenohEndpoint:
                  ) -> zenoh.handlers.Callback[zenoh.Sample]:
         """``on_sample`` as the subscriber's handler. By default zenoh-python runs a callback
         on a Python thread of its own, fed from the network thread: one more thread hop and
-        GIL hand-off per sample, a tenth of a robot's CPU. ``direct`` runs it on the network
-        thread itself; it only copies and queues (``LoopFeed``), and zenoh-python releases
-        the GIL in every blocking call, so the loop never waits on it. A router's network
-        threads forward everyone's traffic, so its session keeps the extra thread: a sample
-        for the coordinator waiting for its GIL would hold up the run."""
+        GIL hand-off per sample. ``direct`` runs it on the network thread itself; it only
+        copies and queues (``LoopFeed``), and zenoh-python releases the GIL in every blocking
+        call, so the loop never waits on it. The network thread does wait for the GIL while
+        the loop holds it (at most the interpreter's switch interval, 5 ms, less when the loop
+        publishes or sleeps) before it reads on. A router's network threads forward
+        everyone's traffic, so its session keeps the extra thread: a sample for the
+        coordinator waiting for its GIL would hold up the run."""
         return zenoh.handlers.Callback(on_sample, indirect=not self.direct)
 
     def _hand_over(self, handler: Callable[..., None], *args: object) -> None:
