@@ -414,35 +414,17 @@ class ZenohEndpoint:
     always closes the session.
     """
 
-    def __init__(self, session: zenoh.Session, loop: asyncio.AbstractEventLoop, *,
-                 direct: bool = False) -> None:
+    def __init__(self, session: zenoh.Session, loop: asyncio.AbstractEventLoop) -> None:
         self.session = session
         self._loop = loop
         self._declared: list[Any] = []  # subscribers, publishers, tokens: all have undeclare()
         self._closing = False
         self._feed = LoopFeed(loop)
-        self.direct = direct
 
     @classmethod
     def open(cls, config: zenoh.Config, loop: asyncio.AbstractEventLoop) -> ZenohEndpoint:
-        """Open a session (blocks until connected or the connect timeout; raises ZError).
-
-        A client's callbacks run on the Zenoh thread that received the sample (``direct``);
-        a router's on a Python thread of zenoh-python's (see ``_handler``)."""
-        return cls(zenoh.open(config), loop, direct=config.get_json("mode") == '"client"')
-
-    def _handler(self, on_sample: Callable[[zenoh.Sample], None]
-                 ) -> zenoh.handlers.Callback[zenoh.Sample]:
-        """``on_sample`` as the subscriber's handler. By default zenoh-python runs a callback
-        on a Python thread of its own, fed from the network thread: one more thread hop and
-        GIL hand-off per sample. ``direct`` runs it on the network thread itself; it only
-        copies and queues (``LoopFeed``), and zenoh-python releases the GIL in every blocking
-        call, so the loop never waits on it. The network thread does wait for the GIL while
-        the loop holds it (at most the interpreter's switch interval, 5 ms, less when the loop
-        publishes or sleeps) before it reads on. A router's network threads forward
-        everyone's traffic, so its session keeps the extra thread: a sample for the
-        coordinator waiting for its GIL would hold up the run."""
-        return zenoh.handlers.Callback(on_sample, indirect=not self.direct)
+        """Open a session (blocks until connected or the connect timeout; raises ZError)."""
+        return cls(zenoh.open(config), loop)
 
     def _hand_over(self, handler: Callable[..., None], *args: object) -> None:
         """On a Zenoh thread: queue ``handler(*args)`` on the loop; drop it once closing."""
@@ -461,7 +443,7 @@ class ZenohEndpoint:
                     return
             self._hand_over(handler, sample.payload.to_bytes())
 
-        self._declared.append(self.session.declare_subscriber(key_expr, self._handler(on_sample)))
+        self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
 
     def subscribe_timed(self, key_expr: str, handler: TimedPayloadHandler) -> None:
         """Like ``subscribe``, with the receive time (``time.time_ns()`` on the Zenoh thread,
@@ -469,7 +451,7 @@ class ZenohEndpoint:
         def on_sample(sample: zenoh.Sample) -> None:
             self._hand_over(handler, sample.payload.to_bytes(), time.time_ns())
 
-        self._declared.append(self.session.declare_subscriber(key_expr, self._handler(on_sample)))
+        self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
 
     def subscribe_keyed(self, key_expr: str, handler: KeyedPayloadHandler) -> None:
         """``handler(key, payload, t_recv_ns)`` for every sample on ``key_expr``: with the key
@@ -479,7 +461,7 @@ class ZenohEndpoint:
             self._hand_over(handler, str(sample.key_expr), sample.payload.to_bytes(),
                             time.time_ns())
 
-        self._declared.append(self.session.declare_subscriber(key_expr, self._handler(on_sample)))
+        self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
 
     def subscribe_queued(self, key_expr: str, queue: SampleQueue) -> None:
         """Like ``subscribe_keyed``, through ``queue``: the Zenoh thread only appends to it
@@ -488,7 +470,7 @@ class ZenohEndpoint:
             if not self._closing:
                 queue.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
 
-        self._declared.append(self.session.declare_subscriber(key_expr, self._handler(on_sample)))
+        self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
 
     def watch_liveliness_timed(self, key_expr: str, handler: TimedLivelinessHandler) -> None:
         """Like ``watch_liveliness``, with the time (``time.time_ns()``) the change reached
@@ -499,8 +481,7 @@ class ZenohEndpoint:
                             time.time_ns())
 
         self._declared.append(
-            self.session.liveliness().declare_subscriber(key_expr, self._handler(on_sample),
-                                                         history=True))
+            self.session.liveliness().declare_subscriber(key_expr, on_sample, history=True))
 
     def watch_liveliness(self, key_expr: str, handler: LivelinessHandler) -> None:
         """``handler(key, alive)`` for every token matching ``key_expr``, present ones first."""
@@ -508,8 +489,7 @@ class ZenohEndpoint:
             self._hand_over(handler, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
 
         self._declared.append(
-            self.session.liveliness().declare_subscriber(key_expr, self._handler(on_sample),
-                                                         history=True))
+            self.session.liveliness().declare_subscriber(key_expr, on_sample, history=True))
 
     def publisher(self, key_expr: str) -> zenoh.Publisher:
         # Block rather than drop under congestion: in lock-step a lost message changes the run.
