@@ -78,11 +78,11 @@ from coordinator.run.launcher import (
     launch_run,
     read_json_object,
 )
-from coordinator.run.monitor import EventLevel, Recorder
+from coordinator.run.monitor import EventLevel, ForwardingRecorder, Recorder
 from coordinator.run.request import PreparedRun, RunRequest, RunRequestError, prepare_run
 from coordinator.run.supervisor import Supervisor
 from protocol.arrays import FloatArray
-from protocol.messages import Command, Control, ShareRound, Telemetry, Tick
+from protocol.messages import Command, Control, Telemetry, Tick
 from protocol.scenario import Scenario, load_scenario
 from protocol.scenario_catalog import find_scenario
 from protocol.scenario_toml import revised
@@ -301,13 +301,13 @@ class _Steps:
         return event
 
 
-class _Tap:
+class _Tap(ForwardingRecorder):
     """A recorder in front of the run's ``RunRecorder``: everything goes on to it, and the
     ticks, controls, telemetry and events also to the feed, first (a follower waits for
     the coordinator's handling of a tick, not for its recording as well)."""
 
     def __init__(self, inner: Recorder, feed: _Feed) -> None:
-        self.inner = inner
+        super().__init__(inner)
         self.steps = _Steps(feed)
 
     def on_tick(self, tick: Tick, t_recv_ns: int) -> None:
@@ -322,24 +322,9 @@ class _Tap:
         self.steps.on_telemetry(telemetry)
         self.inner.on_telemetry(telemetry, t_recv_ns)
 
-    def on_admm(self, msg: ShareRound, t_recv_ns: int) -> None:
-        self.inner.on_admm(msg, t_recv_ns)
-
-    def on_command(self, command: Command, t_recv_ns: int) -> None:
-        self.inner.on_command(command, t_recv_ns)
-
     def on_event(self, text: str, t_ns: int, level: EventLevel = "info") -> None:
         self.inner.on_event(text, t_ns, level)
         self.steps.on_event(text, t_ns, level)
-
-    def stop(self) -> LoadedRun:
-        return self.inner.stop()
-
-    def record_stats(self, run: LoadedRun) -> dict[str, object]:
-        return self.inner.record_stats(run)
-
-    def close(self, summary: dict[str, object] | None = None) -> None:
-        self.inner.close(summary)
 
 
 def _robot_control(control: Control, telemetry: Telemetry | None) -> RobotControl:

@@ -29,16 +29,13 @@ import socket
 import sys
 from collections.abc import AsyncIterator, Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import msgpack
 
 from coordinator.run.launcher import LaunchOptions, StartedRun, launch_run, signals_handled
-from coordinator.run.monitor import EventLevel, Recorder
-from protocol.messages import Command, Control, Message, ShareRound, Telemetry, Tick
-
-if TYPE_CHECKING:  # the reader pulls in mcap; only its type is needed here
-    from coordinator.record.reader import LoadedRun
+from coordinator.run.monitor import EventLevel, ForwardingRecorder, Recorder
+from protocol.messages import Control, Message, Telemetry, Tick
 
 logger = logging.getLogger("safeform.apilink")
 
@@ -92,12 +89,12 @@ class LinkSender:
             await asyncio.wait_for(self.writer.wait_closed(), timeout_s)
 
 
-class LinkedRecorder:
+class LinkedRecorder(ForwardingRecorder):
     """The run's recorder, and the link: each tick, control, telemetry message and event
     goes to the link first (so the API is not behind the recording), then to ``inner``."""
 
     def __init__(self, inner: Recorder, link: LinkSender) -> None:
-        self.inner = inner
+        super().__init__(inner)
         self.link = link
 
     def _send(self, kind: str, message: Message, t_recv_ns: int) -> None:
@@ -115,24 +112,9 @@ class LinkedRecorder:
         self._send("telemetry", telemetry, t_recv_ns)
         self.inner.on_telemetry(telemetry, t_recv_ns)
 
-    def on_admm(self, msg: ShareRound, t_recv_ns: int) -> None:
-        self.inner.on_admm(msg, t_recv_ns)
-
-    def on_command(self, command: Command, t_recv_ns: int) -> None:
-        self.inner.on_command(command, t_recv_ns)
-
     def on_event(self, text: str, t_ns: int, level: EventLevel = "info") -> None:
         self.link.send({"k": "event", "t": t_ns, "level": level, "text": text})
         self.inner.on_event(text, t_ns, level)
-
-    def stop(self) -> LoadedRun:
-        return self.inner.stop()
-
-    def record_stats(self, run: LoadedRun) -> dict[str, object]:
-        return self.inner.record_stats(run)
-
-    def close(self, summary: dict[str, object] | None = None) -> None:
-        self.inner.close(summary)
 
 
 async def answer_requests(reader: asyncio.StreamReader, link: LinkSender,

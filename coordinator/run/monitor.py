@@ -58,6 +58,42 @@ class Recorder(Protocol):
     def close(self, summary: dict[str, object] | None = None) -> None: ...
 
 
+class ForwardingRecorder:
+    """A recorder in front of another (``inner``): every call goes on to it. A subclass taps
+    the calls it needs first (the API's live feed, ``coordinator.api``; the link of a
+    ``--hosts`` run's coordinator back to the API, ``coordinator.run.apilink``)."""
+
+    def __init__(self, inner: Recorder) -> None:
+        self.inner = inner
+
+    def on_tick(self, tick: Tick, t_recv_ns: int) -> None:
+        self.inner.on_tick(tick, t_recv_ns)
+
+    def on_control(self, control: Control, t_recv_ns: int) -> None:
+        self.inner.on_control(control, t_recv_ns)
+
+    def on_telemetry(self, telemetry: Telemetry, t_recv_ns: int) -> None:
+        self.inner.on_telemetry(telemetry, t_recv_ns)
+
+    def on_admm(self, msg: ShareRound, t_recv_ns: int) -> None:
+        self.inner.on_admm(msg, t_recv_ns)
+
+    def on_command(self, command: Command, t_recv_ns: int) -> None:
+        self.inner.on_command(command, t_recv_ns)
+
+    def on_event(self, text: str, t_ns: int, level: EventLevel = "info") -> None:
+        self.inner.on_event(text, t_ns, level)
+
+    def stop(self) -> LoadedRun:
+        return self.inner.stop()
+
+    def record_stats(self, run: LoadedRun) -> dict[str, object]:
+        return self.inner.record_stats(run)
+
+    def close(self, summary: dict[str, object] | None = None) -> None:
+        self.inner.close(summary)
+
+
 # --------------------------------------------------------------------------- progress
 
 
