@@ -313,6 +313,9 @@ class RecordingOSQP:
         self._traces.append(self._trace)
         self._real.setup(p_mat, q, a_mat, lo, up, **settings)
 
+    def constant(self, name: str) -> Any:
+        return self._real.constant(name)
+
     def update(self, **data: Any) -> None:
         assert self._trace is not None
         kept = {k: np.array(v, dtype=np.float64) for k, v in data.items() if v is not None}

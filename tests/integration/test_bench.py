@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 
+from coordinator.bench.targets import TARGETS
 from tests.integration.harness import REPO, group_alive
 
 pytestmark = pytest.mark.integration
@@ -67,6 +68,8 @@ def test_bench_runs_end_to_end_and_writes_its_outputs(tmp_path: Path) -> None:
     assert inmemory["measured_steps"] == first["measured_steps"]
     assert inmemory["cpu_ms_per_robot_step"] > 0.0
     assert inmemory["rounds_mean"] >= 1.0
+    # Its time inside OSQP's compiled calls: some, and less than the whole.
+    assert 0.0 < inmemory["solver_cpu_ms_per_robot_step"] < inmemory["cpu_ms_per_robot_step"]
     ratios = report["ratios"]
     assert len(ratios) == len(sizes)
     for name in ("io_overhead", "coordinator_cpu_in_robot_steps", "step_over_floor"):
@@ -77,7 +80,7 @@ def test_bench_runs_end_to_end_and_writes_its_outputs(tmp_path: Path) -> None:
     assert ratios[0]["cpu_per_robot_vs_5"] is None
     assert ratios[0]["bytes_in_per_robot_vs_5"] is None
     targets = {t["figure"]: t for t in report["targets"]}
-    assert len(targets) == 8
+    assert len(targets) == len(TARGETS)
     # Targets at a given N have nothing to read in a 3-robot bench (the coordinator's is
     # over every lock-step run, which a 3-robot real time run that falls behind adds).
     for figure in ("IO overhead, 5 robots lock-step",
