@@ -56,13 +56,11 @@ OSQP_SETTINGS: dict[str, object] = {
     "polishing": False,
     "warm_starting": True,
     "check_termination": 10,
-    # Adapt rho every 120 iterations, not osqp's 50: rho carries over from solve to solve, and
-    # on these warm-started problems adapting it sooner cost iterations, the commit QP's (its
-    # bounds move every step) most. Measured by `safeform bench --solve-cost` on every solve
-    # of the first 200 steps of examples 2 and 3 and goal_swap_8 (BENCHMARKS.md, "What a
-    # solve costs"): 22-35 % less time inside OSQP at the same accuracy, and no goal_swap_8
-    # solve at max_iter (14 at 50).
-    "adaptive_rho_interval": 120,
+    # adaptive_rho_interval stays osqp's 50. 120 took 20-35 % less time inside OSQP on the
+    # lock-step captures of `safeform bench --solve-cost` (BENCHMARKS.md, "What a solve
+    # costs"), but in real time under loss its slightly different iterates ended example 3
+    # further from its goal in every cell tried (20 ms, 30 % loss, seed 0: 2.25 m against
+    # 0.005 m; 50 % loss, seeds 0 and 1: 0.033 and 0.314 m against 0.019 and 0.135 m).
 }
 
 

@@ -71,6 +71,7 @@ CANDIDATES: dict[str, dict[str, object]] = {
     "adaptive_rho_interval 25": {"adaptive_rho_interval": 25},
     "adaptive_rho_interval 50 (osqp's)": {"adaptive_rho_interval": 50},
     "adaptive_rho_interval 100": {"adaptive_rho_interval": 100},
+    "adaptive_rho_interval 120": {"adaptive_rho_interval": 120},
     "adaptive_rho_interval 150": {"adaptive_rho_interval": 150},
     "adaptive_rho_tolerance 2": {"adaptive_rho_tolerance": 2.0},
     "rho 1.0": {"rho": 1.0},
