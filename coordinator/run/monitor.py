@@ -361,6 +361,13 @@ class RunMonitor:
 
     # ------------------------------------------------------------------ liveliness
 
+    def _run_ended(self) -> bool:
+        """The final tick arrived, or the last step's did: a process leaving then is the run's
+        normal end. (Every process stops on the final tick, and its token can go before that
+        tick reaches this loop: a loss at the last step would then be a false one, and a test
+        asking whether a restarted robot came back would read it as its last loss.)"""
+        return self.final.is_set() or self.last_step >= self.total_steps - 1
+
     def on_liveliness(self, key: str, alive: bool, t_ns: int | None = None) -> None:
         parsed = keys.parse_alive(key)
         if parsed is None or parsed[0] == "coordinator":
@@ -368,7 +375,8 @@ class RunMonitor:
         role, ident = parsed
         if alive == (parsed in self._present):
             return
-        if not self.final.is_set():
+        ended = self._run_ended()
+        if not ended:
             self.presence_log.append((time.time_ns() if t_ns is None else t_ns, parsed, alive))
         if alive:
             self._present.add(parsed)
@@ -377,12 +385,12 @@ class RunMonitor:
             text = f"{role} {ident} joined"
         else:
             self._present.discard(parsed)
-            if not self.final.is_set():
+            if not ended:
                 self.lost_at_ns[parsed] = time.time_ns() if t_ns is None else t_ns
                 self.loss_steps.setdefault(parsed, []).append(max(self.last_step, 0))
-            text = f"{role} {ident} left" + ("" if self.final.is_set() else
+            text = f"{role} {ident} left" + ("" if ended else
                                              f" at step {max(self.last_step, 0)}")
-        lost = not alive and not self.final.is_set()
+        lost = not alive and not ended
         self.event(text + (" (liveliness token gone: lost)" if lost else ""),
                    "warning" if lost else "info", t_ns=t_ns)
         self.liveliness_changed.set()

@@ -234,11 +234,12 @@ def test_a_run_not_launched_here_reports_lost_robots_as_a_launched_one(tmp_path:
 def test_a_clean_run_not_launched_here_has_no_faults(tmp_path: Path, leave_first: bool
                                                      ) -> None:
     """Leaving at the end is no fault, also when the final tick reached the processes before
-    the coordinator read it (their tokens went while it still saw step 59)."""
+    the coordinator read it (their tokens went while it still saw step 59, the last step):
+    no loss is recorded then either."""
     steps = 60
     monitor = _unlaunched_run(tmp_path, steps, token_lost={}, token_back={}, controls_stop={},
                               leave_first=leave_first)
-    assert bool(monitor.loss_steps) == leave_first
+    assert not monitor.loss_steps and not monitor.lost_at_ns
     faults = launcher.unlaunched_faults(monitor, 5, launcher.control_silence_steps(0.05))
     assert faults.as_dict() == {"crashed": [], "restarted": [], "hung": [], "down": []}
 
