@@ -40,7 +40,7 @@ import annotated_types
 from pydantic import BaseModel
 from pydantic.fields import FieldInfo
 
-from protocol.messages import PackedFloats
+from protocol.messages import PackedFloats, trusted
 
 BodyCheck = Callable[[dict[Any, Any]], BaseModel | None]
 
@@ -129,17 +129,17 @@ class _Generator:
     and an int for a float field is converted by pydantic: both go the slow way), a float
     ``v - v == 0.0`` (false exactly for NaN and +-inf), a float vector by its sum (a NaN or
     an infinity anywhere makes it non-finite; a sum that overflows only sends the body the
-    slow way). A failed test returns None from the whole check. The model is built as
-    ``model_construct`` builds it (``__dict__`` in field order, the fields set, no extra, no
-    private), without its per-field bookkeeping; a body that leaves out a field with a default
-    goes through ``model_construct`` itself."""
+    slow way). A failed test returns None from the whole check. The model is built by
+    ``protocol.messages.trusted``, as ``model_construct`` builds it without its per-field
+    bookkeeping; a body that leaves out a field with a default goes through
+    ``model_construct`` itself."""
 
     def __init__(self) -> None:
         self.namespace: dict[str, Any] = {
-            "_structs": _STRUCTS, "_le_float64": _le_float64, "_new": object.__new__,
-            "_set": object.__setattr__, "_dict": dict, "_list": list, "_bytes": bytes,
+            "_structs": _STRUCTS, "_le_float64": _le_float64, "_trusted": trusted,
+            "_dict": dict, "_list": list, "_bytes": bytes,
             "_float": float, "_int": int, "_bool": bool, "_str": str, "_tuple": tuple,
-            "_len": len, "_sum": sum, "_type": type, "_fset": set, "_absent": object(),
+            "_len": len, "_sum": sum, "_type": type, "_absent": object(),
         }
         self._names = 0
 
@@ -195,12 +195,7 @@ class _Generator:
             lines.append(f"{indent}values[{name!r}] = {out}")
         lines += [f"    if _len(values) != {len(fields)}:",
                   f"        return {construct}(**values)",
-                  f"    m = _new({cls})",
-                  "    _set(m, '__dict__', values)",
-                  "    _set(m, '__pydantic_fields_set__', _fset(keys))",
-                  f"    _set(m, '__pydantic_extra__', {extra})",
-                  "    _set(m, '__pydantic_private__', None)",
-                  "    return m"]
+                  f"    return _trusted({cls}, values, {extra})"]
         exec("\n".join(lines), self.namespace)  # our own code, from the model
         check: BodyCheck = self.namespace[func]
         return check

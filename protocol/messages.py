@@ -35,16 +35,19 @@ _M = TypeVar("_M", bound=BaseModel)
 _set_attr = object.__setattr__
 
 
-def trusted(model: type[_M], values: dict[str, Any]) -> _M:
-    """An instance of ``model`` from ``values``: every field, each already of its field's
-    exact type (the machine's own output, never wire input). What pydantic's
-    ``model_construct`` leaves behind, without its per-field loop: on the hot path, where a
-    round builds one of these per partner, that loop cost several times the rest of the
-    construction. ``tests/unit/protocol/test_trusted.py`` holds it equal to validation."""
+def trusted(model: type[_M], values: dict[str, Any],
+            extra: dict[str, Any] | None = None) -> _M:
+    """An instance of ``model`` from ``values``: every field, in field order, each already of
+    its field's exact type (the machine's own output, or a body ``protocol.fastbody`` has
+    checked). What pydantic's ``model_construct`` leaves behind (``extra``: what it keeps of
+    extra input, an empty dict for a model that allows extra, else None), without its
+    per-field loop: on the hot path, where a round builds one of these per partner, that loop
+    cost several times the rest of the construction. The one place that knows how a pydantic
+    model is laid out; ``tests/unit/protocol/test_trusted.py`` holds it equal to validation."""
     instance = model.__new__(model)
     _set_attr(instance, "__dict__", values)
     _set_attr(instance, "__pydantic_fields_set__", set(values))
-    _set_attr(instance, "__pydantic_extra__", None)
+    _set_attr(instance, "__pydantic_extra__", extra)
     _set_attr(instance, "__pydantic_private__", None)
     return instance
 
