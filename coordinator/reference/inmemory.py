@@ -49,7 +49,7 @@ from coordinator.reference.central import (
     optimality_gap,
     rows_cost,
     solve_central,
-    solve_held,
+    solve_rows,
 )
 from protocol.arrays import FloatArray
 from protocol.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
@@ -406,9 +406,9 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
 
 def _held_gap(scenario: Scenario, u: FloatArray, commits: list[_Commit]) -> float:
     """The committed joint control's gap to the central QP of what the robots held."""
-    held = [c.held for c in commits]
-    central = solve_held(scenario, held)
-    cost = rows_cost(u, held_problem(held), scenario.safety.formation_slack_weight)
+    problem = held_problem([c.held for c in commits])
+    central = solve_rows(scenario, problem)
+    cost = rows_cost(u, problem, scenario.safety.formation_slack_weight)
     return optimality_gap(cost, central.cost)
 
 

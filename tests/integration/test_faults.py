@@ -87,6 +87,12 @@ def _pair_min_distances(run: LoadedRun) -> dict[tuple[int, int], float]:
     return out
 
 
+def _restart_scenario(tmp_path: Path) -> Path:
+    """Example 3 cut at ``RESTART_DURATION_S``: long enough for a restarted robot's return."""
+    return with_duration(SCENARIOS / "paper_ex3_circle_to_triangle.toml", RESTART_DURATION_S,
+                         tmp_path / "ex3_restart.toml")
+
+
 async def _back(run: SafeformRun, process: str, timeout_s: float = RUN_TIMEOUT_S) -> None:
     """Until ``process`` has joined the run a second time (restarted, and its token back):
     its return is awaited inside the run, not raced against the run's end."""
@@ -112,8 +118,7 @@ def _event(run: LoadedRun, needle: str) -> tuple[int, str]:
 
 async def test_a_killed_robot_is_reported_at_once_avoided_and_restarted(
         safeform_runs: RunFactory, tmp_path: Path) -> None:
-    scenario = with_duration(SCENARIOS / "paper_ex3_circle_to_triangle.toml",
-                             RESTART_DURATION_S, tmp_path / "ex3_12s.toml")
+    scenario = _restart_scenario(tmp_path)
     async with safeform_runs.start(scenario, name="kill-robot", restart_crashed=True,
                                    timeout_s=RUN_TIMEOUT_S) as run:
         await run.wait_for_step(run.scenario.steps // 10, timeout_s=90)
@@ -203,8 +208,7 @@ async def test_a_hung_robot_is_dropped_by_the_lease_killed_and_restarted(
         safeform_runs: RunFactory, tmp_path: Path) -> None:
     """SIGSTOP: the process lives on but sends nothing, keep-alives included. The 1 s lease
     drops its token; the coordinator kills and restarts it."""
-    scenario = with_duration(SCENARIOS / "paper_ex3_circle_to_triangle.toml",
-                             RESTART_DURATION_S, tmp_path / "ex3_12s.toml")
+    scenario = _restart_scenario(tmp_path)
     async with safeform_runs.start(scenario, name="hung-robot", restart_crashed=True,
                                    timeout_s=RUN_TIMEOUT_S) as run:
         await run.wait_for_step(run.scenario.steps // 10, timeout_s=90)
