@@ -87,6 +87,27 @@ it cannot bind from its own states with their ages: each of those keeps the row 
 end does. The one way to have no row, holding no state of this robot, is what the ack rules
 out: a robot forgets states only when it loses the sim, which takes far longer than ``L``
 steps of silence (``agent.step``) or its token going, and the others then drop what it said.
+
+Rounds of earlier steps. When a message takes a step or more, a step's values reach the other
+end in a later step, and rows agreed ahead with nothing else would be held at the initial split
+step after step (eight robots swapping places at 50 ms one way stopped for good so). So an end
+keeps each pair as it committed it for ``window`` steps (``admm.agreement_lag_steps``), takes
+the entries of those steps whenever they come, and computes their rounds: a round is a
+``(step, round)`` key, every key of an earlier step ordering before this step's, and the
+commit rule above runs over keys. A round ``(s, k)`` is a candidate of step ``m``'s rows when
+``m - window <= s < m`` and the rows are of the same kinds, moved on to them as the warm start
+moves a consensus (``z + (b_m - b_s) / 2``); both ends compute it bit for bit from the same two
+values and the same two rows, and decide whether it is a candidate from the same facts. An ack
+names the latest key computed, so a message of step ``m`` can ack a round of step ``s``
+(``ack_step``). The proof is the one above over keys: every ack an end sends names a key it
+computed before its commit and keeps while it is a candidate. The freeze covers the keys of
+earlier steps too: an entry of an earlier step that comes after this step's commit waits
+until the next step begins. The newest consensus and its dual update, however late, are the
+next step's warm start (online ADMM: the rows change little from step to step). What an end
+keeps of a neighbour is of one machine of it: every message names the first step of its
+sender's machine (``since``), a later one voids the records (a robot that lost the sim, or a
+restarted one, starts a fresh machine), and a robot that leaves the run is forgotten
+(``forget``).
 """
 
 from __future__ import annotations
@@ -177,6 +198,43 @@ class _Pair:
     def latest_computed(self) -> int:
         return max(self.computed) if self.computed else -1
 
+    @property
+    def kinds(self) -> tuple[str, ...]:
+        return tuple(r.kind for r in self.rows)
+
+
+Key = tuple[int, int]  # (step, round): every round of an earlier step orders before this one's
+
+
+@dataclass(slots=True)
+class _Ledger:
+    """One neighbour's rounds of earlier steps (module docstring, "Rounds of earlier steps")."""
+
+    since: int = -1  # the first step of the neighbour's machine these records are from
+    past: dict[int, _Pair] = field(default_factory=dict)  # step -> the pair as committed
+    acks: set[Key] = field(default_factory=set)  # rounds of earlier steps it acked
+
+
+def _compute(pair: _Pair) -> list[int]:
+    """Compute ``z`` of every round both ends' values of are in; returns the new rounds."""
+    new = []
+    for k, theirs in pair.theirs.items():
+        if k in pair.computed or k not in pair.own_v:
+            continue
+        mine = pair.own_v[k]
+        first, second = (mine, theirs) if pair.first else (theirs, mine)
+        pair.computed[k] = 0.5 * (first + second)
+        new.append(k)
+    return new
+
+
+def _same_rows(pair: _Pair, msg: ShareEntry) -> bool:
+    """Whether ``msg``'s sender built ``pair``'s very rows: states of one step, the same
+    stamps, the same age and as many values as rows."""
+    n_rows = len(pair.rows)
+    return msg.stamps == pair.stamps and pair.stamps[0] == pair.stamps[1] \
+        and msg.age_s == pair.age_s and all(len(values) == n_rows for _, values in msg.history)
+
 
 @dataclass(frozen=True, slots=True)
 class _StepStates:
@@ -216,6 +274,7 @@ class _Memory:
     z: FloatArray
     w: FloatArray
     b: FloatArray
+    key: Key  # the round it is the consensus of
 
 
 class RobotAdmm:
@@ -263,6 +322,12 @@ class RobotAdmm:
         self._goal = scenario.goal_positions()[robot]
         self._memory: dict[int, _Memory] = {}
         self._future: list[tuple[int, int, ShareEntry]] = []  # (step, src, entry)
+        # Rounds of earlier steps: kept for ``window`` steps, per neighbour; entries of an
+        # earlier step that came after this step's commit wait for the next step.
+        self.window = scenario.admm.agreement_lag_steps
+        self._ledgers: dict[int, _Ledger] = {}
+        self._late: list[tuple[int, int, ShareEntry]] = []
+        self.since = -1  # the first step of this machine
         self._settled: dict[int, bool] = {}
         self.step = -1
         self.round = -1
@@ -352,9 +417,12 @@ class RobotAdmm:
         step's).
         """
         self.step = step
+        if self.since < 0:
+            self.since = step
         self.round = -1
         self._solves = 0
         self.finished = False
+        self._take_late()
         self.closing = False
         self.messages_sent = 0
         self._solve_time_s = 0.0
@@ -629,25 +697,94 @@ class RobotAdmm:
         upto = [entry for entry in pair.own_sent if entry[0] <= k]
         # trusted: every value is already of its field's exact type (ints, a bool tuple,
         # Python floats from tolist()); validation here was pure overhead on the hot path.
+        ack_step, ack = self._latest_key(pair)
         msg = trusted(ShareRound, {
             "dst": int(pair.neighbour),
             "history": tuple(upto[-self.history:]),
-            "ack": pair.latest_computed(), "converged": pair.own_flags.get(k, ()),
+            "ack": ack, "ack_step": ack_step, "converged": pair.own_flags.get(k, ()),
             "settled": self._settled.get(k, False), "done": done, "stamps": pair.stamps,
             "holds": () if self._holds is None else self._holds(pair.neighbour),
-            "age_s": pair.age_s, "step": int(self.step), "src": int(self.robot)})
+            "age_s": pair.age_s, "since": self.since, "step": int(self.step),
+            "src": int(self.robot)})
         self.messages_sent += 1
         return msg
+
+    def _latest_key(self, pair: _Pair) -> Key:
+        """The latest round this end computed with ``pair``'s neighbour, of this step or an
+        earlier one ((-1, -1): none): what its messages ack."""
+        if pair.computed:
+            return self.step, max(pair.computed)
+        latest = (-1, -1)
+        ledger = self._ledgers.get(pair.neighbour)
+        if ledger is not None:
+            for s, old in ledger.past.items():
+                if old.computed:
+                    latest = max(latest, (s, max(old.computed)))
+        return latest
 
     def _try_compute(self, pair: _Pair) -> None:
         if pair.committed:
             return  # an ack after the commit must not name a round the commit did not see
-        for k, theirs in pair.theirs.items():
-            if k in pair.computed or k not in pair.own_v:
-                continue
-            mine = pair.own_v[k]
-            first, second = (mine, theirs) if pair.first else (theirs, mine)
-            pair.computed[k] = 0.5 * (first + second)
+        _compute(pair)
+
+    def _ledger(self, src: int, since: int) -> _Ledger | None:
+        """The records of ``src``'s earlier rounds, if its messages still come from the machine
+        they are of (a fresh machine of ``src`` starts them anew; one of an older machine is
+        not taken)."""
+        if not 0 <= src < self.n or src == self.robot:
+            return None
+        ledger = self._ledgers.setdefault(src, _Ledger())
+        if since > ledger.since:
+            if ledger.since >= 0:
+                ledger.past.clear()
+                ledger.acks.clear()
+                self._memory.pop(src, None)
+            ledger.since = since
+        return ledger if since == ledger.since else None
+
+    def forget(self, robot: int) -> None:
+        """Drop what earlier steps left of ``robot`` (it left the run: it may come back with
+        a fresh machine)."""
+        self._ledgers.pop(robot, None)
+        self._memory.pop(robot, None)
+
+    def _take_late(self) -> None:
+        """Start of a step: prune the records to the window and take the entries of earlier
+        steps that came after the last commit."""
+        oldest = self.step - self.window
+        for ledger in self._ledgers.values():
+            for s in [s for s in ledger.past if s < oldest]:
+                del ledger.past[s]
+            ledger.acks = {key for key in ledger.acks if key[0] >= oldest}
+        late, self._late = self._late, []
+        for step, src, entry in late:
+            self._on_late(step, src, entry)
+
+    def _on_late(self, step: int, src: int, msg: ShareEntry) -> None:
+        """An entry of an earlier step: its ack, and its values for that step's pair, whose
+        rounds this end computes now (before this step's commit, which counts them)."""
+        if step < self.step - self.window:
+            return
+        ledger = self._ledger(src, msg.since)
+        if ledger is None:
+            return
+        if msg.ack >= 0:
+            ledger.acks.add((msg.ack_step if msg.ack_step >= 0 else step, msg.ack))
+        past = ledger.past.get(step)
+        if past is None or not _same_rows(past, msg):
+            return
+        for k, values in msg.history:
+            if len(values) == len(past.rows) and k not in past.theirs \
+                    and 0 <= k < self.max_rounds and all(map(math.isfinite, values)):
+                past.theirs[k] = np.array(values, dtype=np.float64)
+        for k in _compute(past):
+            mem = self._memory.get(src)
+            if mem is None or (step, k) > mem.key:
+                # Online ADMM: the newest consensus and the dual update of its round are the
+                # next step's warm start, however late they came.
+                z = past.computed[k]
+                self._memory[src] = _Memory(z.copy(), past.own_v[k] - z, past.b.copy(),
+                                            (step, k))
 
     def on_message(self, msg: ShareRound) -> list[ShareRound]:
         """Take a neighbour's round message; returns whatever this robot sends in response."""
@@ -662,7 +799,12 @@ class RobotAdmm:
             self._future.append((step, src, msg))
             return []
         if step < self.step:
+            if self.finished:  # committed: nothing is computed until the next step begins
+                self._late.append((step, src, msg))
+            else:
+                self._on_late(step, src, msg)
             return []
+        self._ledger(src, msg.since)  # a fresh machine there: its earlier records are void
         pair = self.pairs.get(src)
         if pair is None:
             # No pair with ``src`` here (this end decided not to couple, or took it whole as
@@ -684,9 +826,7 @@ class RobotAdmm:
                 if moved is not None:
                     pair = self._move_pair(pair, moved)
         n_rows = len(pair.rows)
-        if msg.stamps != pair.stamps or pair.stamps[0] != pair.stamps[1] \
-                or msg.age_s != pair.age_s \
-                or any(len(values) != n_rows for _, values in msg.history):
+        if not _same_rows(pair, msg):
             return self._disagree(pair, msg)
         if msg.history and not pair.committed:  # what the commit used stays what it used
             pair.agreed = True
@@ -698,7 +838,12 @@ class RobotAdmm:
         if msg.history:
             pair.their_settled[msg.history[-1][0]] = msg.settled
         if msg.ack >= 0:
-            pair.acks.add(msg.ack)
+            if msg.ack_step in (-1, step):
+                pair.acks.add(msg.ack)
+            else:
+                ledger = self._ledger(src, msg.since)
+                if ledger is not None:
+                    ledger.acks.add((msg.ack_step, msg.ack))
         self._try_compute(pair)
         if msg.done:
             pair.peer_done = True
@@ -815,17 +960,24 @@ class RobotAdmm:
         row where the pair did not agree (module docstring)."""
         if pair.disagreed or not pair.agreed:
             return pair.whole_share()
-        computed = pair.computed
-        if computed:
-            b_round = max(computed)
-            acked = [k for k in computed if k in pair.acks]
-            if acked:
-                a_round = max(acked)
-                cands = [computed[k] for k in computed if a_round <= k <= b_round]
-            else:
-                cands = [*computed.values(), pair.split]
+        computed: dict[Key, FloatArray] = {(self.step, k): z for k, z in pair.computed.items()}
+        acks = {(self.step, k) for k in pair.acks}
+        ledger = self._ledgers.get(pair.neighbour)
+        if ledger is not None:
+            acks |= ledger.acks
+            for s, old in ledger.past.items():
+                if self.step - self.window <= s < self.step and old.kinds == pair.kinds:
+                    # A round of an earlier step, moved on to this step's rows as the warm
+                    # start moves a consensus: both ends compute it alike.
+                    shift = (pair.b - old.b) / 2.0
+                    for k, z in old.computed.items():
+                        computed[(s, k)] = z + shift
+        acked = [key for key in computed if key in acks]
+        if acked:
+            a_key = max(acked)
+            cands = [z for key, z in computed.items() if key >= a_key]
         else:
-            cands = [pair.split]
+            cands = [*computed.values(), pair.split]
         stack: FloatArray = np.stack(cands)
         share: FloatArray = stack.max(axis=0) if pair.first else stack.min(axis=0)
         return share
@@ -869,8 +1021,13 @@ class RobotAdmm:
                     u = np.zeros(self.dim)
             status = "infeasible"
         for j, pair in self.pairs.items():
+            if not pair.disagreed:
+                self._ledgers.setdefault(j, _Ledger()).past[self.step] = pair
             if pair.agreed and not pair.disagreed:
-                self._memory[j] = _Memory(shares[j].copy(), pair.w.copy(), pair.b.copy())
+                if pair.computed:
+                    self._memory[j] = _Memory(shares[j].copy(), pair.w.copy(), pair.b.copy(),
+                                              (self.step, max(pair.computed)))
+                # else: the newest consensus stays (its round may come yet, late)
             else:
                 self._memory.pop(j, None)  # a whole row is no warm start for a shared one
         for j in list(self._memory):

@@ -404,6 +404,7 @@ class RobotStep:
             elif token in self._seen_alive and other not in self.lost_robots:
                 self.lost_robots.add(other)
                 self._held_by.pop(other, None)  # it may come back having forgotten us
+                self.machine.forget(other)  # and with a fresh machine: its rounds are void
                 logger.warning("robot %d left the run: its rows are taken whole from now on",
                                other)
                 self._close_pair_with(other, now)

@@ -172,12 +172,14 @@ class ShareEntry(BaseModel):
     dst: int = Field(ge=0)
     history: tuple[tuple[int, PackedFloats], ...]
     ack: int = Field(ge=-1)
+    ack_step: int = Field(default=-1, ge=-1)
     converged: tuple[bool, ...]
     settled: bool = False
     done: bool = False
     stamps: tuple[int, int] = (-1, -1)
     holds: tuple[int, ...] = Field(default=(), max_length=16)
     age_s: float = Field(default=0.0, ge=0.0)
+    since: int = Field(default=0, ge=0)
 
     @property
     def round(self) -> int:
@@ -193,7 +195,9 @@ class ShareRound(ShareEntry):
     rounds, newest last, as ``(round, values)``, so one lost message loses no round;
     ``values`` follows the canonical row order of the pair (collision row
     first, then the formation row if the pair has one). ``ack`` is the one round of ``dst``'s
-    values ``src`` holds last (-1: none). ``converged[r]`` says row ``r`` had both residuals
+    values ``src`` holds last (-1: none), of step ``ack_step`` (-1: this step; an earlier step
+when ``src`` computed nothing of this one since: rounds whose values arrived a step or more
+late). ``converged[r]`` says row ``r`` had both residuals
     below tolerance at the sender after the round before ``history[-1]`` (in round 0: that the
     row's share sits at the warm start); ``settled`` says that
     of every row the sender has, with every neighbour. ``done``: the sender has stopped its
@@ -204,11 +208,16 @@ class ShareRound(ShareEntry):
     as it sends, so ``dst`` knows which of its states the sender can build the pair's rows from
     at a later step (``agent.admm``: rows agreed ahead). ``age_s``: the age (s) the sender's
     rows of the pair were built for (the sample's age bound plus the states' age): the ends
-    trade rows only when it is the same too.
+    trade rows only when it is the same too. ``since``: the first step of the sender's ADMM
+    machine (a robot that lost the sim, or a restarted one, starts a fresh one): the rounds of
+    earlier steps a receiver keeps of the sender are only good while it is the same.
     """
 
     step: int = Field(ge=0)
     src: int = Field(ge=0)
+
+
+_ENTRY_FIELDS = tuple(ShareEntry.model_fields)  # what a bundle entry and a round share
 
 
 class ShareBundle(Message):
@@ -240,10 +249,8 @@ class ShareBundle(Message):
             raise ValueError("a bundle holds rounds of one step and one sender")
         # trusted: the rounds are models already; the hot path builds one bundle per round of
         # every step.
-        entries = tuple(trusted(ShareEntry, {
-            "dst": r.dst, "history": r.history, "ack": r.ack, "converged": r.converged,
-            "settled": r.settled, "done": r.done, "stamps": r.stamps, "holds": r.holds,
-            "age_s": r.age_s}) for r in rounds)
+        entries = tuple(trusted(ShareEntry, {name: getattr(r, name) for name in _ENTRY_FIELDS})
+                        for r in rounds)
         if state is None:
             return trusted(ShareBundle, {"step": first.step, "src": first.src,
                                          "entries": entries, "state_step": -1, "p": (),
@@ -264,10 +271,9 @@ class ShareBundle(Message):
         return [self._round(e) for e in self.entries if e.dst == robot]
 
     def _round(self, e: ShareEntry) -> ShareRound:
-        return trusted(ShareRound, {
-            "dst": e.dst, "history": e.history, "ack": e.ack, "converged": e.converged,
-            "settled": e.settled, "done": e.done, "stamps": e.stamps, "holds": e.holds,
-            "age_s": e.age_s, "step": self.step, "src": self.src})
+        values = {name: getattr(e, name) for name in _ENTRY_FIELDS}
+        values["step"], values["src"] = self.step, self.src
+        return trusted(ShareRound, values)
 
 
 

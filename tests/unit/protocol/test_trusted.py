@@ -10,8 +10,9 @@ from protocol.codec import Envelope, decode, encode
 from protocol.messages import RobotState, ShareBundle, ShareEntry, ShareRound, trusted
 
 ROUND = {"dst": 2, "history": ((0, (0.5, -1.25)), (1, (0.75, -1.0))), "ack": 0,
-         "converged": (True, False), "settled": False, "done": True, "stamps": (7, 7),
-         "holds": (5, 6, 7), "age_s": 0.05, "step": 7, "src": 1}
+         "ack_step": -1, "converged": (True, False), "settled": False, "done": True,
+         "stamps": (7, 7),
+         "holds": (5, 6, 7), "age_s": 0.05, "since": 3, "step": 7, "src": 1}
 
 
 def test_a_trusted_round_is_the_validated_one() -> None:
