@@ -210,7 +210,8 @@ late). ``converged[r]`` says row ``r`` had both residuals
     rows of the pair were built for (the sample's age bound plus the states' age): the ends
     trade rows only when it is the same too. ``since``: the first step of the sender's ADMM
     machine (a robot that lost the sim, or a restarted one, starts a fresh one): the rounds of
-    earlier steps a receiver keeps of the sender are only good while it is the same.
+    earlier steps a receiver keeps of the sender are only good while it is the same (a
+    withdrawal, which carries no rounds, says 0: no later than any).
     """
 
     step: int = Field(ge=0)
