@@ -131,8 +131,8 @@ async def test_a_forged_refusal_for_another_robot_does_not_stop_the_wait() -> No
     # control on robot 1's key: not robot 1's refusal.
     sc = _scenario(0.25)
     sim, _ = _sim(sc, (0.1, 0.0))
-    sim._step, sim._expected = 0, {0, 1}
+    sim.world.step, sim.world.expected = 0, {0, 1}
     forged = Outbound("robot/0", key=KEY).encode(
         Control(step=0, robot=1, u=(math.nan, 0.0), u_des=(0.0, 0.0)))
     sim.on_control_payload(forged, keys.robot_control(RUN, 1))
-    assert sim._missing() == [0, 1]
+    assert sim.world.missing() == [0, 1]
