@@ -1,22 +1,29 @@
-"""The in-memory reference: every robot's step machine and the sim's rules, no Zenoh, no
+"""The in-memory reference: every robot's step machine and the sim's world, no Zenoh, no
 processes, on a virtual clock.
 
-Each robot is an ``agent.step.RobotStep``, the very machine a robot process runs; the sim is
-reproduced here with the sim process's own rules (lock-step collection with braking for a
-missing control; in real time ``sim.latch`` at tick boundaries with ``sim.age``'s bound).
-Every receiving end applies the seeded channel model itself (``protocol.channel``), as in a run, so
-latency, drops, bursts, round timeouts, deadlines and missed ticks behave as in a real run but
-reproducibly, and a real-time run with faults can be replayed and debugged without processes.
+Each robot is an ``agent.step.RobotStep`` and the sim a ``sim.world.SimWorld``: the very
+machines the robot and sim processes run, so lock-step collection, the deadline, braking, the
+real-time latch and age bound, refused controls and resuming from a checkpoint are one copy of
+the rules. Every receiving end applies the seeded channel model itself
+(``protocol.channel``), as in a run, so latency, drops, bursts, round timeouts, deadlines and
+missed ticks behave as in a real run but reproducibly, and a real-time run with faults can be
+replayed and debugged without processes.
 
-Time: a discrete-event loop over the machines' timers, the sim's pending controls and, in real
-time, the tick boundaries ``k dt``. Computing costs no virtual time, so what a step costs here
-is what the network costs. Messages with no injected latency are delivered at once, in the
-order they were sent.
+Time: a discrete-event loop over the machines' timers (the world's: its controls in flight,
+its lock-step deadline or next real-time boundary). At an instant shared with anything else
+the world's step timer comes last: what arrives at a boundary is latched there. Messages with
+no injected latency are delivered at once, in the order they were sent. By default computing
+costs no virtual time, so what a step costs here is what the network costs; with ``compute``
+(``ComputeCost``: measured CPU time, or a cost per ADMM round) each robot is busy while it
+computes and its messages leave when it is done, which is what real processes at a given
+latency do.
 
-Lock-step: tick k goes to every robot; the sim integrates once every robot's control of step k
-arrived, or at ``LOCKSTEP_DEADLINE_FACTOR`` times the robots' step deadline (virtual), braking
-a missing one. Real time: tick k goes out at ``k dt``; controls reach the sim over the link
-``robot/i -> sim`` and are latched at the next boundary.
+Process faults (``InMemoryFaults``), played as the launcher and the sim process see them: a
+robot whose process dies (its token goes: the world brakes it, the others take it whole) and
+optionally a restarted process of it, controls that fail the sim's checks (signed: refused and
+braked at once; unsigned: dropped, so a lock-step world waits out its deadline), and a sim that
+dies after writing a tick's checkpoint and is restarted from it (the robots wait, then brake to
+rest). A run the world ends on an error of its own raises ``InMemoryRunFailed``.
 
 Every commit's shares are checked against the other end's: ``RunRecord.share_violation_mps2``
 is, per step, the worst amount by which a pair's two committed shares, or the committed controls
@@ -28,6 +35,7 @@ from __future__ import annotations
 import functools
 import heapq
 import itertools
+import math
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
@@ -40,7 +48,7 @@ from agent.admm import RobotAdmm, StepResult
 from agent.local_qp import COMMIT_FEASIBILITY_TOL_MPS2
 from agent.rows import HeldRows
 from agent.schedules import FormationSchedule
-from agent.step import RobotStep
+from agent.step import Output, RobotStep
 from coordinator.reference.central import (
     active_collision_rows,
     build_problem,
@@ -51,16 +59,20 @@ from coordinator.reference.central import (
     solve_central,
     solve_rows,
 )
+from coordinator.reference.compute import FREE, ComputeCost
 from protocol.arrays import FloatArray
-from protocol.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
-from protocol.dynamics import braking_mps2, disturbance_mps2, segment_min_distance, zoh_step
-from protocol.messages import Command, Control, RobotState, ShareBundle, Telemetry, Tick, pack
+from protocol.channel import ChannelModel
+from protocol.dynamics import segment_min_distance
+from protocol.messages import Command, Control, RobotState, ShareBundle, Telemetry, Tick
 from protocol.scenario import Scenario
 from protocol.sensing import Sensors
-from sim.age import AgeBound
-from sim.latch import RealtimeLatch, SimCounters
+from sim import checkpoint as ckpt
+from sim.world import Publish, SimWorld, Stepped
 
-LOCKSTEP_DEADLINE_FACTOR = 2.0  # as the sim process: robots' deadline plus commit and transport
+
+class InMemoryRunFailed(RuntimeError):
+    """The world ended the run on an error of its own (``sim.world``: a robot's controls
+    refused, or missing by the deadline, too many steps running)."""
 
 
 
@@ -123,42 +135,139 @@ class _Commit:
     status: str = ""  # the status the robot published with it (brake, fallback, ...)
 
 
+@dataclass(frozen=True, slots=True)
+class RobotLoss:
+    """Robot ``robot``'s process dies just before tick ``at_step`` goes out (its token goes
+    with it: the world brakes it, the others take its rows whole); with ``back_step``, a
+    restarted process of it joins just before tick ``back_step`` goes out."""
+
+    robot: int
+    at_step: int
+    back_step: int | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class RefusedControls:
+    """Robot ``robot``'s controls of steps ``from_step..to_step`` fail the sim's checks (a
+    non-finite number). ``signed``: the run has a key, so a lock-step world refuses them and
+    brakes the robot at once; unsigned (or real time) they are only dropped and counted."""
+
+    robot: int
+    from_step: int
+    to_step: int
+    signed: bool = True
+
+
+@dataclass(frozen=True, slots=True)
+class SimCrash:
+    """The sim dies after writing tick ``at_step``'s checkpoint, before publishing it; a
+    restarted sim resumes from that checkpoint ``down_s`` later (``sim.checkpoint``)."""
+
+    at_step: int
+    down_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class InMemoryFaults:
+    """Process faults of an in-memory run, on top of the channel model's link faults."""
+
+    robots: tuple[RobotLoss, ...] = ()
+    refused: tuple[RefusedControls, ...] = ()
+    sim_crashes: tuple[SimCrash, ...] = ()
+
+    def __bool__(self) -> bool:
+        return bool(self.robots or self.refused or self.sim_crashes)
+
+
+def _solves(robot: RobotStep) -> int:
+    return robot.machine.local.stats.solves + robot.machine.commit_qp.stats.solves
+
+
+_Call = Callable[[RobotStep, float], None]
+
+
 class InMemoryWorld:
-    """The robots' step machines and the sim on one virtual clock (see the module docstring)."""
+    """The robots' step machines and the sim's world on one virtual clock (see the module
+    docstring)."""
 
     def __init__(self, scenario: Scenario, channel: ChannelModel, *,
-                 max_rounds: int | None = None, realtime: bool = False) -> None:
+                 max_rounds: int | None = None, realtime: bool = False,
+                 faults: InMemoryFaults = InMemoryFaults(),
+                 commands: Sequence[Command] = (), seed: int | None = None,
+                 steps: int | None = None, compute: ComputeCost = FREE) -> None:
+        """``seed`` (default the scenario's) draws the world's disturbance; ``steps``
+        (default the scenario's) is how many steps the world runs; ``compute``: what a
+        robot's computing costs (``ComputeCost``)."""
         self.scenario = scenario
         self.channel = channel
         self.realtime = realtime
-        run_scenario = scenario.model_copy(update={"mode": "realtime" if realtime
-                                                   else "lockstep"})
+        self.faults = faults
+        self.commands = tuple(commands)
+        self.run_scenario = scenario.model_copy(update={"mode": "realtime" if realtime
+                                                        else "lockstep"})
+        self.max_rounds = max_rounds
+        self.compute = compute
+        n_robots = scenario.n_robots
+        self._busy_until = [0.0] * n_robots  # charged computing: when each robot is free
+        self._deferred: list[deque[_Call]] = [deque() for _ in range(n_robots)]
+        # Charged computing: outputs leaving when their computing is done (at, order, them).
+        self._released: list[tuple[float, int, list[Output]]] = []
+        self._order = itertools.count()
+        self.charged_s = 0.0  # the computing charged, every robot's (s of virtual time)
+        self._world_scenario = self.run_scenario.model_copy(update={
+            "seed": scenario.seed if seed is None else seed})
+        self._world_steps = steps
         self.commits: dict[int, dict[int, _Commit]] = {}  # step -> robot -> commit
-        self.robots = [RobotStep(i, run_scenario, channel=channel, max_rounds=max_rounds,
-                                 on_commit=self._record_commit) for i in range(scenario.n_robots)]
+        n = scenario.n_robots
+        self.robots = [self._new_robot(i, channel) for i in range(n)]
+        self.retired: list[RobotStep] = []  # machines of robots whose process died
+        self.down: set[int] = set()  # robots whose process is gone
+        self.down_at: dict[int, frozenset[int]] = {}  # step -> robots down at its tick
         self.now = 0.0
-        self.controls: dict[int, dict[int, Control]] = {}  # step -> robot -> control received
         self.telemetry: list[Telemetry] = []
-        self.counts = SimCounters()
+        self.rejected = 0  # controls the sim refused or dropped as failing its checks
         # (destination, message): bundles to their partners, states to every other robot.
         self._inflight: deque[tuple[int, ShareBundle | RobotState]] = deque()
-        # Real time: controls on their way to the sim (arrival, order, control).
-        self._to_sim: list[tuple[float, int, Control]] = []
-        self._order = itertools.count()
         self.sensors = Sensors(scenario.obstacles, scenario.fleet().sensing_range_m)
-        self._current_step = -1
-        self.latch = RealtimeLatch(scenario.n_robots, scenario.dt_s, AgeBound(scenario.dt_s),
-                                   lambda robot, v: self.braking(robot, v))
-        deadline_s = scenario.admm.step_deadline_s
-        if is_deterministic(run_scenario.mode, channel):
-            deadline_s = max(deadline_s, DETERMINISTIC_STEP_DEADLINE_S)
-        self.lockstep_deadline_s = LOCKSTEP_DEADLINE_FACTOR * deadline_s
+        self.world = self._new_world(channel, None)
+        self.stepped: dict[int, Stepped] = {}
+        # At each step's integration: this process's CPU time and OSQP's (s), cumulative.
+        self._cpu_at: dict[int, tuple[float, float]] = {}
+        self._cpu_start = (time.process_time(), self.solver_cpu_s())
+        self.final: Tick | None = None
+        self._checkpoint: ckpt.Checkpoint | None = None
+        self._sim_restart_at: float | None = None  # a crashed sim comes back then
+        self._crashed: set[int] = set()  # the SimCrash entries already played (by index)
+        for i, robot in enumerate(self.robots):
+            self._hear_everyone(robot, i)
+
+    def _new_robot(self, robot: int, channel: ChannelModel) -> RobotStep:
+        machine = RobotStep(robot, self.run_scenario, channel=channel,
+                            max_rounds=self.max_rounds, on_commit=self._record_commit)
+        for cmd in self.commands:
+            refused = machine.machine.apply_command(cmd)
+            if refused:
+                raise ValueError(f"command {cmd.name}: {refused}")
+        return machine
+
+    def _new_world(self, channel: ChannelModel, resume: ckpt.Checkpoint | None) -> SimWorld:
+        world = SimWorld(self._world_scenario, channel=channel, run="inmemory", resume=resume,
+                         steps=self._world_steps)
+        for i in range(self.scenario.n_robots):
+            if i not in self.down:
+                world.robot_alive(i, True, self.now)
+        return world
+
+    def _hear_everyone(self, robot: RobotStep, i: int) -> None:
+        """A robot's liveliness watch sees the tokens present: the sim's and the others'."""
+        robot.liveliness("sim", "0", True, self.now)
+        for j in range(len(self.robots)):
+            if j != i and j not in self.down:
+                robot.liveliness("robot", str(j), True, self.now)
 
     def braking(self, robot: int, v: FloatArray) -> FloatArray:
-        """The sim's braking control of ``robot`` (m/s^2, within its own bound), for a missing
-        control."""
-        sc = self.scenario
-        return braking_mps2(v, sc.nominal.kd_per_s, float(sc.fleet().u_max_mps2[robot]))
+        """The world's braking control of ``robot`` (m/s^2, within its own bound)."""
+        return self.world.braking(robot, v)
 
     def _record_commit(self, machine: RobotAdmm, result: StepResult) -> None:
         rows = {j: [(r.g, r.b) for r in pair.rows if r.kind == "collision"]
@@ -171,7 +280,48 @@ class InMemoryWorld:
     # ------------------------------------------------------------------ routing
 
     def _route(self, robot: RobotStep) -> None:
-        for out in robot.take_outputs():
+        self._route_outputs(robot.take_outputs())
+
+    def _call(self, i: int, call: _Call) -> None:
+        """Robot ``i`` handles one entry now; its outputs go out when its computing is done
+        (at once when computing costs nothing; while it is busy the entry waits)."""
+        robot = self.robots[i]
+        if not self.compute:
+            call(robot, self.now)
+            self._route(robot)
+            return
+        if self._busy_until[i] > self.now or self._deferred[i]:
+            self._deferred[i].append(call)
+            return
+        self._charged(i, call)
+
+    def _charged(self, i: int, call: _Call) -> None:
+        robot = self.robots[i]
+        solves, cpu0_s = _solves(robot), time.thread_time()
+        call(robot, self.now)
+        outputs = robot.take_outputs()
+        cost_s = self.compute.charge_s(time.thread_time() - cpu0_s, _solves(robot) - solves)
+        if cost_s <= 0.0:
+            self._route_outputs(outputs)
+            return
+        self.charged_s += cost_s
+        self._busy_until[i] = self.now + cost_s
+        heapq.heappush(self._released, (self.now + cost_s, next(self._order), outputs))
+
+    def _run_charged_work(self) -> None:
+        """Charged computing: the outputs whose computing is done, and the entries waiting
+        for a robot that is free again."""
+        while self._released and self._released[0][0] <= self.now:
+            _, _, outputs = heapq.heappop(self._released)
+            self._route_outputs(outputs)
+            self._drain()
+        for i in self._live():
+            while self._deferred[i] and self._busy_until[i] <= self.now:
+                self._charged(i, self._deferred[i].popleft())
+                self._drain()
+
+    def _route_outputs(self, outputs: Sequence[Output]) -> None:
+        for out in outputs:
             if isinstance(out, ShareBundle):
                 self._inflight.extend((dst, out) for dst in out.destinations())
             elif isinstance(out, RobotState):
@@ -181,78 +331,182 @@ class InMemoryWorld:
                 commit = self.commits.get(out.step, {}).get(out.robot)
                 if commit is not None and not commit.status:
                     commit.status = out.status
-                self._to_sim_link(out)
+                self._to_sim(out)
             else:
                 self.telemetry.append(out)
 
-    def _to_sim_link(self, ctl: Control) -> None:
-        if not self.realtime:  # lock-step: controls are the reliable control plane
-            self._sim_receives(ctl)
-            return
-        latency_s = self.channel.link(f"robot/{ctl.robot}", "sim").transmit()
-        if latency_s is None:
-            self.counts.dropped_injected += 1
-        else:
-            heapq.heappush(self._to_sim, (self.now + latency_s, next(self._order), ctl))
-
-    def _sim_receives(self, ctl: Control) -> None:
-        """A control reaches the sim: kept per step (the first of each robot), and in real
-        time handed to the latch."""
-        self.controls.setdefault(ctl.step, {}).setdefault(ctl.robot, ctl)
-        if self.realtime:
-            self.latch.take(ctl, self.now, self._current_step, self.counts)
+    def _to_sim(self, ctl: Control) -> None:
+        """A control reaches the sim (real time: the world's link takes it from here)."""
+        if self._sim_restart_at is not None:
+            return  # the sim is down: nobody hears it
+        for refused in self.faults.refused:
+            if refused.robot == ctl.robot and refused.from_step <= ctl.step <= refused.to_step:
+                self.rejected += 1
+                if refused.signed:
+                    self.world.refuse(ctl.robot, ctl.step, "non_finite",
+                                      "injected by the in-memory run", self.now)
+                return
+        self.world.receive_control(ctl, self.now)
 
     def _drain(self) -> None:
         while self._inflight:
             dst, msg = self._inflight.popleft()
-            robot = self.robots[dst]
+            if dst in self.down:
+                continue  # its process is gone
             if isinstance(msg, RobotState):
-                robot.receive_state(msg, self.now)
+                self._call(dst, functools.partial(_receive_state, msg))
             else:
-                robot.receive_share(msg, self.now)
-            self._route(robot)
+                self._call(dst, functools.partial(_receive_share, msg))
 
-    def _next_event(self) -> float | None:
-        times = [t for t in (r.get_timer() for r in self.robots) if t is not None]
-        if self._to_sim:
-            times.append(self._to_sim[0][0])
-        return min(times) if times else None
+    def _live(self) -> list[int]:
+        return [i for i in range(len(self.robots)) if i not in self.down]
 
-    def run_until(self, until_s: float, done: Callable[[], bool] = lambda: False) -> None:
-        """Run every event due by ``until_s`` (virtual), earliest first; the clock is then at
-        ``until_s``. With ``done``: stop as soon as it holds, the clock where it came true."""
-        while True:
-            if done():
-                return
-            at = self._next_event()
-            if at is None or at > until_s:
+    def _next_event(self) -> tuple[float, bool] | None:
+        """The next event's time, and whether it is the world's step timer (which, at an
+        instant shared with anything else, comes last: what arrives at a boundary is
+        latched there)."""
+        times = []
+        for i in self._live():
+            timer = self.robots[i].get_timer()
+            if timer is not None:
+                times.append(max(timer, self._busy_until[i]))
+            if self._deferred[i]:
+                times.append(self._busy_until[i])
+        if self._released:
+            times.append(self._released[0][0])
+        arrival = self.world.next_arrival_s()
+        if arrival is not None:
+            times.append(arrival)
+        if self._sim_restart_at is not None:
+            times.append(self._sim_restart_at)
+        other = min(times) if times else None
+        step = None if self._sim_restart_at is not None else self.world.step_timer_s()
+        if step is not None and (other is None or step < other):
+            return step, True
+        return None if other is None else (other, False)
+
+    def run(self, *, until_s: float = math.inf, to_end: bool = True) -> None:
+        """Run every event, earliest first: while the world is not finished (``to_end``), or
+        up to ``until_s`` (virtual; the clock is then there)."""
+        if not self.world.started and self._sim_restart_at is None:
+            self.world.start(self.now)  # every robot is there from the start
+        self._flush_world()
+        while not (to_end and self.world.finished and self._sim_restart_at is None):
+            event = self._next_event()
+            if event is None or event[0] > until_s:
                 break
+            at, is_step = event
             self.now = max(self.now, at)
-            while self._to_sim and self._to_sim[0][0] <= self.now:
-                _, _, ctl = heapq.heappop(self._to_sim)
-                self._sim_receives(ctl)
-            for robot in self.robots:
-                timer = robot.get_timer()
-                if timer is not None and timer <= self.now:
-                    robot.handle_timer(self.now)
-                    self._route(robot)
-                    self._drain()
-        self.now = max(self.now, until_s)
+            if is_step:
+                self.world.handle_timer(self.now)
+            elif self._sim_restart_at is not None and self._sim_restart_at <= self.now:
+                self._restart_sim()
+            else:
+                self.world.deliver_arrivals(self.now)
+                self._run_charged_work()
+                for i in self._live():
+                    timer = self.robots[i].get_timer()
+                    if timer is not None and timer <= self.now \
+                            and self._busy_until[i] <= self.now and not self._deferred[i]:
+                        self._call(i, _handle_timer)
+                        self._drain()
+            self._flush_world()
+        if math.isfinite(until_s):
+            self.now = max(self.now, until_s)
+
+    def _flush_world(self) -> None:
+        """Carry out what the world asked for: record its steps, publish its ticks."""
+        while outputs := self.world.take_outputs():
+            for out in outputs:
+                if isinstance(out, Stepped):
+                    self.stepped[out.step] = out
+                    self._cpu_at[out.step] = (time.process_time(), self.solver_cpu_s())
+                elif out.tick.final:
+                    self.final = out.tick  # the robots need not see it: the run is over
+                elif not self._tick_goes_out(out):
+                    return
+
+    def _tick_goes_out(self, out: Publish) -> bool:
+        """Tick ``out`` goes out (the process faults due at it first); False when the sim
+        died instead."""
+        step = out.tick.step
+        self._checkpoint = out.checkpoint
+        for index, crash in enumerate(self.faults.sim_crashes):
+            if crash.at_step == step and index not in self._crashed:
+                self._crash_sim(index, crash)
+                return False
+        for loss in self.faults.robots:
+            if loss.at_step == step and loss.robot not in self.down:
+                self._lose_robot(loss.robot)
+            elif loss.back_step == step and loss.robot in self.down:
+                self._restart_robot(loss.robot)
+        self.down_at[step] = frozenset(self.down)
+        for i in self._live():
+            self._call(i, functools.partial(_receive_tick, self.sensors.sample(out.tick, i)))
+            self._drain()
+        return True
+
+    # ------------------------------------------------------------------ process faults
+
+    def _lose_robot(self, lost: int) -> None:
+        self.down.add(lost)
+        self.world.robot_alive(lost, False, self.now)
+        for i in self._live():
+            self._call(i, functools.partial(_liveliness, "robot", str(lost), False))
+            self._drain()
+
+    def _restart_robot(self, back: int) -> None:
+        """A fresh process of ``back`` (its own channel model, as a new process draws)."""
+        self.retired.append(self.robots[back])
+        self.down.discard(back)
+        fresh = self._new_robot(back, ChannelModel(self.channel.network, self.channel.seed))
+        self.robots[back] = fresh
+        self._hear_everyone(fresh, back)
+        self.world.robot_alive(back, True, self.now)
+        for i in self._live():
+            if i != back:
+                self.robots[i].liveliness("robot", str(back), True, self.now)
+
+    def _crash_sim(self, index: int, crash: SimCrash) -> None:
+        self._crashed.add(index)
+        self.world.take_outputs()  # nothing more of the dead sim goes out
+        self._sim_restart_at = self.now + crash.down_s
+        for i in self._live():
+            self._call(i, functools.partial(_liveliness, "sim", "0", False))
+            self._drain()
+
+    def _restart_sim(self) -> None:
+        """A fresh sim process resumes from the last checkpoint (its own channel model)."""
+        assert self._checkpoint is not None
+        self._sim_restart_at = None
+        self.world = self._new_world(ChannelModel(self.channel.network, self.channel.seed),
+                                     self._checkpoint)
+        for i in self._live():
+            self._call(i, functools.partial(_liveliness, "sim", "0", True))
+            self._drain()
+        self.world.start(self.now)
+
+    def _per_step(self, n_steps: int, which: int) -> FloatArray:
+        out = np.zeros(n_steps)
+        before = self._cpu_start[which]
+        for k in range(n_steps):
+            now = self._cpu_at[k][which]
+            out[k], before = now - before, now
+        return out
+
+    def step_cpu_s(self, n_steps: int) -> FloatArray:
+        """Per step: this process's CPU time (s) from the previous step's integration to this
+        one's (every robot's machine and the world's rules)."""
+        return self._per_step(n_steps, 0)
+
+    def step_solver_cpu_s(self, n_steps: int) -> FloatArray:
+        """Per step, the same window's CPU time inside OSQP's compiled calls."""
+        return self._per_step(n_steps, 1)
 
     def solver_cpu_s(self) -> float:
         """CPU time (s) every robot's QPs have spent inside OSQP's compiled calls so far."""
         return sum(r.machine.local.stats.native_cpu_s + r.machine.commit_qp.stats.native_cpu_s
-                   for r in self.robots)
-
-    def has_every_control(self, step: int) -> bool:
-        return len(self.controls.get(step, {})) == self.scenario.n_robots
-
-    def publish(self, tick: Tick) -> None:
-        self._current_step = tick.step
-        for i, robot in enumerate(self.robots):
-            robot.receive_tick(self.sensors.sample(tick, i), self.now)
-            self._route(robot)
-            self._drain()
+                   for r in [*self.robots, *self.retired])
 
     # ------------------------------------------------------------------ checks
 
@@ -284,6 +538,26 @@ class InMemoryWorld:
         return max(worst, 0.0)
 
 
+def _receive_tick(tick: Tick, robot: RobotStep, now: float) -> None:
+    robot.receive_tick(tick, now)
+
+
+def _receive_state(state: RobotState, robot: RobotStep, now: float) -> None:
+    robot.receive_state(state, now)
+
+
+def _receive_share(bundle: ShareBundle, robot: RobotStep, now: float) -> None:
+    robot.receive_share(bundle, now)
+
+
+def _handle_timer(robot: RobotStep, now: float) -> None:
+    robot.handle_timer(now)
+
+
+def _liveliness(role: str, ident: str, alive: bool, robot: RobotStep, now: float) -> None:
+    robot.liveliness(role, ident, alive, now)
+
+
 def _row_miss(rows: list[tuple[FloatArray, float]], du: FloatArray) -> float:
     """How far (m/s^2) ``g.(u_i - u_j) >= b`` misses for the worst of ``rows``, beyond the
     commit's feasibility tolerance (<= 0: every row holds)."""
@@ -295,13 +569,17 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
                  compare_central: bool = False, seed: int | None = None,
                  channel: ChannelModel | None = None, steps: int | None = None,
                  commands: Sequence[Command] = (), realtime: bool | None = None,
-                 compare_held: bool = False) -> RunRecord:
+                 compare_held: bool = False,
+                 faults: InMemoryFaults = InMemoryFaults(),
+                 compute: ComputeCost = FREE) -> RunRecord:
     """Run ``scenario`` end to end in one process; deterministic for a given seed.
 
     ``realtime``: simulated real time (default: the scenario's mode). ``commands`` are runtime
     formation/goal commands (each names its ``at_step``), delivered to every robot before the
-    run starts, as a reliable command channel would. ``compare_central``: every step's gap
-    to the full-information central QP and to the QP of the rows the robots held
+    run starts, as a reliable command channel would. ``faults``: robots lost (and restarted),
+    controls refused, sim crashes resumed from their checkpoint. ``compute``: what a robot's
+    computing costs in virtual time (``ComputeCost``; default nothing). ``compare_central``: every
+    step's gap to the full-information central QP and to the QP of the rows the robots held
     (``held_gap``); ``compare_held``: the latter alone."""
     wall0 = time.perf_counter()
     n, dim, dt = scenario.n_robots, scenario.dim, scenario.dt_s
@@ -309,18 +587,19 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
     run_seed = scenario.seed if seed is None else seed
     channel = channel or ChannelModel(scenario.network, run_seed)
     is_realtime = scenario.mode == "realtime" if realtime is None else realtime
-    world = InMemoryWorld(scenario, channel, max_rounds=max_rounds, realtime=is_realtime)
+    world = InMemoryWorld(scenario, channel, max_rounds=max_rounds, realtime=is_realtime,
+                          faults=faults, commands=commands, seed=run_seed, steps=n_steps,
+                          compute=compute)
     schedule = FormationSchedule(scenario)
     for cmd in commands:
-        for r in world.robots:
-            refused = r.machine.apply_command(cmd)
-            if refused:
-                raise ValueError(f"command {cmd.name}: {refused}")
         schedule.apply_command(cmd.name, dict(cmd.args), scenario.dt_s)
-    p, v = scenario.initial_state()
-    ps, vs = [p.copy()], [v.copy()]
+    world.run(to_end=True)
+    if is_realtime:  # the last step's commits (they come after its tick, by the tick latency)
+        world.run(to_end=False, until_s=((n_steps - 1) * dt + dt - 1e-12) + dt)
+    ended = world.world.end_reason
+    if ended != "completed":
+        raise InMemoryRunFailed(ended)
     us, udes = np.zeros((n_steps, n, dim)), np.zeros((n_steps, n, dim))
-    applied = np.zeros((n_steps, n, dim))
     rounds = np.zeros((n_steps, n), dtype=np.int64)
     primal = np.zeros((n_steps, n))
     status = np.empty((n_steps, n), dtype="<U10")
@@ -329,55 +608,28 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
     gaps = np.full(n_steps, np.nan)
     held_gaps = np.full(n_steps, np.nan)
     violations = np.zeros(n_steps)
-    u_applied_prev: FloatArray | None = None
-    u_latched = np.zeros((n, dim))
-    source = [-1] * n
-    everyone = set(range(n))
-    step_cpu = np.zeros(n_steps)
-    solver_cpu = np.zeros(n_steps)
-    solver_before_s = world.solver_cpu_s()
+    stepped = [world.stepped[k] for k in range(n_steps)]
+    ps = [s.p_m for s in stepped]
+    vs = [s.v_mps for s in stepped]
+    assert world.final is not None
+    ps.append(np.asarray(world.final.p, dtype=np.float64).reshape(n, dim))
+    vs.append(np.asarray(world.final.v, dtype=np.float64).reshape(n, dim))
+    applied = np.stack([s.u_applied_mps2 for s in stepped]) if n_steps else \
+        np.zeros((0, n, dim))
     for k in range(n_steps):
-        cpu0_s = time.process_time()
-        t_s = k * dt
-        if is_realtime:
-            world.run_until(t_s)
-            if k > 0:
-                u_latched = world.latch.latch(k, world.now, v, u_latched, source, everyone,
-                                              world.counts)
-            bound = world.latch.publish(k, world.now)
-            world.publish(_tick(scenario, k, p, v, u_applied_prev, bound))
-            world.run_until(t_s + dt - 1e-12)  # what arrives at t_{k+1} is latched there
-            u = u_latched.copy()
-        else:
-            world.publish(_tick(scenario, k, p, v, u_applied_prev, 0.0))
-            got = world.controls.setdefault(k, {})
-            world.run_until(world.now + world.lockstep_deadline_s,
-                            functools.partial(world.has_every_control, k))
-            u = np.stack([np.asarray(got[i].u, dtype=np.float64) if i in got
-                          else world.braking(i, v[i]) for i in range(n)])
-        u_world = u + disturbance_mps2(run_seed, k, n, dim, scenario.disturbance.max_mps2)
-        applied[k] = u_world
-        u_applied_prev = u_world
-        dmin[k] = segment_min_distance(p, v, u_world, dt) if n > 1 else np.inf
-        p, v = zoh_step(p, v, u_world, dt)
-        ps.append(p.copy())
-        vs.append(v.copy())
-        world.controls.pop(k - 2, None)
-        step_cpu[k] = time.process_time() - cpu0_s
-        solver_now_s = world.solver_cpu_s()
-        solver_cpu[k], solver_before_s = solver_now_s - solver_before_s, solver_now_s
-    if is_realtime:  # the last step's commits (they come after its tick, by the tick latency)
-        world.run_until(world.now + scenario.dt_s)
-    for k in range(n_steps):
+        dmin[k] = segment_min_distance(ps[k], vs[k], applied[k], dt) if n > 1 else np.inf
         commits = world.commits.get(k, {})
+        down = world.down_at.get(k, frozenset())
         for i in range(n):
             c = commits.get(i)
-            if c is None:  # real time: the robot never committed this step (a skipped tick)
-                us[k, i], udes[k, i], status[k, i] = applied[k, i], applied[k, i], "held"
+            if c is None:  # real time: the robot never committed this step (a skipped tick);
+                # a robot whose process was gone: no control at all
+                us[k, i], udes[k, i] = applied[k, i], applied[k, i]
+                status[k, i] = "missing" if i in down else "held"
                 continue
             us[k, i], udes[k, i] = c.result.u, c.result.u_des
             rounds[k, i], primal[k, i] = c.result.rounds, c.result.primal_residual_mps2
-            status[k, i] = c.status
+            status[k, i] = c.status or c.result.status  # its control still on its way
         violations[k] = world.share_violation_mps2(k)
         problem = build_problem(scenario, k * dt, ps[k], vs[k], schedule)
         active[k] = active_collision_rows(problem)
@@ -387,11 +639,17 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
             gaps[k] = optimality_gap(cost, central.cost)
         if (compare_central or compare_held) and len(commits) == n:
             held_gaps[k] = _held_gap(scenario, us[k], [commits[i] for i in range(n)])
-    sent = sum(r.sent for r in world.robots)
-    received = sum(r.received for r in world.robots)
-    dropped = sum(r.dropped for r in world.robots) + world.counts.dropped_injected
-    sim_counts = {"held": world.counts.held, "braked": world.counts.braked,
-                  "late": world.counts.late, "stale": world.counts.stale} if is_realtime else {}
+    machines = [*world.robots, *world.retired]
+    sent = sum(r.sent for r in machines)
+    received = sum(r.received for r in machines)
+    counts = world.world.counters
+    dropped = sum(r.dropped for r in machines) + counts.dropped_injected
+    sim_counts = {"held": counts.held, "braked": counts.braked,
+                  "late": counts.late, "stale": counts.stale} if is_realtime else {}
+    if faults:
+        sim_counts |= {"held": counts.held, "braked": counts.braked, "late": counts.late,
+                       "stale": counts.stale, "refused": counts.refused,
+                       "resumed": counts.resumed, "rejected": world.rejected}
     return RunRecord(
         scenario=scenario, t=np.arange(n_steps + 1, dtype=np.float64) * dt,
         p=np.stack(ps), v=np.stack(vs),
@@ -399,8 +657,9 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
         min_pair_distance=dmin, active_collision_rows=active, optimality_gap=gaps,
         messages={"sent": sent, "received": received, "dropped_injected": dropped},
         wall_time_s=time.perf_counter() - wall0, u_applied=applied, commands=tuple(commands),
-        share_violation_mps2=violations, sim_counts=sim_counts, step_cpu_s=step_cpu,
-        held_gap=held_gaps, solver_cpu_s=solver_cpu,
+        share_violation_mps2=violations, sim_counts=sim_counts,
+        step_cpu_s=world.step_cpu_s(n_steps), held_gap=held_gaps,
+        solver_cpu_s=world.step_solver_cpu_s(n_steps),
     )
 
 
@@ -410,10 +669,3 @@ def _held_gap(scenario: Scenario, u: FloatArray, commits: list[_Commit]) -> floa
     central = solve_rows(scenario, problem)
     cost = rows_cost(u, problem, scenario.safety.formation_slack_weight)
     return optimality_gap(cost, central.cost)
-
-
-def _tick(scenario: Scenario, step: int, p: FloatArray, v: FloatArray,
-          u_applied: FloatArray | None, age_bound_s: float) -> Tick:
-    return Tick(step=step, t_s=step * scenario.dt_s, n_robots=scenario.n_robots,
-                dim=scenario.dim, p=pack(p), v=pack(v),
-                u_applied=() if u_applied is None else pack(u_applied), age_bound_s=age_bound_s)
