@@ -595,14 +595,18 @@ class SafeformRun:
         return RunResult(outcome=outcome, record=record)
 
     async def _in_memory(self) -> RunResult:
+        from coordinator.reference.compute import FREE, ComputeCost
         from coordinator.reference.inmemory import run_inmemory
         from coordinator.reference.replay import record_inmemory
 
         assert self._feed is not None
         feed = self._feed
         prepared = self.prepared
+        cost = prepared.request.compute_cost
+        compute = FREE if cost is None else ComputeCost.parse(cost)
         try:
-            reference = await asyncio.to_thread(run_inmemory, prepared.effective)
+            reference = await asyncio.to_thread(run_inmemory, prepared.effective,
+                                                compute=compute)
             await asyncio.to_thread(
                 record_inmemory, reference, prepared.out_dir,
                 scenario_path=str(prepared.path), run_id=prepared.run_id,

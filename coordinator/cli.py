@@ -207,6 +207,11 @@ def run(
         "--in-memory", help="run everything in this process on a virtual clock: the robots' "
         "own step machines, the sim's rules and the seeded faults, no Zenoh; reproducible, "
         "also in real-time mode")] = False,
+    compute_cost: Annotated[str | None, typer.Option(
+        "--compute-cost", metavar="none|measured|MS",
+        help="--in-memory: charge each robot's computing in virtual time: 'measured' (its "
+        "CPU time; machine-dependent) or MS milliseconds per ADMM round (reproducible); "
+        "default none")] = None,
     allow_unsafe_start: Annotated[bool, typer.Option(
         "--allow-unsafe-start", help="run a scenario whose start is outside a barrier's safe "
         "set (robots too close or closing too fast, inside an obstacle), e.g. to study "
@@ -252,7 +257,8 @@ def run(
         seed=seed, mode=None if mode is None else _MODES[mode], drop=drop,
         latency_ms=latency_ms, router=router, run_id=run_id, timeout_s=timeout_s,
         no_launch=no_launch, restart_crashed=restart_crashed, key_file=key_file,
-        zenoh_config=zenoh_config, in_memory=in_memory, allow_unsafe_start=allow_unsafe_start,
+        zenoh_config=zenoh_config, in_memory=in_memory, compute_cost=compute_cost,
+        allow_unsafe_start=allow_unsafe_start,
         central_steps=_central_steps(central_steps), record_admm=record_admm,
         scene_hz=scene_hz, hosts=hosts, partition=tuple(partition or ()),
         router_restart=tuple(router_restart or ()))
@@ -275,7 +281,8 @@ def run(
     try:
         if in_memory:
             outcome, worst_share_mps2 = _run_in_memory(prepared.effective, path, out_dir, rid,
-                                                       central, scene_hz, live=view)
+                                                       central, scene_hz, live=view,
+                                                       compute_cost=compute_cost)
             _print_summary(console, outcome)
             console.print(f"  committed shares: worst row miss {worst_share_mps2:.2e} m/s^2",
                           highlight=False, markup=False)
@@ -440,14 +447,17 @@ def router(
 
 def _run_in_memory(scenario: Scenario, path: Path, out_dir: Path, run_id: str,
                    central_steps: CentralSteps, scene_hz: float | None = None, *,
-                   live: LiveView | None = None) -> tuple[RunOutcome, float]:
+                   live: LiveView | None = None,
+                   compute_cost: str | None = None) -> tuple[RunOutcome, float]:
     """``safeform run --in-memory``: the in-memory reference, recorded like a real run; also
     returns the worst miss of a collision row by committed shares (m/s^2, 0 when safe). With
     a live view the record is replayed at the sim's pace (``record_inmemory(paced=)``)."""
+    from coordinator.reference.compute import FREE, ComputeCost
     from coordinator.reference.inmemory import run_inmemory
     from coordinator.reference.replay import record_inmemory
 
-    record = run_inmemory(scenario)
+    compute = FREE if compute_cost is None else ComputeCost.parse(compute_cost)
+    record = run_inmemory(scenario, compute=compute)
     record_inmemory(record, out_dir, scenario_path=str(path), run_id=run_id,
                     central_steps=central_steps, scene_hz=scene_hz, live=live,
                     paced=live is not None)

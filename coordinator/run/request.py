@@ -19,6 +19,7 @@ from pathlib import Path
 
 from agent.start_check import describe, start_violations
 from coordinator.analysis.sampling import DEFAULT_CENTRAL_STEPS, CentralSteps, parse_central_steps
+from coordinator.reference.compute import ComputeCost
 from coordinator.run.launcher import LaunchOptions
 from coordinator.run.netplan import (
     Partition,
@@ -65,6 +66,9 @@ class RunRequest:
     key_file: Path | None = None  # default: $SAFEFORM_KEY, or unsigned
     zenoh_config: Path | None = None
     in_memory: bool = False
+    # In memory: what a robot's computing costs in virtual time ("none", "measured", or ms
+    # per ADMM round: ``coordinator.reference.compute.ComputeCost``); None: nothing.
+    compute_cost: str | None = None
     allow_unsafe_start: bool = False
     central_steps: CentralSteps = DEFAULT_CENTRAL_STEPS
     record_admm: bool = False
@@ -165,6 +169,14 @@ def _check_options(r: RunRequest) -> None:
     if r.hosts and (r.in_memory or r.router is not None or r.no_launch):
         raise RunRequestError("--hosts starts its own router and every process: it takes "
                               "none of --in-memory, --router, --no-launch")
+    if r.compute_cost is not None:
+        if not r.in_memory:
+            raise RunRequestError("--compute-cost charges the robots' computing in an "
+                                  "--in-memory run: a run of processes pays its own")
+        try:
+            ComputeCost.parse(r.compute_cost)
+        except ValueError as err:
+            raise RunRequestError(f"--compute-cost: {err}") from None
     if r.in_memory and (r.router is not None or r.no_launch or r.restart_crashed
                         or r.key_file is not None or r.zenoh_config is not None
                         or r.record_admm):
