@@ -1,7 +1,7 @@
 """The state-age bound the sim announces in every real-time tick (``Tick.age_bound_s``), and
 the latching rule that makes it true. Pure: numbers in, numbers out, no clock.
 
-Real time (``sim.node``): tick k carries the state at ``t_k = k dt``. A robot's control for
+Real time (``sim.world``): tick k carries the state at ``t_k = k dt``. A robot's control for
 step k reaches the sim after its *control delay* ``delta``: the tick's own delivery, the
 robot's ADMM rounds and commit, and the control's delivery. The sim applies (latches) a control
 only at a tick boundary, the first one at or after its arrival, so over every step each robot's

@@ -1,8 +1,9 @@
 """The real-time sim's control latch, pure: which control acts on each robot over each step,
 and the sim's counters (``SimCounters``).
 
-``sim.node`` (wall clock) and ``coordinator.reference.inmemory`` (virtual clock) both run it, so a
-simulated real-time run applies controls exactly as the sim process does. The rule (see
+``sim.world`` runs it, and the sim process (wall clock) and ``coordinator.reference.inmemory``
+(virtual clock) both drive that world, so a simulated real-time run applies controls exactly
+as the sim process does. The rule (see
 ``sim.age`` for the bound): at boundary ``t_k`` each robot's newest control that arrived since
 the last boundary takes effect, if the state it was computed from is no older than the bound
 its tick announced, else it is dropped as ``late``. A robot with no new control keeps its last
