@@ -110,6 +110,9 @@ class RunRecord:
     # Per step: the gap to the central QP of the rows the robots held (``central.solve_held``,
     # like for like); nan where not computed or where a robot did not commit.
     held_gap: FloatArray = field(default_factory=lambda: np.zeros(0))
+    # Per tick (T+1): the state-age bound it announced (s; real time, ``sim.age``; 0 in
+    # lock-step and on the final tick).
+    age_bound_s: FloatArray = field(default_factory=lambda: np.zeros(0))
 
     def final_goal_error_m(self) -> float:
         """See ``coordinator.analysis.summary.final_goal_error_m``."""
@@ -223,6 +226,7 @@ class InMemoryWorld:
         self.retired: list[RobotStep] = []  # machines of robots whose process died
         self.down: set[int] = set()  # robots whose process is gone
         self.down_at: dict[int, frozenset[int]] = {}  # step -> robots down at its tick
+        self.age_bound_s: dict[int, float] = {}  # step -> the bound its tick announced
         self.now = 0.0
         self.telemetry: list[Telemetry] = []
         self.rejected = 0  # controls the sim refused or dropped as failing its checks
@@ -441,6 +445,7 @@ class InMemoryWorld:
             elif loss.back_step == step and loss.robot in self.down:
                 self._restart_robot(loss.robot)
         self.down_at[step] = frozenset(self.down)
+        self.age_bound_s[step] = out.tick.age_bound_s
         for i in self._live():
             self._call(i, functools.partial(_receive_tick, self.sensors.sample(out.tick, i)))
             self._drain()
@@ -660,6 +665,7 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
         share_violation_mps2=violations, sim_counts=sim_counts,
         step_cpu_s=world.step_cpu_s(n_steps), held_gap=held_gaps,
         solver_cpu_s=world.step_solver_cpu_s(n_steps),
+        age_bound_s=np.array([world.age_bound_s.get(k, 0.0) for k in range(n_steps)] + [0.0]),
     )
 
 

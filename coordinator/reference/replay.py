@@ -3,7 +3,8 @@
 ``record_inmemory`` turns a ``coordinator.reference.inmemory.RunRecord`` into the ``run.mcap`` +
 ``summary.json`` a distributed run writes, by feeding the recorder the Tick, Control and
 Telemetry messages the sim and the robots would have sent: ticks carry the states and the
-acceleration the world applied (``record.u_applied``, control plus any disturbance), controls
+acceleration the world applied (``record.u_applied``, control plus any disturbance) and the
+age bound each announced (``record.age_bound_s``, 0 for a record without it), controls
 the robots' committed ``record.u`` and nominal ``record.u_des``. Everything downstream
 (``load_run``, ``safeform report``, the exports) then reads both kinds of run the same way.
 
@@ -21,7 +22,7 @@ What the in-memory record does not carry is recorded as unknown or zero, never i
   warning event says they were left out.
 
 The sim's counters (``record.sim_counts``: held, braked, late, stale controls; kept in real
-time only) go to the summary as the sim process's do, for ``fallback_fraction``; in lock-step a
+time, and with process faults) go to the summary as the sim process's do, for ``fallback_fraction``; in lock-step a
 control a robot never committed is braked and shows as that robot-step's status.
 
 Receive times: tick k is "received" at ``t0_ns + t_k`` (sim time in ns), so the MCAP plays back
@@ -104,6 +105,8 @@ def record_inmemory(record: RunRecord, out_dir: Path, *, scenario_path: str | No
             recorder.on_tick(Tick(step=k, t_s=float(record.t[k]), n_robots=n, dim=dim,
                                   p=pack(record.p[k]), v=pack(record.v[k]),
                                   u_applied=pack(applied[k - 1]) if k else (),
+                                  age_bound_s=float(record.age_bound_s[k])
+                                  if len(record.age_bound_s) == n_steps + 1 else 0.0,
                                   final=k == n_steps), t_ns)
             if k == n_steps:
                 break
