@@ -174,8 +174,12 @@ class SimNode:
             return
         ctl = env.body
         assert isinstance(ctl, Control)
+        taken = self.counters.received
         self.world.receive_control(ctl, self.loop.time())
-        self._wake.set()
+        # Real time: the world's timer may be sooner now. Lock-step: only a control the world
+        # took is progress; a repeat answering a re-published tick does not put off the next.
+        if self.mode == "realtime" or self.counters.received != taken:
+            self._wake.set()
 
     def _maybe_refused(self, rejection: Rejection | None,
                        owners: tuple[str, ...] | None) -> None:
