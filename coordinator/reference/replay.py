@@ -22,8 +22,9 @@ What the in-memory record does not carry is recorded as unknown or zero, never i
   warning event says they were left out.
 
 The sim's counters (``record.sim_counts``: held, braked, late, stale controls; kept in real
-time, and with process faults) go to the summary as the sim process's do, for ``fallback_fraction``; in lock-step a
-control a robot never committed is braked and shows as that robot-step's status.
+time, and with process faults) go to the summary as the sim process's do, for
+``fallback_fraction``; in lock-step a control a robot never committed is braked and shows as
+that robot-step's status.
 
 Receive times: tick k is "received" at ``t0_ns + t_k`` (sim time in ns), so the MCAP plays back
 in Foxglove at sim speed; a step's controls and telemetry carry the same time.
