@@ -1,7 +1,8 @@
 """``safeform run --hosts`` for real: every process in its own network namespace, linked to
 the router's by a veth, faults on those links (issue 15).
 
-- A lock-step paper scenario across namespaces equals the loopback run to 1e-9.
+- A lock-step paper scenario across namespaces equals the in-memory reference to 1e-9, as the
+  loopback run does: the namespaces change nothing.
 - A 1 s partition of a robot in a real-time run: zero collisions, the robot's controls stop
   reaching the sim and come back, the summary's ``faults`` lists it.
 - A router restart (killed and started again on the same address): the run completes.
@@ -44,10 +45,10 @@ from coordinator.testing.asserts import assert_completed, assert_safe
 from coordinator.testing.plugin import RunFactory
 from protocol.scenario_toml import with_duration
 from tests.integration.harness import (
-    REPRODUCTION_TOLERANCE_M,
     SCENARIOS,
     CoordinatorProcess,
     Launcher,
+    assert_reproduces_reference,
     ex3_morph_early,
     group_alive,
     pid_alive,
@@ -122,23 +123,20 @@ async def _hosts_run(launcher: Launcher, name: str, scenario: Path,
 
 async def test_a_lockstep_run_across_namespaces_equals_the_loopback_run(
         launcher: Launcher, tmp_path: Path) -> None:
+    """Compared with the in-memory reference, which every lock-step loopback run reproduces
+    to the same tolerance (test_distributed_run; test_security and test_flood on this very
+    cut): equal to it, the run across namespaces equals the loopback run, without starting
+    a loopback run of its own for it."""
     # The morph from 0.5 s, cut at 1 s: collision rows bind at steps 11-14.
     scenario = ex3_morph_early(0.5, 1.0, tmp_path / "ex3_morph_0.5s.toml")
-    code, loop_coord = await launcher.run("loopback", str(scenario), "--no-report",
-                                          timeout_s=RUN_TIMEOUT_S)
-    assert code == 0, loop_coord.output
     code, coord = await _hosts_run(launcher, "hosts", scenario)
     assert code == 0, coord.output
     router_log = (coord.out_dir / "logs" / "router.log").read_text()
     assert "router listening on tcp/10.77.0.1:7447" in router_log
-    on_loopback, across = load_run(loop_coord.out_dir), load_run(coord.out_dir)
-    assert across.n_steps == on_loopback.n_steps == 20
+    across = load_run(coord.out_dir)
+    assert across.n_steps == 20
     assert bool(across.tick_received.all())
-    worst = float(np.max(np.abs(across.p - on_loopback.p)))
-    assert worst <= REPRODUCTION_TOLERANCE_M, f"positions differ by up to {worst:.3g} m"
-    np.testing.assert_allclose(across.u[:-1], on_loopback.u[:-1], rtol=0,
-                               atol=REPRODUCTION_TOLERANCE_M)
-    assert np.array_equal(across.rounds[:-1], on_loopback.rounds[:-1])
+    assert_reproduces_reference(across)  # positions, accelerations and round counts
     assert int(np.nanmax(across.rounds[:-1])) > 2, "no hard step: the test proves little"
 
 
