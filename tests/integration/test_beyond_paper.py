@@ -2,12 +2,14 @@
 disturbances, a fleet of robots that differ and robots that sense their obstacles (issue 25),
 each a ``safeform run`` in lock-step over Zenoh on loopback.
 
-Each scenario runs cut to its first ``CUT_S`` seconds (random_start_proximity to
-``PROXIMITY_CUT_S``): enough for every feature to be on the wire (obstacle rows, proximity
-coupling changing as the robots gather, 3D vectors, goals, the sim's disturbance), and the run
-must reproduce the in-memory reference of the same cut to 1e-9 at every tick. The
-full-length outcomes (goals reached, obstacles never touched, the formation recovered) are the
-reference's, tested in tests/unit/coordinator/reference/test_beyond_paper_scenarios.py.
+Each scenario runs cut to its first seconds (``CUTS``, else ``CUT_S``): enough for every
+feature to be on the wire (obstacle rows built, proximity coupling changing as the robots
+gather, 3D vectors, goals, the sim's disturbance, pairs of different robots binding, sensed
+obstacles), and the run must reproduce the in-memory reference of the same cut to 1e-9 at
+every tick. Four of them travel freely through their cuts (``FREE_TRAVEL_CUT_S``: their
+obstacles come later), so no row binds there. The full-length outcomes (goals reached,
+obstacles never touched, the formation recovered) are the reference's, tested in
+tests/unit/coordinator/reference/test_beyond_paper_scenarios.py.
 """
 
 from __future__ import annotations
@@ -28,12 +30,20 @@ pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
 
 RUN_TIMEOUT_S = 150.0
 CUT_S = 3.0
+# corridor, moving_obstacle, formation_3d and disturbed_morph travel freely through their first
+# 60 steps (the in-memory reference: no committed control differs from its nominal one, one
+# ADMM round a step, no collision row): what a 3 s cut of them puts on the wire (obstacle rows
+# built and never binding, 3D vectors, the disturbance added at every step) a 1 s cut puts
+# there too, in 20 steps instead of 60.
+FREE_TRAVEL_CUT_S = 1.0
 # random_start_proximity's eight robots gather from random places with rows binding at every
 # step (30 ADMM rounds each): its 3 s cut cost twice the others. The coupling changes at steps
 # 3, 25, 30, 34 and 44 (agent.coupling on the reference's states); 35 steps hold four of those.
 PROXIMITY_CUT_S = 1.75
 MIN_COUPLING_CHANGES = 3
-CUTS = {"random_start_proximity": PROXIMITY_CUT_S}
+CUTS = {"random_start_proximity": PROXIMITY_CUT_S,
+        **dict.fromkeys(("corridor", "moving_obstacle", "formation_3d", "disturbed_morph"),
+                        FREE_TRAVEL_CUT_S)}
 # goal_swap_mixed's pairs of different robots bind from step 31 (the carriers close in first):
 # 50 steps hold 20 binding ones.
 MIXED_CUT_S = 2.5
