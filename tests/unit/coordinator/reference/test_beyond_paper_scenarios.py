@@ -24,9 +24,12 @@ from tests.support import reference_run
 SCENARIOS = Path(__file__).resolve().parents[4] / "scenarios"
 
 
-# Steps run where the scenario's own length only holds still at the end: the goal swap's
-# robots are all at their goals from step 291 of 600 (measured) and stay there.
-STEPS = {"goal_swap_8": 400}
+# Steps run where the scenario's own length only holds still at the end (measured on the full
+# runs, every robot at rest to 1e-3 m/s from the step given): the goal swap's robots are all at
+# their goals from step 291 of 600; the 3D formation at rest from step 395 of 520 (on goal and
+# in shape to 0.05 m from 331, its last collision row at 235); the random start's from 486 of
+# 600 (in shape to 0.05 m from about 200, its last collision row at 104).
+STEPS = {"goal_swap_8": 400, "formation_3d": 420, "random_start_proximity": 500}
 
 
 @cache
