@@ -88,12 +88,14 @@ def test_an_obstacle_appearing_at_the_edge_of_range_is_never_hit(
         infeasible += result.status != "ok"
         u = result.u[None, :]
         assert float(np.linalg.norm(u)) <= u_max * (1 + 1e-6)
-        for m in range(SUBSTEPS + 1):
-            tau = dt_s * m / SUBSTEPS
-            q = p[0] + v[0] * tau + 0.5 * u[0] * tau * tau
-            gap = float(np.linalg.norm(q - disc_centre_m(obstacle, t + tau))) \
-                - obstacle_radius_m - radius_m
-            worst = min(worst, gap)
+        # Every instant of the step at once (a column of times): the body's path and the
+        # disc's centre, which moves at constant velocity, so is affine in time.
+        tau = dt_s * np.arange(SUBSTEPS + 1)[:, None] / SUBSTEPS
+        q = p[0] + v[0] * tau + 0.5 * u[0] * tau * tau
+        centre_start, centre_end = disc_centre_m(obstacle, t), disc_centre_m(obstacle, t + dt_s)
+        centres = centre_start + (centre_end - centre_start) * (tau / dt_s)
+        gaps = np.linalg.norm(q - centres, axis=1) - obstacle_radius_m - radius_m
+        worst = min(worst, float(gaps.min()))
         # The cap holds at every instant of the step (the speed is largest at an end), to
         # the solver's tolerance.
         assert float(np.linalg.norm(v[0] + u[0] * dt_s)) \
