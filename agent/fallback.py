@@ -35,6 +35,9 @@ from protocol.dynamics import zoh_step
 from protocol.messages import ShareRound
 
 REST_SPEED_MPS = 0.05
+# A committed control this far (m/s^2, any component) from the braking nominal is the rows'
+# doing, not the QP's tolerance.
+REST_OVERRIDE_MPS2 = 1e-3
 REST_BRAKE_MAX_S = 3.0  # long enough to stop from 2 m/s at kd = 2.8 1/s (e^-8.4 of it left)
 
 
@@ -94,8 +97,9 @@ def withdrawal(robot: int, step: int, others: Sequence[int]) -> list[ShareRound]
 
 @dataclass
 class RestBrake:
-    """Brake-to-rest after the sim came back: active for at most ``max_steps`` steps and only
-    while the robot is faster than ``rest_speed_mps``."""
+    """Brake-to-rest after the sim came back: active for at most ``max_steps`` steps, only
+    while the robot is faster than ``rest_speed_mps``, and until its rows move it off the
+    braking nominal (``overridden``)."""
 
     max_steps: int
     rest_speed_mps: float = REST_SPEED_MPS
@@ -107,6 +111,13 @@ class RestBrake:
 
     def start(self) -> None:
         self.steps_left = self.max_steps
+
+    def overridden(self) -> None:
+        """Its committed control was not the braking nominal: its rows move it (a formation
+        row drags it after neighbours at rest and on their way again). Braking on would only
+        fight them; it held two of five robots of example 3 off their formation to the end of
+        a run whose sim was resumed."""
+        self.steps_left = 0
 
     @property
     def active(self) -> bool:

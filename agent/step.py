@@ -751,6 +751,9 @@ class RobotStep:
             machine.abort()
         result = machine.commit()
         self.phase = Phase.IDLE
+        if self.rest_brake.active and float(np.max(np.abs(result.u - result.u_des))) \
+                > fallback.REST_OVERRIDE_MPS2:
+            self.rest_brake.overridden()
         if self._on_commit is not None:
             self._on_commit(machine, result)
         status = control_status(result.status)

@@ -106,3 +106,12 @@ def test_braking_control_is_minus_kd_v_within_u_max() -> None:
     np.testing.assert_allclose(u[0], [-0.2, 0.0])
     np.testing.assert_allclose(np.linalg.norm(u[1]), 2.0)
     np.testing.assert_allclose(u[1] / 2.0, -v[1] / 5.0)
+
+
+
+def test_rest_brake_ends_when_the_robots_rows_move_it() -> None:
+    brake = fallback.RestBrake.for_dt(DT)
+    brake.start()
+    assert brake.step(np.array([0.3, 0.0]))
+    brake.overridden()
+    assert not brake.active and not brake.step(np.array([0.3, 0.0]))

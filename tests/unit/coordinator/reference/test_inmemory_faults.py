@@ -5,6 +5,8 @@ same faults, reproducibly. Example 3's first 2 s (its formation moving), seeded.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -21,6 +23,7 @@ from protocol.dynamics import braking_mps2
 from protocol.scenario import Scenario, load_scenario
 from protocol.scenario_catalog import find_scenario
 from sim.world import MISSED_STEPS_LIMIT, REFUSED_STEPS_LIMIT
+from tests.integration.harness import ex3_morph_early
 from tests.support import reference_run
 
 STEPS = 40
@@ -115,3 +118,19 @@ def test_a_crashed_sim_resumes_from_its_checkpoint_and_the_robots_brake_to_rest(
         braking = [k for k in range(crash_step, STEPS) if record.status[k, i] == "brake"]
         assert braking, f"robot {i} did not brake after the sim came back"
         assert speed[braking[-1] + 1, i] <= speed[crash_step, i] + 1e-9
+
+
+@pytest.mark.parametrize("crash_step", [14, 15, 16, 17])
+def test_after_a_resumed_sim_every_robot_follows_the_formation_again(
+        crash_step: int, tmp_path: Path) -> None:
+    """Example 3 with its morph at 1.5 s, as ``tests/integration/test_faults.py`` kills its
+    sim: wherever the crash lands, every robot brakes to rest and is back to its formation
+    before the run ends (a crash at step 17 once left two robots braking to the end, dragged
+    by their formation rows just above the rest speed)."""
+    sc = load_scenario(ex3_morph_early(1.5, 3.5, tmp_path / "s.toml"))
+    faults = InMemoryFaults(sim_crashes=(SimCrash(at_step=crash_step, down_s=2.0),))
+    record = run_inmemory(sc, faults=faults)
+    _safe(record)
+    braked = (np.asarray(record.status) == "brake").sum(axis=0)
+    assert np.all(braked > 0) and np.all(braked == braked[0]), braked
+    assert np.all(np.asarray(record.status)[-10:] == "ok")
