@@ -20,10 +20,12 @@ and the separation below which an uncoupled pair's collision row can bind
 Why nothing needed is ever missed. Subscriptions follow the robot one step behind: the cells
 it wants on the sample of step ``k-1`` are in effect from step ``k`` (a lock-step robot
 declares them before it sends its control of ``k-1``, which the sim needs before it ticks
-``k``; in real time Zenoh has a step to propagate them), and a cell it stops wanting is
-undeclared a step later still (``Subscriptions``), so a new cell is always declared before
-an old one goes. Over one step a robot's own speed grows by at most ``a dt`` and its position
-moves by at most ``|v| dt + a dt^2 / 2``, so the cells wanted at ``k-1`` hold, at step ``k``:
+``k``; in real time Zenoh has a step to propagate them). On a sample it declares the cells it
+newly wants first, then undeclares the ones it no longer wants (``Subscriptions``); a cell it
+needs at step ``k`` is wanted both at ``k-1`` and at ``k`` (the cells wanted at a step hold
+everything needed that step), so it is never undeclared while it is needed. Over one step a
+robot's own speed grows by at most ``a dt`` and its position moves by at most
+``|v| dt + a dt^2 / 2``, so the cells wanted at ``k-1`` hold, at step ``k``:
 
 - every robot it uses at ``k`` (within ``use_m`` of its position at ``k``);
 - every robot it waits for at ``k`` (``expect_m``: heard at ``k-1`` close enough that it may
@@ -32,13 +34,15 @@ moves by at most ``|v| dt + a dt^2 / 2``, so the cells wanted at ``k-1`` hold, a
   same whatever else it heard).
 
 ``subscribe_m`` is the largest of the three distances from the cell. The proof is
-``tests/property/test_hearing.py``: random states within the bounds, any pair that could
-need each other at any step has the sender's key among the receiver's subscriptions, across
-cell changes.
+``tests/property/test_hearing.py``: each of the three at its worst (a receiver that moves
+its most in the step, a sender at the very radius), and random robots within the bounds
+over many steps: any pair that could need each other at any step has the sender's key among
+the receiver's subscriptions, across cell changes.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import itertools
 import math
@@ -112,7 +116,13 @@ class Hearing:
             a1_per_s=gains.a1, a2_per_s2=gains.a2, formation=formation, cell_m=math.inf)
         # One cell is as wide as a robot at the speed bound subscribes around its own cell:
         # it then hears its own cell's neighbours and a few more (3 to 5 cells an axis).
-        return _with_cell(grid, grid.subscribe_m(grid.speed_bound_mps))
+        return grid.with_cell(grid.subscribe_m(grid.speed_bound_mps))
+
+    def with_cell(self, cell_m: float) -> Hearing:
+        """This grid with cells ``cell_m`` wide (inf: one cell); every radius stays, and so
+        does the argument of the module docstring, which holds for any cell size."""
+        return dataclasses.replace(
+            self, cell_m=cell_m if math.isfinite(cell_m) and cell_m > 0 else math.inf)
 
     # ------------------------------------------------------------------ radii (m)
 
@@ -184,6 +194,13 @@ class Hearing:
         speed = math.sqrt(sum(float(x) * float(x) for x in v))
         return cells_near(self.cell_of(p), self.subscribe_m(speed), self.cell_m)
 
+    def hears(self, p: Iterable[float], v: Iterable[float], cell: Cell) -> bool:
+        """Whether ``cell`` is among ``wanted(p, v)`` (without building them all)."""
+        speed = math.sqrt(sum(float(x) * float(x) for x in v))
+        if math.isinf(self.cell_m):
+            return True
+        return cell_gap_cells(self.cell_of(p), cell) <= self.subscribe_m(speed) / self.cell_m
+
     def uses(self, own: int, p: FloatArray, v: FloatArray, held: BoolArray) -> BoolArray:
         """Which robots robot ``own`` plans with, of the states it holds (``held``, (N,);
         ``p``, ``v`` (N, dim) as it holds them): itself, its formation neighbours, every
@@ -219,23 +236,20 @@ class Hearing:
         return out
 
 
-def _with_cell(grid: Hearing, cell_m: float) -> Hearing:
-    fields = {name: getattr(grid, name) for name in Hearing.__slots__}
-    fields["cell_m"] = cell_m if math.isfinite(cell_m) and cell_m > 0 else math.inf
-    return Hearing(**fields)
+def cell_gap_cells(a: Cell, b: Cell) -> float:
+    """The distance between the boxes of two cells, in cell widths: per axis the gap
+    between boxes ``|a - b| - 1`` cells apart."""
+    return math.sqrt(sum(max(0, abs(x - y) - 1) ** 2 for x, y in zip(a, b, strict=True)))
 
 
 @functools.lru_cache(maxsize=256)
 def _offsets(dim: int, radius_cells: float) -> tuple[Cell, ...]:
     """Integer offsets of the cells whose box is within ``radius_cells`` (in cell widths) of
-    the box of cell 0: per axis the gap between two boxes ``|o| - 1`` cells apart."""
+    the box of cell 0 (``cell_gap_cells``)."""
     k = math.ceil(radius_cells) + 1
-    out = []
-    for off in itertools.product(range(-k, k + 1), repeat=dim):
-        gap2 = sum(max(0, abs(o) - 1) ** 2 for o in off)
-        if gap2 <= radius_cells * radius_cells:
-            out.append(off)
-    return tuple(out)
+    origin = (0,) * dim
+    return tuple(off for off in itertools.product(range(-k, k + 1), repeat=dim)
+                 if cell_gap_cells(origin, off) <= radius_cells)
 
 
 def cells_near(cell: Cell, radius_m: float, cell_m: float) -> frozenset[Cell]:
@@ -248,17 +262,13 @@ def cells_near(cell: Cell, radius_m: float, cell_m: float) -> frozenset[Cell]:
 
 
 class Subscriptions:
-    """The cells a robot is subscribed to, one step behind what it wants (module docstring):
-    ``update`` with what it wants at a step returns the cells to declare now and the ones to
-    undeclare (wanted by neither this step nor the last)."""
+    """The cells a robot is subscribed to (module docstring): ``update`` with what it wants
+    on a sample returns the cells to declare now, then the ones to undeclare."""
 
     def __init__(self, wanted: frozenset[Cell]) -> None:
         self.current: frozenset[Cell] = wanted
-        self._last: frozenset[Cell] = wanted
 
     def update(self, wanted: frozenset[Cell]) -> tuple[frozenset[Cell], frozenset[Cell]]:
-        keep = wanted | self._last
-        add = wanted - self.current
-        drop = self.current - keep
-        self.current, self._last = keep, wanted
+        add, drop = wanted - self.current, self.current - wanted
+        self.current = wanted
         return add, drop
