@@ -21,9 +21,9 @@ Why nothing needed is ever missed. Subscriptions follow the robot one step behin
 it wants on the sample of step ``k-1`` are in effect from step ``k`` (a lock-step robot
 declares them before it sends its control of ``k-1``, which the sim needs before it ticks
 ``k``; in real time Zenoh has a step to propagate them). On a sample it declares the cells it
-newly wants first, then undeclares the ones it no longer wants (``Subscriptions``); a cell it
-needs at step ``k`` is wanted both at ``k-1`` and at ``k`` (the cells wanted at a step hold
-everything needed that step), so it is never undeclared while it is needed. Over one step a
+newly wants first, then undeclares the ones it wanted on neither this sample nor the one
+before (``Subscriptions``), so every cell wanted at ``k-1`` is still there through step
+``k``, whatever its states of step ``k`` race with. Over one step a
 robot's own speed grows by at most ``a dt`` and its position moves by at most
 ``|v| dt + a dt^2 / 2``, so the cells wanted at ``k-1`` hold, at step ``k``:
 
@@ -263,12 +263,15 @@ def cells_near(cell: Cell, radius_m: float, cell_m: float) -> frozenset[Cell]:
 
 class Subscriptions:
     """The cells a robot is subscribed to (module docstring): ``update`` with what it wants
-    on a sample returns the cells to declare now, then the ones to undeclare."""
+    on a sample returns the cells to declare now, then the ones to undeclare (wanted on
+    neither this sample nor the one before)."""
 
     def __init__(self, wanted: frozenset[Cell]) -> None:
         self.current: frozenset[Cell] = wanted
+        self._last: frozenset[Cell] = wanted
 
     def update(self, wanted: frozenset[Cell]) -> tuple[frozenset[Cell], frozenset[Cell]]:
-        add, drop = wanted - self.current, self.current - wanted
-        self.current = wanted
+        keep = wanted | self._last
+        add, drop = wanted - self.current, self.current - keep
+        self.current, self._last = keep, wanted
         return add, drop

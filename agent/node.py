@@ -313,7 +313,7 @@ class ZenohAgentOutbox:
 class ZenohHearing:
     """A robot's state subscriptions (``agent.hearing``): its formation neighbours' states
     and ``any`` for the whole run, and the grid cells near it, moved on every sensor sample
-    (``Subscriptions``: new cells declared before old ones go)."""
+    (``Subscriptions``: new cells declared first, old ones undeclared a sample later)."""
 
     def __init__(self, endpoint: ZenohEndpoint, run: str, robot_id: int, hearing: Hearing,
                  handler: Callable[[str, bytes, int], None], p: FloatArray,

@@ -4,7 +4,7 @@ that one does not hear, by construction.
 Random robots within a scenario's bounds move for a few dozen steps (any acceleration within
 the bound, speeds up to and past the grid's speed bound ``V``); the receiver's subscriptions
 follow it as the node makes them (``Subscriptions``: the cells it wants on its sample of step
-``k-1`` in effect from ``k``, a cell it stops wanting may be gone at once). At every
+``k-1`` in effect from ``k``, a cell it stops wanting undeclared a sample later). At every
 step, every sender the receiver uses or waits for publishes on a key it hears: ``any`` (a
 sender faster than ``V``), its formation key, or a cell subscribed at ``k-1`` and not
 undeclared at ``k``. And the radii bound what they stand for: no collision row can bind

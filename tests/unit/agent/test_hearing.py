@@ -42,9 +42,9 @@ def test_radii_follow_the_scenario_and_the_mode() -> None:
         load_scenario(shipped_path("paper_ex1_rigid"))).cell_m)
 
 
-def test_subscriptions_declare_new_cells_and_undeclare_old_ones() -> None:
+def test_subscriptions_declare_new_cells_at_once_and_undeclare_old_ones_a_sample_later() -> None:
     subs = hearing.Subscriptions(frozenset({(0, 0), (0, 1)}))
-    assert subs.update(frozenset({(0, 1), (1, 1)})) == (frozenset({(1, 1)}),
-                                                        frozenset({(0, 0)}))
+    assert subs.update(frozenset({(0, 1), (1, 1)})) == (frozenset({(1, 1)}), frozenset())
+    assert subs.current == frozenset({(0, 0), (0, 1), (1, 1)})
+    assert subs.update(frozenset({(0, 1), (1, 1)})) == (frozenset(), frozenset({(0, 0)}))
     assert subs.current == frozenset({(0, 1), (1, 1)})
-    assert subs.update(subs.current) == (frozenset(), frozenset())
