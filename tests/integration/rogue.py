@@ -198,9 +198,13 @@ class Rogue:
         key_bytes = self.rng.randbytes(32) if bad_mac else None
         return Outbound(sender, key=key_bytes).encode(message)
 
-    def mutated(self, payload: bytes) -> tuple[bytes, str]:
-        """A captured payload truncated, bit-flipped or with its envelope edited."""
-        choice = self.rng.randrange(4)
+    MUTATIONS = 4  # truncated, bit_flip, edited_seq (or trailing), wrong_version
+
+    def mutated(self, payload: bytes, choice: int | None = None) -> tuple[bytes, str]:
+        """A captured payload truncated, bit-flipped or with its envelope edited (``choice``:
+        which of the ``MUTATIONS``, default at random)."""
+        if choice is None:
+            choice = self.rng.randrange(self.MUTATIONS)
         if choice == 0 and len(payload) > 1:
             return payload[: self.rng.randrange(1, len(payload))], "truncated"
         if choice == 1:

@@ -128,7 +128,35 @@ async def test_forged_and_replayed_messages_are_rejected_and_change_nothing(
     assert summary["active_collision_steps"] > 0, "no collision row bound: too short a run"
 
 
+def _opening(rogue: Rogue) -> bool:
+    """The fuzz's first puts: every kind of bad payload the test asserts a rejection of, on
+    the tick key (the coordinator reads it), twice, so the coverage does not hang on how many
+    puts a busy machine leaves time for. Whether it put one."""
+    done = rogue.counts.total
+    kinds = Rogue.MUTATIONS + 3
+    if done >= 2 * kinds:
+        return False
+    tick = keys.sim_tick(rogue.run)
+    which = done % kinds
+    if which < Rogue.MUTATIONS:
+        captured = rogue.sample_captured(tick)
+        if captured is None:
+            return False
+        payload, kind = rogue.mutated(captured.payload, which)
+        rogue.put(tick, payload, kind)
+    elif which == Rogue.MUTATIONS:
+        payload, kind = rogue.random_payload()
+        rogue.put(tick, payload, kind)
+    else:  # unsigned (missing mac), then signed with a wrong key by someone unknown
+        unsigned = which == Rogue.MUTATIONS + 1
+        rogue.put(tick, rogue.forged(tick, "sim" if unsigned else "mallory",
+                                     bad_mac=not unsigned), "forged")
+    return True
+
+
 def _fuzz(rogue: Rogue) -> None:
+    if _opening(rogue):
+        return
     rng = rogue.rng
     run_keys = rogue.run_keys()
     key = rng.choice(run_keys)
