@@ -205,9 +205,7 @@ class Hearing:
         """Which robots robot ``own`` plans with, of the states it holds (``held``, (N,);
         ``p``, ``v`` (N, dim) as it holds them): itself, its formation neighbours, every
         robot within ``use_m`` (no faster than ``V``) or ``need_m`` (faster)."""
-        speed = np.sqrt(np.einsum("ij,ij->i", np.nan_to_num(v), np.nan_to_num(v)))
-        d = p - p[own]
-        dist = np.sqrt(np.einsum("ij,ij->i", d, d))
+        speed, dist = _speeds_and_distances(own, p, v)
         own_speed = float(speed[own])
         radius = np.full(len(p), self.use_m(own_speed))
         for j in np.flatnonzero(held & (speed > self.speed_bound_mps)):
@@ -221,9 +219,7 @@ class Hearing:
         """Of the robots heard at step ``k-1`` (``heard``; ``p``, ``v`` their states then),
         the ones robot ``own`` waits for at step ``k``: its formation neighbours and every
         robot within ``expect_m`` (within ``need_m`` plus a step's motion, faster ones)."""
-        speed = np.sqrt(np.einsum("ij,ij->i", np.nan_to_num(v), np.nan_to_num(v)))
-        d = p - p[own]
-        dist = np.sqrt(np.einsum("ij,ij->i", d, d))
+        speed, dist = _speeds_and_distances(own, p, v)
         own_speed = float(speed[own])
         radius = np.full(len(p), self.expect_m(own_speed))
         for j in np.flatnonzero(heard & (speed > self.speed_bound_mps)):
@@ -275,3 +271,12 @@ class Subscriptions:
         add, drop = wanted - self.current, self.current - keep
         self.current, self._last = keep, wanted
         return add, drop
+
+
+def _speeds_and_distances(own: int, p: FloatArray, v: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Every robot's speed (a state not held, NaN, counts as at rest) and its distance to
+    robot ``own``."""
+    speed: FloatArray = np.sqrt(np.einsum("ij,ij->i", np.nan_to_num(v), np.nan_to_num(v)))
+    d = p - p[own]
+    dist: FloatArray = np.sqrt(np.einsum("ij,ij->i", d, d))
+    return speed, dist

@@ -6,12 +6,13 @@ import heapq
 import itertools
 import shutil
 import typing
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from hypothesis import strategies as st
 from pydantic import BaseModel
 
 from agent.admm import RobotAdmm, StepResult
@@ -236,3 +237,15 @@ def one_of_each_message() -> list[wire.Message]:
                        active_collision_rows=0),
         wire.Command(name="formation", args={"shape": "line"}),
     ]
+
+
+def play_message(data: st.DataObject, pool: list[ShareRound], action: str,
+                 deliver: Callable[[ShareRound], list[ShareRound]]) -> None:
+    """One message of ``pool``, the one hypothesis picks, under ``action``: ``drop`` loses
+    it, ``duplicate`` delivers it and keeps it in flight, anything else delivers it;
+    ``deliver`` returns the replies, which go in flight."""
+    msg = pool[data.draw(st.integers(0, len(pool) - 1))]
+    if action != "duplicate":
+        pool.remove(msg)
+    if action != "drop":
+        pool.extend(deliver(msg))

@@ -30,7 +30,7 @@ from agent.peers import PeerStates
 from protocol.arrays import FloatArray
 from protocol.dynamics import braking_mps2
 from protocol.messages import ShareRound
-from tests.support import random_case
+from tests.support import play_message, random_case
 
 EXAMPLES = 40
 STEPS = 4
@@ -142,6 +142,11 @@ def test_rounds_that_arrive_steps_late_break_no_row(
         world_v[k + 1] = world_v[k] + u * dt
         published = k + 1
 
+    def deliver(msg: ShareRound) -> list[ShareRound]:
+        replies = robots[msg.dst].on_message(msg)  # after a commit too
+        settle(msg.dst)
+        return replies
+
     for i in range(n):
         begin(i)
     for _ in range(MAX_EVENTS):
@@ -162,12 +167,7 @@ def test_rounds_that_arrive_steps_late_break_no_row(
                 robots[i].abort()
             settle(i)
         elif pool:
-            msg = pool[data.draw(st.integers(0, len(pool) - 1))]
-            if action != "duplicate":
-                pool.remove(msg)
-            if action != "drop":
-                pool.extend(robots[msg.dst].on_message(msg))  # after a commit too
-                settle(msg.dst)
+            play_message(data, pool, action, deliver)
     # The deadlines of whatever is left, to the last step.
     while True:
         for i in range(n):

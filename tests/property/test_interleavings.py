@@ -35,7 +35,7 @@ from agent.local_qp import COMMIT_FEASIBILITY_TOL_MPS2
 from agent.peers import PeerStates
 from protocol.arrays import FloatArray
 from protocol.messages import ShareRound
-from tests.support import random_case
+from tests.support import play_message, random_case
 
 EXAMPLES = 300
 MAX_EVENTS = 250
@@ -65,6 +65,12 @@ def _play(data: st.DataObject, robots: list[RobotAdmm], pool: list[ShareRound]
         if robot.finished and robot.robot not in results:
             results[robot.robot] = robot.commit()
 
+    def deliver(msg: ShareRound) -> list[ShareRound]:
+        robot = robots[msg.dst]
+        replies = robot.on_message(msg)  # also after its commit: replies go on
+        settle(robot)
+        return replies
+
     for r in robots:
         settle(r)
     for _ in range(MAX_EVENTS):
@@ -80,13 +86,7 @@ def _play(data: st.DataObject, robots: list[RobotAdmm], pool: list[ShareRound]
                 robot.abort()  # the step deadline, at any moment
             settle(robot)
         elif pool:
-            msg = pool[data.draw(st.integers(0, len(pool) - 1))]
-            if action != "duplicate":
-                pool.remove(msg)
-            if action != "drop":
-                robot = robots[msg.dst]
-                pool += robot.on_message(msg)  # also after its commit: replies go on
-                settle(robot)
+            play_message(data, pool, action, deliver)
         elif live:  # nothing in flight: the round timers are what is left
             pool += live[0].on_round_timeout(live[0].round)
             settle(live[0])
