@@ -38,6 +38,7 @@ REST_SPEED_MPS = 0.05
 # A committed control this far (m/s^2, any component) from the braking nominal is the rows'
 # doing, not the QP's tolerance.
 REST_OVERRIDE_MPS2 = 1e-3
+REST_DRAG_FACTOR = 2.0  # of the rest speed: how slow a robot its rows may end the brake of
 REST_BRAKE_MAX_S = 3.0  # long enough to stop from 2 m/s at kd = 2.8 1/s (e^-8.4 of it left)
 
 
@@ -99,11 +100,12 @@ def withdrawal(robot: int, step: int, others: Sequence[int]) -> list[ShareRound]
 class RestBrake:
     """Brake-to-rest after the sim came back: active for at most ``max_steps`` steps, only
     while the robot is faster than ``rest_speed_mps``, and until its rows move it off the
-    braking nominal (``overridden``)."""
+    braking nominal when it is all but at rest (``overridden``)."""
 
     max_steps: int
     rest_speed_mps: float = REST_SPEED_MPS
     steps_left: int = 0
+    speed_mps: float = math.inf  # at the step in progress
 
     @staticmethod
     def for_dt(dt_s: float) -> RestBrake:
@@ -113,11 +115,14 @@ class RestBrake:
         self.steps_left = self.max_steps
 
     def overridden(self) -> None:
-        """Its committed control was not the braking nominal: its rows move it (a formation
-        row drags it after neighbours at rest and on their way again). Braking on would only
-        fight them; it held two of five robots of example 3 off their formation to the end of
-        a run whose sim was resumed."""
-        self.steps_left = 0
+        """Its committed control was not the braking nominal. Within ``REST_DRAG_FACTOR`` of
+        the rest speed that is its rows moving it (a formation row dragging it after
+        neighbours already at rest and on their way again): braking on would only fight them,
+        and it held two of five robots of example 3 off their formation to the end of a run
+        whose sim was resumed. Faster, the rows are avoiding something while it brakes (the
+        resumed step itself takes every row whole): the brake goes on."""
+        if self.speed_mps <= REST_DRAG_FACTOR * self.rest_speed_mps:
+            self.steps_left = 0
 
     @property
     def active(self) -> bool:
@@ -127,7 +132,8 @@ class RestBrake:
         """Whether this step brakes (call once per step); stops at rest or after the limit."""
         if self.steps_left <= 0:
             return False
-        if float(np.linalg.norm(v_self)) <= self.rest_speed_mps:
+        self.speed_mps = float(np.linalg.norm(v_self))
+        if self.speed_mps <= self.rest_speed_mps:
             self.steps_left = 0
             return False
         self.steps_left -= 1

@@ -109,9 +109,11 @@ def test_braking_control_is_minus_kd_v_within_u_max() -> None:
 
 
 
-def test_rest_brake_ends_when_the_robots_rows_move_it() -> None:
+def test_rest_brake_ends_when_the_robots_rows_move_it_near_rest() -> None:
     brake = fallback.RestBrake.for_dt(DT)
     brake.start()
     assert brake.step(np.array([0.3, 0.0]))
-    brake.overridden()
-    assert not brake.active and not brake.step(np.array([0.3, 0.0]))
+    brake.overridden()  # moving on: its rows avoid something, the brake goes on
+    assert brake.active and brake.step(np.array([0.06, 0.0]))
+    brake.overridden()  # all but at rest: dragged by its rows
+    assert not brake.active and not brake.step(np.array([0.06, 0.0]))
