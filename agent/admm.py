@@ -760,6 +760,15 @@ class RobotAdmm:
         for step, src, entry in late:
             self._on_late(step, src, entry)
 
+    def _take_values(self, pair: _Pair, msg: ShareEntry) -> None:
+        """Keep the other end's values of every round ``msg`` carries that this end has not
+        got yet: one per row, of a round within the budget, all finite."""
+        n_rows = len(pair.rows)
+        for k, values in msg.history:
+            if len(values) == n_rows and k not in pair.theirs and 0 <= k < self.max_rounds \
+                    and all(map(math.isfinite, values)):
+                pair.theirs[k] = np.array(values, dtype=np.float64)
+
     def _on_late(self, step: int, src: int, msg: ShareEntry) -> None:
         """An entry of an earlier step: its ack, and its values for that step's pair, whose
         rounds this end computes now (before this step's commit, which counts them)."""
@@ -773,10 +782,7 @@ class RobotAdmm:
         past = ledger.past.get(step)
         if past is None or not _same_rows(past, msg):
             return
-        for k, values in msg.history:
-            if len(values) == len(past.rows) and k not in past.theirs \
-                    and 0 <= k < self.max_rounds and all(map(math.isfinite, values)):
-                past.theirs[k] = np.array(values, dtype=np.float64)
+        self._take_values(past, msg)
         for k in _compute(past):
             mem = self._memory.get(src)
             if mem is None or (step, k) > mem.key:
@@ -825,16 +831,12 @@ class RobotAdmm:
                 moved = self._build_pair(src, other)
                 if moved is not None:
                     pair = self._move_pair(pair, moved)
-        n_rows = len(pair.rows)
         if not _same_rows(pair, msg):
             return self._disagree(pair, msg)
         if msg.history and not pair.committed:  # what the commit used stays what it used
             pair.agreed = True
             pair.renegotiating = False
-        for k, values in msg.history:
-            if len(values) == n_rows and k not in pair.theirs and 0 <= k < self.max_rounds \
-                    and all(map(math.isfinite, values)):
-                pair.theirs[k] = np.array(values, dtype=np.float64)
+        self._take_values(pair, msg)
         if msg.history:
             pair.their_settled[msg.history[-1][0]] = msg.settled
         if msg.ack >= 0:
