@@ -618,16 +618,7 @@ class RobotAdmm:
         # The one loop over every other robot: a vectorised conservative test first
         # (``protocol.reach.could_bind``), exact rows only for the robots it keeps. It never drops a
         # row that binds, so the rows (and their order) are the ones the full loop builds.
-        candidates = [j for j in others if j not in coupled]
-        if candidates:
-            ids = np.asarray(candidates)
-            # One age for the vectorised test, the oldest: it only ever keeps more robots.
-            oldest_s = float(np.max(np.maximum(ages[ids], ages[i])))
-            keep = could_bind(p[i] - p[ids], v[i] - v[ids], self.safety, self.gains.a1,
-                              self.gains.a2, self.disturbance_mps2, oldest_s,
-                              self.scenario.dt_s, barrier_m=self.fleet.barrier_to_m(i, ids),
-                              closing_accel_mps2=self.fleet.closing_to_mps2(i, ids))
-            candidates = [int(j) for j in ids[keep]]
+        candidates = self.within_reach(p, v, ages, [j for j in others if j not in coupled])
         alone: list[LocalRow] = []
         for j in candidates:
             pair_age_s = float(max(ages[i], ages[j]))
@@ -650,6 +641,22 @@ class RobotAdmm:
         slots += [SlotRow(r.g, 1.0, r.b) for r in alone]
         slots += [None] * (self.n_obstacles + self.n_noncoop - len(slots))
         return slots
+
+    def within_reach(self, p: FloatArray, v: FloatArray, ages_s: FloatArray,
+                     robots: list[int]) -> list[int]:
+        """Of ``robots``, the ones a collision row with this robot could bind for at the states
+        ``p, v`` (N, dim) of ages ``ages_s`` (N,): ``protocol.reach.could_bind``, a vectorised
+        conservative test that never drops a robot whose row binds."""
+        if not robots:
+            return []
+        i, ids = self.robot, np.asarray(robots)
+        # One age for the vectorised test, the oldest: it only ever keeps more robots.
+        oldest_s = float(np.max(np.maximum(ages_s[ids], ages_s[i])))
+        keep = could_bind(p[i] - p[ids], v[i] - v[ids], self.safety, self.gains.a1,
+                          self.gains.a2, self.disturbance_mps2, oldest_s,
+                          self.scenario.dt_s, barrier_m=self.fleet.barrier_to_m(i, ids),
+                          closing_accel_mps2=self.fleet.closing_to_mps2(i, ids))
+        return [int(j) for j in ids[keep]]
 
     # ------------------------------------------------------------------ rounds
 

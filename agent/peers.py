@@ -15,7 +15,14 @@ assembles (``PeerStates.assemble``) one state per robot it has heard of, each wi
   a robot without controls is braked by the world (``-kd v`` within its own ``u_max``: the
   sim's rule, a real robot's low-level watchdog), so its state is moved on with that braking
   law, and its age counts only up to ``LOST_AGE_CAP_S`` (when exactly the braking started is
-  not known).
+  not known);
+- a robot whose newest state is older than ``protocol.reach.SILENT_AFTER_S`` (not known to have
+  left: a cut link, not a lost process) is *silent*. The protocol has it brake once it has
+  heard nothing of a robot near it for that long (``agent.step``), so it is planned as moving
+  on at constant velocity for that long and then braking, with the margin of
+  ``protocol.reach.silent_age_s``: bounded, where the straight line's margin grows as
+  ``u_max tau^2 / 2`` and the robots that hold the old state would flee it at full
+  acceleration for as long as the silence lasts.
 
 A pair's rows are built from both robots' states of one step (``PeerStates.common``, a few
 steps of each robot are kept), and the two ends trade them only when they built them from the
@@ -33,6 +40,7 @@ from numpy.typing import NDArray
 
 from protocol.arrays import FloatArray
 from protocol.dynamics import braking_mps2, zoh_step
+from protocol.reach import SILENT_AFTER_S, silent_age_s
 
 # The most a lost robot's last state is aged for its margin (s): braking starts within a
 # couple of steps of its last control, and is then the known law.
@@ -55,6 +63,7 @@ class Assembled:
     v: FloatArray
     stamps: IntArray
     staleness_s: FloatArray
+    silent: tuple[int, ...] = ()  # robots unheard for longer than SILENT_AFTER_S
 
     def held(self) -> tuple[int, ...]:
         return tuple(int(j) for j in np.flatnonzero(self.stamps >= 0))
@@ -128,15 +137,24 @@ class PeerStates:
         stamps = self._step.copy()
         steps_old = np.where(stamps >= 0, np.maximum(step - stamps, 0), 0)
         staleness = steps_old * self.dt_s
+        silent_steps = round(SILENT_AFTER_S / self.dt_s)
+        silent: list[int] = []
         for j in np.flatnonzero(steps_old > 0):
             k = int(steps_old[j])
+            u_max = float(self.u_max_mps2[j])
             if int(j) in lost:
-                p[j], v[j] = brake_propagate(p[j], v[j], k, self.dt_s, self.kd_per_s,
-                                             float(self.u_max_mps2[j]))
+                p[j], v[j] = brake_propagate(p[j], v[j], k, self.dt_s, self.kd_per_s, u_max)
                 staleness[j] = min(staleness[j], LOST_AGE_CAP_S)
+            elif k > silent_steps:
+                silent.append(int(j))
+                speed = float(np.linalg.norm(v[j]))
+                p[j], v[j] = brake_propagate(p[j] + v[j] * (silent_steps * self.dt_s), v[j],
+                                             k - silent_steps, self.dt_s, self.kd_per_s, u_max)
+                staleness[j] = silent_age_s(speed, k * self.dt_s, u_max, self.kd_per_s,
+                                            silent_steps * self.dt_s)
             else:
                 p[j] = p[j] + v[j] * (k * self.dt_s)
-        return Assembled(p, v, stamps, staleness)
+        return Assembled(p, v, stamps, staleness, tuple(silent))
 
     def common(self, lo: int, hi: int, step: int, common_step: int
                ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None:

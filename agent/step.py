@@ -93,7 +93,7 @@ from numpy.typing import NDArray
 
 from agent import fallback
 from agent.admm import RobotAdmm, StepResult
-from agent.peers import PeerStates
+from agent.peers import Assembled, PeerStates
 from protocol.arrays import FloatArray
 from protocol.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
 from protocol.messages import (
@@ -562,10 +562,11 @@ class RobotStep:
         v_self = tick.velocities()[self.robot]
         # A robot of the run it has never heard of could be anywhere, and no row of either
         # end keeps that pair: brake until it is heard (at the start, after a lost sim).
-        braking = self.rest_brake.step(v_self) | bool(self._never_heard())
+        states = self.peers.assemble(step, self.lost_robots)
+        braking = self.rest_brake.step(v_self) | bool(self._never_heard()) \
+            | bool(self._silent_near(states.p, states.v, states, tick.age_bound_s))
         u_des = fallback.braking_nominal(v_self, self.scenario.nominal.kd_per_s) \
             if braking else None
-        states = self.peers.assemble(step, self.lost_robots)
         held = states.held()
         if step <= self._replayed_through:
             # A resumed sim replays a step this robot may have taken part in before: the fresh
@@ -592,6 +593,18 @@ class RobotStep:
         """The robots of the run, not known to have left it, of which no state ever came."""
         return [j for j in range(self.scenario.n_robots) if j != self.robot
                 and j not in self.lost_robots and self.peers.latest_step(j) < 0]
+
+    def _silent_near(self, p: FloatArray, v: FloatArray, states: Assembled,
+                     age_bound_s: float) -> list[int]:
+        """The silent robots (``agent.peers``: unheard for longer than
+        ``protocol.reach.SILENT_AFTER_S``) a row with this robot could bind for. While there
+        is one, this robot brakes: the protocol's half of the silence rule, so that whoever
+        holds this robot's old state may plan with it braking."""
+        if not states.silent:
+            return []
+        ages_s = age_bound_s + states.staleness_s
+        ages_s[self.robot] = age_bound_s
+        return self.machine.within_reach(p, v, ages_s, list(states.silent))
 
     def _nominal_at(self, step: int, p_own: FloatArray, v_own: FloatArray,
                     age_bound_s: float) -> tuple[float, FloatArray, FloatArray] | None:
@@ -660,7 +673,8 @@ class RobotStep:
         uncooperative = sorted(self.lost_robots)
         if uncooperative:
             self._send(fallback.withdrawal(self.robot, step, uncooperative))
-        unheard = bool(self._never_heard())
+        unheard = bool(self._never_heard()) \
+            or bool(self._silent_near(p, v, states, last.age_bound_s))
         self._begin(step, step * sc.dt_s, p, v, now, uncooperative=uncooperative,
                     u_des=fallback.braking_nominal(v_own, sc.nominal.kd_per_s) if unheard
                     else None, age_s=last.age_bound_s, status="brake" if unheard else None,

@@ -37,6 +37,51 @@ _REACH_SLACK = 1e-9
 _REACH_SLACK_M = 1e-9
 
 
+# How long a robot's newest state may go unheard by a robot that could reach it (s) before
+# both ends treat the link as cut (``silent_prediction``): the one that hears nothing brakes
+# (``agent.step``), and the one that holds the old state plans with the robot braking after
+# at most this long. Ten steps at dt = 50 ms: at 50 % independent loss, once in a thousand
+# pair-steps; long enough that a lost message costs margin, short enough that the margin of
+# a silence stays bounded (unbounded, it grows as u_max tau^2 / 2 and the robots that hold
+# the old state flee it at full acceleration for as long as it lasts).
+SILENT_AFTER_S = 0.5
+
+
+def silent_deviation_m(speed_mps: float, age_s: float, u_max_mps2: float, kd_per_s: float,
+                       silent_after_s: float = SILENT_AFTER_S) -> float:
+    """How far a robot can be, ``age_s`` after a state of speed ``speed_mps``, from
+    ``silent_prediction``'s point (m), when it moved with any control within ``u_max`` for at
+    most ``silent_after_s`` and then with the braking law (``protocol.dynamics.braking_mps2``).
+
+    Up to ``silent_after_s`` the prediction is the straight line: ``u tau^2 / 2``. After it
+    both the robot and the prediction brake, from velocities at most ``u C`` apart and speeds
+    at most ``s + u C``. The braking law is the gradient of a convex function, so the velocity
+    gap never grows; it may stay whole while either is saturated (``kd |v| > u``: at most
+    ``(s + u C - u / kd) / u``) and then decays as ``exp(-kd t)`` (at most ``gap / kd`` more
+    distance)."""
+    c_s = silent_after_s
+    if age_s <= c_s:
+        return 0.5 * u_max_mps2 * age_s * age_s
+    gap_mps = u_max_mps2 * c_s
+    fastest_mps = speed_mps + gap_mps
+    saturated_s = max(0.0, fastest_mps - u_max_mps2 / kd_per_s) / u_max_mps2 \
+        if kd_per_s > 0 else math.inf
+    drift_s = min(age_s - c_s, saturated_s + (1.0 / kd_per_s if kd_per_s > 0 else math.inf))
+    return 0.5 * u_max_mps2 * c_s * c_s + gap_mps * drift_s
+
+
+def silent_age_s(speed_mps: float, age_s: float, u_max_mps2: float, kd_per_s: float,
+                 silent_after_s: float = SILENT_AFTER_S) -> float:
+    """The age a row's margin is given for a state ``age_s`` old under the silence rule
+    (``silent_deviation_m``): ``age_s`` itself up to ``silent_after_s``, then the age whose
+    ``u tau^2 / 2`` covers the deviation (the pair's margin has at least that term), so it is
+    continuous at ``silent_after_s`` and bounded."""
+    if age_s <= silent_after_s or u_max_mps2 <= 0:
+        return min(age_s, silent_after_s)  # no input: the prediction is exact
+    deviation_m = silent_deviation_m(speed_mps, age_s, u_max_mps2, kd_per_s, silent_after_s)
+    return max(silent_after_s, math.sqrt(2.0 * deviation_m / u_max_mps2))
+
+
 def blind_interval_s(age_s: float, dt_s: float) -> float:
     """How long a row's state goes unobserved by the control built from it: the state's age
     when the control takes effect (0 in lock-step) plus the step the control is then held.

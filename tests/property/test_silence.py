@@ -1,0 +1,98 @@
+"""The silence rule's bound (``protocol.reach.silent_deviation_m``) against the motions it
+claims to cover: a robot that moves with any control within its bound for at most
+``SILENT_AFTER_S`` and then brakes (``protocol.dynamics.braking_mps2``), integrated step by
+step as the sim does, never strays from ``agent.peers``'s prediction of it by more than the
+bound; and the bound stops growing, so a silence costs a bounded margin."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from agent.peers import PeerStates, brake_propagate
+from protocol.dynamics import braking_mps2, zoh_step
+from protocol.reach import SILENT_AFTER_S, silent_age_s, silent_deviation_m
+
+DT = 0.05
+SILENT_STEPS = round(SILENT_AFTER_S / DT)
+HORIZON_STEPS = 100  # 5 s: past the saturated phase of most draws
+_SETTINGS = settings(max_examples=120, deadline=None,
+                     suppress_health_check=[HealthCheck.too_slow])
+
+_speed = st.floats(0.0, 3.0)
+_unit = st.floats(-1.0, 1.0)
+
+
+@_SETTINGS
+@given(vx=_speed, vy=_unit, u_max=st.floats(0.5, 4.0), kd=st.floats(0.5, 6.0),
+       onset=st.integers(0, SILENT_STEPS),
+       controls=st.lists(st.tuples(_unit, _unit), min_size=SILENT_STEPS,
+                         max_size=SILENT_STEPS),
+       bang=st.booleans())
+def test_a_silent_robot_stays_within_the_bound_of_its_prediction(
+        vx: float, vy: float, u_max: float, kd: float, onset: int,
+        controls: list[tuple[float, float]], bang: bool) -> None:
+    """Any controls within ``u_max`` (full-magnitude ones when ``bang``, the worst for the
+    straight line) until an onset at most ``SILENT_AFTER_S`` after the state, the braking law
+    after it: at every step the robot is within ``silent_deviation_m`` of where
+    ``PeerStates`` predicts it."""
+    p0, v0 = np.zeros(2), np.array([vx, vy])
+    peers = PeerStates(2, 2, DT, kd_per_s=kd, u_max_mps2=u_max)
+    peers.store(1, 0, p0, v0)
+    p, v = p0[None], v0[None]
+    speed0 = float(np.linalg.norm(v0))
+    for k in range(1, HORIZON_STEPS + 1):
+        if k - 1 < onset:
+            u = np.asarray(controls[k - 1], dtype=np.float64)
+            norm = float(np.linalg.norm(u))
+            if norm > 1.0 or (bang and norm > 0.0):
+                u = u / norm
+            u = u * u_max
+        else:
+            u = braking_mps2(v[0], kd, u_max)
+        p, v = zoh_step(p, v, u[None], DT)
+        predicted = peers.assemble(k)
+        deviation = float(np.linalg.norm(p[0] - predicted.p[1]))
+        bound = silent_deviation_m(speed0, k * DT, u_max, kd)
+        assert deviation <= bound + 1e-9, (k, deviation, bound)
+        if k > SILENT_STEPS:
+            assert predicted.silent == (1,)
+            # The row's margin covers the deviation: its u tau^2 / 2 term alone does.
+            tau = predicted.staleness_s[1]
+            assert 0.5 * u_max * tau * tau >= bound - 1e-9
+
+
+@settings(max_examples=100, deadline=None)
+@given(speed=_speed, u_max=st.floats(0.5, 4.0), kd=st.floats(0.5, 6.0))
+def test_the_margin_of_a_silence_is_continuous_and_bounded(speed: float, u_max: float,
+                                                          kd: float) -> None:
+    at_cap = silent_age_s(speed, SILENT_AFTER_S, u_max, kd)
+    just_after = silent_age_s(speed, SILENT_AFTER_S + 1e-9, u_max, kd)
+    assert at_cap == SILENT_AFTER_S and abs(just_after - at_cap) < 1e-6
+    ages = [silent_age_s(speed, t, u_max, kd) for t in np.linspace(0.0, 60.0, 241)]
+    assert all(b >= a - 1e-12 for a, b in itertools.pairwise(ages))  # monotone
+    assert silent_age_s(speed, 1e4, u_max, kd) == ages[-1]  # stopped growing
+
+
+def test_the_prediction_of_a_silent_robot_brakes_after_the_silence() -> None:
+    """Moved on at constant velocity for ``SILENT_AFTER_S``, then by the braking law: it comes
+    to rest, where the straight line would carry it away for as long as the silence lasts."""
+    p0, v0 = np.array([1.0, -2.0]), np.array([1.5, 0.5])
+    peers = PeerStates(2, 2, DT, kd_per_s=2.8, u_max_mps2=2.0)
+    peers.store(1, 0, p0, v0)
+    late = peers.assemble(400)
+    expected = brake_propagate(p0 + v0 * SILENT_AFTER_S, v0, 400 - SILENT_STEPS, DT, 2.8, 2.0)
+    np.testing.assert_allclose(late.p[1], expected[0])
+    np.testing.assert_allclose(late.v[1], expected[1])
+    assert float(np.linalg.norm(late.v[1])) < 1e-6
+    assert late.silent == (1,)
+    assert peers.assemble(SILENT_STEPS).silent == ()  # not yet: the straight line
+
+
+def test_the_architecture_states_the_silence_the_code_has() -> None:
+    text = (Path(__file__).parents[2] / "docs" / "ARCHITECTURE.md").read_text()
+    assert f"`protocol.reach.SILENT_AFTER_S` ({SILENT_AFTER_S:g} s)" in text
