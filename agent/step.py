@@ -635,14 +635,18 @@ class RobotStep:
         self._progress(None, now)
 
     def _keep_time(self, step: int, now: float) -> None:
-        """Real time: the next tick is due ``dt`` after the newest one *arrived*. A tick of a
-        step already planned without it (late) moves the missed-tick timer too: kept on the
-        old phase, a sim that moved its clock once (it fell behind: the world waits) would
-        have every later tick come after its timer, planned without, and ignored."""
+        """Real time: tick ``s`` is due ``(s - step) dt`` after tick ``step`` *arrived*, and
+        missed half a step after that. A tick of a step already planned without it (late)
+        moves the missed-tick timer too, however many steps ahead it is: kept on the old
+        phase, a sim that moved its clock (it fell behind: the world waits) would have every
+        later tick come after its timer, planned without, and ignored, and a robot that got
+        two steps ahead during a stall would stay ahead, planning every step from its own
+        propagated state while the sim applies its controls late."""
         arm = self._timers.get(_Timer.MISSED_TICK)
-        if arm is not None and arm.step == step + 1:
-            self._arm(_Timer.MISSED_TICK, max(arm.at, now + MISSED_TICK_FACTOR *
-                                              self.scenario.dt_s), step=step + 1)
+        if arm is not None and arm.step > step:
+            ahead = arm.step - step
+            due = now + (ahead - 1 + MISSED_TICK_FACTOR) * self.scenario.dt_s
+            self._arm(_Timer.MISSED_TICK, max(arm.at, due), step=arm.step)
 
     def _on_missed_tick(self, step: int, at: float, now: float) -> None:
         """Real time: sample ``step`` did not come; plan the step without it."""

@@ -123,6 +123,33 @@ def test_a_sim_clock_that_moved_once_costs_one_missed_tick_not_every_one() -> No
     assert all(statuses[k] == "ok" for k in range(1, 30)), statuses
 
 
+def test_a_robot_that_got_ahead_during_a_stall_falls_back_into_step() -> None:
+    """The sim stalls for three steps once (a busy machine) and then ticks on time again,
+    each tick arriving a little after its slot. The robot plans the stalled steps without
+    their samples (as it should), and then takes the samples again: a late tick moves its
+    timer however many steps ahead the robot got. (It moved it only when one step ahead: two
+    steps ahead, every later step was planned without its sample, from the robot's own
+    propagated state, for the rest of the run.)"""
+    sc = _scenario(3, "realtime")
+    robot = _machine(sc)
+    for other in ("1", "2"):  # alone: every step's control goes out with its tick
+        robot.liveliness("robot", other, True, 0.0)
+        robot.liveliness("robot", other, False, 0.0)
+    robot.receive_tick(_sample(sc, 0, 0), 0.0)
+    stall_s, late_s = 3 * DT, 0.3 * DT
+    missed_after_stall = None
+    for k in range(1, 30):
+        arrival = k * DT + stall_s + late_s
+        while (due := robot.get_timer()) is not None and due <= arrival:
+            robot.handle_timer(due)
+        robot.receive_tick(_sample(sc, 0, k), arrival)
+        robot.take_outputs()
+        if k == 6:
+            missed_after_stall = robot.missed_ticks
+    assert missed_after_stall is not None and missed_after_stall >= 2  # the stall's steps
+    assert robot.missed_ticks == missed_after_stall, robot.missed_ticks  # none after it
+
+
 def test_a_silent_neighbour_costs_a_round_timeout_then_the_deadline_commits() -> None:
     sc = _scenario(2, "lockstep", **{"network.all_links.drop_probability": 0.0001})
     robot = _machine(sc)
