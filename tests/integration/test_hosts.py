@@ -106,9 +106,11 @@ def _short(tmp_path: Path, duration_s: float) -> Path:
 
 
 def _morph_at_1s(tmp_path: Path) -> Path:
-    """Example 3 with its morph (where collision rows bind) from 1 s, cut at 4 s: a fault at
-    1 s cuts a robot off while its rows bind, with 2 s after it to rejoin in."""
-    return ex3_morph_early(1.0, 4.0, tmp_path / "ex3_morph_1s.toml")
+    """Example 3 with its morph (where collision rows bind) from 1 s, cut at 5 s: a fault at
+    1 s cuts a robot off while its rows bind, with 3 s after it to rejoin in (its session
+    comes back about 1 s after its link does; with 2 s, at load 13 it once came back after
+    the run had ended)."""
+    return ex3_morph_early(1.0, 5.0, tmp_path / "ex3_morph_1s.toml")
 
 
 async def _hosts_run(launcher: Launcher, name: str, scenario: Path,
@@ -357,7 +359,7 @@ async def test_an_api_run_across_namespaces_is_followed_and_partitioned_live(
 async def test_a_live_partition_of_a_realtime_api_run_is_survived(
         safeform_runs: RunFactory, tmp_path: Path) -> None:
     """Real time, where the sim waits for nobody: example 3 with its morph (binding rows)
-    from 1 s, cut at 4 s, across namespaces; robot 2's link cut through the API once the
+    from 1 s, cut at 5 s, across namespaces; robot 2's link cut through the API once the
     coordinator has seen 1 s of run time, for 1 s. The run completes with no collision,
     the sim brakes robot 2 while its controls are missing, and they come back; the summary
     lists the partition as played and rejoined."""
