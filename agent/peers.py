@@ -97,6 +97,8 @@ class PeerStates:
         self._v = np.full((n_robots, dim), np.nan)
         self._history: list[dict[int, tuple[FloatArray, FloatArray]]] = [
             {} for _ in range(n_robots)]
+        # Per robot: (its newest state's step, why it brakes), steps braked, state then.
+        self._braking: dict[int, tuple[tuple[int, str], int, FloatArray, FloatArray]] = {}
 
     def store(self, robot: int, step: int, p: FloatArray, v: FloatArray) -> bool:
         """Keep ``robot``'s state of ``step`` if it is fresher than the one held (True)."""
@@ -125,6 +127,7 @@ class PeerStates:
         self._v[:] = np.nan
         for kept in self._history:
             kept.clear()
+        self._braking.clear()
 
     def heard_since(self, step: int) -> set[int]:
         """The robots whose freshest state is of ``step`` or later."""
@@ -143,18 +146,34 @@ class PeerStates:
             k = int(steps_old[j])
             u_max = float(self.u_max_mps2[j])
             if int(j) in lost:
-                p[j], v[j] = brake_propagate(p[j], v[j], k, self.dt_s, self.kd_per_s, u_max)
+                p[j], v[j] = self._braked(int(j), "lost", p[j], v[j], k)
                 staleness[j] = min(staleness[j], LOST_AGE_CAP_S)
             elif k > silent_steps:
                 silent.append(int(j))
                 speed = float(np.linalg.norm(v[j]))
-                p[j], v[j] = brake_propagate(p[j] + v[j] * (silent_steps * self.dt_s), v[j],
-                                             k - silent_steps, self.dt_s, self.kd_per_s, u_max)
+                p[j], v[j] = self._braked(int(j), "silent",
+                                          p[j] + v[j] * (silent_steps * self.dt_s), v[j],
+                                          k - silent_steps)
                 staleness[j] = silent_age_s(speed, k * self.dt_s, u_max, self.kd_per_s,
                                             silent_steps * self.dt_s)
             else:
                 p[j] = p[j] + v[j] * (k * self.dt_s)
         return Assembled(p, v, stamps, staleness, tuple(silent))
+
+    def _braked(self, robot: int, why: str, p: FloatArray, v: FloatArray,
+                steps: int) -> tuple[FloatArray, FloatArray]:
+        """``brake_propagate`` of ``robot``'s newest state moved to where braking starts
+        (``p``, ``v``) by ``steps``, carried on from the last call for the same state: a robot
+        silent or lost for the rest of a run costs a step per step, not its whole age."""
+        key = (int(self._step[robot]), why)
+        kept = self._braking.get(robot)
+        if kept is None or kept[0] != key or kept[1] > steps:
+            kept = (key, 0, p, v)
+        _, done, p_at, v_at = kept
+        p_at, v_at = brake_propagate(p_at, v_at, steps - done, self.dt_s, self.kd_per_s,
+                                     float(self.u_max_mps2[robot]))
+        self._braking[robot] = (key, steps, p_at, v_at)
+        return p_at.copy(), v_at.copy()
 
     def common(self, lo: int, hi: int, step: int, common_step: int
                ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None:
