@@ -1,4 +1,5 @@
-"""A robot's OSQP problems with fixed sparsity (the share split: ``agent.admm``).
+"""A robot's OSQP problems with fixed sparsity (the share split: ``agent.admm``), and a commit's
+least-violation QP, solved by DAQP (``CommitQP._least_violation``).
 
 Share slots are padded to the maximum neighbour count, so the sparsity pattern of ``P`` and
 ``A`` never changes: a step only updates ``Ax`` (one refactorisation) and the bounds, and an
@@ -24,6 +25,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+import daqp
 import numpy as np
 import osqp
 import scipy.sparse as sp
@@ -42,6 +44,9 @@ COMMIT_TIGHTENING_MPS2 = 1e-7
 COMMIT_FEASIBILITY_TOL_MPS2 = 1e-4
 # Weight of the hard-row slack in the least-violation fallback.
 _VIOLATION_WEIGHT = 1e8
+_DAQP_INF = 1e30  # DAQP reads a bound of this size as none
+# DAQP counts a row met within this (its default, 1e-6, is ten times the commit tightening).
+_DAQP_PRIMAL_TOL_MPS2 = 1e-11
 
 OSQP_SETTINGS: dict[str, object] = {
     "verbose": False,
@@ -373,44 +378,53 @@ class CommitQP(_SlotProblem):
         return worst
 
     def _least_violation(self, t: FloatArray, target: FloatArray) -> tuple[FloatArray, float]:
-        """``min W_v/2 |sigma_c|^2 + |u - target|^2/2`` subject to the hard share rows with
-        slacks ``sigma_c >= 0`` and the input polytope: always feasible. Formation rows are
-        left out here; they are soft anyway."""
-        dim = self.dim
-        hard = self._hard_constraints(t)
-        kc = len(hard)
-        n = dim + kc
-        rows: list[FloatArray] = []
-        lo: list[float] = []
-        for k, (a_u, need) in enumerate(hard):
-            a = np.zeros(n)
-            a[:dim] = a_u
-            a[dim + k] = 1.0
-            rows.append(a)
-            lo.append(need + COMMIT_TIGHTENING_MPS2)
-        for k in range(kc):
-            a = np.zeros(n)
-            a[dim + k] = 1.0
-            rows.append(a)
-            lo.append(0.0)
-        n_share_rows = len(lo)
-        for f in range(self.n_facets):
-            a = np.zeros(n)
-            a[:dim] = self.c_in[f]
-            rows.append(a)
-            lo.append(-np.inf)
-        up = np.full(len(lo), np.inf)
-        up[n_share_rows:] = self.h_in
-        p_mat = sp.diags(np.concatenate([np.ones(dim), np.full(kc, _VIOLATION_WEIGHT)]),
-                         format="csc")
-        solver = osqp.OSQP()
-        solver.setup(p_mat, np.concatenate([-target, np.zeros(kc)]),
-                     sp.csc_matrix(np.asarray(rows)), np.asarray(lo), up, **OSQP_SETTINGS)
-        res = solver.solve(raise_error=False)
-        u = res.x[:dim].copy() if res.x is not None and np.all(np.isfinite(res.x)) else target
-        # Never leave the input bound, even if the solver did.
-        load = self.c_in @ u
-        over = load > self.h_in
-        if np.any(over):
-            u = u * float(np.min(self.h_in[over] / load[over]))
+        """``least_violation`` of this commit's hard rows (shares ``t`` fixed) within its input
+        polytope, and the violation it leaves (m/s^2)."""
+        u = least_violation(self._hard_constraints(t), target, self.c_in, self.h_in)
         return u, self._hard_violation(u, t)
+
+
+def least_violation(hard: list[tuple[FloatArray, float]], target: FloatArray,
+                    c_in: FloatArray, h_in: FloatArray) -> FloatArray:
+    """The control that violates the hard rows ``a.u >= lo`` (``hard``) least, nearest
+    ``target`` among those, within the input polytope ``c_in u <= h_in``:
+    ``min W_v/2 |sigma|^2 + |u - target|^2/2`` over ``a_k.u + sigma_k >= lo_k +
+    COMMIT_TIGHTENING_MPS2``, ``sigma >= 0``; always feasible. Formation rows are left out
+    here; they are soft anyway.
+
+    Solved by DAQP, a dual active-set method for small dense QPs: exact to round-off in
+    about 50 us. OSQP, whose first-order iterations the weight ``W_v`` conditions badly, ran
+    into its iteration limit on every call of an example-3 run at 50 % loss (10 ms a call, two
+    calls an infeasible commit: past a real-time step's budget on a busy machine) and left
+    the polytope by a little, so its answer, clipped back in, had a larger objective than
+    DAQP's on every one of those 83 problems (tests/property/test_least_violation.py holds
+    DAQP's to OSQP's)."""
+    dim, kc, n_facets = len(target), len(hard), len(h_in)
+    n = dim + kc
+    if kc == 0 and n_facets == 0:
+        return np.array(target, dtype=np.float64)
+    a_mat = np.zeros((kc + n_facets, n))
+    lower = np.full(kc + n_facets, -_DAQP_INF)
+    upper = np.full(kc + n_facets, _DAQP_INF)
+    for k, (a_u, need) in enumerate(hard):
+        a_mat[k, :dim] = a_u
+        a_mat[k, dim + k] = 1.0
+        lower[k] = need + COMMIT_TIGHTENING_MPS2
+    a_mat[kc:, :dim] = c_in
+    upper[kc:] = h_in
+    # The first n bounds are simple bounds on the variables: u free, sigma >= 0.
+    var_lower = np.concatenate([np.full(dim, -_DAQP_INF), np.zeros(kc)])
+    var_upper = np.full(n, _DAQP_INF)
+    hessian = np.diag(np.concatenate([np.ones(dim), np.full(kc, _VIOLATION_WEIGHT)]))
+    x, _, exitflag, _ = daqp.solve(hessian, np.concatenate([-target, np.zeros(kc)]), a_mat,
+                                   np.concatenate([var_upper, upper]),
+                                   np.concatenate([var_lower, lower]),
+                                   primal_tol=_DAQP_PRIMAL_TOL_MPS2)
+    solved = exitflag >= 1 and bool(np.all(np.isfinite(x)))
+    u = np.array(x[:dim] if solved else target, dtype=np.float64)
+    # Never leave the input bound, even if the solver did.
+    load = c_in @ u
+    over = load > h_in
+    if np.any(over):
+        u = u * float(np.min(h_in[over] / load[over]))
+    return u

@@ -546,8 +546,16 @@ def bench(
     solve_cost: Annotated[bool, typer.Option(
         "--solve-cost", help="only measure what one OSQP solve costs for candidate settings, "
         "on example 3's first --steps steps (in memory): solve_cost.md and .json")] = False,
+    least_violation: Annotated[bool, typer.Option(
+        "--least-violation", help="only measure what a commit's least-violation solve costs "
+        "(DAQP against OSQP), on example 3's first --steps steps at 50 %% loss (in memory): "
+        "least_violation.json")] = False,
 ) -> None:
     """Benchmark step time, rounds, optimality, CPU, traffic and memory against N."""
+    if least_violation:
+        from coordinator.bench.least_violation_cost import least_violation_command
+
+        raise typer.Exit(least_violation_command(out, steps))
     if solve_cost:
         from coordinator.bench.solve_cost import solve_cost_command
 

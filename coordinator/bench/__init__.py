@@ -45,6 +45,7 @@ counter), ``probe`` (the measured window), ``compare`` (from a record to the num
 ``results`` (the data and its JSON), ``targets`` (the target ratios and the table of target
 numbers), ``render`` and ``plots`` (``bench.md``, ``bench.png``), ``machine`` (the machine and
 the commit), ``solve_cost`` (``--solve-cost``: what one OSQP solve costs, per candidate
-setting, against a dense active-set reference). The pure parts are unit-tested; benchmarks are
-never run as timed tests.
+setting, against a dense active-set reference), ``least_violation_cost``
+(``--least-violation``: a commit's least-violation solve, DAQP against OSQP). The pure parts
+are unit-tested; benchmarks are never run as timed tests.
 """
