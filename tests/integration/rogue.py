@@ -71,6 +71,7 @@ class Rogue:
         self.captured: collections.deque[Captured] = collections.deque(maxlen=400)
         self.final_seen = threading.Event()
         self.newest_step = -1  # of the run's ticks seen (read on the test's loop; an int write)
+        self.scripted = 0  # puts a test's scripted opening has made (it counts its own)
         self._lock = threading.Lock()
         self._own: set[bytes] = set()
         self.routed = 0  # of the rogue's payloads, those the router has passed on

@@ -131,17 +131,19 @@ async def test_forged_and_replayed_messages_are_rejected_and_change_nothing(
 def _opening(rogue: Rogue) -> bool:
     """The fuzz's first puts: every kind of bad payload the test asserts a rejection of, on
     the tick key (the coordinator reads it), twice, so the coverage does not hang on how many
-    puts a busy machine leaves time for. Whether it put one."""
-    done = rogue.counts.total
+    puts a busy machine leaves time for. Whether it put one. It counts its own puts, so the
+    random puts made while no tick has been captured yet (start-up) do not take its turns:
+    when it counted every put, a slow start ran through the opening before the first tick and
+    never put its mutated ticks, and the run once had no ``wrong_version`` rejection."""
     kinds = Rogue.MUTATIONS + 3
-    if done >= 2 * kinds:
+    if rogue.scripted >= 2 * kinds:
         return False
     tick = keys.sim_tick(rogue.run)
-    which = done % kinds
+    which = rogue.scripted % kinds
     if which < Rogue.MUTATIONS:
         captured = rogue.sample_captured(tick)
         if captured is None:
-            return False
+            return False  # no tick to mutate yet: a random put, and this turn again next
         payload, kind = rogue.mutated(captured.payload, which)
         rogue.put(tick, payload, kind)
     elif which == Rogue.MUTATIONS:
@@ -151,6 +153,7 @@ def _opening(rogue: Rogue) -> bool:
         unsigned = which == Rogue.MUTATIONS + 1
         rogue.put(tick, rogue.forged(tick, "sim" if unsigned else "mallory",
                                      bad_mac=not unsigned), "forged")
+    rogue.scripted += 1
     return True
 
 
