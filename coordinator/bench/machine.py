@@ -34,7 +34,7 @@ def machine_info() -> dict[str, Any]:
             if line.startswith("MemTotal:"):
                 ram_gib = float(line.split()[1]) / 1024.0 ** 2
     packages: dict[str, str] = {}
-    for dist in ("eclipse-zenoh", "osqp", "numpy", "scipy", "msgpack", "pydantic"):
+    for dist in ("eclipse-zenoh", "osqp", "daqp", "numpy", "scipy", "msgpack", "pydantic"):
         with contextlib.suppress(metadata.PackageNotFoundError):
             packages[dist] = metadata.version(dist)
     return {"nproc": os.cpu_count(), "cpu_model": cpu_model, "ram_gib": ram_gib,
