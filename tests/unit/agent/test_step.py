@@ -98,18 +98,25 @@ def test_a_missed_sample_is_planned_on_from_the_propagated_state_not_braked() ->
     assert [c.step for c in controls] == [2] and controls[0].status == "ok"
 
 
+def _alone_in_real_time() -> tuple[Scenario, RobotStep]:
+    """Robot 0 of three in real time, its neighbours gone (every step's control goes out with
+    its tick), after its sample of step 0."""
+    sc = _scenario(3, "realtime")
+    robot = _machine(sc)
+    for other in ("1", "2"):
+        robot.liveliness("robot", other, True, 0.0)
+        robot.liveliness("robot", other, False, 0.0)
+    robot.receive_tick(_sample(sc, 0, 0), 0.0)
+    return sc, robot
+
+
 def test_a_sim_clock_that_moved_once_costs_one_missed_tick_not_every_one() -> None:
     """The sim fell behind at step 0 and moved its clock: from tick 1 on every tick comes
     0.6 dt later than tick 0 promised. The first is missed (planned without it); then the
     robot keeps time from the ticks that do come, and takes every later one. (It used to keep
     its timer on tick 0's phase and planned all of them without their ticks: a run across
     namespaces on a loaded machine never moved.)"""
-    sc = _scenario(3, "realtime")
-    robot = _machine(sc)
-    for other in ("1", "2"):  # alone: every step's control goes out with its tick
-        robot.liveliness("robot", other, True, 0.0)
-        robot.liveliness("robot", other, False, 0.0)
-    robot.receive_tick(_sample(sc, 0, 0), 0.0)
+    sc, robot = _alone_in_real_time()
     late_s = 0.6 * DT
     statuses: dict[int, str] = {}
     for k in range(1, 30):
@@ -130,12 +137,7 @@ def test_a_robot_that_got_ahead_during_a_stall_falls_back_into_step() -> None:
     timer however many steps ahead the robot got. (It moved it only when one step ahead: two
     steps ahead, every later step was planned without its sample, from the robot's own
     propagated state, for the rest of the run.)"""
-    sc = _scenario(3, "realtime")
-    robot = _machine(sc)
-    for other in ("1", "2"):  # alone: every step's control goes out with its tick
-        robot.liveliness("robot", other, True, 0.0)
-        robot.liveliness("robot", other, False, 0.0)
-    robot.receive_tick(_sample(sc, 0, 0), 0.0)
+    sc, robot = _alone_in_real_time()
     stall_s, late_s = 3 * DT, 0.3 * DT
     missed_after_stall = None
     for k in range(1, 30):
