@@ -20,6 +20,7 @@ from protocol.messages import (
     Tick,
     pack,
 )
+from protocol.reach import SILENT_AFTER_S
 from protocol.scenario import Scenario, parse_scenario
 from tests.support import make_scenario, scenario_dict
 
@@ -150,6 +151,38 @@ def test_a_robot_that_got_ahead_during_a_stall_falls_back_into_step() -> None:
             missed_after_stall = robot.missed_ticks
     assert missed_after_stall is not None and missed_after_stall >= 2  # the stall's steps
     assert robot.missed_ticks == missed_after_stall, robot.missed_ticks  # none after it
+
+
+@pytest.mark.parametrize("gap_m, brakes", [(3.0, True), (200.0, False)], ids=["near", "far"])
+def test_a_robot_silent_for_long_makes_its_neighbourhood_brake(gap_m: float,
+                                                               brakes: bool) -> None:
+    """Robot 1's states stop after step 0 while its token stays (a cut link). Up to
+    ``SILENT_AFTER_S`` robot 0 plans on with the old state at its age; after it, robot 0
+    brakes if robot 1 is near enough for a row to bind (``agent.step``'s half of the silence
+    rule), and does not when it is too far away to matter."""
+    # A lossy channel (never losing anything here): the scenario's own short timeouts.
+    sc = make_scenario(2, 2, np.array([[0.0, 0.0], [gap_m, 0.0]]), mode="lockstep",
+                       duration_s=2.0, dt_s=DT,
+                       **{"network.all_links.drop_probability": 0.0001})
+    robot = _machine(sc)
+    robot.liveliness("robot", "1", True, 0.0)
+    silent_steps = round(SILENT_AFTER_S / DT)
+    statuses: dict[int, str] = {}
+    now = 0.0
+    for k in range(silent_steps + 3):
+        robot.receive_tick(_sample(sc, 0, k), now)
+        if k == 0:
+            robot.receive_state(_state(sc, 1, 0), now)
+        while not (controls := _of(robot.take_outputs(), Control)):
+            due = robot.get_timer()
+            assert due is not None
+            now = max(now, due)
+            robot.handle_timer(now)
+        statuses[k] = controls[0].status
+        now += DT
+    assert all(statuses[k] != "brake" for k in range(1, silent_steps + 1)), statuses
+    late = [statuses[k] for k in range(silent_steps + 1, silent_steps + 3)]
+    assert all((status == "brake") is brakes for status in late), statuses
 
 
 def test_a_silent_neighbour_costs_a_round_timeout_then_the_deadline_commits() -> None:
