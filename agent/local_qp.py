@@ -394,11 +394,11 @@ def least_violation(hard: list[tuple[FloatArray, float]], target: FloatArray,
 
     Solved by DAQP, a dual active-set method for small dense QPs: exact to round-off in
     about 50 us. OSQP, whose first-order iterations the weight ``W_v`` conditions badly, ran
-    into its iteration limit on every call of an example-3 run at 50 % loss (10 ms a call, two
-    calls an infeasible commit: past a real-time step's budget on a busy machine) and left
-    the polytope by a little, so its answer, clipped back in, had a larger objective than
-    DAQP's on every one of those 83 problems (tests/property/test_least_violation.py holds
-    DAQP's to OSQP's)."""
+    into its iteration limit on 87 of the 88 calls of an example-3 run at 50 % loss (10 ms a
+    call, two calls an infeasible commit: past a real-time step's budget on a busy machine)
+    and left the polytope by a little; its answer, clipped back in, had a higher objective
+    than DAQP's on 85 and never a lower one (``safeform bench --least-violation``;
+    tests/property/test_least_violation.py holds DAQP's to OSQP's on random rows)."""
     dim, kc, n_facets = len(target), len(hard), len(h_in)
     n = dim + kc
     if kc == 0 and n_facets == 0:

@@ -38,9 +38,9 @@ _REACH_SLACK_M = 1e-9
 
 
 # How long a robot's newest state may go unheard by a robot that could reach it (s) before
-# both ends treat the link as cut (``silent_prediction``): the one that hears nothing brakes
-# (``agent.step``), and the one that holds the old state plans with the robot braking after
-# at most this long. Ten steps at dt = 50 ms: at 50 % independent loss, once in a thousand
+# both ends treat the link as cut: the one that hears nothing brakes (``agent.step``), and
+# the one that holds the old state plans with the robot braking after at most this long
+# (``agent.peers``). Ten steps at dt = 50 ms: at 50 % independent loss, once in a thousand
 # pair-steps; long enough that a lost message costs margin, short enough that the margin of
 # a silence stays bounded (unbounded, it grows as u_max tau^2 / 2 and the robots that hold
 # the old state flee it at full acceleration for as long as it lasts).
@@ -49,8 +49,9 @@ SILENT_AFTER_S = 0.5
 
 def silent_deviation_m(speed_mps: float, age_s: float, u_max_mps2: float, kd_per_s: float,
                        silent_after_s: float = SILENT_AFTER_S) -> float:
-    """How far a robot can be, ``age_s`` after a state of speed ``speed_mps``, from
-    ``silent_prediction``'s point (m), when it moved with any control within ``u_max`` for at
+    """How far a robot can be, ``age_s`` after a state of speed ``speed_mps``, from where
+    that state predicts it (m: on at constant velocity for ``silent_after_s``, then braking,
+    ``agent.peers``), when it moved with any control within ``u_max`` for at
     most ``silent_after_s`` and then with the braking law (``protocol.dynamics.braking_mps2``).
 
     Up to ``silent_after_s`` the prediction is the straight line: ``u tau^2 / 2``. After it
