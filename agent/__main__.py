@@ -10,14 +10,17 @@ import asyncio
 import logging
 import sys
 
-import zenoh
+from protocol.startup import imports_uncollected
 
-from agent.node import run_agent
-from protocol.run_options import RunArgs, add_run_arguments, apply_run_args
-from protocol.scenario import ScenarioError, load_scenario
-from protocol.scenario_catalog import find_scenario
-from protocol.transport import resolve_connect, resolve_run_key
-from protocol.zconfig import ConfigError, load_user_config
+with imports_uncollected(__name__ == "__main__"):  # see protocol.startup
+    import zenoh
+
+    from agent.node import run_agent
+    from protocol.run_options import RunArgs, add_run_arguments, apply_run_args
+    from protocol.scenario import ScenarioError, load_scenario
+    from protocol.scenario_catalog import find_scenario
+    from protocol.transport import resolve_connect, resolve_run_key
+    from protocol.zconfig import ConfigError, load_user_config
 
 
 def build_parser() -> argparse.ArgumentParser:

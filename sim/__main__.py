@@ -17,15 +17,18 @@ import logging
 import sys
 from pathlib import Path
 
-import zenoh
+from protocol.startup import imports_uncollected
 
-from protocol.run_options import RunArgs, add_run_arguments, apply_run_args
-from protocol.scenario import ScenarioError, load_scenario
-from protocol.scenario_catalog import find_scenario
-from protocol.transport import resolve_connect, resolve_run_key
-from protocol.zconfig import ConfigError, load_user_config
-from sim import checkpoint as ckpt
-from sim.node import EXIT_FAILED, EXIT_STOPPED, FAILED_PREFIX, run_sim
+with imports_uncollected(__name__ == "__main__"):  # see protocol.startup
+    import zenoh
+
+    from protocol.run_options import RunArgs, add_run_arguments, apply_run_args
+    from protocol.scenario import ScenarioError, load_scenario
+    from protocol.scenario_catalog import find_scenario
+    from protocol.transport import resolve_connect, resolve_run_key
+    from protocol.zconfig import ConfigError, load_user_config
+    from sim import checkpoint as ckpt
+    from sim.node import EXIT_FAILED, EXIT_STOPPED, FAILED_PREFIX, run_sim
 
 
 def build_parser() -> argparse.ArgumentParser:
