@@ -9,12 +9,26 @@ takes their first steps instead of running the cut again.
 
 from __future__ import annotations
 
+import compileall
+import sys
 from pathlib import Path
 
 import pytest
 
 TESTS = Path(__file__).resolve().parent
 ORDER = ("unit", "property", "integration")
+PACKAGES = ("agent", "coordinator", "protocol", "sim")
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    # The integration tests start hundreds of Python processes from this checkout. Where
+    # bytecode is not written (PYTHONDONTWRITEBYTECODE, as on this CI machine) each of them
+    # would compile every module it imports from source again: compiled once here, they read
+    # the cache (Python reads it whatever that setting), which checks itself against the
+    # source's mtime. A checkout that is not writable just goes without.
+    if sys.dont_write_bytecode:
+        for package in PACKAGES:
+            compileall.compile_dir(TESTS.parent / package, quiet=2)
 
 
 def _rank(item: pytest.Item) -> int:
