@@ -6,7 +6,8 @@ Precedence, lowest first:
 
 1. safeform's defaults: multicast scouting off, a 1 s lease with a keep-alive every 250 ms
    (``LEASE_MS`` / ``KEEP_ALIVE``; a hung process, whose keep-alives stop, drops out of the
-   run within about a second), and for clients a connect timeout.
+   run within about a second), for clients a connect timeout, and for routers no scouting
+   delay before their session is open (``defaults``).
 2. the user's file (``--zenoh-config FILE``): anything in it wins over the defaults, e.g. TLS
    certificates, user/password authentication, another lease, or multicast scouting back on.
 3. what the role fixes: ``mode`` (client or router) and the endpoints the command line chose
@@ -241,6 +242,10 @@ def defaults(mode: str) -> JsonDict:
     }
     if mode == "client":
         out["connect"] = {"timeout_ms": CONNECT_TIMEOUT_MS, "exit_on_failure": True}
+    else:
+        # Zenoh holds a router's open for this long to scout for peers first (500 ms by
+        # default); with multicast off there are none to find, the clients come to it.
+        out["scouting"]["delay"] = 0
     return out
 
 

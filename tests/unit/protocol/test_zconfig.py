@@ -55,6 +55,7 @@ def test_user_settings_beat_defaults_and_the_role_beats_both() -> None:
     assert router["listen"]["endpoints"] == ["tls/127.0.0.1:7448"]  # the file names them
     plain = zconfig.session_settings("router", connect=[], listen=["tcp/127.0.0.1:9"])
     assert plain["scouting"]["multicast"]["enabled"] is False
+    assert plain["scouting"]["delay"] == 0 and "delay" not in client["scouting"]
     assert plain["transport"]["link"]["tx"]["lease"] == zconfig.LEASE_MS
     assert zconfig.user_listen_endpoints(user) == ["tls/127.0.0.1:7448"]
     assert zconfig.user_listen_endpoints(None) == []
@@ -71,6 +72,7 @@ def test_zenoh_accepts_the_merged_settings(tmp_path: Path) -> None:
     default = router_config("tcp/127.0.0.1:7447")
     assert default.get_json("transport/link/tx/lease") == str(zconfig.LEASE_MS)
     assert default.get_json("scouting/multicast/enabled") == "false"
+    assert default.get_json("scouting/delay") == "0"
     with pytest.raises(zenoh.ZError):
         client_config("tcp/127.0.0.1:7447", {"no_such_setting": 1})
     with pytest.raises(zconfig.ConfigError):
