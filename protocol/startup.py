@@ -2,11 +2,11 @@
 then everything those imports made frozen out of its reach (``gc.freeze``).
 
 A run starts one process per robot and the sim at once, on the same cores: each imports numpy,
-scipy (OSQP's), pydantic and zenoh, which make a few hundred thousand objects that live as long
-as the process, and the collector would walk all of them again and again while they are made,
-at every later full collection and once more at exit. Nothing imported is garbage: off and
-frozen, a robot process imports in about two thirds of the CPU time (0.75 -> 0.47 s here) and
-exits within about 0.1 s of its last tick instead of up to a second.
+scipy (OSQP's), pydantic and zenoh, which make about a hundred thousand tracked objects that
+live as long as the process, and the collector would walk all of them again and again while
+they are made, at every later full collection and once more at exit. Nothing imported is
+garbage: off and frozen, a robot process imports in about two thirds of the CPU time (0.75 ->
+0.47 s here) and exits within about 0.1 s of its last tick instead of up to a second.
 """
 
 from __future__ import annotations
