@@ -172,6 +172,7 @@ class _Pair:
     own_flags: dict[int, tuple[bool, ...]] = field(default_factory=dict)
     own_sent: list[tuple[int, tuple[float, ...]]] = field(default_factory=list)  # own_v, sent
     theirs: dict[int, FloatArray] = field(default_factory=dict)
+    uncomputed: list[int] = field(default_factory=list)  # rounds of ``theirs`` not computed
     their_settled: dict[int, bool] = field(default_factory=dict)
     computed: dict[int, FloatArray] = field(default_factory=dict)
     acks: set[int] = field(default_factory=set)
@@ -184,6 +185,11 @@ class _Pair:
     agreed: bool = False  # the other end built the same rows (module docstring)
     disagreed: bool = False  # the other end built other rows, or none: never agrees
     renegotiating: bool = False  # moving to the other end's older states: rounds wait
+    newest: int = -1  # the latest round computed (-1: none)
+    idx: NDArray[np.intp] = field(default_factory=lambda: np.zeros(0, dtype=np.intp))
+
+    def __post_init__(self) -> None:
+        self.idx = np.asarray(self.slots, dtype=np.intp)  # ``slots`` for indexing
 
     def whole_share(self) -> FloatArray:
         """The share that keeps every collision row whatever the other end does within its
@@ -196,7 +202,7 @@ class _Pair:
         return share
 
     def latest_computed(self) -> int:
-        return max(self.computed) if self.computed else -1
+        return self.newest
 
     @property
     def kinds(self) -> tuple[str, ...]:
@@ -216,15 +222,26 @@ class _Ledger:
 
 
 def _compute(pair: _Pair) -> list[int]:
-    """Compute ``z`` of every round both ends' values of are in; returns the new rounds."""
+    """Compute ``z`` of every round both ends' values of are in; returns the new rounds.
+    Only the rounds of the other end's values not computed yet are looked at: a round's own
+    value comes before or after its other value, and a step's rounds would otherwise be
+    scanned again at every message (quadratic in the rounds)."""
+    if not pair.uncomputed:
+        return []
     new = []
-    for k, theirs in pair.theirs.items():
-        if k in pair.computed or k not in pair.own_v:
+    waiting = []
+    for k in pair.uncomputed:
+        mine = pair.own_v.get(k)
+        if mine is None:
+            waiting.append(k)
             continue
-        mine = pair.own_v[k]
+        theirs = pair.theirs[k]
         first, second = (mine, theirs) if pair.first else (theirs, mine)
         pair.computed[k] = 0.5 * (first + second)
         new.append(k)
+        if k > pair.newest:
+            pair.newest = k
+    pair.uncomputed = waiting
     return new
 
 
@@ -563,7 +580,9 @@ class RobotAdmm:
         pair.agreed = False
         pair.renegotiating = False
         pair.theirs.clear()
+        pair.uncomputed.clear()
         pair.computed.clear()
+        pair.newest = -1
         if pair.frozen_at is None:
             pair.frozen_at = -1
         pair.z = pair.whole_share()
@@ -664,8 +683,8 @@ class RobotAdmm:
         n_share = self.local.n_share
         z, w = np.zeros(n_share), np.zeros(n_share)
         for pair in self.pairs.values():
-            z[pair.slots] = pair.z
-            w[pair.slots] = pair.w
+            z[pair.idx] = pair.z
+            w[pair.idx] = pair.w
         return z, w
 
     def _start_round(self, k: int) -> list[ShareRound]:
@@ -679,21 +698,23 @@ class RobotAdmm:
         if k == 0:
             # Round 0's flags: the share already sits at the warm start (a fixed point of the
             # rounds when both ends say so), so a step that changed little ends after one.
+            at_start = np.abs(t - z) < self.tol
             for pair in active:
-                pair.converged = np.abs(t[pair.slots] - pair.z) < self.tol
+                pair.converged = at_start[pair.idx]
         # Settled: every row of this robot converged after the previous round (round 0: at
         # the warm start).
         self._settled[k] = all(bool(p.converged.all()) for p in active)
+        # Over-relaxed: the value sent is alpha t + (1 - alpha) z + w; the dual update at
+        # close (w <- value - z^k) is then the relaxed one too. Every slot at once: a pair's
+        # rows are its slots of these vectors.
+        relaxed = t if self.alpha == 1.0 else self.alpha * t + (1.0 - self.alpha) * z
+        values = relaxed + w
         out = []
         for pair in active:
-            t_rows = t[pair.slots]
-            pair.own_t[k] = t_rows
-            # Over-relaxed: the value sent is alpha t + (1 - alpha) z + w; the dual update
-            # at close (w <- value - z^k) is then the relaxed one too.
-            relaxed = t_rows if self.alpha == 1.0 else \
-                self.alpha * t_rows + (1.0 - self.alpha) * pair.z
-            pair.own_v[k] = relaxed + pair.w
-            pair.own_sent.append((k, tuple(pair.own_v[k].tolist())))
+            own = values[pair.idx]
+            pair.own_t[k] = t[pair.idx]
+            pair.own_v[k] = own
+            pair.own_sent.append((k, tuple(own.tolist())))
             pair.own_flags[k] = tuple(pair.converged.tolist())
             out.append(self._message(pair, k))
             self._try_compute(pair)
@@ -701,7 +722,8 @@ class RobotAdmm:
 
     def _message(self, pair: _Pair, k: int, done: bool = False) -> ShareRound:
         # Rounds are started in order, so own_sent is sorted: the newest up to k, last.
-        upto = [entry for entry in pair.own_sent if entry[0] <= k]
+        sent = pair.own_sent
+        upto = sent if not sent or sent[-1][0] <= k else [e for e in sent if e[0] <= k]
         # trusted: every value is already of its field's exact type (ints, a bool tuple,
         # Python floats from tolist()); validation here was pure overhead on the hot path.
         ack_step, ack = self._latest_key(pair)
@@ -719,14 +741,14 @@ class RobotAdmm:
     def _latest_key(self, pair: _Pair) -> Key:
         """The latest round this end computed with ``pair``'s neighbour, of this step or an
         earlier one ((-1, -1): none): what its messages ack."""
-        if pair.computed:
-            return self.step, max(pair.computed)
+        if pair.newest >= 0:
+            return self.step, pair.newest
         latest = (-1, -1)
         ledger = self._ledgers.get(pair.neighbour)
         if ledger is not None:
             for s, old in ledger.past.items():
-                if old.computed:
-                    latest = max(latest, (s, max(old.computed)))
+                if old.newest >= 0:
+                    latest = max(latest, (s, old.newest))
         return latest
 
     def _try_compute(self, pair: _Pair) -> None:
@@ -775,6 +797,7 @@ class RobotAdmm:
             if len(values) == n_rows and k not in pair.theirs and 0 <= k < self.max_rounds \
                     and all(map(math.isfinite, values)):
                 pair.theirs[k] = np.array(values, dtype=np.float64)
+                pair.uncomputed.append(k)
 
     def _on_late(self, step: int, src: int, msg: ShareEntry) -> None:
         """An entry of an earlier step: its ack, and its values for that step's pair, whose
@@ -915,6 +938,7 @@ class RobotAdmm:
 
     def _close_round(self, k: int) -> list[ShareRound]:
         primal = dual = 0.0
+        closed: list[tuple[_Pair, FloatArray]] = []
         for pair in self.pairs.values():
             if pair.frozen_at is not None and pair.frozen_at != k:
                 continue
@@ -922,13 +946,22 @@ class RobotAdmm:
             if zk is None:
                 pair.converged[:] = False
                 continue
-            r_primal = np.abs(pair.own_t[k] - zk)
-            r_dual = self.rho * np.abs(zk - pair.z)
-            pair.w = pair.own_v[k] - zk
-            pair.z = zk
-            pair.converged = (r_primal < self.tol) & (r_dual < self.tol)
-            primal = max(primal, float(r_primal.max()))
-            dual = max(dual, float(r_dual.max()))
+            closed.append((pair, zk))
+        if closed:
+            # Every closed pair's rows at once (a pair's are a slice of these).
+            z_new = np.concatenate([zk for _, zk in closed])
+            r_primal = np.abs(np.concatenate([p.own_t[k] for p, _ in closed]) - z_new)
+            r_dual = self.rho * np.abs(z_new - np.concatenate([p.z for p, _ in closed]))
+            w_new = np.concatenate([p.own_v[k] for p, _ in closed]) - z_new
+            converged = (r_primal < self.tol) & (r_dual < self.tol)
+            primal, dual = max(primal, float(r_primal.max())), max(dual, float(r_dual.max()))
+            start = 0
+            for pair, zk in closed:
+                end = start + len(zk)
+                pair.w = w_new[start:end]
+                pair.z = zk
+                pair.converged = converged[start:end]
+                start = end
         self._residuals = (primal, dual)
         active = [p for p in self.pairs.values() if p.frozen_at is None]
         # Stop together: this robot and every neighbour still in the rounds said "settled" in
@@ -969,24 +1002,32 @@ class RobotAdmm:
         row where the pair did not agree (module docstring)."""
         if pair.disagreed or not pair.agreed:
             return pair.whole_share()
-        computed: dict[Key, FloatArray] = {(self.step, k): z for k, z in pair.computed.items()}
-        acks = {(self.step, k) for k in pair.acks}
+        step = self.step
+        earlier: list[tuple[int, _Pair]] = []
         ledger = self._ledgers.get(pair.neighbour)
+        ledger_acks = ledger.acks if ledger is not None else set()
+        acked = [(step, k) for k in pair.computed
+                 if k in pair.acks or (step, k) in ledger_acks]
         if ledger is not None:
-            acks |= ledger.acks
-            for s, old in ledger.past.items():
-                if self.step - self.window <= s < self.step and old.kinds == pair.kinds:
-                    # A round of an earlier step, moved on to this step's rows as the warm
-                    # start moves a consensus: both ends compute it alike.
-                    shift = (pair.b - old.b) / 2.0
-                    for k, z in old.computed.items():
-                        computed[(s, k)] = z + shift
-        acked = [key for key in computed if key in acks]
-        if acked:
-            a_key = max(acked)
-            cands = [z for key, z in computed.items() if key >= a_key]
-        else:
-            cands = [*computed.values(), pair.split]
+            kinds = pair.kinds
+            earlier = [(s, old) for s, old in ledger.past.items()
+                       if step - self.window <= s < step and old.computed
+                       and old.kinds == kinds]
+            acked += [(s, k) for s, old in earlier for k in old.computed
+                      if (s, k) in ledger_acks]
+        a_key = max(acked) if acked else None
+        # The candidates: every computed round from the latest acked one on (all of them and
+        # the initial split with none acked). A round of an earlier step is moved on to this
+        # step's rows as the warm start moves a consensus: both ends compute it alike.
+        cands = [z for k, z in pair.computed.items() if a_key is None or (step, k) >= a_key]
+        for s, old in earlier:
+            if a_key is not None and (s, max(old.computed)) < a_key:
+                continue
+            shift = (pair.b - old.b) / 2.0
+            cands += [z + shift for k, z in old.computed.items()
+                      if a_key is None or (s, k) >= a_key]
+        if a_key is None:
+            cands.append(pair.split)
         stack: FloatArray = np.stack(cands)
         share: FloatArray = stack.max(axis=0) if pair.first else stack.min(axis=0)
         return share

@@ -97,6 +97,8 @@ class PeerStates:
         self._v = np.full((n_robots, dim), np.nan)
         self._history: list[dict[int, tuple[FloatArray, FloatArray]]] = [
             {} for _ in range(n_robots)]
+        # ``held_steps`` of each robot until its history changes (every message names it).
+        self._held: dict[int, tuple[int, ...]] = {}
         # Per robot: (its newest state's step, why it brakes), steps braked, state then.
         self._braking: dict[int, tuple[tuple[int, str], int, FloatArray, FloatArray]] = {}
 
@@ -108,6 +110,7 @@ class PeerStates:
         self._p[robot] = p
         self._v[robot] = v
         kept = self._history[robot]
+        self._held.pop(robot, None)
         kept[step] = (np.array(p, dtype=np.float64), np.array(v, dtype=np.float64))
         for old in [s for s in kept if s <= step - self.history_steps]:
             del kept[old]
@@ -118,7 +121,10 @@ class PeerStates:
 
     def held_steps(self, robot: int) -> tuple[int, ...]:
         """The steps of ``robot``'s states kept, ascending (what an ack of them names)."""
-        return tuple(sorted(self._history[robot]))
+        held = self._held.get(robot)
+        if held is None:
+            held = self._held[robot] = tuple(sorted(self._history[robot]))
+        return held
 
     def forget(self) -> None:
         """Drop everything (the robot lost the sim: the run it knew is gone)."""
@@ -127,6 +133,7 @@ class PeerStates:
         self._v[:] = np.nan
         for kept in self._history:
             kept.clear()
+        self._held.clear()
         self._braking.clear()
 
     def heard_since(self, step: int) -> set[int]:

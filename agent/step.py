@@ -541,8 +541,10 @@ class RobotStep:
                      now: float) -> None:
         """Robot ``robot``'s own state of ``step`` (from its state message, or repeated in
         one of its ADMM bundles)."""
-        self.peers.store(robot, step, np.asarray(p, dtype=np.float64),
-                         np.asarray(v, dtype=np.float64))
+        peers = self.peers
+        if not 0 <= robot < peers.n or step > peers.latest_step(robot):  # bundles repeat it
+            peers.store(robot, step, np.asarray(p, dtype=np.float64),
+                        np.asarray(v, dtype=np.float64))
         self._maybe_start(now)
 
     def _maybe_start(self, now: float) -> None:

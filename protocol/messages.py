@@ -219,6 +219,18 @@ late). ``converged[r]`` says row ``r`` had both residuals
 
 
 _ENTRY_FIELDS = tuple(ShareEntry.model_fields)  # what a bundle entry and a round share
+# A round's fields are an entry's, in the same order, then these.
+_ROUND_ONLY = tuple(name for name in ShareRound.model_fields if name not in _ENTRY_FIELDS)
+assert tuple(ShareRound.model_fields) == _ENTRY_FIELDS + _ROUND_ONLY
+
+
+def _entry_values(r: ShareRound) -> dict[str, Any]:
+    """``r``'s values as a bundle entry's (field order kept): a copy of its own without the
+    fields only a round has, cheaper than a lookup per field on the hot path."""
+    values = dict(r.__dict__)
+    for name in _ROUND_ONLY:
+        del values[name]
+    return values
 
 
 class ShareBundle(Message):
@@ -250,8 +262,7 @@ class ShareBundle(Message):
             raise ValueError("a bundle holds rounds of one step and one sender")
         # trusted: the rounds are models already; the hot path builds one bundle per round of
         # every step.
-        entries = tuple(trusted(ShareEntry, {name: getattr(r, name) for name in _ENTRY_FIELDS})
-                        for r in rounds)
+        entries = tuple(trusted(ShareEntry, _entry_values(r)) for r in rounds)
         if state is None:
             return trusted(ShareBundle, {"step": first.step, "src": first.src,
                                          "entries": entries, "state_step": -1, "p": (),
