@@ -13,9 +13,14 @@ assembles (``PeerStates.assemble``) one state per robot it has heard of, each wi
   distance falls short of the straight-line prediction by at most that);
 - a robot that left the run (its liveliness token went away) gets no controls any more, and
   a robot without controls is braked by the world (``-kd v`` within its own ``u_max``: the
-  sim's rule, a real robot's low-level watchdog), so its state is moved on with that braking
-  law, and its age counts only up to ``LOST_AGE_CAP_S`` (when exactly the braking started is
-  not known);
+  sim's rule, a real robot's low-level watchdog) from the step after the world saw its token
+  go. The receiver names a step by which that braking has begun at the latest (``agent.step``
+  derives it from when it saw the token go); until then the robot may have done anything
+  within its bound, unheard, so its state is moved on at constant velocity up to that step
+  and with the braking law after it, with the margin of ``protocol.reach.silent_age_s`` for
+  that onset: the bound holds whatever the robot did before it was braked (a robot lost
+  after a long silence gets the wide margin of that silence, not the narrow one of a
+  braking it was not yet in);
 - a robot whose newest state is older than ``protocol.reach.SILENT_AFTER_S`` (not known to have
   left: a cut link, not a lost process) is *silent*. The protocol has it brake once it has
   heard nothing of a robot near it for that long (``agent.step``), so it is planned as moving
@@ -32,7 +37,7 @@ optimality, not safety.
 
 from __future__ import annotations
 
-from collections.abc import Collection
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,10 +46,6 @@ from numpy.typing import NDArray
 from protocol.arrays import FloatArray
 from protocol.dynamics import braking_mps2, zoh_step
 from protocol.reach import SILENT_AFTER_S, silent_age_s
-
-# The most a lost robot's last state is aged for its margin (s): braking starts within a
-# couple of steps of its last control, and is then the known law.
-LOST_AGE_CAP_S = 0.3
 
 IntArray = NDArray[np.int64]
 # Steps of states kept per robot beyond the agreement lag, for the rows of a pair built from
@@ -99,8 +100,9 @@ class PeerStates:
             {} for _ in range(n_robots)]
         # ``held_steps`` of each robot until its history changes (every message names it).
         self._held: dict[int, tuple[int, ...]] = {}
-        # Per robot: (its newest state's step, why it brakes), steps braked, state then.
-        self._braking: dict[int, tuple[tuple[int, str], int, FloatArray, FloatArray]] = {}
+        # Per robot: (its newest state's step, the step braking starts at), steps braked,
+        # state then.
+        self._braking: dict[int, tuple[tuple[int, int], int, FloatArray, FloatArray]] = {}
 
     def store(self, robot: int, step: int, p: FloatArray, v: FloatArray) -> bool:
         """Keep ``robot``'s state of ``step`` if it is fresher than the one held (True)."""
@@ -140,9 +142,10 @@ class PeerStates:
         """The robots whose freshest state is of ``step`` or later."""
         return {int(j) for j in np.flatnonzero(self._step >= step)}
 
-    def assemble(self, step: int, lost: Collection[int] = ()) -> Assembled:
+    def assemble(self, step: int, lost: Mapping[int, int] | None = None) -> Assembled:
         """States for planning ``step`` (see the module docstring); ``lost``: robots whose
-        token went away (moved on by the braking law)."""
+        token went away, each with the step from which the world brakes it at the latest."""
+        lost = {} if lost is None else lost
         p, v = self._p.copy(), self._v.copy()
         stamps = self._step.copy()
         steps_old = np.where(stamps >= 0, np.maximum(step - stamps, 0), 0)
@@ -152,27 +155,30 @@ class PeerStates:
         for j in np.flatnonzero(steps_old > 0):
             k = int(steps_old[j])
             u_max = float(self.u_max_mps2[j])
+            unheard_steps = None  # how long it may have moved unheard before braking
             if int(j) in lost:
-                p[j], v[j] = self._braked(int(j), "lost", p[j], v[j], k)
-                staleness[j] = min(staleness[j], LOST_AGE_CAP_S)
+                unheard_steps = max(int(lost[int(j)]) - int(stamps[j]), 0)
             elif k > silent_steps:
                 silent.append(int(j))
-                speed = float(np.linalg.norm(v[j]))
-                p[j], v[j] = self._braked(int(j), "silent",
-                                          p[j] + v[j] * (silent_steps * self.dt_s), v[j],
-                                          k - silent_steps)
-                staleness[j] = silent_age_s(speed, k * self.dt_s, u_max, self.kd_per_s,
-                                            silent_steps * self.dt_s)
-            else:
+                unheard_steps = silent_steps
+            if unheard_steps is None or k <= unheard_steps:
                 p[j] = p[j] + v[j] * (k * self.dt_s)
+                continue
+            speed = float(np.linalg.norm(v[j]))
+            p[j], v[j] = self._braked(int(j), unheard_steps,
+                                      p[j] + v[j] * (unheard_steps * self.dt_s), v[j],
+                                      k - unheard_steps)
+            staleness[j] = silent_age_s(speed, k * self.dt_s, u_max, self.kd_per_s,
+                                        unheard_steps * self.dt_s)
         return Assembled(p, v, stamps, staleness, tuple(silent))
 
-    def _braked(self, robot: int, why: str, p: FloatArray, v: FloatArray,
+    def _braked(self, robot: int, unheard_steps: int, p: FloatArray, v: FloatArray,
                 steps: int) -> tuple[FloatArray, FloatArray]:
         """``brake_propagate`` of ``robot``'s newest state moved to where braking starts
-        (``p``, ``v``) by ``steps``, carried on from the last call for the same state: a robot
-        silent or lost for the rest of a run costs a step per step, not its whole age."""
-        key = (int(self._step[robot]), why)
+        (``p``, ``v``, ``unheard_steps`` after it) by ``steps``, carried on from the last call
+        for the same state and onset: a robot silent or lost for the rest of a run costs a
+        step per step, not its whole age."""
+        key = (int(self._step[robot]), unheard_steps)
         kept = self._braking.get(robot)
         if kept is None or kept[0] != key or kept[1] > steps:
             kept = (key, 0, p, v)

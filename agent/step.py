@@ -84,7 +84,7 @@ import enum
 import heapq
 import itertools
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Literal
 
@@ -126,6 +126,10 @@ SIM_SILENCE_STEPS = 20
 SIM_SILENCE_MIN_S = 1.0
 ORPHAN_GRACE_S = 5.0  # the coordinator's token gone this long: nobody will stop us, stop
 _OWN_CONTROLS_KEPT = 16
+# Steps after the latest one this robot knows of (moved on by the time since its tick came)
+# by which the world brakes a robot whose token this robot just saw go: the world brakes it
+# from the step after it saw the token go, and may see it a step later than this robot.
+LOST_ONSET_SLACK_STEPS = 2
 Output = ShareBundle | Control | Telemetry | RobotState
 
 
@@ -247,6 +251,9 @@ class RobotStep:
         self.missed_ticks = self.round_timeouts = self.deadline_aborts = 0
         self.rest_brake = fallback.RestBrake.for_dt(scenario.dt_s)
         self.lost_robots: set[int] = set()
+        # Per lost robot: the step from which the world brakes it at the latest
+        # (``agent.peers``: until then it may have moved unheard).
+        self._lost_braked_from: dict[int, int] = {}
         self._rejected = rejected
         self._on_commit = on_commit
         self._outputs: list[ShareRound | Control | Telemetry | RobotState] = []
@@ -262,6 +269,7 @@ class RobotStep:
         self._step_t0 = 0.0
         self._last_control: Control | None = None
         self._last_tick: Tick | None = None
+        self._last_tick_at = 0.0  # when ``_last_tick`` came
         self._own_controls: dict[int, FloatArray] = {}
         self._replayed_through = -1  # steps up to this one may be replays of a resumed sim
         self._seen_alive: set[tuple[str, str]] = set()
@@ -401,8 +409,11 @@ class RobotStep:
             other = int(ident)
             if alive:
                 self.lost_robots.discard(other)
+                self._lost_braked_from.pop(other, None)
             elif token in self._seen_alive and other not in self.lost_robots:
                 self.lost_robots.add(other)
+                self._lost_braked_from[other] = self._world_step_bound(now) \
+                    + LOST_ONSET_SLACK_STEPS
                 self._held_by.pop(other, None)  # it may come back having forgotten us
                 self.machine.forget(other)  # and with a fresh machine: its rounds are void
                 logger.warning("robot %d left the run: its rows are taken whole from now on",
@@ -421,6 +432,22 @@ class RobotStep:
                 self._arm(_Timer.ORPHAN, now + self.orphan_grace_s + remaining_s)
             elif role == "sim":
                 self._enter_waiting("the sim's token went away", now)
+
+    @property
+    def lost_braked_from(self) -> Mapping[int, int]:
+        """Per robot whose token went away: the step from which the world brakes it at the
+        latest (``agent.peers`` moves its last state on until then)."""
+        return self._lost_braked_from
+
+    def _world_step_bound(self, now: float) -> int:
+        """The latest step the world may be in by ``now``, as far as this robot knows: its
+        latest tick's step, moved on by the steps since that tick came (real time), or the
+        step it is in."""
+        known = max(self.machine.step, -1 if self._last_tick is None else self._last_tick.step)
+        if self.realtime and self._last_tick is not None:
+            known = max(known, self._last_tick.step
+                        + int((now - self._last_tick_at) // self.scenario.dt_s))
+        return known
 
     def stop(self, reason: str) -> None:
         if self.phase is Phase.STOPPED:
@@ -497,6 +524,7 @@ class RobotStep:
         if last is not None and step <= last.step:
             if self._last_tick is None or step > self._last_tick.step:
                 self._last_tick = tick  # planned without it, but the best base from now on
+                self._last_tick_at = now
             if step == last.step and not self.realtime:
                 # The sim re-publishes a tick while controls are missing (start-up races):
                 # whoever missed our state or control gets it again.
@@ -508,6 +536,7 @@ class RobotStep:
                 return  # a delayed old tick
             self._finish_step(now)  # real time: the next tick came first; this control is late
         self._last_tick = tick
+        self._last_tick_at = now
         self._pending = tick
         self.machine.sense(tick)
         own_p, own_v = tick.positions()[self.robot], tick.velocities()[self.robot]
@@ -564,7 +593,7 @@ class RobotStep:
         v_self = tick.velocities()[self.robot]
         # A robot of the run it has never heard of could be anywhere, and no row of either
         # end keeps that pair: brake until it is heard (at the start, after a lost sim).
-        states = self.peers.assemble(step, self.lost_robots)
+        states = self.peers.assemble(step, self._lost_braked_from)
         braking = self.rest_brake.step(v_self) | bool(self._never_heard()) \
             | bool(self._silent_near(states.p, states.v, states, tick.age_bound_s))
         u_des = fallback.braking_nominal(v_self, self.scenario.nominal.kd_per_s) \
@@ -669,7 +698,7 @@ class RobotStep:
         p_own, v_own = fallback.propagate_own(last.positions()[self.robot],
                                               last.velocities()[self.robot], own_u, sc.dt_s)
         self.missed_ticks += 1
-        states = self.peers.assemble(step, self.lost_robots)
+        states = self.peers.assemble(step, self._lost_braked_from)
         p, v = states.p.copy(), states.v.copy()
         p[self.robot], v[self.robot] = p_own, v_own
         stamps = states.stamps.copy()

@@ -182,10 +182,12 @@ def test_states_of_different_ages_and_disagreeing_ends_break_no_row(
         i = r.robot
         lost = [j for j in range(n) if j != i and data.draw(st.booleans())
                 and data.draw(st.booleans())]  # a quarter: its token went away
+        # ... each braked by the world from a step at most a couple after this one.
+        braked_from = {j: data.draw(st.integers(STEP - 3, STEP + 2)) for j in lost}
         # What robot j said it holds of robot i's states: true, but acks get lost.
         held_by = {j: [s for s in peers[j].held_steps(i) if data.draw(st.booleans())]
                    for j in range(n) if j != i}
-        states = peers[i].assemble(STEP, lost)
+        states = peers[i].assemble(STEP, braked_from)
         held.append(set(states.held()))
         # The sample's age bound: one per step, but a robot that missed the step's sample
         # plans with the last one it got (and agrees nothing ahead).

@@ -66,6 +66,42 @@ def test_a_silent_robot_stays_within_the_bound_of_its_prediction(
             assert 0.5 * u_max * tau * tau >= bound - 1e-9
 
 
+@_SETTINGS
+@given(vx=_speed, vy=_unit, u_max=st.floats(0.5, 4.0), kd=st.floats(0.5, 6.0),
+       braked_from=st.integers(0, 2 * SILENT_STEPS), data=st.data(), bang=st.booleans())
+def test_a_lost_robot_stays_within_the_bound_of_its_prediction(
+        vx: float, vy: float, u_max: float, kd: float, braked_from: int,
+        data: st.DataObject, bang: bool) -> None:
+    """A robot whose token went away, which the world brakes from ``braked_from`` at the
+    latest: any controls within ``u_max`` until an onset no later than that (earlier ones
+    too: the world may brake it as soon as it sees the token go), the braking law after it.
+    At every step it is within ``silent_deviation_m`` for that onset of where ``PeerStates``
+    predicts it, and the row's margin covers the bound."""
+    onset = data.draw(st.integers(0, braked_from))
+    controls = data.draw(st.lists(st.tuples(_unit, _unit), min_size=onset, max_size=onset))
+    p0, v0 = np.zeros(2), np.array([vx, vy])
+    peers = PeerStates(2, 2, DT, kd_per_s=kd, u_max_mps2=u_max)
+    peers.store(1, 0, p0, v0)
+    p, v = p0[None], v0[None]
+    speed0 = float(np.linalg.norm(v0))
+    for k in range(1, HORIZON_STEPS + 1):
+        if k - 1 < onset:
+            u = np.asarray(controls[k - 1], dtype=np.float64)
+            norm = float(np.linalg.norm(u))
+            if norm > 1.0 or (bang and norm > 0.0):
+                u = u / norm
+            u = u * u_max
+        else:
+            u = braking_mps2(v[0], kd, u_max)
+        p, v = zoh_step(p, v, u[None], DT)
+        predicted = peers.assemble(k, lost={1: braked_from})
+        deviation = float(np.linalg.norm(p[0] - predicted.p[1]))
+        bound = silent_deviation_m(speed0, k * DT, u_max, kd, braked_from * DT)
+        assert deviation <= bound + 1e-9, (k, deviation, bound)
+        tau = predicted.staleness_s[1]
+        assert 0.5 * u_max * tau * tau >= bound - 1e-9
+
+
 @settings(max_examples=100, deadline=None)
 @given(speed=_speed, u_max=st.floats(0.5, 4.0), kd=st.floats(0.5, 6.0))
 def test_the_margin_of_a_silence_is_continuous_and_bounded(speed: float, u_max: float,

@@ -1,13 +1,15 @@
 """What a robot knows of the others (``agent.peers``): the freshest state of each, its age,
-a lost robot moved on by the braking law, and a pair's states of one common step."""
+a lost robot moved on until it is braked, then by the braking law, and a pair's states of
+one common step."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from agent.peers import LOST_AGE_CAP_S, PeerStates
+from agent.peers import PeerStates
 from protocol.dynamics import braking_mps2, zoh_step
+from protocol.reach import silent_age_s
 
 DT = 0.05
 
@@ -32,17 +34,24 @@ def test_the_freshest_state_is_kept_and_an_older_one_is_moved_on_with_its_age() 
     assert peers.assemble(7).held() == ()
 
 
-def test_a_lost_robot_is_moved_on_by_the_braking_law_and_aged_at_most_the_cap() -> None:
+def test_a_lost_robot_moves_on_until_it_is_braked_and_is_aged_for_that() -> None:
+    """Lost at step 3 (the world brakes it from then at the latest): the straight line up to
+    step 3, the braking law after it, and the margin of ``silent_age_s`` for an onset of three
+    steps; before step 3 the plain straight line and age of any state."""
     peers = _peers()
     p0, v0 = np.array([0.0, 0.0]), np.array([1.5, 0.0])
     peers.store(2, 0, p0, v0)
-    states = peers.assemble(20, lost=[2])
-    p, v = p0[None], v0[None]
-    for _ in range(20):
+    states = peers.assemble(20, lost={2: 3})
+    p, v = (p0 + 3 * DT * v0)[None], v0[None]
+    for _ in range(17):
         p, v = zoh_step(p, v, braking_mps2(v, 2.0, 2.0), DT)
     np.testing.assert_allclose(states.p[2], p[0])
     np.testing.assert_allclose(states.v[2], v[0])
-    assert states.staleness_s[2] == pytest.approx(LOST_AGE_CAP_S)
+    assert states.staleness_s[2] == pytest.approx(silent_age_s(1.5, 20 * DT, 2.0, 2.0, 3 * DT))
+    assert states.silent == ()  # known to have left: not the silence rule's
+    early = peers.assemble(2, lost={2: 3})
+    np.testing.assert_allclose(early.p[2], p0 + 2 * DT * v0)
+    assert early.staleness_s[2] == pytest.approx(2 * DT)
 
 
 def test_both_ends_get_the_same_numbers_for_a_common_step() -> None:

@@ -5,10 +5,12 @@ sim's silence, orphans, deliveries after a commit, and a non-finite nominal."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from agent.step import MISSED_TICK_FACTOR, Phase, RobotStep
+from agent.step import LOST_ONSET_SLACK_STEPS, MISSED_TICK_FACTOR, Phase, RobotStep
 from protocol.channel import ChannelModel
 from protocol.messages import (
     Command,
@@ -319,3 +321,33 @@ def test_a_neighbour_that_leaves_while_its_state_is_awaited_is_not_waited_for() 
     robot.liveliness("robot", "1", False, 1.1)
     controls = _of(robot.take_outputs(), Control)
     assert [c.step for c in controls] == [1]
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_a_robot_seen_leaving_is_planned_as_braked_only_from_a_step_the_world_has_reached(
+        mode: str) -> None:
+    """Robot 1's token goes 3.2 steps after robot 0's tick of step 5 came. The world brakes a
+    robot from the step after it saw its token go: robot 0 plans robot 1 as moving on until
+    then (``agent.peers``), so the step it names must be one the world cannot have passed:
+    in real time the tick's step moved on by the time since it came, plus the slack for the
+    world seeing the token a step later; in lock-step the world waits for robot 0's control
+    of step 5, so step 5 plus the slack."""
+    sc = _scenario(2, mode)
+    robot = _machine(sc)
+    robot.liveliness("robot", "1", True, 0.0)
+    t5 = 5 * DT
+    robot.receive_tick(_sample(sc, 0, 5), t5)
+    robot.receive_state(_state(sc, 1, 5), t5)
+    robot.take_outputs()
+    robot.liveliness("robot", "1", False, t5 + 3.2 * DT)
+    ahead = 3 if mode == "realtime" else 0
+    assert robot.lost_braked_from == {1: 5 + ahead + LOST_ONSET_SLACK_STEPS}
+    robot.liveliness("robot", "1", True, t5 + 4 * DT)  # back: a fresh process
+    assert robot.lost_braked_from == {}
+
+
+def test_the_architecture_states_the_lost_onset_the_code_has() -> None:
+    text = (Path(__file__).parents[3] / "docs" / "ARCHITECTURE.md").read_text()
+    said = {1: "one step", 2: "two steps", 3: "three steps"}[LOST_ONSET_SLACK_STEPS]
+    assert f"{said} past\n   the latest step the receiver knows the world to be in" in text
+    assert "`agent.step.LOST_ONSET_SLACK_STEPS`" in text
