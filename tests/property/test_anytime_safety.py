@@ -4,7 +4,9 @@ satisfies every collision row, unless a robot reports its commit infeasible (nev
 and no robot's control exceeds its own input bound. Half the cases are fleets of robots that
 differ (each its own radius and bound, ``protocol.fleet``): every pair's rows keep its own
 barrier distance, a row taken whole assumes the other's own bound, and shared rows start
-split by authority."""
+split by authority. A pair an end did not trade with is held by that end against any control
+of the other within the other's own bound (a whole row sized with the robot's own bound
+instead fails here)."""
 
 from __future__ import annotations
 
@@ -12,10 +14,11 @@ import numpy as np
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
+from agent.admm import RobotAdmm
 from agent.local_qp import COMMIT_FEASIBILITY_TOL_MPS2
 from protocol.channel import ChannelModel
 from protocol.scenario import FixedLatency, LinkFaults, Network, UniformLatency
-from tests.support import admm_step, random_case
+from tests.support import admm_step_at, random_case
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -38,7 +41,9 @@ def test_committed_controls_satisfy_every_collision_row(seed: int, n: int, dim: 
     latency = UniformLatency(low_ms=0.0, high_ms=8.0) if jitter else FixedLatency(ms=0.0)
     channel = ChannelModel(Network(all_links=LinkFaults(latency=latency,
                                                         drop_probability=drop)), seed)
-    results = admm_step(case, max_rounds=budget, channel=channel, round_timeout_s=0.005)
+    robots = [RobotAdmm(i, case.scenario, max_rounds=budget) for i in range(n)]
+    results = admm_step_at(case.scenario, case.p, case.v, case.u_des, max_rounds=budget,
+                           channel=channel, round_timeout_s=0.005, robots=robots)
     u = np.stack([r.u for r in results])
     infeasible = {i for i, r in enumerate(results) if r.status != "ok"}
     event(f"infeasible commits: {'some' if infeasible else 'none'}")
@@ -56,6 +61,26 @@ def test_committed_controls_satisfy_every_collision_row(seed: int, n: int, dim: 
         assert slack >= -2 * COMMIT_FEASIBILITY_TOL_MPS2, (
             f"row ({row.i}, {row.j}) violated by {-slack:.2e} m/s^2 with budget {budget}, "
             f"drop {drop:.2f}")
+    # A pair an end did not trade with is kept by that end alone: its control keeps every
+    # collision row against any control of the other within the other's own bound.
+    for i, robot in enumerate(robots):
+        if i in infeasible:
+            continue
+        for j, pair in robot.pairs.items():
+            if pair.agreed and not pair.disagreed:
+                continue
+            event("a pair taken whole")
+            worst_other = float(fleet.u_max_mps2[j])
+            for row in pair.rows:
+                if row.kind != "collision":
+                    continue
+                reach = worst_other * float(np.linalg.norm(row.g))
+                # first end: g.u_i - max g.u_j; second end: min g.u_i - g.u_j
+                own = float(row.g @ results[i].u)
+                kept = own - reach if pair.first else -reach - own
+                assert kept - row.b >= -2 * COMMIT_FEASIBILITY_TOL_MPS2, (
+                    f"robot {i} took its row with {j} whole but keeps it only against "
+                    f"controls up to {worst_other + kept - row.b:.3f} of {worst_other:.3f} m/s^2")
     # The shares themselves are ordered: the first end promises at least what the second relies
     # on, which is what makes the row hold. Two ends that traded nothing take the row whole
     # (b + u_max_j and -u_max_i), which are out of order only for a row no control can break.
