@@ -49,14 +49,18 @@ CUTS = {"random_start_proximity": PROXIMITY_CUT_S,
 MIXED_CUT_S = 2.5
 # moving_field_sensed: robots that sense their obstacles (two discs within range from step 0)
 # and a sensor link that carries what each robot's sensor detects.
-CUTS = {**CUTS, "goal_swap_mixed": MIXED_CUT_S, "moving_field_sensed": MIXED_CUT_S}
+# mixed_morph_sensed: a mixed formation that first senses its obstacle at step 60 (one scout)
+# and whose committed controls leave their nominal from step 121: 130 steps hold both.
+LATE_SIGHTING_CUT_S = 6.5
+CUTS = {**CUTS, "goal_swap_mixed": MIXED_CUT_S, "moving_field_sensed": MIXED_CUT_S,
+        "mixed_morph_sensed": LATE_SIGHTING_CUT_S}
 # Polygon obstacles (corridor), a moving disc, proximity coupling from random starts, 3D with a
 # sphere, individual goals, a disturbance, a fleet of robots that differ. obstacle_field
 # (static discs) adds nothing on the wire that moving_obstacle does not; its outcome is tested
 # in memory.
 BEYOND_PAPER = (
     "corridor", "moving_obstacle", "random_start_proximity", "formation_3d", "goal_swap_8",
-    "disturbed_morph", "goal_swap_mixed", "moving_field_sensed",
+    "disturbed_morph", "goal_swap_mixed", "moving_field_sensed", "mixed_morph_sensed",
 )
 
 
