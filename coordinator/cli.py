@@ -208,10 +208,10 @@ def run(
         "own step machines, the sim's rules and the seeded faults, no Zenoh; reproducible, "
         "also in real-time mode")] = False,
     compute_cost: Annotated[str | None, typer.Option(
-        "--compute-cost", metavar="none|measured|MS",
+        "--compute-cost", metavar="none|measured|MS[@CORES]",
         help="--in-memory: charge each robot's computing in virtual time: 'measured' (its "
         "CPU time; machine-dependent) or MS milliseconds per ADMM round (reproducible); "
-        "default none")] = None,
+        "'@CORES' (e.g. 2.5@2) makes every robot share that many cores; default none")] = None,
     allow_unsafe_start: Annotated[bool, typer.Option(
         "--allow-unsafe-start", help="run a scenario whose start is outside a barrier's safe "
         "set (robots too close or closing too fast, inside an obstacle), e.g. to study "

@@ -217,6 +217,8 @@ class InMemoryWorld:
         self._released: list[tuple[float, int, list[Output]]] = []
         self._order = itertools.count()
         self.charged_s = 0.0  # the computing charged, every robot's (s of virtual time)
+        # Charged computing on shared cores: when each core is next free (a heap).
+        self._cores_free_at = [0.0] * (compute.cores or 0)
         self._world_scenario = self.run_scenario.model_copy(update={
             "seed": scenario.seed if seed is None else seed})
         self._world_steps = steps
@@ -309,8 +311,12 @@ class InMemoryWorld:
             self._route_outputs(outputs)
             return
         self.charged_s += cost_s
-        self._busy_until[i] = self.now + cost_s
-        heapq.heappush(self._released, (self.now + cost_s, next(self._order), outputs))
+        start_s = self.now
+        if self._cores_free_at:  # the first core free, if none is now
+            start_s = max(start_s, heapq.heappop(self._cores_free_at))
+            heapq.heappush(self._cores_free_at, start_s + cost_s)
+        self._busy_until[i] = start_s + cost_s
+        heapq.heappush(self._released, (start_s + cost_s, next(self._order), outputs))
 
     def _run_charged_work(self) -> None:
         """Charged computing: the outputs whose computing is done, and the entries waiting

@@ -28,7 +28,9 @@ def test_parse() -> None:
     assert ComputeCost.parse("none") == ComputeCost() and not ComputeCost()
     assert ComputeCost.parse("measured") == ComputeCost(measured=True)
     assert ComputeCost.parse("2.5") == ComputeCost(per_round_s=0.0025)
-    for bad in ("-1", "nan", "fast"):
+    assert ComputeCost.parse("2.5@2") == ComputeCost(per_round_s=0.0025, cores=2)
+    assert ComputeCost.parse("measured@1") == ComputeCost(measured=True, cores=1)
+    for bad in ("-1", "nan", "fast", "2.5@0", "2.5@two", "none@2"):
         with pytest.raises(ValueError, match="compute cost"):
             ComputeCost.parse(bad)
 
@@ -47,3 +49,18 @@ def test_a_cost_per_round_makes_controls_late_and_is_reproducible() -> None:
     assert charged.sim_counts["held"] > 2 * free.sim_counts["held"]
     assert float(charged.min_pair_distance.min()) >= charged.scenario.safety.d_min_m
     assert float(charged.share_violation_mps2.max()) == 0.0
+
+
+def test_robots_sharing_fewer_cores_than_they_are_wait_for_them() -> None:
+    """Five robots at 5 ms a round: on cores of their own every robot's round leaves 5 ms
+    after what woke it; on one core shared by all five, a round that comes while the others
+    compute waits for them, so fewer rounds fit in a step and more controls are held. Both
+    reproducible, both safe."""
+    own = _run(ComputeCost(per_round_s=0.005))
+    shared = _run(ComputeCost(per_round_s=0.005, cores=1))
+    again = _run(ComputeCost(per_round_s=0.005, cores=1))
+    np.testing.assert_array_equal(shared.p, again.p)
+    assert shared.sim_counts["held"] > own.sim_counts["held"]
+    assert shared.rounds[5:].mean() < own.rounds[5:].mean()
+    assert float(shared.min_pair_distance.min()) >= shared.scenario.safety.d_min_m
+    assert float(shared.share_violation_mps2.max()) == 0.0
