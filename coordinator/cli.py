@@ -30,6 +30,7 @@ from rich.console import Console
 
 from coordinator.analysis.sampling import DEFAULT_CENTRAL_STEPS, CentralSteps, parse_central_steps
 from coordinator.record.channels import DEFAULT_SCENE_HZ
+from coordinator.reference.compute import METAVAR as COMPUTE_COST_METAVAR
 from coordinator.run.launcher import (
     LaunchOptions,
     RunOutcome,
@@ -208,7 +209,7 @@ def run(
         "own step machines, the sim's rules and the seeded faults, no Zenoh; reproducible, "
         "also in real-time mode")] = False,
     compute_cost: Annotated[str | None, typer.Option(
-        "--compute-cost", metavar="none|measured|MS[@CORES]",
+        "--compute-cost", metavar=COMPUTE_COST_METAVAR,
         help="--in-memory: charge each robot's computing in virtual time: 'measured' (its "
         "CPU time; machine-dependent) or MS milliseconds per ADMM round (reproducible); "
         "'@CORES' (e.g. 2.5@2) makes every robot share that many cores; default none")] = None,
@@ -681,6 +682,10 @@ def experiment(
     jobs: Annotated[int, typer.Option(
         help="runs at once, each in a worker process (with --in-memory only; the table is "
         "the same whatever N)")] = 1,
+    compute_cost: Annotated[str | None, typer.Option(
+        "--compute-cost", metavar=COMPUTE_COST_METAVAR,
+        help="with --in-memory: what each robot's computing costs, as run --compute-cost "
+        "takes it (e.g. 8@2: 8 ms a round on 2 shared cores)")] = None,
 ) -> None:
     """Sweep a latency x drop grid with real processes (or in memory); write
     experiment.csv/.md/.png (one table per scenario)."""
@@ -715,7 +720,8 @@ def experiment(
             drops=tuple(parse_drop_list(drop)), seeds=seeds, first_seed=first_seed,
             mode=_MODES[mode], out_dir=base,
             report=not no_report, timeout_s=timeout_s or None, key_file=key_file,
-            zenoh_config=zenoh_config, in_memory=in_memory, jobs=jobs)
+            zenoh_config=zenoh_config, in_memory=in_memory, jobs=jobs,
+            compute_cost=compute_cost)
         sweeps = [(replace(grid, scenario_path=path,
                            out_dir=base if len(loaded) == 1 else base / sc.name), sc)
                   for path, sc in loaded]

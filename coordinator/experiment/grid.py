@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+from coordinator.reference.compute import ComputeCost
 from protocol import keys
 from protocol.channel import parse_latency_spec
 from protocol.run_options import Mode
@@ -60,7 +61,9 @@ RUNNERS: tuple[Runner, ...] = ("processes", "inmemory")
 class ExperimentOptions:
     """A sweep. ``in_memory``: every run through the in-memory reference (one process, a
     virtual clock) instead of real processes; ``jobs``: how many runs at once (in memory
-    only: real-process runs are timed by the wall clock, see ``check``)."""
+    only: real-process runs are timed by the wall clock, see ``check``); ``compute_cost``:
+    what the robots' computing costs in memory (``ComputeCost.parse``'s text; None:
+    nothing)."""
 
     scenario_path: Path
     out_dir: Path
@@ -75,6 +78,7 @@ class ExperimentOptions:
     zenoh_config: Path | None = None
     in_memory: bool = False
     jobs: int = 1
+    compute_cost: str | None = None
 
     def __post_init__(self) -> None:
         self.check()
@@ -97,6 +101,11 @@ class ExperimentOptions:
                                or self.zenoh_config is not None):
             raise ValueError("--in-memory runs no processes: it takes none of --timeout-s, "
                              "--key-file, --zenoh-config")
+        if self.compute_cost is not None:
+            if not self.in_memory:
+                raise ValueError("--compute-cost charges the robots' computing in memory: it "
+                                 "needs --in-memory")
+            ComputeCost.parse(self.compute_cost)  # its ValueError names the option's text
 
     def cells(self) -> list[tuple[str, float]]:
         return [(lat, drop) for drop in self.drops for lat in self.latencies_ms]

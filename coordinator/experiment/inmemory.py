@@ -10,7 +10,8 @@ compared with the central QP, as a real sweep does), and turned into the same ta
 It is a module-level function of picklable arguments so that ``--jobs N`` can run it in
 worker processes; it depends on nothing but its arguments (the in-memory run is
 deterministic for a given seed), so a sweep's table is the same whatever N. What the robots'
-machines log goes to the run's ``logs/inmemory.log``.
+machines log goes to the run's ``logs/inmemory.log``. (A ``measured`` compute cost makes a
+run depend on the machine and its load after all; a cost per round does not.)
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from typing import Any
 
 from coordinator.experiment.grid import ExperimentOptions, PlannedRun
 from coordinator.experiment.table import record_extras, run_row
+from coordinator.reference.compute import FREE, ComputeCost
 from coordinator.reference.inmemory import run_inmemory
 from coordinator.reference.replay import record_inmemory
 from coordinator.run.launcher import read_json_object
@@ -66,7 +68,9 @@ def run_in_memory(options: ExperimentOptions, scenario: Scenario,
     effective = effective_scenario(scenario, seed=plan.seed, mode=options.mode,
                                    drop=plan.drop, latency_ms=plan.latency_ms)
     with _logs_to(plan.run_dir / "logs" / LOG_NAME):
-        record = run_inmemory(effective, compare_held=True)
+        compute = FREE if options.compute_cost is None else \
+            ComputeCost.parse(options.compute_cost)
+        record = run_inmemory(effective, compare_held=True, compute=compute)
     # Every step compared with the central QP, as the real-process sweep does.
     record_inmemory(record, plan.run_dir, scenario_path=str(options.scenario_path),
                     run_id=plan.run_id, central_steps="all")

@@ -226,6 +226,8 @@ def markdown_report(scenario: str, options: ExperimentOptions,
     drops = ",".join(f"{d:g}" for d in options.drops)
     first = f" --first-seed {options.first_seed}" if options.first_seed else ""
     memory = " --in-memory" if options.in_memory else ""
+    if options.compute_cost is not None:
+        memory += f" --compute-cost {options.compute_cost}"
     covered = list(seeds) if seeds is not None else list(
         range(options.first_seed, options.first_seed + options.seeds))
     lines = [

@@ -67,3 +67,4 @@ class ComputeCost:
 
 
 FREE = ComputeCost()  # the default: computing costs no virtual time
+METAVAR = "none|measured|MS[@CORES]"  # what ``ComputeCost.parse`` takes, for the CLI's help

@@ -123,6 +123,23 @@ def test_the_cli_runs_a_grid_in_memory_and_the_table_has_the_fallback_column(
     assert "worst miss of a collision row 0.00e+00 m/s^2" in md
 
 
+def test_a_charged_grid_says_its_charge_and_its_controls_go_stale(
+        short_ex3: Path, tmp_path: Path, sweeps: dict[str, list[dict[str, Any]]]) -> None:
+    """20 ms a round on one core shared by five robots, at dt 50 ms: a step's rounds no
+    longer fit in it, so robots skip ticks and the sim braked controls grown older than
+    their age bound, which the free grid's robots sent in time."""
+    out = tmp_path / "exp"
+    result = runner.invoke(app, ["experiment", str(short_ex3), "--latency-ms", "20",
+                                 "--drop", "0.3", "--seeds", "1", "--in-memory",
+                                 "--compute-cost", "20@1", "--no-report", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "--in-memory --compute-cost 20@1`" in (out / "experiment.md").read_text()
+    [charged] = read_csv(out / CSV_NAME)
+    free = next(r for r in sweeps["first"] if r["seed"] == 0)
+    assert charged["stale"] > free["stale"] and charged["braked"] > free["braked"]
+    assert charged["collisions"] == 0
+
+
 def test_several_scenarios_get_a_table_each(short_ex3: Path, tmp_path: Path) -> None:
     rigid = with_duration(SCENARIOS / "paper_ex1_rigid.toml", 0.5, tmp_path / "ex1.toml")
     out = tmp_path / "exp"
@@ -144,6 +161,8 @@ def test_several_scenarios_get_a_table_each(short_ex3: Path, tmp_path: Path) -> 
     (["--jobs", "-3", "--in-memory"], "--jobs must be at least 1, not -3"),
     (["--jobs", "2"], "--jobs > 1 needs --in-memory: real-process runs are timed by the wall"),
     (["--in-memory", "--timeout-s", "5"], "--in-memory runs no processes"),
+    (["--compute-cost", "8@2"], "--compute-cost charges the robots' computing in memory"),
+    (["--in-memory", "--compute-cost", "8@0"], "compute cost '8@0'"),
 ])
 def test_bad_options_are_one_line_and_exit_2(short_ex3: Path, tmp_path: Path,
                                              args: list[str], message: str) -> None:
