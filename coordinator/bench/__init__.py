@@ -1,12 +1,13 @@
 """``safeform bench``: what a control step costs, against the number of robots N.
 
 For every N it runs the real thing (a Zenoh router, the sim and N robot processes on loopback,
-no injected faults) through ``coordinator.run.launcher.launch_run`` and measures, per control
-step: wall time from the coordinator receiving tick k to it receiving the last of the N
-controls of step k, ADMM rounds, the committed controls' optimality gap to the centralized QP
-on the same recorded states (and that QP's solve time), the half-split filter's gap, and per
-robot the CPU time, messages and bytes sent and received, and the peak resident memory of
-every process.
+no injected faults; the router a process of its own, ``coordinator.bench.router``, whose client
+the coordinator is, so the coordinator's CPU is its own work and not the relaying) through
+``coordinator.run.launcher.launch_run`` and measures, per control step: wall time from the
+coordinator receiving tick k to it receiving the last of the N controls of step k, ADMM rounds,
+the committed controls' optimality gap to the centralized QP on the same recorded states (and
+that QP's solve time), the half-split filter's gap, and per robot the CPU time, messages and
+bytes sent and received, and the peak resident memory of every process.
 
 N = 5 runs the paper's example 3; other N run a ring formation derived from
 ``scenarios/scale_20_formation.toml`` (same spacing, same proximity coupling with at most 6
@@ -23,8 +24,9 @@ Where the numbers come from:
 - CPU time and peak RSS: ``/proc/<pid>/stat`` (utime + stime) and ``/proc/<pid>/status``
   (``VmHWM``) of every child, read at the tick that opens the measured window and at the
   last tick before the final one (the children are still alive then);
-- messages and bytes: a subscriber in the bench's own router session counts every payload
-  on the run's keys on the Zenoh thread (no decoding, no hand-over); "received" per robot is
+- messages and bytes: a subscriber in the router's own session (in the router's process, so
+  it is not charged to the coordinator) counts every payload on the run's keys on the Zenoh
+  thread (no decoding, no hand-over); "received" per robot is
   what the router delivers to it: its ticks plus the ADMM payloads on the keys it subscribes
   to.
 
@@ -38,14 +40,14 @@ bench adds that run when some N > 5 is run and the 5-robot workload is example 3
 1-minute load average is recorded at the start and end of every run. ``bench.md`` opens with
 the targets table: figure, measured, target, met?
 
-Modules: ``runner`` (the command), ``scenarios`` (what runs), ``pingpong`` (the latency
-probe and its child process), ``proc`` (``/proc`` readings), ``traffic`` (the payload
-counter), ``probe`` (the measured window), ``compare`` (from a record to the numbers),
-``inmemory_cost`` (the in-memory runner's CPU per robot-step and its child process),
-``results`` (the data and its JSON), ``targets`` (the target ratios and the table of target
-numbers), ``render`` and ``plots`` (``bench.md``, ``bench.png``), ``machine`` (the machine and
-the commit), ``solve_cost`` (``--solve-cost``: what one OSQP solve costs, per candidate
-setting, against a dense active-set reference), ``least_violation_cost``
+Modules: ``runner`` (the command), ``scenarios`` (what runs), ``pingpong`` (the latency probe
+and its child process), ``proc`` (``/proc`` readings), ``traffic`` (the payload counter),
+``probe`` (the measured window), ``compare`` (from a record to the numbers), ``router`` (the
+router process and its counter), ``inmemory_cost`` (the in-memory runner's CPU per robot-step
+and its child process), ``results`` (the data and its JSON), ``targets`` (the target ratios and
+the table of target numbers), ``render`` and ``plots`` (``bench.md``, ``bench.png``),
+``machine`` (the machine and the commit), ``solve_cost`` (``--solve-cost``: what one OSQP solve
+costs, per candidate setting, against a dense active-set reference), ``least_violation_cost``
 (``--least-violation``: a commit's least-violation solve, DAQP against OSQP). The pure parts
 are unit-tested; benchmarks are never run as timed tests.
 """

@@ -108,7 +108,7 @@ def analyse_run(run: LoadedRun, *, mode: str, one_hop_ms: float, usage: dict[str
     def proc(name: str) -> ProcessUse | None:
         return usage.get(name)
 
-    sim_use, coord_use = proc("sim"), proc("coordinator")
+    sim_use, coord_use, router_use = proc("sim"), proc("coordinator"), proc("router")
     cpu_total_s = sum(u.cpu_s_per_step for u in usage.values())
     cores = os.cpu_count() or 1
     cpu_floor = cpu_total_s * 1e3 / cores if usage else math.nan
@@ -142,6 +142,9 @@ def analyse_run(run: LoadedRun, *, mode: str, one_hop_ms: float, usage: dict[str
         min_pair_distance_m=float(min_d) if isinstance(min_d, int | float) else math.nan,
         wall_time_s=wall_time_s, run_dir=str(run_dir),
         load_1min_start=load_1min[0], load_1min_end=load_1min[1], inmemory=inmemory,
+        coordinator_main_cpu_ms_per_step=(coord_use.main_cpu_s_per_step * 1e3 if coord_use
+                                          else math.nan),
+        router_cpu_ms_per_step=router_use.cpu_s_per_step * 1e3 if router_use else math.nan,
     )
 
 

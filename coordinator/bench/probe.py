@@ -4,12 +4,20 @@ stopped on the run's own ticks by a recorder that also records the run as usual.
 from __future__ import annotations
 
 import os
+from typing import Protocol
 
 from coordinator.bench.proc import ProcSample, child_processes, read_proc_sample
 from coordinator.bench.results import ProcessUse
-from coordinator.bench.traffic import TrafficCounter
 from coordinator.record.writer import RunRecorder
 from protocol.messages import Tick
+
+
+class CountedWindow(Protocol):
+    """What counts the window's payloads (``coordinator.bench.router.BenchRouter``, or a
+    ``TrafficCounter`` in the same process)."""
+
+    def start(self) -> None: ...
+    def stop(self) -> None: ...
 
 
 class WindowProbe:
@@ -17,19 +25,24 @@ class WindowProbe:
     child's /proc and starts the traffic counter; after that it samples again every
     ``every`` ticks and at tick ``last``, where it stops the counter. Each process's use is
     taken from its last sample: a run that falls behind may see its children leave before
-    the coordinator gets round to tick ``last``."""
+    the coordinator gets round to tick ``last``. The processes are found once, at tick
+    ``first`` (a scan of ``/proc``, which costs the coordinator's thread more than reading
+    the few files of each process it measures)."""
 
-    def __init__(self, first: int, last: int, traffic: TrafficCounter, every: int = 10) -> None:
+    def __init__(self, first: int, last: int, traffic: CountedWindow,
+                 every: int = 10) -> None:
         self.first, self.last, self.every = first, last, every
         self.traffic = traffic
         self.start: dict[str, ProcSample] = {}
         self.latest: dict[str, tuple[int, ProcSample]] = {}
         self._seen: set[int] = set()
+        self._pids: dict[str, int] | None = None
 
-    @staticmethod
-    def _sample() -> dict[str, ProcSample]:
+    def _sample(self) -> dict[str, ProcSample]:
+        if self._pids is None:
+            self._pids = {**child_processes(), "coordinator": os.getpid()}
         out: dict[str, ProcSample] = {}
-        for name, pid in {**child_processes(), "coordinator": os.getpid()}.items():
+        for name, pid in self._pids.items():
             sample = read_proc_sample(pid)
             if sample is not None:
                 out[name] = sample

@@ -8,6 +8,8 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from coordinator.bench.router import ROUTER_MODULE
+
 CLK_TCK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
 
 
@@ -40,7 +42,8 @@ def read_proc_sample(pid: int) -> ProcSample | None:
 
 
 def child_processes(parent: int | None = None) -> dict[str, int]:
-    """This process's children by role: ``sim``, ``robot-<i>`` (from their command lines)."""
+    """This process's children by role: ``sim``, ``robot-<i>``, ``router`` (the bench's,
+    ``coordinator.bench.router``), from their command lines."""
     parent = os.getpid() if parent is None else parent
     out: dict[str, int] = {}
     for entry in Path("/proc").iterdir():
@@ -58,4 +61,6 @@ def child_processes(parent: int | None = None) -> dict[str, int]:
             out[f"robot-{args[args.index('--id') + 1]}"] = int(entry.name)
         elif "-m" in args and "sim" in args:
             out["sim"] = int(entry.name)
+        elif "-m" in args and ROUTER_MODULE in args:
+            out["router"] = int(entry.name)
     return out

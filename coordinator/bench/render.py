@@ -41,7 +41,7 @@ def render_table(results: Sequence[SizeResult], one_hop_ms: float) -> str:
         "coordinator receiving a tick to it receiving the last committed control of that step. "
         "Floor = rounds x one-hop latency + the median robot's local solve time (all its "
         "OSQP solves of the step, commit included). CPU floor = the CPU time per step of every "
-        "process of the run (robots, sim, coordinator with the router) added up, over the "
+        "process of the run (robots, sim, coordinator, the router) added up, over the "
         "cores: the mean step time no schedule of that work can beat here.",
         "",
         "| N | mode | partners/robot | step ms median / p90 / p99 / max | step ms mean "
@@ -64,7 +64,8 @@ def render_table(results: Sequence[SizeResult], one_hop_ms: float) -> str:
     lines += [
         "",
         "| N | mode | CPU ms/robot/step (median, max; main thread) | msgs/robot/step out / in "
-        "| bytes/robot/step out / in | ADMM msgs, bytes out | sim, coordinator CPU ms/step "
+        "| bytes/robot/step out / in | ADMM msgs, bytes out "
+        "| sim, coordinator (main thread), router CPU ms/step "
         "| peak RSS MiB robot (max) / sim / coordinator |",
         "| ---: | --- | --- | --- | --- | --- | --- | --- |",
     ]
@@ -78,6 +79,7 @@ def render_table(results: Sequence[SizeResult], one_hop_ms: float) -> str:
             f"| {fmt(t.bytes_out, '.0f')} / {fmt(t.bytes_in, '.0f')} "
             f"| {fmt(t.admm_msgs_out, '.1f')}, {fmt(t.admm_bytes_out, '.0f')} "
             f"| {fmt(r.sim_cpu_ms_per_step)}, {fmt(r.coordinator_cpu_ms_per_step)} "
+            f"({fmt(r.coordinator_main_cpu_ms_per_step)}), {fmt(r.router_cpu_ms_per_step)} "
             f"| {fmt(r.peak_rss_mib_robot.median, '.0f')} "
             f"({fmt(r.peak_rss_mib_robot.max, '.0f')}) / {fmt(r.peak_rss_mib_sim, '.0f')} "
             f"/ {fmt(r.peak_rss_mib_coordinator, '.0f')} |")

@@ -174,6 +174,12 @@ class SizeResult:
     load_1min_start: float
     load_1min_end: float
     inmemory: InMemoryCost
+    # The coordinator's main thread (decoding and recording; the rest of its CPU is its Zenoh
+    # session's threads), and the bench's router process (relaying every robot's messages and
+    # counting them, ``coordinator.bench.router``): NaN in reports written before either
+    # was measured, where the router and the counter were part of the coordinator's CPU.
+    coordinator_main_cpu_ms_per_step: float = math.nan
+    router_cpu_ms_per_step: float = math.nan
 
 
 @dataclass(frozen=True, slots=True)

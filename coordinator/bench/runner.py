@@ -5,15 +5,12 @@ and ``bench.png``. What is measured and how: ``coordinator.bench`` (the package 
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import datetime as dt_mod
 import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-
-import zenoh
 
 from coordinator.bench.compare import analyse_run, paper_check
 from coordinator.bench.inmemory_cost import measure_inmemory
@@ -22,6 +19,7 @@ from coordinator.bench.pingpong import PINGPONG_SAMPLES, measure_pingpong
 from coordinator.bench.probe import BenchRecorder, WindowProbe
 from coordinator.bench.render import render_markdown, write_outputs
 from coordinator.bench.results import BenchReport, InMemoryCost, SizeResult
+from coordinator.bench.router import BenchRouter
 from coordinator.bench.scenarios import (
     PAPER_ROBOTS,
     PAPER_SCENARIOS,
@@ -29,12 +27,10 @@ from coordinator.bench.scenarios import (
     write_bench_scenario,
 )
 from coordinator.bench.targets import BASE_ROBOTS, size_ratios
-from coordinator.bench.traffic import TrafficCounter
 from coordinator.record.reader import load_run
 from coordinator.run.launcher import (
     LaunchOptions,
     launch_run,
-    open_coordinator_session,
     read_json_object,
     signals_handled,
 )
@@ -94,9 +90,9 @@ def needs_ring_reference(options: BenchOptions) -> bool:
     return not (options.ring and BASE_ROBOTS in options.robots)
 
 
-async def run_size(n_robots: int, mode: Mode, options: BenchOptions, router: str,
-                   session: zenoh.Session, one_hop_ms: float,
-                   interrupt: asyncio.Event, *, reference: bool = False) -> SizeResult:
+async def run_size(n_robots: int, mode: Mode, options: BenchOptions, router: BenchRouter,
+                   one_hop_ms: float, interrupt: asyncio.Event, *,
+                   reference: bool = False) -> SizeResult:
     """One distributed run of ``n_robots`` in ``mode``, then the in-memory runner on the same
     scenario file, mode and step window. ``reference``: the 5-robot ring run only for the
     N-vs-5 ratios (the ring whatever ``options.ring`` says)."""
@@ -109,9 +105,8 @@ async def run_size(n_robots: int, mode: Mode, options: BenchOptions, router: str
     run_id = f"bench-{name}-{os.getpid()}"
     first = min(WARMUP_STEPS, max(scenario.steps - 2, 0))
     last = scenario.steps - 1
-    traffic = TrafficCounter(n_robots)
-    declared = traffic.declare(session, run_id)
-    probe = WindowProbe(first, last, traffic)
+    router.count(run_id, n_robots)
+    probe = WindowProbe(first, last, router)
 
     def factory(out_dir: Path, eff: Scenario, **kwargs: Any) -> BenchRecorder:
         recorder = BenchRecorder(out_dir, eff, **kwargs)
@@ -121,15 +116,13 @@ async def run_size(n_robots: int, mode: Mode, options: BenchOptions, router: str
     # The summary skips its per-step QP re-solves: the bench solves them itself, timed, on
     # the same recorded states.
     launch = LaunchOptions(scenario_path=scenario_path, out_dir=run_dir, run_id=run_id,
-                           mode=mode, router=router, summary_gaps=False)
+                           mode=mode, router=router.endpoint, summary_gaps=False)
     load_start = load_average()[0]
     try:
         outcome = await launch_run(launch, scenario, PlainProgress(sys.stderr),
                                    recorder_factory=factory, interrupt=interrupt)
     finally:
-        for sub in declared:
-            with contextlib.suppress(zenoh.ZError):
-                sub.undeclare()
+        traffic = router.report(max(last - first, 1))
     load_end = load_average()[0]
     inmemory = InMemoryCost.missing(mode)
     if not interrupt.is_set():
@@ -137,10 +130,8 @@ async def run_size(n_robots: int, mode: Mode, options: BenchOptions, router: str
                                           options.out_dir / "logs" / f"inmemory-{name}.log",
                                           interrupt)
     run = load_run(run_dir)
-    measured = max(last - first, 1)
     return analyse_run(
-        run, mode=mode, one_hop_ms=one_hop_ms, usage=probe.usage(),
-        traffic=traffic.per_robot(measured),
+        run, mode=mode, one_hop_ms=one_hop_ms, usage=probe.usage(), traffic=traffic,
         sim_stats=read_json_object(run_dir / "logs" / "sim-stats.json") or {},
         summary=dict(outcome.summary), first=first, last=last, completed=outcome.completed,
         exit_reason=outcome.exit_reason, wall_time_s=outcome.wall_time_s, run_dir=run_dir,
@@ -149,12 +140,12 @@ async def run_size(n_robots: int, mode: Mode, options: BenchOptions, router: str
 
 
 async def run_bench(options: BenchOptions, interrupt: asyncio.Event) -> BenchReport:
-    loop = asyncio.get_running_loop()
     load_before = load_average()
-    # One router for everything: the ping-pong and every run use the same setup.
-    endpoint, router = open_coordinator_session(None, loop)
+    # One router for everything, a process of its own (``coordinator.bench.router``): the
+    # ping-pong and every run use the same setup, and the coordinator is its client.
+    router = BenchRouter.launch(options.out_dir / "logs" / "router.log")
     try:
-        pingpong = await measure_pingpong(router, options.pingpong_samples,
+        pingpong = await measure_pingpong(router.endpoint, options.pingpong_samples,
                                           options.out_dir / "logs")
         one_hop = pingpong.one_hop_ms.median
         print(f"one-hop latency: median {one_hop:.3f} ms", file=sys.stderr)
@@ -164,8 +155,8 @@ async def run_bench(options: BenchOptions, interrupt: asyncio.Event) -> BenchRep
                              load_after=load_before, pingpong=pingpong)
 
         async def run_one(n: int, mode: Mode, reference: bool = False) -> SizeResult:
-            result = await run_size(n, mode, options, router, endpoint.session, one_hop,
-                                    interrupt, reference=reference)
+            result = await run_size(n, mode, options, router, one_hop, interrupt,
+                                    reference=reference)
             report.sizes.append(result)
             _progress(result)
             return result
@@ -183,7 +174,7 @@ async def run_bench(options: BenchOptions, interrupt: asyncio.Event) -> BenchRep
                         and "lockstep" not in options.modes and not interrupt.is_set():
                     await run_one(n, "lockstep")
     finally:
-        endpoint.close()
+        router.close()
     if options.paper_check and not interrupt.is_set():
         report.paper = [paper_check(name) for name in PAPER_SCENARIOS]
     report.load_after = load_average()

@@ -55,6 +55,10 @@ def test_bench_runs_end_to_end_and_writes_its_outputs(tmp_path: Path) -> None:
     assert first["cpu_ms_per_robot_step"]["n"] == 3  # every robot's /proc was read
     assert first["peak_rss_mib_robot"]["median"] > 10.0
     assert first["traffic"]["msgs_out"] > 0 and first["traffic"]["bytes_in"] > 0
+    # The router is a process of its own (coordinator.bench.router), measured apart from the
+    # coordinator, whose main thread is part of its CPU.
+    assert first["router_cpu_ms_per_step"] > 0.0
+    assert 0.0 < first["coordinator_main_cpu_ms_per_step"] <= first["coordinator_cpu_ms_per_step"]
     assert first["central_total_ms"]["n"] > 0
     assert (Path(first["run_dir"]) / "run.mcap").exists()
     # The load around the bench and around every run, for judging the numbers under load.
