@@ -96,13 +96,18 @@ def formation_errors_m(scenario: Scenario, t_s: FloatArray, p_m: FloatArray,
     schedule = FormationSchedule(scenario)
     for cmd in commands:
         schedule.apply_command(cmd.name, dict(cmd.args), scenario.dt_s)
-    out = np.full(len(t_s), np.nan)
-    for k, t in enumerate(t_s):
-        if not (np.isfinite(t) and np.all(np.isfinite(p_m[k]))):
-            continue
-        rel = p_m[k] if scenario.goals is not None else p_m[k] - p_m[k].mean(axis=0)
-        out[k] = float(np.max(np.linalg.norm(rel - schedule.at(float(t)).offsets, axis=1)))
-    return out
+    return np.array([formation_error_m(scenario, schedule, float(t), p_m[k])
+                     for k, t in enumerate(t_s)], dtype=np.float64).reshape(len(t_s))
+
+
+def formation_error_m(scenario: Scenario, schedule: FormationSchedule, t_s: float,
+                      p_m: FloatArray) -> float:
+    """One tick's ``formation_errors_m`` against ``schedule`` (the scenario's reference with
+    whatever commands it was given), for a caller that keeps one schedule across ticks."""
+    if not (math.isfinite(t_s) and np.all(np.isfinite(p_m))):
+        return math.nan
+    rel = p_m if scenario.goals is not None else p_m - p_m.mean(axis=0)
+    return float(np.max(np.linalg.norm(rel - schedule.at(t_s).offsets, axis=1)))
 
 
 def obstacle_clearances_m(scenario: Scenario, t_s: FloatArray, p_m: FloatArray) -> FloatArray:

@@ -143,20 +143,19 @@ def _rgba(rgb: tuple[float, float, float], alpha: float = 1.0) -> Color:
 
 
 def heading_quaternion(direction: FloatArray) -> tuple[float, float, float, float] | None:
-    """The rotation taking +x onto ``direction`` (2D or 3D); None for a (near) zero vector."""
-    d = np.zeros(3)
-    d[: len(direction)] = direction
-    norm = float(np.linalg.norm(d))
+    """The rotation taking +x onto ``direction`` (2D or 3D); None for a (near) zero vector or
+    one that is not finite. Plain floats, not numpy: it runs for every robot of every scene."""
+    x, y, z = _xyz(direction)
+    norm = math.sqrt(x * x + y * y + z * z)
     if not math.isfinite(norm) or norm < MIN_ARROW_SPEED_MPS:
         return None
-    d /= norm
+    x, y, z = x / norm, y / norm, z / norm
     # Half-way quaternion between +x and d: axis = x cross d, w = 1 + x.d, then normalise.
-    q = np.array([0.0, -d[2], d[1], 1.0 + d[0]])
-    q_norm = float(np.linalg.norm(q))
+    qy, qz, qw = -z, y, 1.0 + x
+    q_norm = math.sqrt(qy * qy + qz * qz + qw * qw)
     if q_norm < 1e-9:  # d = -x: any axis orthogonal to x; turn about z
         return (0.0, 0.0, 1.0, 0.0)
-    q /= q_norm
-    return (float(q[0]), float(q[1]), float(q[2]), float(q[3]))
+    return (0.0, qy / q_norm, qz / q_norm, qw / q_norm)
 
 
 def pose_in_frame(position: FloatArray, orientation: tuple[float, float, float, float],
@@ -226,12 +225,12 @@ def scene_update(*, t_ns: int, t_s: float, p_m: FloatArray, v_mps: FloatArray,
     n, dim = p_m.shape
     marker = ROBOT_MARKER_FRACTION * d_min_m
     diameter_m = [d_min_m if radius_m is None else 2.0 * float(radius_m[i]) for i in range(n)]
-    finite = [bool(np.all(np.isfinite(p_m[i]))) for i in range(n)]
+    finite = np.all(np.isfinite(p_m), axis=1).tolist()
     entities: list[SceneEntity] = []
     for i in range(n):
         if not finite[i]:
             continue
-        rgb, p = robot_colour(i), p_m[i]
+        rgb, p = robot_colour(i), p_m[i].tolist()
         spheres = [SpherePrimitive(pose=_pose_of(p), size=_size(marker, marker, marker),
                                    color=_rgba(rgb))]
         cylinders: list[CylinderPrimitive] = []
@@ -246,17 +245,16 @@ def scene_update(*, t_ns: int, t_s: float, p_m: FloatArray, v_mps: FloatArray,
                 size=_size(diameter_m[i], diameter_m[i], SAFETY_DISC_THICKNESS_M),
                 bottom_scale=1.0, top_scale=1.0, color=_rgba(rgb, SAFETY_DISC_ALPHA)))
         arrows: list[ArrowPrimitive] = []
-        heading = heading_quaternion(v_mps[i]) if np.all(np.isfinite(v_mps[i])) else None
+        heading = heading_quaternion(v_mps[i])
         if heading is not None:
-            speed = float(np.linalg.norm(v_mps[i]))  # arrow length: metres per m/s over 1 s
+            # Arrow length: metres per m/s over 1 s (a sum of squares, as numpy's norm).
+            speed = math.sqrt(sum(c * c for c in v_mps[i].tolist()))
             head = min(0.3 * speed, 0.5 * marker)
             arrows.append(ArrowPrimitive(
                 pose=_pose_of(p, heading), shaft_length=max(speed - head, 0.0),
                 shaft_diameter=0.2 * marker, head_length=head, head_diameter=0.5 * marker,
                 color=_rgba(rgb)))
-        label_at = np.zeros(3)
-        label_at[:dim] = p
-        label_at[1] += 0.6 * d_min_m
+        label_at = (p[0], p[1] + 0.6 * d_min_m, p[2] if dim == 3 else 0.0)
         texts = [TextPrimitive(pose=_pose_of(label_at), billboard=True, font_size=LABEL_FONT_PX,
                                scale_invariant=True, color=_rgba((0.1, 0.1, 0.1)),
                                text=str(i))]

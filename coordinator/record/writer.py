@@ -44,7 +44,7 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from agent.schedules import FormationSchedule
-from coordinator.analysis.summary import formation_errors_m, json_safe, pair_distance_m
+from coordinator.analysis.summary import formation_error_m, json_safe, pair_distance_m
 from coordinator.record import foxglove
 from coordinator.record.admm_messages import AdmmMessageLog
 from coordinator.record.channels import (
@@ -180,6 +180,10 @@ class RunRecorder:
         self._live = live
         self._schema_ids: dict[str, int] = {}
         self._channel_ids: dict[str, int] = {}
+        # Every message names its topic: built once per robot, not per message.
+        self._tick_topic = keys.sim_tick(self.run_id)
+        self._control_topics = [keys.robot_control(self.run_id, i) for i in range(self._n)]
+        self._telemetry_topics = [keys.robot_telemetry(self.run_id, i) for i in range(self._n)]
 
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.path = self.out_dir / MCAP_NAME
@@ -231,7 +235,7 @@ class RunRecorder:
                 "age_bound_s": tick.age_bound_s,
             }
             self._store.ticks[tick.step] = (payload, t_recv_ns)
-            self._write(keys.sim_tick(self.run_id), "safeform.Tick", payload, t_recv_ns,
+            self._write(self._tick_topic, "safeform.Tick", payload, t_recv_ns,
                         _sim_ns(tick.t_s))
             if self._newest_tick is None or tick.step > self._newest_tick[0].step:
                 self._newest_tick = (tick, t_recv_ns)
@@ -263,7 +267,7 @@ class RunRecorder:
                 "step": control.step, "robot": control.robot, "u": list(control.u),
                 "u_des": list(control.u_des), "status": control.status}
             self._store.controls[key] = (payload, t_recv_ns)
-            self._write(keys.robot_control(self.run_id, control.robot), "safeform.Control",
+            self._write(self._control_topics[control.robot], "safeform.Control",
                         payload, t_recv_ns, self._step_ns(control.step))
 
     def on_telemetry(self, telemetry: Telemetry, t_recv_ns: int) -> None:
@@ -289,9 +293,8 @@ class RunRecorder:
             self._tel_deltas[key] = counter_deltas(payload, previous)
             if newest is None or telemetry.step > newest[0]:
                 self._tel_newest[telemetry.robot] = (telemetry.step, payload)
-            self._write(keys.robot_telemetry(self.run_id, telemetry.robot),
-                        "safeform.Telemetry", payload, t_recv_ns,
-                        self._step_ns(telemetry.step))
+            self._write(self._telemetry_topics[telemetry.robot], "safeform.Telemetry",
+                        payload, t_recv_ns, self._step_ns(telemetry.step))
 
     def on_admm(self, msg: ShareRound, t_recv_ns: int) -> None:
         """An ADMM message: aggregated only when recording them (``record_admm``)."""
@@ -483,10 +486,11 @@ class RunRecorder:
                 obstacles=self.scenario.obstacles, radius_m=self._radius_m)
             self._write_foxglove(foxglove.TOPIC_SCENE, foxglove.SCENE_SCHEMA, scene,
                                  t_recv_ns, _sim_ns(tick.t_s))
+        finite = np.all(np.isfinite(p), axis=1).tolist()
         for i in range(self._n):
-            if not np.all(np.isfinite(p[i])):
+            if not finite[i]:
                 continue  # a pose of NaN coordinates helps no one
-            heading = foxglove.heading_quaternion(v[i]) if np.all(np.isfinite(v[i])) else None
+            heading = foxglove.heading_quaternion(v[i])  # None for a NaN velocity
             if heading is not None:
                 self._heading[i] = heading
             self._write_foxglove(foxglove.robot_pose_topic(i), foxglove.POSE_SCHEMA,
@@ -505,8 +509,7 @@ class RunRecorder:
         else:
             dist = pair_distance_m(p)
         # The summary's definition (centroid-relative, or per robot in a goals scenario).
-        form_err = float(formation_errors_m(self.scenario, np.array([float(tick["t_s"])]),
-                                            p[None])[0])
+        form_err = formation_error_m(self.scenario, self._schedule, float(tick["t_s"]), p)
         tels = [self._store.telemetry[(step, i)][0] for i in range(self._n)
                 if (step, i) in self._store.telemetry]
         deltas = [self._tel_deltas[(step, i)] for i in range(self._n)
@@ -579,13 +582,13 @@ def _overridden(store: RecordStore, step: int, n_robots: int,
     if next_tick is None or not len(next_tick["u_applied"]):
         return None
     applied = floats(next_tick["u_applied"])
-    count = 0
+    committed = np.full(applied.shape, np.nan)  # a missing control matches nothing (NaN)
     for i in range(n_robots):
         control = store.controls.get((step, i))
-        if control is None or not np.allclose(applied[i], floats(control[0]["u"]),
-                                              rtol=0.0, atol=_APPLIED_TOLERANCE_MPS2):
-            count += 1
-    return count
+        if control is not None:
+            committed[i] = control[0]["u"]
+    matches = np.all(np.abs(applied - committed) <= _APPLIED_TOLERANCE_MPS2, axis=1)
+    return int(n_robots - np.count_nonzero(matches))
 
 
 def _nonfinite_as_strings(value: Any) -> Any:
