@@ -78,13 +78,17 @@ _FLUSH_PERIOD_S = 1.0
 _CHUNK_SIZE_BYTES = 256 * 1024
 
 
+# One encoder for every message: ``json.dumps`` with options builds a new one per call.
+_JSON = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
+
+
 def _encode(payload: dict[str, Any]) -> bytes:
     try:
         # Fast path: payloads of plain finite JSON values (the 3D scene of 50 robots encodes
         # 4x faster without the json_safe walk, and it is written every tick).
-        return json.dumps(payload, separators=(",", ":"), allow_nan=False).encode()
+        return _JSON.encode(payload).encode()
     except (TypeError, ValueError):  # numpy values, NaN or inf: make them JSON first
-        return json.dumps(json_safe(payload), separators=(",", ":"), allow_nan=False).encode()
+        return _JSON.encode(json_safe(payload)).encode()
 
 
 @functools.cache
