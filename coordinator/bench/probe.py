@@ -4,6 +4,7 @@ stopped on the run's own ticks by a recorder that also records the run as usual.
 from __future__ import annotations
 
 import os
+import time
 from typing import Protocol
 
 from coordinator.bench.proc import ProcSample, child_processes, read_proc_sample
@@ -27,7 +28,11 @@ class WindowProbe:
     taken from its last sample: a run that falls behind may see its children leave before
     the coordinator gets round to tick ``last``. The processes are found once, at tick
     ``first`` (a scan of ``/proc``, which costs the coordinator's thread more than reading
-    the few files of each process it measures)."""
+    the few files of each process it measures).
+
+    The probe runs on the coordinator's main thread, and reading ``/proc`` is not part of a
+    run: the thread time the probe spends between the coordinator's own first and latest
+    readings is taken off the coordinator's CPU (all of it and its main thread's)."""
 
     def __init__(self, first: int, last: int, traffic: CountedWindow,
                  every: int = 10) -> None:
@@ -36,16 +41,28 @@ class WindowProbe:
         self.start: dict[str, ProcSample] = {}
         self.latest: dict[str, tuple[int, ProcSample]] = {}
         self._seen: set[int] = set()
-        self._pids: dict[str, int] | None = None
+        self._children: dict[str, int] | None = None
+        # The probe's own thread time: in all, and at the coordinator's reading of /proc in
+        # the latest sample, at the window's start and at the latest sample it is used from.
+        self._probe_cpu_s = 0.0
+        self._probe_at_read_s = 0.0
+        self._probe_at_start_s = 0.0
+        self._probe_at_latest_s = 0.0
 
     def _sample(self) -> dict[str, ProcSample]:
-        if self._pids is None:
-            self._pids = {**child_processes(), "coordinator": os.getpid()}
+        t0 = time.thread_time()
+        if self._children is None:
+            self._children = child_processes()
         out: dict[str, ProcSample] = {}
-        for name, pid in self._pids.items():
+        own = read_proc_sample(os.getpid())
+        if own is not None:
+            out["coordinator"] = own
+        self._probe_at_read_s = self._probe_cpu_s + (time.thread_time() - t0)
+        for name, pid in self._children.items():
             sample = read_proc_sample(pid)
             if sample is not None:
                 out[name] = sample
+        self._probe_cpu_s += time.thread_time() - t0
         return out
 
     def on_tick(self, step: int) -> None:
@@ -54,6 +71,7 @@ class WindowProbe:
         self._seen.add(step)
         if step == self.first:
             self.start = self._sample()
+            self._probe_at_start_s = self._probe_at_read_s
             self.traffic.start()
             return
         if step == self.last:
@@ -62,6 +80,8 @@ class WindowProbe:
             return
         for name, sample in self._sample().items():
             self.latest[name] = (step, sample)
+            if name == "coordinator":
+                self._probe_at_latest_s = self._probe_at_read_s
 
     def usage(self) -> dict[str, ProcessUse]:
         """Per process: CPU time per step over its sampled window, and its peak RSS."""
@@ -70,8 +90,10 @@ class WindowProbe:
             start = self.start.get(name)
             if start is not None and step > self.first:
                 steps = step - self.first
-                out[name] = ProcessUse((end.cpu_s - start.cpu_s) / steps,
-                                       (end.main_cpu_s - start.main_cpu_s) / steps,
+                probe_s = self._probe_at_latest_s - self._probe_at_start_s \
+                    if name == "coordinator" else 0.0
+                out[name] = ProcessUse((end.cpu_s - start.cpu_s - probe_s) / steps,
+                                       (end.main_cpu_s - start.main_cpu_s - probe_s) / steps,
                                        end.peak_rss_kib / 1024.0)
         return out
 

@@ -223,3 +223,49 @@ def test_report_json_round_trip_renders_the_same(tmp_path: Path) -> None:
     loaded = load_report(json_path)
     assert render_markdown(loaded) == md_path.read_text()
     assert math.isnan(loaded.sizes[0].peak_rss_mib_coordinator)  # null in the JSON
+
+
+class _Window:
+    def __init__(self) -> None:
+        self.calls: list[str] = []
+
+    def start(self) -> None:
+        self.calls.append("start")
+
+    def stop(self) -> None:
+        self.calls.append("stop")
+
+
+def test_window_probe_charges_its_own_proc_reading_to_no_one(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Reading /proc runs on the coordinator's thread: the probe's own thread time between
+    the coordinator's first and latest readings is taken off the coordinator's CPU, and off
+    no other process's."""
+    from coordinator.bench import probe as probe_mod
+    from coordinator.bench.proc import ProcSample
+
+    clock = {"thread_s": 0.0, "coordinator_s": 0.0}
+    read_cost_s = 0.001  # each /proc read costs the probe's thread 1 ms
+
+    def fake_read(pid: int) -> ProcSample:
+        clock["thread_s"] += read_cost_s
+        if pid == os.getpid():
+            return ProcSample(clock["coordinator_s"], clock["coordinator_s"], 100.0)
+        return ProcSample(0.01 * pid, 0.01 * pid, 50.0)
+
+    monkeypatch.setattr(probe_mod, "read_proc_sample", fake_read)
+    monkeypatch.setattr(probe_mod, "child_processes", lambda: {"sim": 7, "robot-0": 8})
+    monkeypatch.setattr(probe_mod.time, "thread_time", lambda: clock["thread_s"])
+    window = _Window()
+    probe = probe_mod.WindowProbe(first=5, last=25, traffic=window, every=10)
+    for step in range(0, 30):
+        # The run's own work: 2 ms of the coordinator's CPU a step, plus what the probe
+        # spent on its thread (which /proc counts as the coordinator's too).
+        before = clock["thread_s"]
+        probe.on_tick(step)
+        clock["coordinator_s"] += 0.002 + (clock["thread_s"] - before)
+    assert window.calls == ["start", "stop"]
+    use = probe.usage()
+    assert use["coordinator"].cpu_s_per_step == pytest.approx(0.002)
+    assert use["coordinator"].main_cpu_s_per_step == pytest.approx(0.002)
+    assert use["sim"].cpu_s_per_step == 0.0  # a child's /proc is taken as read
