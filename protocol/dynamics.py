@@ -7,12 +7,13 @@ exact (no integration error), whatever ``dt`` is:
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from protocol.arrays import FloatArray
+from protocol.arrays import FloatArray, IntArray
 
 
 def _check_dt(dt_s: float) -> float:
@@ -86,13 +87,23 @@ def braking_mps2(v_mps: ArrayLike, kd_per_s: float, u_max_mps2: float) -> FloatA
     return out
 
 
+@functools.lru_cache(maxsize=64)
+def pair_indices(n: int) -> tuple[IntArray, IntArray]:
+    """``np.triu_indices(n, k=1)`` (every pair i < j), built once per ``n``: numpy builds an
+    n x n mask for it each call, which cost more than the distances it indexes. Read-only."""
+    iu, ju = np.triu_indices(n, k=1)
+    iu.setflags(write=False)
+    ju.setflags(write=False)
+    return iu, ju
+
+
 def segment_min_distance(p: FloatArray, v: FloatArray, u: FloatArray, dt_s: float,
                          substeps: int = 8) -> float:
     """Smallest pair distance over one ZOH step, sampled at ``substeps`` instants and the ends.
 
     The recorder, the summary and the tests measure a step with this one function, so a
     recorded run and its summary agree on the closest approach."""
-    iu, ju = np.triu_indices(len(p), k=1)
+    iu, ju = pair_indices(len(p))
     if len(iu) == 0:
         return math.inf
     # All sample instants at once (the recorder calls this live, every tick); the arithmetic
@@ -107,7 +118,7 @@ def segment_min_gap(p: FloatArray, v: FloatArray, u: FloatArray, dt_s: float,
     """Smallest ``|p_i - p_j| - barrier_m[i, j]`` over one ZOH step, at the instants of
     ``segment_min_distance``: how far the closest pair came to its own barrier distance
     (negative: inside it). ``barrier_m`` (N, N): each pair's (``protocol.fleet``)."""
-    iu, ju = np.triu_indices(len(p), k=1)
+    iu, ju = pair_indices(len(p))
     if len(iu) == 0:
         return math.inf
     tau = (dt_s * np.arange(substeps + 1) / substeps)[:, None, None]

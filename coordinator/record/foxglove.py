@@ -28,6 +28,7 @@ the schema the channel carries (``SCHEMAS``: the SDK's own protobuf descriptors)
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 
@@ -134,10 +135,14 @@ def _pose_of(position: Sequence[float] | FloatArray,
                 orientation=Quaternion(x=qx, y=qy, z=qz, w=qw))
 
 
+# Sizes and colours repeat from scene to scene: each is built once and shared by every
+# primitive that uses it (the SDK's messages copy them when encoded; none is mutated).
+@functools.lru_cache(maxsize=1024)
 def _size(x_m: float, y_m: float, z_m: float) -> Vector3:
     return Vector3(x=x_m, y=y_m, z=z_m)
 
 
+@functools.lru_cache(maxsize=1024)
 def _rgba(rgb: tuple[float, float, float], alpha: float = 1.0) -> Color:
     return Color(r=rgb[0], g=rgb[1], b=rgb[2], a=alpha)
 
