@@ -99,3 +99,48 @@ def test_bench_runs_end_to_end_and_writes_its_outputs(tmp_path: Path) -> None:
     assert "| IO overhead, 5 robots lock-step | not available" in md
     assert "| 3 | real time" in md.split("## Runs")[0]  # the ratio table's row
     assert "| 3 |" in text  # the table is printed too
+
+
+
+def test_the_bench_router_answers_its_commands_and_counts_a_runs_payloads() -> None:
+    """The router child (``coordinator.bench.router``): it listens, counts a run's payloads
+    between ``start`` and ``stop`` (robot 0's states reach robot 1), reports them per step as
+    ``Traffic``, and exits cleanly when its stdin closes."""
+    import time
+
+    import zenoh
+
+    from coordinator.bench.router import BenchRouter
+    from protocol import keys
+    from protocol.transport import client_config
+
+    heard_enough = 20
+    router = BenchRouter.launch(Path(os.devnull))
+    try:
+        router.count("r1", 2)
+        router.start()
+        session = zenoh.open(client_config(router.endpoint))
+        try:
+            heard: list[int] = []
+            sub = session.declare_subscriber(keys.robot_state("r1", 0),
+                                             lambda s: heard.append(len(s.payload)))
+            deadline = time.monotonic() + 30.0
+            # Until the client has heard its own states back this often: the router routed
+            # them, and the counter (on the router's session) had them too.
+            while len(heard) < heard_enough and time.monotonic() < deadline:
+                session.put(keys.robot_state("r1", 0), b"x" * 50)
+                time.sleep(0.01)
+            router.stop()
+            sub.undeclare()
+        finally:
+            session.close()  # type: ignore[no-untyped-call]
+        traffic = router.report(steps=1)
+    finally:
+        router.close()
+    assert router.proc.returncode == 0
+    assert len(heard) >= heard_enough
+    # Robot 0 sent 50-byte states and no ADMM payload, robot 1 received them: the medians
+    # over the two robots are half of robot 0's out and of robot 1's in.
+    assert traffic.admm_msgs_out == 0.0
+    assert traffic.msgs_out >= 0.5 and traffic.bytes_out == 50.0 * traffic.msgs_out
+    assert traffic.msgs_in == traffic.msgs_out and traffic.bytes_in == traffic.bytes_out
