@@ -42,8 +42,9 @@ class WindowProbe:
         self.latest: dict[str, tuple[int, ProcSample]] = {}
         self._seen: set[int] = set()
         self._children: dict[str, int] | None = None
-        # The probe's own thread time: in all, and at the coordinator's reading of /proc in
-        # the latest sample, at the window's start and at the latest sample it is used from.
+        # The probe's own thread time so far, and what it was when the coordinator's /proc
+        # was read: in the newest sample, in the window's first one, and in the sample
+        # ``latest`` keeps for the coordinator.
         self._probe_cpu_s = 0.0
         self._probe_at_read_s = 0.0
         self._probe_at_start_s = 0.0

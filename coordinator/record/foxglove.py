@@ -136,7 +136,7 @@ def _pose_of(position: Sequence[float] | FloatArray,
 
 
 # Sizes and colours repeat from scene to scene: each is built once and shared by every
-# primitive that uses it (the SDK's messages copy them when encoded; none is mutated).
+# primitive that uses it (the SDK's messages are immutable).
 @functools.lru_cache(maxsize=1024)
 def _size(x_m: float, y_m: float, z_m: float) -> Vector3:
     return Vector3(x=x_m, y=y_m, z=z_m)
