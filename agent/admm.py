@@ -127,7 +127,6 @@ from agent.hocbf import (
     HocbfGains,
     LocalRow,
     initial_split,
-    input_polytope,
     noncooperative_row,
     obstacle_rows,
     pair_rows,
@@ -141,6 +140,7 @@ from agent.schedules import FormationSchedule
 from protocol.arrays import FloatArray
 from protocol.dynamics import braking_mps2
 from protocol.messages import Command, ShareEntry, ShareRound, Tick, trusted
+from protocol.polytope import input_polytope
 from protocol.reach import could_bind, pair_distance_m
 from protocol.scenario import Scenario
 

@@ -25,6 +25,7 @@ from pydantic import (
 
 from protocol.arrays import FloatArray
 from protocol.fleet import Fleet, authority_closing_mps, range_for_speed_m, speed_cap_mps
+from protocol.polytope import inner_accel_mps2
 from protocol.profiles import ScaleRotate, formation_goal_positions_m
 
 
@@ -592,10 +593,10 @@ class Scenario(_Model):
                    default=0.0)
 
     def inner_accel_mps2(self, robot: int) -> float:
-        """The acceleration robot ``robot``'s input polygon (2D: ``input_facets`` facets
-        inscribed in its ``u_max`` disc) allows in every direction."""
-        return float(self.fleet().u_max_mps2[robot]) * math.cos(
-            math.pi / self.safety.input_facets)
+        """The acceleration robot ``robot``'s input polytope (``protocol.polytope``:
+        ``input_facets`` facets inscribed in its ``u_max`` ball) allows in every direction."""
+        return inner_accel_mps2(self.dim, self.safety.input_facets,
+                                float(self.fleet().u_max_mps2[robot]))
 
     def speed_caps_mps(self) -> FloatArray:
         """Each robot's speed cap from its sensing range (``protocol.fleet.speed_cap_mps``;
@@ -839,10 +840,9 @@ def _check_sensing(sc: Scenario) -> None:
     fleet = sc.fleet()
     if fleet.senses_all:
         return
-    if sc.mode != "lockstep" or sc.dim != 2:
-        raise ValueError("robots' sensing_range_m is for 2D lock-step runs: the speed cap "
-                         "it sets covers one held step, not the age of a real-time state, "
-                         "and the reach of a 2D input polygon")
+    if sc.mode != "lockstep":
+        raise ValueError("robots' sensing_range_m is for lock-step runs: the speed cap it "
+                         "sets covers one held step, not the age of a real-time state")
     need_mps = sc.reference_speed_mps()
     caps = sc.speed_caps_mps()
     for i in range(fleet.n):

@@ -33,7 +33,6 @@ from agent.hocbf import (
     HocbfGains,
     LocalRow,
     initial_split,
-    input_polytope,
     obstacle_rows,
     pair_rows,
 )
@@ -42,6 +41,7 @@ from agent.nominal import nominal_control
 from agent.rows import HeldRows, OwnRow, local_row
 from agent.schedules import FormationReference, FormationSchedule
 from protocol.arrays import FloatArray
+from protocol.polytope import input_polytope
 from protocol.scenario import Scenario
 
 GAP_COST_FLOOR = 1e-6

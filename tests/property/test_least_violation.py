@@ -11,9 +11,9 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from agent.hocbf import input_polytope
 from agent.local_qp import least_violation
 from coordinator.bench.least_violation_cost import Rows, objective, solve_osqp
+from protocol.polytope import input_polytope
 
 _coord = st.floats(-1.0, 1.0)
 

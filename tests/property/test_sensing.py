@@ -6,7 +6,7 @@ upward, and every cap the load check admits (up to the fastest the robot's autho
 an obstacle row at, faster than the obstacle). The robot's machine is stepped as a robot
 process steps it (its sensor sample, then the step), the world integrated exactly, and the
 gap between the robot's body and the obstacle's surface is checked over every held step, not
-only at the samples."""
+only at the samples. In 2D and in 3D (a sphere, and the 3D input polytope's authority)."""
 
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ from agent.local_qp import COMMIT_FEASIBILITY_TOL_MPS2
 from protocol.dynamics import zoh_step
 from protocol.fleet import authority_closing_mps, range_for_speed_m
 from protocol.messages import Tick, pack
+from protocol.polytope import inner_accel_mps2
 from protocol.profiles import disc_centre_m
 from protocol.scenario import DiscObstacle
 from protocol.sensing import Sensors
@@ -34,14 +35,17 @@ SAMPLING_MARGIN_M = 0.02
 @given(dt_s=st.floats(0.02, 0.05), radius_m=st.floats(0.1, 0.5), u_max=st.floats(0.8, 3.0),
        speed_fraction=st.floats(0.0, 1.0), slack=st.floats(1.0, 1.5),
        obstacle_radius_m=st.floats(0.1, 1.5), obstacle_fraction=st.floats(0.0, 0.35),
-       offset_m=st.floats(-0.8, 0.8), approach_rad=st.floats(-0.4, 0.4))
+       offset_m=st.floats(-0.8, 0.8), approach_rad=st.floats(-0.4, 0.4),
+       dim=st.sampled_from([2, 3]), lift_m=st.floats(-0.8, 0.8))
 def test_an_obstacle_appearing_at_the_edge_of_range_is_never_hit(
         dt_s: float, radius_m: float, u_max: float, speed_fraction: float, slack: float,
         obstacle_radius_m: float, obstacle_fraction: float, offset_m: float,
-        approach_rad: float) -> None:
+        approach_rad: float, dim: int, lift_m: float) -> None:
     alpha1 = 1.5
     # Up to the fastest the robot's authority allows against an obstacle of that speed.
-    authority = authority_closing_mps(alpha1, alpha1, u_max * math.cos(math.pi / 16), 0.0)
+    facets = 16 if dim == 2 else 14  # tests.support's scenarios'
+    authority = authority_closing_mps(alpha1, alpha1, inner_accel_mps2(dim, facets, u_max),
+                                      0.0)
     obstacle_speed_mps = obstacle_fraction * authority
     # The scenario's check: faster than the obstacle by what one held step adds.
     slowest = obstacle_speed_mps + u_max * dt_s + 1e-3
@@ -52,13 +56,15 @@ def test_an_obstacle_appearing_at_the_edge_of_range_is_never_hit(
                                                  SAMPLING_MARGIN_M, obstacle_speed_mps)
     # The obstacle's surface starts just beyond the range, straight ahead (up to an offset
     # across the robot's path), coming at the robot at its top speed (up to an angle).
+    # In 3D also lifted off the robot's path, and coming at it in the x-y plane.
     start = range_m + 1e-3 + obstacle_radius_m
-    centre = np.array([start, offset_m])
-    velocity = -obstacle_speed_mps * np.array([math.cos(approach_rad), math.sin(approach_rad)])
-    p = np.zeros((1, 2))
+    centre = np.array([start, offset_m, lift_m][:dim])
+    velocity = -obstacle_speed_mps * np.array(
+        [math.cos(approach_rad), math.sin(approach_rad), 0.0][:dim])
+    p = np.zeros((1, dim))
     # Until a little after the obstacle would have reached the robot's start.
     reach_s = start / max(speed_mps + obstacle_speed_mps, 1e-3)
-    sc = make_scenario(1, 2, p, dt_s=dt_s, duration_s=min(reach_s + 2.0, 12.0), **{
+    sc = make_scenario(1, dim, p, dt_s=dt_s, duration_s=min(reach_s + 2.0, 12.0), **{
         "robots.radius_m": [radius_m], "robots.u_max_mps2": [u_max],
         "robots.sensing_range_m": [range_m], "safety.alpha1_per_s": alpha1,
         "safety.alpha2_per_s": alpha1, "safety.sampling_margin_m": SAMPLING_MARGIN_M,
@@ -70,15 +76,15 @@ def test_an_obstacle_appearing_at_the_edge_of_range_is_never_hit(
     robot = RobotAdmm(0, sc, max_rounds=0)
     cap = robot.speed_cap_mps
     assert cap >= speed_mps - 1e-9  # the load check admitted the range for this speed
-    v = np.array([[cap, 0.0]])  # at the cap, towards the obstacle
-    u_des = np.array([u_max, 0.0])  # and pushing on at all it has
+    v = np.eye(dim)[:1] * cap  # at the cap, towards the obstacle
+    u_des = np.eye(dim)[0] * u_max  # and pushing on at all it has
     sensors = Sensors(sc.obstacles, sc.fleet().sensing_range_m)
     worst = math.inf
     seen_at = None
     infeasible = 0
     for k in range(sc.steps):
         t = k * dt_s
-        tick = Tick(step=k, t_s=t, n_robots=1, dim=2, p=pack(p), v=pack(v))
+        tick = Tick(step=k, t_s=t, n_robots=1, dim=dim, p=pack(p), v=pack(v))
         sample = sensors.sample(tick, 0)
         if sample.seen and seen_at is None:
             seen_at = k
@@ -104,6 +110,7 @@ def test_an_obstacle_appearing_at_the_edge_of_range_is_never_hit(
         if p[0, 0] > disc_centre_m(obstacle, t + dt_s)[0] + obstacle_radius_m + radius_m:
             break  # past it
     event(f"seen: {'yes' if seen_at is not None else 'no'}")
+    event(f"dim: {dim}")
     event(f"infeasible commits: {'some' if infeasible else 'none'}")
     # It appeared at the edge, not at the start; one that passes wide of a slow robot may
     # never come within its range (then it never came nearer than that either).

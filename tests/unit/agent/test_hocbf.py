@@ -7,7 +7,8 @@ import itertools
 import numpy as np
 import pytest
 
-from agent.hocbf import HocbfGains, collision_row, formation_row, input_polytope
+from agent.hocbf import HocbfGains, collision_row, formation_row
+from protocol.polytope import input_polytope
 from protocol.scenario import Safety
 
 GAINS = HocbfGains.from_safety(Safety(d_min_m=0.5, u_max_mps2=2.0, alpha1_per_s=1.2,

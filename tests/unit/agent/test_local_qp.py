@@ -7,8 +7,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from agent.hocbf import input_polytope
 from agent.local_qp import CommitQP, LocalQP, SlotRow
+from protocol.polytope import input_polytope
 
 
 class _Spy:

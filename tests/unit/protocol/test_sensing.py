@@ -5,6 +5,7 @@ moving obstacle with its last known motion."""
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -13,6 +14,7 @@ import pytest
 from agent.admm import RobotAdmm
 from protocol.fleet import range_for_speed_m
 from protocol.messages import Tick, pack
+from protocol.polytope import inner_accel_mps2
 from protocol.scenario import ScenarioError, parse_scenario
 from protocol.sensing import Sensors, sightings, surface_distance_m
 from tests.support import scenario_dict
@@ -98,13 +100,18 @@ def test_no_range_can_make_up_for_too_little_authority() -> None:
     assert "at any range" in str(err.value) and "raise its u_max" in str(err.value)
 
 
-@pytest.mark.parametrize("dim", [2, 3])
-def test_sensing_ranges_are_for_2d_lock_step_runs(dim: int) -> None:
-    if dim == 2:
-        data = _data(10.0, mode="realtime")
-    else:
-        data = scenario_dict(1, 3, np.zeros((1, 3)), **{
-            "robots.sensing_range_m": [10.0],
-            "obstacles": [{"kind": "disc", "centre_m": [4.0, 0.0, 0.0], "radius_m": 0.5}]})
-    with pytest.raises(ScenarioError, match="2D lock-step"):
-        parse_scenario(data)
+def test_sensing_ranges_are_for_lock_step_runs() -> None:
+    with pytest.raises(ScenarioError, match="for lock-step runs"):
+        parse_scenario(_data(10.0, mode="realtime"))
+
+
+def test_a_3d_fleet_senses_spheres_with_the_cap_of_its_polytope() -> None:
+    """In 3D the cap's authority term is the 3D input polytope's inscribed radius
+    (``protocol.polytope``), not the 2D polygon's ``u_max cos(pi / F)``."""
+    sc = parse_scenario(scenario_dict(1, 3, np.zeros((1, 3)), **{
+        "robots.sensing_range_m": [10.0], "formation.trajectory.max_speed_mps": 0.3,
+        "obstacles": [{"kind": "disc", "centre_m": [4.0, 0.0, 0.0], "radius_m": 0.5}]}))
+    facets, u_max = sc.safety.input_facets, float(sc.fleet().u_max_mps2[0])
+    assert sc.inner_accel_mps2(0) == inner_accel_mps2(3, facets, u_max)
+    assert sc.inner_accel_mps2(0) < u_max * math.cos(math.pi / facets)  # a polytope's is less
+    assert 0.0 < float(sc.speed_caps_mps()[0]) < math.inf
