@@ -7,13 +7,15 @@ bound; and the bound stops growing, so a silence costs a bounded margin."""
 from __future__ import annotations
 
 import itertools
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from agent.peers import PeerStates, brake_propagate
+from agent.peers import Assembled, PeerStates, brake_propagate
+from protocol.arrays import FloatArray
 from protocol.dynamics import braking_mps2, zoh_step
 from protocol.reach import SILENT_AFTER_S, silent_age_s, silent_deviation_m
 
@@ -27,24 +29,18 @@ _speed = st.floats(0.0, 3.0)
 _unit = st.floats(-1.0, 1.0)
 
 
-@_SETTINGS
-@given(vx=_speed, vy=_unit, u_max=st.floats(0.5, 4.0), kd=st.floats(0.5, 6.0),
-       onset=st.integers(0, SILENT_STEPS),
-       controls=st.lists(st.tuples(_unit, _unit), min_size=SILENT_STEPS,
-                         max_size=SILENT_STEPS),
-       bang=st.booleans())
-def test_a_silent_robot_stays_within_the_bound_of_its_prediction(
-        vx: float, vy: float, u_max: float, kd: float, onset: int,
-        controls: list[tuple[float, float]], bang: bool) -> None:
-    """Any controls within ``u_max`` (full-magnitude ones when ``bang``, the worst for the
-    straight line) until an onset at most ``SILENT_AFTER_S`` after the state, the braking law
-    after it: at every step the robot is within ``silent_deviation_m`` of where
-    ``PeerStates`` predicts it."""
-    p0, v0 = np.zeros(2), np.array([vx, vy])
+def _worst_cases(v0: FloatArray, u_max: float, kd: float, onset: int,
+                 controls: list[tuple[float, float]], bang: bool,
+                 lost: dict[int, int] | None = None
+                 ) -> Iterator[tuple[int, float, Assembled]]:
+    """Robot 1 from the origin at velocity ``v0``: ``controls`` (scaled into
+    ``u_max``, to full magnitude when ``bang``, the worst for the straight line) until
+    ``onset``, the braking law after it, integrated step by step as the sim does; per step
+    ``k``, how far it is from where ``PeerStates`` (told it is ``lost``, if so) predicts it,
+    and that prediction."""
     peers = PeerStates(2, 2, DT, kd_per_s=kd, u_max_mps2=u_max)
-    peers.store(1, 0, p0, v0)
-    p, v = p0[None], v0[None]
-    speed0 = float(np.linalg.norm(v0))
+    peers.store(1, 0, np.zeros(2), v0)
+    p, v = np.zeros((1, 2)), v0[None]
     for k in range(1, HORIZON_STEPS + 1):
         if k - 1 < onset:
             u = np.asarray(controls[k - 1], dtype=np.float64)
@@ -55,8 +51,25 @@ def test_a_silent_robot_stays_within_the_bound_of_its_prediction(
         else:
             u = braking_mps2(v[0], kd, u_max)
         p, v = zoh_step(p, v, u[None], DT)
-        predicted = peers.assemble(k)
-        deviation = float(np.linalg.norm(p[0] - predicted.p[1]))
+        predicted = peers.assemble(k, lost)
+        yield k, float(np.linalg.norm(p[0] - predicted.p[1])), predicted
+
+
+@_SETTINGS
+@given(vx=_speed, vy=_unit, u_max=st.floats(0.5, 4.0), kd=st.floats(0.5, 6.0),
+       onset=st.integers(0, SILENT_STEPS),
+       controls=st.lists(st.tuples(_unit, _unit), min_size=SILENT_STEPS,
+                         max_size=SILENT_STEPS),
+       bang=st.booleans())
+def test_a_silent_robot_stays_within_the_bound_of_its_prediction(
+        vx: float, vy: float, u_max: float, kd: float, onset: int,
+        controls: list[tuple[float, float]], bang: bool) -> None:
+    """Any controls within ``u_max`` until an onset at most ``SILENT_AFTER_S`` after the
+    state, the braking law after it: at every step the robot is within ``silent_deviation_m``
+    of where ``PeerStates`` predicts it."""
+    v0 = np.array([vx, vy])
+    speed0 = float(np.linalg.norm(v0))
+    for k, deviation, predicted in _worst_cases(v0, u_max, kd, onset, controls, bang):
         bound = silent_deviation_m(speed0, k * DT, u_max, kd)
         assert deviation <= bound + 1e-9, (k, deviation, bound)
         if k > SILENT_STEPS:
@@ -79,23 +92,10 @@ def test_a_lost_robot_stays_within_the_bound_of_its_prediction(
     predicts it, and the row's margin covers the bound."""
     onset = data.draw(st.integers(0, braked_from))
     controls = data.draw(st.lists(st.tuples(_unit, _unit), min_size=onset, max_size=onset))
-    p0, v0 = np.zeros(2), np.array([vx, vy])
-    peers = PeerStates(2, 2, DT, kd_per_s=kd, u_max_mps2=u_max)
-    peers.store(1, 0, p0, v0)
-    p, v = p0[None], v0[None]
+    v0 = np.array([vx, vy])
     speed0 = float(np.linalg.norm(v0))
-    for k in range(1, HORIZON_STEPS + 1):
-        if k - 1 < onset:
-            u = np.asarray(controls[k - 1], dtype=np.float64)
-            norm = float(np.linalg.norm(u))
-            if norm > 1.0 or (bang and norm > 0.0):
-                u = u / norm
-            u = u * u_max
-        else:
-            u = braking_mps2(v[0], kd, u_max)
-        p, v = zoh_step(p, v, u[None], DT)
-        predicted = peers.assemble(k, lost={1: braked_from})
-        deviation = float(np.linalg.norm(p[0] - predicted.p[1]))
+    for k, deviation, predicted in _worst_cases(v0, u_max, kd, onset, controls, bang,
+                                                lost={1: braked_from}):
         bound = silent_deviation_m(speed0, k * DT, u_max, kd, braked_from * DT)
         assert deviation <= bound + 1e-9, (k, deviation, bound)
         tau = predicted.staleness_s[1]
