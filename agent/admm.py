@@ -1021,7 +1021,7 @@ class RobotAdmm:
         # step's rows as the warm start moves a consensus: both ends compute it alike.
         cands = [z for k, z in pair.computed.items() if a_key is None or (step, k) >= a_key]
         for s, old in earlier:
-            if a_key is not None and (s, max(old.computed)) < a_key:
+            if a_key is not None and (s, old.newest) < a_key:
                 continue
             shift = (pair.b - old.b) / 2.0
             cands += [z + shift for k, z in old.computed.items()
