@@ -33,8 +33,10 @@ from typing import Protocol
 import zenoh
 
 from agent.admm import RobotAdmm
+from agent.hearing import Cell, Hearing, Subscriptions
 from agent.step import ORPHAN_GRACE_S, RobotStep
 from protocol import keys, zconfig
+from protocol.arrays import FloatArray
 from protocol.channel import ChannelModel
 from protocol.codec import Envelope, Rejection, RejectReason
 from protocol.messages import Command, Control, RobotState, ShareBundle, Telemetry, Tick
@@ -114,6 +116,8 @@ class RobotNode:
                               else orphan_grace_s,
                               rejected=lambda: self.inbound.rejected)
         self.stopped = asyncio.Event()
+        # Called with this robot's own state of every sensor sample (its hearing follows it).
+        self.on_own_sample: Callable[[int, FloatArray, FloatArray], None] | None = None
         self._timer: asyncio.TimerHandle | None = None
         self._timer_at: float | None = None
 
@@ -132,6 +136,11 @@ class RobotNode:
             return
         assert isinstance(env.body, Tick)  # decode checked the kind
         self.step.receive_tick(env.body, self.loop.time())
+        if self.on_own_sample is not None and not env.body.final:
+            # Its subscriptions follow it before it sends this step's control (lock-step: the
+            # sim ticks the next step only after that control).
+            self.on_own_sample(env.body.step, env.body.positions()[self.robot],
+                               env.body.velocities()[self.robot])
         self._service()
 
     def _check_tick(self, env: Envelope) -> Rejection | None:
@@ -255,17 +264,19 @@ class RobotNode:
 
 class ZenohAgentOutbox:
     """Publishes a robot's messages on its own keys (ADMM: one key per set of destinations,
-    ``keys.robot_admm_to``, its publisher declared on first use)."""
+    ``keys.robot_admm_to``, its publisher declared on first use; its state on the key of the
+    grid cell it is in, ``agent.hearing``, the publisher of the cell it was last in kept)."""
 
     def __init__(self, endpoint: ZenohEndpoint, run: str, robot_id: int,
-                 outbound: Outbound) -> None:
+                 outbound: Outbound, hearing: Hearing) -> None:
         self._endpoint = endpoint
         self._run = run
         self._robot = robot_id
         self._out = outbound
+        self._hearing = hearing
         self._admm: dict[tuple[int, ...], zenoh.Publisher] = {}
         self._control = endpoint.publisher(keys.robot_control(run, robot_id))
-        self._state = endpoint.publisher(keys.robot_state(run, robot_id))
+        self._state: tuple[Cell | None, zenoh.Publisher] | None = None
         self._telemetry = endpoint.publisher(keys.robot_telemetry(run, robot_id))
 
     def admm(self, message: ShareBundle) -> None:
@@ -284,13 +295,66 @@ class ZenohAgentOutbox:
         pub.put(self._out.encode(message))
 
     def state(self, message: RobotState) -> None:
-        self._state.put(self._out.encode(message))
+        cell = self._hearing.publish_cell(message.p, message.v)
+        if self._state is None or self._state[0] != cell:
+            if self._state is not None:
+                self._endpoint.undeclare(self._state[1])
+            self._state = (cell, self._endpoint.publisher(
+                keys.robot_state(self._run, self._robot, cell)))
+        self._state[1].put(self._out.encode(message))
 
     def control(self, message: Control) -> None:
         self._control.put(self._out.encode(message))
 
     def telemetry(self, message: Telemetry) -> None:
         self._telemetry.put(self._out.encode(message))
+
+
+class ZenohHearing:
+    """A robot's state subscriptions (``agent.hearing``): its formation neighbours' states
+    and ``any`` for the whole run, and the grid cells near it, moved on every sensor sample
+    (``Subscriptions``: new cells declared first, old ones undeclared a sample later)."""
+
+    def __init__(self, endpoint: ZenohEndpoint, run: str, robot_id: int, hearing: Hearing,
+                 handler: Callable[[str, bytes, int], None], p: FloatArray,
+                 v: FloatArray) -> None:
+        self._endpoint = endpoint
+        self._run = run
+        self._hearing = hearing
+        self._formation = frozenset(hearing.formation[robot_id])
+
+        def from_cell(key: str, payload: bytes, t_recv_ns: int) -> None:
+            # A formation neighbour's states come on its own subscription: once is enough.
+            robot = keys.parse_robot_key(run, key)
+            if robot is None or robot[0] not in self._formation:
+                handler(key, payload, t_recv_ns)
+
+        self._from_cell = from_cell
+        for j in sorted(self._formation):
+            endpoint.subscribe_keyed(keys.states_of(run, j), handler)
+        endpoint.subscribe_keyed(keys.states_in(run, None), from_cell)
+        wanted = hearing.wanted(p, v)
+        self._cells = {cell: endpoint.subscribe_keyed(keys.states_in(run, cell), from_cell)
+                       for cell in sorted(wanted)}
+        self._subscriptions = Subscriptions(wanted)
+        self._step = -1
+
+    @property
+    def cells(self) -> frozenset[Cell]:
+        return frozenset(self._cells)
+
+    def follow(self, step: int, p: FloatArray, v: FloatArray) -> None:
+        """This robot's own state of ``step``: the cells it wants from the next step on (a
+        step's tick again changes nothing; an older one is a resumed sim's, and counts)."""
+        if step == self._step:
+            return
+        self._step = step
+        add, drop = self._subscriptions.update(self._hearing.wanted(p, v))
+        for cell in sorted(add):  # new cells first, so no moment hears less than both
+            self._cells[cell] = self._endpoint.subscribe_keyed(
+                keys.states_in(self._run, cell), self._from_cell)
+        for cell in sorted(drop):
+            self._endpoint.undeclare(self._cells.pop(cell))
 
 
 async def run_agent(robot_id: int, scenario: Scenario, *, run: str, connect: str,
@@ -336,16 +400,22 @@ async def _serve(robot_id: int, scenario: Scenario, run: str, key: bytes | None,
                  endpoint: ZenohEndpoint, signals: SignalLatch) -> str:
     n = scenario.n_robots
     senders = ["sim", *keys.COMMAND_SENDERS, *(f"robot/{j}" for j in range(n))]
-    outbox = ZenohAgentOutbox(endpoint, run, robot_id, Outbound(f"robot/{robot_id}", key=key))
+    hearing = Hearing.for_scenario(scenario)
+    outbox = ZenohAgentOutbox(endpoint, run, robot_id, Outbound(f"robot/{robot_id}", key=key),
+                              hearing)
     node = RobotNode(robot_id, scenario, channel=ChannelModel(scenario.network, scenario.seed),
                      outbox=outbox,
                      inbound=Inbound(f"robot/{robot_id}", key=key, senders=senders),
                      loop=asyncio.get_running_loop())
     signals.forward_to(node.stop)
-    # Subscribers first, token last: whoever sees the token can reach this robot.
+    # Subscribers first, token last: whoever sees the token can reach this robot. The states
+    # of the robots near it (``agent.hearing``): at first near where the scenario starts it
+    # (step 0's), then near its every sensor sample.
+    p0, v0 = scenario.initial_state()
+    listening = ZenohHearing(endpoint, run, robot_id, hearing, _state_handler(node, run),
+                             p0[robot_id], v0[robot_id])
+    node.on_own_sample = listening.follow
     endpoint.subscribe(keys.sim_sensor(run, robot_id), node.on_tick_payload)
-    # Every robot's state: O(N) per robot and step (see docs/ARCHITECTURE.md, "Scale").
-    endpoint.subscribe_keyed(keys.all_robots(run, "state"), _state_handler(node, run))
     endpoint.subscribe_keyed(keys.admm_inbox(run, robot_id), _admm_handler(node, run))
     endpoint.subscribe(keys.all_commands(run), node.on_command_payload)
     endpoint.watch_liveliness(keys.all_alive(run), node.on_liveliness)

@@ -29,6 +29,13 @@ assembles (``PeerStates.assemble``) one state per robot it has heard of, each wi
   ``u_max tau^2 / 2`` and the robots that hold the old state would flee it at full
   acceleration for as long as the silence lasts.
 
+Whom it plans with at all is ``agent.hearing``'s rule (``Hearing.uses``): a robot of the run
+receives the states of the robots near it only (a spatial grid of Zenoh keys), and plans with
+those near enough that it is sure to hear them, whatever else came; so a run of processes and
+the in-memory reference, which hands every state to every robot, plan with the same states.
+A state beyond that is dropped from the plan, not from the store: a robot that left this
+robot's hearing sends nothing more, and its last state must not age into a row.
+
 A pair's rows are built from both robots' states of one step (``PeerStates.common``, a few
 steps of each robot are kept), and the two ends trade them only when they built them from the
 same states (``agent.admm``); anything else is taken whole, so a stale state costs margin and
@@ -43,6 +50,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from agent.hearing import Hearing
 from protocol.arrays import FloatArray
 from protocol.dynamics import braking_mps2, zoh_step
 from protocol.reach import SILENT_AFTER_S, silent_age_s
@@ -84,9 +92,13 @@ class PeerStates:
     """The freshest state of every other robot (see the module docstring)."""
 
     def __init__(self, n_robots: int, dim: int, dt_s: float, kd_per_s: float,
-                 u_max_mps2: float | FloatArray, lag_steps: int = 1) -> None:
-        """``u_max_mps2``: every robot's input bound (N,), or one for all."""
+                 u_max_mps2: float | FloatArray, lag_steps: int = 1,
+                 hearing: tuple[Hearing, int] | None = None) -> None:
+        """``u_max_mps2``: every robot's input bound (N,), or one for all. ``hearing``: the
+        run's grid and the robot that holds these states (None: it plans with every state
+        it holds)."""
         self.n = n_robots
+        self.hearing = hearing
         self.history_steps = lag_steps + HISTORY_MARGIN_STEPS
         self.dim = dim
         self.dt_s = dt_s
@@ -170,6 +182,11 @@ class PeerStates:
                                       k - unheard_steps)
             staleness[j] = silent_age_s(speed, k * self.dt_s, u_max, self.kd_per_s,
                                         unheard_steps * self.dt_s)
+        if self.hearing is not None:
+            grid, own = self.hearing
+            unused = ~grid.uses(own, p, v, stamps >= 0)
+            p[unused], v[unused], stamps[unused], staleness[unused] = np.nan, np.nan, -1, 0.0
+            silent = [j for j in silent if not unused[j]]
         return Assembled(p, v, stamps, staleness, tuple(silent))
 
     def _braked(self, robot: int, unheard_steps: int, p: FloatArray, v: FloatArray,
@@ -187,6 +204,27 @@ class PeerStates:
                                      float(self.u_max_mps2[robot]))
         self._braking[robot] = (key, steps, p_at, v_at)
         return p_at.copy(), v_at.copy()
+
+    def expected(self, step: int) -> set[int] | None:
+        """The robots whose states of ``step`` the holder waits for: of the ones it heard at
+        ``step - 1``, those it may use at ``step`` (``Hearing.expected``; without a grid,
+        every one it heard then). None: it holds no state of its own before ``step`` (its
+        first step since the start or ``forget``)."""
+        if self.hearing is None:
+            return self.heard_since(step - 1)
+        grid, own = self.hearing
+        before = [s for s in self._history[own] if s < step]
+        if not before:
+            return None
+        heard = self._step >= step - 1
+        heard[own] = True
+        p, v = self._p.copy(), self._v.copy()
+        p[own], v[own] = self._history[own][max(before)]  # step - 1 unless a tick was missed
+        for j in np.flatnonzero(heard):
+            then = self._history[int(j)].get(step - 1)
+            if then is not None and int(j) != own:  # else a state of ``step``: it is in
+                p[j], v[j] = then
+        return {int(j) for j in np.flatnonzero(grid.expected(own, p, v, heard))}
 
     def common(self, lo: int, hi: int, step: int, common_step: int
                ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None:

@@ -16,12 +16,16 @@ sim is lost: no step until ticks come back), ``STOPPED``.
 What a robot knows. Its own state is its sensor: the sim's sample of step k
 (``Tick.sensor_sample``, the link ``sim -> robot/i``, reliable unless ``network.sensor`` asks
 for faults). On it the robot sends its own state to the others (``RobotState``) and waits for
-theirs (``agent.peers``): for every robot it heard last step and its formation neighbours (all
-robots at the first step), until they are in or ``state_wait_s`` has passed; then it plans
-with the freshest state it holds of each, each at its age. A state that did not come costs the
-rows built from it margin and sharing (``agent.admm``), not the step. A robot of the run of
-which no state ever came (at the start, or after a lost sim) could be anywhere, and neither end
-has a row for that pair: until it is heard, the robot brakes (status ``brake``).
+theirs (``agent.peers``): for its formation neighbours and every robot it heard last step near
+enough to be used this step (``agent.hearing``: it hears the robots near it only; at step 0
+the ones the scenario starts near it), until they are in or ``state_wait_s`` has passed; then
+it plans with the freshest state it holds of each it uses, each at its age. A state that did
+not come costs the rows built from it margin and sharing (``agent.admm``), not the step. A
+robot it waited for at step 0 of which no state ever came could be anywhere, and neither end
+has a row for that pair: until it is heard, the robot brakes (status ``brake``). A robot whose
+first step is a later one (restarted, or back from a lost sim) has not heard its
+neighbourhood yet (its subscriptions followed it from that step on): it brakes that step and
+the next (``HEARING_STEPS``).
 
 Faults. The receiving end of every link applies the seeded channel model (``protocol.channel``):
 states and ADMM messages (link ``robot/j -> robot/i``) always, sensor samples
@@ -93,6 +97,7 @@ from numpy.typing import NDArray
 
 from agent import fallback
 from agent.admm import RobotAdmm, StepResult
+from agent.hearing import Hearing
 from agent.peers import Assembled, PeerStates
 from protocol.arrays import FloatArray
 from protocol.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
@@ -119,6 +124,10 @@ MISSED_TICK_FACTOR = 1.5  # a tick is missed when it is half a step late
 # 2 m/s^2 the margin of that age is 0.3 |w| + 0.18 m; beyond it the sim is slow or gone, not
 # dropping samples, and planning further ahead of it would only replace samples by guesses.
 OWN_STATE_MAX_AGE_S = 0.3
+# Steps a robot that starts after step 0 brakes while its subscriptions catch up with where it
+# is (``agent.hearing``: the cells it wants on a sample are heard from the next step, and whom
+# it waits for at a step is whom it heard the step before).
+HEARING_STEPS = 2
 # Real time: how long a robot waits for the others' states of a step after its own sample,
 # as a fraction of the step deadline (the rest is for the rounds).
 REALTIME_STATE_WAIT_FRACTION = 0.2
@@ -239,9 +248,11 @@ class RobotStep:
         self.orphan_grace_s = orphan_grace_s
         self._max_rounds = max_rounds
         self.machine = RobotAdmm(robot_id, scenario, max_rounds=max_rounds)
+        self.hearing = Hearing.for_scenario(scenario)
         self.peers = PeerStates(scenario.n_robots, scenario.dim, scenario.dt_s,
                                 scenario.nominal.kd_per_s, scenario.fleet().u_max_mps2,
-                                lag_steps=scenario.admm.agreement_lag_steps)
+                                lag_steps=scenario.admm.agreement_lag_steps,
+                                hearing=(self.hearing, robot_id))
         # Per robot: the step of its newest message to this robot, and the steps of this
         # robot's own states it said it holds then (``agent.admm``: rows agreed ahead).
         self._held_by: dict[int, tuple[int, tuple[int, ...]]] = {}
@@ -263,6 +274,8 @@ class RobotStep:
         self._pending: Tick | None = None  # a sample whose step waits for the others' states
         self._own_state: RobotState | None = None  # the last own state sent
         self._expected: set[int] = set()  # the robots whose states that step waits for
+        self._awaited: set[int] = set()  # whom the first step waited for (``_never_heard``)
+        self._hearing_from = 0  # the first step since the start or a lost sim
         self._order = itertools.count()
         self._epoch = 0  # bumped on entering WAITING: older deliveries are discarded
         self._step_status: ControlStatus | None = None  # overrides "ok" for the step
@@ -544,11 +557,9 @@ class RobotStep:
         self._own_state = RobotState(step=step, t_s=tick.t_s, robot=self.robot,
                                      p=pack(own_p), v=pack(own_v))
         self._outputs.append(self._own_state)
-        heard = self.peers.heard_since(step - 1) - {self.robot}
-        if heard:
-            expected = heard | set(self.machine.f_neighbours)
-        else:  # the first step, or back from waiting: everyone
-            expected = set(range(self.scenario.n_robots))
+        expected = self.peers.expected(step)
+        if expected is None:  # the first step, or back from waiting
+            expected = self._first_expected(step)
         self._expected = expected - self.lost_robots - {self.robot}
         if self.realtime:
             at = now + MISSED_TICK_FACTOR * self.scenario.dt_s
@@ -594,7 +605,7 @@ class RobotStep:
         # A robot of the run it has never heard of could be anywhere, and no row of either
         # end keeps that pair: brake until it is heard (at the start, after a lost sim).
         states = self.peers.assemble(step, self._lost_braked_from)
-        braking = self.rest_brake.step(v_self) | bool(self._never_heard()) \
+        braking = self.rest_brake.step(v_self) | bool(self._never_heard(step)) \
             | bool(self._silent_near(states.p, states.v, states, tick.age_bound_s))
         u_des = fallback.braking_nominal(v_self, self.scenario.nominal.kd_per_s) \
             if braking else None
@@ -620,9 +631,28 @@ class RobotStep:
         or later."""
         return {j: holds for j, (said_step, holds) in self._held_by.items() if said_step >= step}
 
-    def _never_heard(self) -> list[int]:
-        """The robots of the run, not known to have left it, of which no state ever came."""
-        return [j for j in range(self.scenario.n_robots) if j != self.robot
+    def _first_expected(self, step: int) -> set[int]:
+        """Whom the first step since the start (or a lost sim) waits for: at step 0 the robots
+        the scenario starts near this one (its subscriptions were made from there), later
+        its formation neighbours (whom it hears wherever it is); remembered for
+        ``_never_heard``."""
+        self._hearing_from = step
+        if step == 0:
+            p0, v0 = self.scenario.initial_state()
+            near = self.hearing.expected(
+                self.robot, p0, v0, np.ones(self.scenario.n_robots, dtype=bool))
+            self._awaited = {int(j) for j in np.flatnonzero(near)}
+        else:
+            self._awaited = set(self.machine.f_neighbours)
+        return set(self._awaited)
+
+    def _never_heard(self, step: int) -> list[int]:
+        """The robots it waited for at its first step, not known to have left the run, of
+        which no state ever came; or, while its hearing catches up after a start later than
+        step 0 (``HEARING_STEPS``), itself: it cannot know who is near."""
+        if self._hearing_from > 0 and step < self._hearing_from + HEARING_STEPS:
+            return [self.robot]
+        return [j for j in sorted(self._awaited) if j != self.robot
                 and j not in self.lost_robots and self.peers.latest_step(j) < 0]
 
     def _silent_near(self, p: FloatArray, v: FloatArray, states: Assembled,
@@ -708,7 +738,7 @@ class RobotStep:
         uncooperative = sorted(self.lost_robots)
         if uncooperative:
             self._send(fallback.withdrawal(self.robot, step, uncooperative))
-        unheard = bool(self._never_heard()) \
+        unheard = bool(self._never_heard(step)) \
             or bool(self._silent_near(p, v, states, last.age_bound_s))
         self._begin(step, step * sc.dt_s, p, v, now, uncooperative=uncooperative,
                     u_des=fallback.braking_nominal(v_own, sc.nominal.kd_per_s) if unheard

@@ -544,6 +544,10 @@ def bench(
     ring_reference: Annotated[bool, typer.Option(
         help="with some N > 5, also run the 5-robot ring in lock-step (if not already run) "
         "for the N-vs-5 ratios")] = True,
+    ring_spacing_m: Annotated[float | None, typer.Option(
+        min=0.5, help="distance between ring neighbours (m; default: the scale_* rings'); a "
+        "wide ring spreads the robots over the hearing grid, so each hears its neighbourhood "
+        "only")] = None,
     solve_cost: Annotated[bool, typer.Option(
         "--solve-cost", help="only measure what one OSQP solve costs for candidate settings, "
         "on example 3's first --steps steps (in memory): solve_cost.md and .json")] = False,
@@ -564,7 +568,7 @@ def bench(
     from coordinator.bench.runner import bench_command  # heavy imports only for this command
 
     raise typer.Exit(bench_command(robots, steps, out, _MODES[mode], paper, ring,
-                                   ring_reference))
+                                   ring_reference, ring_spacing_m))
 
 
 cmd_app = typer.Typer(help="Send a runtime command to a running formation.",

@@ -6,7 +6,9 @@ these functions and a rename is one edit.
 The version chunk is ``v1``, not ``@v1``: in Zenoh 1.x a chunk that starts with ``@`` is
 verbatim and no wildcard matches it, so ``safeform/**`` saw nothing of a run. With ``v1`` the
 ways a user subscribes with Zenoh's own tools all work: ``safeform/**`` (every run),
-``safeform/v1/<run>/**`` (one run), ``safeform/v1/*/sim/tick`` (every run's ticks). Liveliness
+``safeform/v1/<run>/**`` (one run), ``safeform/v1/*/sim/tick`` (every run's ticks),
+``safeform/v1/<run>/robot/*/state/*`` (every robot's states: a state's last chunk is the grid
+cell it was published in, ``robot_state``). Liveliness
 tokens stay under the verbatim ``@alive`` chunk (``alive``): a liveliness subscriber names it
 (``safeform/v1/<run>/@alive/**``), so data subscribers on ``**`` never see tokens.
 """
@@ -19,6 +21,7 @@ from collections.abc import Iterable
 
 PREFIX = "safeform/v1"
 _RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+_STATE_CELL = re.compile(r"^(any|c(0|-?[1-9][0-9]*)(_(0|-?[1-9][0-9]*))*)$")
 
 
 def check_run_id(run: str) -> str:
@@ -36,8 +39,33 @@ def run_root(run: str) -> str:
     return f"{PREFIX}/{check_run_id(run)}"
 
 
-def robot_state(run: str, robot: int) -> str:
+STATE_ANY = "any"  # the cell chunk of a state heard by every robot (``agent.hearing``)
+
+
+def state_cell(cell: tuple[int, ...] | None) -> str:
+    """The chunk naming a grid cell (``c3_-2``, ``c0_1_4`` in 3D), or ``any`` (None)."""
+    return STATE_ANY if cell is None else "c" + "_".join(str(int(c)) for c in cell)
+
+
+def robot_state(run: str, robot: int, cell: tuple[int, ...] | None = None) -> str:
+    """Robot ``robot``'s state, published on the chunk of the grid cell it is in
+    (``state_cell``; None: ``any``, heard by every robot). The robot's id stays in the key, so
+    only it may publish there (``owners_of``)."""
+    return f"{robot_state_root(run, robot)}/{state_cell(cell)}"
+
+
+def robot_state_root(run: str, robot: int) -> str:
     return f"{run_root(run)}/robot/{robot}/state"
+
+
+def states_of(run: str, robot: int) -> str:
+    """Every state of one robot, in whatever cell (a formation neighbour's: heard anywhere)."""
+    return f"{robot_state_root(run, robot)}/*"
+
+
+def states_in(run: str, cell: tuple[int, ...] | None) -> str:
+    """Every robot's states published on one cell (None: on ``any``)."""
+    return f"{run_root(run)}/robot/*/state/{state_cell(cell)}"
 
 
 def robot_admm(run: str, robot: int) -> str:
@@ -90,8 +118,8 @@ def robot_telemetry(run: str, robot: int) -> str:
 
 def all_robots(run: str, leaf: str) -> str:
     """Wildcard over every robot's ``leaf`` (state, admm, control, telemetry); for ``admm``
-    over any destinations too (see ``robot_admm_to``)."""
-    tail = "/*" if leaf == "admm" else ""  # any destinations
+    over any destinations too (see ``robot_admm_to``), for ``state`` over every cell."""
+    tail = "/*" if leaf in ("admm", "state") else ""  # any destinations, any cell
     return f"{run_root(run)}/robot/*/{leaf}{tail}"
 
 
@@ -141,6 +169,8 @@ def parse_robot_key(run: str, key: str) -> tuple[int, str] | None:
     parts = key[len(root):].split("/")
     if len(parts) == 3 and parts[1] == "admm" and admm_destinations(parts[2]) is not None:
         parts = parts[:2]  # robot_admm_to: the sender owns it, whatever the destinations
+    elif len(parts) == 3 and parts[1] == "state" and _STATE_CELL.match(parts[2]):
+        parts = parts[:2]  # robot_state: the sender owns it, whatever the cell
     if len(parts) != 2 or not parts[0].isdigit() or parts[0] != str(int(parts[0])):
         return None
     return int(parts[0]), parts[1]

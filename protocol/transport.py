@@ -59,6 +59,8 @@ TimedPayloadHandler = Callable[[bytes, int], None]
 KeyedPayloadHandler = Callable[[str, bytes, int], None]
 LivelinessHandler = Callable[[str, bool], None]
 TimedLivelinessHandler = Callable[[str, bool, int], None]
+# What a session declared and can undeclare (a subscriber, a publisher, a token).
+Declared = Any
 
 
 # --------------------------------------------------------------------------- configs
@@ -453,15 +455,24 @@ class ZenohEndpoint:
 
         self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
 
-    def subscribe_keyed(self, key_expr: str, handler: KeyedPayloadHandler) -> None:
+    def subscribe_keyed(self, key_expr: str, handler: KeyedPayloadHandler) -> Declared:
         """``handler(key, payload, t_recv_ns)`` for every sample on ``key_expr``: with the key
         the sample was published on, so a wildcard subscriber can check that a message came
-        on its sender's own key, and the receive time taken on the Zenoh thread."""
+        on its sender's own key, and the receive time taken on the Zenoh thread. Returns the
+        subscriber, for ``undeclare``."""
         def on_sample(sample: zenoh.Sample) -> None:
             self._hand_over(handler, str(sample.key_expr), sample.payload.to_bytes(),
                             time.time_ns())
 
-        self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
+        sub = self.session.declare_subscriber(key_expr, on_sample)
+        self._declared.append(sub)
+        return sub
+
+    def undeclare(self, entity: Declared) -> None:
+        """Undeclare one subscriber or publisher before the session closes (a robot's
+        subscriptions follow it across the grid, ``agent.hearing``)."""
+        self._declared.remove(entity)
+        entity.undeclare()
 
     def subscribe_queued(self, key_expr: str, queue: SampleQueue) -> None:
         """Like ``subscribe_keyed``, through ``queue``: the Zenoh thread only appends to it

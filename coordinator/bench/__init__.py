@@ -26,9 +26,9 @@ Where the numbers come from:
   last tick before the final one (the children are still alive then);
 - messages and bytes: a subscriber in the router's own session (in the router's process, so
   it is not charged to the coordinator) counts every payload on the run's keys on the Zenoh
-  thread (no decoding, no hand-over); "received" per robot is
-  what the router delivers to it: its ticks plus the ADMM payloads on the keys it subscribes
-  to.
+  thread (no hand-over; only states are decoded, for their cell); "received" per robot is
+  what the router delivers to it: its ticks, the ADMM payloads on the keys it subscribes to,
+  and the states on the grid cells it subscribes to (``agent.hearing``: "states in").
 
 The issue's targets are ratios inside one bench run, because this machine's speed varies
 several-fold from day to day: after every distributed run the in-memory runner

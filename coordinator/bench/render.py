@@ -64,10 +64,10 @@ def render_table(results: Sequence[SizeResult], one_hop_ms: float) -> str:
     lines += [
         "",
         "| N | mode | CPU ms/robot/step (median, max; main thread) | msgs/robot/step out / in "
-        "| bytes/robot/step out / in | ADMM msgs, bytes out "
+        "| states in/robot/step | bytes/robot/step out / in | ADMM msgs, bytes out "
         "| sim, coordinator (main thread), router CPU ms/step "
         "| peak RSS MiB robot (max) / sim / coordinator |",
-        "| ---: | --- | --- | --- | --- | --- | --- | --- |",
+        "| ---: | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in results:
         t = r.traffic
@@ -76,6 +76,7 @@ def render_table(results: Sequence[SizeResult], one_hop_ms: float) -> str:
             f"| {fmt(r.cpu_ms_per_robot_step.median)}, {fmt(r.cpu_ms_per_robot_step.max)}; "
             f"{fmt(r.main_thread_cpu_ms_per_robot_step.median)} "
             f"| {fmt(t.msgs_out, '.1f')} / {fmt(t.msgs_in, '.1f')} "
+            f"| {fmt(t.states_in, '.1f')} "
             f"| {fmt(t.bytes_out, '.0f')} / {fmt(t.bytes_in, '.0f')} "
             f"| {fmt(t.admm_msgs_out, '.1f')}, {fmt(t.admm_bytes_out, '.0f')} "
             f"| {fmt(r.sim_cpu_ms_per_step)}, {fmt(r.coordinator_cpu_ms_per_step)} "

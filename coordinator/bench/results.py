@@ -74,6 +74,9 @@ class Traffic:
     bytes_in: float
     admm_msgs_out: float
     admm_bytes_out: float
+    # Other robots' states delivered (``coordinator.bench.traffic``: by the grid's routing);
+    # NaN in a report written before it was measured.
+    states_in: float = math.nan
 
 
 # What a run's robots do: the paper's example 3 (5 robots) or the ring formation (any N).

@@ -10,7 +10,8 @@ counting is charged to the coordinator; the router's CPU is reported as its own 
 The child (``python -m coordinator.bench.router --listen ENDPOINT``) prints
 ``router listening on ENDPOINT`` once up, then reads commands on stdin, one a line:
 
-- ``count <run_id> <n_robots>``: count that run's payloads from now on (replies ``ok``);
+- ``count <run_id> <n_robots> <scenario path>``: count that run's payloads from now on
+  (replies ``ok``);
 - ``start`` / ``stop``: open and close the counted window (no reply: the bench sends them
   from its tick callback, which must not wait);
 - ``report <steps>``: reply one JSON line, the run's ``Traffic`` per robot per ``steps``,
@@ -37,8 +38,10 @@ from typing import IO, Any
 
 import zenoh
 
+from agent.hearing import Hearing
 from coordinator.bench.results import Traffic
 from coordinator.bench.traffic import TrafficCounter
+from protocol.scenario import load_scenario
 from protocol.transport import free_tcp_port, router_config
 
 ROUTER_MODULE = "coordinator.bench.router"
@@ -66,12 +69,13 @@ def serve(listen: str, commands: IO[str], replies: IO[str]) -> int:
     try:
         print(_READY_PREFIX + listen, file=replies, flush=True)
         for line in commands:
-            words = line.split()
+            words = line.split(maxsplit=3)  # a count's scenario path is the rest of its line
             if not words:
                 continue
-            if words[0] == "count" and len(words) == 3:
+            if words[0] == "count" and len(words) == 4:
                 undeclare()
-                counter = TrafficCounter(int(words[2]))
+                hearing = Hearing.for_scenario(load_scenario(Path(words[3])))
+                counter = TrafficCounter(int(words[2]), hearing)
                 declared.extend(counter.declare(session, words[1]))
                 print("ok", file=replies, flush=True)
             elif words[0] == "start" and counter is not None:
@@ -149,9 +153,10 @@ class BenchRouter:
                 break
         raise RuntimeError(f"no reply from the bench's router (exit code {self.proc.poll()})")
 
-    def count(self, run_id: str, n_robots: int) -> None:
-        """Count run ``run_id``'s payloads (``n_robots`` robots) until ``report``."""
-        self._send(f"count {run_id} {n_robots}")
+    def count(self, run_id: str, n_robots: int, scenario_path: Path) -> None:
+        """Count run ``run_id``'s payloads (``n_robots`` robots, the scenario at
+        ``scenario_path``: whom its states reach, ``agent.hearing``) until ``report``."""
+        self._send(f"count {run_id} {n_robots} {scenario_path}")
         reply = self._reply()
         if reply != "ok":
             raise RuntimeError(f"the bench's router answered {reply!r} to count")

@@ -23,6 +23,7 @@ from coordinator.bench.router import BenchRouter
 from coordinator.bench.scenarios import (
     PAPER_ROBOTS,
     PAPER_SCENARIOS,
+    RING_SPACING_M,
     bench_workload,
     write_bench_scenario,
 )
@@ -72,6 +73,7 @@ class BenchOptions:
     pingpong_samples: int = PINGPONG_SAMPLES
     paper_check: bool = True
     ring: bool = False  # every N runs the ring formation (5 robots too)
+    ring_spacing_m: float = RING_SPACING_M  # between ring neighbours
     # Also run the 5-robot ring in lock-step when the N-vs-5 ratios need it and the run's
     # own 5-robot workload is not that ring (see ``needs_ring_reference``).
     ring_reference: bool = True
@@ -98,14 +100,14 @@ async def run_size(n_robots: int, mode: Mode, options: BenchOptions, router: Ben
     N-vs-5 ratios (the ring whatever ``options.ring`` says)."""
     ring = options.ring or reference
     scenario_path = write_bench_scenario(n_robots, options.steps, options.out_dir / "scenarios",
-                                         ring=ring)
+                                         ring=ring, spacing_m=options.ring_spacing_m)
     scenario = load_scenario(scenario_path)
     name = f"n{n_robots:03d}-{mode}{'-ring-reference' if reference else ''}"
     run_dir = options.out_dir / "runs" / name
     run_id = f"bench-{name}-{os.getpid()}"
     first = min(WARMUP_STEPS, max(scenario.steps - 2, 0))
     last = scenario.steps - 1
-    router.count(run_id, n_robots)
+    router.count(run_id, n_robots, scenario_path)
     probe = WindowProbe(first, last, router)
 
     def factory(out_dir: Path, eff: Scenario, **kwargs: Any) -> BenchRecorder:
@@ -208,7 +210,8 @@ def bench_main(options: BenchOptions) -> BenchReport:
 
 
 def bench_command(robots: str, steps: int, out_dir: Path, mode: Mode, paper: bool,
-                  ring: bool = False, ring_reference: bool = True) -> int:
+                  ring: bool = False, ring_reference: bool = True,
+                  ring_spacing_m: float | None = None) -> int:
     """``safeform bench``: 0 when every run completed without a collision, 1 otherwise,
     2 for bad options, 130 when interrupted."""
     try:
@@ -216,13 +219,16 @@ def bench_command(robots: str, steps: int, out_dir: Path, mode: Mode, paper: boo
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    ring_spacing_m = RING_SPACING_M if ring_spacing_m is None else ring_spacing_m
     command = " ".join(["safeform bench", f"--robots {','.join(map(str, counts))}",
                         f"--steps {steps}", f"--out {out_dir}", f"--mode {mode}",
                         "--paper" if paper else "--no-paper", *(["--ring"] if ring else []),
-                        *([] if ring_reference else ["--no-ring-reference"])])
+                        *([] if ring_reference else ["--no-ring-reference"]),
+                        *([] if ring_spacing_m == RING_SPACING_M
+                          else [f"--ring-spacing-m {ring_spacing_m:g}"])])
     options = BenchOptions(robots=tuple(counts), steps=steps, out_dir=out_dir, modes=(mode,),
                            paper_check=paper, ring=ring, ring_reference=ring_reference,
-                           command=command)
+                           ring_spacing_m=ring_spacing_m, command=command)
     report = bench_main(options)
     print(render_markdown(report))
     print(f"wrote {out_dir / 'bench.json'} and {out_dir / 'bench.md'}", file=sys.stderr)

@@ -30,10 +30,11 @@ def ring_radius_m(n_robots: int, spacing_m: float = RING_SPACING_M) -> float:
     return spacing_m / (2.0 * math.sin(math.pi / n_robots))
 
 
-def _ring(template: Scenario, n_robots: int) -> Scenario:
-    """The template with ``n_robots`` robots on a ring of the template's spacing: its start
-    placement and its ring shape are both that polygon, so both get the new radius."""
-    radius = round(ring_radius_m(n_robots), 3)
+def _ring(template: Scenario, n_robots: int, spacing_m: float = RING_SPACING_M) -> Scenario:
+    """The template with ``n_robots`` robots on a ring of ``spacing_m`` between neighbours
+    (the template's by default): its start placement and its ring shape are both that
+    polygon, so both get the new radius."""
+    radius = round(ring_radius_m(n_robots, spacing_m), 3)
     initial, formation = template.robots.initial, template.formation
     if initial is None or not isinstance(initial.shape, PolygonShape) or formation is None \
             or not isinstance(formation.shapes[RING_SHAPE].shape, PolygonShape):
@@ -58,14 +59,16 @@ def bench_workload(n_robots: int, *, ring: bool = False) -> str:
     return "paper_ex3" if n_robots == PAPER_ROBOTS and not ring else "ring"
 
 
-def bench_scenario(n_robots: int, steps: int, *, ring: bool = False) -> Scenario:
+def bench_scenario(n_robots: int, steps: int, *, ring: bool = False,
+                   spacing_m: float = RING_SPACING_M) -> Scenario:
     """The scenario benchmarked with ``n_robots`` robots for ``steps`` steps: the paper's
-    example 3 for 5 robots unless ``ring``, else the ring formation. Only the top-level
-    duration changes with ``steps`` (a morph or a ramp keeps its own)."""
+    example 3 for 5 robots unless ``ring``, else the ring formation, ``spacing_m`` between
+    neighbours (a wide one spreads the robots over more of the grid, ``agent.hearing``).
+    Only the top-level duration changes with ``steps`` (a morph or a ramp keeps its own)."""
     if bench_workload(n_robots, ring=ring) == "paper_ex3":
         base = load_scenario(shipped_path(PAPER_EX3))
     else:
-        base = _ring(load_scenario(shipped_path(FORMATION_TEMPLATE)), n_robots)
+        base = _ring(load_scenario(shipped_path(FORMATION_TEMPLATE)), n_robots, spacing_m)
     scenario = revised(base, duration_s=steps * base.dt_s)
     if scenario.n_robots != n_robots or scenario.steps != steps:
         raise ValueError(f"bench scenario has {scenario.n_robots} robots and {scenario.steps} "
@@ -79,9 +82,10 @@ def bench_scenario_text(n_robots: int, steps: int, *, ring: bool = False) -> str
 
 
 def write_bench_scenario(n_robots: int, steps: int, directory: Path, *,
-                         ring: bool = False) -> Path:
+                         ring: bool = False, spacing_m: float = RING_SPACING_M) -> Path:
     path = directory / f"bench_{n_robots:03d}{'_ring' if ring else ''}.toml"
-    return write_scenario(bench_scenario(n_robots, steps, ring=ring), path)
+    return write_scenario(bench_scenario(n_robots, steps, ring=ring, spacing_m=spacing_m),
+                          path)
 
 
 def mean_partners(scenario: Scenario, p_m: FloatArray) -> float:
