@@ -69,7 +69,7 @@ def serve(listen: str, commands: IO[str], replies: IO[str]) -> int:
     try:
         print(_READY_PREFIX + listen, file=replies, flush=True)
         for line in commands:
-            words = line.split(maxsplit=3)  # a count's scenario path is the rest of its line
+            words = line.strip().split(maxsplit=3)  # a count's scenario path: the rest
             if not words:
                 continue
             if words[0] == "count" and len(words) == 4:

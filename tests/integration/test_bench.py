@@ -102,22 +102,27 @@ def test_bench_runs_end_to_end_and_writes_its_outputs(tmp_path: Path) -> None:
 
 
 
-def test_the_bench_router_answers_its_commands_and_counts_a_runs_payloads() -> None:
+def test_the_bench_router_answers_its_commands_and_counts_a_runs_payloads(
+        tmp_path: Path) -> None:
     """The router child (``coordinator.bench.router``): it listens, counts a run's payloads
-    between ``start`` and ``stop`` (robot 0's states reach robot 1), reports them per step as
-    ``Traffic``, and exits cleanly when its stdin closes."""
+    between ``start`` and ``stop`` (robot 0's states, on ``any``, reach robot 1), reports
+    them per step as ``Traffic``, and exits cleanly when its stdin closes."""
     import time
 
     import zenoh
 
     from coordinator.bench.router import BenchRouter
+    from coordinator.bench.scenarios import write_bench_scenario
     from protocol import keys
-    from protocol.transport import client_config
+    from protocol.messages import RobotState
+    from protocol.transport import Outbound, client_config
 
     heard_enough = 20
+    scenario_path = write_bench_scenario(2, 10, tmp_path, ring=True, spacing_m=1.0)
+    outbound = Outbound("robot/0", key=None)
     router = BenchRouter.launch(Path(os.devnull))
     try:
-        router.count("r1", 2)
+        router.count("r1", 2, scenario_path)
         router.start()
         session = zenoh.open(client_config(router.endpoint))
         try:
@@ -127,8 +132,12 @@ def test_the_bench_router_answers_its_commands_and_counts_a_runs_payloads() -> N
             deadline = time.monotonic() + 30.0
             # Until the client has heard its own states back this often: the router routed
             # them, and the counter (on the router's session) had them too.
+            step = 0
             while len(heard) < heard_enough and time.monotonic() < deadline:
-                session.put(keys.robot_state("r1", 0), b"x" * 50)
+                state = RobotState(step=step, t_s=0.05 * step, robot=0, p=(0.0, 0.0),
+                                   v=(0.0, 0.0))
+                session.put(keys.robot_state("r1", 0), outbound.encode(state))
+                step += 1
                 time.sleep(0.01)
             router.stop()
             sub.undeclare()
@@ -139,8 +148,9 @@ def test_the_bench_router_answers_its_commands_and_counts_a_runs_payloads() -> N
         router.close()
     assert router.proc.returncode == 0
     assert len(heard) >= heard_enough
-    # Robot 0 sent 50-byte states and no ADMM payload, robot 1 received them: the medians
-    # over the two robots are half of robot 0's out and of robot 1's in.
+    # Robot 0 sent states and no ADMM payload, robot 1 received them (on ``any``, every robot
+    # hears them): the medians over the two robots are half of robot 0's out and of robot
+    # 1's in.
     assert traffic.admm_msgs_out == 0.0
-    assert traffic.msgs_out >= 0.5 and traffic.bytes_out == 50.0 * traffic.msgs_out
+    assert traffic.msgs_out >= 0.5
     assert traffic.msgs_in == traffic.msgs_out and traffic.bytes_in == traffic.bytes_out
