@@ -217,6 +217,10 @@ class PeerStates:
         if not before:
             return None
         heard = self._step >= step - 1
+        if np.count_nonzero(heard) <= int(heard[own]):
+            # Nobody's state of the step before came (a slow step, a burst of losses): wait
+            # for every robot held, near enough by its latest state, as if each were heard.
+            heard = self._step >= 0
         heard[own] = True
         p, v = self._p.copy(), self._v.copy()
         p[own], v[own] = self._history[own][max(before)]  # step - 1 unless a tick was missed

@@ -6,7 +6,10 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import numpy as np
+
 from agent import hearing
+from agent.peers import PeerStates
 from agent.step import OWN_STATE_MAX_AGE_S
 from protocol.scenario import load_scenario
 from protocol.scenario_catalog import shipped_path
@@ -48,3 +51,32 @@ def test_subscriptions_declare_new_cells_at_once_and_undeclare_old_ones_a_sample
     assert subs.current == frozenset({(0, 0), (0, 1), (1, 1)})
     assert subs.update(frozenset({(0, 1), (1, 1)})) == (frozenset(), frozenset({(0, 0)}))
     assert subs.current == frozenset({(0, 1), (1, 1)})
+
+
+def test_a_robot_that_heard_nobody_last_step_waits_for_the_robots_near_it_it_holds() -> None:
+    """Robot 0 holds everyone's state of step 0 and nobody's of step 1 (a slow step): at step
+    2 it waits for every robot it holds near enough by its latest state, not for nobody (a
+    robot that waited for nobody started its rounds from old states, and under load in real
+    time the pairs built from them were taken whole step after step). A robot held far away
+    is not waited for; once one robot's state of step 1 is in, whom it waits for is the ones
+    heard then, as every step."""
+    sc = revised(load_scenario(shipped_path("goal_swap_20")), mode="realtime")
+    grid = hearing.Hearing.for_scenario(sc)
+    peers = PeerStates(sc.n_robots, sc.dim, sc.dt_s, sc.nominal.kd_per_s,
+                       sc.fleet().u_max_mps2, hearing=(grid, 0))
+    p0, v0 = sc.initial_state()
+    p0 = p0 - p0[0]  # robot 0 at the origin
+    far = 10.0 * grid.subscribe_m(grid.speed_bound_mps)
+    p0[5] = np.array([far, far])
+    near = {j for j in range(1, sc.n_robots) if j != 5
+            and float(np.linalg.norm(p0[j])) <= grid.expect_m(0.0)}
+    assert near  # the case has robots near and far
+    for j in range(sc.n_robots):
+        peers.store(j, 0, p0[j], v0[j])
+    for step in (1, 2):
+        peers.store(0, step, p0[0], v0[0])
+    waited = peers.expected(2)
+    assert waited is not None and near <= waited and 5 not in waited
+    first = min(near)
+    peers.store(first, 1, p0[first], v0[first])
+    assert peers.expected(2) == {first}
