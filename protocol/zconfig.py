@@ -6,8 +6,9 @@ Precedence, lowest first:
 
 1. safeform's defaults: multicast scouting off, a 1 s lease with a keep-alive every 250 ms
    (``LEASE_MS`` / ``KEEP_ALIVE``; a hung process, whose keep-alives stop, drops out of the
-   run within about a second), for clients a connect timeout, and for routers no scouting
-   delay before their session is open (``defaults``).
+   run within about a second), a congested link closed after half a lease
+   (``BLOCKED_CLOSE_US``), for clients a connect timeout, and for routers no scouting delay
+   before their session is open (``defaults``).
 2. the user's file (``--zenoh-config FILE``): anything in it wins over the defaults, e.g. TLS
    certificates, user/password authentication, another lease, or multicast scouting back on.
 3. what the role fixes: ``mode`` (client or router) and the endpoints the command line chose
@@ -33,6 +34,13 @@ from typing import Any, Final
 
 LEASE_MS: Final = 1000
 KEEP_ALIVE: Final = 4  # keep-alives per lease period
+# How long (us) a session's link may stay full before Zenoh closes it, for messages sent with
+# blocking congestion control (every safeform publisher). Zenoh waits 5 s by default. A
+# router forwarding to a peer whose link went dead (a partition) then blocks the sessions
+# whose messages it forwards: their keep-alives go unread and every other lease ran out
+# before the dead one's, so one partitioned robot took the whole run down (the --hosts
+# partition test, about one run in six). Half a lease closes the dead link first.
+BLOCKED_CLOSE_US: Final = LEASE_MS * 1000 // 2
 CONNECT_TIMEOUT_MS: Final = 10_000
 
 JsonDict = dict[str, Any]
@@ -238,7 +246,10 @@ def defaults(mode: str) -> JsonDict:
     """safeform's defaults for a ``client`` or ``router`` session (level 1 above)."""
     out: JsonDict = {
         "scouting": {"multicast": {"enabled": False}},
-        "transport": {"link": {"tx": {"lease": LEASE_MS, "keep_alive": KEEP_ALIVE}}},
+        "transport": {"link": {"tx": {
+            "lease": LEASE_MS, "keep_alive": KEEP_ALIVE,
+            "queue": {"congestion_control": {"block": {"wait_before_close": BLOCKED_CLOSE_US}}},
+        }}},
     }
     if mode == "client":
         out["connect"] = {"timeout_ms": CONNECT_TIMEOUT_MS, "exit_on_failure": True}

@@ -49,7 +49,8 @@ def test_user_settings_beat_defaults_and_the_role_beats_both() -> None:
     assert client["connect"]["endpoints"] == ["tcp/127.0.0.1:7447"]  # the command line's
     assert client["connect"]["timeout_ms"] == zconfig.CONNECT_TIMEOUT_MS  # default kept
     assert client["listen"]["endpoints"] == []  # a client never listens
-    assert client["transport"]["link"]["tx"] == {"lease": 3000, "keep_alive": 4}  # merged
+    tx = client["transport"]["link"]["tx"]
+    assert (tx["lease"], tx["keep_alive"]) == (3000, 4)  # merged
     assert client["scouting"]["multicast"]["enabled"] is True  # asked for in the file
     router = zconfig.session_settings("router", connect=[], listen=[], user=user)
     assert router["listen"]["endpoints"] == ["tls/127.0.0.1:7448"]  # the file names them
@@ -73,6 +74,10 @@ def test_zenoh_accepts_the_merged_settings(tmp_path: Path) -> None:
     assert default.get_json("transport/link/tx/lease") == str(zconfig.LEASE_MS)
     assert default.get_json("scouting/multicast/enabled") == "false"
     assert default.get_json("scouting/delay") == "0"
+    # A congested link is closed before the leases of the sessions it blocks run out.
+    closed_us = int(default.get_json(
+        "transport/link/tx/queue/congestion_control/block/wait_before_close"))
+    assert closed_us == zconfig.BLOCKED_CLOSE_US < 1000 * zconfig.LEASE_MS
     with pytest.raises(zenoh.ZError):
         client_config("tcp/127.0.0.1:7447", {"no_such_setting": 1})
     with pytest.raises(zconfig.ConfigError):
