@@ -35,11 +35,11 @@ from typing import Any, Final
 LEASE_MS: Final = 1000
 KEEP_ALIVE: Final = 4  # keep-alives per lease period
 # How long (us) a session's link may stay full before Zenoh closes it, for messages sent with
-# blocking congestion control (every safeform publisher). Zenoh waits 5 s by default. A
-# router forwarding to a peer whose link went dead (a partition) then blocks the sessions
-# whose messages it forwards: their keep-alives go unread and every other lease ran out
-# before the dead one's, so one partitioned robot took the whole run down (the --hosts
-# partition test, about one run in six). Half a lease closes the dead link first.
+# blocking congestion control (every safeform publisher); Zenoh's own default is 5 s. A
+# router forwarding to a peer whose link went dead (a partition) blocks the sessions whose
+# messages it forwards: their keep-alives go unread, and their leases can run out before the
+# dead one's, so one partitioned robot would take every session down. Closing the full link
+# after half a lease ends the block first.
 BLOCKED_CLOSE_US: Final = LEASE_MS * 1000 // 2
 CONNECT_TIMEOUT_MS: Final = 10_000
 
