@@ -194,6 +194,16 @@ class Hearing:
         speed = math.sqrt(sum(float(x) * float(x) for x in v))
         return cells_near(self.cell_of(p), self.subscribe_m(speed), self.cell_m)
 
+    def presence_near(self, p: Iterable[float], cell: Cell) -> bool:
+        """Whether a robot whose presence token (``PresenceToken``) is in ``cell`` is near
+        one at ``p``: ``cell`` is among the cells a robot at the speed bound subscribes to
+        around its own. The test is the same from either end (the gap between two cells is),
+        so two robots that cannot hear each other both count the other near."""
+        if math.isinf(self.cell_m):
+            return True
+        radius_cells = self.subscribe_m(self.speed_bound_mps) / self.cell_m
+        return cell_gap_cells(self.cell_of(p), cell) <= radius_cells * (1.0 + _SLACK)
+
     def hears(self, p: Iterable[float], v: Iterable[float], cell: Cell) -> bool:
         """Whether ``cell`` is among ``wanted(p, v)`` (without building them all)."""
         speed = math.sqrt(sum(float(x) * float(x) for x in v))
@@ -255,6 +265,19 @@ def cells_near(cell: Cell, radius_m: float, cell_m: float) -> frozenset[Cell]:
         return frozenset({cell})
     return frozenset(tuple(c + o for c, o in zip(cell, off, strict=True))
                      for off in _offsets(len(cell), radius_m / cell_m))
+
+
+@dataclass(frozen=True, slots=True)
+class PresenceToken:
+    """What a robot holds to say where it is without a message: a liveliness token naming the
+    grid cell its sensor sample of ``since_step`` put it in (``keys.presence``; held until it
+    is in another cell, and gone with its process). Tokens are the control plane: no fault of
+    the channel model touches them, so a robot whose messages do not come is still known to
+    be near (``agent.step``: a robot near it that it cannot hear makes it brake)."""
+
+    robot: int
+    cell: Cell
+    since_step: int
 
 
 class Subscriptions:

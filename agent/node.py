@@ -33,7 +33,7 @@ from typing import Protocol
 import zenoh
 
 from agent.admm import RobotAdmm
-from agent.hearing import Cell, Hearing, Subscriptions
+from agent.hearing import Cell, Hearing, PresenceToken, Subscriptions
 from agent.step import ORPHAN_GRACE_S, RobotStep
 from protocol import keys, zconfig
 from protocol.arrays import FloatArray
@@ -42,6 +42,7 @@ from protocol.codec import Envelope, Rejection, RejectReason
 from protocol.messages import Command, Control, RobotState, ShareBundle, Telemetry, Tick
 from protocol.scenario import Scenario
 from protocol.transport import (
+    Declared,
     Inbound,
     Outbound,
     SignalLatch,
@@ -59,6 +60,7 @@ class AgentOutbox(Protocol):
     def state(self, message: RobotState) -> None: ...
     def control(self, message: Control) -> None: ...
     def telemetry(self, message: Telemetry) -> None: ...
+    def presence(self, token: PresenceToken) -> None: ...
 
 
 _ADMM_PUBLISHERS_MAX = 256  # declared publishers kept per robot, one per destination set
@@ -215,6 +217,14 @@ class RobotNode:
         self.step.receive_command(env.body, env.sender)
         self._service()
 
+    def on_presence(self, robot: int, cell: Cell, since_step: int, present: bool) -> None:
+        """A presence token (``keys.presence``) appeared or went; one with a cell of another
+        dimension is ignored."""
+        if len(cell) != self.scenario.dim:
+            return
+        self.step.presence(robot, cell, since_step, present)
+        self._service()
+
     def on_liveliness(self, key: str, alive: bool) -> None:
         parsed = keys.parse_alive(key)
         if parsed is None:
@@ -242,6 +252,8 @@ class RobotNode:
                 self.outbox.control(out)
             elif isinstance(out, RobotState):
                 self.outbox.state(out)
+            elif isinstance(out, PresenceToken):
+                self.outbox.presence(out)
             else:
                 self.outbox.telemetry(out)
         if self.step.stopped:
@@ -278,6 +290,7 @@ class ZenohAgentOutbox:
         self._control = endpoint.publisher(keys.robot_control(run, robot_id))
         self._state: tuple[Cell | None, zenoh.Publisher] | None = None
         self._telemetry = endpoint.publisher(keys.robot_telemetry(run, robot_id))
+        self._presence: Declared | None = None
 
     def admm(self, message: ShareBundle) -> None:
         dsts = message.destinations()
@@ -305,6 +318,15 @@ class ZenohAgentOutbox:
 
     def control(self, message: Control) -> None:
         self._control.put(self._out.encode(message))
+
+    def presence(self, token: PresenceToken) -> None:
+        """Hold ``token`` instead of the last one: the new one declared first, so no moment
+        has the robot nowhere."""
+        held = self._endpoint.declare_token(
+            keys.presence(self._run, self._robot, token.cell, token.since_step))
+        if self._presence is not None:
+            self._endpoint.undeclare(self._presence)
+        self._presence = held
 
     def telemetry(self, message: Telemetry) -> None:
         self._telemetry.put(self._out.encode(message))
@@ -396,6 +418,15 @@ def _state_handler(node: RobotNode, run: str) -> Callable[[str, bytes, int], Non
     return handle
 
 
+def _presence_handler(node: RobotNode, run: str) -> Callable[[str, bool], None]:
+    def handle(key: str, present: bool) -> None:
+        parsed = keys.parse_presence(run, key)
+        if parsed is not None:
+            node.on_presence(*parsed, present)
+
+    return handle
+
+
 async def _serve(robot_id: int, scenario: Scenario, run: str, key: bytes | None,
                  endpoint: ZenohEndpoint, signals: SignalLatch) -> str:
     n = scenario.n_robots
@@ -419,6 +450,7 @@ async def _serve(robot_id: int, scenario: Scenario, run: str, key: bytes | None,
     endpoint.subscribe_keyed(keys.admm_inbox(run, robot_id), _admm_handler(node, run))
     endpoint.subscribe(keys.all_commands(run), node.on_command_payload)
     endpoint.watch_liveliness(keys.all_alive(run), node.on_liveliness)
+    endpoint.watch_liveliness(keys.all_presence(run), _presence_handler(node, run))
     endpoint.declare_token(keys.alive(run, "robot", robot_id))
     logger.info("robot %d up (round timeout %.3f s, step deadline %.3f s, sim silence %.2f s)",
                 robot_id, node.step.timing.round_timeout_s, node.step.timing.step_deadline_s,

@@ -63,6 +63,17 @@ Lost neighbours. A robot whose token goes away is uncooperative (its rows taken 
 its worst case) from the next step on, until its token is back; if it goes during a step, its
 pair in that step is closed at once, as if it had withdrawn.
 
+Unheard robots. On every sample the robot holds a presence token for the grid cell it is in
+(``agent.hearing.PresenceToken``, an output the shell declares as a Zenoh liveliness token,
+the old one undeclared after it), and it watches everyone's (``presence``). A robot it cannot
+hear makes it brake (status ``brake``): a silent one (``agent.peers``) near enough for a row to
+bind, or one whose token is near it (``Hearing.presence_near``) and of which no state came for
+longer than ``SILENT_AFTER_S``, counted from the later of its newest state and the step its
+token came near (the step its robot moved there, or this robot's own move). Those robots are
+named in its next state (``RobotState.unheard``); a robot named so by the newest state it
+holds of another, at most ``SILENT_AFTER_S`` old, brakes too (a one-way cut: it hears them,
+they do not hear it).
+
 Lost sim. When the sim's token goes away, or no tick came for ``sim_silence_s``, the robot
 enters ``WAITING``: it drops the step in progress, starts a fresh ADMM machine (nothing of the
 old rounds may mix with the new ones), reports it (telemetry with ``waiting`` set) and waits.
@@ -97,7 +108,7 @@ from numpy.typing import NDArray
 
 from agent import fallback
 from agent.admm import RobotAdmm, StepResult
-from agent.hearing import Hearing
+from agent.hearing import Cell, Hearing, PresenceToken
 from agent.peers import Assembled, PeerStates
 from protocol.arrays import FloatArray
 from protocol.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
@@ -113,6 +124,7 @@ from protocol.messages import (
     Tick,
     pack,
 )
+from protocol.reach import SILENT_AFTER_S
 from protocol.scenario import Scenario
 
 logger = logging.getLogger("safeform.agent")
@@ -139,7 +151,7 @@ _OWN_CONTROLS_KEPT = 16
 # by which the world brakes a robot whose token this robot just saw go: the world brakes it
 # from the step after it saw the token go, and may see it a step later than this robot.
 LOST_ONSET_SLACK_STEPS = 2
-Output = ShareBundle | Control | Telemetry | RobotState
+Output = ShareBundle | Control | Telemetry | RobotState | PresenceToken
 
 
 class Phase(enum.Enum):
@@ -267,7 +279,7 @@ class RobotStep:
         self._lost_braked_from: dict[int, int] = {}
         self._rejected = rejected
         self._on_commit = on_commit
-        self._outputs: list[ShareRound | Control | Telemetry | RobotState] = []
+        self._outputs: list[ShareRound | Control | Telemetry | RobotState | PresenceToken] = []
         self._timers: dict[_Timer, _Arm] = {}
         # Delayed deliveries: (at, order, epoch, item); order keeps equal times FIFO.
         self._queue: list[tuple[float, int, int, Tick | ShareBundle | RobotState]] = []
@@ -286,6 +298,16 @@ class RobotStep:
         self._own_controls: dict[int, FloatArray] = {}
         self._replayed_through = -1  # steps up to this one may be replays of a resumed sim
         self._seen_alive: set[tuple[str, str]] = set()
+        # Presence (``presence``): the tokens each other robot holds, (cell, since step); the
+        # step from which each one's token has been near this robot; this robot's own cell.
+        self._presence: dict[int, set[tuple[Cell, int]]] = {}
+        self._near_from: dict[int, int] = {}
+        self._own_cell: Cell | None = None
+        # The robots this robot braked for at its last step because it could not hear them
+        # (named in its next state), and per robot the step of its newest state and whether
+        # that state named this robot.
+        self._unheard: tuple[int, ...] = ()
+        self._named_by: dict[int, tuple[int, bool]] = {}
 
     # ------------------------------------------------------------------ outputs and timers
 
@@ -310,7 +332,7 @@ class RobotStep:
         if run:
             out.append(ShareBundle.of(run, own))
         self._outputs = []
-        self.sent += len(out)
+        self.sent += sum(not isinstance(o, PresenceToken) for o in out)  # publications only
         return out
 
     def get_timer(self) -> float | None:
@@ -396,6 +418,20 @@ class RobotStep:
         if self.phase is not Phase.STOPPED:
             bundle = ShareBundle.of([msg]) if isinstance(msg, ShareRound) else msg
             self._through_link(f"robot/{msg.src}", bundle, now)
+
+    def presence(self, robot: int, cell: Cell, since_step: int, present: bool) -> None:
+        """Robot ``robot``'s presence token (``agent.hearing.PresenceToken``: in ``cell``
+        since its step ``since_step``) appeared or went away."""
+        if self.phase is Phase.STOPPED or robot == self.robot \
+                or not 0 <= robot < self.scenario.n_robots:
+            return
+        tokens = self._presence.setdefault(robot, set())
+        if present:
+            tokens.add((cell, since_step))
+        else:
+            tokens.discard((cell, since_step))
+            if not tokens:
+                del self._presence[robot]
 
     def receive_command(self, command: Command, sender: str) -> None:
         """A command from the coordinator or the operator (the shell checked the sender)."""
@@ -554,8 +590,12 @@ class RobotStep:
         self.machine.sense(tick)
         own_p, own_v = tick.positions()[self.robot], tick.velocities()[self.robot]
         self.peers.store(self.robot, step, own_p, own_v)
+        cell = self.hearing.cell_of(own_p)
+        if cell != self._own_cell:  # the token of the cell it is in, declared before its state
+            self._own_cell = cell
+            self._outputs.append(PresenceToken(self.robot, cell, step))
         self._own_state = RobotState(step=step, t_s=tick.t_s, robot=self.robot,
-                                     p=pack(own_p), v=pack(own_v))
+                                     p=pack(own_p), v=pack(own_v), unheard=self._unheard)
         self._outputs.append(self._own_state)
         expected = self.peers.expected(step)
         if expected is None:  # the first step, or back from waiting
@@ -575,6 +615,9 @@ class RobotStep:
         if self.phase is Phase.STOPPED:
             return
         self.received += 1
+        said = self._named_by.get(state.robot)
+        if said is None or state.step >= said[0]:
+            self._named_by[state.robot] = (state.step, self.robot in state.unheard)
         self._store_state(state.robot, state.step, state.p, state.v, now)
 
     def _store_state(self, robot: int, step: int, p: tuple[float, ...], v: tuple[float, ...],
@@ -605,8 +648,10 @@ class RobotStep:
         # A robot of the run it has never heard of could be anywhere, and no row of either
         # end keeps that pair: brake until it is heard (at the start, after a lost sim).
         states = self.peers.assemble(step, self._lost_braked_from)
+        unheard = self._cannot_hear(step, states, tick.positions()[self.robot],
+                                    tick.age_bound_s)
         braking = self.rest_brake.step(v_self) | bool(self._never_heard(step)) \
-            | bool(self._silent_near(states.p, states.v, states, tick.age_bound_s))
+            | bool(unheard) | bool(self._named(step))
         u_des = fallback.braking_nominal(v_self, self.scenario.nominal.kd_per_s) \
             if braking else None
         held = states.held()
@@ -666,6 +711,49 @@ class RobotStep:
         ages_s = age_bound_s + states.staleness_s
         ages_s[self.robot] = age_bound_s
         return self.machine.within_reach(p, v, ages_s, list(states.silent))
+
+    def _cannot_hear(self, step: int, states: Assembled, p_own: FloatArray,
+                     age_bound_s: float, p: FloatArray | None = None,
+                     v: FloatArray | None = None) -> tuple[int, ...]:
+        """The robots this robot brakes for because it cannot hear them: the silent ones a
+        row could bind for and the ones present near it unheard; remembered, and named in
+        its next state. ``p``, ``v``: the states planned with (default ``states``')."""
+        silent = self._silent_near(states.p if p is None else p, states.v if v is None else v,
+                                   states, age_bound_s)
+        self._unheard = tuple(sorted(set(silent) | set(self._unheard_near(step, p_own))))
+        return self._unheard
+
+    def _named(self, step: int) -> list[int]:
+        """The robots whose newest state, at most ``SILENT_AFTER_S`` old, named this robot
+        among those they cannot hear (``RobotState.unheard``): it brakes while there is one
+        (a one-way cut: it hears them, they do not hear it)."""
+        silent_steps = round(SILENT_AFTER_S / self.scenario.dt_s)
+        return [j for j, (said_step, named) in sorted(self._named_by.items())
+                if named and step - said_step <= silent_steps and j not in self.lost_robots]
+
+    def _unheard_near(self, step: int, p_own: FloatArray) -> list[int]:
+        """The robots whose presence token is near this robot (``Hearing.presence_near``)
+        of which no state came for longer than ``protocol.reach.SILENT_AFTER_S``, counted from
+        the later of their newest state and the step their token came near. While there is
+        one, this robot brakes (module docstring, "Unheard robots")."""
+        silent_steps = round(SILENT_AFTER_S / self.scenario.dt_s)
+        unheard: list[int] = []
+        for j in sorted(self._presence):
+            near = [since for cell, since in self._presence[j]
+                    if self.hearing.presence_near(p_own, cell)]
+            if not near or j in self.lost_robots:
+                self._near_from.pop(j, None)
+                continue
+            start = self._near_from.get(j)
+            if start is None:
+                # A token that came near with its robot's move counts from that move (it may
+                # reach this robot a step after it: a lock-step run must not depend on that);
+                # one that came near with this robot's own move, from this step.
+                since = min(near)
+                start = self._near_from[j] = since if step - since <= 1 else step
+            if step - max(start, self.peers.latest_step(j)) > silent_steps:
+                unheard.append(j)
+        return unheard
 
     def _nominal_at(self, step: int, p_own: FloatArray, v_own: FloatArray,
                     age_bound_s: float) -> tuple[float, FloatArray, FloatArray] | None:
@@ -738,8 +826,8 @@ class RobotStep:
         uncooperative = sorted(self.lost_robots)
         if uncooperative:
             self._send(fallback.withdrawal(self.robot, step, uncooperative))
-        unheard = bool(self._never_heard(step)) \
-            or bool(self._silent_near(p, v, states, last.age_bound_s))
+        unheard = bool(self._cannot_hear(step, states, p_own, last.age_bound_s, p, v)) \
+            | bool(self._never_heard(step)) | bool(self._named(step))
         self._begin(step, step * sc.dt_s, p, v, now, uncooperative=uncooperative,
                     u_des=fallback.braking_nominal(v_own, sc.nominal.kd_per_s) if unheard
                     else None, age_s=last.age_bound_s, status="brake" if unheard else None,

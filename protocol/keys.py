@@ -9,7 +9,8 @@ ways a user subscribes with Zenoh's own tools all work: ``safeform/**`` (every r
 ``safeform/v1/<run>/**`` (one run), ``safeform/v1/*/sim/tick`` (every run's ticks),
 ``safeform/v1/<run>/robot/*/state/*`` (every robot's states: a state's last chunk is the grid
 cell it was published in, ``robot_state``). Liveliness
-tokens stay under the verbatim ``@alive`` chunk (``alive``): a liveliness subscriber names it
+tokens stay under verbatim chunks, ``@alive`` (``alive``: a process is up) and ``@near``
+(``presence``: the grid cell a robot is in): a liveliness subscriber names them
 (``safeform/v1/<run>/@alive/**``), so data subscribers on ``**`` never see tokens.
 """
 
@@ -148,6 +149,34 @@ def alive(run: str, role: str, ident: int | str) -> str:
 
 def all_alive(run: str) -> str:
     return f"{run_root(run)}/@alive/**"
+
+
+def presence(run: str, robot: int, cell: tuple[int, ...], since_step: int) -> str:
+    """Liveliness token key of robot ``robot`` being in grid ``cell`` since its step
+    ``since_step`` (``agent.hearing.PresenceToken``), under the verbatim ``@near`` chunk."""
+    return f"{run_root(run)}/@near/{state_cell(cell)}/{robot}/{since_step}"
+
+
+def all_presence(run: str) -> str:
+    return f"{run_root(run)}/@near/**"
+
+
+_PRESENCE_CELL = re.compile(r"^c(0|-?[1-9][0-9]*)(_(0|-?[1-9][0-9]*))*$")
+_COUNT = re.compile(r"^(0|[1-9][0-9]*)$")
+
+
+def parse_presence(run: str, key: str) -> tuple[int, tuple[int, ...], int] | None:
+    """``(robot, cell, since_step)`` of a ``presence`` key of ``run``, or None if it is not
+    one."""
+    root = run_root(run) + "/@near/"
+    if not key.startswith(root):
+        return None
+    parts = key[len(root):].split("/")
+    if len(parts) != 3 or not _PRESENCE_CELL.match(parts[0]) \
+            or not _COUNT.match(parts[1]) or not _COUNT.match(parts[2]):
+        return None
+    cell = tuple(int(c) for c in parts[0][1:].split("_"))
+    return int(parts[1]), cell, int(parts[2])
 
 
 def parse_alive(key: str) -> tuple[str, str] | None:

@@ -162,6 +162,9 @@ class RobotState(Message):
     robot: int = Field(ge=0)
     p: PackedFloats
     v: PackedFloats
+    # The robots the sender brakes for because it cannot hear them (``agent.step``): each
+    # one named brakes too, so that a robot nobody near it hears is never left driving.
+    unheard: tuple[int, ...] = Field(default=(), max_length=1024)
 
 
 class ShareEntry(BaseModel):

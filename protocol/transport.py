@@ -509,8 +509,11 @@ class ZenohEndpoint:
         self._declared.append(pub)
         return pub
 
-    def declare_token(self, key_expr: str) -> None:
-        self._declared.append(self.session.liveliness().declare_token(key_expr))
+    def declare_token(self, key_expr: str) -> Declared:
+        """A liveliness token, held until ``undeclare`` or the session's end."""
+        token = self.session.liveliness().declare_token(key_expr)
+        self._declared.append(token)
+        return token
 
     def close(self) -> None:
         """Undeclare everything (newest first) and close the session; safe to call twice."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 import heapq
 import itertools
 import shutil
+import tomllib
 import typing
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -24,6 +25,7 @@ from protocol.arrays import FloatArray
 from protocol.channel import ChannelModel
 from protocol.messages import Command, ShareRound
 from protocol.scenario import Scenario, parse_scenario
+from protocol.scenario_catalog import find_scenario
 
 # Run keys as ``secrets.token_hex(32)`` makes them (fixed, so a failure reproduces): the text
 # is the HMAC key (``protocol.transport.parse_run_key``).
@@ -249,3 +251,18 @@ def play_message(data: st.DataObject, pool: list[ShareRound], action: str,
         pool.remove(msg)
     if action != "drop":
         pool.extend(deliver(msg))
+
+
+def cut_link_duel(links: list[dict[str, Any]], duration_s: float = 10.0) -> Scenario:
+    """Two robots 16 m apart, each bound for the other's start, on a grid of proximity
+    coupling (``goal_swap_8`` with two robots), with the network ``links`` faults: the duel
+    of tests/unit/coordinator/reference/test_cut_links.py."""
+    with open(find_scenario("goal_swap_8"), "rb") as f:
+        data = tomllib.load(f)
+    data["name"] = "duel"
+    data["duration_s"] = duration_s
+    data["robots"]["count"] = 2
+    data["robots"]["initial"]["shape"]["radius_m"] = 8.0
+    data["coupling"] = {"radius_m": 2.5, "hysteresis_m": 0.5, "max_neighbours": 6}
+    data["network"] = {"links": links}
+    return parse_scenario(data)

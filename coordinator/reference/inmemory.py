@@ -45,6 +45,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.admm import RobotAdmm, StepResult
+from agent.hearing import PresenceToken
 from agent.local_qp import COMMIT_FEASIBILITY_TOL_MPS2
 from agent.rows import HeldRows
 from agent.schedules import FormationSchedule
@@ -234,6 +235,8 @@ class InMemoryWorld:
         self.rejected = 0  # controls the sim refused or dropped as failing its checks
         # (destination, message): bundles to their partners, states to every other robot.
         self._inflight: deque[tuple[int, ShareBundle | RobotState]] = deque()
+        # Each robot's presence token (``agent.hearing.PresenceToken``), seen by every robot.
+        self._tokens: dict[int, PresenceToken] = {}
         self.sensors = Sensors(scenario.obstacles, scenario.fleet().sensing_range_m)
         self.world = self._new_world(channel, None)
         self.stepped: dict[int, Stepped] = {}
@@ -270,6 +273,8 @@ class InMemoryWorld:
         for j in range(len(self.robots)):
             if j != i and j not in self.down:
                 robot.liveliness("robot", str(j), True, self.now)
+        for token in self._tokens.values():
+            robot.presence(token.robot, token.cell, token.since_step, True)
 
     def braking(self, robot: int, v: FloatArray) -> FloatArray:
         """The world's braking control of ``robot`` (m/s^2, within its own bound)."""
@@ -337,6 +342,8 @@ class InMemoryWorld:
             elif isinstance(out, RobotState):
                 self._inflight.extend((dst, out) for dst in range(len(self.robots))
                                       if dst != out.robot)
+            elif isinstance(out, PresenceToken):
+                self._hold_token(out)
             elif isinstance(out, Control):
                 commit = self.commits.get(out.step, {}).get(out.robot)
                 if commit is not None and not commit.status:
@@ -344,6 +351,17 @@ class InMemoryWorld:
                 self._to_sim(out)
             else:
                 self.telemetry.append(out)
+
+    def _hold_token(self, token: PresenceToken) -> None:
+        """A robot holds a new presence token and gives up its old one (declared first, as
+        ``agent.node`` does): every other live robot sees both changes at once."""
+        old = self._tokens.get(token.robot)
+        self._tokens[token.robot] = token
+        for i in self._live():
+            if i != token.robot:
+                self.robots[i].presence(token.robot, token.cell, token.since_step, True)
+                if old is not None:
+                    self.robots[i].presence(old.robot, old.cell, old.since_step, False)
 
     def _to_sim(self, ctl: Control) -> None:
         """A control reaches the sim (real time: the world's link takes it from here)."""
@@ -462,6 +480,10 @@ class InMemoryWorld:
     def _lose_robot(self, lost: int) -> None:
         self.down.add(lost)
         self.world.robot_alive(lost, False, self.now)
+        token = self._tokens.pop(lost, None)  # its tokens go with its process
+        for i in self._live():
+            if token is not None:
+                self.robots[i].presence(token.robot, token.cell, token.since_step, False)
         for i in self._live():
             self._call(i, functools.partial(_liveliness, "robot", str(lost), False))
             self._drain()

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from agent.hearing import PresenceToken
 from agent.node import RobotNode
 from coordinator.run.monitor import PlainProgress, RunMonitor
 from protocol import keys
@@ -46,6 +47,7 @@ class Recorded:
         self.states_sent: list[RobotState] = []
         self.controls: list[Control] = []
         self.telemetry_sent: list[Telemetry] = []
+        self.tokens: list[PresenceToken] = []
         self.ticks: list[Tick] = []
         self.changed = asyncio.Event()
 
@@ -61,6 +63,9 @@ class Recorded:
 
     def telemetry(self, message: Telemetry) -> None:
         self.telemetry_sent.append(message)
+
+    def presence(self, token: PresenceToken) -> None:
+        self.tokens.append(token)
 
     def tick(self, message: Tick) -> None:
         self.ticks.append(message)

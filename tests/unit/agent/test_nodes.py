@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from agent.hearing import PresenceToken
 from agent.node import RobotNode
 from coordinator.reference.inmemory import run_inmemory
 from protocol import keys
@@ -42,6 +43,12 @@ class LoopBus:
         self.loop = loop
         self.subs: dict[str, list[Callable[[bytes], None]]] = defaultdict(list)
         self.published: dict[str, int] = defaultdict(int)
+        # Presence tokens (liveliness): every watcher sees every change, as over Zenoh.
+        self.presence_watchers: list[Callable[[int, tuple[int, ...], int, bool], None]] = []
+
+    def presence(self, token: PresenceToken, present: bool) -> None:
+        for watcher in self.presence_watchers:
+            self.loop.call_soon(watcher, token.robot, token.cell, token.since_step, present)
 
     def subscribe(self, key: str, handler: Callable[[bytes], None]) -> None:
         self.subs[key].append(handler)
@@ -60,6 +67,13 @@ class BusRobotOutbox:
         self.bus, self.robot = bus, robot
         self.out = Outbound(f"robot/{robot}", key=None)
         self.telemetry_seen: list[Telemetry] = []
+        self.token: PresenceToken | None = None
+
+    def presence(self, token: PresenceToken) -> None:
+        self.bus.presence(token, True)
+        if self.token is not None:
+            self.bus.presence(self.token, False)
+        self.token = token
 
     def admm(self, message: ShareBundle) -> None:
         self.bus.put(keys.robot_admm_to(RUN, self.robot, message.destinations()),
@@ -106,6 +120,7 @@ async def _run_world(sc: Scenario) -> tuple[BusSimOutbox, list[RobotNode]]:
         bus.subscribe(keys.all_robots(RUN, "state"), node.on_state_payload)
         bus.subscribe(keys.admm_inbox(RUN, i), node.on_admm_payload)
         bus.subscribe(keys.robot_control(RUN, i), sim.on_control_payload)
+        bus.presence_watchers.append(node.on_presence)
 
     async def leave(i: int, node: RobotNode) -> None:
         await node.stopped.wait()  # a stopped robot's token goes away

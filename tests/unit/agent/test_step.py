@@ -5,11 +5,13 @@ sim's silence, orphans, deliveries after a commit, and a non-finite nominal."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from agent.hearing import Hearing
 from agent.step import LOST_ONSET_SLACK_STEPS, MISSED_TICK_FACTOR, Phase, RobotStep
 from protocol.channel import ChannelModel
 from protocol.messages import (
@@ -185,6 +187,116 @@ def test_a_robot_silent_for_long_makes_its_neighbourhood_brake(gap_m: float,
     assert all(statuses[k] != "brake" for k in range(1, silent_steps + 1)), statuses
     late = [statuses[k] for k in range(silent_steps + 1, silent_steps + 3)]
     assert all((status == "brake") is brakes for status in late), statuses
+
+
+def _statuses(robot: RobotStep, sc: Scenario, steps: range,
+              events: dict[int, Callable[[float], None]] | None = None) -> dict[int, str]:
+    """Drive robot 0 through ``steps`` in lock-step (``events[k](now)`` just before sample
+    k), every timer run as it falls due; each step's control status."""
+    statuses: dict[int, str] = {}
+    now = 0.0
+    for k in steps:
+        if events and k in events:
+            events[k](now)
+        robot.receive_tick(_sample(sc, 0, k), now)
+        while not (controls := _of(robot.take_outputs(), Control)):
+            due = robot.get_timer()
+            assert due is not None
+            now = max(now, due)
+            robot.handle_timer(now)
+        statuses[k] = controls[0].status
+        now += DT
+    return statuses
+
+
+@pytest.mark.parametrize("cell, brakes", [((0, 0), True), ((20, 0), False)],
+                         ids=["near", "far"])
+def test_a_robot_present_near_that_it_cannot_hear_makes_it_brake(cell: tuple[int, int],
+                                                                 brakes: bool) -> None:
+    """Robot 1 holds a presence token in ``cell`` from step 0 and none of its states ever
+    comes (a link cut from the start; robot 1 starts far away, so robot 0 does not wait for
+    it). Robot 0 plans on for ``SILENT_AFTER_S``, then brakes while the token is in a cell it
+    hears, and stops braking once the token goes; a token far away changes nothing."""
+    sc = _far_pair()
+    assert robot_hears(sc, cell) is brakes
+    robot = _machine(sc)
+    robot.liveliness("robot", "1", True, 0.0)
+    silent_steps = round(SILENT_AFTER_S / DT)
+    gone = silent_steps + 5
+    statuses = _statuses(robot, sc, range(gone + 2), {
+        0: lambda now: robot.presence(1, cell, 0, True),
+        gone: lambda now: robot.presence(1, cell, 0, False)})
+    assert all(statuses[k] != "brake" for k in range(silent_steps + 1)), statuses
+    assert all((statuses[k] == "brake") is brakes for k in range(silent_steps + 1, gone)), \
+        statuses
+    assert all(statuses[k] != "brake" for k in range(gone, gone + 2)), statuses
+
+
+def _far_pair() -> Scenario:
+    """Two robots 200 m apart on a grid (a coupling radius), no formation, over a channel
+    that is lossy (the scenario's own short timeouts) but never loses anything here."""
+    return make_scenario(2, 2, np.array([[0.0, 0.0], [200.0, 0.0]]), mode="lockstep",
+                         duration_s=3.0, dt_s=DT, **{"coupling.radius_m": 2.5,
+                                                     "formation.edges": [],
+                                                     "network.all_links.drop_probability": 1e-4})
+
+
+def robot_hears(sc: Scenario, cell: tuple[int, int]) -> bool:
+    p0, _ = sc.initial_state()
+    return Hearing.for_scenario(sc).presence_near(p0[0], cell)
+
+
+def test_a_robot_heard_again_is_no_reason_to_brake() -> None:
+    """Robot 1's token is in robot 0's cell and its states stop after step 0: robot 0 brakes
+    once they have been missing for longer than ``SILENT_AFTER_S`` and stops braking at the
+    first step after one comes again."""
+    sc = _far_pair()
+    robot = _machine(sc)
+    robot.liveliness("robot", "1", True, 0.0)
+    silent_steps = round(SILENT_AFTER_S / DT)
+    back = silent_steps + 4
+
+    def first(now: float) -> None:
+        robot.presence(1, (0, 0), 0, True)
+        robot.receive_state(_state(sc, 1, 0), now)
+
+    statuses = _statuses(robot, sc, range(back + 2), {
+        0: first, back: lambda now: robot.receive_state(_state(sc, 1, back - 1), now)})
+    assert [k for k, s in statuses.items() if s == "brake"] == \
+        list(range(silent_steps + 1, back)), statuses
+
+
+def test_a_robot_named_as_unheard_by_a_robot_it_hears_brakes() -> None:
+    """A one-way cut: robot 1 hears robot 0 but says (``RobotState.unheard``) that it cannot
+    hear it. Robot 0 brakes while robot 1's newest state names it, and plans on once that
+    state is older than ``SILENT_AFTER_S`` (robot 1's silence is then the other rule's) or a
+    newer one no longer names it."""
+    sc = _far_pair()
+    robot = _machine(sc)
+    robot.liveliness("robot", "1", True, 0.0)
+    p, v = sc.initial_state()
+
+    def state(step: int, unheard: tuple[int, ...]) -> Callable[[float], None]:
+        said = RobotState(step=step, t_s=step * DT, robot=1, p=pack(p[1]), v=pack(v[1]),
+                          unheard=unheard)
+        return lambda now: robot.receive_state(said, now)
+
+    silent_steps = round(SILENT_AFTER_S / DT)
+    statuses = _statuses(robot, sc, range(silent_steps + 8), {
+        0: state(0, ()), 2: state(2, (0,)), 4: state(4, (0,)), 6: state(6, ())})
+    assert [k for k, s in statuses.items() if s == "brake"] == [2, 3, 4, 5], statuses
+    aged = _statuses(_named_once(sc), sc, range(silent_steps + 4))
+    assert [k for k, s in aged.items() if s == "brake"] == list(range(silent_steps + 1)), aged
+
+
+def _named_once(sc: Scenario) -> RobotStep:
+    """Robot 0 with robot 1's state of step 0, which names it, and nothing more of robot 1."""
+    robot = _machine(sc)
+    robot.liveliness("robot", "1", True, 0.0)
+    p, v = sc.initial_state()
+    robot.receive_state(RobotState(step=0, t_s=0.0, robot=1, p=pack(p[1]), v=pack(v[1]),
+                                   unheard=(0,)), 0.0)
+    return robot
 
 
 def test_a_silent_neighbour_costs_a_round_timeout_then_the_deadline_commits() -> None:

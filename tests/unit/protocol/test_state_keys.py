@@ -41,3 +41,22 @@ def test_a_state_key_with_a_malformed_cell_belongs_to_nobody(chunk: str) -> None
     key = f"{keys.robot_state_root(RUN, 4)}/{chunk}"
     assert keys.parse_robot_key(RUN, key) is None
     assert keys.owners_of(RUN, key) == ()
+
+
+@pytest.mark.parametrize("cell", [(0, 0), (3, -2), (-1, 0, 7)])
+def test_a_presence_token_names_its_robot_cell_and_step_and_no_data_subscriber_sees_it(
+        cell: tuple[int, ...]) -> None:
+    key = keys.presence(RUN, 4, cell, 17)
+    assert keys.parse_presence(RUN, key) == (4, cell, 17)
+    assert _matches(keys.all_presence(RUN), key)
+    assert not _matches(f"safeform/v1/{RUN}/**", key)  # a verbatim chunk: tokens only
+    assert not _matches(keys.all_alive(RUN), key)
+    assert keys.owners_of(RUN, key) == ()
+
+
+@pytest.mark.parametrize("key", [
+    "safeform/v1/grid/@near/any/4/17", "safeform/v1/grid/@near/c0_0/04/17",
+    "safeform/v1/grid/@near/c0_0/4/-1", "safeform/v1/grid/@near/c0_0/4",
+    "safeform/v1/other/@near/c0_0/4/17", "safeform/v1/grid/@alive/robot/4"])
+def test_a_malformed_presence_key_is_not_one(key: str) -> None:
+    assert keys.parse_presence(RUN, key) is None
