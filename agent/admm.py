@@ -181,7 +181,9 @@ class _Pair:
     peer_done: bool = False
     committed: bool = False  # frozen at commit: no round is computed after it (the invariant)
     stamps: tuple[int, int] = (-1, -1)  # the steps of the states (lower id first) rows use
-    age_s: float = 0.0  # the age the rows' margins are for (sample bound + states' age)
+    # The age the rows' margins are for: the sample's bound + the older state's own age
+    # (both ends compare it: rows of other ages are other rows).
+    age_s: float = 0.0
     agreed: bool = False  # the other end built the same rows (module docstring)
     disagreed: bool = False  # the other end built other rows, or none: never agrees
     renegotiating: bool = False  # moving to the other end's older states: rounds wait
@@ -362,6 +364,11 @@ class RobotAdmm:
         self._residuals = (0.0, 0.0)
         self._v_self = np.zeros(self.dim)
         self._ages_s = np.zeros(self.n)  # per robot: the age its state's rows are built for
+        # Per robot: how much older than the step its state is, and whether the silence model
+        # moved that state on (``agent.peers``).
+        self._stale_s = np.zeros(self.n)
+        self._modelled = np.zeros(self.n, dtype=bool)
+        self._age_bound_s = 0.0  # the sample's bound: the age every state has at least
         self._nominal_failed = False
         self._holds: Callable[[int], tuple[int, ...]] | None = None
 
@@ -397,6 +404,7 @@ class RobotAdmm:
                    visible: Collection[int] | None = None,
                    stamps: NDArray[np.int64] | None = None,
                    staleness_s: FloatArray | None = None,
+                   modelled: Collection[int] = (),
                    common: PairStates | None = None,
                    nominal_at: tuple[float, FloatArray, FloatArray] | None = None,
                    holds: Callable[[int], tuple[int, ...]] | None = None,
@@ -414,7 +422,10 @@ class RobotAdmm:
         ``visible``: the robots whose states ``p``, ``v`` hold (None: all). ``stamps``: the
         step each state was measured at (None: all of ``step``); ``staleness_s``: how much
         older than the step each state is (s; None: 0), added to ``age_s`` for the rows built
-        from it (``agent.peers``). The coupling is decided here from the states held.
+        from it (``agent.peers``); ``modelled``: the robots whose states the silence model
+        moved on (``Assembled.modelled``), whose staleness is charged to their own bound
+        alone (``protocol.reach.pair_distance_m``'s ``stale_s``; every other state's to the
+        pair's, as its age). The coupling is decided here from the states held.
         ``common(lo, hi, step)``: the pair's states of the latest step both robots' states
         are held at (``PeerStates.common``); a pair's rows are built from them, so both ends
         build the same rows when they hold the same freshest states (None: from ``p``, ``v``).
@@ -474,7 +485,11 @@ class RobotAdmm:
             stamps = np.full(self.n, step, dtype=np.int64)
         if staleness_s is None:
             staleness_s = np.zeros(self.n)
-        self._ages_s = age_s + np.asarray(staleness_s, dtype=np.float64)
+        self._stale_s = np.asarray(staleness_s, dtype=np.float64)
+        self._modelled = np.zeros(self.n, dtype=bool)
+        self._modelled[list(modelled)] = True
+        self._age_bound_s = age_s
+        self._ages_s = age_s + self._stale_s
         self.coupling.update(p)
         coupled = self.coupling.neighbours_of(self.robot)
         away = set(uncooperative) | (set(range(self.n)) - held)
@@ -528,7 +543,7 @@ class RobotAdmm:
         lo, hi = min(self.robot, j), max(self.robot, j)
         pair_p, pair_v = st.p, st.v
         stamps = (int(st.stamps[lo]), int(st.stamps[hi]))
-        age_s = float(max(self._ages_s[lo], self._ages_s[hi]))
+        age_s, stale_s = self._pair_ages(lo, hi)
         if common_step is not None:
             assert st.common is not None
             shared = st.common(lo, hi, st.step, common_step)
@@ -539,13 +554,14 @@ class RobotAdmm:
             pair_p[lo], pair_v[lo], pair_p[hi], pair_v[hi] = p_lo, v_lo, p_hi, v_hi
             stamps = (common_step, common_step)
             age_s = st.age_s + (st.step - common_step) * self.scenario.dt_s
+            stale_s = (0.0, 0.0)
         is_edge = j in self.f_neighbours
         bounds = self.fleet.pair(lo, hi)
         rows = pair_rows(lo, hi, pair_p, pair_v, self.safety, self.gains,
                          st.offsets if is_edge else None,
                          collision=j in st.partners_coupled,
                          disturbance_mps2=self.disturbance_mps2, age_s=age_s,
-                         dt_s=self.scenario.dt_s, pair=bounds)
+                         dt_s=self.scenario.dt_s, pair=bounds, stale_s=stale_s)
         kc = self.kc
         first = self.robot == lo
         sign = 1.0 if first else -1.0
@@ -568,7 +584,8 @@ class RobotAdmm:
         else:
             z0, w0 = split.copy(), np.zeros(len(b))
         return _Pair(j, first, rows, slots, b, z0, w0, split, float(self.fleet.u_max_mps2[j]),
-                     converged=np.zeros(len(rows), dtype=bool), stamps=stamps, age_s=age_s)
+                     converged=np.zeros(len(rows), dtype=bool), stamps=stamps,
+                     age_s=age_s + max(stale_s))
 
     def _load_qps(self) -> None:
         self.local.load_step(self.u_des, self._hard, self._soft, self._local_slots)
@@ -640,10 +657,10 @@ class RobotAdmm:
         candidates = self.within_reach(p, v, ages, [j for j in others if j not in coupled])
         alone: list[LocalRow] = []
         for j in candidates:
-            pair_age_s = float(max(ages[i], ages[j]))
             bounds = self.fleet.pair(i, j)
+            pair_age_s, stale_s = self._pair_ages(i, j)
             d_pair = pair_distance_m(self.safety, v[i] - v[j], pair_age_s, self.scenario.dt_s,
-                                     bounds)
+                                     bounds, stale_s)
             # The other robot may also be pushed by the disturbance: its worst is its own
             # u_max + dist.
             worst_other = bounds.u_max_j_mps2 + self.disturbance_mps2
@@ -660,6 +677,15 @@ class RobotAdmm:
         slots += [SlotRow(r.g, 1.0, r.b) for r in alone]
         slots += [None] * (self.n_obstacles + self.n_noncoop - len(slots))
         return slots
+
+    def _pair_ages(self, i: int, j: int) -> tuple[float, tuple[float, float]]:
+        """The age a pair's rows are built for (the sample's bound + the older ordinary
+        state's staleness) and each end's staleness charged to its own bound (a modelled
+        state's, else 0): ``protocol.reach.pair_distance_m``'s ``age_s`` and ``stale_s``."""
+        stale, modelled = self._stale_s, self._modelled
+        ordinary = [float(stale[r]) for r in (i, j) if not modelled[r]]
+        own = (float(stale[i]) if modelled[i] else 0.0, float(stale[j]) if modelled[j] else 0.0)
+        return self._age_bound_s + max(ordinary, default=0.0), own
 
     def within_reach(self, p: FloatArray, v: FloatArray, ages_s: FloatArray,
                      robots: list[int]) -> list[int]:

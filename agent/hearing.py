@@ -66,7 +66,7 @@ BoolArray = NDArray[np.bool_]
 # factor only trades the cells' size against how often that happens, never safety.
 SPEED_BOUND_FACTOR = 2.0
 # The age of the states a real-time robot's rows may rest on: the sim's age bound (capped at
-# 0.3 s, ``sim.age.AGE_CAP_S``) plus its own state's (``agent.step.OWN_STATE_MAX_AGE_S``).
+# 0.3 s, ``protocol.dynamics.AGE_CAP_S``) plus its own state's (``agent.step.OWN_STATE_MAX_AGE_S``).
 REALTIME_AGE_S = 0.6
 # A receiver's own speed is rounded up to a multiple of ``V / SPEED_STEPS`` before the radii
 # are taken, so its cells change when it crosses a band, not at every step.

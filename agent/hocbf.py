@@ -106,7 +106,8 @@ def formation_row(d: FloatArray, w: FloatArray, delta: FloatArray, delta_d1: Flo
 def pair_rows(i: int, j: int, p: FloatArray, v: FloatArray, safety: Safety, gains: HocbfGains,
               offsets: tuple[FloatArray, FloatArray, FloatArray] | None,
               collision: bool = True, disturbance_mps2: float = 0.0,
-              age_s: float = 0.0, *, dt_s: float, pair: PairBounds) -> list[CouplingRow]:
+              age_s: float = 0.0, *, dt_s: float, pair: PairBounds,
+              stale_s: tuple[float, float] = (0.0, 0.0)) -> list[CouplingRow]:
     """The rows of pair ``(i, j)``, ``i < j``, in canonical order: collision (when the pair is
     coupled), then formation.
 
@@ -116,7 +117,8 @@ def pair_rows(i: int, j: int, p: FloatArray, v: FloatArray, safety: Safety, gain
     ``age_s`` bounds the age of the states (real-time mode): see ``dynamic_margin_m``. Both
     ends must pass the same value (it comes with the tick), or their rows would differ.
     ``dt_s``: the control period, for the sampling margin (``blind_interval_s``). ``pair``:
-    the pair's barrier distance and input bounds (``Fleet.pair(i, j)``).
+    the pair's barrier distance and input bounds (``Fleet.pair(i, j)``). ``stale_s``: how much
+    older than that each robot's state is (``protocol.reach.pair_distance_m``).
     """
     if not i < j:
         raise ValueError(f"pair rows are built lower id first, got ({i}, {j})")
@@ -124,7 +126,8 @@ def pair_rows(i: int, j: int, p: FloatArray, v: FloatArray, safety: Safety, gain
     w = v[i] - v[j]
     rows = []
     if collision:
-        g, b, h = collision_row(d, w, pair_distance_m(safety, w, age_s, dt_s, pair), gains)
+        g, b, h = collision_row(d, w, pair_distance_m(safety, w, age_s, dt_s, pair, stale_s),
+                                gains)
         rows.append(CouplingRow(i, j, "collision", g, b + 2.0 * disturbance_mps2, h))
     if offsets is not None:
         r0, r1, r2 = offsets

@@ -22,12 +22,18 @@ assembles (``PeerStates.assemble``) one state per robot it has heard of, each wi
   after a long silence gets the wide margin of that silence, not the narrow one of a
   braking it was not yet in);
 - a robot whose newest state is older than ``protocol.reach.SILENT_AFTER_S`` (not known to have
-  left: a cut link, not a lost process) is *silent*. The protocol has it brake once it has
-  heard nothing of a robot near it for that long (``agent.step``), so it is planned as moving
-  on at constant velocity for that long and then braking, with the margin of
-  ``protocol.reach.silent_age_s``: bounded, where the straight line's margin grows as
-  ``u_max tau^2 / 2`` and the robots that hold the old state would flee it at full
-  acceleration for as long as the silence lasts.
+  left: a cut link, not a lost process) is *silent*. The protocol has it braking by
+  ``protocol.reach.silent_onset_steps`` after that state at the latest (``agent.step``: the
+  holder cannot hear it, brakes and names it; it brakes when named, or when it cannot hear the
+  holder either), so it is planned as moving on at constant velocity until then and braking
+  after it, with the margin of ``protocol.reach.silent_age_s``: bounded, where the straight
+  line's margin grows as ``u_max tau^2 / 2`` and the robots that hold the old state would
+  flee it at full acceleration for as long as the silence lasts.
+
+The states of silent robots are *modelled* (``Assembled.modelled``): their staleness is
+charged to their own bound alone (``protocol.reach.pair_distance_m``'s ``stale_s``), not to
+the pair's as an age, which would count the other robot's bound over it too; with that, the
+onset the protocol can guarantee is affordable (docs/ARCHITECTURE.md, "One step").
 
 Whom it plans with at all is ``agent.hearing``'s rule (``Hearing.uses``): a robot of the run
 receives the states of the robots near it only (a spatial grid of Zenoh keys), and plans with
@@ -53,7 +59,7 @@ from numpy.typing import NDArray
 from agent.hearing import Hearing
 from protocol.arrays import FloatArray
 from protocol.dynamics import braking_mps2, zoh_step
-from protocol.reach import SILENT_AFTER_S, silent_age_s
+from protocol.reach import SILENT_AFTER_S, silent_age_s, silent_onset_steps
 
 IntArray = NDArray[np.int64]
 # Steps of states kept per robot beyond the agreement lag, for the rows of a pair built from
@@ -73,6 +79,9 @@ class Assembled:
     stamps: IntArray
     staleness_s: FloatArray
     silent: tuple[int, ...] = ()  # robots unheard for longer than SILENT_AFTER_S
+    # Robots whose state the silence model moved on: their staleness is charged to their own
+    # bound alone (``agent.admm``).
+    modelled: tuple[int, ...] = ()
 
     def held(self) -> tuple[int, ...]:
         return tuple(int(j) for j in np.flatnonzero(self.stamps >= 0))
@@ -93,11 +102,12 @@ class PeerStates:
 
     def __init__(self, n_robots: int, dim: int, dt_s: float, kd_per_s: float,
                  u_max_mps2: float | FloatArray, lag_steps: int = 1,
-                 hearing: tuple[Hearing, int] | None = None) -> None:
+                 hearing: tuple[Hearing, int] | None = None, realtime: bool = False) -> None:
         """``u_max_mps2``: every robot's input bound (N,), or one for all. ``hearing``: the
         run's grid and the robot that holds these states (None: it plans with every state
-        it holds)."""
+        it holds). ``realtime``: the run's mode (a silent robot's braking acts later)."""
         self.n = n_robots
+        self.silent_onset_steps = silent_onset_steps(dt_s, realtime)
         self.hearing = hearing
         self.history_steps = lag_steps + HISTORY_MARGIN_STEPS
         self.dim = dim
@@ -164,6 +174,7 @@ class PeerStates:
         staleness = steps_old * self.dt_s
         silent_steps = round(SILENT_AFTER_S / self.dt_s)
         silent: list[int] = []
+        modelled: list[int] = []
         for j in np.flatnonzero(steps_old > 0):
             k = int(steps_old[j])
             u_max = float(self.u_max_mps2[j])
@@ -172,7 +183,8 @@ class PeerStates:
                 unheard_steps = max(int(lost[int(j)]) - int(stamps[j]), 0)
             elif k > silent_steps:
                 silent.append(int(j))
-                unheard_steps = silent_steps
+                modelled.append(int(j))
+                unheard_steps = self.silent_onset_steps
             if unheard_steps is None or k <= unheard_steps:
                 p[j] = p[j] + v[j] * (k * self.dt_s)
                 continue
@@ -187,7 +199,8 @@ class PeerStates:
             unused = ~grid.uses(own, p, v, stamps >= 0)
             p[unused], v[unused], stamps[unused], staleness[unused] = np.nan, np.nan, -1, 0.0
             silent = [j for j in silent if not unused[j]]
-        return Assembled(p, v, stamps, staleness, tuple(silent))
+            modelled = [j for j in modelled if not unused[j]]
+        return Assembled(p, v, stamps, staleness, tuple(silent), tuple(modelled))
 
     def _braked(self, robot: int, unheard_steps: int, p: FloatArray, v: FloatArray,
                 steps: int) -> tuple[FloatArray, FloatArray]:

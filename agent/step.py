@@ -264,7 +264,7 @@ class RobotStep:
         self.peers = PeerStates(scenario.n_robots, scenario.dim, scenario.dt_s,
                                 scenario.nominal.kd_per_s, scenario.fleet().u_max_mps2,
                                 lag_steps=scenario.admm.agreement_lag_steps,
-                                hearing=(self.hearing, robot_id))
+                                hearing=(self.hearing, robot_id), realtime=self.realtime)
         # Per robot: the step of its newest message to this robot, and the steps of this
         # robot's own states it said it holds then (``agent.admm``: rows agreed ahead).
         self._held_by: dict[int, tuple[int, tuple[int, ...]]] = {}
@@ -669,6 +669,7 @@ class RobotStep:
                     uncooperative=uncooperative, u_des=u_des, age_s=tick.age_bound_s,
                     status="brake" if braking else None, visible=held,
                     stamps=states.stamps, staleness_s=states.staleness_s,
+                    modelled=states.modelled,
                     held_by=self._held_by_since(step - self.scenario.admm.agreement_lag_steps))
 
     def _held_by_since(self, step: int) -> dict[int, tuple[int, ...]]:
@@ -769,6 +770,7 @@ class RobotStep:
                uncooperative: list[int], u_des: FloatArray | None, age_s: float,
                status: ControlStatus | None, visible: tuple[int, ...],
                stamps: NDArray[np.int64], staleness_s: FloatArray,
+               modelled: tuple[int, ...] = (),
                held_by: dict[int, tuple[int, ...]] | None = None) -> None:
         self.phase = Phase.ROUNDS
         self._step_status = status
@@ -777,7 +779,8 @@ class RobotStep:
         out = self.machine.begin_step(step, t_s, p, v, uncooperative=uncooperative,
                                       u_des=u_des, age_s=age_s, visible=visible,
                                       stamps=stamps, staleness_s=staleness_s,
-                                      common=self.peers.common, nominal_at=nominal_at,
+                                      modelled=modelled, common=self.peers.common,
+                                      nominal_at=nominal_at,
                                       holds=self.peers.held_steps, held_by=held_by)
         self._arm(_Timer.DEADLINE, now + self.timing.step_deadline_s, step=step)
         self._send(out)
@@ -831,7 +834,8 @@ class RobotStep:
         self._begin(step, step * sc.dt_s, p, v, now, uncooperative=uncooperative,
                     u_des=fallback.braking_nominal(v_own, sc.nominal.kd_per_s) if unheard
                     else None, age_s=last.age_bound_s, status="brake" if unheard else None,
-                    visible=states.held(), stamps=stamps, staleness_s=staleness)
+                    visible=states.held(), stamps=stamps, staleness_s=staleness,
+                    modelled=states.modelled)
         self._arm(_Timer.MISSED_TICK, at + sc.dt_s, step=step + 1)
 
     def _close_pair_with(self, lost: int, now: float) -> None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import Final
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -69,6 +70,12 @@ def disturbance_mps2(seed: int, step: int, n_robots: int, dim: int,
     radius = bound_mps2 * rng.uniform(size=(n_robots, 1)) ** (1.0 / dim)
     out: FloatArray = direction * radius
     return out
+
+
+# The longest the world (the sim; a real robot's low-level watchdog) keeps a robot's last
+# control acting without a newer one before it brakes the robot by ``braking_mps2`` (s):
+# the real-time age cap (``sim.age``). A robot relies on it for a neighbour that hangs.
+AGE_CAP_S: Final = 0.3
 
 
 def braking_mps2(v_mps: ArrayLike, kd_per_s: float, u_max_mps2: float) -> FloatArray:

@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from protocol.arrays import FloatArray
+from protocol.dynamics import AGE_CAP_S
 from protocol.fleet import PairBounds
 from protocol.scenario import Safety
 
@@ -38,13 +39,27 @@ _REACH_SLACK_M = 1e-9
 
 
 # How long a robot's newest state may go unheard by a robot that could reach it (s) before
-# both ends treat the link as cut: the one that hears nothing brakes (``agent.step``), and
-# the one that holds the old state plans with the robot braking after at most this long
-# (``agent.peers``). Ten steps at dt = 50 ms: at 50 % independent loss, once in a thousand
-# pair-steps; long enough that a lost message costs margin, short enough that the margin of
-# a silence stays bounded (unbounded, it grows as u_max tau^2 / 2 and the robots that hold
-# the old state flee it at full acceleration for as long as it lasts).
+# both ends treat the link as cut: the one that hears nothing brakes (``agent.step``) and
+# names the other, which brakes too, and the one that holds the old state plans with the
+# robot braking by ``silent_onset_steps`` (``agent.peers``). Ten steps at dt = 50 ms: at 50 %
+# independent loss, once in a thousand pair-steps; long enough that a lost message costs
+# margin, short enough that the margin of a silence stays bounded (unbounded, it grows as
+# u_max tau^2 / 2 and the robots that hold the old state flee it at full acceleration for as
+# long as it lasts).
 SILENT_AFTER_S = 0.5
+
+
+def silent_onset_steps(dt_s: float, realtime: bool) -> int:
+    """How many steps after its newest state a robot held here may still move unbraked while
+    it stays silent (``agent.step``; ``S = SILENT_AFTER_S / dt``). The holder finds it silent
+    at step ``s + S + 1`` and names it in its state of the step after; the silent robot brakes
+    on that state (a one-way cut) or, hearing the holder no more either, once the holder has
+    been silent to it as long: by step ``s + 2 S + 2`` at the latest, whenever each direction
+    was cut. In real time a control acts up to the age cap after its step, and the world
+    brakes a robot that hung before then within the age cap (``protocol.dynamics.AGE_CAP_S``)."""
+    silent_steps = round(SILENT_AFTER_S / dt_s)
+    held_steps = math.ceil(AGE_CAP_S / dt_s - 1e-9) if realtime else 0
+    return 2 * silent_steps + 2 + held_steps
 
 
 def silent_deviation_m(speed_mps: float, age_s: float, u_max_mps2: float, kd_per_s: float,
@@ -112,12 +127,23 @@ def dynamic_margin_m(relative_speed_mps: float, age_s: float, accel_bound_mps2: 
 
 
 def pair_distance_m(safety: Safety, w: FloatArray, age_s: float, dt_s: float,
-                    pair: PairBounds) -> float:
+                    pair: PairBounds, stale_s: tuple[float, float] = (0.0, 0.0)) -> float:
     """The distance a pair row keeps (m): the pair's barrier distance + the constant allowance
-    + what the pair can close over its blind interval (``blind_interval_s``) at relative speed
-    ``|w|``, each robot within its own bound."""
-    margin = dynamic_margin_m(math.sqrt(float(w @ w)), blind_interval_s(age_s, dt_s),
-                              pair.closing_accel_mps2)
+    + what the pair can close over its blind interval (``blind_interval_s`` of ``age_s``, the
+    age both states share) at relative speed ``|w|``, each robot within its own bound, + what
+    each state older than that (``stale_s``: robot ``i``'s and ``j``'s extra age) may be off.
+
+    A state ``tau`` older than the other's was moved on at constant velocity
+    (``agent.peers``), so only that robot's own acceleration, within its own bound ``u``, makes
+    it wrong: its position by up to ``u tau^2 / 2`` and its velocity by up to ``u tau``, which
+    the blind interval ``T`` turns into ``u tau T`` more. Charging the extra age to both robots'
+    bounds and to the whole blind interval instead (the age in ``dynamic_margin_m``) counts
+    ``|w| tau + u_other (tau T + tau^2 / 2)`` too much."""
+    blind_s = blind_interval_s(age_s, dt_s)
+    margin = dynamic_margin_m(math.sqrt(float(w @ w)), blind_s, pair.closing_accel_mps2)
+    for tau_s, u_mps2 in zip(stale_s, (pair.u_max_i_mps2, pair.u_max_j_mps2), strict=True):
+        if tau_s > 0.0:
+            margin += u_mps2 * tau_s * (0.5 * tau_s + blind_s)
     return pair.barrier_m + safety.sampling_margin_m + margin
 
 

@@ -37,7 +37,8 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Final
 
-AGE_CAP_S: Final = 0.3
+from protocol.dynamics import AGE_CAP_S
+
 WINDOW_S: Final = 2.0
 HEADROOM: Final = 0.1  # of dt: a few ms of scheduling jitter at dt = 50 ms
 _EPS: Final = 1e-9  # float slack when comparing multiples of dt

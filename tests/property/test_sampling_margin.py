@@ -118,3 +118,51 @@ def test_the_continuous_distance_never_goes_below_d_min(dt_s: float, fraction: f
             break  # the filter has stopped the pair: nothing closes any more
     assert worst >= D_MIN_M - 1e-9, (
         f"dt {dt_s:.3f} s: the distance went {D_MIN_M - worst:.4f} m below d_min")
+
+
+@settings(max_examples=300, deadline=None)
+@given(stale_steps=st.integers(1, 20), blind_steps=st.integers(1, 8),
+       u=st.tuples(st.floats(0.5, 4.0), st.floats(0.5, 4.0)),
+       d=st.lists(st.floats(-3, 3), min_size=2, max_size=2),
+       w=st.lists(st.floats(-4, 4), min_size=2, max_size=2),
+       controls=st.lists(st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1),
+                                   st.floats(-1, 1)), min_size=28, max_size=28),
+       bang=st.booleans(), head_on=st.booleans())
+def test_a_stale_state_costs_its_own_robot_s_bound_over_its_extra_age(
+        stale_steps: int, blind_steps: int, u: tuple[float, float], d: list[float],
+        w: list[float], controls: list[tuple[float, float, float, float]],
+        bang: bool, head_on: bool) -> None:
+    """``pair_distance_m``'s ``stale_s``: robot j's state is ``tau`` older than robot i's and
+    was moved on at constant velocity. Whatever j did over ``tau`` within its own bound, and
+    both over the blind interval ``T`` within theirs, the pair's separation never falls below
+    the predicted one by more than the margin beyond the barrier and the allowance (head on,
+    at both bounds, it falls by all of it: a smaller stale term fails here)."""
+    dt = 0.05
+    tau, blind = stale_steps * dt, blind_steps * dt
+    pair = PairBounds(barrier_m=D_MIN_M, u_max_i_mps2=u[0], u_max_j_mps2=u[1])
+    safety = Safety(d_min_m=D_MIN_M, u_max_mps2=max(u), sampling_margin_m=0.0)
+    d_pred, w_pred = np.array(d), np.array(w)  # i - j, j's state moved on over tau
+    margin = pair_distance_m(safety, w_pred, blind - dt, dt, pair, (0.0, tau)) - D_MIN_M
+
+    toward_j = -d_pred / max(float(np.linalg.norm(d_pred)), 1e-9)
+
+    def accel(k: int, who: int) -> FloatArray:
+        if head_on:  # the worst case: both at their bounds, closing along the line
+            return (toward_j if who == 0 else -toward_j) * u[who]
+        a = np.array(controls[k][2 * who:2 * who + 2])
+        n = float(np.linalg.norm(a))
+        if n > 1.0 or (bang and n > 0.0):
+            a = a / n
+        return a * u[who]
+
+    # j's truth over tau: d_true = d_pred minus j's deviation from its straight line.
+    p_j, v_j = np.zeros((1, 2)), np.zeros((1, 2))  # deviation of j from its prediction
+    for k in range(stale_steps):
+        p_j, v_j = zoh_step(p_j, v_j, accel(k, 1)[None], dt)
+    d_true, w_true = d_pred - p_j[0], w_pred - v_j[0]
+    floor = float(np.linalg.norm(d_pred)) - margin
+    for k in range(blind_steps):
+        a_rel = accel(stale_steps + k, 0) - accel(stale_steps + k, 1)
+        assert segment_min_distance_m(d_true, w_true, a_rel, dt) >= floor - 1e-9
+        d_true = d_true + w_true * dt + 0.5 * a_rel * dt * dt
+        w_true = w_true + a_rel * dt

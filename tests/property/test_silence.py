@@ -17,10 +17,11 @@ from hypothesis import strategies as st
 from agent.peers import Assembled, PeerStates, brake_propagate
 from protocol.arrays import FloatArray
 from protocol.dynamics import braking_mps2, zoh_step
-from protocol.reach import SILENT_AFTER_S, silent_age_s, silent_deviation_m
+from protocol.reach import SILENT_AFTER_S, silent_age_s, silent_deviation_m, silent_onset_steps
 
 DT = 0.05
 SILENT_STEPS = round(SILENT_AFTER_S / DT)
+ONSET_STEPS = silent_onset_steps(DT, realtime=False)  # the latest a silent robot brakes
 HORIZON_STEPS = 100  # 5 s: past the saturated phase of most draws
 _SETTINGS = settings(max_examples=120, deadline=None,
                      suppress_health_check=[HealthCheck.too_slow])
@@ -57,20 +58,21 @@ def _worst_cases(v0: FloatArray, u_max: float, kd: float, onset: int,
 
 @_SETTINGS
 @given(vx=_speed, vy=_unit, u_max=st.floats(0.5, 4.0), kd=st.floats(0.5, 6.0),
-       onset=st.integers(0, SILENT_STEPS),
-       controls=st.lists(st.tuples(_unit, _unit), min_size=SILENT_STEPS,
-                         max_size=SILENT_STEPS),
+       onset=st.integers(0, ONSET_STEPS),
+       controls=st.lists(st.tuples(_unit, _unit), min_size=ONSET_STEPS,
+                         max_size=ONSET_STEPS),
        bang=st.booleans())
 def test_a_silent_robot_stays_within_the_bound_of_its_prediction(
         vx: float, vy: float, u_max: float, kd: float, onset: int,
         controls: list[tuple[float, float]], bang: bool) -> None:
-    """Any controls within ``u_max`` until an onset at most ``SILENT_AFTER_S`` after the
-    state, the braking law after it: at every step the robot is within ``silent_deviation_m``
-    of where ``PeerStates`` predicts it."""
+    """Any controls within ``u_max`` until an onset no later than the protocol has a silent
+    robot braking by (``protocol.reach.silent_onset_steps``), the braking law after it: at
+    every step the robot is within ``silent_deviation_m`` for that onset of where
+    ``PeerStates`` predicts it."""
     v0 = np.array([vx, vy])
     speed0 = float(np.linalg.norm(v0))
     for k, deviation, predicted in _worst_cases(v0, u_max, kd, onset, controls, bang):
-        bound = silent_deviation_m(speed0, k * DT, u_max, kd)
+        bound = silent_deviation_m(speed0, k * DT, u_max, kd, ONSET_STEPS * DT)
         assert deviation <= bound + 1e-9, (k, deviation, bound)
         if k > SILENT_STEPS:
             assert predicted.silent == (1,)
@@ -115,13 +117,14 @@ def test_the_margin_of_a_silence_is_continuous_and_bounded(speed: float, u_max: 
 
 
 def test_the_prediction_of_a_silent_robot_brakes_after_the_silence() -> None:
-    """Moved on at constant velocity for ``SILENT_AFTER_S``, then by the braking law: it comes
-    to rest, where the straight line would carry it away for as long as the silence lasts."""
+    """Moved on at constant velocity until the protocol has it braking at the latest, then by
+    the braking law: it comes to rest, where the straight line would carry it away for as long
+    as the silence lasts."""
     p0, v0 = np.array([1.0, -2.0]), np.array([1.5, 0.5])
     peers = PeerStates(2, 2, DT, kd_per_s=2.8, u_max_mps2=2.0)
     peers.store(1, 0, p0, v0)
     late = peers.assemble(400)
-    expected = brake_propagate(p0 + v0 * SILENT_AFTER_S, v0, 400 - SILENT_STEPS, DT, 2.8, 2.0)
+    expected = brake_propagate(p0 + v0 * ONSET_STEPS * DT, v0, 400 - ONSET_STEPS, DT, 2.8, 2.0)
     np.testing.assert_allclose(late.p[1], expected[0])
     np.testing.assert_allclose(late.v[1], expected[1])
     assert float(np.linalg.norm(late.v[1])) < 1e-6
@@ -132,3 +135,10 @@ def test_the_prediction_of_a_silent_robot_brakes_after_the_silence() -> None:
 def test_the_architecture_states_the_silence_the_code_has() -> None:
     text = (Path(__file__).parents[2] / "docs" / "ARCHITECTURE.md").read_text()
     assert f"`protocol.reach.SILENT_AFTER_S` ({SILENT_AFTER_S:g} s)" in text
+
+
+def test_the_architecture_states_the_onset_the_code_has() -> None:
+    text = (Path(__file__).parents[2] / "docs" / "ARCHITECTURE.md").read_text()
+    assert silent_onset_steps(DT, realtime=False) == 2 * SILENT_STEPS + 2
+    assert "`2 S + 2` steps after" in text
+    assert silent_onset_steps(DT, realtime=True) > ONSET_STEPS  # the age cap on top

@@ -11,10 +11,10 @@ import numpy as np
 from agent import hearing
 from agent.peers import PeerStates
 from agent.step import OWN_STATE_MAX_AGE_S
+from protocol.dynamics import AGE_CAP_S
 from protocol.scenario import load_scenario
 from protocol.scenario_catalog import shipped_path
 from protocol.scenario_toml import revised
-from sim.age import AGE_CAP_S
 
 ARCHITECTURE = (Path(__file__).resolve().parents[3] / "docs" / "ARCHITECTURE.md").read_text()
 

@@ -7,10 +7,11 @@ import math
 import numpy as np
 import pytest
 
+from protocol.dynamics import AGE_CAP_S
 from protocol.fleet import PairBounds
 from protocol.reach import dynamic_margin_m, pair_distance_m
 from protocol.scenario import Safety
-from sim.age import AGE_CAP_S, AgeBound, latch_age_s, steps_old
+from sim.age import AgeBound, latch_age_s, steps_old
 
 DT = 0.05
 
