@@ -29,7 +29,10 @@ from tests.integration.harness import SCENARIOS, Launcher, assert_reproduces_ref
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
 
 RUN_TIMEOUT_S = 150.0
-CUT_S = 3.0
+# goal_swap_8 (the one scenario on CUT_S) travels freely, one round a step, until rows bind
+# from step 50, then takes 30 rounds a step: 55 steps hold 5 binding ones (3 s held 10, twice
+# the 30-round steps).
+CUT_S = 2.75
 # corridor, moving_obstacle, formation_3d and disturbed_morph travel freely through their first
 # 60 steps (the in-memory reference: no committed control differs from its nominal one, one
 # ADMM round a step, no collision row): what a 3 s cut of them puts on the wire (obstacle rows
@@ -44,15 +47,18 @@ MIN_COUPLING_CHANGES = 3
 CUTS = {"random_start_proximity": PROXIMITY_CUT_S,
         **dict.fromkeys(("corridor", "moving_obstacle", "formation_3d", "disturbed_morph"),
                         FREE_TRAVEL_CUT_S)}
-# goal_swap_mixed's pairs of different robots bind from step 31 (the carriers close in first):
-# 50 steps hold 20 binding ones.
-MIXED_CUT_S = 2.5
+# goal_swap_mixed's pairs of different robots bind from step 31 (the carriers close in first),
+# its rounds run to their budget of 30 from step 18: 40 steps hold 9 binding ones (50 held 19,
+# each of the ten more a 30-round step).
+MIXED_CUT_S = 2.0
 # moving_field_sensed: robots that sense their obstacles (two discs within range from step 0)
-# and a sensor link that carries what each robot's sensor detects.
+# and a sensor link that carries what each robot's sensor detects (its in-memory oracle's cut,
+# tests/unit/coordinator/reference/test_sensed_scenarios.py, has these 50 steps).
+SENSED_CUT_S = 2.5
 # mixed_morph_sensed: a mixed formation that first senses its obstacle at step 60 (one scout)
 # and whose committed controls leave their nominal from step 121: 130 steps hold both.
 LATE_SIGHTING_CUT_S = 6.5
-CUTS = {**CUTS, "goal_swap_mixed": MIXED_CUT_S, "moving_field_sensed": MIXED_CUT_S,
+CUTS = {**CUTS, "goal_swap_mixed": MIXED_CUT_S, "moving_field_sensed": SENSED_CUT_S,
         "mixed_morph_sensed": LATE_SIGHTING_CUT_S}
 # Polygon obstacles (corridor), a moving disc, proximity coupling from random starts, 3D with a
 # sphere, individual goals, a disturbance, a fleet of robots that differ. obstacle_field
