@@ -9,7 +9,7 @@ messages, example 1's holds every one, and every run's trajectory is the in-memo
 reference's (of the same cut) to 1e-9 at every tick, so the processes compute what the
 reference does (recording the ADMM traffic included); the reference itself reaches every
 paper goal (tests/unit/coordinator/reference/test_paper_scenarios.py).
-Example 3 with its morph moved to 0.5 s and cut 0.4 s later (the four steps where rows bind
+Example 3 with its morph moved to 0.25 s and cut 0.4 s later (the four steps where rows bind
 and three more, as the cut of the file at 3.4 s had them) runs with 20% drops and 10 ms
 latency on the ADMM links, and a run is interrupted with SIGINT.
 """
@@ -53,10 +53,12 @@ CUT_S = 4.0  # the other paper scenarios: their first 4 s (80 steps)
 RECORDS_ADMM = "paper_ex1_rigid"
 # With 20% drops a step takes ~0.6 s (round timeouts; up to the 1 s deadline where rows bind).
 # Example 3's first collision rows bind from one step after its morph starts (at 3 s: steps
-# 61-64), so the faulty run moves the morph to 0.5 s (the formation already under way) and
-# stops 0.4 s later, with the same binding steps (11-14) and three more: 18 steps, not 68.
-FAULTY_MORPH_START_S = 0.5
-FAULTY_DURATION_S = 0.9
+# 61-64), so the faulty run moves the morph to 0.25 s (the formation already under way, five
+# steps from rest) and stops 0.4 s later, with the same binding steps (6-9 in the lock-step
+# reference) and three more: 13 steps, not 68 (nor the 18 of a morph from 0.5 s, whose five
+# more steps of plain travel each waited out their round timeouts too).
+FAULTY_MORPH_START_S = 0.25
+FAULTY_DURATION_S = 0.65
 
 
 @pytest_asyncio.fixture(loop_scope="module", scope="module")
