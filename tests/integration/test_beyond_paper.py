@@ -41,8 +41,9 @@ CUT_S = 2.75
 FREE_TRAVEL_CUT_S = 1.0
 # random_start_proximity's eight robots gather from random places with rows binding at every
 # step (30 ADMM rounds each): its 3 s cut cost twice the others. The coupling changes at steps
-# 3, 25, 30, 34 and 44 (agent.coupling on the reference's states); 35 steps hold four of those.
-PROXIMITY_CUT_S = 1.75
+# 3, 25, 30, 34 and 44 (agent.coupling on the reference's states); 32 steps hold the three
+# the test asks for (35 held four: three more 30-round steps for one more change).
+PROXIMITY_CUT_S = 1.6
 MIN_COUPLING_CHANGES = 3
 CUTS = {"random_start_proximity": PROXIMITY_CUT_S,
         **dict.fromkeys(("corridor", "moving_obstacle", "formation_3d", "disturbed_morph"),
@@ -56,8 +57,9 @@ MIXED_CUT_S = 2.0
 # tests/unit/coordinator/reference/test_sensed_scenarios.py, has these 50 steps).
 SENSED_CUT_S = 2.5
 # mixed_morph_sensed: a mixed formation that first senses its obstacle at step 60 (one scout)
-# and whose committed controls leave their nominal from step 121: 130 steps hold both.
-LATE_SIGHTING_CUT_S = 6.5
+# and whose committed controls leave their nominal from step 121 (one ADMM round a step
+# before, up to 30 from there): 125 steps hold both, four steps off the nominal.
+LATE_SIGHTING_CUT_S = 6.25
 CUTS = {**CUTS, "goal_swap_mixed": MIXED_CUT_S, "moving_field_sensed": SENSED_CUT_S,
         "mixed_morph_sensed": LATE_SIGHTING_CUT_S}
 # Polygon obstacles (corridor), a moving disc, proximity coupling from random starts, 3D with a
