@@ -32,7 +32,9 @@ from tests.integration.harness import SCENARIOS, Launcher
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
 
-DURATION_S = 3.0
+# Example 1 cut to 30 steps: about 15 scene and 15 metrics messages at the default 10 Hz of
+# sim time, every one compared with the record's (a 3 s cut, twice the messages and steps).
+DURATION_S = 1.5
 CONNECT_TIMEOUT_S = 60.0
 RUN_TIMEOUT_S = 120.0
 
