@@ -1,10 +1,12 @@
-"""Suite-wide collection: the unit tests first, then the property tests, then the integration
-tests (real processes over Zenoh).
+"""Suite-wide collection: two workers (pyproject's ``addopts``: ``-n 2 --dist loadgroup``),
+each module's tests on one worker and every integration test (real processes over Zenoh) on
+the same one, so no two runs of real processes share the cores at once.
 
-The cheap tests fail first, and the in-memory references the unit tests compute (the
-full-length runs of the scenario files, ``tests.support.reference_run``) are there when an
-integration test compares a distributed short cut of the same file with its reference: it
-takes their first steps instead of running the cut again.
+Within a worker the unit tests come first, then the property tests, then the integration
+tests, so the cheap tests fail first; an in-memory reference a worker computed (the
+full-length runs of the scenario files, ``tests.support.reference_run``) serves an
+integration test on that worker that compares a distributed short cut of the same file with
+its reference: it takes their first steps instead of running the cut again.
 """
 
 from __future__ import annotations
@@ -42,3 +44,10 @@ def _rank(item: pytest.Item) -> int:
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     # A stable sort: every module's tests stay together and in their order.
     items.sort(key=_rank)
+    # With two workers (pyproject's addopts, ``--dist loadgroup``) a module's tests run on
+    # one worker, so its module fixtures are built once, and every integration test on the
+    # same worker, so no two runs of real processes share the cores at once.
+    for item in items:
+        group = "integration" if _rank(item) == ORDER.index("integration") else \
+            item.nodeid.split("::")[0]
+        item.add_marker(pytest.mark.xdist_group(group))
