@@ -194,18 +194,12 @@ class Hearing:
         speed = math.sqrt(sum(float(x) * float(x) for x in v))
         return cells_near(self.cell_of(p), self.subscribe_m(speed), self.cell_m)
 
-    def presence_near(self, p: Iterable[float], cell: Cell) -> bool:
-        """Whether a robot whose presence token (``PresenceToken``) is in ``cell`` is near
-        one at ``p``: ``cell`` is among the cells a robot at the speed bound subscribes to
-        around its own. The test is the same from either end (the gap between two cells is),
-        so two robots that cannot hear each other both count the other near."""
-        if math.isinf(self.cell_m):
-            return True
-        radius_cells = self.subscribe_m(self.speed_bound_mps) / self.cell_m
-        return cell_gap_cells(self.cell_of(p), cell) <= radius_cells * (1.0 + _SLACK)
-
     def hears(self, p: Iterable[float], v: Iterable[float], cell: Cell) -> bool:
-        """Whether ``cell`` is among ``wanted(p, v)`` (without building them all)."""
+        """Whether ``cell`` is among ``wanted(p, v)`` (without building them all): whether a
+        robot there would be heard. A robot whose presence token (``PresenceToken``) is in
+        such a cell and that does not come cannot be heard (``agent.step``); one in a cell
+        farther off is not expected to be, the grid's argument (module docstring) covers it.
+        Of two robots, the faster subscribes farther and so counts the other near first."""
         speed = math.sqrt(sum(float(x) * float(x) for x in v))
         if math.isinf(self.cell_m):
             return True

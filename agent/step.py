@@ -67,12 +67,12 @@ Unheard robots. On every sample the robot holds a presence token for the grid ce
 (``agent.hearing.PresenceToken``, an output the shell declares as a Zenoh liveliness token,
 the old one undeclared after it), and it watches everyone's (``presence``). A robot it cannot
 hear makes it brake (status ``brake``): a silent one (``agent.peers``) near enough for a row to
-bind, or one whose token is near it (``Hearing.presence_near``) and of which no state came for
-longer than ``SILENT_AFTER_S``, counted from the later of its newest state and the step its
-token came near (the step its robot moved there, or this robot's own move). Those robots are
-named in its next state (``RobotState.unheard``); a robot named so by the newest state it
-holds of another, at most ``SILENT_AFTER_S`` old, brakes too (a one-way cut: it hears them,
-they do not hear it).
+bind, or one whose token is in a cell it subscribes to (``Hearing.hears``) and of which no
+state came for longer than ``SILENT_AFTER_S``, counted from the later of its newest state and
+the step its token came near (the step its robot moved there, or this robot's own move). Those
+robots are named in its next state (``RobotState.unheard``); a robot named so by the newest
+state it holds of another, at most ``SILENT_AFTER_S`` old, brakes too (a one-way cut: it hears
+them, they do not hear it).
 
 Lost sim. When the sim's token goes away, or no tick came for ``sim_silence_s``, the robot
 enters ``WAITING``: it drops the step in progress, starts a fresh ADMM machine (nothing of the
@@ -648,7 +648,7 @@ class RobotStep:
         # A robot of the run it has never heard of could be anywhere, and no row of either
         # end keeps that pair: brake until it is heard (at the start, after a lost sim).
         states = self.peers.assemble(step, self._lost_braked_from)
-        unheard = self._cannot_hear(step, states, tick.positions()[self.robot],
+        unheard = self._cannot_hear(step, states, tick.positions()[self.robot], v_self,
                                     tick.age_bound_s)
         braking = self.rest_brake.step(v_self) | bool(self._never_heard(step)) \
             | bool(unheard) | bool(self._named(step))
@@ -714,14 +714,14 @@ class RobotStep:
         return self.machine.within_reach(p, v, ages_s, list(states.silent))
 
     def _cannot_hear(self, step: int, states: Assembled, p_own: FloatArray,
-                     age_bound_s: float, p: FloatArray | None = None,
+                     v_own: FloatArray, age_bound_s: float, p: FloatArray | None = None,
                      v: FloatArray | None = None) -> tuple[int, ...]:
         """The robots this robot brakes for because it cannot hear them: the silent ones a
         row could bind for and the ones present near it unheard; remembered, and named in
         its next state. ``p``, ``v``: the states planned with (default ``states``')."""
         silent = self._silent_near(states.p if p is None else p, states.v if v is None else v,
                                    states, age_bound_s)
-        self._unheard = tuple(sorted(set(silent) | set(self._unheard_near(step, p_own))))
+        self._unheard = tuple(sorted(set(silent) | set(self._unheard_near(step, p_own, v_own))))
         return self._unheard
 
     def _named(self, step: int) -> list[int]:
@@ -732,16 +732,17 @@ class RobotStep:
         return [j for j, (said_step, named) in sorted(self._named_by.items())
                 if named and step - said_step <= silent_steps and j not in self.lost_robots]
 
-    def _unheard_near(self, step: int, p_own: FloatArray) -> list[int]:
-        """The robots whose presence token is near this robot (``Hearing.presence_near``)
-        of which no state came for longer than ``protocol.reach.SILENT_AFTER_S``, counted from
-        the later of their newest state and the step their token came near. While there is
-        one, this robot brakes (module docstring, "Unheard robots")."""
+    def _unheard_near(self, step: int, p_own: FloatArray, v_own: FloatArray) -> list[int]:
+        """The robots whose presence token is in a cell this robot subscribes to
+        (``Hearing.hears`` at its sample's ``p_own``, ``v_own``) of which no state came for
+        longer than ``protocol.reach.SILENT_AFTER_S``, counted from the later of their newest
+        state and the step their token came near. While there is one, this robot brakes
+        (module docstring, "Unheard robots")."""
         silent_steps = round(SILENT_AFTER_S / self.scenario.dt_s)
         unheard: list[int] = []
         for j in sorted(self._presence):
             near = [since for cell, since in self._presence[j]
-                    if self.hearing.presence_near(p_own, cell)]
+                    if self.hearing.hears(p_own, v_own, cell)]
             if not near or j in self.lost_robots:
                 self._near_from.pop(j, None)
                 continue
@@ -829,7 +830,7 @@ class RobotStep:
         uncooperative = sorted(self.lost_robots)
         if uncooperative:
             self._send(fallback.withdrawal(self.robot, step, uncooperative))
-        unheard = bool(self._cannot_hear(step, states, p_own, last.age_bound_s, p, v)) \
+        unheard = bool(self._cannot_hear(step, states, p_own, v_own, last.age_bound_s, p, v)) \
             | bool(self._never_heard(step)) | bool(self._named(step))
         self._begin(step, step * sc.dt_s, p, v, now, uncooperative=uncooperative,
                     u_des=fallback.braking_nominal(v_own, sc.nominal.kd_per_s) if unheard

@@ -266,3 +266,21 @@ def cut_link_duel(links: list[dict[str, Any]], duration_s: float = 10.0) -> Scen
     data["coupling"] = {"radius_m": 2.5, "hysteresis_m": 0.5, "max_neighbours": 6}
     data["network"] = {"links": links}
     return parse_scenario(data)
+
+
+def pair_beyond_subscriptions(duration_s: float = 1.5) -> Scenario:
+    """Two robots at rest, no formation, on a grid (a coupling radius): robot 1 two and a half
+    cells from robot 0 along y, in a cell a robot at rest does not subscribe to but one at the
+    speed bound does (``agent.hearing.Hearing.hears``). Neither hears the other, by design."""
+    from agent.hearing import Hearing
+
+    def pair(y_m: float) -> Scenario:
+        centre = [1.0, (1.0 + y_m) / 2]  # the formation's centre stays where it starts
+        return make_scenario(2, 2, np.array([[1.0, 1.0], [1.0, y_m]]), mode="lockstep",
+                             duration_s=duration_s, **{"coupling.radius_m": 2.5,
+                                                       "formation.edges": [],
+                                                       "formation.trajectory.start_m": centre,
+                                                       "formation.trajectory.goal_m": centre})
+
+    cell_m = Hearing.for_scenario(pair(100.0)).cell_m
+    return pair(1.0 + 2.5 * cell_m)

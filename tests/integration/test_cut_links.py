@@ -4,7 +4,11 @@ lock-step. Neither robot ever gets a message of the other; each learns that the 
 near only from its presence token (a Zenoh liveliness token, ``agent.hearing.PresenceToken``)
 and brakes once it has gone unheard for ``protocol.reach.SILENT_AFTER_S``. The run must
 reproduce the in-memory reference, in which both brake from then on: a robot that missed the
-tokens would not."""
+tokens would not. And two robots too far apart to hear each other, by design, on no fault
+at all: a token is a reason to brake only in a cell its robot subscribes to, where it would be
+heard (a robot at rest counted tokens within what one at the speed bound subscribes to, never
+heard them, and braked for good, while the in-memory reference, which delivers every state to
+every robot, did not)."""
 
 from __future__ import annotations
 
@@ -16,7 +20,7 @@ from coordinator.reference.inmemory import run_inmemory
 from protocol.reach import SILENT_AFTER_S
 from protocol.scenario_toml import write_scenario
 from tests.integration.harness import Launcher, assert_reproduces_reference
-from tests.support import cut_link_duel
+from tests.support import cut_link_duel, pair_beyond_subscriptions
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
 
@@ -40,6 +44,21 @@ async def test_robots_cut_off_from_each_other_brake_on_each_others_tokens(
     assert code == 0, f"exit {code}\n{coord.output}"
     summary = coord.summary()
     assert summary["exit"] == "completed" and summary["collisions"] == 0
+    run = load_run(coord.out_dir)
+    assert run.complete and bool(run.tick_received.all())
+    assert_reproduces_reference(run, rounds=False)
+
+
+async def test_robots_too_far_apart_to_hear_each_other_do_not_brake(
+        module_launcher: Launcher) -> None:
+    scenario = pair_beyond_subscriptions(duration_s=CUT_S)
+    reference = run_inmemory(scenario)
+    assert (np.asarray(reference.status) == "ok").all()
+    path = write_scenario(scenario, module_launcher.base_dir / "apart.toml")
+    code, coord = await module_launcher.run("apart", str(path), "--no-report",
+                                            timeout_s=RUN_TIMEOUT_S)
+    assert code == 0, f"exit {code}\n{coord.output}"
+    assert coord.summary()["braked_robot_steps"] == 0
     run = load_run(coord.out_dir)
     assert run.complete and bool(run.tick_received.all())
     assert_reproduces_reference(run, rounds=False)

@@ -209,16 +209,22 @@ def _statuses(robot: RobotStep, sc: Scenario, steps: range,
     return statuses
 
 
-@pytest.mark.parametrize("cell, brakes", [((0, 0), True), ((20, 0), False)],
-                         ids=["near", "far"])
+@pytest.mark.parametrize("cell, brakes", [((0, 0), True), ((2, 0), False), ((20, 0), False)],
+                         ids=["near", "beyond-its-subscriptions", "far"])
 def test_a_robot_present_near_that_it_cannot_hear_makes_it_brake(cell: tuple[int, int],
                                                                  brakes: bool) -> None:
     """Robot 1 holds a presence token in ``cell`` from step 0 and none of its states ever
     comes (a link cut from the start; robot 1 starts far away, so robot 0 does not wait for
     it). Robot 0 plans on for ``SILENT_AFTER_S``, then brakes while the token is in a cell it
-    hears, and stops braking once the token goes; a token far away changes nothing."""
+    subscribes to, and stops braking once the token goes. A token elsewhere changes nothing:
+    far away, or two cells off, within what a robot at the speed bound subscribes to but not
+    robot 0 at rest, which would never hear a robot there, cut or not (it braked for good
+    when tokens were near within the speed bound's cells)."""
     sc = _far_pair()
     assert robot_hears(sc, cell) is brakes
+    hearing = Hearing.for_scenario(sc)
+    at_speed_bound = (hearing.speed_bound_mps, 0.0)
+    assert hearing.hears(sc.initial_state()[0][0], at_speed_bound, cell) is (cell != (20, 0))
     robot = _machine(sc)
     robot.liveliness("robot", "1", True, 0.0)
     silent_steps = round(SILENT_AFTER_S / DT)
@@ -242,8 +248,8 @@ def _far_pair() -> Scenario:
 
 
 def robot_hears(sc: Scenario, cell: tuple[int, int]) -> bool:
-    p0, _ = sc.initial_state()
-    return Hearing.for_scenario(sc).presence_near(p0[0], cell)
+    p0, v0 = sc.initial_state()
+    return Hearing.for_scenario(sc).hears(p0[0], v0[0], cell)
 
 
 def test_a_robot_heard_again_is_no_reason_to_brake() -> None:
