@@ -171,19 +171,8 @@ def test_a_robot_silent_for_long_makes_its_neighbourhood_brake(gap_m: float,
     robot = _machine(sc)
     robot.liveliness("robot", "1", True, 0.0)
     silent_steps = round(SILENT_AFTER_S / DT)
-    statuses: dict[int, str] = {}
-    now = 0.0
-    for k in range(silent_steps + 3):
-        robot.receive_tick(_sample(sc, 0, k), now)
-        if k == 0:
-            robot.receive_state(_state(sc, 1, 0), now)
-        while not (controls := _of(robot.take_outputs(), Control)):
-            due = robot.get_timer()
-            assert due is not None
-            now = max(now, due)
-            robot.handle_timer(now)
-        statuses[k] = controls[0].status
-        now += DT
+    statuses = _statuses(robot, sc, range(silent_steps + 3),
+                         {0: lambda now: robot.receive_state(_state(sc, 1, 0), now)})
     assert all(statuses[k] != "brake" for k in range(1, silent_steps + 1)), statuses
     late = [statuses[k] for k in range(silent_steps + 1, silent_steps + 3)]
     assert all((status == "brake") is brakes for status in late), statuses
