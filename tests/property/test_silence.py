@@ -7,6 +7,7 @@ bound; and the bound stops growing, so a silence costs a bounded margin."""
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -16,7 +17,7 @@ from hypothesis import strategies as st
 
 from agent.peers import Assembled, PeerStates, brake_propagate
 from protocol.arrays import FloatArray
-from protocol.dynamics import braking_mps2, zoh_step
+from protocol.dynamics import AGE_CAP_S, braking_mps2, zoh_step
 from protocol.reach import SILENT_AFTER_S, silent_age_s, silent_deviation_m, silent_onset_steps
 
 DT = 0.05
@@ -79,6 +80,51 @@ def test_a_silent_robot_stays_within_the_bound_of_its_prediction(
             # The row's margin covers the deviation: its u tau^2 / 2 term alone does.
             tau = predicted.staleness_s[1]
             assert 0.5 * u_max * tau * tau >= bound - 1e-9
+
+
+REALTIME_ONSET_STEPS = silent_onset_steps(DT, realtime=True)
+AGE_CAP_STEPS = math.ceil(AGE_CAP_S / DT - 1e-9)
+
+
+@_SETTINGS
+@given(vx=_speed, vy=_unit, u_max=st.floats(0.5, 4.0), kd=st.floats(0.5, 6.0),
+       onset=st.integers(0, REALTIME_ONSET_STEPS), hangs_after=st.integers(0, 60),
+       held_steps=st.integers(0, AGE_CAP_STEPS),
+       controls=st.lists(st.tuples(_unit, _unit), min_size=REALTIME_ONSET_STEPS,
+                         max_size=REALTIME_ONSET_STEPS),
+       bang=st.booleans())
+def test_a_silent_robot_that_hangs_while_braking_stays_within_the_bound(
+        vx: float, vy: float, u_max: float, kd: float, onset: int, hangs_after: int,
+        held_steps: int, controls: list[tuple[float, float]], bang: bool) -> None:
+    """Real time: any controls until the real-time onset, then the braking law, except that
+    the robot hangs ``hangs_after`` steps into its braking and the world holds its last
+    braking control for up to the age cap before it brakes the robot itself (a constant
+    deceleration, not the law). It stays within ``silent_deviation_m`` of the prediction.
+    With the hold lifted to 30 steps the bound fails (a held deceleration turns a robot
+    round): the age cap is what makes it hold."""
+    peers = PeerStates(2, 2, DT, kd_per_s=kd, u_max_mps2=u_max, realtime=True)
+    v0 = np.array([vx, vy])
+    speed0 = float(np.linalg.norm(v0))
+    peers.store(1, 0, np.zeros(2), v0)
+    p, v = np.zeros((1, 2)), v0[None]
+    hang = onset + hangs_after
+    held: FloatArray | None = None
+    for k in range(1, HORIZON_STEPS + 1):
+        if k - 1 < onset:
+            u = np.asarray(controls[k - 1], dtype=np.float64)
+            norm = float(np.linalg.norm(u))
+            if norm > 1.0 or (bang and norm > 0.0):
+                u = u / norm
+            u = u * u_max
+        elif hang <= k - 1 < hang + held_steps:
+            held = braking_mps2(v[0], kd, u_max) if held is None else held
+            u = held
+        else:
+            u = braking_mps2(v[0], kd, u_max)
+        p, v = zoh_step(p, v, u[None], DT)
+        deviation = float(np.linalg.norm(p[0] - peers.assemble(k).p[1]))
+        bound = silent_deviation_m(speed0, k * DT, u_max, kd, REALTIME_ONSET_STEPS * DT)
+        assert deviation <= bound + 1e-9, (k, deviation, bound)
 
 
 @_SETTINGS
