@@ -423,7 +423,7 @@ class RobotAdmm:
         step each state was measured at (None: all of ``step``); ``staleness_s``: how much
         older than the step each state is (s; None: 0), added to ``age_s`` for the rows built
         from it (``agent.peers``); ``modelled``: the robots whose states the silence model
-        moved on (``Assembled.modelled``), whose staleness is charged to their own bound
+        moved on (``Assembled.silent``), whose staleness is charged to their own bound
         alone (``protocol.reach.pair_distance_m``'s ``stale_s``; every other state's to the
         pair's, as its age). The coupling is decided here from the states held.
         ``common(lo, hi, step)``: the pair's states of the latest step both robots' states

@@ -30,7 +30,7 @@ assembles (``PeerStates.assemble``) one state per robot it has heard of, each wi
   line's margin grows as ``u_max tau^2 / 2`` and the robots that hold the old state would
   flee it at full acceleration for as long as the silence lasts.
 
-The states of silent robots are *modelled* (``Assembled.modelled``): their staleness is
+The states of silent robots are *modelled* (``Assembled.silent``): their staleness is
 charged to their own bound alone (``protocol.reach.pair_distance_m``'s ``stale_s``), not to
 the pair's as an age, which would count the other robot's bound over it too; with that, the
 onset the protocol can guarantee is affordable (docs/ARCHITECTURE.md, "One step").
@@ -78,10 +78,9 @@ class Assembled:
     v: FloatArray
     stamps: IntArray
     staleness_s: FloatArray
-    silent: tuple[int, ...] = ()  # robots unheard for longer than SILENT_AFTER_S
-    # Robots whose state the silence model moved on: their staleness is charged to their own
-    # bound alone (``agent.admm``).
-    modelled: tuple[int, ...] = ()
+    # Robots unheard for longer than SILENT_AFTER_S, whose states the silence model moved on:
+    # their staleness is charged to their own bound alone (``agent.admm``).
+    silent: tuple[int, ...] = ()
 
     def held(self) -> tuple[int, ...]:
         return tuple(int(j) for j in np.flatnonzero(self.stamps >= 0))
@@ -174,7 +173,6 @@ class PeerStates:
         staleness = steps_old * self.dt_s
         silent_steps = round(SILENT_AFTER_S / self.dt_s)
         silent: list[int] = []
-        modelled: list[int] = []
         for j in np.flatnonzero(steps_old > 0):
             k = int(steps_old[j])
             u_max = float(self.u_max_mps2[j])
@@ -183,7 +181,6 @@ class PeerStates:
                 unheard_steps = max(int(lost[int(j)]) - int(stamps[j]), 0)
             elif k > silent_steps:
                 silent.append(int(j))
-                modelled.append(int(j))
                 unheard_steps = self.silent_onset_steps
             if unheard_steps is None or k <= unheard_steps:
                 p[j] = p[j] + v[j] * (k * self.dt_s)
@@ -199,8 +196,7 @@ class PeerStates:
             unused = ~grid.uses(own, p, v, stamps >= 0)
             p[unused], v[unused], stamps[unused], staleness[unused] = np.nan, np.nan, -1, 0.0
             silent = [j for j in silent if not unused[j]]
-            modelled = [j for j in modelled if not unused[j]]
-        return Assembled(p, v, stamps, staleness, tuple(silent), tuple(modelled))
+        return Assembled(p, v, stamps, staleness, tuple(silent))
 
     def _braked(self, robot: int, unheard_steps: int, p: FloatArray, v: FloatArray,
                 steps: int) -> tuple[FloatArray, FloatArray]:

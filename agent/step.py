@@ -669,7 +669,7 @@ class RobotStep:
                     uncooperative=uncooperative, u_des=u_des, age_s=tick.age_bound_s,
                     status="brake" if braking else None, visible=held,
                     stamps=states.stamps, staleness_s=states.staleness_s,
-                    modelled=states.modelled,
+                    modelled=states.silent,
                     held_by=self._held_by_since(step - self.scenario.admm.agreement_lag_steps))
 
     def _held_by_since(self, step: int) -> dict[int, tuple[int, ...]]:
@@ -836,7 +836,7 @@ class RobotStep:
                     u_des=fallback.braking_nominal(v_own, sc.nominal.kd_per_s) if unheard
                     else None, age_s=last.age_bound_s, status="brake" if unheard else None,
                     visible=states.held(), stamps=stamps, staleness_s=staleness,
-                    modelled=states.modelled)
+                    modelled=states.silent)
         self._arm(_Timer.MISSED_TICK, at + sc.dt_s, step=step + 1)
 
     def _close_pair_with(self, lost: int, now: float) -> None:
