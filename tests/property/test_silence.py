@@ -33,16 +33,20 @@ _unit = st.floats(-1.0, 1.0)
 
 def _worst_cases(v0: FloatArray, u_max: float, kd: float, onset: int,
                  controls: list[tuple[float, float]], bang: bool,
-                 lost: dict[int, int] | None = None
-                 ) -> Iterator[tuple[int, float, Assembled]]:
+                 lost: dict[int, int] | None = None, realtime: bool = False,
+                 hang: tuple[int, int] = (0, 0)) -> Iterator[tuple[int, float, Assembled]]:
     """Robot 1 from the origin at velocity ``v0``: ``controls`` (scaled into
     ``u_max``, to full magnitude when ``bang``, the worst for the straight line) until
     ``onset``, the braking law after it, integrated step by step as the sim does; per step
-    ``k``, how far it is from where ``PeerStates`` (told it is ``lost``, if so) predicts it,
-    and that prediction."""
-    peers = PeerStates(2, 2, DT, kd_per_s=kd, u_max_mps2=u_max)
+    ``k``, how far it is from where ``PeerStates`` (told it is ``lost``, if so; of a real-time
+    run if ``realtime``) predicts it, and that prediction. ``hang``: ``(after, held)``, the
+    robot hangs ``after`` steps into its braking and the world holds its last control for
+    ``held`` steps before the braking law again."""
+    peers = PeerStates(2, 2, DT, kd_per_s=kd, u_max_mps2=u_max, realtime=realtime)
     peers.store(1, 0, np.zeros(2), v0)
     p, v = np.zeros((1, 2)), v0[None]
+    hangs_at, held_steps = onset + hang[0], hang[1]
+    held: FloatArray | None = None
     for k in range(1, HORIZON_STEPS + 1):
         if k - 1 < onset:
             u = np.asarray(controls[k - 1], dtype=np.float64)
@@ -50,6 +54,9 @@ def _worst_cases(v0: FloatArray, u_max: float, kd: float, onset: int,
             if norm > 1.0 or (bang and norm > 0.0):
                 u = u / norm
             u = u * u_max
+        elif hangs_at <= k - 1 < hangs_at + held_steps:
+            held = braking_mps2(v[0], kd, u_max) if held is None else held
+            u = held
         else:
             u = braking_mps2(v[0], kd, u_max)
         p, v = zoh_step(p, v, u[None], DT)
@@ -102,27 +109,10 @@ def test_a_silent_robot_that_hangs_while_braking_stays_within_the_bound(
     deceleration, not the law). It stays within ``silent_deviation_m`` of the prediction.
     With the hold lifted to 30 steps the bound fails (a held deceleration turns a robot
     round): the age cap is what makes it hold."""
-    peers = PeerStates(2, 2, DT, kd_per_s=kd, u_max_mps2=u_max, realtime=True)
     v0 = np.array([vx, vy])
     speed0 = float(np.linalg.norm(v0))
-    peers.store(1, 0, np.zeros(2), v0)
-    p, v = np.zeros((1, 2)), v0[None]
-    hang = onset + hangs_after
-    held: FloatArray | None = None
-    for k in range(1, HORIZON_STEPS + 1):
-        if k - 1 < onset:
-            u = np.asarray(controls[k - 1], dtype=np.float64)
-            norm = float(np.linalg.norm(u))
-            if norm > 1.0 or (bang and norm > 0.0):
-                u = u / norm
-            u = u * u_max
-        elif hang <= k - 1 < hang + held_steps:
-            held = braking_mps2(v[0], kd, u_max) if held is None else held
-            u = held
-        else:
-            u = braking_mps2(v[0], kd, u_max)
-        p, v = zoh_step(p, v, u[None], DT)
-        deviation = float(np.linalg.norm(p[0] - peers.assemble(k).p[1]))
+    for k, deviation, _ in _worst_cases(v0, u_max, kd, onset, controls, bang, realtime=True,
+                                        hang=(hangs_after, held_steps)):
         bound = silent_deviation_m(speed0, k * DT, u_max, kd, REALTIME_ONSET_STEPS * DT)
         assert deviation <= bound + 1e-9, (k, deviation, bound)
 
