@@ -58,7 +58,14 @@ def test_bench_runs_end_to_end_and_writes_its_outputs(tmp_path: Path) -> None:
     # The router is a process of its own (coordinator.bench.router), measured apart from the
     # coordinator, whose main thread is part of its CPU.
     assert first["router_cpu_ms_per_step"] > 0.0
-    assert 0.0 < first["coordinator_main_cpu_ms_per_step"] <= first["coordinator_cpu_ms_per_step"]
+    # /proc counts CPU in clock ticks (10 ms at the usual 100 Hz), the process's and its main
+    # thread's in two files read one after the other: each of the window's two readings may
+    # put a tick on the thread's side, so over a short window the thread may show up to two
+    # ticks more than its process (one did here: 3.40 against 2.69 ms a step).
+    tick_ms = 1e3 / os.sysconf("SC_CLK_TCK")
+    quantum_ms = 2.0 * tick_ms / max(first["measured_steps"] - 1, 1)
+    assert 0.0 < first["coordinator_main_cpu_ms_per_step"] \
+        <= first["coordinator_cpu_ms_per_step"] + quantum_ms
     assert first["central_total_ms"]["n"] > 0
     assert (Path(first["run_dir"]) / "run.mcap").exists()
     # The load around the bench and around every run, for judging the numbers under load.
