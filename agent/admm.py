@@ -363,7 +363,6 @@ class RobotAdmm:
         self._solve_time_s = 0.0
         self._residuals = (0.0, 0.0)
         self._v_self = np.zeros(self.dim)
-        self._ages_s = np.zeros(self.n)  # per robot: the age its state's rows are built for
         # Per robot: how much older than the step its state is, and whether the silence model
         # moved that state on (``agent.peers``).
         self._stale_s = np.zeros(self.n)
@@ -489,7 +488,6 @@ class RobotAdmm:
         self._modelled = np.zeros(self.n, dtype=bool)
         self._modelled[list(modelled)] = True
         self._age_bound_s = age_s
-        self._ages_s = age_s + self._stale_s
         self.coupling.update(p)
         coupled = self.coupling.neighbours_of(self.robot)
         away = set(uncooperative) | (set(range(self.n)) - held)
@@ -639,7 +637,7 @@ class RobotAdmm:
                     visible: Collection[int] | None) -> list[SlotRow | None]:
         """Obstacle rows, then the rows of every uncoupled robot that could still collide."""
         i = self.robot
-        ages = self._ages_s
+        ages = self._age_bound_s + self._stale_s  # per robot: its state's whole age
         known = None
         if self.sensing:  # what it sensed, moved on from where it was seen at its velocity
             known = {k: (centre + velocity * (t_s - seen_s), velocity)

@@ -59,7 +59,7 @@ from numpy.typing import NDArray
 from agent.hearing import Hearing
 from protocol.arrays import FloatArray
 from protocol.dynamics import braking_mps2, zoh_step
-from protocol.reach import SILENT_AFTER_S, silent_age_s, silent_onset_steps
+from protocol.reach import silent_age_s, silent_onset_steps, silent_steps
 
 IntArray = NDArray[np.int64]
 # Steps of states kept per robot beyond the agreement lag, for the rows of a pair built from
@@ -106,6 +106,7 @@ class PeerStates:
         run's grid and the robot that holds these states (None: it plans with every state
         it holds). ``realtime``: the run's mode (a silent robot's braking acts later)."""
         self.n = n_robots
+        self.silent_steps = silent_steps(dt_s)  # SILENT_AFTER_S in steps
         self.silent_onset_steps = silent_onset_steps(dt_s, realtime)
         self.hearing = hearing
         self.history_steps = lag_steps + HISTORY_MARGIN_STEPS
@@ -171,7 +172,6 @@ class PeerStates:
         stamps = self._step.copy()
         steps_old = np.where(stamps >= 0, np.maximum(step - stamps, 0), 0)
         staleness = steps_old * self.dt_s
-        silent_steps = round(SILENT_AFTER_S / self.dt_s)
         silent: list[int] = []
         for j in np.flatnonzero(steps_old > 0):
             k = int(steps_old[j])
@@ -179,7 +179,7 @@ class PeerStates:
             unheard_steps = None  # how long it may have moved unheard before braking
             if int(j) in lost:
                 unheard_steps = max(int(lost[int(j)]) - int(stamps[j]), 0)
-            elif k > silent_steps:
+            elif k > self.silent_steps:
                 silent.append(int(j))
                 unheard_steps = self.silent_onset_steps
             if unheard_steps is None or k <= unheard_steps:

@@ -124,7 +124,6 @@ from protocol.messages import (
     Tick,
     pack,
 )
-from protocol.reach import SILENT_AFTER_S
 from protocol.scenario import Scenario
 
 logger = logging.getLogger("safeform.agent")
@@ -728,9 +727,9 @@ class RobotStep:
         """The robots whose newest state, at most ``SILENT_AFTER_S`` old, named this robot
         among those they cannot hear (``RobotState.unheard``): it brakes while there is one
         (a one-way cut: it hears them, they do not hear it)."""
-        silent_steps = round(SILENT_AFTER_S / self.scenario.dt_s)
         return [j for j, (said_step, named) in sorted(self._named_by.items())
-                if named and step - said_step <= silent_steps and j not in self.lost_robots]
+                if named and step - said_step <= self.peers.silent_steps
+                and j not in self.lost_robots]
 
     def _unheard_near(self, step: int, p_own: FloatArray, v_own: FloatArray) -> list[int]:
         """The robots whose presence token is in a cell this robot subscribes to
@@ -738,7 +737,6 @@ class RobotStep:
         longer than ``protocol.reach.SILENT_AFTER_S``, counted from the later of their newest
         state and the step their token came near. While there is one, this robot brakes
         (module docstring, "Unheard robots")."""
-        silent_steps = round(SILENT_AFTER_S / self.scenario.dt_s)
         unheard: list[int] = []
         for j in sorted(self._presence):
             near = [since for cell, since in self._presence[j]
@@ -753,7 +751,7 @@ class RobotStep:
                 # one that came near with this robot's own move, from this step.
                 since = min(near)
                 start = self._near_from[j] = since if step - since <= 1 else step
-            if step - max(start, self.peers.latest_step(j)) > silent_steps:
+            if step - max(start, self.peers.latest_step(j)) > self.peers.silent_steps:
                 unheard.append(j)
         return unheard
 

@@ -49,6 +49,12 @@ _REACH_SLACK_M = 1e-9
 SILENT_AFTER_S = 0.5
 
 
+def silent_steps(dt_s: float) -> int:
+    """``SILENT_AFTER_S`` in control steps of ``dt_s``: a robot unheard for more steps than
+    this is silent."""
+    return round(SILENT_AFTER_S / dt_s)
+
+
 def silent_onset_steps(dt_s: float, realtime: bool) -> int:
     """How many steps after its newest state a robot held here may still move unbraked while
     it stays silent (``agent.step``; ``S = SILENT_AFTER_S / dt``). The holder finds it silent
@@ -57,9 +63,8 @@ def silent_onset_steps(dt_s: float, realtime: bool) -> int:
     been silent to it as long: by step ``s + 2 S + 2`` at the latest, whenever each direction
     was cut. In real time a control acts up to the age cap after its step, and the world
     brakes a robot that hung before then within the age cap (``protocol.dynamics.AGE_CAP_S``)."""
-    silent_steps = round(SILENT_AFTER_S / dt_s)
     held_steps = math.ceil(AGE_CAP_S / dt_s - 1e-9) if realtime else 0
-    return 2 * silent_steps + 2 + held_steps
+    return 2 * silent_steps(dt_s) + 2 + held_steps
 
 
 def silent_deviation_m(speed_mps: float, age_s: float, u_max_mps2: float, kd_per_s: float,
