@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 from pydantic import BaseModel
 
 from agent.admm import RobotAdmm, StepResult
+from agent.hearing import Hearing
 from coordinator.reference.central import StepProblem, build_problem
 from coordinator.reference.inmemory import RunRecord
 from coordinator.testing.plugin import SESSION_REFERENCES, ReferencePrefix
@@ -272,7 +273,6 @@ def pair_beyond_subscriptions(duration_s: float = 1.5) -> Scenario:
     """Two robots at rest, no formation, on a grid (a coupling radius): robot 1 two and a half
     cells from robot 0 along y, in a cell a robot at rest does not subscribe to but one at the
     speed bound does (``agent.hearing.Hearing.hears``). Neither hears the other, by design."""
-    from agent.hearing import Hearing
 
     def pair(y_m: float) -> Scenario:
         centre = [1.0, (1.0 + y_m) / 2]  # the formation's centre stays where it starts
