@@ -4,8 +4,10 @@ Endpoints are ``"sim"``, ``"coordinator"`` and ``"robot/<i>"``. A link's faults 
 ``network.all_links`` unless an override in ``network.links`` matches the link; override
 patterns are an exact endpoint, ``*`` or ``robot/*``, and the last matching override wins
 (as a whole: fields it does not set take the ``LinkFaults`` defaults, not ``all_links``).
-The sensor links ``sim -> robot/<i>`` (a robot's own state) are not part of the network:
-their faults are ``network.sensor`` alone, reliable by default.
+A robot's own links to its body are not part of the network: the sensor links ``sim ->
+robot/<i>`` (its own state) have the faults of ``network.sensor`` alone and the actuator links
+``robot/<i> -> sim`` (its control) those of ``network.actuator`` alone, both reliable by
+default.
 
 Every link draws from its own random streams, seeded from ``(seed, src, dst)`` with
 ``zlib.crc32`` of the endpoint names (Python's ``hash()`` of a str is salted per process), so a
@@ -154,6 +156,16 @@ class Link:
         return float(self._latency_rng.lognormal(math.log(lat.median_ms), lat.sigma)) / 1000.0
 
 
+def _own_link(src: str, dst: str) -> str | None:
+    """``"sensor"`` or ``"actuator"`` when an override's patterns match nothing but robots'
+    own sensor (``sim -> robot/<i>``) or actuator (``robot/<i> -> sim``) links, else None."""
+    if src == "sim" and dst.startswith("robot/"):
+        return "sensor"
+    if dst == "sim" and src.startswith("robot/"):
+        return "actuator"
+    return None
+
+
 class ChannelModel:
     """All links of a run, created on first use from the scenario's ``Network`` and seed."""
 
@@ -166,16 +178,25 @@ class ChannelModel:
                         f"network.links[{k}].{field} = {pattern!r}: use 'sim', 'coordinator', "
                         "'robot/<i>', 'robot/*' or '*'"
                     )
+            own = _own_link(override.src, override.dst)
+            if own is not None:
+                raise ValueError(
+                    f"network.links[{k}] ({override.src} -> {override.dst}) matches only "
+                    f"robots' own {own} links, which the network faults never touch: set "
+                    f"network.{own} instead")
         self.network = network
         self.seed = seed
         self._links: dict[tuple[str, str], Link] = {}
 
     def faults_for(self, src: str, dst: str) -> LinkFaults:
-        """The faults configured for ``src -> dst`` (last matching override, else all_links)."""
+        """The faults configured for ``src -> dst``: a robot's sensor or actuator link its own
+        (``network.sensor``, ``network.actuator``), any other the last matching override, else
+        all_links."""
         check_endpoint(src)
         check_endpoint(dst)
-        if src == "sim" and dst.startswith("robot/"):
-            return self.network.sensor
+        own = _own_link(src, dst)
+        if own is not None:
+            return self.network.sensor if own == "sensor" else self.network.actuator
         chosen: LinkFaults = self.network.all_links
         for override in self.network.links:
             if pattern_matches(override.src, src) and pattern_matches(override.dst, dst):
@@ -198,7 +219,8 @@ class ChannelModel:
         """True when no link anywhere can delay or drop a message."""
         return faults_are_perfect(self.network.all_links) and all(
             faults_are_perfect(o) for o in self.network.links
-        ) and faults_are_perfect(self.network.sensor)
+        ) and faults_are_perfect(self.network.sensor) \
+            and faults_are_perfect(self.network.actuator)
 
     def with_overrides(
         self,
@@ -222,7 +244,8 @@ class ChannelModel:
         except ValidationError as err:
             raise ValueError(f"invalid channel override: {err.errors()[0]['msg']}") from None
         return ChannelModel(Network(all_links=all_links, links=links,
-                                    sensor=self.network.sensor), self.seed)
+                                    sensor=self.network.sensor,
+                                    actuator=self.network.actuator), self.seed)
 
 
 def parse_latency_spec(spec: str) -> FixedLatency | UniformLatency | LognormalLatency:

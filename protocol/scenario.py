@@ -489,13 +489,16 @@ class LinkOverride(LinkFaults):
 
 class Network(_Model):
     """Message faults on the receiving side of every link. ``all_links`` and ``links`` are the
-    network between processes (robots' states and ADMM messages, controls); ``sensor`` is each
-    robot's own sensor link (``sim -> robot/<i>``: its own state every step), a local link that
-    is reliable unless a sensor fault is asked for here (the network faults never touch it)."""
+    network between the robots (their states and ADMM messages). A robot's own links to its
+    body are not: ``sensor`` is its sensor link (``sim -> robot/<i>``: its own state every
+    step) and ``actuator`` its actuator link (``robot/<i> -> sim``: its control), each a local
+    link that is reliable unless a fault is asked for here (the network faults never touch
+    them): on a real robot neither crosses the network."""
 
     all_links: LinkFaults = Field(default_factory=LinkFaults)
     links: list[LinkOverride] = Field(default_factory=list)
     sensor: LinkFaults = Field(default_factory=LinkFaults)
+    actuator: LinkFaults = Field(default_factory=LinkFaults)
 
 
 class Scenario(_Model):

@@ -31,8 +31,9 @@ came or went) and ``handle_timer``.
 - Real time: tick k goes out at ``t0 + k dt`` (when the world is asked to run more than a step
   after a boundary, e.g. an overloaded machine, it moves ``t0`` instead of publishing a burst
   of ticks to catch up: sim time is the world's time, and the world waits). A control reaches
-  the world over the link ``robot/i -> sim`` (the seeded channel model, ``protocol.channel``:
-  dropped, or held in the machine's own queue for its latency) and is applied only at tick
+  the world over the robot's actuator link ``robot/i -> sim`` (reliable unless
+  ``network.actuator`` asks for faults, ``protocol.channel``: then dropped, or held in the
+  machine's own queue for its latency) and is applied only at tick
   boundaries (``sim.latch``: the newest control since the last boundary, if its state is no
   older than its tick's bound, else dropped as late; none new: the last one held up to the
   age cap, then braked, as is a robot whose token is gone; ``sim.age`` derives every tick's
@@ -262,7 +263,7 @@ class SimWorld:
 
     def receive_control(self, ctl: Control, now: float) -> None:
         """A control that passed its checks reached the sim at ``now`` (real time: it still
-        crosses the link ``robot/i -> sim``)."""
+        crosses the robot's actuator link ``robot/i -> sim``)."""
         if self.mode == "realtime":
             latency_s = self.channel.link(f"robot/{ctl.robot}", "sim").transmit()
             if latency_s is None:

@@ -67,12 +67,12 @@ def test_negative_seed_is_accepted_and_distinct() -> None:
 def test_links_are_independent_of_use_of_other_links() -> None:
     alone = ChannelModel(LOSSY, seed=1)
     busy = ChannelModel(LOSSY, seed=1)
-    expected = _fates(alone.link("robot/0", "sim"), 500)
+    expected = _fates(alone.link("robot/0", "coordinator"), 500)
     got = []
     for _ in range(500):
         busy.link("robot/9", "robot/0").transmit()  # interleaved traffic on other links
-        busy.link("robot/1", "sim").transmit()
-        got.append(busy.link("robot/0", "sim").transmit())
+        busy.link("robot/1", "coordinator").transmit()
+        got.append(busy.link("robot/0", "coordinator").transmit())
     assert got == expected
 
 
@@ -178,7 +178,7 @@ def test_uniform_latency_range_and_mean() -> None:
 
 def test_lognormal_latency_median_and_spread() -> None:
     link = ChannelModel(_net(latency=LognormalLatency(median_ms=10, sigma=0.5)), seed=0).link(
-        "robot/0", "sim")
+        "robot/0", "robot/1")
     lat = np.array(_fates(link, N_SAMPLES), dtype=float)
     assert np.all(lat > 0)
     assert abs(np.median(lat) - 0.010) < 0.0003
@@ -198,25 +198,39 @@ def test_latency_draws_do_not_depend_on_drops() -> None:
 
 
 def test_overrides_last_match_wins() -> None:
-    robots_to_sim = LinkOverride(src="robot/*", dst="sim", drop_probability=0.1)
+    robots_to_coord = LinkOverride(src="robot/*", dst="coordinator", drop_probability=0.1)
     robot2_out = LinkOverride(src="robot/2", dst="*", drop_probability=0.2)
-    to_coord = LinkOverride(src="*", dst="coordinator", drop_probability=0.3)
-    model = ChannelModel(_net(drop=0.05, links=[robots_to_sim, robot2_out, to_coord]), seed=0)
-    assert model.faults_for("robot/1", "sim") == robots_to_sim
-    assert model.faults_for("robot/2", "sim") == robot2_out  # both match: the later one
-    assert model.faults_for("robot/2", "robot/5") == robot2_out
-    assert model.faults_for("robot/2", "coordinator") == to_coord
+    to_robot5 = LinkOverride(src="*", dst="robot/5", drop_probability=0.3)
+    model = ChannelModel(_net(drop=0.05, links=[robots_to_coord, robot2_out, to_robot5]),
+                         seed=0)
+    assert model.faults_for("robot/1", "coordinator") == robots_to_coord
+    assert model.faults_for("robot/2", "coordinator") == robot2_out  # both match: the later
+    assert model.faults_for("robot/2", "robot/4") == robot2_out
+    assert model.faults_for("robot/2", "robot/5") == to_robot5
     assert model.faults_for("robot/3", "robot/1").drop_probability == 0.05  # all_links
     assert model.faults_for("robot/12", "robot/1").drop_probability == 0.05  # not robot/1*
-    reordered = ChannelModel(_net(drop=0.05, links=[robot2_out, robots_to_sim]), seed=0)
-    assert reordered.faults_for("robot/2", "sim") == robots_to_sim
+    reordered = ChannelModel(_net(drop=0.05, links=[robot2_out, robots_to_coord]), seed=0)
+    assert reordered.faults_for("robot/2", "coordinator") == robots_to_coord
+
+
+@pytest.mark.parametrize(("src", "dst", "field"), [("robot/*", "sim", "actuator"),
+                                                   ("robot/3", "sim", "actuator"),
+                                                   ("sim", "robot/*", "sensor"),
+                                                   ("sim", "robot/0", "sensor")])
+def test_an_override_that_could_only_touch_a_robots_own_link_is_refused(
+        src: str, dst: str, field: str) -> None:
+    """It would be ignored (those links are ``network.sensor``'s and ``network.actuator``'s):
+    the scenario is refused, naming the field to use instead."""
+    with pytest.raises(ValueError, match=rf"network\.links\[1\].*network\.{field}"):
+        ChannelModel(_net(links=[LinkOverride(src="*", dst="*"),
+                                 LinkOverride(src=src, dst=dst)]), seed=0)
 
 
 def test_an_override_replaces_all_links_as_a_whole() -> None:
     override = LinkOverride(src="robot/3", dst="*", drop_probability=0.5)
     model = ChannelModel(_net(latency=FixedLatency(ms=7), links=[override]), seed=0)
     assert model.faults_for("robot/3", "robot/0").latency == FixedLatency(ms=0)
-    assert model.faults_for("robot/0", "sim").latency == FixedLatency(ms=7)
+    assert model.faults_for("robot/0", "coordinator").latency == FixedLatency(ms=7)
 
 
 def test_a_sensor_link_has_the_sensor_faults_alone() -> None:
@@ -226,7 +240,7 @@ def test_a_sensor_link_has_the_sensor_faults_alone() -> None:
     net = _net(drop=0.3, latency=FixedLatency(ms=7), links=[everywhere])
     model = ChannelModel(net, seed=0)
     assert model.faults_for("sim", "robot/2") == LinkFaults()
-    assert model.faults_for("robot/2", "sim") == everywhere
+    assert model.faults_for("robot/2", "robot/0") == everywhere
     assert model.is_perfect is False
     sensing = net.model_copy(update={"sensor": LinkFaults(drop_probability=0.2)})
     assert ChannelModel(sensing, seed=0).faults_for("sim", "robot/0").drop_probability == 0.2
@@ -236,6 +250,21 @@ def test_a_sensor_link_has_the_sensor_faults_alone() -> None:
     assert not ChannelModel(lossy_sensor, seed=0).is_perfect
     kept = ChannelModel(lossy_sensor, seed=0).with_overrides(drop_probability=0.4)
     assert kept.faults_for("sim", "robot/1").drop_probability == 0.1  # CLI faults: network
+
+
+def test_an_actuator_link_has_the_actuator_faults_alone() -> None:
+    """A robot's control to its own body (``robot/<i> -> sim``) is no network link either:
+    ``network.actuator`` alone faults it, and a CLI fault (the network's) leaves it alone."""
+    everywhere = LinkOverride(src="*", dst="*", drop_probability=0.5)
+    net = _net(drop=0.3, latency=FixedLatency(ms=7), links=[everywhere])
+    assert ChannelModel(net, seed=0).faults_for("robot/2", "sim") == LinkFaults()
+    assert ChannelModel(net, seed=0).faults_for("robot/2", "robot/0") == everywhere
+    lossy = _net().model_copy(update={"actuator": LinkFaults(drop_probability=0.1)})
+    assert ChannelModel(lossy, seed=0).faults_for("robot/0", "sim").drop_probability == 0.1
+    assert not ChannelModel(lossy, seed=0).is_perfect
+    kept = ChannelModel(lossy, seed=0).with_overrides(drop_probability=0.4,
+                                                      latency=FixedLatency(ms=20))
+    assert kept.faults_for("robot/1", "sim") == LinkFaults(drop_probability=0.1)
 
 
 def test_link_is_cached_and_uses_its_faults() -> None:

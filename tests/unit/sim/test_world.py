@@ -9,7 +9,7 @@ import pytest
 from protocol.channel import ChannelModel
 from protocol.dynamics import braking_mps2, zoh_step
 from protocol.messages import Control, Tick
-from protocol.scenario import FixedLatency, Scenario
+from protocol.scenario import FixedLatency, LinkFaults, Scenario
 from sim.checkpoint import Checkpoint
 from sim.world import (
     FAILED_PREFIX,
@@ -112,8 +112,9 @@ def test_lockstep_refused_controls_brake_at_once_and_end_the_run_when_they_go_on
 
 def test_realtime_latches_at_the_boundary_after_the_link_delay() -> None:
     sc = _scenario("realtime")
-    channel = ChannelModel(sc.network, sc.seed).with_overrides(latency=FixedLatency(ms=30.0))
-    world = _world(sc, channel)
+    # A delayed actuator link (the robot's own: network.actuator, not the network's faults).
+    slow = sc.network.model_copy(update={"actuator": LinkFaults(latency=FixedLatency(ms=30.0))})
+    world = _world(sc, ChannelModel(slow, sc.seed))
     world.start(10.0)  # any clock: boundaries at 10 + k dt
     assert [t.step for t in _ticks(world)] == [0]
     world.receive_control(_control(0, 0, (1.0, 0.0)), 10.01)  # reaches the sim at 10.04

@@ -72,10 +72,8 @@ def test_the_same_in_memory_grid_gives_the_same_table(
     assert len(first) == len(DROPS) * SEEDS
     assert _results(first) == _results(again)
     assert markdown_table(aggregate(first)) == markdown_table(aggregate(again))
-    # Not trivially equal: the runs dropped messages and the sim held controls, each seed its
-    # own way.
+    # Not trivially equal: the runs dropped messages, each seed its own way.
     assert all(r["messages_dropped_injected"] > 0 for r in first)
-    assert all(r["held"] > 0 for r in first)
     assert [r["seed"] for r in first] == [0, 1]
     assert first[0]["messages_dropped_injected"] != first[1]["messages_dropped_injected"]
     # Like for like too: every in-memory run's gap to the rows its robots held.

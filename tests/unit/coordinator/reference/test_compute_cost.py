@@ -11,7 +11,7 @@ import pytest
 from coordinator.reference.compute import ComputeCost
 from coordinator.reference.inmemory import RunRecord, run_inmemory
 from protocol.channel import ChannelModel
-from protocol.scenario import FixedLatency, load_scenario
+from protocol.scenario import FixedLatency, LinkFaults, load_scenario
 from protocol.scenario_catalog import find_scenario
 
 STEPS = 40
@@ -20,6 +20,10 @@ STEPS = 40
 def _run(compute: ComputeCost) -> RunRecord:
     sc = load_scenario(find_scenario("paper_ex3_circle_to_triangle")).model_copy(
         update={"mode": "realtime"})
+    # The robots' own actuator links delayed as well (network.actuator), so that a late
+    # commit misses its boundary.
+    sc = sc.model_copy(update={"network": sc.network.model_copy(
+        update={"actuator": LinkFaults(latency=FixedLatency(ms=20.0))})})
     channel = ChannelModel(sc.network, 3).with_overrides(latency=FixedLatency(ms=20.0))
     return run_inmemory(sc, channel=channel, seed=3, steps=STEPS, compute=compute)
 

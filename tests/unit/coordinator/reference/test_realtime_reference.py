@@ -20,7 +20,7 @@ import pytest
 
 from coordinator.reference.inmemory import run_inmemory
 from protocol.channel import ChannelModel
-from protocol.scenario import FixedLatency, load_scenario
+from protocol.scenario import FixedLatency, LinkFaults, load_scenario
 
 SCENARIOS = Path(__file__).resolve().parents[4] / "scenarios"
 
@@ -34,6 +34,10 @@ STEPS = {"paper_ex1_rigid": 160, "paper_ex2_scale_rotate": 250,
 @pytest.mark.parametrize("name", list(STEPS))
 def test_simulated_real_time_with_latency_and_loss_is_collision_free(name: str) -> None:
     sc = load_scenario(SCENARIOS / f"{name}.toml").model_copy(update={"mode": "realtime"})
+    # The robots' own actuator links lossy and late too (network.actuator): controls lost on
+    # the way to the body are held by the sim.
+    actuator = LinkFaults(drop_probability=0.3, latency=FixedLatency(ms=20.0))
+    sc = sc.model_copy(update={"network": sc.network.model_copy(update={"actuator": actuator})})
     channel = ChannelModel(sc.network, 7).with_overrides(drop_probability=0.3,
                                                          latency=FixedLatency(ms=20.0))
     record = run_inmemory(sc, channel=channel, seed=7, steps=STEPS[name])
