@@ -336,6 +336,7 @@ class RobotAdmm:
         self._build_qps()
         self.coupling = CouplingTracker(scenario.coupling, self.kc)
         self.disturbance_mps2 = scenario.disturbance.max_mps2
+        self.commit_slack_mps2 = scenario.commit_slack_mps2()
         self.local_rows: list[LocalRow] = []
         self._stuck_s = 0.0
         self._goal = scenario.goal_positions()[robot]
@@ -377,7 +378,8 @@ class RobotAdmm:
         n_local = self.n_obstacles + self.n_noncoop
         w_slack = self.safety.formation_slack_weight
         local = LocalQP(self.dim, self.kc, self.kf, self._polytope, self.rho, w_slack, n_local)
-        commit_qp = CommitQP(self.dim, self.kc, self.kf, self._polytope, w_slack, n_local)
+        commit_qp = CommitQP(self.dim, self.kc, self.kf, self._polytope, w_slack, n_local,
+                             commit_slack_mps2=self.scenario.commit_slack_mps2())
         previous: LocalQP | None = getattr(self, "local", None)
         previous_commit: CommitQP | None = getattr(self, "commit_qp", None)
         if previous is not None and previous_commit is not None:  # rebuilt: the counts go on
@@ -559,7 +561,8 @@ class RobotAdmm:
                          st.offsets if is_edge else None,
                          collision=j in st.partners_coupled,
                          disturbance_mps2=self.disturbance_mps2, age_s=age_s,
-                         dt_s=self.scenario.dt_s, pair=bounds, stale_s=stale_s)
+                         dt_s=self.scenario.dt_s, pair=bounds, stale_s=stale_s,
+                         commit_slack_mps2=self.commit_slack_mps2)
         kc = self.kc
         first = self.robot == lo
         sign = 1.0 if first else -1.0
@@ -647,7 +650,9 @@ class RobotAdmm:
         if self.sensing:
             cap = speed_cap_row(v[i], self.speed_cap_mps, self.u_max_mps2, self.scenario.dt_s)
             if cap is not None:
-                rows.append(LocalRow(i, "speed", -1, *cap))
+                g_cap, b_cap, h_cap = cap
+                rows.append(LocalRow(i, "speed", -1, g_cap, b_cap + self.commit_slack_mps2,
+                                     h_cap))
         others = self.others if visible is None else sorted(set(visible) - {i})
         # The one loop over every other robot: a vectorised conservative test first
         # (``protocol.reach.could_bind``), exact rows only for the robots it keeps. It never drops a
@@ -660,13 +665,13 @@ class RobotAdmm:
             d_pair = pair_distance_m(self.safety, v[i] - v[j], pair_age_s, self.scenario.dt_s,
                                      bounds, stale_s)
             # The other robot may also be pushed by the disturbance: its worst is its own
-            # u_max + dist.
+            # u_max + dist. This robot allows itself its disturbance and its commit slack.
             worst_other = bounds.u_max_j_mps2 + self.disturbance_mps2
             g, b, h = noncooperative_row(i, j, p, v, d_pair, self.gains, worst_other)
-            b += self.disturbance_mps2
-            # b - worst_other + dist is the shared row's b with its 2 * dist margin.
-            if row_could_bind(b - worst_other + self.disturbance_mps2,
-                              bounds.closing_accel_mps2):
+            own_mps2 = self.disturbance_mps2 + self.commit_slack_mps2
+            b += own_mps2
+            # b - worst_other + own is the shared row's b with its 2 (dist + slack) margin.
+            if row_could_bind(b - worst_other + own_mps2, bounds.closing_accel_mps2):
                 alone.append(LocalRow(i, "noncooperative", j, g, b, h))
         alone.sort(key=lambda r: -r.b)  # most demanding first, as before slots were per robot
         self._fit_local_slots(len(alone))

@@ -107,13 +107,17 @@ def pair_rows(i: int, j: int, p: FloatArray, v: FloatArray, safety: Safety, gain
               offsets: tuple[FloatArray, FloatArray, FloatArray] | None,
               collision: bool = True, disturbance_mps2: float = 0.0,
               age_s: float = 0.0, *, dt_s: float, pair: PairBounds,
-              stale_s: tuple[float, float] = (0.0, 0.0)) -> list[CouplingRow]:
+              stale_s: tuple[float, float] = (0.0, 0.0),
+              commit_slack_mps2: float = 0.0) -> list[CouplingRow]:
     """The rows of pair ``(i, j)``, ``i < j``, in canonical order: collision (when the pair is
     coupled), then formation.
 
     ``offsets`` is ``(r, r', r'')`` of all robots (N, dim) when the pair is a formation edge.
     ``disturbance_mps2`` bounds each robot's additive acceleration disturbance; the collision
     row then asks for ``2 * disturbance`` more, so it holds for any disturbance in the bound.
+    ``commit_slack_mps2`` (``Scenario.commit_slack_mps2``) is how far each end's committed
+    control may miss its share: the row asks ``2 * slack`` more, so it holds when both miss by
+    that much (a miss is a disturbance the robot allows itself).
     ``age_s`` bounds the age of the states (real-time mode): see ``dynamic_margin_m``. Both
     ends must pass the same value (it comes with the tick), or their rows would differ.
     ``dt_s``: the control period, for the sampling margin (``blind_interval_s``). ``pair``:
@@ -128,7 +132,8 @@ def pair_rows(i: int, j: int, p: FloatArray, v: FloatArray, safety: Safety, gain
     if collision:
         g, b, h = collision_row(d, w, pair_distance_m(safety, w, age_s, dt_s, pair, stale_s),
                                 gains)
-        rows.append(CouplingRow(i, j, "collision", g, b + 2.0 * disturbance_mps2, h))
+        rows.append(CouplingRow(i, j, "collision", g,
+                                b + 2.0 * (disturbance_mps2 + commit_slack_mps2), h))
     if offsets is not None:
         r0, r1, r2 = offsets
         gf, bf, hf = formation_row(d, w, r0[i] - r0[j], r1[i] - r1[j], r2[i] - r2[j],
@@ -194,9 +199,11 @@ def obstacle_rows(robot: int, t_s: float, p: FloatArray, v: FloatArray, scenario
     to an obstacle's surface is that radius plus the constant allowance plus what the robot
     can close over its blind interval (``blind_interval_s``: the state's age and one step)
     within its own bound. Moving discs are at ``centre + velocity t``. The disturbance bound
-    adds its margin (the obstacle itself is not disturbed).
+    and the robot's commit slack (``Scenario.commit_slack_mps2``) add their margin (the
+    obstacle itself is neither disturbed nor commits).
     """
     safety = scenario.safety
+    extra_mps2 = scenario.disturbance.max_mps2 + scenario.commit_slack_mps2()
     robot_radius = float(fleet.radius_m[robot]) + safety.sampling_margin_m
     u_max = float(fleet.u_max_mps2[robot])
     blind_s = blind_interval_s(age_s, scenario.dt_s)
@@ -218,7 +225,7 @@ def obstacle_rows(robot: int, t_s: float, p: FloatArray, v: FloatArray, scenario
             margin = dynamic_margin_m(float(np.linalg.norm(v)), blind_s, u_max)
             g, b, h = polygon_obstacle_row(p, v, np.asarray(obs.vertices_m, dtype=np.float64),
                                            robot_radius + margin, gains)
-        rows.append(LocalRow(robot, "obstacle", k, g, b + scenario.disturbance.max_mps2, h))
+        rows.append(LocalRow(robot, "obstacle", k, g, b + extra_mps2, h))
     return rows
 
 

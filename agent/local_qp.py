@@ -280,13 +280,17 @@ class CommitResult:
 
 
 class CommitQP(_SlotProblem):
-    """Commit: ``min |u - u_des|^2/2 + W sum(sigma)`` with every share fixed."""
+    """Commit: ``min |u - u_des|^2/2 + W sum(sigma)`` with every share fixed.
+
+    ``commit_slack_mps2``: how far a commit may miss a hard row and still be ``ok``
+    (``Scenario.commit_slack_mps2``; the rows were built that much harder)."""
 
     def __init__(self, dim: int, n_hard: int, n_soft: int,
                  polytope: tuple[FloatArray, FloatArray], slack_weight: float,
-                 n_local: int = 0) -> None:
+                 n_local: int = 0, commit_slack_mps2: float = 0.0) -> None:
         super().__init__(dim, n_hard, n_soft, polytope, with_shares=False, n_local=n_local)
         self.slack_weight = slack_weight
+        self.commit_slack_mps2 = commit_slack_mps2
         diag = np.concatenate([np.ones(dim), np.zeros(n_soft)])
         self._p = sp.diags(diag, format="csc")
         self.q = np.zeros(self.n_var)
@@ -312,10 +316,10 @@ class CommitQP(_SlotProblem):
         """Apply with shares ``t`` fixed.
 
         If the shares and the input bound conflict (or the solver fails), minimise the
-        violation of the hard rows instead: first leaning towards ``u_des``, and when that
-        still misses a share by more than ``COMMIT_FEASIBILITY_TOL_MPS2`` (a real conflict,
-        not round-off at a polytope vertex) leaning towards ``brake_u``, reported as
-        ``infeasible``.
+        violation of the hard rows instead: first leaning towards ``u_des``, ``ok`` when that
+        misses no row by more than the commit slack (plus ``COMMIT_FEASIBILITY_TOL_MPS2``,
+        round-off at a polytope vertex), and otherwise leaning towards ``brake_u``, reported
+        as ``infeasible``.
         """
         tightening = np.zeros(self.n_share)
         tightening[: self.kc] = COMMIT_TIGHTENING_MPS2
@@ -330,7 +334,7 @@ class CommitQP(_SlotProblem):
         self.stats.failures += 1
         u_des = -self.q[: self.dim]
         u, viol = self._least_violation(t, u_des)
-        if viol <= COMMIT_FEASIBILITY_TOL_MPS2:
+        if viol <= COMMIT_FEASIBILITY_TOL_MPS2 + self.commit_slack_mps2:
             return CommitResult(u, "ok", viol, np.zeros(self.kf))
         u, viol = self._least_violation(t, brake_u)
         return CommitResult(u, "infeasible", viol, np.zeros(self.kf))

@@ -373,6 +373,20 @@ class Admm(_Model):
     # them: such rows are agreed before any message of the step (``agent.admm``). Enough when
     # an ack makes the round trip in time: lag >= 1 + 2 (one-way latency) / dt.
     agreement_lag_steps: int = Field(default=3, ge=1, le=8)
+    # The most (m/s^2) a committed control may miss one of the robot's hard rows when its
+    # shares and its input bound leave no control that meets them all (rounds cut short in
+    # real time rarely converge exactly). Every hard row asks that much more of each robot it
+    # binds, so the row itself still holds at such a commit: the slack is a disturbance the
+    # robot allows itself. None: ``REALTIME_COMMIT_SLACK_MPS2`` in real time, 0 in lock-step
+    # (``Scenario.commit_slack_mps2``).
+    commit_slack_mps2: float | None = Field(default=None, ge=0)
+
+
+# Real time's commit slack (m/s^2, 2.5 % of the shipped scenarios' 2 m/s^2 bound). Measured on
+# goal_swap_8 at 20 ms one way and 10 % loss, in memory: the commits that found no control
+# meeting every share missed by 0.03 m/s^2 (median) and 0.06 (p90); braked or fallback
+# robot-steps were 7.3 % without a slack, 1.7 % at 0.02 and 0.8 % at 0.05.
+REALTIME_COMMIT_SLACK_MPS2 = 0.05
 
 
 # --------------------------------------------------------------------------- world
@@ -610,8 +624,19 @@ class Scenario(_Model):
                 float(fleet.sensing_range_m[i]), float(fleet.radius_m[i]),
                 float(fleet.u_max_mps2[i]), self.dt_s, safety.alpha1_per_s,
                 safety.sampling_margin_m, self.fastest_obstacle_mps(), safety.alpha2_per_s,
-                self.inner_accel_mps2(i), self.disturbance.max_mps2)
+                self.inner_accel_mps2(i),
+                self.disturbance.max_mps2 + self.commit_slack_mps2())
             for i in range(fleet.n)])
+
+    def commit_slack_mps2(self) -> float:
+        """The most (m/s^2) a robot's committed control may miss one of its hard rows
+        (``admm.commit_slack_mps2``; by default ``REALTIME_COMMIT_SLACK_MPS2`` in real time and
+        0 in lock-step, where the rounds run to convergence). Every hard row is built that much
+        harder for each robot it binds (``agent.hocbf``), so it holds at such a commit."""
+        slack = self.admm.commit_slack_mps2
+        if slack is None:
+            return REALTIME_COMMIT_SLACK_MPS2 if self.mode == "realtime" else 0.0
+        return slack
 
     def robot_class(self, robot: int) -> str | None:
         """The name of the class robot ``robot`` belongs to (None: no classes)."""

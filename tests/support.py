@@ -18,6 +18,7 @@ from pydantic import BaseModel
 
 from agent.admm import RobotAdmm, StepResult
 from agent.hearing import Hearing
+from agent.local_qp import COMMIT_FEASIBILITY_TOL_MPS2
 from coordinator.reference.central import StepProblem, build_problem
 from coordinator.reference.inmemory import RunRecord
 from coordinator.testing.plugin import SESSION_REFERENCES, ReferencePrefix
@@ -117,18 +118,19 @@ class RandomCase:
 
 def random_case(rng: np.random.Generator, n: int, dim: int, *, tolerance: float = 1e-5,
                 max_rounds: int = 30, speed_mps: float = 0.4,
-                mixed: bool = False) -> RandomCase:
+                mixed: bool = False, commit_slack_mps2: float = 0.0) -> RandomCase:
     """Robots packed densely (rows bind), moving at random, with random nominal controls.
     ``mixed``: every robot of its own radius (0.1-0.5 m) and input bound (0.5-3 m/s^2),
-    with a clearance of 0.05 m (robots that differ, ``protocol.fleet``)."""
+    with a clearance of 0.05 m (robots that differ, ``protocol.fleet``).
+    ``commit_slack_mps2``: the robots' commit slack (``Scenario.commit_slack_mps2``)."""
     d_min = 0.5
-    over: dict[str, Any] = {}
+    over: dict[str, Any] = {"admm.commit_slack_mps2": commit_slack_mps2}
     radius = np.full(n, d_min / 2.0)
     if mixed:
         radius = rng.uniform(0.1, 0.5, size=n)
-        over = {"robots.radius_m": radius.tolist(),
-                "robots.u_max_mps2": rng.uniform(0.5, 3.0, size=n).tolist(),
-                "safety.clearance_m": 0.05}
+        over |= {"robots.radius_m": radius.tolist(),
+                 "robots.u_max_mps2": rng.uniform(0.5, 3.0, size=n).tolist(),
+                 "safety.clearance_m": 0.05}
     extent = 0.9 * 2.0 * float(radius.max()) * max(n, 2) ** (1.0 / dim) + 0.5
     p = np.zeros((n, dim))
     placed = 0
@@ -143,6 +145,13 @@ def random_case(rng: np.random.Generator, n: int, dim: int, *, tolerance: float 
     sc = make_scenario(n, dim, p, **{"admm.tolerance_mps2": tolerance,
                                      "admm.max_rounds": max_rounds, **over})
     return RandomCase(sc, p, v, u_des, build_problem(sc, 0.0, p, v, u_des=u_des))
+
+
+def pair_allowance_mps2(scenario: Scenario) -> float:
+    """How far two ``ok`` commits may miss a collision row as the robots built it: each end
+    its commit slack (the row asks that much more of each) and the commit's round-off
+    tolerance. Beyond it the row itself is broken."""
+    return 2.0 * (COMMIT_FEASIBILITY_TOL_MPS2 + scenario.commit_slack_mps2())
 
 
 def admm_step(case: RandomCase, *, max_rounds: int, channel: ChannelModel | None = None,

@@ -78,7 +78,8 @@ def build_problem(scenario: Scenario, t_s: float, p: FloatArray, v: FloatArray,
             rows += pair_rows(i, j, p, v, scenario.safety, gains,
                               offsets if (i, j) in edges else None,
                               disturbance_mps2=scenario.disturbance.max_mps2,
-                              dt_s=scenario.dt_s, pair=fleet.pair(i, j))
+                              dt_s=scenario.dt_s, pair=fleet.pair(i, j),
+                              commit_slack_mps2=scenario.commit_slack_mps2())
     local_rows: list[LocalRow] = []
     for i in range(n):
         local_rows += obstacle_rows(i, t_s, p[i], v[i], scenario, gains, fleet)
@@ -279,7 +280,8 @@ def solve_half_split(scenario: Scenario, problem: StepProblem) -> HalfSplitResul
                 t[slot] = float(initial_split(np.array([r.b]), fleet.pair(lo, hi))[0])
         mine = [SlotRow(r.g, 1.0, r.b) for r in problem.local_rows if r.robot == i]
         polytope = input_polytope(dim, safety.input_facets, float(fleet.u_max_mps2[i]))
-        qp = CommitQP(dim, kc, kf, polytope, safety.formation_slack_weight, len(mine))
+        qp = CommitQP(dim, kc, kf, polytope, safety.formation_slack_weight, len(mine),
+                      commit_slack_mps2=scenario.commit_slack_mps2())
         qp.load_step(problem.u_des[i], hard, soft, list(mine))
         res = qp.solve(t, np.zeros(dim))
         u[i] = res.u

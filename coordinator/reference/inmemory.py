@@ -27,7 +27,9 @@ rest). A run the world ends on an error of its own raises ``InMemoryRunFailed``.
 
 Every commit's shares are checked against the other end's: ``RunRecord.share_violation_mps2``
 is, per step, the worst amount by which a pair's two committed shares, or the committed controls
-of two robots that both reported ``ok``, miss a collision row (0 when every row holds).
+of two robots that both reported ``ok``, miss a collision row (0 when every row holds); a
+control's miss within its commit slack (``Scenario.commit_slack_mps2``, which the row was built
+to absorb) is no miss.
 """
 
 from __future__ import annotations
@@ -548,8 +550,10 @@ class InMemoryWorld:
         its rows at both ends: its two committed shares out of order, or the committed
         controls of two ``ok`` robots off the row. Any other pair (its ends built other rows,
         or one took them whole): the controls of two ``ok`` robots off the rows of *both*
-        ends (one end's rows kept is the pair kept, ``agent.admm``)."""
+        ends (one end's rows kept is the pair kept, ``agent.admm``). The controls are allowed
+        both ends' commit slack: the rows ask that much more of them."""
         commits = self.commits.get(step, {})
+        allowed = 2.0 * self.scenario.commit_slack_mps2()
         worst = 0.0
         for i, ci in commits.items():
             for j, first in ci.first.items():
@@ -564,10 +568,10 @@ class InMemoryWorld:
                     if n_coll:
                         worst = max(worst, float(np.max(tj[:n_coll] - ti[:n_coll])))
                     if both_ok:
-                        worst = max(worst, _row_miss(ci.rows[j], du))
+                        worst = max(worst, _row_miss(ci.rows[j], du, allowed))
                 elif both_ok and ci.rows[j] and cj.rows[i]:
-                    worst = max(worst, min(_row_miss(ci.rows[j], du),
-                                           _row_miss(cj.rows[i], du)))
+                    worst = max(worst, min(_row_miss(ci.rows[j], du, allowed),
+                                           _row_miss(cj.rows[i], du, allowed)))
         return max(worst, 0.0)
 
 
@@ -591,11 +595,13 @@ def _liveliness(role: str, ident: str, alive: bool, robot: RobotStep, now: float
     robot.liveliness(role, ident, alive, now)
 
 
-def _row_miss(rows: list[tuple[FloatArray, float]], du: FloatArray) -> float:
+def _row_miss(rows: list[tuple[FloatArray, float]], du: FloatArray,
+              allowed_mps2: float) -> float:
     """How far (m/s^2) ``g.(u_i - u_j) >= b`` misses for the worst of ``rows``, beyond the
-    commit's feasibility tolerance (<= 0: every row holds)."""
-    return max((b - float(g @ du) - COMMIT_FEASIBILITY_TOL_MPS2 for g, b in rows),
-               default=0.0)
+    commit's feasibility tolerance and ``allowed_mps2`` (the two ends' commit slack; <= 0:
+    every row holds)."""
+    return max((b - float(g @ du) - COMMIT_FEASIBILITY_TOL_MPS2 - allowed_mps2
+                for g, b in rows), default=0.0)
 
 
 def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,

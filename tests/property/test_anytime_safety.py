@@ -6,7 +6,9 @@ differ (each its own radius and bound, ``protocol.fleet``): every pair's rows ke
 barrier distance, a row taken whole assumes the other's own bound, and shared rows start
 split by authority. A pair an end did not trade with is held by that end against any control
 of the other within the other's own bound (a whole row sized with the robot's own bound
-instead fails here)."""
+instead fails here). A commit slack is drawn too (``Scenario.commit_slack_mps2``): an ``ok``
+commit may then miss its rows by its slack, which every row asks on top, so each row as built
+holds to within both ends' slack (a commit that takes twice its slack fails here)."""
 
 from __future__ import annotations
 
@@ -17,8 +19,14 @@ from hypothesis import strategies as st
 from agent.admm import RobotAdmm
 from agent.local_qp import COMMIT_FEASIBILITY_TOL_MPS2
 from protocol.channel import ChannelModel
-from protocol.scenario import FixedLatency, LinkFaults, Network, UniformLatency
-from tests.support import admm_step_at, random_case
+from protocol.scenario import (
+    REALTIME_COMMIT_SLACK_MPS2,
+    FixedLatency,
+    LinkFaults,
+    Network,
+    UniformLatency,
+)
+from tests.support import admm_step_at, pair_allowance_mps2, random_case
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -31,13 +39,14 @@ from tests.support import admm_step_at, random_case
     jitter=st.booleans(),
     speed=st.sampled_from([0.4, 1.5]),
     mixed=st.booleans(),
+    slack=st.sampled_from([0.0, REALTIME_COMMIT_SLACK_MPS2, 0.5]),
 )
 def test_committed_controls_satisfy_every_collision_row(seed: int, n: int, dim: int,
                                                        budget: int, drop: float,
                                                        jitter: bool, speed: float,
-                                                       mixed: bool) -> None:
+                                                       mixed: bool, slack: float) -> None:
     rng = np.random.default_rng(seed)
-    case = random_case(rng, n, dim, speed_mps=speed, mixed=mixed)
+    case = random_case(rng, n, dim, speed_mps=speed, mixed=mixed, commit_slack_mps2=slack)
     latency = UniformLatency(low_ms=0.0, high_ms=8.0) if jitter else FixedLatency(ms=0.0)
     channel = ChannelModel(Network(all_links=LinkFaults(latency=latency,
                                                         drop_probability=drop)), seed)
@@ -55,12 +64,12 @@ def test_committed_controls_satisfy_every_collision_row(seed: int, n: int, dim: 
     for row in case.problem.rows:
         if row.kind != "collision":
             continue
-        slack = float(row.g @ (u[row.i] - u[row.j])) - row.b
+        kept = float(row.g @ (u[row.i] - u[row.j])) - row.b
         if row.i in infeasible or row.j in infeasible:
             continue  # reported: the robot said it could not meet its share
-        assert slack >= -2 * COMMIT_FEASIBILITY_TOL_MPS2, (
-            f"row ({row.i}, {row.j}) violated by {-slack:.2e} m/s^2 with budget {budget}, "
-            f"drop {drop:.2f}")
+        assert kept >= -pair_allowance_mps2(case.scenario), (
+            f"row ({row.i}, {row.j}) violated by {-kept:.2e} m/s^2 with budget {budget}, "
+            f"drop {drop:.2f}, commit slack {slack}")
     # A pair an end did not trade with is kept by that end alone: its control keeps every
     # collision row against any control of the other within the other's own bound.
     for i, robot in enumerate(robots):
@@ -78,7 +87,8 @@ def test_committed_controls_satisfy_every_collision_row(seed: int, n: int, dim: 
                 # first end: g.u_i - max g.u_j; second end: min g.u_i - g.u_j
                 own = float(row.g @ results[i].u)
                 kept = own - reach if pair.first else -reach - own
-                assert kept - row.b >= -2 * COMMIT_FEASIBILITY_TOL_MPS2, (
+                # This end alone may miss by its slack; the other's worst is its bound.
+                assert kept - row.b >= -2 * COMMIT_FEASIBILITY_TOL_MPS2 - slack, (
                     f"robot {i} took its row with {j} whole but keeps it only against "
                     f"controls up to {worst_other + kept - row.b:.3f} of {worst_other:.3f} m/s^2")
     # The shares themselves are ordered: the first end promises at least what the second relies

@@ -20,7 +20,9 @@ split of rows agreed ahead and the other end's own rows (or its reach test, for 
 holds) keep the pair.
 
 Both tests draw fleets of robots that differ as often as fleets of one kind (each robot its
-own radius and input bound, ``protocol.fleet``)."""
+own radius and input bound, ``protocol.fleet``), and a commit slack (``Scenario.commit_slack_mps2``:
+none, real time's, or a wide one): an ``ok`` commit may miss its rows by its slack, which each
+row asks on top, so the row as built holds to within both ends' slack."""
 
 from __future__ import annotations
 
@@ -31,11 +33,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from agent.admm import RobotAdmm, StepResult
-from agent.local_qp import COMMIT_FEASIBILITY_TOL_MPS2
 from agent.peers import PeerStates
 from protocol.arrays import FloatArray
 from protocol.messages import ShareRound
-from tests.support import play_message, random_case
+from protocol.scenario import REALTIME_COMMIT_SLACK_MPS2
+from tests.support import pair_allowance_mps2, play_message, random_case
 
 EXAMPLES = 300
 MAX_EVENTS = 250
@@ -45,9 +47,12 @@ _ACTIONS = ("deliver", "deliver", "deliver", "deliver", "duplicate", "drop", "ti
 # Every step a test plays: hypothesis picks the robots, the round budget and every event.
 _SETTINGS = settings(max_examples=EXAMPLES, deadline=None,
                      suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+# The commit slack: none (lock-step's), real time's, and one so wide that a commit that took
+# more than its slack would break rows by far.
 _CASES = given(data=st.data(), seed=st.integers(0, 2**31 - 1), n=st.integers(2, 5),
                dim=st.sampled_from([2, 3]), budget=st.integers(0, 12),
-               speed=st.sampled_from([0.4, 1.5]), mixed=st.booleans())
+               speed=st.sampled_from([0.4, 1.5]), mixed=st.booleans(),
+               slack=st.sampled_from([0.0, REALTIME_COMMIT_SLACK_MPS2, 0.5]))
 
 
 def _played_steps(test: Callable[..., None]) -> Callable[..., None]:
@@ -121,8 +126,9 @@ def _assert_agreeing_shares_ordered(robots: list[RobotAdmm],
 @_played_steps
 def test_no_interleaving_breaks_a_row_while_both_ends_report_ok(
         data: st.DataObject, seed: int, n: int, dim: int, budget: int, speed: float,
-        mixed: bool) -> None:
-    case = random_case(np.random.default_rng(seed), n, dim, speed_mps=speed, mixed=mixed)
+        mixed: bool, slack: float) -> None:
+    case = random_case(np.random.default_rng(seed), n, dim, speed_mps=speed, mixed=mixed,
+                       commit_slack_mps2=slack)
     robots = [RobotAdmm(i, case.scenario, max_rounds=budget) for i in range(n)]
     pool: list[ShareRound] = []
     for r in robots:
@@ -134,9 +140,10 @@ def test_no_interleaving_breaks_a_row_while_both_ends_report_ok(
         if row.kind != "collision" or results[row.i].status != "ok" \
                 or results[row.j].status != "ok":
             continue  # a robot that could not meet its share says so (infeasible)
-        slack = float(row.g @ (u[row.i] - u[row.j])) - row.b
-        assert slack >= -2 * COMMIT_FEASIBILITY_TOL_MPS2, (
-            f"row ({row.i}, {row.j}) violated by {-slack:.3e} m/s^2, both ends ok")
+        kept = float(row.g @ (u[row.i] - u[row.j])) - row.b
+        assert kept >= -pair_allowance_mps2(case.scenario), (
+            f"row ({row.i}, {row.j}) violated by {-kept:.3e} m/s^2 (commit slack {slack}), "
+            "both ends ok")
     _assert_agreeing_shares_ordered(robots, results)
 
 
@@ -146,9 +153,9 @@ STEP = 3  # the step planned; states of steps 0..3 exist
 @_played_steps
 def test_states_of_different_ages_and_disagreeing_ends_break_no_row(
         data: st.DataObject, seed: int, n: int, dim: int, budget: int, speed: float,
-        mixed: bool) -> None:
+        mixed: bool, slack: float) -> None:
     rng = np.random.default_rng(seed)
-    case = random_case(rng, n, dim, speed_mps=speed, mixed=mixed)
+    case = random_case(rng, n, dim, speed_mps=speed, mixed=mixed, commit_slack_mps2=slack)
     lag = data.draw(st.integers(1, STEP))
     sc = case.scenario.model_copy(update={
         "admm": case.scenario.admm.model_copy(update={"agreement_lag_steps": lag})})
@@ -204,7 +211,7 @@ def test_states_of_different_ages_and_disagreeing_ends_break_no_row(
         pair = robot.pairs.get(j)
         rows = [] if pair is None else [r for r in pair.rows if r.kind == "collision"]
         if rows:
-            return all(float(r.g @ du) - r.b >= -2 * COMMIT_FEASIBILITY_TOL_MPS2 for r in rows)
+            return all(float(r.g @ du) - r.b >= -pair_allowance_mps2(sc) for r in rows)
         # A row taken alone is enforced by its own commit; none at all, though it holds a
         # state of j: its reach test (with the state's age) found no row that could bind.
         return j in held[robot.robot]
