@@ -181,9 +181,9 @@ def run(
     seed: Annotated[int | None, typer.Option(help="channel model seed override")] = None,
     mode: Annotated[ModeChoice | None, typer.Option(help="clock mode override")] = None,
     drop: Annotated[float | None, typer.Option(
-        min=0.0, max=1.0, help="drop probability on every link")] = None,
+        min=0.0, max=1.0, help="drop probability on every network link")] = None,
     latency_ms: Annotated[str | None, typer.Option(
-        help="latency on every link: '10', '5-20' or 'lognormal:10:0.5'")] = None,
+        help="latency on every network link: '10', '5-20' or 'lognormal:10:0.5'")] = None,
     router: Annotated[str | None, typer.Option(
         help="connect to this Zenoh router instead of embedding one")] = None,
     run_id: Annotated[str | None, typer.Option(help="run id (default: from --out)")] = None,
@@ -658,10 +658,10 @@ def experiment(
         help="scenario TOML file(s), or the names of shipped scenarios; with several, each "
         "gets its own table in <out>/<scenario name>", show_default=False)],
     latency_ms: Annotated[str, typer.Option(
-        help="latencies on every link, comma-separated ('0,5,20,50'; each as run "
+        help="latencies on every network link, comma-separated ('0,5,20,50'; each as run "
         "--latency-ms takes it)")] = "0,5,20,50",
     drop: Annotated[str, typer.Option(
-        help="drop probabilities on every link, comma-separated")] = "0,0.1,0.3,0.5",
+        help="drop probabilities on every network link, comma-separated")] = "0,0.1,0.3,0.5",
     seeds: Annotated[int, typer.Option(min=1, help="seeds per cell (0..seeds-1)")] = 5,
     first_seed: Annotated[int, typer.Option(
         min=0, help="first seed (to extend an earlier sweep with more seeds)")] = 0,

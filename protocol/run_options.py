@@ -4,8 +4,8 @@ turn into the scenario that actually runs.
 The coordinator builds a child's argv with ``RunArgs.to_argv`` and the child parses it back
 with ``add_run_arguments`` / ``RunArgs.from_namespace``, so both ends apply the same overrides
 the same way (``effective_scenario``): ``--seed`` replaces ``scenario.seed`` (the channel
-model's seed), ``--mode`` ``scenario.mode``, ``--drop`` / ``--latency-ms`` every link's drop
-probability / latency. Pure: no IO.
+model's seed), ``--mode`` ``scenario.mode``, ``--drop`` / ``--latency-ms`` every network
+link's drop probability / latency. Pure: no IO.
 """
 
 from __future__ import annotations
@@ -96,9 +96,9 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=None, help="channel model seed override")
     parser.add_argument("--mode", choices=MODES, default=None, help="clock mode override")
     parser.add_argument("--drop", type=_probability, default=None,
-                        help="drop probability on every link")
+                        help="drop probability on every network link")
     parser.add_argument("--latency-ms", type=_latency, default=None,
-                        help="latency on every link: '10', '5-20' or 'lognormal:10:0.5'")
+                        help="latency on every network link: '10', '5-20' or 'lognormal:10:0.5'")
     parser.add_argument("--zenoh-config", default=None,
                         help="JSON5 Zenoh settings merged into the session config (TLS, "
                              "user/password, lease)")

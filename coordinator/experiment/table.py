@@ -237,7 +237,7 @@ def markdown_report(scenario: str, options: ExperimentOptions,
         f"{len(cells)} cells, {_seed_text(covered)} "
         f"({sum(int(c.get('runs') or 0) for c in cells)} runs), {options.mode} mode, "
         f"{RUNNER_TEXT[options.runner]}, "
-        f"{wall_time_s / 60:.1f} min wall for this sweep. Latency and drops on every link. "
+        f"{wall_time_s / 60:.1f} min wall for this sweep. Latency and drops on every network link. "
         + _HOW_TO_READ, "",
         markdown_table(cells), verdict(cells), "",
     ]
@@ -394,7 +394,7 @@ def heatmap(path: Path, cells: Sequence[Mapping[str, Any]], latencies: Sequence[
         fig.colorbar(image, ax=ax, label=label)
         ax.set_xticks(range(len(latencies)), [f"{lat}" for lat in latencies])
         ax.set_yticks(range(len(drops)), [f"{d:g}" for d in drops])
-        ax.set_xlabel("latency on every link (ms)")
+        ax.set_xlabel("latency on every network link (ms)")
         ax.set_ylabel("drop probability")
         ax.set_title(label)
         for r in range(len(drops)):

@@ -4,6 +4,8 @@ binds, so the row itself holds at such a commit. Real time's default, none in lo
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -72,3 +74,12 @@ def test_a_commit_that_misses_by_no_more_than_its_slack_is_ok() -> None:
         assert result.status == status, slack
         assert result.violation_mps2 == pytest.approx(0.03, abs=1e-3)
         assert np.linalg.norm(result.u) <= 2.0 + 1e-9
+
+
+def test_the_docs_state_the_default_slack() -> None:
+    root = Path(__file__).parents[3]
+    said = f"{REALTIME_COMMIT_SLACK_MPS2:.2f} m/s^2"
+    for doc in (root / "docs" / "ARCHITECTURE.md", root / "README.md"):
+        text = " ".join(doc.read_text().split())
+        assert f"commit_slack_mps2`, by default {said} in real time and 0 in lock-step" in text \
+            or f"commit_slack_mps2`, {said} in real time by default, 0 in lock-step" in text, doc

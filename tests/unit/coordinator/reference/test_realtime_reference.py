@@ -1,9 +1,10 @@
-"""The in-memory reference in simulated real time: the robots' own step machines, the sim's
-latch and age bound, 20 ms on every link of the network and 30 % of its messages (states,
-ADMM rounds, controls) lost, on the three paper scenarios (each robot's own sensor is
-reliable). No collision, every pair of committed shares satisfies its row, and no robot
-braked or fell back for a lost message; the faults demonstrably happened (drops, held
-controls), so the run is not a quiet one that passes by luck. Seeded: the same every time.
+"""The in-memory reference in simulated real time: the robots' own step machines, the sim's latch
+and age bound, 20 ms on every link of the network and 30 % of its messages (states, ADMM
+rounds) lost, and as much on each robot's actuator link (``network.actuator``: controls lost
+and late), on the three paper scenarios (each robot's own sensor is reliable). No collision,
+every pair of committed shares satisfies its row, and no robot braked or fell back for a lost
+message; the faults demonstrably happened (drops, held controls), so the run is not a quiet one
+that passes by luck. Seeded: the same every time.
 
 Each runs until what can go wrong is over, not to the end of its file, where the formation
 holds still at its goal: examples 2 and 3 for 1.5 s more than their last step with a binding
