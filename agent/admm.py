@@ -333,10 +333,11 @@ class RobotAdmm:
         # a round at 50 robots). Start there, double when short, never shrink.
         self._polytope = polytope
         self.n_noncoop = min(self.n - 1, NONCOOP_SLOTS_PER_NEIGHBOUR * max(self.kc, 1))
+        self.commit_slack_mps2 = scenario.commit_slack_mps2()
         self._build_qps()
         self.coupling = CouplingTracker(scenario.coupling, self.kc)
         self.disturbance_mps2 = scenario.disturbance.max_mps2
-        self.commit_slack_mps2 = scenario.commit_slack_mps2()
+        self.row_margin_mps2 = scenario.row_margin_mps2()  # disturbance + commit slack
         self.local_rows: list[LocalRow] = []
         self._stuck_s = 0.0
         self._goal = scenario.goal_positions()[robot]
@@ -379,7 +380,7 @@ class RobotAdmm:
         w_slack = self.safety.formation_slack_weight
         local = LocalQP(self.dim, self.kc, self.kf, self._polytope, self.rho, w_slack, n_local)
         commit_qp = CommitQP(self.dim, self.kc, self.kf, self._polytope, w_slack, n_local,
-                             commit_slack_mps2=self.scenario.commit_slack_mps2())
+                             commit_slack_mps2=self.commit_slack_mps2)
         previous: LocalQP | None = getattr(self, "local", None)
         previous_commit: CommitQP | None = getattr(self, "commit_qp", None)
         if previous is not None and previous_commit is not None:  # rebuilt: the counts go on
@@ -668,10 +669,10 @@ class RobotAdmm:
             # u_max + dist. This robot allows itself its disturbance and its commit slack.
             worst_other = bounds.u_max_j_mps2 + self.disturbance_mps2
             g, b, h = noncooperative_row(i, j, p, v, d_pair, self.gains, worst_other)
-            own_mps2 = self.disturbance_mps2 + self.commit_slack_mps2
-            b += own_mps2
-            # b - worst_other + own is the shared row's b with its 2 (dist + slack) margin.
-            if row_could_bind(b - worst_other + own_mps2, bounds.closing_accel_mps2):
+            b += self.row_margin_mps2
+            # b - worst_other + own margin is the shared row's b with its 2 (dist + slack).
+            if row_could_bind(b - worst_other + self.row_margin_mps2,
+                              bounds.closing_accel_mps2):
                 alone.append(LocalRow(i, "noncooperative", j, g, b, h))
         alone.sort(key=lambda r: -r.b)  # most demanding first, as before slots were per robot
         self._fit_local_slots(len(alone))
@@ -701,7 +702,7 @@ class RobotAdmm:
         # One age for the vectorised test, the oldest: it only ever keeps more robots.
         oldest_s = float(np.max(np.maximum(ages_s[ids], ages_s[i])))
         keep = could_bind(p[i] - p[ids], v[i] - v[ids], self.safety, self.gains.a1,
-                          self.gains.a2, self.disturbance_mps2, oldest_s,
+                          self.gains.a2, self.row_margin_mps2, oldest_s,
                           self.scenario.dt_s, barrier_m=self.fleet.barrier_to_m(i, ids),
                           closing_accel_mps2=self.fleet.closing_to_mps2(i, ids))
         return [int(j) for j in ids[keep]]

@@ -88,7 +88,7 @@ class Hearing:
     coupling_m: float  # 2 (radius + hysteresis), inf without a coupling radius
     barrier_m: float  # the largest pair barrier distance plus the sampling allowance
     closing_mps2: float  # the largest pair closing acceleration
-    disturbance_mps2: float
+    row_margin_mps2: float  # what a row asks of each robot on top (``Scenario.row_margin_mps2``)
     a1_per_s: float
     a2_per_s2: float
     formation: tuple[tuple[int, ...], ...]  # each robot's formation neighbours
@@ -112,7 +112,7 @@ class Hearing:
             coupling_m=reach,
             barrier_m=2.0 * radius + scenario.safety.clearance_m
             + scenario.safety.sampling_margin_m,
-            closing_mps2=2.0 * u_max, disturbance_mps2=scenario.disturbance.max_mps2,
+            closing_mps2=2.0 * u_max, row_margin_mps2=scenario.row_margin_mps2(),
             a1_per_s=gains.a1, a2_per_s2=gains.a2, formation=formation, cell_m=math.inf)
         # One cell is as wide as a robot at the speed bound subscribes around its own cell:
         # it then hears its own cell's neighbours and a few more (3 to 5 cells an axis).
@@ -133,7 +133,7 @@ class Hearing:
         kept = self.barrier_m + speed_mps * blind + 0.5 * self.closing_mps2 * blind * blind
         binds = float(reach_m(np.asarray([speed_mps]), np.asarray([kept]), self.a1_per_s,
                               self.a2_per_s2, np.asarray([self.closing_mps2]),
-                              self.disturbance_mps2)[0])
+                              self.row_margin_mps2)[0])
         return max(self.coupling_m, binds) * (1.0 + _SLACK) + _SLACK
 
     def banded(self, speed_mps: float) -> float:

@@ -203,7 +203,7 @@ def obstacle_rows(robot: int, t_s: float, p: FloatArray, v: FloatArray, scenario
     obstacle itself is neither disturbed nor commits).
     """
     safety = scenario.safety
-    extra_mps2 = scenario.disturbance.max_mps2 + scenario.commit_slack_mps2()
+    extra_mps2 = scenario.row_margin_mps2()
     robot_radius = float(fleet.radius_m[robot]) + safety.sampling_margin_m
     u_max = float(fleet.u_max_mps2[robot])
     blind_s = blind_interval_s(age_s, scenario.dt_s)

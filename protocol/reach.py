@@ -156,7 +156,9 @@ def reach_m(speed_mps: FloatArray, distance_m: FloatArray, a1_per_s: float, a2_p
             closing_accel_mps2: FloatArray, disturbance_mps2: float) -> FloatArray:
     """The separation (m) below which a collision row kept at ``distance_m`` between robots
     closing at most at ``speed_mps``, with input bounds summing to ``closing_accel_mps2``, can
-    bind (module docstring); elementwise. Infinite when ``a2`` is not positive (no bound:
+    bind (module docstring); elementwise. ``disturbance_mps2``: what the row asks of each robot
+    on top of its barrier condition (``Scenario.row_margin_mps2``: the disturbance bound and
+    the commit slack). Infinite when ``a2`` is not positive (no bound:
     everything may bind)."""
     if a2_per_s2 <= 0.0:
         return np.full(np.shape(speed_mps), np.inf)

@@ -503,7 +503,7 @@ class LinkOverride(LinkFaults):
 
 class Network(_Model):
     """Message faults on the receiving side of every link. ``all_links`` and ``links`` are the
-    network between the robots (their states and ADMM messages). A robot's own links to its
+    network between processes (the robots' states and ADMM messages). A robot's own links to its
     body are not: ``sensor`` is its sensor link (``sim -> robot/<i>``: its own state every
     step) and ``actuator`` its actuator link (``robot/<i> -> sim``: its control), each a local
     link that is reliable unless a fault is asked for here (the network faults never touch
@@ -624,8 +624,7 @@ class Scenario(_Model):
                 float(fleet.sensing_range_m[i]), float(fleet.radius_m[i]),
                 float(fleet.u_max_mps2[i]), self.dt_s, safety.alpha1_per_s,
                 safety.sampling_margin_m, self.fastest_obstacle_mps(), safety.alpha2_per_s,
-                self.inner_accel_mps2(i),
-                self.disturbance.max_mps2 + self.commit_slack_mps2())
+                self.inner_accel_mps2(i), self.row_margin_mps2())
             for i in range(fleet.n)])
 
     def commit_slack_mps2(self) -> float:
@@ -637,6 +636,13 @@ class Scenario(_Model):
         if slack is None:
             return REALTIME_COMMIT_SLACK_MPS2 if self.mode == "realtime" else 0.0
         return slack
+
+    def row_margin_mps2(self) -> float:
+        """What every hard row asks of each robot it binds on top of its barrier condition
+        (m/s^2): the disturbance bound and the commit slack. The tests of which rows can bind
+        (``protocol.reach``) and the speed caps use it too, so none leaves out a row that
+        binds."""
+        return self.disturbance.max_mps2 + self.commit_slack_mps2()
 
     def robot_class(self, robot: int) -> str | None:
         """The name of the class robot ``robot`` belongs to (None: no classes)."""
@@ -887,7 +893,7 @@ def _check_sensing(sc: Scenario) -> None:
                 else "robots.sensing_range_m"
             authority = authority_closing_mps(
                 sc.safety.alpha1_per_s, sc.safety.alpha2_per_s, sc.inner_accel_mps2(i),
-                sc.disturbance.max_mps2) - sc.fastest_obstacle_mps()
+                sc.row_margin_mps2()) - sc.fastest_obstacle_mps()
             if authority < speed:
                 raise ValueError(
                     f"{field}: robot {i} (u_max {u_max:g} m/s^2) cannot hold an obstacle's "
