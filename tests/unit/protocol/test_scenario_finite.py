@@ -81,6 +81,10 @@ def _sources() -> list[tuple[str, dict[str, Any]]]:
     data["network"]["all_links"]["latency"] = {"kind": "lognormal", "median_ms": 10.0,
                                                "sigma": 0.5}
     out.append(("example_all_fields.toml+lognormal", data))
+    # The commit slack, given (its default, None, is no number).
+    slack = copy.deepcopy(out[0][1])
+    slack["admm"]["commit_slack_mps2"] = 0.05
+    out.append(("example_all_fields.toml+commit_slack", slack))
     # Explicit positions, velocities and goals, with every goals field set.
     out.append(("goals_all_fields", {
         "name": "goals_all_fields", "dt_s": 0.05, "duration_s": 5.0,
