@@ -359,10 +359,12 @@ class Admm(_Model):
     rho: float = Field(default=1.0, gt=0)
     # Over-relaxation alpha of the share update (1: plain ADMM). Each end sends
     # alpha t + (1 - alpha) z + w, so both still compute the same z from the same two values
-    # (``agent.admm``). 1.6 takes a quarter fewer rounds in lock-step (example 3: 2.39 against
-    # 3.20 a robot-step) but under loss its overshooting rounds reach the commit: example 3 at
-    # 20 ms and 30 % loss, seed 1, ended 1.58 m from its goal (0.006 m at 1), so 1 stays.
-    relaxation: float = Field(default=1.0, gt=0, lt=2)
+    # (``agent.admm``). 1.6 takes a quarter fewer rounds in lock-step for the same answer
+    # (example 3: 2.39 a robot-step against 3.20, every step within 1e-3 of the central QP).
+    # Without a commit slack its overshooting rounds cost formations under loss in real time
+    # (example 3 at 20 ms and 30 % loss, seed 1, ended 1.58 m off); with it they do not
+    # (BENCHMARKS.md, "Over-relaxation by default").
+    relaxation: float = Field(default=1.6, gt=0, lt=2)
     max_rounds: int = Field(default=30, ge=0, le=1000)
     tolerance_mps2: float = Field(default=1e-5, gt=0)
     round_timeout_s: float = Field(default=0.05, gt=0)
