@@ -72,6 +72,7 @@ def build_problem(scenario: Scenario, t_s: float, p: FloatArray, v: FloatArray,
     gains = HocbfGains.from_safety(scenario.safety)
     fleet = scenario.fleet()
     offsets = (ref.offsets, ref.offsets_d1, ref.offsets_d2)
+    slack_mps2 = scenario.commit_slack_mps2()
     rows: list[CouplingRow] = []
     for i in range(n):
         for j in range(i + 1, n):
@@ -79,7 +80,7 @@ def build_problem(scenario: Scenario, t_s: float, p: FloatArray, v: FloatArray,
                               offsets if (i, j) in edges else None,
                               disturbance_mps2=scenario.disturbance.max_mps2,
                               dt_s=scenario.dt_s, pair=fleet.pair(i, j),
-                              commit_slack_mps2=scenario.commit_slack_mps2())
+                              commit_slack_mps2=slack_mps2)
     local_rows: list[LocalRow] = []
     for i in range(n):
         local_rows += obstacle_rows(i, t_s, p[i], v[i], scenario, gains, fleet)

@@ -8,7 +8,7 @@ split by authority. A pair an end did not trade with is held by that end against
 of the other within the other's own bound (a whole row sized with the robot's own bound
 instead fails here). A commit slack is drawn too (``Scenario.commit_slack_mps2``): an ``ok``
 commit may then miss its rows by its slack, which every row asks on top, so each row as built
-holds to within both ends' slack (a commit that takes twice its slack fails here)."""
+holds to within both ends' slack (a commit that takes 2.5 times its slack fails here)."""
 
 from __future__ import annotations
 
