@@ -18,7 +18,8 @@ drives the same machine. This shell only
 - publishes what the machine wants sent (``AgentOutbox``);
 - holds exactly one timer, re-armed after every input at ``RobotStep.get_timer()``.
 
-``run_agent`` wires it to a Zenoh session. Stops on a final tick, a ``cmd/stop`` command,
+``run_agent`` wires it to a Zenoh session (``run_agents``: several robots on one session, in one
+process). Stops on a final tick, a ``cmd/stop`` command,
 SIGINT/SIGTERM, or the machine's orphan watch (the coordinator's token gone for longer than
 its grace).
 """
@@ -27,7 +28,8 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Protocol
 
 import zenoh
@@ -331,6 +333,12 @@ class ZenohAgentOutbox:
     def telemetry(self, message: Telemetry) -> None:
         self._telemetry.put(self._out.encode(message))
 
+    def withdraw(self) -> None:
+        """Undeclare the presence token (a robot that stopped is nowhere)."""
+        if self._presence is not None:
+            self._endpoint.undeclare(self._presence)
+            self._presence = None
+
 
 class ZenohHearing:
     """A robot's state subscriptions (``agent.hearing``): its formation neighbours' states
@@ -383,12 +391,35 @@ async def run_agent(robot_id: int, scenario: Scenario, *, run: str, connect: str
                     key: bytes | None, zenoh_user: zconfig.JsonDict | None = None) -> str:
     """Run one robot until it stops; returns why it stopped. ``scenario`` has the CLI
     overrides applied (``protocol.run_options.effective_scenario``)."""
+    reasons = await run_agents((robot_id,), scenario, run=run, connect=connect, key=key,
+                               zenoh_user=zenoh_user)
+    return reasons[0]
+
+
+async def run_agents(robot_ids: Sequence[int], scenario: Scenario, *, run: str, connect: str,
+                     key: bytes | None, zenoh_user: zconfig.JsonDict | None = None
+                     ) -> list[str]:
+    """Run robots ``robot_ids`` in this process until every one stops; returns why each
+    stopped. They share the event loop and one Zenoh session, and nothing else: each has its
+    own step machine, keys, subscriptions, publishers, liveliness token and seeded link
+    model, as in a process of its own (one robot is the default process; hosting several
+    saves each one's session, threads and wake-ups). A signal stops them all; a robot that
+    stops alone withdraws its token at once, so the others take it as gone."""
     loop = asyncio.get_running_loop()
     signals = SignalLatch(loop)
     try:
         endpoint = ZenohEndpoint.open(client_config(connect, zenoh_user), loop)
         try:
-            return await _serve(robot_id, scenario, run, key, endpoint, signals)
+            started = [_start(i, scenario, run, key, endpoint) for i in robot_ids]
+
+            def stop_all(reason: str) -> None:
+                for robot in started:
+                    robot.node.stop(reason)
+
+            signals.forward_to(stop_all)
+            return list(await asyncio.gather(
+                *(_until_stopped(robot, endpoint, shared=len(started) > 1)
+                  for robot in started)))
         finally:
             endpoint.close()
     finally:
@@ -427,8 +458,17 @@ def _presence_handler(node: RobotNode, run: str) -> Callable[[str, bool], None]:
     return handle
 
 
-async def _serve(robot_id: int, scenario: Scenario, run: str, key: bytes | None,
-                 endpoint: ZenohEndpoint, signals: SignalLatch) -> str:
+@dataclass(frozen=True, slots=True)
+class _Started:
+    node: RobotNode
+    outbox: ZenohAgentOutbox
+    token: Declared  # its liveliness token
+
+
+def _start(robot_id: int, scenario: Scenario, run: str, key: bytes | None,
+           endpoint: ZenohEndpoint) -> _Started:
+    """Robot ``robot_id`` on ``endpoint``: its node, subscriptions and publishers, and last its
+    liveliness token."""
     n = scenario.n_robots
     senders = ["sim", *keys.COMMAND_SENDERS, *(f"robot/{j}" for j in range(n))]
     hearing = Hearing.for_scenario(scenario)
@@ -438,7 +478,6 @@ async def _serve(robot_id: int, scenario: Scenario, run: str, key: bytes | None,
                      outbox=outbox,
                      inbound=Inbound(f"robot/{robot_id}", key=key, senders=senders),
                      loop=asyncio.get_running_loop())
-    signals.forward_to(node.stop)
     # Subscribers first, token last: whoever sees the token can reach this robot. The states
     # of the robots near it (``agent.hearing``): at first near where the scenario starts it
     # (step 0's), then near its every sensor sample.
@@ -451,13 +490,24 @@ async def _serve(robot_id: int, scenario: Scenario, run: str, key: bytes | None,
     endpoint.subscribe(keys.all_commands(run), node.on_command_payload)
     endpoint.watch_liveliness(keys.all_alive(run), node.on_liveliness)
     endpoint.watch_liveliness(keys.all_presence(run), _presence_handler(node, run))
-    endpoint.declare_token(keys.alive(run, "robot", robot_id))
+    token = endpoint.declare_token(keys.alive(run, "robot", robot_id))
     logger.info("robot %d up (round timeout %.3f s, step deadline %.3f s, sim silence %.2f s)",
                 robot_id, node.step.timing.round_timeout_s, node.step.timing.step_deadline_s,
                 node.step.timing.sim_silence_s)
+    return _Started(node, outbox, token)
+
+
+async def _until_stopped(robot: _Started, endpoint: ZenohEndpoint, *, shared: bool) -> str:
+    """Wait for the robot to stop; ``shared`` (others go on on its session): withdraw its
+    tokens then, as a process of its own does by closing its session."""
+    node = robot.node
     await node.stopped.wait()
+    if shared:
+        robot.outbox.withdraw()
+        endpoint.undeclare(robot.token)
     logger.info("robot %d stopping: %s (sent %d, received %d, dropped %d, rejected %d, missed "
-                "ticks %d, round timeouts %d, deadline aborts %d)", robot_id, node.step.stop_reason,
-                node.step.sent, node.step.received, node.step.dropped, node.inbound.rejected,
-                node.step.missed_ticks, node.step.round_timeouts, node.step.deadline_aborts)
+                "ticks %d, round timeouts %d, deadline aborts %d)", node.robot,
+                node.step.stop_reason, node.step.sent, node.step.received, node.step.dropped,
+                node.inbound.rejected, node.step.missed_ticks, node.step.round_timeouts,
+                node.step.deadline_aborts)
     return node.step.stop_reason

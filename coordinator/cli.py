@@ -88,6 +88,13 @@ _CENTRAL_STEPS_HELP = ("steps on which the optimality gap re-solves the centrali
                        "(slow at scale: about 0.1 s a step at 20 robots)")
 
 
+ROBOTS_PER_PROCESS_HELP = ("host K robots in each robot process, on one event loop and one "
+                           "Zenoh session (each still its own robot: its keys, token, "
+                           "subscriptions and step machine); default 1, one process per "
+                           "robot. Not with --hosts, --restart-crashed, --in-memory or "
+                           "--no-launch")
+
+
 def _central_steps(text: str) -> CentralSteps:
     try:
         return parse_central_steps(text)
@@ -246,6 +253,8 @@ def run(
         "goes: serve the record's scene, poses, metrics, events and parameters over the "
         "Foxglove WebSocket protocol on ws://localhost:PORT (8765 is Foxglove's default; 0: "
         "any free port, printed)", show_default=False)] = None,
+    robots_per_process: Annotated[int, typer.Option(
+        "--robots-per-process", metavar="K", min=1, help=ROBOTS_PER_PROCESS_HELP)] = 1,
 ) -> None:
     """Launch the sim and one agent per robot over Zenoh, record the run, print a summary.
 
@@ -262,7 +271,7 @@ def run(
         allow_unsafe_start=allow_unsafe_start,
         central_steps=_central_steps(central_steps), record_admm=record_admm,
         scene_hz=scene_hz, hosts=hosts, partition=tuple(partition or ()),
-        router_restart=tuple(router_restart or ()))
+        router_restart=tuple(router_restart or ()), robots_per_process=robots_per_process)
     try:
         prepared = prepare_run(request)
     except RunRequestError as exc:
@@ -555,6 +564,8 @@ def bench(
         "--least-violation", help="only measure what a commit's least-violation solve costs "
         "(DAQP against OSQP), on example 3's first --steps steps at 50 %% loss (in memory): "
         "least_violation.json")] = False,
+    robots_per_process: Annotated[int, typer.Option(
+        "--robots-per-process", metavar="K", min=1, help=ROBOTS_PER_PROCESS_HELP)] = 1,
 ) -> None:
     """Benchmark step time, rounds, optimality, CPU, traffic and memory against N."""
     if least_violation:
@@ -568,7 +579,7 @@ def bench(
     from coordinator.bench.runner import bench_command  # heavy imports only for this command
 
     raise typer.Exit(bench_command(robots, steps, out, _MODES[mode], paper, ring,
-                                   ring_reference, ring_spacing_m))
+                                   ring_reference, ring_spacing_m, robots_per_process))
 
 
 cmd_app = typer.Typer(help="Send a runtime command to a running formation.",

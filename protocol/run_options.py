@@ -61,6 +61,51 @@ class RunArgs:
                        zenoh_config=None if ns.zenoh_config is None else Path(ns.zenoh_config))
 
 
+def robot_groups(n_robots: int, per_process: int) -> list[tuple[int, ...]]:
+    """The robots each robot process hosts when every process hosts ``per_process`` of them
+    (the last one the rest): contiguous ids, so neighbours along a ring or a line of ids
+    share a process. One per process is the default: ``[(0,), (1,), ...]``."""
+    if per_process < 1:
+        raise ValueError(f"robots per process must be at least 1, got {per_process}")
+    return [tuple(range(start, min(start + per_process, n_robots)))
+            for start in range(0, n_robots, per_process)]
+
+
+def format_robot_ids(ids: tuple[int, ...]) -> str:
+    """``--id``'s value for a robot process hosting ``ids`` (contiguous, ascending): ``3``,
+    or ``0-4`` for several."""
+    if not ids or list(ids) != list(range(ids[0], ids[0] + len(ids))):
+        raise ValueError(f"robot ids {list(ids)} are not a contiguous ascending range")
+    return str(ids[0]) if len(ids) == 1 else f"{ids[0]}-{ids[-1]}"
+
+
+def parse_robot_ids(text: str, n_robots: int) -> tuple[int, ...]:
+    """The robots ``--id`` names (``format_robot_ids``): ``3`` or ``0-4``, each in
+    ``0..n_robots - 1``; ValueError naming what is wrong otherwise."""
+    first, sep, last = text.partition("-")
+    try:
+        lo, hi = int(first), int(last) if sep else int(first)
+    except ValueError:
+        raise ValueError(f"--id {text!r} is not a robot id or a range of them "
+                         "(e.g. 3 or 0-4)") from None
+    if not 0 <= lo <= hi < n_robots:
+        raise ValueError(f"--id {text} is not in 0..{n_robots - 1}" if lo <= hi
+                         else f"--id {text}: the range is empty")
+    return tuple(range(lo, hi + 1))
+
+
+def robot_process_name(spec: str) -> str:
+    """What the launcher calls the robot process started with ``--id spec``: ``robot-3``, or
+    ``robots-0-4`` hosting several."""
+    return f"robots-{spec}" if "-" in spec else f"robot-{spec}"
+
+
+def robot_process_spec(name: str) -> str:
+    """``--id``'s value of the robot process ``name`` (``robot_process_name`` inverted)."""
+    return name.removeprefix("robots-") if name.startswith("robots-") \
+        else name.removeprefix("robot-")
+
+
 def _run_id(text: str) -> str:
     try:
         return keys.check_run_id(text)

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from coordinator.bench.router import ROUTER_MODULE
+from protocol.run_options import robot_process_name
 
 CLK_TCK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
 
@@ -42,7 +43,8 @@ def read_proc_sample(pid: int) -> ProcSample | None:
 
 
 def child_processes(parent: int | None = None) -> dict[str, int]:
-    """This process's children by role: ``sim``, ``robot-<i>``, ``router`` (the bench's,
+    """This process's children by role: ``sim``, ``robot-<i>`` (``robots-<a>-<b>`` hosting
+    several), ``router`` (the bench's,
     ``coordinator.bench.router``), from their command lines."""
     parent = os.getpid() if parent is None else parent
     out: dict[str, int] = {}
@@ -58,7 +60,7 @@ def child_processes(parent: int | None = None) -> dict[str, int]:
             continue
         args = [a.decode(errors="replace") for a in argv if a]
         if "-m" in args and "agent" in args and "--id" in args:
-            out[f"robot-{args[args.index('--id') + 1]}"] = int(entry.name)
+            out[robot_process_name(args[args.index("--id") + 1])] = int(entry.name)
         elif "-m" in args and "sim" in args:
             out["sim"] = int(entry.name)
         elif "-m" in args and ROUTER_MODULE in args:

@@ -25,6 +25,13 @@ def _dist(d: Distribution, spec: str = ".1f") -> str:
 
 
 def _mode_label(result: SizeResult) -> str:
+    label = _clock_label(result)
+    if result.robots_per_process > 1:
+        label += f", {result.robots_per_process} robots a process"
+    return label
+
+
+def _clock_label(result: SizeResult) -> str:
     if result.mode == "realtime":
         if result.keeps_up:
             return "real time"

@@ -183,6 +183,9 @@ class SizeResult:
     # was measured, where the router and the counter were part of the coordinator's CPU.
     coordinator_main_cpu_ms_per_step: float = math.nan
     router_cpu_ms_per_step: float = math.nan
+    # Robots each robot process hosted (``safeform bench --robots-per-process``): the per-robot
+    # CPU and memory are then each host's divided by its robots.
+    robots_per_process: int = 1
 
 
 @dataclass(frozen=True, slots=True)
@@ -243,6 +246,8 @@ def _size_from(raw: dict[str, Any]) -> SizeResult:
         elif name == "workload":
             fields[name] = str(value) if value in WORKLOADS \
                 else workload_of_scenario(str(raw["scenario"]))
+        elif name == "robots_per_process":  # one per process before hosting existed
+            fields[name] = int(value) if value is not None else 1
         elif name in _INTEGER_FIELDS:
             fields[name] = int(value) if value is not None else -1
         elif name in _BOOL_FIELDS:

@@ -8,7 +8,7 @@ import asyncio
 import datetime as dt_mod
 import os
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -81,6 +81,7 @@ class BenchOptions:
     # figures (IO overhead, step / floor) are lock-step figures.
     lockstep_always: tuple[int, ...] = (PAPER_ROBOTS,)
     command: str = "safeform bench"
+    robots_per_process: int = 1  # robots each robot process hosts (``safeform run``'s option)
 
 
 def needs_ring_reference(options: BenchOptions) -> bool:
@@ -118,7 +119,8 @@ async def run_size(n_robots: int, mode: Mode, options: BenchOptions, router: Ben
     # The summary skips its per-step QP re-solves: the bench solves them itself, timed, on
     # the same recorded states.
     launch = LaunchOptions(scenario_path=scenario_path, out_dir=run_dir, run_id=run_id,
-                           mode=mode, router=router.endpoint, summary_gaps=False)
+                           mode=mode, router=router.endpoint, summary_gaps=False,
+                           robots_per_process=options.robots_per_process)
     load_start = load_average()[0]
     try:
         outcome = await launch_run(launch, scenario, PlainProgress(sys.stderr),
@@ -132,13 +134,14 @@ async def run_size(n_robots: int, mode: Mode, options: BenchOptions, router: Ben
                                           options.out_dir / "logs" / f"inmemory-{name}.log",
                                           interrupt)
     run = load_run(run_dir)
-    return analyse_run(
+    result = analyse_run(
         run, mode=mode, one_hop_ms=one_hop_ms, usage=probe.usage(), traffic=traffic,
         sim_stats=read_json_object(run_dir / "logs" / "sim-stats.json") or {},
         summary=dict(outcome.summary), first=first, last=last, completed=outcome.completed,
         exit_reason=outcome.exit_reason, wall_time_s=outcome.wall_time_s, run_dir=run_dir,
         workload=bench_workload(n_robots, ring=ring), reference=reference,
         load_1min=(load_start, load_end), inmemory=inmemory)
+    return replace(result, robots_per_process=options.robots_per_process)
 
 
 async def run_bench(options: BenchOptions, interrupt: asyncio.Event) -> BenchReport:
@@ -211,7 +214,7 @@ def bench_main(options: BenchOptions) -> BenchReport:
 
 def bench_command(robots: str, steps: int, out_dir: Path, mode: Mode, paper: bool,
                   ring: bool = False, ring_reference: bool = True,
-                  ring_spacing_m: float | None = None) -> int:
+                  ring_spacing_m: float | None = None, robots_per_process: int = 1) -> int:
     """``safeform bench``: 0 when every run completed without a collision, 1 otherwise,
     2 for bad options, 130 when interrupted."""
     try:
@@ -225,10 +228,13 @@ def bench_command(robots: str, steps: int, out_dir: Path, mode: Mode, paper: boo
                         "--paper" if paper else "--no-paper", *(["--ring"] if ring else []),
                         *([] if ring_reference else ["--no-ring-reference"]),
                         *([] if ring_spacing_m == RING_SPACING_M
-                          else [f"--ring-spacing-m {ring_spacing_m:g}"])])
+                          else [f"--ring-spacing-m {ring_spacing_m:g}"]),
+                        *([] if robots_per_process == 1
+                          else [f"--robots-per-process {robots_per_process}"])])
     options = BenchOptions(robots=tuple(counts), steps=steps, out_dir=out_dir, modes=(mode,),
                            paper_check=paper, ring=ring, ring_reference=ring_reference,
-                           ring_spacing_m=ring_spacing_m, command=command)
+                           ring_spacing_m=ring_spacing_m, command=command,
+                           robots_per_process=robots_per_process)
     report = bench_main(options)
     print(render_markdown(report))
     print(f"wrote {out_dir / 'bench.json'} and {out_dir / 'bench.md'}", file=sys.stderr)

@@ -14,10 +14,13 @@ EventKind = Literal["started", "joined", "lost", "crash", "hang", "restart", "pa
 LOSS_KINDS: dict[EventKind, str] = {"crash": "crash", "hang": "hang", "lost": "loss",
                                     "partition": "partition"}
 
+# A process as the launcher names it: the sim, one robot's, or one hosting several
+# (``coordinator.run.launcher.robot_process``).
+_PROCESS = r"robot-\d+|robots-\d+-\d+|sim"
 # The launcher's, the monitor's and the network faults' event lines, by kind.
 _EVENT_PATTERNS: tuple[tuple[str, EventKind], ...] = (
     (r"^started sim \(pid", "started"),
-    (r"^(?P<p>robot-\d+|sim) crashed", "crash"),
+    (rf"^(?P<p>{_PROCESS}) crashed", "crash"),
     (r"^(?P<p>robot-\d+|sim) is hung", "hang"),
     (r"^restarted (?P<p>robot-\d+|sim)", "restart"),
     (r"^partition: (?P<p>robot-\d+)'s link is down", "partition"),

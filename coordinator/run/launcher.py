@@ -81,7 +81,15 @@ from coordinator.run.supervisor import Child, Supervisor, cancel_tasks, live_sup
 from protocol import keys, zconfig
 from protocol.codec import Rejection, RejectReason
 from protocol.messages import Command
-from protocol.run_options import Mode, RunArgs, effective_scenario
+from protocol.run_options import (
+    Mode,
+    RunArgs,
+    effective_scenario,
+    format_robot_ids,
+    robot_groups,
+    robot_process_name,
+    robot_process_spec,
+)
 from protocol.scenario import Scenario
 from protocol.transport import (
     DEFAULT_CONNECT,
@@ -152,6 +160,9 @@ class LaunchOptions:
     hosts: HostsPlan | None = None
     partitions: tuple[Partition, ...] = ()
     router_restarts: tuple[float, ...] = ()  # run times (s) of planned router restarts
+    # Robots each robot process hosts (``protocol.run_options.robot_groups``, the process named
+    # by ``robot_process_name``): 1, one process per robot, is the default.
+    robots_per_process: int = 1
 
 
 @dataclass(frozen=True, slots=True)
@@ -667,7 +678,7 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
                     if checkpoint_path.exists():  # a restart: go on from the last tick
                         argv += ["--resume", str(checkpoint_path)]
                     return argv
-                return ["-m", "agent", "--id", name.removeprefix("robot-"), *child_args]
+                return ["-m", "agent", "--id", robot_process_spec(name), *child_args]
 
             async def restart(name: str) -> int:
                 pids[name] = await supervisor.spawn(name, argv_of(name), env=child_env,
@@ -675,7 +686,9 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
                 return pids[name]
 
             if options.launch:
-                for name in ["sim", *(f"robot-{i}" for i in range(eff.n_robots))]:
+                groups = robot_groups(eff.n_robots, options.robots_per_process)
+                for name in ["sim", *(robot_process_name(format_robot_ids(ids))
+                                      for ids in groups)]:
                     await restart(name)
                 where = "" if hosts is None else \
                     f" (each in its own network namespace, {hosts.router.netns} the router's)"

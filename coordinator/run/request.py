@@ -76,6 +76,9 @@ class RunRequest:
     hosts: bool = False
     partition: tuple[str, ...] = ()  # ROBOT@T:DURATION, with hosts
     router_restart: tuple[str, ...] = ()  # T, with hosts
+    # Robots hosted by one robot process (``protocol.run_options.robot_groups``); 1, the
+    # default, is one process per robot.
+    robots_per_process: int = 1
 
 
 @dataclass(frozen=True, slots=True)
@@ -101,7 +104,8 @@ class PreparedRun:
             timeout_s=r.timeout_s or None, launch=not r.no_launch,
             restart_crashed=r.restart_crashed, key_file=r.key_file,
             zenoh_config=r.zenoh_config, unsafe_start=self.unsafe_start,
-            central_steps=r.central_steps, record_admm=r.record_admm, scene_hz=r.scene_hz)
+            central_steps=r.central_steps, record_admm=r.record_admm, scene_hz=r.scene_hz,
+            robots_per_process=r.robots_per_process)
 
     def hosts_options(self, owner_pid: int) -> LaunchOptions:
         """The launcher's options of a ``--hosts`` run whose namespaces ``owner_pid`` makes
@@ -169,6 +173,16 @@ def _check_options(r: RunRequest) -> None:
     if r.hosts and (r.in_memory or r.router is not None or r.no_launch):
         raise RunRequestError("--hosts starts its own router and every process: it takes "
                               "none of --in-memory, --router, --no-launch")
+    if r.robots_per_process < 1:
+        raise RunRequestError(f"--robots-per-process must be at least 1, not "
+                              f"{r.robots_per_process}")
+    if r.robots_per_process > 1 and (r.hosts or r.in_memory or r.no_launch
+                                     or r.restart_crashed):
+        # A host process is several robots: it cannot be one robot's namespace, nor be
+        # restarted or found hung for one robot's token.
+        raise RunRequestError("--robots-per-process hosts several robots in each robot "
+                              "process this run launches: it takes none of --hosts, "
+                              "--in-memory, --no-launch, --restart-crashed")
     if r.compute_cost is not None:
         if not r.in_memory:
             raise RunRequestError("--compute-cost charges the robots' computing in an "

@@ -121,6 +121,29 @@ async def test_distributed_run_reproduces_the_inmemory_reference(
     assert_reproduces_reference(run)  # the scenario that ran: the file, or its cut
 
 
+# ``--robots-per-process``: example 2's cut, two robots a process (and one alone).
+HOSTED = "paper_ex2_scale_rotate"
+ROBOTS_PER_PROCESS = 2
+
+
+async def test_robots_hosted_two_a_process_reproduce_the_inmemory_reference(
+        module_launcher: Launcher) -> None:
+    """Robots that share a process and a Zenoh session are the same robots: the run is the
+    in-memory reference's to 1e-9 at every tick, and the launcher started
+    ``robots-0-1``, ``robots-2-3`` and ``robot-4``."""
+    path = with_duration(SCENARIOS / f"{HOSTED}.toml", CUT_S,
+                         module_launcher.base_dir / f"{HOSTED}_hosted_cut.toml")
+    code, coord = await module_launcher.run(
+        f"{HOSTED}-hosted", str(path), "--no-report", "--robots-per-process",
+        str(ROBOTS_PER_PROCESS), timeout_s=PAPER_RUN_TIMEOUT_S)
+    assert code == 0, coord.output
+    logs = sorted(p.name for p in (coord.out_dir / "logs").glob("robot*.log"))
+    assert logs == ["robot-4.log", "robots-0-1.log", "robots-2-3.log"]
+    run = _loaded(coord)
+    assert run.mode == "lockstep" and run.n_steps == round(CUT_S / run.scenario.dt_s)
+    assert_reproduces_reference(run)
+
+
 async def test_default_record_holds_no_admm_messages_and_counts_from_telemetry(
         paper_runs: dict[str, CoordinatorProcess]) -> None:
     coord = paper_runs[FULL_LENGTH]

@@ -269,3 +269,21 @@ def test_window_probe_charges_its_own_proc_reading_to_no_one(
     assert use["coordinator"].cpu_s_per_step == pytest.approx(0.002)
     assert use["coordinator"].main_cpu_s_per_step == pytest.approx(0.002)
     assert use["sim"].cpu_s_per_step == 0.0  # a child's /proc is taken as read
+
+
+def test_a_process_hosting_several_robots_is_divided_among_them() -> None:
+    """``--robots-per-process``: each robot is charged its share of its host's CPU and
+    memory, and a robot alone in its process all of its own."""
+    from coordinator.bench.compare import per_robot_use
+    from coordinator.bench.results import ProcessUse
+
+    usage = {"robots-0-2": ProcessUse(0.030, 0.021, 90.0),
+             "robot-3": ProcessUse(0.008, 0.005, 40.0),
+             "sim": ProcessUse(0.002, 0.002, 30.0),
+             "coordinator": ProcessUse(0.004, 0.003, 80.0)}
+    robots = per_robot_use(usage)
+    assert len(robots) == 4
+    for use in robots[:3]:
+        assert (use.cpu_s_per_step, use.main_cpu_s_per_step, use.peak_rss_mib) == \
+            pytest.approx((0.010, 0.007, 30.0))
+    assert robots[3] == usage["robot-3"]

@@ -13,6 +13,8 @@ from coordinator.run.events import classify_event, event_step
     ("started sim (pid 10), robot-0 (pid 11); router tcp/127.0.0.1:1", "started", None, None),
     ("robot-2 crashed (killed by SIGKILL) at step 24; restarting it", "crash", "robot-2", 24),
     ("sim crashed (exit code 1) at step 3", "crash", "sim", 3),
+    ("robots-0-4 crashed (killed by SIGKILL) at step 9; the run goes on without it", "crash",
+     "robots-0-4", 9),
     ("robot-3 is hung (token gone, process running): killing it to restart it", "hang",
      "robot-3", None),
     ("restarted robot-2 (pid 99)", "restart", "robot-2", None),

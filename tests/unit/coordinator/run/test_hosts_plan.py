@@ -134,7 +134,8 @@ def test_the_options_reach_the_coordinator_in_its_namespace_unchanged() -> None:
     defaults = LaunchOptions(scenario_path=Path("."), out_dir=Path("."), run_id="d")
     untouched = [f.name for f in dataclasses.fields(options)
                  if getattr(options, f.name) == getattr(defaults, f.name)]
-    assert untouched == ["router", "launch"], untouched  # --hosts takes neither
+    # --hosts takes none of them (a robot's namespace is one robot's process).
+    assert untouched == ["router", "launch", "robots_per_process"], untouched
     assert options_from_json(json.loads(json.dumps(options_to_json(options)))) == options
 
 
