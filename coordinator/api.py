@@ -81,6 +81,7 @@ from coordinator.run.launcher import (
 from coordinator.run.monitor import EventLevel, ForwardingRecorder, Recorder
 from coordinator.run.request import PreparedRun, RunRequest, RunRequestError, prepare_run
 from coordinator.run.supervisor import Supervisor
+from protocol import zconfig
 from protocol.arrays import FloatArray
 from protocol.messages import Command, Control, Telemetry, Tick
 from protocol.scenario import Scenario, load_scenario
@@ -881,15 +882,22 @@ class SafeformRun:
                       lead_steps: int = COMMAND_LEAD_STEPS, wait_s: float = 10.0,
                       **args: float | int | str | list[float]) -> Command:
         """Send a runtime command as ``safeform cmd`` does (every robot applies it at the
-        current step + ``lead_steps``); returns it as sent, ``at_step`` included."""
+        current step + ``lead_steps``; the run's ``zenoh_config`` settings in its session);
+        returns it as sent, ``at_step`` included."""
         from coordinator.run.command import CommandError, send_command
 
         started = self._require_going()
+        zenoh_config = self.prepared.request.zenoh_config
+        try:  # checked by prepare_run, read again: it may have gone since
+            user = None if zenoh_config is None else zconfig.load_user_config(zenoh_config)
+        except zconfig.ConfigError as exc:
+            raise RunActionError(str(exc)) from None
         if started.netns is not None:
-            return await self._command_from_netns(started, name, dict(args), lead_steps)
+            return await self._command_from_netns(started, name, dict(args), lead_steps, user)
         try:
             return await send_command(started.run_id, started.connect, name, dict(args),
-                                      lead_steps=lead_steps, wait_s=wait_s, key=started.key)
+                                      lead_steps=lead_steps, wait_s=wait_s, key=started.key,
+                                      user=user)
         except CommandError as exc:
             raise RunActionError(str(exc)) from None
         except ValueError as exc:  # the command's own validation
@@ -898,7 +906,7 @@ class SafeformRun:
     @staticmethod
     async def _command_from_netns(started: _Processes, name: str,
                                   args: dict[str, float | int | str | list[float]],
-                                  lead_steps: int) -> Command:
+                                  lead_steps: int, user: zconfig.JsonDict | None) -> Command:
         """A ``--hosts`` run's router is reachable from its namespaces only: ``send_command``
         in a child process in the coordinator's, as ``safeform cmd`` sends it (the key from
         ``$SAFEFORM_KEY``)."""
@@ -908,7 +916,8 @@ class SafeformRun:
 
         assert started.netns is not None
         done = await asyncio.to_thread(send_from_netns, started.netns, started.run_id,
-                                       started.connect, name, args, lead_steps=lead_steps)
+                                       started.connect, name, args, lead_steps=lead_steps,
+                                       user=user)
         if done.returncode != 0:
             raise RunActionError(done.stderr.strip().removeprefix("error: ")
                                  or f"could not reach run {started.run_id!r} in "

@@ -47,6 +47,7 @@ from coordinator.run.request import (
     default_out_dir,
     prepare_run,
 )
+from protocol import zconfig
 from protocol.run_options import Mode
 from protocol.scenario import Scenario, ScenarioError, load_scenario
 from protocol.scenario_catalog import DEFAULT_SCENARIO_NAME, find_scenario, shipped_descriptions
@@ -79,6 +80,10 @@ class ModeChoice(StrEnum):
 
 _MODES: dict[ModeChoice, Mode] = {ModeChoice.lockstep: "lockstep",
                                   ModeChoice.realtime: "realtime"}
+
+# ``--zenoh-config FILE`` of every command that opens Zenoh sessions (run, router, experiment,
+# cmd), read by ``zconfig.load_user_config``.
+ZenohConfigOption = Annotated[Path | None, typer.Option(help=zconfig.OPTION_HELP)]
 
 
 # --------------------------------------------------------------------------- run
@@ -202,8 +207,7 @@ def run(
     key_file: Annotated[Path | None, typer.Option(
         help="run key file: sign and check every payload (HMAC-SHA256; default: "
         "$SAFEFORM_KEY)")] = None,
-    zenoh_config: Annotated[Path | None, typer.Option(
-        help="JSON5 Zenoh settings (TLS, user/password, lease) for every session")] = None,
+    zenoh_config: ZenohConfigOption = None,
     in_memory: Annotated[bool, typer.Option(
         "--in-memory", help="run everything in this process on a virtual clock: the robots' "
         "own step machines, the sim's rules and the seeded faults, no Zenoh; reproducible, "
@@ -351,8 +355,10 @@ def _launch(options: LaunchOptions, loaded: Scenario, console: Console, err: Con
         from coordinator.run.viewcommands import command_services, registry_sender
 
         key = resolve_run_key(options.key_file)
+        user = None if options.zenoh_config is None else zconfig.load_user_config(
+            options.zenoh_config)  # checked by prepare_run already
         live.add_services(command_services(key, registry_sender(options.run_id, key,
-                                                                options.router)))
+                                                                options.router, user=user)))
     progress = make_progress(console)
     try:
         outcome = asyncio.run(_run_async(options, loaded, progress, live))
@@ -435,9 +441,7 @@ def list_scenarios() -> None:
 @app.command()
 def router(
     listen: Annotated[str, typer.Option(help="endpoint to listen on, e.g. tcp/0.0.0.0:7447")],
-    zenoh_config: Annotated[Path | None, typer.Option(
-        help="JSON5 Zenoh settings (TLS, user/password, lease) over safeform's defaults")
-    ] = None,
+    zenoh_config: ZenohConfigOption = None,
 ) -> None:
     """A Zenoh router for a run across machines (no zenohd needed): the sim, the robots and
     ``safeform run --router`` connect to it. Stops on Ctrl-C or SIGTERM."""
@@ -584,9 +588,16 @@ def _cmd_root(
         help="the run's Zenoh router (default: found from the run id)")] = None,
     lead_steps: Annotated[int, typer.Option(
         min=1, help="steps from now at which every robot applies it")] = 10,
+    zenoh_config: ZenohConfigOption = None,
 ) -> None:
     """Common options of every runtime command."""
-    ctx.obj = (run_id, router, lead_steps)
+    try:  # a bad file: one line naming it, exit 2, before any session (as run does)
+        user = None if zenoh_config is None else zconfig.load_user_config(zenoh_config)
+    except zconfig.ConfigError as exc:
+        Console(stderr=True, soft_wrap=True).print(f"error: {exc}", highlight=False,
+                                                   markup=False)
+        raise typer.Exit(EXIT_USAGE) from None
+    ctx.obj = (run_id, router, lead_steps, user)
 
 
 def _send(ctx: typer.Context, name: str, args: dict[str, float | int | str | list[float]]
@@ -599,7 +610,7 @@ def _send(ctx: typer.Context, name: str, args: dict[str, float | int | str | lis
     )
     from coordinator.run.registry import lookup_run
 
-    run_id, router, lead_steps = ctx.obj
+    run_id, router, lead_steps, user = ctx.obj
     err = Console(stderr=True, soft_wrap=True)
     if router is None:
         entry = lookup_run(run_id)
@@ -611,7 +622,8 @@ def _send(ctx: typer.Context, name: str, args: dict[str, float | int | str | lis
         netns = entry.get("netns")
         if isinstance(netns, str) and not inside_netns(netns):
             # A --hosts run: its router is reachable from its namespaces only.
-            done = send_from_netns(netns, run_id, router, name, args, lead_steps=lead_steps)
+            done = send_from_netns(netns, run_id, router, name, args, lead_steps=lead_steps,
+                                   user=user)
             if done.returncode != 0:
                 err.print(done.stderr.strip() or f"error: could not reach run {run_id!r} in "
                           f"{netns}", highlight=False, markup=False)
@@ -620,7 +632,8 @@ def _send(ctx: typer.Context, name: str, args: dict[str, float | int | str | lis
             print(f"sent {sent_json['name']} {sent_json['args']} to run {run_id}")
             return
     try:
-        sent = asyncio.run(send_command(run_id, router, name, args, lead_steps=lead_steps))
+        sent = asyncio.run(send_command(run_id, router, name, args, lead_steps=lead_steps,
+                                        user=user))
     except (CommandError, zenoh.ZError, ValueError) as exc:
         err.print(f"error: {exc}", highlight=False, markup=False)
         raise typer.Exit(1) from None
@@ -676,8 +689,7 @@ def experiment(
         min=0.0, help="per-run timeout (default: a bound from the scenario)")] = None,
     key_file: Annotated[Path | None, typer.Option(
         help="run key file for every run (default: $SAFEFORM_KEY)")] = None,
-    zenoh_config: Annotated[Path | None, typer.Option(
-        help="JSON5 Zenoh settings for every session")] = None,
+    zenoh_config: ZenohConfigOption = None,
     in_memory: Annotated[bool, typer.Option(
         "--in-memory", help="run every cell and seed through the in-memory reference (the "
         "robots' step machines and the sim's rules on a virtual clock, no processes), "

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, cast
 
-from protocol import keys
+from protocol import keys, zconfig
 from protocol.channel import ChannelModel, parse_latency_spec
 from protocol.scenario import Scenario
 
@@ -99,9 +99,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                         help="drop probability on every network link")
     parser.add_argument("--latency-ms", type=_latency, default=None,
                         help="latency on every network link: '10', '5-20' or 'lognormal:10:0.5'")
-    parser.add_argument("--zenoh-config", default=None,
-                        help="JSON5 Zenoh settings merged into the session config (TLS, "
-                             "user/password, lease)")
+    parser.add_argument("--zenoh-config", default=None, help=zconfig.OPTION_HELP)
     parser.add_argument("--key-file", type=Path, default=None,
                         help="run key file (default: $SAFEFORM_KEY; none: unsigned payloads)")
 

@@ -45,6 +45,10 @@ CONNECT_TIMEOUT_MS: Final = 10_000
 
 JsonDict = dict[str, Any]
 
+# The help text of every process's ``--zenoh-config`` option, the one place it is written.
+OPTION_HELP: Final = ("JSON5 Zenoh settings (TLS, user/password, lease) merged over "
+                      "safeform's defaults, in every Zenoh session")
+
 
 class ConfigError(ValueError):
     """A Zenoh config file that is not valid JSON5 (or not an object)."""

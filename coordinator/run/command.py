@@ -3,7 +3,8 @@
 The command takes effect at a common future step, ``at_step = current + lead``, so every robot
 switches its schedule at the same tick (the robots' rows then agree). The current step comes
 from the sim's ticks; the router from the run's advertisement (``coordinator.run.registry``) or
-``--router``.
+``--router``. Its session takes a ``--zenoh-config`` file's settings (TLS, user/password) as
+every process of a run does (``protocol.zconfig``).
 """
 
 from __future__ import annotations
@@ -15,7 +16,9 @@ import os
 import subprocess
 import sys
 
-from protocol import keys
+import zenoh
+
+from protocol import keys, zconfig
 from protocol.messages import Command, Tick
 from protocol.transport import (
     Inbound,
@@ -34,12 +37,14 @@ class CommandError(RuntimeError):
 
 async def send_command(run: str, connect: str, name: str, args: dict[str, float | int | str |
                        list[float]], *, lead_steps: int, wait_s: float = 10.0,
-                       key: bytes | None = None) -> Command:
+                       key: bytes | None = None, user: zconfig.JsonDict | None = None
+                       ) -> Command:
     """Publish ``name`` to run ``run`` via ``connect``, signed with ``key`` (None: the one in
-    ``$SAFEFORM_KEY``, if any); returns the command as sent."""
+    ``$SAFEFORM_KEY``, if any), from a session with ``user``'s settings (a loaded
+    ``--zenoh-config`` file, ``zconfig.load_user_config``); returns the command as sent."""
     loop = asyncio.get_running_loop()
     key = run_key_from_env() if key is None else key
-    endpoint = ZenohEndpoint.open(client_config(connect), loop)
+    endpoint = ZenohEndpoint.open(client_config(connect, user), loop)
     try:
         steps: asyncio.Queue[int] = asyncio.Queue()
         inbound = Inbound(OPERATOR, key=key)
@@ -83,12 +88,13 @@ def inside_netns(netns: str) -> bool:
 
 def send_from_netns(netns: str, run: str, connect: str, name: str,
                     args: dict[str, float | int | str | list[float]], *,
-                    lead_steps: int) -> subprocess.CompletedProcess[str]:
+                    lead_steps: int, user: zconfig.JsonDict | None = None
+                    ) -> subprocess.CompletedProcess[str]:
     """``send_command`` from inside ``netns`` (a ``--hosts`` run's router is reachable from
     its namespaces only): the same function in a child process there, which prints the
-    command as sent (JSON) on its last line."""
+    command as sent (JSON) on its last line. ``user``'s settings go in the job, as loaded."""
     job = json.dumps({"run": run, "connect": connect, "name": name, "args": args,
-                      "lead_steps": lead_steps})
+                      "lead_steps": lead_steps, "user": user})
     return subprocess.run(["ip", "netns", "exec", netns, sys.executable, "-m",
                            "coordinator.run.command", job], capture_output=True, text=True,
                           timeout=60, check=False)
@@ -101,8 +107,8 @@ def main(argv: list[str] | None = None) -> int:
     job = json.loads(parser.parse_args(argv).job)
     try:
         sent = asyncio.run(send_command(job["run"], job["connect"], job["name"], job["args"],
-                                        lead_steps=job["lead_steps"]))
-    except (CommandError, ValueError) as exc:
+                                        lead_steps=job["lead_steps"], user=job.get("user")))
+    except (CommandError, zenoh.ZError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     print(json.dumps({"name": sent.name, "args": dict(sent.args)}))

@@ -53,8 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m coordinator.run.router",
                                      description=__doc__.splitlines()[0] if __doc__ else None)
     parser.add_argument("--listen", required=True, help="endpoint, e.g. tcp/0.0.0.0:7447")
-    parser.add_argument("--zenoh-config", type=Path, default=None,
-                        help="JSON5 Zenoh settings merged over safeform's defaults")
+    parser.add_argument("--zenoh-config", type=Path, default=None, help=zconfig.OPTION_HELP)
     ns = parser.parse_args(argv)
     return serve(ns.listen, ns.zenoh_config)
 

@@ -27,6 +27,7 @@ from foxglove import MessageSchema, Schema, Service, ServiceRequest, ServiceSche
 
 from coordinator.run.command import CommandError, send_command
 from coordinator.run.registry import lookup_run
+from protocol import zconfig
 from protocol.messages import Command
 from protocol.transport import parse_run_key
 
@@ -115,9 +116,11 @@ def command_services(run_key: bytes | None, send: Sender) -> list[Service]:
 
 
 def registry_sender(run_id: str, run_key: bytes | None, router: str | None,
-                    lead_steps: int = DEFAULT_LEAD_STEPS) -> Sender:
+                    lead_steps: int = DEFAULT_LEAD_STEPS, *,
+                    user: zconfig.JsonDict | None = None) -> Sender:
     """Send as ``safeform cmd`` does: to ``router``, else to the router the run registry
-    names for ``run_id``; signed with ``run_key``."""
+    names for ``run_id``; signed with ``run_key``, from a session with ``user``'s settings
+    (the run's ``--zenoh-config``)."""
     def send(name: str, args: CommandArgs) -> Command:
         connect = router
         if connect is None:
@@ -126,5 +129,5 @@ def registry_sender(run_id: str, run_key: bytes | None, router: str | None,
                 raise CommandError(f"run {run_id!r} is not in the run registry (yet)")
             connect = str(entry["connect"])
         return asyncio.run(send_command(run_id, connect, name, args, lead_steps=lead_steps,
-                                        key=run_key))
+                                        key=run_key, user=user))
     return send

@@ -6,15 +6,24 @@ reaches every robot, they all apply it at the same step, and the record holds it
 as soon as every process of the run is up. The command line itself is parsed by
 tests/unit/test_readme.py. The run is ex3 cut to ``DURATION_S`` and must equal the in-memory
 reference given the same command at the same step, tick for tick; what the API showed live
-is what the record holds.
+is what the record holds. ``safeform cmd`` itself, with a ``--zenoh-config`` file, is sent
+through a router that requires the file's user/password, to a stand-in for the sim.
 """
 
 from __future__ import annotations
 
+import asyncio
+import queue
+import threading
+from pathlib import Path
+
 import numpy as np
 import pytest
+import zenoh
+from typer.testing import CliRunner
 
 from coordinator.api import Step, load
+from coordinator.cli import app
 from coordinator.testing.asserts import (
     assert_command_applied,
     assert_completed,
@@ -22,7 +31,11 @@ from coordinator.testing.asserts import (
     assert_safe,
 )
 from coordinator.testing.plugin import ReferenceRuns, RunFactory
+from protocol import keys, zconfig
+from protocol.codec import Envelope, decode
+from protocol.messages import Command, Tick
 from protocol.scenario_toml import revised
+from protocol.transport import Outbound, client_config, free_tcp_port, router_config
 from tests.integration.harness import EX3
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
@@ -34,6 +47,7 @@ pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module")]
 DURATION_S = 10.0
 LEAD_STEPS = 10  # safeform cmd's default
 RUN_TIMEOUT_S = 150.0
+CMD_RUN = "cmd-zconfig"  # the run id safeform cmd sends to, with a stand-in for the sim
 
 
 async def test_formation_command_morphs_a_running_formation(
@@ -69,3 +83,64 @@ def _same_as_record(live: list[Step], p_m: np.ndarray, steps: int) -> None:
     assert [s.step for s in live] == list(range(steps + 1))
     np.testing.assert_array_equal(np.stack([s.p_m for s in live]), p_m)
     assert live[-1].final
+
+
+async def test_safeform_cmd_reaches_a_password_protected_router_with_its_zenoh_config(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``safeform cmd --zenoh-config``: the file's user/password gets the command through a
+    router that requires them (a ticking stand-in for the sim); a wrong password in the file
+    is refused within the file's connect timeout."""
+    monkeypatch.delenv("SAFEFORM_KEY", raising=False)  # unsigned, as the stand-in's ticks
+    users = tmp_path / "users.txt"
+    users.write_text("operator:change-me\n")
+    auth = f'dictionary_file: "{users}"'
+    good = tmp_path / "zenoh.json5"
+    good.write_text(f'{{transport: {{auth: {{usrpwd: {{user: "operator", password: '
+                    f'"change-me", {auth}}}}}}}, connect: {{timeout_ms: 5000}}}}\n')
+    wrong = tmp_path / "wrong.json5"
+    wrong.write_text('{transport: {auth: {usrpwd: {user: "operator", password: "nope"}}}, '
+                     'connect: {timeout_ms: 1500}}\n')
+    settings = zconfig.load_user_config(good)
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    commands: queue.Queue[bytes] = queue.Queue()
+    stop = threading.Event()
+    router = zenoh.open(router_config(endpoint, settings))
+    try:
+        sim = zenoh.open(client_config(endpoint, settings))
+        try:
+            sub = sim.declare_subscriber(keys.command(CMD_RUN, "formation"),
+                                         lambda s: commands.put(s.payload.to_bytes()))
+            ticks = threading.Thread(target=_tick, args=(sim, stop), daemon=True)
+            ticks.start()
+            argv = ["cmd", "--run", CMD_RUN, "--router", endpoint, "--zenoh-config"]
+            done = await asyncio.to_thread(CliRunner().invoke, app,
+                                           [*argv, str(good), "formation", "triangle"])
+            assert done.exit_code == 0, done.output
+            assert "sent formation {'shape': 'triangle'" in done.output
+            env = decode(commands.get(timeout=5.0))
+            assert isinstance(env, Envelope) and isinstance(env.body, Command)
+            assert env.body.name == "formation" and env.body.args["shape"] == "triangle"
+            refused = await asyncio.to_thread(CliRunner().invoke, app,
+                                              [*argv, str(wrong), "formation", "triangle"])
+            assert refused.exit_code == 1 and "error:" in refused.output, refused.output
+            assert commands.empty()
+            stop.set()
+            ticks.join(timeout=5.0)
+            sub.undeclare()  # type: ignore[no-untyped-call]  # the stub lacks -> None
+        finally:
+            stop.set()
+            sim.close()  # type: ignore[no-untyped-call]
+    finally:
+        router.close()  # type: ignore[no-untyped-call]
+
+
+def _tick(session: zenoh.Session, stop: threading.Event) -> None:
+    """A stand-in for the sim: a tick every 50 ms on the run's tick key until ``stop``."""
+    publisher = session.declare_publisher(keys.sim_tick(CMD_RUN))
+    out = Outbound("sim", key=None)
+    step = 0
+    while not stop.wait(0.05):
+        publisher.put(out.encode(Tick(step=step, t_s=step * 0.05, n_robots=1, dim=2,
+                                      p=(0.0, 0.0), v=(0.0, 0.0))))
+        step += 1
+    publisher.undeclare()  # type: ignore[no-untyped-call]

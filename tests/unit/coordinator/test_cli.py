@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
+import zenoh
 from typer.testing import CliRunner
 
 from coordinator.cli import app
@@ -166,3 +167,86 @@ def test_run_with_an_unknown_name_exits_2_before_anything_runs(
     assert result.exit_code == 2
     assert "no shipped scenario" in result.output and DEFAULT_SCENARIO_NAME in result.output
     assert not (tmp_path / "out").exists()
+
+
+def test_cmd_opens_its_session_with_the_zenoh_config_files_settings(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``safeform cmd --zenoh-config`` merges the file over safeform's defaults, as every
+    process of a run does; the command line's ``--router`` wins over the file's endpoints."""
+    import coordinator.run.command as command
+    from protocol.transport import client_config
+
+    config = tmp_path / "zenoh.json5"
+    config.write_text("{ // a JSON5 file, as the README's\n"
+                      "  transport: { link: { tx: { lease: 2500 } } },\n"
+                      "  connect: { endpoints: ['tcp/10.0.0.1:7447'] },\n}\n")
+    opened: list[zenoh.Config] = []
+
+    def recording(connect: str, user: dict[str, object] | None = None) -> zenoh.Config:
+        opened.append(client_config(connect, user))  # Zenoh validates the merged settings
+        raise command.CommandError("stopped before connecting")
+
+    monkeypatch.setattr(command, "client_config", recording)
+    result = runner.invoke(app, ["cmd", "--run", "r", "--router", "tcp/127.0.0.1:9",
+                                 "--zenoh-config", str(config), "stop"])
+    assert result.exit_code == 1 and "stopped before connecting" in result.output
+    (session,) = opened
+    assert json.loads(session.get_json("transport/link/tx/lease")) == 2500  # the file's
+    assert json.loads(session.get_json("transport/link/tx/keep_alive")) == 4  # the default
+    assert json.loads(session.get_json("connect/endpoints")) == ["tcp/127.0.0.1:9"]
+
+
+@pytest.mark.parametrize(("text", "problem"), [(None, "cannot read Zenoh config"),
+                                               ("{ lease: }", "JSON5 line 1")])
+def test_cmd_with_a_bad_zenoh_config_names_the_file_and_exits_2(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, text: str | None,
+        problem: str) -> None:
+    """As ``safeform run``: one line naming the file, exit 2, before any session or lookup."""
+    import coordinator.run.command as command
+    import coordinator.run.registry as registry
+
+    def never(*_: object, **__: object) -> None:
+        raise AssertionError("reached past the option check")
+
+    monkeypatch.setattr(command, "send_command", never)
+    monkeypatch.setattr(registry, "lookup_run", never)
+    config = tmp_path / "zenoh.json5"
+    if text is not None:
+        config.write_text(text)
+    result = runner.invoke(app, ["cmd", "--run", "r", "--zenoh-config", str(config),
+                                 "formation", "triangle"])
+    assert result.exit_code == 2, result.output
+    (line,) = result.output.strip().splitlines()
+    assert line.startswith("error: ") and str(config) in line and problem in line
+
+
+def test_cmd_across_namespaces_hands_the_zenoh_settings_to_its_child(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A ``--hosts`` run is reached from a child in its namespace: the job it is given
+    carries the loaded settings, and the child opens its session with them."""
+    import subprocess
+
+    import coordinator.run.command as command
+    from protocol.messages import Command
+
+    user = {"transport": {"auth": {"usrpwd": {"user": "robot", "password": "change-me"}}}}
+    argvs: list[list[str]] = []
+
+    def run(argv: list[str], **_: object) -> subprocess.CompletedProcess[str]:
+        argvs.append(argv)
+        return subprocess.CompletedProcess(argv, 0, "", "")
+
+    monkeypatch.setattr(subprocess, "run", run)
+    command.send_from_netns("sf-coord", "r", "tcp/10.0.0.1:7447", "stop", {}, lead_steps=10,
+                            user=user)
+    (argv,) = argvs
+    assert argv[:4] == ["ip", "netns", "exec", "sf-coord"]
+    seen: list[object] = []
+
+    async def sent(*_: object, user: object = None, **__: object) -> Command:
+        seen.append(user)
+        return Command(name="stop")
+
+    monkeypatch.setattr(command, "send_command", sent)
+    assert command.main([argv[-1]]) == 0
+    assert seen == [user]

@@ -32,6 +32,7 @@ from coordinator.run.viewcommands import (
     CommandRefused,
     command_services,
     parse_request,
+    registry_sender,
 )
 from protocol.messages import Command
 from protocol.scenario import load_scenario
@@ -240,3 +241,23 @@ def test_an_unsigned_run_takes_a_command_without_a_key() -> None:
         parse_request("stop", b'{"now": true}', None)
     with pytest.raises(CommandRefused, match="not JSON"):
         parse_request("stop", b"{", None)
+
+
+def test_the_views_commands_go_out_with_the_runs_zenoh_settings(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """``safeform run --live --zenoh-config``: the view sends from a session with the run's
+    settings (TLS, user/password), as ``safeform cmd --zenoh-config`` does."""
+    import coordinator.run.viewcommands as viewcommands
+
+    user = {"transport": {"link": {"tx": {"lease": 2500}}}}
+    calls: list[tuple[str, dict[str, Any]]] = []
+
+    async def send_command(run: str, connect: str, name: str, args: CommandArgs,
+                           **kwargs: Any) -> Command:
+        calls.append((connect, kwargs))
+        return Command(name=name)
+
+    monkeypatch.setattr(viewcommands, "send_command", send_command)
+    sent = registry_sender("r", None, "tcp/127.0.0.1:9", user=user)("stop", {})
+    assert sent.name == "stop"
+    assert calls == [("tcp/127.0.0.1:9", {"lead_steps": 10, "key": None, "user": user})]
