@@ -33,6 +33,17 @@ scenario's check asks the cap to exceed the fastest obstacle by what one held st
 their range. This is an argument for one obstacle at a time; several at once, or other
 robots' rows with it, may leave no control within ``u_max`` (the robot then says
 ``infeasible``, as everywhere).
+
+Why not in real time. There a control takes effect up to the sim's age bound ``a`` after the
+state it was built from (``sim.age``, capped at ``protocol.dynamics.AGE_CAP_S`` = 0.3 s), and
+until then the robot's earlier controls act: its speed can change by ``u_max a`` before the
+new control lands. The argument above, made to hold whatever was still acting, needs the cap
+to leave about ``u_max (2 a + 1.5 dt)`` of headroom (speed may grow by ``u_max (a + dt)``
+under controls built below the cap, and braking built from a state ``u_max a`` off must still
+slow the robot down): 1.35 m/s at ``u_max`` = 2 m/s^2, a = 0.3 s, dt = 0.05 s. An obstacle
+row stays within the robot's reach only while it closes slower than
+``inner / (alpha1 + alpha2)``: 0.65 m/s at the shipped gains. No range gives both, so the
+scenario check refuses a sensing range in real time rather than claim what it cannot show.
 """
 
 from __future__ import annotations
