@@ -18,10 +18,9 @@ drives the same machine. This shell only
 - publishes what the machine wants sent (``AgentOutbox``);
 - holds exactly one timer, re-armed after every input at ``RobotStep.get_timer()``.
 
-``run_agent`` wires it to a Zenoh session (``run_agents``: several robots on one session, in one
-process). Stops on a final tick, a ``cmd/stop`` command,
-SIGINT/SIGTERM, or the machine's orphan watch (the coordinator's token gone for longer than
-its grace).
+``run_agent`` wires it to a Zenoh session (``run_agents``: several robots on one session, in
+one process). Stops on a final tick, a ``cmd/stop`` command, SIGINT/SIGTERM, or the machine's
+orphan watch (the coordinator's token gone for longer than its grace).
 """
 
 from __future__ import annotations

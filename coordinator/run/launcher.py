@@ -5,7 +5,8 @@ port>`` (or connects as a client to ``--router``), subscribes to ticks, controls
 and commands, and with ``record_admm`` to the ADMM traffic (feeding the ``RunRecorder``,
 through bounded queues drained in batches: ``Intake``) and to liveliness, and only then
 starts the sim and
-one ``python -m agent`` per robot as subprocesses (never a fork after ``zenoh.open``). Each
+one ``python -m agent`` per robot as subprocesses (never a fork after ``zenoh.open``; one per
+``robots_per_process`` robots with that option, named ``robots-<a>-<b>``). Each
 child's output goes to ``<out>/logs/<name>.log``; the sim writes its counters to
 ``<out>/logs/sim-stats.json``.
 
