@@ -3,7 +3,8 @@ processes over Zenoh on loopback (issue 3).
 
 The three paper scenarios run once each (module fixture) in lock-step with no faults: example
 3, the default scenario, at full length (the suite's one full-length paper run end to end),
-examples 1 and 2 cut to their first ``CUT_S`` seconds, example 1 with ``--record-admm``. The
+examples 1 and 2 cut to their first ``CUT_S`` seconds, example 1 with ``--record-admm``,
+example 2 with its robots hosted two a process (``--robots-per-process 2``). The
 tests read those runs: example 3 meets the paper's goals, its default record holds no ADMM
 messages, example 1's holds every one, and every run's trajectory is the in-memory
 reference's (of the same cut) to 1e-9 at every tick, so the processes compute what the
@@ -51,6 +52,9 @@ FULL_LENGTH = "paper_ex3_circle_to_triangle"
 CUT_S = 4.0  # the other paper scenarios: their first 4 s (80 steps)
 # The cut recorded with --record-admm (one run fewer than a separate recording run).
 RECORDS_ADMM = "paper_ex1_rigid"
+# The cut run with its robots hosted two a process (``--robots-per-process``), for the same
+# reason: its equality with the in-memory reference is then tested like every other run's.
+HOSTED = "paper_ex2_scale_rotate"
 # With 20% drops a step takes ~0.6 s (round timeouts; up to the 1 s deadline where rows bind).
 # Example 3's first collision rows bind from one step after its morph starts (at 3 s: steps
 # 61-64), so the faulty run moves the morph to 0.25 s (the formation already under way, five
@@ -74,6 +78,8 @@ async def paper_runs(module_launcher: Launcher) -> dict[str, CoordinatorProcess]
             extra = ("--no-report",)
         if name == RECORDS_ADMM:
             extra += ("--record-admm",)
+        if name == HOSTED:
+            extra += ("--robots-per-process", "2")
         code, coord = await module_launcher.run(
             name, str(path), *extra, timeout_s=PAPER_RUN_TIMEOUT_S)
         assert code == 0, f"{name}: exit {code}\n{coord.output}"
@@ -121,27 +127,15 @@ async def test_distributed_run_reproduces_the_inmemory_reference(
     assert_reproduces_reference(run)  # the scenario that ran: the file, or its cut
 
 
-# ``--robots-per-process``: example 2's cut, two robots a process (and one alone).
-HOSTED = "paper_ex2_scale_rotate"
-ROBOTS_PER_PROCESS = 2
-
-
-async def test_robots_hosted_two_a_process_reproduce_the_inmemory_reference(
-        module_launcher: Launcher) -> None:
-    """Robots that share a process and a Zenoh session are the same robots: the run is the
-    in-memory reference's to 1e-9 at every tick, and the launcher started
-    ``robots-0-1``, ``robots-2-3`` and ``robot-4``."""
-    path = with_duration(SCENARIOS / f"{HOSTED}.toml", CUT_S,
-                         module_launcher.base_dir / f"{HOSTED}_hosted_cut.toml")
-    code, coord = await module_launcher.run(
-        f"{HOSTED}-hosted", str(path), "--no-report", "--robots-per-process",
-        str(ROBOTS_PER_PROCESS), timeout_s=PAPER_RUN_TIMEOUT_S)
-    assert code == 0, coord.output
+async def test_robots_hosted_two_a_process_are_the_robots_of_a_process_each(
+        paper_runs: dict[str, CoordinatorProcess]) -> None:
+    """``HOSTED``'s cut ran two robots a process (and one alone): the launcher started
+    ``robots-0-1``, ``robots-2-3`` and ``robot-4``, and the run is the in-memory reference's
+    like every other (``test_distributed_run_reproduces_the_inmemory_reference``)."""
+    coord = paper_runs[HOSTED]
+    assert coord.summary()["exit"] == "completed"
     logs = sorted(p.name for p in (coord.out_dir / "logs").glob("robot*.log"))
     assert logs == ["robot-4.log", "robots-0-1.log", "robots-2-3.log"]
-    run = _loaded(coord)
-    assert run.mode == "lockstep" and run.n_steps == round(CUT_S / run.scenario.dt_s)
-    assert_reproduces_reference(run)
 
 
 async def test_default_record_holds_no_admm_messages_and_counts_from_telemetry(
