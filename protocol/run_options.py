@@ -84,7 +84,8 @@ def parse_robot_ids(text: str, n_robots: int) -> tuple[int, ...]:
     ``0..n_robots - 1``; ValueError naming what is wrong otherwise."""
     first, sep, last = text.partition("-")
     try:
-        lo, hi = int(first), int(last) if sep else int(first)
+        lo = int(first)
+        hi = int(last) if sep else lo
     except ValueError:
         raise ValueError(f"--id {text!r} is not a robot id or a range of them "
                          "(e.g. 3 or 0-4)") from None
