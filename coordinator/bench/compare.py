@@ -36,7 +36,7 @@ from coordinator.reference.central import (
 )
 from coordinator.reference.inmemory import run_inmemory
 from protocol.arrays import FloatArray
-from protocol.run_options import robot_process_spec
+from protocol.run_options import parse_robot_ids, robot_process_spec
 from protocol.scenario import load_scenario
 from protocol.scenario_catalog import shipped_path
 
@@ -80,15 +80,14 @@ def compare_with_central(run: LoadedRun, steps: Sequence[int]) -> StepComparison
     return StepComparison(gap, half, solve_ms, total_ms)
 
 
-def per_robot_use(usage: dict[str, ProcessUse]) -> list[ProcessUse]:
+def per_robot_use(usage: dict[str, ProcessUse], n_robots: int) -> list[ProcessUse]:
     """Each robot's share of its process's CPU and memory, in robot order: a process hosting
     several robots (``robots-<a>-<b>``) counts once for each, divided among them."""
     shares: list[tuple[int, ProcessUse]] = []
     for name, use in usage.items():
         if not name.startswith("robot"):
             continue
-        first, _, last = robot_process_spec(name).partition("-")
-        ids = range(int(first), int(last or first) + 1)
+        ids = parse_robot_ids(robot_process_spec(name), n_robots)
         k = len(ids)
         share = use if k == 1 else ProcessUse(use.cpu_s_per_step / k,
                                               use.main_cpu_s_per_step / k,
@@ -118,7 +117,7 @@ def analyse_run(run: LoadedRun, *, mode: str, one_hop_ms: float, usage: dict[str
     comparison = compare_with_central(run, window)
     gaps = comparison.gap[np.isfinite(comparison.gap)]
     within = float(np.mean(gaps <= GAP_TARGET)) if gaps.size else math.nan
-    robots = per_robot_use(usage)
+    robots = per_robot_use(usage, n)
     held = sim_stats.get("held")
     held_fraction = (float(held) / (sc.steps * n)) if isinstance(held, int) and sc.steps else 0.0
     keeps_up = mode != "realtime" or held_fraction <= KEEP_UP_HELD_FRACTION

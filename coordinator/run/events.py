@@ -15,7 +15,7 @@ LOSS_KINDS: dict[EventKind, str] = {"crash": "crash", "hang": "hang", "lost": "l
                                     "partition": "partition"}
 
 # A process as the launcher names it: the sim, one robot's, or one hosting several
-# (``coordinator.run.launcher.robot_process``).
+# (``protocol.run_options.robot_process_name``).
 _PROCESS = r"robot-\d+|robots-\d+-\d+|sim"
 # The launcher's, the monitor's and the network faults' event lines, by kind.
 _EVENT_PATTERNS: tuple[tuple[str, EventKind], ...] = (

@@ -281,7 +281,7 @@ def test_a_process_hosting_several_robots_is_divided_among_them() -> None:
              "robot-3": ProcessUse(0.008, 0.005, 40.0),
              "sim": ProcessUse(0.002, 0.002, 30.0),
              "coordinator": ProcessUse(0.004, 0.003, 80.0)}
-    robots = per_robot_use(usage)
+    robots = per_robot_use(usage, 4)
     assert len(robots) == 4
     for use in robots[:3]:
         assert (use.cpu_s_per_step, use.main_cpu_s_per_step, use.peak_rss_mib) == \
