@@ -8,7 +8,9 @@ as the sim process does. The rule (see
 the last boundary takes effect, if the state it was computed from is no older than the bound
 its tick announced, else it is dropped as ``late``. A robot with no new control keeps its last
 one (``held``) while that is no older than the age cap, then gets its braking control
-(``braked`` and ``stale``), as does a robot whose token is gone. A held control older than its
+(``braked`` and ``stale``), as does a robot whose token is gone or that has no control of its
+own in effect (none yet, or none since it was braked): the braking control of its velocity at
+each boundary, until a fresh control of its own is latched. A held control older than its
 tick's bound is counted ``stale``: the part of the run the margin did not cover. A control for
 a tick not published yet (a robot took a stalled sim for a missed tick) waits for that tick.
 """
@@ -33,8 +35,8 @@ class SimCounters:
     """``sent``: link transmissions of ticks (one per robot per publication); ``received``:
     controls delivered after fault injection; ``held``: (step, robot) pairs integrated with a
     held control (real time, no new one); ``braked``: (step, robot) pairs integrated with the
-    braking control (robot lost, its lock-step control missing, or its real-time control
-    older than the age cap); ``late``: controls that
+    braking control (robot lost, its lock-step control missing, or in real time none of its
+    own in effect or the one in effect older than the age cap); ``late``: controls that
     came after their step was integrated (lock-step) or beyond their age bound or superseded
     before they took effect (real time); ``stale``: (step, robot) pairs whose control in
     effect (held) was older than its tick's bound (real time: what the margin did not cover);
@@ -125,13 +127,15 @@ class RealtimeLatch:
                     self.age.observe_acting(now_s, age)
                     continue
                 counts.late += 1
-            if robot not in alive:
+            if robot not in alive or source[robot] < 0:
+                # Lost, or no control of its own in effect (none yet, or none since it was
+                # lost): its braking control from its velocity now, at every boundary. One
+                # kept from an earlier velocity would, once the robot stops, drive it back
+                # the way it came, with nothing to end it.
                 u[robot] = self.braking(robot, v[robot])
                 source[robot] = -1
                 counts.braked += 1
                 continue
-            if source[robot] < 0:
-                continue  # nothing from it yet: the initial (zero) control
             age = (k - source[robot]) * dt
             if age > self.age.cap_s + 1e-9:
                 # Nothing fresh for longer than any bound: an acceleration that old is a plan

@@ -132,6 +132,43 @@ def test_realtime_latches_at_the_boundary_after_the_link_delay() -> None:
     assert world.counters.held == 1 and world.counters.late == 0  # held at boundary 2
 
 
+@pytest.mark.parametrize("sends_first", [False, True])
+def test_realtime_a_robot_without_a_control_of_its_own_brakes_from_its_velocity_each_step(
+        sends_first: bool) -> None:
+    """A robot that has no control of its own in effect (none yet, or none since it was lost
+    and came back) gets the braking control of its velocity at every boundary: it comes to
+    rest and stays there. A braking control kept from the step it was lost in would, once it
+    stopped, drive it back the way it came at that acceleration for as long as no control
+    came (a 50-robot real-time run on an overloaded machine drove a robot so into a resting
+    one)."""
+    sc = _scenario("realtime", duration_s=3.0)
+    world = _world(sc)
+    world.start(0.0)
+    if sends_first:
+        world.receive_control(_control(0, 1, (1.0, 0.0)), 0.01)  # speeds robot 1 up
+    t = 0.0
+    stepped: list[Stepped] = []
+    for k in range(1, sc.steps):
+        t = k * DT
+        if k == 5:
+            world.robot_alive(1, False, t - 0.01)  # its token went ...
+        if k == 8:
+            world.robot_alive(1, True, t - 0.01)  # ... and came back; no control since
+        world.handle_timer(t)
+        stepped += [o for o in world.take_outputs() if isinstance(o, Stepped)]
+    assert len(stepped) == sc.steps - 1
+    speeds = [float(s.v_mps[1][0]) for s in stepped]
+    # Its one control acts from boundary 1 until its token goes; without it, braked at once.
+    first_braked = 5 if sends_first else 1
+    for s in stepped[first_braked:]:
+        np.testing.assert_allclose(s.u_applied_mps2[1], braking_mps2(s.v_mps[1], 2.8, 2.0),
+                                   err_msg=f"step {s.step}")
+    assert all(v >= 0.0 for v in speeds), "robot 1 reversed"
+    assert all(b <= a for a, b in zip(speeds[first_braked:], speeds[first_braked + 1:],
+                                      strict=False))
+    assert speeds[-1] < 1e-3
+
+
 def test_realtime_a_world_run_late_moves_its_clock_instead_of_catching_up() -> None:
     sc = _scenario("realtime")
     world = _world(sc)
