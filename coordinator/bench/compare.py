@@ -40,8 +40,9 @@ from protocol.run_options import parse_robot_ids, robot_process_spec
 from protocol.scenario import load_scenario
 from protocol.scenario_catalog import shipped_path
 
-# Real time "keeps up" when at most this fraction of (step, robot) controls missed its tick.
-KEEP_UP_HELD_FRACTION = 0.01
+# Real time "keeps up" when at most this fraction of (step, robot) pairs went without a fresh
+# control of the robot's own (held or braked: ``SizeResult.missed_fraction``).
+KEEP_UP_MISSED_FRACTION = 0.01
 GAP_TARGET = 1e-3
 
 
@@ -96,6 +97,25 @@ def per_robot_use(usage: dict[str, ProcessUse], n_robots: int) -> list[ProcessUs
     return [use for _, use in sorted(shares, key=lambda s: s[0])]
 
 
+def missed_shares(sim_stats: dict[str, Any], robot_steps: int) -> tuple[float, float]:
+    """Real time: the shares of the ``robot_steps`` (step, robot) pairs the sim held (the
+    robot's previous control went on) and braked (no control of its own within the age
+    cap), from its counters (0 for one it did not count)."""
+
+    def share(name: str) -> float:
+        count = sim_stats.get(name)
+        if isinstance(count, int) and not isinstance(count, bool) and robot_steps > 0:
+            return count / robot_steps
+        return 0.0
+
+    return share("held"), share("braked")
+
+
+def keeps_up(mode: str, held_fraction: float, braked_fraction: float) -> bool:
+    """Lock-step always keeps up; real time when few enough controls missed their tick."""
+    return mode != "realtime" or held_fraction + braked_fraction <= KEEP_UP_MISSED_FRACTION
+
+
 def analyse_run(run: LoadedRun, *, mode: str, one_hop_ms: float, usage: dict[str, ProcessUse],
                 traffic: Traffic, sim_stats: dict[str, Any], summary: dict[str, Any],
                 first: int, last: int, completed: bool, exit_reason: str,
@@ -118,9 +138,7 @@ def analyse_run(run: LoadedRun, *, mode: str, one_hop_ms: float, usage: dict[str
     gaps = comparison.gap[np.isfinite(comparison.gap)]
     within = float(np.mean(gaps <= GAP_TARGET)) if gaps.size else math.nan
     robots = per_robot_use(usage, n)
-    held = sim_stats.get("held")
-    held_fraction = (float(held) / (sc.steps * n)) if isinstance(held, int) and sc.steps else 0.0
-    keeps_up = mode != "realtime" or held_fraction <= KEEP_UP_HELD_FRACTION
+    held_fraction, braked_fraction = missed_shares(sim_stats, sc.steps * n)
 
     def proc(name: str) -> ProcessUse | None:
         return usage.get(name)
@@ -134,8 +152,10 @@ def analyse_run(run: LoadedRun, *, mode: str, one_hop_ms: float, usage: dict[str
     return SizeResult(
         n_robots=n, mode=mode, scenario=sc.name, workload=workload, reference=reference,
         steps=sc.steps, measured_steps=len(window),
-        completed=completed, exit_reason=exit_reason, keeps_up=keeps_up,
-        held_fraction=held_fraction, partners=mean_partners(sc, run.p[k] if k.size else run.p),
+        completed=completed, exit_reason=exit_reason,
+        keeps_up=keeps_up(mode, held_fraction, braked_fraction),
+        held_fraction=held_fraction, braked_fraction=braked_fraction,
+        partners=mean_partners(sc, run.p[k] if k.size else run.p),
         step_ms=Distribution.of(step_ms), rounds=Distribution.of(rounds),
         robot_rounds_mean=robot_rounds_mean,
         local_solve_ms=Distribution.of(solve_ms), floor_ms=Distribution.of(floor),

@@ -35,7 +35,9 @@ def _clock_label(result: SizeResult) -> str:
     if result.mode == "realtime":
         if result.keeps_up:
             return "real time"
-        return f"real time, **cannot keep up** ({100 * result.held_fraction:.0f}% held)"
+        return (f"real time, **cannot keep up** ({fmt(100 * result.missed_fraction, '.0f')}% "
+                f"missed: {fmt(100 * result.held_fraction, '.0f')}% held, "
+                f"{fmt(100 * result.braked_fraction, '.0f')}% braked)")
     if result.reference:
         return f"lock-step, {BASE_ROBOTS}-robot ring reference"
     return "lock-step"
@@ -106,14 +108,15 @@ def render_ratios(results: Sequence[SizeResult]) -> str:
         "process of its own) on the same scenario, clock mode and steps; the coordinator's "
         "CPU per step is given in the same unit. \"vs 5\" divides a ring lock-step run's "
         f"per-robot figure by the {BASE_ROBOTS}-robot ring lock-step run of this bench "
-        "(example 3 is not compared with a ring). Held: real-time controls that missed "
-        "their tick. Load: the 1-minute load average at the run's start and end (the "
-        "in-memory run's in brackets).",
+        "(example 3 is not compared with a ring). Missed: real-time (step, robot) pairs "
+        "without a fresh control of the robot's own, held (its previous one went on acting) "
+        "or braked by the sim (none within the age cap). Load: the 1-minute load average at "
+        "the run's start and end (the in-memory run's in brackets).",
         "",
         "| N | mode | workload | CPU ms/robot/step distributed / in-memory "
         "| rounds/robot/step distributed / in-memory | IO overhead "
         "| coordinator CPU/step, in-memory robot-steps | step/floor (median) "
-        "| CPU/robot/step vs 5 (ring) | bytes in/robot/step vs 5 (ring) | held % "
+        "| CPU/robot/step vs 5 (ring) | bytes in/robot/step vs 5 (ring) | missed % "
         "| load 1 min start / end (in-memory) |",
         "| ---: | --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
     ]
@@ -125,7 +128,7 @@ def render_ratios(results: Sequence[SizeResult]) -> str:
             f"| {fmt(r.robot_rounds_mean)} / {fmt(im.rounds_mean)} "
             f"| {_times(q.io_overhead)} | {fmt(q.coordinator_cpu_in_robot_steps, '.1f')} "
             f"| {fmt(q.step_over_floor, '.1f')} | {_times(q.cpu_per_robot_vs_5)} "
-            f"| {_times(q.bytes_in_per_robot_vs_5)} | {fmt(q.held_percent, '.1f')} "
+            f"| {_times(q.bytes_in_per_robot_vs_5)} | {fmt(q.missed_percent, '.1f')} "
             f"| {fmt(r.load_1min_start)} / {fmt(r.load_1min_end)} "
             f"({fmt(im.load_1min_start)} / {fmt(im.load_1min_end)}) |")
     return "\n".join(lines) + "\n"

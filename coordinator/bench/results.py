@@ -144,6 +144,8 @@ class SizeResult:
     completed: bool
     exit_reason: str
     keeps_up: bool
+    # Real time: the (step, robot) pairs integrated with the robot's previous control, its
+    # new one lost or late (the sim's ``held``), over all of them.
     held_fraction: float
     partners: float  # mean robots a robot shares rows with (coupled or formation neighbours)
     step_ms: Distribution
@@ -186,6 +188,17 @@ class SizeResult:
     # Robots each robot process hosted (``safeform bench --robots-per-process``): the per-robot
     # CPU and memory are then each host's divided by its robots.
     robots_per_process: int = 1
+    # Real time: the (step, robot) pairs the sim integrated with its braking control for want
+    # of a control of the robot's own within the age cap (the sim's ``braked``: none yet,
+    # none since the robot's token went, or the one in effect too old), over all of them. NaN
+    # in reports written before it was measured, whose keeping up counted held ones alone.
+    braked_fraction: float = math.nan
+
+    @property
+    def missed_fraction(self) -> float:
+        """Real time: the (step, robot) pairs without a fresh control of the robot's own,
+        held or braked (NaN where the braked ones were not measured)."""
+        return self.held_fraction + self.braked_fraction
 
 
 @dataclass(frozen=True, slots=True)

@@ -24,7 +24,7 @@ BASE_ROBOTS = 5
 BASE_MODE = "lockstep"
 
 Metric = Literal["io_overhead", "coordinator_cpu_in_robot_steps", "step_over_floor",
-                 "cpu_per_robot_vs_5", "bytes_in_per_robot_vs_5", "held_percent",
+                 "cpu_per_robot_vs_5", "bytes_in_per_robot_vs_5", "missed_percent",
                  "inmemory_over_solver", "inmemory_rounds"]
 Unit = Literal["x", "%", "rounds"]
 
@@ -58,7 +58,9 @@ class SizeRatios:
     # the 5-robot ring lock-step run of the same bench (NaN when that run is not in it).
     cpu_per_robot_vs_5: float
     bytes_in_per_robot_vs_5: float
-    held_percent: float  # real time: controls that missed their tick, %; NaN in lock-step
+    # Real time: (step, robot) pairs without a fresh control of the robot's own, held or
+    # braked (``SizeResult.missed_fraction``), %; NaN in lock-step.
+    missed_percent: float
     # The in-memory runner's CPU per robot-step over the part of it inside OSQP's compiled
     # calls: what the step machine costs beyond its solves.
     inmemory_over_solver: float
@@ -90,8 +92,8 @@ def size_ratios(result: SizeResult, base: SizeResult | None) -> SizeRatios:
                             if comparable and base is not None else math.nan),
         bytes_in_per_robot_vs_5=(safe_ratio(result.traffic.bytes_in, base.traffic.bytes_in)
                                  if comparable and base is not None else math.nan),
-        held_percent=(100.0 * result.held_fraction if result.mode == "realtime"
-                      else math.nan),
+        missed_percent=(100.0 * result.missed_fraction if result.mode == "realtime"
+                        else math.nan),
         inmemory_over_solver=safe_ratio(in_memory_ms,
                                         result.inmemory.solver_cpu_ms_per_robot_step),
         inmemory_rounds=result.inmemory.rounds_mean,
@@ -119,6 +121,8 @@ class Target:
     unit: Unit
 
 
+MISSED = "real time, controls missed (held or braked)"
+
 # The targets, the only place their numbers are written down.
 TARGETS: tuple[Target, ...] = (
     Target("in-memory CPU per robot-step / its time inside OSQP's compiled calls, 5 robots "
@@ -135,14 +139,10 @@ TARGETS: tuple[Target, ...] = (
            "lockstep", True, 1.3, "x"),
     Target("bytes in per robot per step, 50 vs 5 (ring, lock-step)", "bytes_in_per_robot_vs_5",
            50, "lockstep", True, 1.5, "x"),
-    Target("real time, controls held, 5 robots", "held_percent", 5, "realtime", False, 1.0,
-           "%"),
-    Target("real time, controls held, 10 robots", "held_percent", 10, "realtime", False, 1.0,
-           "%"),
-    Target("real time, controls held, 20 robots", "held_percent", 20, "realtime", False, 2.0,
-           "%"),
-    Target("real time, controls held, 50 robots (ring)", "held_percent", 50, "realtime", True,
-           10.0, "%"),
+    Target(f"{MISSED}, 5 robots", "missed_percent", 5, "realtime", False, 1.0, "%"),
+    Target(f"{MISSED}, 10 robots", "missed_percent", 10, "realtime", False, 1.0, "%"),
+    Target(f"{MISSED}, 20 robots", "missed_percent", 20, "realtime", False, 2.0, "%"),
+    Target(f"{MISSED}, 50 robots (ring)", "missed_percent", 50, "realtime", True, 10.0, "%"),
 )
 
 

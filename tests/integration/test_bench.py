@@ -86,7 +86,7 @@ def test_bench_runs_end_to_end_and_writes_its_outputs(tmp_path: Path) -> None:
     for name in ("io_overhead", "coordinator_cpu_in_robot_steps", "step_over_floor"):
         value = ratios[0][name]
         assert value is not None and math.isfinite(value) and value > 0.0, (name, value)
-    assert ratios[0]["held_percent"] is not None and ratios[0]["held_percent"] >= 0.0
+    assert ratios[0]["missed_percent"] is not None and ratios[0]["missed_percent"] >= 0.0
     # No 5-robot ring in a 3-robot bench: the N-vs-5 ratios are not available, not guessed.
     assert ratios[0]["cpu_per_robot_vs_5"] is None
     assert ratios[0]["bytes_in_per_robot_vs_5"] is None
@@ -96,7 +96,7 @@ def test_bench_runs_end_to_end_and_writes_its_outputs(tmp_path: Path) -> None:
     # over every lock-step run, which a 3-robot real time run that falls behind adds).
     for figure in ("IO overhead, 5 robots lock-step",
                    "per-robot CPU per step, 50 vs 5 (ring, lock-step)",
-                   "real time, controls held, 5 robots"):
+                   "real time, controls missed (held or braked), 5 robots"):
         assert targets[figure]["met"] is None and targets[figure]["measured"] is None, figure
 
     md = (out / "bench.md").read_text()

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from coordinator.analysis.numbers import Distribution
-from coordinator.bench.compare import GAP_TARGET
+from coordinator.bench.compare import GAP_TARGET, keeps_up, missed_shares
 from coordinator.bench.proc import read_proc_sample
 from coordinator.bench.render import render_markdown, render_paper, render_table, write_outputs
 from coordinator.bench.results import (
@@ -184,7 +184,7 @@ def test_render_table() -> None:
     assert len(rows) == 6  # two tables, three results
     assert "| 5 | real time | 4.0 | 3.0 / 6.0 / 9.0 / 12.0 | 3.0 | 2 (4) | 0.90 | 3.3 | 4.4 |" \
         in text
-    assert "cannot keep up** (25% held)" in text
+    assert "cannot keep up** (25% missed: 25% held, 0% braked)" in text
     assert "| 50 | lock-step |" in text
     assert "1.25, 5.00; 1.00" in text  # CPU median, max; main thread median
     assert "2000 / 2500" in text  # bytes out / in
@@ -287,3 +287,14 @@ def test_a_process_hosting_several_robots_is_divided_among_them() -> None:
         assert (use.cpu_s_per_step, use.main_cpu_s_per_step, use.peak_rss_mib) == \
             pytest.approx((0.010, 0.007, 30.0))
     assert robots[3] == usage["robot-3"]
+
+
+def test_real_time_keeps_up_only_when_few_controls_were_held_or_braked() -> None:
+    """Both ways a control misses its tick count: the sim held the previous one, or braked
+    the robot for want of one of its own within the age cap."""
+    held, braked = missed_shares({"held": 2, "braked": 30, "late": 7}, 1000)
+    assert (held, braked) == (0.002, 0.03)
+    assert not keeps_up("realtime", held, braked)
+    assert keeps_up("realtime", held, 0.0)
+    assert keeps_up("lockstep", held, braked)  # lock-step waits: nothing misses a tick
+    assert missed_shares({"held": True, "braked": "x"}, 1000) == (0.0, 0.0)

@@ -65,7 +65,7 @@ def test_ratios_per_run() -> None:
     assert ex3.step_over_floor == 20.0
     # Example 3 is not compared with the ring, in either direction.
     assert math.isnan(ex3.cpu_per_robot_vs_5) and math.isnan(ex3.bytes_in_per_robot_vs_5)
-    assert math.isnan(ex3.held_percent)  # lock-step holds nothing
+    assert math.isnan(ex3.missed_percent)  # lock-step holds nothing
     base = ratios[(5, "lockstep", True)]
     assert (base.cpu_per_robot_vs_5, base.bytes_in_per_robot_vs_5) == (1.0, 1.0)
     fifty = ratios[(50, "lockstep", False)]
@@ -74,7 +74,7 @@ def test_ratios_per_run() -> None:
     assert fifty.io_overhead == pytest.approx(6.0)
     assert fifty.coordinator_cpu_in_robot_steps == pytest.approx(15.0)
     rt10 = ratios[(10, "realtime", False)]
-    assert rt10.held_percent == pytest.approx(14.0)
+    assert rt10.missed_percent == pytest.approx(14.0)
     assert rt10.io_overhead == pytest.approx(5.5 / 1.1)
     assert math.isnan(rt10.cpu_per_robot_vs_5)  # the base is lock-step: no real-time ratio
 
@@ -106,10 +106,10 @@ def test_targets_table_holds_the_issues_numbers() -> None:
         ("step_over_floor", 5, "lockstep", False): (5.0, "x"),
         ("cpu_per_robot_vs_5", 50, "lockstep", True): (1.3, "x"),
         ("bytes_in_per_robot_vs_5", 50, "lockstep", True): (1.5, "x"),
-        ("held_percent", 5, "realtime", False): (1.0, "%"),
-        ("held_percent", 10, "realtime", False): (1.0, "%"),
-        ("held_percent", 20, "realtime", False): (2.0, "%"),
-        ("held_percent", 50, "realtime", True): (10.0, "%"),
+        ("missed_percent", 5, "realtime", False): (1.0, "%"),
+        ("missed_percent", 10, "realtime", False): (1.0, "%"),
+        ("missed_percent", 20, "realtime", False): (2.0, "%"),
+        ("missed_percent", 50, "realtime", True): (10.0, "%"),
     }
     assert len({t.figure for t in TARGETS}) == len(TARGETS)
 
@@ -127,10 +127,25 @@ def test_targets_against_the_default_bench() -> None:
     assert (floor.measured, floor.met) == (20.0, False)
     cpu = results["per-robot CPU per step, 50 vs 5 (ring, lock-step)"]
     assert (cpu.measured, cpu.met) == (pytest.approx(3.0), False)
-    held5 = results["real time, controls held, 5 robots"]
+    held5 = results["real time, controls missed (held or braked), 5 robots"]
     assert (held5.measured, held5.met) == (pytest.approx(0.4), True)
-    held20 = results["real time, controls held, 20 robots"]
+    held20 = results["real time, controls missed (held or braked), 20 robots"]
     assert held20.met is None and "no completed N=20 real time run" in held20.source
+
+
+def test_a_control_braked_for_want_of_a_fresh_one_counts_as_missed() -> None:
+    """Real time misses its tick where the sim held the robot's previous control and where
+    it braked the robot for want of any control of its own within the age cap; a run that
+    held little but braked much does not keep up."""
+    braked = size_result(20, "realtime", held_fraction=0.004, braked_fraction=0.9)
+    ratios = report_ratios([braked])[0]
+    assert ratios.missed_percent == pytest.approx(90.4)
+    result = next(t for t in evaluate_targets([braked])
+                  if t.figure == "real time, controls missed (held or braked), 20 robots")
+    assert (result.measured, result.met) == (pytest.approx(90.4), False)
+    # A report written before the braked ones were counted: not measured, not 0.4 %.
+    old = replace(braked, braked_fraction=math.nan)
+    assert math.isnan(report_ratios([old])[0].missed_percent)
 
 
 def test_a_bench_that_meets_every_target() -> None:
@@ -151,8 +166,8 @@ def test_a_bench_that_meets_every_target() -> None:
     text = render_targets(results)
     assert "| IO overhead, 5 robots lock-step | 1.20x (N=5 lock-step, paper_ex3) | <= 1.5x " \
            "| yes |" in text
-    assert "| real time, controls held, 20 robots | 2.0 % (N=20 real time, ring) | <= 2 % " \
-           "| yes |" in text
+    assert "| real time, controls missed (held or braked), 20 robots | 2.0 % " \
+           "(N=20 real time, ring) | <= 2 % | yes |" in text
     assert "| mean ADMM rounds per robot-step over the bench's steps, in memory, 5 robots " \
            "lock-step | 2.00 rounds " \
            "(N=5 lock-step, paper_ex3) | <= 3 rounds | yes |" in text
