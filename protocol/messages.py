@@ -77,7 +77,10 @@ class Tick(Message):
     committed control when it arrived late or not at all. ``age_bound_s``: how stale (s) the
     sim lets a state of this tick be by the time a control computed from it is applied (0 in
     lock-step); every robot inflates its barrier distances by the dynamic margin of it.
-    ``final``: the run is over, this is the last state.
+    ``final``: the run is over, this is the last state. ``braked``: the robots the sim gave
+    its braking control over the step that led here, for want of a control of their own
+    (lost, missing, refused, or none in effect within the age cap: ``sim.latch``), in
+    increasing order; empty in a sensor sample.
 
     Two forms. The *full tick* (``view_of`` = -1, on ``keys.sim_tick``) holds every robot's
     state, for the coordinator's record. A *sensor sample* (``view_of`` = i, on
@@ -105,6 +108,7 @@ class Tick(Message):
     seen: tuple[int, ...] = ()
     seen_p: PackedFloats = ()
     seen_v: PackedFloats = ()
+    braked: tuple[int, ...] = Field(default=(), max_length=1024)
 
     @property
     def is_view(self) -> bool:

@@ -150,3 +150,11 @@ class RealtimeLatch:
             if bound is None or not self.age.admits(age, bound):
                 counts.stale += 1
         return u
+
+    def braked(self, k: int, source: list[int]) -> tuple[int, ...]:
+        """The robots boundary ``t_k``'s latch gave the braking control, from ``source`` as
+        it left it: none of their own in effect (-1), or the one in effect older than the
+        age cap."""
+        cap_s = self.age.cap_s + 1e-9
+        return tuple(r for r in range(self.n)
+                     if source[r] < 0 or (k - source[r]) * self.dt_s > cap_s)

@@ -97,12 +97,14 @@ class Publish:
 @dataclass(frozen=True, slots=True)
 class Stepped:
     """Step ``step`` was integrated: the state at its tick and the accelerations (disturbance
-    included) held over ``[t_k, t_k + dt)``."""
+    included) held over ``[t_k, t_k + dt)``; ``braked``: the robots whose acceleration is the
+    world's braking control, for want of one of their own."""
 
     step: int
     p_m: FloatArray
     v_mps: FloatArray
     u_applied_mps2: FloatArray
+    braked: tuple[int, ...] = ()
 
 
 WorldOutput = Publish | Stepped
@@ -161,7 +163,11 @@ class SimWorld:
         self._p = np.zeros((self.n, self.dim))
         self._v = np.zeros((self.n, self.dim))
         self._u_latched = np.zeros((self.n, self.dim))
+        # Real time: the robots the latch braked for the step in progress (none at step 0:
+        # nothing could have come yet, every robot starts on the zero control).
+        self._braked_latched: tuple[int, ...] = ()
         self._u_applied: FloatArray | None = None
+        self._braked: tuple[int, ...] = ()  # braked over the step that led to the newest tick
         self._source = [-1] * self.n
 
     # ------------------------------------------------------------------ outputs and timers
@@ -244,6 +250,8 @@ class SimWorld:
             self._u_latched = cp.u_latched_mps2.copy()
             self._u_applied = cp.u_applied_mps2
             self._source = list(cp.source_step)
+            if sc.mode == "realtime" and first > 0:
+                self._braked_latched = self.latch.braked(first, self._source)
             self.counters.resumed += 1
             logger.info("resuming at step %d (t = %.3f s) from the checkpoint", first, cp.t_s)
         else:
@@ -317,12 +325,14 @@ class SimWorld:
         sc = self.scenario
         return disturbance_mps2(sc.seed, step, self.n, self.dim, sc.disturbance.max_mps2)
 
-    def _integrate(self, k: int, u_mps2: FloatArray) -> None:
-        """Step ``k`` with the controls ``u_mps2``, the disturbance added."""
+    def _integrate(self, k: int, u_mps2: FloatArray, braked: tuple[int, ...]) -> None:
+        """Step ``k`` with the controls ``u_mps2``, the disturbance added; ``braked``: the
+        robots whose control is the world's braking one."""
         u_applied = u_mps2 + self._disturbance(k)
-        self._outputs.append(Stepped(k, self._p, self._v, u_applied))
+        self._outputs.append(Stepped(k, self._p, self._v, u_applied, braked))
         self._p, self._v = zoh_step(self._p, self._v, u_applied, self.dt_s)
         self._u_applied = u_applied
+        self._braked = braked
 
     def _begin_lockstep(self, k: int, now: float) -> None:
         self.step, self._controls, self._refused = k, {}, {}
@@ -340,24 +350,27 @@ class SimWorld:
         k = self.step
         if self._count_refused(k) or self._count_missed(k, missed):
             return
-        self._integrate(k, self._lockstep_controls())
+        self._integrate(k, *self._lockstep_controls())
         if k + 1 >= self.steps:
             self._final()
         else:
             self._begin_lockstep(k + 1, now)
 
-    def _lockstep_controls(self) -> FloatArray:
-        """Step controls (N, dim): the arrived ones, the braking control elsewhere."""
+    def _lockstep_controls(self) -> tuple[FloatArray, tuple[int, ...]]:
+        """Step controls (N, dim): the arrived ones, the braking control elsewhere; and the
+        robots braked."""
         u = np.zeros((self.n, self.dim))
+        braked = []
         for robot in range(self.n):
             ctl = self._controls.get(robot)
             if ctl is None:
                 self.counters.braked += 1
                 self.counters.refused += robot in self._refused
                 u[robot] = self.braking(robot, self._v[robot])
+                braked.append(robot)
             else:
                 u[robot] = np.asarray(ctl.u, dtype=np.float64)
-        return u
+        return u, tuple(braked)
 
     def _count_refused(self, step: int) -> bool:
         """Track refused controls over steps; True (and end) once a robot's were refused
@@ -412,13 +425,14 @@ class SimWorld:
                 logger.warning("step %d: the sim fell %.3f s behind the wall clock; the "
                                "world waits for it (%d times so far)", k, behind_s,
                                self.counters.overruns)
-        self._integrate(k, self._u_latched)
+        self._integrate(k, self._u_latched, self._braked_latched)
         if k + 1 >= self.steps:
             self._final()
             return
         self.step = k + 1
         self._u_latched = self.latch.latch(k + 1, now, self._v, self._u_latched, self._source,
                                            self.alive, self.counters)
+        self._braked_latched = self.latch.braked(k + 1, self._source)
         self._publish_realtime(k + 1, now)
 
     def _publish_realtime(self, k: int, now: float) -> None:
@@ -439,7 +453,7 @@ class SimWorld:
         return Tick(step=step, t_s=step * self.dt_s, n_robots=self.n, dim=self.dim,
                     p=pack(self._p), v=pack(self._v),
                     u_applied=() if u_applied is None else pack(u_applied),
-                    age_bound_s=age_bound_s, final=final)
+                    age_bound_s=age_bound_s, final=final, braked=self._braked)
 
     def _publish(self, tick: Tick, u_latched: FloatArray, source: list[int]) -> None:
         cp = ckpt.Checkpoint(

@@ -53,6 +53,7 @@ def summarize_run(run: LoadedRun, *, wall_time_s: float, messages: dict[str, int
         wall_time_s=wall_time_s, messages=messages, exit_reason=exit_reason,
         compute_gaps=compute_gaps, extra=extra, commands=run.commands,
         central_steps=central_steps, sim_controls=sim_controls,
+        sim_braked=None if run.sim_braked is None else run.sim_braked[:k],
     )
 
 

@@ -312,6 +312,7 @@ def summarize(
     commands: Sequence[Command] = (),
     central_steps: CentralSteps = DEFAULT_CENTRAL_STEPS,
     sim_controls: Mapping[str, object] | None = None,
+    sim_braked: BoolArray | None = None,
 ) -> dict[str, object]:
     """The run summary (see the module docstring for the array shapes).
 
@@ -409,7 +410,8 @@ def summarize(
         "fallback_steps": int(np.sum(np.any(fallback, axis=1))) if n_steps else 0,
         "fallback_robot_steps": int(np.sum(fallback)),
         "braked_robot_steps": int(np.sum(fallback | infeasible)),
-        "fallback_fraction": fallback_fraction(fallback | infeasible, sim_controls),
+        "fallback_fraction": fallback_fraction(fallback | infeasible, sim_controls,
+                                               sim_braked),
         "exit": exit_reason,
     }
     if scenario.obstacles:
@@ -428,22 +430,33 @@ def summarize(
     return out
 
 
-def fallback_fraction(braked: BoolArray, sim_controls: Mapping[str, object] | None
-                      ) -> float | None:
+def fallback_fraction(braked: BoolArray, sim_controls: Mapping[str, object] | None,
+                      sim_braked: BoolArray | None = None) -> float | None:
     """The share (0..1) of robot-steps that braked instead of following their plan: those
     whose control status is ``brake``, ``fallback`` or ``infeasible`` (``braked``, (K, N):
-    an infeasible commit minimises its violation leaning towards braking), plus the
-    (step, robot) pairs the sim integrated with its braking control for want of one
-    (``sim_controls["braked"]``), over all K N robot-steps. A control the sim *held* (the
-    robot's previous one went on acting, its new one lost or late on the way) is the
-    network's loss, not a brake: the summary's sim counters report those. None without
-    robot-steps, or when the sim's counters are unknown (``sim_controls`` None)."""
+    an infeasible commit minimises its violation leaning towards braking), or that the sim
+    integrated with its braking control for want of one of the robot's own (``sim_braked``,
+    (K, N), the ticks' ``braked``), each robot-step counted once, over all K N. A control the
+    sim *held* (the robot's previous one went on acting, its new one lost or late on the
+    way) is the network's loss, not a brake: the summary's sim counters report those.
+
+    A record whose ticks do not say which robots the sim braked (``sim_braked`` None, written
+    before they did) adds the sim's count instead (``sim_controls["braked"]``), which counts a
+    robot-step twice where both happened (real time on an overloaded machine). None without
+    robot-steps, or when neither is known."""
     robot_steps = int(braked.size)
-    if robot_steps == 0 or sim_controls is None:
+    if robot_steps == 0:
+        return None
+    if sim_braked is not None:
+        if sim_braked.shape != braked.shape:
+            raise ValueError(f"fallback_fraction: sim_braked has shape {sim_braked.shape}, "
+                             f"expected {braked.shape}")
+        return int(np.sum(braked | sim_braked)) / robot_steps
+    if sim_controls is None:
         return None
     value = sim_controls.get("braked", 0)
-    sim_braked = value if isinstance(value, int) and not isinstance(value, bool) else 0
-    return (int(np.sum(braked)) + sim_braked) / robot_steps
+    count = value if isinstance(value, int) and not isinstance(value, bool) else 0
+    return (int(np.sum(braked)) + count) / robot_steps
 
 
 def _check_shapes(n_steps: int, n: int, dim: int, t_s: FloatArray, p_m: FloatArray,

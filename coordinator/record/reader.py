@@ -119,6 +119,9 @@ class LoadedRun:
       ``active_collision_rows`` (as the robot counted it; float).
     - ``infeasible``, ``fallback`` (T, N) bool: from telemetry flags or the control status
       (``fallback`` includes ``brake``).
+    - ``sim_braked`` (T, N) bool: the sim gave robot i its braking control over
+      ``[t_k, t_k + dt)`` for want of one of its own (tick k+1's ``braked``); None for a
+      record whose ticks do not say (written before they did).
     - per-step message counts (T, N) int, from each robot's telemetry (its cumulative
       counters, differenced between its consecutive telemetry messages; -1: no telemetry):
       ``messages_sent`` (its publications: ADMM bundles, its control and telemetry),
@@ -177,6 +180,7 @@ class LoadedRun:
     admm_recorded: bool
     commands: tuple[Command, ...] = ()  # runtime formation/goal commands, in arrival order
     age_bound_s: FloatArray | None = None  # (T,) each tick's age bound (s); NaN: not received
+    sim_braked: BoolArray | None = None
 
     @property
     def n_ticks(self) -> int:
@@ -207,6 +211,12 @@ def assemble_run(store: RecordStore, scenario: Scenario, *, run_id: str, mode: s
         v[k] = floats(tick["v"])
         if k >= 1 and len(tick["u_applied"]):
             u[k - 1] = floats(tick["u_applied"])
+    sim_braked: BoolArray | None = None
+    if store.ticks and all("braked" in tick for tick, _ in store.ticks.values()):
+        sim_braked = np.zeros((n_t, n), dtype=np.bool_)
+        for k, (tick, _) in store.ticks.items():
+            if k >= 1:
+                sim_braked[k - 1, [r for r in tick["braked"] if 0 <= r < n]] = True
     u_c = np.full((n_t, n, dim), np.nan)
     u_des = np.full((n_t, n, dim), np.nan)
     status = np.full((n_t, n), MISSING_STATUS, dtype="<U10")
@@ -258,6 +268,7 @@ def assemble_run(store: RecordStore, scenario: Scenario, *, run_id: str, mode: s
         age_bound_s=np.asarray([float(store.ticks[k][0].get("age_bound_s", 0.0))
                                 if k in store.ticks else math.nan for k in range(n_t)],
                                dtype=np.float64),
+        sim_braked=sim_braked,
     )
 
 

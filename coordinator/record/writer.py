@@ -32,6 +32,7 @@ readable prefix: ``load_run`` then returns what was recorded with ``complete = F
 from __future__ import annotations
 
 import functools
+import itertools
 import json
 import math
 import os
@@ -227,6 +228,12 @@ class RunRecorder:
                               f"{tick.dim} u_applied={n_u} values do not fit the scenario "
                               f"({self._n} robots, dim {self._dim})", t_recv_ns)
                 return
+            braked = tick.braked
+            if any(not 0 <= r < self._n for r in braked) \
+                    or any(a >= b for a, b in itertools.pairwise(braked)):
+                self._invalid("tick", f"tick {tick.step}: braked robots {list(braked)} are not "
+                              f"increasing robot ids of the {self._n}", t_recv_ns)
+                return
             if tick.step in self._store.ticks:
                 self.counts["duplicates"] += 1
                 return
@@ -236,7 +243,7 @@ class RunRecorder:
                 "final": tick.final, "p": tick.positions().tolist(),
                 "v": tick.velocities().tolist(),
                 "u_applied": np.asarray(tick.u_applied).reshape(shape).tolist() if n_u else [],
-                "age_bound_s": tick.age_bound_s,
+                "age_bound_s": tick.age_bound_s, "braked": list(braked),
             }
             self._store.ticks[tick.step] = (payload, t_recv_ns)
             self._write(self._tick_topic, "safeform.Tick", payload, t_recv_ns,

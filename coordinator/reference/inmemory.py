@@ -103,6 +103,9 @@ class RunRecord:
     share_violation_mps2: FloatArray = field(default_factory=lambda: np.zeros(0))
     # Real time: the sim's counters (held, braked, late, stale controls), as the sim process.
     sim_counts: dict[str, int] = field(default_factory=dict)
+    # Per step and robot (T, N): the world gave the robot its braking control, for want of
+    # one of its own (``sim.world.Stepped.braked``).
+    sim_braked: NDArray[np.bool_] = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))
     # Per step: this process's CPU time (s) for the step's iteration of the run loop (every
     # robot's machine and the sim's rules), without the bookkeeping after the loop, so
     # ``safeform bench`` can compare it with a distributed robot's CPU per step.
@@ -655,6 +658,9 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
     vs.append(np.asarray(world.final.v, dtype=np.float64).reshape(n, dim))
     applied = np.stack([s.u_applied_mps2 for s in stepped]) if n_steps else \
         np.zeros((0, n, dim))
+    sim_braked = np.zeros((n_steps, n), dtype=bool)
+    for k, s in enumerate(stepped):
+        sim_braked[k, list(s.braked)] = True
     for k in range(n_steps):
         dmin[k] = segment_min_distance(ps[k], vs[k], applied[k], dt) if n > 1 else np.inf
         commits = world.commits.get(k, {})
@@ -696,7 +702,7 @@ def run_inmemory(scenario: Scenario, *, max_rounds: int | None = None,
         min_pair_distance=dmin, active_collision_rows=active, optimality_gap=gaps,
         messages={"sent": sent, "received": received, "dropped_injected": dropped},
         wall_time_s=time.perf_counter() - wall0, u_applied=applied, commands=tuple(commands),
-        share_violation_mps2=violations, sim_counts=sim_counts,
+        share_violation_mps2=violations, sim_counts=sim_counts, sim_braked=sim_braked,
         step_cpu_s=world.step_cpu_s(n_steps), held_gap=held_gaps,
         solver_cpu_s=world.step_solver_cpu_s(n_steps),
         age_bound_s=np.array([world.age_bound_s.get(k, 0.0) for k in range(n_steps)] + [0.0]),

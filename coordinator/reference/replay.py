@@ -106,6 +106,7 @@ def record_inmemory(record: RunRecord, out_dir: Path, *, scenario_path: str | No
             recorder.on_tick(Tick(step=k, t_s=float(record.t[k]), n_robots=n, dim=dim,
                                   p=pack(record.p[k]), v=pack(record.v[k]),
                                   u_applied=pack(applied[k - 1]) if k else (),
+                                  braked=_braked(record, k - 1),
                                   age_bound_s=float(record.age_bound_s[k])
                                   if len(record.age_bound_s) == n_steps + 1 else 0.0,
                                   final=k == n_steps), t_ns)
@@ -168,4 +169,13 @@ def summary_from_record(record: RunRecord, mode: str = "inmemory", seed: int | N
         commands=record.commands,
         central_steps=central_steps,
         sim_controls=record.sim_counts,
+        sim_braked=record.sim_braked if record.sim_braked.shape == status.shape else None,
     )
+
+
+def _braked(record: RunRecord, step: int) -> tuple[int, ...]:
+    """The robots the world braked over ``step`` (none before step 0, or in a record that
+    does not say)."""
+    if step < 0 or record.sim_braked.shape[0] <= step:
+        return ()
+    return tuple(int(r) for r in np.flatnonzero(record.sim_braked[step]))

@@ -4,8 +4,9 @@ controls arrive (of which earlier step, how far into the step, in any order, dup
 At every boundary each robot's acceleration is one of two things: a control of its own, no
 older than the age cap, held only while its token is there (a robot whose token went gets a
 control only if it reached the sim since the last boundary); or the braking control of its
-velocity at that boundary. Nothing else: no braking of another step's velocity, no plan
-older than the cap, no held plan of a robot that is gone."""
+velocity at that boundary, and then the latch names the robot among those it braked (what
+the next tick tells the record). Nothing else: no braking of another step's velocity, no
+plan older than the cap, no held plan of a robot that is gone."""
 
 from __future__ import annotations
 
@@ -70,12 +71,15 @@ def test_every_boundary_applies_a_fresh_own_control_or_the_braking_of_the_veloci
         boundary = k + 1
         before = list(source)
         u = latch.latch(boundary, boundary * DT, v, u, source, alive, counts)
+        braked = latch.braked(boundary, source)  # what the tick tells the record
         for robot in range(N_ROBOTS):
             own = source[robot] >= 0 and (boundary - source[robot]) * DT <= AGE_CAP_S + 1e-9
             if own:  # (the latch keeps the step of a plan it stopped for its age: braked)
                 assert robot in alive or source[robot] != before[robot]
+                assert robot not in braked
                 np.testing.assert_array_equal(u[robot], sent[(robot, source[robot])])
             else:
+                assert robot in braked
                 np.testing.assert_array_equal(u[robot], _braking(robot, v[robot]))
         v = v + u * DT
         latch.publish(boundary, boundary * DT)

@@ -78,6 +78,9 @@ def test_lockstep_a_lost_robot_is_not_waited_for_and_brakes() -> None:
     np.testing.assert_allclose(stepped.u_applied_mps2[1],
                                braking_mps2(np.array([0.5, 0.0]), 2.8, 2.0))
     assert world.counters.braked == 1 and world.expected == {0}
+    # The step and the next tick name it: what the record counts robot-step by robot-step.
+    assert stepped.braked == (1,)
+    assert next(o.tick for o in out if isinstance(o, Publish)).braked == (1,)
 
 
 def test_lockstep_deadline_brakes_the_missing_and_ends_a_run_that_keeps_missing() -> None:
@@ -163,6 +166,9 @@ def test_realtime_a_robot_without_a_control_of_its_own_brakes_from_its_velocity_
     for s in stepped[first_braked:]:
         np.testing.assert_allclose(s.u_applied_mps2[1], braking_mps2(s.v_mps[1], 2.8, 2.0),
                                    err_msg=f"step {s.step}")
+        assert s.braked == (0, 1), s.step  # and says so (robot 0 never sends a control)
+    assert all(s.braked == (0,) for s in stepped[1:first_braked])  # its own control acted
+    assert stepped[0].braked == ()  # step 0: every robot starts on the zero control
     assert all(v >= 0.0 for v in speeds), "robot 1 reversed"
     assert all(b <= a for a, b in zip(speeds[first_braked:], speeds[first_braked + 1:],
                                       strict=False))

@@ -88,7 +88,8 @@ def _two_robot_arrays(sc: Scenario, gap_m: float) -> dict[str, np.ndarray]:
 
 
 def _summarize(sc: Scenario, arrays: dict[str, np.ndarray],
-               sim_controls: dict[str, int] | None = None) -> dict[str, object]:
+               sim_controls: dict[str, int] | None = None,
+               sim_braked: np.ndarray | None = None) -> dict[str, object]:
     k, n = arrays["u_mps2"].shape[:2]
     return summarize(sc, t_s=arrays["t_s"], p_m=arrays["p_m"], v_mps=arrays["v_mps"],
                      u_mps2=arrays["u_mps2"], u_des_mps2=None, rounds=np.full((k, n), np.nan),
@@ -96,7 +97,8 @@ def _summarize(sc: Scenario, arrays: dict[str, np.ndarray],
                      infeasible=arrays.get("infeasible", np.zeros((k, n), bool)),
                      fallback=np.eye(k, n, dtype=bool),
                      mode="lockstep", seed=0, wall_time_s=1.0, messages={"sent": 3},
-                     exit_reason="completed", compute_gaps=False, sim_controls=sim_controls)
+                     exit_reason="completed", compute_gaps=False, sim_controls=sim_controls,
+                     sim_braked=sim_braked)
 
 
 def test_collisions_count_a_pass_inside_the_segment() -> None:
@@ -137,11 +139,30 @@ def test_the_fallback_fraction_counts_braking_statuses_and_the_sims_braked_contr
     assert _summarize(sc, arrays, {})["fallback_fraction"] == pytest.approx(2 / 4)
 
 
+def test_the_fallback_fraction_counts_a_robot_step_braked_both_ways_once() -> None:
+    """With the ticks' word on which robots the sim braked, a robot-step whose status braked
+    and that the sim braked too counts once: the fraction never passes 1 (the sim's count
+    added to the statuses' did, 1.15 in an overloaded 50-robot real-time run)."""
+    base = _scenario("paper_ex1_rigid")
+    sc = base.model_copy(update={"robots": base.robots.model_copy(update={"count": 2})})
+    arrays = _two_robot_arrays(sc, 2.0 * sc.safety.d_min_m)
+    # Statuses brake on the diagonal; the sim braked (0, 0), the same robot-step, and (0, 1).
+    sim_braked = np.array([[True, True], [False, False]])
+    summary = _summarize(sc, arrays, {"held": 0, "braked": 2}, sim_braked)
+    assert summary["fallback_fraction"] == pytest.approx(3 / 4)
+    everything = _summarize(sc, arrays, {"held": 0, "braked": 4}, np.ones((2, 2), bool))
+    assert everything["fallback_fraction"] == pytest.approx(1.0)
+    # The mask is the robot-steps' own word: it needs no counters.
+    assert _summarize(sc, arrays, None, sim_braked)["fallback_fraction"] == pytest.approx(3 / 4)
+
+
 def test_an_in_memory_records_fallback_fraction_counts_its_sims_controls() -> None:
     record = run_inmemory(_scenario("paper_ex1_rigid"), steps=4)
     n = record.scenario.n_robots
     record.status[1, 0], record.status[2, 1] = "brake", "fallback"
-    record.sim_counts = {"held": 3, "braked": 1, "late": 9, "stale": 9}
+    assert record.sim_braked.shape == (4, n) and not record.sim_braked.any()
+    record.sim_braked[3, 1] = record.sim_braked[1, 0] = True  # (1, 0) braked both ways
+    record.sim_counts = {"held": 3, "braked": 2, "late": 9, "stale": 9}
     summary = summary_from_record(record, compute_gaps=False)
     assert summary["fallback_robot_steps"] == 2
     assert summary["fallback_fraction"] == pytest.approx((2 + 1) / (4 * n))  # held 3: no

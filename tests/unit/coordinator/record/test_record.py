@@ -47,7 +47,7 @@ def _synthetic(scenario: Scenario, steps: int = STEPS
     for k in range(steps + 1):
         ticks.append(Tick(step=k, t_s=k * dt, n_robots=n, dim=dim, p=pack(p), v=pack(v),
                           u_applied=pack(prev_u) if prev_u is not None else (),
-                          final=k == steps))
+                          final=k == steps, braked=(1,) if k == 3 else ()))
         if k == steps:
             break
         u = us[k]
@@ -135,6 +135,8 @@ def test_round_trip_arrays_and_params(tmp_path: Path, scenario: Scenario) -> Non
     assert run.status[2, 3] == "fallback" and run.fallback[2, 3] and run.fallback.sum() == 1
     assert run.status[-1].tolist() == ["missing"] * n
     assert run.infeasible[1, 0] and run.infeasible.sum() == 1
+    # Tick 3 says the sim braked robot 1 over step 2.
+    assert run.sim_braked is not None and run.sim_braked[2, 1] and run.sim_braked.sum() == 1
     want_rounds = np.asarray([[3 + k + i for i in range(n)] for k in range(STEPS)], float)
     np.testing.assert_array_equal(run.rounds[:-1], want_rounds)
     np.testing.assert_array_equal(run.primal_residual[0], 1e-3 * (np.arange(n) + 1))
