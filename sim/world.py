@@ -36,9 +36,10 @@ came or went) and ``handle_timer``.
   machine's own queue for its latency) and is applied only at tick
   boundaries (``sim.latch``: the newest control since the last boundary, if its state is no
   older than its tick's bound, else dropped as late; none new: the last one held up to the
-  age cap, then braked, as is a robot whose token is gone or that has no control of its own in
-effect yet: braked from its velocity at each boundary; ``sim.age`` derives every tick's
-  ``age_bound_s``). Every step integrates one constant acceleration per robot.
+  age cap, then braked, as is a robot whose token is gone or that has no control of its own
+  in effect: braked from its velocity at each boundary; ``sim.age`` derives every tick's
+  ``age_bound_s``). Every step integrates one constant acceleration per robot, and the next
+  tick names the robots braked over it (``Tick.braked``).
 
 Refused controls (lock-step): a refused control will not come right by waiting, so the robot
 gets its braking control for the step and the world steps on. A robot whose controls are
