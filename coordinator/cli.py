@@ -28,6 +28,7 @@ import typer
 import zenoh
 from rich.console import Console
 
+from coordinator.analysis.keeping_up import keeps_up, missed_shares
 from coordinator.analysis.sampling import DEFAULT_CENTRAL_STEPS, CentralSteps, parse_central_steps
 from coordinator.record.channels import DEFAULT_SCENE_HZ
 from coordinator.reference.compute import METAVAR as COMPUTE_COST_METAVAR
@@ -48,6 +49,7 @@ from coordinator.run.request import (
     prepare_run,
 )
 from protocol import zconfig
+from protocol.channel import ChannelModel
 from protocol.run_options import Mode
 from protocol.scenario import Scenario, ScenarioError, load_scenario
 from protocol.scenario_catalog import DEFAULT_SCENARIO_NAME, find_scenario, shipped_descriptions
@@ -107,7 +109,10 @@ def _central_steps(text: str) -> CentralSteps:
         raise typer.BadParameter(str(exc)) from None
 
 
-def _print_summary(console: Console, outcome: RunOutcome) -> None:
+def _print_summary(console: Console, outcome: RunOutcome, *,
+                   perfect_network: bool = False) -> None:
+    """The run's summary, a few lines; ``perfect_network``: no fault was injected, so a
+    real-time run that missed its ticks did so for want of CPU, and the lines say so."""
     s = outcome.summary
 
     def num(key: str, fmt: str = ".3f") -> str:
@@ -151,6 +156,9 @@ def _print_summary(console: Console, outcome: RunOutcome) -> None:
     if isinstance(msgs, dict):
         console.print("  messages " + ", ".join(f"{k} {v}" for k, v in msgs.items()),
                       highlight=False, markup=False)
+    console.print(f"  robot-steps braking instead of following a plan "
+                  f"{_percent(s.get('fallback_fraction'))}", highlight=False, markup=False)
+    _print_missed(console, s, perfect_network)
     faults = s.get("faults")
     if isinstance(faults, dict) and any(faults.get(k) for k in ("crashed", "hung", "down")):
         crashed = faults.get("crashed") or []
@@ -160,6 +168,29 @@ def _print_summary(console: Console, outcome: RunOutcome) -> None:
                       f"down at the end {', '.join(map(str, faults.get('down') or [])) or 'none'}",
                       highlight=False, markup=False)
     console.print(f"  record {outcome.out_dir}", highlight=False, markup=False)
+
+
+def _percent(fraction: object) -> str:
+    return f"{100 * fraction:.1f} %" if isinstance(fraction, int | float) else "n/a"
+
+
+def _print_missed(console: Console, s: dict[str, object], perfect_network: bool) -> None:
+    """Real time: the controls that missed their tick (``coordinator.analysis.keeping_up``),
+    and, where no fault was injected and too many did, why and what to do."""
+    sim, steps, n = s.get("sim_controls"), s.get("steps"), s.get("n_robots")
+    if s.get("mode") != "realtime" or not isinstance(sim, dict) or not isinstance(steps, int) \
+            or not isinstance(n, int):
+        return
+    held, braked = missed_shares(sim, steps * n)
+    console.print(f"  controls that missed their tick {_percent(held + braked)} of the "
+                  f"robot-steps (the sim held the previous one {_percent(held)}, braked the "
+                  f"robot {_percent(braked)})", highlight=False, markup=False)
+    if perfect_network and not keeps_up("realtime", held, braked):
+        console.print("  real time did not keep up, and no fault was injected: this machine "
+                      "is short of CPU for these robots. A run keeps up while all its "
+                      "processes' CPU for a step, over the cores, stays below dt (`safeform "
+                      "bench --mode lockstep` reports it as the CPU floor); run fewer robots, "
+                      "on more cores, or in lock-step.", highlight=False, markup=False)
 
 
 async def _run_async(options: LaunchOptions, scenario: Scenario,
@@ -307,8 +338,9 @@ def run(
         if hosts:
             raise typer.Exit(_run_on_hosts(prepared, err, no_report=no_report, gif=gif,
                                            live=forward))
+        perfect = ChannelModel(prepared.effective.network, prepared.effective.seed).is_perfect
         raise typer.Exit(_launch(options, loaded, console, err, no_report=no_report, gif=gif,
-                                 live=view))
+                                 live=view, perfect_network=perfect))
     finally:
         if view is not None:
             view.close()
@@ -357,7 +389,8 @@ def _open_live_forward(port: int | None, console: Console, err: Console
 
 
 def _launch(options: LaunchOptions, loaded: Scenario, console: Console, err: Console, *,
-            no_report: bool, gif: bool, live: LiveView | None = None) -> int:
+            no_report: bool, gif: bool, live: LiveView | None = None,
+            perfect_network: bool = False) -> int:
     """Run, print the summary, write the report; returns the exit code."""
     if live is not None:
         # The view's formation, goal and stop, authenticated and sent as safeform cmd.
@@ -374,7 +407,7 @@ def _launch(options: LaunchOptions, loaded: Scenario, console: Console, err: Con
     except zenoh.ZError as exc:
         err.print(f"error: zenoh: {exc}", highlight=False, markup=False)
         return 1
-    _print_summary(console, outcome)
+    _print_summary(console, outcome, perfect_network=perfect_network)
     if not no_report and outcome.interrupted:
         # Interrupted: the prompt back first; the figures and the central comparison can be
         # made from the record at leisure.

@@ -414,6 +414,9 @@ def summarize(
                                                sim_braked),
         "exit": exit_reason,
     }
+    if sim_controls is not None:  # the sim's counters, as it counted them (held, braked, ...)
+        summary["sim_controls"] = {k: v for k, v in sim_controls.items()
+                                   if isinstance(v, int) and not isinstance(v, bool)}
     if scenario.obstacles:
         clear = obstacle_clearances_m(scenario, t_s, p_m)
         goal_extra["min_obstacle_clearance_m"] = float(np.nanmin(clear)) if np.any(

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from agent.schedules import FormationSchedule
+from coordinator.analysis.keeping_up import keeps_up, missed_shares
 from coordinator.analysis.numbers import Distribution
 from coordinator.analysis.summary import step_comparisons
 from coordinator.bench.results import (
@@ -40,9 +41,6 @@ from protocol.run_options import parse_robot_ids, robot_process_spec
 from protocol.scenario import load_scenario
 from protocol.scenario_catalog import shipped_path
 
-# Real time "keeps up" when at most this fraction of (step, robot) pairs went without a fresh
-# control of the robot's own (held or braked: ``SizeResult.missed_fraction``).
-KEEP_UP_MISSED_FRACTION = 0.01
 GAP_TARGET = 1e-3
 
 
@@ -95,25 +93,6 @@ def per_robot_use(usage: dict[str, ProcessUse], n_robots: int) -> list[ProcessUs
                                               use.peak_rss_mib / k)
         shares += [(i, share) for i in ids]
     return [use for _, use in sorted(shares, key=lambda s: s[0])]
-
-
-def missed_shares(sim_stats: dict[str, Any], robot_steps: int) -> tuple[float, float]:
-    """Real time: the shares of the ``robot_steps`` (step, robot) pairs the sim held (the
-    robot's previous control went on) and braked (no control of its own within the age
-    cap), from its counters (0 for one it did not count)."""
-
-    def share(name: str) -> float:
-        count = sim_stats.get(name)
-        if isinstance(count, int) and not isinstance(count, bool) and robot_steps > 0:
-            return count / robot_steps
-        return 0.0
-
-    return share("held"), share("braked")
-
-
-def keeps_up(mode: str, held_fraction: float, braked_fraction: float) -> bool:
-    """Lock-step always keeps up; real time when few enough controls missed their tick."""
-    return mode != "realtime" or held_fraction + braked_fraction <= KEEP_UP_MISSED_FRACTION
 
 
 def analyse_run(run: LoadedRun, *, mode: str, one_hop_ms: float, usage: dict[str, ProcessUse],

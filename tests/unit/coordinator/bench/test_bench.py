@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from coordinator.analysis.numbers import Distribution
-from coordinator.bench.compare import GAP_TARGET, keeps_up, missed_shares
+from coordinator.bench.compare import GAP_TARGET
 from coordinator.bench.proc import read_proc_sample
 from coordinator.bench.render import render_markdown, render_paper, render_table, write_outputs
 from coordinator.bench.results import (
@@ -288,13 +288,3 @@ def test_a_process_hosting_several_robots_is_divided_among_them() -> None:
             pytest.approx((0.010, 0.007, 30.0))
     assert robots[3] == usage["robot-3"]
 
-
-def test_real_time_keeps_up_only_when_few_controls_were_held_or_braked() -> None:
-    """Both ways a control misses its tick count: the sim held the previous one, or braked
-    the robot for want of one of its own within the age cap."""
-    held, braked = missed_shares({"held": 2, "braked": 30, "late": 7}, 1000)
-    assert (held, braked) == (0.002, 0.03)
-    assert not keeps_up("realtime", held, braked)
-    assert keeps_up("realtime", held, 0.0)
-    assert keeps_up("lockstep", held, braked)  # lock-step waits: nothing misses a tick
-    assert missed_shares({"held": True, "braked": "x"}, 1000) == (0.0, 0.0)
