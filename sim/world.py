@@ -164,9 +164,6 @@ class SimWorld:
         self._p = np.zeros((self.n, self.dim))
         self._v = np.zeros((self.n, self.dim))
         self._u_latched = np.zeros((self.n, self.dim))
-        # Real time: the robots the latch braked for the step in progress (none at step 0:
-        # nothing could have come yet, every robot starts on the zero control).
-        self._braked_latched: tuple[int, ...] = ()
         self._u_applied: FloatArray | None = None
         self._braked: tuple[int, ...] = ()  # braked over the step that led to the newest tick
         self._source = [-1] * self.n
@@ -251,8 +248,6 @@ class SimWorld:
             self._u_latched = cp.u_latched_mps2.copy()
             self._u_applied = cp.u_applied_mps2
             self._source = list(cp.source_step)
-            if sc.mode == "realtime" and first > 0:
-                self._braked_latched = self.latch.braked(first, self._source)
             self.counters.resumed += 1
             logger.info("resuming at step %d (t = %.3f s) from the checkpoint", first, cp.t_s)
         else:
@@ -426,14 +421,15 @@ class SimWorld:
                 logger.warning("step %d: the sim fell %.3f s behind the wall clock; the "
                                "world waits for it (%d times so far)", k, behind_s,
                                self.counters.overruns)
-        self._integrate(k, self._u_latched, self._braked_latched)
+        # The robots the latch braked at boundary k (none at step 0: nothing could have come
+        # yet, every robot starts on the zero control).
+        self._integrate(k, self._u_latched, self.latch.braked(k, self._source) if k else ())
         if k + 1 >= self.steps:
             self._final()
             return
         self.step = k + 1
         self._u_latched = self.latch.latch(k + 1, now, self._v, self._u_latched, self._source,
                                            self.alive, self.counters)
-        self._braked_latched = self.latch.braked(k + 1, self._source)
         self._publish_realtime(k + 1, now)
 
     def _publish_realtime(self, k: int, now: float) -> None:
