@@ -45,13 +45,15 @@ class Checkpoint:
     u_applied_mps2: FloatArray | None  # (N, dim): over the step before; None at step 0
     source_step: tuple[int, ...]  # per robot, the step of its latched control (-1: none)
     counters: dict[str, int] = field(default_factory=dict)
+    braked: tuple[int, ...] = ()  # the robots braked over the step before (its tick's)
 
     def fits(self, n_robots: int, dim: int) -> bool:
         shape = (n_robots, dim)
         return (self.p_m.shape == shape and self.v_mps.shape == shape
                 and self.u_latched_mps2.shape == shape
                 and (self.u_applied_mps2 is None or self.u_applied_mps2.shape == shape)
-                and len(self.source_step) == n_robots)
+                and len(self.source_step) == n_robots
+                and all(0 <= r < n_robots for r in self.braked))
 
 
 def to_json(cp: Checkpoint) -> str:
@@ -61,6 +63,7 @@ def to_json(cp: Checkpoint) -> str:
         "v_mps": cp.v_mps.tolist(), "u_latched_mps2": cp.u_latched_mps2.tolist(),
         "u_applied_mps2": None if cp.u_applied_mps2 is None else cp.u_applied_mps2.tolist(),
         "source_step": list(cp.source_step), "counters": dict(cp.counters),
+        "braked": list(cp.braked),
     }
     return json.dumps(data, allow_nan=False) + "\n"
 
@@ -97,6 +100,8 @@ def from_json(text: str) -> Checkpoint:
             u_applied_mps2=None if applied is None else _array(applied, "u_applied_mps2"),
             source_step=tuple(int(s) for s in data["source_step"]),
             counters={str(k): int(v) for k, v in counters.items()},
+            # Absent from a checkpoint written before ticks named them: none known.
+            braked=tuple(int(r) for r in data.get("braked", [])),
         )
     except (KeyError, TypeError, ValueError) as err:
         if isinstance(err, CheckpointError):

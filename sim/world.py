@@ -248,6 +248,7 @@ class SimWorld:
             self._u_latched = cp.u_latched_mps2.copy()
             self._u_applied = cp.u_applied_mps2
             self._source = list(cp.source_step)
+            self._braked = cp.braked  # the resumed tick names them again
             self.counters.resumed += 1
             logger.info("resuming at step %d (t = %.3f s) from the checkpoint", first, cp.t_s)
         else:
@@ -457,7 +458,7 @@ class SimWorld:
             run=self.run_id, scenario=self.scenario.name, mode=self.mode, step=tick.step,
             t_s=tick.step * self.dt_s, p_m=self._p, v_mps=self._v, u_latched_mps2=u_latched,
             u_applied_mps2=self._u_applied, source_step=tuple(source),
-            counters=asdict(self.counters))
+            counters=asdict(self.counters), braked=self._braked)
         self._outputs.append(Publish(tick, cp))
         self.tick = tick
         self._count_publication()

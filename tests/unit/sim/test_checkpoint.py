@@ -19,7 +19,7 @@ def _checkpoint(rng: np.random.Generator, applied: bool = True) -> ckpt.Checkpoi
         p_m=rng.normal(size=(n, dim)) * 1e3, v_mps=rng.normal(size=(n, dim)),
         u_latched_mps2=rng.normal(size=(n, dim)),
         u_applied_mps2=rng.normal(size=(n, dim)) if applied else None,
-        source_step=(41, 40, -1, 41, 41), counters={"held": 3, "late": 1})
+        source_step=(41, 40, -1, 41, 41), counters={"held": 3, "late": 1}, braked=(2,))
 
 
 def test_round_trip_is_bit_exact() -> None:
@@ -37,6 +37,7 @@ def test_round_trip_is_bit_exact() -> None:
         assert (back.run, back.scenario, back.mode, back.step, back.t_s) == \
             (cp.run, cp.scenario, cp.mode, cp.step, cp.t_s)
         assert back.source_step == cp.source_step and back.counters == cp.counters
+        assert back.braked == cp.braked == (2,)
         assert back.fits(5, 2) and not back.fits(4, 2) and not back.fits(5, 3)
 
 

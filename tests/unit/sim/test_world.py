@@ -184,6 +184,21 @@ def test_realtime_a_world_run_late_moves_its_clock_instead_of_catching_up() -> N
     assert world.step_timer_s() == pytest.approx(0.35)
 
 
+def test_a_resumed_tick_names_the_robots_braked_as_the_tick_it_repeats() -> None:
+    sc = _scenario("realtime", duration_s=0.5)
+    world = _world(sc)
+    world.start(0.0)
+    for k in range(3):  # robot 0 sends every step, robot 1 never
+        world.receive_control(_control(k, 0, (0.1, 0.0)), k * DT + 0.01)
+        world.handle_timer((k + 1) * DT)
+    last = [o for o in world.take_outputs() if isinstance(o, Publish)][-1]
+    assert last.tick.step == 3 and last.tick.braked == (1,)
+    assert last.checkpoint is not None and last.checkpoint.braked == (1,)
+    resumed = _world(sc, resume=last.checkpoint)
+    resumed.start(5.0)
+    assert [t.braked for t in _ticks(resumed)] == [(1,)]
+
+
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
 def test_a_world_resumed_from_a_checkpoint_goes_on_as_the_one_that_wrote_it(mode: str) -> None:
     sc = _scenario(mode, duration_s=0.5)
@@ -217,5 +232,5 @@ def test_a_world_resumed_from_a_checkpoint_goes_on_as_the_one_that_wrote_it(mode
     assert [t.step for t in again] == list(range(3, sc.steps + 1))
     for tick in again:  # the age bound starts afresh: the resumed sim measured no delay yet
         before = ticks[tick.step]
-        assert (tick.p, tick.v, tick.u_applied, tick.final) == \
-            (before.p, before.v, before.u_applied, before.final)
+        assert (tick.p, tick.v, tick.u_applied, tick.final, tick.braked) == \
+            (before.p, before.v, before.u_applied, before.final, before.braked)
