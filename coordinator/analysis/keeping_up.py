@@ -13,17 +13,19 @@ from typing import Final
 KEEP_UP_MISSED_FRACTION: Final = 0.01
 
 
+def sim_count(sim_controls: Mapping[str, object], name: str) -> int:
+    """One of the sim's counters (0 when it did not count it)."""
+    count = sim_controls.get(name)
+    return count if isinstance(count, int) and not isinstance(count, bool) else 0
+
+
 def missed_shares(sim_controls: Mapping[str, object], robot_steps: int) -> tuple[float, float]:
     """The shares of ``robot_steps`` (step, robot) pairs the sim held and braked, from its
     counters (0 for one it did not count)."""
-
-    def share(name: str) -> float:
-        count = sim_controls.get(name)
-        if isinstance(count, int) and not isinstance(count, bool) and robot_steps > 0:
-            return count / robot_steps
-        return 0.0
-
-    return share("held"), share("braked")
+    if robot_steps <= 0:
+        return 0.0, 0.0
+    return (sim_count(sim_controls, "held") / robot_steps,
+            sim_count(sim_controls, "braked") / robot_steps)
 
 
 def keeps_up(mode: str, held_fraction: float, braked_fraction: float) -> bool:

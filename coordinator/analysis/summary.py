@@ -33,6 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.schedules import FormationSchedule
+from coordinator.analysis.keeping_up import sim_count
 from coordinator.analysis.sampling import (
     DEFAULT_CENTRAL_STEPS,
     CentralSteps,
@@ -457,9 +458,7 @@ def fallback_fraction(braked: BoolArray, sim_controls: Mapping[str, object] | No
         return int(np.sum(braked | sim_braked)) / robot_steps
     if sim_controls is None:
         return None
-    value = sim_controls.get("braked", 0)
-    count = value if isinstance(value, int) and not isinstance(value, bool) else 0
-    return (int(np.sum(braked)) + count) / robot_steps
+    return (int(np.sum(braked)) + sim_count(sim_controls, "braked")) / robot_steps
 
 
 def _check_shapes(n_steps: int, n: int, dim: int, t_s: FloatArray, p_m: FloatArray,
