@@ -176,7 +176,9 @@ class _Pair:
     their_settled: dict[int, bool] = field(default_factory=dict)
     computed: dict[int, FloatArray] = field(default_factory=dict)
     acks: set[int] = field(default_factory=set)
-    converged: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    # Per row: both residuals below tolerance after the latest round closed (Python bools:
+    # read per message and per round, where a numpy reduction cost more than the rest).
+    converged: tuple[bool, ...] = ()
     frozen_at: int | None = None
     peer_done: bool = False
     committed: bool = False  # frozen at commit: no round is computed after it (the invariant)
@@ -250,9 +252,13 @@ def _compute(pair: _Pair) -> list[int]:
 def _same_rows(pair: _Pair, msg: ShareEntry) -> bool:
     """Whether ``msg``'s sender built ``pair``'s very rows: states of one step, the same
     stamps, the same age and as many values as rows."""
+    if msg.stamps != pair.stamps or pair.stamps[0] != pair.stamps[1] or msg.age_s != pair.age_s:
+        return False
     n_rows = len(pair.rows)
-    return msg.stamps == pair.stamps and pair.stamps[0] == pair.stamps[1] \
-        and msg.age_s == pair.age_s and all(len(values) == n_rows for _, values in msg.history)
+    for _, values in msg.history:  # a loop, not all(): this runs for every entry taken
+        if len(values) != n_rows:
+            return False
+    return True
 
 
 @dataclass(frozen=True, slots=True)
@@ -586,7 +592,7 @@ class RobotAdmm:
         else:
             z0, w0 = split.copy(), np.zeros(len(b))
         return _Pair(j, first, rows, slots, b, z0, w0, split, float(self.fleet.u_max_mps2[j]),
-                     converged=np.zeros(len(rows), dtype=bool), stamps=stamps,
+                     converged=(False,) * len(rows), stamps=stamps,
                      age_s=age_s + max(stale_s))
 
     def _load_qps(self) -> None:
@@ -730,10 +736,10 @@ class RobotAdmm:
             # rounds when both ends say so), so a step that changed little ends after one.
             at_start = np.abs(t - z) < self.tol
             for pair in active:
-                pair.converged = at_start[pair.idx]
+                pair.converged = tuple(at_start[pair.idx].tolist())
         # Settled: every row of this robot converged after the previous round (round 0: at
         # the warm start).
-        self._settled[k] = all(bool(p.converged.all()) for p in active)
+        self._settled[k] = all(all(p.converged) for p in active)
         # Over-relaxed: the value sent is alpha t + (1 - alpha) z + w; the dual update at
         # close (w <- value - z^k) is then the relaxed one too. Every slot at once: a pair's
         # rows are its slots of these vectors.
@@ -745,7 +751,7 @@ class RobotAdmm:
             pair.own_t[k] = t[pair.idx]
             pair.own_v[k] = own
             pair.own_sent.append((k, tuple(own.tolist())))
-            pair.own_flags[k] = tuple(pair.converged.tolist())
+            pair.own_flags[k] = pair.converged
             out.append(self._message(pair, k))
             self._try_compute(pair)
         return out
@@ -756,7 +762,7 @@ class RobotAdmm:
         upto = sent if not sent or sent[-1][0] <= k else [e for e in sent if e[0] <= k]
         # trusted: every value is already of its field's exact type (ints, a bool tuple,
         # Python floats from tolist()); validation here was pure overhead on the hot path.
-        ack_step, ack = self._latest_key(pair)
+        ack_step, ack = (self.step, pair.newest) if pair.newest >= 0 else self._latest_key(pair)
         msg = trusted(ShareRound, {
             "dst": int(pair.neighbour),
             "history": tuple(upto[-self.history:]),
@@ -782,7 +788,7 @@ class RobotAdmm:
         return latest
 
     def _try_compute(self, pair: _Pair) -> None:
-        if pair.committed:
+        if pair.committed or not pair.uncomputed:
             return  # an ack after the commit must not name a round the commit did not see
         _compute(pair)
 
@@ -790,9 +796,13 @@ class RobotAdmm:
         """The records of ``src``'s earlier rounds, if its messages still come from the machine
         they are of (a fresh machine of ``src`` starts them anew; one of an older machine is
         not taken)."""
+        ledger = self._ledgers.get(src)
+        if ledger is not None and since == ledger.since:  # the usual case: nothing changes
+            return ledger
         if not 0 <= src < self.n or src == self.robot:
             return None
-        ledger = self._ledgers.setdefault(src, _Ledger())
+        if ledger is None:
+            ledger = self._ledgers[src] = _Ledger()
         if since > ledger.since:
             if ledger.since >= 0:
                 ledger.past.clear()
@@ -822,11 +832,12 @@ class RobotAdmm:
     def _take_values(self, pair: _Pair, msg: ShareEntry) -> None:
         """Keep the other end's values of every round ``msg`` carries that this end has not
         got yet: one per row, of a round within the budget, all finite."""
-        n_rows = len(pair.rows)
+        n_rows, theirs = len(pair.rows), pair.theirs
         for k, values in msg.history:
-            if len(values) == n_rows and k not in pair.theirs and 0 <= k < self.max_rounds \
+            # Most of a history is rounds already taken: that test first.
+            if k not in theirs and len(values) == n_rows and 0 <= k < self.max_rounds \
                     and all(map(math.isfinite, values)):
-                pair.theirs[k] = np.array(values, dtype=np.float64)
+                theirs[k] = np.array(values, dtype=np.float64)
                 pair.uncomputed.append(k)
 
     def _on_late(self, step: int, src: int, msg: ShareEntry) -> None:
@@ -974,7 +985,7 @@ class RobotAdmm:
                 continue
             zk = pair.computed.get(k)
             if zk is None:
-                pair.converged[:] = False
+                pair.converged = (False,) * len(pair.rows)
                 continue
             closed.append((pair, zk))
         if closed:
@@ -983,14 +994,14 @@ class RobotAdmm:
             r_primal = np.abs(np.concatenate([p.own_t[k] for p, _ in closed]) - z_new)
             r_dual = self.rho * np.abs(z_new - np.concatenate([p.z for p, _ in closed]))
             w_new = np.concatenate([p.own_v[k] for p, _ in closed]) - z_new
-            converged = (r_primal < self.tol) & (r_dual < self.tol)
+            converged = ((r_primal < self.tol) & (r_dual < self.tol)).tolist()
             primal, dual = max(primal, float(r_primal.max())), max(dual, float(r_dual.max()))
             start = 0
             for pair, zk in closed:
                 end = start + len(zk)
                 pair.w = w_new[start:end]
                 pair.z = zk
-                pair.converged = converged[start:end]
+                pair.converged = tuple(converged[start:end])
                 start = end
         self._residuals = (primal, dual)
         active = [p for p in self.pairs.values() if p.frozen_at is None]
@@ -999,7 +1010,7 @@ class RobotAdmm:
         # on anyway is answered with a "done" message and freezes the pair.
         # After round 0 this robot's own residuals must pass as well: the flags it and its
         # neighbours sent only said each share sat at the warm start.
-        own_ok = k > 0 or all(bool(p.converged.all()) for p in active)
+        own_ok = k > 0 or all(all(p.converged) for p in active)
         everyone_settled = own_ok and self._settled.get(k, False) and all(
             p.their_settled.get(k, False) for p in active)
         if k + 1 >= self.max_rounds or not active or everyone_settled:
