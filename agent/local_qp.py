@@ -179,6 +179,18 @@ class _SlotProblem:
         self.share_lower = np.full(self.n_share, UNUSED_LOWER)
         self.used = np.zeros(self.n_share, dtype=bool)
         self._local_rows: list[SlotRow | None] = [None] * n_local
+        self._raw_checked: tuple[Any, Any, Any | None] = (None, None, None)
+
+    def _raw(self, solver: osqp.OSQP) -> Any | None:
+        """``_extension_solver(solver)``, probed once per pair of objects: looked up at every
+        call (tests swap either the wrapper or the compiled solver), but its four ``hasattr``
+        probes cost as much as an update of ``q``."""
+        inner = getattr(solver, "_solver", None)
+        seen_solver, seen_inner, raw = self._raw_checked
+        if solver is not seen_solver or inner is not seen_inner:
+            raw = _extension_solver(solver)
+            self._raw_checked = (solver, inner, raw)
+        return raw
 
     def _load_rows(self, hard: list[SlotRow | None], soft: list[SlotRow | None],
                    local: list[SlotRow | None] | None = None) -> None:
@@ -240,7 +252,7 @@ class LocalQP(_SlotProblem):
     def solve_round(self, z: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatArray, str]:
         """One ADMM local step: returns ``(u, t, status)``; only ``q`` changes."""
         self.q[self.col_t : self.col_t + self.n_share] = -self.rho * (z - w)
-        raw = _extension_solver(self._solver)  # looked up each time: tests wrap _solver
+        raw = self._raw(self._solver)
         x: FloatArray | None
         if raw is not None:
             # The same two calls into OSQP that ``update(q=)`` and ``solve()`` make, without
@@ -263,7 +275,7 @@ class LocalQP(_SlotProblem):
             status = str(res.info.status)
             self.stats.add(status, int(res.info.iter), time.perf_counter() - t0)
             x = res.x
-        if x is None or not np.all(np.isfinite(x)) or not status.startswith("solved"):
+        if x is None or not status.startswith("solved") or not np.isfinite(x).all():
             self.stats.failures += 1
             # Keep the round going with the consensus value itself: a safe, neutral answer
             # (the commit step decides what is applied, not this).
@@ -343,7 +355,7 @@ class CommitQP(_SlotProblem):
         """Solve with the row lower bounds ``lower``: ``(x, status)``. Through the compiled
         solver where it has the calls (as ``LocalQP.solve_round``), with the bounds clipped
         to OSQP's infinity as its wrapper does."""
-        raw = _extension_solver(self._solver)
+        raw = self._raw(self._solver)
         c0 = time.thread_time()
         if raw is not None:
             raw.update_data_vec(q=None, l=np.maximum(lower, -self._infinity), u=self._upper)
