@@ -191,9 +191,11 @@ class _Pair:
     renegotiating: bool = False  # moving to the other end's older states: rounds wait
     newest: int = -1  # the latest round computed (-1: none)
     idx: NDArray[np.intp] = field(default_factory=lambda: np.zeros(0, dtype=np.intp))
+    kinds: tuple[str, ...] = ()  # each row's kind, in order (set from ``rows``)
 
     def __post_init__(self) -> None:
         self.idx = np.asarray(self.slots, dtype=np.intp)  # ``slots`` for indexing
+        self.kinds = tuple(r.kind for r in self.rows)
 
     def whole_share(self) -> FloatArray:
         """The share that keeps every collision row whatever the other end does within its
@@ -207,10 +209,6 @@ class _Pair:
 
     def latest_computed(self) -> int:
         return self.newest
-
-    @property
-    def kinds(self) -> tuple[str, ...]:
-        return tuple(r.kind for r in self.rows)
 
 
 Key = tuple[int, int]  # (step, round): every round of an earlier step orders before this one's
@@ -485,7 +483,7 @@ class RobotAdmm:
         self.u_des = np.asarray(u_des, dtype=np.float64).copy()
         # A non-finite nominal (a gain overflow, a broken schedule) must not reach the QP:
         # brake instead and say so at commit.
-        self._nominal_failed = not bool(np.all(np.isfinite(self.u_des)))
+        self._nominal_failed = not bool(np.isfinite(self.u_des).all())
         if self._nominal_failed:
             self.u_des = braking_mps2(v[self.robot], self.scenario.nominal.kd_per_s,
                                       self.u_max_mps2)
@@ -1069,8 +1067,12 @@ class RobotAdmm:
                       if a_key is None or (s, k) >= a_key]
         if a_key is None:
             cands.append(pair.split)
-        stack: FloatArray = np.stack(cands)
-        share: FloatArray = stack.max(axis=0) if pair.first else stack.min(axis=0)
+        # Row by row the largest (first end) or smallest candidate: a running maximum or
+        # minimum, cheaper than stacking a handful of short vectors.
+        share: FloatArray = np.array(cands[0], dtype=np.float64)
+        extreme = np.maximum if pair.first else np.minimum
+        for z in cands[1:]:
+            extreme(share, z, out=share)
         return share
 
     def held_rows(self) -> HeldRows:
@@ -1103,7 +1105,7 @@ class RobotAdmm:
         res = self.commit_qp.solve(t, brake)
         self._solve_time_s += time.perf_counter() - t0
         u, status = res.u, res.status
-        if self._nominal_failed or not np.all(np.isfinite(u)):
+        if self._nominal_failed or not np.isfinite(u).all():
             # Never a non-finite control: brake within the input bound, reported infeasible.
             if not np.all(np.isfinite(u)):
                 u = braking_mps2(self._v_self, self.scenario.nominal.kd_per_s,

@@ -339,7 +339,7 @@ class CommitQP(_SlotProblem):
         share_l = self.share_lower + self.signs * t + tightening
         lower[: self.n_share] = np.where(self.used, share_l, UNUSED_LOWER)
         x, status = self._solve_bounds(lower)
-        if x is not None and status.startswith("solved") and np.all(np.isfinite(x)):
+        if x is not None and status.startswith("solved") and np.isfinite(x).all():
             u = x[: self.dim].copy()
             if self._hard_violation(u, t) <= 1e-9:
                 return CommitResult(u, "ok", 0.0, x[self.col_s :].copy())
