@@ -253,7 +253,7 @@ def _same_rows(pair: _Pair, msg: ShareEntry) -> bool:
     if msg.stamps != pair.stamps or pair.stamps[0] != pair.stamps[1] or msg.age_s != pair.age_s:
         return False
     n_rows = len(pair.rows)
-    for _, values in msg.history:  # a loop, not all(): this runs for every entry taken
+    for _, values in msg.history:  # noqa: SIM110 (a loop, not all(): runs for every entry)
         if len(values) != n_rows:
             return False
     return True

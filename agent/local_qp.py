@@ -119,7 +119,7 @@ def _extension_solver(solver: osqp.OSQP) -> Any | None:
     """The compiled solver behind ``osqp.OSQP`` (osqp 1.x keeps it in ``_solver``), if it has
     the calls ``LocalQP.solve_round`` makes; None (use the public wrapper) otherwise."""
     raw = getattr(solver, "_solver", None)
-    needed = ("update_data_vec", "solve", "info", "solution")
+    needed = ("update_data_vec", "update_data_mat", "solve", "info", "solution")
     return raw if raw is not None and all(hasattr(raw, a) for a in needed) else None
 
 
@@ -192,6 +192,26 @@ class _SlotProblem:
             self._raw_checked = (solver, inner, raw)
         return raw
 
+    def _update(self, solver: osqp.OSQP, infinity: float, *, q: FloatArray | None = None,
+                lower: FloatArray | None = None, upper: FloatArray | None = None,
+                ax: FloatArray | None = None) -> None:
+        """What ``solver.update(q=, l=, u=, Ax=)`` does with the given data (bounds clipped to
+        OSQP's ``infinity``, the vectors, then the matrix: one refactorisation), through the
+        compiled solver where it has the calls, without the wrapper's derivative cache."""
+        raw = self._raw(solver)
+        if raw is None:
+            named = {"q": q, "l": lower, "u": upper, "Ax": ax}
+            solver.update(**{k: v for k, v in named.items() if v is not None})
+            return
+        if lower is not None:
+            lower = np.maximum(lower, -infinity)
+        if upper is not None:
+            upper = np.minimum(upper, infinity)
+        if q is not None or lower is not None or upper is not None:
+            raw.update_data_vec(q=q, l=lower, u=upper)
+        if ax is not None:
+            raw.update_data_mat(P_x=None, P_i=None, A_x=ax, A_i=None)
+
     def _load_rows(self, hard: list[SlotRow | None], soft: list[SlotRow | None],
                    local: list[SlotRow | None] | None = None) -> None:
         local = [None] * self.n_local if local is None else local
@@ -238,6 +258,7 @@ class LocalQP(_SlotProblem):
         self._solver = osqp.OSQP()
         self._solver.setup(sp.diags(diag, format="csc"), self.q, self.a_matrix, self.lower,
                            self.upper, **OSQP_SETTINGS)
+        self._infinity = float(self._solver.constant("OSQP_INFTY"))
 
     def load_step(self, u_des: FloatArray, hard: list[SlotRow | None],
                   soft: list[SlotRow | None], local: list[SlotRow | None] | None = None) -> None:
@@ -246,7 +267,8 @@ class LocalQP(_SlotProblem):
         self.lower[: self.n_share] = self.share_lower
         self.q[: self.dim] = -u_des
         c0 = time.thread_time()
-        self._solver.update(Ax=self.ax, l=self.lower, u=self.upper)
+        self._update(self._solver, self._infinity, lower=self.lower, upper=self.upper,
+                     ax=self.ax)
         self.stats.native_cpu_s += time.thread_time() - c0
 
     def solve_round(self, z: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatArray, str]:
@@ -321,7 +343,7 @@ class CommitQP(_SlotProblem):
         self._rows_hard = list(hard)
         self.q[: self.dim] = -u_des
         c0 = time.thread_time()
-        self._solver.update(q=self.q, Ax=self.ax)
+        self._update(self._solver, self._infinity, q=self.q, ax=self.ax)
         self.stats.native_cpu_s += time.thread_time() - c0
 
     def solve(self, t: FloatArray, brake_u: FloatArray) -> CommitResult:
