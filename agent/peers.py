@@ -116,6 +116,7 @@ class PeerStates:
         self.u_max_mps2 = np.broadcast_to(np.asarray(u_max_mps2, dtype=np.float64),
                                           (n_robots,))
         self._step = np.full(n_robots, -1, dtype=np.int64)
+        self._latest = [-1] * n_robots  # ``_step`` as Python ints, for the per-message checks
         self._p = np.full((n_robots, dim), np.nan)
         self._v = np.full((n_robots, dim), np.nan)
         self._history: list[dict[int, tuple[FloatArray, FloatArray]]] = [
@@ -128,9 +129,10 @@ class PeerStates:
 
     def store(self, robot: int, step: int, p: FloatArray, v: FloatArray) -> bool:
         """Keep ``robot``'s state of ``step`` if it is fresher than the one held (True)."""
-        if not 0 <= robot < self.n or step <= self._step[robot]:
+        if not self.is_newer(robot, step):
             return False
         self._step[robot] = step
+        self._latest[robot] = int(step)
         self._p[robot] = p
         self._v[robot] = v
         kept = self._history[robot]
@@ -141,7 +143,11 @@ class PeerStates:
         return True
 
     def latest_step(self, robot: int) -> int:
-        return int(self._step[robot])
+        return self._latest[robot]
+
+    def is_newer(self, robot: int, step: int) -> bool:
+        """Whether a state of ``step`` of ``robot`` (any id) is fresher than the one held."""
+        return 0 <= robot < self.n and step > self._latest[robot]
 
     def held_steps(self, robot: int) -> tuple[int, ...]:
         """The steps of ``robot``'s states kept, ascending (what an ack of them names)."""
@@ -153,6 +159,7 @@ class PeerStates:
     def forget(self) -> None:
         """Drop everything (the robot lost the sim: the run it knew is gone)."""
         self._step[:] = -1
+        self._latest = [-1] * self.n
         self._p[:] = np.nan
         self._v[:] = np.nan
         for kept in self._history:

@@ -101,7 +101,7 @@ import itertools
 import logging
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -111,7 +111,12 @@ from agent.admm import RobotAdmm, StepResult
 from agent.hearing import Cell, Hearing, PresenceToken
 from agent.peers import Assembled, PeerStates
 from protocol.arrays import FloatArray
-from protocol.channel import DETERMINISTIC_STEP_DEADLINE_S, ChannelModel, is_deterministic
+from protocol.channel import (
+    DETERMINISTIC_STEP_DEADLINE_S,
+    ChannelModel,
+    Link,
+    is_deterministic,
+)
 from protocol.messages import (
     CONTROL_STATUSES,
     Command,
@@ -151,6 +156,7 @@ _OWN_CONTROLS_KEPT = 16
 # from the step after it saw the token go, and may see it a step later than this robot.
 LOST_ONSET_SLACK_STEPS = 2
 Output = ShareBundle | Control | Telemetry | RobotState | PresenceToken
+_Received = TypeVar("_Received", Tick, ShareBundle, RobotState)
 
 
 class Phase(enum.Enum):
@@ -256,6 +262,9 @@ class RobotStep:
         self.realtime = scenario.mode == "realtime"
         self.channel = channel
         self.timing = StepTiming.for_run(scenario, channel)
+        # The links into this robot, by sender (-1: the sim), taken from ``channel`` on first
+        # use: one lookup per sender, not one per message.
+        self._links: dict[int, Link] = {}
         self.orphan_grace_s = orphan_grace_s
         self._max_rounds = max_rounds
         self.machine = RobotAdmm(robot_id, scenario, max_rounds=max_rounds)
@@ -314,6 +323,8 @@ class RobotStep:
         """Everything the machine wants sent since the last call, in order: the ADMM
         messages produced in a row (of one step) as one ``ShareBundle`` each, so a robot
         publishes once per round, not once per partner."""
+        if not self._outputs:
+            return []  # the common case: a message that asked for no answer
         out: list[Output] = []
         run: list[ShareRound] = []
         own = self._own_state
@@ -402,21 +413,21 @@ class RobotStep:
         if self.phase is Phase.STOPPED:
             return
         if self.realtime and not tick.final:
-            self._through_link("sim", tick, now)
+            self._through_link(self._link(-1), tick, now, self._on_tick)
         else:
             self._on_tick(tick, now)
 
     def receive_state(self, state: RobotState, now: float) -> None:
         """Another robot's own state (authenticated and checked for shape by the shell)."""
         if self.phase is not Phase.STOPPED and state.robot != self.robot:
-            self._through_link(f"robot/{state.robot}", state, now)
+            self._through_link(self._link(state.robot), state, now, self._on_state)
 
     def receive_share(self, msg: ShareBundle | ShareRound, now: float) -> None:
         """ADMM messages from robot ``msg.src``: a bundle (this robot takes the entries
         addressed to it) or a single round (tests drive the machine with those)."""
         if self.phase is not Phase.STOPPED:
             bundle = ShareBundle.of([msg]) if isinstance(msg, ShareRound) else msg
-            self._through_link(f"robot/{msg.src}", bundle, now)
+            self._through_link(self._link(msg.src), bundle, now, self._on_bundle)
 
     def presence(self, robot: int, cell: Cell, since_step: int, present: bool) -> None:
         """Robot ``robot``'s presence token (``agent.hearing.PresenceToken``: in ``cell``
@@ -515,16 +526,25 @@ class RobotStep:
 
     # ------------------------------------------------------------------ plumbing
 
-    def _through_link(self, src: str, item: Tick | ShareBundle | RobotState,
-                      now: float) -> None:
-        """Apply the channel model of ``src -> self`` to one decoded message."""
-        latency_s = self.channel.link(src, self.name).transmit()
+    def _link(self, src: int) -> Link:
+        """The link ``robot/src -> self`` (``src`` -1: ``sim -> self``)."""
+        link = self._links.get(src)
+        if link is None:
+            link = self.channel.link("sim" if src < 0 else f"robot/{src}", self.name)
+            self._links[src] = link
+        return link
+
+    def _through_link(self, link: Link, item: _Received, now: float,
+                      deliver: Callable[[_Received, float], None]) -> None:
+        """Apply ``link``'s channel model to one decoded message; ``deliver``: its handler
+        (``_deliver``'s choice for ``item``'s type)."""
+        latency_s = link.transmit()
         if latency_s is None:
             self.dropped += 1
         elif latency_s > 0.0:
             heapq.heappush(self._queue, (now + latency_s, next(self._order), self._epoch, item))
         else:
-            self._deliver(item, now)  # at once: keeps the arrival order, as a delayed one
+            deliver(item, now)  # at once: keeps the arrival order, as a delayed one
 
     def _deliver(self, item: Tick | ShareBundle | RobotState, now: float) -> None:
         if isinstance(item, Tick):
@@ -622,12 +642,14 @@ class RobotStep:
     def _store_state(self, robot: int, step: int, p: tuple[float, ...], v: tuple[float, ...],
                      now: float) -> None:
         """Robot ``robot``'s own state of ``step`` (from its state message, or repeated in
-        one of its ADMM bundles)."""
+        one of its ADMM bundles, which repeat it all step)."""
         peers = self.peers
-        if not 0 <= robot < peers.n or step > peers.latest_step(robot):  # bundles repeat it
+        if peers.is_newer(robot, step):
             peers.store(robot, step, np.asarray(p, dtype=np.float64),
                         np.asarray(v, dtype=np.float64))
-        self._maybe_start(now)
+            # Only a new state can let the pending step start: every other change to what
+            # it waits for (a new tick, a robot lost) looks itself.
+            self._maybe_start(now)
 
     def _maybe_start(self, now: float) -> None:
         """Start the pending step once every state it waits for is in."""
@@ -878,18 +900,19 @@ class RobotStep:
         if self.phase is Phase.STOPPED:
             return
         self.received += 1
+        src, step, robot = bundle.src, bundle.step, self.robot
         if bundle.state_step >= 0 and len(bundle.p) == len(bundle.v) == self.scenario.dim:
-            self._store_state(bundle.src, bundle.state_step, bundle.p, bundle.v, now)
+            self._store_state(src, bundle.state_step, bundle.p, bundle.v, now)
         for entry in bundle.entries:
-            if entry.dst != self.robot:
+            if entry.dst != robot:
                 continue
-            said = self._held_by.get(bundle.src)
-            if said is None or bundle.step >= said[0]:
-                self._held_by[bundle.src] = (bundle.step, entry.holds)
+            said = self._held_by.get(src)
+            if said is None or step >= said[0]:
+                self._held_by[src] = (step, entry.holds)
             machine = self.machine
             before = machine.round
             # After commit this may still answer "done".
-            self._send(machine.on_entry(bundle.step, bundle.src, entry))
+            self._outputs.extend(machine.on_entry(step, src, entry))  # ``_send``
             if self.phase is Phase.ROUNDS:
                 self._progress(before, now)
 
