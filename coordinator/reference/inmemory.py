@@ -216,6 +216,7 @@ class InMemoryWorld:
                                                         else "lockstep"})
         self.max_rounds = max_rounds
         self.compute = compute
+        self._charging = bool(compute)  # asked once: every entry a robot handles asks
         n_robots = scenario.n_robots
         self._busy_until = [0.0] * n_robots  # charged computing: when each robot is free
         self._deferred: list[deque[_Call]] = [deque() for _ in range(n_robots)]
@@ -302,7 +303,7 @@ class InMemoryWorld:
         """Robot ``i`` handles one entry now; its outputs go out when its computing is done
         (at once when computing costs nothing; while it is busy the entry waits)."""
         robot = self.robots[i]
-        if not self.compute:
+        if not self._charging:
             call(robot, self.now)
             self._route(robot)
             return
@@ -382,11 +383,20 @@ class InMemoryWorld:
         self.world.receive_control(ctl, self.now)
 
     def _drain(self) -> None:
-        while self._inflight:
-            dst, msg = self._inflight.popleft()
-            if dst in self.down:
+        inflight, down = self._inflight, self.down
+        while inflight:
+            dst, msg = inflight.popleft()
+            if dst in down:
                 continue  # its process is gone
-            if isinstance(msg, RobotState):
+            if not self._charging:
+                # ``_call`` without its wrapping: this runs once per message and recipient.
+                robot = self.robots[dst]
+                if isinstance(msg, RobotState):
+                    robot.receive_state(msg, self.now)
+                else:
+                    robot.receive_share(msg, self.now)
+                self._route(robot)
+            elif isinstance(msg, RobotState):
                 self._call(dst, functools.partial(_receive_state, msg))
             else:
                 self._call(dst, functools.partial(_receive_share, msg))
