@@ -293,7 +293,10 @@ class Subscriptions:
 def _speeds_and_distances(own: int, p: FloatArray, v: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Every robot's speed (a state not held, NaN, counts as at rest) and its distance to
     robot ``own``."""
-    speed: FloatArray = np.sqrt(np.einsum("ij,ij->i", np.nan_to_num(v), np.nan_to_num(v)))
+    # NaN as 0 is all ``np.nan_to_num`` changes here (an infinite component squares to inf
+    # either way), at a fifth of its cost.
+    rest = np.where(np.isnan(v), 0.0, v)
+    speed: FloatArray = np.sqrt(np.einsum("ij,ij->i", rest, rest))
     d = p - p[own]
     dist: FloatArray = np.sqrt(np.einsum("ij,ij->i", d, d))
     return speed, dist
