@@ -33,6 +33,7 @@ def _pack_floats(value: tuple[float, ...]) -> bytes:
 
 _M = TypeVar("_M", bound=BaseModel)
 _set_attr = object.__setattr__
+_new = object.__new__  # what ``model.__new__`` is for a pydantic model, without the lookup
 
 
 def trusted(model: type[_M], values: dict[str, Any],
@@ -44,7 +45,7 @@ def trusted(model: type[_M], values: dict[str, Any],
     per-field loop: on the hot path, where a round builds one of these per partner, that loop
     cost several times the rest of the construction. The one place that knows how a pydantic
     model is laid out; ``tests/unit/protocol/test_trusted.py`` holds it equal to validation."""
-    instance = model.__new__(model)
+    instance = _new(model)
     _set_attr(instance, "__dict__", values)
     _set_attr(instance, "__pydantic_fields_set__", set(values))
     _set_attr(instance, "__pydantic_extra__", extra)
@@ -234,7 +235,7 @@ assert tuple(ShareRound.model_fields) == _ENTRY_FIELDS + _ROUND_ONLY
 def _entry_values(r: ShareRound) -> dict[str, Any]:
     """``r``'s values as a bundle entry's (field order kept): a copy of its own without the
     fields only a round has, cheaper than a lookup per field on the hot path."""
-    values = dict(r.__dict__)
+    values = r.__dict__.copy()
     for name in _ROUND_ONLY:
         del values[name]
     return values
@@ -264,17 +265,18 @@ class ShareBundle(Message):
     def of(rounds: list[ShareRound], state: RobotState | None = None) -> ShareBundle:
         """The bundle of ``rounds`` (all of one step and one sender, at least one), with the
         sender's own ``state`` when given."""
-        first = rounds[0]
-        if any(r.step != first.step or r.src != first.src for r in rounds):
-            raise ValueError("a bundle holds rounds of one step and one sender")
+        step, src = rounds[0].step, rounds[0].src
         # trusted: the rounds are models already; the hot path builds one bundle per round of
         # every step.
-        entries = tuple(trusted(ShareEntry, _entry_values(r)) for r in rounds)
+        entries = []
+        for r in rounds:
+            if r.step != step or r.src != src:
+                raise ValueError("a bundle holds rounds of one step and one sender")
+            entries.append(trusted(ShareEntry, _entry_values(r)))
         if state is None:
-            return trusted(ShareBundle, {"step": first.step, "src": first.src,
-                                         "entries": entries, "state_step": -1, "p": (),
-                                         "v": ()})
-        return trusted(ShareBundle, {"step": first.step, "src": first.src, "entries": entries,
+            return trusted(ShareBundle, {"step": step, "src": src, "entries": tuple(entries),
+                                         "state_step": -1, "p": (), "v": ()})
+        return trusted(ShareBundle, {"step": step, "src": src, "entries": tuple(entries),
                                      "state_step": state.step, "p": state.p, "v": state.v})
 
     def destinations(self) -> tuple[int, ...]:
