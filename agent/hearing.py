@@ -46,7 +46,7 @@ import dataclasses
 import functools
 import itertools
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -200,10 +200,16 @@ class Hearing:
         such a cell and that does not come cannot be heard (``agent.step``); one in a cell
         farther off is not expected to be, the grid's argument (module docstring) covers it.
         Of two robots, the faster subscribes farther and so counts the other near first."""
+        return self.hearer(p, v)(cell)
+
+    def hearer(self, p: Iterable[float], v: Iterable[float]) -> Callable[[Cell], bool]:
+        """``hears(p, v, cell)`` as a function of ``cell``: what depends on ``p`` and ``v``
+        alone (the subscription radius) is worked out once, for a robot testing many tokens."""
         speed = math.sqrt(sum(float(x) * float(x) for x in v))
         if math.isinf(self.cell_m):
-            return True
-        return cell_gap_cells(self.cell_of(p), cell) <= self.subscribe_m(speed) / self.cell_m
+            return lambda cell: True
+        own, limit = self.cell_of(p), self.subscribe_m(speed) / self.cell_m
+        return lambda cell: cell_gap_cells(own, cell) <= limit
 
     def uses(self, own: int, p: FloatArray, v: FloatArray, held: BoolArray) -> BoolArray:
         """Which robots robot ``own`` plans with, of the states it holds (``held``, (N,);

@@ -760,9 +760,11 @@ class RobotStep:
         state and the step their token came near. While there is one, this robot brakes
         (module docstring, "Unheard robots")."""
         unheard: list[int] = []
+        if not self._presence:
+            return unheard
+        hears = self.hearing.hearer(p_own, v_own)  # one subscription radius for every token
         for j in sorted(self._presence):
-            near = [since for cell, since in self._presence[j]
-                    if self.hearing.hears(p_own, v_own, cell)]
+            near = [since for cell, since in self._presence[j] if hears(cell)]
             if not near or j in self.lost_robots:
                 self._near_from.pop(j, None)
                 continue
