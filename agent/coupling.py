@@ -25,11 +25,16 @@ def coupled_pairs(p: FloatArray, coupling: Coupling, max_neighbours: int,
     n = len(p)
     diff = p[:, None, :] - p[None, :, :]
     dist = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
-    limit = np.full((n, n), coupling.radius_limit_m)
+    limit: FloatArray | float = coupling.radius_limit_m
     if previous is not None:
-        limit = limit + coupling.hysteresis_m * previous
+        limit = coupling.radius_limit_m + coupling.hysteresis_m * previous
     candidate = dist < limit
     np.fill_diagonal(candidate, False)
+    if max_neighbours >= n - 1:
+        # Every candidate of a row is among its n - 1 nearest (the robot itself, never a
+        # candidate, ranks last): the ranking below could only keep them all.
+        all_mutual: BoolMatrix = candidate & candidate.T
+        return all_mutual
     ranked = np.where(candidate, dist, np.inf)
     # Stable sort: equal distances are ranked by robot id, the same at every robot.
     order = np.argsort(ranked, axis=1, kind="stable")[:, :max_neighbours]
