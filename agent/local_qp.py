@@ -117,7 +117,8 @@ def _build_csc(n_rows: int, columns: list[list[tuple[int, float]]]) -> sp.csc_ma
 
 def _extension_solver(solver: osqp.OSQP) -> Any | None:
     """The compiled solver behind ``osqp.OSQP`` (osqp 1.x keeps it in ``_solver``), if it has
-    the calls ``LocalQP.solve_round`` makes; None (use the public wrapper) otherwise."""
+    the calls a step's update and a round's solve make; None (use the public wrapper)
+    otherwise."""
     raw = getattr(solver, "_solver", None)
     needed = ("update_data_vec", "update_data_mat", "solve", "info", "solution")
     return raw if raw is not None and all(hasattr(raw, a) for a in needed) else None
@@ -183,8 +184,8 @@ class _SlotProblem:
 
     def _raw(self, solver: osqp.OSQP) -> Any | None:
         """``_extension_solver(solver)``, probed once per pair of objects: looked up at every
-        call (tests swap either the wrapper or the compiled solver), but its four ``hasattr``
-        probes cost as much as an update of ``q``."""
+        call (tests swap either the wrapper or the compiled solver), but its ``hasattr`` probes
+        cost as much as an update of ``q``."""
         inner = getattr(solver, "_solver", None)
         seen_solver, seen_inner, raw = self._raw_checked
         if solver is not seen_solver or inner is not seen_inner:
