@@ -129,6 +129,11 @@ class _SlotProblem:
     hard local rows ``g.u >= b`` (obstacles, robots handled alone), one slack per soft row,
     and the input polytope ``C u <= h``."""
 
+    # Set up by each problem: its OSQP solver, OSQP's infinity, and its solve counts.
+    _solver: osqp.OSQP
+    _infinity: float
+    stats: SolveStats
+
     def __init__(self, dim: int, n_hard: int, n_soft: int, polytope: tuple[FloatArray, FloatArray],
                  with_shares: bool, n_local: int = 0) -> None:
         self.dim, self.kc, self.kf, self.n_local = dim, n_hard, n_soft, n_local
@@ -193,25 +198,48 @@ class _SlotProblem:
             self._raw_checked = (solver, inner, raw)
         return raw
 
-    def _update(self, solver: osqp.OSQP, infinity: float, *, q: FloatArray | None = None,
-                lower: FloatArray | None = None, upper: FloatArray | None = None,
-                ax: FloatArray | None = None) -> None:
-        """What ``solver.update(q=, l=, u=, Ax=)`` does with the given data (bounds clipped to
-        OSQP's ``infinity``, the vectors, then the matrix: one refactorisation), through the
-        compiled solver where it has the calls, without the wrapper's derivative cache."""
-        raw = self._raw(solver)
+    def _update(self, *, q: FloatArray | None = None, lower: FloatArray | None = None,
+                upper: FloatArray | None = None, ax: FloatArray | None = None) -> None:
+        """What ``OSQP.update(q=, l=, u=, Ax=)`` does with the given data (bounds clipped to
+        OSQP's infinity, the vectors, then the matrix: one refactorisation), through the
+        compiled solver where it has the calls: without the wrapper's per-call bookkeeping
+        (its derivative cache), which cost more than a solve of these tiny problems."""
+        raw = self._raw(self._solver)
         if raw is None:
             named = {"q": q, "l": lower, "u": upper, "Ax": ax}
-            solver.update(**{k: v for k, v in named.items() if v is not None})
+            self._solver.update(**{k: v for k, v in named.items() if v is not None})
             return
         if lower is not None:
-            lower = np.maximum(lower, -infinity)
+            lower = np.maximum(lower, -self._infinity)
         if upper is not None:
-            upper = np.minimum(upper, infinity)
+            upper = np.minimum(upper, self._infinity)
         if q is not None or lower is not None or upper is not None:
             raw.update_data_vec(q=q, l=lower, u=upper)
         if ax is not None:
             raw.update_data_mat(P_x=None, P_i=None, A_x=ax, A_i=None)
+
+    def _solve(self, *, q: FloatArray | None = None, lower: FloatArray | None = None,
+               upper: FloatArray | None = None) -> tuple[FloatArray | None, str]:
+        """``_update`` with the given vectors, then solve: ``(x, status)``, counted in
+        ``stats`` (the solve's wall time; the thread's CPU time in both calls). Through the
+        compiled solver where it has the calls (its ``info`` read directly, not the
+        namespace the wrapper builds by reflection)."""
+        c0 = time.thread_time()
+        self._update(q=q, lower=lower, upper=upper)
+        raw = self._raw(self._solver)
+        t0 = time.perf_counter()
+        if raw is not None:
+            raw.solve()
+            t1 = time.perf_counter()
+            info, x = raw.info, raw.solution.x
+        else:
+            res = self._solver.solve(raise_error=False)
+            t1 = time.perf_counter()
+            info, x = res.info, res.x
+        self.stats.native_cpu_s += time.thread_time() - c0
+        status = str(info.status)
+        self.stats.add(status, int(info.iter), t1 - t0)
+        return x, status
 
     def _load_rows(self, hard: list[SlotRow | None], soft: list[SlotRow | None],
                    local: list[SlotRow | None] | None = None) -> None:
@@ -268,36 +296,13 @@ class LocalQP(_SlotProblem):
         self.lower[: self.n_share] = self.share_lower
         self.q[: self.dim] = -u_des
         c0 = time.thread_time()
-        self._update(self._solver, self._infinity, lower=self.lower, upper=self.upper,
-                     ax=self.ax)
+        self._update(lower=self.lower, upper=self.upper, ax=self.ax)
         self.stats.native_cpu_s += time.thread_time() - c0
 
     def solve_round(self, z: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatArray, str]:
         """One ADMM local step: returns ``(u, t, status)``; only ``q`` changes."""
         self.q[self.col_t : self.col_t + self.n_share] = -self.rho * (z - w)
-        raw = self._raw(self._solver)
-        x: FloatArray | None
-        if raw is not None:
-            # The same two calls into OSQP that ``update(q=)`` and ``solve()`` make, without
-            # the wrapper's per-call bookkeeping (derivative cache, an info namespace built
-            # by reflection): that was more than the solve itself on these tiny problems.
-            c0 = time.thread_time()
-            raw.update_data_vec(q=self.q, l=None, u=None)
-            t0 = time.perf_counter()
-            raw.solve()
-            t1 = time.perf_counter()
-            self.stats.native_cpu_s += time.thread_time() - c0
-            info = raw.info
-            status = str(info.status)
-            self.stats.add(status, int(info.iter), t1 - t0)
-            x = raw.solution.x
-        else:
-            self._solver.update(q=self.q)
-            t0 = time.perf_counter()
-            res = self._solver.solve(raise_error=False)
-            status = str(res.info.status)
-            self.stats.add(status, int(res.info.iter), time.perf_counter() - t0)
-            x = res.x
+        x, status = self._solve(q=self.q)
         if x is None or not status.startswith("solved") or not np.isfinite(x).all():
             self.stats.failures += 1
             # Keep the round going with the consensus value itself: a safe, neutral answer
@@ -335,7 +340,6 @@ class CommitQP(_SlotProblem):
         self._solver.setup(self._p, self.q, self.a_matrix, self.lower, self.upper,
                            **OSQP_SETTINGS)
         self._infinity = float(self._solver.constant("OSQP_INFTY"))
-        self._upper = np.minimum(self.upper, self._infinity)  # the upper bounds never change
         self._rows_hard: list[SlotRow | None] = []
 
     def load_step(self, u_des: FloatArray, hard: list[SlotRow | None],
@@ -344,7 +348,7 @@ class CommitQP(_SlotProblem):
         self._rows_hard = list(hard)
         self.q[: self.dim] = -u_des
         c0 = time.thread_time()
-        self._update(self._solver, self._infinity, q=self.q, ax=self.ax)
+        self._update(q=self.q, ax=self.ax)
         self.stats.native_cpu_s += time.thread_time() - c0
 
     def solve(self, t: FloatArray, brake_u: FloatArray) -> CommitResult:
@@ -375,28 +379,8 @@ class CommitQP(_SlotProblem):
         return CommitResult(u, "infeasible", viol, np.zeros(self.kf))
 
     def _solve_bounds(self, lower: FloatArray) -> tuple[FloatArray | None, str]:
-        """Solve with the row lower bounds ``lower``: ``(x, status)``. Through the compiled
-        solver where it has the calls (as ``LocalQP.solve_round``), with the bounds clipped
-        to OSQP's infinity as its wrapper does."""
-        raw = self._raw(self._solver)
-        c0 = time.thread_time()
-        if raw is not None:
-            raw.update_data_vec(q=None, l=np.maximum(lower, -self._infinity), u=self._upper)
-            t0 = time.perf_counter()
-            raw.solve()
-            t1 = time.perf_counter()
-            self.stats.native_cpu_s += time.thread_time() - c0
-            info = raw.info
-            status, iters, x = str(info.status), int(info.iter), raw.solution.x
-        else:
-            self._solver.update(l=lower, u=self.upper)
-            t0 = time.perf_counter()
-            res = self._solver.solve(raise_error=False)
-            t1 = time.perf_counter()
-            self.stats.native_cpu_s += time.thread_time() - c0
-            status, iters, x = str(res.info.status), int(res.info.iter), res.x
-        self.stats.add(status, iters, t1 - t0)
-        return x, status
+        """Solve with the row lower bounds ``lower``: ``(x, status)``."""
+        return self._solve(lower=lower, upper=self.upper)
 
     def _hard_constraints(self, t: FloatArray) -> list[tuple[FloatArray, float]]:
         """Every hard row as ``(a, lo)``: ``a.u >= lo`` (shares with ``t`` fixed, local rows)."""
