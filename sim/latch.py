@@ -127,23 +127,20 @@ class RealtimeLatch:
                     self.age.observe_acting(now_s, age)
                     continue
                 counts.late += 1
-            if robot not in alive or source[robot] < 0:
-                # Lost, or no control of its own in effect (none yet, or none since it was
-                # lost): its braking control from its velocity now, at every boundary. One
-                # kept from an earlier velocity would, once the robot stops, drive it back
-                # the way it came, with nothing to end it.
+            if robot not in alive:
+                source[robot] = -1  # lost: nothing of its own is in effect any more
+            if self._brakes(k, source[robot]):
+                # No control of its own in effect (none yet, or none since it was lost): its
+                # braking control from its velocity now, at every boundary. One kept from an
+                # earlier velocity would, once the robot stops, drive it back the way it
+                # came, with nothing to end it. Or nothing fresh for longer than any bound:
+                # an acceleration that old is a plan nobody shares any more.
                 u[robot] = self.braking(robot, v[robot])
-                source[robot] = -1
                 counts.braked += 1
+                if source[robot] >= 0:
+                    counts.stale += 1
                 continue
             age = (k - source[robot]) * dt
-            if age > self.age.cap_s + 1e-9:
-                # Nothing fresh for longer than any bound: an acceleration that old is a plan
-                # nobody shares any more. Brake it, as a lost robot.
-                u[robot] = self.braking(robot, v[robot])
-                counts.braked += 1
-                counts.stale += 1
-                continue
             counts.held += 1
             self.age.observe_acting(now_s, age)
             bound = self.bounds.get(source[robot])
@@ -151,10 +148,12 @@ class RealtimeLatch:
                 counts.stale += 1
         return u
 
+    def _brakes(self, k: int, source_step: int) -> bool:
+        """Whether boundary ``t_k`` brakes a robot whose control in effect is of
+        ``source_step``: none of its own (-1), or one older than the age cap."""
+        return source_step < 0 or (k - source_step) * self.dt_s > self.age.cap_s + 1e-9
+
     def braked(self, k: int, source: list[int]) -> tuple[int, ...]:
         """The robots boundary ``t_k``'s latch gave the braking control, from ``source`` as
-        it left it: none of their own in effect (-1), or the one in effect older than the
-        age cap."""
-        cap_s = self.age.cap_s + 1e-9
-        return tuple(r for r in range(self.n)
-                     if source[r] < 0 or (k - source[r]) * self.dt_s > cap_s)
+        it left it (the latch's own rule, ``_brakes``)."""
+        return tuple(r for r in range(self.n) if self._brakes(k, source[r]))
