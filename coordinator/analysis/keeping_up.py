@@ -7,16 +7,21 @@ light (no numpy): ``safeform run`` prints it, ``safeform bench`` judges by it.""
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Final
+from typing import Final, TypeGuard
 
 # Real time keeps up when at most this share of (step, robot) pairs missed its tick.
 KEEP_UP_MISSED_FRACTION: Final = 0.01
 
 
+def is_count(value: object) -> TypeGuard[int]:
+    """Whether ``value`` is a counter's value: an int, not a bool."""
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
 def sim_count(sim_controls: Mapping[str, object], name: str) -> int:
     """One of the sim's counters (0 when it did not count it)."""
     count = sim_controls.get(name)
-    return count if isinstance(count, int) and not isinstance(count, bool) else 0
+    return count if is_count(count) else 0
 
 
 def missed_shares(sim_controls: Mapping[str, object], robot_steps: int) -> tuple[float, float]:

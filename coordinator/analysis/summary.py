@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.schedules import FormationSchedule
-from coordinator.analysis.keeping_up import sim_count
+from coordinator.analysis.keeping_up import is_count, sim_count
 from coordinator.analysis.sampling import (
     DEFAULT_CENTRAL_STEPS,
     CentralSteps,
@@ -416,8 +416,7 @@ def summarize(
         "exit": exit_reason,
     }
     if sim_controls is not None:  # the sim's counters, as it counted them (held, braked, ...)
-        summary["sim_controls"] = {k: v for k, v in sim_controls.items()
-                                   if isinstance(v, int) and not isinstance(v, bool)}
+        summary["sim_controls"] = {k: v for k, v in sim_controls.items() if is_count(v)}
     if scenario.obstacles:
         clear = obstacle_clearances_m(scenario, t_s, p_m)
         goal_extra["min_obstacle_clearance_m"] = float(np.nanmin(clear)) if np.any(
