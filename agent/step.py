@@ -69,7 +69,10 @@ the old one undeclared after it), and it watches everyone's (``presence``). A ro
 hear makes it brake (status ``brake``): a silent one (``agent.peers``) near enough for a row to
 bind, or one whose token is in a cell it subscribes to (``Hearing.hears``) and of which no
 state came for longer than ``SILENT_AFTER_S``, counted from the later of its newest state and
-the step its token came near (the step its robot moved there, or this robot's own move). Those
+the step its token came near (the step its robot moved there, or this robot's own move; not
+the step the token happened to arrive, which Zenoh does not order with the ticks; a token
+that goes away is gone when its going arrives, so a late one makes this robot brake longer,
+never less). Those
 robots are named in its next state (``RobotState.unheard``); a robot named so by the newest
 state it holds of another, at most ``SILENT_AFTER_S`` old, brakes too (a one-way cut: it hears
 them, they do not hear it).
@@ -95,6 +98,7 @@ the ones the channel model dropped, ``missed_ticks``, ``round_timeouts``,
 
 from __future__ import annotations
 
+import collections
 import enum
 import heapq
 import itertools
@@ -307,10 +311,14 @@ class RobotStep:
         self._replayed_through = -1  # steps up to this one may be replays of a resumed sim
         self._seen_alive: set[tuple[str, str]] = set()
         # Presence (``presence``): the tokens each other robot holds, (cell, since step); the
-        # step from which each one's token has been near this robot; this robot's own cell.
+        # step from which each one's token has been near this robot; this robot's own cell;
+        # its own samples (step, p, v) of the last steps it planned, newest last, enough to
+        # date a token that reached it late (``_came_near``).
         self._presence: dict[int, set[tuple[Cell, int]]] = {}
         self._near_from: dict[int, int] = {}
         self._own_cell: Cell | None = None
+        self._own_samples: collections.deque[tuple[int, FloatArray, FloatArray]] = \
+            collections.deque(maxlen=self.peers.silent_steps + 2)
         # The robots this robot braked for at its last step because it could not hear them
         # (named in its next state), and per robot the step of its newest state and whether
         # that state named this robot.
@@ -757,27 +765,50 @@ class RobotStep:
         """The robots whose presence token is in a cell this robot subscribes to
         (``Hearing.hears`` at its sample's ``p_own``, ``v_own``) of which no state came for
         longer than ``protocol.reach.SILENT_AFTER_S``, counted from the later of their newest
-        state and the step their token came near. While there is one, this robot brakes
-        (module docstring, "Unheard robots")."""
+        state and the step their token came near (``_came_near``). While there is one, this
+        robot brakes (module docstring, "Unheard robots")."""
+        samples = self._own_samples
+        if samples and samples[-1][0] >= step:
+            samples.pop()  # planned again: this step's sample replaces it
+        samples.append((step, p_own, v_own))
         unheard: list[int] = []
         if not self._presence:
             return unheard
         hears = self.hearing.hearer(p_own, v_own)  # one subscription radius for every token
         for j in sorted(self._presence):
-            near = [since for cell, since in self._presence[j] if hears(cell)]
+            near = [(cell, since) for cell, since in self._presence[j] if hears(cell)]
             if not near or j in self.lost_robots:
                 self._near_from.pop(j, None)
                 continue
             start = self._near_from.get(j)
             if start is None:
-                # A token that came near with its robot's move counts from that move (it may
-                # reach this robot a step after it: a lock-step run must not depend on that);
-                # one that came near with this robot's own move, from this step.
-                since = min(near)
-                start = self._near_from[j] = since if step - since <= 1 else step
+                start = self._near_from[j] = min(self._came_near(cell, since, step)
+                                                 for cell, since in near)
             if step - max(start, self.peers.latest_step(j)) > self.peers.silent_steps:
                 unheard.append(j)
         return unheard
+
+    def _came_near(self, cell: Cell, since: int, step: int) -> int:
+        """The step a token in ``cell`` of step ``since``, first found near at ``step``, came
+        near this robot: the step its robot moved there, or this robot's own move.
+
+        A token of this step or the one before counts from ``since``: it may reach this robot
+        a step after its robot moved, as the robot's state does. An older one counts from the
+        first step from which this robot heard ``cell`` at every step it planned, up to this
+        one, but not before ``since``: a token declared before a tick can still reach this
+        robot after it (Zenoh does not order liveliness with samples), and a lock-step run
+        must not depend on when a token came. One that came near with this robot's own move
+        counts from this step, as nothing before it heard the cell."""
+        if step - since <= 1:
+            return since
+        first = step
+        for past_step, p, v in reversed(self._own_samples):
+            if past_step >= step:
+                continue
+            if past_step != first - 1 or past_step < since or not self.hearing.hears(p, v, cell):
+                break
+            first = past_step
+        return first
 
     def _nominal_at(self, step: int, p_own: FloatArray, v_own: FloatArray,
                     age_bound_s: float) -> tuple[float, FloatArray, FloatArray] | None:

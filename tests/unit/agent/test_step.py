@@ -227,6 +227,28 @@ def test_a_robot_present_near_that_it_cannot_hear_makes_it_brake(cell: tuple[int
     assert all(statuses[k] != "brake" for k in range(gone, gone + 2)), statuses
 
 
+@pytest.mark.parametrize("since", [0, 3])
+@pytest.mark.parametrize("delay_steps", range(14))
+def test_a_token_that_comes_late_counts_from_when_its_robot_moved(since: int,
+                                                                   delay_steps: int) -> None:
+    """Robot 1 moves into robot 0's cell at step ``since`` and none of its states ever comes;
+    its token reaches robot 0 ``delay_steps`` steps late (Zenoh orders liveliness with no
+    sample: in CI one declared before a control came after the tick that control made).
+    Robot 0 brakes from the step it would have on time, ``SILENT_AFTER_S`` after ``since``,
+    or, once that step has passed, from the step the token comes."""
+    sc = _far_pair()
+    robot = _machine(sc)
+    robot.liveliness("robot", "1", True, 0.0)
+    silent_steps = round(SILENT_AFTER_S / DT)
+    arrives = since + delay_steps
+    steps = range(arrives + 3)
+    statuses = _statuses(robot, sc, steps, {
+        arrives: lambda now: robot.presence(1, (0, 0), since, True)})
+    brakes_from = max(since + silent_steps + 1, arrives)
+    assert [k for k in steps if statuses[k] == "brake"] == list(range(brakes_from,
+                                                                       arrives + 3)), statuses
+
+
 def _far_pair() -> Scenario:
     """Two robots 200 m apart on a grid (a coupling radius), no formation, over a channel
     that is lossy (the scenario's own short timeouts) but never loses anything here."""
