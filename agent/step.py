@@ -790,17 +790,12 @@ class RobotStep:
 
     def _came_near(self, cell: Cell, since: int, step: int) -> int:
         """The step a token in ``cell`` of step ``since``, first found near at ``step``, came
-        near this robot: the step its robot moved there, or this robot's own move.
-
-        A token of this step or the one before counts from ``since``: it may reach this robot
-        a step after its robot moved, as the robot's state does. An older one counts from the
-        first step from which this robot heard ``cell`` at every step it planned, up to this
-        one, but not before ``since``: a token declared before a tick can still reach this
-        robot after it (Zenoh does not order liveliness with samples), and a lock-step run
-        must not depend on when a token came. One that came near with this robot's own move
-        counts from this step, as nothing before it heard the cell."""
-        if step - since <= 1:
-            return since
+        near this robot: the later of ``since`` (its robot moved there) and the first step
+        from which this robot heard ``cell`` at every step it planned up to this one (its own
+        move). Worked out from the token's step and this robot's own samples, never from when
+        the token arrived: a token declared before a tick can reach this robot after it
+        (Zenoh does not order liveliness with samples), and a lock-step run must not depend
+        on that."""
         first = step
         for past_step, p, v in reversed(self._own_samples):
             if past_step >= step:
@@ -808,7 +803,7 @@ class RobotStep:
             if past_step != first - 1 or past_step < since or not self.hearing.hears(p, v, cell):
                 break
             first = past_step
-        return first
+        return max(first, since)
 
     def _nominal_at(self, step: int, p_own: FloatArray, v_own: FloatArray,
                     age_bound_s: float) -> tuple[float, FloatArray, FloatArray] | None:
