@@ -70,12 +70,12 @@ hear makes it brake (status ``brake``): a silent one (``agent.peers``) near enou
 bind, or one whose token is in a cell it subscribes to (``Hearing.hears``) and of which no
 state came for longer than ``SILENT_AFTER_S``, counted from the later of its newest state and
 the step its token came near (the step its robot moved there, or this robot's own move; not
-the step the token happened to arrive, which Zenoh does not order with the ticks; a token
-that goes away is gone when its going arrives, so a late one makes this robot brake longer,
-never less). Those
-robots are named in its next state (``RobotState.unheard``); a robot named so by the newest
-state it holds of another, at most ``SILENT_AFTER_S`` old, brakes too (a one-way cut: it hears
-them, they do not hear it).
+the step the token happened to arrive: zenoh-python calls each subscriber, the liveliness
+watch too, on a thread of its own, so nothing orders a token with the ticks; a token that goes
+away is gone when its going arrives, so a late one makes this robot brake longer, never less).
+Those robots are named in its next state (``RobotState.unheard``); a robot named so by the
+newest state it holds of another, at most ``SILENT_AFTER_S`` old, brakes too (a one-way cut: it
+hears them, they do not hear it).
 
 Lost sim. When the sim's token goes away, or no tick came for ``sim_silence_s``, the robot
 enters ``WAITING``: it drops the step in progress, starts a fresh ADMM machine (nothing of the
@@ -794,8 +794,8 @@ class RobotStep:
         from which this robot heard ``cell`` at every step it planned up to this one (its own
         move). Worked out from the token's step and this robot's own samples, never from when
         the token arrived: a token declared before a tick can reach this robot after it
-        (Zenoh does not order liveliness with samples), and a lock-step run must not depend
-        on that."""
+        (zenoh-python calls each subscriber on a thread of its own), and a lock-step run must
+        not depend on that."""
         first = step
         for past_step, p, v in reversed(self._own_samples):
             if past_step >= step:

@@ -1,8 +1,9 @@
 """When a presence token arrives does not change what a robot does (``agent.step``,
-"Unheard robots"). Zenoh orders no liveliness token with the samples, so a token its robot
-declared before its control can reach another robot steps after the tick that control made
-(CI saw it two steps late). A robot dates a token from its step and from its own samples,
-and brakes from the same step whenever the token comes, up to the step it would brake on.
+"Unheard robots"). zenoh-python calls each subscriber on a thread of its own, so nothing
+orders a liveliness token with the samples: a token its robot declared before its control
+can reach another robot steps after the tick that control made (CI saw it two steps late).
+A robot dates a token from its step and from its own samples, and brakes from the same step
+whenever the token comes, up to the step it would brake on.
 
 Robot 0 goes at rest or fast, step by step at random: its subscription radius grows with its
 speed, so robot 1's token, two cells off, is in a cell it hears on its fast steps only (it

@@ -232,8 +232,9 @@ def test_a_robot_present_near_that_it_cannot_hear_makes_it_brake(cell: tuple[int
 def test_a_token_that_comes_late_counts_from_when_its_robot_moved(since: int,
                                                                    delay_steps: int) -> None:
     """Robot 1 moves into robot 0's cell at step ``since`` and none of its states ever comes;
-    its token reaches robot 0 ``delay_steps`` steps late (Zenoh orders liveliness with no
-    sample: in CI one declared before a control came after the tick that control made).
+    its token reaches robot 0 ``delay_steps`` steps late (zenoh-python calls each subscriber
+    on a thread of its own: in CI one declared before a control came after the tick that
+    control made).
     Robot 0 brakes from the step it would have on time, ``SILENT_AFTER_S`` after ``since``,
     or, once that step has passed, from the step the token comes."""
     sc = _far_pair()
