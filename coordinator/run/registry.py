@@ -3,8 +3,9 @@
 ``safeform cmd --run RUN ...`` must find the run's router without the user copying a port
 number; the launcher advertises ``{run, connect, out_dir, pid}`` in a per-user directory
 (``$SAFEFORM_RUNS_DIR``, default ``<tmp>/safeform-<uid>``) and in ``out_dir/router.json``, and
-withdraws the first when the run ends. A coordinator inside a network namespace (``safeform
-run --hosts``) adds ``netns``: the router is reachable from there only.
+withdraws the first when the run ends, unless a later run of the same id has replaced it. A
+coordinator inside a network namespace (``safeform run --hosts``) adds ``netns``: the router
+is reachable from there only.
 """
 
 from __future__ import annotations
@@ -35,7 +36,16 @@ def advertise_run(run: str, connect: str, out_dir: Path, *, netns: str | None = 
 
 
 def withdraw_run(run: str) -> None:
-    (registry_dir() / f"{run}.json").unlink(missing_ok=True)
+    """Remove this process's entry for ``run``. An entry another process advertised over it
+    (a later run of the same id) stays: that run is still live, and ``safeform cmd`` must
+    still find it."""
+    path = registry_dir() / f"{run}.json"
+    try:
+        pid = int(json.loads(path.read_text())["pid"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return  # none, or not one this process wrote
+    if pid == os.getpid():
+        path.unlink(missing_ok=True)
 
 
 def lookup_run(run: str) -> dict[str, Any] | None:

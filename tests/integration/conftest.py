@@ -2,13 +2,31 @@
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator
+import os
+from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
 from typing import Any
 
+import pytest
 import pytest_asyncio
 
 from tests.integration.harness import Launcher
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _own_run_registry(tmp_path_factory: Any) -> Iterator[None]:
+    """A live-run registry of this test session's own (``coordinator.run.registry``), which
+    every process it starts inherits: ``safeform cmd --run ID`` in a test finds that test's
+    run, not a run of the same id another session on the machine has live."""
+    before = os.environ.get("SAFEFORM_RUNS_DIR")
+    os.environ["SAFEFORM_RUNS_DIR"] = str(tmp_path_factory.mktemp("registry"))
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop("SAFEFORM_RUNS_DIR", None)
+        else:
+            os.environ["SAFEFORM_RUNS_DIR"] = before
 
 
 @pytest_asyncio.fixture(loop_scope="module", scope="module")
