@@ -768,8 +768,8 @@ class RobotStep:
         state and the step their token came near (``_came_near``). While there is one, this
         robot brakes (module docstring, "Unheard robots")."""
         samples = self._own_samples
-        if samples and samples[-1][0] >= step:
-            samples.pop()  # planned again: this step's sample replaces it
+        while samples and samples[-1][0] >= step:
+            samples.pop()  # planned again, or a resumed sim replays it: this sample replaces
         samples.append((step, p_own, v_own))
         unheard: list[int] = []
         if not self._presence:
