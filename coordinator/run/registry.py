@@ -39,24 +39,29 @@ def withdraw_run(run: str) -> None:
     """Remove this process's entry for ``run``. An entry another process advertised over it
     (a later run of the same id) stays: that run is still live, and ``safeform cmd`` must
     still find it."""
-    path = registry_dir() / f"{run}.json"
-    try:
-        pid = int(json.loads(path.read_text())["pid"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return  # none, or not one this process wrote
-    if pid == os.getpid():
-        path.unlink(missing_ok=True)
+    advertised = _advertiser(run)
+    if advertised is not None and advertised[1] == os.getpid():
+        (registry_dir() / f"{run}.json").unlink(missing_ok=True)
 
 
 def lookup_run(run: str) -> dict[str, Any] | None:
     """The advertised entry of a live run, or None (no entry, or its coordinator is gone)."""
-    path = registry_dir() / f"{run}.json"
-    try:
-        entry: dict[str, Any] = json.loads(path.read_text())
-    except (OSError, ValueError):
+    advertised = _advertiser(run)
+    if advertised is None:
         return None
+    entry, pid = advertised
     try:
-        os.kill(int(entry["pid"]), 0)
-    except (OSError, KeyError, ValueError):
+        os.kill(pid, 0)
+    except OSError:
         return None  # a stale entry of a coordinator that died
     return entry
+
+
+def _advertiser(run: str) -> tuple[dict[str, Any], int] | None:
+    """The per-user entry for ``run`` and the pid that advertised it, or None (no entry, or
+    not one ``advertise_run`` wrote)."""
+    try:
+        entry: dict[str, Any] = json.loads((registry_dir() / f"{run}.json").read_text())
+        return entry, int(entry["pid"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
