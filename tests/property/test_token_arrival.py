@@ -10,6 +10,9 @@ speed, so robot 1's token, two cells off, is in a cell it hears on its fast step
 comes near with robot 0's own moves, and goes). Robot 1 moves into that cell at a random step
 and no state of it ever comes. The token reaches robot 0 on time, or a random number of steps
 late; the controls' statuses must be the same, step by step.
+
+A token that goes away is gone when its going arrives, which nothing can date earlier: a late
+going must make the robot brake longer, never less.
 """
 
 from __future__ import annotations
@@ -55,9 +58,10 @@ def _sample(step: int, fast: bool) -> Tick:
                 age_bound_s=0.0).sensor_sample(0)
 
 
-def _statuses(fast: list[bool], since: int, arrives: int) -> list[str]:
+def _statuses(fast: list[bool], since: int, arrives: int, goes: int | None = None) -> list[str]:
     """Robot 0's control status at every step, robot 1's token (``CELL`` from ``since``)
-    handed to it just before its sample of step ``arrives``."""
+    handed to it just before its sample of step ``arrives``, and its going (``goes``: robot 1
+    moved away, or its process ended) just before that of step ``goes``."""
     robot = RobotStep(0, SCENARIO, channel=ChannelModel(SCENARIO.network, SCENARIO.seed),
                       orphan_grace_s=1.0)
     robot.liveliness("robot", "1", True, 0.0)
@@ -66,6 +70,8 @@ def _statuses(fast: list[bool], since: int, arrives: int) -> list[str]:
     for k in range(STEPS):
         if k == arrives:
             robot.presence(1, CELL, since, True)
+        if k == goes:
+            robot.presence(1, CELL, since, False)
         robot.receive_tick(_sample(k, fast[k]), now)
         while not (controls := [o for o in robot.take_outputs() if isinstance(o, Control)]):
             due = robot.get_timer()
@@ -94,3 +100,19 @@ def test_a_late_token_changes_no_status(fast: list[bool], since: int, delay: int
     assert late == on_time, (late, on_time)
     if all(fast):
         assert on_time.index("brake") == since + SILENT_STEPS + 1, on_time
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(fast=st.lists(st.booleans(), min_size=STEPS, max_size=STEPS),
+       gone=st.integers(SILENT_STEPS + 2, STEPS - 2), delay=st.integers(1, SILENT_STEPS))
+@example(fast=[True] * STEPS, gone=SILENT_STEPS + 4, delay=3)  # braking when it goes
+def test_a_token_that_goes_late_makes_the_robot_brake_longer_never_less(
+        fast: list[bool], gone: int, delay: int) -> None:
+    on_time = _statuses(fast, 0, 0, gone)
+    late = _statuses(fast, 0, 0, min(gone + delay, STEPS))
+    assert late[:gone] == on_time[:gone], (late, on_time)
+    assert all(s == "brake" for s, t in zip(late, on_time, strict=True) if t == "brake"), \
+        (late, on_time)
+    if all(fast):
+        assert on_time[gone - 1] == "brake" and on_time[gone] != "brake", on_time
+        assert late[gone:gone + delay] == ["brake"] * delay, late
