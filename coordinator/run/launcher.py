@@ -657,8 +657,12 @@ async def launch_run(options: LaunchOptions, scenario: Scenario, progress: Progr
             # On an interrupt the loop must turn fast (see Intake.pause): stop the drain as
             # soon as the loop sees it, before the supervision loop gets there.
             pauser = asyncio.create_task(_pause_on(interrupt, intake), name="intake-pauser")
-            advertise_run(run, connect, out_dir, netns=None if options.hosts is None
-                          else options.hosts.host("coordinator").netns)
+            replaced = advertise_run(run, connect, out_dir, netns=None if options.hosts is None
+                                     else options.hosts.host("coordinator").netns)
+            if replaced is not None:
+                monitor.event(f"another live run has the id {run!r} (pid {replaced['pid']}, "
+                              f"{replaced.get('out_dir')}): `safeform cmd --run {run}` reaches "
+                              f"this run from now on", "warning")
             endpoint.watch_liveliness_timed(keys.all_alive(run), monitor.on_liveliness)
             stop_pub = endpoint.publisher(keys.command(run, "stop"))
             endpoint.declare_token(keys.alive(run, "coordinator", 0))

@@ -22,7 +22,11 @@ def registry_dir() -> Path:
     return Path(base) if base else Path(tempfile.gettempdir()) / f"safeform-{os.getuid()}"
 
 
-def advertise_run(run: str, connect: str, out_dir: Path, *, netns: str | None = None) -> None:
+def advertise_run(run: str, connect: str, out_dir: Path, *,
+                  netns: str | None = None) -> dict[str, Any] | None:
+    """Advertise this process's run; returns the entry of another live run of the same id it
+    replaced (``safeform cmd --run`` reaches this run from now on), or None."""
+    replaced = lookup_run(run)
     entry: dict[str, object] = {"run": run, "connect": connect, "out_dir": str(out_dir),
                                 "pid": os.getpid()}
     if netns is not None:
@@ -33,6 +37,7 @@ def advertise_run(run: str, connect: str, out_dir: Path, *, netns: str | None = 
     reg = registry_dir()
     reg.mkdir(parents=True, exist_ok=True)
     (reg / f"{run}.json").write_text(text)
+    return replaced if replaced is not None and replaced["pid"] != os.getpid() else None
 
 
 def withdraw_run(run: str) -> None:
