@@ -760,7 +760,7 @@ class RobotAdmm:
         upto = sent if not sent or sent[-1][0] <= k else [e for e in sent if e[0] <= k]
         # trusted: every value is already of its field's exact type (ints, a bool tuple,
         # Python floats from tolist()); validation here was pure overhead on the hot path.
-        ack_step, ack = (self.step, pair.newest) if pair.newest >= 0 else self._latest_key(pair)
+        ack_step, ack = self._latest_key(pair)
         msg = trusted(ShareRound, {
             "dst": int(pair.neighbour),
             "history": tuple(upto[-self.history:]),

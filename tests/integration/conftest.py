@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
 from typing import Any
@@ -18,15 +17,9 @@ def _own_run_registry(tmp_path_factory: Any) -> Iterator[None]:
     """A live-run registry of this test session's own (``coordinator.run.registry``), which
     every process it starts inherits: ``safeform cmd --run ID`` in a test finds that test's
     run, not a run of the same id another session on the machine has live."""
-    before = os.environ.get("SAFEFORM_RUNS_DIR")
-    os.environ["SAFEFORM_RUNS_DIR"] = str(tmp_path_factory.mktemp("registry"))
-    try:
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("SAFEFORM_RUNS_DIR", str(tmp_path_factory.mktemp("registry")))
         yield
-    finally:
-        if before is None:
-            os.environ.pop("SAFEFORM_RUNS_DIR", None)
-        else:
-            os.environ["SAFEFORM_RUNS_DIR"] = before
 
 
 @pytest_asyncio.fixture(loop_scope="module", scope="module")
